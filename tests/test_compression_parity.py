@@ -35,9 +35,10 @@ def _stream_by_steps(tiny_model, cache):
     for frame in images:
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         outs.append(jax.tree.map(np.asarray, out))
-        n = int(state.global_kv.length)
-        ids.append(np.asarray(state.global_kv.ids)[:, 0, :n])
-        cam_ids.append(np.asarray(state.camera_kv.ids)[:, 0, :int(state.camera_kv.length)])
+        n = int(state.global_kv[0].length)
+        ids.append(np.stack([np.asarray(layer.ids)[0, :n] for layer in state.global_kv]))
+        m = int(state.camera_kv[0].length)
+        cam_ids.append(np.stack([np.asarray(layer.ids)[0, :m] for layer in state.camera_kv]))
     stacked = {k: np.stack([o[k][0] if o[k].ndim else o[k] for o in outs]) for k in outs[0]}
     return stacked, ids, cam_ids
 
@@ -94,9 +95,9 @@ def test_quantized_cache_is_packed(tiny_model):
     config, params, images, _ = tiny_model
     cache = xsv_jax.CacheConfig(max_tokens=100, pool_size=16)          # xstream + KCVT INT4
     _, state = xsv_jax.stream_scan(params, images[:2], config=config, cache=cache, return_state=True)
-    k, v = state.global_kv.k, state.global_kv.v
+    k, v = state.global_kv[0].k, state.global_kv[0].v
     assert k.codes.dtype == np.uint8 and v.codes.dtype == np.uint8
     assert k.codes.shape[-1] == config.aggregator.head_dim // 2          # two 4-bit codes a byte
     assert type(k).__name__ == "PerChannelQuant" and type(v).__name__ == "PerTokenQuant"
     # the camera trunk (head_dim 128) is never quantized, as in the reference
-    assert state.camera_kv.k.dtype == np.float32
+    assert state.camera_kv[0].k.dtype == np.float32

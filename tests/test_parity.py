@@ -109,12 +109,11 @@ def test_camera_iterations_streaming(tiny_model):
     cc = xsv_jax.CacheConfig(policy="unbounded")
     kv = kvcache.init_kv_cache(cc, layers=cam.trunk_depth, batch=1, heads=cam.num_heads, head_dim=cam.head_dim,
                                tokens_per_call=1, max_calls=cam.num_iterations)
-    cap = kvcache.capacity(cc, 1, cam.num_iterations)
     tokens = jnp.asarray(inter["agg_tokens_f0"][-1][None, None, 0])           # [B=1, S=1, 2C]
-    poses, kv = camera_stream(params["camera_head"], tokens, cam, kv, cc, cap, jnp.int32(0))
+    poses, kv = camera_stream(params["camera_head"], tokens, cam, kv, jnp.int32(0))
     ours = np.stack([np.asarray(p)[0, 0] for p in poses])
     assert rel_err(ours, inter["pose_enc_iters_f0"]) <= BOUND
-    assert int(kv.length) == cam.num_iterations       # one cached token per iteration
+    assert [int(layer.length) for layer in kv] == [cam.num_iterations] * cam.trunk_depth   # a token per iteration
 
 
 def test_frame_positions_layout(tiny_model):

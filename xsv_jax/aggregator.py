@@ -8,7 +8,7 @@ frames: causal mask, full, or a streaming KV cache) -> g_i; intermediate i = con
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -17,7 +17,8 @@ import numpy as np
 
 from xsv_jax.config import AggregatorConfig, ModelConfig
 from xsv_jax.dino import dino_forward, init_dino
-from xsv_jax.layers import Block, init_stacked, patch_positions
+from xsv_jax.cache import KVCache
+from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions
 
 Array = jax.Array
 
@@ -51,8 +52,8 @@ def init_aggregator(cfg: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
     params = dict(SpecialTokens(agg).init(k_tok)["params"])
     params["patch_embed"] = init_dino(cfg.patch_embed, k_dino, image_hw)
     x = jnp.zeros((1, agg.patch_start_idx + 1, agg.embed_dim), jnp.float32)
-    params["frame_blocks"] = init_stacked(aggregator_block(agg), k_frame, agg.depth, x)
-    params["global_blocks"] = init_stacked(aggregator_block(agg), k_global, agg.depth, x)
+    params.update(init_layers(aggregator_block(agg), k_frame, "frame_blocks", agg.depth, x))
+    params.update(init_layers(aggregator_block(agg), k_global, "global_blocks", agg.depth, x))
     return params
 
 
@@ -100,63 +101,42 @@ def layers_needed(cfg: ModelConfig, track: bool = False) -> tuple[int, ...]:
     return tuple(sorted(need))
 
 
-# global_step(apply, tokens [B, S*N, C], pos [S*N, 2], layer_xs) -> (tokens, layer_ys)
-GlobalStep = Callable[[Callable, Array, Array, Any], tuple[Array, Any]]
-
-
 def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[int, int], *,
                keep: Sequence[int], global_mask: Optional[Array] = None,
-               global_step: Optional[GlobalStep] = None, global_xs: Any = None,
-               remat: bool = False) -> tuple[dict[int, Array], Any]:
-    """The alternating blocks, one ``lax.scan`` over the layers.
+               global_kv: Optional[KVCache] = None, cache_ids: Optional[Array] = None,
+               remat: bool = False) -> tuple[dict[int, Array], Optional[KVCache]]:
+    """The alternating blocks, layer by layer.
 
     Args:
       tokens: ``[B, S, N, C]`` from :func:`embed_frames`.
       keep: layer indices whose intermediates to return.
       global_mask: bool ``[S*N, S*N]`` (True = may attend) for the batch forward, or None.
-      global_step: replaces the plain global block (streaming: attends over a KV cache);
-        ``global_xs`` are its per-layer inputs (stacked on axis 0), its per-layer outputs
-        are returned stacked.
+      global_kv: streaming (S = 1): one :class:`xsv_jax.cache.LayerCache` per global block; the
+        global blocks attend over them and return them updated.
+      cache_ids: ``[B, N]`` identities of the current tokens (when the caches record them).
     Returns:
-      ``({layer: [B, S, N, 2C]}, stacked global_step outputs or None)``.
+      ``({layer: [B, S, N, 2C]}, the updated global caches or None)``.
     """
     agg = cfg.aggregator
     block = aggregator_block(agg)
     b, s, n, c = tokens.shape
     pos = jnp.asarray(frame_positions(cfg, image_hw))                            # [N, 2]
     pos_global = jnp.tile(pos, (s, 1))                                           # [S*N, 2]
-    keep = tuple(sorted(set(keep)))
-    slot_of = np.full(agg.depth, -1, np.int32)
-    slot_of[list(keep)] = np.arange(len(keep))
-    buf = jnp.zeros((len(keep), b, s, n, 2 * c), tokens.dtype)
-
-    def apply(p, *args, **kw):
-        return block.apply({"params": p}, *args, **kw)
-
-    def layer(carry, xs):
-        x, buf = carry
-        p_frame, p_global, slot, layer_xs = xs
-        f, _ = apply(p_frame, x.reshape(b * s, n, c), pos)
+    keep = set(keep)
+    inter, new_kv = {}, []
+    x = tokens
+    frame_names, global_names = layer_names("frame_blocks", agg.depth), layer_names("global_blocks", agg.depth)
+    for i in range(agg.depth):
+        f, _ = apply_block(block, params[frame_names[i]], x.reshape(b * s, n, c), pos, remat=remat)
         f = f.reshape(b, s, n, c)
-        if global_step is None:
-            g, _ = apply(p_global, f.reshape(b, s * n, c), pos_global, global_mask)
-            ys = None
-        else:
-            g, ys = global_step(lambda *a, **k: apply(p_global, *a, **k), f.reshape(b, s * n, c),
-                                pos_global, layer_xs)
-        g = g.reshape(b, s, n, c)
-        inter = jnp.concatenate([f, g], axis=-1)
-        buf = jax.lax.cond(slot >= 0,
-                           lambda bb: jax.lax.dynamic_update_index_in_dim(bb, inter, slot, 0),
-                           lambda bb: bb, buf)
-        return (g, buf), ys
-
-    if remat:
-        layer = jax.checkpoint(layer)
-    (_, buf), ys = jax.lax.scan(
-        layer, (tokens, buf),
-        (params["frame_blocks"], params["global_blocks"], jnp.asarray(slot_of), global_xs))
-    return {layer_idx: buf[i] for i, layer_idx in enumerate(keep)}, ys
+        layer_kv = None if global_kv is None else global_kv[i]
+        g, layer_kv = apply_block(block, params[global_names[i]], f.reshape(b, s * n, c), pos_global,
+                                  global_mask, layer_kv, cache_ids, remat=remat)
+        new_kv.append(layer_kv)
+        x = g.reshape(b, s, n, c)
+        if i in keep:
+            inter[i] = jnp.concatenate([f, x], axis=-1)
+    return inter, (tuple(new_kv) if global_kv is not None else None)
 
 
 def causal_frame_mask(s: int, n: int) -> np.ndarray:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from xsv_jax.config import DinoConfig
-from xsv_jax.layers import Block, init_stacked, layer_norm, scan_blocks
+from xsv_jax.layers import Block, apply_layers, init_layers, layer_norm, layer_names
 
 Array = jax.Array
 
@@ -90,7 +90,7 @@ def init_dino(cfg: DinoConfig, key: Array, image_hw: tuple[int, int]) -> dict:
     img = jnp.zeros((1, *image_hw, 3), jnp.float32)
     params = DinoEmbed(cfg).init(k_embed, img)["params"]
     tokens = jnp.zeros((1, 4, cfg.embed_dim), jnp.float32)
-    params["blocks"] = init_stacked(dino_block(cfg), k_blocks, cfg.depth, tokens)
+    params.update(init_layers(dino_block(cfg), k_blocks, "blocks", cfg.depth, tokens))
     params["norm"] = DinoNorm(cfg).init(k_norm, tokens)["params"]["norm"]
     return params
 
@@ -104,9 +104,10 @@ def dino_forward(params: dict, images: Array, cfg: DinoConfig, *, remat: bool = 
     Returns:
       ``[B, P, C]``: ``x_norm_patchtokens`` (final LayerNorm, cls and registers dropped).
     """
-    embed_params = {k: v for k, v in params.items() if k not in ("blocks", "norm")}
+    own = set(layer_names("blocks", cfg.depth)) | {"norm"}
+    embed_params = {k: v for k, v in params.items() if k not in own}
     x = DinoEmbed(cfg).apply({"params": embed_params}, images)
-    x, _ = scan_blocks(dino_block(cfg), params["blocks"], x, remat=remat)
+    x = apply_layers(dino_block(cfg), params, "blocks", cfg.depth, x, remat=remat)
     x = DinoNorm(cfg).apply({"params": {"norm": params["norm"]}}, x)
     return x[:, 1 + cfg.num_register_tokens:]
 

@@ -4,9 +4,9 @@ Flax module names mirror the PyTorch module names, so most keys map mechanically
 
 * ``a.b.c.weight`` becomes the path ``("a", "b", "c", <leaf>)``;
 * a list index inside a name (``projects.0``, ``output_conv2.2``) becomes ``projects_0``;
-* the repeated transformer blocks are stacked on a leading axis (one ``lax.scan`` runs them):
-  ``aggregator.frame_blocks.{i}.X`` -> ``("aggregator", "frame_blocks", X...)[i]``, and likewise
-  ``aggregator.global_blocks``, ``aggregator.patch_embed.blocks`` and ``camera_head.trunk``.
+  the repeated transformer blocks included: ``aggregator.frame_blocks.3.attn.qkv.weight`` ->
+  ``("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")`` (every repeated block is held per
+  layer; see :mod:`xsv_jax.layers`).
 
 What changes is the leaf: ``TRANSFORMS`` is the whole table of (key pattern -> Flax leaf name,
 array transform). The first matching row wins.
@@ -19,13 +19,9 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-# Torch module lists whose items are stacked along a leading axis in the Flax params.
-STACKED = (
-    "aggregator.frame_blocks",
-    "aggregator.global_blocks",
-    "aggregator.patch_embed.blocks",
-    "camera_head.trunk",
-)
+# Torch module lists whose items are stacked along a leading axis in the Flax params: none,
+# every repeated block is held per layer.
+STACKED: tuple[str, ...] = ()
 
 
 def _linear(w: np.ndarray) -> np.ndarray:      # [out, in] -> [in, out]

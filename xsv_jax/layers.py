@@ -3,10 +3,13 @@
 Parameter names mirror the PyTorch reference (``norm1``, ``attn.qkv``, ``ls1.gamma`` ...), so
 the checkpoint key map stays mechanical (see :mod:`xsv_jax.keymap`).
 
-Attention takes an optional ``kv_hook``: a pure function that receives the current call's
-post-norm, post-RoPE ``q, k, v`` and returns the keys/values to attend over (for example a
-KV cache with the current frame written in) plus a validity mask and any auxiliary output.
-That keeps every cache policy outside the modules.
+Attention takes the layer's cache (a :class:`xsv_jax.cache.LayerCache`, or None) and returns
+``(out, new_cache)``: with a cache, the current keys/values join the cached ones, the queries
+attend over the valid prefix only (:func:`prefix_attention`), and the cache compresses itself.
+
+Repeated blocks are held per layer (``blocks_0``, ``blocks_1``, ..., the checkpoint's own
+layout) and applied by a Python loop: on CPU, slicing one layer out of stacked weights inside a
+``lax.scan`` copies that layer's weights every call, which costs more than the blocks' GEMMs.
 """
 
 from __future__ import annotations
@@ -21,11 +24,8 @@ import numpy as np
 
 Array = jax.Array
 
-# kv_hook(q, k, v) -> (k_attend, v_attend, key_valid, aux)
-#   q, k, v:        [B, heads, N, head_dim]
-#   k/v_attend:     [B, heads, L, head_dim]
-#   key_valid:      bool, broadcastable to [B, heads, N, L] (None = every key valid)
-KVHook = Callable[[Array, Array, Array], tuple[Array, Array, Optional[Array], Any]]
+#: Keys per block of :func:`prefix_attention` (its cost is rounded up to whole blocks).
+ATTENTION_BLOCK = 256
 
 
 def gelu(x: Array) -> Array:
@@ -116,8 +116,53 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_valid: Optional[Arra
     return jnp.einsum("bhnl,bhld->bhnd", weights, v)
 
 
+def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK) -> Array:
+    """softmax(q kᵀ / sqrt(D)) v over the keys ``[0, valid_len)`` only, visiting whole blocks.
+
+    One ``fori_loop`` over ``ceil(valid_len / block)`` key blocks with an online softmax, so the
+    cost follows the valid length while every shape stays static (one compilation). A buffer
+    that fits one block is attended in one masked pass.
+
+    Args:
+      q: ``[B, heads, N, D]``; k, v: ``[B, heads, L, D]``.
+      valid_len: int32 ``[]`` in ``[1, L]``.
+      block: keys per block.
+    Returns ``[B, heads, N, D]``.
+    """
+    length = k.shape[2]
+    valid_len = jnp.asarray(valid_len, jnp.int32)
+    if length <= block:
+        return dot_product_attention(q, k, v, (jnp.arange(length) < valid_len)[None, None, None, :])
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    b, h, n, d = q.shape
+    acc_dtype = jnp.promote_types(q.dtype, jnp.float32)
+
+    def body(i, carry):
+        m, l, acc = carry
+        first = i * block
+        start = jnp.minimum(first, length - block)    # the last block overlaps the previous one
+        kb = jax.lax.dynamic_slice_in_dim(k, start, block, axis=2)
+        vb = jax.lax.dynamic_slice_in_dim(v, start, block, axis=2)
+        pos = start + jnp.arange(block, dtype=jnp.int32)
+        keep = (pos >= first) & (pos < valid_len)                 # each key counted once
+        s = jnp.einsum("bhnd,bhld->bhnl", q, kb).astype(acc_dtype) * scale
+        s = jnp.where(keep, s, -jnp.inf)
+        m_new = jnp.maximum(m, jnp.max(s, axis=-1))
+        p = jnp.exp(s - m_new[..., None])
+        corr = jnp.exp(m - m_new)
+        l = l * corr + jnp.sum(p, axis=-1)
+        acc = acc * corr[..., None] + jnp.einsum("bhnl,bhld->bhnd", p.astype(v.dtype), vb).astype(acc_dtype)
+        return m_new, l, acc
+
+    init = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
+            jnp.zeros((b, h, n, d), acc_dtype))
+    blocks = (valid_len + block - 1) // block
+    _, l, acc = jax.lax.fori_loop(0, blocks, body, init)
+    return (acc / l[..., None]).astype(q.dtype)
+
+
 class Attention(nn.Module):
-    """Multi-head self-attention with optional qk-norm, 2D RoPE and an external KV hook."""
+    """Multi-head self-attention with optional qk-norm, 2D RoPE and a KV cache."""
 
     dim: int
     num_heads: int
@@ -129,8 +174,13 @@ class Attention(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, key_valid: Optional[Array] = None,
-                 kv_hook: Optional[KVHook] = None) -> tuple[Array, Any]:
-        """x ``[B, N, C]`` -> (``[B, N, C]``, aux from the hook or None)."""
+                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+        """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None).
+
+        ``key_valid``: bool broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this
+        layer's :class:`xsv_jax.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the
+        current tokens, when the cache records them.
+        """
         b, n, c = x.shape
         hd = c // self.num_heads
         qkv = nn.Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
@@ -142,12 +192,14 @@ class Attention(nn.Module):
         if self.rope_base is not None and pos is not None:
             q = rope_2d(q, pos, self.rope_base)
             k = rope_2d(k, pos, self.rope_base)
-        aux = None
-        if kv_hook is not None:
-            k, v, key_valid, aux = kv_hook(q, k, v)
-        o = dot_product_attention(q, k, v, key_valid)
+        if cache is None:
+            o = dot_product_attention(q, k, v, key_valid)
+        else:
+            k_work, v_work, total = cache.extend(k, v)
+            o = prefix_attention(q, k_work, v_work, total)
+            cache = cache.compress(q, k_work, v_work, cache_ids)
         o = o.transpose(0, 2, 1, 3).reshape(b, n, c)
-        return nn.Dense(c, use_bias=self.proj_bias, name="proj")(o), aux
+        return nn.Dense(c, use_bias=self.proj_bias, name="proj")(o), cache
 
 
 class Block(nn.Module):
@@ -167,43 +219,39 @@ class Block(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, key_valid: Optional[Array] = None,
-                 kv_hook: Optional[KVHook] = None) -> tuple[Array, Any]:
-        """x ``[B, N, C]`` -> (``[B, N, C]``, hook aux)."""
-        h, aux = Attention(self.dim, self.num_heads, self.qkv_bias, self.proj_bias, self.qk_norm,
-                           self.rope_base, self.ln_eps, name="attn")(
-            layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, kv_hook)
+                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+        """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None); see :class:`Attention`."""
+        h, cache = Attention(self.dim, self.num_heads, self.qkv_bias, self.proj_bias, self.qk_norm,
+                             self.rope_base, self.ln_eps, name="attn")(
+            layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
         x = x + LayerScale(self.dim, self.init_values, name="ls1")(h)
         h = Mlp(self.mlp_hidden, self.dim, self.ffn_bias, name="mlp")(layer_norm(self.ln_eps, "norm2")(x))
         x = x + LayerScale(self.dim, self.init_values, name="ls2")(h)
-        return x, aux
+        return x, cache
 
 
-def init_stacked(module: nn.Module, key: Array, depth: int, *example_args) -> dict:
-    """Params of ``depth`` independent copies of ``module``, stacked on a leading axis."""
+def layer_names(prefix: str, depth: int) -> list[str]:
+    """The params keys of ``depth`` repeated blocks: ``prefix_0 .. prefix_{depth-1}``."""
+    return [f"{prefix}_{i}" for i in range(depth)]
+
+
+def init_layers(module: nn.Module, key: Array, prefix: str, depth: int, *example_args) -> dict:
+    """Params of ``depth`` independent copies of ``module``: ``{prefix_i: params}``."""
     keys = jax.random.split(key, depth)
-    return jax.vmap(lambda k: module.init(k, *example_args)["params"])(keys)
+    return {name: module.init(k, *example_args)["params"]
+            for name, k in zip(layer_names(prefix, depth), keys)}
 
 
-def scan_blocks(module: nn.Module, stacked_params: dict, x: Array, *, xs: Any = None,
-                step: Optional[Callable] = None, remat: bool = False):
-    """Runs ``module`` once per layer of ``stacked_params`` with one ``lax.scan``.
+def apply_block(block: nn.Module, params: dict, *args, remat: bool = False, **kw):
+    """``block.apply`` on one layer's params; ``remat`` rematerialises it in the backward pass."""
+    def run(p, *a):
+        return block.apply({"params": p}, *a, **kw)
+    return (jax.checkpoint(run) if remat else run)(params, *args)
 
-    ``step(apply, x, layer_params, layer_xs) -> (x, y)`` customises a layer (default: plain
-    ``module.apply``); ``apply(params, *args, **kw)`` is ``module.apply`` with ``{"params": ...}``.
-    Returns ``(x, ys)``.
-    """
-    def apply(p, *args, **kw):
-        return module.apply({"params": p}, *args, **kw)
 
-    if step is None:
-        def step(apply_fn, h, p, _):
-            h, _aux = apply_fn(p, h)
-            return h, None
-
-    def body(h, layer):
-        p, layer_xs = layer
-        return step(apply, h, p, layer_xs)
-
-    if remat:
-        body = jax.checkpoint(body)
-    return jax.lax.scan(body, x, (stacked_params, xs))
+def apply_layers(block: nn.Module, params: dict, prefix: str, depth: int, x: Array, *args,
+                 remat: bool = False) -> Array:
+    """Runs ``depth`` uncached blocks ``params[prefix_i]`` in order: ``x -> x``."""
+    for name in layer_names(prefix, depth):
+        x, _ = apply_block(block, params[name], x, *args, remat=remat)
+    return x

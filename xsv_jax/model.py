@@ -86,7 +86,7 @@ def dense_heads(params: dict, inter: dict, config: ModelConfig, image_hw) -> dic
     return out
 
 
-def _track(params, inter, config, video, query_points):
+def track_outputs(params, inter, config, video, query_points):
     """Track head on intermediates; ``video`` ``[B, S, H, W, 3]`` only supplies (H, W)."""
     tracks, vis, conf = TrackHead(config.track_head).apply(
         {"params": params["track_head"]}, inter, video.shape[2:4], config.aggregator.patch_start_idx,
@@ -112,7 +112,7 @@ def _forward(params, video, query_points, *, config: ModelConfig, causal: bool, 
             out["pose_enc_iters"] = jnp.stack(poses, axis=-2)
     out.update(dense_heads(params, inter, config, (h, w)))
     if query_points is not None:
-        out.update(_track(params, inter, config, video, query_points))
+        out.update(track_outputs(params, inter, config, video, query_points))
     if return_intermediates:
         out["intermediates"] = jnp.stack([inter[i] for i in range(config.aggregator.depth)], axis=0)
     return out
@@ -155,10 +155,11 @@ def prepare_inputs(video, query_points, config: ModelConfig):
     video = jnp.asarray(video)
     if not info.batched:
         video = video[None]
-    return video, _prepare_queries(query_points, video.shape[0], config), info.batched
+    return video, prepare_queries(query_points, video.shape[0], config), info.batched
 
 
-def _prepare_queries(query_points, batch: int, config: ModelConfig):
+def prepare_queries(query_points, batch: int, config: ModelConfig):
+    """Query points as ``[B, Q, 2]`` float32 pixels (x, y), or None; clear errors otherwise."""
     if query_points is None:
         return None
     if config.track_head is None:

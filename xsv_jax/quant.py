@@ -42,6 +42,7 @@ bf16 arithmetic).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Union
 
 import jax
@@ -406,3 +407,51 @@ def dequantize(stored: QuantCache, dtype=jnp.float32) -> jax.Array:
     scale = stored.scale.astype(dtype)[..., None]
     zero = stored.zero.astype(dtype)[..., None]
     return (scale * (qg - zero)).reshape(b, h, k, d)
+
+
+# ------------------------------------------------------------------------------ description
+
+#: The reference's mode names: K per-Channel or per-Token, V per-Channel or per-Token.
+QUANT_MODES: dict[str, tuple[bool, bool]] = {
+    "KCVT": (True, False),
+    "KTVT": (False, False),
+    "KTVC": (False, True),
+    "KCVC": (True, True),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Quantizer:
+    """How a cached attention stores its K and V.
+
+    Attributes:
+      bits: code width, 2 or 4.
+      k_per_channel, v_per_channel: groups along tokens (per-channel, KIVI's K layout) or along
+        channels (per-token).
+      group_size: elements per group.
+      scale_dtype: storage dtype of the scales (``"float32"`` is bit-exact with the reference).
+    """
+
+    bits: int = 4
+    k_per_channel: bool = True
+    v_per_channel: bool = False
+    group_size: int = 64
+    scale_dtype: str = "float32"
+
+    @classmethod
+    def from_mode(cls, mode: str, **kw) -> "Quantizer":
+        """``Quantizer.from_mode("KCVT", bits=4)``: a reference mode name (see ``QUANT_MODES``)."""
+        if mode not in QUANT_MODES:
+            raise ValueError(f"unknown quantization mode {mode!r}; expected one of {tuple(QUANT_MODES)} or None")
+        k_pc, v_pc = QUANT_MODES[mode]
+        return cls(k_per_channel=k_pc, v_per_channel=v_pc, **kw)
+
+    @property
+    def per_token(self) -> bool:
+        """Whether K or V groups run along channels (then ``group_size`` must divide head_dim)."""
+        return not (self.k_per_channel and self.v_per_channel)
+
+    def quantize(self, x_work: jax.Array, valid_len: jax.Array, *, per_channel: bool) -> QuantCache:
+        """:func:`quantize_work` with this quantizer's settings."""
+        return quantize_work(x_work, valid_len, per_channel=per_channel, bits=self.bits,
+                             group_size=self.group_size, scale_dtype=jnp.dtype(self.scale_dtype))

@@ -8,11 +8,11 @@ pytree structure, shapes and dtypes from step to step, so an online loop compile
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+from flax import struct
 
 from xsv_jax import cache as kvcache
 from xsv_jax import images as image_utils
@@ -20,48 +20,45 @@ from xsv_jax.aggregator import embed_frames, layers_needed, run_layers
 from xsv_jax.cache import CacheConfig, KVCache
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
-from xsv_jax.model import _prepare_queries, _track, dense_heads, prepare_inputs
+from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
 
 Array = jax.Array
 
 
-class StreamState(NamedTuple):
+@struct.dataclass
+class StreamState:
     """Everything a stream carries from one frame to the next.
 
     Attributes:
-      frame: int32 ``[]`` frames seen so far.
-      frame_hw: a zero-size ``[H, W, 0]`` array: records the stream's frame size in its shape.
-      global_kv: the aggregator's global-attention caches (``cache.KVCache``, ``depth`` layers).
-      camera_kv: the camera trunk caches (``trunk_depth`` layers), or None without a camera head.
+      frame: int32 ``[]`` frames stored so far (a skipped non-finite frame does not count).
+      global_kv: the aggregator's global-attention caches, one
+        :class:`~xsv_jax.cache.LayerCache` per layer (``depth`` of them).
+      camera_kv: the camera trunk caches (``trunk_depth``), or None without a camera head.
       queries: ``[B, Q, 2]`` track queries for the next frame, or None.
+      frame_hw: static ``(H, W)`` of the stream's frames.
     """
 
     frame: Array
-    frame_hw: Array
     global_kv: KVCache
     camera_kv: Optional[KVCache]
     queries: Optional[Array]
+    frame_hw: tuple[int, int] = struct.field(pytree_node=False)
+
+    @property
+    def batch(self) -> int:
+        leaf = jax.tree.leaves(self.global_kv[0].k)[0]
+        return int(leaf.shape[0])
 
 
-class _Layout(NamedTuple):
-    n: int
-    global_cap: kvcache.Capacity
-    camera_cap: Optional[kvcache.Capacity]
-
-
-def _layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames: Optional[int]) -> _Layout:
+def _check_layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames: Optional[int]) -> int:
+    """Tokens per frame, after the clear errors for settings that cannot work."""
     n = config.tokens_per_frame(image_hw)
-    if cache.policy == "unbounded" and not max_frames:
-        raise ValueError("policy='unbounded' needs max_frames: the cache holds every frame of the stream")
-    frames = max_frames or 1
+    if not cache.bounded and not max_frames:
+        raise ValueError(f"policy={cache.policy!r} needs max_frames: the cache holds every frame of the stream")
     cache.check_tokens(n, config.aggregator.head_dim, "aggregator")
-    gcap = kvcache.capacity(cache, n, frames)
-    ccap = None
     if config.camera_head is not None:
-        cam = config.camera_head
-        cache.check_tokens(1, cam.head_dim, "camera trunk")
-        ccap = kvcache.capacity(cache, 1, frames * cam.num_iterations)
-    return _Layout(n, gcap, ccap)
+        cache.check_tokens(1, config.camera_head.head_dim, "camera trunk")
+    return n
 
 
 def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image_hw, batch: int = 1,
@@ -75,149 +72,168 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     p = config.patch_size
     if h % p or w % p or h <= 0 or w <= 0:
         raise ValueError(f"image_hw {(h, w)} must be positive multiples of the patch size {p}")
-    lay = _layout(config, cache, (h, w), max_frames)
+    n = _check_layout(config, cache, (h, w), max_frames)
+    calls = max_frames or 1
     agg = config.aggregator
-    global_kv = kvcache.init_kv_cache(
-        cache, layers=agg.depth, batch=batch, heads=agg.num_heads, head_dim=agg.head_dim,
-        tokens_per_call=lay.n, max_calls=max_frames or 1)
+    global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
+                                      head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls)
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
-        camera_kv = kvcache.init_kv_cache(
-            cache, layers=cam.trunk_depth, batch=batch, heads=cam.num_heads, head_dim=cam.head_dim,
-            tokens_per_call=1, max_calls=(max_frames or 1) * cam.num_iterations)
-    queries = _prepare_queries(query_points, batch, config)
-    return StreamState(jnp.zeros((), jnp.int32), jnp.zeros((h, w, 0), jnp.float32), global_kv, camera_kv, queries)
+        camera_kv = kvcache.init_kv_cache(cache, layers=cam.trunk_depth, batch=batch, heads=cam.num_heads,
+                                          head_dim=cam.head_dim, tokens_per_call=1,
+                                          max_calls=calls * cam.num_iterations)
+    queries = prepare_queries(query_points, batch, config)
+    return StreamState(jnp.zeros((), jnp.int32), global_kv, camera_kv, queries, (h, w))
 
 
-def _global_step(cache: CacheConfig, cap: kvcache.Capacity, length: Array, new_ids: Optional[Array]):
-    """Per-layer global block of a streaming step: attend over the cache, return its update."""
-
-    def step(apply, x, pos, layer_xs):
-        lk, lv, lids = layer_xs
-        hook = kvcache.make_hook(cache, cap, lk, lv, length, lids, new_ids)
-        return apply(x, pos, None, hook)
-
-    return step
+def _all_finite(*xs) -> Array:
+    ok = jnp.ones((), bool)
+    for x in xs:
+        ok &= jnp.all(jnp.isfinite(x))
+    return ok
 
 
-def _step(params, state: StreamState, frame: Array, config: ModelConfig, cache: CacheConfig,
-          max_frames: Optional[int]):
+def _select(valid: Array, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, old)
+
+
+def _keep_layer_if(valid: Array, new: kvcache.LayerCache, old: kvcache.LayerCache) -> kvcache.LayerCache:
+    if new.spec.policy.bounded:
+        return _select(valid, new, old)
+    # An unbounded step only wrote past the old valid prefix: keeping the old length undoes it
+    # without touching (or copying) the buffers.
+    return new.replace(length=jnp.where(valid, new.length, old.length), ids=_select(valid, new.ids, old.ids))
+
+
+def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
+    """``new`` where ``valid``, else ``old`` (a skipped frame leaves the stream as it was)."""
+    def family(a, b):
+        return None if a is None else tuple(_keep_layer_if(valid, x, y) for x, y in zip(a, b))
+    return new.replace(frame=jnp.where(valid, new.frame, old.frame),
+                       global_kv=family(new.global_kv, old.global_kv),
+                       camera_kv=family(new.camera_kv, old.camera_kv),
+                       queries=_select(valid, new.queries, old.queries))
+
+
+def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
+    """One frame ``[B, H, W, 3]`` through the model and the caches (pure; jit by the callers)."""
     b, h, w, _ = frame.shape
-    lay = _layout(config, cache, (h, w), max_frames)
+    n = config.tokens_per_frame((h, w))
     images = frame[:, None]                                                      # [B, 1, H, W, 3]
     tokens = embed_frames(params["aggregator"], images, config, first_frame=state.frame == 0)
-    kv = state.global_kv
-    new_ids = None
-    if kv.ids is not None:
-        new_ids = jnp.broadcast_to(state.frame * lay.n + jnp.arange(lay.n, dtype=jnp.int32), (b, lay.n))
+    ids = None
+    if state.global_kv[0].ids is not None:
+        ids = jnp.broadcast_to(state.frame * n + jnp.arange(n, dtype=jnp.int32), (b, n))
     keep = layers_needed(config, track=state.queries is not None)
-    inter, upd = run_layers(params["aggregator"], tokens, config, (h, w), keep=keep,
-                            global_step=_global_step(cache, lay.global_cap, kv.length, new_ids),
-                            global_xs=(kv.k, kv.v, kv.ids))
-    overflow = kvcache.overflowed(cache, lay.global_cap, kv.length, lay.n)
-    global_kv = KVCache(upd.k, upd.v, kvcache.next_length(cache, lay.global_cap, kv.length, lay.n), upd.ids)
+    inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=keep,
+                                  global_kv=state.global_kv, cache_ids=ids)
+    last = inter[config.aggregator.depth - 1]
 
     out = {}
     camera_kv = state.camera_kv
     if config.camera_head is not None:
-        last = inter[config.aggregator.depth - 1]
         poses, camera_kv = camera_stream(params["camera_head"], last[:, :, 0], config.camera_head,
-                                         state.camera_kv, cache, lay.camera_cap, state.frame)
+                                         state.camera_kv, state.frame)
         out["pose_enc"] = poses[-1][:, 0]
     heads = dense_heads(params, inter, config, (h, w))
     out.update({k: v[:, 0] for k, v in heads.items()})
     queries = state.queries
     if queries is not None:
-        tr = _track(params, inter, config, images, queries)
+        tr = track_outputs(params, inter, config, images, queries)
         out.update({k: v[:, 0] for k, v in tr.items()})
         queries = out["track"]       # the reference feeds the frame's track back as the next query
-    out["cache_len"] = global_kv.length
-    if cache.policy == "unbounded":
+
+    new_state = StreamState(state.frame + 1, global_kv, camera_kv, queries, state.frame_hw)
+    # Non-finite K/V of this frame reach its own last-layer tokens (its queries always attend
+    # to its own keys), so a finite frame with finite last-layer tokens stored finite K/V.
+    valid = _all_finite(frame, last, out.get("pose_enc", last))
+    if skip_nonfinite:
+        new_state = _keep_if(valid, new_state, state)
+    out["frame_valid"] = valid
+    out["cache_len"] = kvcache.cache_length(new_state.global_kv)
+    overflow = state.global_kv[0].overflows(n)
+    if not state.global_kv[0].spec.policy.bounded:
         # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
         out = {k: (jnp.where(overflow, jnp.nan, v) if jnp.issubdtype(v.dtype, jnp.floating) else v)
                for k, v in out.items()}
-    new_state = StreamState(state.frame + 1, state.frame_hw, global_kv, camera_kv, queries)
     return new_state, out
 
 
-@functools.partial(jax.jit, static_argnames=("config", "cache", "max_frames"))
-def _step_jit(params, state, frame, config, cache, max_frames):
-    return _step(params, state, frame, config, cache, max_frames)
-
-
-def _max_frames_of(state: StreamState, config: ModelConfig, cache: CacheConfig) -> Optional[int]:
-    if cache.policy != "unbounded":
-        return None
-    h, w = state.frame_hw.shape[:2]
-    return _capacity_frames(state.global_kv, config.tokens_per_frame((h, w)))
-
-
-def _capacity_frames(kv: KVCache, n: int) -> int:
-    leaf = kv.k if isinstance(kv.k, (jax.Array, np.ndarray)) else kv.k.codes
-    return leaf.shape[3] // n
+@functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
+def _step_jit(params, state, frame, config, skip_nonfinite):
+    return _step(params, state, frame, config, skip_nonfinite)
 
 
 def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                cache: CacheConfig = CacheConfig()) -> tuple[StreamState, dict]:
+                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True
+                ) -> tuple[StreamState, dict]:
     """Streams one frame.
+
+    The cache settings travel in ``state`` (from :func:`init_state`); ``cache``, if given, must
+    be the one the state was made with. The state passed in is *donated*: its buffers are
+    reused for the returned state (the caches are updated in place), so use only the returned
+    state afterwards.
 
     Args:
       params: model params.
       state: from :func:`init_state` or the previous step.
       frame: ``[B, H, W, 3]`` (or ``[H, W, 3]`` for B = 1) float RGB in [0, 1].
+      skip_nonfinite: a frame with a NaN/Inf pixel, or whose tokens turn non-finite, is not
+        stored (the returned state equals ``state``) and is flagged ``frame_valid = False``;
+        with False it is stored like any other frame (and poisons the cache).
 
     Returns:
       ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
       [B, H, W]``, ``world_points [B, H, W, 3]``, ``world_points_conf [B, H, W]``,
-      ``cache_len []`` (valid global-cache tokens after this frame) and, when tracking,
-      ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a frame past
-      ``max_frames`` gives NaN outputs rather than overwriting the cache.
+      ``cache_len []`` (valid global-cache tokens after this frame), ``frame_valid []`` bool and,
+      when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
+      frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
     """
     info = image_utils.validate_video(frame, patch_size=config.patch_size, single_frame=True, name="frame")
     frame = jnp.asarray(frame)
     if not info.batched:
         frame = frame[None]
-    _check_frame(state, frame)
-    return _step_jit(params, state, frame, config, cache, _max_frames_of(state, config, cache))
+    _check_frame(state, frame, cache)
+    return _step_jit(params, state, frame, config, skip_nonfinite)
 
 
-def _check_frame(state: StreamState, frame) -> None:
-    hw = tuple(state.frame_hw.shape[:2])
+def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:
+    hw = tuple(state.frame_hw)
     if tuple(frame.shape[1:3]) != hw:
         raise ValueError(f"frame size changed inside a stream: the stream was started for {hw} (H, W), "
                          f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state")
-    leaf = jax.tree.leaves(state.global_kv.k)[0]
-    if frame.shape[0] != leaf.shape[1]:
-        raise ValueError(f"the stream was started with batch {leaf.shape[1]}, got a frame batch of {frame.shape[0]}")
+    if frame.shape[0] != state.batch:
+        raise ValueError(f"the stream was started with batch {state.batch}, got a frame batch of {frame.shape[0]}")
+    if cache is not None and cache.selector != state.global_kv[0].spec.policy:
+        raise ValueError(f"cache {cache} is not the one this stream was started with "
+                         f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
 
-def _scan(params, video, query_points, config: ModelConfig, cache: CacheConfig, return_state: bool):
+def _scan(params, video, query_points, config: ModelConfig, cache: CacheConfig, return_state: bool,
+          skip_nonfinite: bool):
     b, s, h, w, _ = video.shape
-    max_frames = s if cache.policy == "unbounded" else None
+    max_frames = None if cache.bounded else s
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
     if query_points is not None:
-        state = state._replace(queries=query_points)
+        state = state.replace(queries=query_points)
 
     def body(st, frame):
-        return _step(params, st, frame, config, cache, max_frames)
+        return _step(params, st, frame, config, skip_nonfinite)
 
     state, outs = jax.lax.scan(body, state, jnp.moveaxis(video, 1, 0))
-    outs = {k: (jnp.moveaxis(v, 0, 1) if v.ndim > 0 and k != "cache_len" else v) for k, v in outs.items()}
+    per_frame = ("cache_len", "frame_valid")
+    outs = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in outs.items()}
     return (outs, state) if return_state else (outs, None)
 
 
-TRACE_COUNT = {"stream_scan": 0}
-
-
-@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state"))
-def _scan_jit(params, video, query_points, config, cache, return_state):
-    TRACE_COUNT["stream_scan"] += 1
-    return _scan(params, video, query_points, config, cache, return_state)
+@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite"))
+def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite):
+    return _scan(params, video, query_points, config, cache, return_state, skip_nonfinite)
 
 
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
-                query_points=None, return_state: bool = False):
+                query_points=None, return_state: bool = False, skip_nonfinite: bool = True):
     """Streams a whole video, one frame per ``lax.scan`` step inside one ``jit``.
 
     The program is traced and compiled once for a given input shape and does not grow with
@@ -231,17 +247,19 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
         2048 tokens with INT4 KCVT quantization; ``CacheConfig(policy="unbounded")`` is StreamVGGT).
       query_points: optional ``[Q, 2]`` / ``[B, Q, 2]`` pixels (x, y) to track.
       return_state: also return the final :class:`StreamState`.
+      skip_nonfinite: see :func:`stream_step`.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
       ``world_points [..., S, H, W, 3]``, ``world_points_conf [..., S, H, W]``, ``cache_len [S]``
-      (valid global-cache tokens after each frame) and, with queries, ``track [..., S, Q, 2]``,
-      ``vis``, ``track_conf`` (leading B only when given); plus the state if asked.
+      (valid global-cache tokens after each frame), ``frame_valid [S]`` and, with queries,
+      ``track [..., S, Q, 2]``, ``vis``, ``track_conf`` (leading B only when given); plus the
+      state if asked.
     """
     video, qp, batched = prepare_inputs(video, query_points, config)
-    out, state = _scan_jit(params, video, qp, config, cache, return_state)
+    out, state = _scan_jit(params, video, qp, config, cache, return_state, skip_nonfinite)
     if not batched:
-        out = {k: (v if k == "cache_len" else v[0]) for k, v in out.items()}
+        out = {k: (v if k in ("cache_len", "frame_valid") else v[0]) for k, v in out.items()}
     return (out, state) if return_state else out
 
 
@@ -272,14 +290,14 @@ def memory_summary(state: StreamState) -> str:
     def describe(name, kv):
         if kv is None:
             return f"{name}: none"
-        layers, batch, heads, slots = jax.tree.leaves(kv.k)[0].shape[:4]
+        batch, heads, slots = jax.tree.leaves(kv[0].k)[0].shape[:3]
         nbytes = kvcache.tree_nbytes(kv)
-        return (f"{name}: {layers} layers x batch {batch} x {heads} heads x {slots} slots, "
-                f"K {kind(kv.k)} / V {kind(kv.v)}: {fmt(nbytes)} "
+        return (f"{name}: {len(kv)} layers x batch {batch} x {heads} heads x {slots} slots, "
+                f"K {kind(kv[0].k)} / V {kind(kv[0].v)}: {fmt(nbytes)} "
                 f"({nbytes / max(kvcache.kv_elements(kv), 1):.3f} B per stored K/V element)")
 
     nb = cache_nbytes(state)
-    h, w = state.frame_hw.shape[:2]
+    h, w = state.frame_hw
     lines = [f"stream state for {h}x{w} frames:",
              "  " + describe("global", state.global_kv),
              "  " + describe("camera", state.camera_kv),

@@ -49,7 +49,7 @@ below zero once the student matches the teacher closely (the optimum confidence 
 Optimizer
 ---------
 As the reference (``src/train.py``, ``croco.utils.misc``), :func:`make_optimizer`: AdamW with ``b1 = 0.9, b2 = 0.95`` and weight decay only on weights
-that are neither biases nor 1-D (per layer: stacked layer axes are not counted), global-norm
+that are neither biases nor 1-D, global-norm
 gradient clipping at 1.0, and a linear warm-up to ``lr`` followed by a half-cycle cosine down
 to ``min_lr``. Frozen leaves (:func:`freeze_mask`, default the reference's freeze: the whole
 ``aggregator/patch_embed``, ``aggregator/camera_token`` and ``aggregator/register_token``)
@@ -116,9 +116,6 @@ Array = jax.Array
 #: The reference's freeze (``src/train.py``): the patch embed and the aggregator's special tokens.
 FROZEN_DEFAULT = ("aggregator/patch_embed", "aggregator/camera_token", "aggregator/register_token")
 
-#: Param subtrees whose leaves are stacked over layers (a leading layer axis).
-STACKED_SUBTREES = ("aggregator/frame_blocks", "aggregator/global_blocks",
-                    "aggregator/patch_embed/blocks", "camera_head/trunk")
 
 #: Incremented each time a train step is traced (a compile-once check).
 TRACE_COUNT = {"train_step": 0}
@@ -439,13 +436,12 @@ def freeze_mask(params: Any, frozen: Sequence[str] = FROZEN_DEFAULT) -> Any:
 
 def decay_mask(params: Any) -> Any:
     """True where AdamW applies weight decay: the reference decays every parameter that is
-    neither named ``bias`` nor 1-D (per layer: leaves under :data:`STACKED_SUBTREES` carry a
-    leading layer axis that does not count)."""
+    neither named ``bias`` nor 1-D."""
     def rule(path, x):
         p = _path_str(path)
         if p.split("/")[-1] == "bias":
             return False
-        ndim = len(x.shape) - (1 if _matches(p, STACKED_SUBTREES) else 0)
+        ndim = len(x.shape)
         return ndim > 1
     return jax.tree_util.tree_map_with_path(rule, params)
 
@@ -550,7 +546,7 @@ def _step_count(opt_state) -> Array:
 
 
 __all__ = [
-    "DistillWeights", "FROZEN_DEFAULT", "STACKED_SUBTREES", "TRACE_COUNT", "camera_loss",
+    "DistillWeights", "FROZEN_DEFAULT", "TRACE_COUNT", "camera_loss",
     "cast_params", "closed_form_scale_and_shift", "confidence_regression_loss", "decay_mask",
     "distillation_loss", "freeze_mask", "huber", "image_gradient_loss", "make_optimizer",
     "make_schedule", "make_train_step", "normal_loss", "normalize_pointcloud",

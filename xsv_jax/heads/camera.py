@@ -22,9 +22,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from xsv_jax import cache as kvcache
+from xsv_jax.cache import KVCache
 from xsv_jax.config import CameraHeadConfig
-from xsv_jax.layers import Block, Mlp, init_stacked, layer_norm
+from xsv_jax.layers import Block, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
 Array = jax.Array
 POSE_DIM = 9
@@ -93,23 +93,24 @@ def init_camera_head(cfg: CameraHeadConfig, key: Array) -> dict:
     k_parts, k_trunk = jax.random.split(key)
     x = jnp.zeros((1, 1, cfg.dim_in), jnp.float32)
     params = dict(CameraParts(cfg).init(k_parts, x)["params"])
-    params["trunk"] = init_stacked(trunk_block(cfg), k_trunk, cfg.trunk_depth, x)
+    params.update(init_layers(trunk_block(cfg), k_trunk, "trunk", cfg.trunk_depth, x))
     return params
 
 
-def _parts(params: dict) -> dict:
-    return {"params": {k: v for k, v in params.items() if k != "trunk"}}
+def _parts(params: dict, cfg: CameraHeadConfig) -> dict:
+    trunk = set(layer_names("trunk", cfg.trunk_depth))
+    return {"params": {k: v for k, v in params.items() if k not in trunk}}
 
 
 def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk) -> list[Array]:
-    """The iteration loop; ``run_trunk(x, iteration) -> x`` runs the 4 trunk blocks."""
-    parts = CameraParts(cfg)
-    tok = parts.apply(_parts(params), camera_tokens, method=CameraParts.normalize)
+    """The iteration loop; ``run_trunk(x, iteration) -> x`` runs the trunk blocks."""
+    parts, variables = CameraParts(cfg), _parts(params, cfg)
+    tok = parts.apply(variables, camera_tokens, method=CameraParts.normalize)
     pred_raw, outputs = None, []
     for it in range(cfg.num_iterations):
-        x = parts.apply(_parts(params), tok, pred_raw, method=CameraParts.modulate)
+        x = parts.apply(variables, tok, pred_raw, method=CameraParts.modulate)
         x = run_trunk(x, it)
-        delta = parts.apply(_parts(params), x, method=CameraParts.predict)
+        delta = parts.apply(variables, x, method=CameraParts.predict)
         pred_raw = delta if pred_raw is None else pred_raw + delta
         outputs.append(activate_pose(pred_raw, cfg))
     return outputs
@@ -123,39 +124,27 @@ def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, c
     block = trunk_block(cfg)
 
     def run_trunk(x, _):
-        def body(h, p):
-            h, _aux = block.apply({"params": p}, h, None, mask)
-            return h, None
-        if remat:
-            body = jax.checkpoint(body)
-        return jax.lax.scan(body, x, params["trunk"])[0]
+        return apply_layers(block, params, "trunk", cfg.trunk_depth, x, None, mask, remat=remat)
 
     return _refine(params, cfg, camera_tokens, run_trunk)
 
 
-def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: kvcache.KVCache,
-                  cache_cfg: kvcache.CacheConfig, cap: kvcache.Capacity, frame: Array
-                  ) -> tuple[list[Array], kvcache.KVCache]:
-    """One streaming frame. ``camera_tokens`` ``[B, 1, C]``; ``kv`` the trunk cache (1 token per call)."""
+def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache,
+                  frame: Array) -> tuple[list[Array], KVCache]:
+    """One streaming frame. ``camera_tokens`` ``[B, 1, C]``; ``kv`` one cache per trunk block
+    (each gains one token per iteration). Returns the per-iteration poses and the caches."""
     block = trunk_block(cfg)
-    state = {"kv": kv}
     batch = camera_tokens.shape[0]
+    names = layer_names("trunk", cfg.trunk_depth)
+    caches = list(kv)
 
     def run_trunk(x, it):
-        cur = state["kv"]
-        new_ids = None
-        if cur.ids is not None:
-            new_ids = jnp.full((batch, 1), frame * cfg.num_iterations + it, jnp.int32)
-
-        def body(h, layer):
-            lk, lv, lids, p = layer
-            hook = kvcache.make_hook(cache_cfg, cap, lk, lv, cur.length, lids, new_ids)
-            h, update = block.apply({"params": p}, h, None, None, hook)
-            return h, update
-
-        x, upd = jax.lax.scan(body, x, (cur.k, cur.v, cur.ids, params["trunk"]))
-        state["kv"] = kvcache.KVCache(upd.k, upd.v, kvcache.next_length(cache_cfg, cap, cur.length, 1), upd.ids)
+        ids = None
+        if caches[0].ids is not None:
+            ids = jnp.full((batch, 1), frame * cfg.num_iterations + it, jnp.int32)
+        for i, name in enumerate(names):
+            x, caches[i] = apply_block(block, params[name], x, None, None, caches[i], ids)
         return x
 
     outputs = _refine(params, cfg, camera_tokens, run_trunk)
-    return outputs, state["kv"]
+    return outputs, tuple(caches)

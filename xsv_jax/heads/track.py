@@ -308,72 +308,13 @@ class CrossAttnBlock(nn.Module):
         return x + Mlp(hidden, self.hidden_size, name="mlp")(_layer_norm("norm2")(x))
 
 
-# Per-layer block lists of the reference EfficientUpdateFormer, in call order.
-_LAYER_BLOCKS = ("time_blocks", "space_virtual2point_blocks", "space_virtual_blocks",
-                 "space_point2virtual_blocks")
-
-
-def stack_layer_params(tree: dict, depth: int) -> dict:
-    """``{name_i: p}`` (the checkpoint layout, i < depth) -> ``{"layers": {name: p stacked}}``.
-
-    Entries that are not per-layer blocks pass through unchanged; a tree without layer
-    blocks (during init) is returned as is.
-    """
-    if f"{_LAYER_BLOCKS[0]}_0" not in tree:
-        return dict(tree)
-    out = {k: v for k, v in tree.items()
-           if not any(k == f"{name}_{i}" for name in _LAYER_BLOCKS for i in range(depth))}
-    out["layers"] = {
-        name: jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[tree[f"{name}_{i}"] for i in range(depth)])
-        for name in _LAYER_BLOCKS}
-    return out
-
-
-def unstack_layer_params(tree: dict, depth: int) -> dict:
-    """Inverse of :func:`stack_layer_params`."""
-    if "layers" not in tree:
-        return dict(tree)
-    out = {k: v for k, v in tree.items() if k != "layers"}
-    for name in _LAYER_BLOCKS:
-        for i in range(depth):
-            out[f"{name}_{i}"] = jax.tree_util.tree_map(lambda x: x[i], tree["layers"][name])
-    return out
-
-
-class UpdateLayer(nn.Module):
-    """One EfficientUpdateFormer layer: time attention, then space attention via virtual tracks.
-
-    ``tokens [B, N + V, T, C] -> [B, N + V, T, C]`` (the last V = ``num_virtual_tracks``
-    entries are the virtual tracks). Returns ``(tokens, None)`` so that it can be scanned.
-    """
-
-    hidden_size: int
-    num_heads: int
-    mlp_ratio: float
-    num_virtual_tracks: int
-
-    @nn.compact
-    def __call__(self, tokens: jax.Array, _=None):
-        c, nv, h, r = self.hidden_size, self.num_virtual_tracks, self.num_heads, self.mlp_ratio
-        b, n, t, _c = tokens.shape
-        tokens = AttnBlock(c, h, r, name="time_blocks")(tokens.reshape(b * n, t, c)).reshape(b, n, t, c)
-        space = tokens.transpose(0, 2, 1, 3).reshape(b * t, n, c)
-        point, virt = space[:, :n - nv], space[:, n - nv:]
-        virt = CrossAttnBlock(c, h, r, name="space_virtual2point_blocks")(virt, point)
-        virt = AttnBlock(c, h, r, name="space_virtual_blocks")(virt)
-        point = CrossAttnBlock(c, h, r, name="space_point2virtual_blocks")(point, virt)
-        space = jnp.concatenate([point, virt], axis=1)
-        return space.reshape(b, t, n, c).transpose(0, 2, 1, 3), None
-
-
 class EfficientUpdateFormer(nn.Module):
     """Time attention per track, space attention through virtual tracks.
 
     ``[B, N, T, input_dim] -> [B, N, T, output_dim]``. The reference's settings with space
     attention on and one space step per time block (``time_depth == space_depth == depth``).
-    Params keep the checkpoint layout (``time_blocks_{i}``, ``space_virtual2point_blocks_{i}``,
-    ``space_virtual_blocks_{i}``, ``space_point2virtual_blocks_{i}``); they are stacked on the
-    fly so that one ``scan`` runs the ``depth`` layers (one layer to compile, not ``depth``).
+    Params keep the checkpoint layout, one entry per layer ``i``: ``time_blocks_{i}``,
+    ``space_virtual2point_blocks_{i}``, ``space_virtual_blocks_{i}``, ``space_point2virtual_blocks_{i}``.
     """
 
     input_dim: int
@@ -395,19 +336,18 @@ class EfficientUpdateFormer(nn.Module):
         tokens = jnp.concatenate(
             [tokens, jnp.broadcast_to(virtual, (b, nv, t, c)).astype(tokens.dtype)], axis=1)
 
-        def run_layers(mdl, tokens):
-            layers = nn.scan(UpdateLayer, variable_axes={"params": 0},
-                             split_rngs={"params": True}, length=depth)
-            out, _ = layers(c, self.num_heads, self.mlp_ratio, nv, name="layers")(tokens, None)
-            return out
-
-        initializing = self.is_initializing()
-        mapped = nn.map_variables(
-            run_layers, "params",
-            trans_in_fn=lambda v: {k: stack_layer_params(t, depth) for k, t in v.items()},
-            trans_out_fn=lambda v: {k: unstack_layer_params(t, depth) for k, t in v.items()},
-            init=initializing, mutable=initializing)
-        tokens = mapped(self, tokens)[:, :n_pts]
+        r, h = self.mlp_ratio, self.num_heads
+        for i in range(depth):
+            # time attention per track, then space attention through the virtual tracks
+            b, n, t, _c = tokens.shape
+            tokens = AttnBlock(c, h, r, name=f"time_blocks_{i}")(tokens.reshape(b * n, t, c)).reshape(b, n, t, c)
+            space = tokens.transpose(0, 2, 1, 3).reshape(b * t, n, c)
+            point, virt = space[:, :n - nv], space[:, n - nv:]
+            virt = CrossAttnBlock(c, h, r, name=f"space_virtual2point_blocks_{i}")(virt, point)
+            virt = AttnBlock(c, h, r, name=f"space_virtual_blocks_{i}")(virt)
+            point = CrossAttnBlock(c, h, r, name=f"space_point2virtual_blocks_{i}")(point, virt)
+            tokens = jnp.concatenate([point, virt], axis=1).reshape(b, t, n, c).transpose(0, 2, 1, 3)
+        tokens = tokens[:, :n_pts]
         tokens = tokens + init_tokens
         tokens = _layer_norm("output_norm")(tokens)
         return nn.Dense(self.output_dim, name="flow_head")(tokens)
