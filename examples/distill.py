@@ -34,23 +34,7 @@ import numpy as np
 
 import xsv_jax
 from xsv_jax import scene, train
-from xsv_jax.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, ModelConfig
-
-
-def tiny_config(depth: int = 1, width: int = 64) -> ModelConfig:
-    """A few-hundred-thousand-parameter StreamVGGT: ``depth`` alternating layers of ``width``."""
-    last = depth - 1
-    dpt = dict(dim_in=2 * width, features=8, out_channels=(4, 8, 8, 8),
-               intermediate_layer_idx=(0, last, last, last))
-    return ModelConfig(
-        patch_embed=DinoConfig(embed_dim=width, depth=1, num_heads=1, mlp_ratio=1.0),
-        aggregator=AggregatorConfig(embed_dim=width, depth=depth, num_heads=1, mlp_ratio=1.0),
-        camera_head=CameraHeadConfig(dim_in=2 * width, trunk_depth=1, num_heads=2, mlp_ratio=1.0,
-                                     num_iterations=2),
-        depth_head=DPTHeadConfig(output_dim=2, activation="exp", **dpt),
-        point_head=DPTHeadConfig(output_dim=4, activation="inv_log", **dpt),
-        track_head=None,
-    )
+from xsv_jax.config import ModelConfig
 
 
 def make_batches(num_scenes: int, frames: int, image_hw) -> list[dict]:
@@ -64,7 +48,7 @@ def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 4
             seed: int = 0, student_init: str = "random", stream: bool = False,
             log_every: int = 25, verbose: bool = True) -> list[dict]:
     """Runs the distillation; returns the metrics (floats) of every step."""
-    config = tiny_config()
+    config = ModelConfig.tiny(width=64, depth=1, camera_heads=2)
     teacher = xsv_jax.init_params(config, jax.random.PRNGKey(seed))
     if student_init == "teacher":
         student = jax.tree.map(jnp.array, teacher)
@@ -95,7 +79,7 @@ def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 4
         run_s = time.time() - t0
         first, last = history[0], history[-1]
         print(f"compile + first step {compile_s:.1f} s, {steps - 1} more steps {run_s:.1f} s "
-              f"({1e3 * run_s / max(steps - 1, 1):.1f} ms/step), traces: {train.TRACE_COUNT['train_step']}")
+              f"({1e3 * run_s / max(steps - 1, 1):.1f} ms/step)")
         for key in ("loss", "depth_l1", "pmap_l1", "camera_unweighted"):
             print(f"  {key:18s} {first[key]:10.4f} -> {last[key]:10.4f}")
     return history

@@ -49,6 +49,19 @@ def rel_err(ours, ref) -> float:
     return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
 
 
+def count_calls(monkeypatch, module, name: str) -> dict:
+    """Counts the calls of ``module.name`` from now on (under ``jit``: its traces)."""
+    calls = {"n": 0}
+    original = getattr(module, name)
+
+    def counted(*args, **kw):
+        calls["n"] += 1
+        return original(*args, **kw)
+
+    monkeypatch.setattr(module, name, counted)
+    return calls
+
+
 @pytest.fixture(scope="session")
 def tiny_model():
     """(config, params, images [S,H,W,3], query_points) of the tiny reference model."""

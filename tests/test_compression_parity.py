@@ -91,6 +91,27 @@ def test_quantized_stream_within_10x_of_sensitivity_probe(tiny_model, run):
     np.testing.assert_array_equal(ours["cache_len"], ref["cache_len_global"][:, 0])
 
 
+@pytest.mark.parametrize("run", _runs(quantized=True))
+def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_model, run):
+    """Until pruning first acts, a prune+quant run is the quant-only computation, whose probe
+    (~1e-4) is far below quantization's own effect (~1e-2): a run that skipped quantizing fails."""
+    cfg_json = load_json("config.json")
+    mode = cfg_json["runs"][run]["env"]["KV_QUANT_MODE"]
+    probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][f"xstream_quant_only_{mode}"]
+    ref = load_npz(f"{run}.npz")
+    config, params, images, _ = tiny_model
+    n = cfg_json["tokens_per_frame"]
+    cache = _cache_for(run, cfg_json, len(images), n)
+    store = cache.capacity(n).store
+    # frame s attends over (s + 1) n tokens; nothing was pruned while s n <= store
+    frames = [s for s in range(len(images)) if (s + 1) * n <= store]
+    assert len(frames) >= 2, "the fixture prunes too early to test quantization alone"
+    ours = xsv_jax.stream_scan(params, images[: frames[-1] + 1], config=config, cache=cache)
+    for name in OUTPUTS:
+        err = rel_err(ours[name][frames], ref[name][frames])
+        assert err <= 10 * probe[name], (name, err, probe[name])
+
+
 def test_quantized_cache_is_packed(tiny_model):
     config, params, images, _ = tiny_model
     cache = xsv_jax.CacheConfig(max_tokens=100, pool_size=16)          # xstream + KCVT INT4

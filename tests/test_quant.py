@@ -13,6 +13,7 @@ import pytest
 
 from conftest import load_json, load_npz, tiny_path
 from xsv_jax import prune, quant
+from xsv_jax.cache import CacheConfig, init_kv_cache
 
 MODES = ("KCVT", "KTVT", "KTVC", "KCVC")
 
@@ -28,8 +29,7 @@ def _axis(per_channel: bool) -> int:
 
 def _mode_flags(mode: str) -> tuple[bool, bool]:
     """(K per-channel, V per-channel) for a mode string ``K?V?``."""
-    assert len(mode) == 4 and mode[0] == "K" and mode[2] == "V", mode
-    return mode[1] == "C", mode[3] == "C"
+    return quant.QUANT_MODES[mode]
 
 
 # ------------------------------------------------------------------------- fake quantization
@@ -211,29 +211,35 @@ def test_storage_bytes_per_element_at_2k():
 
 
 def _check_steps(fname: str, mode: str, cache_size: int, cfg: dict) -> None:
+    """Each reference step through the production update (``LayerCache.compress``, what every
+    cached attention of ``stream_step`` calls): kept slots and stored (dequantized) K/V exact."""
     data = load_npz(fname)
     n_new, pool = cfg["tokens_per_frame"], cfg["kv_pool_size"]
-    k_per_channel, v_per_channel = _mode_flags(mode)
+    cache = CacheConfig(policy="xstream", max_tokens=cache_size, pool_size=pool, quant=mode, record_ids=True)
 
-    @functools.partial(jax.jit, static_argnames=("keep",))
-    def step(q_new, k_work, v_work, valid_len, keep):
-        qk = quant.quantize_work(k_work, valid_len, per_channel=k_per_channel)
-        qv = quant.quantize_work(v_work, valid_len, per_channel=v_per_channel)
-        scores = prune.xstream_scores(q_new, quant.dequantize(qk), valid_len, n_new, pool)
-        idx = prune.keep_indices(scores, keep)
-        return idx, quant.dequantize(quant.gather_quant(qk, idx)), quant.dequantize(quant.gather_quant(qv, idx))
+    @jax.jit
+    def step(layer, q_new, k_work, v_work):
+        new_ids = layer.length + jnp.arange(n_new, dtype=jnp.int32)[None]
+        return layer.compress(q_new, k_work, v_work, new_ids)
 
     for f in data["step_frames"].tolist():
         k_full, v_full, q_new = data[f"step{f}_k_full"], data[f"step{f}_v_full"], data[f"step{f}_q_new"]
         ref_idx = data[f"step{f}_keep_idx"]
-        l_pre, l_post = k_full.shape[2], ref_idx.shape[0]
+        b, heads, l_pre, d = k_full.shape
+        l_post = ref_idx.shape[0]
         assert q_new.shape[2] == n_new
-        cap = l_pre + 19
-        keep = min(max(cache_size, 2 * n_new), cap)
-        idx, k_st, v_st = step(q_new, _garbage_buffer(k_full, cap), _garbage_buffer(v_full, cap, 1), jnp.int32(l_pre), keep)
-        chex.assert_shape([k_st, v_st], (1, k_full.shape[1], keep, k_full.shape[3]))
+        (layer,) = init_kv_cache(cache, layers=1, batch=b, heads=heads, head_dim=d, tokens_per_call=n_new)
+        cap = layer.spec.cap
+        # the stored past is slot-numbered, so the kept identities are the kept slots
+        layer = layer.replace(length=jnp.int32(l_pre - n_new),
+                              ids=jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (b, cap.store)))
+        new = step(layer, q_new, _garbage_buffer(k_full, cap.work), _garbage_buffer(v_full, cap.work, 1))
+        assert isinstance(new.k, quant.PerChannelQuant if mode[1] == "C" else quant.PerTokenQuant)
+        assert isinstance(new.v, quant.PerChannelQuant if mode[3] == "C" else quant.PerTokenQuant)
         msg = f"{fname} frame {f}"
-        np.testing.assert_array_equal(np.asarray(idx)[0, :l_post], ref_idx, err_msg=msg)
+        assert int(new.length) == l_post, msg
+        np.testing.assert_array_equal(np.asarray(new.ids)[0, :l_post], ref_idx, err_msg=msg)
+        k_st, v_st = quant.dequantize(new.k), quant.dequantize(new.v)
         np.testing.assert_array_equal(np.asarray(k_st)[:, :, :l_post], data[f"step{f}_k_stored"], err_msg=msg)
         np.testing.assert_array_equal(np.asarray(v_st)[:, :, :l_post], data[f"step{f}_v_stored"], err_msg=msg)
 

@@ -11,23 +11,15 @@ import pytest
 
 import xsv_jax
 from xsv_jax import stream as stream_mod
-from conftest import rel_err
-from xsv_jax.config import (AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, ModelConfig)
+from conftest import count_calls, rel_err
+from xsv_jax.config import ModelConfig
 
 HW = (28, 42)   # a 2x3 patch grid
 
 
 def small_config() -> ModelConfig:
-    # head_dim 64 in the aggregator, so the default xstream cache quantizes as in the real model
-    dpt = dict(dim_in=128, features=8, out_channels=(4, 8, 8, 8), intermediate_layer_idx=(0, 1, 1, 1))
-    return ModelConfig(
-        patch_embed=DinoConfig(embed_dim=64, depth=1, num_heads=1, mlp_ratio=1.0),
-        aggregator=AggregatorConfig(embed_dim=64, depth=2, num_heads=1, mlp_ratio=1.0),
-        camera_head=CameraHeadConfig(dim_in=128, trunk_depth=1, num_heads=1, mlp_ratio=1.0),
-        depth_head=DPTHeadConfig(output_dim=2, activation="exp", **dpt),
-        point_head=DPTHeadConfig(output_dim=4, activation="inv_log", **dpt),
-        track_head=None,
-    )
+    # 1 head of 64 in a 2-layer aggregator: the default xstream cache quantizes as in the real model
+    return ModelConfig.tiny(width=64, depth=2)
 
 
 @pytest.fixture(scope="module")
@@ -82,17 +74,18 @@ def test_offline_forward_sees_future_frames(model):
 
 @pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
                                    xsv_jax.CacheConfig(max_tokens=20, pool_size=4)])
-def test_stream_scan_traces_once_and_does_not_grow(model, cache):
+def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
     config, params, video = model
     stream_mod._scan_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_scan")            # called once per trace
     for frames in (3, 12):
-        before = stream_mod.TRACE_COUNT["stream_scan"]
+        before = traces["n"]
         for scale in (1.0, 0.5, 0.25):
             xsv_jax.stream_scan(params, video[:frames] * scale, config=config, cache=cache)
-        assert stream_mod.TRACE_COUNT["stream_scan"] - before == 1      # once per shape, not per call
+        assert traces["n"] - before == 1                                 # once per shape, not per call
 
     def program_lines(frames):
-        lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False)
+        lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False, True)
         return len(lowered.as_text().splitlines())
 
     assert program_lines(3) == program_lines(12)
@@ -137,7 +130,7 @@ def test_bounded_memory_20_vs_200_frames(model):
         if t + 1 in (20, 200):
             sizes[t + 1] = (jax.tree.map(lambda x: x.shape, state), xsv_jax.cache_nbytes(state))
     assert sizes[20] == sizes[200]
-    assert int(state.global_kv.length) == max(20, 2 * config.tokens_per_frame(HW))
+    assert int(state.global_kv[0].length) == max(20, 2 * config.tokens_per_frame(HW))
     assert bool(jnp.isfinite(out["depth"]).all())
 
 

@@ -15,7 +15,8 @@ import pytest
 import xsv_jax
 from xsv_jax import cache as kvcache
 from xsv_jax import quant, scene, train
-from xsv_jax.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, ModelConfig
+from conftest import count_calls
+from xsv_jax.config import ModelConfig
 
 HW = (28, 42)        # a 2x3 patch grid: 11 tokens per frame
 FRAMES = 3
@@ -32,15 +33,7 @@ ZERO_GRAD_LEAVES = {
 def tiny_config() -> ModelConfig:
     # head_dim 64 in the aggregator *and* the camera trunk (2 heads of 128), so the default
     # xstream cache quantizes both: every path from frame 0 to later frames crosses a quantized cache
-    dpt = dict(dim_in=128, features=8, out_channels=(4, 8, 8, 8), intermediate_layer_idx=(0, 0, 0, 0))
-    return ModelConfig(
-        patch_embed=DinoConfig(embed_dim=64, depth=1, num_heads=1, mlp_ratio=1.0),
-        aggregator=AggregatorConfig(embed_dim=64, depth=1, num_heads=1, mlp_ratio=1.0),
-        camera_head=CameraHeadConfig(dim_in=128, trunk_depth=1, num_heads=2, mlp_ratio=1.0, num_iterations=2),
-        depth_head=DPTHeadConfig(output_dim=2, activation="exp", **dpt),
-        point_head=DPTHeadConfig(output_dim=4, activation="inv_log", **dpt),
-        track_head=None,
-    )
+    return ModelConfig.tiny(width=64, depth=1, camera_heads=2)
 
 
 def paths(tree):
@@ -112,8 +105,8 @@ def test_stream_gradient_straight_through_reaches_earlier_frames(stream_setup):
         config, cache.replace(straight_through=True))(params, video)
     chex.assert_tree_all_finite((loss, g_params, g_video))
     grads = paths(g_params)
-    for name in ("aggregator/global_blocks/attn/qkv/kernel", "aggregator/frame_blocks/attn/qkv/kernel",
-                 "camera_head/trunk/attn/qkv/kernel", "depth_head/scratch/output_conv2_2/kernel",
+    for name in ("aggregator/global_blocks_0/attn/qkv/kernel", "aggregator/frame_blocks_0/attn/qkv/kernel",
+                 "camera_head/trunk_0/attn/qkv/kernel", "depth_head/scratch/output_conv2_2/kernel",
                  "point_head/norm/scale"):
         assert np.any(np.asarray(grads[name])), name
     # frame 0 reaches frames 1, 2 only through its quantized cached K/V: the straight-through
@@ -131,15 +124,21 @@ def test_stream_gradient_packed_quantized_cache_is_constant(stream_setup):
     chex.assert_tree_all_finite((loss, g_params, g_video))
     np.testing.assert_array_equal(np.asarray(g_video[0]), 0.0)
     assert np.abs(np.asarray(g_video[1:])).sum() > 0
-    assert np.any(np.asarray(paths(g_params)["aggregator/global_blocks/attn/qkv/kernel"]))
+    assert np.any(np.asarray(paths(g_params)["aggregator/global_blocks_0/attn/qkv/kernel"]))
 
 
 # -------------------------------------------------------------- cache gradient semantics (unit)
 N_NEW, D = 6, 64     # tokens per call, head_dim (64: the quantized width)
 
 
+def _layer(cache, length, ids):
+    """One layer's cache of the production layout (``cache.init_kv_cache``) at ``length``."""
+    (layer,) = kvcache.init_kv_cache(cache, layers=1, batch=1, heads=1, head_dim=D, tokens_per_call=N_NEW)
+    return layer.replace(length=length, ids=ids)
+
+
 def _compress_inputs(cache, key=0):
-    cap = kvcache.capacity(cache, N_NEW, 1)                     # max_tokens 15 -> store 15, work 21
+    cap = cache.capacity(N_NEW)                                 # max_tokens 15 -> store 15, work 21
     length = jnp.asarray(cap.store, jnp.int32)                  # a full past: T = 21 > store, prunes
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(key), 3)
     q = jax.random.normal(k1, (1, 1, N_NEW, D))
@@ -152,10 +151,8 @@ def _compress_inputs(cache, key=0):
 
 def _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids):
     """compress, then the next step's materialised past K (its first ``store`` work slots)."""
-    upd = kvcache.compress(cache, cap, q, k_work, v_work, length, ids, new_ids)
-    new_len = kvcache.next_length(cache, cap, length, N_NEW)
-    k_next, _, _ = kvcache.attend_buffers(cache, cap, upd.k, upd.v, new_len,
-                                          jnp.zeros_like(q), jnp.zeros_like(q))
+    upd = _layer(cache, length, ids).compress(q, k_work, v_work, new_ids)
+    k_next, _, _ = upd.extend(jnp.zeros_like(q), jnp.zeros_like(q))
     return k_next[:, :, :cap.store], upd.ids
 
 
@@ -184,7 +181,7 @@ def test_packed_quantized_cache_passes_no_gradient_straight_through_is_bit_equal
     packed = xsv_jax.CacheConfig(max_tokens=15, record_ids=True)         # KCVT INT4, packed codes
     ste = packed.replace(straight_through=True)
     cap, length, q, k_work, v_work, ids, new_ids = _compress_inputs(packed, key=1)
-    upd = kvcache.compress(packed, cap, q, k_work, v_work, length, ids, new_ids)
+    upd = _layer(packed, length, ids).compress(q, k_work, v_work, new_ids)
     assert isinstance(upd.k, quant.PerChannelQuant) and isinstance(upd.v, quant.PerTokenQuant)
 
     def f(cache, k_work):
@@ -192,7 +189,7 @@ def test_packed_quantized_cache_passes_no_gradient_straight_through_is_bit_equal
 
     # values: the float straight-through storage equals the dequantized packed codes bit for bit
     np.testing.assert_array_equal(np.asarray(f(ste, k_work)), np.asarray(f(packed, k_work)))
-    v_ste = kvcache.compress(ste, cap, q, k_work, v_work, length, ids, new_ids).v
+    v_ste = _layer(ste, length, ids).compress(q, k_work, v_work, new_ids).v
     np.testing.assert_array_equal(np.asarray(v_ste), np.asarray(quant.dequantize(upd.v)))
     # gradients: packed codes are a constant (exactly 0, also through the float scales)
     g = jax.grad(lambda k: jnp.sum(f(packed, k) ** 2))(k_work)
@@ -204,7 +201,7 @@ def test_straight_through_state_is_float(setup):
     config = setup[0]
     cache = xsv_jax.CacheConfig(max_tokens=22, straight_through=True)
     state = xsv_jax.init_state(config, cache, image_hw=HW)
-    assert state.global_kv.k.dtype == jnp.float32 and state.camera_kv.v.dtype == jnp.float32
+    assert all(layer.k.dtype == jnp.float32 for layer in state.global_kv + state.camera_kv)
     packed = xsv_jax.init_state(config, cache.replace(straight_through=False), image_hw=HW)
     assert xsv_jax.cache_nbytes(state)["total"] > xsv_jax.cache_nbytes(packed)["total"]
 
@@ -286,10 +283,10 @@ def test_freeze_and_decay_masks(setup):
     # a path prefix matches whole components only
     assert not any(paths(train.freeze_mask(params, ("aggregator/patch",))).values())
     decay = paths(train.decay_mask(params))
-    assert decay["aggregator/global_blocks/attn/qkv/kernel"] and decay["depth_head/projects_0/kernel"]
+    assert decay["aggregator/global_blocks_0/attn/qkv/kernel"] and decay["depth_head/projects_0/kernel"]
     assert decay["aggregator/camera_token"] and decay["aggregator/patch_embed/pos_embed"]
-    for name in ("aggregator/global_blocks/attn/qkv/bias", "aggregator/global_blocks/ls1/gamma",
-                 "aggregator/frame_blocks/norm1/scale", "camera_head/token_norm/scale",
+    for name in ("aggregator/global_blocks_0/attn/qkv/bias", "aggregator/global_blocks_0/ls1/gamma",
+                 "aggregator/frame_blocks_0/norm1/scale", "camera_head/token_norm/scale",
                  "aggregator/patch_embed/norm/scale"):
         assert not decay[name], name
 
@@ -320,19 +317,19 @@ def test_optimizer_zero_updates_on_frozen_leaves():
 
 
 # ------------------------------------------------------------------------------- train step
-def test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves(setup):
+def test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves(setup, monkeypatch):
     config, teacher, student, batch = setup
     steps = 200
     optimizer = train.make_optimizer(lr=1e-3, warmup_steps=20, total_steps=steps, weight_decay=0.05)
     opt_state = optimizer.init(student)
     step = train.make_train_step(config, optimizer)
     before = {k: np.asarray(v) for k, v in paths(student).items()}
-    traces = train.TRACE_COUNT["train_step"]
+    traces = count_calls(monkeypatch, train, "distillation_loss")     # called once per trace
     params, history = student, []
     for _ in range(steps):
         params, opt_state, metrics = step(params, opt_state, batch, teacher)
         history.append({k: float(v) for k, v in metrics.items()})
-    assert train.TRACE_COUNT["train_step"] - traces == 1
+    assert traces["n"] == 1
     assert history[-1]["step"] == steps
     assert all(np.isfinite(list(m.values())).all() for m in history)
     first, last = history[0], history[-1]

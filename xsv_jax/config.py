@@ -234,6 +234,43 @@ class ModelConfig:
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
 
+    @classmethod
+    def tiny(cls, *, width: int = 128, depth: int = 4, camera_heads: int = 2,
+             track_head: bool = False) -> "ModelConfig":
+        """A small random-weight architecture for tests, examples and the built-in demo.
+
+        The default is the shape of the tiny reference fixture: a 2-block DINO and a 4-layer
+        aggregator at width 128 (2 heads of 64, so the global caches quantize as in the released
+        model), a 2-block camera trunk (2 heads of 128), small DPT heads; ~3 M parameters.
+
+        Args:
+          width: aggregator width (heads of 64 channels).
+          depth: aggregator layers (DINO and camera trunk: ``min(depth, 2)`` blocks).
+          camera_heads: camera trunk heads over ``2 * width`` channels (``2 * width // 64`` gives
+            a trunk whose caches quantize too).
+          track_head: add a small track head.
+        """
+        heads = max(width // 64, 1)
+        layers = tuple(min(i, depth - 1) for i in (0, 1, 2, 3))
+        dpt = dict(dim_in=2 * width, features=24, out_channels=(12, 24, 48, 48), intermediate_layer_idx=layers)
+        track = None
+        if track_head:
+            track = TrackHeadConfig(
+                dim_in=2 * width, features=16, iters=2, corr_levels=2, corr_radius=1, hidden_size=32,
+                depth=1, num_heads=2, num_virtual_tracks=4,
+                feature_extractor=DPTHeadConfig(dim_in=2 * width, features=16, out_channels=(8, 16, 32, 32),
+                                                intermediate_layer_idx=layers, output_dim=4,
+                                                activation="inv_log", pos_embed=False, feature_only=True,
+                                                down_ratio=2))
+        return cls(
+            patch_embed=DinoConfig(embed_dim=width, depth=min(depth, 2), num_heads=heads, mlp_ratio=2.0),
+            aggregator=AggregatorConfig(embed_dim=width, depth=depth, num_heads=heads, mlp_ratio=2.0),
+            camera_head=CameraHeadConfig(dim_in=2 * width, trunk_depth=min(depth, 2), num_heads=camera_heads,
+                                         mlp_ratio=1.0, trans_act="linear", quat_act="linear", fl_act="relu"),
+            depth_head=DPTHeadConfig(output_dim=2, activation="exp", **dpt),
+            point_head=DPTHeadConfig(output_dim=4, activation="inv_log", **dpt),
+            track_head=track)
+
     # ------------------------------------------------------------------ serialisation
     @classmethod
     def from_reference(cls, d: dict) -> "ModelConfig":

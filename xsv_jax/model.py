@@ -68,6 +68,48 @@ def _init_params(config: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
     return params
 
 
+def random_params(config: ModelConfig, seed: int = 0, method: str = "numpy") -> dict:
+    """Random params for ``config`` (jax arrays, the checkpoint's tree and shapes).
+
+    Args:
+      config: a :class:`~xsv_jax.ModelConfig`.
+      seed: the random seed.
+      method: ``"numpy"`` (fast: fills :func:`abstract_params` with NumPy draws: lecun-scaled
+        uniform kernels, zero biases, unit norm scales, the modules' LayerScale values, small
+        tokens) or ``"flax"`` (:func:`init_params`, the modules' own initialisers; compiles the
+        whole init, slow on a small CPU).
+    """
+    if method == "flax":
+        return init_params(config, jax.random.PRNGKey(seed))
+    if method != "numpy":
+        raise ValueError(f"method must be 'numpy' or 'flax', got {method!r}")
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map_with_path(
+        lambda path, leaf: jnp.asarray(_random_leaf(tuple(k.key for k in path), tuple(leaf.shape), rng)),
+        abstract_params(config))
+
+
+def _random_leaf(path: tuple, shape: tuple, rng: np.random.Generator) -> np.ndarray:
+    name = path[-1]
+    if name == "kernel":
+        return _uniform(shape, 1.0 / np.sqrt(max(int(np.prod(shape[:-1])), 1)), rng)
+    if name in ("bias", "mask_token", "empty_pose_tokens"):
+        return np.zeros(shape, np.float32)
+    if name == "scale":
+        return np.ones(shape, np.float32)
+    if name == "gamma":  # LayerScale: 1.0 in DINO, 0.01 elsewhere (the modules' init values)
+        return np.full(shape, 1.0 if "patch_embed" in path else 0.01, np.float32)
+    return _uniform(shape, 0.02, rng)
+
+
+def _uniform(shape: tuple, std: float, rng: np.random.Generator) -> np.ndarray:
+    """Zero-mean uniform draws of standard deviation ``std`` (in place: fast for 1 B params)."""
+    x = rng.random(shape, dtype=np.float32)
+    x -= np.float32(0.5)
+    x *= np.float32(std * np.sqrt(12.0))
+    return x
+
+
 def abstract_params(config: ModelConfig) -> dict:
     """The params tree as ``jax.ShapeDtypeStruct`` leaves (no allocation)."""
     return jax.eval_shape(lambda: _init_params(config, jax.random.PRNGKey(0), _dummy_hw(config)))

@@ -276,13 +276,36 @@ def cache_nbytes(state: StreamState) -> dict[str, int]:
     return out
 
 
+def cache_bytes_in_use(state: StreamState) -> dict[str, int]:
+    """Bytes of the *valid* cache of a stream state: each family's allocation times length / slots.
+
+    :func:`cache_nbytes` gives the fixed allocation (all slots); this is the memory a cache
+    that grows as it fills would hold, e.g. StreamVGGT's concatenating cache.
+    """
+    out = {}
+    for name, kv in (("global", state.global_kv), ("camera", state.camera_kv)):
+        if kv is None:
+            out[name] = 0
+            continue
+        slots = kv[0].store
+        used = min(int(kvcache.cache_length(kv)), slots)
+        out[name] = int(round(kvcache.tree_nbytes(kv) * used / slots))
+    out["total"] = out["global"] + out["camera"]
+    return out
+
+
+def format_bytes(n: float) -> str:
+    """``1536`` -> ``"1.5 KiB"``."""
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
 def memory_summary(state: StreamState) -> str:
     """A readable account of what a stream state holds."""
-    def fmt(n):
-        for unit in ("B", "KiB", "MiB", "GiB"):
-            if n < 1024 or unit == "GiB":
-                return f"{n:.1f} {unit}" if unit != "B" else f"{n} B"
-            n /= 1024
+    fmt = format_bytes
 
     def kind(x):
         return str(x.dtype) if hasattr(x, "dtype") else type(x).__name__

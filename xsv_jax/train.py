@@ -117,9 +117,6 @@ Array = jax.Array
 FROZEN_DEFAULT = ("aggregator/patch_embed", "aggregator/camera_token", "aggregator/register_token")
 
 
-#: Incremented each time a train step is traced (a compile-once check).
-TRACE_COUNT = {"train_step": 0}
-
 
 @dataclasses.dataclass(frozen=True)
 class DistillWeights:
@@ -501,7 +498,7 @@ def make_train_step(config: ModelConfig, optimizer: optax.GradientTransformation
 
     ``train_step(params, opt_state, batch, teacher_params) -> (params, opt_state, metrics)``
     with ``batch = {"images": [B, S, H, W, 3]}`` (optionally ``"valid_mask"``); it is traced
-    and compiled once per batch shape (:data:`TRACE_COUNT` counts the traces). ``metrics``
+    and compiled once per batch shape. ``metrics``
     holds the ``aux`` scalars of :func:`distillation_loss` plus ``loss``, ``grad_norm``
     (global norm of the trainable gradients, before clipping) and ``step``.
 
@@ -517,7 +514,6 @@ def make_train_step(config: ModelConfig, optimizer: optax.GradientTransformation
     frozen = tuple(frozen or ())
 
     def step(params, opt_state, batch, teacher_params):
-        TRACE_COUNT["train_step"] += 1
         mask = freeze_mask(params, frozen)
 
         def loss_fn(p):
@@ -546,7 +542,7 @@ def _step_count(opt_state) -> Array:
 
 
 __all__ = [
-    "DistillWeights", "FROZEN_DEFAULT", "TRACE_COUNT", "camera_loss",
+    "DistillWeights", "FROZEN_DEFAULT", "camera_loss",
     "cast_params", "closed_form_scale_and_shift", "confidence_regression_loss", "decay_mask",
     "distillation_loss", "freeze_mask", "huber", "image_gradient_loss", "make_optimizer",
     "make_schedule", "make_train_step", "normal_loss", "normalize_pointcloud",
