@@ -6,6 +6,11 @@ bit-identical, but returns a NumPy array ``[S, H, W, 3]`` float32 in [0, 1] inst
 channels-first tensor:
 
 * PIL open; an ``RGBA`` image is alpha-composited onto white; then ``convert("RGB")``.
+  Two deliberate differences, both for images the reference mishandles: *every* image with
+  transparency (``LA``, ``PA``, ``P`` with a transparent colour, ...) is composited onto white,
+  not only ``RGBA`` (the reference drops the alpha of a greyscale+alpha image); and 16-bit
+  greyscale (``I;16``, ``I``) is scaled to 8 bits (``round(v / 257)``) where the reference's
+  ``convert("RGB")`` clips it to 255, i.e. white. Every loader below uses this one rule.
 * ``"crop"``: width -> ``target``, height -> ``round(h * (target / w) / 14) * 14``
   (Python round, half to even), PIL BICUBIC, ``/ 255``, and the height is centre-cropped to
   ``target`` (start ``(h' - target) // 2``) when larger.
@@ -15,6 +20,11 @@ channels-first tensor:
   with a warning.
 
 A 4:3 image gives 392 x 518 (H x W) in crop mode.
+
+Inputs are bounded: PIL's decompression-bomb limit (``PIL.Image.MAX_IMAGE_PIXELS``) becomes a
+ValueError naming the file, an image whose resized (pre-crop) size would exceed
+``MAX_RESIZED_PIXELS`` is refused, and ``read_video_frames`` stops at ``DEFAULT_FRAME_CAP``
+frames unless told otherwise.
 """
 
 from __future__ import annotations
@@ -28,7 +38,9 @@ import numpy as np
 from PIL import Image, ImageSequence, UnidentifiedImageError
 
 __all__ = [
+    "DEFAULT_FRAME_CAP",
     "IMAGE_EXTENSIONS",
+    "MAX_RESIZED_PIXELS",
     "VIDEO_EXTENSIONS",
     "VideoInfo",
     "list_image_files",
@@ -47,7 +59,16 @@ VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".m
 #: Animated formats PIL decodes itself, frame by frame.
 _PIL_ANIMATED_EXTENSIONS = (".gif", ".webp", ".png", ".apng", ".tif", ".tiff")
 
+#: Most pixels an image may have after the resize and before the centre crop. A tall sliver
+#: (e.g. 1 x 2000) in crop mode would otherwise be resized to 518 x 1,036,000 (GBs) only to
+#: keep its middle 518 rows; this allows 16 full 518 x 518 frames' worth (~17 MB as uint8).
+MAX_RESIZED_PIXELS = 16 * 518 * 518
+#: Frames ``read_video_frames`` keeps at most unless ``max_frames`` or ``frame_cap`` say otherwise
+#: (a small animated file can decode to any number of full-size frames).
+DEFAULT_FRAME_CAP = 500
+
 _MULTIPLE = 14  # the reference rounds sizes to multiples of 14 (the patch size)
+_READ_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError)
 _MODES = ("crop", "pad")
 
 
@@ -107,18 +128,33 @@ def _open_rgb(path: pathlib.Path) -> Image.Image:
         with Image.open(path) as img:
             img.load()
             return _to_rgb(img)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
-        raise ValueError(f"cannot read image file {path}: {err}") from err
+    except _READ_ERRORS as err:
+        raise ValueError(f"cannot read image file {path}: {_first_line(err)}") from err
+
+
+def _first_line(err: BaseException) -> str:
+    """The first line of an exception's message (PIL's can span lines)."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
 
 
 # ----------------------------------------------------------------------------- core rules
 
 
+_SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I")
+_ALPHA_MODES = ("RGBA", "RGBa", "LA", "La", "PA")
+
+
 def _to_rgb(img: Image.Image) -> Image.Image:
-    """The reference's colour rule: RGBA is composited on white, then ``convert("RGB")``."""
-    if img.mode == "RGBA":
+    """The colour rule: 16-bit grey -> 8 bits, transparency composited on white, then RGB."""
+    if img.mode in _SIXTEEN_BIT_MODES:
+        # PIL's own conversion clips 16-bit values to 255; scale instead (65535 -> 255, and
+        # an 8-bit image widened by 257 comes back exactly).
+        grey = np.asarray(img).astype(np.float64)
+        img = Image.fromarray(np.round(np.clip(grey, 0, 65535) / 257.0).astype(np.uint8), "L")
+    if img.mode in _ALPHA_MODES or "transparency" in img.info:
         background = Image.new("RGBA", img.size, (255, 255, 255, 255))
-        img = Image.alpha_composite(background, img)
+        img = Image.alpha_composite(background, img.convert("RGBA"))
     return img.convert("RGB")
 
 
@@ -152,16 +188,16 @@ def _preprocess_pil(img: Image.Image, mode: str, target: int, name: str) -> np.n
     """One RGB PIL image -> [h, w, 3] float32 in [0, 1] (resize, /255, crop or pad)."""
     width, height = img.size
     new_width, new_height = _target_size(width, height, mode, target)
-    if new_width <= 0 or new_height <= 0:
+    if new_width <= 0 or new_height <= 0 or new_width * new_height > MAX_RESIZED_PIXELS:
         raise ValueError(
-            f"{name}: size {width}x{height} (WxH) is too elongated; it would be resized to "
-            f"{new_width}x{new_height}"
+            f"{name}: size {width}x{height} (WxH) is too elongated for {mode} mode; it would be "
+            f"resized to {new_width}x{new_height} (at most {MAX_RESIZED_PIXELS} pixels allowed)"
         )
-    img = img.resize((new_width, new_height), Image.Resampling.BICUBIC)
-    arr = np.asarray(img, dtype=np.float32) / np.float32(255.0)
+    arr = np.asarray(img.resize((new_width, new_height), Image.Resampling.BICUBIC))
     if mode == "crop" and new_height > target:
         start = (new_height - target) // 2
         arr = arr[start : start + target]
+    arr = arr.astype(np.float32) / np.float32(255.0)
     if mode == "pad":
         arr = _pad_to(arr, target, target)
     return arr
@@ -302,9 +338,9 @@ def _video_frames_pil(path: pathlib.Path) -> Iterable[Image.Image]:
     try:
         with Image.open(path) as img:
             for frame in ImageSequence.Iterator(img):
-                yield _to_rgb(frame.convert("RGBA"))
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
-        raise ValueError(f"cannot read frames of {path}: {err}") from err
+                yield _to_rgb(frame)
+    except _READ_ERRORS as err:
+        raise ValueError(f"cannot read frames of {path}: {_first_line(err)}") from err
 
 
 def _video_backend(path: pathlib.Path):
@@ -338,6 +374,7 @@ def read_video_frames(
     target: int = 518,
     stride: int = 1,
     max_frames: int | None = None,
+    frame_cap: int | None = DEFAULT_FRAME_CAP,
 ) -> np.ndarray:
     """Read a video file's frames and preprocess them like ``load_and_preprocess_images``.
 
@@ -350,7 +387,9 @@ def read_video_frames(
         mode: ``"crop"`` or ``"pad"``.
         target: positive multiple of 14 (default 518).
         stride: keep every ``stride``-th frame (>= 1).
-        max_frames: stop after this many kept frames (None = all).
+        max_frames: stop after this many kept frames, silently (None: up to ``frame_cap``).
+        frame_cap: without ``max_frames``, stop after this many kept frames with a warning
+            (default ``DEFAULT_FRAME_CAP``; None lifts the cap).
 
     Returns:
         [S, H, W, 3] float32 in [0, 1].
@@ -358,8 +397,10 @@ def read_video_frames(
     _check_options(mode, target)
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
-    if max_frames is not None and max_frames < 1:
-        raise ValueError(f"max_frames must be >= 1 or None, got {max_frames}")
+    for arg, value in (("max_frames", max_frames), ("frame_cap", frame_cap)):
+        if value is not None and value < 1:
+            raise ValueError(f"{arg} must be >= 1 or None, got {value}")
+    limit = max_frames if max_frames is not None else frame_cap
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"video file not found: {path}")
@@ -371,9 +412,12 @@ def read_video_frames(
     for index, frame in enumerate(_video_backend(path)(path)):
         if index % stride:
             continue
-        frames.append(_preprocess_pil(frame, mode, target, f"{path.name} frame {index}"))
-        if max_frames is not None and len(frames) >= max_frames:
+        if limit is not None and len(frames) >= limit:
+            if max_frames is None:
+                warnings.warn(f"{path.name} has more than {limit} frames; keeping the first "
+                              f"{limit} (frame_cap=None reads them all)", stacklevel=2)
             break
+        frames.append(_preprocess_pil(frame, mode, target, f"{path.name} frame {index}"))
     if not frames:
         raise ValueError(f"no frames could be decoded from {path}")
     return _stack(frames)

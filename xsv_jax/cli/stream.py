@@ -26,6 +26,7 @@ import json
 import pathlib
 import sys
 import time
+import warnings
 from typing import Optional
 
 import numpy as np
@@ -64,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help=f"use at most this many frames (synthetic scene: "
                    f"default {DEFAULT_SCENE_FRAMES})")
     p.add_argument("--stride", type=int, default=1, help="keep every n-th frame of a folder or video")
+    p.add_argument("--no-frame-cap", action="store_true", help="without --frames, read every frame of a "
+                   "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)")
     g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
     g.add_argument("--cache-policy", default="xstream", choices=("xstream", "sliding_window", "unbounded"))
     g.add_argument("--max-tokens", type=int, default=2048, help="token budget per cached attention")
@@ -88,7 +91,12 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``)."""
     import xsv_jax
 
-    arch = xsv_jax.ModelConfig.from_json_file(config_path) if config_path else None
+    arch = None
+    if config_path:
+        try:
+            arch = xsv_jax.ModelConfig.from_json_file(config_path)
+        except Exception as err:  # noqa: BLE001 - a wrong file or schema, reported in one line
+            raise UsageError(f"cannot read --config {config_path}: {_one_line(err)}") from err
     if checkpoint:
         path = pathlib.Path(checkpoint)
         if not path.exists():
@@ -108,14 +116,20 @@ def scene_hw(width: int) -> tuple[int, int]:
     return max(14, int(round(width * 0.75 / 14)) * 14), width
 
 
-def load_input(path: Optional[str], size: int, frames: Optional[int], stride: int):
-    """``(images [S,H,W,3], source info, ground truth or None)``."""
+def load_input(path: Optional[str], size: int, frames: Optional[int], stride: int,
+               frame_cap: bool = True):
+    """``(images [S,H,W,3], source info, ground truth or None)``.
+
+    Without ``frames`` a folder or video gives at most ``xsv_jax.images.DEFAULT_FRAME_CAP``
+    frames (with a warning) unless ``frame_cap`` is False.
+    """
     from xsv_jax import images as image_utils
 
     if size <= 0 or size % 14:
         raise UsageError(f"--size must be a positive multiple of 14 (the patch size), got {size}")
     if stride < 1 or (frames is not None and frames < 1):
         raise UsageError("--stride and --frames must be >= 1")
+    cap = image_utils.DEFAULT_FRAME_CAP if frame_cap else None
     if path is None:
         from xsv_jax.scene import synthetic_scene
 
@@ -125,14 +139,20 @@ def load_input(path: Optional[str], size: int, frames: Optional[int], stride: in
     if not src.exists():
         raise UsageError(f"input not found: {src}")
     if src.is_dir():
-        files = image_utils.list_image_files(src)[::stride][:frames]
+        files = image_utils.list_image_files(src)[::stride]
+        if frames is None and cap is not None and len(files) > cap:
+            warnings.warn(f"{src} has {len(files)} frames; using the first {cap} "
+                          f"(--frames N or --no-frame-cap to change)", stacklevel=2)
+            files = files[:cap]
+        files = files[:frames]
         return image_utils.load_and_preprocess_images(files, mode="crop", target=size), \
             {"kind": "image_folder", "path": str(src), "files": [f.name for f in files]}, None
     suffix = src.suffix.lower()
     if suffix in image_utils.IMAGE_EXTENSIONS and suffix not in (".png", ".webp", ".tif", ".tiff"):
         return image_utils.load_and_preprocess_images([src], mode="crop", target=size), \
             {"kind": "image", "path": str(src)}, None
-    video = image_utils.read_video_frames(src, mode="crop", target=size, stride=stride, max_frames=frames)
+    video = image_utils.read_video_frames(src, mode="crop", target=size, stride=stride, max_frames=frames,
+                                          frame_cap=cap)
     return video, {"kind": "video", "path": str(src)}, None
 
 
@@ -202,6 +222,12 @@ def timing_summary(latency_ms: np.ndarray) -> dict:
 # ----------------------------------------------------------------------------- point cloud
 
 
+def check_percentile(percentile: float) -> None:
+    """Raises UsageError unless ``0 <= percentile < 100`` (100 would keep no point)."""
+    if not 0.0 <= percentile < 100.0:
+        raise UsageError(f"--conf-percentile must be in [0, 100), got {percentile}")
+
+
 def point_cloud(points: np.ndarray, conf: np.ndarray, images: np.ndarray, percentile: float,
                 max_points: int = 0, seed: int = 0):
     """Confidence-filtered points and colours.
@@ -210,8 +236,7 @@ def point_cloud(points: np.ndarray, conf: np.ndarray, images: np.ndarray, percen
     ``conf`` and subsamples to ``max_points`` (0: no limit). Returns ``(xyz [M,3] float32,
     rgb [M,3] uint8, threshold)``.
     """
-    if not 0.0 <= percentile < 100.0:
-        raise UsageError(f"--conf-percentile must be in [0, 100), got {percentile}")
+    check_percentile(percentile)
     xyz = points.reshape(-1, 3)
     c = conf.reshape(-1)
     ok = np.isfinite(xyz).all(axis=1) & np.isfinite(c)
@@ -294,9 +319,13 @@ def run(args: argparse.Namespace) -> dict:
 
     import xsv_jax
 
+    check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
+    if args.max_points < 0:
+        raise UsageError(f"--max-points must be >= 0 (0: all), got {args.max_points}")
     cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
-    images, source, scene = load_input(args.input, size, args.frames, args.stride)
+    images, source, scene = load_input(args.input, size, args.frames, args.stride,
+                                       frame_cap=not args.no_frame_cap)
     s, h, w, _ = images.shape
     print(f"{PROG}: {s} frames of {h}x{w} from {source['kind']}{' ' + source['path'] if source['path'] else ''}")
     params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
@@ -346,6 +375,11 @@ def run(args: argparse.Namespace) -> dict:
     return summary
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one ``xsv-stream: warning: ...`` line on stderr (no source location)."""
+    print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     """Entry point of ``xsv-stream``; returns the exit code (0 ok, 2 user error)."""
     parser = build_parser()
@@ -354,7 +388,9 @@ def main(argv=None) -> int:
     except SystemExit as exit_:  # argparse: --help (0) or a usage error (2)
         return int(exit_.code or 0)
     try:
-        run(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            run(args)
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
