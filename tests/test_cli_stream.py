@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from xsv_jax.cli import TINY_REFERENCE_CONFIG
 from xsv_jax.cli import stream as cli
 
 # All runs use 56 x 84 frames and the default cache, so the step compiles once per session.
@@ -87,6 +88,84 @@ def test_image_folder(tmp_path):
     assert np.abs(res["arrays"]["images"][0] - first).max() < 1e-6
 
 
+def _frames_folder(folder: pathlib.Path, count: int) -> pathlib.Path:
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(count):
+        Image.fromarray(rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
+    return folder
+
+
+def test_config_and_seed(tmp_path):
+    """--config builds a random model of that architecture; --seed draws other weights."""
+    arch = tmp_path / "arch.json"
+    arch.write_text(json.dumps(TINY_REFERENCE_CONFIG))
+    base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
+    runs = {}
+    for name, extra in (("builtin", []), ("config", ["--config", str(arch)]),
+                        ("seed", ["--config", str(arch), "--seed", "1"])):
+        assert cli.main(base + extra + ["--out", str(tmp_path / name)]) == 0
+        runs[name] = check_outputs(tmp_path / name, FRAMES, HW)
+    assert runs["config"]["summary"]["model"]["architecture"] == str(arch)
+    for key in ("pose_enc", "depth", "world_points"):
+        np.testing.assert_array_equal(runs["config"]["arrays"][key], runs["builtin"]["arrays"][key])
+        assert np.abs(runs["seed"]["arrays"][key] - runs["config"]["arrays"][key]).max() > 1e-3, key
+
+
+@pytest.mark.parametrize("extra,cache", [
+    (["--cache-policy", "sliding_window", "--quant", "KTVC", "--bits", "2", "--group-size", "32"],
+     {"policy": "sliding_window", "pool_size": 16, "quant": "KTVC", "bits": 2, "group_size": 32}),
+    (["--cache-policy", "xstream", "--pool-size", "4", "--quant", "none"],
+     {"policy": "xstream", "pool_size": 4, "quant": None, "bits": 4, "group_size": 64}),
+])
+def test_cache_input_and_point_cloud_options(tmp_path, extra, cache):
+    folder = _frames_folder(tmp_path / "frames", 2 * FRAMES - 1)
+    out = tmp_path / "out"
+    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--stride", "2", "--no-frame-cap",
+                     "--max-tokens", "58", "--conf-percentile", "90", "--max-points", "0",
+                     "--no-progress"] + extra) == 0
+    res = check_outputs(out, FRAMES, HW)
+    summary = res["summary"]
+    assert summary["input"]["files"] == ["000.png", "002.png", "004.png"]
+    assert summary["cache"] == dict(cache, max_tokens=58)
+    assert res["arrays"]["cache_len"].tolist() == [29, 58, 58]  # 29 tokens a frame, budget 58
+    # the 90th percentile with no subsampling keeps about a tenth of the points
+    assert summary["point_cloud"]["max_points"] == 0
+    assert 0.05 * FRAMES * HW[0] * HW[1] <= len(res["vertex"]) <= 0.15 * FRAMES * HW[0] * HW[1]
+
+
+def test_frame_cap(tmp_path, monkeypatch):
+    from xsv_jax import images
+
+    folder = _frames_folder(tmp_path / "frames", 4)
+    gif = tmp_path / "clip.gif"
+    frames = [Image.open(f) for f in sorted(folder.iterdir())]
+    frames[0].save(gif, save_all=True, append_images=frames[1:], duration=40, loop=0)
+    monkeypatch.setattr(images, "DEFAULT_FRAME_CAP", 2)
+    for src in (folder, gif):
+        with pytest.warns(UserWarning, match="first 2"):
+            assert cli.load_input(str(src), 84, None, 1)[0].shape[0] == 2
+        assert cli.load_input(str(src), 84, None, 1, frame_cap=False)[0].shape[0] == 4
+        assert cli.load_input(str(src), 84, 3, 1)[0].shape[0] == 3  # --frames overrides the cap
+
+
+@pytest.mark.parametrize("mode", ["LA", "I;16"])
+def test_single_file_loads_like_a_folder(tmp_path, mode):
+    """A still image gives the same pixels on its own and inside a folder."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    if mode == "LA":
+        data = np.zeros((64, 96, 2), np.uint8)
+        data[..., 0], data[:, 48:, 1] = 90, 255  # grey 90, transparent on the left
+        img = Image.fromarray(data, "LA")
+    else:
+        img = Image.fromarray(np.full((64, 96), 90 * 257, np.uint16))
+    img.save(folder / "000.png")
+    single = cli.load_input(str(folder / "000.png"), 84, None, 1)[0]
+    np.testing.assert_array_equal(single, cli.load_input(str(folder), 84, None, 1)[0])
+    assert np.abs(single[0, :, -20:] - 90 / 255).max() < 1e-6
+
+
 def test_checkpoint_and_ground_truth(tmp_path):
     from conftest import tiny_path
 
@@ -109,7 +188,7 @@ def _error(capsys, argv) -> str:
     return err
 
 
-def test_errors(tmp_path, capsys):
+def test_errors(tmp_path, capsys, monkeypatch):
     out = ["--out", str(tmp_path / "o")]
     assert "input not found" in _error(capsys, [str(tmp_path / "missing")] + out)
     (tmp_path / "empty").mkdir()
@@ -124,6 +203,15 @@ def test_errors(tmp_path, capsys):
     assert "cannot load checkpoint" in _error(capsys, ["--checkpoint", str(junk)] + out)
     assert "checkpoint not found" in _error(capsys, ["--checkpoint", str(tmp_path / "nope.pth")] + out)
     assert "multiple of 14" in _error(capsys, ["--size", "100"] + out)
+    for content in ("[1, 2]", '{"aggregator": "x"}', "{not json"):
+        (tmp_path / "arch.json").write_text(content)
+        assert "cannot read --config" in _error(capsys, ["--config", str(tmp_path / "arch.json")] + out)
+    good = _frames_folder(tmp_path / "good", 1)
+    assert "--conf-percentile" in _error(capsys, [str(good), "--conf-percentile", "100", "--size", SIZE] + out)
+    assert "--max-points" in _error(capsys, [str(good), "--max-points", "-1", "--size", SIZE] + out)
+    with monkeypatch.context() as m:
+        m.setattr(Image, "MAX_IMAGE_PIXELS", 64 * 96 // 4)
+        assert "decompression bomb" in _error(capsys, [str(good), "--size", SIZE] + out)
     assert not (tmp_path / "o").exists()
 
 

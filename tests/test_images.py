@@ -111,6 +111,83 @@ def test_grayscale_converted_to_rgb(tmp_path):
     np.testing.assert_allclose(out, 128 / 255, atol=1e-6)
 
 
+def test_16bit_greyscale_is_scaled_not_saturated(tmp_path):
+    # 128 * 257 is 8-bit grey 128 widened to 16 bits; PIL's convert("RGB") clips it to 255
+    path = tmp_path / "g16.png"
+    Image.fromarray(np.full((28, 28), 128 * 257, np.uint16)).save(path)
+    assert Image.open(path).mode.startswith("I")
+    np.testing.assert_allclose(im.load_and_preprocess_images([path], target=28), 128 / 255, atol=1e-6)
+    np.testing.assert_allclose(im.read_video_frames(path, target=28), 128 / 255, atol=1e-6)
+
+
+def _grey_alpha(tmp_path):
+    """An LA image: grey 40, transparent on the left half, opaque on the right half."""
+    data = np.zeros((42, 56, 2), np.uint8)
+    data[..., 0] = 40
+    data[:, 28:, 1] = 255
+    path = tmp_path / "la.png"
+    Image.fromarray(data, "LA").save(path)
+    return path
+
+
+def test_grey_alpha_composited_on_white_by_every_loader(tmp_path):
+    path = _grey_alpha(tmp_path)
+    as_file = im.load_and_preprocess_images([path], target=56)
+    np.testing.assert_array_equal(as_file[0, :, :20], 1.0)  # transparent -> white
+    np.testing.assert_allclose(as_file[0, :, -20:], 40 / 255, atol=1e-6)
+    # as an (animated-capable) single file and as an RGBA array: the same pixels
+    np.testing.assert_array_equal(im.read_video_frames(path, target=56), as_file)
+    rgba = np.asarray(Image.open(path).convert("RGBA"))
+    np.testing.assert_array_equal(im.preprocess_array(rgba, target=56), as_file)
+
+
+# ----------------------------------------------------------------------------- bounds
+
+
+def test_decompression_bomb_is_a_one_line_error(tmp_path, monkeypatch):
+    path = _save(tmp_path, "big.png", 64, 48)
+    gif = tmp_path / "big.gif"
+    _noise_image(64, 48).save(gif)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 64 * 48 // 4)  # PIL errors above twice this
+    for load in (lambda: im.load_and_preprocess_images([path]), lambda: im.read_video_frames(gif)):
+        with pytest.raises(ValueError, match="big") as info:
+            load()
+        assert "decompression bomb" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_tall_sliver_is_refused_before_resizing(tmp_path, monkeypatch):
+    path = _save(tmp_path, "sliver.png", 1, 2000)  # crop mode: 518 x 1,036,000 before the crop
+    sizes = []
+    resize = Image.Image.resize
+    monkeypatch.setattr(Image.Image, "resize", lambda self, size, *a, **k: (sizes.append(size), resize(self, size, *a, **k))[1])
+    with pytest.raises(ValueError, match=r"sliver.png.*too elongated.*518x1036000"):
+        im.load_and_preprocess_images([path])
+    assert sizes == []  # nothing was allocated at that size
+    # the bound is on the pre-crop size: a 1:16 portrait still loads, centre-cropped
+    assert 518 * round(16 * 518 / 14) * 14 <= im.MAX_RESIZED_PIXELS
+    out = im.load_and_preprocess_images([_save(tmp_path, "tall.png", 20, 320)])
+    chex.assert_shape(out, (1, 518, 518, 3))
+
+
+def test_frame_cap_on_animated_images(tmp_path):
+    frames = [_noise_image(28, 28, seed=i) for i in range(5)]
+    path = tmp_path / "clip.gif"
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=40, loop=0)
+    with pytest.warns(UserWarning, match="more than 3 frames"):
+        assert im.read_video_frames(path, target=28, frame_cap=3).shape[0] == 3
+    assert im.read_video_frames(path, target=28, frame_cap=None).shape[0] == 5
+    assert im.read_video_frames(path, target=28, frame_cap=2, max_frames=4).shape[0] == 4
+    with pytest.raises(ValueError, match="frame_cap"):
+        im.read_video_frames(path, frame_cap=0)
+
+
+def test_default_frame_cap_is_finite():
+    import inspect
+
+    default = inspect.signature(im.read_video_frames).parameters["frame_cap"].default
+    assert default == im.DEFAULT_FRAME_CAP and 1 <= default <= 10_000
+
+
 # ----------------------------------------------------------------------------- folders, arrays
 
 
