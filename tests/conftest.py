@@ -3,6 +3,14 @@
 The golden outputs of the PyTorch reference are read from ``$XSV_FIXTURES``
 (default: ``../shared/fixtures`` next to the repository). Tests that need them
 skip with that reason when they are absent; every other test still runs.
+
+With ``--require-fixtures``, or when the ``CI`` environment variable is set (to anything
+but ``""``, ``0``, ``false`` or ``no``), absent fixtures are an error instead: the run stops
+at start-up if the fixture directory is missing, and a test whose file is missing fails, so
+CI cannot pass with the parity tests skipped.
+
+Tests read fixtures only through ``fixture_path``, ``tiny_path``, ``load_npz`` and
+``load_json``.
 """
 
 from __future__ import annotations
@@ -22,22 +30,56 @@ FIXTURES = pathlib.Path(
     os.environ.get("XSV_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures")
 )
 TINY = FIXTURES / "tiny"
+_REQUIRED = {"fixtures": False}  # set from the command line and CI at configure time
 
 
-def tiny_path(name: str) -> pathlib.Path:
-    """Path of a file in the tiny fixture set; skips the test when it is absent."""
-    path = TINY / name
+def pytest_addoption(parser):
+    parser.addoption("--require-fixtures", action="store_true",
+                     help="fail, instead of skipping, when the reference fixtures are absent "
+                          "(implied by a set CI environment variable)")
+
+
+def fixtures_required(config) -> bool:
+    """Whether absent fixtures fail the run: ``--require-fixtures`` or a truthy ``$CI``."""
+    ci = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+    return bool(config.getoption("--require-fixtures")) or ci
+
+
+def pytest_configure(config):
+    _REQUIRED["fixtures"] = fixtures_required(config)
+    if _REQUIRED["fixtures"] and not TINY.is_dir():
+        raise pytest.UsageError(
+            f"reference fixtures required (--require-fixtures or CI set) but {TINY} is not a "
+            f"directory; set XSV_FIXTURES to the fixture root")
+
+
+def fixture_path(name: str) -> pathlib.Path:
+    """Path of a file under the fixture root (e.g. ``streamvggt_full_keys.json``).
+
+    Skips the test when it is absent, or fails it when fixtures are required.
+    """
+    path = FIXTURES / name
     if not path.exists():
-        pytest.skip(f"reference fixture {path} not found (set XSV_FIXTURES)")
+        message = f"reference fixture {path} not found (set XSV_FIXTURES)"
+        if _REQUIRED["fixtures"]:
+            pytest.fail(message + "; fixtures are required (--require-fixtures or CI)")
+        pytest.skip(message)
     return path
 
 
+def tiny_path(name: str) -> pathlib.Path:
+    """Path of a file in the tiny fixture set; skips (or fails, see above) when it is absent."""
+    return fixture_path(f"tiny/{name}")
+
+
 def load_npz(name: str) -> dict[str, np.ndarray]:
+    """All arrays of ``tiny/<name>`` (an .npz file), loaded into memory."""
     with np.load(tiny_path(name), allow_pickle=False) as data:
         return {k: data[k] for k in data.files}
 
 
 def load_json(name: str) -> dict:
+    """``tiny/<name>`` parsed as JSON."""
     return json.loads(tiny_path(name).read_text())
 
 

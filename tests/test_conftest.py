@@ -1,0 +1,67 @@
+"""The fixture policy of tests/conftest.py: absent fixtures skip, unless CI requires them.
+
+Each case runs pytest in a subprocess on a two-test probe (one test needs a fixture file, one
+does not), with ``XSV_FIXTURES`` pointing at an empty directory.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+TESTS = pathlib.Path(__file__).resolve().parent
+PROBE = '''
+from conftest import tiny_path
+
+
+def test_needs_fixture():
+    tiny_path("config.json")
+
+
+def test_plain():
+    pass
+'''
+
+
+@pytest.fixture(scope="module")
+def probe(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probe")
+    (root / "test_probe.py").write_text(PROBE)
+    return root
+
+
+def _pytest(probe: pathlib.Path, fixtures: pathlib.Path, *args: str, ci: str | None = None):
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS")}
+    env.update(XSV_FIXTURES=str(fixtures), JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]))
+    if ci is not None:
+        env["CI"] = ci
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider",
+           "-p", "no:xdist", "--rootdir", str(probe), str(probe / "test_probe.py"), *args]
+    return subprocess.run(cmd, env=env, cwd=probe, capture_output=True, text=True, timeout=120)
+
+
+def test_missing_fixtures_skip_locally(probe, tmp_path):
+    for ci in (None, "", "false", "0"):
+        res = _pytest(probe, tmp_path, ci=ci)
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert "1 passed, 1 skipped" in res.stdout, res.stdout
+
+
+def test_missing_fixture_directory_fails_the_run_in_ci(probe, tmp_path):
+    for args, ci in (((), "true"), (("--require-fixtures",), None)):
+        res = _pytest(probe, tmp_path, *args, ci=ci)
+        assert res.returncode != 0, res.stdout
+        assert "fixtures required" in res.stdout + res.stderr
+        assert "passed" not in res.stdout  # stopped before any test ran
+
+
+def test_missing_fixture_file_fails_the_test_in_ci(probe, tmp_path):
+    (tmp_path / "tiny").mkdir()  # the directory exists, the file does not
+    res = _pytest(probe, tmp_path, ci="1")
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "1 failed, 1 passed" in res.stdout and "fixtures are required" in res.stdout
