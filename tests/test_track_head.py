@@ -5,9 +5,13 @@ last frame are rebuilt here from ``intermediates.npz`` (all aggregator layers of
 the last frame's query points are the fed-back track, which equals the query points (quirk 6).
 
 Batch parity is limited by the reference itself: the tracker's flow embedding uses linear
-frequencies up to ~1000 rad per feature-map pixel, so with random weights the 4 refinement
-steps amplify fp32 rounding (1e-7 relative) by ~50x per step, to ~0.5 px on the final track.
-The batch test therefore checks the fixture against that measured noise floor.
+frequencies up to ~830 rad per feature-map pixel (``1000 (d - 2) / d`` with d = 12 here), so
+with random weights the 4 refinement steps amplify fp32 rounding (1e-7 relative) ~50x per
+step. Multiplying every weight by ``1 + 1e-7 N(0, 1)`` moves the reference's batch tracks by
+0.13-0.20 px RMSE, and ours by 0.12-0.25 px RMSE (at most 0.96 px on one coordinate) over
+five perturbation seeds; ours differ from the reference by 0.14 px RMSE. The batch test
+therefore holds the tracks to a multiple of that measured noise floor, with the floor itself
+capped, and visibility / confidence to fixed bounds of the same origin.
 """
 
 from __future__ import annotations
@@ -117,12 +121,25 @@ def test_params_tree_matches_checkpoint(tiny):
     assert ours == theirs
 
 
+# Batch-mode bounds. The track's noise floor is measured (see the module docstring); these caps
+# keep a chaotic implementation from widening its own tolerance.
+FLOOR_RMSE_CAP = 0.3  # px: the reference's own perturbation moves its tracks 0.13-0.20 px RMSE
+FLOOR_MAX_CAP = 1.2   # px: errors grow along the sequence; the worst coordinate is 3.5-4.6x the
+#                       RMSE in every probe (0.43-0.96 px over five seeds)
+# Visibility and confidence (sigmoids, 0.63-0.70 and 0.16-0.18 in the fixture) follow the
+# tracks' noise through the correlation features; the 1e-7 weight probe moves them by at most
+# 4.5e-3 / 3.3e-3 RMSE and 1.7e-2 / 1.3e-2 on one point over five seeds. The bounds sit just
+# above that spread, and below the error of predicting the fixture's mean (RMSE 1.7e-2 / 4.7e-3).
+VIS_CONF_BOUNDS = {"vis": (6e-3, 2e-2), "track_conf": (4e-3, 1.5e-2)}  # (RMSE, max |error|)
+
+
 def test_batch_track_parity(tiny):
     """All frames at once (``xsv_jax.forward``) vs ``streamvggt_batch.npz``, at the noise floor.
 
-    The noise floor is measured: the same forward with every weight multiplied by
-    ``1 + 1e-7 N(0, 1)`` (the fixtures' own sensitivity probe). Our error must be of that
-    size; a real bug moves the tracks by pixels in every iteration.
+    The track's noise floor is measured: the same forward with every weight multiplied by
+    ``1 + 1e-7 N(0, 1)`` (the fixtures' own sensitivity probe), capped at ``FLOOR_*_CAP``. Our
+    error must be within 4x that floor; a real bug moves the tracks by pixels in every
+    iteration. Visibility and confidence are held to the fixed ``VIS_CONF_BOUNDS``.
     """
     xsv_jax = pytest.importorskip("xsv_jax")
     if not hasattr(xsv_jax, "forward"):
@@ -138,13 +155,18 @@ def test_batch_track_parity(tiny):
     out_noisy = xsv_jax.forward(noisy, video, config=cfg, query_points=q)
 
     np.testing.assert_array_equal(np.asarray(out["track"])[0], q.astype(np.float32))
-    for ours_key, ref_key in (("track", "track"), ("vis", "track_vis"), ("track_conf", "track_conf")):
-        ours, r, floor = np.asarray(out[ours_key]), ref[ref_key], np.asarray(out_noisy[ours_key])
+    ours, r, floor = np.asarray(out["track"]), ref["track"], np.asarray(out_noisy["track"])
+    chex.assert_equal_shape([ours, r])
+    for metric, cap in ((_rmse, FLOOR_RMSE_CAP), (_maxabs, FLOOR_MAX_CAP)):
+        err, noise = metric(ours, r), metric(floor, ours)
+        assert noise <= cap, (metric.__name__, "noise floor", noise)
+        assert err <= 4 * noise, (metric.__name__, err, noise)
+    for ours_key, ref_key in (("vis", "track_vis"), ("track_conf", "track_conf")):
+        ours, r = np.asarray(out[ours_key]), ref[ref_key]
         chex.assert_equal_shape([ours, r])
-        err, noise = _rmse(ours, r), _rmse(floor, ours)
-        assert err <= 4 * noise + TOL * np.abs(r).max(), (ours_key, err, noise)
-        err, noise = _maxabs(ours, r), _maxabs(floor, ours)
-        assert err <= 4 * noise + TOL * np.abs(r).max(), (ours_key, err, noise)
+        rmse_bound, max_bound = VIS_CONF_BOUNDS[ours_key]
+        assert _rmse(ours, r) <= rmse_bound, (ours_key, _rmse(ours, r))
+        assert _maxabs(ours, r) <= max_bound, (ours_key, _maxabs(ours, r))
 
 
 def test_query_points_shape_error(tiny):
