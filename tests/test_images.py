@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import chex
 import jax.numpy as jnp
 import numpy as np
@@ -176,7 +178,9 @@ def test_frame_cap_on_animated_images(tmp_path):
     with pytest.warns(UserWarning, match="more than 3 frames"):
         assert im.read_video_frames(path, target=28, frame_cap=3).shape[0] == 3
     assert im.read_video_frames(path, target=28, frame_cap=None).shape[0] == 5
-    assert im.read_video_frames(path, target=28, frame_cap=2, max_frames=4).shape[0] == 4
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an explicit max_frames truncates silently
+        assert im.read_video_frames(path, target=28, frame_cap=2, max_frames=4).shape[0] == 4
     with pytest.raises(ValueError, match="frame_cap"):
         im.read_video_frames(path, frame_cap=0)
 

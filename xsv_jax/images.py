@@ -412,12 +412,13 @@ def read_video_frames(
     for index, frame in enumerate(_video_backend(path)(path)):
         if index % stride:
             continue
-        if limit is not None and len(frames) >= limit:
-            if max_frames is None:
-                warnings.warn(f"{path.name} has more than {limit} frames; keeping the first "
-                              f"{limit} (frame_cap=None reads them all)", stacklevel=2)
+        if limit is not None and len(frames) >= limit:  # only the cap gets here: a frame beyond it
+            warnings.warn(f"{path.name} has more than {limit} frames; keeping the first "
+                          f"{limit} (frame_cap=None reads them all)", stacklevel=2)
             break
         frames.append(_preprocess_pil(frame, mode, target, f"{path.name} frame {index}"))
+        if max_frames is not None and len(frames) >= max_frames:
+            break
     if not frames:
         raise ValueError(f"no frames could be decoded from {path}")
     return _stack(frames)
