@@ -161,7 +161,12 @@ def test_tall_sliver_is_refused_before_resizing(tmp_path, monkeypatch):
     path = _save(tmp_path, "sliver.png", 1, 2000)  # crop mode: 518 x 1,036,000 before the crop
     sizes = []
     resize = Image.Image.resize
-    monkeypatch.setattr(Image.Image, "resize", lambda self, size, *a, **k: (sizes.append(size), resize(self, size, *a, **k))[1])
+
+    def recording_resize(self, size, *args, **kwargs):
+        sizes.append(size)
+        return resize(self, size, *args, **kwargs)
+
+    monkeypatch.setattr(Image.Image, "resize", recording_resize)
     with pytest.raises(ValueError, match=r"sliver.png.*too elongated.*518x1036000"):
         im.load_and_preprocess_images([path])
     assert sizes == []  # nothing was allocated at that size
