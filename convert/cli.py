@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         from xsv_jax.config import ModelConfig
-        from xsv_jax.pretrained import convert_checkpoint
+        from xsv_jax.loading.converted import convert_checkpoint
 
         config = ModelConfig.from_json_file(args.config) if args.config else ModelConfig()
         report = convert_checkpoint(args.checkpoint, args.out_dir, config, strict=not args.no_strict,

@@ -56,7 +56,7 @@ def tiny_model():
     from safetensors.numpy import load_file
 
     from xsv_jax import ModelConfig
-    from xsv_jax.checkpoint import state_dict_to_params
+    from xsv_jax.loading.params import state_dict_to_params
 
     config = ModelConfig.from_reference(load_json("config.json"))
     params, _ = state_dict_to_params(load_file(str(tiny_path("weights.safetensors"))))

@@ -9,10 +9,10 @@ import pytest
 
 import xsv_jax
 from convert.cli import main as convert_main
-from xsv_jax.checkpoint import (CheckpointMismatchError, flatten, params_to_state_dict, state_dict_to_params)
-from xsv_jax.keymap import TRANSFORMS, flax_path_to_torch, torch_key_to_flax
-from xsv_jax.pretrained import load_params, save_params
-from xsv_jax.torch_io import read_pth, read_safetensors, write_state_dict_pth
+from xsv_jax.loading import (CheckpointMismatchError, flatten, load_params, params_to_state_dict, read_pth,
+                             read_safetensors, save_params, state_dict_to_params)
+from xsv_jax.loading.keymap import TRANSFORMS, flax_path_to_torch, torch_key_to_flax
+from xsv_jax.testing.pth_writer import write_state_dict_pth
 from conftest import FIXTURES, load_json, load_npz, rel_err, tiny_path
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import load_npz, rel_err
-from xsv_jax.checkpoint import flatten, unflatten
+from xsv_jax.loading.params import flatten, unflatten
 from xsv_jax.config import DPTHeadConfig
 from xsv_jax.heads import dpt
 from xsv_jax.heads.dpt import DPTHead

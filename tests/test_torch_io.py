@@ -1,4 +1,4 @@
-"""Tests of xsv_jax.torch_io: torch.save zip checkpoints and safetensors without torch."""
+"""Tests of the checkpoint readers: torch.save zip checkpoints and safetensors without torch."""
 
 from __future__ import annotations
 
@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny_path
-from xsv_jax import torch_io as tio
-from xsv_jax.torch_io import (
+from xsv_jax.loading import (
     CheckpointError,
     CheckpointNotFoundError,
     CorruptCheckpointError,
@@ -28,8 +27,9 @@ from xsv_jax.torch_io import (
     read_checkpoint,
     read_pth,
     read_safetensors,
-    write_state_dict_pth,
 )
+from xsv_jax.testing import pth_writer as pw
+from xsv_jax.testing.pth_writer import write_state_dict_pth
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -62,11 +62,11 @@ def _assert_same(got: dict, want: dict) -> None:
 
 def _write_raw(path, obj, storages: dict, byteorder: bytes = b"little"):
     """A torch-layout archive whose data.pkl pickles ``obj`` (specs, _Reduce, ...)."""
-    return tio._write_archive(path, tio._torch_records(tio._dumps(obj), storages, byteorder))
+    return pw.write_archive(path, pw.torch_records(pw.dumps(obj), storages, byteorder))
 
 
 def _spec(key="0", type_name="FloatStorage", numel=6, offset=0, size=(2, 3), stride=(3, 1)):
-    return tio._TensorSpec(tio._StorageSpec(key, type_name, numel), offset, size, stride)
+    return pw.TensorSpec(pw.StorageSpec(key, type_name, numel), offset, size, stride)
 
 
 def _data_offset(raw: bytes, info: zipfile.ZipInfo) -> int:
@@ -131,9 +131,9 @@ def _live(payload: bytes) -> None:
 
 
 _TRAP_PAYLOADS = {
-    "GLOBAL+REDUCE": lambda: tio._dumps({"w": tio._Reduce(__name__, "_trap", ("pwned",))}),
+    "GLOBAL+REDUCE": lambda: pw.dumps({"w": pw.Reduce(__name__, "_trap", ("pwned",))}),
     "STACK_GLOBAL": lambda: pickle.dumps({"w": _Evil()}, protocol=4),
-    "INST": lambda: b"(S'pwned'\ni" + __name__.encode() + b"\n_trap\n.",
+    "INST": lambda: b"(X\x05\0\0\0pwnedi" + __name__.encode() + b"\n_trap\n.",
     "beside a model": lambda: pickle.dumps({"model": {}, "args": _Evil()}, protocol=2),
 }
 
@@ -142,7 +142,7 @@ _TRAP_PAYLOADS = {
 def test_malicious_global_is_refused_and_never_called(tmp_path, kind):
     payload = _TRAP_PAYLOADS[kind]()
     _live(payload)
-    path = tio._write_archive(tmp_path / "evil.pth", tio._torch_records(payload, {}))
+    path = pw.write_archive(tmp_path / "evil.pth", pw.torch_records(payload, {}))
     with pytest.raises(UnsafeCheckpointError, match=rf"'{__name__}\._trap'.*refusing"):
         read_pth(path)
     assert _TRAP_CALLS == []
@@ -151,11 +151,11 @@ def test_malicious_global_is_refused_and_never_called(tmp_path, kind):
 def test_os_system_is_refused_and_never_called(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(os, "system", lambda cmd: calls.append(cmd))
-    payload = tio._dumps({"w": tio._Reduce("os", "system", ("echo pwned",))})
+    payload = pw.dumps({"w": pw.Reduce("os", "system", ("echo pwned",))})
     pickle.loads(payload)
     assert calls == ["echo pwned"]  # the payload is live
     calls.clear()
-    path = tio._write_archive(tmp_path / "evil.pth", tio._torch_records(payload, {}))
+    path = pw.write_archive(tmp_path / "evil.pth", pw.torch_records(payload, {}))
     with pytest.raises(UnsafeCheckpointError, match=r"global 'os\.system', which a tensor "
                                                      r"state_dict never needs"):
         read_checkpoint(path)
@@ -163,7 +163,7 @@ def test_os_system_is_refused_and_never_called(tmp_path, monkeypatch):
 
 
 def test_unknown_torch_global_is_refused(tmp_path):
-    obj = {"w": tio._Reduce("torch._utils", "_rebuild_qtensor", ())}
+    obj = {"w": pw.Reduce("torch._utils", "_rebuild_qtensor", ())}
     with pytest.raises(UnsafeCheckpointError, match="torch._utils._rebuild_qtensor"):
         read_pth(_write_raw(tmp_path / "q.pth", obj, {}))
 
@@ -229,7 +229,7 @@ def test_missing_path_and_directory(tmp_path):
 
 
 def test_zip_without_data_pkl(tmp_path):
-    path = tio._write_archive(tmp_path / "nopkl.pth", [("byteorder", b"little"),
+    path = pw.write_archive(tmp_path / "nopkl.pth", [("byteorder", b"little"),
                                                       ("data/0", b"\0" * 8)])
     with pytest.raises(NotACheckpointError, match="data.pkl"):
         read_pth(path)
@@ -264,10 +264,10 @@ def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, strid
 
 
 def test_torchscript_archive_is_named(tmp_path):
-    records = [("data.pkl", tio._dumps({})), ("constants.pkl", tio._dumps(())),
+    records = [("data.pkl", pw.dumps({})), ("constants.pkl", pw.dumps(())),
                ("code/__torch__.py", b"")]
     with pytest.raises(NotAStateDictError, match="TorchScript"):
-        read_pth(tio._write_archive(tmp_path / "scripted.pt", records))
+        read_pth(pw.write_archive(tmp_path / "scripted.pt", records))
 
 
 # ----------------------------------------------------------------------------- nesting
@@ -354,7 +354,7 @@ def test_emitter_writes_what_cpython_pickle_writes():
         "odicts": [OrderedDict(), OrderedDict(a=1), meta],
         "one": {"k": "v"},
     }
-    assert tio._dumps(obj) == pickle.dumps(obj, protocol=2)
+    assert pw.dumps(obj) == pickle.dumps(obj, protocol=2)
 
 
 def test_jax_arrays_are_written(tmp_path):
@@ -393,16 +393,16 @@ def test_strided_and_offset_views_share_one_storage(tmp_path):
 
 
 def test_hand_built_views_parameters_and_torch_size(tmp_path):
-    storage = tio._StorageSpec("0", "HalfStorage", 12)
+    storage = pw.StorageSpec("0", "HalfStorage", 12)
     values = np.arange(12, dtype=np.float16)
-    hooks = tio._Reduce("collections", "OrderedDict", ())
+    hooks = pw.Reduce("collections", "OrderedDict", ())
     obj = {
-        "t": tio._TensorSpec(storage, 1, (3, 2), (1, 4)),
-        "param": tio._Reduce("torch._utils", "_rebuild_parameter",
-                             (tio._TensorSpec(storage, 0, (2, 2), (6, 1)), True, hooks)),
-        "sized": tio._TensorSpec(storage, 2, tio._Reduce("torch", "Size", ((5,),)), (2,)),
-        "typed": tio._Reduce("torch._tensor", "_rebuild_from_type_v2", (
-            tio._Global("torch._utils", "_rebuild_tensor_v2"), tio._Global("torch", "Tensor"),
+        "t": pw.TensorSpec(storage, 1, (3, 2), (1, 4)),
+        "param": pw.Reduce("torch._utils", "_rebuild_parameter",
+                             (pw.TensorSpec(storage, 0, (2, 2), (6, 1)), True, hooks)),
+        "sized": pw.TensorSpec(storage, 2, pw.Reduce("torch", "Size", ((5,),)), (2,)),
+        "typed": pw.Reduce("torch._tensor", "_rebuild_from_type_v2", (
+            pw.Global("torch._utils", "_rebuild_tensor_v2"), pw.Global("torch", "Tensor"),
             (storage, 3, (2,), (5,), False, hooks), {"extra": 1})),
     }
     got = read_pth(_write_raw(tmp_path / "hand.pth", obj, {"0": values}))

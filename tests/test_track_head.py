@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from conftest import load_npz
-from xsv_jax.checkpoint import flatten
+from xsv_jax.loading.params import flatten
 from xsv_jax.heads import track
 from xsv_jax.heads.track import TrackHead
 

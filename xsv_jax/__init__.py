@@ -21,6 +21,6 @@ __all__ = [
 ]
 __version__ = "0.1.0"
 
-from xsv_jax.pretrained import convert_checkpoint, load_pretrained  # noqa: E402
+from xsv_jax.loading import convert_checkpoint, load_pretrained  # noqa: E402
 
 __all__ += ["convert_checkpoint", "load_pretrained"]

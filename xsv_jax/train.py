@@ -110,15 +110,16 @@ from xsv_jax import model as model_mod
 from xsv_jax import stream as stream_mod
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
+from xsv_jax.loading.keymap import STACKED
 
 Array = jax.Array
 
 #: The reference's freeze (``src/train.py``): the patch embed and the aggregator's special tokens.
 FROZEN_DEFAULT = ("aggregator/patch_embed", "aggregator/camera_token", "aggregator/register_token")
 
-#: Param subtrees whose leaves are stacked over layers (a leading layer axis).
-STACKED_SUBTREES = ("aggregator/frame_blocks", "aggregator/global_blocks",
-                    "aggregator/patch_embed/blocks", "camera_head/trunk")
+#: Param subtrees whose leaves are stacked over layers (a leading layer axis): the key map's
+#: :data:`~xsv_jax.loading.keymap.STACKED`, ``/``-separated.
+STACKED_SUBTREES = tuple(m.replace(".", "/") for m in STACKED)
 
 #: Incremented each time a train step is traced (a compile-once check).
 TRACE_COUNT = {"train_step": 0}

@@ -43,7 +43,7 @@ def tiny_config():
 
 def _leaf_init(path: tuple, shape: tuple, rng: np.random.Generator) -> np.ndarray:
     """One random leaf: lecun-scaled (uniform) kernels, zero biases, unit LayerNorm scales, small tokens."""
-    from xsv_jax.checkpoint import _is_stacked
+    from xsv_jax.loading.params import is_stacked as _is_stacked
 
     name = path[-1]
     if name == "kernel":
@@ -80,7 +80,7 @@ def random_params(config, seed: int = 0, method: str = "numpy") -> dict:
     import jax.numpy as jnp
 
     import xsv_jax
-    from xsv_jax.checkpoint import flatten, unflatten
+    from xsv_jax.loading.params import flatten, unflatten
 
     if method == "flax":
         return xsv_jax.init_params(config, jax.random.PRNGKey(seed))

@@ -19,7 +19,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-# Torch module lists whose items are stacked along a leading axis in the Flax params.
+#: Module lists whose items are stacked along a leading axis in the Flax params (the dotted
+#: names are the same in torch keys and Flax paths). The one list of them in the project.
 STACKED = (
     "aggregator.frame_blocks",
     "aggregator.global_blocks",

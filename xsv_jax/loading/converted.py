@@ -1,0 +1,216 @@
+"""The converted-parameters directory, and loading checkpoints into a model.
+
+A converted directory holds ``params.safetensors`` (Flax leaves under their ``/``-joined
+paths), ``config.json`` (the project's :class:`~xsv_jax.config.ModelConfig` schema) and
+``report.json`` (what was loaded, skipped, and the source's sha256). It is written to a
+hidden sibling directory ``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the
+end; a later conversion removes such directories whose process is gone.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+from collections.abc import Iterable
+from typing import Optional, Union
+
+import numpy as np
+
+from xsv_jax.config import ModelConfig
+from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError
+from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
+from xsv_jax.loading.read import open_checkpoint
+from xsv_jax.loading.safetensors_io import open_safetensors
+
+__all__ = ["CONFIG_FILE", "HEADS", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
+           "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
+           "save_params", "sha256_of"]
+
+PathLike = Union[str, os.PathLike]
+PARAMS_FILE = "params.safetensors"
+CONFIG_FILE = "config.json"
+REPORT_FILE = "report.json"
+HEADS = ("camera_head", "depth_head", "point_head", "track_head")
+_PARTIAL = "xsv-partial"
+
+
+def save_params(params: dict, path: PathLike) -> None:
+    """Writes a params tree to one ``.safetensors`` file (keys: ``/``-joined Flax paths)."""
+    from safetensors.numpy import save_file
+
+    flat = {"/".join(p): np.ascontiguousarray(np.asarray(v)) for p, v in flatten(params).items()}
+    save_file(flat, str(path))
+
+
+def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool = True,
+                skip: Iterable[str] = ()) -> dict:
+    """Inverse of :func:`save_params` (numpy leaves).
+
+    With ``expected`` (the model's params tree) every path and shape is checked before any
+    tensor is read (see :func:`~xsv_jax.loading.params.check_tree`); top-level modules in
+    ``skip`` are neither read nor checked.
+    """
+    lazy = open_safetensors(path)
+    skip = set(skip)
+    kept = {tuple(k.split("/")): info for k, info in lazy.items()
+            if k.split("/", 1)[0] not in skip}
+    if expected is not None:
+        check_tree(unflatten(kept), expected, strict=strict)
+        want = set(flatten(expected))
+        kept = {p: info for p, info in kept.items() if p in want}
+    arrays = lazy.load(["/".join(p) for p in kept])
+    return unflatten({tuple(k.split("/")): v for k, v in arrays.items()})
+
+
+def sha256_of(path: PathLike, chunk: int = 1 << 22) -> str:
+    """The hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _without(config: ModelConfig, skip: Iterable[str]) -> ModelConfig:
+    """``config`` with the skipped heads removed (the model then expects none of their params)."""
+    skip = tuple(skip)
+    bad = [s for s in skip if s not in HEADS]
+    if bad:
+        raise ValueError(f"cannot skip {bad}: only heads can be skipped, one of {HEADS}")
+    return config.replace(**{s: None for s in skip}) if skip else config
+
+
+def convert_state_dict(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
+                       skip: Iterable[str] = (), progress: bool = False) -> tuple[dict, ModelConfig, dict]:
+    """Reads a ``.pth`` / ``.safetensors`` checkpoint and maps it onto ``config``'s params.
+
+    The model is only built abstractly (``jax.eval_shape``), and every key and shape is
+    checked before any tensor is read. Returns ``(numpy params, config, report)``; see
+    :func:`~xsv_jax.loading.params.state_dict_to_params` for the report and the checks.
+    """
+    from xsv_jax.model import abstract_params
+
+    config = _without(config or ModelConfig(), skip)
+    lazy = open_checkpoint(path)
+    if progress:
+        lazy = lazy.with_progress()
+    params, report = state_dict_to_params(lazy, abstract_params(config), skip=skip, strict=strict)
+    report["source"] = str(path)
+    return params, config, report
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    except OSError as e:
+        return e.errno != errno.ESRCH
+    return True
+
+
+def remove_stale_partials(out_dir: PathLike) -> list[pathlib.Path]:
+    """Remove the partial directories of conversions into ``out_dir`` whose process is gone
+    (killed by SIGKILL or a power cut). Returns the directories removed."""
+    out_dir = pathlib.Path(out_dir)
+    pattern = re.compile(re.escape(f".{out_dir.name}.{_PARTIAL}-") + r"(\d+)-[^/]*")
+    removed = []
+    if not out_dir.parent.is_dir():
+        return removed
+    for d in out_dir.parent.iterdir():
+        m = pattern.fullmatch(d.name)
+        if m and d.is_dir() and not d.is_symlink() and not _pid_alive(int(m.group(1))):
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
+def convert_checkpoint(path: PathLike, out_dir: PathLike, config: Optional[ModelConfig] = None, *,
+                       strict: bool = True, skip: Iterable[str] = (), progress: bool = False) -> dict:
+    """Converts a checkpoint into ``out_dir`` (params.safetensors, config.json, report.json).
+
+    Everything is written to a hidden sibling directory first and moved into place at the
+    end, so an error (or an exception raised by a signal handler) never leaves a partial
+    ``out_dir``; partial directories left by killed conversions into ``out_dir`` are removed
+    first. Returns the report.
+    """
+    out_dir = pathlib.Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"output directory {out_dir} exists and is not empty")
+    params, config, report = convert_state_dict(path, config, strict=strict, skip=skip, progress=progress)
+    report["sha256"] = sha256_of(path)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(out_dir)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-",
+                                        dir=out_dir.parent))
+    try:
+        save_params(params, tmp / PARAMS_FILE)
+        (tmp / CONFIG_FILE).write_text(config.to_json())
+        summary = {k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing",
+                                          "unexpected", "mismatched")}
+        summary["num_keys_loaded"] = len(report["loaded"])
+        (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
+        if out_dir.exists():
+            out_dir.rmdir()
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
+
+
+def _directory_config(p: pathlib.Path) -> ModelConfig:
+    """The converted directory's ``config.json``, validated, or the released architecture."""
+    if not (p / CONFIG_FILE).exists():
+        return ModelConfig()
+    try:
+        return ModelConfig.from_json_file(p / CONFIG_FILE)
+    except FileNotFoundError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise CorruptCheckpointError(f"{str(p / CONFIG_FILE)!r} is not a valid model config: "
+                                     f"{e}") from None
+
+
+def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
+                    skip: Iterable[str] = ()) -> tuple[dict, ModelConfig]:
+    """``params, config = load_pretrained(PATH)``.
+
+    Args:
+      path: a directory written by ``xsv-convert`` / :func:`convert_checkpoint`, or a
+        ``.pth`` / ``.safetensors`` checkpoint (converted in memory; no torch needed, nothing
+        in the file is executed).
+      config: the architecture (default: the directory's ``config.json``, validated before
+        anything is built, else the released StreamVGGT).
+      strict: fail on any missing, unexpected or mis-shaped key (all reported together).
+      skip: top-level modules to leave out, e.g. ``("track_head",)``: their keys are neither
+        loaded nor reported missing, and they are removed from the returned config.
+    Returns:
+      ``(params, config)`` with params as jax arrays.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from xsv_jax.model import abstract_params
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"checkpoint {p} does not exist")
+    if p.is_dir():
+        params_file = p / PARAMS_FILE
+        if not params_file.exists():
+            raise NotACheckpointError(f"{p} is a directory without {PARAMS_FILE}; convert a "
+                                      f"checkpoint with xsv-convert")
+        config = _without(config if config is not None else _directory_config(p), skip)
+        params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
+    else:
+        params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
+    return jax.tree.map(jnp.asarray, params), config

@@ -1,0 +1,1 @@
+"""Helpers for tests: writing torch.save-format checkpoints without torch."""
