@@ -4,14 +4,18 @@ Reads StreamVGGT's ``checkpoints.pth`` (or VGGT's ``model.pt`` / ``model.safeten
 same key layout) without PyTorch and without executing anything from the file, maps every key
 strictly, and writes ``OUT_DIR/params.safetensors``, ``OUT_DIR/config.json`` and
 ``OUT_DIR/report.json``. Any error exits non-zero with a one-line reason and leaves no
-partial ``OUT_DIR``.
+partial ``OUT_DIR``; so does SIGTERM or SIGHUP (exit status 128 + the signal number), and the
+partial directory a SIGKILL leaves is removed by the next conversion into the same OUT_DIR.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,15 +33,46 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Terminated(BaseException):
+    """Raised in the main thread by SIGTERM / SIGHUP, so that cleanup handlers run."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_raise():
+    """Turn SIGTERM and SIGHUP into :class:`_Terminated` for the duration (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise _Terminated(signum)
+
+    names = [n for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {n: signal.signal(getattr(signal, n), handler) for n in names}
+    try:
+        yield
+    finally:
+        for n, h in previous.items():
+            signal.signal(getattr(signal, n), h)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from xsv_jax.config import ModelConfig
-        from xsv_jax.loading.converted import convert_checkpoint
+        with _signals_raise():
+            from xsv_jax.config import ModelConfig
+            from xsv_jax.loading.converted import convert_checkpoint
 
-        config = ModelConfig.from_json_file(args.config) if args.config else ModelConfig()
-        report = convert_checkpoint(args.checkpoint, args.out_dir, config, strict=not args.no_strict,
-                                    skip=args.skip, progress=not args.quiet)
+            config = ModelConfig.from_json_file(args.config) if args.config else ModelConfig()
+            report = convert_checkpoint(args.checkpoint, args.out_dir, config, strict=not args.no_strict,
+                                        skip=args.skip, progress=not args.quiet)
+    except _Terminated as e:
+        print(f"xsv-convert: terminated by signal {e.signum}; no output written", file=sys.stderr)
+        return 128 + e.signum
     except KeyboardInterrupt:
         print("xsv-convert: interrupted", file=sys.stderr)
         return 130

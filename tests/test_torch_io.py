@@ -15,7 +15,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from conftest import tiny_path
+from conftest import load_json, tiny_path
 from xsv_jax.loading import (
     CheckpointError,
     CheckpointNotFoundError,
@@ -81,7 +81,7 @@ def _data_offset(raw: bytes, info: zipfile.ZipInfo) -> int:
 def test_fixture_pth_and_safetensors_are_bit_identical():
     pth = read_pth(tiny_path("weights.pth"))
     st = read_safetensors(tiny_path("weights.safetensors"))
-    assert len(pth) == 741
+    assert len(pth) == load_json("summary.json")["n_state_dict_keys"]
     assert set(pth) == set(st)
     for k, v in pth.items():
         assert v.dtype == np.float32 and st[k].dtype == np.float32, k
@@ -164,7 +164,8 @@ def test_os_system_is_refused_and_never_called(tmp_path, monkeypatch):
 
 def test_unknown_torch_global_is_refused(tmp_path):
     obj = {"w": pw.Reduce("torch._utils", "_rebuild_qtensor", ())}
-    with pytest.raises(UnsafeCheckpointError, match="torch._utils._rebuild_qtensor"):
+    with pytest.raises(UnsafeCheckpointError, match=r"global 'torch\._utils\._rebuild_qtensor', "
+                                                     r"which a tensor state_dict never needs"):
         read_pth(_write_raw(tmp_path / "q.pth", obj, {}))
 
 
@@ -211,11 +212,11 @@ def test_legacy_torch_format(tmp_path, protocol):
 def test_bare_pickle_and_empty_file(tmp_path):
     bare = tmp_path / "bare.pkl"
     bare.write_bytes(pickle.dumps({"w": [1.0, 2.0]}, protocol=2))
-    with pytest.raises(NotACheckpointError, match="bare pickle"):
+    with pytest.raises(NotACheckpointError, match="is a bare pickle, not a torch.save zip"):
         read_checkpoint(bare)
     empty = tmp_path / "empty.pth"
     empty.write_bytes(b"")
-    with pytest.raises(NotACheckpointError, match="empty"):
+    with pytest.raises(NotACheckpointError, match="empty.pth' is empty, not a checkpoint"):
         read_pth(empty)
 
 
@@ -231,7 +232,7 @@ def test_missing_path_and_directory(tmp_path):
 def test_zip_without_data_pkl(tmp_path):
     path = pw.write_archive(tmp_path / "nopkl.pth", [("byteorder", b"little"),
                                                       ("data/0", b"\0" * 8)])
-    with pytest.raises(NotACheckpointError, match="data.pkl"):
+    with pytest.raises(NotACheckpointError, match=r"without an '<archive>/data\.pkl' record"):
         read_pth(path)
 
 
@@ -252,8 +253,8 @@ def test_storage_record_of_wrong_size(tmp_path):
     ((2, 3), (3, 2), 0, "reaches element 7"),
     ((2, 3), (3, 1), 1, "reaches element 6"),
     ((7,), (1,), 0, "reaches element 6"),
-    ((2, 3), (-3, 1), 0, "non-negative"),
-    ((2, 3), (3,), 0, "rank"),
+    ((2, 3), (-3, 1), 0, r"stride \(-3, 1\) is not a tuple of at most 32 non-negative"),
+    ((2, 3), (3,), 0, r"size \(2, 3\) and stride \(3,\) differ in rank"),
 ])
 def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, stride, offset,
                                                            match):
@@ -266,7 +267,7 @@ def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, strid
 def test_torchscript_archive_is_named(tmp_path):
     records = [("data.pkl", pw.dumps({})), ("constants.pkl", pw.dumps(())),
                ("code/__torch__.py", b"")]
-    with pytest.raises(NotAStateDictError, match="TorchScript"):
+    with pytest.raises(NotAStateDictError, match=r"a TorchScript archive \(torch\.jit\.save\)"):
         read_pth(pw.write_archive(tmp_path / "scripted.pt", records))
 
 
@@ -294,9 +295,9 @@ def test_not_a_state_dict(tmp_path):
     with pytest.raises(NotAStateDictError, match="'epoch' \\(int\\)"):
         read_pth(path)
     both = {"model": {"w": np.ones(1, np.float32)}, "state_dict": {"w": np.ones(1, np.float32)}}
-    with pytest.raises(NotAStateDictError, match="both"):
+    with pytest.raises(NotAStateDictError, match="has both 'model' and 'state_dict' entries"):
         read_pth(write_state_dict_pth(both, tmp_path / "both.pth"))
-    with pytest.raises(NotAStateDictError, match="list"):
+    with pytest.raises(NotAStateDictError, match="holds a list, not a state_dict"):
         read_pth(_write_raw(tmp_path / "list.pth", [_spec()], {"0": np.zeros(6, np.float32)}))
 
 
@@ -325,7 +326,7 @@ def test_dtypes_round_trip(tmp_path):
     got = read_pth(path)
     _assert_same(got, sd)
     assert got["bf16"].dtype == ml_dtypes.bfloat16
-    with pytest.raises(TypeError, match="uint16"):
+    with pytest.raises(TypeError, match="dtype uint16 has no torch storage type"):
         write_state_dict_pth({"u16": np.zeros(2, np.uint16)}, tmp_path / "u16.pth")
 
 

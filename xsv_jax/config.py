@@ -19,6 +19,61 @@ def _check(cond: bool, msg: str) -> None:
         raise ValueError(msg)
 
 
+# Bounds on every integer field (by name): far beyond any released model, small enough that
+# building the model abstractly stays quick. Fields not listed must lie in [0, 2**20].
+_INT_RANGES = {
+    "img_size": (1, 8192), "patch_size": (1, 256), "embed_dim": (1, 16384),
+    "dim_in": (1, 32768), "depth": (1, 256), "trunk_depth": (1, 256), "num_heads": (1, 1024),
+    "num_register_tokens": (0, 64), "num_iterations": (1, 64), "features": (1, 16384),
+    "output_dim": (1, 64), "down_ratio": (1, 64), "iters": (1, 64), "stride": (1, 64),
+    "corr_levels": (1, 32), "corr_radius": (1, 64), "hidden_size": (1, 16384),
+    "num_virtual_tracks": (1, 65536), "max_scale": (1, 65536),
+    "out_channels": (1, 16384), "intermediate_layer_idx": (0, 255),
+}
+_FLOAT_RANGES = {"mlp_ratio": (1e-3, 64.0), "ln_eps": (0.0, 1.0), "adaln_eps": (0.0, 1.0),
+                 "rope_freq": (1e-6, 1e12), "interpolate_offset": (-1.0, 1.0)}
+_MAX_CONFIG_BYTES = 1 << 20
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_int(v: Any, name: str, where: str) -> None:
+    lo, hi = _INT_RANGES.get(name, (0, 1 << 20))
+    _check(_is_int(v) and lo <= v <= hi,
+           f"{where}.{name} must be an integer in [{lo}, {hi}], got {_short(v)}")
+
+
+def _short(v: Any) -> str:
+    text = repr(v) if not _is_int(v) or v.bit_length() < 128 else f"an integer of {v.bit_length()} bits"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_fields(cfg: Any, where: str) -> None:
+    """Type and range of every field of the dataclass ``cfg`` (judged by its default's type)."""
+    for f in dataclasses.fields(cfg):
+        v, default, here = getattr(cfg, f.name), f.default, f"{where}.{f.name}"
+        if dataclasses.is_dataclass(default):
+            _check(type(v) is type(default), f"{here} must be a section, got {_short(v)}")
+            _check_fields(v, here)
+        elif isinstance(default, bool):
+            _check(isinstance(v, bool), f"{here} must be true or false, got {_short(v)}")
+        elif isinstance(default, int):
+            _check_int(v, f.name, where)
+        elif isinstance(default, float):
+            lo, hi = _FLOAT_RANGES.get(f.name, (-1e12, 1e12))
+            _check((_is_int(v) or isinstance(v, float)) and lo <= v <= hi,
+                   f"{here} must be a number in [{lo:g}, {hi:g}], got {_short(v)}")
+        elif isinstance(default, str):
+            _check(isinstance(v, str), f"{here} must be a string, got {_short(v)}")
+        elif isinstance(default, tuple):
+            _check(isinstance(v, tuple) and len(v) <= 16, f"{here} must be a list of at most "
+                                                           f"16 integers, got {_short(v)}")
+            for item in v:
+                _check_int(item, f.name, where)
+
+
 @dataclasses.dataclass(frozen=True)
 class DinoConfig:
     """DINOv2-with-registers patch embed (``aggregator.patch_embed``)."""
@@ -178,15 +233,19 @@ def _tuple(x: Any) -> Any:
     return tuple(x) if isinstance(x, (list, tuple)) else x
 
 
-def _pick(cls, d: dict, **renames) -> Any:
-    """Builds dataclass ``cls`` from the entries of ``d`` that name its fields."""
+def _pick(cls, d: dict, section: str = "", strict: bool = False) -> Any:
+    """Builds dataclass ``cls`` from the entries of ``d`` that name its fields.
+
+    With ``strict`` any other key is an error (the project's own schema); the reference
+    schema carries constructor arguments this model does not use, which are ignored.
+    """
+    _check(isinstance(d, dict), f"config section {section or cls.__name__!r} must be an "
+                                f"object, got {_short(d)}")
     fields = {f.name for f in dataclasses.fields(cls)}
-    kw = {}
-    for key, value in d.items():
-        key = renames.get(key, key)
-        if key in fields:
-            kw[key] = _tuple(value)
-    return cls(**kw)
+    unknown = sorted(str(k) for k in d if k not in fields)
+    _check(not (strict and unknown), f"config section {section!r} has unknown keys "
+                                     f"{_short(unknown)}; known: {sorted(fields)}")
+    return cls(**{k: _tuple(v) for k, v in d.items() if k in fields})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,6 +273,18 @@ class ModelConfig:
         return self.aggregator.patch_start_idx + (h // p) * (w // p)
 
     def validate(self) -> None:
+        """Types, ranges and consistency of every section; raises ValueError."""
+        for name, cls in (("patch_embed", DinoConfig), ("aggregator", AggregatorConfig),
+                          ("camera_head", CameraHeadConfig), ("depth_head", DPTHeadConfig),
+                          ("point_head", DPTHeadConfig), ("track_head", TrackHeadConfig)):
+            sub = getattr(self, name)
+            if sub is None and name not in ("patch_embed", "aggregator"):
+                continue
+            _check(type(sub) is cls, f"config section {name!r} must be a {cls.__name__}")
+            _check_fields(sub, name)
+        for cfg, name in ((self.patch_embed, "patch_embed"), (self.aggregator, "aggregator")):
+            _check(1 <= cfg.img_size // cfg.patch_size <= 1024,
+                   f"{name}: img_size / patch_size must be between 1 and 1024 patches")
         self.patch_embed.validate()
         self.aggregator.validate()
         agg = self.aggregator
@@ -296,25 +367,38 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        """Inverse of :meth:`to_dict`. Also accepts the reference schema (see :meth:`from_reference`)."""
-        if "patch_embed_dino" in d or ("aggregator" in d and "patch_embed" in d.get("aggregator", {})):
-            return cls.from_reference(d)
+        """Inverse of :meth:`to_dict`. Also accepts the reference schema (see :meth:`from_reference`).
 
-        def build(sub_cls, value):
+        Every key, type and range is checked (unknown keys of the project's schema are
+        errors) before anything is built; raises ValueError naming the offending entry.
+        """
+        _check(isinstance(d, dict), f"a model config must be an object, got {_short(d)}")
+        agg = d.get("aggregator")
+        if "patch_embed_dino" in d or (isinstance(agg, dict) and "patch_embed" in agg):
+            return cls.from_reference(d)
+        sections = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(str(k) for k in d if k not in sections)
+        _check(not unknown, f"model config has unknown sections {_short(unknown)}; known: "
+                            f"{sorted(sections)}")
+
+        def build(sub_cls, value, section):
             if value is None:
                 return None
+            _check(isinstance(value, dict), f"config section {section!r} must be an object "
+                                            f"or null, got {_short(value)}")
             value = dict(value)
             if sub_cls is TrackHeadConfig and isinstance(value.get("feature_extractor"), dict):
-                value["feature_extractor"] = build(DPTHeadConfig, value["feature_extractor"])
-            return _pick(sub_cls, value)
+                value["feature_extractor"] = build(DPTHeadConfig, value["feature_extractor"],
+                                                   f"{section}.feature_extractor")
+            return _pick(sub_cls, value, section, strict=True)
 
         return cls(
-            patch_embed=build(DinoConfig, d.get("patch_embed", {})),
-            aggregator=build(AggregatorConfig, d.get("aggregator", {})),
-            camera_head=build(CameraHeadConfig, d.get("camera_head")),
-            depth_head=build(DPTHeadConfig, d.get("depth_head")),
-            point_head=build(DPTHeadConfig, d.get("point_head")),
-            track_head=build(TrackHeadConfig, d.get("track_head")),
+            patch_embed=build(DinoConfig, d.get("patch_embed", {}), "patch_embed"),
+            aggregator=build(AggregatorConfig, d.get("aggregator", {}), "aggregator"),
+            camera_head=build(CameraHeadConfig, d.get("camera_head"), "camera_head"),
+            depth_head=build(DPTHeadConfig, d.get("depth_head"), "depth_head"),
+            point_head=build(DPTHeadConfig, d.get("point_head"), "point_head"),
+            track_head=build(TrackHeadConfig, d.get("track_head"), "track_head"),
         )
 
     def to_json(self) -> str:
@@ -322,13 +406,19 @@ class ModelConfig:
 
     @classmethod
     def from_json_file(cls, path) -> "ModelConfig":
-        """Reads a config file in the project's schema or the reference schema."""
+        """Reads a config file in the project's schema or the reference schema (validated)."""
         import pathlib
 
+        p = pathlib.Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"config file {path} does not exist")
         try:
-            d = json.loads(pathlib.Path(path).read_text())
+            _check(p.is_file(), f"config file {path} is not a regular file")
+            _check(p.stat().st_size <= _MAX_CONFIG_BYTES,
+                   f"config file {path} is larger than {_MAX_CONFIG_BYTES} bytes")
+            d = json.loads(p.read_text())
         except FileNotFoundError:
             raise FileNotFoundError(f"config file {path} does not exist") from None
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
             raise ValueError(f"config file {path} is not valid JSON: {e}") from None
         return cls.from_dict(d)
