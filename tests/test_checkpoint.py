@@ -1,7 +1,12 @@
 """Checkpoint conversion: the key map, strict reports, xsv-convert and load_pretrained."""
 
 import json
+import math
+import os
 import re
+import signal
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -9,8 +14,10 @@ import pytest
 
 import xsv_jax
 from convert.cli import main as convert_main
-from xsv_jax.loading import (CheckpointMismatchError, flatten, load_params, params_to_state_dict, read_pth,
-                             read_safetensors, save_params, state_dict_to_params)
+from xsv_jax.loading import (CheckpointMismatchError, CorruptCheckpointError, flatten, load_params,
+                             open_checkpoint, params_to_state_dict, read_pth, read_safetensors, save_params,
+                             state_dict_to_params)
+from xsv_jax.loading.converted import remove_stale_partials
 from xsv_jax.loading.keymap import TRANSFORMS, flax_path_to_torch, torch_key_to_flax
 from xsv_jax.testing.pth_writer import write_state_dict_pth
 from conftest import FIXTURES, load_json, load_npz, rel_err, tiny_path
@@ -47,16 +54,16 @@ def test_full_manifest_maps_to_released_model_without_allocating():
     manifest = json.loads((FIXTURES / "streamvggt_full_keys.json").read_text()) \
         if (FIXTURES / "streamvggt_full_keys.json").exists() else pytest.skip("full key manifest absent")
     shapes = {e["name"]: jax.ShapeDtypeStruct(tuple(e["shape"]), np.float32) for e in manifest["keys"]}
-    assert len(shapes) == manifest["num_keys"] == 1797
+    assert len(shapes) == manifest["num_keys"]
     expected = xsv_jax.abstract_params(xsv_jax.ModelConfig())
     params, report = state_dict_to_params(shapes, expected, shapes_only=True)
-    assert report["num_params"] == manifest["total_params"] == 1_256_537_516
-    assert len(report["loaded"]) == 1797 and not report["missing"] and not report["unexpected"]
+    assert report["num_params"] == manifest["total_params"]
+    assert len(report["loaded"]) == manifest["num_keys"] and not report["missing"] and not report["unexpected"]
     covered = {p for p in flatten(params)}
     assert covered == set(flatten(expected))               # every parameter of the model is covered
     without_track = xsv_jax.abstract_params(xsv_jax.ModelConfig(track_head=None))
     _, rep = state_dict_to_params(shapes, without_track, skip=("track_head",), shapes_only=True)
-    assert rep["num_params"] == 1_190_596_120
+    assert rep["num_params"] == sum(math.prod(s.shape) for k, s in shapes.items() if not k.startswith("track_head."))
 
 
 def test_pth_and_safetensors_convert_to_identical_params(tiny_config, tiny_sd):
@@ -125,7 +132,8 @@ def test_convert_cli_and_load_pretrained_stream_parity(tmp_path, tiny_config):
     assert rc == 0
     assert {p.name for p in out.iterdir()} == {"params.safetensors", "config.json", "report.json"}
     report = json.loads((out / "report.json").read_text())
-    assert report["num_keys_loaded"] == 741 and report["num_params"] == 3_306_204
+    summary = load_json("summary.json")
+    assert report["num_keys_loaded"] == summary["n_state_dict_keys"] and report["num_params"] == summary["n_params"]
     assert re.fullmatch(r"[0-9a-f]{64}", report["sha256"])
     params, config = xsv_jax.load_pretrained(out)
     assert config == tiny_config
@@ -158,10 +166,10 @@ def _convert_fails(tmp_path, capsys, checkpoint, *extra):
     return first
 
 
-def test_cli_bad_inputs(tmp_path, capsys, tiny_sd):
+def test_cli_bad_inputs(tmp_path, capsys, monkeypatch, tiny_sd):
     cfg = str(tiny_path("config.json"))
-    # a malicious pickle is refused and never executed
-    import os
+    # a malicious pickle is refused and never executed. pickle names os.system by its
+    # defining module, posix (nt on Windows): that is what a live payload calls, so patch it
     import pickle
     import zipfile
 
@@ -169,18 +177,18 @@ def test_cli_bad_inputs(tmp_path, capsys, tiny_sd):
         def __reduce__(self):
             return (os.system, ("echo pwned",))
 
+    payload = pickle.dumps({"w": Evil()}, protocol=2)
     evil = tmp_path / "evil.pth"
     with zipfile.ZipFile(evil, "w") as zf:
-        zf.writestr("archive/data.pkl", pickle.dumps({"w": Evil()}, protocol=2))
+        zf.writestr("archive/data.pkl", payload)
         zf.writestr("archive/version", "3\n")
     called = []
-    os_system = os.system
-    try:
-        os.system = lambda *a: called.append(a)
-        msg = _convert_fails(tmp_path, capsys, evil, "--config", cfg)
-    finally:
-        os.system = os_system
-    assert "system" in msg and not called
+    monkeypatch.setattr(sys.modules[os.system.__module__], "system", lambda *a: called.append(a))
+    pickle.loads(payload)
+    assert called == [("echo pwned",)]  # the payload is live
+    called.clear()
+    msg = _convert_fails(tmp_path, capsys, evil, "--config", cfg)
+    assert f"'{os.system.__module__}.system', which a tensor state_dict never needs" in msg and not called
     # truncated zip
     raw = tiny_path("weights.pth").read_bytes()
     (tmp_path / "trunc.pth").write_bytes(raw[: len(raw) // 2])
@@ -204,3 +212,85 @@ def test_cli_bad_inputs(tmp_path, capsys, tiny_sd):
     assert "JSON" in msg
     # a missing checkpoint path
     _convert_fails(tmp_path, capsys, tmp_path / "nope.pth", "--config", cfg)
+
+
+def test_cli_safetensors_input_with_skip(tmp_path, tiny_config):
+    out = tmp_path / "converted"
+    stale = tmp_path / f".converted.xsv-partial-{_dead_pid()}-abc"
+    stale.mkdir()
+    (stale / "params.safetensors").write_bytes(b"partial")
+    rc = convert_main([str(tiny_path("weights.safetensors")), str(out), "--config", str(tiny_path("config.json")),
+                       "--skip", "track_head", "--quiet"])
+    assert rc == 0
+    assert not stale.exists(), "the partial directory of a killed conversion is removed"
+    keys = list(open_checkpoint(tiny_path("weights.safetensors")))
+    track = [k for k in keys if k.startswith("track_head.")]
+    assert track
+    report = json.loads((out / "report.json").read_text())
+    assert report["num_keys_loaded"] == len(keys) - len(track) and report["skipped"] == track
+    params, config = xsv_jax.load_pretrained(out)
+    assert config == tiny_config.replace(track_head=None) and "track_head" not in params
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", ""])
+    proc.wait()
+    return proc.pid
+
+
+def test_stale_partials_of_dead_conversions_only_are_removed(tmp_path):
+    out = tmp_path / "out"
+    dead = tmp_path / f".out.xsv-partial-{_dead_pid()}-x1"
+    alive = tmp_path / f".out.xsv-partial-{os.getpid()}-x2"
+    other = tmp_path / f".other.xsv-partial-{_dead_pid()}-x3"
+    for d in (dead, alive, other):
+        d.mkdir()
+    assert remove_stale_partials(out) == [dead]
+    assert not dead.exists() and alive.exists() and other.exists()
+
+
+_SIGTERM_MIDWAY = """
+import os, signal, sys, time
+import xsv_jax.loading.converted as converted
+from convert.cli import main
+
+save = converted.save_params
+
+def save_then_terminate(params, path):
+    save(params, path)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(120)
+
+converted.save_params = save_then_terminate
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_sigterm_during_conversion_leaves_no_partial_directory(tmp_path):
+    out = tmp_path / "out"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
+    proc = subprocess.run([sys.executable, "-c", _SIGTERM_MIDWAY, str(tiny_path("weights.pth")), str(out),
+                           "--config", str(tiny_path("config.json")), "--quiet"],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-2000:]
+    assert "terminated by signal" in proc.stderr
+    assert not out.exists() and not list(tmp_path.glob(".out.*"))
+
+
+@pytest.mark.parametrize("change,match", [
+    (lambda c: c["aggregator"].__setitem__("num_heads", 0), r"aggregator\.num_heads must be an integer in \[1, "),
+    (lambda c: c["aggregator"].__setitem__("depth", 10**9), r"aggregator\.depth must be an integer in \[1, "),
+    (lambda c: c["patch_embed"].__setitem__("embed_dim", 2**70), r"patch_embed\.embed_dim must be an integer"),
+    (lambda c: c["camera_head"].__setitem__("mystery", 1), r"config section 'camera_head' has unknown keys \['mystery'\]"),
+    (lambda c: c.__setitem__("extra", {}), r"model config has unknown sections \['extra'\]"),
+    (lambda c: c["depth_head"].__setitem__("features", "wide"), r"depth_head\.features must be an integer"),
+])
+def test_converted_directory_config_is_validated_first(tmp_path, tiny_config, change, match):
+    d = tmp_path / "converted"
+    d.mkdir()
+    (d / "params.safetensors").write_bytes(b"never read: the config fails first")
+    cfg = json.loads(tiny_config.to_json())
+    change(cfg)
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CorruptCheckpointError, match="config.json' is not a valid model config: " + match):
+        xsv_jax.load_pretrained(d)
