@@ -1,7 +1,7 @@
 """Transformer building blocks shared by DINO, the aggregator and the camera trunk.
 
 Parameter names mirror the PyTorch reference (``norm1``, ``attn.qkv``, ``ls1.gamma`` ...), so
-the checkpoint key map stays mechanical (see :mod:`xsv_jax.keymap`).
+the checkpoint key map stays mechanical (see :mod:`xsv_jax.loading.keymap`).
 
 Attention takes the layer's cache (a :class:`xsv_jax.cache.LayerCache`, or None) and returns
 ``(out, new_cache)``: with a cache, the current keys/values join the cached ones, the queries

@@ -1,7 +1,7 @@
 """The whole model: parameter initialisation and the all-frames-at-once forward.
 
 ``params`` is a plain nested dict with one subtree per reference module: ``aggregator``,
-``camera_head``, ``depth_head``, ``point_head`` and ``track_head`` (see :mod:`xsv_jax.keymap`).
+``camera_head``, ``depth_head``, ``point_head`` and ``track_head`` (see :mod:`xsv_jax.loading.keymap`).
 """
 
 from __future__ import annotations

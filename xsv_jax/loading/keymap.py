@@ -19,10 +19,6 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-# Torch module lists whose items are stacked along a leading axis in the Flax params: none,
-# every repeated block is held per layer.
-STACKED: tuple[str, ...] = ()
-
 
 def _linear(w: np.ndarray) -> np.ndarray:      # [out, in] -> [in, out]
     return w.T
@@ -86,8 +82,7 @@ _INDEX = re.compile(r"\.(\d+)(?=\.|$)")
 
 
 class Target(NamedTuple):
-    path: tuple[str, ...]         # Flax path of the (possibly stacked) leaf
-    layer: int | None             # index on the stacking axis, or None
+    path: tuple[str, ...]         # Flax path of the leaf
     transform: Callable[[np.ndarray], np.ndarray]
 
 
@@ -95,30 +90,15 @@ def torch_key_to_flax(key: str, ndim: int) -> Target:
     """Maps one state_dict key (and the rank of its tensor) to its Flax path."""
     rule = _match(key, ndim)
     head, _, leaf = key.rpartition(".")
-    layer = None
-    for prefix in STACKED:
-        m = re.match(re.escape(prefix) + r"\.(\d+)\.(.*)$", head + ".")
-        if m:
-            layer = int(m.group(1))
-            head = prefix + ("." + m.group(2).rstrip(".") if m.group(2).rstrip(".") else "")
-            break
     head = _INDEX.sub(lambda m: "_" + m.group(1), head)
     path = tuple(p for p in head.split(".") if p) + ((rule.leaf or leaf),)
-    return Target(path, layer, rule.transform)
+    return Target(path, rule.transform)
 
 
-def flax_path_to_torch(path: tuple[str, ...], layer: int | None, ndim_flax: int) -> tuple[str, Callable]:
+def flax_path_to_torch(path: tuple[str, ...], ndim: int) -> tuple[str, Callable]:
     """Inverse of :func:`torch_key_to_flax`: the torch key of a Flax leaf and the inverse transform."""
     *mods, leaf = path
-    dotted = ".".join(mods)
-    dotted = re.sub(r"_(\d+)(?=\.|$)", r".\1", dotted)
-    if layer is not None:
-        for prefix in STACKED:
-            if dotted == prefix or dotted.startswith(prefix + "."):
-                dotted = prefix + f".{layer}" + dotted[len(prefix):]
-                break
+    dotted = re.sub(r"_(\d+)(?=\.|$)", r".\1", ".".join(mods))
     torch_leaf = {"kernel": "weight", "scale": "weight"}.get(leaf, leaf)
     key = f"{dotted}.{torch_leaf}"
-    ndim_torch = ndim_flax
-    rule = _match(key, ndim_torch)
-    return key, rule.inverse
+    return key, _match(key, ndim).inverse
