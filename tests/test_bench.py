@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from xsv_jax.cli import bench, tiny_config
+from xsv_jax import ModelConfig
+from xsv_jax.cli import bench
 from xsv_jax.flops import flops_per_frame
 
 ROW_KEYS = {"frame", "latency_ms", "cache_len", "keys_attended", "cache_bytes", "cache_bytes_allocated",
@@ -21,7 +22,7 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
     res = json.loads(path.read_text())
     assert res["schema"] == bench.SCHEMA and res["frames"] == 3 and res["report_frames"] == [1, 2, 3]
     assert {"platform", "cpu_count", "jax", "device"} <= set(res["machine"])
-    config, hw = tiny_config(), (56, 84)
+    config, hw = ModelConfig.tiny(), (56, 84)
     n = config.tokens_per_frame(hw)
     assert res["model"]["image_hw"] == list(hw) and res["model"]["tokens_per_frame"] == n
     assert res["max_tokens"] == 2 * n

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from xsv_jax.cli import TINY_REFERENCE_CONFIG
+from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
 
 # All runs use 56 x 84 frames and the default cache, so the step compiles once per session.
@@ -99,7 +99,7 @@ def _frames_folder(folder: pathlib.Path, count: int) -> pathlib.Path:
 def test_config_and_seed(tmp_path):
     """--config builds a random model of that architecture; --seed draws other weights."""
     arch = tmp_path / "arch.json"
-    arch.write_text(json.dumps(TINY_REFERENCE_CONFIG))
+    arch.write_text(ModelConfig.tiny().to_json())
     base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
     runs = {}
     for name, extra in (("builtin", []), ("config", ["--config", str(arch)]),

@@ -108,7 +108,7 @@ def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_mod
     assert len(frames) >= 2, "the fixture prunes too early to test quantization alone"
     ours = xsv_jax.stream_scan(params, images[: frames[-1] + 1], config=config, cache=cache)
     for name in OUTPUTS:
-        err = rel_err(ours[name][frames], ref[name][frames])
+        err = rel_err(np.asarray(ours[name])[frames], ref[name][frames])
         assert err <= 10 * probe[name], (name, err, probe[name])
 
 

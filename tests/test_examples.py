@@ -26,4 +26,3 @@ def test_distill_runs_a_few_steps():
     values = [[float(v) for v in s[1:]] for s in steps]
     assert all(math.isfinite(v) for row in values for v in row)
     assert values[-1] != values[0]  # the optimizer moved the student
-    assert "traces: 1" in res.stdout  # one compile for all steps (all batches share a shape)

@@ -12,7 +12,7 @@ import pytest
 import xsv_jax
 from xsv_jax import stream as stream_mod
 from conftest import count_calls, rel_err
-from xsv_jax.config import ModelConfig
+from xsv_jax.config import AggregatorConfig, ModelConfig
 
 HW = (28, 42)   # a 2x3 patch grid
 
@@ -77,7 +77,7 @@ def test_offline_forward_sees_future_frames(model):
 def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
     config, params, video = model
     stream_mod._scan_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_scan")            # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
     for frames in (3, 12):
         before = traces["n"]
         for scale in (1.0, 0.5, 0.25):
@@ -124,9 +124,8 @@ def test_bounded_memory_20_vs_200_frames(model):
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
     state = xsv_jax.init_state(config, cache, image_hw=HW)
     sizes = {}
-    step = jax.jit(lambda st, fr: stream_mod._step(params, st, fr, config, cache, None))
     for t in range(200):
-        state, out = step(state, video[t % 12][None])
+        state, out = xsv_jax.stream_step(params, state, video[t % 12], config=config)
         if t + 1 in (20, 200):
             sizes[t + 1] = (jax.tree.map(lambda x: x.shape, state), xsv_jax.cache_nbytes(state))
     assert sizes[20] == sizes[200]
@@ -203,3 +202,23 @@ def test_bfloat16_compute_stays_bfloat16(model):
         assert out[name].dtype == jnp.bfloat16, name
     ref = xsv_jax.forward(params, video[:2], config=config)
     assert rel_err(out["depth"], ref["depth"]) < 0.1     # bf16 keeps ~3 significant digits
+
+
+@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
+                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4)],
+                         ids=["unbounded", "xstream_int4"])
+def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(model, cache):
+    config, params, video = model
+    clip = video[:6]
+    bad = clip.at[3, 5, 7, 1].set(jnp.nan)                      # one NaN pixel in frame 3
+    out = xsv_jax.stream_scan(params, bad, config=config, cache=cache)
+    clean = xsv_jax.stream_scan(params, jnp.delete(clip, 3, axis=0), config=config, cache=cache)
+    assert np.asarray(out["frame_valid"]).tolist() == [True, True, True, False, True, True]
+    kept = [0, 1, 2, 4, 5]
+    for name in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+        assert np.isfinite(np.asarray(out[name])[kept]).all(), name
+        assert rel_err(np.asarray(out[name])[kept], clean[name]) <= 1e-6, name
+    np.testing.assert_array_equal(np.asarray(out["cache_len"])[kept], clean["cache_len"])
+    # without the guard the NaN enters the cache and every later frame is lost
+    poisoned = xsv_jax.stream_scan(params, bad, config=config, cache=cache, skip_nonfinite=False)
+    assert np.isnan(np.asarray(poisoned["depth"])[5]).all()

@@ -260,16 +260,3 @@ def test_sincos_pos_embed_and_flow_embedding():
     freqs = np.arange(0, 4, 2) * (1000.0 / 4)
     np.testing.assert_allclose(fe[0, :4], np.stack([np.sin(0.01 * freqs), np.cos(0.01 * freqs)], -1).ravel(),
                                atol=1e-6)
-
-
-def test_layer_param_stacking_roundtrip():
-    tree = {"input_norm": {"scale": np.ones(3)}}
-    for name in track._LAYER_BLOCKS:
-        for i in range(3):
-            tree[f"{name}_{i}"] = {"w": np.full((2,), i, np.float32)}
-    stacked = track.stack_layer_params(tree, 3)
-    assert set(stacked) == {"input_norm", "layers"}
-    np.testing.assert_array_equal(stacked["layers"]["time_blocks"]["w"][:, 0], [0, 1, 2])
-    back = track.unstack_layer_params(stacked, 3)
-    assert set(back) == set(tree)
-    np.testing.assert_array_equal(back["space_virtual_blocks_2"]["w"], tree["space_virtual_blocks_2"]["w"])

@@ -332,10 +332,11 @@ KVCache = tuple[LayerCache, ...]
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
     """Zero-filled K, V in the stored form."""
     cap = spec.cap
-    zeros = jnp.zeros((batch, heads, cap.work, head_dim), dtype)
     if not spec.packed:
-        # straight-through storage is float: the zeros equal dequantize(quantize(zeros))
-        return zeros[:, :, :cap.store], zeros[:, :, :cap.store]
+        # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).
+        # K and V are separate buffers (a step donates and updates them in place).
+        return tuple(jnp.zeros((batch, heads, cap.store, head_dim), dtype) for _ in "kv")
+    zeros = jnp.zeros((batch, heads, cap.work, head_dim), dtype)
     qz = spec.quantizer
     idx = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (batch, cap.store))
     length = jnp.zeros((), jnp.int32)

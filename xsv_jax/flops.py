@@ -133,13 +133,11 @@ def stream_keys(config: ModelConfig, cache, image_hw: Sequence[int], frame: int)
     Returns ``(global L, per-iteration camera keys)``: the valid cache before the call (capped by
     the policy's store, see :mod:`xsv_jax.cache`) plus the call's own tokens.
     """
-    from xsv_jax.cache import capacity
-
     n = config.tokens_per_frame(image_hw)
     big = 1 << 62
 
     def valid_before(calls: int, per_call: int) -> int:
-        store = big if cache.policy == "unbounded" else capacity(cache, per_call, 1).store
+        store = cache.capacity(per_call).store if cache.bounded else big
         return min(calls * per_call, store)
 
     keys = valid_before(frame, n) + n

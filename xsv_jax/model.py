@@ -136,8 +136,10 @@ def track_outputs(params, inter, config, video, query_points):
     return {"track": tracks[-1], "vis": vis, "track_conf": conf}
 
 
-def _forward(params, video, query_points, *, config: ModelConfig, causal: bool, return_intermediates: bool,
-             remat: bool = False):
+def forward_batched(params, video, query_points, *, config: ModelConfig, causal: bool,
+                    return_intermediates: bool = False, remat: bool = False) -> dict:
+    """The pure all-frames forward on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
+    or None); :func:`forward` validates, jit-compiles and calls it. Traceable (for losses)."""
     b, s, h, w, _ = video.shape
     tokens = embed_frames(params["aggregator"], video, config, remat=remat)
     n = tokens.shape[2]
@@ -162,7 +164,7 @@ def _forward(params, video, query_points, *, config: ModelConfig, causal: bool, 
 
 @functools.partial(jax.jit, static_argnames=("config", "causal", "return_intermediates", "remat"))
 def _forward_jit(params, video, query_points, config, causal, return_intermediates, remat):
-    return _forward(params, video, query_points, config=config, causal=causal,
+    return forward_batched(params, video, query_points, config=config, causal=causal,
                     return_intermediates=return_intermediates, remat=remat)
 
 

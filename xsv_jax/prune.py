@@ -26,13 +26,22 @@ from jax import lax
 NUM_SPECIAL = 5
 
 
-def _exact_mean(x: jax.Array, axis: int) -> jax.Array:
+def _exact_mean(x: jax.Array, axis: int, *, sequential: bool = False) -> jax.Array:
     """Mean as ``sum / count`` with an IEEE division.
 
     XLA rewrites a division by a constant into a multiplication by its reciprocal, which is not
     bit-equal to torch's ``mean`` for non-power-of-two counts; the barrier hides the constant.
+    ``sequential`` adds the slices one by one in index order (the order torch and XLA use for a
+    reduction over a leading axis, so the bits are the same): XLA:CPU runs a reduction over a
+    non-minor axis of a large array an order of magnitude slower than these element-wise adds.
     """
-    total = jnp.sum(x, axis=axis)
+    if sequential:
+        parts = [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+        total = parts[0]
+        for part in parts[1:]:
+            total = total + part
+    else:
+        total = jnp.sum(x, axis=axis)
     count = lax.optimization_barrier(jnp.full(total.shape, x.shape[axis], total.dtype))
     return total / count
 
@@ -114,9 +123,9 @@ def xstream_scores(
     """
     cap = k_work.shape[2]
     q_score = pooled_queries(q_new, pool_size)  # [B, R, D]
-    k_score = _exact_mean(k_work, axis=1)  # [B, Cap, D]
+    k_score = _exact_mean(k_work, axis=1, sequential=True)  # [B, Cap, D]
     per_row = jnp.einsum("brd,bkd->brk", q_score, k_score, precision=lax.Precision.HIGHEST)
-    middle = _exact_mean(per_row, axis=1).astype(jnp.float32)  # [B, Cap]
+    middle = _exact_mean(per_row, axis=1, sequential=True).astype(jnp.float32)  # [B, Cap]
     j = jnp.arange(cap, dtype=jnp.int32)
     valid = j < jnp.asarray(valid_len, jnp.int32)
     protected = protected_mask(cap, valid_len, n_new)

@@ -89,18 +89,36 @@ def _ieee_div(num: jax.Array, den: Union[jax.Array, float]) -> jax.Array:
     return num / lax.optimization_barrier(den)
 
 
-def _group_params(xg: jax.Array, bits: int) -> tuple[jax.Array, jax.Array]:
+def _tree_reduce(x: jax.Array, axis: int, op) -> jax.Array:
+    """``op``-reduction (max or min: exact in any order) over ``axis``, kept as size 1, by
+    halving with element-wise ops: XLA:CPU reduces over a non-minor axis slowly."""
+    while x.shape[axis] > 1:
+        n = x.shape[axis]
+        half = n // 2
+        lo = lax.slice_in_dim(x, 0, half, axis=axis)
+        hi = lax.slice_in_dim(x, half, 2 * half, axis=axis)
+        rest = lax.slice_in_dim(x, 2 * half, n, axis=axis)
+        x = jnp.concatenate([op(lo, hi), rest], axis=axis) if n % 2 else op(lo, hi)
+    return x
+
+
+def _group_params(xg: jax.Array, bits: int, axis: int = -1) -> tuple[jax.Array, jax.Array]:
     """Per-group scale and integer-valued zero point.
 
     Args:
-      xg: ``[..., G, gs]`` grouped values (padding zeros included).
+      xg: ``[..., G, gs]`` grouped values (padding zeros included); with ``axis=-2``,
+        ``[..., G, gs, D]`` (groups along the second-to-last axis).
 
     Returns:
-      ``(scale, zero)``, each ``[..., G, 1]`` in ``xg.dtype``.
+      ``(scale, zero)``, each ``[..., G, 1]`` (``[..., G, 1, D]``) in ``xg.dtype``.
     """
     maxq = (1 << bits) - 1
-    xmax = jnp.max(xg, axis=-1, keepdims=True)
-    xmin = jnp.min(xg, axis=-1, keepdims=True)
+    if axis == -1:
+        xmax = jnp.max(xg, axis=-1, keepdims=True)
+        xmin = jnp.min(xg, axis=-1, keepdims=True)
+    else:
+        xmax = _tree_reduce(xg, axis % xg.ndim, jnp.maximum)
+        xmin = _tree_reduce(xg, axis % xg.ndim, jnp.minimum)
     scale = _ieee_div(xmax - xmin, maxq)
     scale = jnp.maximum(scale, jnp.asarray(_eps(xg.dtype), xg.dtype))
     zero = jnp.round(_ieee_div(-xmin, scale))
@@ -334,16 +352,18 @@ def quantize_work(
         raise ValueError(f"head_dim {d} does not pack into whole bytes at {bits} bits")
     x = _zero_invalid(x_work, valid_len)
     if per_channel:
-        codes, scale, zero = _quantize_last(jnp.swapaxes(x, 2, 3), bits, group_size)
-        # codes [B, h, D, G, gs] -> [B, h, Cap, D]; params [B, h, D, G, 1] -> [B, h, G, D]
-        codes = jnp.swapaxes(codes.reshape(b, h, d, -1)[..., :cap], 2, 3)
-        num_groups = scale.shape[3]
+        # groups of gs consecutive tokens, in place (no transposes): [B, h, G, gs, D]
+        num_groups = -(-cap // group_size)
+        xg = jnp.pad(x, ((0, 0), (0, 0), (0, num_groups * group_size - cap), (0, 0)))
+        xg = xg.reshape(b, h, num_groups, group_size, d)
+        scale, zero = _group_params(xg, bits, axis=-2)                         # [B, h, G, 1, D]
+        codes = _group_codes(xg, scale, zero, bits).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
         gid = (jnp.arange(cap, dtype=jnp.int32) // group_size).astype(group_id_dtype(num_groups))
         return PerChannelQuant(
             codes=pack_codes(codes.astype(jnp.uint8), bits),
             group_id=jnp.broadcast_to(gid, (b, cap)),
-            scale=jnp.swapaxes(scale[..., 0], 2, 3).astype(scale_dtype),
-            zero=jnp.swapaxes(zero[..., 0], 2, 3).astype(jnp.uint8),
+            scale=scale[:, :, :, 0].astype(scale_dtype),
+            zero=zero[:, :, :, 0].astype(jnp.uint8),
             bits=bits,
         )
     if d % group_size:

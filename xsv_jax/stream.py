@@ -210,8 +210,11 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
 
-def _scan(params, video, query_points, config: ModelConfig, cache: CacheConfig, return_state: bool,
-          skip_nonfinite: bool):
+def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheConfig,
+                return_state: bool = False, skip_nonfinite: bool = True):
+    """The pure streaming scan on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
+    or None): ``(outputs with a leading frame axis after B, final state or None)``;
+    :func:`stream_scan` validates, jit-compiles and calls it. Traceable (for losses)."""
     b, s, h, w, _ = video.shape
     max_frames = None if cache.bounded else s
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
@@ -229,7 +232,7 @@ def _scan(params, video, query_points, config: ModelConfig, cache: CacheConfig, 
 
 @functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite"))
 def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite):
-    return _scan(params, video, query_points, config, cache, return_state, skip_nonfinite)
+    return scan_frames(params, video, query_points, config, cache, return_state, skip_nonfinite)
 
 
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),

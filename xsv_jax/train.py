@@ -326,12 +326,12 @@ def _run_model(params, images, config: ModelConfig, *, causal: bool, remat: bool
         params = cast_params(params, compute_dtype)
         images = images.astype(compute_dtype)
     if cache is None:
-        out = model_mod._forward(params, images, None, config=config, causal=causal,
+        out = model_mod.forward_batched(params, images, None, config=config, causal=causal,
                                  return_intermediates=False, remat=remat)
     else:
         if remat:
             raise ValueError("remat applies to the batch forward; the stream has no remat option")
-        out, _ = stream_mod._scan(params, images, None, config, cache, False)
+        out, _ = stream_mod.scan_frames(params, images, None, config, cache)
         out = {k: v for k, v in out.items() if k != "cache_len"}
     return {k: v.astype(jnp.float32) for k, v in out.items()}
 

@@ -1,21 +1,15 @@
 """Command-line programs (``xsv-stream``, ``xsv-bench``) and the helper they share.
 
 :func:`cache_config` builds a :class:`~xsv_jax.CacheConfig` from command-line style values;
-the model helpers the programs use (``ModelConfig.tiny``, ``random_params``,
-``cache_bytes_in_use``, ``format_bytes``) are part of the library's public API.
+the model helpers the programs use (``ModelConfig.tiny``, ``xsv_jax.random_params``,
+``xsv_jax.cache_bytes_in_use``, ``xsv_jax.format_bytes``) are part of the library's API.
 """
 
 from __future__ import annotations
 
 from typing import Optional
 
-from xsv_jax.config import ModelConfig
-from xsv_jax.model import random_params
-from xsv_jax.stream import cache_bytes_in_use, format_bytes
-
-tiny_config = ModelConfig.tiny
-
-__all__ = ["cache_bytes_in_use", "cache_config", "format_bytes", "random_params", "tiny_config"]
+__all__ = ["cache_config"]
 
 
 def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int = 16,

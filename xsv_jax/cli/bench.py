@@ -30,26 +30,35 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from xsv_jax.cli import cache_bytes_in_use, cache_config, format_bytes, random_params, tiny_config
+from xsv_jax.cli import cache_config
+from xsv_jax.config import ModelConfig
+from xsv_jax.model import random_params
+from xsv_jax.stream import cache_bytes_in_use, format_bytes
+from xsv_jax.policies import policy_names
 
 PROG = "xsv-bench"
 SCHEMA = "xsv-bench/1"
-POLICIES = ("unbounded", "xstream_prune", "xstream_int4", "sliding_window")
+
+def _benchmark_runs() -> dict[str, dict]:
+    """Every registered cache policy unquantized (``xstream`` as ``xstream_prune``), plus
+    ``xstream_int4`` (XStreamVGGT's packed INT4 KCVT)."""
+    runs = {("xstream_prune" if name == "xstream" else name): dict(policy=name, quant=None)
+            for name in policy_names()}
+    runs["xstream_int4"] = dict(policy="xstream", quant="KCVT")
+    return runs
+
+
+RUNS = _benchmark_runs()
+POLICIES = tuple(RUNS)
 DEFAULT = {"image_hw": (112, 154), "frames": 16}
 SMALL = {"image_hw": (56, 84), "frames": 8}
 
 
 def policy_cache(name: str, max_tokens: int, pool_size: int = 16):
     """The :class:`~xsv_jax.CacheConfig` of a benchmark policy name (see ``POLICIES``)."""
-    settings = {
-        "unbounded": dict(policy="unbounded", quant=None),
-        "xstream_prune": dict(policy="xstream", quant=None),
-        "xstream_int4": dict(policy="xstream", quant="KCVT"),
-        "sliding_window": dict(policy="sliding_window", quant=None),
-    }
-    if name not in settings:
+    if name not in RUNS:
         raise ValueError(f"unknown benchmark policy {name!r}; expected one of {POLICIES}")
-    return cache_config(max_tokens=max_tokens, pool_size=pool_size, **settings[name])
+    return cache_config(max_tokens=max_tokens, pool_size=pool_size, **RUNS[name])
 
 
 def report_frames(n: int) -> list[int]:
@@ -207,7 +216,7 @@ def _model(args):
     if args.config:
         return xsv_jax.ModelConfig.from_json_file(args.config).replace(track_head=None), args.config
     if args.small:
-        return tiny_config(), "tiny"
+        return ModelConfig.tiny(), "tiny"
     return xsv_jax.ModelConfig().replace(track_head=None), "released StreamVGGT architecture"
 
 

@@ -31,7 +31,12 @@ from typing import Optional
 
 import numpy as np
 
-from xsv_jax.cli import cache_bytes_in_use, cache_config, format_bytes, random_params, tiny_config
+from xsv_jax.policies import policy_names
+from xsv_jax.quant import QUANT_MODES
+from xsv_jax.cli import cache_config
+from xsv_jax.config import ModelConfig
+from xsv_jax.model import random_params
+from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
 PROG = "xsv-stream"
 DEFAULT_SIZE_CHECKPOINT = 518
@@ -68,10 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frame-cap", action="store_true", help="without --frames, read every frame of a "
                    "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)")
     g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
-    g.add_argument("--cache-policy", default="xstream", choices=("xstream", "sliding_window", "unbounded"))
+    g.add_argument("--cache-policy", default="xstream", choices=policy_names())
     g.add_argument("--max-tokens", type=int, default=2048, help="token budget per cached attention")
     g.add_argument("--pool-size", type=int, default=16, help="query pooling for the pruning scores")
-    g.add_argument("--quant", default="auto", choices=("auto", "KCVT", "KTVT", "KTVC", "KCVC", "none"),
+    g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"),
                    help="cache quantization (auto: KCVT for xstream, none otherwise)")
     g.add_argument("--bits", type=int, default=4, choices=(2, 4))
     g.add_argument("--group-size", type=int, default=64)
@@ -106,7 +111,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
         except Exception as err:  # noqa: BLE001 - any failure to read it is the checkpoint's
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}") from err
         return params, config, {"weights": str(path), "random": False}
-    config = (arch or tiny_config()).replace(track_head=None)
+    config = (arch or ModelConfig.tiny()).replace(track_head=None)
     info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny"}
     return random_params(config, seed), config, info
 

@@ -196,9 +196,6 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
     Returns:
       ``(params, config)`` with params as jax arrays.
     """
-    import jax
-    import jax.numpy as jnp
-
     from xsv_jax.model import abstract_params
 
     p = pathlib.Path(path)
@@ -213,4 +210,18 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
-    return jax.tree.map(jnp.asarray, params), config
+    return to_device(params), config
+
+
+def to_device(tree: dict) -> dict:
+    """Moves a nested dict of numpy leaves to jax arrays *in place*, leaf by leaf: each host
+    array is released as soon as its device copy exists, so loading never holds two copies of
+    the params (peak: the params plus one leaf)."""
+    import jax.numpy as jnp
+
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            to_device(value)
+        else:
+            tree[key] = jnp.asarray(value)
+    return tree
