@@ -295,9 +295,12 @@ class LayerCache:
         total = self.length + n
         qz = spec.quantizer
         if qz is not None:
-            k_s = qz.quantize(k_work, total, per_channel=qz.k_per_channel)
+            if jnp.dtype(qz.scale_dtype) == k_work.dtype:     # the values come with the codes
+                k_s, k_score = qz.quantize(k_work, total, per_channel=qz.k_per_channel, return_values=True)
+            else:                                            # scores read the stored (rounded) scales
+                k_s = qz.quantize(k_work, total, per_channel=qz.k_per_channel)
+                k_score = quant.dequantize(k_s, k_work.dtype)
             v_s = qz.quantize(v_work, total, per_channel=qz.v_per_channel)
-            k_score = quant.dequantize(k_s, k_work.dtype)
             if spec.straight_through:
                 k_s, v_s = _straight_through(k_work, k_s, total), _straight_through(v_work, v_s, total)
         else:

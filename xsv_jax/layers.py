@@ -131,8 +131,13 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
     """
     length = k.shape[2]
     valid_len = jnp.asarray(valid_len, jnp.int32)
+    zero = jnp.zeros((), v.dtype)
     if length <= block:
-        return dot_product_attention(q, k, v, (jnp.arange(length) < valid_len)[None, None, None, :])
+        valid = jnp.arange(length) < valid_len
+        # slots past the valid length may hold anything (NaN included): their weight is 0 and
+        # their values are zeroed, so 0 * NaN never reaches the output
+        v = jnp.where(valid[:, None], v, zero)
+        return dot_product_attention(q, k, v, valid[None, None, None, :])
     scale = 1.0 / math.sqrt(q.shape[-1])
     b, h, n, d = q.shape
     acc_dtype = jnp.promote_types(q.dtype, jnp.float32)
@@ -145,6 +150,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
         vb = jax.lax.dynamic_slice_in_dim(v, start, block, axis=2)
         pos = start + jnp.arange(block, dtype=jnp.int32)
         keep = (pos >= first) & (pos < valid_len)                 # each key counted once
+        vb = jnp.where(keep[:, None], vb, zero)
         s = jnp.einsum("bhnd,bhld->bhnl", q, kb).astype(acc_dtype) * scale
         s = jnp.where(keep, s, -jnp.inf)
         m_new = jnp.maximum(m, jnp.max(s, axis=-1))

@@ -326,7 +326,8 @@ def quantize_work(
     bits: int = 4,
     group_size: int = 64,
     scale_dtype=jnp.float32,
-) -> QuantCache:
+    return_values: bool = False,
+):
     """Quantize a fixed-capacity work buffer into the stored form, over all Cap slots.
 
     Slots ``>= valid_len`` are zeroed first, which equals the reference's zero padding of the
@@ -339,6 +340,9 @@ def quantize_work(
       per_channel: True for groups along tokens, False for groups along channels.
       bits: 2 or 4. group_size: group length (per-token: must divide D).
       scale_dtype: storage dtype of the scales (math runs in ``x_work.dtype``).
+      return_values: also return the fake-quantized values ``[B, heads, Cap, D]`` (computed from
+        the codes before packing; equal to ``dequantize`` of the result when ``scale_dtype`` is
+        ``x_work.dtype``), saving the unpack when the caller needs both.
 
     Returns:
       :class:`PerChannelQuant` with ``K = Cap`` (group ids ``j // group_size``, a table of
@@ -357,24 +361,32 @@ def quantize_work(
         xg = jnp.pad(x, ((0, 0), (0, 0), (0, num_groups * group_size - cap), (0, 0)))
         xg = xg.reshape(b, h, num_groups, group_size, d)
         scale, zero = _group_params(xg, bits, axis=-2)                         # [B, h, G, 1, D]
-        codes = _group_codes(xg, scale, zero, bits).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
+        codes_g = _group_codes(xg, scale, zero, bits)                         # [B, h, G, gs, D]
+        codes = codes_g.reshape(b, h, num_groups * group_size, d)[:, :, :cap]
         gid = (jnp.arange(cap, dtype=jnp.int32) // group_size).astype(group_id_dtype(num_groups))
-        return PerChannelQuant(
+        stored = PerChannelQuant(
             codes=pack_codes(codes.astype(jnp.uint8), bits),
             group_id=jnp.broadcast_to(gid, (b, cap)),
             scale=scale[:, :, :, 0].astype(scale_dtype),
             zero=zero[:, :, :, 0].astype(jnp.uint8),
             bits=bits,
         )
+        if not return_values:
+            return stored
+        values = (scale * (codes_g - zero)).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
+        return stored, values
     if d % group_size:
         raise ValueError(f"per-token group_size {group_size} must divide head_dim {d}")
     codes, scale, zero = _quantize_last(x, bits, group_size)  # [B, h, Cap, D/gs, gs|1]
-    return PerTokenQuant(
+    stored = PerTokenQuant(
         codes=pack_codes(codes.reshape(b, h, cap, d).astype(jnp.uint8), bits),
         scale=scale[..., 0].astype(scale_dtype),
         zero=zero[..., 0].astype(jnp.uint8),
         bits=bits,
     )
+    if not return_values:
+        return stored
+    return stored, (scale * (codes - zero)).reshape(b, h, cap, d)
 
 
 def gather_quant(qt: QuantCache, idx: jax.Array) -> QuantCache:
@@ -471,7 +483,9 @@ class Quantizer:
         """Whether K or V groups run along channels (then ``group_size`` must divide head_dim)."""
         return not (self.k_per_channel and self.v_per_channel)
 
-    def quantize(self, x_work: jax.Array, valid_len: jax.Array, *, per_channel: bool) -> QuantCache:
+    def quantize(self, x_work: jax.Array, valid_len: jax.Array, *, per_channel: bool,
+                 return_values: bool = False):
         """:func:`quantize_work` with this quantizer's settings."""
         return quantize_work(x_work, valid_len, per_channel=per_channel, bits=self.bits,
-                             group_size=self.group_size, scale_dtype=jnp.dtype(self.scale_dtype))
+                             group_size=self.group_size, scale_dtype=jnp.dtype(self.scale_dtype),
+                             return_values=return_values)
