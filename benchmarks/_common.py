@@ -1,0 +1,89 @@
+"""Helpers shared by the side-by-side driver and both runners (standard library only).
+
+The reference runner runs in a torch environment without xsv_jax or JAX, so nothing here may
+import either.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import statistics
+import sys
+from typing import Optional, Sequence
+
+RUN_SCHEMA = "xsv-side-by-side-run/1"
+RESULT_SCHEMA = "xsv-side-by-side/1"
+POLICIES = ("unbounded", "xstream_prune", "xstream_int4")
+COMPONENTS = ("patch_embed", "frame_blocks", "global_blocks", "camera_head", "depth_head", "point_head")
+# keys every runner's JSON holds (see docs/benchmark.md)
+RUN_KEYS = ("schema", "impl", "policy", "frames", "image_hw", "tokens_per_frame", "threads", "max_tokens",
+            "pool_size", "latency_s", "first10_median_s", "last10_median_s", "components_s",
+            "components_note", "peak_rss_bytes", "stream_peak_rss_bytes", "load_s", "compile_s", "versions")
+
+
+def pin_threads(threads: Optional[int]) -> list[int]:
+    """Restricts this process to the first ``threads`` CPUs it may run on; returns the CPU set.
+
+    Call it before importing torch or JAX: XLA sizes its CPU thread pool from the affinity
+    mask when it starts, and the affinity also caps any OpenMP pool.
+    """
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if threads and allowed and threads < len(allowed):
+        os.sched_setaffinity(0, allowed[:threads])
+        allowed = allowed[:threads]
+    return allowed
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident set size of this process so far (``getrusage``; kB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+def reset_peak_rss() -> bool:
+    """Resets the kernel's peak-RSS counter (Linux ``clear_refs``), so a later reading covers
+    only what follows; False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def hwm_rss_bytes() -> Optional[int]:
+    """Peak RSS since the last :func:`reset_peak_rss` (``VmHWM``), or None off Linux."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def median_of(values: Sequence[float]) -> Optional[float]:
+    return float(statistics.median(values)) if values else None
+
+
+def first_last(latency: Sequence[float], k: int = 10) -> tuple[Optional[float], Optional[float]]:
+    """Medians of the first ``k`` and of the last ``k`` frames."""
+    return median_of(list(latency[:k])), median_of(list(latency[-k:]))
+
+
+def validate_run(run: dict) -> None:
+    """Raises ValueError unless ``run`` has the runner schema (keys, per-frame list, components)."""
+    missing = [k for k in RUN_KEYS if k not in run]
+    if missing:
+        raise ValueError(f"run JSON lacks {missing}")
+    if run["schema"] != RUN_SCHEMA:
+        raise ValueError(f"unexpected schema {run['schema']!r}")
+    if run["policy"] not in POLICIES:
+        raise ValueError(f"unknown policy {run['policy']!r}")
+    if len(run["latency_s"]) != run["frames"]:
+        raise ValueError("latency_s must hold one entry per frame")
+    unknown = [k for k in run["components_s"] if k not in COMPONENTS]
+    if unknown:
+        raise ValueError(f"unknown components {unknown}")
