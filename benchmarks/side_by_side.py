@@ -1,0 +1,227 @@
+"""Side-by-side streaming benchmark: the PyTorch reference against xsv_jax.
+
+Usage (run from the repository root with the project's Python; torch lives in a separate
+environment given by ``--torch-python``)::
+
+    python benchmarks/side_by_side.py --torch-python TORCHENV/bin/python \
+        --streamvggt REF/StreamVGGT --xstream REF/XStreamVGGT-main --xstream-quant REF/XStreamVGGT-pq
+
+Policies and the reference checkout each one runs (a policy runs when its checkout is given):
+
+* ``unbounded``: StreamVGGT (``--streamvggt``), the concatenating cache; xsv_jax
+  ``CacheConfig(policy="unbounded")``.
+* ``xstream_prune``: XStreamVGGT branch ``main`` (``--xstream``), top-k pruning at
+  ``--max-tokens`` / ``--pool-size``; xsv_jax ``policy="xstream", quant=None``.
+* ``xstream_int4``: XStreamVGGT branch ``prune_and_quantize`` (``--xstream-quant``), pruning +
+  INT4 KCVT; xsv_jax ``policy="xstream", quant="KCVT"``.
+
+The driver makes the weights once (the reference's ``StreamVGGT()`` default init under
+``torch.manual_seed(seed)``, saved as one ``.pth`` that both sides load) and the frames once
+(xsv_jax's synthetic scene, saved as ``.npy``), then, per policy, runs the reference and
+xsv_jax one after the other, each in its own process pinned to ``--threads`` CPUs. It prints a
+table and writes JSON (``--json``). Reruns reuse the weights and frames in ``--workdir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+from typing import Optional
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+CHECKOUT_ARG = {"unbounded": "streamvggt", "xstream_prune": "xstream", "xstream_int4": "xstream_quant"}
+SHORT = {"patch_embed": "dino", "frame_blocks": "frame", "global_blocks": "global",
+         "camera_head": "camera", "depth_head": "depth", "point_head": "point"}
+
+
+def make_frames(path: pathlib.Path, frames: int, image_hw) -> None:
+    """The synthetic scene's first ``frames`` frames, ``[S, H, W, 3]`` float32 in [0, 1]."""
+    import numpy as np
+
+    from xsv_jax.scene import synthetic_scene
+
+    np.save(path, synthetic_scene(frames, tuple(image_hw), seed=0)["images"])
+
+
+def _run(cmd: list[str], env: Optional[dict] = None) -> float:
+    print("  $ " + " ".join(cmd), flush=True)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env)
+    return time.perf_counter() - t0
+
+
+def _xsv_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pathlib.Path,
+             max_tokens: int, round_: int) -> dict:
+    """The reference run, then the xsv_jax run, of one policy; returns both run dicts."""
+    common = ["--policy", policy, "--threads", str(args.threads), "--max-tokens", str(max_tokens),
+              "--pool-size", str(args.pool_size)]
+    out = {}
+    ref_json = pathlib.Path(args.workdir) / f"run_{policy}_reference_{round_}.json"
+    _run([args.torch_python, str(HERE / "_reference_runner.py"), "run", "--reference", checkout,
+          "--weights", str(weights), "--frames", str(frames), "--out", str(ref_json),
+          "--device", args.device] + common)
+    out["reference"] = json.loads(ref_json.read_text())
+    ours_json = pathlib.Path(args.workdir) / f"run_{policy}_xsv_jax_{round_}.json"
+    extra = ["--no-components"] if args.no_components else []
+    _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
+          "--out", str(ours_json)] + common + extra, env=_xsv_env())
+    out["xsv_jax"] = json.loads(ours_json.read_text())
+    for run in out.values():
+        _common.validate_run(run)
+    return out
+
+
+def _ratio(a: Optional[float], b: Optional[float]) -> Optional[float]:
+    return a / b if a is not None and b else None
+
+
+def compare(ref: dict, ours: dict) -> dict:
+    """Ratios reference / xsv_jax (> 1: xsv_jax is faster or smaller)."""
+    return {
+        "first10": _ratio(ref["first10_median_s"], ours["first10_median_s"]),
+        "last10": _ratio(ref["last10_median_s"], ours["last10_median_s"]),
+        "peak_rss": _ratio(ref["peak_rss_bytes"], ours["peak_rss_bytes"]),
+        "stream_peak_rss": _ratio(ref["stream_peak_rss_bytes"], ours["stream_peak_rss_bytes"]),
+        "components": {k: _ratio(ref["components_s"].get(k), ours["components_s"].get(k))
+                       for k in _common.COMPONENTS},
+    }
+
+
+def _gib(n: Optional[float]) -> str:
+    return "-" if n is None else f"{n / 2**30:.2f}G"
+
+
+def _num(x: Optional[float], fmt: str = ".3f") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def format_table(result: dict) -> str:
+    """One row per (policy, implementation) plus a ``ref/ours`` ratio row; seconds per frame."""
+    comps = "".join(f"{SHORT[k]:>8}" for k in _common.COMPONENTS)
+    head = f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'peak RSS':>10}{'stream RSS':>11}{comps}"
+    lines = [head, "-" * len(head)]
+    for policy, entry in result["policies"].items():
+        for impl in ("reference", "xsv_jax"):
+            r = entry[impl]
+            c = "".join(f"{_num(r['components_s'].get(k)):>8}" for k in _common.COMPONENTS)
+            lines.append(f"{policy:<14}{impl:<10}{_num(r['first10_median_s']):>9}{_num(r['last10_median_s']):>9}"
+                         f"{_gib(r['peak_rss_bytes']):>10}{_gib(r['stream_peak_rss_bytes']):>11}{c}")
+        q = entry["ratio_ref_over_ours"]
+        c = "".join(f"{_num(q['components'].get(k), '.2f'):>8}" for k in _common.COMPONENTS)
+        lines.append(f"{policy:<14}{'ref/ours':<10}{_num(q['first10'], '.2f'):>9}{_num(q['last10'], '.2f'):>9}"
+                     f"{_num(q['peak_rss'], '.2f'):>10}{_num(q['stream_peak_rss'], '.2f'):>11}{c}")
+    return "\n".join(lines)
+
+
+def _merge_rounds(runs: list[dict]) -> dict:
+    """Several rounds of one implementation: the round with the median last-10 time, plus all last-10s."""
+    ordered = sorted(runs, key=lambda r: r["last10_median_s"])
+    best = dict(ordered[len(ordered) // 2])
+    best["last10_median_s_rounds"] = [r["last10_median_s"] for r in runs]
+    return best
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description="Streams the same frames through the PyTorch reference and "
+                                "xsv_jax, in separate processes, on the same weights; prints a table, writes JSON.")
+    p.add_argument("--torch-python", default=os.environ.get("XSV_TORCH_PYTHON"),
+                   help="Python of an environment with torch, numpy, einops, huggingface_hub "
+                   "(default $XSV_TORCH_PYTHON)")
+    p.add_argument("--streamvggt", help="StreamVGGT checkout (runs the unbounded policy)")
+    p.add_argument("--xstream", help="XStreamVGGT checkout, branch main (runs xstream_prune)")
+    p.add_argument("--xstream-quant", help="XStreamVGGT checkout, branch prune_and_quantize (runs xstream_int4)")
+    p.add_argument("--policies", nargs="+", choices=_common.POLICIES,
+                   help="default: every policy whose checkout is given")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
+    p.add_argument("--threads", type=int, default=2, help="CPUs each process is pinned to (default 2)")
+    p.add_argument("--max-tokens", type=int,
+                   help="bounded policies' budget (default 4 frames' tokens, so pruning selects middle tokens)")
+    p.add_argument("--pool-size", type=int, default=16)
+    p.add_argument("--rounds", type=int, default=1, help="alternate reference / xsv_jax this many times per policy")
+    p.add_argument("--seed", type=int, default=0, help="torch seed of the weights")
+    p.add_argument("--device", default="cpu", help="torch device of the reference (cpu, cuda)")
+    p.add_argument("--no-components", action="store_true", help="skip xsv_jax's per-component timings")
+    p.add_argument("--workdir", default="bench_results/side_by_side", help="weights, frames and per-run JSON")
+    p.add_argument("--json", help="output JSON (default WORKDIR/side_by_side.json)")
+    return p
+
+
+def run(args) -> dict:
+    if not args.torch_python:
+        raise SystemExit("give --torch-python (or set XSV_TORCH_PYTHON): a Python with torch installed")
+    checkouts = {p: getattr(args, CHECKOUT_ARG[p]) for p in _common.POLICIES}
+    policies = args.policies or [p for p in _common.POLICIES if checkouts[p]]
+    missing = [p for p in policies if not checkouts[p]]
+    if not policies or missing:
+        raise SystemExit(f"no reference checkout for {missing or 'any policy'}: give --streamvggt / --xstream / "
+                         "--xstream-quant")
+    h, w = args.size
+    if args.frames < 1 or h % 14 or w % 14:
+        raise SystemExit("--frames must be >= 1 and --size two multiples of 14")
+    n = (h // 14) * (w // 14) + 5
+    max_tokens = args.max_tokens or 4 * n
+    work = pathlib.Path(args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+
+    t_start = time.perf_counter()
+    weights = work / f"streamvggt_seed{args.seed}.pth"
+    if not weights.exists():
+        _run([args.torch_python, str(HERE / "_reference_runner.py"), "make-weights",
+              "--reference", checkouts[policies[0]], "--out", str(weights), "--seed", str(args.seed)])
+    frames = work / f"frames_{args.frames}_{h}x{w}.npy"
+    if not frames.exists():
+        make_frames(frames, args.frames, (h, w))
+
+    load_before = os.getloadavg()
+    result = {"schema": _common.RESULT_SCHEMA, "command": " ".join(sys.argv),
+              "protocol": {"frames": args.frames, "image_hw": [h, w], "tokens_per_frame": n,
+                           "threads": args.threads, "max_tokens": max_tokens, "pool_size": args.pool_size,
+                           "rounds": args.rounds, "weights": f"StreamVGGT() default init, torch seed {args.seed}",
+                           "frames_source": "xsv_jax.scene.synthetic_scene(seed=0)",
+                           "summary": "median seconds per frame of frames 1-10 and of the last 10"},
+              "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                          "loadavg_start": load_before},
+              "policies": {}}
+    for policy in policies:
+        print(f"{policy}:", flush=True)
+        rounds = [run_pair(args, policy, checkouts[policy], weights, frames, max_tokens, r)
+                  for r in range(args.rounds)]
+        ref = _merge_rounds([r["reference"] for r in rounds])
+        ours = _merge_rounds([r["xsv_jax"] for r in rounds])
+        result["policies"][policy] = {"reference": ref, "xsv_jax": ours,
+                                      "ratio_ref_over_ours": compare(ref, ours)}
+    result["machine"]["loadavg_end"] = os.getloadavg()
+    result["wall_s"] = time.perf_counter() - t_start
+    print(f"\n{args.frames} frames of {h}x{w} ({n} tokens per frame), {args.threads} threads each, "
+          f"bounded budget {max_tokens} / pool {args.pool_size}; seconds per frame (medians)")
+    print(format_table(result))
+    out = pathlib.Path(args.json or work / "side_by_side.json")
+    out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {out} ({result['wall_s'] / 60:.1f} min)")
+    return result
+
+
+def main(argv=None) -> int:
+    run(build_parser().parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
