@@ -1,0 +1,52 @@
+"""The side-by-side benchmark's torch-free parts: the xsv_jax runner in smoke mode and the driver's report.
+
+The reference runner needs torch and a reference checkout, so it is not run here; its JSON
+has the same schema, which the driver checks with ``_common.validate_run``.
+"""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import _common  # noqa: E402
+import side_by_side  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sbs") / "run.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "_xsv_runner.py"), "--tiny", "--frames-count", "2",
+           "--size", "28", "28", "--policy", "xstream_int4", "--out", str(out)]
+    subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env())
+    return json.loads(out.read_text())
+
+
+def test_xsv_runner_writes_the_run_schema(smoke_run):
+    _common.validate_run(smoke_run)
+    assert smoke_run["impl"] == "xsv_jax" and smoke_run["frames"] == 2
+    assert smoke_run["tokens_per_frame"] == 9                       # 2 x 2 patches + 5 special tokens
+    assert smoke_run["max_tokens"] == 4 * 9                         # default budget: 4 frames' tokens
+    assert all(t > 0 for t in smoke_run["latency_s"])
+    assert set(smoke_run["components_s"]) == set(_common.COMPONENTS), smoke_run["components_note"]
+    assert smoke_run["peak_rss_bytes"] > 0
+
+
+def test_driver_compares_and_formats(smoke_run):
+    ref = dict(smoke_run, impl="reference")
+    entry = {"reference": ref, "xsv_jax": smoke_run, "ratio_ref_over_ours": side_by_side.compare(ref, smoke_run)}
+    assert entry["ratio_ref_over_ours"]["last10"] == pytest.approx(1.0)
+    table = side_by_side.format_table({"policies": {"xstream_int4": entry}})
+    assert len(table.splitlines()) == 2 + 3
+    assert "ref/ours" in table and "global" in table
+
+
+def test_validate_run_rejects_a_short_latency_list(smoke_run):
+    bad = dict(smoke_run, latency_s=smoke_run["latency_s"][:1])
+    with pytest.raises(ValueError, match="one entry per frame"):
+        _common.validate_run(bad)
