@@ -66,18 +66,22 @@ def _xsv_env() -> dict:
     return env
 
 
+def _run_stem(args, policy: str, impl: str) -> str:
+    return f"run_{policy}_{impl}_{args.frames}f_{args.size[0]}x{args.size[1]}"
+
+
 def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pathlib.Path,
              max_tokens: int, round_: int) -> dict:
     """The reference run, then the xsv_jax run, of one policy; returns both run dicts."""
     common = ["--policy", policy, "--threads", str(args.threads), "--max-tokens", str(max_tokens),
               "--pool-size", str(args.pool_size)]
     out = {}
-    ref_json = pathlib.Path(args.workdir) / f"run_{policy}_reference_{round_}.json"
+    ref_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'reference')}_{round_}.json"
     _run([args.torch_python, str(HERE / "_reference_runner.py"), "run", "--reference", checkout,
           "--weights", str(weights), "--frames", str(frames), "--out", str(ref_json),
           "--device", args.device] + common)
     out["reference"] = json.loads(ref_json.read_text())
-    ours_json = pathlib.Path(args.workdir) / f"run_{policy}_xsv_jax_{round_}.json"
+    ours_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'xsv_jax')}_{round_}.json"
     extra = ["--no-components"] if args.no_components else []
     _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
           "--out", str(ours_json)] + common + extra, env=_xsv_env())
@@ -160,7 +164,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-components", action="store_true", help="skip xsv_jax's per-component timings")
     p.add_argument("--workdir", default="bench_results/side_by_side", help="weights, frames and per-run JSON")
     p.add_argument("--json", help="output JSON (default WORKDIR/side_by_side.json)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: rebuild the table and JSON from the per-run JSON already in WORKDIR")
     return p
+
+
+def report_only(args) -> dict:
+    """The table of the runs a previous (possibly interrupted) invocation left in ``--workdir``."""
+    work = pathlib.Path(args.workdir)
+    result = {"schema": _common.RESULT_SCHEMA, "command": " ".join(sys.argv), "policies": {}}
+    for policy in args.policies or _common.POLICIES:
+        runs = {impl: sorted(work.glob(f"{_run_stem(args, policy, impl)}_*.json")) for impl in ("reference", "xsv_jax")}
+        if not all(runs.values()):
+            continue
+        merged = {impl: _merge_rounds([json.loads(f.read_text()) for f in files]) for impl, files in runs.items()}
+        merged["ratio_ref_over_ours"] = compare(merged["reference"], merged["xsv_jax"])
+        result["policies"][policy] = merged
+    print(format_table(result))
+    out = pathlib.Path(args.json or work / "side_by_side.json")
+    out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {out}")
+    return result
 
 
 def run(args) -> dict:
@@ -219,7 +243,8 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> int:
-    run(build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    report_only(args) if args.report_only else run(args)
     return 0
 
 
