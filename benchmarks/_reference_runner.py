@@ -98,11 +98,12 @@ class _FrameFeed:
     """An iterable of frame dicts that records when ``model.inference`` takes each one."""
 
     def __init__(self, frames, clock):
-        self.frames, self.clock, self.taken = frames, clock, []
+        self.frames, self.clock, self.taken, self.cpu = frames, clock, [], []
 
     def __iter__(self):
         for f in self.frames:
             self.taken.append(self.clock())
+            self.cpu.append(time.process_time())
             yield f
 
 
@@ -169,13 +170,15 @@ def run(args) -> dict:
     _common.reset_peak_rss()
     with torch.no_grad(), open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
         model.inference(feed)                   # the quantizing branch prints per layer: silenced
-        end = clock()
+        end, end_cpu = clock(), time.process_time()
     stream_peak = _common.hwm_rss_bytes()
     for hnd in handles:
         hnd.remove()
 
     stamps = feed.taken + [end]
     latency = [b - a for a, b in zip(stamps[:-1], stamps[1:])]
+    cpu_stamps = feed.cpu + [end_cpu]
+    cpu = [b - a for a, b in zip(cpu_stamps[:-1], cpu_stamps[1:])]
     first10, last10 = _common.first_last(latency)
     tail = per_frame[-10:]
     components = {k: _common.median_of([f.get(k, 0.0) for f in tail]) for k in _common.COMPONENTS}
@@ -187,6 +190,7 @@ def run(args) -> dict:
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
         "reference": str(args.reference), "device": str(device),
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
+        "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components,
         "components_note": "forward hooks on the reference modules; median over the last 10 frames",
         "peak_rss_bytes": _common.peak_rss_bytes(), "stream_peak_rss_bytes": stream_peak,

@@ -164,13 +164,14 @@ def run(args) -> dict:
     first_call = time.perf_counter() - t0
 
     _common.reset_peak_rss()
-    state, prev, latency = fresh(), None, []
+    state, prev, latency, cpu = fresh(), None, [], []
     for frame in frames:
         prev = state
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         jax.block_until_ready(out)
         latency.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     stream_peak = _common.hwm_rss_bytes()
     cache_len = int(out["cache_len"])
 
@@ -194,6 +195,7 @@ def run(args) -> dict:
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
         "model": "tiny" if args.tiny else "weights", "device": getattr(dev, "device_kind", str(dev)),
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
+        "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,
         "peak_rss_bytes": _common.peak_rss_bytes(), "stream_peak_rss_bytes": stream_peak,
         "load_s": load_s, "compile_s": max(first_call - (last10 or 0.0), 0.0), "cache_len": cache_len,

@@ -33,6 +33,7 @@ def test_xsv_runner_writes_the_run_schema(smoke_run):
     assert smoke_run["tokens_per_frame"] == 9                       # 2 x 2 patches + 5 special tokens
     assert smoke_run["max_tokens"] == 4 * 9                         # default budget: 4 frames' tokens
     assert all(t > 0 for t in smoke_run["latency_s"])
+    assert len(smoke_run["cpu_s"]) == 2 and smoke_run["last10_cpu_median_s"] > 0
     assert set(smoke_run["components_s"]) == set(_common.COMPONENTS), smoke_run["components_note"]
     assert smoke_run["peak_rss_bytes"] > 0
 
