@@ -95,11 +95,17 @@ def _ratio(a: Optional[float], b: Optional[float]) -> Optional[float]:
     return a / b if a is not None and b else None
 
 
+def _min10(run: dict) -> Optional[float]:
+    """Fastest of the last 10 frames: the least disturbed by other load on a shared machine."""
+    return min(run["latency_s"][-10:]) if run["latency_s"] else None
+
+
 def compare(ref: dict, ours: dict) -> dict:
     """Ratios reference / xsv_jax (> 1: xsv_jax is faster or smaller)."""
     return {
         "first10": _ratio(ref["first10_median_s"], ours["first10_median_s"]),
         "last10": _ratio(ref["last10_median_s"], ours["last10_median_s"]),
+        "last10_min": _ratio(_min10(ref), _min10(ours)),
         "last10_cpu": _ratio(ref.get("last10_cpu_median_s"), ours.get("last10_cpu_median_s")),
         "peak_rss": _ratio(ref["peak_rss_bytes"], ours["peak_rss_bytes"]),
         "stream_peak_rss": _ratio(ref["stream_peak_rss_bytes"], ours["stream_peak_rss_bytes"]),
@@ -119,22 +125,24 @@ def _num(x: Optional[float], fmt: str = ".3f") -> str:
 def format_table(result: dict) -> str:
     """One row per (policy, implementation) plus a ``ref/ours`` ratio row; seconds per frame.
 
-    ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other
+    ``min10``: the fastest of the last 10 frames. ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other
     load on the machine inflates much less than the wall-clock columns.
     """
     comps = "".join(f"{SHORT[k]:>8}" for k in _common.COMPONENTS)
-    head = f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'cpu10':>8}{'peak RSS':>10}{'stream RSS':>11}{comps}"
+    head = f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'peak RSS':>10}{'stream RSS':>11}{comps}"
     lines = [head, "-" * len(head)]
     for policy, entry in result["policies"].items():
         for impl in ("reference", "xsv_jax"):
             r = entry[impl]
             c = "".join(f"{_num(r['components_s'].get(k)):>8}" for k in _common.COMPONENTS)
             lines.append(f"{policy:<14}{impl:<10}{_num(r['first10_median_s']):>9}{_num(r['last10_median_s']):>9}"
+                         f"{_num(_min10(r)):>8}"
                          f"{_num(r.get('last10_cpu_median_s'), '.2f'):>8}"
                          f"{_gib(r['peak_rss_bytes']):>10}{_gib(r['stream_peak_rss_bytes']):>11}{c}")
         q = entry["ratio_ref_over_ours"]
         c = "".join(f"{_num(q['components'].get(k), '.2f'):>8}" for k in _common.COMPONENTS)
         lines.append(f"{policy:<14}{'ref/ours':<10}{_num(q['first10'], '.2f'):>9}{_num(q['last10'], '.2f'):>9}"
+                     f"{_num(q.get('last10_min'), '.2f'):>8}"
                      f"{_num(q.get('last10_cpu'), '.2f'):>8}"
                      f"{_num(q['peak_rss'], '.2f'):>10}{_num(q['stream_peak_rss'], '.2f'):>11}{c}")
     return "\n".join(lines)
