@@ -1,0 +1,92 @@
+"""``xsv-eval``: the paper's benchmarks, one command per table column.
+
+Usage::
+
+    xsv-eval {video-depth,mono-depth,pose,recon} --dataset NAME --root PATH
+             [--checkpoint CKPT] [--cache-policy POLICY] [--max-tokens T] [--align scale]
+             [--out DIR] [--oracle]
+
+Streams each sequence of the benchmark under ``--root`` (layouts in
+:mod:`xsv_jax.evaluation.datasets`) through the model with the chosen KV cache, one sequence
+in memory at a time, and writes under ``--out`` (default ``eval_results/<task>/<dataset>``)
+the reference's result file, ``per_sequence.json`` and ``table.md`` (see
+:mod:`xsv_jax.evaluation.runner`). Without ``--checkpoint`` a random tiny model runs (a smoke
+test of the pipeline, not a result). ``--oracle`` uses the ground truth as the prediction, which
+checks a data root: every metric comes out perfect.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Optional, Sequence
+
+from xsv_jax.cli import cache_config
+from xsv_jax.evaluation.datasets import BENCHMARKS
+from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
+from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
+from xsv_jax.policies import policy_names
+from xsv_jax.quant import QUANT_MODES
+
+PROG = "xsv-eval"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (see the module docstring)."""
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("task", choices=sorted(TASKS))
+    p.add_argument("--dataset", required=True, choices=sorted(BENCHMARKS))
+    p.add_argument("--root", required=True, help="the benchmark's data folder")
+    p.add_argument("--out", help="output folder (default eval_results/<task>/<dataset>)")
+    p.add_argument("--checkpoint", help="converted directory or .pth / .safetensors (default: random tiny model)")
+    p.add_argument("--config", help="architecture JSON for a random model")
+    p.add_argument("--align", default="scale", choices=ALIGNMENTS, help="video-depth alignment (default scale)")
+    p.add_argument("--size", type=int, default=518, help="long side of the eval images (default 518)")
+    p.add_argument("--max-sequences", type=int, help="evaluate only the first n sequences")
+    p.add_argument("--oracle", action="store_true", help="the ground truth as the prediction (checks a data root)")
+    p.add_argument("--method", help="row name in table.md (default: the cache policy)")
+    g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
+    g.add_argument("--cache-policy", default="xstream", choices=policy_names())
+    g.add_argument("--max-tokens", type=int, default=2048)
+    g.add_argument("--pool-size", type=int, default=16)
+    g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"))
+    p.add_argument("--seed", type=int, default=0, help="random weights")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run one benchmark; print the mean metrics as JSON. Exit 2 on a usage or data error."""
+    args = build_parser().parse_args(argv)
+    if args.size <= 0 or args.size % 14:
+        print(f"{PROG}: error: --size must be a positive multiple of 14, got {args.size}", file=sys.stderr)
+        return 2
+    if args.oracle:
+        predict, method = oracle_predictor, "ground truth"
+    else:
+        from xsv_jax.cli.stream import UsageError, load_model
+
+        try:
+            params, config, _ = load_model(args.checkpoint, args.config, args.seed)
+        except UsageError as err:
+            print(f"{PROG}: error: {err}", file=sys.stderr)
+            return 2
+        cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant)
+        predict, method = model_predictor(params, config, cache), args.cache_policy
+    out = pathlib.Path(args.out or pathlib.Path("eval_results") / args.task / args.dataset)
+    try:
+        result = run_benchmark(args.task, args.dataset, args.root, out, predict, align=args.align,
+                               method=args.method or method, long_side=args.size,
+                               progress=not args.no_progress, max_sequences=args.max_sequences)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(result["mean"], indent=1, ensure_ascii=False))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
