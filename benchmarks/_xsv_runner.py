@@ -41,7 +41,7 @@ def policy_cache(policy: str, max_tokens: int, pool_size: int):
     return xsv_jax.CacheConfig(max_tokens=max_tokens, pool_size=pool_size, **settings[policy])
 
 
-def component_fns(params, config, cache, state, frame, max_frames):
+def component_fns(params, config, cache, state, frame):
     """Component name -> a zero-argument callable running that piece of one streaming step.
 
     This is the one place that reaches into xsv_jax's internals (module and function names
@@ -51,14 +51,15 @@ def component_fns(params, config, cache, state, frame, max_frames):
     import jax
     import jax.numpy as jnp
 
-    from xsv_jax import stream
     from xsv_jax.aggregator import aggregator_block, embed_frames, frame_positions, layers_needed
     from xsv_jax.heads.camera import camera_stream
+    from xsv_jax.layers import apply_block, layer_names
     from xsv_jax.model import dense_heads
 
     b, h, w, _ = frame.shape
-    lay = stream._layout(config, cache, (h, w), max_frames)
-    block = aggregator_block(config.aggregator)
+    agg = config.aggregator
+    n = config.tokens_per_frame((h, w))
+    block = aggregator_block(agg)
     pos = jnp.asarray(frame_positions(config, (h, w)))
     kv = state.global_kv
 
@@ -68,34 +69,31 @@ def component_fns(params, config, cache, state, frame, max_frames):
 
     @jax.jit
     def frame_blocks(p, x):
-        def body(x, lp):
-            return block.apply({"params": lp}, x, pos)[0], None
-        return jax.lax.scan(body, x, p)[0]
+        for name in layer_names("frame_blocks", agg.depth):
+            x, _ = apply_block(block, p[name], x, pos)
+        return x
 
-    new_ids = None
-    if kv.ids is not None:
-        new_ids = jnp.broadcast_to(state.frame * lay.n + jnp.arange(lay.n, dtype=jnp.int32), (b, lay.n))
+    ids = None
+    if kv[0].ids is not None:
+        ids = jnp.broadcast_to(state.frame * n + jnp.arange(n, dtype=jnp.int32), (b, n))
 
     @jax.jit
     def global_blocks(p, x, kv):
-        step = stream._global_step(cache, lay.global_cap, kv.length, new_ids)
-
-        def body(x, xs):
-            lp, lk, lv, lids = xs
-            return step(lambda *a, **k: block.apply({"params": lp}, *a, **k), x, pos, (lk, lv, lids))
-        return jax.lax.scan(body, x, (p, kv.k, kv.v, kv.ids))
+        kv = list(kv)
+        for i, name in enumerate(layer_names("global_blocks", agg.depth)):
+            x, kv[i] = apply_block(block, p[name], x, pos, None, kv[i], ids)
+        return x, tuple(kv)
 
     both = jnp.concatenate([tokens, tokens], axis=-1)                    # [B, 1, N, 2C]
     inter = {i: both for i in layers_needed(config)}
-    camera = jax.jit(lambda p, t, ckv, f: camera_stream(p, t, config.camera_head, ckv, cache,
-                                                        lay.camera_cap, f))
+    camera = jax.jit(lambda p, t, ckv, f: camera_stream(p, t, config.camera_head, ckv, f))
     depth_cfg, point_cfg = config.replace(point_head=None), config.replace(depth_head=None)
     depth = jax.jit(lambda p, i: dense_heads(p, i, depth_cfg, (h, w)))
     point = jax.jit(lambda p, i: dense_heads(p, i, point_cfg, (h, w)))
     return {
         "patch_embed": lambda: embed(params["aggregator"], frame),
-        "frame_blocks": lambda: frame_blocks(params["aggregator"]["frame_blocks"], x),
-        "global_blocks": lambda: global_blocks(params["aggregator"]["global_blocks"], x, kv),
+        "frame_blocks": lambda: frame_blocks(params["aggregator"], x),
+        "global_blocks": lambda: global_blocks(params["aggregator"], x, kv),
         "camera_head": lambda: camera(params["camera_head"], both[:, :, 0], state.camera_kv, state.frame),
         "depth_head": lambda: depth({"depth_head": params["depth_head"]}, inter),
         "point_head": lambda: point({"point_head": params["point_head"]}, inter),
@@ -127,11 +125,10 @@ def _load(args):
     import xsv_jax
 
     if args.tiny:
-        from xsv_jax.cli import random_params, tiny_config
         from xsv_jax.scene import synthetic_scene
 
-        config = tiny_config()
-        params = random_params(config, 0)
+        config = xsv_jax.ModelConfig.tiny()
+        params = xsv_jax.random_params(config, 0)
         video = synthetic_scene(args.frames_count, tuple(args.size), seed=0)["images"]
         return params, config, video
     params, config = xsv_jax.load_pretrained(args.weights, skip=("track_head",))
@@ -165,8 +162,9 @@ def run(args) -> dict:
 
     _common.reset_peak_rss()
     state, prev, latency, cpu = fresh(), None, [], []
-    for frame in frames:
-        prev = state
+    for i, frame in enumerate(frames):
+        if i == len(frames) - 1:      # stream_step donates its state: keep a copy for the components
+            prev = jax.tree.map(lambda a: a.copy(), state)
         t0, c0 = time.perf_counter(), time.process_time()
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         jax.block_until_ready(out)
@@ -178,7 +176,7 @@ def run(args) -> dict:
     components, errors = {}, []
     if not args.no_components:
         try:
-            fns = component_fns(params, config, cache, prev, frames[-1], max_frames)
+            fns = component_fns(params, config, cache, prev, frames[-1])
         except Exception as err:
             fns, errors = {}, [f"setup: {type(err).__name__}: {err}"]
         components, more = time_components(fns)
