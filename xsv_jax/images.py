@@ -46,6 +46,7 @@ __all__ = [
     "list_image_files",
     "load_and_preprocess_images",
     "preprocess_array",
+    "iter_video_frames",
     "read_video_frames",
     "validate_video",
 ]
@@ -366,6 +367,55 @@ def _video_backend(path: pathlib.Path):
         f"(e.g. `ffmpeg -i {path.name} frames/%05d.png`) and call load_and_preprocess_images "
         f"on the folder; animated GIF/WebP/PNG files are read with PIL."
     )
+
+
+def iter_video_frames(
+    path: PathLike, mode: str = "crop", target: int = 518, start: int = 0, stride: int = 1
+) -> Iterable[tuple[int, np.ndarray]]:
+    """Decode and preprocess a video file lazily, one frame at a time.
+
+    Uses the decoder ``read_video_frames`` picks and the same preprocessing, so frame ``i``
+    equals ``read_video_frames(...)[i]`` (for frames of the same shape), but nothing is held.
+
+    Args:
+        path: the video file (or animated image).
+        mode, target: as in ``load_and_preprocess_images``.
+        start: index of the first decoded frame to keep (>= 0).
+        stride: then every ``stride``-th frame (>= 1).
+
+    Yields:
+        ``(index, frame)``: the frame's index in the file and [H, W, 3] float32 in [0, 1].
+
+    Raises:
+        FileNotFoundError, IsADirectoryError, ImportError: as ``read_video_frames``, before the
+            first frame.
+        ValueError: a frame cannot be decoded (the message names its index); the frames
+            before it have been yielded.
+    """
+    _check_options(mode, target)
+    if stride < 1 or start < 0:
+        raise ValueError(f"stride must be >= 1 and start >= 0, got stride={stride}, start={start}")
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"video file not found: {path}")
+    if path.is_dir():
+        raise IsADirectoryError(
+            f"{path} is a directory; use load_and_preprocess_images for a folder of frames"
+        )
+    frames = iter(_video_backend(path)(path))
+    index = 0
+    while True:
+        try:
+            frame = next(frames)
+        except StopIteration:
+            return
+        except ImportError:
+            raise
+        except Exception as err:  # noqa: BLE001 - decoders raise anything on corrupt data
+            raise ValueError(f"{path.name}: cannot decode frame {index}: {_first_line(err)}") from err
+        if index >= start and (index - start) % stride == 0:
+            yield index, _preprocess_pil(frame, mode, target, f"{path.name} frame {index}")
+        index += 1
 
 
 def read_video_frames(

@@ -13,7 +13,9 @@ floor lies at y = +1.5.
 
 The camera path is fixed (it does not depend on the seed): the camera slides right and
 forward, rises slightly in the middle, and yaws toward the room centre, with small smooth
-pitch and roll. The seed changes colours, textures and small offsets of the objects.
+pitch and roll. ``synthetic_scene`` runs the path once over its frames; ``scene_frames``
+renders an endless stream, one frame at a time, on which the camera runs the path in
+``span`` frames, then back, and so on. The seed changes colours, textures and small offsets of the objects.
 Shading is Lambertian with a fixed light, so the images are consistent across views.
 """
 
@@ -21,7 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["synthetic_scene", "camera_path", "scene_intrinsic"]
+__all__ = ["synthetic_scene", "scene_frames", "scene_frame", "camera_pose", "camera_path", "scene_intrinsic",
+           "DEFAULT_SPAN"]
 
 _PATCH = 14
 _ROOM_LO = np.array([-4.0, -2.5, -3.0])  # x (left), y (ceiling), z (behind the start)
@@ -29,6 +32,8 @@ _ROOM_HI = np.array([4.0, 1.5, 10.0])  # x (right), y (floor), z (back wall)
 _LIGHT = np.array([0.35, -0.8, -0.45]) / np.linalg.norm([0.35, -0.8, -0.45])
 _NUM_MATERIALS = 6 + 2 + 1  # room faces (-x, +x, -y, +y, -z, +z), two boxes, one sphere
 _FOV_W_DEG = 60.0
+#: Frames of one pass along the path in ``scene_frames`` (an endless stream).
+DEFAULT_SPAN = 64
 
 
 # ----------------------------------------------------------------------------- cameras
@@ -52,24 +57,45 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def camera_path(num_frames: int) -> np.ndarray:
+def _path_phase(index: int, span: int) -> float:
+    """Position along the path, in [0, 1], of frame ``index`` for a path of ``span`` frames.
+
+    Past the end the camera turns back (a triangle wave), so the path goes on forever and the
+    first ``span`` frames are the same whatever the number of frames.
+    """
+    if span <= 1:
+        return 0.0
+    lap, rest = divmod(index, span - 1)
+    s = rest / (span - 1)
+    return 1.0 - s if lap % 2 else s
+
+
+def camera_pose(index: int, span: int) -> np.ndarray:
+    """Camera-from-world extrinsic ``[R | t]`` [3, 4] float64 of frame ``index`` (>= 0).
+
+    The camera runs along the path in ``span`` frames, then back, and so on.
+    """
+    s = _path_phase(index, span)
+    center = np.array([0.9 * s, -0.25 * np.sin(np.pi * s), 0.8 * s])
+    yaw, pitch, roll = -0.2 * s, 0.06 * np.sin(np.pi * s), 0.03 * np.sin(2 * np.pi * s)
+    cam_to_world = _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll)
+    rot = cam_to_world.T
+    return np.concatenate([rot, (-rot @ center)[:, None]], axis=1)
+
+
+def camera_path(num_frames: int, span: int | None = None) -> np.ndarray:
     """The scene's smooth camera path as camera-from-world extrinsics.
 
     Args:
         num_frames: S >= 1.
+        span: frames for one pass along the path (default S: the whole path once); with a
+            smaller span the camera goes back and forth.
 
     Returns:
         [S, 3, 4] float64 ``[R | t]``; frame 0 is ``[I | 0]``.
     """
-    extrinsics = []
-    for i in range(num_frames):
-        s = i / max(num_frames - 1, 1)
-        center = np.array([0.9 * s, -0.25 * np.sin(np.pi * s), 0.8 * s])
-        yaw, pitch, roll = -0.2 * s, 0.06 * np.sin(np.pi * s), 0.03 * np.sin(2 * np.pi * s)
-        cam_to_world = _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll)
-        rot = cam_to_world.T
-        extrinsics.append(np.concatenate([rot, (-rot @ center)[:, None]], axis=1))
-    return np.stack(extrinsics)
+    span = num_frames if span is None else span
+    return np.stack([camera_pose(i, span) for i in range(num_frames)])
 
 
 def scene_intrinsic(image_hw: tuple[int, int]) -> np.ndarray:
@@ -231,35 +257,21 @@ def _shade(points, material, axis, direction, objects, rng) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
-def synthetic_scene(num_frames: int = 8, image_hw: tuple[int, int] = (168, 224), seed: int = 0):
-    """Render the built-in synthetic scene with exact ground truth.
-
-    Args:
-        num_frames: S >= 1.
-        image_hw: (H, W), both positive multiples of 14.
-        seed: changes colours, textures and small object offsets (the camera path is fixed).
-
-    Returns:
-        dict with
-          ``images``    [S, H, W, 3] float32 in [0, 1],
-          ``depth``     [S, H, W] float32 camera z-depth (> 0 everywhere: the room is closed),
-          ``extrinsic`` [S, 3, 4] float32 camera-from-world (frame 0 = ``[I | 0]``),
-          ``intrinsic`` [S, 3, 3] float32 (principal point (W/2, H/2)),
-          ``points``    [S, H, W, 3] float32 world points of every pixel, equal to
-          ``unproject_depth_map_to_point_map(depth, extrinsic, intrinsic)`` up to float32
-          rounding.
-    """
+def _check_hw(image_hw) -> tuple[int, int]:
     height, width = (int(v) for v in image_hw)
     if height <= 0 or width <= 0 or height % _PATCH or width % _PATCH:
         raise ValueError(
             f"image_hw must be positive multiples of {_PATCH}, got {tuple(image_hw)}"
         )
-    if num_frames < 1:
-        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    return height, width
+
+
+def _render(extrinsic: np.ndarray, image_hw: tuple[int, int], seed: int) -> dict:
+    """Ray-cast the scene from cameras ``extrinsic`` [S, 3, 4]; see ``synthetic_scene``."""
+    height, width = image_hw
+    num_frames = len(extrinsic)
     rng = np.random.default_rng(seed)
     objects = _objects(rng)
-
-    extrinsic = camera_path(num_frames)
     intrinsic = scene_intrinsic((height, width))
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
     dir_cam = np.stack(
@@ -283,3 +295,64 @@ def synthetic_scene(num_frames: int = 8, image_hw: tuple[int, int] = (168, 224),
         "intrinsic": np.broadcast_to(intrinsic, (num_frames, 3, 3)).astype(np.float32),
         "points": points.reshape(shape + (3,)).astype(np.float32),
     }
+
+
+def synthetic_scene(num_frames: int = 8, image_hw: tuple[int, int] = (168, 224), seed: int = 0):
+    """Render the built-in synthetic scene with exact ground truth.
+
+    Args:
+        num_frames: S >= 1.
+        image_hw: (H, W), both positive multiples of 14.
+        seed: changes colours, textures and small object offsets (the camera path is fixed).
+
+    Returns:
+        dict with
+          ``images``    [S, H, W, 3] float32 in [0, 1],
+          ``depth``     [S, H, W] float32 camera z-depth (> 0 everywhere: the room is closed),
+          ``extrinsic`` [S, 3, 4] float32 camera-from-world (frame 0 = ``[I | 0]``),
+          ``intrinsic`` [S, 3, 3] float32 (principal point (W/2, H/2)),
+          ``points``    [S, H, W, 3] float32 world points of every pixel, equal to
+          ``unproject_depth_map_to_point_map(depth, extrinsic, intrinsic)`` up to float32
+          rounding.
+    """
+    height, width = _check_hw(image_hw)
+    if num_frames < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    return _render(camera_path(num_frames), (height, width), seed)
+
+
+def scene_frames(image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: int = DEFAULT_SPAN,
+                 start: int = 0, stride: int = 1):
+    """The synthetic scene as an endless stream, rendered one frame at a time.
+
+    The camera runs along the path of ``synthetic_scene`` in ``span`` frames, then back, and so
+    on, so any number of frames can be drawn in constant memory. Frame ``i`` equals frame ``i``
+    of ``_render(camera_path(n, span))`` for any ``n > i``.
+
+    Args:
+        image_hw: (H, W), both positive multiples of 14.
+        seed: as in ``synthetic_scene``.
+        span: frames of one pass along the path (>= 1).
+        start: index of the first frame.
+        stride: step between the frames drawn (>= 1); the skipped ones are not rendered.
+
+    Yields:
+        ``(index, frame)``: ``frame`` holds the keys of ``synthetic_scene`` for one frame,
+        without the frame axis (``images`` [H, W, 3], ``depth`` [H, W], ``extrinsic`` [3, 4],
+        ``intrinsic`` [3, 3], ``points`` [H, W, 3]).
+    """
+    _check_hw(image_hw)
+    if span < 1 or start < 0 or stride < 1:
+        raise ValueError(f"span and stride must be >= 1 and start >= 0, got span={span}, "
+                         f"stride={stride}, start={start}")
+    index = start
+    while True:
+        yield index, scene_frame(index, image_hw, seed, span)
+        index += stride
+
+
+def scene_frame(index: int, image_hw: tuple[int, int] = (168, 224), seed: int = 0,
+                span: int = DEFAULT_SPAN) -> dict:
+    """Frame ``index`` of ``scene_frames(image_hw, seed, span)`` (keys without the frame axis)."""
+    frame = _render(camera_pose(index, span)[None], _check_hw(image_hw), seed)
+    return {k: v[0] for k, v in frame.items()}

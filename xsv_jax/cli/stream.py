@@ -1,28 +1,42 @@
-"""``xsv-stream``: stream a folder of images or a video through the model, frame by frame.
+"""``xsv-stream``: stream a folder of images, a video, a camera or the built-in scene through the
+model, frame by frame, with host memory that does not grow with the number of frames.
 
 Usage::
 
-    xsv-stream [INPUT] [--out DIR] [--checkpoint PATH] [--cache-policy xstream] ...
+    xsv-stream [INPUT | --camera N] [--out DIR] [--checkpoint PATH] [--max-frames N] ...
 
-INPUT is a folder of images (sorted by name), an image, or a video / animated image. Without
-INPUT the built-in synthetic scene is streamed. Without ``--checkpoint`` a small built-in
-model with random weights is used (its geometry is meaningless; the run shows the pipeline,
-the latency and the cache). Writes into DIR (default ``./xsv_out``):
+INPUT is a folder of images (sorted by name), an image, or a video / animated image; with
+``--camera N`` the frames come from capture device N; without either, the built-in synthetic
+scene is streamed (its camera path goes on for as many frames as asked). Without
+``--checkpoint`` a small built-in model with random weights is used (its geometry is
+meaningless; the run shows the pipeline, the latency and the cache).
 
-* ``predictions.npz``: ``images [S,H,W,3]``, ``pose_enc [S,9]``, ``extrinsic [S,3,4]``,
-  ``intrinsic [S,3,3]``, ``depth [S,H,W,1]``, ``depth_conf [S,H,W]``, ``world_points [S,H,W,3]``,
-  ``world_points_conf [S,H,W]``, ``cache_len [S]``, ``latency_ms [S]``;
-* ``points.ply``: the confidence-filtered coloured point cloud (binary little endian);
+Frames are read and preprocessed one at a time and every output is written as it comes, into
+DIR (default ``./xsv_out``):
+
+* ``frames/``: the chunked store (``xsv_jax.io.store``): ``manifest.json`` and one
+  ``chunk_NNNNNN.npz`` per ``--chunk-frames`` frames holding ``frame_index``, ``images``
+  (uint8), ``pose_enc``, ``extrinsic``, ``intrinsic``, ``depth``, ``depth_conf``,
+  ``world_points``, ``world_points_conf``, ``cache_len``, ``latency_ms``, ``frame_valid``;
+* ``trajectory.txt``: camera-to-world poses in the TUM format, a line per frame;
+* ``points.ply``: the confidence-filtered coloured point cloud, built from the store at the end;
+* ``scene.glb``, ``colmap/``: with ``--export glb,colmap``;
 * ``summary.json``: the run's settings, timings, cache memory and outputs.
 
-Errors a user can cause (missing input, empty folder, unreadable image, bad checkpoint, bad
-settings) print one line on stderr and exit with code 2.
+Errors a user can cause (missing input, empty folder, unreadable input, bad checkpoint, bad
+settings, an output directory that cannot be written) print one line on stderr and exit with
+code 2. An image of a folder that cannot be read is skipped with a warning; a video or camera
+whose next frame cannot be decoded ends the stream there with a warning, and the run finishes
+normally with the frames before it. Ctrl-C stops the stream: the frames done so far are in the
+store (``manifest.json`` has ``"complete": false`` only while a run is writing), the point
+cloud and summary are written from them, and the exit code is 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 import time
@@ -31,20 +45,29 @@ from typing import Optional
 
 import numpy as np
 
-from xsv_jax.policies import policy_names
-from xsv_jax.quant import QUANT_MODES
 from xsv_jax.cli import cache_config
 from xsv_jax.config import ModelConfig
+from xsv_jax.io import pointcloud
+from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
+from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames
+from xsv_jax.io.trajectory import tum_lines
 from xsv_jax.model import random_params
+from xsv_jax.policies import policy_names
+from xsv_jax.quant import QUANT_MODES
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
 PROG = "xsv-stream"
 DEFAULT_SIZE_CHECKPOINT = 518
 DEFAULT_SIZE_DEMO = 112
 DEFAULT_SCENE_FRAMES = 8
+GROUND_TRUTH_FRAMES = 64
+EXPORTS = ("ply", "glb", "colmap")
 OUTPUT_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 RANDOM_WARNING = ("WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
                   "cameras are meaningless (this run shows the pipeline, the latency and the cache).")
+
+point_cloud = pointcloud.point_cloud
+write_ply = pointcloud.write_ply
 
 
 class UsageError(Exception):
@@ -57,21 +80,24 @@ class UsageError(Exception):
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``xsv-stream``."""
     p = argparse.ArgumentParser(prog=PROG, description=(
-        "Stream images or a video through StreamVGGT with XStreamVGGT's bounded KV cache; write "
-        "per-frame predictions (.npz), a point cloud (.ply) and summary.json."))
+        "Stream images, a video or a camera through StreamVGGT with XStreamVGGT's bounded KV cache; "
+        "write per-frame predictions (a chunked .npz store), the trajectory, a point cloud and summary.json."))
     p.add_argument("input", nargs="?", help="folder of images, an image, or a video file "
                    "(default: the built-in synthetic scene)")
+    p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
     p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out)")
     p.add_argument("--checkpoint", help="converted directory (xsv-convert) or a .pth / .safetensors checkpoint")
     p.add_argument("--config", help="architecture JSON (ModelConfig or reference schema); without "
                    "--checkpoint: a random model of that architecture")
     p.add_argument("--size", type=int, help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} "
                    f"with a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)")
-    p.add_argument("--frames", type=int, help=f"use at most this many frames (synthetic scene: "
-                   f"default {DEFAULT_SCENE_FRAMES})")
-    p.add_argument("--stride", type=int, default=1, help="keep every n-th frame of a folder or video")
-    p.add_argument("--no-frame-cap", action="store_true", help="without --frames, read every frame of a "
+    p.add_argument("--max-frames", "--frames", dest="max_frames", type=int, help="stream at most this many "
+                   f"frames (synthetic scene: default {DEFAULT_SCENE_FRAMES}; camera: until Ctrl-C)")
+    p.add_argument("--start", type=int, default=0, help="skip the source's first frames")
+    p.add_argument("--stride", type=int, default=1, help="keep every n-th frame")
+    p.add_argument("--no-frame-cap", action="store_true", help="without --max-frames, read every frame of a "
                    "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)")
+    p.add_argument("--chunk-frames", type=int, default=16, help="frames per .npz chunk of the store (default 16)")
     g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
     g.add_argument("--cache-policy", default="xstream", choices=policy_names())
     g.add_argument("--max-tokens", type=int, default=2048, help="token budget per cached attention")
@@ -80,16 +106,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cache quantization (auto: KCVT for xstream, none otherwise)")
     g.add_argument("--bits", type=int, default=4, choices=(2, 4))
     g.add_argument("--group-size", type=int, default=64)
-    o = p.add_argument_group("point cloud")
+    o = p.add_argument_group("point cloud and exports")
     o.add_argument("--conf-percentile", type=float, default=50.0,
                    help="keep points whose world_points_conf is at or above this percentile (default 50)")
     o.add_argument("--max-points", type=int, default=1_000_000, help="subsample to at most this many (0: all)")
+    o.add_argument("--voxel-size", type=float, default=0.0,
+                   help="average the kept points per voxel of this side first (default 0: off)")
+    o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply)")
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
-# ----------------------------------------------------------------------------- model and input
+# ----------------------------------------------------------------------------- model and output
 
 
 def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0):
@@ -116,89 +145,32 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     return random_params(config, seed), config, info
 
 
-def scene_hw(width: int) -> tuple[int, int]:
-    """(H, W) of the synthetic scene at target width ``width`` (4:3, multiples of 14)."""
-    return max(14, int(round(width * 0.75 / 14)) * 14), width
+def check_out_dir(path: pathlib.Path) -> None:
+    """Raises UsageError unless ``path`` is, or can be created as, a writable directory."""
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UsageError(f"output directory {path} cannot be created: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UsageError(f"output directory {path} is not writable ({probe})")
 
 
-def load_input(path: Optional[str], size: int, frames: Optional[int], stride: int,
-               frame_cap: bool = True):
-    """``(images [S,H,W,3], source info, ground truth or None)``.
-
-    Without ``frames`` a folder or video gives at most ``xsv_jax.images.DEFAULT_FRAME_CAP``
-    frames (with a warning) unless ``frame_cap`` is False.
-    """
-    from xsv_jax import images as image_utils
-
-    if size <= 0 or size % 14:
-        raise UsageError(f"--size must be a positive multiple of 14 (the patch size), got {size}")
-    if stride < 1 or (frames is not None and frames < 1):
-        raise UsageError("--stride and --frames must be >= 1")
-    cap = image_utils.DEFAULT_FRAME_CAP if frame_cap else None
-    if path is None:
-        from xsv_jax.scene import synthetic_scene
-
-        scene = synthetic_scene(num_frames=frames or DEFAULT_SCENE_FRAMES, image_hw=scene_hw(size))
-        return scene["images"], {"kind": "synthetic_scene", "path": None}, scene
-    src = pathlib.Path(path)
-    if not src.exists():
-        raise UsageError(f"input not found: {src}")
-    if src.is_dir():
-        files = image_utils.list_image_files(src)[::stride]
-        if frames is None and cap is not None and len(files) > cap:
-            warnings.warn(f"{src} has {len(files)} frames; using the first {cap} "
-                          f"(--frames N or --no-frame-cap to change)", stacklevel=2)
-            files = files[:cap]
-        files = files[:frames]
-        return image_utils.load_and_preprocess_images(files, mode="crop", target=size), \
-            {"kind": "image_folder", "path": str(src), "files": [f.name for f in files]}, None
-    suffix = src.suffix.lower()
-    if suffix in image_utils.IMAGE_EXTENSIONS and suffix not in (".png", ".webp", ".tif", ".tiff"):
-        return image_utils.load_and_preprocess_images([src], mode="crop", target=size), \
-            {"kind": "image", "path": str(src)}, None
-    video = image_utils.read_video_frames(src, mode="crop", target=size, stride=stride, max_frames=frames,
-                                          frame_cap=cap)
-    return video, {"kind": "video", "path": str(src)}, None
+def parse_exports(text: str) -> tuple:
+    """``--export`` as a tuple of names from ``EXPORTS``."""
+    names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in EXPORTS]
+    if bad:
+        raise UsageError(f"--export: unknown {', '.join(bad)} (choose from {', '.join(EXPORTS)})")
+    return names
 
 
-# ----------------------------------------------------------------------------- streaming
-
-
-def stream_frames(params, config, cache, images: np.ndarray, *, progress: bool = True):
-    """Streams ``images`` [S,H,W,3] one ``stream_step`` at a time.
-
-    Returns ``(outputs, latency_ms [S], state)``; ``outputs`` holds numpy ``pose_enc [S,9]``,
-    ``depth``, ``depth_conf``, ``world_points``, ``world_points_conf`` and ``cache_len [S]``.
-    The first latency includes the one-off jit compile.
-    """
-    import jax
-    from tqdm import tqdm
-
-    import xsv_jax
-
-    s, h, w, _ = images.shape
-    state = xsv_jax.init_state(config, cache, image_hw=(h, w),
-                               max_frames=s if cache.policy == "unbounded" else None)
-    rows = {k: [] for k in OUTPUT_KEYS + ("cache_len",)}
-    latency = []
-    bar = tqdm(total=s, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
-    for i in range(s):
-        t0 = time.perf_counter()
-        state, out = xsv_jax.stream_step(params, state, images[i], config=config, cache=cache)
-        out = jax.block_until_ready(out)
-        latency.append(1e3 * (time.perf_counter() - t0))
-        out = jax.device_get(out)
-        for k in OUTPUT_KEYS:
-            rows[k].append(np.asarray(out[k])[0])
-        rows["cache_len"].append(int(out["cache_len"]))
-        used = cache_bytes_in_use(state)["total"]
-        bar.set_postfix_str(f"{latency[-1]:.0f} ms{' (compile)' if i == 0 else ''}, cache "
-                            f"{rows['cache_len'][-1]} tok / {format_bytes(used)}")
-        bar.update(1)
-    bar.close()
-    outputs = {k: np.stack(v) for k, v in rows.items() if k != "cache_len"}
-    outputs["cache_len"] = np.asarray(rows["cache_len"], np.int32)
-    return outputs, np.asarray(latency), state
+def check_percentile(percentile: float) -> None:
+    """Raises UsageError unless ``0 <= percentile < 100`` (100 would keep no point)."""
+    if not 0.0 <= percentile < 100.0:
+        raise UsageError(f"--conf-percentile must be in [0, 100), got {percentile}")
 
 
 def cameras(pose_enc: np.ndarray, image_hw) -> tuple[np.ndarray, np.ndarray]:
@@ -219,55 +191,135 @@ def timing_summary(latency_ms: np.ndarray) -> dict:
         "compile_s_estimate": (first - steady) / 1e3 if rest.size else None,
         "steady_ms_mean": float(rest.mean()) if rest.size else None,
         "steady_ms_median": steady if rest.size else None,
+        "steady_ms_p99": float(np.percentile(rest, 99)) if rest.size else None,
         "steady_fps": 1e3 / float(rest.mean()) if rest.size else None,
-        "latency_ms": [round(float(x), 3) for x in latency_ms],
     }
 
 
-# ----------------------------------------------------------------------------- point cloud
+# ----------------------------------------------------------------------------- streaming
 
 
-def check_percentile(percentile: float) -> None:
-    """Raises UsageError unless ``0 <= percentile < 100`` (100 would keep no point)."""
-    if not 0.0 <= percentile < 100.0:
-        raise UsageError(f"--conf-percentile must be in [0, 100), got {percentile}")
+def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path, *, chunk_frames: int = 16,
+                    progress: bool = True, on_chunk=None) -> dict:
+    """Streams ``source`` one ``stream_step`` at a time, writing each frame's outputs as it comes.
 
+    Writes ``out_dir/frames`` (the store) and ``out_dir/trajectory.txt``; holds at most one
+    chunk of outputs. ``on_chunk(arrays)`` is called after each chunk is written. A
+    KeyboardInterrupt stops the stream after writing what is done.
 
-def point_cloud(points: np.ndarray, conf: np.ndarray, images: np.ndarray, percentile: float,
-                max_points: int = 0, seed: int = 0):
-    """Confidence-filtered points and colours.
-
-    Keeps finite points whose confidence is at or above the ``percentile``-th percentile of
-    ``conf`` and subsamples to ``max_points`` (0: no limit). Returns ``(xyz [M,3] float32,
-    rgb [M,3] uint8, threshold)``.
+    Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last"}``.
+    The first latency includes the one-off jit compile.
     """
-    check_percentile(percentile)
-    xyz = points.reshape(-1, 3)
-    c = conf.reshape(-1)
-    ok = np.isfinite(xyz).all(axis=1) & np.isfinite(c)
-    threshold = float(np.percentile(c[ok], percentile)) if ok.any() else float("nan")
-    keep = np.flatnonzero(ok & (c >= threshold))
-    if max_points and keep.size > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(keep, max_points, replace=False))
-    rgb = np.clip(np.round(images.reshape(-1, 3)[keep] * 255.0), 0, 255).astype(np.uint8)
-    return xyz[keep].astype(np.float32), rgb, threshold
+    import jax
+    from tqdm import tqdm
+
+    import xsv_jax
+
+    frames = iter(source.frames)
+    first = next(frames, None)  # decoding errors of the first frame reach the caller before any output
+    if first is None:
+        raise UsageError(f"no frames to stream from {source.path or source.kind}")
+    h, w = first.image.shape[:2]
+    unbounded = cache.policy == "unbounded"
+    if unbounded and source.length is None:
+        raise UsageError("--cache-policy unbounded grows with every frame: give --max-frames")
+    state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=source.length if unbounded else None)
+    try:
+        writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]})
+        trajectory = open(out_dir / "trajectory.txt", "w")
+    except OSError as err:
+        raise UsageError(f"cannot write to {out_dir}: {_one_line(err)}") from err
+    trajectory.write("# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = source frame index)\n")
+
+    def write_chunk(arrays):
+        if arrays is None:
+            return
+        trajectory.write(tum_lines(arrays["frame_index"], arrays["extrinsic"]))
+        trajectory.flush()
+        if on_chunk is not None:
+            on_chunk(arrays)
+
+    latency, interrupted, last_len = [], False, 0
+    bar = tqdm(total=source.length, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
+    pending = []  # rows of the chunk being filled, before their cameras are decoded
+    try:
+        frame = first
+        while frame is not None:
+            t0 = time.perf_counter()
+            state, out = xsv_jax.stream_step(params, state, frame.image, config=config, cache=cache)
+            out = jax.block_until_ready(out)
+            latency.append(1e3 * (time.perf_counter() - t0))
+            out = jax.device_get(out)
+            last_len = int(out["cache_len"])
+            row = {k: np.asarray(out[k])[0] for k in OUTPUT_KEYS}
+            row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
+                       cache_len=np.int32(last_len), latency_ms=np.float32(latency[-1]),
+                       frame_valid=np.bool_(np.asarray(out.get("frame_valid", True)).reshape(-1)[0]))
+            row["depth_conf"] = row["depth_conf"].reshape(h, w)
+            row["world_points_conf"] = row["world_points_conf"].reshape(h, w)
+            pending.append(row)
+            if len(pending) >= chunk_frames:
+                write_chunk(_write_rows(writer, pending, (h, w)))
+                pending = []
+            bar.set_postfix_str(f"{latency[-1]:.0f} ms{' (compile)' if len(latency) == 1 else ''}, cache "
+                                f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
+            bar.update(1)
+            frame = next(frames, None)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        write_chunk(_write_rows(writer, pending, (h, w)))
+        writer.close(interrupted=interrupted, skipped=list(source.skipped), stopped=source.stopped)
+        trajectory.close()
+    return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
+            "interrupted": interrupted, "cache_len_last": last_len}
 
 
-def write_ply(path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """Writes a binary little-endian PLY of ``x y z`` float and ``red green blue`` uchar vertices."""
-    vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    for i, name in enumerate("xyz"):
-        vertex[name] = xyz[:, i]
-    for i, name in enumerate(("red", "green", "blue")):
-        vertex[name] = rgb[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment written by xsv-stream\n"
-              f"element vertex {len(xyz)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(vertex.tobytes())
+def _write_rows(writer: ChunkWriter, rows: list, image_hw) -> Optional[dict]:
+    """Adds the cameras to ``rows`` and writes them as one chunk; returns its arrays."""
+    if not rows:
+        return None
+    extr, intr = cameras(np.stack([r["pose_enc"] for r in rows]), image_hw)
+    for r, e, k in zip(rows, extr, intr):
+        r["extrinsic"], r["intrinsic"] = e, k
+    return writer.write(rows)
+
+
+# ----------------------------------------------------------------------------- outputs from the store
+
+
+def store_cameras(store: pathlib.Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(frame_index [S], extrinsic [S,3,4], intrinsic [S,3,3])`` of every frame of a store."""
+    parts = [[], [], []]
+    for arrays in iter_chunks(store, ("frame_index", "extrinsic", "intrinsic")):
+        for part, key in zip(parts, ("frame_index", "extrinsic", "intrinsic")):
+            part.append(arrays[key])
+    if not parts[0]:
+        return np.zeros(0, np.int64), np.zeros((0, 3, 4), np.float32), np.zeros((0, 3, 3), np.float32)
+    return tuple(np.concatenate(p) for p in parts)
+
+
+def ground_truth_errors(store: pathlib.Path, frames: int, truth) -> dict:
+    """``compare_with_ground_truth`` on up to GROUND_TRUTH_FRAMES evenly spaced frames of the store."""
+    positions = np.unique(np.linspace(0, frames - 1, min(frames, GROUND_TRUTH_FRAMES)).round().astype(int))
+    pred = read_frames(store, positions, ("frame_index", "depth", "world_points", "extrinsic"))
+    gt = [truth(int(i)) for i in pred["frame_index"]]
+    scene = {k: np.stack([g[k] for g in gt]) for k in ("depth", "points", "extrinsic")}
+    # the scene's world frame is its path's start; the model's is the first streamed frame
+    errors = compare_with_ground_truth(pred, pred["extrinsic"], _rebase(scene, truth(int(pred["frame_index"][0]))))
+    errors["frames_compared"] = int(len(positions))
+    return errors
+
+
+def _rebase(scene: dict, first: dict) -> dict:
+    """Ground truth re-expressed in the frame of camera ``first`` (the model's world frame)."""
+    r0, t0 = first["extrinsic"][:, :3].astype(np.float64), first["extrinsic"][:, 3].astype(np.float64)
+    pts = np.einsum("ij,...j->...i", r0, scene["points"].astype(np.float64)) + t0
+    rot = scene["extrinsic"][:, :, :3].astype(np.float64) @ r0.T
+    t = scene["extrinsic"][:, :, 3].astype(np.float64) - np.einsum("sij,j->si", rot, t0)
+    return {"depth": scene["depth"], "points": pts.astype(np.float32),
+            "extrinsic": np.concatenate([rot, t[:, :, None]], -1).astype(np.float32)}
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -318,65 +370,112 @@ def _one_line(err: BaseException) -> str:
     return text[0] if text else type(err).__name__
 
 
+def _frame_names(store: pathlib.Path, kind: str, source_names: Optional[list], indices: np.ndarray) -> list:
+    """Image names for the COLMAP model: the folder's file names, else ``frame_NNNNNN.png``."""
+    if source_names is not None:
+        return [source_names[int(i)] for i in indices]
+    return [f"frame_{int(i):06d}.png" for i in indices]
+
+
+def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_files=None) -> dict:
+    """Point cloud and exports from the store in ``out_dir/frames``; returns their summary."""
+    store = out_dir / "frames"
+    xyz, rgb, threshold = pointcloud.store_point_cloud(store, args.conf_percentile, args.max_points,
+                                                       args.voxel_size, args.seed)
+    files = {"store": "frames/manifest.json", "trajectory": "trajectory.txt"}
+    if "ply" in exports:
+        pointcloud.write_ply(out_dir / "points.ply", xyz, rgb)
+        files["point_cloud"] = "points.ply"
+    if "glb" in exports or "colmap" in exports:
+        index, extr, intr = store_cameras(store)
+        if "glb" in exports:
+            from xsv_jax.io.export import write_glb
+
+            write_glb(out_dir / "scene.glb", xyz, rgb, extr, intr, image_hw)
+            files["glb"] = "scene.glb"
+        if "colmap" in exports:
+            from xsv_jax.io.export import write_colmap
+
+            write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(store, "", folder_files, index),
+                         xyz, rgb)
+            files["colmap"] = "colmap/"
+    cloud = {"points": int(len(xyz)), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
+             "max_points": args.max_points, "voxel_size": args.voxel_size}
+    return {"point_cloud": cloud, "files": files}
+
+
 def run(args: argparse.Namespace) -> dict:
     """Runs one ``xsv-stream`` invocation from parsed arguments; returns the summary."""
     import jax
 
     import xsv_jax
+    from xsv_jax import images as image_utils
 
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
     if args.max_points < 0:
         raise UsageError(f"--max-points must be >= 0 (0: all), got {args.max_points}")
+    if args.voxel_size < 0:
+        raise UsageError(f"--voxel-size must be >= 0 (0: off), got {args.voxel_size}")
+    if args.chunk_frames < 1:
+        raise UsageError(f"--chunk-frames must be >= 1, got {args.chunk_frames}")
+    exports = parse_exports(args.export)
+    if "glb" in exports:
+        try:
+            import trimesh  # noqa: F401, PLC0415
+        except ImportError as err:
+            raise UsageError("--export glb needs trimesh: pip install trimesh (the export extra)") from err
+    out_dir = pathlib.Path(args.out)
+    check_out_dir(out_dir)
     cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
-    images, source, scene = load_input(args.input, size, args.frames, args.stride,
-                                       frame_cap=not args.no_frame_cap)
-    s, h, w, _ = images.shape
-    print(f"{PROG}: {s} frames of {h}x{w} from {source['kind']}{' ' + source['path'] if source['path'] else ''}")
+    max_frames = args.max_frames
+    if args.input is None and args.camera is None and max_frames is None:
+        max_frames = DEFAULT_SCENE_FRAMES
+    source = open_source(args.input, size, camera=args.camera, start=args.start, stride=args.stride,
+                         max_frames=max_frames, frame_cap=None if args.no_frame_cap else image_utils.DEFAULT_FRAME_CAP)
+    folder_files = None
+    if source.kind == "image_folder":
+        folder_files = [p.name for p in image_utils.list_image_files(source.path)]
     params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
+    n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+    print(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
+          f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
     if model_info["random"]:
         print(RANDOM_WARNING)
-    n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-    print(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params), {config.tokens_per_frame((h, w))} "
-          f"tokens per frame; cache {cache.policy}, max_tokens {cache.max_tokens}, quant {cache.quant}")
+    print(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
+          f"{cache.max_tokens}, quant {cache.quant}")
 
-    outputs, latency, state = stream_frames(params, config, cache, images, progress=not args.no_progress)
-    extrinsic, intrinsic = cameras(outputs["pose_enc"], (h, w))
+    res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
+                          progress=not args.no_progress)
+    s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
+    if res["interrupted"]:
+        print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
     timings = timing_summary(latency)
-    print(f"first frame {timings['first_frame_s']:.2f} s (includes the jit compile)"
+    print(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame; first frame "
+          f"{timings['first_frame_s']:.2f} s (includes the jit compile)"
           + (f"; then {timings['steady_ms_mean']:.1f} ms per frame ({timings['steady_fps']:.1f} fps)"
              if timings["steady_ms_mean"] is not None else ""))
     print(xsv_jax.memory_summary(state))
     in_use = cache_bytes_in_use(state)
-    print(f"  in use after {s} frames: {format_bytes(in_use['total'])} ({int(outputs['cache_len'][-1])} "
+    print(f"  in use after {s} frames: {format_bytes(in_use['total'])} ({res['cache_len_last']} "
           f"global tokens per layer)")
-
-    out_dir = pathlib.Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    np.savez(out_dir / "predictions.npz", images=images.astype(np.float32), extrinsic=extrinsic,
-             intrinsic=intrinsic, latency_ms=latency.astype(np.float32), **outputs)
-    xyz, rgb, threshold = point_cloud(outputs["world_points"], outputs["world_points_conf"], images,
-                                      args.conf_percentile, args.max_points, args.seed)
-    write_ply(out_dir / "points.ply", xyz, rgb)
+    outputs = write_outputs(out_dir, exports, args, (h, w), folder_files)
     summary = {
-        "input": source, "frames": s, "image_hw": [h, w], "model": dict(model_info, num_params=n_params),
-        "tokens_per_frame": config.tokens_per_frame((h, w)),
+        "input": source.info(), "frames": s, "interrupted": res["interrupted"], "image_hw": [h, w],
+        "start": args.start, "stride": args.stride, "max_frames": max_frames,
+        "model": dict(model_info, num_params=n_params), "tokens_per_frame": config.tokens_per_frame((h, w)),
         "cache": {"policy": cache.policy, "max_tokens": cache.max_tokens, "pool_size": cache.pool_size,
                   "quant": cache.quant, "bits": cache.bits, "group_size": cache.group_size},
-        "timings": timings,
-        "cache_bytes_allocated": xsv_jax.cache_nbytes(state), "cache_bytes_in_use": in_use,
-        "cache_len": outputs["cache_len"].tolist(),
-        "point_cloud": {"points": int(len(xyz)), "conf_percentile": args.conf_percentile,
-                        "conf_threshold": threshold, "max_points": args.max_points},
-        "files": {"predictions": "predictions.npz", "point_cloud": "points.ply", "summary": "summary.json"},
+        "timings": timings, "cache_bytes_allocated": xsv_jax.cache_nbytes(state), "cache_bytes_in_use": in_use,
+        "cache_len_last": res["cache_len_last"], **outputs,
     }
-    if scene is not None and not model_info["random"]:
-        summary["ground_truth"] = compare_with_ground_truth(outputs, extrinsic, scene)
+    summary["files"]["summary"] = "summary.json"
+    if source.ground_truth is not None and not model_info["random"]:
+        summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
         print("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(f"wrote {out_dir / 'predictions.npz'}, {out_dir / 'points.ply'} ({len(xyz)} points), "
-          f"{out_dir / 'summary.json'}")
+    print(f"wrote {out_dir}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
     return summary
 
 
@@ -386,7 +485,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 
 def main(argv=None) -> int:
-    """Entry point of ``xsv-stream``; returns the exit code (0 ok, 2 user error)."""
+    """Entry point of ``xsv-stream``; returns the exit code (0 ok, 2 user error, 130 interrupted)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -395,14 +494,17 @@ def main(argv=None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
-            run(args)
+            summary = run(args)
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, ValueError, ImportError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    return 0
+    except KeyboardInterrupt:  # before the stream started, or while writing the final outputs
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    return 130 if summary["interrupted"] else 0
 
 
 if __name__ == "__main__":
