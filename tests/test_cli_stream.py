@@ -9,6 +9,9 @@ from PIL import Image
 
 from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
+from xsv_jax.io import open_source
+from xsv_jax.io.store import load_store, read_manifest
+from xsv_jax.io.trajectory import read_tum
 
 # All runs use 56 x 84 frames and the default cache, so the step compiles once per session.
 FRAMES, HW, SIZE = 3, (56, 84), "84"
@@ -26,37 +29,38 @@ def read_ply(path: pathlib.Path) -> np.ndarray:
     assert [p[1] for p in props] == ["x", "y", "z", "red", "green", "blue"]
     assert [p[0] for p in props] == ["float"] * 3 + ["uchar"] * 3
     dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    if fmt == "ascii":
-        rows = [tuple(line.split()) for line in data[end:].decode("ascii").splitlines() if line.strip()]
-        vertex = np.array([tuple(float(v) for v in r[:3]) + tuple(int(v) for v in r[3:]) for r in rows], dtype)
-    else:
-        assert fmt == "binary_little_endian"
-        vertex = np.frombuffer(data[end:], dtype=dtype)
+    assert fmt == "binary_little_endian"
+    vertex = np.frombuffer(data[end:], dtype=dtype)
     assert len(vertex) == count
     return vertex
 
 
 def check_outputs(out: pathlib.Path, frames: int, hw) -> dict:
+    """The store holds every frame with the right shapes; trajectory, PLY and summary agree."""
     h, w = hw
-    with np.load(out / "predictions.npz") as z:
-        arrays = {k: z[k] for k in z.files}
+    manifest = read_manifest(out / "frames")
+    assert manifest["complete"] and manifest["frames"] == frames
+    arrays = load_store(out / "frames")
     expected = {
         "images": (frames, h, w, 3), "pose_enc": (frames, 9), "extrinsic": (frames, 3, 4),
         "intrinsic": (frames, 3, 3), "depth": (frames, h, w, 1), "depth_conf": (frames, h, w),
         "world_points": (frames, h, w, 3), "world_points_conf": (frames, h, w), "cache_len": (frames,),
+        "frame_index": (frames,), "latency_ms": (frames,), "frame_valid": (frames,),
     }
     for key, shape in expected.items():
         assert arrays[key].shape == shape, key
+    assert arrays["images"].dtype == np.uint8 and arrays["frame_valid"].all()
     assert np.all(np.diff(arrays["cache_len"]) >= 0) and arrays["cache_len"][0] == 5 + (h // 14) * (w // 14)
+    stamps, extr = read_tum(out / "trajectory.txt")
+    np.testing.assert_array_equal(stamps, arrays["frame_index"])
+    np.testing.assert_allclose(extr, arrays["extrinsic"], atol=1e-4 * (1 + np.abs(arrays["extrinsic"]).max()))
     vertex = read_ply(out / "points.ply")
     assert len(vertex) > 0
     assert all(np.isfinite(vertex[c]).all() for c in "xyz")
-    for c in ("red", "green", "blue"):
-        assert vertex[c].dtype == np.uint8 and 0 <= vertex[c].min() <= vertex[c].max() <= 255
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == frames and summary["image_hw"] == [h, w]
+    assert summary["frames"] == frames and summary["image_hw"] == [h, w] and not summary["interrupted"]
     assert summary["point_cloud"]["points"] == len(vertex)
-    assert len(summary["timings"]["latency_ms"]) == frames and summary["timings"]["first_frame_s"] > 0
+    assert summary["timings"]["first_frame_s"] > 0
     assert summary["cache_bytes_allocated"]["total"] >= summary["cache_bytes_in_use"]["total"] > 0
     return {"arrays": arrays, "vertex": vertex, "summary": summary}
 
@@ -83,9 +87,9 @@ def test_image_folder(tmp_path):
     assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--max-points", "100", "--no-progress"]) == 0
     res = check_outputs(out, FRAMES, HW)
     assert len(res["vertex"]) == 100
-    assert res["summary"]["input"]["files"] == ["000.png", "001.png", "002.png"]
-    first = np.asarray(Image.open(folder / "000.png").resize((84, 56), Image.BICUBIC), np.float32) / 255
-    assert np.abs(res["arrays"]["images"][0] - first).max() < 1e-6
+    assert res["arrays"]["frame_index"].tolist() == [0, 1, 2]
+    first = np.asarray(Image.open(folder / "000.png").resize((84, 56), Image.BICUBIC))
+    np.testing.assert_array_equal(res["arrays"]["images"][0], first)
 
 
 def _frames_folder(folder: pathlib.Path, count: int) -> pathlib.Path:
@@ -126,27 +130,30 @@ def test_cache_input_and_point_cloud_options(tmp_path, extra, cache):
                      "--no-progress"] + extra) == 0
     res = check_outputs(out, FRAMES, HW)
     summary = res["summary"]
-    assert summary["input"]["files"] == ["000.png", "002.png", "004.png"]
+    assert res["arrays"]["frame_index"].tolist() == [0, 2, 4]
     assert summary["cache"] == dict(cache, max_tokens=58)
     assert res["arrays"]["cache_len"].tolist() == [29, 58, 58]  # 29 tokens a frame, budget 58
-    # the 90th percentile with no subsampling keeps about a tenth of the points
+    # the 90th percentile with no subsampling keeps a tenth of the points
     assert summary["point_cloud"]["max_points"] == 0
     assert 0.05 * FRAMES * HW[0] * HW[1] <= len(res["vertex"]) <= 0.15 * FRAMES * HW[0] * HW[1]
 
 
-def test_frame_cap(tmp_path, monkeypatch):
-    from xsv_jax import images
+def _count(src, **kw) -> int:
+    return sum(1 for _ in open_source(str(src), 84, **kw).frames)
 
+
+def test_frame_cap(tmp_path):
     folder = _frames_folder(tmp_path / "frames", 4)
     gif = tmp_path / "clip.gif"
     frames = [Image.open(f) for f in sorted(folder.iterdir())]
     frames[0].save(gif, save_all=True, append_images=frames[1:], duration=40, loop=0)
-    monkeypatch.setattr(images, "DEFAULT_FRAME_CAP", 2)
     for src in (folder, gif):
         with pytest.warns(UserWarning, match="first 2"):
-            assert cli.load_input(str(src), 84, None, 1)[0].shape[0] == 2
-        assert cli.load_input(str(src), 84, None, 1, frame_cap=False)[0].shape[0] == 4
-        assert cli.load_input(str(src), 84, 3, 1)[0].shape[0] == 3  # --frames overrides the cap
+            assert _count(src, frame_cap=2) == 2
+        assert _count(src) == 4
+        assert _count(src, frame_cap=2, max_frames=3) == 3  # --max-frames overrides the cap
+        got = [f.index for f in open_source(str(src), 84, start=1, stride=2).frames]
+        assert got == [1, 3]
 
 
 @pytest.mark.parametrize("mode", ["LA", "I;16"])
@@ -161,9 +168,9 @@ def test_single_file_loads_like_a_folder(tmp_path, mode):
     else:
         img = Image.fromarray(np.full((64, 96), 90 * 257, np.uint16))
     img.save(folder / "000.png")
-    single = cli.load_input(str(folder / "000.png"), 84, None, 1)[0]
-    np.testing.assert_array_equal(single, cli.load_input(str(folder), 84, None, 1)[0])
-    assert np.abs(single[0, :, -20:] - 90 / 255).max() < 1e-6
+    single = next(open_source(str(folder / "000.png"), 84).frames).image
+    np.testing.assert_array_equal(single, next(open_source(str(folder), 84).frames).image)
+    assert np.abs(single[:, -20:] - 90 / 255).max() < 1e-6
 
 
 def test_checkpoint_and_ground_truth(tmp_path):
@@ -195,9 +202,12 @@ def test_errors(tmp_path, capsys, monkeypatch):
     assert "no image files" in _error(capsys, [str(tmp_path / "empty")] + out)
     bad = tmp_path / "bad"
     bad.mkdir()
-    Image.new("RGB", (96, 64)).save(bad / "000.png")
-    (bad / "001.png").write_bytes(b"this is not a png")
-    assert "001.png" in _error(capsys, [str(bad)] + out + ["--size", SIZE])
+    (bad / "000.png").write_bytes(b"this is not a png")
+    assert "no frame could be read" in _error(capsys, [str(bad)] + out + ["--size", SIZE])
+    assert "capture device 99" in _error(capsys, ["--camera", "99"] + out)
+    (tmp_path / "file").write_text("a file")
+    assert "not a directory" in _error(capsys, ["--out", str(tmp_path / "file" / "o")])
+    assert "--export" in _error(capsys, ["--export", "ply,obj"] + out)
     junk = tmp_path / "model.pth"
     junk.write_bytes(b"\x00" * 64)
     assert "cannot load checkpoint" in _error(capsys, ["--checkpoint", str(junk)] + out)
@@ -223,5 +233,102 @@ def test_point_cloud_filter():
     xyz, rgb, thr = cli.point_cloud(pts, conf, img, 50.0)
     assert thr == pytest.approx(5.0) and len(xyz) == 5 and (rgb == 128).all()
     assert np.isfinite(xyz).all()
-    with pytest.raises(cli.UsageError):
+    with pytest.raises(ValueError):
         cli.point_cloud(pts, conf, img, 100.0)
+
+
+def test_scene_start_stride_and_long_path(tmp_path):
+    """--start/--stride/--max-frames pick scene frames; the path goes on past its first pass."""
+    from xsv_jax.scene import DEFAULT_SPAN, scene_frame
+
+    out = tmp_path / "o"
+    start = 2 * DEFAULT_SPAN  # beyond the first pass along the path (and back)
+    assert cli.main(["--out", str(out), "--start", str(start), "--stride", "3", "--max-frames", str(FRAMES),
+                     "--size", SIZE, "--chunk-frames", "2", "--no-progress"]) == 0
+    res = check_outputs(out, FRAMES, HW)
+    assert res["arrays"]["frame_index"].tolist() == [start, start + 3, start + 6]
+    assert [c["frames"] for c in read_manifest(out / "frames")["chunks"]] == [2, 1]
+    truth = scene_frame(start + 3, HW)["images"]
+    np.testing.assert_array_equal(res["arrays"]["images"][1], np.round(truth * 255).astype(np.uint8))
+
+
+def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch):
+    import xsv_jax
+
+    real, calls = xsv_jax.stream_step, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(xsv_jax, "stream_step", interrupted)
+    out = tmp_path / "o"
+    assert cli.main(["--out", str(out), "--max-frames", "20", "--size", SIZE, "--chunk-frames", "2",
+                     "--no-progress"]) == 130
+    assert "interrupted after 5 frames" in capsys.readouterr().err
+    manifest = read_manifest(out / "frames")
+    assert manifest["interrupted"] and manifest["frames"] == 5
+    arrays = load_store(out / "frames")
+    assert arrays["frame_index"].tolist() == [0, 1, 2, 3, 4] and np.isfinite(arrays["world_points"]).all()
+    assert len(read_tum(out / "trajectory.txt")[0]) == 5 and len(read_ply(out / "points.ply")) > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and summary["frames"] == 5
+
+
+def test_corrupt_video_stops_cleanly(tmp_path, capsys):
+    """A video with a corrupt frame in the middle: the run ends there, with the frames before it written."""
+    folder = _frames_folder(tmp_path / "frames", 6)
+    gif = tmp_path / "clip.gif"
+    frames = [Image.open(f) for f in sorted(folder.iterdir())]
+    frames[0].save(gif, save_all=True, append_images=frames[1:], duration=40, loop=0)
+    data = bytearray(gif.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 200] = b"\xff" * 200
+    gif.write_bytes(bytes(data))
+    out = tmp_path / "o"
+    assert cli.main([str(gif), "--out", str(out), "--size", SIZE, "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: clip.gif: stopping: clip.gif: cannot decode frame" in err and err.count("\n") == 1
+    bad = int(err.split("cannot decode frame ")[1].split(":")[0])
+    assert 1 <= bad < 6
+    res = check_outputs(out, bad, HW)
+    assert res["arrays"]["frame_index"].tolist() == list(range(bad))
+    assert f"frame {bad}" in res["summary"]["input"]["stopped"]
+
+
+def test_unreadable_folder_image_is_skipped(tmp_path, capsys):
+    folder = _frames_folder(tmp_path / "frames", FRAMES + 1)
+    (folder / "001.png").write_bytes(b"this is not a png")
+    out = tmp_path / "o"
+    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--no-progress"]) == 0
+    assert "warning: skipping 001.png" in capsys.readouterr().err
+    res = check_outputs(out, FRAMES, HW)
+    assert res["arrays"]["frame_index"].tolist() == [0, 2, 3]
+    assert res["summary"]["input"]["skipped"] == ["001.png"]
+
+
+def test_exports(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    folder = _frames_folder(tmp_path / "frames", FRAMES)
+    out = tmp_path / "o"
+    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--export", "glb,colmap,ply",
+                     "--max-points", "500", "--no-progress"]) == 0
+    res = check_outputs(out, FRAMES, HW)
+    scene = trimesh.load(out / "scene.glb")
+    clouds = [g for g in scene.geometry.values() if isinstance(g, trimesh.PointCloud)]
+    assert len(clouds) == 1 and len(clouds[0].vertices) == len(res["vertex"]) == 500
+    np.testing.assert_allclose(np.sort(clouds[0].vertices[:, 0]), np.sort(res["vertex"]["x"]), rtol=1e-6)
+    paths = [g for g in scene.geometry.values() if isinstance(g, trimesh.path.Path3D)]
+    assert len(paths) == 1
+    from xsv_jax.io.trajectory import camera_to_world
+
+    centres = camera_to_world(res["arrays"]["extrinsic"])[1]  # each frustum's apex is its camera centre
+    gap = np.linalg.norm(paths[0].vertices[None] - centres[:, None], axis=-1).min(axis=1)
+    assert gap.max() < 1e-4 * (1 + np.abs(centres).max())
+    lines = {n: [x for x in (out / "colmap" / n).read_text().splitlines() if not x.startswith("#")]
+             for n in ("cameras.txt", "images.txt", "points3D.txt")}
+    assert len(lines["cameras.txt"]) == FRAMES and len(lines["points3D.txt"]) == 500
+    assert [x.split()[-1] for x in lines["images.txt"][::2]] == ["000.png", "001.png", "002.png"]
+    assert all(x.split()[1:4] == ["PINHOLE", "84", "56"] for x in lines["cameras.txt"])

@@ -370,7 +370,7 @@ def _one_line(err: BaseException) -> str:
     return text[0] if text else type(err).__name__
 
 
-def _frame_names(store: pathlib.Path, kind: str, source_names: Optional[list], indices: np.ndarray) -> list:
+def _frame_names(source_names: Optional[list], indices: np.ndarray) -> list:
     """Image names for the COLMAP model: the folder's file names, else ``frame_NNNNNN.png``."""
     if source_names is not None:
         return [source_names[int(i)] for i in indices]
@@ -380,11 +380,18 @@ def _frame_names(store: pathlib.Path, kind: str, source_names: Optional[list], i
 def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_files=None) -> dict:
     """Point cloud and exports from the store in ``out_dir/frames``; returns their summary."""
     store = out_dir / "frames"
-    xyz, rgb, threshold = pointcloud.store_point_cloud(store, args.conf_percentile, args.max_points,
-                                                       args.voxel_size, args.seed)
     files = {"store": "frames/manifest.json", "trajectory": "trajectory.txt"}
+    xyz = rgb = None
+    if args.voxel_size > 0 or "glb" in exports or "colmap" in exports:
+        xyz, rgb, threshold = pointcloud.store_point_cloud(store, args.conf_percentile, args.max_points,
+                                                           args.voxel_size, args.seed)
+        count = len(xyz)
     if "ply" in exports:
-        pointcloud.write_ply(out_dir / "points.ply", xyz, rgb)
+        if xyz is None:  # streamed from the store, one chunk at a time
+            count, threshold = pointcloud.write_store_ply(out_dir / "points.ply", store, args.conf_percentile,
+                                                          args.max_points, args.seed)
+        else:
+            pointcloud.write_ply(out_dir / "points.ply", xyz, rgb)
         files["point_cloud"] = "points.ply"
     if "glb" in exports or "colmap" in exports:
         index, extr, intr = store_cameras(store)
@@ -396,10 +403,9 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
         if "colmap" in exports:
             from xsv_jax.io.export import write_colmap
 
-            write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(store, "", folder_files, index),
-                         xyz, rgb)
+            write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(folder_files, index), xyz, rgb)
             files["colmap"] = "colmap/"
-    cloud = {"points": int(len(xyz)), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
+    cloud = {"points": int(count), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
              "max_points": args.max_points, "voxel_size": args.voxel_size}
     return {"point_cloud": cloud, "files": files}
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from xsv_jax.io.store import iter_chunks, read_manifest
 
-__all__ = ["point_cloud", "store_point_cloud", "write_ply", "read_ply", "to_rgb8"]
+__all__ = ["point_cloud", "store_point_cloud", "write_store_ply", "write_ply", "read_ply", "to_rgb8"]
 
 _KEYS = ("world_points", "world_points_conf", "images")
 
@@ -132,43 +132,76 @@ def store_point_cloud(root, percentile: float = 50.0, max_points: int = 0, voxel
             pick = np.sort(rng.choice(len(xyz), max_points, replace=False))
             xyz, rgb = xyz[pick], rgb[pick]
         return xyz, rgb, threshold
+    parts = list(iter_selected(root, threshold, max_points, seed))
+    if not parts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), threshold
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), threshold
+
+
+def selection_counts(root, threshold: float, max_points: int, seed: int = 0) -> tuple[list, list]:
+    """Per chunk: points at or above ``threshold`` and how many of them the subsample takes."""
     counts = []
     for arrays in iter_chunks(root, ("world_points", "world_points_conf")):
-        arrays = dict(arrays, images=np.zeros((1, 3), np.uint8))
-        xyz, conf, _, finite = _chunk_points(arrays)
-        counts.append(int(np.count_nonzero(finite & (conf >= threshold))))
+        xyz = arrays["world_points"].reshape(-1, 3)
+        conf = arrays["world_points_conf"].reshape(-1)
+        counts.append(int(np.count_nonzero(np.isfinite(xyz).all(axis=1) & np.isfinite(conf) & (conf >= threshold))))
     total = sum(counts)
-    takes = _draw(counts, max_points, rng) if max_points and total > max_points else counts
-    out_xyz, out_rgb = [], []
+    takes = _draw(counts, max_points, np.random.default_rng([seed, 1])) if max_points and total > max_points else counts
+    return counts, takes
+
+
+def iter_selected(root, threshold: float, max_points: int, seed: int = 0):
+    """Yields each chunk's selected ``(xyz [m,3] float32, rgb [m,3] uint8)`` (no voxel grid)."""
+    counts, takes = selection_counts(root, threshold, max_points, seed)
+    rng = np.random.default_rng(seed)
     for arrays, n, take in zip(iter_chunks(root, _KEYS), counts, takes):
         xyz, conf, rgb, finite = _chunk_points(arrays)
         idx = np.flatnonzero(finite & (conf >= threshold))
         if take < n:
             idx = np.sort(rng.choice(idx, take, replace=False))
-        out_xyz.append(xyz[idx].astype(np.float32))
-        out_rgb.append(rgb[idx])
-    if not out_xyz:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), threshold
-    return np.concatenate(out_xyz), np.concatenate(out_rgb), threshold
+        yield xyz[idx].astype(np.float32), rgb[idx]
+
+
+def write_store_ply(path, root, percentile: float = 50.0, max_points: int = 0, seed: int = 0,
+                    max_samples: int = 1 << 21) -> tuple[int, float]:
+    """``store_point_cloud`` without a voxel grid, written to a PLY one chunk at a time.
+
+    Returns ``(points written, threshold)``; the points equal ``store_point_cloud``'s.
+    """
+    threshold = _threshold(root, percentile, max_samples)
+    _, takes = selection_counts(root, threshold, max_points, seed)
+    total = sum(takes)
+    with open(path, "wb") as f:
+        f.write(_ply_header(total))
+        for xyz, rgb in iter_selected(root, threshold, max_points, seed):
+            f.write(_vertices(xyz, rgb).tobytes())
+    return total, threshold
 
 
 _PLY_DTYPE = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
 
 
-def write_ply(path, xyz: np.ndarray, rgb: np.ndarray) -> None:
-    """Writes a binary little-endian PLY of ``x y z`` float and ``red green blue`` uchar vertices."""
+def _vertices(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     vertex = np.empty(len(xyz), dtype=_PLY_DTYPE)
     for i, name in enumerate("xyz"):
         vertex[name] = xyz[:, i]
     for i, name in enumerate(("red", "green", "blue")):
         vertex[name] = rgb[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment written by xsv-stream\n"
-              f"element vertex {len(xyz)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    return vertex
+
+
+def _ply_header(count: int) -> bytes:
+    return ("ply\nformat binary_little_endian 1.0\ncomment written by xsv-stream\n"
+            f"element vertex {count}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode("ascii")
+
+
+def write_ply(path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Writes a binary little-endian PLY of ``x y z`` float and ``red green blue`` uchar vertices."""
     with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(vertex.tobytes())
+        f.write(_ply_header(len(xyz)))
+        f.write(_vertices(xyz, rgb).tobytes())
 
 
 def read_ply(path) -> np.ndarray:

@@ -99,19 +99,24 @@ def _same_shape(frames: Iterator[Frame], where: str) -> Iterator[Frame]:
 
 
 def _folder_frames(files: list, size: int, skipped: list) -> Iterator[Frame]:
-    first_error = None
-    yielded = False
+    """Frames of image files; unreadable ones are skipped with a warning (held back until a
+    frame has been read, so that a folder with no readable image is one error, not warnings)."""
+    first_error, pending = None, []
     for index, path in files:
         try:
             image = image_utils.load_and_preprocess_images([path], mode="crop", target=size)[0]
         except (ValueError, OSError) as err:
             first_error = first_error or err
             skipped.append(path.name)
-            warnings.warn(f"skipping {path.name}: {_one_line(err)}", stacklevel=2)
+            pending.append(f"skipping {path.name}: {_one_line(err)}")
+            if len(pending) < len(skipped):  # a frame was read before: warn now
+                warnings.warn(pending.pop(), stacklevel=2)
             continue
-        yielded = True
+        for message in pending:
+            warnings.warn(message, stacklevel=2)
+        pending = []
         yield Frame(index, path.name, image)
-    if not yielded and first_error is not None:
+    if first_error is not None and len(skipped) == len(files):
         raise ValueError(f"no frame could be read ({_one_line(first_error)})")
 
 
@@ -138,8 +143,8 @@ def _camera_frames(device: int, size: int) -> Iterator[Frame]:
     try:
         import cv2  # noqa: PLC0415 - optional dependency
     except ImportError as err:
-        raise ImportError("--camera needs OpenCV: pip install opencv-python-headless "
-                          "(or the package's video extra)") from err
+        raise ImportError(f"reading capture device {device} needs OpenCV: pip install "
+                          f"opencv-python-headless (or the package's video extra)") from err
     cap = cv2.VideoCapture(device)
     if not cap.isOpened():
         cap.release()
