@@ -106,3 +106,20 @@ def test_bad_arguments():
         synthetic_scene(image_hw=(100, 224))
     with pytest.raises(ValueError, match="num_frames"):
         synthetic_scene(num_frames=0)
+
+
+def test_endless_stream_matches_the_path_and_turns_back():
+    from xsv_jax.scene import camera_path, scene_frames
+
+    span, hw = 5, (28, 42)
+    frames = [f for _, (_, f) in zip(range(2 * span), scene_frames(hw, span=span))]
+    once = synthetic_scene(num_frames=span, image_hw=hw)
+    for i in range(span):  # the first pass is synthetic_scene's path over `span` frames
+        np.testing.assert_array_equal(frames[i]["images"], once["images"][i])
+        np.testing.assert_array_equal(frames[i]["depth"], once["depth"][i])
+    for k in range(1, span):  # then the camera comes back along it
+        np.testing.assert_allclose(camera_path(3 * span, span)[span - 1 + k], camera_path(span)[span - 1 - k])
+    np.testing.assert_array_equal(frames[span + 1]["images"], once["images"][span - 3])
+    index, far = next(scene_frames(hw, span=span, start=1000, stride=7))
+    assert index == 1000
+    assert np.isfinite(far["depth"]).all() and (far["depth"] > 0).all()
