@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.config import AggregatorConfig, ModelConfig
+from xsv_jax.config import AggregatorConfig, DPTHeadConfig, ModelConfig
 from xsv_jax.dino import dino_forward, init_dino
 from xsv_jax.cache import KVCache
 from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions
@@ -93,8 +93,8 @@ def frame_positions(cfg: ModelConfig, image_hw: tuple[int, int]) -> np.ndarray:
 def layers_needed(cfg: ModelConfig, track: bool = False) -> tuple[int, ...]:
     """Aggregator layers whose outputs some head reads."""
     need = {cfg.aggregator.depth - 1}
-    for head in (cfg.depth_head, cfg.point_head):
-        if head is not None:
+    for head in vars(cfg).values():              # every dense (DPT) head of the config
+        if isinstance(head, DPTHeadConfig):
             need.update(head.intermediate_layer_idx)
     if track and cfg.track_head is not None:
         need.update(cfg.track_head.feature_extractor.intermediate_layer_idx)

@@ -369,6 +369,16 @@ def _video_backend(path: pathlib.Path):
     )
 
 
+def _video_path(path) -> pathlib.Path:
+    """``path`` as a Path, with one-line errors for a missing file or a folder."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"video file not found: {path}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory; use load_and_preprocess_images for a folder of frames")
+    return path
+
+
 def iter_video_frames(
     path: PathLike, mode: str = "crop", target: int = 518, start: int = 0, stride: int = 1
 ) -> Iterable[tuple[int, np.ndarray]]:
@@ -395,13 +405,7 @@ def iter_video_frames(
     _check_options(mode, target)
     if stride < 1 or start < 0:
         raise ValueError(f"stride must be >= 1 and start >= 0, got stride={stride}, start={start}")
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"video file not found: {path}")
-    if path.is_dir():
-        raise IsADirectoryError(
-            f"{path} is a directory; use load_and_preprocess_images for a folder of frames"
-        )
+    path = _video_path(path)
     frames = iter(_video_backend(path)(path))
     index = 0
     while True:
@@ -451,13 +455,7 @@ def read_video_frames(
         if value is not None and value < 1:
             raise ValueError(f"{arg} must be >= 1 or None, got {value}")
     limit = max_frames if max_frames is not None else frame_cap
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"video file not found: {path}")
-    if path.is_dir():
-        raise IsADirectoryError(
-            f"{path} is a directory; use load_and_preprocess_images for a folder of frames"
-        )
+    path = _video_path(path)
     frames = []
     for index, frame in enumerate(_video_backend(path)(path)):
         if index % stride:

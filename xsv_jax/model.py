@@ -22,6 +22,13 @@ from xsv_jax.heads.track import TrackHead
 
 Array = jax.Array
 
+#: The dense (DPT) heads: ``ModelConfig`` field / params subtree -> (prediction, confidence)
+#: output names. A new dense head is a ``DPTHeadConfig`` field on ``ModelConfig`` and one row here.
+DENSE_HEADS: dict[str, tuple[str, str]] = {
+    "depth_head": ("depth", "depth_conf"),
+    "point_head": ("world_points", "world_points_conf"),
+}
+
 
 def init_params(config: ModelConfig, key: Array, image_hw: Optional[tuple[int, int]] = None) -> dict:
     """Random params with the checkpoint's tree and shapes (jit-compiled).
@@ -57,7 +64,7 @@ def _init_params(config: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
     dummy = {i: jnp.zeros((1, 1, n, 2 * config.aggregator.embed_dim), jnp.float32)
              for i in range(config.aggregator.depth)}
     start = config.aggregator.patch_start_idx
-    for name, k in (("depth_head", keys[2]), ("point_head", keys[3])):
+    for name, k in zip(DENSE_HEADS, jax.random.split(keys[2], len(DENSE_HEADS))):
         head = getattr(config, name)
         if head is not None:
             params[name] = DPTHead(head).init(k, dummy, image_hw, start)["params"]
@@ -116,15 +123,14 @@ def abstract_params(config: ModelConfig) -> dict:
 
 
 def dense_heads(params: dict, inter: dict, config: ModelConfig, image_hw) -> dict:
-    """Depth and point heads on aggregator intermediates ``{layer: [B, S, N, 2C]}``."""
+    """The dense heads (:data:`DENSE_HEADS`) on aggregator intermediates ``{layer: [B, S, N, 2C]}``:
+    ``depth [B, S, H, W, 1]``, ``depth_conf [B, S, H, W]``, ``world_points [B, S, H, W, 3]``, ..."""
     out = {}
     start = config.aggregator.patch_start_idx
-    if config.depth_head is not None:
-        depth, conf = DPTHead(config.depth_head).apply({"params": params["depth_head"]}, inter, image_hw, start)
-        out["depth"], out["depth_conf"] = depth, conf
-    if config.point_head is not None:
-        pts, conf = DPTHead(config.point_head).apply({"params": params["point_head"]}, inter, image_hw, start)
-        out["world_points"], out["world_points_conf"] = pts, conf
+    for name, (pred_name, conf_name) in DENSE_HEADS.items():
+        head = getattr(config, name)
+        if head is not None:
+            out[pred_name], out[conf_name] = DPTHead(head).apply({"params": params[name]}, inter, image_hw, start)
     return out
 
 
