@@ -75,6 +75,18 @@ def test_unquantized_compression_matches_reference(tiny_model, run):
     assert (ref["cache_len_global"] == ref["cache_len_global"][:, :1]).all()   # one length for all layers
 
 
+@pytest.mark.parametrize("run", _runs(quantized=False))
+def test_unquantized_compression_tracks_match_reference(tiny_model, run):
+    """The track head through a pruned / windowed stream: the same computation as the reference."""
+    cfg_json = load_json("config.json")
+    ref = load_npz(f"{run}.npz")
+    config, params, images, queries = tiny_model
+    cache = _cache_for(run, cfg_json, len(images), cfg_json["tokens_per_frame"])
+    out = xsv_jax.stream_scan(params, images, config=config, cache=cache, query_points=queries)
+    for ours, name in (("track", "track"), ("vis", "track_vis"), ("track_conf", "track_conf")):
+        assert rel_err(out[ours], ref[name]) <= 1e-5, name
+
+
 @pytest.mark.parametrize("run", _runs(quantized=True))
 def test_quantized_stream_within_10x_of_sensitivity_probe(tiny_model, run):
     cfg_json = load_json("config.json")

@@ -120,7 +120,8 @@ def test_frame_positions_layout(tiny_model):
     config, _, images, _ = tiny_model
     pos = frame_positions(config, images.shape[1:3])
     assert (pos[:5] == 0).all()
-    assert tuple(pos[5]) == (1, 1) and tuple(pos[5 + 6]) == (2, 1)   # row-major, +1 offsets
+    columns = images.shape[2] // config.patch_size
+    assert tuple(pos[5]) == (1, 1) and tuple(pos[5 + columns]) == (2, 1)   # row-major, +1 offsets
 
 
 def test_utils_parity():

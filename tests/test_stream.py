@@ -108,6 +108,17 @@ def test_stream_step_state_is_fixed_shape(model, cache):
     chex.assert_shape(out["depth"], (1, *HW, 1))
 
 
+def test_stream_step_compiles_once_over_a_loop(model, monkeypatch):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
+    state = xsv_jax.init_state(config, cache, image_hw=HW)
+    for t in range(6):
+        state, out = xsv_jax.stream_step(params, state, video[t], config=config)
+    assert traces["n"] == 1 and int(out["cache_len"]) == max(20, 2 * config.tokens_per_frame(HW))
+
+
 def test_stream_step_matches_stream_scan(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)

@@ -141,9 +141,7 @@ def test_batch_track_parity(tiny):
     error must be within 4x that floor; a real bug moves the tracks by pixels in every
     iteration. Visibility and confidence are held to the fixed ``VIS_CONF_BOUNDS``.
     """
-    xsv_jax = pytest.importorskip("xsv_jax")
-    if not hasattr(xsv_jax, "forward"):
-        pytest.skip("xsv_jax.forward (the batch model) does not exist yet")
+    import xsv_jax
     ref = load_npz("streamvggt_batch.npz")
     cfg, params = tiny["cfg"], tiny["params"]
     video = tiny["inputs"]["images"].transpose(0, 2, 3, 1)
