@@ -1,4 +1,4 @@
-"""FLOP accounting: the SPEC section 8 table for the released model, and the stream's keys."""
+"""FLOP accounting: the per-frame table of the released model, and the stream's keys."""
 
 import pytest
 
@@ -9,7 +9,7 @@ G, M = 1e9, 1e6
 RELEASED = ModelConfig()
 
 # (H, W) -> N, patch embed, linear, DINO + frame attention, global attention per key (M),
-# depth head, point head, all in G unless noted; SPEC section 8's table.
+# depth head, point head, all in G unless noted (torch's FLOP counter on the reference).
 TABLE = {
     (392, 518): (1041, 1.25, 1886.2, 213.1, 102.3, 225.7, 225.8),
     (518, 518): (1374, 1.65, 2489.6, 371.2, 135.1, 298.5, 298.6),
@@ -29,12 +29,12 @@ def test_spec_table(hw):
     assert (f2["global_attention"] - f["global_attention"]) / M == pytest.approx(per_key, abs=0.05)
     assert f["global_attention"] == pytest.approx(n * per_key * M, rel=1e-3)
     assert f["depth_head"] / G == pytest.approx(depth, abs=0.05)
-    assert f["point_head"] / G == pytest.approx(point, abs=0.06)  # the SPEC rounds 225.748 up
+    assert f["point_head"] / G == pytest.approx(point, abs=0.06)  # the table rounds 225.748 up
     assert f["camera_head"] / G == pytest.approx(1.73, abs=0.005)
 
 
 def test_verified_exact_values():
-    """The SPEC's torch-FLOP-counter-verified figures at N = 1041."""
+    """The torch-FLOP-counter-verified figures at N = 1041."""
     f = flops_per_frame(RELEASED, (392, 518), keys_attended=1041)
     assert f["linear"] / G == pytest.approx(1886.23, abs=0.005)
     assert f["patch_embed"] / G == pytest.approx(1.2476, abs=5e-5)
@@ -58,7 +58,7 @@ def test_aggregator_total_frame_99():
 def test_camera_keys_grow_attention_only():
     base = flops_per_frame(RELEASED, (392, 518), 1041)
     later = flops_per_frame(RELEASED, (392, 518), 1041, camera_keys=[41, 42, 43, 44])
-    # 4 blocks x 4 * 2048 per key (32 768 per key), SPEC: 1.728e9 + 32 768 * sum(L_j)
+    # 4 blocks x 4 * 2048 per key (32 768 per key), table: 1.728e9 + 32 768 * sum(L_j)
     assert later["camera_head"] - base["camera_head"] == pytest.approx(32_768 * (170 - 10))
     with pytest.raises(ValueError, match="4 entries"):
         flops_per_frame(RELEASED, (392, 518), 1041, camera_keys=[1, 2])

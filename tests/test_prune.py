@@ -32,7 +32,7 @@ def _work_buffer(k: np.ndarray, cap: int, seed: int = 0) -> np.ndarray:
 
 
 def _reference_keep(k: np.ndarray, q: np.ndarray, cache_size: int, pool_size: int) -> list:
-    """Float64 NumPy transcription of the rule in fixtures README rule 11 (one batch row)."""
+    """Float64 NumPy transcription of the reference's selection rule (one batch row)."""
     _, h, t, d = k.shape
     n_new = q.shape[2]
     if t <= cache_size or t - 2 * n_new <= 0:

@@ -1,10 +1,10 @@
-"""Model FLOPs per streamed frame (2 FLOPs per multiply-add), after SPEC section 8.
+"""Model FLOPs per streamed frame (2 FLOPs per multiply-add).
 
 Counted: every linear layer, the attention products (QK^T and AV), every convolution of the
 DPT heads and the patch embedding. LayerNorm, RoPE, softmax, activations, resizes, pooling and
-the pruning scores are below 1 % and ignored, as in the SPEC. The formulas are derived from a
+the pruning scores are below 1 % and ignored. The formulas are derived from a
 :class:`~xsv_jax.config.ModelConfig`, so they hold for any depth, width or head size; for the
-released model at 392 x 518 (N = 1041 tokens) they reproduce the SPEC's table: patch embed
+released model at 392 x 518 (N = 1041 tokens) they give (checked against torch's FLOP counter): patch embed
 1.25 G, all linear layers 1886.2 G, DINO + frame attention 213.1 G, global attention
 102.3 M per attended key, depth / point head 225.7 / 225.8 G, camera head (first frame) 1.73 G.
 

@@ -1,4 +1,4 @@
-"""XStreamVGGT KV-cache token selection with fixed shapes (SPEC §6, fixtures README rules 9-12).
+"""XStreamVGGT KV-cache token selection with fixed shapes.
 
 The reference (``Attention._prune_fast_vggt_protected``, XStreamVGGT main branch) prunes a
 concatenated cache ``[B, heads, T, D]`` whose length T changes every frame. Here the cache lives

@@ -1,7 +1,7 @@
-"""KIVI-style group quantization of the KV cache with real packed storage (SPEC §7).
+"""KIVI-style group quantization of the KV cache with real packed storage.
 
 :func:`fake_quant` reproduces the XStreamVGGT ``prune_and_quantize`` branch's
-``fake_quant_preserve_tokens`` / ``fake_quant_safe`` bit-exactly (fixtures README rules 14-17):
+``fake_quant_preserve_tokens`` / ``fake_quant_safe`` bit-exactly:
 zero padding of a partial last group that takes part in min/max, ``scale = max((max-min)/(2^b-1),
 eps)`` (eps 1e-12 for fp32, 1e-6 for fp16/bf16), an integer zero point
 ``clamp(nan_to_num(round(-min/scale)), 0, 2^b-1)``, codes ``clamp(round(x/scale) + zero)`` with
@@ -35,7 +35,7 @@ group-id byte per token, S stored tokens, G groups):
 
 Bit-exactness notes: XLA rewrites ``x / broadcast(s)`` and ``x / constant`` into
 ``x * (1 / s)``, which is not IEEE division; every divisor here is materialized at full shape and
-passed through ``lax.optimization_barrier`` (SPEC §7.2). With fp16/bf16 scale storage or bf16
+passed through ``lax.optimization_barrier``. With fp16/bf16 scale storage or bf16
 inputs results are not bit-exact against the reference (XLA may keep excess precision in fused
 bf16 arithmetic).
 """

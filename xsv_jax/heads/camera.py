@@ -102,18 +102,19 @@ def _parts(params: dict, cfg: CameraHeadConfig) -> dict:
     return {"params": {k: v for k, v in params.items() if k not in trunk}}
 
 
-def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk) -> list[Array]:
-    """The iteration loop; ``run_trunk(x, iteration) -> x`` runs the trunk blocks."""
+def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk, carry=None):
+    """The iteration loop; ``run_trunk(x, iteration, carry) -> (x, carry)`` runs the trunk blocks
+    (``carry``: the streaming caches). Returns ``(per-iteration poses, carry)``."""
     parts, variables = CameraParts(cfg), _parts(params, cfg)
     tok = parts.apply(variables, camera_tokens, method=CameraParts.normalize)
     pred_raw, outputs = None, []
     for it in range(cfg.num_iterations):
         x = parts.apply(variables, tok, pred_raw, method=CameraParts.modulate)
-        x = run_trunk(x, it)
+        x, carry = run_trunk(x, it, carry)
         delta = parts.apply(variables, x, method=CameraParts.predict)
         pred_raw = delta if pred_raw is None else pred_raw + delta
         outputs.append(activate_pose(pred_raw, cfg))
-    return outputs
+    return outputs, carry
 
 
 def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, causal: bool = True,
@@ -123,10 +124,10 @@ def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, c
     mask = jnp.tril(jnp.ones((s, s), bool)) if causal else None
     block = trunk_block(cfg)
 
-    def run_trunk(x, _):
-        return apply_layers(block, params, "trunk", cfg.trunk_depth, x, None, mask, remat=remat)
+    def run_trunk(x, _, carry):
+        return apply_layers(block, params, "trunk", cfg.trunk_depth, x, None, mask, remat=remat), carry
 
-    return _refine(params, cfg, camera_tokens, run_trunk)
+    return _refine(params, cfg, camera_tokens, run_trunk)[0]
 
 
 def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache,
@@ -136,15 +137,15 @@ def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv:
     block = trunk_block(cfg)
     batch = camera_tokens.shape[0]
     names = layer_names("trunk", cfg.trunk_depth)
-    caches = list(kv)
 
-    def run_trunk(x, it):
+    def run_trunk(x, it, caches):
         ids = None
         if caches[0].ids is not None:
             ids = jnp.full((batch, 1), frame * cfg.num_iterations + it, jnp.int32)
-        for i, name in enumerate(names):
-            x, caches[i] = apply_block(block, params[name], x, None, None, caches[i], ids)
-        return x
+        updated = []
+        for name, layer_cache in zip(names, caches):
+            x, layer_cache = apply_block(block, params[name], x, None, None, layer_cache, ids)
+            updated.append(layer_cache)
+        return x, tuple(updated)
 
-    outputs = _refine(params, cfg, camera_tokens, run_trunk)
-    return outputs, tuple(caches)
+    return _refine(params, cfg, camera_tokens, run_trunk, tuple(kv))
