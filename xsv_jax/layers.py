@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from xsv_jax import sharding
+
 Array = jax.Array
 
 #: Keys per block of :func:`prefix_attention` (its cost is rounded up to whole blocks).
@@ -192,6 +194,7 @@ class Attention(nn.Module):
         qkv = nn.Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]                                        # [B, h, N, hd]
+        q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)      # no-op without a mesh
         if self.qk_norm:
             q = layer_norm(self.ln_eps, "q_norm")(q)
             k = layer_norm(self.ln_eps, "k_norm")(k)

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsv_jax import images as image_utils
+from xsv_jax import sharding
 from xsv_jax.aggregator import causal_frame_mask, embed_frames, init_aggregator, layers_needed, run_layers
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_batch, init_camera_head
@@ -175,7 +176,7 @@ def _forward_jit(params, video, query_points, config, causal, return_intermediat
 
 
 def forward(params: dict, video, *, config: ModelConfig = ModelConfig(), causal: bool = True,
-            query_points=None, return_intermediates: bool = False, remat: bool = False) -> dict:
+            query_points=None, return_intermediates: bool = False, remat: bool = False, mesh=None) -> dict:
     """All frames at once.
 
     Args:
@@ -187,13 +188,17 @@ def forward(params: dict, video, *, config: ModelConfig = ModelConfig(), causal:
       return_intermediates: also return every aggregator layer (``[depth, B, S, N, 2C]``) and
         every camera iteration (``pose_enc_iters [B, S, iters, 9]``).
       remat: rematerialise each block in the backward pass (training memory).
+      mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the batch over ``data``,
+        heads and MLP units over ``model`` (:mod:`xsv_jax.sharding`).
 
     Returns a dict: ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf``,
     ``world_points [..., S, H, W, 3]``, ``world_points_conf``; with query points ``track
     [..., S, N, 2]``, ``vis``, ``track_conf``. The leading B only when given.
     """
     video, qp, batched = prepare_inputs(video, query_points, config)
-    out = _forward_jit(params, video, qp, config, causal, return_intermediates, remat)
+    with sharding.use(mesh):
+        out = _forward_jit(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
+                           sharding.shard_batch(qp, mesh), config, causal, return_intermediates, remat)
     if not batched:
         out = {k: (v[:, 0] if k == "intermediates" else v[0]) for k, v in out.items()}
     return out

@@ -16,6 +16,7 @@ from flax import struct
 
 from xsv_jax import cache as kvcache
 from xsv_jax import images as image_utils
+from xsv_jax import sharding
 from xsv_jax.aggregator import embed_frames, layers_needed, run_layers
 from xsv_jax.cache import CacheConfig, KVCache
 from xsv_jax.config import ModelConfig
@@ -62,11 +63,13 @@ def _check_layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames:
 
 
 def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image_hw, batch: int = 1,
-               max_frames: Optional[int] = None, query_points=None) -> StreamState:
+               max_frames: Optional[int] = None, query_points=None, mesh=None) -> StreamState:
     """An empty stream for frames of ``image_hw`` = (H, W).
 
     ``max_frames`` is required for ``policy="unbounded"`` (its capacity); the bounded
     policies ignore it. ``query_points`` (``[Q, 2]`` or ``[B, Q, 2]`` pixels) start tracking.
+    With ``mesh`` (:func:`xsv_jax.make_mesh`) the caches are placed on it: batch over ``data``,
+    heads over ``model`` (:mod:`xsv_jax.sharding`).
     """
     h, w = (int(x) for x in image_hw)
     p = config.patch_size
@@ -84,7 +87,8 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
                                           head_dim=cam.head_dim, tokens_per_call=1,
                                           max_calls=calls * cam.num_iterations)
     queries = prepare_queries(query_points, batch, config)
-    return StreamState(jnp.zeros((), jnp.int32), global_kv, camera_kv, queries, (h, w))
+    state = StreamState(jnp.zeros((), jnp.int32), global_kv, camera_kv, queries, (h, w))
+    return sharding.shard_state(state, mesh)
 
 
 def _all_finite(*xs) -> Array:
@@ -162,11 +166,12 @@ def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_no
 
 @functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
 def _step_jit(params, state, frame, config, skip_nonfinite):
-    return _step(params, state, frame, config, skip_nonfinite)
+    new_state, out = _step(params, state, frame, config, skip_nonfinite)
+    return sharding.constrain_state(new_state), out
 
 
 def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True
+                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
                 ) -> tuple[StreamState, dict]:
     """Streams one frame.
 
@@ -182,6 +187,8 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
       skip_nonfinite: a frame with a NaN/Inf pixel, or whose tokens turn non-finite, is not
         stored (the returned state equals ``state``) and is flagged ``frame_valid = False``;
         with False it is stored like any other frame (and poisons the cache).
+      mesh: the mesh the state was made on (``init_state(..., mesh=)``); the frame's batch is
+        split over ``data``, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
 
     Returns:
       ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
@@ -195,7 +202,9 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
     if not info.batched:
         frame = frame[None]
     _check_frame(state, frame, cache)
-    return _step_jit(params, state, frame, config, skip_nonfinite)
+    with sharding.use(mesh):
+        return _step_jit(sharding.shard_params(params, mesh), state, sharding.shard_batch(frame, mesh),
+                         config, skip_nonfinite)
 
 
 def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:
@@ -220,9 +229,11 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
     if query_points is not None:
         state = state.replace(queries=query_points)
+    state = sharding.constrain_state(state)          # no-op without a mesh
 
     def body(st, frame):
-        return _step(params, st, frame, config, skip_nonfinite)
+        st, out = _step(params, st, frame, config, skip_nonfinite)
+        return sharding.constrain_state(st), out
 
     state, outs = jax.lax.scan(body, state, jnp.moveaxis(video, 1, 0))
     per_frame = ("cache_len", "frame_valid")
@@ -236,7 +247,7 @@ def _scan_jit(params, video, query_points, config, cache, return_state, skip_non
 
 
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
-                query_points=None, return_state: bool = False, skip_nonfinite: bool = True):
+                query_points=None, return_state: bool = False, skip_nonfinite: bool = True, mesh=None):
     """Streams a whole video, one frame per ``lax.scan`` step inside one ``jit``.
 
     The program is traced and compiled once for a given input shape and does not grow with
@@ -251,6 +262,8 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       query_points: optional ``[Q, 2]`` / ``[B, Q, 2]`` pixels (x, y) to track.
       return_state: also return the final :class:`StreamState`.
       skip_nonfinite: see :func:`stream_step`.
+      mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
+        ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
@@ -260,7 +273,9 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       state if asked.
     """
     video, qp, batched = prepare_inputs(video, query_points, config)
-    out, state = _scan_jit(params, video, qp, config, cache, return_state, skip_nonfinite)
+    with sharding.use(mesh):
+        out, state = _scan_jit(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
+                               sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite)
     if not batched:
         out = {k: (v if k in ("cache_len", "frame_valid") else v[0]) for k, v in out.items()}
     return (out, state) if return_state else out

@@ -181,7 +181,7 @@ def _directory_config(p: pathlib.Path) -> ModelConfig:
 
 
 def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                    skip: Iterable[str] = ()) -> tuple[dict, ModelConfig]:
+                    skip: Iterable[str] = (), mesh=None) -> tuple[dict, ModelConfig]:
     """``params, config = load_pretrained(PATH)``.
 
     Args:
@@ -193,6 +193,8 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
       strict: fail on any missing, unexpected or mis-shaped key (all reported together).
       skip: top-level modules to leave out, e.g. ``("track_head",)``: their keys are neither
         loaded nor reported missing, and they are removed from the returned config.
+      mesh: place each leaf on this mesh as :data:`xsv_jax.sharding.PARAM_RULES` says, as it
+        is loaded (the full params never sit on one device).
     Returns:
       ``(params, config)`` with params as jax arrays.
     """
@@ -210,18 +212,26 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
-    return to_device(params), config
+    return to_device(params, mesh), config
 
 
-def to_device(tree: dict) -> dict:
+def to_device(tree: dict, mesh=None, prefix: str = "") -> dict:
     """Moves a nested dict of numpy leaves to jax arrays *in place*, leaf by leaf: each host
     array is released as soon as its device copy exists, so loading never holds two copies of
-    the params (peak: the params plus one leaf)."""
+    the params (peak: the params plus one leaf). With ``mesh`` each leaf goes straight to its
+    shards (:func:`xsv_jax.sharding.param_spec`)."""
+    import jax
     import jax.numpy as jnp
 
+    from xsv_jax import sharding
+
     for key, value in tree.items():
+        path = f"{prefix}/{key}" if prefix else str(key)
         if isinstance(value, dict):
-            to_device(value)
-        else:
+            to_device(value, mesh, path)
+        elif mesh is None:
             tree[key] = jnp.asarray(value)
+        else:
+            spec = sharding.param_spec(path, value.shape, mesh)
+            tree[key] = jax.device_put(value, jax.sharding.NamedSharding(mesh, spec))
     return tree
