@@ -26,7 +26,8 @@ distributed.initialize(sys.argv[1], num_processes=2, process_id=int(sys.argv[2])
 import jax
 jax.config.update("jax_default_matmul_precision", "highest")   # as the test suite
 import xsv_jax
-from tests.test_distributed import BATCH, CACHE, CONFIG, OUTPUTS, make_video
+sys.path.insert(0, sys.argv[4])
+from test_distributed import BATCH, CACHE, CONFIG, OUTPUTS, make_video
 assert jax.process_count() == 2
 params = xsv_jax.random_params(CONFIG, seed=0)
 mine = make_video()[distributed.share(BATCH)]
@@ -61,7 +62,7 @@ def test_two_processes_split_a_batch_and_gather_the_same_outputs(tmp_path):
         [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
     env.pop("XLA_FLAGS", None)
     result = tmp_path / "gathered.npz"
-    procs = [subprocess.Popen([sys.executable, "-c", WORKER, addr, str(i), str(result)], env=env, cwd=root,
+    procs = [subprocess.Popen([sys.executable, "-c", WORKER, addr, str(i), str(result), os.path.join(root, "tests")], env=env, cwd=root,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
     logs = []
     for p in procs:

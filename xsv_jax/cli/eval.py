@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"))
     p.add_argument("--seed", type=int, default=0, help="random weights")
     p.add_argument("--no-progress", action="store_true")
+    d = p.add_argument_group("several processes (jax.distributed; docs/distributed.md)")
+    d.add_argument("--distributed", action="store_true",
+                   help="join a jax.distributed job and evaluate this process's share of the sequences")
+    d.add_argument("--coordinator", help="host:port of process 0 (default: from the cluster environment)")
+    d.add_argument("--num-processes", type=int, help="processes in the job (default: from the environment)")
+    d.add_argument("--process-id", type=int, help="this process's index (default: from the environment)")
     return p
 
 
@@ -63,6 +69,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.size <= 0 or args.size % 14:
         print(f"{PROG}: error: --size must be a positive multiple of 14, got {args.size}", file=sys.stderr)
         return 2
+    index, count = 0, 1
+    if args.distributed:
+        import jax
+
+        from xsv_jax.distributed import initialize
+
+        initialize(args.coordinator, args.num_processes, args.process_id)
+        index, count = jax.process_index(), jax.process_count()
     if args.oracle:
         predict, method = oracle_predictor, "ground truth"
     else:
@@ -79,10 +93,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         result = run_benchmark(args.task, args.dataset, args.root, out, predict, align=args.align,
                                method=args.method or method, long_side=args.size,
-                               progress=not args.no_progress, max_sequences=args.max_sequences)
+                               progress=not args.no_progress, max_sequences=args.max_sequences,
+                               process_index=index, processes=count)
     except (FileNotFoundError, ValueError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if index != 0:
+        return 0
     print(json.dumps(result["mean"], indent=1, ensure_ascii=False))
     print(f"wrote {out}", file=sys.stderr)
     return 0

@@ -223,9 +223,29 @@ def _reference_layout(task: str, mean: dict) -> tuple[str, dict]:
     return "result.json", mean
 
 
+def _process_share(items: list, index: int, count: int) -> list:
+    from xsv_jax.distributed import share
+    return items[share(len(items), index, count)]
+
+
+def _merge_processes(per_seq: dict, out_dir: pathlib.Path, index: int, count: int) -> dict:
+    """Every process's per-sequence metrics, in process (= sequence) order, on every process."""
+    from xsv_jax.distributed import barrier
+
+    part = out_dir / f"per_sequence.process{index}.json"
+    part.write_text(json.dumps(per_seq, ensure_ascii=False))
+    barrier("xsv-eval per-sequence metrics written")
+    merged = {}
+    for i in range(count):
+        merged.update(json.loads((out_dir / f"per_sequence.process{i}.json").read_text()))
+    barrier("xsv-eval per-sequence metrics read")
+    part.unlink()
+    return merged
+
+
 def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *, align: str = "scale",
                   method: str = "xsv_jax", long_side: int = 518, progress: bool = True,
-                  max_sequences: Optional[int] = None) -> dict:
+                  max_sequences: Optional[int] = None, process_index: int = 0, processes: int = 1) -> dict:
     """Evaluate ``predict`` on one benchmark; write the result files under ``out_dir``.
 
     Args:
@@ -238,6 +258,10 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
         method: the row name in ``table.md``.
         long_side: the eval loader's long side (518 as the reference).
         max_sequences: evaluate only the first n sequences.
+        process_index, processes: under ``jax.distributed`` (:mod:`xsv_jax.distributed`), this
+            process evaluates its contiguous block of the sequences; the per-sequence metrics
+            meet through ``out_dir`` (which every process must see: a shared file system) and
+            process 0 writes the summary files. Every process returns the whole result.
 
     Returns:
         ``{"per_sequence": {name: metrics}, "mean": metrics}``.
@@ -252,11 +276,17 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     per_seq = {}
     sequences = iter_sequences(dataset, root)
+    if processes > 1:       # this process's contiguous block of the sequences
+        sequences = _process_share(list(sequences)[:max_sequences], process_index, processes)
     for i, seq in enumerate(tqdm(sequences, desc=f"{task} {dataset}", unit="seq", disable=not progress)):
         if max_sequences is not None and i >= max_sequences:
             break
         images = load_eval_images(seq.image_paths, long_side=long_side)
         per_seq[seq.name] = _RUNNERS[task](seq, images, predict, out_dir, bench.depth_options, align)
+    if processes > 1:
+        per_seq = _merge_processes(per_seq, out_dir, process_index, processes)
+        if process_index != 0:          # process 0 writes the summary files
+            return {"per_sequence": per_seq, "mean": _mean(task, per_seq)}
     if not per_seq:
         raise ValueError(f"no sequences evaluated under {root}")
     mean = _mean(task, per_seq)
