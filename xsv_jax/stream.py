@@ -187,8 +187,9 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
       skip_nonfinite: a frame with a NaN/Inf pixel, or whose tokens turn non-finite, is not
         stored (the returned state equals ``state``) and is flagged ``frame_valid = False``;
         with False it is stored like any other frame (and poisons the cache).
-      mesh: the mesh the state was made on (``init_state(..., mesh=)``); the frame's batch is
-        split over ``data``, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
+      mesh: a ``("data", "model")`` mesh, best the one the state was made on
+        (``init_state(..., mesh=)``): the state and the frame's batch are split as
+        :mod:`xsv_jax.sharding` says, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
 
     Returns:
       ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
@@ -203,7 +204,8 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
         frame = frame[None]
     _check_frame(state, frame, cache)
     with sharding.use(mesh):
-        return _step_jit(sharding.shard_params(params, mesh), state, sharding.shard_batch(frame, mesh),
+        return _step_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                         sharding.shard_batch(frame, mesh),
                          config, skip_nonfinite)
 
 
