@@ -81,14 +81,25 @@ def video():
 
 @pytest.fixture(scope="module")
 def baselines(params, video):
-    """One-device ``stream_scan`` outputs and final state per cache setting (computed on demand)."""
+    """One-device runs, computed on demand: ``get(cache_name, blocks)`` streams the batch in
+    ``blocks`` calls of ``BATCH // blocks`` streams (the block each ``data`` device holds) and
+    gives the outputs and the kept ids of every layer, concatenated over the batch.
+
+    XLA compiles a different program for each batch size, whose rounding differs in the last
+    bits (amplified by INT4 codes near a rounding boundary); a data-parallel run is the
+    one-device program on each block, so it is compared with the same blocks."""
     done = {}
 
-    def get(cache_name):
-        if cache_name not in done:
-            done[cache_name] = stream.stream_scan(params, video, config=CONFIG, cache=CACHES[cache_name],
-                                                  return_state=True)
-        return done[cache_name]
+    def get(cache_name, blocks):
+        if (cache_name, blocks) not in done:
+            n = BATCH // blocks
+            runs = [stream.stream_scan(params, video[i:i + n], config=CONFIG, cache=CACHES[cache_name],
+                                       return_state=True) for i in range(0, BATCH, n)]
+            out = {k: np.concatenate([np.asarray(o[k]) for o, _ in runs]) for k in FLOAT_OUTPUTS}
+            out["cache_len"] = runs[0][0]["cache_len"]
+            ids = [np.concatenate(layer_ids) for layer_ids in zip(*[_kept_ids(s) for _, s in runs])]
+            done[cache_name, blocks] = out, ids
+        return done[cache_name, blocks]
     return get
 
 
@@ -101,12 +112,13 @@ def test_child_sees_eight_devices():
 @pytest.mark.parametrize("mesh_name", list(MESHES))
 @pytest.mark.parametrize("cache_name", list(CACHES))
 def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_name, mesh_name):
-    ref, ref_state = baselines(cache_name)
-    mesh = xsv_jax.make_mesh(*MESHES[mesh_name])
+    data, model = MESHES[mesh_name]
+    ref, ref_ids = baselines(cache_name, data)
+    mesh = xsv_jax.make_mesh(data, model)
     out, state = xsv_jax.stream_scan(params, video, config=CONFIG, cache=CACHES[cache_name],
                                      return_state=True, mesh=mesh)
     _assert_same(out, ref, RTOL[mesh_name])
-    for got, want in zip(_kept_ids(state), _kept_ids(ref_state)):
+    for got, want in zip(_kept_ids(state), ref_ids):
         np.testing.assert_array_equal(got, want)
     # the final caches stay laid out on the mesh: batch over data, heads over model
     k = state.global_kv[0].k
