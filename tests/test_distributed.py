@@ -101,10 +101,15 @@ def test_two_processes_split_a_batch_and_gather_the_same_outputs(tmp_path):
     tests_dir = os.path.dirname(os.path.abspath(__file__))
     _launch(WORKER, lambda i: [str(result), tests_dir])
     gathered = np.load(result)
-    ref = xsv_jax.stream_scan(xsv_jax.random_params(CONFIG, seed=0), make_video(), config=CONFIG, cache=CACHE)
+    # one process running each share in turn (XLA's rounding depends on the batch size, so the
+    # same blocks; tests/test_sharding.py says more)
+    params, video = xsv_jax.random_params(CONFIG, seed=0), make_video()
+    runs = [xsv_jax.stream_scan(params, video[distributed.share(BATCH, i, 2)], config=CONFIG, cache=CACHE)
+            for i in range(2)]
     for k in OUTPUTS:
-        assert gathered[k].shape == ref[k].shape
-        err = np.max(np.abs(gathered[k] - np.asarray(ref[k]))) / np.max(np.abs(np.asarray(ref[k])))
+        ref = np.concatenate([np.asarray(r[k]) for r in runs])
+        assert gathered[k].shape == ref.shape
+        err = np.max(np.abs(gathered[k] - ref)) / np.max(np.abs(ref))
         assert err <= 1e-6, (k, err)
 
 
