@@ -17,8 +17,9 @@ track head). A dimension that the mesh axis does not divide is left whole.
 The qkv kernel is ``[C, 3C]`` with the output laid out ``(q|k|v) x heads x head_dim``, so a
 contiguous column split does not hand each device whole heads. The columns are split anyway
 (the weights spread over the devices) and :func:`heads` constrains q, k and v to whole heads
-per device; XLA reshards the qkv activation between the two (a collective of ``N x 3C`` per
-attention call, the price of keeping the checkpoint's layout).
+per device; XLA reshards the qkv activation between the two: one all-gather of ``N x 3C`` per
+attention call (besides the two all-reduces of each block), the price of keeping the
+checkpoint's layout.
 
 The functions under ``jit`` (:func:`constrain`, :func:`heads`, :func:`constrain_state`) read
 the mesh from the context (``with use(mesh)``) and do nothing outside one, so every code path
