@@ -166,6 +166,8 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
         _assert_same(o, r, RTOL["data2_model2"])
     for g, w in zip(_kept_ids(state), _kept_ids(ref_state)):
         np.testing.assert_array_equal(g, w)
+    k = state.global_kv[0].k
+    assert k.sharding.is_equivalent_to(NamedSharding(mesh, P("data", "model")), k.ndim)
 
 
 @on_mesh
@@ -175,9 +177,11 @@ def test_forward_on_mesh_equals_one_device(params, video, mesh_name):
     n = BATCH // data                      # one-device calls on each data device's block (see baselines)
     runs = [xsv_jax.forward(params, video[i:i + n], config=CONFIG, causal=True) for i in range(0, BATCH, n)]
     ref = {k: np.concatenate([np.asarray(r[k]) for r in runs]) for k in FLOAT_OUTPUTS}
-    out = xsv_jax.forward(params, video, config=CONFIG, causal=True, mesh=xsv_jax.make_mesh(data, model))
+    mesh = xsv_jax.make_mesh(data, model)
+    out = xsv_jax.forward(params, video, config=CONFIG, causal=True, mesh=mesh)
     for name in FLOAT_OUTPUTS:
         assert _rel_err(out[name], ref[name]) <= RTOL[mesh_name], name
+    assert out["depth"].sharding.is_equivalent_to(NamedSharding(mesh, P("data")), out["depth"].ndim)
 
 
 def _kv_leaves(state):
