@@ -49,7 +49,8 @@ def test_suite_on_forced_host_devices():
     if IN_CHILD:          # the child runs the tests below; returning keeps its summary skip-free
         return
     flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={DEVICES}").strip()
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **{CHILD_ENV: "1"})
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}    # not an xdist worker
+    env.update(XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **{CHILD_ENV: "1"})
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__],
                           env=env, capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
     report = proc.stdout[-8000:] + proc.stderr[-2000:]
