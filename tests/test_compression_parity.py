@@ -28,6 +28,12 @@ def _cache_for(run: str, cfg_json: dict, frames: int, tokens: int) -> xsv_jax.Ca
                                quant=quant, record_ids=True)
 
 
+def _run(run: str, images) -> tuple[dict, xsv_jax.CacheConfig]:
+    """The reference outputs of fixture run ``run`` and the cache that reproduces it."""
+    cfg_json = load_json("config.json")
+    return load_npz(f"{run}.npz"), _cache_for(run, cfg_json, len(images), cfg_json["tokens_per_frame"])
+
+
 def _stream_by_steps(tiny_model, cache):
     config, params, images, _ = tiny_model
     state = xsv_jax.init_state(config, cache, image_hw=images.shape[1:3])
@@ -58,10 +64,8 @@ def _runs(quantized: bool) -> list[str]:
 
 @pytest.mark.parametrize("run", _runs(quantized=False))
 def test_unquantized_compression_matches_reference(tiny_model, run):
-    cfg_json = load_json("config.json")
-    ref = load_npz(f"{run}.npz")
     config, _, images, _ = tiny_model
-    cache = _cache_for(run, cfg_json, len(images), cfg_json["tokens_per_frame"])
+    ref, cache = _run(run, images)
     ours, ids, cam_ids = _stream_by_steps(tiny_model, cache)
     for name in OUTPUTS:
         assert rel_err(ours[name], ref[name]) <= 1e-5, name
@@ -78,10 +82,8 @@ def test_unquantized_compression_matches_reference(tiny_model, run):
 @pytest.mark.parametrize("run", _runs(quantized=False))
 def test_unquantized_compression_tracks_match_reference(tiny_model, run):
     """The track head through a pruned / windowed stream: the same computation as the reference."""
-    cfg_json = load_json("config.json")
-    ref = load_npz(f"{run}.npz")
     config, params, images, queries = tiny_model
-    cache = _cache_for(run, cfg_json, len(images), cfg_json["tokens_per_frame"])
+    ref, cache = _run(run, images)
     out = xsv_jax.stream_scan(params, images, config=config, cache=cache, query_points=queries)
     for ours, name in (("track", "track"), ("vis", "track_vis"), ("track_conf", "track_conf")):
         assert rel_err(out[ours], ref[name]) <= 1e-5, name
@@ -89,11 +91,9 @@ def test_unquantized_compression_tracks_match_reference(tiny_model, run):
 
 @pytest.mark.parametrize("run", _runs(quantized=True))
 def test_quantized_stream_within_10x_of_sensitivity_probe(tiny_model, run):
-    cfg_json = load_json("config.json")
     probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][run]
-    ref = load_npz(f"{run}.npz")
     config, params, images, _ = tiny_model
-    cache = _cache_for(run, cfg_json, len(images), cfg_json["tokens_per_frame"])
+    ref, cache = _run(run, images)
     ours = xsv_jax.stream_scan(params, images, config=config, cache=cache)
     errors = {name: rel_err(ours[name], ref[name]) for name in OUTPUTS}
     for name, err in errors.items():
@@ -110,10 +110,9 @@ def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_mod
     cfg_json = load_json("config.json")
     mode = cfg_json["runs"][run]["env"]["KV_QUANT_MODE"]
     probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][f"xstream_quant_only_{mode}"]
-    ref = load_npz(f"{run}.npz")
     config, params, images, _ = tiny_model
     n = cfg_json["tokens_per_frame"]
-    cache = _cache_for(run, cfg_json, len(images), n)
+    ref, cache = _run(run, images)
     store = cache.capacity(n).store
     # frame s attends over (s + 1) n tokens; nothing was pruned while s n <= store
     frames = [s for s in range(len(images)) if (s + 1) * n <= store]

@@ -11,14 +11,11 @@ import sys
 import textwrap
 import threading
 import zipfile
-import zlib
-from collections import OrderedDict
 
 import numpy as np
 import pytest
 
 from xsv_jax.loading import (
-    CheckpointError,
     CheckpointLimitError,
     CheckpointMismatchError,
     CorruptCheckpointError,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import load_json, load_npz, tiny_path
-from xsv_jax import prune, quant
+from xsv_jax import quant
 from xsv_jax.cache import CacheConfig, init_kv_cache
 
 MODES = ("KCVT", "KTVT", "KTVC", "KCVC")

@@ -15,7 +15,7 @@ layout) and applied by a Python loop: on CPU, slicing one layer out of stacked w
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
