@@ -168,7 +168,9 @@ def run(args) -> dict:
     handles.append(model.point_head.register_forward_hook(lambda *_: per_frame.append(dict(totals))))
 
     _common.reset_peak_rss()
-    with torch.no_grad(), open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+    autocast = (torch.autocast(device_type=device.type, dtype=torch.bfloat16) if args.precision == "bfloat16"
+                else contextlib.nullcontext())
+    with torch.no_grad(), autocast, open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
         model.inference(feed)                   # the quantizing branch prints per layer: silenced
         end, end_cpu = clock(), time.process_time()
     stream_peak = _common.hwm_rss_bytes()
@@ -188,7 +190,7 @@ def run(args) -> dict:
         "image_hw": [h, w], "tokens_per_frame": tokens, "threads": args.threads, "cpus": cpus,
         "max_tokens": None if args.policy == "unbounded" else args.max_tokens,
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
-        "reference": str(args.reference), "device": str(device),
+        "reference": str(args.reference), "device": str(device), "precision": args.precision,
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components,
@@ -217,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-tokens", type=int, default=2048)
     r.add_argument("--pool-size", type=int, default=16)
     r.add_argument("--device", default="cpu")
+    r.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="bfloat16: run under torch.autocast(dtype=torch.bfloat16)")
     return p
 
 

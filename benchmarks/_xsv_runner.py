@@ -129,9 +129,12 @@ def _load(args):
 
         config = xsv_jax.ModelConfig.tiny()
         params = xsv_jax.random_params(config, 0)
+        if args.precision != "float32":
+            params = xsv_jax.precision.cast_matmul_weights(params, args.precision)
         video = synthetic_scene(args.frames_count, tuple(args.size), seed=0)["images"]
         return params, config, video
-    params, config = xsv_jax.load_pretrained(args.weights, skip=("track_head",))
+    matmul_dtype = None if args.precision == "float32" else args.precision
+    params, config = xsv_jax.load_pretrained(args.weights, skip=("track_head",), matmul_dtype=matmul_dtype)
     return params, config, np.load(args.frames)
 
 
@@ -191,7 +194,7 @@ def run(args) -> dict:
         "image_hw": [h, w], "tokens_per_frame": n, "threads": args.threads, "cpus": cpus,
         "max_tokens": None if args.policy == "unbounded" else max_tokens,
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
-        "model": "tiny" if args.tiny else "weights", "device": getattr(dev, "device_kind", str(dev)),
+        "model": "tiny" if args.tiny else "weights", "precision": args.precision, "device": getattr(dev, "device_kind", str(dev)),
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,
@@ -215,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tokens", type=int, help="bounded budget (default: 4 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--no-components", action="store_true", help="skip the per-component timings")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.precision)")
     return p
 
 

@@ -67,7 +67,8 @@ def _xsv_env() -> dict:
 
 
 def _run_stem(args, policy: str, impl: str) -> str:
-    return f"run_{policy}_{impl}_{args.frames}f_{args.size[0]}x{args.size[1]}"
+    tag = "" if args.precision == "float32" else f"_{args.precision}"
+    return f"run_{policy}_{impl}_{args.frames}f_{args.size[0]}x{args.size[1]}{tag}"
 
 
 def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pathlib.Path,
@@ -79,10 +80,11 @@ def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pa
     ref_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'reference')}_{round_}.json"
     _run([args.torch_python, str(HERE / "_reference_runner.py"), "run", "--reference", checkout,
           "--weights", str(weights), "--frames", str(frames), "--out", str(ref_json),
-          "--device", args.device] + common)
+          "--device", args.device, "--precision", args.precision] + common)
     out["reference"] = json.loads(ref_json.read_text())
     ours_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'xsv_jax')}_{round_}.json"
     extra = ["--no-components"] if args.no_components else []
+    extra += ["--precision", args.precision]
     _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
           "--out", str(ours_json)] + common + extra, env=_xsv_env())
     out["xsv_jax"] = json.loads(ours_json.read_text())
@@ -176,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=1, help="alternate reference / xsv_jax this many times per policy")
     p.add_argument("--seed", type=int, default=0, help="torch seed of the weights")
     p.add_argument("--device", default="cpu", help="torch device of the reference (cpu, cuda)")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="bfloat16: the reference under torch.autocast(dtype=bfloat16), xsv_jax with "
+                        "load_pretrained(matmul_dtype='bfloat16') (default float32 on both sides)")
     p.add_argument("--no-components", action="store_true", help="skip xsv_jax's per-component timings")
     p.add_argument("--workdir", default="bench_results/side_by_side", help="weights, frames and per-run JSON")
     p.add_argument("--json", help="output JSON (default WORKDIR/side_by_side.json)")
@@ -232,7 +237,7 @@ def run(args) -> dict:
     result = {"schema": _common.RESULT_SCHEMA, "command": " ".join(sys.argv),
               "protocol": {"frames": args.frames, "image_hw": [h, w], "tokens_per_frame": n,
                            "threads": args.threads, "max_tokens": max_tokens, "pool_size": args.pool_size,
-                           "rounds": args.rounds, "weights": f"StreamVGGT() default init, torch seed {args.seed}",
+                           "rounds": args.rounds, "precision": args.precision, "weights": f"StreamVGGT() default init, torch seed {args.seed}",
                            "frames_source": "xsv_jax.scene.synthetic_scene(seed=0)",
                            "summary": "median seconds per frame of frames 1-10 and of the last 10"},
               "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),

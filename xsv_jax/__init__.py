@@ -10,6 +10,7 @@ The public API::
     state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
 """
 
+from xsv_jax import precision
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
 from xsv_jax.model import abstract_params, forward, init_params, random_params
@@ -20,7 +21,8 @@ from xsv_jax.stream import (StreamState, cache_bytes_in_use, cache_nbytes, forma
 
 __all__ = [
     "CacheConfig", "CachePolicy", "ModelConfig", "StreamState", "abstract_params", "cache_bytes_in_use",
-    "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary", "random_params",
+    "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary", "precision",
+    "random_params",
     "register_policy", "stream_scan", "stream_step",
 ]
 __version__ = "0.1.0"

@@ -30,6 +30,33 @@ Array = jax.Array
 ATTENTION_BLOCK = 256
 
 
+class Dense(nn.Module):
+    """``x @ kernel + bias`` that multiplies in the kernel's dtype and accumulates in float32.
+
+    With float32 weights this is ``flax.linen.Dense`` (same params, same initialisers, same
+    result). With bfloat16 kernels (:func:`xsv_jax.precision.cast_matmul_weights`) the input
+    is rounded to bfloat16 for the product only: the GEMM runs on the CPU's bf16 units (or a
+    GPU's tensor cores) and its float32 result keeps float32 activations everywhere else.
+
+    x ``[..., in]`` -> ``[..., features]`` in ``promote_types(x.dtype, kernel.dtype)``.
+    """
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        acc_dtype = jnp.promote_types(kernel.dtype, jnp.float32)
+        y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (0,)), ((), ())),
+                                preferred_element_type=acc_dtype)
+        y = y.astype(jnp.promote_types(x.dtype, kernel.dtype))
+        if self.use_bias:
+            bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+            y = y + bias.astype(y.dtype)
+        return y
+
+
 def gelu(x: Array) -> Array:
     """Exact (erf) GELU, as ``torch.nn.GELU()``; Flax's default is the tanh approximation."""
     return jax.nn.gelu(x, approximate=False)
@@ -60,8 +87,8 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        x = nn.Dense(self.hidden, use_bias=self.bias, name="fc1")(x)
-        return nn.Dense(self.out, use_bias=self.bias, name="fc2")(gelu(x))
+        x = Dense(self.hidden, use_bias=self.bias, name="fc1")(x)
+        return Dense(self.out, use_bias=self.bias, name="fc2")(gelu(x))
 
 
 # ------------------------------------------------------------------------------------- RoPE
@@ -134,7 +161,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
     length = k.shape[2]
     valid_len = jnp.asarray(valid_len, jnp.int32)
     zero = jnp.zeros((), v.dtype)
-    if length <= block:
+    if length <= 2 * block:
         valid = jnp.arange(length) < valid_len
         # slots past the valid length may hold anything (NaN included): their weight is 0 and
         # their values are zeroed, so 0 * NaN never reaches the output
@@ -191,7 +218,7 @@ class Attention(nn.Module):
         """
         b, n, c = x.shape
         hd = c // self.num_heads
-        qkv = nn.Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
+        qkv = Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]                                        # [B, h, N, hd]
         q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)      # no-op without a mesh
@@ -208,7 +235,7 @@ class Attention(nn.Module):
             o = prefix_attention(q, k_work, v_work, total)
             cache = cache.compress(q, k_work, v_work, cache_ids)
         o = o.transpose(0, 2, 1, 3).reshape(b, n, c)
-        return nn.Dense(c, use_bias=self.proj_bias, name="proj")(o), cache
+        return Dense(c, use_bias=self.proj_bias, name="proj")(o), cache
 
 
 class Block(nn.Module):

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from xsv_jax.cache import KVCache
 from xsv_jax.config import CameraHeadConfig
-from xsv_jax.layers import Block, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
+from xsv_jax.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
 Array = jax.Array
 POSE_DIM = 9
@@ -64,8 +64,8 @@ class CameraParts(nn.Module):
         self.trunk_norm = layer_norm(self.cfg.ln_eps, "trunk_norm")
         self.adaln_norm = layer_norm(self.cfg.adaln_eps, "adaln_norm", use_affine=False)
         self.empty_pose_tokens = self.param("empty_pose_tokens", nn.initializers.zeros, (1, 1, POSE_DIM))
-        self.embed_pose = nn.Dense(c, name="embed_pose")
-        self.poseLN_modulation_1 = nn.Dense(3 * c, name="poseLN_modulation_1")
+        self.embed_pose = Dense(c, name="embed_pose")
+        self.poseLN_modulation_1 = Dense(3 * c, name="poseLN_modulation_1")
         self.pose_branch = Mlp(c // 2, POSE_DIM, name="pose_branch")
 
     def normalize(self, camera_tokens: Array) -> Array:

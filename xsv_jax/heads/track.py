@@ -30,7 +30,7 @@ import numpy as np
 
 from xsv_jax.config import TrackHeadConfig
 from xsv_jax.heads.dpt import DPTHead, select_layers
-from xsv_jax.layers import Mlp, gelu, layer_norm
+from xsv_jax.layers import Dense, Mlp, gelu, layer_norm
 
 _LN_EPS = 1e-5  # torch nn.LayerNorm / nn.GroupNorm default
 
@@ -268,7 +268,7 @@ class MultiheadAttention(nn.Module):
         logits = jnp.einsum("bqhd,bkhd->bhqk", qh, kh)
         attn = jax.nn.softmax(logits, axis=-1)
         out = jnp.einsum("bhqk,bkhd->bqhd", attn, vh).reshape(q.shape[:-1] + (e,))
-        return nn.Dense(e, name="out_proj")(out)
+        return Dense(e, name="out_proj")(out)
 
 
 class AttnBlock(nn.Module):
@@ -329,7 +329,7 @@ class EfficientUpdateFormer(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         c, nv, depth = self.hidden_size, self.num_virtual_tracks, self.depth
         x = _layer_norm("input_norm")(x)
-        tokens = nn.Dense(c, name="input_transform")(x)
+        tokens = Dense(c, name="input_transform")(x)
         init_tokens = tokens
         b, n_pts, t, _ = tokens.shape
         virtual = self.param("virual_tracks", nn.initializers.normal(1.0), (1, nv, 1, c))
@@ -350,7 +350,7 @@ class EfficientUpdateFormer(nn.Module):
         tokens = tokens[:, :n_pts]
         tokens = tokens + init_tokens
         tokens = _layer_norm("output_norm")(tokens)
-        return nn.Dense(self.output_dim, name="flow_head")(tokens)
+        return Dense(self.output_dim, name="flow_head")(tokens)
 
 
 class BaseTrackerPredictor(nn.Module):
@@ -381,8 +381,8 @@ class BaseTrackerPredictor(nn.Module):
 
         query_ref_token = self.param("query_ref_token", nn.initializers.normal(1.0),
                                      (1, 2, transformer_dim))
-        vis_predictor = nn.Dense(1, name="vis_predictor_0")
-        conf_predictor = nn.Dense(1, name="conf_predictor_0") if cfg.predict_conf else None
+        vis_predictor = Dense(1, name="vis_predictor_0")
+        conf_predictor = Dense(1, name="conf_predictor_0") if cfg.predict_conf else None
 
         fmaps = _layer_norm("fmap_norm")(fmaps)
         query = query_points.astype(dtype) / float(cfg.stride)
@@ -421,7 +421,7 @@ class BaseTrackerPredictor(nn.Module):
             delta_coords, delta_feats = delta[..., :2], delta[..., 2:]
             upd = nn.GroupNorm(num_groups=1, epsilon=_LN_EPS, use_fast_variance=False,
                                name="ffeat_norm")(delta_feats.reshape(-1, latent))
-            feats_t = gelu(nn.Dense(latent, name="ffeat_updater_0")(upd)) + feats_t.reshape(-1, latent)
+            feats_t = gelu(Dense(latent, name="ffeat_updater_0")(upd)) + feats_t.reshape(-1, latent)
             track_feats = feats_t.reshape(b, n, s, latent).transpose(0, 2, 1, 3)
             coords = coords + delta_coords.transpose(0, 2, 1, 3)
             coords = coords.at[:, 0].set(query)

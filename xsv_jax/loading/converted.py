@@ -181,7 +181,8 @@ def _directory_config(p: pathlib.Path) -> ModelConfig:
 
 
 def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                    skip: Iterable[str] = (), mesh=None) -> tuple[dict, ModelConfig]:
+                    skip: Iterable[str] = (), mesh=None, matmul_dtype: Optional[str] = None
+                    ) -> tuple[dict, ModelConfig]:
     """``params, config = load_pretrained(PATH)``.
 
     Args:
@@ -195,11 +196,15 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
         loaded nor reported missing, and they are removed from the returned config.
       mesh: place each leaf on this mesh as :data:`xsv_jax.sharding.PARAM_RULES` says, as it
         is loaded (the full params never sit on one device).
+      matmul_dtype: ``"bfloat16"`` stores the dense layers' weights in bfloat16 (cast leaf by
+        leaf as they are moved to the device; see :mod:`xsv_jax.precision`); None keeps float32.
     Returns:
       ``(params, config)`` with params as jax arrays.
     """
     from xsv_jax.model import abstract_params
+    from xsv_jax.precision import check_matmul_dtype
 
+    matmul_dtype = check_matmul_dtype(matmul_dtype)
     p = pathlib.Path(path)
     if not p.exists():
         raise FileNotFoundError(f"checkpoint {p} does not exist")
@@ -212,24 +217,28 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
-    return to_device(params, mesh), config
+    return to_device(params, mesh, matmul_dtype=matmul_dtype), config
 
 
-def to_device(tree: dict, mesh=None, prefix: str = "") -> dict:
+def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional[str] = None) -> dict:
     """Moves a nested dict of numpy leaves to jax arrays *in place*, leaf by leaf: each host
     array is released as soon as its device copy exists, so loading never holds two copies of
     the params (peak: the params plus one leaf). With ``mesh`` each leaf goes straight to its
-    shards (:func:`xsv_jax.sharding.param_spec`)."""
+    shards (:func:`xsv_jax.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
+    the way (:func:`xsv_jax.precision.cast_leaf`)."""
     import jax
     import jax.numpy as jnp
 
     from xsv_jax import sharding
+    from xsv_jax.precision import cast_leaf
 
     for key, value in tree.items():
         path = f"{prefix}/{key}" if prefix else str(key)
         if isinstance(value, dict):
-            to_device(value, mesh, path)
-        elif mesh is None:
+            to_device(value, mesh, path, matmul_dtype=matmul_dtype)
+            continue
+        value = cast_leaf(tuple(path.split("/")), value, matmul_dtype)
+        if mesh is None:
             tree[key] = jnp.asarray(value)
         else:
             spec = sharding.param_spec(path, value.shape, mesh)
