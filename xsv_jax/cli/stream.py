@@ -3,13 +3,15 @@ model, frame by frame, with host memory that does not grow with the number of fr
 
 Usage::
 
-    xsv-stream [INPUT | --camera N] [--out DIR] [--checkpoint PATH] [--max-frames N] ...
+    xsv-stream [INPUT | --camera N] [--out DIR] [--checkpoint PATH | hf:OWNER/NAME] [--max-frames N] [--view] ...
 
 INPUT is a folder of images (sorted by name), an image, or a video / animated image; with
 ``--camera N`` the frames come from capture device N; without either, the built-in synthetic
-scene is streamed (its camera path goes on for as many frames as asked). Without
-``--checkpoint`` a small built-in model with random weights is used (its geometry is
-meaningless; the run shows the pipeline, the latency and the cache).
+scene is streamed (its camera path goes on for as many frames as asked). ``--checkpoint`` is a
+converted directory, a ``.pth`` / ``.safetensors`` file, or released weights by name
+(``hf:lch01/StreamVGGT``: see :mod:`xsv_jax.loading.hub`); without it a small built-in model
+with random weights is used (its geometry is meaningless; the run shows the pipeline, the
+latency and the cache). ``--view`` serves a live 3-D view of the stream (:mod:`xsv_jax.io.view`).
 
 Frames are read and preprocessed one at a time and every output is written as it comes, into
 DIR (default ``./xsv_out``):
@@ -86,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the built-in synthetic scene)")
     p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
     p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out)")
-    p.add_argument("--checkpoint", help="converted directory (xsv-convert) or a .pth / .safetensors checkpoint")
+    p.add_argument("--checkpoint", help="converted directory (xsv-convert), a .pth / .safetensors checkpoint, or "
+                   "released weights by name: hf:lch01/StreamVGGT (huggingface_hub; converted once into $XSV_CACHE)")
     p.add_argument("--config", help="architecture JSON (ModelConfig or reference schema); without "
                    "--checkpoint: a random model of that architecture")
     p.add_argument("--size", type=int, help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} "
@@ -132,14 +135,26 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
         except Exception as err:  # noqa: BLE001 - a wrong file or schema, reported in one line
             raise UsageError(f"cannot read --config {config_path}: {_one_line(err)}") from err
     if checkpoint:
-        path = pathlib.Path(checkpoint)
-        if not path.exists():
-            raise UsageError(f"checkpoint not found: {path}")
+        from xsv_jax.loading import hub
+
+        info = {"weights": checkpoint, "random": False}
+        if hub.is_hub_spec(checkpoint):
+            try:
+                path = hub.load_from_hub(checkpoint, arch)  # downloads and converts only what is missing
+            except hub.HubCheckpointNotFoundError as err:
+                raise UsageError(_one_line(err)) from err
+            except Exception as err:  # noqa: BLE001 - e.g. no huggingface_hub, or a mismatching --config
+                raise UsageError(f"cannot load checkpoint {checkpoint}: {_one_line(err)}") from err
+            info["converted"] = str(path)
+        else:
+            path = pathlib.Path(checkpoint)
+            if not path.exists():
+                raise UsageError(f"checkpoint not found: {path}")
         try:
             params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",))
         except Exception as err:  # noqa: BLE001 - any failure to read it is the checkpoint's
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}") from err
-        return params, config, {"weights": str(path), "random": False}
+        return params, config, info
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
     info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny"}
     return random_params(config, seed), config, info

@@ -12,7 +12,9 @@ One module per job:
 * :mod:`~xsv_jax.loading.keymap`: the torch key -> Flax path table;
 * :mod:`~xsv_jax.loading.params`: state_dict -> params, with one strict report;
 * :mod:`~xsv_jax.loading.converted`: the converted-parameters directory and
-  :func:`load_pretrained`.
+  :func:`load_pretrained`;
+* :mod:`~xsv_jax.loading.hub`: released weights by name (``"lch01/StreamVGGT"``), fetched
+  with ``huggingface_hub`` and converted once into a local cache.
 """
 
 from xsv_jax.loading.converted import (
@@ -33,6 +35,7 @@ from xsv_jax.loading.errors import (
     NotAStateDictError,
     UnsafeCheckpointError,
 )
+from xsv_jax.loading.hub import HubCheckpointNotFoundError, HubUnavailableError, load_from_hub
 from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
 from xsv_jax.loading.params import (
     check_tree,
@@ -48,10 +51,11 @@ from xsv_jax.loading.safetensors_io import open_safetensors, read_safetensors
 
 __all__ = [
     "CheckpointError", "CheckpointLimitError", "CheckpointMismatchError",
-    "CheckpointNotFoundError", "CorruptCheckpointError", "LazyStateDict",
+    "CheckpointNotFoundError", "CorruptCheckpointError", "HubCheckpointNotFoundError",
+    "HubUnavailableError", "LazyStateDict",
     "LegacyTorchFormatError", "NotACheckpointError", "NotAStateDictError", "TensorInfo",
     "UnsafeCheckpointError", "check_tree", "convert_checkpoint", "convert_state_dict",
-    "flatten", "load_params", "load_pretrained", "open_checkpoint", "open_pth",
+    "flatten", "load_from_hub", "load_params", "load_pretrained", "open_checkpoint", "open_pth",
     "open_safetensors", "params_to_state_dict", "read_checkpoint", "read_pth",
     "read_safetensors", "save_params", "state_dict_to_params", "unflatten",
 ]

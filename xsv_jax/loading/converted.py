@@ -185,9 +185,12 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
     """``params, config = load_pretrained(PATH)``.
 
     Args:
-      path: a directory written by ``xsv-convert`` / :func:`convert_checkpoint`, or a
+      path: a directory written by ``xsv-convert`` / :func:`convert_checkpoint`, a
         ``.pth`` / ``.safetensors`` checkpoint (converted in memory; no torch needed, nothing
-        in the file is executed).
+        in the file is executed), or released weights by name: ``"lch01/StreamVGGT"``,
+        ``"facebook/VGGT-1B"`` or any ``"hf:OWNER/NAME/FILE"``, downloaded with
+        ``huggingface_hub`` and converted once into ``$XSV_CACHE`` (see
+        :mod:`xsv_jax.loading.hub`).
       config: the architecture (default: the directory's ``config.json``, validated before
         anything is built, else the released StreamVGGT).
       strict: fail on any missing, unexpected or mis-shaped key (all reported together).
@@ -200,6 +203,10 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
     """
     from xsv_jax.model import abstract_params
 
+    from xsv_jax.loading import hub
+
+    if hub.is_hub_spec(path):
+        path = hub.load_from_hub(path, config, strict=strict)
     p = pathlib.Path(path)
     if not p.exists():
         raise FileNotFoundError(f"checkpoint {p} does not exist")
