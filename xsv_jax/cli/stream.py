@@ -116,6 +116,17 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--voxel-size", type=float, default=0.0,
                    help="average the kept points per voxel of this side first (default 0: off)")
     o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply)")
+    v = p.add_argument_group("live 3-D view (viser, the view extra)")
+    v.add_argument("--view", action="store_true", help="serve a web page showing the point cloud and cameras "
+                   "growing frame by frame, with confidence and frame sliders")
+    v.add_argument("--view-port", type=int, default=8080, metavar="P",
+                   help="port of the page (default 8080; 0: any free port; taken: the next free one)")
+    v.add_argument("--view-host", default="127.0.0.1", metavar="HOST",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)")
+    v.add_argument("--view-points", type=int, default=2000, metavar="N", help="points per frame sent to the page "
+                   "(default 2000)")
+    v.add_argument("--view-exit", action="store_true", help="stop serving when the stream ends (default: keep "
+                   "the page up until Ctrl-C)")
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -215,12 +226,13 @@ def timing_summary(latency_ms: np.ndarray) -> dict:
 
 
 def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path, *, chunk_frames: int = 16,
-                    progress: bool = True, on_chunk=None) -> dict:
+                    progress: bool = True, on_chunk=None, on_frame=None) -> dict:
     """Streams ``source`` one ``stream_step`` at a time, writing each frame's outputs as it comes.
 
     Writes ``out_dir/frames`` (the store) and ``out_dir/trajectory.txt``; holds at most one
-    chunk of outputs. ``on_chunk(arrays)`` is called after each chunk is written. A
-    KeyboardInterrupt stops the stream after writing what is done.
+    chunk of outputs. ``on_chunk(arrays)`` is called after each chunk is written, and
+    ``on_frame(row)`` after each frame with its outputs (the store's keys but the cameras,
+    without the frame axis). A KeyboardInterrupt stops the stream after writing what is done.
 
     Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last"}``.
     The first latency includes the one-off jit compile.
@@ -273,6 +285,8 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             row["depth_conf"] = row["depth_conf"].reshape(h, w)
             row["world_points_conf"] = row["world_points_conf"].reshape(h, w)
             pending.append(row)
+            if on_frame is not None:
+                on_frame(row)
             if len(pending) >= chunk_frames:
                 write_chunk(_write_rows(writer, pending, (h, w)))
                 pending = []
@@ -439,6 +453,7 @@ def run(args: argparse.Namespace) -> dict:
         raise UsageError(f"--voxel-size must be >= 0 (0: off), got {args.voxel_size}")
     if args.chunk_frames < 1:
         raise UsageError(f"--chunk-frames must be >= 1, got {args.chunk_frames}")
+    check_view_args(args)
     exports = parse_exports(args.export)
     if "glb" in exports:
         try:
@@ -466,8 +481,22 @@ def run(args: argparse.Namespace) -> dict:
     print(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
           f"{cache.max_tokens}, quant {cache.quant}")
 
+    view = open_view(args)
+    try:
+        return _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames,
+                                 model_info, n_params, view)
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames, model_info,
+                      n_params, view) -> dict:
+    """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes."""
+    import xsv_jax
+
     res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, on_frame=None if view is None else view_feeder(view))
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
     if res["interrupted"]:
         print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
@@ -491,13 +520,71 @@ def run(args: argparse.Namespace) -> dict:
         "cache_len_last": res["cache_len_last"], **outputs,
     }
     summary["files"]["summary"] = "summary.json"
+    if view is not None:
+        summary["view"] = {"url": view.url, "frames": len(view.frames), "points_per_frame": view.points_per_frame}
     if source.ground_truth is not None and not model_info["random"]:
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
         print("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"wrote {out_dir}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
+    if view is not None and not args.view_exit and not res["interrupted"]:
+        print(f"{PROG}: the live view stays up at {view.url}; Ctrl-C to quit", flush=True)
+        wait_for_interrupt()
     return summary
+
+
+def wait_for_interrupt() -> None:
+    """Returns at Ctrl-C (the live view serves meanwhile)."""
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+
+
+# ----------------------------------------------------------------------------- live view
+
+
+def check_view_args(args) -> None:
+    """Raises UsageError for bad ``--view-*`` settings (checked before any work)."""
+    if not 0 <= args.view_port <= 65535:
+        raise UsageError(f"--view-port must be in [0, 65535], got {args.view_port}")
+    if args.view_points < 1:
+        raise UsageError(f"--view-points must be >= 1, got {args.view_points}")
+    if args.view:
+        try:
+            import viser  # noqa: F401, PLC0415
+        except ImportError as err:
+            raise UsageError("--view needs viser: pip install viser (the view extra)") from err
+
+
+def open_view(args):
+    """The :class:`~xsv_jax.io.view.LiveView` of ``--view`` (its address printed), or None."""
+    if not args.view:
+        return None
+    from xsv_jax.io.view import LiveView
+
+    try:
+        view = LiveView(args.view_host, args.view_port, points_per_frame=args.view_points,
+                        conf_percentile=args.conf_percentile, seed=args.seed)
+    except OSError as err:
+        raise UsageError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {_one_line(err)}") from err
+    print(f"live view: {view.url}", flush=True)
+    return view
+
+
+def view_feeder(view):
+    """``on_frame`` for :func:`stream_to_store`: each valid frame's points and camera to ``view``."""
+
+    def feed(row):
+        if not bool(row["frame_valid"]):
+            return
+        extr, intr = cameras(row["pose_enc"][None], row["images"].shape[:2])
+        view.add_frame(row["world_points"], row["world_points_conf"], row["images"], extr[0], intr[0],
+                       int(row["frame_index"]))
+
+    return feed
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
