@@ -11,7 +11,7 @@ import pytest
 
 import xsv_jax
 from xsv_jax.cli import stream as cli
-from xsv_jax.loading import CheckpointError, HubCheckpointNotFoundError, flatten, hub
+from xsv_jax.loading import CheckpointError, CheckpointMismatchError, HubCheckpointNotFoundError, flatten, hub
 from xsv_jax.loading.converted import sha256_of
 from conftest import count_calls, load_json, tiny_path
 
@@ -147,3 +147,11 @@ def test_cli_hub_name_not_cached_prints_one_line(offline, tmp_path, capsys):
     assert len(lines) == 1 and lines[0].startswith("xsv-stream: error: hf:lch01/StreamVGGT")
     assert "hf download lch01/StreamVGGT checkpoints.pth" in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_failed_first_conversion_caches_nothing(offline, tiny_config):
+    make_hub_cache(offline["hf"], "lch01/StreamVGGT", "checkpoints.pth", tiny_path("weights.pth"))
+    with pytest.raises(CheckpointMismatchError, match="unexpected"):   # a config without the file's track head
+        xsv_jax.load_pretrained("lch01/StreamVGGT", tiny_config.replace(track_head=None))
+    converted = offline["xsv"] / "converted"
+    assert not converted.exists() or not any(converted.iterdir())

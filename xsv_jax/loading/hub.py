@@ -205,7 +205,7 @@ def load_from_hub(spec: Union[str, HubSpec], config: Optional[ModelConfig] = Non
         return out
     try:
         convert_checkpoint(path, out, config, strict=strict, progress=progress)
-    except (FileExistsError, OSError):
-        if not (out / PARAMS_FILE).is_file():  # not a concurrent conversion that finished first
+    except OSError:  # e.g. FileExistsError: another process converted the same file meanwhile
+        if not (out / PARAMS_FILE).is_file():
             raise
     return out
