@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--view-exit", action="store_true", help="stop serving when the stream ends (default: keep "
                    "the page up until Ctrl-C)")
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="bfloat16: the dense layers' weights in bfloat16 with float32 accumulation (half the "
+                        "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.precision)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -135,9 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------- model and output
 
 
-def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0):
-    """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``)."""
+def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0,
+               precision: str = "float32"):
+    """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``),
+    with the dense weights in ``precision`` (:mod:`xsv_jax.precision`)."""
     import xsv_jax
+
+    matmul_dtype = None if precision == "float32" else precision
 
     arch = None
     if config_path:
@@ -148,7 +155,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     if checkpoint:
         from xsv_jax.loading import hub
 
-        info = {"weights": checkpoint, "random": False}
+        info = {"weights": checkpoint, "random": False, "precision": precision}
         if hub.is_hub_spec(checkpoint):
             try:
                 path = hub.load_from_hub(checkpoint, arch)  # downloads and converts only what is missing
@@ -162,13 +169,15 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
             if not path.exists():
                 raise UsageError(f"checkpoint not found: {path}")
         try:
-            params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",))
+            params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",),
+                                                     matmul_dtype=matmul_dtype)
         except Exception as err:  # noqa: BLE001 - any failure to read it is the checkpoint's
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}") from err
         return params, config, info
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
-    info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny"}
-    return random_params(config, seed), config, info
+    info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny",
+            "precision": precision}
+    return xsv_jax.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
 
 
 def check_out_dir(path: pathlib.Path) -> None:
@@ -472,7 +481,7 @@ def run(args: argparse.Namespace) -> dict:
     folder_files = None
     if source.kind == "image_folder":
         folder_files = [p.name for p in image_utils.list_image_files(source.path)]
-    params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
+    params, config, model_info = load_model(args.checkpoint, args.config, args.seed, args.precision)
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     print(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
           f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
