@@ -42,3 +42,56 @@ def test_prefix_attention_compiles_once_for_every_valid_length(monkeypatch):
     outs = [f(q, k, v, jnp.int32(t)) for t in (10, 64, 200)]
     assert f._cache_size() == 1 and traces["n"] == 0
     np.testing.assert_allclose(np.asarray(outs[0]), np.asarray(_reference(q, k, v, 10)), rtol=2e-6, atol=2e-6)
+
+
+@pytest.mark.parametrize("block", [32, 256])           # the block loop, one masked pass
+@pytest.mark.parametrize("valid_len", [0, 1, 33, 200])
+def test_prefix_attention_with_current_keys_equals_attention_over_both(block, valid_len):
+    q, k, v = _inputs(2)
+    k_cur, v_cur = k[:, :, :N] + 1.0, v[:, :, :N] - 1.0
+    k = k.at[:, :, valid_len:].set(jnp.nan)
+    v = v.at[:, :, valid_len:].set(jnp.nan)
+    f = jax.jit(layers.prefix_attention, static_argnames="block")
+    out = f(q, k, v, jnp.int32(valid_len), block=block, current=(k_cur, v_cur))
+    ref = layers.dot_product_attention(q, jnp.concatenate([k[:, :, :valid_len], k_cur], 2),
+                                       jnp.concatenate([v[:, :, :valid_len], v_cur], 2))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-6, atol=2e-6)
+
+
+def _layer_cache(policy, store_tokens, n, fill, seed):
+    """A float bounded LayerCache after ``fill`` random calls of ``n`` tokens (and its spec)."""
+    from xsv_jax.cache import CacheConfig, init_kv_cache
+
+    cfg = CacheConfig(policy=policy, max_tokens=store_tokens, quant=None, record_ids=True, pool_size=2)
+    layer = init_kv_cache(cfg, layers=1, batch=B, heads=H, head_dim=D, tokens_per_call=n)[0]
+    key = jax.random.PRNGKey(seed)
+    for call in range(fill):
+        key, kq, kk, kv = jax.random.split(key, 4)
+        q, k, v = (jax.random.normal(x, (B, H, n, D)) for x in (kq, kk, kv))
+        ids = jnp.broadcast_to(call * n + jnp.arange(n, dtype=jnp.int32), (B, n))
+        k_work, v_work, _ = layer.extend(k, v)
+        layer = layer.compress(q, k_work, v_work, ids)
+    return layer
+
+
+@pytest.mark.parametrize("policy", ["xstream", "sliding_window", "sink_window"])
+@pytest.mark.parametrize("fill", [0, 1, 3, 7])          # empty, filling, full, long past the budget
+def test_attend_in_parts_equals_the_work_buffer_path(policy, fill):
+    """Float bounded caches attend without materialising the work buffer: the same kept slots
+    and stored bits as extend + prefix_attention + compress, the output to float rounding."""
+    n = 6
+    layer = _layer_cache(policy, 4 * n, n, fill, seed=fill)
+    assert layer.attends_in_parts
+    kq, kk, kv = jax.random.split(jax.random.PRNGKey(100 + fill), 3)
+    q, k, v = (jax.random.normal(x, (B, H, n, D)) for x in (kq, kk, kv))
+    ids = jnp.broadcast_to(fill * n + jnp.arange(n, dtype=jnp.int32), (B, n))
+    out, parts = jax.jit(lambda c, q, k, v, i: c.attend(q, k, v, i))(layer, q, k, v, ids)
+    k_work, v_work, total = layer.extend(k, v)
+    ref_out = layers.prefix_attention(q, k_work, v_work, total)
+    ref = layer.compress(q, k_work, v_work, ids)
+    valid = int(ref.length)
+    assert int(parts.length) == valid
+    np.testing.assert_array_equal(np.asarray(parts.ids)[:, :valid], np.asarray(ref.ids)[:, :valid])
+    np.testing.assert_array_equal(np.asarray(parts.k)[:, :, :valid], np.asarray(ref.k)[:, :, :valid])
+    np.testing.assert_array_equal(np.asarray(parts.v)[:, :, :valid], np.asarray(ref.v)[:, :, :valid])
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref_out), rtol=2e-6, atol=2e-6)

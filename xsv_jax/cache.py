@@ -16,16 +16,25 @@ Slots are a *valid prefix*: stored tokens sit at ``[0, length)`` in stream order
 garbage that attention never reads. Keys are stored after q/k-norm and RoPE (the positions of
 every frame are the same, so caching rotated keys is exact).
 
-One step of one layer (``N`` = tokens of the current call, ``T = length + N``):
+One step of one layer (``N`` = tokens of the current call, ``T = length + N``), all in
+:meth:`LayerCache.attend`. Slots are numbered as in a *work buffer* of ``work`` slots that
+holds the stored past at ``[0, length)`` and the current K/V at ``[length, T)``:
 
-1. :meth:`LayerCache.extend`: the stored past is materialised into a float *work buffer* of
-   ``work`` slots and the current K/V are written at ``[length, T)``;
+1. :meth:`LayerCache.extend`: the work buffer is materialised (the past dequantized, the
+   current K/V written at ``[length, T)``);
 2. the current queries attend over slots ``< T`` only: :func:`xsv_jax.layers.prefix_attention`
    visits key blocks up to ``T`` (a dynamic trip count), so attention costs what is valid, not
    what is allocated;
 3. :meth:`LayerCache.compress`: optionally quantize the whole work buffer (slots ``>= T``
    zeroed), let the policy pick ``store`` slots (XStreamVGGT scores, a window, all) and gather
    them, so the new length is ``min(T, store)``.
+
+A bounded cache stored as float skips step 1: the work buffer would only be a copy of the
+past with the current K/V appended, so attention takes the past and the current K/V as two
+parts (``prefix_attention(..., current=)``), the scores' head means are built per part, and
+the gather reads each kept slot from its part. The kept slots and stored values are the same
+bits as through the work buffer (``tests/test_attention.py``); the attention output differs
+only in summation order.
 
 Capacities (all static, so ``lax.scan`` over frames compiles once; each policy's
 ``capacity`` in :mod:`xsv_jax.policies`):
@@ -235,6 +244,23 @@ def _write(buf: Array, new: Array, at: Array, axis: int) -> Array:
     return jax.lax.dynamic_update_slice_in_dim(buf, new.astype(buf.dtype), at, axis=axis)
 
 
+def _gather_parts(past: Array, new: Array, idx: Array, length: Array) -> Array:
+    """The work-buffer gather ``gather_tokens(work, idx)`` read from its two parts: slot ``j``
+    is ``past[j]`` for ``j < length`` and ``new[j - length]`` after it.
+
+    Args:
+      past: ``[B, heads, store, D]``; new: ``[B, heads, N, D]``; idx: ``[B, keep]`` work slots.
+
+    Returns:
+      ``[B, heads, keep, D]``.
+    """
+    store, n = past.shape[2], new.shape[2]
+    from_past = (idx < length)[:, None, :, None]
+    a = prune.gather_tokens(past, jnp.clip(idx, 0, store - 1))
+    b = prune.gather_tokens(new.astype(past.dtype), jnp.clip(idx - length, 0, n - 1))
+    return jnp.where(from_past, a, b)
+
+
 def _gather(stored: Stored, idx: Array) -> Stored:
     if isinstance(stored, (jax.Array, np.ndarray)):
         return prune.gather_tokens(stored, idx)
@@ -318,6 +344,60 @@ class LayerCache:
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
             ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
+        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
+        return LayerCache(k_s, v_s, ids, new_length, spec)
+
+    @property
+    def attends_in_parts(self) -> bool:
+        """Whether a step keeps the past and the current K/V apart (float storage with room for
+        a call beyond ``store``: no work buffer is materialised; see the module docstring)."""
+        spec = self.spec
+        return spec.quantizer is None and spec.cap.work > spec.cap.store
+
+    def attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
+               ) -> tuple[Array, "LayerCache"]:
+        """One cached attention step: the current queries attend over the stored past and the
+        current K/V, then the cache takes in the current K/V and compresses itself.
+
+        Args:
+          q, k_new, v_new: ``[B, heads, N, D]`` of the current call (post-norm, post-RoPE).
+          new_ids: ``[B, N]`` identities of the current tokens (when ids are recorded).
+
+        Returns:
+          ``(out [B, heads, N, D], the layer's cache after this step)``.
+        """
+        from xsv_jax.layers import prefix_attention
+
+        if self.attends_in_parts:
+            out = prefix_attention(q, self.k, self.v, self.length, current=(k_new, v_new))
+            return out, self._compress_parts(q, k_new, v_new, new_ids)
+        k_work, v_work, total = self.extend(k_new, v_new)
+        out = prefix_attention(q, k_work, v_work, total)
+        return out, self.compress(q, k_work, v_work, new_ids)
+
+    def _compress_parts(self, q_new: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
+                        ) -> "LayerCache":
+        """:meth:`compress` of the work buffer ``extend`` would build, without building it."""
+        spec = self.spec
+        n = q_new.shape[2]
+        total = self.length + n
+        ids = self.ids
+        if ids is not None:
+            ids = _write(jnp.pad(ids, ((0, 0), (0, spec.cap.work - spec.cap.store)), constant_values=-1),
+                         new_ids, self.length, axis=1)
+
+        def scores(pool):
+            # the head mean is per slot, so the work buffer's is the parts' means put in place
+            k_mean = prune.head_mean(self.k)
+            k_mean = jnp.pad(k_mean, ((0, 0), (0, spec.cap.work - spec.cap.store), (0, 0)))
+            k_mean = _write(k_mean, prune.head_mean(k_new), self.length, axis=1)
+            return prune.xstream_scores_from_mean(q_new, k_mean, total, n, pool)
+
+        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores)
+        idx = spec.policy.select(step)
+        k_s = _gather_parts(self.k, k_new, idx, self.length)
+        v_s = _gather_parts(self.v, v_new, idx, self.length)
+        ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
 

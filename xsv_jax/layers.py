@@ -145,54 +145,73 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_valid: Optional[Arra
     return jnp.einsum("bhnl,bhld->bhnd", weights, v)
 
 
-def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK) -> Array:
+def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK,
+                     current: Optional[tuple[Array, Array]] = None) -> Array:
     """softmax(q kᵀ / sqrt(D)) v over the keys ``[0, valid_len)`` only, visiting whole blocks.
 
     One ``fori_loop`` over ``ceil(valid_len / block)`` key blocks with an online softmax, so the
     cost follows the valid length while every shape stays static (one compilation). A buffer
-    that fits one block is attended in one masked pass.
+    of up to two blocks is attended in one masked pass.
 
     Args:
       q: ``[B, heads, N, D]``; k, v: ``[B, heads, L, D]``.
-      valid_len: int32 ``[]`` in ``[1, L]``.
+      valid_len: int32 ``[]`` in ``[0, L]`` (``[1, L]`` without ``current``).
       block: keys per block.
+      current: optional ``(k_cur, v_cur)`` ``[B, heads, M, D]``, keys that are all valid and are
+        attended together with the prefix (the current call's own keys, kept out of the buffer:
+        the result is attention over ``concat(k[:valid_len], k_cur)``).
     Returns ``[B, heads, N, D]``.
     """
     length = k.shape[2]
     valid_len = jnp.asarray(valid_len, jnp.int32)
     zero = jnp.zeros((), v.dtype)
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    acc_dtype = jnp.promote_types(q.dtype, jnp.float32)
     if length <= 2 * block:
         valid = jnp.arange(length) < valid_len
         # slots past the valid length may hold anything (NaN included): their weight is 0 and
         # their values are zeroed, so 0 * NaN never reaches the output
         v = jnp.where(valid[:, None], v, zero)
-        return dot_product_attention(q, k, v, valid[None, None, None, :])
-    scale = 1.0 / math.sqrt(q.shape[-1])
+        if current is None:
+            return dot_product_attention(q, k, v, valid[None, None, None, :])
+        k_cur, v_cur = current
+        s_past = jnp.where(valid, jnp.einsum("bhnd,bhld->bhnl", q, k) * scale, -jnp.inf)
+        s_cur = jnp.einsum("bhnd,bhld->bhnl", q, k_cur) * scale
+        m = jnp.maximum(jnp.max(s_past, axis=-1), jnp.max(s_cur, axis=-1))[..., None]
+        p_past, p_cur = jnp.exp(s_past - m), jnp.exp(s_cur - m)
+        denom = jnp.sum(p_past, axis=-1) + jnp.sum(p_cur, axis=-1)
+        num = jnp.einsum("bhnl,bhld->bhnd", p_past, v) + jnp.einsum("bhnl,bhld->bhnd", p_cur, v_cur)
+        return (num / denom[..., None]).astype(q.dtype)
     b, h, n, d = q.shape
-    acc_dtype = jnp.promote_types(q.dtype, jnp.float32)
 
-    def body(i, carry):
+    def update(carry, kb, vb, keep):
         m, l, acc = carry
-        first = i * block
-        start = jnp.minimum(first, length - block)    # the last block overlaps the previous one
-        kb = jax.lax.dynamic_slice_in_dim(k, start, block, axis=2)
-        vb = jax.lax.dynamic_slice_in_dim(v, start, block, axis=2)
-        pos = start + jnp.arange(block, dtype=jnp.int32)
-        keep = (pos >= first) & (pos < valid_len)                 # each key counted once
         vb = jnp.where(keep[:, None], vb, zero)
         s = jnp.einsum("bhnd,bhld->bhnl", q, kb).astype(acc_dtype) * scale
         s = jnp.where(keep, s, -jnp.inf)
-        m_new = jnp.maximum(m, jnp.max(s, axis=-1))
+        m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: every update sees a valid key
         p = jnp.exp(s - m_new[..., None])
         corr = jnp.exp(m - m_new)
         l = l * corr + jnp.sum(p, axis=-1)
         acc = acc * corr[..., None] + jnp.einsum("bhnl,bhld->bhnd", p.astype(v.dtype), vb).astype(acc_dtype)
         return m_new, l, acc
 
+    def body(i, carry):
+        first = i * block
+        start = jnp.minimum(first, length - block)    # the last block overlaps the previous one
+        kb = jax.lax.dynamic_slice_in_dim(k, start, block, axis=2)
+        vb = jax.lax.dynamic_slice_in_dim(v, start, block, axis=2)
+        pos = start + jnp.arange(block, dtype=jnp.int32)
+        return update(carry, kb, vb, (pos >= first) & (pos < valid_len))   # each key counted once
+
     init = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
             jnp.zeros((b, h, n, d), acc_dtype))
     blocks = (valid_len + block - 1) // block
-    _, l, acc = jax.lax.fori_loop(0, blocks, body, init)
+    carry = jax.lax.fori_loop(0, blocks, body, init)
+    if current is not None:
+        k_cur, v_cur = current
+        carry = update(carry, k_cur, v_cur, jnp.ones((k_cur.shape[2],), bool))
+    _, l, acc = carry
     return (acc / l[..., None]).astype(q.dtype)
 
 
@@ -231,9 +250,7 @@ class Attention(nn.Module):
         if cache is None:
             o = dot_product_attention(q, k, v, key_valid)
         else:
-            k_work, v_work, total = cache.extend(k, v)
-            o = prefix_attention(q, k_work, v_work, total)
-            cache = cache.compress(q, k_work, v_work, cache_ids)
+            o, cache = cache.attend(q, k, v, cache_ids)
         o = o.transpose(0, 2, 1, 3).reshape(b, n, c)
         return Dense(c, use_bias=self.proj_bias, name="proj")(o), cache
 

@@ -8,11 +8,11 @@ float32, so casting those kernels to bfloat16 is all it takes::
     params = xsv_jax.precision.cast_matmul_weights(params, "bfloat16")
     params, config = xsv_jax.load_pretrained("checkpoints.pth", matmul_dtype="bfloat16")
 
-What changes: the dense layers' inputs and weights are rounded to bfloat16 (8 significant
-bits) for the product only; the products accumulate in float32 and every activation, norm,
+What changes: the inputs and weights of those layers are rounded to bfloat16 (8 significant
+bits) for the product only; the products accumulate in float32, and every activation, norm,
 softmax, convolution (the DPT heads, the patch embedding), the KV cache and its quantizer stay
-float32. The weights take half the memory, and the GEMMs run on the bf16 units of CPUs that
-have them (AMX / AVX512-BF16) or a GPU's tensor cores. This is the setting of the reference's
+float32. The cast weights take half the memory, and the GEMMs run on the bf16 units of CPUs
+that have them (AMX / AVX512-BF16) or a GPU's tensor cores. This is the setting of the reference's
 ``torch.autocast(dtype=torch.bfloat16)`` inference, except that autocast also rounds each
 product's *output* to bfloat16.
 
@@ -53,8 +53,10 @@ def check_matmul_dtype(dtype: Optional[str]) -> Optional[str]:
 
 def is_matmul_weight(path: tuple, value: Any) -> bool:
     """Whether the leaf at ``path`` (a tuple of keys) is a dense layer's ``[in, out]`` kernel
-    that mixed precision stores in bfloat16 (convolution kernels are 4-D and stay float32, as
-    do the modules of :data:`FLOAT32_MODULES`)."""
+    that mixed precision stores in bfloat16. Convolution kernels (4-D) stay float32: XLA:CPU's
+    bf16 convolution is no faster than its float32 one, and a GEMM over patches is faster
+    only on the small feature maps (measured: 3.2 vs 5.1 ms at 32 x 32 x 256, 30 vs 9 ms at
+    64 x 64). So do the modules of :data:`FLOAT32_MODULES`."""
     return (bool(path) and path[-1] == "kernel" and np.ndim(value) == 2
             and path[0] not in FLOAT32_MODULES)
 

@@ -98,6 +98,12 @@ def protected_mask(cap: int, valid_len: jax.Array, n_new: int) -> jax.Array:
     return (j < n_new) | ((j >= valid_len - n_new) & (j < valid_len))
 
 
+def head_mean(k: jax.Array) -> jax.Array:
+    """``[B, heads, L, D] -> [B, L, D]``: the keys averaged over heads, in the reference's order
+    (slot by slot, so the mean of a buffer is the means of its parts put side by side)."""
+    return _exact_mean(k, axis=1, sequential=True)
+
+
 def xstream_scores(
     q_new: jax.Array,
     k_work: jax.Array,
@@ -121,9 +127,15 @@ def xstream_scores(
       middle ``score_j = mean_r (q̄_r · k̄_j)`` with ``q̄ = pooled_queries`` and ``k̄`` the head
       mean of the keys (no 1/sqrt(D); computed in the reference's order so the ranking matches).
     """
-    cap = k_work.shape[2]
+    return xstream_scores_from_mean(q_new, head_mean(k_work), valid_len, n_new, pool_size)
+
+
+def xstream_scores_from_mean(q_new: jax.Array, k_score: jax.Array, valid_len: jax.Array, n_new: int,
+                             pool_size: int) -> jax.Array:
+    """:func:`xstream_scores` from the head-averaged keys ``k_score`` ``[B, Cap, D]``
+    (:func:`head_mean` of the work buffer)."""
+    cap = k_score.shape[1]
     q_score = pooled_queries(q_new, pool_size)  # [B, R, D]
-    k_score = _exact_mean(k_work, axis=1, sequential=True)  # [B, Cap, D]
     per_row = jnp.einsum("brd,bkd->brk", q_score, k_score, precision=lax.Precision.HIGHEST)
     middle = _exact_mean(per_row, axis=1, sequential=True).astype(jnp.float32)  # [B, Cap]
     j = jnp.arange(cap, dtype=jnp.int32)
