@@ -4,7 +4,8 @@ Usage::
 
     xsv-eval {video-depth,mono-depth,pose,recon} --dataset NAME --root PATH
              [--checkpoint CKPT] [--cache-policy POLICY] [--max-tokens T] [--align scale]
-             [--out DIR] [--oracle]
+             [--out DIR] [--oracle] [--distributed [--coordinator HOST:PORT
+             --num-processes N --process-id I]]
 
 Streams each sequence of the benchmark under ``--root`` (layouts in
 :mod:`xsv_jax.evaluation.datasets`) through the model with the chosen KV cache, one sequence
@@ -12,7 +13,9 @@ in memory at a time, and writes under ``--out`` (default ``eval_results/<task>/<
 the reference's result file, ``per_sequence.json`` and ``table.md`` (see
 :mod:`xsv_jax.evaluation.runner`). Without ``--checkpoint`` a random tiny model runs (a smoke
 test of the pipeline, not a result). ``--oracle`` uses the ground truth as the prediction, which
-checks a data root: every metric comes out perfect.
+checks a data root: every metric comes out perfect. With ``--distributed`` each process of a
+``jax.distributed`` job evaluates its contiguous block of the sequences and process 0 writes
+the merged files (``docs/distributed.md``).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import pathlib
 import sys
 from typing import Optional, Sequence
 
-from xsv_jax.cli import cache_config
+from xsv_jax.cli import add_distributed_args, cache_config, join_distributed
 from xsv_jax.evaluation.datasets import BENCHMARKS
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
 from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
@@ -54,12 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"))
     p.add_argument("--seed", type=int, default=0, help="random weights")
     p.add_argument("--no-progress", action="store_true")
-    d = p.add_argument_group("several processes (jax.distributed; docs/distributed.md)")
-    d.add_argument("--distributed", action="store_true",
-                   help="join a jax.distributed job and evaluate this process's share of the sequences")
-    d.add_argument("--coordinator", help="host:port of process 0 (default: from the cluster environment)")
-    d.add_argument("--num-processes", type=int, help="processes in the job (default: from the environment)")
-    d.add_argument("--process-id", type=int, help="this process's index (default: from the environment)")
+    add_distributed_args(p, "sequences")
     return p
 
 
@@ -69,14 +67,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.size <= 0 or args.size % 14:
         print(f"{PROG}: error: --size must be a positive multiple of 14, got {args.size}", file=sys.stderr)
         return 2
-    index, count = 0, 1
-    if args.distributed:
-        import jax
-
-        from xsv_jax.distributed import initialize
-
-        initialize(args.coordinator, args.num_processes, args.process_id)
-        index, count = jax.process_index(), jax.process_count()
+    try:
+        index, count = join_distributed(args)      # before any other JAX call
+    except ValueError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
     if args.oracle:
         predict, method = oracle_predictor, "ground truth"
     else:
@@ -98,6 +93,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if count > 1:
+        here = result["evaluated_here"]
+        print(f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
+              f"sequences: {', '.join(here)}", file=sys.stderr)
     if index != 0:
         return 0
     print(json.dumps(result["mean"], indent=1, ensure_ascii=False))

@@ -3,13 +3,23 @@ model, frame by frame, with host memory that does not grow with the number of fr
 
 Usage::
 
-    xsv-stream [INPUT | --camera N] [--out DIR] [--checkpoint PATH] [--max-frames N] ...
+    xsv-stream [INPUT ... | --input-list FILE | --camera N] [--out DIR] [--checkpoint PATH]
+               [--max-frames N] [--distributed [--coordinator HOST:PORT --num-processes N
+               --process-id I]] ...
 
 INPUT is a folder of images (sorted by name), an image, or a video / animated image; with
 ``--camera N`` the frames come from capture device N; without either, the built-in synthetic
 scene is streamed (its camera path goes on for as many frames as asked). Without
 ``--checkpoint`` a small built-in model with random weights is used (its geometry is
 meaningless; the run shows the pipeline, the latency and the cache).
+
+Several inputs (positional, or one a line in ``--input-list FILE``) are streamed one after the
+other, each into ``DIR/<name>/`` (``<name>``: the folder's name, or the file's name without its
+suffix; two inputs of the same name are an error) with the outputs below; the model is loaded
+and compiled once. With ``--distributed`` the process joins a ``jax.distributed`` job
+(``docs/distributed.md``) and streams only its share: the contiguous block
+:func:`xsv_jax.distributed.share` gives it of the inputs in the order given (the same list on
+every process), again into ``DIR/<name>/``; ``summary.json`` records the process.
 
 Frames are read and preprocessed one at a time and every output is written as it comes, into
 DIR (default ``./xsv_out``):
@@ -45,7 +55,7 @@ from typing import Optional
 
 import numpy as np
 
-from xsv_jax.cli import cache_config
+from xsv_jax.cli import add_distributed_args, cache_config, check_distributed_args, join_distributed
 from xsv_jax.config import ModelConfig
 from xsv_jax.io import pointcloud
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
@@ -82,8 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=(
         "Stream images, a video or a camera through StreamVGGT with XStreamVGGT's bounded KV cache; "
         "write per-frame predictions (a chunked .npz store), the trajectory, a point cloud and summary.json."))
-    p.add_argument("input", nargs="?", help="folder of images, an image, or a video file "
-                   "(default: the built-in synthetic scene)")
+    p.add_argument("inputs", nargs="*", metavar="INPUT", help="folder of images, an image, or a video "
+                   "file; several: each into OUT/<name>/ (default: the built-in synthetic scene)")
+    p.add_argument("--input-list", metavar="FILE", help="a text file of inputs, one a line (blank lines "
+                   "and lines starting with # are skipped; relative paths from the current directory)")
     p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
     p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out)")
     p.add_argument("--checkpoint", help="converted directory (xsv-convert) or a .pth / .safetensors checkpoint")
@@ -115,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply)")
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_distributed_args(p, "inputs")
     return p
 
 
@@ -410,13 +423,8 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
     return {"point_cloud": cloud, "files": files}
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Runs one ``xsv-stream`` invocation from parsed arguments; returns the summary."""
-    import jax
-
-    import xsv_jax
-    from xsv_jax import images as image_utils
-
+def check_settings(args: argparse.Namespace) -> tuple:
+    """Checks the settings that need no input or model; returns the ``--export`` names."""
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
     if args.max_points < 0:
         raise UsageError(f"--max-points must be >= 0 (0: all), got {args.max_points}")
@@ -424,25 +432,130 @@ def run(args: argparse.Namespace) -> dict:
         raise UsageError(f"--voxel-size must be >= 0 (0: off), got {args.voxel_size}")
     if args.chunk_frames < 1:
         raise UsageError(f"--chunk-frames must be >= 1, got {args.chunk_frames}")
+    try:
+        check_distributed_args(args)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
     exports = parse_exports(args.export)
     if "glb" in exports:
         try:
             import trimesh  # noqa: F401, PLC0415
         except ImportError as err:
             raise UsageError("--export glb needs trimesh: pip install trimesh (the export extra)") from err
-    out_dir = pathlib.Path(args.out)
+    return exports
+
+
+def read_input_list(path: str) -> list:
+    """The inputs listed in ``path``: one a line, blank lines and ``#`` comments skipped."""
+    try:
+        lines = pathlib.Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise UsageError(f"cannot read --input-list {path}: {_one_line(err)}") from err
+    items = [line.strip() for line in lines]
+    items = [x for x in items if x and not x.startswith("#")]
+    if not items:
+        raise UsageError(f"--input-list {path} lists no input")
+    return items
+
+
+def input_name(path: str) -> str:
+    """The folder ``DIR/<name>/`` an input streams into: a folder's name, a file's name without
+    its suffix."""
+    p = pathlib.Path(path)
+    name = p.resolve().name if p.name in ("", ".", "..") else p.name
+    return name if p.is_dir() else (pathlib.Path(name).stem or name)
+
+
+def list_inputs(args: argparse.Namespace) -> list:
+    """The inputs of this invocation (the same on every process), with their output folders:
+    ``[(input or None, out_dir)]``. One input (or none: the scene, a camera) without
+    ``--input-list`` or ``--distributed`` writes into ``--out`` itself; otherwise each input
+    writes into ``--out/<name>/``."""
+    inputs = list(args.inputs)
+    if args.input_list:
+        inputs += read_input_list(args.input_list)
+    if args.camera is not None and inputs:
+        raise UsageError("give either INPUT(s) or --camera, not both")
+    out = pathlib.Path(args.out)
+    if len(inputs) <= 1 and not args.input_list and not args.distributed:
+        return [(inputs[0] if inputs else None, out)]
+    if not inputs:
+        raise UsageError("--distributed streams a list of inputs: give INPUT(s) or --input-list")
+    missing = [x for x in inputs if not pathlib.Path(x).exists()]
+    if missing:
+        raise UsageError(f"input not found: {missing[0]}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+    seen = {}
+    for x in inputs:
+        name = input_name(x)
+        if name in seen:
+            raise UsageError(f"inputs {seen[name]} and {x} would both write {out / name}; rename one")
+        seen[name] = x
+    return [(x, out / input_name(x)) for x in inputs]
+
+
+def run_all(args: argparse.Namespace) -> list:
+    """Runs one ``xsv-stream`` invocation: this process's share of the inputs, one after the
+    other with one model; returns their summaries (in input order)."""
+    exports = check_settings(args)
+    jobs = list_inputs(args)
+    try:
+        index, count = join_distributed(args)      # before any other JAX call
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    from xsv_jax.distributed import share
+
+    mine = jobs[share(len(jobs), index, count)]
+    if count > 1:
+        print(f"{PROG}: process {index} of {count}: {len(mine)} of {len(jobs)} inputs"
+              + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else ""))
+    for _, out_dir in mine:
+        check_out_dir(out_dir)
+    loaded = []
+
+    def model():                # loaded once, after the first input opened (its errors come first)
+        if not loaded:
+            loaded.append(load_model(args.checkpoint, args.config, args.seed))
+        return loaded[0]
+
+    job = None if len(jobs) == 1 and count == 1 and not args.input_list and not args.distributed else {
+        "inputs": len(jobs), "process_index": index, "process_count": count}
+    summaries = []
+    for path, out_dir in mine:
+        summaries.append(run(args, path, out_dir, exports=exports, model=model, job=job))
+        if summaries[-1]["interrupted"]:
+            break
+    return summaries
+
+
+def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[pathlib.Path] = None, *,
+        exports: Optional[tuple] = None, model=None, job: Optional[dict] = None) -> dict:
+    """Streams one input into ``out_dir`` and writes its outputs; returns the summary.
+
+    Without ``exports`` (the checked settings) it runs ``args`` as a one-input invocation
+    (``path`` and ``out_dir`` from ``args``). ``model``: a callable giving ``load_model``'s result
+    (default: load it here); ``job``: recorded as the summary's ``"job"`` (a run over a list).
+    """
+    import jax
+
+    import xsv_jax
+    from xsv_jax import images as image_utils
+
+    if exports is None:
+        exports = check_settings(args)
+        (path, out_dir), = list_inputs(args)[:1]
+    out_dir = pathlib.Path(args.out) if out_dir is None else out_dir
     check_out_dir(out_dir)
     cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
     max_frames = args.max_frames
-    if args.input is None and args.camera is None and max_frames is None:
+    if path is None and args.camera is None and max_frames is None:
         max_frames = DEFAULT_SCENE_FRAMES
-    source = open_source(args.input, size, camera=args.camera, start=args.start, stride=args.stride,
+    source = open_source(path, size, camera=args.camera, start=args.start, stride=args.stride,
                          max_frames=max_frames, frame_cap=None if args.no_frame_cap else image_utils.DEFAULT_FRAME_CAP)
     folder_files = None
     if source.kind == "image_folder":
         folder_files = [p.name for p in image_utils.list_image_files(source.path)]
-    params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
+    params, config, model_info = load_model(args.checkpoint, args.config, args.seed) if model is None else model()
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     print(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
           f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
@@ -475,6 +588,8 @@ def run(args: argparse.Namespace) -> dict:
         "timings": timings, "cache_bytes_allocated": xsv_jax.cache_nbytes(state), "cache_bytes_in_use": in_use,
         "cache_len_last": res["cache_len_last"], **outputs,
     }
+    if job is not None:
+        summary["job"] = dict(job)
     summary["files"]["summary"] = "summary.json"
     if source.ground_truth is not None and not model_info["random"]:
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
@@ -500,7 +615,7 @@ def main(argv=None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
-            summary = run(args)
+            summaries = run_all(args)
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
@@ -510,7 +625,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # before the stream started, or while writing the final outputs
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    return 130 if summary["interrupted"] else 0
+    return 130 if any(s["interrupted"] for s in summaries) else 0
 
 
 if __name__ == "__main__":

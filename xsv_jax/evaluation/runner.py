@@ -264,7 +264,8 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
             process 0 writes the summary files. Every process returns the whole result.
 
     Returns:
-        ``{"per_sequence": {name: metrics}, "mean": metrics}``.
+        ``{"per_sequence": {name: metrics}, "mean": metrics}``; with ``processes > 1`` also
+        ``"evaluated_here"``: the names of the sequences this process evaluated.
     """
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
@@ -283,10 +284,11 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
             break
         images = load_eval_images(seq.image_paths, long_side=long_side)
         per_seq[seq.name] = _RUNNERS[task](seq, images, predict, out_dir, bench.depth_options, align)
+    here = {"evaluated_here": list(per_seq)} if processes > 1 else {}
     if processes > 1:
         per_seq = _merge_processes(per_seq, out_dir, process_index, processes)
         if process_index != 0:          # process 0 writes the summary files
-            return {"per_sequence": per_seq, "mean": _mean(task, per_seq)}
+            return {"per_sequence": per_seq, "mean": _mean(task, per_seq), **here}
     if not per_seq:
         raise ValueError(f"no sequences evaluated under {root}")
     mean = _mean(task, per_seq)
@@ -294,4 +296,4 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     (out_dir / (name or f"result_{align}.json")).write_text(json.dumps(content, ensure_ascii=False))
     (out_dir / "per_sequence.json").write_text(json.dumps(per_seq, indent=1, ensure_ascii=False))
     (out_dir / "table.md").write_text(markdown_table(task, dataset, method, mean))
-    return {"per_sequence": per_seq, "mean": mean}
+    return {"per_sequence": per_seq, "mean": mean, **here}
