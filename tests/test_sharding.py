@@ -17,7 +17,7 @@ import pytest
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 import xsv_jax
-from xsv_jax import sharding, stream
+from xsv_jax import quant, sharding, stream
 from xsv_jax.loading.converted import CONFIG_FILE, PARAMS_FILE, save_params
 
 DEVICES = 8
@@ -25,10 +25,13 @@ CHILD_ENV = "XSV_SHARDING_CHILD"
 IN_CHILD = os.environ.get(CHILD_ENV) == "1"
 on_mesh = pytest.mark.skipif(not IN_CHILD, reason="runs in the child process of test_suite_on_forced_host_devices")
 
-# 4 aggregator heads of 64 and 4 camera-trunk heads of 128, so 4-way model parallel splits heads
-CONFIG = xsv_jax.ModelConfig.tiny(width=256, depth=2, camera_heads=4)
+# 4 aggregator heads of 64 (the head_dim that quantizes) and 4 camera-trunk heads of 128, so
+# 4-way model parallel splits heads; one block of each kind (DINO, frame, global, camera trunk)
+# runs every sharded code path, and 3 frames of 11 tokens overflow the 24-token budget (the
+# third step prunes and every step re-quantizes).
+CONFIG = xsv_jax.ModelConfig.tiny(width=256, depth=1, camera_heads=4)
 HW = (28, 42)                  # 2 x 3 patches: 11 tokens per frame
-BATCH, FRAMES = 4, 4
+BATCH, FRAMES = 4, 3
 CACHES = {
     "unbounded": xsv_jax.CacheConfig(policy="unbounded", record_ids=True),
     "xstream": xsv_jax.CacheConfig(policy="xstream", max_tokens=24, pool_size=4, quant=None, record_ids=True),
@@ -37,11 +40,26 @@ CACHES = {
 }
 MESHES = {"data4": (4, 1), "model2": (1, 2), "model4": (1, 4), "data2_model2": (2, 2)}
 RTOL = {"data4": 1e-6, "model2": 1e-5, "model4": 1e-5, "data2_model2": 1e-5}   # the issue's bounds
-# Under a model axis the all-reduces after attn.proj and mlp.fc2 change the last bits of the
-# residual stream; an INT4 code at a rounding boundary then flips by one quantization step,
-# which moves a near-tie of the pruning scores and the outputs by ~1e-5 (as a different batch
-# size does on one device). For INT4 caches on a model axis: this bound, and no id check.
-RTOL_INT4_MODEL = 1e-4
+# INT4 caches on a model axis. Why they differ from one device by more than float rounding:
+# the row-split attn.proj / mlp.fc2 end in an all-reduce of per-device partial sums, so the
+# residual stream, and with it every K/V the quantizer sees, differs from the one-device run in
+# the last bits (~6e-7 relative, as for float caches). The quantizer itself is exact under any
+# sharding: its groups lie within one head (one device) and min / max do not depend on order.
+# But each step re-quantizes the dequantized cache, whose values lie on the previous step's grid;
+# when the new group's step is a simple multiple of the old one they land EXACTLY on half-integers
+# (x / scale = k + 0.5, and -min / scale likewise for the zero point), where round-half-to-even
+# decides and a one-ulp difference rounds the other way: a code (or a zero point, moving a group
+# of codes) changes by one. Both runs are correct roundings of the same tie; they then hold
+# caches that differ by one quantization step in those elements, and the later frames differ by
+# whatever that step does downstream, which depends on the data, not on the sharding (measured
+# 1.7e-5 to 2.7e-5 on the pose by the fourth frame of the former 2-layer test model). So a
+# model axis with INT4 is held to: (1) step by step, from the same incoming cache, the float
+# bound RTOL on every output, identical kept ids, and caches whose elements differ by float
+# rounding or by exactly one quantization step (test_int4_on_a_model_axis_steps_as_one_device);
+# (2) streamed freely, identical kept ids (the pruning scores are far from ties here), caches
+# within one step per element, the float bound on the first frame (nothing quantized before it)
+# and no bound on the later frames' outputs. Constraining the quantizer or the scores to run
+# replicated cannot remove the ties: their inputs already differ in the last bits.
 FLOAT_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
@@ -75,6 +93,38 @@ def _kept_ids(state) -> list[np.ndarray]:
     return [np.asarray(layer.ids) for layer in state.global_kv + state.camera_kv]
 
 
+def _values_and_steps(stored):
+    """A stored K or V as float ``[B, heads, K, D]`` and each element's quantization step
+    (None for float storage)."""
+    if not isinstance(stored, (quant.PerChannelQuant, quant.PerTokenQuant)):
+        return np.asarray(stored), None
+    stored = jax.tree.map(jax.numpy.asarray, stored)
+    values = np.asarray(quant.dequantize(stored))
+    if isinstance(stored, quant.PerChannelQuant):
+        steps = quant.gather_tokens(stored.scale, stored.group_id.astype(jax.numpy.int32))
+    else:
+        steps = np.repeat(np.asarray(stored.scale), values.shape[-1] // stored.scale.shape[-1], axis=-1)
+    return values, np.asarray(steps)
+
+
+def _assert_caches_differ_at_most_one_step(state, ref_state, rtol):
+    """Every cached K/V element equals the reference's to float rounding (``rtol`` of the
+    leaf's largest value) or, for quantized storage, is exactly one quantization step away
+    (a code or zero point rounded the other way at a tie); the lengths are equal."""
+    for got, want in zip(state.global_kv + state.camera_kv, ref_state.global_kv + ref_state.camera_kv):
+        n = int(want.length)
+        assert int(got.length) == n
+        for g, w in ((got.k, want.k), (got.v, want.v)):
+            (gv, _), (wv, step) = _values_and_steps(g), _values_and_steps(w)
+            gv, wv = gv[:, :, :n], wv[:, :, :n]
+            tol = rtol * np.max(np.abs(wv))
+            diff = np.abs(gv - wv)
+            ok = diff <= tol
+            if step is not None:
+                ok |= np.abs(diff - step[:, :, :n]) <= tol
+            assert ok.all(), (np.argwhere(~ok)[:5], diff[~ok][:5])
+
+
 @pytest.fixture(scope="module")
 def params():
     return xsv_jax.random_params(CONFIG, seed=0)
@@ -87,25 +137,27 @@ def video():
 
 @pytest.fixture(scope="module")
 def baselines(params, video):
-    """One-device runs, computed on demand: ``get(cache_name, blocks)`` streams the batch in
-    ``blocks`` calls of ``BATCH // blocks`` streams (the block each ``data`` device holds) and
-    gives the outputs and the kept ids of every layer, concatenated over the batch.
+    """One-device runs, computed on demand: ``get(cache_name)`` streams each of the ``BATCH``
+    streams alone and gives the outputs, the kept ids of every layer and the final state,
+    concatenated over the batch (one compilation per cache).
 
     XLA compiles a different program for each batch size, whose rounding differs in the last
-    bits (amplified by INT4 codes near a rounding boundary); a data-parallel run is the
-    one-device program on each block, so it is compared with the same blocks."""
+    bits; a ``data = 4`` run is this one-stream program on each device, so it is held to 1e-6
+    (bit-equal in practice). A model axis (or ``data = 2``, two streams a device) adds rounding
+    of its own and is held to the float bound RTOL."""
     done = {}
 
-    def get(cache_name, blocks):
-        if (cache_name, blocks) not in done:
-            n = BATCH // blocks
-            runs = [stream.stream_scan(params, video[i:i + n], config=CONFIG, cache=CACHES[cache_name],
-                                       return_state=True) for i in range(0, BATCH, n)]
+    def get(cache_name):
+        if cache_name not in done:
+            runs = [stream.stream_scan(params, video[i:i + 1], config=CONFIG, cache=CACHES[cache_name],
+                                       return_state=True) for i in range(BATCH)]
             out = {k: np.concatenate([np.asarray(o[k]) for o, _ in runs]) for k in FLOAT_OUTPUTS}
             out["cache_len"] = runs[0][0]["cache_len"]
             ids = [np.concatenate(layer_ids) for layer_ids in zip(*[_kept_ids(s) for _, s in runs])]
-            done[cache_name, blocks] = out, ids
-        return done[cache_name, blocks]
+            state = jax.tree.map(lambda *xs: np.concatenate(xs) if np.ndim(xs[0]) else np.asarray(xs[0]),
+                                 *[jax.tree.map(np.asarray, s) for _, s in runs])
+            done[cache_name] = out, ids, state
+        return done[cache_name]
     return get
 
 
@@ -119,15 +171,20 @@ def test_child_sees_eight_devices():
 @pytest.mark.parametrize("cache_name", list(CACHES))
 def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_name, mesh_name):
     data, model = MESHES[mesh_name]
-    ref, ref_ids = baselines(cache_name, data)
+    ref, ref_ids, ref_state = baselines(cache_name)
     mesh = xsv_jax.make_mesh(data, model)
     out, state = xsv_jax.stream_scan(params, video, config=CONFIG, cache=CACHES[cache_name],
                                      return_state=True, mesh=mesh)
-    int4_on_model = CACHES[cache_name].quant is not None and model > 1
-    _assert_same(out, ref, RTOL_INT4_MODEL if int4_on_model else RTOL[mesh_name])
-    if not int4_on_model:
-        for got, want in zip(_kept_ids(state), ref_ids):
-            np.testing.assert_array_equal(got, want)
+    for got, want in zip(_kept_ids(state), ref_ids):
+        np.testing.assert_array_equal(got, want)
+    if CACHES[cache_name].quant is not None and model > 1:      # see the INT4 note at the top
+        _assert_same({k: np.asarray(out[k])[:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": out["cache_len"]},
+                     {k: ref[k][:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": ref["cache_len"]}, RTOL[mesh_name])
+        for name in FLOAT_OUTPUTS:
+            assert np.all(np.isfinite(np.asarray(out[name]))), name
+        _assert_caches_differ_at_most_one_step(state, ref_state, RTOL[mesh_name])
+    else:
+        _assert_same(out, ref, RTOL[mesh_name])
     # the final caches stay laid out on the mesh: batch over data, heads over model
     k = state.global_kv[0].k
     leaf = k if isinstance(k, jax.Array) else k.codes
@@ -139,11 +196,28 @@ def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_n
 def test_stream_scan_on_mesh_compiles_once_per_shape(params, video):
     mesh = xsv_jax.make_mesh(2, 2)
     cache = CACHES["xstream_int4"]
-    xsv_jax.stream_scan(params, video, config=CONFIG, cache=cache, mesh=mesh)
+    xsv_jax.stream_scan(params, video, config=CONFIG, cache=cache, mesh=mesh, return_state=True)  # as above
     before = stream._scan_jit._cache_size()
-    xsv_jax.stream_scan(params, video[:, ::-1].copy(), config=CONFIG, cache=cache, mesh=mesh)
-    xsv_jax.stream_scan(params, video * 0.5, config=CONFIG, cache=cache, mesh=mesh)
+    xsv_jax.stream_scan(params, video[:, ::-1].copy(), config=CONFIG, cache=cache, mesh=mesh, return_state=True)
+    xsv_jax.stream_scan(params, video * 0.5, config=CONFIG, cache=cache, mesh=xsv_jax.make_mesh(2, 2),
+                        return_state=True)
     assert stream._scan_jit._cache_size() == before
+
+
+def _kv_leaves(state):
+    return [(layer.k, layer.v) for layer in state.global_kv + state.camera_kv]
+
+
+def _assert_kv_split(state, mesh):
+    """Each device holds ``1 / (data * model)`` of the K/V (batch over data, heads over
+    model), under half of the caches' bytes, laid out as ``P("data", "model")``."""
+    data, model = mesh.shape["data"], mesh.shape["model"]
+    kv = [x for x in jax.tree.leaves(_kv_leaves(state)) if x.ndim == 4]
+    kv_total = sum(x.nbytes for x in kv)
+    assert kv_total > 0 and sum(sharding.per_device_nbytes(x) for x in kv) * data * model == kv_total
+    assert sharding.per_device_nbytes((state.global_kv, state.camera_kv)) < xsv_jax.cache_nbytes(state)["total"] / 2
+    for x in kv:
+        assert x.sharding.is_equivalent_to(NamedSharding(mesh, P("data", "model")), x.ndim)
 
 
 @on_mesh
@@ -153,6 +227,8 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
 
     def run(mesh):
         state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh)
+        if mesh is not None:
+            _assert_kv_split(state, mesh)
         outs = []
         for t in range(FRAMES):
             state, out = xsv_jax.stream_step(params, state, video[:, t], config=CONFIG, cache=cache, mesh=mesh)
@@ -167,15 +243,33 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
         _assert_same(o, r, RTOL["data2_model2"])
     for g, w in zip(_kept_ids(state), _kept_ids(ref_state)):
         np.testing.assert_array_equal(g, w)
-    k = state.global_kv[0].k
-    assert k.sharding.is_equivalent_to(NamedSharding(mesh, P("data", "model")), k.ndim)
+    _assert_kv_split(state, mesh)                                # the steps keep the caches split
 
 
 @on_mesh
-@pytest.mark.parametrize("mesh_name", ["data4", "data2_model2"])
-def test_forward_on_mesh_equals_one_device(params, video, mesh_name):
+def test_int4_on_a_model_axis_steps_as_one_device(params, video):
+    """Each step from the same incoming INT4 cache: the float bound, the same kept ids, and
+    caches within one quantization step per element (the INT4 note at the top)."""
+    cache = CACHES["xstream_int4"]
+    mesh = xsv_jax.make_mesh(2, 2)
+    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH)
+    for t in range(FRAMES):
+        state = jax.tree.map(np.asarray, state)                  # the steps donate (delete) their input
+        got_state, got = xsv_jax.stream_step(params, state, video[:, t], config=CONFIG, cache=cache, mesh=mesh)
+        ref_state, ref = xsv_jax.stream_step(params, state, video[:, t], config=CONFIG, cache=cache)
+        _assert_same(got, ref, RTOL["data2_model2"])
+        for g, w in zip(_kept_ids(got_state), _kept_ids(ref_state)):
+            np.testing.assert_array_equal(g, w)
+        _assert_caches_differ_at_most_one_step(got_state, ref_state, RTOL["data2_model2"])
+        state = ref_state                                        # the next step starts from the same cache
+    _assert_kv_split(got_state, mesh)
+
+
+@on_mesh
+def test_forward_on_mesh_equals_one_device(params, video):
+    mesh_name = "data2_model2"             # both axes: the batch split and the Megatron blocks
     data, model = MESHES[mesh_name]
-    n = BATCH // data                      # one-device calls on each data device's block (see baselines)
+    n = BATCH // data                      # one-device calls on the block of streams of each data device
     runs = [xsv_jax.forward(params, video[i:i + n], config=CONFIG, causal=True) for i in range(0, BATCH, n)]
     ref = {k: np.concatenate([np.asarray(r[k]) for r in runs]) for k in FLOAT_OUTPUTS}
     mesh = xsv_jax.make_mesh(data, model)
@@ -183,26 +277,6 @@ def test_forward_on_mesh_equals_one_device(params, video, mesh_name):
     for name in FLOAT_OUTPUTS:
         assert _rel_err(out[name], ref[name]) <= RTOL[mesh_name], name
     assert out["depth"].sharding.is_equivalent_to(NamedSharding(mesh, P("data")), out["depth"].ndim)
-
-
-def _kv_leaves(state):
-    return [(layer.k, layer.v) for layer in state.global_kv + state.camera_kv]
-
-
-@on_mesh
-@pytest.mark.parametrize("cache_name", ["unbounded", "xstream_int4"])
-def test_model_axis_divides_per_device_cache_bytes(params, video, cache_name):
-    cache = CACHES[cache_name]
-    mesh = xsv_jax.make_mesh(1, 4)
-    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=1, max_frames=FRAMES, mesh=mesh)
-    total = xsv_jax.cache_nbytes(state)
-    kv_total = sum(x.nbytes for x in jax.tree.leaves(_kv_leaves(state)) if x.ndim == 4)
-    kv_device = sum(sharding.per_device_nbytes(x) for x in jax.tree.leaves(_kv_leaves(state)) if x.ndim == 4)
-    assert kv_total > 0 and kv_device * 4 == kv_total
-    assert sharding.per_device_nbytes((state.global_kv, state.camera_kv)) < total["total"] / 2
-    state, _ = xsv_jax.stream_step(params, state, video[0, 0], config=CONFIG, cache=cache, mesh=mesh)
-    kv_after = sum(sharding.per_device_nbytes(x) for x in jax.tree.leaves(_kv_leaves(state)) if x.ndim == 4)
-    assert kv_after == kv_device                                  # the step keeps the cache split
 
 
 def test_rule_table_splits_blocks_megatron_style():
