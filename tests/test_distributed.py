@@ -1,8 +1,7 @@
 """Two processes on localhost (127.0.0.1, a free port) through ``jax.distributed``: each
 streams its share of a batch and the gathered outputs equal one process streaming the whole
-batch; each evaluates its share of a benchmark's sequences and the merged metrics equal one
-process evaluating them all; ``xsv-stream`` and ``xsv-eval`` with ``--distributed`` split their
-inputs / sequences and write what one process writes."""
+batch; ``xsv-stream`` and ``xsv-eval`` with ``--distributed`` split their inputs / a benchmark's
+sequences and write what one process writes (the merged metrics of ``xsv-eval`` included)."""
 
 from __future__ import annotations
 
@@ -20,13 +19,12 @@ import xsv_jax
 from xsv_jax import distributed
 from xsv_jax.cli import stream as stream_cli
 
-CONFIG = xsv_jax.ModelConfig.tiny(width=128, depth=2)
+# the smallest model whose global and camera caches are both quantized (heads of 64) and pruned
+CONFIG = xsv_jax.ModelConfig.tiny(width=64, depth=1, camera_heads=2)
 CACHE = xsv_jax.CacheConfig(policy="xstream", max_tokens=24, pool_size=4, quant="KCVT", group_size=16)
 BATCH, FRAMES, HW = 4, 3, (28, 42)
 OUTPUTS = ("pose_enc", "depth", "world_points")
 SCENE_FRAMES = 3
-# the command-line runs: the smallest model that still has a quantized, pruned global cache
-CLI_CONFIG = xsv_jax.ModelConfig.tiny(width=64, depth=1, camera_heads=2)
 
 WORKER = r"""
 import sys
@@ -46,25 +44,6 @@ full = distributed.gather({k: out[k] for k in OUTPUTS})
 if jax.process_index() == 0:
     np.savez(sys.argv[3], **{k: np.asarray(v) for k, v in full.items()})
 distributed.barrier("done")
-"""
-
-
-EVAL_WORKER = r"""
-import json, sys
-from xsv_jax import distributed
-distributed.initialize(sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
-import jax
-from xsv_jax.evaluation.runner import oracle_predictor, run_benchmark
-seen = []
-
-def predict(seq, images):
-    seen.append(seq.name)
-    return oracle_predictor(seq, images)
-
-run_benchmark("video-depth", "sintel", sys.argv[3], sys.argv[4], predict, long_side=42, progress=False,
-              process_index=jax.process_index(), processes=jax.process_count())
-with open(f"{sys.argv[4]}/seen{jax.process_index()}.json", "w") as f:
-    json.dump(seen, f)
 """
 
 
@@ -135,26 +114,6 @@ def test_two_processes_split_a_batch_and_gather_the_same_outputs(tmp_path):
         assert err <= 1e-6, (k, err)
 
 
-def test_two_processes_split_the_sequences_of_a_benchmark(tmp_path):
-    from test_eval_datasets import _write_sintel
-
-    from xsv_jax.evaluation.datasets import SINTEL_SEQUENCES
-    from xsv_jax.evaluation.runner import oracle_predictor, run_benchmark
-    from xsv_jax.scene import synthetic_scene
-
-    _write_sintel(tmp_path / "sintel", synthetic_scene(num_frames=SCENE_FRAMES, image_hw=HW))
-    out = tmp_path / "out"
-    _launch(EVAL_WORKER, lambda i: [str(tmp_path / "sintel"), str(out)])
-    seen = [json.loads((out / f"seen{i}.json").read_text()) for i in range(2)]
-    assert sorted(seen[0] + seen[1]) == sorted(SINTEL_SEQUENCES) and not set(seen[0]) & set(seen[1])
-    assert seen[0] and seen[1]
-    merged = json.loads((out / "per_sequence.json").read_text())
-    single = run_benchmark("video-depth", "sintel", tmp_path / "sintel", tmp_path / "one", oracle_predictor,
-                           long_side=42, progress=False)
-    assert merged == json.loads(json.dumps(single["per_sequence"]))
-    assert (out / "table.md").exists() and not list(out.glob("per_sequence.process*.json"))
-
-
 # ------------------------------------------------------------------------- the command lines
 STREAM_INPUTS = {"a": 2, "b": 3, "c": 2}      # name -> frames; a GIF for "c", image folders else
 
@@ -184,7 +143,7 @@ def test_xsv_stream_splits_its_inputs_over_two_processes(tmp_path):
     inputs = _stream_inputs(tmp_path)
     (tmp_path / "list.txt").write_text("# the inputs\n" + "\n".join(inputs[1:]) + "\n\n")
     config = tmp_path / "tiny.json"
-    config.write_text(CLI_CONFIG.to_json())
+    config.write_text(CONFIG.to_json())
     base = [sys.executable, "-m", "xsv_jax.cli.stream", "--config", str(config), "--size", "42",
             "--max-tokens", "24", "--group-size", "16", "--no-progress"]
     addr = f"127.0.0.1:{_free_port()}"
@@ -222,7 +181,7 @@ def test_xsv_eval_splits_the_sequences_over_two_processes(tmp_path):
 
     _write_bonn(tmp_path / "bonn", synthetic_scene(num_frames=SCENE_FRAMES, image_hw=HW))
     config = tmp_path / "tiny.json"
-    config.write_text(CLI_CONFIG.to_json())
+    config.write_text(CONFIG.to_json())
     base = [sys.executable, "-m", "xsv_jax.cli.eval", "video-depth", "--dataset", "bonn", "--root",
             str(tmp_path / "bonn"), "--config", str(config), "--size", "42", "--max-tokens", "24", "--no-progress"]
     addr = f"127.0.0.1:{_free_port()}"
@@ -237,6 +196,7 @@ def test_xsv_eval_splits_the_sequences_over_two_processes(tmp_path):
         assert f"process {i} of 2 evaluated {len(block)} of 5 sequences: {', '.join(block)}" in logs[i], logs[i]
     for name in ("result_scale.json", "table.md"):
         assert (tmp_path / "two" / name).read_text() == (tmp_path / "one" / name).read_text()
+    assert not list((tmp_path / "two").glob("per_sequence.process*.json"))     # the parts are merged
     for seq in one:             # every sequence's predicted depth, written by the process that ran it
         for f in sorted((tmp_path / "one" / seq).glob("*.npy")):
             np.testing.assert_array_equal(np.load(tmp_path / "two" / seq / f.name), np.load(f))

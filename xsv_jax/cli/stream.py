@@ -483,7 +483,8 @@ def list_inputs(args: argparse.Namespace) -> list:
         raise UsageError("--distributed streams a list of inputs: give INPUT(s) or --input-list")
     missing = [x for x in inputs if not pathlib.Path(x).exists()]
     if missing:
-        raise UsageError(f"input not found: {missing[0]}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise UsageError(f"input not found: {missing[0]}{more}")
     seen = {}
     for x in inputs:
         name = input_name(x)
