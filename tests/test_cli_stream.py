@@ -116,6 +116,21 @@ def test_config_and_seed(tmp_path):
         assert np.abs(runs["seed"]["arrays"][key] - runs["config"]["arrays"][key]).max() > 1e-3, key
 
 
+def test_precision_bfloat16(tmp_path):
+    """--precision bfloat16 streams with bf16 dense weights: recorded, and outputs that differ
+    from the float32 run by bf16 rounding only (the bound of tests/test_precision.py)."""
+    base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
+    runs = {}
+    for name in ("float32", "bfloat16"):
+        assert cli.main(base + ["--precision", name, "--out", str(tmp_path / name)]) == 0
+        runs[name] = check_outputs(tmp_path / name, FRAMES, HW)
+        assert runs[name]["summary"]["model"]["precision"] == name
+    for key in ("pose_enc", "depth", "world_points"):
+        a, b = runs["float32"]["arrays"][key], runs["bfloat16"]["arrays"][key]
+        err = np.abs(a - b).max() / np.abs(a).max()
+        assert 1e-6 < err <= 5e-2, (key, err)
+
+
 @pytest.mark.parametrize("extra,cache", [
     (["--cache-policy", "sliding_window", "--quant", "KTVC", "--bits", "2", "--group-size", "32"],
      {"policy": "sliding_window", "pool_size": 16, "quant": "KTVC", "bits": 2, "group_size": 32}),
