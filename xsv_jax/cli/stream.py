@@ -608,15 +608,16 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     view = open_view(args)
     try:
         return _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames,
-                                 model_info, n_params, view)
+                                 model_info, n_params, view, job)
     finally:
         if view is not None:
             view.close()
 
 
 def _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames, model_info,
-                      n_params, view) -> dict:
-    """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes."""
+                      n_params, view, job) -> dict:
+    """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes;
+    ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
 
     res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
