@@ -21,9 +21,8 @@ from xsv_jax.stream import (StreamState, cache_bytes_in_use, cache_nbytes, forma
 
 __all__ = [
     "CacheConfig", "CachePolicy", "ModelConfig", "StreamState", "abstract_params", "cache_bytes_in_use",
-    "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary", "precision",
-    "random_params",
-    "register_policy", "stream_scan", "stream_step",
+    "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary",
+    "precision", "random_params", "register_policy", "stream_scan", "stream_step",
 ]
 __version__ = "0.1.0"
 

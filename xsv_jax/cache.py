@@ -87,6 +87,7 @@ import numpy as np
 from flax import struct
 
 from xsv_jax import prune, quant
+from xsv_jax.layers import prefix_attention
 from xsv_jax.policies import Capacity, CachePolicy, SelectionStep, get_policy, policy_names
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
@@ -332,11 +333,7 @@ class LayerCache:
         else:
             k_s, v_s, k_score = k_work, v_work, k_work
 
-        ids = self.ids
-        if ids is not None:
-            if spec.cap.work > spec.cap.store:
-                ids = jnp.pad(ids, ((0, 0), (0, spec.cap.work - spec.cap.store)), constant_values=-1)
-            ids = _write(ids, new_ids, self.length, axis=1)
+        ids = self._work_ids(new_ids)
 
         step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_work.shape[0],
                              scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool))
@@ -346,6 +343,15 @@ class LayerCache:
             ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
+
+    def _work_ids(self, new_ids: Optional[Array]) -> Optional[Array]:
+        """The ids of the work buffer's slots (``-1`` past the stored ones), or None."""
+        ids, cap = self.ids, self.spec.cap
+        if ids is None:
+            return None
+        if cap.work > cap.store:
+            ids = jnp.pad(ids, ((0, 0), (0, cap.work - cap.store)), constant_values=-1)
+        return _write(ids, new_ids, self.length, axis=1)
 
     @property
     def attends_in_parts(self) -> bool:
@@ -366,8 +372,6 @@ class LayerCache:
         Returns:
           ``(out [B, heads, N, D], the layer's cache after this step)``.
         """
-        from xsv_jax.layers import prefix_attention
-
         if self.attends_in_parts:
             out = prefix_attention(q, self.k, self.v, self.length, current=(k_new, v_new))
             return out, self._compress_parts(q, k_new, v_new, new_ids)
@@ -381,10 +385,7 @@ class LayerCache:
         spec = self.spec
         n = q_new.shape[2]
         total = self.length + n
-        ids = self.ids
-        if ids is not None:
-            ids = _write(jnp.pad(ids, ((0, 0), (0, spec.cap.work - spec.cap.store)), constant_values=-1),
-                         new_ids, self.length, axis=1)
+        ids = self._work_ids(new_ids)
 
         def scores(pool):
             # the head mean is per slot, so the work buffer's is the parts' means put in place

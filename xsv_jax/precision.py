@@ -66,9 +66,7 @@ def cast_leaf(path: tuple, value: Any, dtype: Optional[str]) -> Any:
     Works on numpy and jax arrays alike (the loaders cast leaf by leaf on the host)."""
     if dtype is None or not is_matmul_weight(path, value):
         return value
-    if isinstance(value, np.ndarray):
-        return value.astype(jnp.dtype(dtype))
-    return value.astype(dtype)
+    return value.astype(jnp.dtype(dtype))
 
 
 def cast_matmul_weights(params: dict, dtype: Optional[str] = "bfloat16") -> dict:
