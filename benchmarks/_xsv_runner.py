@@ -8,9 +8,12 @@
 
 The weights are loaded with ``xsv_jax.load_pretrained`` (the track head skipped: the
 reference runs it only with query points). ``stream_step`` is called once on a throwaway
-state (the compile); the measured stream then starts from an empty state and every step is
-timed up to ``jax.block_until_ready``. Per-component times come from the model's pieces
-jitted on their own (see :func:`component_fns`) at the state before the last frame.
+state (the compile), then :func:`xsv_jax.hostmem.release_host_memory` hands the compiler's
+freed memory back (as ``xsv-stream`` does); the measured stream starts from an empty state
+and every step is timed up to ``jax.block_until_ready``; its peak RSS is read after the last
+step. Per-component times come from the model's pieces jitted on their own (see
+:func:`component_fns`) afterwards, at the final state (the unbounded cache is full then: the
+components' cache write is clamped, and they attend its whole capacity).
 ``--tiny`` uses the built-in tiny architecture with random weights and the synthetic scene.
 """
 
@@ -162,12 +165,11 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(xsv_jax.stream_step(params, fresh(), frames[0], config=config, cache=cache))
     first_call = time.perf_counter() - t0
+    xsv_jax.hostmem.release_host_memory()
 
     _common.reset_peak_rss()
-    state, prev, latency, cpu = fresh(), None, [], []
-    for i, frame in enumerate(frames):
-        if i == len(frames) - 1:      # stream_step donates its state: keep a copy for the components
-            prev = jax.tree.map(lambda a: a.copy(), state)
+    state, latency, cpu = fresh(), [], []
+    for frame in frames:
         t0, c0 = time.perf_counter(), time.process_time()
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         jax.block_until_ready(out)
@@ -179,12 +181,12 @@ def run(args) -> dict:
     components, errors = {}, []
     if not args.no_components:
         try:
-            fns = component_fns(params, config, cache, prev, frames[-1])
+            fns = component_fns(params, config, cache, state, frames[-1])
         except Exception as err:
             fns, errors = {}, [f"setup: {type(err).__name__}: {err}"]
         components, more = time_components(fns)
         errors += more
-    note = "each piece jitted alone, at the state before the last frame; median of 3 calls"
+    note = "each piece jitted alone, at the final state; median of 3 calls"
     if errors:
         note += "; failed: " + "; ".join(errors)
     first10, last10 = _common.first_last(latency)

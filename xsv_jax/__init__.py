@@ -10,7 +10,8 @@ The public API::
     state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
 """
 
-from xsv_jax import precision
+from xsv_jax import hostmem, precision
+from xsv_jax.hostmem import release_host_memory
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
 from xsv_jax.model import abstract_params, forward, init_params, random_params
@@ -22,7 +23,8 @@ from xsv_jax.stream import (StreamState, cache_bytes_in_use, cache_nbytes, forma
 __all__ = [
     "CacheConfig", "CachePolicy", "ModelConfig", "StreamState", "abstract_params", "cache_bytes_in_use",
     "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary",
-    "precision", "random_params", "register_policy", "stream_scan", "stream_step",
+    "hostmem", "precision", "random_params", "register_policy", "release_host_memory", "stream_scan",
+    "stream_step",
 ]
 __version__ = "0.1.0"
 

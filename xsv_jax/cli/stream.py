@@ -59,6 +59,7 @@ import numpy as np
 
 from xsv_jax.cli import add_distributed_args, cache_config, check_distributed_args, join_distributed
 from xsv_jax.config import ModelConfig
+from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
 from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames
@@ -298,6 +299,8 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             state, out = xsv_jax.stream_step(params, state, frame.image, config=config, cache=cache)
             out = jax.block_until_ready(out)
             latency.append(1e3 * (time.perf_counter() - t0))
+            if len(latency) == 1:
+                release_host_memory()      # the compiler's freed working memory
             out = jax.device_get(out)
             last_len = int(out["cache_len"])
             row = {k: np.asarray(out[k])[0] for k in OUTPUT_KEYS}

@@ -202,8 +202,10 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
       matmul_dtype: ``"bfloat16"`` stores the dense layers' weights in bfloat16 (cast leaf by
         leaf as they are moved to the device; see :mod:`xsv_jax.precision`); None keeps float32.
     Returns:
-      ``(params, config)`` with params as jax arrays.
+      ``(params, config)`` with params as jax arrays. The memory the reading took beyond them
+      is handed back to the OS (:func:`xsv_jax.hostmem.release_host_memory`).
     """
+    from xsv_jax.hostmem import release_host_memory
     from xsv_jax.loading import hub
     from xsv_jax.model import abstract_params
     from xsv_jax.precision import check_matmul_dtype
@@ -223,7 +225,9 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
-    return to_device(params, mesh, matmul_dtype=matmul_dtype), config
+    params = to_device(params, mesh, matmul_dtype=matmul_dtype)
+    release_host_memory()          # the reader's freed buffers, kept by the C heap otherwise
+    return params, config
 
 
 def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional[str] = None) -> dict:

@@ -1,0 +1,57 @@
+"""Host memory the process no longer uses, handed back to the operating system.
+
+XLA:CPU's compiler and the checkpoint loader allocate and free a few hundred MB of small
+objects (HLO, LLVM IR, pickle buffers). glibc keeps freed small blocks in its heap for
+reuse, so the process's resident memory stays at its high-water mark after a compile or a
+load although nothing uses that memory. :func:`release_host_memory` asks glibc to return
+it (``malloc_trim(0)``); it frees nothing that is in use and takes a few milliseconds.
+
+:func:`xsv_jax.load_pretrained` calls it after loading, ``xsv-stream`` after its first
+(compiling) step. Call it after your own first ``stream_step`` / ``stream_scan`` in a long
+running process; measured on the released model (112 x 112, float32), it returns about
+0.4 GiB after the step's compile and 0.4 GiB after loading (``docs/benchmark.md``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+from typing import Optional
+
+
+@functools.lru_cache(maxsize=1)
+def _libc_trim():
+    """glibc's ``malloc_trim``, or None where the C library has none (macOS, musl, Windows)."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
+
+
+def resident_bytes() -> Optional[int]:
+    """The process's resident memory now (Linux ``VmRSS``), or None elsewhere."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def release_host_memory() -> int:
+    """Returns freed heap memory to the OS; the bytes of resident memory that went back
+    (0 where that cannot be measured or the C library has no ``malloc_trim``)."""
+    trim = _libc_trim()
+    if trim is None:
+        return 0
+    before = resident_bytes()
+    trim(0)
+    after = resident_bytes()
+    return max(before - after, 0) if before is not None and after is not None else 0
