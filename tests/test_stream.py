@@ -205,10 +205,9 @@ def test_bad_configs_give_clear_errors():
 
 
 def test_bfloat16_compute_stays_bfloat16(model):
-    from xsv_jax.train import cast_params
-
     config, params, video = model
-    out = xsv_jax.forward(cast_params(params, jnp.bfloat16), video[:2].astype(jnp.bfloat16), config=config)
+    params16 = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+    out = xsv_jax.forward(params16, video[:2].astype(jnp.bfloat16), config=config)
     for name in ("pose_enc", "depth", "world_points"):
         assert out[name].dtype == jnp.bfloat16, name
     ref = xsv_jax.forward(params, video[:2], config=config)

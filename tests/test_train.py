@@ -6,6 +6,7 @@ whole model) are compiled once per module and shared between tests.
 """
 
 
+import functools
 import chex
 import jax
 import jax.numpy as jnp
@@ -260,17 +261,41 @@ def test_stream_student_matches_batch_student_on_dense_terms(setup):
     assert np.isfinite(float(stream_aux["camera"]))
 
 
-def test_cast_params_and_bf16_loss(setup):
+def test_bf16_compute_is_the_inference_mixed_precision(setup):
+    """compute_dtype=bf16 casts the dense kernels as xsv_jax.precision does: their products
+    run in bf16 (with float32 accumulation), the master params and gradients stay float32."""
     config, teacher, student, batch = setup
-    cast = train.cast_params({"w": jnp.ones(3), "i": jnp.arange(3), "n": {"b": jnp.zeros(2)}}, jnp.bfloat16)
-    assert cast["w"].dtype == jnp.bfloat16 and cast["n"]["b"].dtype == jnp.bfloat16
-    assert cast["i"].dtype == jnp.arange(3).dtype
-    f = jax.jit(lambda s, t, b: train.distillation_loss(s, t, b, config=config, compute_dtype=jnp.bfloat16)[0])
-    loss16 = float(f(student, teacher, batch))
-    loss32 = float(jax.jit(lambda s, t, b: train.distillation_loss(s, t, b, config=config)[0])(
-        student, teacher, batch))
-    assert np.isfinite(loss16)
-    np.testing.assert_allclose(loss16, loss32, rtol=3e-2)
+
+    def loss(s, t, b, dtype):
+        return train.distillation_loss(s, t, b, config=config, compute_dtype=dtype)[0]
+
+    def dot_dtypes(dtype):
+        """(operand dtypes, result dtype) of every dot_general the loss traces."""
+        found = []
+
+        def walk(jaxpr):
+            for eqn in jaxpr.eqns:
+                if eqn.primitive.name == "dot_general":
+                    found.append((tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype)))
+                for value in eqn.params.values():
+                    for sub in (value if isinstance(value, (tuple, list)) else (value,)):
+                        if hasattr(sub, "eqns") or hasattr(sub, "jaxpr"):
+                            walk(getattr(sub, "jaxpr", sub))
+        walk(jax.make_jaxpr(functools.partial(loss, dtype=dtype))(student, teacher, batch).jaxpr)
+        return found
+
+    mixed = dot_dtypes(jnp.bfloat16)
+    assert (("bfloat16", "bfloat16"), "float32") in mixed                 # bf16 products, f32 results
+    assert (("float32", "float32"), "float32") in mixed                   # the camera head's
+    assert all("bfloat16" not in ins for ins, _ in dot_dtypes(None))
+    grads = jax.eval_shape(jax.grad(functools.partial(loss, dtype=jnp.bfloat16)), student, teacher, batch)
+    assert {g.dtype for g in jax.tree.leaves(grads)} == {jnp.dtype(jnp.float32)}
+    loss16 = float(jax.jit(functools.partial(loss, dtype=jnp.bfloat16))(student, teacher, batch))
+    loss32 = float(jax.jit(functools.partial(loss, dtype=None))(student, teacher, batch))
+    assert loss16 != loss32
+    np.testing.assert_allclose(loss16, loss32, rtol=3e-2)   # a few bf16 roundings per block
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        loss(student, teacher, batch, jnp.float16)
 
 
 # --------------------------------------------------------------------- optimizer and freezing

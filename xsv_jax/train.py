@@ -87,13 +87,12 @@ differentiated program (details in :mod:`xsv_jax.cache`, "Gradients through the 
 Precision
 ---------
 fp32 by default. ``compute_dtype=jnp.bfloat16`` (in :func:`distillation_loss` and
-:func:`make_train_step`) casts the params (:func:`cast_params`) and the images before the
-forward passes and the outputs back to float32 for the loss; the master params, gradients and
-optimizer state stay float32 (the cast is differentiated). The model modules are not rewritten
-for this: some of their constants (the ImageNet normalisation, the DINO position-table
-interpolation) are float32, and JAX's type promotion lifts the activations back to float32
-there, so today a bf16 cast rounds the weights to bf16 while most arithmetic still runs in
-float32; it does not yet give bf16 matmuls.
+:func:`make_train_step`) is the mixed precision of inference (:mod:`xsv_jax.precision`): the
+dense layers' kernels are cast to bfloat16 before both forward passes
+(:func:`xsv_jax.precision.cast_matmul_weights`), so their GEMMs multiply in bf16 and
+accumulate in float32, while the images, activations, norms, softmax, convolutions and the
+camera head stay float32. The cast is differentiated: the master params, gradients and
+optimizer state stay float32.
 """
 
 from __future__ import annotations
@@ -107,6 +106,7 @@ import jax.numpy as jnp
 import optax
 
 from xsv_jax import model as model_mod
+from xsv_jax import precision
 from xsv_jax import stream as stream_mod
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
@@ -311,20 +311,11 @@ def _per_frame_loss(pred, target, conf, valid, w: DistillWeights):
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
-# --------------------------------------------------------------------------------- precision
-def cast_params(params: Any, dtype) -> Any:
-    """Every floating leaf of ``params`` cast to ``dtype`` (integer leaves untouched)."""
-    def cast(x):
-        return x.astype(dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
-    return jax.tree.map(cast, params)
-
-
 def _run_model(params, images, config: ModelConfig, *, causal: bool, remat: bool,
                cache: Optional[CacheConfig], compute_dtype) -> dict:
     """Model outputs (float32) of ``images [B, S, H, W, 3]``: the batch forward, or the stream."""
-    if compute_dtype is not None and jnp.dtype(compute_dtype) != jnp.float32:
-        params = cast_params(params, compute_dtype)
-        images = images.astype(compute_dtype)
+    if compute_dtype is not None:
+        params = precision.cast_matmul_weights(params, jnp.dtype(compute_dtype).name)
     if cache is None:
         out = model_mod.forward_batched(params, images, None, config=config, causal=causal,
                                  return_intermediates=False, remat=remat)
@@ -357,7 +348,7 @@ def distillation_loss(student_params: dict, teacher_params: dict, batch: dict, *
       student_cache: None for the student's batch forward ``forward(causal=True)``; a
         :class:`CacheConfig` to run the student through ``stream_scan`` with that cache
         (gradients through the KV cache; ``straight_through=True`` for a quantized one).
-      compute_dtype: e.g. ``jnp.bfloat16`` to run both forwards on cast params and images
+      compute_dtype: ``jnp.bfloat16`` runs both forwards with the dense kernels in bf16
         (see "Precision" in the module docstring); None / float32 is fp32.
 
     Returns:
@@ -543,7 +534,7 @@ def _step_count(opt_state) -> Array:
 
 __all__ = [
     "DistillWeights", "FROZEN_DEFAULT", "camera_loss",
-    "cast_params", "closed_form_scale_and_shift", "confidence_regression_loss", "decay_mask",
+    "closed_form_scale_and_shift", "confidence_regression_loss", "decay_mask",
     "distillation_loss", "freeze_mask", "huber", "image_gradient_loss", "make_optimizer",
     "make_schedule", "make_train_step", "normal_loss", "normalize_pointcloud",
     "point_map_normals",
