@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import count_calls
 from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
@@ -65,9 +66,11 @@ def check_outputs(out: pathlib.Path, frames: int, hw) -> dict:
     return {"arrays": arrays, "vertex": vertex, "summary": summary}
 
 
-def test_builtin_scene(tmp_path, capsys):
+def test_builtin_scene(tmp_path, capsys, monkeypatch):
     out = tmp_path / "scene"
+    released = count_calls(monkeypatch, cli, "release_host_memory")
     assert cli.main(["--out", str(out), "--frames", str(FRAMES), "--size", SIZE, "--no-progress"]) == 0
+    assert released["n"] == 1                           # once, after the compiling first step
     printed = capsys.readouterr().out
     assert "RANDOM weights" in printed and "includes the jit compile" in printed
     res = check_outputs(out, FRAMES, HW)
