@@ -8,8 +8,8 @@ it (``malloc_trim(0)``); it frees nothing that is in use and takes a few millise
 
 :func:`xsv_jax.load_pretrained` calls it after loading, ``xsv-stream`` after its first
 (compiling) step. Call it after your own first ``stream_step`` / ``stream_scan`` in a long
-running process; measured on the released model (112 x 112, float32), it returns about
-0.4 GiB after the step's compile and 0.4 GiB after loading (``docs/benchmark.md``).
+running process; measured on the released model (112 x 112, float32), it returns 0.4 GiB
+after loading and 0.4-0.8 GiB after the step's compile (``docs/benchmark.md``).
 """
 
 from __future__ import annotations
