@@ -269,25 +269,40 @@ def test_bf16_compute_is_the_inference_mixed_precision(setup):
     def loss(s, t, b, dtype):
         return train.distillation_loss(s, t, b, config=config, compute_dtype=dtype)[0]
 
-    def dot_dtypes(dtype):
-        """(operand dtypes, result dtype) of every dot_general the loss traces."""
-        found = []
+    def dense_dots(dtype):
+        """(kernel shape, kernel dtype, result dtype) of every dot_general with a 2-D right operand
+        the loss traces, and whether any operand of any dot is bf16."""
+        found, any_bf16 = [], []
 
         def walk(jaxpr):
             for eqn in jaxpr.eqns:
                 if eqn.primitive.name == "dot_general":
-                    found.append((tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype)))
+                    rhs = eqn.invars[1].aval
+                    any_bf16.append(any(v.aval.dtype == jnp.bfloat16 for v in eqn.invars))
+                    if rhs.ndim == 2:
+                        found.append((tuple(rhs.shape), str(rhs.dtype), str(eqn.outvars[0].aval.dtype)))
                 for value in eqn.params.values():
                     for sub in (value if isinstance(value, (tuple, list)) else (value,)):
                         if hasattr(sub, "eqns") or hasattr(sub, "jaxpr"):
                             walk(getattr(sub, "jaxpr", sub))
         walk(jax.make_jaxpr(functools.partial(loss, dtype=dtype))(student, teacher, batch).jaxpr)
-        return found
+        return found, any(any_bf16)
 
-    mixed = dot_dtypes(jnp.bfloat16)
-    assert (("bfloat16", "bfloat16"), "float32") in mixed                 # bf16 products, f32 results
-    assert (("float32", "float32"), "float32") in mixed                   # the camera head's
-    assert all("bfloat16" not in ins for ins, _ in dot_dtypes(None))
+    def kernel_shapes(params, camera):
+        shapes = set()
+        for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+            keys = [getattr(k, "key", None) for k in path]
+            if keys[-1] == "kernel" and leaf.ndim == 2 and (keys[0] == "camera_head") == camera:
+                shapes.add(tuple(leaf.shape))
+        return shapes
+
+    camera, other = kernel_shapes(student, True), kernel_shapes(student, False)
+    mixed, _ = dense_dots(jnp.bfloat16)
+    cast = [(d, out) for shape, d, out in mixed if shape in other - camera]
+    kept = [d for shape, d, _ in mixed if shape in camera - other]
+    assert cast and set(cast) == {("bfloat16", "float32")}      # bf16 products, f32 results
+    assert kept and set(kept) == {"float32"}                    # the camera head stays float32
+    assert not dense_dots(None)[1]
     grads = jax.eval_shape(jax.grad(functools.partial(loss, dtype=jnp.bfloat16)), student, teacher, batch)
     assert {g.dtype for g in jax.tree.leaves(grads)} == {jnp.dtype(jnp.float32)}
     loss16 = float(jax.jit(functools.partial(loss, dtype=jnp.bfloat16))(student, teacher, batch))
