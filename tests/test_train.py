@@ -2,7 +2,9 @@
 straight-through quantization), remat, the distillation loss, the optimizer and the train step.
 
 Everything runs on a tiny random model (no fixtures); the expensive programs (gradients of the
-whole model) are compiled once per module and shared between tests.
+whole model) are compiled once per module and shared between tests: the plain loss's value,
+aux terms and gradients come from one program, the packed stream's outputs and gradients from
+another.
 """
 
 
@@ -43,23 +45,32 @@ def paths(tree):
 @pytest.fixture(scope="module")
 def setup():
     config = tiny_config()
-    teacher = xsv_jax.init_params(config, jax.random.PRNGKey(0))
-    student = xsv_jax.init_params(config, jax.random.PRNGKey(1))        # a different init
+    # NumPy draws (xsv_jax.random_params), not the compiled flax init: the same tree and shapes
+    # without compiling the whole init (~25 s here; examples/distill.py still runs init_params)
+    teacher = xsv_jax.random_params(config, seed=0)
+    student = xsv_jax.random_params(config, seed=1)                    # a different init
     images = scene.synthetic_scene(num_frames=FRAMES, image_hw=HW)["images"]
     batch = {"images": jnp.asarray(images)[None]}                      # [1, S, H, W, 3]
     return config, teacher, student, batch
 
 
 def _grad_fn(config, remat):
+    """``(loss, aux), grads`` of the distillation loss w.r.t. the student."""
     def loss(student, teacher, batch):
-        return train.distillation_loss(student, teacher, batch, config=config, remat=remat)[0]
-    return jax.jit(jax.grad(loss))
+        return train.distillation_loss(student, teacher, batch, config=config, remat=remat)
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
 @pytest.fixture(scope="module")
-def plain_grads(setup):
+def plain(setup):
+    """``(loss, aux), grads`` of the float32 batch student (one compilation for the module)."""
     config, teacher, student, batch = setup
     return _grad_fn(config, remat=False)(student, teacher, batch)
+
+
+@pytest.fixture(scope="module")
+def plain_grads(plain):
+    return plain[1]
 
 
 # ------------------------------------------------------------------------ gradients: forward
@@ -72,7 +83,7 @@ def test_gradients_finite_and_nonzero_for_every_leaf(plain_grads):
 
 def test_remat_gradients_equal_plain_gradients(setup, plain_grads):
     config, teacher, student, batch = setup
-    remat = _grad_fn(config, remat=True)(student, teacher, batch)
+    remat = _grad_fn(config, remat=True)(student, teacher, batch)[1]
     for (name, a), b in zip(paths(plain_grads).items(), jax.tree.leaves(remat)):
         a, b = np.asarray(a), np.asarray(b)
         scale = max(np.abs(a).max(), 1e-30)
@@ -99,7 +110,14 @@ def stream_setup(setup):
     return config, teacher, batch["images"][0], cache
 
 
-def test_stream_gradient_straight_through_reaches_earlier_frames(stream_setup):
+@pytest.fixture(scope="module")
+def packed_stream(stream_setup):
+    """``(loss, outputs), (d params, d video)`` through the packed INT4 cache."""
+    config, params, video, cache = stream_setup
+    return _stream_value_and_grad(config, cache)(params, video)
+
+
+def test_stream_gradient_straight_through_reaches_earlier_frames(stream_setup, packed_stream):
     config, params, video, cache = stream_setup
     (loss, out), (g_params, g_video) = _stream_value_and_grad(
         config, cache.replace(straight_through=True))(params, video)
@@ -112,15 +130,16 @@ def test_stream_gradient_straight_through_reaches_earlier_frames(stream_setup):
     # frame 0 reaches frames 1, 2 only through its quantized cached K/V: the straight-through
     # storage gives it a gradient (the packed cache gives exactly none, next test)
     assert np.abs(np.asarray(g_video[0])).sum() > 0
-    # ... while every forward value stays bit-identical to the packed INT4 cache
-    packed = xsv_jax.stream_scan(params, video, config=config, cache=cache)
+    # ... while every forward value stays bit-identical to the packed INT4 cache (its outputs
+    # from the packed gradient program: the same forward)
+    (_, packed), _ = packed_stream
+    assert set(packed) == set(out)
     for k, v in out.items():
         np.testing.assert_array_equal(np.asarray(v), np.asarray(packed[k]), err_msg=k)
 
 
-def test_stream_gradient_packed_quantized_cache_is_constant(stream_setup):
-    config, params, video, cache = stream_setup
-    (loss, _), (g_params, g_video) = _stream_value_and_grad(config, cache)(params, video)
+def test_stream_gradient_packed_quantized_cache_is_constant(packed_stream):
+    (loss, _), (g_params, g_video) = packed_stream
     chex.assert_tree_all_finite((loss, g_params, g_video))
     np.testing.assert_array_equal(np.asarray(g_video[0]), 0.0)
     assert np.abs(np.asarray(g_video[1:])).sum() > 0
@@ -247,12 +266,12 @@ def test_normal_loss_zero_for_similar_maps_and_large_for_noise():
     assert float(train.normal_loss(pts, jax.random.normal(jax.random.PRNGKey(1), pts.shape))) > 0.5
 
 
-def test_stream_student_matches_batch_student_on_dense_terms(setup):
+def test_stream_student_matches_batch_student_on_dense_terms(setup, plain):
     config, teacher, student, batch = setup
-    f = jax.jit(lambda s, t, b: train.distillation_loss(s, t, b, config=config)[1])
     g = jax.jit(lambda s, t, b: train.distillation_loss(
         s, t, b, config=config, student_cache=xsv_jax.CacheConfig(policy="unbounded"))[1])
-    batch_aux, stream_aux = f(student, teacher, batch), g(student, teacher, batch)
+    (_, batch_aux), _ = plain                   # the batch student's terms, from the gradient program
+    stream_aux = g(student, teacher, batch)
     # (not pmap_grad: normals of the nearly planar, bilinearly upsampled point maps of a random
     # model turn 1e-7 output differences into 1e-3 changes of 1 - cos)
     for k in ("depth", "depth_l1", "depth_grad", "pmap_l1", "pmap_main", "pmap_reg"):
@@ -260,15 +279,14 @@ def test_stream_student_matches_batch_student_on_dense_terms(setup):
     assert np.isfinite(float(stream_aux["camera"]))
 
 
-def test_cast_params_and_bf16_loss(setup):
+def test_cast_params_and_bf16_loss(setup, plain):
     config, teacher, student, batch = setup
     cast = train.cast_params({"w": jnp.ones(3), "i": jnp.arange(3), "n": {"b": jnp.zeros(2)}}, jnp.bfloat16)
     assert cast["w"].dtype == jnp.bfloat16 and cast["n"]["b"].dtype == jnp.bfloat16
     assert cast["i"].dtype == jnp.arange(3).dtype
     f = jax.jit(lambda s, t, b: train.distillation_loss(s, t, b, config=config, compute_dtype=jnp.bfloat16)[0])
     loss16 = float(f(student, teacher, batch))
-    loss32 = float(jax.jit(lambda s, t, b: train.distillation_loss(s, t, b, config=config)[0])(
-        student, teacher, batch))
+    loss32 = float(plain[0][0])                 # the float32 loss, from the gradient program
     assert np.isfinite(loss16)
     np.testing.assert_allclose(loss16, loss32, rtol=3e-2)
 
