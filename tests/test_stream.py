@@ -25,7 +25,7 @@ def small_config() -> ModelConfig:
 @pytest.fixture(scope="module")
 def model():
     config = small_config()
-    params = xsv_jax.init_params(config, jax.random.PRNGKey(0))
+    params = xsv_jax.random_params(config, seed=0)      # NumPy draws: no compiled flax init
     video = jax.random.uniform(jax.random.PRNGKey(1), (12, *HW, 3))
     return config, params, video
 
@@ -46,10 +46,11 @@ def test_stream_scan_output_shapes(model):
 
 def test_batched_video_has_leading_batch(model):
     config, params, video = model
-    batched = jnp.stack([video[:2], video[2:4]])
+    batched = jnp.stack([video[:3], video[3:6]])
     out = xsv_jax.stream_scan(params, batched, config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
-    chex.assert_shape(out["depth"], (2, 2, *HW, 1))
-    single = xsv_jax.stream_scan(params, video[2:4], config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
+    chex.assert_shape(out["depth"], (2, 3, *HW, 1))
+    # 3 frames: the one-stream program of test_stream_scan_output_shapes (compiled once)
+    single = xsv_jax.stream_scan(params, video[3:6], config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
     np.testing.assert_allclose(out["depth"][1], single["depth"], rtol=1e-5)
 
 
@@ -78,7 +79,8 @@ def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
     config, params, video = model
     stream_mod._scan_jit.clear_cache()
     traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
-    for frames in (3, 12):
+    # 6 frames: the shape of the later tests' clips (they reuse the last compilations here)
+    for frames in (6, 12):
         before = traces["n"]
         for scale in (1.0, 0.5, 0.25):
             xsv_jax.stream_scan(params, video[:frames] * scale, config=config, cache=cache)
@@ -88,7 +90,19 @@ def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
         lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False, True)
         return len(lowered.as_text().splitlines())
 
-    assert program_lines(3) == program_lines(12)
+    assert program_lines(6) == program_lines(12)
+
+
+# (before the fixed-shape test: it clears the step cache, the next tests reuse its program)
+def test_stream_step_compiles_once_over_a_loop(model, monkeypatch):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
+    state = xsv_jax.init_state(config, cache, image_hw=HW)
+    for t in range(6):
+        state, out = xsv_jax.stream_step(params, state, video[t], config=config)
+    assert traces["n"] == 1 and int(out["cache_len"]) == max(20, 2 * config.tokens_per_frame(HW))
 
 
 @pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
@@ -108,23 +122,12 @@ def test_stream_step_state_is_fixed_shape(model, cache):
     chex.assert_shape(out["depth"], (1, *HW, 1))
 
 
-def test_stream_step_compiles_once_over_a_loop(model, monkeypatch):
-    config, params, video = model
-    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
-    stream_mod._step_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
-    state = xsv_jax.init_state(config, cache, image_hw=HW)
-    for t in range(6):
-        state, out = xsv_jax.stream_step(params, state, video[t], config=config)
-    assert traces["n"] == 1 and int(out["cache_len"]) == max(20, 2 * config.tokens_per_frame(HW))
-
-
 def test_stream_step_matches_stream_scan(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
-    scanned = xsv_jax.stream_scan(params, video[:4], config=config, cache=cache)
+    scanned = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache)
     state = xsv_jax.init_state(config, cache, image_hw=HW)
-    for t in range(4):
+    for t in range(6):
         state, out = xsv_jax.stream_step(params, state, video[t], config=config, cache=cache)
         np.testing.assert_allclose(out["depth"][0], scanned["depth"][t], rtol=2e-5)
         np.testing.assert_allclose(out["pose_enc"][0], scanned["pose_enc"][t], rtol=2e-5, atol=1e-6)
@@ -208,10 +211,10 @@ def test_bfloat16_compute_stays_bfloat16(model):
     from xsv_jax.train import cast_params
 
     config, params, video = model
-    out = xsv_jax.forward(cast_params(params, jnp.bfloat16), video[:2].astype(jnp.bfloat16), config=config)
+    out = xsv_jax.forward(cast_params(params, jnp.bfloat16), video[:3].astype(jnp.bfloat16), config=config)
     for name in ("pose_enc", "depth", "world_points"):
         assert out[name].dtype == jnp.bfloat16, name
-    ref = xsv_jax.forward(params, video[:2], config=config)
+    ref = xsv_jax.forward(params, video[:3], config=config, causal=True)   # as in test_forward_shapes_both_modes
     assert rel_err(out["depth"], ref["depth"]) < 0.1     # bf16 keeps ~3 significant digits
 
 
@@ -223,7 +226,12 @@ def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(mode
     clip = video[:6]
     bad = clip.at[3, 5, 7, 1].set(jnp.nan)                      # one NaN pixel in frame 3
     out = xsv_jax.stream_scan(params, bad, config=config, cache=cache)
-    clean = xsv_jax.stream_scan(params, jnp.delete(clip, 3, axis=0), config=config, cache=cache)
+    # the clip without frame 3, padded back to 6 frames with a copy of its last frame: the same
+    # program as ``out`` (one compilation); a stream is causal, so its first 5 frames are those
+    # of a 5-frame run
+    clean = xsv_jax.stream_scan(params, jnp.delete(clip, 3, axis=0)[jnp.array([0, 1, 2, 3, 4, 4])],
+                                config=config, cache=cache)
+    clean = {k: np.asarray(v)[:5] for k, v in clean.items()}
     assert np.asarray(out["frame_valid"]).tolist() == [True, True, True, False, True, True]
     kept = [0, 1, 2, 4, 5]
     for name in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
