@@ -38,8 +38,11 @@ CACHES = {
     "xstream_int4": xsv_jax.CacheConfig(policy="xstream", max_tokens=24, pool_size=4, quant="KCVT",
                                         group_size=16, record_ids=True),
 }
-MESHES = {"data4": (4, 1), "model2": (1, 2), "model4": (1, 4), "data2_model2": (2, 2)}
-RTOL = {"data4": 1e-6, "model2": 1e-5, "model4": 1e-5, "data2_model2": 1e-5}   # the issue's bounds
+# Each cache on a data axis alone, a model axis alone and both. (A (1, 2) mesh is not run: its
+# blocks are those of data2_model2's model axis, two heads a device, with the batch unsplit as
+# on model4; the issue's bound for it, 1e-5, is the one these two are held to.)
+MESHES = {"data4": (4, 1), "model4": (1, 4), "data2_model2": (2, 2)}
+RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # the issue's bounds
 # INT4 caches on a model axis. Why they differ from one device by more than float rounding:
 # the row-split attn.proj / mlp.fc2 end in an all-reduce of per-device partial sums, so the
 # residual stream, and with it every K/V the quantizer sees, differs from the one-device run in
