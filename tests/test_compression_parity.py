@@ -89,12 +89,25 @@ def test_unquantized_compression_tracks_match_reference(tiny_model, run):
         assert rel_err(out[ours], ref[name]) <= 1e-5, name
 
 
-@pytest.mark.parametrize("run", _runs(quantized=True))
-def test_quantized_stream_within_10x_of_sensitivity_probe(tiny_model, run):
-    probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][run]
+@pytest.fixture(scope="module")
+def quantized_streams(tiny_model):
+    """``get(run)``: our stream_scan of fixture run ``run`` over all the frames, computed once
+    (the probe test and the before-pruning test read the same run)."""
     config, params, images, _ = tiny_model
-    ref, cache = _run(run, images)
-    ours = xsv_jax.stream_scan(params, images, config=config, cache=cache)
+    done = {}
+
+    def get(run):
+        if run not in done:
+            ref, cache = _run(run, images)
+            done[run] = ref, xsv_jax.stream_scan(params, images, config=config, cache=cache)
+        return done[run]
+    return get
+
+
+@pytest.mark.parametrize("run", _runs(quantized=True))
+def test_quantized_stream_within_10x_of_sensitivity_probe(quantized_streams, run):
+    probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][run]
+    ref, ours = quantized_streams(run)
     errors = {name: rel_err(ours[name], ref[name]) for name in OUTPUTS}
     for name, err in errors.items():
         assert err <= 10 * probe[name], (name, err, probe[name])
@@ -104,20 +117,21 @@ def test_quantized_stream_within_10x_of_sensitivity_probe(tiny_model, run):
 
 
 @pytest.mark.parametrize("run", _runs(quantized=True))
-def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_model, run):
+def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_model, quantized_streams, run):
     """Until pruning first acts, a prune+quant run is the quant-only computation, whose probe
     (~1e-4) is far below quantization's own effect (~1e-2): a run that skipped quantizing fails."""
     cfg_json = load_json("config.json")
     mode = cfg_json["runs"][run]["env"]["KV_QUANT_MODE"]
     probe = load_json("summary.json")["sensitivity_weights_x(1+1e-7*N(0,1))"][f"xstream_quant_only_{mode}"]
-    config, params, images, _ = tiny_model
+    images = tiny_model[2]
     n = cfg_json["tokens_per_frame"]
-    ref, cache = _run(run, images)
+    _, cache = _run(run, images)
+    ref, ours = quantized_streams(run)
     store = cache.capacity(n).store
     # frame s attends over (s + 1) n tokens; nothing was pruned while s n <= store
     frames = [s for s in range(len(images)) if (s + 1) * n <= store]
     assert len(frames) >= 2, "the fixture prunes too early to test quantization alone"
-    ours = xsv_jax.stream_scan(params, images[: frames[-1] + 1], config=config, cache=cache)
+    # (the whole stream's first frames: a stream is causal, later frames do not change them)
     for name in OUTPUTS:
         err = rel_err(np.asarray(ours[name])[frames], ref[name][frames])
         assert err <= 10 * probe[name], (name, err, probe[name])
@@ -126,7 +140,9 @@ def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_mod
 def test_quantized_cache_is_packed(tiny_model):
     config, params, images, _ = tiny_model
     cache = xsv_jax.CacheConfig(max_tokens=100, pool_size=16)          # xstream + KCVT INT4
-    _, state = xsv_jax.stream_scan(params, images[:2], config=config, cache=cache, return_state=True)
+    # the state's layout after two frames, traced (jax.eval_shape) without compiling a program
+    _, state = jax.eval_shape(lambda p, v: xsv_jax.stream_scan(p, v, config=config, cache=cache, return_state=True),
+                              params, images[:2])
     k, v = state.global_kv[0].k, state.global_kv[0].v
     assert k.codes.dtype == np.uint8 and v.codes.dtype == np.uint8
     assert k.codes.shape[-1] == config.aggregator.head_dim // 2          # two 4-bit codes a byte
