@@ -102,8 +102,9 @@ def test_bf16_keeps_the_cache_layout(runs, tiny_model):
     bf16 = precision.cast_matmul_weights(params, "bfloat16")
     state = xsv_jax.init_state(config, cache, image_hw=images.shape[1:3])
     structure = jax.tree.map(lambda a: (a.shape, a.dtype), state)
-    for frame in images[:3]:
-        state, _ = xsv_jax.stream_step(bf16, state, frame[None], config=config, cache=cache)
+    step = jax.jit(lambda s, f: xsv_jax.stream_step(bf16, s, f, config=config, cache=cache))
+    for frame in images[:3]:             # traced (shapes and dtypes only): no program compiled
+        state, _ = jax.eval_shape(step, state, frame[None])
     assert jax.tree.map(lambda a: (a.shape, a.dtype), state) == structure   # packed codes, f32 scales
 
 
