@@ -36,6 +36,8 @@ def tiny_sd():
 def test_keymap_table_rules():
     t = torch_key_to_flax("aggregator.frame_blocks.3.attn.qkv.weight", 2)
     assert t.path == ("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")        # held per layer
+    w = np.arange(6.0).reshape(3, 2)                           # nn.Linear [out, in], kept as it is
+    np.testing.assert_array_equal(t.transform(w), w)
     t = torch_key_to_flax("depth_head.resize_layers.0.weight", 4)
     assert t.path == ("depth_head", "resize_layers_0", "kernel")
     w = np.arange(2 * 3 * 4 * 4).reshape(2, 3, 4, 4)          # ConvTranspose [in, out, kh, kw]
@@ -93,6 +95,40 @@ def test_params_safetensors_round_trip_is_exact(tmp_path, tiny_config, tiny_sd):
     for k in fa:
         np.testing.assert_array_equal(fa[k], fb[k])
         assert fb[k].dtype == fa[k].dtype
+
+
+def _dense_kernels(flat):
+    return [k for k, v in flat.items() if k[-1] == "kernel" and v.ndim == 2]
+
+
+def test_params_file_of_the_old_layout_loads_transposed(tmp_path, tiny_config, tiny_sd):
+    """A params file of xsv_jax 0.1 (no layout metadata, dense kernels [in, out]) loads into
+    the same params as the current layout, shape-checked against the model before reading."""
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    from xsv_jax.loading.converted import LAYOUT, LAYOUT_KEY
+
+    params, _ = state_dict_to_params(tiny_sd, xsv_jax.abstract_params(tiny_config))
+    flat = flatten(params)
+    dense = _dense_kernels(flat)
+    assert dense and any(flat[k].shape[0] != flat[k].shape[1] for k in dense)
+    save_params(params, tmp_path / "new.safetensors")
+    with safe_open(str(tmp_path / "new.safetensors"), framework="np") as f:
+        assert f.metadata() == {LAYOUT_KEY: LAYOUT}
+    old = {"/".join(k): np.ascontiguousarray(v.T if k in dense else v) for k, v in flat.items()}
+    save_file(old, str(tmp_path / "old.safetensors"))
+    again = flatten(load_params(tmp_path / "old.safetensors", xsv_jax.abstract_params(tiny_config)))
+    assert again.keys() == flat.keys()
+    for k in flat:
+        np.testing.assert_array_equal(again[k], flat[k])
+    # Read as the current layout, the same file would not match the model's shapes.
+    save_file(old, str(tmp_path / "mislabelled.safetensors"), metadata={LAYOUT_KEY: LAYOUT})
+    with pytest.raises(CheckpointMismatchError):
+        load_params(tmp_path / "mislabelled.safetensors", xsv_jax.abstract_params(tiny_config))
+    save_file(old, str(tmp_path / "future.safetensors"), metadata={LAYOUT_KEY: "blocked"})
+    with pytest.raises(CorruptCheckpointError, match="layout 'blocked'"):
+        load_params(tmp_path / "future.safetensors")
 
 
 def _mismatch(sd, config, **kw):

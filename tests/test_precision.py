@@ -37,6 +37,7 @@ def test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32():
     layer = Dense(8)
     params = precision.cast_matmul_weights(layer.init(jax.random.PRNGKey(1), x))
     assert params["params"]["kernel"].dtype == jnp.bfloat16
+    assert params["params"]["kernel"].shape == (8, 32)          # [out, in], torch's nn.Linear layout
     assert params["params"]["bias"].dtype == jnp.float32
     jaxpr = jax.make_jaxpr(layer.apply)(params, x)
     dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
@@ -46,7 +47,7 @@ def test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32():
     y = layer.apply(params, x)
     assert y.dtype == jnp.float32
     k = np.asarray(params["params"]["kernel"].astype(jnp.float32))
-    expected = np.asarray(x.astype(jnp.bfloat16).astype(jnp.float32)) @ k
+    expected = np.asarray(x.astype(jnp.bfloat16).astype(jnp.float32)) @ k.T
     np.testing.assert_allclose(np.asarray(y), expected, rtol=1e-5, atol=1e-6)
 
 

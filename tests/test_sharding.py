@@ -286,15 +286,16 @@ def test_rule_table_splits_blocks_megatron_style():
     def spec(path, shape):
         return sharding.param_spec(path, shape, {"data": 2, "model": 4})
 
-    assert spec("aggregator/global_blocks_1/attn/qkv/kernel", (256, 768)) == P(None, "model")
+    # Dense kernels are [out, in]: qkv / fc1 split their rows (outputs), proj / fc2 their columns.
+    assert spec("aggregator/global_blocks_1/attn/qkv/kernel", (768, 256)) == P("model")
     assert spec("aggregator/global_blocks_1/attn/qkv/bias", (768,)) == P("model")
-    assert spec("camera_head/trunk_0/attn/proj/kernel", (512, 512)) == P("model")
-    assert spec("aggregator/patch_embed/blocks_1/mlp/fc1/kernel", (256, 512)) == P(None, "model")
-    assert spec("aggregator/frame_blocks_0/mlp/fc2/kernel", (512, 256)) == P("model")
+    assert spec("camera_head/trunk_0/attn/proj/kernel", (512, 512)) == P(None, "model")
+    assert spec("aggregator/patch_embed/blocks_1/mlp/fc1/kernel", (512, 256)) == P("model")
+    assert spec("aggregator/frame_blocks_0/mlp/fc2/kernel", (256, 512)) == P(None, "model")
     assert spec("aggregator/frame_blocks_0/mlp/fc2/bias", (256,)) == P()         # added after the reduce
     assert spec("aggregator/frame_blocks_0/norm1/scale", (256,)) == P()
     assert spec("depth_head/projects_0/kernel", (1, 1, 512, 12)) == P()
-    assert spec("aggregator/frame_blocks_0/mlp/fc1/kernel", (256, 6)) == P()     # 4 does not divide 6
+    assert spec("aggregator/frame_blocks_0/mlp/fc1/kernel", (6, 256)) == P()     # 4 does not divide 6
 
 
 @on_mesh
@@ -305,8 +306,8 @@ def test_load_pretrained_places_each_leaf_on_the_mesh(tmp_path, params):
     loaded, config = xsv_jax.load_pretrained(tmp_path, mesh=mesh)
     assert config == CONFIG
     qkv = loaded["aggregator"]["global_blocks_0"]["attn"]["qkv"]["kernel"]
-    assert qkv.sharding.spec == P(None, "model")
-    assert {s.data.shape for s in qkv.addressable_shards} == {(256, 768 // 4)}
+    assert qkv.sharding.spec == P("model")
+    assert {s.data.shape for s in qkv.addressable_shards} == {(768 // 4, 256)}
     norm = loaded["aggregator"]["global_blocks_0"]["norm1"]["scale"]
     assert norm.sharding.is_fully_replicated and len(norm.sharding.device_set) == DEVICES
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(params)):

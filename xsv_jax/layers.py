@@ -31,12 +31,16 @@ ATTENTION_BLOCK = 256
 
 
 class Dense(nn.Module):
-    """``x @ kernel + bias`` that multiplies in the kernel's dtype and accumulates in float32.
+    """``x @ kernel.T + bias`` that multiplies in the kernel's dtype and accumulates in float32.
 
-    With float32 weights this is ``flax.linen.Dense`` (same params, same initialisers, same
-    result). With bfloat16 kernels (:func:`xsv_jax.precision.cast_matmul_weights`) the input
-    is rounded to bfloat16 for the product only: the GEMM runs on the CPU's bf16 units (or a
-    GPU's tensor cores) and its float32 result keeps float32 activations everywhere else.
+    The kernel is stored ``[features, in]``: ``torch.nn.Linear``'s layout, kept as the
+    checkpoint has it. XLA:CPU's GEMMs contracting both operands' last axis run 7-13 % faster
+    at these shapes than over a ``[in, features]`` kernel (``docs/benchmark.md``), and the
+    converter copies the weights without a transpose. With float32 weights the result is
+    ``flax.linen.Dense``'s over the transposed kernel. With bfloat16 kernels
+    (:func:`xsv_jax.precision.cast_matmul_weights`) the input is rounded to bfloat16 for the
+    product only: the GEMM runs on the CPU's bf16 units (or a GPU's tensor cores) and its
+    float32 result keeps float32 activations everywhere else.
 
     x ``[..., in]`` -> ``[..., features]`` in ``promote_types(x.dtype, kernel.dtype)``.
     """
@@ -46,9 +50,10 @@ class Dense(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        kernel = self.param("kernel", nn.initializers.lecun_normal(in_axis=-1, out_axis=-2),
+                            (self.features, x.shape[-1]))
         acc_dtype = jnp.promote_types(kernel.dtype, jnp.float32)
-        y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (0,)), ((), ())),
+        y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())),
                                 preferred_element_type=acc_dtype)
         y = y.astype(jnp.promote_types(x.dtype, kernel.dtype))
         if self.use_bias:

@@ -52,7 +52,7 @@ def check_matmul_dtype(dtype: Optional[str]) -> Optional[str]:
 
 
 def is_matmul_weight(path: tuple, value: Any) -> bool:
-    """Whether the leaf at ``path`` (a tuple of keys) is a dense layer's ``[in, out]`` kernel
+    """Whether the leaf at ``path`` (a tuple of keys) is a dense layer's ``[out, in]`` kernel
     that mixed precision stores in bfloat16. Convolution kernels (4-D) stay float32: XLA:CPU's
     bf16 convolution is no faster than its float32 one, and a GEMM over patches is faster
     only on the small feature maps (measured: 3.2 vs 5.1 ms at 32 x 32 x 256, 30 vs 9 ms at

@@ -5,7 +5,7 @@ A mesh has two named axes, ``"data"`` and ``"model"`` (either may have size 1):
 * ``data`` splits the batch axis: of the video, of every cache array (axis 0) and of the
   track queries. Streams are independent, so this is exact.
 * ``model`` splits each transformer block Megatron-style: ``attn.qkv`` and ``mlp.fc1`` by
-  output columns, ``attn.proj`` and ``mlp.fc2`` by input rows (one all-reduce after each);
+  output features, ``attn.proj`` and ``mlp.fc2`` by input features (one all-reduce after each);
   the attention runs on the heads of each device and the KV cache is split by heads (axis 1
   of every K/V leaf), so a device holds ``1 / model`` of it.
 
@@ -14,9 +14,10 @@ Every parameter's placement comes from :data:`PARAM_RULES`, one table from the p
 names is replicated (norms, LayerScales, the DPT heads, the camera head's embeddings, the
 track head). A dimension that the mesh axis does not divide is left whole.
 
-The qkv kernel is ``[C, 3C]`` with the output laid out ``(q|k|v) x heads x head_dim``, so a
-contiguous column split does not hand each device whole heads. The columns are split anyway
-(the weights spread over the devices) and :func:`heads` constrains q, k and v to whole heads
+Dense kernels are ``[out, in]`` (:class:`xsv_jax.layers.Dense`): output features are the
+kernel's rows. The qkv kernel is ``[3C, C]`` with its rows laid out ``(q|k|v) x heads x
+head_dim``, so a contiguous split of the rows does not hand each device whole heads. The rows
+are split anyway (the weights spread over the devices) and :func:`heads` constrains q, k and v to whole heads
 per device; XLA reshards the qkv activation between the two: one all-gather of ``N x 3C`` per
 attention call (besides the two all-reduces of each block), the price of keeping the
 checkpoint's layout.
@@ -41,12 +42,12 @@ MODEL = "model"
 
 #: Parameter path (``/``-joined) regex -> the ``PartitionSpec`` of that leaf; first match wins.
 PARAM_RULES: tuple[tuple[str, P], ...] = (
-    (r"(^|/)attn/qkv/kernel$", P(None, MODEL)),
+    (r"(^|/)attn/qkv/kernel$", P(MODEL, None)),
     (r"(^|/)attn/qkv/bias$", P(MODEL)),
-    (r"(^|/)attn/proj/kernel$", P(MODEL, None)),
-    (r"(^|/)mlp/fc1/kernel$", P(None, MODEL)),
+    (r"(^|/)attn/proj/kernel$", P(None, MODEL)),
+    (r"(^|/)mlp/fc1/kernel$", P(MODEL, None)),
     (r"(^|/)mlp/fc1/bias$", P(MODEL)),
-    (r"(^|/)mlp/fc2/kernel$", P(MODEL, None)),
+    (r"(^|/)mlp/fc2/kernel$", P(None, MODEL)),
 )
 
 

@@ -1,7 +1,7 @@
 """The converted-parameters directory, and loading checkpoints into a model.
 
 A converted directory holds ``params.safetensors`` (Flax leaves under their ``/``-joined
-paths), ``config.json`` (the project's :class:`~xsv_jax.config.ModelConfig` schema) and
+paths; the dense kernels' layout in its metadata, :data:`LAYOUT_KEY`), ``config.json`` (the project's :class:`~xsv_jax.config.ModelConfig` schema) and
 ``report.json`` (what was loaded, skipped, and the source's sha256). It is written to a
 hidden sibling directory ``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the
 end; a later conversion removes such directories whose process is gone.
@@ -23,12 +23,13 @@ from typing import Optional, Union
 import numpy as np
 
 from xsv_jax.config import ModelConfig
-from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError
+from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError, describe
+from xsv_jax.loading.lazy import TensorInfo
 from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
 from xsv_jax.loading.read import open_checkpoint
-from xsv_jax.loading.safetensors_io import open_safetensors
+from xsv_jax.loading.safetensors_io import open_safetensors, read_metadata
 
-__all__ = ["CONFIG_FILE", "HEADS", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
+__all__ = ["CONFIG_FILE", "HEADS", "LAYOUT", "LAYOUT_KEY", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
            "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
            "save_params", "sha256_of"]
 
@@ -40,12 +41,34 @@ HEADS = ("camera_head", "depth_head", "point_head", "track_head")
 _PARTIAL = "xsv-partial"
 
 
+#: The safetensors metadata key naming the layout of a params file's dense kernels, and the
+#: layout this version writes (torch's ``[out, in]``; see :class:`xsv_jax.layers.Dense`). Files
+#: written by xsv_jax 0.1 have no such key and hold them ``[in, out]``: :func:`load_params`
+#: transposes those as it reads them, so older converted directories keep working.
+LAYOUT_KEY = "xsv_jax.dense_kernel_layout"
+LAYOUT = "out_in"
+_LEGACY_LAYOUT = "in_out"
+
+
+def _is_dense_kernel(path: tuple, ndim: int) -> bool:
+    return path[-1] == "kernel" and ndim == 2
+
+
 def save_params(params: dict, path: PathLike) -> None:
-    """Writes a params tree to one ``.safetensors`` file (keys: ``/``-joined Flax paths)."""
+    """Writes a params tree to one ``.safetensors`` file (keys: ``/``-joined Flax paths), with
+    the dense-kernel layout in its metadata (:data:`LAYOUT_KEY`)."""
     from safetensors.numpy import save_file
 
     flat = {"/".join(p): np.ascontiguousarray(np.asarray(v)) for p, v in flatten(params).items()}
-    save_file(flat, str(path))
+    save_file(flat, str(path), metadata={LAYOUT_KEY: LAYOUT})
+
+
+def _file_layout(path: PathLike) -> str:
+    layout = read_metadata(path).get(LAYOUT_KEY, _LEGACY_LAYOUT)
+    if layout not in (LAYOUT, _LEGACY_LAYOUT):
+        raise CorruptCheckpointError(f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
+                                     f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}")
+    return layout
 
 
 def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool = True,
@@ -54,18 +77,28 @@ def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool
 
     With ``expected`` (the model's params tree) every path and shape is checked before any
     tensor is read (see :func:`~xsv_jax.loading.params.check_tree`); top-level modules in
-    ``skip`` are neither read nor checked.
+    ``skip`` are neither read nor checked. A file of xsv_jax 0.1 (dense kernels ``[in, out]``,
+    see :data:`LAYOUT_KEY`) is checked against the transposed shapes and its dense kernels are
+    transposed as they are read.
     """
     lazy = open_safetensors(path)
+    legacy = _file_layout(path) == _LEGACY_LAYOUT
     skip = set(skip)
     kept = {tuple(k.split("/")): info for k, info in lazy.items()
             if k.split("/", 1)[0] not in skip}
+    if legacy:
+        kept = {p: (TensorInfo(info.shape[::-1], info.dtype) if _is_dense_kernel(p, info.ndim) else info)
+                for p, info in kept.items()}
     if expected is not None:
         check_tree(unflatten(kept), expected, strict=strict)
         want = set(flatten(expected))
         kept = {p: info for p, info in kept.items() if p in want}
     arrays = lazy.load(["/".join(p) for p in kept])
-    return unflatten({tuple(k.split("/")): v for k, v in arrays.items()})
+    out = {}
+    for key in list(arrays):                 # leaf by leaf: a transposed leaf's source is freed
+        p, value = tuple(key.split("/")), arrays.pop(key)
+        out[p] = np.ascontiguousarray(value.T) if legacy and _is_dense_kernel(p, value.ndim) else value
+    return unflatten(out)
 
 
 def sha256_of(path: PathLike, chunk: int = 1 << 22) -> str:

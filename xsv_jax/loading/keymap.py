@@ -20,10 +20,6 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 
-def _linear(w: np.ndarray) -> np.ndarray:      # [out, in] -> [in, out]
-    return w.T
-
-
 def _conv(w: np.ndarray) -> np.ndarray:        # [out, in, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 1, 0)
 
@@ -57,8 +53,8 @@ TRANSFORMS: tuple[Rule, ...] = (
     Rule(r"_head\.(feature_extractor\.)?resize_layers\.[01]\.weight$", "kernel", _conv_t, _inv_conv_t),
     # Every other 4-D weight is a Conv2d.
     Rule(r"\.weight$:4", "kernel", _conv, _inv_conv),
-    # nn.Linear.
-    Rule(r"\.weight$:2", "kernel", _linear, _linear),
+    # nn.Linear: the kernel keeps torch's [out, in] layout (see xsv_jax.layers.Dense).
+    Rule(r"\.weight$:2", "kernel", _same, _same),
     # LayerNorm / GroupNorm affine weight.
     Rule(r"\.weight$:1", "scale", _same, _same),
     Rule(r"\.bias$", "bias", _same, _same),
