@@ -41,3 +41,4 @@ def test_load_pretrained_releases_the_readers_memory(monkeypatch):
     config = ModelConfig.from_reference(load_json("config.json"))
     xsv_jax.load_pretrained(tiny_path("weights.pth"), config, skip=("track_head",))
     assert calls["n"] == 1
+

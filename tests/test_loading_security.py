@@ -188,12 +188,12 @@ def test_keys_and_shapes_are_checked_before_any_tensor_is_read(tmp_path):
     path = _archive(tmp_path, pkl)
     import jax
 
-    expected = {"w": {"kernel": jax.ShapeDtypeStruct((3, 2), np.float32)},
+    expected = {"w": {"kernel": jax.ShapeDtypeStruct((2, 3), np.float32)},     # Linear: [out, in] kept
                 "b": {"bias": jax.ShapeDtypeStruct((4,), np.float32)}}
     with pytest.raises(CheckpointMismatchError, match="0 missing, 1 unexpected, 1 mis-shaped"):
         state_dict_to_params(open_checkpoint(path), expected)
     params, report = state_dict_to_params(open_checkpoint(path), expected, strict=False)
-    assert report["loaded"] == ["w.weight"] and params["w"]["kernel"].shape == (3, 2)
+    assert report["loaded"] == ["w.weight"] and params["w"]["kernel"].shape == (2, 3)
     with pytest.raises(CorruptCheckpointError, match=r"'evil/data/1' is missing"):
         read_pth(path)  # what reading every tensor first would have hit
 

@@ -26,10 +26,14 @@ OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf
 def test_float32_dense_is_flax_dense():
     x = jax.random.normal(jax.random.PRNGKey(0), (3, 5, 24))
     ours, theirs = Dense(16), nn.Dense(16)
-    p_ours = ours.init(jax.random.PRNGKey(1), x)
-    p_theirs = theirs.init(jax.random.PRNGKey(1), x)
-    jax.tree.map(np.testing.assert_array_equal, p_ours, p_theirs)     # same names, shapes, initialisers
-    np.testing.assert_array_equal(ours.apply(p_ours, x), theirs.apply(p_theirs, x))
+    p_ours = ours.init(jax.random.PRNGKey(1), x)["params"]
+    p_theirs = theirs.init(jax.random.PRNGKey(1), x)["params"]
+    assert p_ours["kernel"].shape == (16, 24)                         # [out, in]: flax's, transposed
+    np.testing.assert_array_equal(p_ours["kernel"], p_theirs["kernel"].T)   # same initialiser draws
+    np.testing.assert_array_equal(p_ours["bias"], p_theirs["bias"])
+    # The same sums over `in`; XLA may pick another GEMM kernel for the other operand layout.
+    np.testing.assert_allclose(ours.apply({"params": p_ours}, x), theirs.apply({"params": p_theirs}, x),
+                               rtol=1e-6, atol=1e-6)
 
 
 def test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32():

@@ -30,16 +30,24 @@ Array = jax.Array
 ATTENTION_BLOCK = 256
 
 
+def _transposed_init(init):
+    """``init`` drawn in ``flax.linen.Dense``'s ``[in, out]`` layout and transposed: the same
+    values as flax's kernel for a key, stored ``[out, in]``."""
+    def transposed(key, shape, dtype=jnp.float32):
+        return init(key, tuple(shape[::-1]), dtype).T
+    return transposed
+
+
 class Dense(nn.Module):
     """``x @ kernel.T + bias`` that multiplies in the kernel's dtype and accumulates in float32.
 
     The kernel is stored ``[features, in]``: ``torch.nn.Linear``'s layout, kept as the
     checkpoint has it. XLA:CPU's GEMMs contracting both operands' last axis run 7-13 % faster
     at these shapes than over a ``[in, features]`` kernel (``docs/benchmark.md``), and the
-    converter copies the weights without a transpose. With float32 weights the result is
-    ``flax.linen.Dense``'s over the transposed kernel. With bfloat16 kernels
-    (:func:`xsv_jax.precision.cast_matmul_weights`) the input is rounded to bfloat16 for the
-    product only: the GEMM runs on the CPU's bf16 units (or a GPU's tensor cores) and its
+    converter copies the weights without a transpose. With float32 weights this is
+    ``flax.linen.Dense`` with its kernel transposed (same initial values for a key). With
+    bfloat16 kernels (:func:`xsv_jax.precision.cast_matmul_weights`) the input is rounded to
+    bfloat16 for the product only: the GEMM runs on the CPU's bf16 units (or a GPU's tensor cores) and its
     float32 result keeps float32 activations everywhere else.
 
     x ``[..., in]`` -> ``[..., features]`` in ``promote_types(x.dtype, kernel.dtype)``.
@@ -50,7 +58,7 @@ class Dense(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(in_axis=-1, out_axis=-2),
+        kernel = self.param("kernel", _transposed_init(nn.initializers.lecun_normal()),
                             (self.features, x.shape[-1]))
         acc_dtype = jnp.promote_types(kernel.dtype, jnp.float32)
         y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())),

@@ -270,7 +270,6 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
     shards (:func:`xsv_jax.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
     the way (:func:`xsv_jax.precision.cast_leaf`)."""
     import jax
-    import jax.numpy as jnp
 
     from xsv_jax import sharding
     from xsv_jax.precision import cast_leaf
@@ -281,9 +280,11 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
             to_device(value, mesh, path, matmul_dtype=matmul_dtype)
             continue
         value = cast_leaf(tuple(path.split("/")), value, matmul_dtype)
-        if mesh is None:
-            tree[key] = jnp.asarray(value)
-        else:
-            spec = sharding.param_spec(path, value.shape, mesh)
-            tree[key] = jax.device_put(value, jax.sharding.NamedSharding(mesh, spec))
+        # device_put, not jnp.asarray: the latter keeps a second host copy of a contiguous
+        # array while the source lives. The copy is asynchronous and holds the host leaf until
+        # it is done: waiting for each keeps one leaf in flight, not the reader's lead of GBs.
+        sharded = None if mesh is None else jax.sharding.NamedSharding(
+            mesh, sharding.param_spec(path, value.shape, mesh))
+        tree[key] = jax.device_put(value, sharded)
+        tree[key].block_until_ready()
     return tree
