@@ -7,9 +7,10 @@
     python _xsv_runner.py --tiny --frames-count 2 --size 28 28 --policy P --out RUN.json   # smoke mode
 
 The weights are loaded with ``xsv_jax.load_pretrained`` (the track head skipped: the
-reference runs it only with query points). ``stream_step`` is called once on a throwaway
-state (the compile), then :func:`xsv_jax.hostmem.release_host_memory` hands the compiler's
-freed memory back (as ``xsv-stream`` does); the measured stream starts from an empty state
+reference runs it only with query points). The step is compiled ahead of time
+(:func:`xsv_jax.compile_step`) and called once on a throwaway state, then
+``release_host_memory(clear_jax_caches=True)`` hands the compiler's freed memory and JAX's
+caches back (as ``xsv-stream`` does); the measured stream starts from an empty state
 and every step is timed up to ``jax.block_until_ready``; its peak RSS is read after the last
 step. Per-component times come from the model's pieces jitted on their own (see
 :func:`component_fns`) afterwards, at the final state (the unbounded cache is full then: the
@@ -163,15 +164,16 @@ def run(args) -> dict:
         return xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=max_frames)
 
     t0 = time.perf_counter()
-    jax.block_until_ready(xsv_jax.stream_step(params, fresh(), frames[0], config=config, cache=cache))
+    step = xsv_jax.compile_step(params, fresh(), frames[0], config=config, cache=cache)
+    jax.block_until_ready(step(params, fresh(), frames[0]))
     first_call = time.perf_counter() - t0
-    xsv_jax.hostmem.release_host_memory()
+    xsv_jax.hostmem.release_host_memory(clear_jax_caches=True)
 
     _common.reset_peak_rss()
     state, latency, cpu = fresh(), [], []
     for frame in frames:
         t0, c0 = time.perf_counter(), time.process_time()
-        state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        state, out = step(params, state, frame)
         jax.block_until_ready(out)
         latency.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)

@@ -273,15 +273,19 @@ def test_scene_start_stride_and_long_path(tmp_path):
 def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch):
     import xsv_jax
 
-    real, calls = xsv_jax.stream_step, []
+    real, calls = xsv_jax.compile_step, []
 
-    def interrupted(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 6:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
+    def compile_interrupted(*args, **kwargs):
+        step = real(*args, **kwargs)
 
-    monkeypatch.setattr(xsv_jax, "stream_step", interrupted)
+        def interrupted(*step_args):
+            calls.append(1)
+            if len(calls) == 6:
+                raise KeyboardInterrupt
+            return step(*step_args)
+        return interrupted
+
+    monkeypatch.setattr(xsv_jax, "compile_step", compile_interrupted)
     out = tmp_path / "o"
     assert cli.main(["--out", str(out), "--max-frames", "20", "--size", SIZE, "--chunk-frames", "2",
                      "--no-progress"]) == 130

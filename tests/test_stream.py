@@ -240,3 +240,26 @@ def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(mode
     # without the guard the NaN enters the cache and every later frame is lost
     poisoned = xsv_jax.stream_scan(params, bad, config=config, cache=cache, skip_nonfinite=False)
     assert np.isnan(np.asarray(poisoned["depth"])[5]).all()
+
+
+# (last in the module: it clears JAX's caches, so a later test would compile its program again)
+def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeypatch):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+
+    def fresh():
+        return xsv_jax.init_state(config, cache, image_hw=HW)
+
+    step = xsv_jax.compile_step(params, jax.eval_shape(fresh), video[0], config=config, cache=cache)
+    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
+    assert xsv_jax.release_host_memory(clear_jax_caches=True) >= 0
+    a, b = fresh(), fresh()
+    for t in range(4):
+        a, out_a = step(params, a, video[t])
+        b, out_b = xsv_jax.stream_step(params, b, video[t], config=config, cache=cache)
+        assert out_a.keys() == out_b.keys()
+        for k in out_a:                                                 # the same program
+            np.testing.assert_array_equal(out_a[k], out_b[k], err_msg=k)
+    assert traces["n"] == 1           # stream_step traced again after the clear, the compiled step not
+    with pytest.raises(ValueError, match="frame size changed"):
+        step(params, a, video[0, :14])

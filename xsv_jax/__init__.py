@@ -17,12 +17,12 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.model import abstract_params, forward, init_params, random_params
 from xsv_jax.policies import CachePolicy, register_policy
 from xsv_jax.sharding import make_mesh
-from xsv_jax.stream import (StreamState, cache_bytes_in_use, cache_nbytes, format_bytes, init_state, memory_summary,
-                            stream_scan, stream_step)
+from xsv_jax.stream import (CompiledStep, StreamState, cache_bytes_in_use, cache_nbytes, compile_step, format_bytes,
+                            init_state, memory_summary, stream_scan, stream_step)
 
 __all__ = [
-    "CacheConfig", "CachePolicy", "ModelConfig", "StreamState", "abstract_params", "cache_bytes_in_use",
-    "cache_nbytes", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary",
+    "CacheConfig", "CachePolicy", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
+    "cache_bytes_in_use", "cache_nbytes", "compile_step", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary",
     "hostmem", "precision", "random_params", "register_policy", "release_host_memory", "stream_scan",
     "stream_step",
 ]

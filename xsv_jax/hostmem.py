@@ -9,7 +9,9 @@ it (``malloc_trim(0)``); it frees nothing that is in use and takes a few millise
 :func:`xsv_jax.load_pretrained` calls it after loading, ``xsv-stream`` after its first
 (compiling) step. Call it after your own first ``stream_step`` / ``stream_scan`` in a long
 running process; measured on the released model (112 x 112, float32), it returns 0.4 GiB
-after loading and 0.4-0.8 GiB after the step's compile (``docs/benchmark.md``).
+after loading and 0.4-0.8 GiB after the step's compile (``docs/benchmark.md``). With the step
+compiled ahead of time (:func:`xsv_jax.compile_step`), ``release_host_memory(clear_jax_caches=
+True)`` also drops what JAX keeps of the trace and the compile besides the program.
 """
 
 from __future__ import annotations
@@ -45,9 +47,23 @@ def resident_bytes() -> Optional[int]:
     return None
 
 
-def release_host_memory() -> int:
+def release_host_memory(clear_jax_caches: bool = False) -> int:
     """Returns freed heap memory to the OS; the bytes of resident memory that went back
-    (0 where that cannot be measured or the C library has no ``malloc_trim``)."""
+    (0 where that cannot be measured or the C library has no ``malloc_trim``).
+
+    ``clear_jax_caches`` first drops JAX's trace, lowering and compile caches
+    (:func:`jax.clear_caches`): every ``jax.jit`` function, ``stream_step`` included, compiles
+    again on its next call, but a :class:`xsv_jax.stream.CompiledStep` keeps its program. On
+    the released model that is about 0.25 GiB more (``xsv-stream`` does it after its first
+    frame).
+    """
+    if clear_jax_caches:
+        import gc
+
+        import jax
+
+        jax.clear_caches()
+        gc.collect()
     trim = _libc_trim()
     if trim is None:
         return 0

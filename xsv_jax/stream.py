@@ -198,15 +198,61 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
       when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
       frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
     """
+    frame = _prepare_frame(state, frame, config, cache)
+    with sharding.use(mesh):
+        return _step_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                         sharding.shard_batch(frame, mesh),
+                         config, skip_nonfinite)
+
+
+def _prepare_frame(state: StreamState, frame, config: ModelConfig, cache: Optional[CacheConfig]) -> Array:
+    """The frame, validated and batched ``[B, H, W, 3]``, after the checks against the stream."""
     info = image_utils.validate_video(frame, patch_size=config.patch_size, single_frame=True, name="frame")
     frame = jnp.asarray(frame)
     if not info.batched:
         frame = frame[None]
     _check_frame(state, frame, cache)
+    return frame
+
+
+class CompiledStep:
+    """:func:`stream_step` compiled ahead of time for one stream's shapes (see :func:`compile_step`).
+
+    ``step(params, state, frame) -> (state, out)`` checks the frame as :func:`stream_step`
+    does and runs the program it holds; ``state`` is donated. Params, state and frame must
+    have the shapes, dtypes (and placement) it was compiled for, else a ``TypeError`` /
+    ``ValueError`` names the difference. The program lives as long as this object, so
+    :func:`jax.clear_caches` (as in ``release_host_memory(clear_jax_caches=True)``) does not
+    make it compile again.
+    """
+
+    def __init__(self, compiled, config: ModelConfig, cache: Optional[CacheConfig], mesh):
+        self.compiled, self.config, self.cache, self.mesh = compiled, config, cache, mesh
+
+    def __call__(self, params: dict, state: StreamState, frame) -> tuple[StreamState, dict]:
+        frame = _prepare_frame(state, frame, self.config, self.cache)
+        with sharding.use(self.mesh):
+            return self.compiled(sharding.shard_params(params, self.mesh),
+                                 sharding.shard_state(state, self.mesh),
+                                 sharding.shard_batch(frame, self.mesh))
+
+
+def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
+                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                 ) -> CompiledStep:
+    """Compiles :func:`stream_step` for the shapes of ``(params, state, frame)`` without running it.
+
+    Arguments as for :func:`stream_step` (their values are not used, and ``state`` is not
+    donated here: ``jax.ShapeDtypeStruct`` leaves from ``jax.eval_shape`` will do). Returns a
+    :class:`CompiledStep`. Holding the program yourself lets a long-running process drop
+    JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
+    clear_jax_caches=True)``: about 0.25 GiB for the released model on CPU) and keep streaming.
+    """
+    frame = _prepare_frame(state, frame, config, cache) if not isinstance(frame, jax.ShapeDtypeStruct) else frame
     with sharding.use(mesh):
-        return _step_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                         sharding.shard_batch(frame, mesh),
-                         config, skip_nonfinite)
+        lowered = _step_jit.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                                  sharding.shard_batch(frame, mesh), config, skip_nonfinite)
+    return CompiledStep(lowered.compile(), config, cache, mesh)
 
 
 def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:

@@ -292,15 +292,18 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     latency, interrupted, last_len = [], False, 0
     bar = tqdm(total=source.length, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
     pending = []  # rows of the chunk being filled, before their cameras are decoded
+    step = None
     try:
         frame = first
         while frame is not None:
             t0 = time.perf_counter()
-            state, out = xsv_jax.stream_step(params, state, frame.image, config=config, cache=cache)
+            if step is None:               # compiled ahead of time: the program outlives JAX's caches
+                step = xsv_jax.compile_step(params, state, frame.image, config=config, cache=cache)
+            state, out = step(params, state, frame.image)
             out = jax.block_until_ready(out)
             latency.append(1e3 * (time.perf_counter() - t0))
-            if len(latency) == 1:
-                release_host_memory()      # the compiler's freed working memory
+            if len(latency) == 1:          # the compiler's freed working memory and JAX's caches
+                release_host_memory(clear_jax_caches=True)
             out = jax.device_get(out)
             last_len = int(out["cache_len"])
             row = {k: np.asarray(out[k])[0] for k in OUTPUT_KEYS}
