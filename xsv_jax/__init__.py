@@ -26,7 +26,7 @@ __all__ = [
     "hostmem", "precision", "random_params", "register_policy", "release_host_memory", "stream_scan",
     "stream_step",
 ]
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from xsv_jax.loading import convert_checkpoint, load_pretrained  # noqa: E402
 
