@@ -247,6 +247,14 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
     for g, w in zip(_kept_ids(state), _kept_ids(ref_state)):
         np.testing.assert_array_equal(g, w)
     _assert_kv_split(state, mesh)                                # the steps keep the caches split
+    # compiled ahead of time on the mesh: the same program, placed the same way
+    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh)
+    step = xsv_jax.compile_step(params, state, video[:, 0], config=CONFIG, cache=cache, mesh=mesh)
+    for t in range(FRAMES):
+        state, out = step(params, state, video[:, t])
+        for k in out:
+            np.testing.assert_array_equal(np.asarray(out[k]), got[t][k], err_msg=k)
+    _assert_kv_split(state, mesh)
 
 
 @on_mesh
