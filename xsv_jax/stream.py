@@ -242,8 +242,9 @@ def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig
                  ) -> CompiledStep:
     """Compiles :func:`stream_step` for the shapes of ``(params, state, frame)`` without running it.
 
-    Arguments as for :func:`stream_step` (their values are not used, and ``state`` is not
-    donated here: ``jax.ShapeDtypeStruct`` leaves from ``jax.eval_shape`` will do). Returns a
+    Arguments as for :func:`stream_step`; their values are not used and ``state`` is not
+    donated here, so without a mesh ``jax.ShapeDtypeStruct`` leaves (``jax.eval_shape``; the
+    frame then ``[B, H, W, 3]``) will do. Returns a
     :class:`CompiledStep`. Holding the program yourself lets a long-running process drop
     JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
     clear_jax_caches=True)``: about 0.25 GiB for the released model on CPU) and keep streaming.
