@@ -21,14 +21,18 @@ def test_500_frames(tmp_path, monkeypatch):
     config = xsv_jax.ModelConfig.tiny().replace(track_head=None)
     params = xsv_jax.random_params(config, 0)
     cache = cache_config("xstream", max_tokens=64)
-    layouts, real = [], xsv_jax.stream_step
+    layouts, real = [], xsv_jax.compile_step
 
-    def step(params, state, frame, **kw):
-        state, out = real(params, state, frame, **kw)
-        layouts.append(_layout(state))
-        return state, out
+    def compile_recording(*args, **kw):         # the main job compiles its step ahead of time
+        compiled = real(*args, **kw)
 
-    monkeypatch.setattr(xsv_jax, "stream_step", step)
+        def step(params, state, frame):
+            state, out = compiled(params, state, frame)
+            layouts.append(_layout(state))
+            return state, out
+        return step
+
+    monkeypatch.setattr(xsv_jax, "compile_step", compile_recording)
     source = open_source(None, 42, max_frames=FRAMES)  # 28 x 42 frames of the endless scene
     res = cli.stream_to_store(params, config, cache, source, tmp_path, chunk_frames=32, progress=False)
     assert res["frames"] == FRAMES and not res["interrupted"]
