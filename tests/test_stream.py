@@ -253,6 +253,8 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
     step = xsv_jax.compile_step(params, jax.eval_shape(fresh), video[0], config=config, cache=cache)
     traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
     assert xsv_jax.release_host_memory(clear_jax_caches=True) >= 0
+    again = xsv_jax.compile_step(params, fresh(), video[0], config=config, cache=cache)
+    assert again.compiled is step.compiled and traces["n"] == 0         # same shapes: kept, not compiled
     a, b = fresh(), fresh()
     for t in range(4):
         a, out_a = step(params, a, video[t])

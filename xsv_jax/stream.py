@@ -248,12 +248,33 @@ def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig
     :class:`CompiledStep`. Holding the program yourself lets a long-running process drop
     JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
     clear_jax_caches=True)``: about 0.25 GiB for the released model on CPU) and keep streaming.
+    The programs of the last four signatures are kept (not emptied by ``jax.clear_caches``),
+    so a second stream of the same shapes does not compile again.
     """
     frame = _prepare_frame(state, frame, config, cache) if not isinstance(frame, jax.ShapeDtypeStruct) else frame
-    with sharding.use(mesh):
-        lowered = _step_jit.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                                  sharding.shard_batch(frame, mesh), config, skip_nonfinite)
-    return CompiledStep(lowered.compile(), config, cache, mesh)
+    key = (config, skip_nonfinite, mesh, _signature((params, state, frame)))
+    compiled = _COMPILED.pop(key, None)
+    if compiled is None:
+        with sharding.use(mesh):
+            lowered = _step_jit.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                                      sharding.shard_batch(frame, mesh), config, skip_nonfinite)
+        compiled = lowered.compile()
+    _COMPILED[key] = compiled                    # most recent last
+    while len(_COMPILED) > _COMPILED_KEEP:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    return CompiledStep(compiled, config, cache, mesh)
+
+
+#: The programs of the last few :func:`compile_step` signatures, so a process that starts
+#: several streams of one shape compiles once (as ``jit`` would); kept apart from JAX's own
+#: caches, which ``jax.clear_caches()`` empties.
+_COMPILED: dict = {}
+_COMPILED_KEEP = 4
+
+
+def _signature(tree) -> tuple:
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves)
 
 
 def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:
