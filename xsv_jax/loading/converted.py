@@ -27,7 +27,7 @@ from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError, 
 from xsv_jax.loading.lazy import TensorInfo
 from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
 from xsv_jax.loading.read import open_checkpoint
-from xsv_jax.loading.safetensors_io import open_safetensors, read_metadata
+from xsv_jax.loading.safetensors_io import open_safetensors
 
 __all__ = ["CONFIG_FILE", "HEADS", "LAYOUT", "LAYOUT_KEY", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
            "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
@@ -63,8 +63,8 @@ def save_params(params: dict, path: PathLike) -> None:
     save_file(flat, str(path), metadata={LAYOUT_KEY: LAYOUT})
 
 
-def _file_layout(path: PathLike) -> str:
-    layout = read_metadata(path).get(LAYOUT_KEY, _LEGACY_LAYOUT)
+def _file_layout(lazy, path: PathLike) -> str:
+    layout = lazy.metadata.get(LAYOUT_KEY, _LEGACY_LAYOUT)
     if layout not in (LAYOUT, _LEGACY_LAYOUT):
         raise CorruptCheckpointError(f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
                                      f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}")
@@ -82,7 +82,7 @@ def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool
     transposed as they are read.
     """
     lazy = open_safetensors(path)
-    legacy = _file_layout(path) == _LEGACY_LAYOUT
+    legacy = _file_layout(lazy, path) == _LEGACY_LAYOUT
     skip = set(skip)
     kept = {tuple(k.split("/")): info for k, info in lazy.items()
             if k.split("/", 1)[0] not in skip}

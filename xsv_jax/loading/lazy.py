@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from typing import Optional
 
 import numpy as np
 
@@ -34,9 +35,11 @@ Loader = Callable[[list[str], bool], dict[str, np.ndarray]]
 class LazyStateDict(Mapping[str, TensorInfo]):
     """``{name: TensorInfo}`` in the checkpoint's order, plus :meth:`load` to read arrays."""
 
-    def __init__(self, infos: dict[str, TensorInfo], loader: Loader):
+    def __init__(self, infos: dict[str, TensorInfo], loader: Loader, metadata: Optional[dict[str, str]] = None):
         self._infos = infos
         self._loader = loader
+        #: the file's string metadata (safetensors ``__metadata__``; empty for other formats)
+        self.metadata = dict(metadata or {})
 
     def __getitem__(self, key: str) -> TensorInfo:
         return self._infos[key]
@@ -63,4 +66,4 @@ class LazyStateDict(Mapping[str, TensorInfo]):
 
     def with_progress(self) -> "LazyStateDict":
         """The same state_dict, whose :meth:`load` always shows a progress bar."""
-        return LazyStateDict(self._infos, lambda keys, _: self._loader(keys, True))
+        return LazyStateDict(self._infos, lambda keys, _: self._loader(keys, True), self.metadata)

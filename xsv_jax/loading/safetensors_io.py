@@ -21,7 +21,7 @@ from xsv_jax.loading.errors import CheckpointError, CheckpointLimitError, Corrup
 from xsv_jax.loading.files import PathLike, check_path, sniff, wrong_kind_error
 from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
 
-__all__ = ["SAFETENSORS_DTYPES", "open_safetensors", "read_metadata", "read_safetensors"]
+__all__ = ["SAFETENSORS_DTYPES", "open_safetensors", "read_safetensors"]
 
 #: The safetensors dtype names -> numpy dtypes.
 SAFETENSORS_DTYPES: Mapping[str, np.dtype] = {
@@ -83,8 +83,9 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
     """Describe the tensors of a safetensors file without reading them.
 
     Returns:
-      A :class:`~xsv_jax.loading.lazy.LazyStateDict` in the file's order; ``.load(keys)``
-      returns arrays (bf16 as ``ml_dtypes.bfloat16``).
+      A :class:`~xsv_jax.loading.lazy.LazyStateDict` in the file's order, with the file's
+      ``__metadata__`` as ``.metadata``; ``.load(keys)`` returns arrays (bf16 as
+      ``ml_dtypes.bfloat16``).
 
     Raises:
       CheckpointNotFoundError, NotACheckpointError (not a safetensors file, or not a regular
@@ -100,6 +101,7 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
     try:
         infos: dict[str, TensorInfo] = {}
         with safe_open(os.fspath(p), framework="np") as f:
+            metadata = f.metadata()
             for name in f.keys():
                 sl = f.get_slice(name)
                 dtype = SAFETENSORS_DTYPES.get(sl.get_dtype())
@@ -134,28 +136,10 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
             raise _wrap(p, e) from None
         return out
 
-    return LazyStateDict(infos, load)
+    return LazyStateDict(infos, load, metadata)
 
 
 def read_safetensors(path: PathLike) -> dict[str, np.ndarray]:
     """Read a safetensors file into ``{name: array}`` (see :func:`open_safetensors`)."""
     return open_safetensors(path).load()
 
-
-def read_metadata(path: PathLike) -> dict[str, str]:
-    """The ``__metadata__`` string map of a safetensors file (empty when it has none).
-
-    Raises the errors of :func:`open_safetensors` for a file that is not a valid safetensors file.
-    """
-    from safetensors import safe_open
-
-    p = check_path(path)
-    kind, head = sniff(p)
-    if kind != "safetensors":
-        raise wrong_kind_error(p, kind, head, "a safetensors file")
-    try:
-        with safe_open(os.fspath(p), framework="np") as f:
-            meta = f.metadata()
-    except Exception as e:
-        raise _wrap(p, e) from None
-    return dict(meta or {})
