@@ -255,13 +255,16 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
     assert xsv_jax.release_host_memory(clear_jax_caches=True) >= 0
     again = xsv_jax.compile_step(params, fresh(), video[0], config=config, cache=cache)
     assert again.compiled is step.compiled and traces["n"] == 0         # same shapes: kept, not compiled
-    a, b = fresh(), fresh()
+    a, b, outs_a = fresh(), fresh(), []
     for t in range(4):
         a, out_a = step(params, a, video[t])
+        outs_a.append(out_a)
+    assert traces["n"] == 0           # the compiled step ran after the clear without tracing
+    for t in range(4):
         b, out_b = xsv_jax.stream_step(params, b, video[t], config=config, cache=cache)
-        assert out_a.keys() == out_b.keys()
-        for k in out_a:                                                 # the same program
-            np.testing.assert_array_equal(out_a[k], out_b[k], err_msg=k)
-    assert traces["n"] == 1           # stream_step traced again after the clear, the compiled step not
+        assert outs_a[t].keys() == out_b.keys()
+        for k in out_b:                                                 # the same program
+            np.testing.assert_array_equal(outs_a[t][k], out_b[k], err_msg=k)
+    assert traces["n"] == 1           # stream_step traced again after the clear
     with pytest.raises(ValueError, match="frame size changed"):
         step(params, a, video[0, :14])
