@@ -123,6 +123,20 @@ def time_components(fns: dict, repeats: int = COMPONENT_REPEATS) -> tuple[dict, 
     return times, errors
 
 
+def time_scan(params, config, cache, video, chunk: int) -> float:
+    """Seconds per frame of ``xsv_jax.stream_scan`` over the whole video (``chunk`` frames per
+    batch of its frame-independent work), compiled ahead of time, one timed run."""
+    import jax
+
+    from xsv_jax import stream
+
+    v = jax.device_put(video[None])
+    compiled = stream._scan_jit.lower(params, v, None, config, cache, False, True, chunk).compile()
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(params, v, None))
+    return (time.perf_counter() - t0) / video.shape[0]
+
+
 def _load(args):
     import numpy as np
 
@@ -188,6 +202,7 @@ def run(args) -> dict:
             fns, errors = {}, [f"setup: {type(err).__name__}: {err}"]
         components, more = time_components(fns)
         errors += more
+    scan = time_scan(params, config, cache, video, args.scan_chunk) if args.scan_chunk else None
     note = "each piece jitted alone, at the final state; median of 3 calls"
     if errors:
         note += "; failed: " + "; ".join(errors)
@@ -202,6 +217,7 @@ def run(args) -> dict:
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,
+        "scan_chunk": args.scan_chunk or None, "scan_s_per_frame": scan,
         "peak_rss_bytes": _common.peak_rss_bytes(), "stream_peak_rss_bytes": stream_peak,
         "load_s": load_s, "compile_s": max(first_call - (last10 or 0.0), 0.0), "cache_len": cache_len,
         "versions": {"jax": jax.__version__, "xsv_jax": xsv_jax.__version__, "python": platform.python_version(),
@@ -222,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tokens", type=int, help="bounded budget (default: 4 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--no-components", action="store_true", help="skip the per-component timings")
+    p.add_argument("--scan-chunk", type=int, default=0,
+                   help="also time stream_scan over the whole video in chunks of this many frames (0: no)")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                    help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.precision)")
     return p

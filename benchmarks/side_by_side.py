@@ -84,6 +84,7 @@ def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pa
     out["reference"] = json.loads(ref_json.read_text())
     ours_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'xsv_jax')}_{round_}.json"
     extra = ["--no-components"] if args.no_components else []
+    extra += ["--scan-chunk", str(args.scan_chunk)]
     extra += ["--precision", args.precision]
     _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
           "--out", str(ours_json)] + common + extra, env=_xsv_env())
@@ -102,6 +103,14 @@ def _min10(run: dict) -> Optional[float]:
     return min(run["latency_s"][-10:]) if run["latency_s"] else None
 
 
+def _video_s(run: dict) -> Optional[float]:
+    """Seconds per frame of the whole recorded video: xsv_jax's ``stream_scan`` where it was
+    timed, the reference's mean step (its ``inference`` runs the video frame by frame)."""
+    if run["impl"] == "xsv_jax":
+        return run.get("scan_s_per_frame")
+    return sum(run["latency_s"]) / len(run["latency_s"]) if run["latency_s"] else None
+
+
 def compare(ref: dict, ours: dict) -> dict:
     """Ratios reference / xsv_jax (> 1: xsv_jax is faster or smaller)."""
     return {
@@ -109,6 +118,7 @@ def compare(ref: dict, ours: dict) -> dict:
         "last10": _ratio(ref["last10_median_s"], ours["last10_median_s"]),
         "last10_min": _ratio(_min10(ref), _min10(ours)),
         "last10_cpu": _ratio(ref.get("last10_cpu_median_s"), ours.get("last10_cpu_median_s")),
+        "video": _ratio(_video_s(ref), _video_s(ours)),
         "peak_rss": _ratio(ref["peak_rss_bytes"], ours["peak_rss_bytes"]),
         "stream_peak_rss": _ratio(ref["stream_peak_rss_bytes"], ours["stream_peak_rss_bytes"]),
         "components": {k: _ratio(ref["components_s"].get(k), ours["components_s"].get(k))
@@ -127,11 +137,13 @@ def _num(x: Optional[float], fmt: str = ".3f") -> str:
 def format_table(result: dict) -> str:
     """One row per (policy, implementation) plus a ``ref/ours`` ratio row; seconds per frame.
 
-    ``min10``: the fastest of the last 10 frames. ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other
+    ``video``: seconds per frame of the whole video (xsv_jax: ``stream_scan`` in chunks,
+    ``--scan-chunk``; the reference: its mean step). ``min10``: the fastest of the last 10 frames. ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other
     load on the machine inflates much less than the wall-clock columns.
     """
     comps = "".join(f"{SHORT[k]:>8}" for k in _common.COMPONENTS)
-    head = f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'peak RSS':>10}{'stream RSS':>11}{comps}"
+    head = (f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'video':>8}"
+            f"{'peak RSS':>10}{'stream RSS':>11}{comps}")
     lines = [head, "-" * len(head)]
     for policy, entry in result["policies"].items():
         for impl in ("reference", "xsv_jax"):
@@ -139,13 +151,13 @@ def format_table(result: dict) -> str:
             c = "".join(f"{_num(r['components_s'].get(k)):>8}" for k in _common.COMPONENTS)
             lines.append(f"{policy:<14}{impl:<10}{_num(r['first10_median_s']):>9}{_num(r['last10_median_s']):>9}"
                          f"{_num(_min10(r)):>8}"
-                         f"{_num(r.get('last10_cpu_median_s'), '.2f'):>8}"
+                         f"{_num(r.get('last10_cpu_median_s'), '.2f'):>8}{_num(_video_s(r)):>8}"
                          f"{_gib(r['peak_rss_bytes']):>10}{_gib(r['stream_peak_rss_bytes']):>11}{c}")
         q = entry["ratio_ref_over_ours"]
         c = "".join(f"{_num(q['components'].get(k), '.2f'):>8}" for k in _common.COMPONENTS)
         lines.append(f"{policy:<14}{'ref/ours':<10}{_num(q['first10'], '.2f'):>9}{_num(q['last10'], '.2f'):>9}"
                      f"{_num(q.get('last10_min'), '.2f'):>8}"
-                     f"{_num(q.get('last10_cpu'), '.2f'):>8}"
+                     f"{_num(q.get('last10_cpu'), '.2f'):>8}{_num(q.get('video'), '.2f'):>8}"
                      f"{_num(q['peak_rss'], '.2f'):>10}{_num(q['stream_peak_rss'], '.2f'):>11}{c}")
     return "\n".join(lines)
 
@@ -182,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bfloat16: the reference under torch.autocast(dtype=bfloat16), xsv_jax with "
                         "load_pretrained(matmul_dtype='bfloat16') (default float32 on both sides)")
     p.add_argument("--no-components", action="store_true", help="skip xsv_jax's per-component timings")
+    p.add_argument("--scan-chunk", type=int, default=4,
+                   help="also time xsv_jax's stream_scan over the whole video in chunks of this many frames "
+                        "(the 'video' column; 0: skip)")
     p.add_argument("--workdir", default="bench_results/side_by_side", help="weights, frames and per-run JSON")
     p.add_argument("--json", help="output JSON (default WORKDIR/side_by_side.json)")
     p.add_argument("--report-only", action="store_true",

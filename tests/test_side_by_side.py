@@ -22,7 +22,7 @@ import side_by_side  # noqa: E402
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sbs") / "run.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "_xsv_runner.py"), "--tiny", "--frames-count", "2",
-           "--size", "28", "28", "--policy", "xstream_int4", "--out", str(out)]
+           "--size", "28", "28", "--policy", "xstream_int4", "--scan-chunk", "2", "--out", str(out)]
     subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env())
     return json.loads(out.read_text())
 
@@ -36,12 +36,16 @@ def test_xsv_runner_writes_the_run_schema(smoke_run):
     assert len(smoke_run["cpu_s"]) == 2 and smoke_run["last10_cpu_median_s"] > 0
     assert set(smoke_run["components_s"]) == set(_common.COMPONENTS), smoke_run["components_note"]
     assert smoke_run["peak_rss_bytes"] > 0
+    assert smoke_run["scan_chunk"] == 2 and smoke_run["scan_s_per_frame"] > 0
 
 
 def test_driver_compares_and_formats(smoke_run):
     ref = dict(smoke_run, impl="reference")
     entry = {"reference": ref, "xsv_jax": smoke_run, "ratio_ref_over_ours": side_by_side.compare(ref, smoke_run)}
     assert entry["ratio_ref_over_ours"]["last10"] == pytest.approx(1.0)
+    # the whole video: the reference's mean step against xsv_jax's stream_scan
+    mean_step = sum(smoke_run["latency_s"]) / 2
+    assert entry["ratio_ref_over_ours"]["video"] == pytest.approx(mean_step / smoke_run["scan_s_per_frame"])
     table = side_by_side.format_table({"policies": {"xstream_int4": entry}})
     assert len(table.splitlines()) == 2 + 3
     assert "ref/ours" in table and "global" in table

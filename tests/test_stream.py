@@ -5,6 +5,7 @@ import dataclasses
 
 import chex
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -87,10 +88,12 @@ def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
         assert traces["n"] - before == 1                                 # once per shape, not per call
 
     def program_lines(frames):
-        lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False, True)
+        lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False, True,
+                                             stream_mod.SCAN_CHUNK)
         return len(lowered.as_text().splitlines())
 
-    assert program_lines(6) == program_lines(12)
+    # chunks of 4 frames: 6 and 10 frames end in a padded chunk, 8 and 12 do not
+    assert program_lines(6) == program_lines(10) and program_lines(8) == program_lines(12)
 
 
 # (before the fixed-shape test: it clears the step cache, the next tests reuse its program)
@@ -131,6 +134,65 @@ def test_stream_step_matches_stream_scan(model):
         state, out = xsv_jax.stream_step(params, state, video[t], config=config, cache=cache)
         np.testing.assert_allclose(out["depth"][0], scanned["depth"][t], rtol=2e-5)
         np.testing.assert_allclose(out["pose_enc"][0], scanned["pose_enc"][t], rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
+                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4),
+                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4, quant=None)])
+def test_stream_scan_in_chunks_equals_frame_by_frame(model, cache):
+    config, params, video = model
+    # 6 frames in chunks of 4: one full chunk and one padded with 2 copies of the last frame
+    by_frame, state1 = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache, chunk=1, return_state=True)
+    chunked, state4 = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache, chunk=4, return_state=True)
+    assert set(chunked) == set(by_frame)
+    for name, want in by_frame.items():
+        chex.assert_equal_shape([chunked[name], want])
+        # fp32, same computation; the batched DINO / DPT GEMMs may sum in another order
+        assert rel_err(np.asarray(chunked[name]), np.asarray(want)) <= 1e-5, name
+    np.testing.assert_array_equal(chunked["cache_len"], by_frame["cache_len"])
+    # the padding frames left the state as the last real frame did
+    assert int(state4.frame) == int(state1.frame) == 6
+    for got, want in zip(state4.global_kv + state4.camera_kv, state1.global_kv + state1.camera_kv):
+        length = int(want.length)
+        assert int(got.length) == length
+        for a, b in zip(jax.tree.leaves((got.k, got.v)), jax.tree.leaves((want.k, want.v))):
+            a, b = np.asarray(a), np.asarray(b)
+            if cache.bounded:
+                assert np.array_equal(a, b) if a.dtype.kind in "iu" else rel_err(a, b) <= 1e-5
+            else:                               # capacity rounded up to whole chunks: the prefix
+                assert rel_err(a[:, :, :length], b[:, :, :length]) <= 1e-5
+
+
+def test_stream_scan_embeds_a_chunk_of_frames_at_once(model):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+
+    def patch_embed_batches(chunk):
+        """Leading sizes of the patch-embedding convolutions' inputs in the traced scan."""
+        jaxpr = jax.make_jaxpr(lambda p, v: stream_mod.scan_frames(p, v, None, config, cache, chunk=chunk))(
+            params, video[None, :6])
+        sizes = []
+
+        def visit(jx):
+            for eqn in jx.eqns:
+                if eqn.primitive.name == "conv_general_dilated" and eqn.invars[0].aval.shape[-1] == 3:
+                    sizes.append(eqn.invars[0].aval.shape[0])      # the RGB input: the patch embedding
+                for sub in _subjaxprs(eqn):
+                    visit(sub)
+        visit(jaxpr.jaxpr)
+        return sizes
+
+    assert patch_embed_batches(4) == [4] and patch_embed_batches(1) == [1]
+    assert patch_embed_batches(8) == [6]          # a chunk never exceeds the video
+
+
+def _subjaxprs(eqn):
+    for value in eqn.params.values():
+        for item in (value if isinstance(value, (list, tuple)) else (value,)):
+            if isinstance(item, jax.extend.core.ClosedJaxpr):
+                yield item.jaxpr
+            elif isinstance(item, jax.extend.core.Jaxpr):
+                yield item
 
 
 def test_bounded_memory_20_vs_200_frames(model):
@@ -183,6 +245,9 @@ def test_bad_inputs_give_clear_errors(model):
         xsv_jax.stream_scan(params, jnp.zeros((28, 42, 3)), config=config, cache=cache)
     with pytest.raises(TypeError, match="float"):
         xsv_jax.stream_scan(params, np.zeros((2, 28, 42, 3), np.uint8), config=config, cache=cache)
+    for chunk in (0, 2.5, True):
+        with pytest.raises(ValueError, match="chunk"):
+            xsv_jax.stream_scan(params, video[:2], config=config, cache=cache, chunk=chunk)
     state = xsv_jax.init_state(config, cache, image_hw=HW, max_frames=3)
     with pytest.raises(ValueError, match="frame size changed"):
         xsv_jax.stream_step(params, state, jnp.zeros((42, 42, 3)), config=config, cache=cache)

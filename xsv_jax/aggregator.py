@@ -59,20 +59,37 @@ def init_aggregator(cfg: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
 
 def embed_frames(params: dict, images: Array, cfg: ModelConfig, first_frame: Array | bool | None = None,
                  *, remat: bool = False) -> Array:
-    """Frame tokens before the first block.
+    """Frame tokens before the first block: :func:`patch_tokens` then :func:`add_special_tokens`.
 
     Args:
       images: ``[B, S, H, W, 3]`` in [0, 1].
-      first_frame: None for a whole sequence (frame 0 gets the first-frame tokens, later
-        frames the others); for a streaming step (S = 1) a bool scalar saying whether this is
-        the stream's first frame.
+      first_frame: see :func:`add_special_tokens`.
     Returns ``[B, S, N, C]``.
+    """
+    return add_special_tokens(params, patch_tokens(params, images, cfg, remat=remat), first_frame)
+
+
+def patch_tokens(params: dict, images: Array, cfg: ModelConfig, *, remat: bool = False) -> Array:
+    """The DINO patch tokens of each frame on its own: ``[B, S, H, W, 3]`` in [0, 1] -> ``[B, S, P, C]``.
+
+    Frames do not interact here, so a stream may embed several frames in one batch (larger
+    GEMMs over the same weights) before running them through the cache one by one.
     """
     b, s, h, w, _ = images.shape
     # constants in the images' dtype, so a bf16 forward stays bf16
     x = (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
     patches = dino_forward(params["patch_embed"], x.reshape(b * s, h, w, 3), cfg.patch_embed, remat=remat)
-    patches = patches.reshape(b, s, patches.shape[1], patches.shape[2])
+    return patches.reshape(b, s, patches.shape[1], patches.shape[2])
+
+
+def add_special_tokens(params: dict, patches: Array, first_frame: Array | bool | None = None) -> Array:
+    """``[camera, registers, patches]`` per frame: ``[B, S, P, C]`` -> ``[B, S, N, C]``.
+
+    ``first_frame``: None for a whole sequence (frame 0 gets the first-frame tokens, later
+    frames the others); for a streaming step (S = 1) a bool scalar saying whether this is the
+    stream's first frame.
+    """
+    b, s = patches.shape[:2]
     cam, reg = params["camera_token"], params["register_token"]                  # [1, 2, ., C]
     special = jnp.concatenate([cam, reg], axis=2)[0]                             # [2, 5, C]
     if first_frame is None:

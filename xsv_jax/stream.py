@@ -12,12 +12,13 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from xsv_jax import cache as kvcache
 from xsv_jax import images as image_utils
 from xsv_jax import sharding
-from xsv_jax.aggregator import embed_frames, layers_needed, run_layers
+from xsv_jax.aggregator import add_special_tokens, layers_needed, patch_tokens, run_layers
 from xsv_jax.cache import CacheConfig, KVCache
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
@@ -122,10 +123,26 @@ def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
 
 def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
     """One frame ``[B, H, W, 3]`` through the model and the caches (pure; jit by the callers)."""
+    patches = patch_tokens(params["aggregator"], frame[:, None], config)         # [B, 1, P, C]
+    new_state, out, inter, overflow = _cached_step(params, state, frame, patches, config, skip_nonfinite)
+    heads = dense_heads(params, inter, config, frame.shape[1:3])
+    out.update(_poisoned(overflow, {k: v[:, 0] for k, v in heads.items()}))
+    return new_state, out
+
+
+def _cached_step(params, state: StreamState, frame: Array, patches: Array, config: ModelConfig,
+                 skip_nonfinite: bool, present: Optional[Array] = None):
+    """The part of a step that reads and writes the caches: everything but the DINO patch
+    embedding (``patches [B, 1, P, C]`` of ``frame [B, H, W, 3]``, given) and the dense heads.
+
+    ``present``: bool ``[]``, False for a padding frame, which leaves the state as it was.
+    Returns ``(new_state, out, inter, overflow)``: ``out`` without the dense heads, the aggregator
+    intermediates ``{layer: [B, 1, N, 2C]}`` they read, and whether the frame overflowed an
+    unbounded cache (bool ``[]``, None for a bounded one; its outputs are then NaN).
+    """
     b, h, w, _ = frame.shape
     n = config.tokens_per_frame((h, w))
-    images = frame[:, None]                                                      # [B, 1, H, W, 3]
-    tokens = embed_frames(params["aggregator"], images, config, first_frame=state.frame == 0)
+    tokens = add_special_tokens(params["aggregator"], patches, first_frame=state.frame == 0)
     ids = None
     if state.global_kv[0].ids is not None:
         ids = jnp.broadcast_to(state.frame * n + jnp.arange(n, dtype=jnp.int32), (b, n))
@@ -140,11 +157,9 @@ def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_no
         poses, camera_kv = camera_stream(params["camera_head"], last[:, :, 0], config.camera_head,
                                          state.camera_kv, state.frame)
         out["pose_enc"] = poses[-1][:, 0]
-    heads = dense_heads(params, inter, config, (h, w))
-    out.update({k: v[:, 0] for k, v in heads.items()})
     queries = state.queries
     if queries is not None:
-        tr = track_outputs(params, inter, config, images, queries)
+        tr = track_outputs(params, inter, config, frame[:, None], queries)
         out.update({k: v[:, 0] for k, v in tr.items()})
         queries = out["track"]       # the reference feeds the frame's track back as the next query
 
@@ -152,16 +167,31 @@ def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_no
     # Non-finite K/V of this frame reach its own last-layer tokens (its queries always attend
     # to its own keys), so a finite frame with finite last-layer tokens stored finite K/V.
     valid = _all_finite(frame, last, out.get("pose_enc", last))
+    if present is not None:
+        valid &= present
     if skip_nonfinite:
         new_state = _keep_if(valid, new_state, state)
+    elif present is not None:
+        new_state = _keep_if(present, new_state, state)
     out["frame_valid"] = valid
     out["cache_len"] = kvcache.cache_length(new_state.global_kv)
-    overflow = state.global_kv[0].overflows(n)
-    if not state.global_kv[0].spec.policy.bounded:
-        # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
-        out = {k: (jnp.where(overflow, jnp.nan, v) if jnp.issubdtype(v.dtype, jnp.floating) else v)
-               for k, v in out.items()}
-    return new_state, out
+    # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
+    overflow = None if state.global_kv[0].spec.policy.bounded else state.global_kv[0].overflows(n)
+    return new_state, _poisoned(overflow, out), inter, overflow
+
+
+def _poisoned(overflow: Array, out: dict) -> dict:
+    """``out`` with its float arrays NaN where ``overflow`` (bool ``[]``, or one per leading
+    index; None: ``out`` as it is)."""
+    if overflow is None:
+        return out
+
+    def poison(v):
+        if not jnp.issubdtype(v.dtype, jnp.floating):
+            return v
+        flag = jnp.reshape(overflow, jnp.shape(overflow) + (1,) * (v.ndim - jnp.ndim(overflow)))
+        return jnp.where(flag, jnp.nan, v)
+    return {k: poison(v) for k, v in out.items()}
 
 
 @functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
@@ -289,39 +319,78 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
 
+#: Frames whose frame-independent work :func:`stream_scan` runs as one batch by default.
+SCAN_CHUNK = 4
+
+
 def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheConfig,
-                return_state: bool = False, skip_nonfinite: bool = True):
+                return_state: bool = False, skip_nonfinite: bool = True, chunk: int = SCAN_CHUNK):
     """The pure streaming scan on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
     or None): ``(outputs with a leading frame axis after B, final state or None)``;
-    :func:`stream_scan` validates, jit-compiles and calls it. Traceable (for losses)."""
+    :func:`stream_scan` validates, jit-compiles and calls it. Traceable (for losses).
+
+    A ``lax.scan`` over chunks of ``chunk`` frames: the DINO patch embedding and the dense
+    heads, which do not depend on the caches, run once per chunk on all its frames; an inner
+    ``lax.scan`` takes the chunk's frames through the caches one by one. The last chunk is
+    padded by repeating the last frame; padding frames leave the state as it was and are
+    dropped from the outputs.
+    """
     b, s, h, w, _ = video.shape
-    max_frames = None if cache.bounded else s
+    c = min(_check_chunk(chunk), s)
+    chunks = -(-s // c)
+    pad = chunks * c - s
+    # an unbounded cache holds the padding frames too (written, then dropped): no overflow
+    max_frames = None if cache.bounded else chunks * c
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
     if query_points is not None:
         state = state.replace(queries=query_points)
     state = sharding.constrain_state(state)          # no-op without a mesh
+    frames = jnp.moveaxis(video, 1, 0)                                           # [S, B, H, W, 3]
+    if pad:
+        frames = jnp.concatenate([frames, jnp.broadcast_to(frames[-1:], (pad, *frames.shape[1:]))])
+    present = jnp.arange(chunks * c) < s
 
-    def body(st, frame):
-        st, out = _step(params, st, frame, config, skip_nonfinite)
-        return sharding.constrain_state(st), out
+    def frame_body(st, xs):
+        frame, patches, here = xs                                                # patches [B, P, C]
+        st, out, inter, overflow = _cached_step(params, st, frame, patches[:, None], config, skip_nonfinite,
+                                                here if pad else None)
+        return sharding.constrain_state(st), (out, inter, overflow)
 
-    state, outs = jax.lax.scan(body, state, jnp.moveaxis(video, 1, 0))
+    def chunk_body(st, xs):
+        frames_c, present_c = xs                                                 # [c, B, H, W, 3], [c]
+        patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames_c, 0, 1), config)   # [B, c, P, C]
+        st, (out, inter, overflow) = jax.lax.scan(frame_body, st, (frames_c, jnp.moveaxis(patches, 1, 0), present_c))
+        inter = {i: jnp.moveaxis(x[:, :, 0], 0, 1) for i, x in inter.items()}  # [B, c, N, 2C]
+        heads = dense_heads(params, inter, config, (h, w))                      # [B, c, ...]
+        out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
+        return st, out                                                           # [c, ...] per output
+
+    state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]),
+                                                   present.reshape(chunks, c)))
+    outs = {k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()}
     per_frame = ("cache_len", "frame_valid")
     outs = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in outs.items()}
     return (outs, state) if return_state else (outs, None)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite"))
-def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite):
-    return scan_frames(params, video, query_points, config, cache, return_state, skip_nonfinite)
+def _check_chunk(chunk) -> int:
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a whole number of frames >= 1, got {chunk!r}")
+    return int(chunk)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite", "chunk"))
+def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk):
+    return scan_frames(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk)
 
 
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
-                query_points=None, return_state: bool = False, skip_nonfinite: bool = True, mesh=None):
+                query_points=None, return_state: bool = False, skip_nonfinite: bool = True, mesh=None,
+                chunk: int = SCAN_CHUNK):
     """Streams a whole video, one frame per ``lax.scan`` step inside one ``jit``.
 
     The program is traced and compiled once for a given input shape and does not grow with
-    the number of frames (the scan body is one frame).
+    the number of frames (the scan body is one chunk of frames).
 
     Args:
       params: model params.
@@ -334,6 +403,11 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       skip_nonfinite: see :func:`stream_step`.
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
         ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
+      chunk: frames whose cache-independent work (the DINO patch embedding and the dense
+        heads) runs as one batch, each chunk's frames then go through the caches one by one.
+        The outputs are those of ``chunk=1`` up to float rounding (batched GEMMs may sum in
+        another order); larger chunks read those weights once per chunk instead of once per
+        frame (``docs/benchmark.md``). ``chunk=1`` is :func:`stream_step` frame after frame.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
@@ -342,10 +416,12 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       ``track [..., S, Q, 2]``, ``vis``, ``track_conf`` (leading B only when given); plus the
       state if asked.
     """
+    chunk = _check_chunk(chunk)
     video, qp, batched = prepare_inputs(video, query_points, config)
     with sharding.use(mesh):
         out, state = _scan_jit(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
-                               sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite)
+                               sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite,
+                               chunk)
     if not batched:
         out = {k: (v if k in ("cache_len", "frame_valid") else v[0]) for k, v in out.items()}
     return (out, state) if return_state else out
