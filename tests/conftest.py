@@ -15,9 +15,12 @@ Tests read fixtures only through ``fixture_path``, ``tiny_path``, ``load_npz`` a
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 import numpy as np
@@ -47,10 +50,28 @@ def fixtures_required(config) -> bool:
 
 def pytest_configure(config):
     _REQUIRED["fixtures"] = fixtures_required(config)
+    if not hasattr(config, "workerinput"):            # the main process, before xdist starts workers
+        _share_compilations()
     if _REQUIRED["fixtures"] and not TINY.is_dir():
         raise pytest.UsageError(
             f"reference fixtures required (--require-fixtures or CI set) but {TINY} is not a "
             f"directory; set XSV_FIXTURES to the fixture root")
+
+
+def _share_compilations() -> None:
+    """One JAX compilation cache for this test session: the xdist workers and every process
+    a test starts (the CLIs, the two-process jobs, the notebooks) compile a program the first
+    time any of them needs it and read it back after that. The directory is new for each
+    session and removed at its end, so every program is compiled at least once per run."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    path = tempfile.mkdtemp(prefix="xsv-jax-test-compilations-")
+    atexit.register(shutil.rmtree, path, True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path                      # inherited by every process
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    jax.config.update("jax_compilation_cache_dir", path)                # this one imported JAX already
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 def fixture_path(name: str) -> pathlib.Path:
