@@ -202,7 +202,12 @@ def run(args) -> dict:
             fns, errors = {}, [f"setup: {type(err).__name__}: {err}"]
         components, more = time_components(fns)
         errors += more
-    scan = time_scan(params, config, cache, video, args.scan_chunk) if args.scan_chunk else None
+    peak_before_scan = _common.peak_rss_bytes()
+    scan = scan_peak = None
+    if args.scan_chunk:
+        _common.reset_peak_rss()
+        scan = time_scan(params, config, cache, video, args.scan_chunk)
+        scan_peak = _common.hwm_rss_bytes()
     note = "each piece jitted alone, at the final state; median of 3 calls"
     if errors:
         note += "; failed: " + "; ".join(errors)
@@ -217,8 +222,8 @@ def run(args) -> dict:
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,
-        "scan_chunk": args.scan_chunk or None, "scan_s_per_frame": scan,
-        "peak_rss_bytes": _common.peak_rss_bytes(), "stream_peak_rss_bytes": stream_peak,
+        "scan_chunk": args.scan_chunk or None, "scan_s_per_frame": scan, "scan_peak_rss_bytes": scan_peak,
+        "peak_rss_bytes": peak_before_scan, "stream_peak_rss_bytes": stream_peak,
         "load_s": load_s, "compile_s": max(first_call - (last10 or 0.0), 0.0), "cache_len": cache_len,
         "versions": {"jax": jax.__version__, "xsv_jax": xsv_jax.__version__, "python": platform.python_version(),
                      "backend": jax.default_backend()},

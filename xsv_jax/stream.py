@@ -407,7 +407,9 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
         heads) runs as one batch, each chunk's frames then go through the caches one by one.
         The outputs are those of ``chunk=1`` up to float rounding (batched GEMMs may sum in
         another order); larger chunks read those weights once per chunk instead of once per
-        frame (``docs/benchmark.md``). ``chunk=1`` is :func:`stream_step` frame after frame.
+        frame (``docs/benchmark.md``), and hold those pieces' activations for ``chunk`` frames
+        at a time (the dense heads' full-resolution feature maps, at large frames: lower it
+        where memory is tight). ``chunk=1`` is :func:`stream_step` frame after frame.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
