@@ -58,6 +58,19 @@ def pytest_configure(config):
             f"directory; set XSV_FIXTURES to the fixture root")
 
 
+#: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
+#: hands out whole modules in collection order, so starting these first keeps one long module
+#: from running alone at the end. Modules not listed follow in their usual order.
+SLOW_MODULES_FIRST = ("test_sharding.py", "test_train.py", "test_stream.py", "test_cli_stream.py",
+                      "test_distributed.py", "test_compression_parity.py", "test_train_stream.py",
+                      "test_notebooks.py", "test_examples.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOW_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))    # stable: order within a module kept
+
+
 def _share_compilations() -> None:
     """One JAX compilation cache for this test session: the xdist workers and every process
     a test starts (the CLIs, the two-process jobs, the notebooks) compile a program the first

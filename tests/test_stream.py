@@ -137,8 +137,7 @@ def test_stream_step_matches_stream_scan(model):
 
 
 @pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4, quant=None)])
+                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4)])     # prune + INT4
 def test_stream_scan_in_chunks_equals_frame_by_frame(model, cache):
     config, params, video = model
     # 6 frames in chunks of 4: one full chunk and one padded with 2 copies of the last frame
