@@ -65,3 +65,22 @@ def test_missing_fixture_file_fails_the_test_in_ci(probe, tmp_path):
     res = _pytest(probe, tmp_path, ci="1")
     assert res.returncode == 1, res.stdout + res.stderr
     assert "1 failed, 1 passed" in res.stdout and "fixtures are required" in res.stdout
+
+
+def test_session_shares_one_compilation_cache():
+    """Every process of the session (this one, the xdist workers, the CLIs tests start) is
+    pointed at one compilation cache directory, and this process's JAX uses it."""
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    assert path and os.path.isdir(path)
+    assert jax.config.jax_compilation_cache_dir == path
+
+
+def test_slow_modules_listed_first_exist_and_run_first(request):
+    import conftest
+
+    assert all((TESTS / name).is_file() for name in conftest.SLOW_MODULES_FIRST)
+    order = list(dict.fromkeys(item.path.name for item in request.session.items))
+    listed = [name for name in order if name in conftest.SLOW_MODULES_FIRST]
+    assert order[:len(listed)] == listed == [n for n in conftest.SLOW_MODULES_FIRST if n in order]
