@@ -409,7 +409,9 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
         another order); larger chunks read those weights once per chunk instead of once per
         frame (``docs/benchmark.md``), and hold those pieces' activations for ``chunk`` frames
         at a time (the dense heads' full-resolution feature maps, at large frames: lower it
-        where memory is tight). ``chunk=1`` is :func:`stream_step` frame after frame.
+        where memory is tight). ``chunk=1`` is :func:`stream_step` frame after frame. Under
+        ``policy="unbounded"`` the returned state's capacity is the video's length rounded up
+        to whole chunks.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
