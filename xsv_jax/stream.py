@@ -169,10 +169,9 @@ def _cached_step(params, state: StreamState, frame: Array, patches: Array, confi
     valid = _all_finite(frame, last, out.get("pose_enc", last))
     if present is not None:
         valid &= present
-    if skip_nonfinite:
-        new_state = _keep_if(valid, new_state, state)
-    elif present is not None:
-        new_state = _keep_if(present, new_state, state)
+    keep = valid if skip_nonfinite else present
+    if keep is not None:
+        new_state = _keep_if(keep, new_state, state)
     out["frame_valid"] = valid
     out["cache_len"] = kvcache.cache_length(new_state.global_kv)
     # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
@@ -348,16 +347,16 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     frames = jnp.moveaxis(video, 1, 0)                                           # [S, B, H, W, 3]
     if pad:
         frames = jnp.concatenate([frames, jnp.broadcast_to(frames[-1:], (pad, *frames.shape[1:]))])
-    present = jnp.arange(chunks * c) < s
+    present = (jnp.arange(chunks * c) < s).reshape(chunks, c) if pad else None  # None: no padding frame
+    heads_read = layers_needed(config)
 
     def frame_body(st, xs):
         frame, patches, here = xs                                                # patches [B, P, C]
-        st, out, inter, overflow = _cached_step(params, st, frame, patches[:, None], config, skip_nonfinite,
-                                                here if pad else None)
-        return sharding.constrain_state(st), (out, inter, overflow)
+        st, out, inter, overflow = _cached_step(params, st, frame, patches[:, None], config, skip_nonfinite, here)
+        return sharding.constrain_state(st), (out, {i: inter[i] for i in heads_read}, overflow)
 
     def chunk_body(st, xs):
-        frames_c, present_c = xs                                                 # [c, B, H, W, 3], [c]
+        frames_c, present_c = xs                                         # [c, B, H, W, 3], [c] or None
         patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames_c, 0, 1), config)   # [B, c, P, C]
         st, (out, inter, overflow) = jax.lax.scan(frame_body, st, (frames_c, jnp.moveaxis(patches, 1, 0), present_c))
         inter = {i: jnp.moveaxis(x[:, :, 0], 0, 1) for i, x in inter.items()}  # [B, c, N, 2C]
@@ -365,8 +364,7 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
         out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
         return st, out                                                           # [c, ...] per output
 
-    state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]),
-                                                   present.reshape(chunks, c)))
+    state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))
     outs = {k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()}
     per_frame = ("cache_len", "frame_valid")
     outs = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in outs.items()}
