@@ -7,6 +7,7 @@ import either.
 from __future__ import annotations
 
 import os
+import pathlib
 import resource
 import statistics
 import sys
@@ -87,3 +88,25 @@ def validate_run(run: dict) -> None:
     unknown = [k for k in run["components_s"] if k not in COMPONENTS]
     if unknown:
         raise ValueError(f"unknown components {unknown}")
+
+
+#: The outputs a run saves with ``--outputs`` (``[S, ...]`` float32 each), compared across runs.
+OUTPUTS = ("pose_enc", "depth", "world_points")
+
+
+def save_outputs(path, per_frame: dict, prefix: str = "") -> None:
+    """``{name: [frame arrays]}`` -> one ``.npz`` (adding to what ``path`` holds, keys ``prefix + name``)."""
+    import numpy as np
+
+    path = pathlib.Path(path)
+    held = dict(np.load(path)) if path.exists() and prefix else {}
+    held.update({prefix + k: np.stack([np.asarray(x, np.float32) for x in v]) for k, v in per_frame.items()})
+    np.savez(path, **held)
+
+
+def relative_error(a, b) -> float:
+    """``||a - b|| / ||b||`` over all elements (float64)."""
+    import numpy as np
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))

@@ -171,12 +171,17 @@ def run(args) -> dict:
     autocast = (torch.autocast(device_type=device.type, dtype=torch.bfloat16) if args.precision == "bfloat16"
                 else contextlib.nullcontext())
     with torch.no_grad(), autocast, open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
-        model.inference(feed)                   # the quantizing branch prints per layer: silenced
+        result = model.inference(feed)          # the quantizing branch prints per layer: silenced
         end, end_cpu = clock(), time.process_time()
     stream_peak = _common.hwm_rss_bytes()
     for hnd in handles:
         hnd.remove()
 
+    if args.outputs:
+        _common.save_outputs(args.outputs, {
+            "pose_enc": [r["camera_pose"][0].float().cpu().numpy() for r in result.ress],
+            "depth": [r["depth"][0, ..., 0].float().cpu().numpy() for r in result.ress],
+            "world_points": [r["pts3d_in_other_view"][0].float().cpu().numpy() for r in result.ress]})
     stamps = feed.taken + [end]
     latency = [b - a for a, b in zip(stamps[:-1], stamps[1:])]
     cpu_stamps = feed.cpu + [end_cpu]
@@ -215,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", required=True)
     r.add_argument("--policy", required=True, choices=_common.POLICIES)
     r.add_argument("--out", required=True)
+    r.add_argument("--outputs", help="also save the per-frame pose, depth and points here (.npz)")
     r.add_argument("--threads", type=int)
     r.add_argument("--max-tokens", type=int, default=2048)
     r.add_argument("--pool-size", type=int, default=16)

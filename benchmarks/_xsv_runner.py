@@ -123,9 +123,9 @@ def time_components(fns: dict, repeats: int = COMPONENT_REPEATS) -> tuple[dict, 
     return times, errors
 
 
-def time_scan(params, config, cache, video, chunk: int) -> float:
-    """Seconds per frame of ``xsv_jax.stream_scan`` over the whole video (``chunk`` frames per
-    batch of its frame-independent work), compiled ahead of time, one timed run."""
+def time_scan(params, config, cache, video, chunk: int) -> tuple[float, dict]:
+    """Seconds per frame of ``xsv_jax.stream_scan`` over the whole video (``chunk`` frames at a
+    time), compiled ahead of time, one timed run; and its outputs ``{name: [S, ...]}``."""
     import jax
 
     from xsv_jax import stream
@@ -133,8 +133,10 @@ def time_scan(params, config, cache, video, chunk: int) -> float:
     v = jax.device_put(video[None])
     compiled = stream._scan_jit.lower(params, v, None, config, cache, False, True, chunk).compile()
     t0 = time.perf_counter()
-    jax.block_until_ready(compiled(params, v, None))
-    return (time.perf_counter() - t0) / video.shape[0]
+    out, _ = jax.block_until_ready(compiled(params, v, None))
+    seconds = (time.perf_counter() - t0) / video.shape[0]
+    return seconds, {"pose_enc": out["pose_enc"][0], "depth": out["depth"][0, ..., 0],
+                     "world_points": out["world_points"][0]}
 
 
 def _load(args):
@@ -185,13 +187,20 @@ def run(args) -> dict:
 
     _common.reset_peak_rss()
     state, latency, cpu = fresh(), [], []
+    saved = {k: [] for k in _common.OUTPUTS}
     for frame in frames:
         t0, c0 = time.perf_counter(), time.process_time()
         state, out = step(params, state, frame)
         jax.block_until_ready(out)
         latency.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        if args.outputs:                                   # after the clock: a copy to the host
+            saved["pose_enc"].append(np.asarray(out["pose_enc"][0]))
+            saved["depth"].append(np.asarray(out["depth"][0, ..., 0]))
+            saved["world_points"].append(np.asarray(out["world_points"][0]))
     stream_peak = _common.hwm_rss_bytes()
+    if args.outputs:
+        _common.save_outputs(args.outputs, saved)
     cache_len = int(out["cache_len"])
 
     components, errors = {}, []
@@ -206,8 +215,10 @@ def run(args) -> dict:
     scan = scan_peak = None
     if args.scan_chunk:
         _common.reset_peak_rss()
-        scan = time_scan(params, config, cache, video, args.scan_chunk)
+        scan, scan_out = time_scan(params, config, cache, video, args.scan_chunk)
         scan_peak = _common.hwm_rss_bytes()
+        if args.outputs:
+            _common.save_outputs(args.outputs, {k: list(np.asarray(v)) for k, v in scan_out.items()}, prefix="scan_")
     note = "each piece jitted alone, at the final state; median of 3 calls"
     if errors:
         note += "; failed: " + "; ".join(errors)
@@ -239,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=(28, 28), metavar=("H", "W"), help="--tiny: frame size")
     p.add_argument("--policy", required=True, choices=_common.POLICIES)
     p.add_argument("--out", required=True)
+    p.add_argument("--outputs", help="also save the per-frame pose, depth and points of the stream "
+                   "(and, with --scan-chunk, of the scan: keys scan_*) here (.npz)")
     p.add_argument("--threads", type=int)
     p.add_argument("--max-tokens", type=int, help="bounded budget (default: 4 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)

@@ -77,21 +77,50 @@ def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pa
     common = ["--policy", policy, "--threads", str(args.threads), "--max-tokens", str(max_tokens),
               "--pool-size", str(args.pool_size)]
     out = {}
-    ref_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'reference')}_{round_}.json"
+    work = pathlib.Path(args.workdir)
+    ref_stem, ours_stem = (f"{_run_stem(args, policy, impl)}_{round_}" for impl in ("reference", "xsv_jax"))
     _run([args.torch_python, str(HERE / "_reference_runner.py"), "run", "--reference", checkout,
-          "--weights", str(weights), "--frames", str(frames), "--out", str(ref_json),
-          "--device", args.device, "--precision", args.precision] + common)
-    out["reference"] = json.loads(ref_json.read_text())
-    ours_json = pathlib.Path(args.workdir) / f"{_run_stem(args, policy, 'xsv_jax')}_{round_}.json"
+          "--weights", str(weights), "--frames", str(frames), "--out", str(work / f"{ref_stem}.json"),
+          "--outputs", str(work / f"{ref_stem}.npz"), "--device", args.device, "--precision", args.precision]
+         + common)
+    out["reference"] = json.loads((work / f"{ref_stem}.json").read_text())
     extra = ["--no-components"] if args.no_components else []
     extra += ["--scan-chunk", str(args.scan_chunk)]
     extra += ["--precision", args.precision]
+    (work / f"{ours_stem}.npz").unlink(missing_ok=True)
     _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
-          "--out", str(ours_json)] + common + extra, env=_xsv_env())
-    out["xsv_jax"] = json.loads(ours_json.read_text())
+          "--out", str(work / f"{ours_stem}.json"), "--outputs", str(work / f"{ours_stem}.npz")]
+         + common + extra, env=_xsv_env())
+    out["xsv_jax"] = json.loads((work / f"{ours_stem}.json").read_text())
     for run in out.values():
         _common.validate_run(run)
+    out["agreement"] = agreement(work / f"{ref_stem}.npz", work / f"{ours_stem}.npz")
     return out
+
+
+def agreement(ref_npz: pathlib.Path, ours_npz: pathlib.Path) -> dict:
+    """Relative errors ``||a - b|| / ||b||`` of the runs' outputs over all frames, per output:
+    xsv_jax's stream against the reference's, its scan against the reference's and against
+    its own stream (where the scan ran)."""
+    import numpy as np
+
+    ref, ours = np.load(ref_npz), np.load(ours_npz)
+    pairs = {"step_vs_reference": ("", ref), "scan_vs_reference": ("scan_", ref), "scan_vs_step": ("scan_", ours)}
+    out = {}
+    for name, (prefix, base) in pairs.items():
+        if prefix + _common.OUTPUTS[0] in ours:
+            out[name] = {k: _common.relative_error(ours[prefix + k], base[k]) for k in _common.OUTPUTS}
+    return out
+
+
+def format_agreement(result: dict) -> str:
+    """One row per (policy, comparison): the relative error of each output."""
+    head = f"{'policy':<14}{'comparison':<20}" + "".join(f"{k:>14}" for k in _common.OUTPUTS)
+    lines = [head, "-" * len(head)]
+    for policy, entry in result["policies"].items():
+        for name, errs in entry.get("agreement", {}).items():
+            lines.append(f"{policy:<14}{name:<20}" + "".join(f"{errs[k]:>14.2e}" for k in _common.OUTPUTS))
+    return "\n".join(lines)
 
 
 def _ratio(a: Optional[float], b: Optional[float]) -> Optional[float]:
@@ -214,8 +243,13 @@ def report_only(args) -> dict:
             continue
         merged = {impl: _merge_rounds([json.loads(f.read_text()) for f in files]) for impl, files in runs.items()}
         merged["ratio_ref_over_ours"] = compare(merged["reference"], merged["xsv_jax"])
+        saved = [runs[impl][-1].with_suffix(".npz") for impl in ("reference", "xsv_jax")]
+        if all(f.exists() for f in saved):
+            merged["agreement"] = agreement(*saved)
         result["policies"][policy] = merged
     print(format_table(result))
+    print("\noutputs, relative error ||a - b|| / ||b|| over all frames (same weights and frames)")
+    print(format_agreement(result))
     out = pathlib.Path(args.json or work / "side_by_side.json")
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out}")
@@ -265,12 +299,15 @@ def run(args) -> dict:
         ref = _merge_rounds([r["reference"] for r in rounds])
         ours = _merge_rounds([r["xsv_jax"] for r in rounds])
         result["policies"][policy] = {"reference": ref, "xsv_jax": ours,
-                                      "ratio_ref_over_ours": compare(ref, ours)}
+                                      "ratio_ref_over_ours": compare(ref, ours),
+                                      "agreement": rounds[-1]["agreement"]}
     result["machine"]["loadavg_end"] = os.getloadavg()
     result["wall_s"] = time.perf_counter() - t_start
     print(f"\n{args.frames} frames of {h}x{w} ({n} tokens per frame), {args.threads} threads each, "
           f"bounded budget {max_tokens} / pool {args.pool_size}; seconds per frame (medians)")
     print(format_table(result))
+    print("\noutputs, relative error ||a - b|| / ||b|| over all frames (same weights and frames)")
+    print(format_agreement(result))
     out = pathlib.Path(args.json or work / "side_by_side.json")
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out} ({result['wall_s'] / 60:.1f} min)")

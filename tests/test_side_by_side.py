@@ -22,9 +22,10 @@ import side_by_side  # noqa: E402
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sbs") / "run.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "_xsv_runner.py"), "--tiny", "--frames-count", "2",
-           "--size", "28", "28", "--policy", "xstream_int4", "--scan-chunk", "2", "--out", str(out)]
+           "--size", "28", "28", "--policy", "xstream_int4", "--scan-chunk", "2", "--out", str(out),
+           "--outputs", str(out.with_suffix(".npz"))]
     subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env())
-    return json.loads(out.read_text())
+    return dict(json.loads(out.read_text()), outputs_file=str(out.with_suffix(".npz")))
 
 
 def test_xsv_runner_writes_the_run_schema(smoke_run):
@@ -55,3 +56,23 @@ def test_validate_run_rejects_a_short_latency_list(smoke_run):
     bad = dict(smoke_run, latency_s=smoke_run["latency_s"][:1])
     with pytest.raises(ValueError, match="one entry per frame"):
         _common.validate_run(bad)
+
+
+def test_runner_saves_outputs_and_the_driver_compares_them(smoke_run, tmp_path):
+    import numpy as np
+
+    saved = np.load(smoke_run["outputs_file"])
+    assert saved["pose_enc"].shape == saved["scan_pose_enc"].shape == (2, 9)
+    assert saved["depth"].shape == saved["scan_depth"].shape == (2, 28, 28)
+    assert saved["world_points"].shape == saved["scan_world_points"].shape == (2, 28, 28, 3)
+    # a stand-in for the reference's file: our stream's outputs, one of them perturbed
+    ref = {k: saved[k] for k in _common.OUTPUTS}
+    ref["depth"] = ref["depth"] * 1.01
+    np.savez(tmp_path / "ref.npz", **ref)
+    errs = side_by_side.agreement(tmp_path / "ref.npz", pathlib.Path(smoke_run["outputs_file"]))
+    assert set(errs) == {"step_vs_reference", "scan_vs_reference", "scan_vs_step"}
+    assert errs["step_vs_reference"]["pose_enc"] == 0.0
+    assert errs["step_vs_reference"]["depth"] == pytest.approx(0.01 / 1.01, rel=1e-4)
+    assert all(e < 1e-5 for e in errs["scan_vs_step"].values())      # the scan equals the stream
+    text = side_by_side.format_agreement({"policies": {"xstream_int4": {"agreement": errs}}})
+    assert len(text.splitlines()) == 2 + 3 and "scan_vs_step" in text

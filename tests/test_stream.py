@@ -284,19 +284,25 @@ def test_bfloat16_compute_stays_bfloat16(model):
 @pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
                                    xsv_jax.CacheConfig(max_tokens=20, pool_size=4)],
                          ids=["unbounded", "xstream_int4"])
-def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(model, cache):
+@pytest.mark.parametrize("bad_frame", [3, 1], ids=["nan_pixel_ends_a_chunk", "overflow_inside_a_chunk"])
+def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(model, cache, bad_frame):
     config, params, video = model
     clip = video[:6]
-    bad = clip.at[3, 5, 7, 1].set(jnp.nan)                      # one NaN pixel in frame 3
+    if bad_frame == 3:
+        bad = clip.at[3, 5, 7, 1].set(jnp.nan)                  # one NaN pixel in frame 3
+    else:
+        # finite pixels whose tokens overflow, in frame 1 of the first chunk of 4: frames 2 and 3
+        # attend over it in the same chunk, so the chunk must be run again without it
+        bad = clip.at[1].set(3e38)
     out = xsv_jax.stream_scan(params, bad, config=config, cache=cache)
-    # the clip without frame 3, padded back to 6 frames with a copy of its last frame: the same
-    # program as ``out`` (one compilation); a stream is causal, so its first 5 frames are those
-    # of a 5-frame run
-    clean = xsv_jax.stream_scan(params, jnp.delete(clip, 3, axis=0)[jnp.array([0, 1, 2, 3, 4, 4])],
+    # the clip without the bad frame, padded back to 6 frames with a copy of its last frame: the
+    # same program as ``out`` (one compilation); a stream is causal, so its first 5 frames are
+    # those of a 5-frame run
+    clean = xsv_jax.stream_scan(params, jnp.delete(clip, bad_frame, axis=0)[jnp.array([0, 1, 2, 3, 4, 4])],
                                 config=config, cache=cache)
     clean = {k: np.asarray(v)[:5] for k, v in clean.items()}
-    assert np.asarray(out["frame_valid"]).tolist() == [True, True, True, False, True, True]
-    kept = [0, 1, 2, 4, 5]
+    assert np.asarray(out["frame_valid"]).tolist() == [t != bad_frame for t in range(6)]
+    kept = [t for t in range(6) if t != bad_frame]
     for name in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
         assert np.isfinite(np.asarray(out[name])[kept]).all(), name
         assert rel_err(np.asarray(out[name])[kept], clean[name]) <= 1e-6, name

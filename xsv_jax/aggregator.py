@@ -86,8 +86,8 @@ def add_special_tokens(params: dict, patches: Array, first_frame: Array | bool |
     """``[camera, registers, patches]`` per frame: ``[B, S, P, C]`` -> ``[B, S, N, C]``.
 
     ``first_frame``: None for a whole sequence (frame 0 gets the first-frame tokens, later
-    frames the others); for a streaming step (S = 1) a bool scalar saying whether this is the
-    stream's first frame.
+    frames the others); streaming, bool ``[]`` (S = 1) or ``[S]``: whether each frame is the
+    stream's first.
     """
     b, s = patches.shape[:2]
     cam, reg = params["camera_token"], params["register_token"]                  # [1, 2, ., C]
@@ -96,7 +96,8 @@ def add_special_tokens(params: dict, patches: Array, first_frame: Array | bool |
         which = jnp.where(jnp.arange(s) == 0, 0, 1)
         per_frame = special[which]                                               # [S, 5, C]
     else:
-        per_frame = jnp.where(first_frame, special[0], special[1])[None]         # [1, 5, C]
+        first = jnp.reshape(first_frame, (-1, 1, 1))
+        per_frame = jnp.where(first, special[0], special[1])                     # [S or 1, 5, C]
     per_frame = jnp.broadcast_to(per_frame[None], (b, s, *special.shape[1:])).astype(patches.dtype)
     return jnp.concatenate([per_frame, patches], axis=2)
 
@@ -128,11 +129,13 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
       tokens: ``[B, S, N, C]`` from :func:`embed_frames`.
       keep: layer indices whose intermediates to return.
       global_mask: bool ``[S*N, S*N]`` (True = may attend) for the batch forward, or None.
-      global_kv: streaming (S = 1): one :class:`xsv_jax.cache.LayerCache` per global block; the
-        global blocks attend over them and return them updated.
-      cache_ids: ``[B, N]`` identities of the current tokens (when the caches record them).
+      global_kv: streaming: one cache per global block; the global blocks attend over them and
+        return them updated. :class:`xsv_jax.cache.LayerCache` s take one frame (S = 1);
+        :class:`xsv_jax.cache.FrameChunk` s take S frames one by one while every block's GEMMs
+        run on the S frames at once (the result is that of S streaming calls).
+      cache_ids: ``[B, S*N]`` identities of the current tokens (when the caches record them).
     Returns:
-      ``({layer: [B, S, N, 2C]}, the updated global caches or None)``.
+      ``({layer: [B, S, N, 2C]}, the updated global caches (of the kind given) or None)``.
     """
     agg = cfg.aggregator
     block = aggregator_block(agg)

@@ -36,6 +36,11 @@ the gather reads each kept slot from its part. The kept slots and stored values 
 bits as through the work buffer (``tests/test_attention.py``); the attention output differs
 only in summation order.
 
+A chunk of frames (:class:`FrameChunk`, used by ``stream_scan``) goes through the same step
+once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see all its frames at
+once, the cache sees them one by one; a frame the stream does not keep attends but leaves the
+cache as it was (:meth:`LayerCache.keep_if`).
+
 Capacities (all static, so ``lax.scan`` over frames compiles once; each policy's
 ``capacity`` in :mod:`xsv_jax.policies`):
 
@@ -402,15 +407,63 @@ class LayerCache:
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
 
-    def overflows(self, n: int) -> Array:
-        """True when this (unbounded) cache has no room for ``n`` more tokens."""
+    def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
+        """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
+        def select(a, b):
+            return jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
         if self.spec.policy.bounded:
-            return jnp.zeros((), bool)
-        return self.length + n > self.spec.cap.store
+            return select(self, old)
+        # an unbounded call only wrote past the old valid prefix: keeping the old length undoes
+        # it without touching (or copying) the buffers
+        return self.replace(length=jnp.where(keep, self.length, old.length), ids=select(self.ids, old.ids))
 
 
 #: A family of cached layers (the aggregator's global blocks, or the camera trunk).
 KVCache = tuple[LayerCache, ...]
+
+
+@struct.dataclass
+class FrameChunk:
+    """One layer's cache, taken through a chunk of ``c`` frames one frame at a time.
+
+    A layer whose queries and keys arrive for ``c`` frames at once (``[B, heads, c * N, D]``:
+    the blocks' GEMMs batched over the chunk) still attends frame after frame: frame ``i``'s
+    queries see the cache as frames ``0 .. i-1`` of the chunk left it, exactly as ``c`` calls of
+    :meth:`LayerCache.attend` would, in a ``lax.scan`` over the chunk. A frame with ``keep``
+    False attends but is not stored. Same interface as :class:`LayerCache` for
+    :class:`xsv_jax.layers.Attention`.
+
+    Attributes:
+      layer: the layer's cache (before the chunk; after it, in what :meth:`attend` returns).
+      keep: bool ``[c]``, which frames the cache takes in.
+      lengths: int32 ``[c]`` valid slots after each frame (set by :meth:`attend`).
+    """
+
+    layer: LayerCache
+    keep: Array
+    lengths: Optional[Array] = None
+
+    def attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
+               ) -> tuple[Array, "FrameChunk"]:
+        """``q, k_new, v_new`` ``[B, heads, c * N, D]``, ``new_ids`` ``[B, c * N]`` (frame-major) ->
+        ``(out [B, heads, c * N, D], the chunk with the layer's cache after its last frame)``."""
+        b, h, cn, d = q.shape
+        c = self.keep.shape[0]
+        n = cn // c
+
+        def per_frame(x):                                                  # -> [c, B, heads, N, D]
+            return jnp.moveaxis(x.reshape(b, h, c, n, d), 2, 0)
+        ids = None if new_ids is None else jnp.moveaxis(new_ids.reshape(b, c, n), 1, 0)
+
+        def frame(layer, xs):
+            q_f, k_f, v_f, ids_f, keep = xs
+            out, new = layer.attend(q_f, k_f, v_f, ids_f)
+            new = new.keep_if(keep, layer)
+            return new, (out, new.length)
+
+        layer, (out, lengths) = jax.lax.scan(frame, self.layer,
+                                             (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep))
+        return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
 
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
@@ -469,5 +522,5 @@ def kv_elements(kv: KVCache) -> int:
     return sum(count(layer.k) + count(layer.v) for layer in kv)
 
 
-__all__ = ["CacheConfig", "CacheSpec", "Capacity", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
+__all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
            "cache_length", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]

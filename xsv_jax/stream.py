@@ -19,7 +19,7 @@ from xsv_jax import cache as kvcache
 from xsv_jax import images as image_utils
 from xsv_jax import sharding
 from xsv_jax.aggregator import add_special_tokens, layers_needed, patch_tokens, run_layers
-from xsv_jax.cache import CacheConfig, KVCache
+from xsv_jax.cache import CacheConfig, FrameChunk, KVCache
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
 from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
@@ -103,79 +103,207 @@ def _select(valid: Array, new, old):
     return jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, old)
 
 
-def _keep_layer_if(valid: Array, new: kvcache.LayerCache, old: kvcache.LayerCache) -> kvcache.LayerCache:
-    if new.spec.policy.bounded:
-        return _select(valid, new, old)
-    # An unbounded step only wrote past the old valid prefix: keeping the old length undoes it
-    # without touching (or copying) the buffers.
-    return new.replace(length=jnp.where(valid, new.length, old.length), ids=_select(valid, new.ids, old.ids))
+def _keep_family_if(valid: Array, new: Optional[KVCache], old: Optional[KVCache]) -> Optional[KVCache]:
+    return None if new is None else tuple(a.keep_if(valid, b) for a, b in zip(new, old))
 
 
 def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
     """``new`` where ``valid``, else ``old`` (a skipped frame leaves the stream as it was)."""
-    def family(a, b):
-        return None if a is None else tuple(_keep_layer_if(valid, x, y) for x, y in zip(a, b))
     return new.replace(frame=jnp.where(valid, new.frame, old.frame),
-                       global_kv=family(new.global_kv, old.global_kv),
-                       camera_kv=family(new.camera_kv, old.camera_kv),
+                       global_kv=_keep_family_if(valid, new.global_kv, old.global_kv),
+                       camera_kv=_keep_family_if(valid, new.camera_kv, old.camera_kv),
                        queries=_select(valid, new.queries, old.queries))
 
 
 def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
     """One frame ``[B, H, W, 3]`` through the model and the caches (pure; jit by the callers)."""
     patches = patch_tokens(params["aggregator"], frame[:, None], config)         # [B, 1, P, C]
-    new_state, out, inter, overflow = _cached_step(params, state, frame, patches, config, skip_nonfinite)
+    new_state, out, inter, overflow = _cached_chunk(params, state, frame[None], patches, config, skip_nonfinite)
     heads = dense_heads(params, inter, config, frame.shape[1:3])
-    out.update(_poisoned(overflow, {k: v[:, 0] for k, v in heads.items()}))
-    return new_state, out
+    out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
+    return new_state, {k: v[0] for k, v in out.items()}
 
 
-def _cached_step(params, state: StreamState, frame: Array, patches: Array, config: ModelConfig,
-                 skip_nonfinite: bool, present: Optional[Array] = None):
-    """The part of a step that reads and writes the caches: everything but the DINO patch
-    embedding (``patches [B, 1, P, C]`` of ``frame [B, H, W, 3]``, given) and the dense heads.
+def _frame_heads(params, config: ModelConfig, camera_kv: Optional[KVCache], queries: Optional[Array],
+                 frame: Array, inter: dict, index: Array):
+    """The heads that carry a state from frame to frame, on one frame: the camera head (its
+    trunk caches) and tracking (its queries: the reference feeds a frame's track back as the
+    next frame's query).
 
-    ``present``: bool ``[]``, False for a padding frame, which leaves the state as it was.
-    Returns ``(new_state, out, inter, overflow)``: ``out`` without the dense heads, the aggregator
-    intermediates ``{layer: [B, 1, N, 2C]}`` they read, and whether the frame overflowed an
-    unbounded cache (bool ``[]``, None for a bounded one; its outputs are then NaN).
+    ``frame [B, H, W, 3]``; ``inter {layer: [B, 1, N, 2C]}`` (the last layer, and the track
+    head's); ``index`` int32 ``[]``: the frame's place in the stream. Returns ``(camera_kv,
+    queries, out, tokens_finite)``: ``out`` per frame without the dense heads, and whether the
+    frame's last-layer tokens and pose are finite (bool ``[]``).
     """
-    b, h, w, _ = frame.shape
-    n = config.tokens_per_frame((h, w))
-    tokens = add_special_tokens(params["aggregator"], patches, first_frame=state.frame == 0)
-    ids = None
-    if state.global_kv[0].ids is not None:
-        ids = jnp.broadcast_to(state.frame * n + jnp.arange(n, dtype=jnp.int32), (b, n))
-    keep = layers_needed(config, track=state.queries is not None)
-    inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=keep,
-                                  global_kv=state.global_kv, cache_ids=ids)
     last = inter[config.aggregator.depth - 1]
-
     out = {}
-    camera_kv = state.camera_kv
     if config.camera_head is not None:
-        poses, camera_kv = camera_stream(params["camera_head"], last[:, :, 0], config.camera_head,
-                                         state.camera_kv, state.frame)
+        poses, camera_kv = camera_stream(params["camera_head"], last[:, :, 0], config.camera_head, camera_kv, index)
         out["pose_enc"] = poses[-1][:, 0]
-    queries = state.queries
     if queries is not None:
         tr = track_outputs(params, inter, config, frame[:, None], queries)
         out.update({k: v[:, 0] for k, v in tr.items()})
-        queries = out["track"]       # the reference feeds the frame's track back as the next query
+        queries = out["track"]
+    # Non-finite K/V of a frame reach its own last-layer tokens (its queries always attend to
+    # its own keys), so a finite frame with finite last-layer tokens stored finite K/V.
+    return camera_kv, queries, out, _all_finite(last, out.get("pose_enc", last))
 
-    new_state = StreamState(state.frame + 1, global_kv, camera_kv, queries, state.frame_hw)
-    # Non-finite K/V of this frame reach its own last-layer tokens (its queries always attend
-    # to its own keys), so a finite frame with finite last-layer tokens stored finite K/V.
-    valid = _all_finite(frame, last, out.get("pose_enc", last))
-    if present is not None:
-        valid &= present
-    keep = valid if skip_nonfinite else present
-    if keep is not None:
-        new_state = _keep_if(keep, new_state, state)
+
+def _through_caches(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
+                    keep: Optional[Array]):
+    """``c`` frames through the aggregator's and the heads' caches, in stream order.
+
+    ``frames [c, B, H, W, 3]``, ``patches [B, c, P, C]`` (their DINO tokens); ``keep`` bool ``[c]``:
+    which frames the caches take in (the others attend but are not stored), or None for one
+    frame (c = 1), stored. With ``c > 1`` the aggregator's GEMMs run on the chunk's frames at
+    once (:class:`xsv_jax.cache.FrameChunk`), the camera head and tracking frame by frame.
+    Returns ``(new_state, out {name: [c, B, ...]}, inter {layer: [B, c, N, 2C]}, tokens_finite
+    bool [c], cache_len int32 [c])``.
+    """
+    c, b, h, w, _ = frames.shape
+    n = config.tokens_per_frame((h, w))
+    stored = jnp.ones((c,), jnp.int32) if keep is None else keep.astype(jnp.int32)
+    index = state.frame + jnp.cumsum(stored) - stored                # each frame's place in the stream
+    tokens = add_special_tokens(params["aggregator"], patches, first_frame=index == 0)
+    ids = None
+    if state.global_kv[0].ids is not None:
+        ids = jnp.broadcast_to((index[:, None] * n + jnp.arange(n, dtype=jnp.int32)).reshape(1, c * n), (b, c * n))
+    global_kv = state.global_kv if keep is None else tuple(FrameChunk(x, keep) for x in state.global_kv)
+    layers = layers_needed(config, track=state.queries is not None)
+    inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=layers,
+                                  global_kv=global_kv, cache_ids=ids)
+    if keep is None:
+        cache_len = global_kv[0].length[None]
+    else:
+        cache_len, global_kv = global_kv[0].lengths, tuple(x.layer for x in global_kv)
+    # what the recurrent heads read of each frame
+    read = [config.aggregator.depth - 1]
+    if state.queries is not None:
+        read += list(config.track_head.feature_extractor.intermediate_layer_idx)
+    inter_read = {i: inter[i] for i in read}
+
+    if keep is None:
+        camera_kv, queries, out, finite = _frame_heads(params, config, state.camera_kv, state.queries,
+                                                       frames[0], inter_read, index[0])
+        out, finite = jax.tree.map(lambda v: v[None], (out, finite))
+    else:
+        def frame(carry, xs):
+            camera_kv, queries = carry
+            frame_f, inter_f, index_f, keep_f = xs
+            new_kv, new_q, out, finite = _frame_heads(params, config, camera_kv, queries, frame_f,
+                                                      {i: x[:, None] for i, x in inter_f.items()}, index_f)
+            carry = (_keep_family_if(keep_f, new_kv, camera_kv), _select(keep_f, new_q, queries))
+            return carry, (out, finite)
+
+        per_frame = {i: jnp.moveaxis(x, 1, 0) for i, x in inter_read.items()}       # [c, B, N, 2C]
+        (camera_kv, queries), (out, finite) = jax.lax.scan(frame, (state.camera_kv, state.queries),
+                                                           (frames, per_frame, index, keep))
+    new_state = StreamState(state.frame + jnp.sum(stored), global_kv, camera_kv, queries, state.frame_hw)
+    return new_state, out, inter, finite, cache_len
+
+
+def _restart(old: StreamState, tried: StreamState) -> StreamState:
+    """``old``, read from where it is cheapest: an unbounded cache's buffers are ``tried``'s with
+    ``old``'s lengths (a try only wrote past them), so they are not held twice."""
+    def family(a, b):
+        if a is None:
+            return None
+        return tuple(x if x.spec.policy.bounded else y.replace(length=x.length, ids=x.ids) for x, y in zip(a, b))
+    return old.replace(global_kv=family(old.global_kv, tried.global_kv),
+                       camera_kv=family(old.camera_kv, tried.camera_kv))
+
+
+def _retry_until_finite(attempt, args: tuple, keep: Array):
+    """The retry loop of :func:`_store_finite_frames` (a ``while_loop``: not reverse-differentiable)."""
+    state = args[1]
+
+    def again(carry):
+        keep, result, tried = carry
+        return ~tried | jnp.any(keep & ~result[3])
+
+    def attempt_once(carry):
+        keep, result, _ = carry
+        bad = keep & ~result[3]
+        keep = keep & ~(bad & (jnp.cumsum(bad) == 1))          # no frame dropped on the first try
+        start = (args[0], _restart(state, result[0]), *args[2:])
+        return keep, attempt(*start, keep), jnp.ones((), bool)
+
+    shapes = jax.eval_shape(attempt, *args, keep)
+    none_yet = (state, *jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes[1:3]),
+                jnp.ones_like(keep), jnp.zeros(shapes[4].shape, shapes[4].dtype))
+    keep, result, _ = jax.lax.while_loop(again, attempt_once, (keep, none_yet, jnp.zeros((), bool)))
+    return result, keep
+
+
+def _store_finite_frames(attempt, args: tuple, keep: Array):
+    """Takes a chunk through the caches, leaving out every frame whose tokens turn non-finite.
+
+    ``attempt(params, state, frames, patches, keep)`` is :func:`_through_caches` on the chunk
+    (``args`` its first four arguments). Frame ``i`` of a chunk attends over the frames before
+    it in the same call, so a frame found non-finite afterwards has already reached the later
+    ones: the chunk is tried again from ``state`` without the first such frame until every
+    stored frame is finite (one try when all are, at most ``c + 1``). Differentiable: the
+    derivative is that of one try with the frames the loop kept (the choice itself is
+    discrete). Returns ``(attempt's result, the frames stored)``.
+    """
+    @jax.custom_jvp
+    def run(args, keep):
+        return _retry_until_finite(attempt, args, keep)
+
+    @run.defjvp
+    def run_jvp(primals, tangents):
+        args, keep = primals
+        _, stored = _retry_until_finite(attempt, jax.lax.stop_gradient(args), keep)
+        result, result_dot = jax.jvp(lambda a: attempt(*a, stored), (args,), (tangents[0],))
+        return (result, stored), (result_dot, np.zeros(stored.shape, jax.dtypes.float0))
+
+    return run(args, keep)
+
+
+def _cached_chunk(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
+                  skip_nonfinite: bool, present: Optional[Array] = None):
+    """The part of a stream that reads and writes the caches, on ``c`` frames: everything but
+    the DINO patch embedding (``patches [B, c, P, C]`` of ``frames [c, B, H, W, 3]``, given) and
+    the dense heads.
+
+    ``present``: bool ``[c]``, False for padding frames, which leave the state as they found it
+    (None: all present). With ``skip_nonfinite`` a frame with a non-finite pixel, or whose
+    tokens turn non-finite, is not stored either.
+    Returns ``(new_state, out {name: [c, B, ...]}, inter {layer: [B, c, N, 2C]}, overflow)``:
+    ``out`` without the dense heads, the aggregator intermediates they read, and per frame
+    whether it overflowed an unbounded cache (bool ``[c]``, None for a bounded one; its outputs
+    are then NaN).
+    """
+    c = frames.shape[0]
+    n = config.tokens_per_frame(frames.shape[2:4])
+    pixels_finite = jnp.all(jnp.isfinite(frames), axis=tuple(range(1, frames.ndim)))     # [c]
+    if c == 1:
+        new_state, out, inter, finite, cache_len = _through_caches(params, state, frames, patches, config, None)
+        valid = pixels_finite & finite
+        if present is not None:
+            valid &= present
+        keep = valid if skip_nonfinite else present
+        if keep is not None:
+            new_state = _keep_if(keep[0], new_state, state)
+            cache_len = kvcache.cache_length(new_state.global_kv)[None]
+    else:
+        keep = jnp.ones((c,), bool) if present is None else present
+        if skip_nonfinite:
+            def attempt(params, state, frames, patches, keep):
+                return _through_caches(params, state, frames, patches, config, keep)
+            (new_state, out, inter, finite, cache_len), keep = _store_finite_frames(
+                attempt, (params, state, frames, patches), keep & pixels_finite)
+            valid = keep
+        else:
+            new_state, out, inter, finite, cache_len = _through_caches(params, state, frames, patches, config, keep)
+            valid = keep & pixels_finite & finite
     out["frame_valid"] = valid
-    out["cache_len"] = kvcache.cache_length(new_state.global_kv)
+    out["cache_len"] = cache_len
     # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
-    overflow = None if state.global_kv[0].spec.policy.bounded else state.global_kv[0].overflows(n)
+    overflow = None
+    if not state.global_kv[0].spec.policy.bounded:
+        before = jnp.concatenate([state.global_kv[0].length[None], cache_len[:-1]])
+        overflow = before + n > state.global_kv[0].store
     return new_state, _poisoned(overflow, out), inter, overflow
 
 
@@ -326,13 +454,16 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
                 return_state: bool = False, skip_nonfinite: bool = True, chunk: int = SCAN_CHUNK):
     """The pure streaming scan on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
     or None): ``(outputs with a leading frame axis after B, final state or None)``;
-    :func:`stream_scan` validates, jit-compiles and calls it. Traceable (for losses).
+    :func:`stream_scan` validates, jit-compiles and calls it. Traceable; differentiable with
+    ``skip_nonfinite=False`` (the retry of a chunk with a non-finite frame is a while loop,
+    which reverse-mode autodiff cannot go through).
 
-    A ``lax.scan`` over chunks of ``chunk`` frames: the DINO patch embedding and the dense
-    heads, which do not depend on the caches, run once per chunk on all its frames; an inner
-    ``lax.scan`` takes the chunk's frames through the caches one by one. The last chunk is
-    padded by repeating the last frame; padding frames leave the state as it was and are
-    dropped from the outputs.
+    A ``lax.scan`` over chunks of ``chunk`` frames. Per chunk: the DINO patch embedding, every
+    aggregator block's GEMMs and the dense heads run on all its frames at once, while each
+    global block takes the frames through its cache one by one (:class:`xsv_jax.cache.FrameChunk`),
+    then the camera head and tracking step frame by frame. The last chunk is padded by
+    repeating the last frame; padding frames leave the state as it was and are dropped from the
+    outputs.
     """
     b, s, h, w, _ = video.shape
     c = min(_check_chunk(chunk), s)
@@ -350,19 +481,13 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     present = (jnp.arange(chunks * c) < s).reshape(chunks, c) if pad else None  # None: no padding frame
     heads_read = layers_needed(config)
 
-    def frame_body(st, xs):
-        frame, patches, here = xs                                                # patches [B, P, C]
-        st, out, inter, overflow = _cached_step(params, st, frame, patches[:, None], config, skip_nonfinite, here)
-        return sharding.constrain_state(st), (out, {i: inter[i] for i in heads_read}, overflow)
-
     def chunk_body(st, xs):
         frames_c, present_c = xs                                         # [c, B, H, W, 3], [c] or None
         patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames_c, 0, 1), config)   # [B, c, P, C]
-        st, (out, inter, overflow) = jax.lax.scan(frame_body, st, (frames_c, jnp.moveaxis(patches, 1, 0), present_c))
-        inter = {i: jnp.moveaxis(x[:, :, 0], 0, 1) for i, x in inter.items()}  # [B, c, N, 2C]
-        heads = dense_heads(params, inter, config, (h, w))                      # [B, c, ...]
+        st, out, inter, overflow = _cached_chunk(params, st, frames_c, patches, config, skip_nonfinite, present_c)
+        heads = dense_heads(params, {i: inter[i] for i in heads_read}, config, (h, w))   # [B, c, ...]
         out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
-        return st, out                                                           # [c, ...] per output
+        return sharding.constrain_state(st), out                                  # [c, ...] per output
 
     state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))
     outs = {k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()}
@@ -385,7 +510,7 @@ def _scan_jit(params, video, query_points, config, cache, return_state, skip_non
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
                 query_points=None, return_state: bool = False, skip_nonfinite: bool = True, mesh=None,
                 chunk: int = SCAN_CHUNK):
-    """Streams a whole video, one frame per ``lax.scan`` step inside one ``jit``.
+    """Streams a whole video through one ``lax.scan`` inside one ``jit``, ``chunk`` frames a step.
 
     The program is traced and compiled once for a given input shape and does not grow with
     the number of frames (the scan body is one chunk of frames).
@@ -401,15 +526,21 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       skip_nonfinite: see :func:`stream_step`.
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
         ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
-      chunk: frames whose cache-independent work (the DINO patch embedding and the dense
-        heads) runs as one batch, each chunk's frames then go through the caches one by one.
-        The outputs are those of ``chunk=1`` up to float rounding (batched GEMMs may sum in
-        another order); larger chunks read those weights once per chunk instead of once per
-        frame (``docs/benchmark.md``), and hold those pieces' activations for ``chunk`` frames
-        at a time (the dense heads' full-resolution feature maps, at large frames: lower it
-        where memory is tight). ``chunk=1`` is :func:`stream_step` frame after frame. Under
-        ``policy="unbounded"`` the returned state's capacity is the video's length rounded up
-        to whole chunks.
+      chunk: frames that run through the model together. The DINO patch embedding, the
+        aggregator blocks' GEMMs and the dense heads run on the chunk's frames at once (each
+        weight read once per chunk instead of once per frame, ``docs/benchmark.md``), while
+        every cache still takes the frames one by one, in order: frame ``i`` attends over the
+        frames before it exactly as in :func:`stream_step`. So the outputs are those of
+        ``chunk=1`` up to float rounding (XLA may round a batched op differently); under an
+        unquantized cache they agree to ~1e-6. Under a quantized cache a rounding difference
+        can move a stored value across an INT4 rounding boundary, and the pruning selection
+        after it can then differ: the outputs agree to the quantizer's own noise, not bit for
+        bit. ``chunk=1`` is :func:`stream_step` frame after frame, bit for bit. A chunk holds
+        its activations for ``chunk`` frames at a time (the dense heads' full-resolution
+        feature maps, at large frames: lower it where memory is tight). With
+        ``skip_nonfinite`` a frame found non-finite after its chunk ran (its later frames have
+        attended over it) makes the chunk run again without it. Under ``policy="unbounded"``
+        the returned state's capacity is the video's length rounded up to whole chunks.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
