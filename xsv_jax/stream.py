@@ -202,17 +202,6 @@ def _through_caches(params, state: StreamState, frames: Array, patches: Array, c
     return new_state, out, inter, finite, cache_len
 
 
-def _restart(old: StreamState, tried: StreamState) -> StreamState:
-    """``old``, read from where it is cheapest: an unbounded cache's buffers are ``tried``'s with
-    ``old``'s lengths (a try only wrote past them), so they are not held twice."""
-    def family(a, b):
-        if a is None:
-            return None
-        return tuple(x if x.spec.policy.bounded else y.replace(length=x.length, ids=x.ids) for x, y in zip(a, b))
-    return old.replace(global_kv=family(old.global_kv, tried.global_kv),
-                       camera_kv=family(old.camera_kv, tried.camera_kv))
-
-
 def _retry_until_finite(attempt, args: tuple, keep: Array):
     """The retry loop of :func:`_store_finite_frames` (a ``while_loop``: not reverse-differentiable)."""
     state = args[1]
@@ -225,7 +214,9 @@ def _retry_until_finite(attempt, args: tuple, keep: Array):
         keep, result, _ = carry
         bad = keep & ~result[3]
         keep = keep & ~(bad & (jnp.cumsum(bad) == 1))          # no frame dropped on the first try
-        start = (args[0], _restart(state, result[0]), *args[2:])
+        # ``state`` again, as a skipped frame restores it: an unbounded cache keeps the tried
+        # buffers with the old lengths (a try only wrote past them), so they are not held twice
+        start = (args[0], _keep_if(jnp.zeros((), bool), result[0], state), *args[2:])
         return keep, attempt(*start, keep), jnp.ones((), bool)
 
     shapes = jax.eval_shape(attempt, *args, keep)
@@ -454,9 +445,9 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
                 return_state: bool = False, skip_nonfinite: bool = True, chunk: int = SCAN_CHUNK):
     """The pure streaming scan on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
     or None): ``(outputs with a leading frame axis after B, final state or None)``;
-    :func:`stream_scan` validates, jit-compiles and calls it. Traceable; differentiable with
-    ``skip_nonfinite=False`` (the retry of a chunk with a non-finite frame is a while loop,
-    which reverse-mode autodiff cannot go through).
+    :func:`stream_scan` validates, jit-compiles and calls it. Traceable and differentiable (a
+    chunk run again without a non-finite frame has the derivative of its final run; under
+    ``jax.grad``, ``skip_nonfinite=True`` costs one more forward pass of each chunk).
 
     A ``lax.scan`` over chunks of ``chunk`` frames. Per chunk: the DINO patch embedding, every
     aggregator block's GEMMs and the dense heads run on all its frames at once, while each

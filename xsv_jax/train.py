@@ -322,8 +322,8 @@ def _run_model(params, images, config: ModelConfig, *, causal: bool, remat: bool
     else:
         if remat:
             raise ValueError("remat applies to the batch forward; the stream has no remat option")
-        # no retry of non-finite frames (a while loop, which reverse-mode autodiff cannot go
-        # through): a non-finite frame gives a non-finite loss either way
+        # no retry of non-finite frames (under grad it costs one more forward pass of each
+        # chunk): a non-finite frame gives a non-finite loss either way
         out, _ = stream_mod.scan_frames(params, images, None, config, cache, skip_nonfinite=False)
         out = {k: v for k, v in out.items() if k != "cache_len"}
     return {k: v.astype(jnp.float32) for k, v in out.items()}
