@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import count_calls
+from conftest import count_calls, rel_err
 from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
@@ -237,6 +237,7 @@ def test_errors(tmp_path, capsys, monkeypatch):
     good = _frames_folder(tmp_path / "good", 1)
     assert "--conf-percentile" in _error(capsys, [str(good), "--conf-percentile", "100", "--size", SIZE] + out)
     assert "--max-points" in _error(capsys, [str(good), "--max-points", "-1", "--size", SIZE] + out)
+    assert "--frames-per-step" in _error(capsys, [str(good), "--frames-per-step", "0", "--size", SIZE] + out)
     with monkeypatch.context() as m:
         m.setattr(Image, "MAX_IMAGE_PIXELS", 64 * 96 // 4)
         assert "decompression bomb" in _error(capsys, [str(good), "--size", SIZE] + out)
@@ -270,33 +271,79 @@ def test_scene_start_stride_and_long_path(tmp_path):
     np.testing.assert_array_equal(res["arrays"]["images"][1], np.round(truth * 255).astype(np.uint8))
 
 
-def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("per_step, compiler, done", [("1", "compile_step", 5), ("4", "compile_chunk", 8)])
+def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch, per_step, compiler, done):
     import xsv_jax
 
-    real, calls = xsv_jax.compile_step, []
+    real, calls = getattr(xsv_jax, compiler), []
 
     def compile_interrupted(*args, **kwargs):
         step = real(*args, **kwargs)
 
-        def interrupted(*step_args):
+        def interrupted(*step_args, **step_kwargs):
             calls.append(1)
-            if len(calls) == 6:
+            if len(calls) == done // int(per_step) + 1:
                 raise KeyboardInterrupt
-            return step(*step_args)
+            return step(*step_args, **step_kwargs)
         return interrupted
 
-    monkeypatch.setattr(xsv_jax, "compile_step", compile_interrupted)
+    monkeypatch.setattr(xsv_jax, compiler, compile_interrupted)
     out = tmp_path / "o"
     assert cli.main(["--out", str(out), "--max-frames", "20", "--size", SIZE, "--chunk-frames", "2",
-                     "--no-progress"]) == 130
-    assert "interrupted after 5 frames" in capsys.readouterr().err
+                     "--frames-per-step", per_step, "--no-progress"]) == 130
+    assert f"interrupted after {done} frames" in capsys.readouterr().err
     manifest = read_manifest(out / "frames")
-    assert manifest["interrupted"] and manifest["frames"] == 5
+    assert manifest["interrupted"] and manifest["frames"] == done
     arrays = load_store(out / "frames")
-    assert arrays["frame_index"].tolist() == [0, 1, 2, 3, 4] and np.isfinite(arrays["world_points"]).all()
-    assert len(read_tum(out / "trajectory.txt")[0]) == 5 and len(read_ply(out / "points.ply")) > 0
+    assert arrays["frame_index"].tolist() == list(range(done)) and np.isfinite(arrays["world_points"]).all()
+    assert len(read_tum(out / "trajectory.txt")[0]) == done and len(read_ply(out / "points.ply")) > 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["interrupted"] and summary["frames"] == 5
+    assert summary["interrupted"] and summary["frames"] == done
+
+
+def test_frames_per_step_takes_frames_as_one_at_a_time(tmp_path):
+    """The default (4 frames a call, the last call padded) against one frame a call."""
+    runs = {}
+    for per_step in ("1", "4"):
+        out = tmp_path / per_step
+        assert cli.main(["--out", str(out), "--frames", "6", "--size", SIZE, "--frames-per-step", per_step,
+                         "--no-progress"]) == 0
+        runs[per_step] = check_outputs(out, 6, HW)
+    by_frame, chunked = runs["1"]["arrays"], runs["4"]["arrays"]
+    np.testing.assert_array_equal(chunked["frame_index"], by_frame["frame_index"])
+    np.testing.assert_array_equal(chunked["cache_len"], by_frame["cache_len"])
+    for key in ("pose_enc", "depth", "world_points", "world_points_conf"):
+        # fp32, the same computation in other batch shapes: frame t attended frames 0..t-1 either way
+        assert rel_err(chunked[key], by_frame[key]) <= 1e-5, key
+    timings = runs["4"]["summary"]["timings"]
+    assert timings["frames_per_step"] == 4 and runs["1"]["summary"]["timings"]["frames_per_step"] == 1
+    # a call's time is shared by its frames: the first call's 4 frames, then the 2 of the last
+    latency = chunked["latency_ms"]
+    assert len(set(latency[:4].tolist())) == 1 and latency[4] == latency[5] != latency[3]
+
+
+def test_unbounded_capacity_holds_the_last_calls_padding_frames(tmp_path):
+    """6 frames, 4 a call: the cache has room for 8, so the padding frames do not overwrite the
+    6th frame's keys (a 6-frame buffer would have them written over its last slots)."""
+    import jax
+    import xsv_jax
+    from xsv_jax.cli import cache_config
+
+    config = xsv_jax.ModelConfig.tiny().replace(track_head=None)
+    params = xsv_jax.random_params(config, 0)
+    cache = cache_config("unbounded")
+    states = {}
+    for per_step in (1, 4):
+        source = open_source(None, 42, max_frames=6)          # 28 x 42 frames of the scene
+        res = cli.stream_to_store(params, config, cache, source, tmp_path / str(per_step), frames_per_step=per_step,
+                                  progress=False)
+        assert res["frames"] == 6
+        states[per_step] = res["state"]
+    n = config.tokens_per_frame((28, 42))
+    for got, want in zip(states[4].global_kv, states[1].global_kv):
+        assert got.store == 8 * n and want.store == 6 * n and int(got.length) == int(want.length) == 6 * n
+        for a, b in zip(jax.tree.leaves((got.k, got.v)), jax.tree.leaves((want.k, want.v))):
+            assert rel_err(np.asarray(a)[:, :, :6 * n], np.asarray(b)) <= 1e-5
 
 
 def test_corrupt_video_stops_cleanly(tmp_path, capsys):

@@ -338,3 +338,49 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
     assert traces["n"] == 1           # stream_step traced again after the clear
     with pytest.raises(ValueError, match="frame size changed"):
         step(params, a, video[0, :14])
+
+
+def test_stream_chunk_takes_frames_as_stream_step_and_padding_leaves_the_state(model, monkeypatch):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)                  # prune + INT4
+    scanned = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache, chunk=4)
+    traces = count_calls(monkeypatch, stream_mod, "_chunk")             # called once per trace
+    state = xsv_jax.init_state(config, cache, image_hw=HW)
+    # 6 frames as a full chunk and one of 2 frames padded with copies of the last
+    state, first = xsv_jax.stream_chunk(params, state, video[None, :4], config=config, cache=cache)
+    padded = jnp.concatenate([video[4:6], jnp.broadcast_to(video[5:6], (2, *HW, 3))])
+    state, last = xsv_jax.stream_chunk(params, state, padded[None], present=np.array([True, True, False, False]),
+                                       config=config, cache=cache)
+    assert traces["n"] == 1                            # another mask, the same program
+    chex.assert_shape(first["pose_enc"], (1, 4, 9))    # [B, c, 9] for batched frames
+    np.testing.assert_array_equal(last["frame_valid"], [True, True, False, False])
+    assert int(state.frame) == 6                       # the padding frames were not stored
+    chunked = {k: np.concatenate([np.asarray(first[k][0]), np.asarray(last[k][0])[:2]])
+               for k in ("pose_enc", "depth", "world_points")}
+    for name, got in chunked.items():
+        # the scan's chunk body is this program, run inside a lax.scan
+        assert rel_err(got, np.asarray(scanned[name])) <= 1e-5, name
+    np.testing.assert_array_equal(np.concatenate([first["cache_len"], last["cache_len"][:2]]), scanned["cache_len"])
+    by_frame = xsv_jax.init_state(config, cache, image_hw=HW)
+    for t in range(6):
+        by_frame, out = xsv_jax.stream_step(params, by_frame, video[t], config=config, cache=cache)
+        for name, got in chunked.items():
+            # fp32, the same computation in other batch shapes: frame t attended frames 0..t-1
+            assert rel_err(got[t], np.asarray(out[name][0])) <= 1e-5, (name, t)
+    for got, want in zip(jax.tree.leaves(state.global_kv), jax.tree.leaves(by_frame.global_kv)):
+        got, want = np.asarray(got), np.asarray(want)
+        assert np.array_equal(got, want) if got.dtype.kind in "iub" else rel_err(got, want) <= 1e-5
+
+
+def test_stream_chunk_bad_inputs_give_clear_errors(model):
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    state = xsv_jax.init_state(config, cache, image_hw=HW)
+    with pytest.raises(ValueError, match="present"):
+        xsv_jax.stream_chunk(params, state, video[:2], present=np.ones(3, bool), config=config)
+    with pytest.raises(ValueError, match="present"):
+        xsv_jax.stream_chunk(params, state, video[:2], present=[True, False], config=config)
+    with pytest.raises(ValueError, match="frame size changed"):
+        xsv_jax.stream_chunk(params, state, video[:2, :14], config=config)
+    with pytest.raises(ValueError, match="batch"):
+        xsv_jax.stream_chunk(params, state, jnp.stack([video[:2]] * 2), config=config)

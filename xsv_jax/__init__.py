@@ -8,6 +8,7 @@ The public API::
 
     state = xsv_jax.init_state(config, cache, image_hw=(H, W))
     state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+    state, out = xsv_jax.stream_chunk(params, state, frames, config=config)  # the next frames [c, H, W, 3]
 """
 
 from xsv_jax import hostmem, precision
@@ -17,14 +18,15 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.model import abstract_params, forward, init_params, random_params
 from xsv_jax.policies import CachePolicy, register_policy
 from xsv_jax.sharding import make_mesh
-from xsv_jax.stream import (CompiledStep, StreamState, cache_bytes_in_use, cache_nbytes, compile_step, format_bytes,
-                            init_state, memory_summary, stream_scan, stream_step)
+from xsv_jax.stream import (CompiledChunk, CompiledStep, StreamState, cache_bytes_in_use, cache_nbytes, compile_chunk,
+                            compile_step, format_bytes, init_state, memory_summary, stream_chunk, stream_scan,
+                            stream_step)
 
 __all__ = [
-    "CacheConfig", "CachePolicy", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
-    "cache_bytes_in_use", "cache_nbytes", "compile_step", "format_bytes", "forward", "init_params", "init_state", "make_mesh", "memory_summary",
-    "hostmem", "precision", "random_params", "register_policy", "release_host_memory", "stream_scan",
-    "stream_step",
+    "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
+    "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_step", "format_bytes", "forward", "init_params",
+    "init_state", "make_mesh", "memory_summary", "hostmem", "precision", "random_params", "register_policy",
+    "release_host_memory", "stream_chunk", "stream_scan", "stream_step",
 ]
 __version__ = "0.2.0"
 

@@ -115,12 +115,24 @@ def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
                        queries=_select(valid, new.queries, old.queries))
 
 
+def _chunk(params, state: StreamState, frames: Array, config: ModelConfig, skip_nonfinite: bool,
+           present: Optional[Array] = None):
+    """``c`` frames ``[c, B, H, W, 3]`` through the model and the caches (pure; jit by the callers).
+
+    The DINO patch embedding, the aggregator's GEMMs and the dense heads run on the ``c``
+    frames at once, the caches take them one by one (:func:`_cached_chunk`; ``present`` as
+    there). Returns ``(new_state, out {name: [c, ...]})``.
+    """
+    patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
+    new_state, out, inter, overflow = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
+    heads = dense_heads(params, {i: inter[i] for i in layers_needed(config)}, config, frames.shape[2:4])
+    out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))   # [c, B, ...]
+    return new_state, out
+
+
 def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
-    """One frame ``[B, H, W, 3]`` through the model and the caches (pure; jit by the callers)."""
-    patches = patch_tokens(params["aggregator"], frame[:, None], config)         # [B, 1, P, C]
-    new_state, out, inter, overflow = _cached_chunk(params, state, frame[None], patches, config, skip_nonfinite)
-    heads = dense_heads(params, inter, config, frame.shape[1:3])
-    out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
+    """One frame ``[B, H, W, 3]``: :func:`_chunk` with ``c = 1``, without the frame axis."""
+    new_state, out = _chunk(params, state, frame[None], config, skip_nonfinite)
     return new_state, {k: v[0] for k, v in out.items()}
 
 
@@ -353,6 +365,69 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
                          config, skip_nonfinite)
 
 
+@functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
+def _chunk_jit(params, state, frames, present, config, skip_nonfinite):
+    """``frames [B, c, H, W, 3]`` (batch first, as the mesh splits it)."""
+    new_state, out = _chunk(params, state, jnp.moveaxis(frames, 1, 0), config, skip_nonfinite, present)
+    return sharding.constrain_state(new_state), out
+
+
+def stream_chunk(params: dict, state: StreamState, frames, *, present=None, config: ModelConfig = ModelConfig(),
+                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                 ) -> tuple[StreamState, dict]:
+    """Streams the next ``c`` frames of a stream in one call: what ``c`` :func:`stream_step`
+    calls do, with the model's GEMMs run on the ``c`` frames at once.
+
+    For a recorded video read piece by piece (``xsv-stream`` on a file): the DINO patch
+    embedding, the aggregator blocks' GEMMs and the dense heads see ``c`` times the rows over
+    the same weights, while every cache takes the frames one by one, in order (frame ``i``
+    attends over the frames before it, as in :func:`stream_step`). The outputs are those of
+    ``c`` steps up to float rounding, as :func:`stream_scan` with ``chunk=c`` says; the state
+    is *donated* as in :func:`stream_step`.
+
+    Args:
+      params, state, config, cache, skip_nonfinite, mesh: as for :func:`stream_step`
+        (``skip_nonfinite``: a frame found non-finite after the chunk ran makes it run again
+        without that frame).
+      frames: ``[c, H, W, 3]`` (B = 1) or ``[B, c, H, W, 3]`` float RGB in [0, 1].
+      present: bool ``[c]``, False for padding frames (e.g. to fill the last chunk of a video
+        to the compiled size): they run but leave the state as they found it, come out with
+        ``frame_valid`` False, and their outputs are to be dropped. None: every frame is present. Under ``policy="unbounded"``
+        padding frames need room in the cache too (``max_frames`` counts them).
+
+    Returns:
+      ``(state, out)``: the keys of :func:`stream_step`, each with a frame axis after the
+      batch (``pose_enc [B, c, 9]``, ``depth [B, c, H, W, 1]``, ...; no batch axis for 4-D
+      ``frames``), and ``cache_len [c]``, ``frame_valid [c]``.
+    """
+    frames, present, batched = _prepare_frames(state, frames, present, config, cache)
+    with sharding.use(mesh):
+        state, out = _chunk_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                                sharding.shard_batch(frames, mesh), present, config, skip_nonfinite)
+    return state, _chunk_outputs(out, batched)
+
+
+def _chunk_outputs(out: dict, batched: bool) -> dict:
+    """The chunk's ``{name: [c, B, ...]}`` as :func:`stream_chunk` returns them."""
+    per_frame = ("cache_len", "frame_valid")
+    out = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in out.items()}
+    return out if batched else {k: (v if k in per_frame else v[0]) for k, v in out.items()}
+
+
+def _prepare_frames(state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig]):
+    """``(frames [B, c, H, W, 3], present bool [c], batched)`` after the checks of a chunk."""
+    info = image_utils.validate_video(frames, patch_size=config.patch_size, name="frames")
+    frames = jnp.asarray(frames).reshape(info.shape)
+    _check_frame(state, frames[:, 0], cache)                       # [B, H, W, 3] of the first frame
+    c = info.shape[1]
+    if present is None:
+        present = np.ones((c,), bool)
+    if not hasattr(present, "shape") or tuple(present.shape) != (c,) or present.dtype != np.bool_:
+        raise ValueError(f"present must be a bool array of shape ({c},) (one flag a frame), got "
+                         f"{getattr(present, 'dtype', type(present).__name__)} {tuple(getattr(present, 'shape', ()))}")
+    return frames, jnp.asarray(present), info.batched
+
+
 def _prepare_frame(state: StreamState, frame, config: ModelConfig, cache: Optional[CacheConfig]) -> Array:
     """The frame, validated and batched ``[B, H, W, 3]``, after the checks against the stream."""
     info = image_utils.validate_video(frame, patch_size=config.patch_size, single_frame=True, name="frame")
@@ -400,20 +475,57 @@ def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig
     so a second stream of the same shapes does not compile again.
     """
     frame = _prepare_frame(state, frame, config, cache) if not isinstance(frame, jax.ShapeDtypeStruct) else frame
-    key = (config, skip_nonfinite, mesh, _signature((params, state, frame)))
+    return CompiledStep(_compiled(_step_jit, (params, state, frame), config, skip_nonfinite, mesh),
+                        config, cache, mesh)
+
+
+class CompiledChunk(CompiledStep):
+    """:func:`stream_chunk` compiled ahead of time for one stream's shapes and ``c`` (see
+    :func:`compile_chunk`): ``step(params, state, frames, present=None) -> (state, out)``, as
+    :func:`stream_chunk`; the rest as :class:`CompiledStep`."""
+
+    def __call__(self, params: dict, state: StreamState, frames, present=None) -> tuple[StreamState, dict]:
+        frames, present, batched = _prepare_frames(state, frames, present, self.config, self.cache)
+        with sharding.use(self.mesh):
+            state, out = self.compiled(sharding.shard_params(params, self.mesh),
+                                       sharding.shard_state(state, self.mesh),
+                                       sharding.shard_batch(frames, self.mesh), present)
+        return state, _chunk_outputs(out, batched)
+
+
+def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConfig = ModelConfig(),
+                  cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                  ) -> CompiledChunk:
+    """Compiles :func:`stream_chunk` for the shapes of ``(params, state, frames)`` (``c`` frames)
+    without running it, as :func:`compile_step` does for :func:`stream_step` (a
+    ``jax.ShapeDtypeStruct`` ``frames`` is ``[B, c, H, W, 3]``). Returns a :class:`CompiledChunk`,
+    which takes any ``present`` mask without compiling again."""
+    if isinstance(frames, jax.ShapeDtypeStruct):
+        present = jax.ShapeDtypeStruct((frames.shape[1],), jnp.bool_)
+    else:
+        frames, present, _ = _prepare_frames(state, frames, None, config, cache)
+    return CompiledChunk(_compiled(_chunk_jit, (params, state, frames, present), config, skip_nonfinite, mesh),
+                         config, cache, mesh)
+
+
+def _compiled(jitted, args: tuple, config: ModelConfig, skip_nonfinite: bool, mesh):
+    """``jitted`` (``_step_jit`` / ``_chunk_jit``) compiled for ``args = (params, state, frames,
+    ...)``, from :data:`_COMPILED` when it holds the signature."""
+    key = (jitted, config, skip_nonfinite, mesh, _signature(args))
     compiled = _COMPILED.pop(key, None)
     if compiled is None:
+        params, state, frames, *rest = args
         with sharding.use(mesh):
-            lowered = _step_jit.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                                      sharding.shard_batch(frame, mesh), config, skip_nonfinite)
+            lowered = jitted.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                                   sharding.shard_batch(frames, mesh), *rest, config, skip_nonfinite)
         compiled = lowered.compile()
     _COMPILED[key] = compiled                    # most recent last
     while len(_COMPILED) > _COMPILED_KEEP:
         _COMPILED.pop(next(iter(_COMPILED)))
-    return CompiledStep(compiled, config, cache, mesh)
+    return compiled
 
 
-#: The programs of the last few :func:`compile_step` signatures, so a process that starts
+#: The programs of the last few :func:`compile_step` / :func:`compile_chunk` signatures, so a process that starts
 #: several streams of one shape compiles once (as ``jit`` would); kept apart from JAX's own
 #: caches, which ``jax.clear_caches()`` empties.
 _COMPILED: dict = {}
@@ -470,14 +582,10 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     if pad:
         frames = jnp.concatenate([frames, jnp.broadcast_to(frames[-1:], (pad, *frames.shape[1:]))])
     present = (jnp.arange(chunks * c) < s).reshape(chunks, c) if pad else None  # None: no padding frame
-    heads_read = layers_needed(config)
 
     def chunk_body(st, xs):
         frames_c, present_c = xs                                         # [c, B, H, W, 3], [c] or None
-        patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames_c, 0, 1), config)   # [B, c, P, C]
-        st, out, inter, overflow = _cached_chunk(params, st, frames_c, patches, config, skip_nonfinite, present_c)
-        heads = dense_heads(params, {i: inter[i] for i in heads_read}, config, (h, w))   # [B, c, ...]
-        out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))
+        st, out = _chunk(params, st, frames_c, config, skip_nonfinite, present_c)
         return sharding.constrain_state(st), out                                  # [c, ...] per output
 
     state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))

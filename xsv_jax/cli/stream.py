@@ -23,8 +23,10 @@ and compiled once. With ``--distributed`` the process joins a ``jax.distributed`
 :func:`xsv_jax.distributed.share` gives it of the inputs in the order given (the same list on
 every process), again into ``DIR/<name>/``; ``summary.json`` records the process.
 
-Frames are read and preprocessed one at a time and every output is written as it comes, into
-DIR (default ``./xsv_out``):
+Frames are read and preprocessed one at a time and go through the model ``--frames-per-step``
+at a time (default 4 from a file, a folder or the scene: the model's GEMMs run on those frames
+at once while the cache takes them one by one, :func:`xsv_jax.stream_chunk`; 1 from a camera).
+Every output is written as it comes, into DIR (default ``./xsv_out``):
 
 * ``frames/``: the chunked store (``xsv_jax.io.store``): ``manifest.json`` and one
   ``chunk_NNNNNN.npz`` per ``--chunk-frames`` frames holding ``frame_index``, ``images``
@@ -47,6 +49,7 @@ cloud and summary are written from them, and the exit code is 130.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import pathlib
@@ -73,6 +76,7 @@ PROG = "xsv-stream"
 DEFAULT_SIZE_CHECKPOINT = 518
 DEFAULT_SIZE_DEMO = 112
 DEFAULT_SCENE_FRAMES = 8
+FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
 EXPORTS = ("ply", "glb", "colmap")
 OUTPUT_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -114,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frame-cap", action="store_true", help="without --max-frames, read every frame of a "
                    "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)")
     p.add_argument("--chunk-frames", type=int, default=16, help="frames per .npz chunk of the store (default 16)")
+    p.add_argument("--frames-per-step", type=int, metavar="N", help="frames the model takes per call "
+                   f"(xsv_jax.stream_chunk: its GEMMs on N frames at once, the cache still frame by frame; "
+                   f"default {FRAMES_PER_STEP} for a file, folder or the scene, 1 for --camera)")
     g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
     g.add_argument("--cache-policy", default="xstream", choices=policy_names())
     g.add_argument("--max-tokens", type=int, default=2048, help="token budget per cached attention")
@@ -230,14 +237,17 @@ def cameras(pose_enc: np.ndarray, image_hw) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(extr, np.float32), np.asarray(intr, np.float32)
 
 
-def timing_summary(latency_ms: np.ndarray) -> dict:
-    """First frame (with compile) and steady-state statistics of per-frame latencies."""
-    first = float(latency_ms[0])
-    rest = latency_ms[1:]
+def timing_summary(latency_ms: np.ndarray, frames_per_step: int = 1) -> dict:
+    """The first call's time (its frames' outputs come together, with the compile) and
+    steady-state statistics of the per-frame latencies after it (a call's time over its frames)."""
+    head = latency_ms[:frames_per_step]
+    first = float(np.sum(head))
+    rest = latency_ms[frames_per_step:]
     steady = float(np.median(rest)) if rest.size else float("nan")
     return {
+        "frames_per_step": int(frames_per_step),
         "first_frame_s": first / 1e3,
-        "compile_s_estimate": (first - steady) / 1e3 if rest.size else None,
+        "compile_s_estimate": (first - steady * head.size) / 1e3 if rest.size else None,
         "steady_ms_mean": float(rest.mean()) if rest.size else None,
         "steady_ms_median": steady if rest.size else None,
         "steady_ms_p99": float(np.percentile(rest, 99)) if rest.size else None,
@@ -249,16 +259,20 @@ def timing_summary(latency_ms: np.ndarray) -> dict:
 
 
 def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path, *, chunk_frames: int = 16,
-                    progress: bool = True, on_chunk=None, on_frame=None) -> dict:
-    """Streams ``source`` one ``stream_step`` at a time, writing each frame's outputs as it comes.
+                    frames_per_step: int = 1, progress: bool = True, on_chunk=None, on_frame=None) -> dict:
+    """Streams ``source`` ``frames_per_step`` frames a call, writing each frame's outputs as it comes.
 
-    Writes ``out_dir/frames`` (the store) and ``out_dir/trajectory.txt``; holds at most one
-    chunk of outputs. ``on_chunk(arrays)`` is called after each chunk is written, and
-    ``on_frame(row)`` after each frame with its outputs (the store's keys but the cameras,
-    without the frame axis). A KeyboardInterrupt stops the stream after writing what is done.
+    One frame a call is :func:`xsv_jax.stream_step`; more is :func:`xsv_jax.stream_chunk` (the
+    model's GEMMs on those frames at once, the caches taking them one by one; the last call
+    padded to the same size). Writes ``out_dir/frames`` (the store) and
+    ``out_dir/trajectory.txt``; holds at most one chunk of outputs. ``on_chunk(arrays)`` is
+    called after each chunk is written, and ``on_frame(row)`` after each frame with its outputs
+    (the store's keys but the cameras, without the frame axis). A KeyboardInterrupt stops the
+    stream after writing what is done.
 
-    Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last"}``.
-    The first latency includes the one-off jit compile.
+    Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last"}``:
+    each frame's latency is its call's time over the frames of the call; the first call's
+    include the one-off jit compile.
     """
     import jax
     from tqdm import tqdm
@@ -270,10 +284,13 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     if first is None:
         raise UsageError(f"no frames to stream from {source.path or source.kind}")
     h, w = first.image.shape[:2]
+    c = frames_per_step
     unbounded = cache.policy == "unbounded"
     if unbounded and source.length is None:
         raise UsageError("--cache-policy unbounded grows with every frame: give --max-frames")
-    state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=source.length if unbounded else None)
+    # an unbounded cache also holds the last call's padding frames (written, then dropped)
+    capacity = -(-source.length // c) * c if unbounded else None
+    state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=capacity)
     try:
         writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]})
         trajectory = open(out_dir / "trajectory.txt", "w")
@@ -294,34 +311,44 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     pending = []  # rows of the chunk being filled, before their cameras are decoded
     step = None
     try:
-        frame = first
-        while frame is not None:
+        group = [first]
+        while group:
+            group += list(itertools.islice(frames, c - len(group)))
             t0 = time.perf_counter()
+            images = np.stack([f.image for f in group])                                  # [n, H, W, 3]
             if step is None:               # compiled ahead of time: the program outlives JAX's caches
-                step = xsv_jax.compile_step(params, state, frame.image, config=config, cache=cache)
-            state, out = step(params, state, frame.image)
-            out = jax.block_until_ready(out)
-            latency.append(1e3 * (time.perf_counter() - t0))
-            if len(latency) == 1:          # the compiler's freed working memory and JAX's caches
+                compile_ = xsv_jax.compile_step if c == 1 else xsv_jax.compile_chunk
+                step = compile_(params, state, images[0] if c == 1 else _padded(images, c), config=config,
+                                cache=cache)
+            if c == 1:                     # outputs [B = 1, ...]: the batch axis stands for the frame axis
+                state, out = step(params, state, images[0])
+            else:
+                state, out = step(params, state, _padded(images, c), present=np.arange(c) < len(group))
+            out = jax.device_get(jax.block_until_ready(out))
+            latency += [1e3 * (time.perf_counter() - t0) / len(group)] * len(group)
+            if len(latency) == len(group):  # the compiler's freed working memory and JAX's caches
                 release_host_memory(clear_jax_caches=True)
-            out = jax.device_get(out)
-            last_len = int(out["cache_len"])
-            row = {k: np.asarray(out[k])[0] for k in OUTPUT_KEYS}
-            row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
-                       cache_len=np.int32(last_len), latency_ms=np.float32(latency[-1]),
-                       frame_valid=np.bool_(np.asarray(out.get("frame_valid", True)).reshape(-1)[0]))
-            row["depth_conf"] = row["depth_conf"].reshape(h, w)
-            row["world_points_conf"] = row["world_points_conf"].reshape(h, w)
-            pending.append(row)
-            if on_frame is not None:
-                on_frame(row)
-            if len(pending) >= chunk_frames:
-                write_chunk(_write_rows(writer, pending, (h, w)))
-                pending = []
-            bar.set_postfix_str(f"{latency[-1]:.0f} ms{' (compile)' if len(latency) == 1 else ''}, cache "
+            cache_len = np.asarray(out["cache_len"]).reshape(-1)
+            frame_valid = np.asarray(out["frame_valid"]).reshape(-1)
+            for i, frame in enumerate(group):
+                last_len = int(cache_len[i])
+                row = {k: np.asarray(out[k])[i] for k in OUTPUT_KEYS}
+                row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
+                           cache_len=np.int32(last_len), latency_ms=np.float32(latency[-1]),
+                           frame_valid=np.bool_(frame_valid[i]))
+                row["depth_conf"] = row["depth_conf"].reshape(h, w)
+                row["world_points_conf"] = row["world_points_conf"].reshape(h, w)
+                pending.append(row)
+                if on_frame is not None:
+                    on_frame(row)
+                if len(pending) >= chunk_frames:
+                    write_chunk(_write_rows(writer, pending, (h, w)))
+                    pending = []
+            first_call = len(latency) == len(group)
+            bar.set_postfix_str(f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
                                 f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
-            bar.update(1)
-            frame = next(frames, None)
+            bar.update(len(group))
+            group = list(itertools.islice(frames, 1))
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -331,6 +358,11 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         trajectory.close()
     return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
             "interrupted": interrupted, "cache_len_last": last_len}
+
+
+def _padded(images: np.ndarray, c: int) -> np.ndarray:
+    """``images [n, H, W, 3]`` with copies of the last one up to ``c`` frames."""
+    return np.concatenate([images, np.repeat(images[-1:], c - len(images), axis=0)])
 
 
 def _write_rows(writer: ChunkWriter, rows: list, image_hw) -> Optional[dict]:
@@ -467,6 +499,14 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
     return {"point_cloud": cloud, "files": files}
 
 
+def frames_per_step(args: argparse.Namespace, source: Source) -> int:
+    """``--frames-per-step``, else :data:`FRAMES_PER_STEP` for a recorded source and 1 for a camera
+    (a live frame is not held back to wait for the next ones)."""
+    if args.frames_per_step is not None:
+        return args.frames_per_step
+    return 1 if source.kind == "camera" else FRAMES_PER_STEP
+
+
 def check_settings(args: argparse.Namespace) -> tuple:
     """Checks the settings that need no input or model; returns the ``--export`` names."""
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
@@ -476,6 +516,8 @@ def check_settings(args: argparse.Namespace) -> tuple:
         raise UsageError(f"--voxel-size must be >= 0 (0: off), got {args.voxel_size}")
     if args.chunk_frames < 1:
         raise UsageError(f"--chunk-frames must be >= 1, got {args.chunk_frames}")
+    if args.frames_per_step is not None and args.frames_per_step < 1:
+        raise UsageError(f"--frames-per-step must be >= 1, got {args.frames_per_step}")
     check_view_args(args)
     try:
         check_distributed_args(args)
@@ -626,14 +668,16 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
     ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
 
+    per_step = frames_per_step(args, source)
     res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
-                          progress=not args.no_progress, on_frame=None if view is None else view_feeder(view))
+                          frames_per_step=per_step, progress=not args.no_progress,
+                          on_frame=None if view is None else view_feeder(view))
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
     if res["interrupted"]:
         print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
-    timings = timing_summary(latency)
-    print(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame; first frame "
-          f"{timings['first_frame_s']:.2f} s (includes the jit compile)"
+    timings = timing_summary(latency, per_step)
+    print(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
+          f"first {'frame' if per_step == 1 else 'step'} {timings['first_frame_s']:.2f} s (includes the jit compile)"
           + (f"; then {timings['steady_ms_mean']:.1f} ms per frame ({timings['steady_fps']:.1f} fps)"
              if timings["steady_ms_mean"] is not None else ""))
     print(xsv_jax.memory_summary(state))
