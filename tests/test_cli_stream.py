@@ -244,6 +244,15 @@ def test_errors(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "o").exists()
 
 
+def test_timing_summary_counts_the_first_call_whole():
+    # a call of 4 frames: 40 ms each (the compile), then 3 ms a frame
+    t = cli.timing_summary(np.array([40.0] * 4 + [3.0] * 8), frames_per_step=4)
+    assert t["first_frame_s"] == pytest.approx(0.16) and t["steady_ms_median"] == pytest.approx(3.0)
+    assert t["compile_s_estimate"] == pytest.approx(0.16 - 0.012) and t["frames_per_step"] == 4
+    one = cli.timing_summary(np.array([40.0, 3.0, 3.0]))
+    assert one["first_frame_s"] == pytest.approx(0.04) and one["compile_s_estimate"] == pytest.approx(0.037)
+
+
 def test_point_cloud_filter():
     pts = np.arange(30, dtype=np.float32).reshape(1, 2, 5, 3)
     pts[0, 0, 0, 0] = np.nan
