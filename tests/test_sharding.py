@@ -258,6 +258,19 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
 
 
 @on_mesh
+def test_stream_chunk_on_mesh_equals_one_device(params, video, baselines):
+    """All the frames in one stream_chunk call on both axes: the one-device scan's outputs."""
+    cache, mesh = CACHES["xstream"], xsv_jax.make_mesh(2, 2)
+    ref, ref_ids, _ = baselines("xstream")
+    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh)
+    state, out = xsv_jax.stream_chunk(params, state, video, config=CONFIG, cache=cache, mesh=mesh)
+    _assert_same(out, ref, RTOL["data2_model2"])
+    for got, want in zip(_kept_ids(state), ref_ids):
+        np.testing.assert_array_equal(got, want)
+    _assert_kv_split(state, mesh)
+
+
+@on_mesh
 def test_int4_on_a_model_axis_steps_as_one_device(params, video):
     """Each step from the same incoming INT4 cache: the float bound, the same kept ids, and
     caches within one quantization step per element (the INT4 note at the top)."""

@@ -392,8 +392,9 @@ def stream_chunk(params: dict, state: StreamState, frames, *, present=None, conf
       frames: ``[c, H, W, 3]`` (B = 1) or ``[B, c, H, W, 3]`` float RGB in [0, 1].
       present: bool ``[c]``, False for padding frames (e.g. to fill the last chunk of a video
         to the compiled size): they run but leave the state as they found it, come out with
-        ``frame_valid`` False, and their outputs are to be dropped. None: every frame is present. Under ``policy="unbounded"``
-        padding frames need room in the cache too (``max_frames`` counts them).
+        ``frame_valid`` False, and their outputs are to be dropped. None: every frame is
+        present. Under ``policy="unbounded"`` padding frames need room in the cache too
+        (``max_frames`` counts them).
 
     Returns:
       ``(state, out)``: the keys of :func:`stream_step`, each with a frame axis after the
