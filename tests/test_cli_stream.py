@@ -332,8 +332,10 @@ def test_frames_per_step_takes_frames_as_one_at_a_time(tmp_path):
 
 
 def test_unbounded_capacity_holds_the_last_calls_padding_frames(tmp_path):
-    """6 frames, 4 a call: the cache has room for 8, so the padding frames do not overwrite the
-    6th frame's keys (a 6-frame buffer would have them written over its last slots)."""
+    """6 frames, 4 a call: the cache has room for 8, so the last call's padding frames are
+    written past the 6 frames' keys, which equal those of one frame a call. (In a 6-frame
+    buffer they would be written over the 6th frame's slots; being copies of that frame, they
+    would store the same values there, so only the capacity tells the two apart.)"""
     import jax
     import xsv_jax
     from xsv_jax.cli import cache_config
