@@ -316,35 +316,27 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             group += list(itertools.islice(frames, c - len(group)))
             t0 = time.perf_counter()
             images = np.stack([f.image for f in group])                                  # [n, H, W, 3]
+            # stream_step's one frame (outputs [B = 1, ...]: the batch axis stands for the frame
+            # axis), or the call's c frames, padded
+            frames_in = images[0] if c == 1 else _padded(images, c)
             if step is None:               # compiled ahead of time: the program outlives JAX's caches
                 compile_ = xsv_jax.compile_step if c == 1 else xsv_jax.compile_chunk
-                step = compile_(params, state, images[0] if c == 1 else _padded(images, c), config=config,
-                                cache=cache)
-            if c == 1:                     # outputs [B = 1, ...]: the batch axis stands for the frame axis
-                state, out = step(params, state, images[0])
-            else:
-                state, out = step(params, state, _padded(images, c), present=np.arange(c) < len(group))
+                step = compile_(params, state, frames_in, config=config, cache=cache)
+            present = {} if c == 1 else {"present": np.arange(c) < len(group)}
+            state, out = step(params, state, frames_in, **present)
             out = jax.device_get(jax.block_until_ready(out))
             latency += [1e3 * (time.perf_counter() - t0) / len(group)] * len(group)
-            if len(latency) == len(group):  # the compiler's freed working memory and JAX's caches
+            first_call = len(latency) == len(group)
+            if first_call:                 # the compiler's freed working memory and JAX's caches
                 release_host_memory(clear_jax_caches=True)
-            cache_len = np.asarray(out["cache_len"]).reshape(-1)
-            frame_valid = np.asarray(out["frame_valid"]).reshape(-1)
-            for i, frame in enumerate(group):
-                last_len = int(cache_len[i])
-                row = {k: np.asarray(out[k])[i] for k in OUTPUT_KEYS}
-                row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
-                           cache_len=np.int32(last_len), latency_ms=np.float32(latency[-1]),
-                           frame_valid=np.bool_(frame_valid[i]))
-                row["depth_conf"] = row["depth_conf"].reshape(h, w)
-                row["world_points_conf"] = row["world_points_conf"].reshape(h, w)
+            for row in _rows(out, group, latency[-1]):
+                last_len = int(row["cache_len"])
                 pending.append(row)
                 if on_frame is not None:
                     on_frame(row)
                 if len(pending) >= chunk_frames:
                     write_chunk(_write_rows(writer, pending, (h, w)))
                     pending = []
-            first_call = len(latency) == len(group)
             bar.set_postfix_str(f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
                                 f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
             bar.update(len(group))
@@ -358,6 +350,23 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         trajectory.close()
     return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
             "interrupted": interrupted, "cache_len_last": last_len}
+
+
+def _rows(out: dict, group: list, latency_ms: float) -> list:
+    """The store's rows (without the cameras) of the frames ``group`` of one call, from its
+    outputs ``out`` (``{name: [n, ...]}``, or stream_step's ``[B = 1, ...]``)."""
+    cache_len = np.asarray(out["cache_len"]).reshape(-1)
+    frame_valid = np.asarray(out["frame_valid"]).reshape(-1)
+    rows = []
+    for i, frame in enumerate(group):
+        row = {k: np.asarray(out[k])[i] for k in OUTPUT_KEYS}
+        h, w = frame.image.shape[:2]
+        row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
+                   cache_len=np.int32(cache_len[i]), latency_ms=np.float32(latency_ms),
+                   frame_valid=np.bool_(frame_valid[i]),
+                   depth_conf=row["depth_conf"].reshape(h, w), world_points_conf=row["world_points_conf"].reshape(h, w))
+        rows.append(row)
+    return rows
 
 
 def _padded(images: np.ndarray, c: int) -> np.ndarray:
