@@ -1,4 +1,5 @@
-"""Helpers shared by the side-by-side driver and both runners (standard library only).
+"""Helpers shared by the benchmark scripts: the side-by-side driver, both runners and the
+``xsv-stream`` benchmarks (standard library only).
 
 The reference runner runs in a torch environment without xsv_jax or JAX, so nothing here may
 import either.
@@ -10,6 +11,7 @@ import os
 import pathlib
 import resource
 import statistics
+import subprocess
 import sys
 from typing import Optional, Sequence
 
@@ -110,3 +112,25 @@ def relative_error(a, b) -> float:
 
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+#: Runs ``xsv-stream`` in-process and prints its exit code and peak RSS as the last line.
+_CLI_CHILD = """
+import json, resource, sys
+from xsv_jax.cli.stream import main
+rc = main(sys.argv[1:])
+print("RESULT " + json.dumps({"rc": rc, "peak_rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def run_xsv_stream(argv: Sequence[str]) -> int:
+    """``xsv-stream argv`` in a fresh process; its peak RSS in bytes (RuntimeError, with its
+    stderr, when it fails)."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", _CLI_CHILD, *argv], capture_output=True, text=True, check=False)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+    result = None if line is None else json.loads(line[len("RESULT "):])
+    if result is None or result["rc"] != 0:
+        raise RuntimeError(f"xsv-stream {' '.join(argv)} failed:\n{proc.stderr[-2000:]}")
+    return result["peak_rss_kib"] * 1024

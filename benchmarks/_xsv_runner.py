@@ -135,8 +135,16 @@ def time_scan(params, config, cache, video, chunk: int) -> tuple[float, dict]:
     t0 = time.perf_counter()
     out, _ = jax.block_until_ready(compiled(params, v, None))
     seconds = (time.perf_counter() - t0) / video.shape[0]
-    return seconds, {"pose_enc": out["pose_enc"][0], "depth": out["depth"][0, ..., 0],
-                     "world_points": out["world_points"][0]}
+    return seconds, saved_outputs(out)
+
+
+def saved_outputs(out: dict) -> dict:
+    """The outputs ``--outputs`` saves (``_common.OUTPUTS``) of the first stream of a batch,
+    ``depth`` without its channel axis (as the reference runner saves them)."""
+    import numpy as np
+
+    return {"pose_enc": np.asarray(out["pose_enc"][0]), "depth": np.asarray(out["depth"][0, ..., 0]),
+            "world_points": np.asarray(out["world_points"][0])}
 
 
 def _load(args):
@@ -195,9 +203,8 @@ def run(args) -> dict:
         latency.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         if args.outputs:                                   # after the clock: a copy to the host
-            saved["pose_enc"].append(np.asarray(out["pose_enc"][0]))
-            saved["depth"].append(np.asarray(out["depth"][0, ..., 0]))
-            saved["world_points"].append(np.asarray(out["world_points"][0]))
+            for k, v in saved_outputs(out).items():
+                saved[k].append(v)
     stream_peak = _common.hwm_rss_bytes()
     if args.outputs:
         _common.save_outputs(args.outputs, saved)
@@ -218,7 +225,7 @@ def run(args) -> dict:
         scan, scan_out = time_scan(params, config, cache, video, args.scan_chunk)
         scan_peak = _common.hwm_rss_bytes()
         if args.outputs:
-            _common.save_outputs(args.outputs, {k: list(np.asarray(v)) for k, v in scan_out.items()}, prefix="scan_")
+            _common.save_outputs(args.outputs, {k: list(v) for k, v in scan_out.items()}, prefix="scan_")
     note = "each piece jitted alone, at the final state; median of 3 calls"
     if errors:
         note += "; failed: " + "; ".join(errors)

@@ -15,30 +15,22 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import os
 import statistics
-import subprocess
 import sys
 import tempfile
 
-CHILD = """
-import json, resource, sys
-from xsv_jax.cli.stream import main
-rc = main(sys.argv[1:])
-print("RESULT " + json.dumps({"rc": rc, "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
-"""
-
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
 
 def run_once(per_step: int, args, out: pathlib.Path, config: str | None) -> dict:
     """One ``xsv-stream`` run in a fresh process; its timings and peak RSS."""
     argv = ["--max-frames", str(args.frames), "--size", str(args.size), "--out", str(out), "--no-progress",
             "--frames-per-step", str(per_step), "--export", "ply", *(["--config", config] if config else []),
             *args.extra]
-    proc = subprocess.run([sys.executable, "-c", CHILD, *argv], capture_output=True, text=True, check=False)
-    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
-    if line is None or json.loads(line[len("RESULT "):])["rc"] != 0:
-        raise RuntimeError(f"xsv-stream --frames-per-step {per_step} failed:\n{proc.stderr[-2000:]}")
+    peak = _common.run_xsv_stream(argv)
     timings = json.loads((out / "summary.json").read_text())["timings"]
-    return {"frames_per_step": per_step, "peak_rss_gib": json.loads(line[len("RESULT "):])["peak_rss_gib"],
+    return {"frames_per_step": per_step, "peak_rss_gib": peak / 2**30,
             "steady_s_per_frame": timings["steady_ms_mean"] / 1e3, "first_call_s": timings["first_frame_s"]}
 
 

@@ -11,26 +11,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
+import os
 import sys
 import tempfile
 
-CHILD = """
-import json, resource, sys
-from xsv_jax.cli.stream import main
-rc = main(sys.argv[1:])
-print("RESULT " + json.dumps({"rc": rc, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
-"""
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402
 
 
 def peak_rss(frames: int, size: int, out: str, extra: list) -> dict:
     """Runs ``xsv-stream --max-frames frames`` in a fresh process; returns its rc and peak RSS."""
     argv = ["--max-frames", str(frames), "--size", str(size), "--out", out, "--no-progress", *extra]
-    proc = subprocess.run([sys.executable, "-c", CHILD, *argv], capture_output=True, text=True, check=False)
-    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
-    if line is None:
-        raise RuntimeError(f"xsv-stream failed:\n{proc.stderr[-2000:]}")
-    result = json.loads(line[len("RESULT "):])
+    result = {"rc": 0, "peak_rss_mib": _common.run_xsv_stream(argv) / 2**20}
     summary = json.load(open(f"{out}/summary.json"))
     result.update(frames=summary["frames"], steady_ms_mean=summary["timings"]["steady_ms_mean"],
                   points=summary["point_cloud"]["points"])

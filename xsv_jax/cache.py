@@ -36,10 +36,10 @@ the gather reads each kept slot from its part. The kept slots and stored values 
 bits as through the work buffer (``tests/test_attention.py``); the attention output differs
 only in summation order.
 
-A chunk of frames (:class:`FrameChunk`, used by ``stream_scan``) goes through the same step
-once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see all its frames at
-once, the cache sees them one by one; a frame the stream does not keep attends but leaves the
-cache as it was (:meth:`LayerCache.keep_if`).
+A chunk of frames (:class:`FrameChunk`, used by ``stream_scan`` and ``stream_chunk``) goes
+through the same step once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see
+all its frames at once, the cache sees them one by one; a frame the stream does not keep
+attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
 
 Capacities (all static, so ``lax.scan`` over frames compiles once; each policy's
 ``capacity`` in :mod:`xsv_jax.policies`):

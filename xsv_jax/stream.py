@@ -408,11 +408,24 @@ def stream_chunk(params: dict, state: StreamState, frames, *, present=None, conf
     return state, _chunk_outputs(out, batched)
 
 
+#: Outputs with one value per frame for the whole batch (no batch axis).
+PER_FRAME_KEYS = ("cache_len", "frame_valid")
+
+
+def _batch_first(out: dict) -> dict:
+    """``{name: [frames, B, ...]}`` -> ``[B, frames, ...]`` (the per-frame keys as they are)."""
+    return {k: (v if k in PER_FRAME_KEYS else jnp.moveaxis(v, 0, 1)) for k, v in out.items()}
+
+
+def _unbatched(out: dict) -> dict:
+    """Outputs of a B = 1 input given without its batch axis, without it."""
+    return {k: (v if k in PER_FRAME_KEYS else v[0]) for k, v in out.items()}
+
+
 def _chunk_outputs(out: dict, batched: bool) -> dict:
     """The chunk's ``{name: [c, B, ...]}`` as :func:`stream_chunk` returns them."""
-    per_frame = ("cache_len", "frame_valid")
-    out = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in out.items()}
-    return out if batched else {k: (v if k in per_frame else v[0]) for k, v in out.items()}
+    out = _batch_first(out)
+    return out if batched else _unbatched(out)
 
 
 def _prepare_frames(state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig]):
@@ -590,9 +603,7 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
         return sharding.constrain_state(st), out                                  # [c, ...] per output
 
     state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))
-    outs = {k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()}
-    per_frame = ("cache_len", "frame_valid")
-    outs = {k: (v if k in per_frame else jnp.moveaxis(v, 0, 1)) for k, v in outs.items()}
+    outs = _batch_first({k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()})
     return (outs, state) if return_state else (outs, None)
 
 
@@ -656,7 +667,7 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
                                sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite,
                                chunk)
     if not batched:
-        out = {k: (v if k in ("cache_len", "frame_valid") else v[0]) for k, v in out.items()}
+        out = _unbatched(out)
     return (out, state) if return_state else out
 
 

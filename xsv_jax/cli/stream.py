@@ -508,7 +508,7 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
     return {"point_cloud": cloud, "files": files}
 
 
-def frames_per_step(args: argparse.Namespace, source: Source) -> int:
+def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
     """``--frames-per-step``, else :data:`FRAMES_PER_STEP` for a recorded source and 1 for a camera
     (a live frame is not held back to wait for the next ones)."""
     if args.frames_per_step is not None:
@@ -677,7 +677,7 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
     ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
 
-    per_step = frames_per_step(args, source)
+    per_step = resolve_frames_per_step(args, source)
     res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
                           frames_per_step=per_step, progress=not args.no_progress,
                           on_frame=None if view is None else view_feeder(view))
