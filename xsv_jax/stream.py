@@ -432,8 +432,8 @@ def _prepare_frames(state: StreamState, frames, present, config: ModelConfig, ca
     """``(frames [B, c, H, W, 3], present bool [c], batched)`` after the checks of a chunk."""
     info = image_utils.validate_video(frames, patch_size=config.patch_size, name="frames")
     frames = jnp.asarray(frames).reshape(info.shape)
-    _check_frame(state, frames[:, 0], cache)                       # [B, H, W, 3] of the first frame
-    c = info.shape[1]
+    b, c, h, w, _ = info.shape
+    _check_frame(state, jax.ShapeDtypeStruct((b, h, w, 3), frames.dtype), cache)     # shapes only: no slice
     if present is None:
         present = np.ones((c,), bool)
     if not hasattr(present, "shape") or tuple(present.shape) != (c,) or present.dtype != np.bool_:
