@@ -222,6 +222,37 @@ def test_stride2_conv_size_and_padding(h):
     np.testing.assert_allclose(y[0], ref, rtol=1e-5, atol=1e-5)
 
 
+def _primitives(fn, *args) -> set:
+    return {eqn.primitive.name for eqn in jax.make_jaxpr(fn)(*args).jaxpr.eqns}
+
+
+DEEP = dpt.PATCH_GEMM_MIN_CHANNELS
+
+
+@pytest.mark.parametrize("k, stride, hw, channels, formulation", [
+    (1, 1, (9, 11), 16, "dot_general"),             # a 1 x 1 conv: a product over the channels
+    (3, 1, (8, 8), DEEP, "dot_general"),            # 64 output pixels, deep: one GEMM over the patches
+    (3, 2, (9, 14), DEEP, "dot_general"),           # stride 2: 5 x 7 out
+    (3, 1, (8, 8), DEEP - 1, "conv_general_dilated"),  # too few channels: the convolution
+    (3, 1, (9, 8), DEEP, "conv_general_dilated"),   # 72 output pixels: the convolution
+])
+def test_conv2d_formulation_by_map_size_gives_the_convolution(k, stride, hw, channels, formulation):
+    """conv2d computes lax's convolution (PyTorch's padding k // 2) in the formulation picked by
+    the output map's size and depth, to float32 rounding (the products sum in another order)."""
+    rng = np.random.default_rng(k * 10 + stride)
+    x = jnp.asarray(rng.normal(size=(2, *hw, channels)).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(k, k, channels, 8)).astype(np.float32))
+    p = k // 2
+    ref = jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((p, p), (p, p)),
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    fn = lambda x, w: dpt.conv2d(x, w, stride)
+    used = _primitives(fn, x, kernel)
+    assert formulation in used and ({"dot_general", "conv_general_dilated"} - {formulation}).isdisjoint(used)
+    y = jax.jit(fn)(x, kernel)
+    assert y.shape == ref.shape
+    assert rel_err(y, ref) < TOL
+
+
 def test_uv_position_embedding():
     h, w, c, aspect = 3, 5, 8, 84 / 56
     pe = dpt.uv_position_embedding(h, w, c, aspect)

@@ -263,11 +263,63 @@ def select_layers(tokens: TokenLayers, layer_idx: Sequence[int]) -> list[Array]:
 
 
 def _conv(features: int, k: int, name: str, *, stride: int = 1, use_bias: bool = True,
-          dtype=None, precision=None) -> nn.Conv:
+          dtype=None, precision=None) -> "Conv2d":
     """k x k conv with PyTorch's explicit symmetric padding k // 2."""
+    return Conv2d(features, k, stride=stride, use_bias=use_bias, dtype=dtype, precision=precision, name=name)
+
+
+#: A k x k conv runs as one GEMM over its patches when its output map has at most
+#: ``SMALL_MAP_PIXELS`` pixels and its input at least ``PATCH_GEMM_MIN_CHANNELS`` channels (see
+#: :func:`conv2d`).
+SMALL_MAP_PIXELS = 64
+PATCH_GEMM_MIN_CHANNELS = 512
+
+
+def conv2d(x: Array, kernel: Array, stride: int = 1, precision: Any = None) -> Array:
+    """``[N, H, W, C_in]`` conv ``[k, k, C_in, C_out]`` (odd k, padding k // 2) -> ``[N, H', W', C_out]``.
+
+    The same sums in the formulation XLA:CPU runs fastest (to float32 rounding: the products
+    sum in another order): a 1 x 1 conv is a matrix product over the channels; a k x k conv of
+    a small, deep map (at most :data:`SMALL_MAP_PIXELS` output pixels, at least
+    :data:`PATCH_GEMM_MIN_CHANNELS` input channels: the DPT heads' 8 x 8 and 4 x 4 maps of
+    1 024 channels at 112 x 112) is one GEMM over its k * k patches, 1.3-3x faster there than
+    the direct convolution on a 2-core CPU; the rest use the convolution.
+    """
+    k, _, c_in, c_out = kernel.shape
     p = k // 2
-    return nn.Conv(features, (k, k), strides=(stride, stride), padding=((p, p), (p, p)),
-                   use_bias=use_bias, dtype=dtype, precision=precision, name=name)
+    n, h, w, _ = x.shape
+    dims = (((3,), (0,)), ((), ()))
+    if k == 1 and stride == 1:
+        return jax.lax.dot_general(x, kernel[0, 0], dims, precision=precision)
+    ho, wo = (h + 2 * p - k) // stride + 1, (w + 2 * p - k) // stride + 1
+    if ho * wo <= SMALL_MAP_PIXELS and c_in >= PATCH_GEMM_MIN_CHANNELS:
+        xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+        patches = jnp.concatenate([xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride]
+                                   for i in range(k) for j in range(k)], axis=-1)      # [N, H', W', k k C_in]
+        return jax.lax.dot_general(patches, kernel.reshape(k * k * c_in, c_out), dims, precision=precision)
+    return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((p, p), (p, p)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=precision)
+
+
+class Conv2d(nn.Module):
+    """k x k conv (odd k), PyTorch's symmetric padding k // 2: ``[N, H, W, C] -> [N, H', W', F]``
+    (params ``kernel [k, k, C, F]``, ``bias [F]``, as ``flax.linen.Conv``), by :func:`conv2d`."""
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    use_bias: bool = True
+    dtype: Any = None
+    precision: Any = None
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias else None
+        dtype = self.dtype or jnp.result_type(x, kernel)
+        y = conv2d(x.astype(dtype), kernel.astype(dtype), self.stride, precision=self.precision)
+        return y if bias is None else y + bias.astype(dtype)
 
 
 class ConvTransposeStride(nn.Module):
