@@ -287,8 +287,8 @@ def conv2d(x: Array, kernel: Array, stride: int = 1, precision: Any = None) -> A
     """
     k, _, c_in, c_out = kernel.shape
     p = k // 2
-    n, h, w, _ = x.shape
-    dims = (((3,), (0,)), ((), ()))
+    _, h, w, _ = x.shape
+    dims = (((3,), (0,)), ((), ()))     # the channels of x with the kernel's input axis
     if k == 1 and stride == 1:
         return jax.lax.dot_general(x, kernel[0, 0], dims, precision=precision)
     ho, wo = (h + 2 * p - k) // stride + 1, (w + 2 * p - k) // stride + 1
