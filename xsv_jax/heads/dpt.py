@@ -314,12 +314,19 @@ class Conv2d(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        k = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias else None
-        dtype = self.dtype or jnp.result_type(x, kernel)
-        y = conv2d(x.astype(dtype), kernel.astype(dtype), self.stride, precision=self.precision)
-        return y if bias is None else y + bias.astype(dtype)
+        x, kernel, bias = _kernel_and_bias(self, x, self.kernel_size, self.use_bias)
+        y = conv2d(x, kernel, self.stride, precision=self.precision)
+        return y if bias is None else y + bias
+
+
+def _kernel_and_bias(module: nn.Module, x: Array, k: int, use_bias: bool = True):
+    """A conv module's ``kernel [k, k, C, F]`` (lecun normal) and ``bias [F]`` (zeros; None
+    without one), created in ``module`` (``features``, ``dtype`` fields), and ``x``: all three
+    in the computation dtype (``module.dtype``, else that of ``x`` and the kernel)."""
+    kernel = module.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], module.features))
+    bias = module.param("bias", nn.initializers.zeros, (module.features,)) if use_bias else None
+    dtype = module.dtype or jnp.result_type(x, kernel)
+    return x.astype(dtype), kernel.astype(dtype), None if bias is None else bias.astype(dtype)
 
 
 class ConvTransposeStride(nn.Module):
@@ -332,12 +339,8 @@ class ConvTransposeStride(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        s = self.stride
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (s, s, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        dtype = self.dtype or jnp.result_type(x, kernel)
-        return conv_transpose_stride(x.astype(dtype), kernel.astype(dtype), bias.astype(dtype),
-                                     precision=self.precision)
+        x, kernel, bias = _kernel_and_bias(self, x, self.stride)
+        return conv_transpose_stride(x, kernel, bias, precision=self.precision)
 
 
 class ResidualConvUnit(nn.Module):
