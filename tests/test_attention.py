@@ -1,6 +1,7 @@
 """Attention over a cache's valid prefix (``layers.prefix_attention``): what the cached blocks run."""
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,8 +24,8 @@ def _reference(q, k, v, valid_len):
     return layers.dot_product_attention(q, k[:, :, :valid_len], v[:, :, :valid_len])
 
 
-@pytest.mark.parametrize("block", [32, 48, 256])       # several blocks (the last one overlapping), one block
-@pytest.mark.parametrize("valid_len", [1, 31, 32, 33, 150, 200])
+@pytest.mark.parametrize("block", [32, 48, 256])       # spans and blocks (the last one overlapping), one block
+@pytest.mark.parametrize("valid_len", [1, 31, 32, 33, 128, 150, 160, 200])   # 128, 160: no keys after whole blocks
 def test_prefix_attention_equals_attention_over_the_valid_keys(block, valid_len):
     q, k, v = _inputs()
     # garbage past the valid length, NaN included, must not reach the output
@@ -33,6 +34,31 @@ def test_prefix_attention_equals_attention_over_the_valid_keys(block, valid_len)
     out = jax.jit(layers.prefix_attention, static_argnames="block")(q, k, v, jnp.int32(valid_len), block=block)
     ref = _reference(q, k, v, valid_len)
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-6, atol=2e-6)
+
+
+def _key_lengths_of_products(jaxpr) -> set:
+    """Key lengths of the score products ``q kᵀ`` (dot_general over ``[B, h, N, D] x [B, h, L, D]``)
+    anywhere in ``jaxpr``, loop bodies included."""
+    found = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general" and eqn.invars[1].aval.shape[-1] == D:
+            found.add(eqn.invars[1].aval.shape[2])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            found |= _key_lengths_of_products(sub)
+    return found
+
+
+def test_prefix_attention_takes_a_long_prefix_a_span_at_a_time():
+    """Whole spans of ``span_blocks * block`` valid keys go in one product each (fewer, larger
+    products than block by block); the rest block by block."""
+    q, k, v = _inputs(3)
+    f = lambda span_blocks: jax.make_jaxpr(lambda q, k, v, t: layers.prefix_attention(
+        q, k, v, t, block=32, span_blocks=span_blocks))(q, k, v, jnp.int32(150)).jaxpr
+    assert _key_lengths_of_products(f(4)) == {32, 128}
+    assert _key_lengths_of_products(f(1)) == {32}
+    out = jax.jit(lambda q, k, v, t: layers.prefix_attention(q, k, v, t, block=32, span_blocks=4))(
+        q, k, v, jnp.int32(150))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(_reference(q, k, v, 150)), rtol=2e-6, atol=2e-6)
 
 
 def test_prefix_attention_compiles_once_for_every_valid_length(monkeypatch):

@@ -28,6 +28,8 @@ Array = jax.Array
 
 #: Keys per block of :func:`prefix_attention` (its cost is rounded up to whole blocks).
 ATTENTION_BLOCK = 256
+#: Blocks per span of :func:`prefix_attention` (a long valid prefix is attended a span at a time).
+ATTENTION_SPAN_BLOCKS = 4
 
 
 def _transposed_init(init):
@@ -159,12 +161,16 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_valid: Optional[Arra
 
 
 def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK,
-                     current: Optional[tuple[Array, Array]] = None) -> Array:
+                     current: Optional[tuple[Array, Array]] = None, span_blocks: int = ATTENTION_SPAN_BLOCKS
+                     ) -> Array:
     """softmax(q kᵀ / sqrt(D)) v over the keys ``[0, valid_len)`` only, visiting whole blocks.
 
-    One ``fori_loop`` over ``ceil(valid_len / block)`` key blocks with an online softmax, so the
-    cost follows the valid length while every shape stays static (one compilation). A buffer
-    of up to two blocks is attended in one masked pass.
+    An online softmax over the valid prefix, so the cost follows the valid length while every
+    shape stays static (one compilation): ``fori_loop`` s with dynamic trip counts take the
+    prefix in whole spans of ``span_blocks * block`` keys (one product each, unmasked: on a
+    2-core CPU the score product over 1 024 keys runs about twice as fast per key as over 256),
+    then in whole blocks, and one masked block holds the last valid keys; the cost is the valid
+    length rounded up to ``block``. A buffer of up to two blocks is attended in one masked pass.
 
     Args:
       q: ``[B, heads, N, D]``; k, v: ``[B, heads, L, D]``.
@@ -173,6 +179,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
       current: optional ``(k_cur, v_cur)`` ``[B, heads, M, D]``, keys that are all valid and are
         attended together with the prefix (the current call's own keys, kept out of the buffer:
         the result is attention over ``concat(k[:valid_len], k_cur)``).
+      span_blocks: blocks per span.
     Returns ``[B, heads, N, D]``.
     """
     length = k.shape[2]
@@ -196,34 +203,43 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
         num = jnp.einsum("bhnl,bhld->bhnd", p_past, v) + jnp.einsum("bhnl,bhld->bhnd", p_cur, v_cur)
         return (num / denom[..., None]).astype(q.dtype)
     b, h, n, d = q.shape
+    q_scaled = q * jnp.asarray(scale, q.dtype)
 
-    def update(carry, kb, vb, keep):
+    def update(carry, kb, vb, keep=None):
         m, l, acc = carry
-        vb = jnp.where(keep[:, None], vb, zero)
-        s = jnp.einsum("bhnd,bhld->bhnl", q, kb).astype(acc_dtype) * scale
-        s = jnp.where(keep, s, -jnp.inf)
-        m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: every update sees a valid key
+        s = jnp.einsum("bhnd,bhld->bhnl", q_scaled, kb).astype(acc_dtype)
+        if keep is not None:
+            vb = jnp.where(keep[:, None], vb, zero)
+            s = jnp.where(keep, s, -jnp.inf)
+        m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: a valid key came first
         p = jnp.exp(s - m_new[..., None])
         corr = jnp.exp(m - m_new)
         l = l * corr + jnp.sum(p, axis=-1)
         acc = acc * corr[..., None] + jnp.einsum("bhnl,bhld->bhnd", p.astype(v.dtype), vb).astype(acc_dtype)
         return m_new, l, acc
 
-    def body(i, carry):
-        first = i * block
-        start = jnp.minimum(first, length - block)    # the last block overlaps the previous one
-        kb = jax.lax.dynamic_slice_in_dim(k, start, block, axis=2)
-        vb = jax.lax.dynamic_slice_in_dim(v, start, block, axis=2)
-        pos = start + jnp.arange(block, dtype=jnp.int32)
-        return update(carry, kb, vb, (pos >= first) & (pos < valid_len))   # each key counted once
+    def whole(carry, first, count, size):
+        """``count`` unmasked blocks of ``size`` valid keys from slot ``first``."""
+        def body(i, carry):
+            at = first + i * size
+            return update(carry, jax.lax.dynamic_slice_in_dim(k, at, size, axis=2),
+                          jax.lax.dynamic_slice_in_dim(v, at, size, axis=2))
+        return jax.lax.fori_loop(0, count, body, carry)
 
-    init = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
-            jnp.zeros((b, h, n, d), acc_dtype))
-    blocks = (valid_len + block - 1) // block
-    carry = jax.lax.fori_loop(0, blocks, body, init)
-    if current is not None:
-        k_cur, v_cur = current
-        carry = update(carry, k_cur, v_cur, jnp.ones((k_cur.shape[2],), bool))
+    carry = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
+             jnp.zeros((b, h, n, d), acc_dtype))
+    if current is not None:                 # first, so every later update has seen a valid key
+        carry = update(carry, *current)
+    span = span_blocks * block
+    spans = valid_len // span if span <= length else jnp.zeros((), jnp.int32)
+    carry = whole(carry, 0, spans, span)
+    blocks = (valid_len - spans * span) // block
+    carry = whole(carry, spans * span, blocks, block)
+    first = spans * span + blocks * block             # the rest: fewer than `block` keys
+    start = jnp.minimum(first, length - block)        # overlapping the keys before when at the end
+    pos = start + jnp.arange(block, dtype=jnp.int32)
+    carry = update(carry, jax.lax.dynamic_slice_in_dim(k, start, block, axis=2),
+                   jax.lax.dynamic_slice_in_dim(v, start, block, axis=2), (pos >= first) & (pos < valid_len))
     _, l, acc = carry
     return (acc / l[..., None]).astype(q.dtype)
 
