@@ -57,14 +57,14 @@ def component_fns(params, config, cache, state, frame):
 
     from xsv_jax.aggregator import aggregator_block, embed_frames, frame_positions, layers_needed
     from xsv_jax.heads.camera import camera_stream
-    from xsv_jax.layers import apply_block, layer_names
+    from xsv_jax.layers import apply_block, layer_names, rope_tables
     from xsv_jax.model import dense_heads
 
     b, h, w, _ = frame.shape
     agg = config.aggregator
     n = config.tokens_per_frame((h, w))
     block = aggregator_block(agg)
-    pos = jnp.asarray(frame_positions(config, (h, w)))
+    pos = rope_tables(frame_positions(config, (h, w)), agg.embed_dim // agg.num_heads, agg.rope_freq)
     kv = state.global_kv
 
     embed = jax.jit(lambda p, x: embed_frames(p, x[:, None], config, first_frame=False))

@@ -194,6 +194,43 @@ def _subjaxprs(eqn):
                 yield item
 
 
+def _count_primitive(jaxpr, name: str) -> int:
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for sub in _subjaxprs(eqn):
+            n += _count_primitive(sub, name)
+    return n
+
+
+def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
+    """One cosine table for the frame blocks and one for the global blocks (not one per block,
+    head and layer); the same bits as each block computing its own."""
+    import xsv_jax.aggregator as aggregator
+
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    state = xsv_jax.init_state(config, cache, image_hw=HW)
+    frame = video[:1]
+
+    def step(p, s, f):
+        return stream_mod._step(p, s, f, config, True)
+
+    assert _count_primitive(jax.make_jaxpr(step)(params, state, frame).jaxpr, "cos") == 2
+    _, ours = jax.jit(step)(params, state, frame)
+    monkeypatch.setattr(aggregator, "rope_tables", lambda pos, head_dim, base: jnp.asarray(pos))
+    jax.clear_caches()                           # inner jitted functions were traced with the tables
+    try:
+        per_block = jax.make_jaxpr(step)(params, state, frame).jaxpr
+        _, theirs = jax.jit(step)(params, state, frame)
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert _count_primitive(per_block, "cos") == 2 * 2 * config.aggregator.depth     # q and k of every block
+    for name in ("pose_enc", "depth", "world_points"):
+        np.testing.assert_array_equal(np.asarray(ours[name]), np.asarray(theirs[name]))
+
+
 def test_bounded_memory_20_vs_200_frames(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)

@@ -18,7 +18,7 @@ import numpy as np
 from xsv_jax.config import AggregatorConfig, DPTHeadConfig, ModelConfig
 from xsv_jax.dino import dino_forward, init_dino
 from xsv_jax.cache import KVCache
-from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions
+from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions, rope_tables
 
 Array = jax.Array
 
@@ -140,17 +140,21 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
     agg = cfg.aggregator
     block = aggregator_block(agg)
     b, s, n, c = tokens.shape
-    pos = jnp.asarray(frame_positions(cfg, image_hw))                            # [N, 2]
-    pos_global = jnp.tile(pos, (s, 1))                                           # [S*N, 2]
+    pos = frame_positions(cfg, image_hw)                                         # [N, 2]
+    rope_frame = rope_global = None
+    if agg.rope_freq is not None:                                                # once for all blocks
+        head_dim = agg.embed_dim // agg.num_heads
+        rope_frame = rope_tables(pos, head_dim, agg.rope_freq)
+        rope_global = rope_tables(np.tile(pos, (s, 1)), head_dim, agg.rope_freq)  # [S*N] positions
     keep = set(keep)
     inter, new_kv = {}, []
     x = tokens
     frame_names, global_names = layer_names("frame_blocks", agg.depth), layer_names("global_blocks", agg.depth)
     for i in range(agg.depth):
-        f, _ = apply_block(block, params[frame_names[i]], x.reshape(b * s, n, c), pos, remat=remat)
+        f, _ = apply_block(block, params[frame_names[i]], x.reshape(b * s, n, c), rope_frame, remat=remat)
         f = f.reshape(b, s, n, c)
         layer_kv = None if global_kv is None else global_kv[i]
-        g, layer_kv = apply_block(block, params[global_names[i]], f.reshape(b, s * n, c), pos_global,
+        g, layer_kv = apply_block(block, params[global_names[i]], f.reshape(b, s * n, c), rope_global,
                                   global_mask, layer_kv, cache_ids, remat=remat)
         new_kv.append(layer_kv)
         x = g.reshape(b, s, n, c)

@@ -15,7 +15,7 @@ layout) and applied by a Python loop: on CPU, slicing one layer out of stacked w
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import flax.linen as nn
 import jax
@@ -107,7 +107,32 @@ class Mlp(nn.Module):
 
 
 # ------------------------------------------------------------------------------------- RoPE
-def rope_2d(x: Array, pos: Array, base: float) -> Array:
+class RopeTables(NamedTuple):
+    """The cosines and sines of :func:`rope_2d` for one set of positions, per half of the head
+    dim (y, then x): ``cos``, ``sin`` ``[2, B, 1, N, D/2]`` float32."""
+
+    cos: Array
+    sin: Array
+
+
+def rope_tables(pos: Array, head_dim: int, base: float) -> RopeTables:
+    """:class:`RopeTables` of ``pos`` (``[B, N, 2]`` or ``[N, 2]`` integer (y, x)).
+
+    A stack of blocks computes them once and hands them to every block: computed inside each
+    block, XLA:CPU fuses the cosines into the q / k fusions and evaluates them once per head
+    and layer (about 30 ms a frame at the released size).
+    """
+    d = head_dim // 2
+    inv_freq = 1.0 / (base ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))
+    pos = jnp.asarray(pos, jnp.float32)
+    if pos.ndim == 2:
+        pos = pos[None]
+    angles = pos[..., None] * jnp.asarray(inv_freq, jnp.float32)                 # [B, N, 2, d/2]
+    angles = jnp.moveaxis(jnp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]   # [2, B, 1, N, d]
+    return RopeTables(jnp.cos(angles), jnp.sin(angles))
+
+
+def rope_2d(x: Array, pos: Array | RopeTables, base: float) -> Array:
     """2D rotary embedding of the reference (``RotaryPositionEmbedding2D``).
 
     The first half of the head dim rotates with the row (y) coordinate, the second half with
@@ -115,18 +140,14 @@ def rope_2d(x: Array, pos: Array, base: float) -> Array:
 
     Args:
       x: ``[B, heads, N, D]``; D divisible by 4.
-      pos: ``[B, N, 2]`` or ``[N, 2]`` integer (y, x) positions.
+      pos: ``[B, N, 2]`` or ``[N, 2]`` integer (y, x) positions, or their :func:`rope_tables`
+        (computed with the same ``base``).
     """
     d = x.shape[-1] // 2
-    inv_freq = 1.0 / (base ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))
-    pos = jnp.asarray(pos, jnp.float32)
-    if pos.ndim == 2:
-        pos = pos[None]
+    tables = pos if isinstance(pos, RopeTables) else rope_tables(pos, x.shape[-1], base)
     out = []
     for axis, chunk in enumerate((x[..., :d], x[..., d:])):
-        angles = pos[..., axis, None] * jnp.asarray(inv_freq, jnp.float32)      # [B, N, d/2]
-        angles = jnp.concatenate([angles, angles], axis=-1)[:, None]            # [B, 1, N, d]
-        cos, sin = jnp.cos(angles).astype(x.dtype), jnp.sin(angles).astype(x.dtype)
+        cos, sin = tables.cos[axis].astype(x.dtype), tables.sin[axis].astype(x.dtype)
         half = chunk.shape[-1] // 2
         rotated = jnp.concatenate([-chunk[..., half:], chunk[..., :half]], axis=-1)
         out.append(chunk * cos + rotated * sin)
