@@ -277,11 +277,12 @@ class Attention(nn.Module):
     ln_eps: float = 1e-5
 
     @nn.compact
-    def __call__(self, x: Array, pos: Optional[Array] = None, key_valid: Optional[Array] = None,
+    def __call__(self, x: Array, pos: Optional[Array | RopeTables] = None, key_valid: Optional[Array] = None,
                  cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None).
 
-        ``key_valid``: bool broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this
+        ``pos``: the tokens' RoPE positions ``[N, 2]`` / ``[B, N, 2]``, or their
+        :func:`rope_tables` (a stack of blocks computes them once). ``key_valid``: bool broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this
         layer's :class:`xsv_jax.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the
         current tokens, when the cache records them.
         """
