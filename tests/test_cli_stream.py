@@ -311,12 +311,15 @@ def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch, per_step,
 
 
 def test_frames_per_step_takes_frames_as_one_at_a_time(tmp_path):
-    """The default (4 frames a call, the last call padded) against one frame a call."""
+    """The default (4 frames a call, the last call padded) against one frame a call, with the
+    xstream cache stored as float: under INT4 the two programs' last-bit differences (the same
+    sums in other batch shapes) can move a key across a rounding boundary, and the changed
+    codes then change the outputs by the quantizer's noise (docs/benchmark.md, "Rounding")."""
     runs = {}
     for per_step in ("1", "4"):
         out = tmp_path / per_step
         assert cli.main(["--out", str(out), "--frames", "6", "--size", SIZE, "--frames-per-step", per_step,
-                         "--no-progress"]) == 0
+                         "--quant", "none", "--no-progress"]) == 0
         runs[per_step] = check_outputs(out, 6, HW)
     by_frame, chunked = runs["1"]["arrays"], runs["4"]["arrays"]
     np.testing.assert_array_equal(chunked["frame_index"], by_frame["frame_index"])
