@@ -125,6 +125,17 @@ def rel_err(ours, ref) -> float:
     return float(np.max(np.abs(ours - ref)) / max(np.max(np.abs(ref)), 1e-30))
 
 
+def jaxpr_eqns(jaxpr):
+    """Every equation of ``jaxpr`` (a ``jax.make_jaxpr(...).jaxpr``), those of loop bodies,
+    conditionals and nested calls included."""
+    import jax.extend.core
+
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from jaxpr_eqns(sub)
+
+
 def count_calls(monkeypatch, module, name: str) -> dict:
     """Counts the calls of ``module.name`` from now on (under ``jit``: its traces)."""
     calls = {"n": 0}

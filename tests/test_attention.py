@@ -1,12 +1,11 @@
 """Attention over a cache's valid prefix (``layers.prefix_attention``): what the cached blocks run."""
 
 import jax
-import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import count_calls
+from conftest import count_calls, jaxpr_eqns
 from xsv_jax import layers
 
 B, H, N, D, L = 1, 2, 5, 16, 200
@@ -39,13 +38,8 @@ def test_prefix_attention_equals_attention_over_the_valid_keys(block, valid_len)
 def _key_lengths_of_products(jaxpr) -> set:
     """Key lengths of the score products ``q kᵀ`` (dot_general over ``[B, h, N, D] x [B, h, L, D]``)
     anywhere in ``jaxpr``, loop bodies included."""
-    found = set()
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general" and eqn.invars[1].aval.shape[-1] == D:
-            found.add(eqn.invars[1].aval.shape[2])
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            found |= _key_lengths_of_products(sub)
-    return found
+    return {eqn.invars[1].aval.shape[2] for eqn in jaxpr_eqns(jaxpr)
+            if eqn.primitive.name == "dot_general" and eqn.invars[1].aval.shape[-1] == D}
 
 
 def test_prefix_attention_takes_a_long_prefix_a_span_at_a_time():

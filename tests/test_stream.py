@@ -12,7 +12,7 @@ import pytest
 
 import xsv_jax
 from xsv_jax import stream as stream_mod
-from conftest import count_calls, rel_err
+from conftest import count_calls, jaxpr_eqns, rel_err
 from xsv_jax.config import AggregatorConfig, ModelConfig
 
 HW = (28, 42)   # a 2x3 patch grid
@@ -195,12 +195,7 @@ def _subjaxprs(eqn):
 
 
 def _count_primitive(jaxpr, name: str) -> int:
-    n = 0
-    for eqn in jaxpr.eqns:
-        n += eqn.primitive.name == name
-        for sub in _subjaxprs(eqn):
-            n += _count_primitive(sub, name)
-    return n
+    return sum(eqn.primitive.name == name for eqn in jaxpr_eqns(jaxpr))
 
 
 def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
