@@ -191,6 +191,7 @@ def run(args) -> dict:
     step = xsv_jax.compile_step(params, fresh(), frames[0], config=config, cache=cache)
     jax.block_until_ready(step(params, fresh(), frames[0]))
     first_call = time.perf_counter() - t0
+    step_temp = step.compiled.memory_analysis().temp_size_in_bytes     # XLA's temporaries of one step
     xsv_jax.hostmem.release_host_memory(clear_jax_caches=True)
 
     _common.reset_peak_rss()
@@ -241,7 +242,7 @@ def run(args) -> dict:
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,
         "scan_chunk": args.scan_chunk or None, "scan_s_per_frame": scan, "scan_peak_rss_bytes": scan_peak,
-        "peak_rss_bytes": peak_before_scan, "stream_peak_rss_bytes": stream_peak,
+        "peak_rss_bytes": peak_before_scan, "stream_peak_rss_bytes": stream_peak, "step_temp_bytes": step_temp,
         "load_s": load_s, "compile_s": max(first_call - (last10 or 0.0), 0.0), "cache_len": cache_len,
         "versions": {"jax": jax.__version__, "xsv_jax": xsv_jax.__version__, "python": platform.python_version(),
                      "backend": jax.default_backend()},

@@ -37,6 +37,7 @@ def test_xsv_runner_writes_the_run_schema(smoke_run):
     assert len(smoke_run["cpu_s"]) == 2 and smoke_run["last10_cpu_median_s"] > 0
     assert set(smoke_run["components_s"]) == set(_common.COMPONENTS), smoke_run["components_note"]
     assert smoke_run["peak_rss_bytes"] > 0
+    assert smoke_run["step_temp_bytes"] > 0                          # the compiled step's XLA temporaries
     assert smoke_run["scan_chunk"] == 2 and smoke_run["scan_s_per_frame"] > 0
 
 
