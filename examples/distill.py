@@ -49,11 +49,12 @@ def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 4
             log_every: int = 25, verbose: bool = True) -> list[dict]:
     """Runs the distillation; returns the metrics (floats) of every step."""
     config = ModelConfig.tiny(width=64, depth=1, camera_heads=2)
-    teacher = xsv_jax.init_params(config, jax.random.PRNGKey(seed))
+    # NumPy draws with the checkpoint's tree (xsv_jax.random_params): no compiled Flax init
+    teacher = xsv_jax.random_params(config, seed)
     if student_init == "teacher":
         student = jax.tree.map(jnp.array, teacher)
     else:
-        student = xsv_jax.init_params(config, jax.random.PRNGKey(seed + 1))
+        student = xsv_jax.random_params(config, seed + 1)
     batches = make_batches(scenes, frames, image_hw)
     optimizer = train.make_optimizer(lr=lr, warmup_steps=max(steps // 10, 1), total_steps=steps,
                                      weight_decay=0.05)

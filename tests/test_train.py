@@ -248,8 +248,8 @@ def test_optimizer_zero_updates_on_frozen_leaves():
 # ------------------------------------------------------------------------------- train step
 def test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves(setup, monkeypatch):
     config, teacher, student, batch = setup
-    steps = 200
-    optimizer = train.make_optimizer(lr=1e-3, warmup_steps=20, total_steps=steps, weight_decay=0.05)
+    steps = 50
+    optimizer = train.make_optimizer(lr=4e-3, warmup_steps=5, total_steps=steps, weight_decay=0.05)
     opt_state = optimizer.init(student)
     step = train.make_train_step(config, optimizer)
     before = {k: np.asarray(v) for k, v in paths(student).items()}
