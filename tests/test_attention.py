@@ -115,3 +115,19 @@ def test_attend_in_parts_equals_the_work_buffer_path(policy, fill):
     np.testing.assert_array_equal(np.asarray(parts.k)[:, :, :valid], np.asarray(ref.k)[:, :, :valid])
     np.testing.assert_array_equal(np.asarray(parts.v)[:, :, :valid], np.asarray(ref.v)[:, :, :valid])
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref_out), rtol=2e-6, atol=2e-6)
+
+
+def test_computed_after_returns_x_and_keeps_the_dependency_through_xla():
+    """``computed_after(x, dep)`` is ``x`` for any ``dep`` (NaN and inf included), and XLA keeps
+    ``dep`` as an input of the result's computation (it does not fold ``0 * y`` for floats), so
+    the scheduler cannot run the work on ``x`` before ``dep`` exists."""
+    x = jnp.asarray([[[[1.5, -2.0, jnp.nan, jnp.inf], [0.0, 3.0, -jnp.inf, 7.0]]]])     # [1, 1, 2, 4]
+    dep = jnp.asarray([[[[jnp.nan, jnp.inf, -jnp.inf, 1.0]]]])                           # [1, 1, 1, 4]
+    for d in (dep, jnp.full_like(dep, jnp.inf), jnp.full_like(dep, -jnp.inf), jnp.ones_like(dep)):
+        np.testing.assert_array_equal(np.asarray(jax.jit(layers.computed_after)(x, d)), np.asarray(x))
+    hlo = jax.jit(layers.computed_after).lower(x, dep).compile().as_text()
+    entry = hlo[hlo.index("ENTRY"):]
+    dep_param = next(line.split("=")[0].strip().lstrip("%") for line in entry.splitlines()
+                     if "parameter(1)" in line)
+    assert any(f"%{dep_param}" in line.split("=", 1)[1] for line in entry.splitlines()
+               if "=" in line and "parameter(" not in line), entry

@@ -92,7 +92,7 @@ import numpy as np
 from flax import struct
 
 from xsv_jax import prune, quant
-from xsv_jax.layers import prefix_attention
+from xsv_jax.layers import computed_after, prefix_attention
 from xsv_jax.policies import Capacity, CachePolicy, SelectionStep, get_policy, policy_names
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
@@ -246,19 +246,6 @@ def _straight_through(x_work: Array, stored: quant.QuantCache, valid_len: Array)
     return fq + (x - jax.lax.stop_gradient(x))
 
 
-def _no_earlier_than(x: Array, dep: Array) -> Array:
-    """``x`` unchanged (bit for bit), computed no earlier than ``dep [B, ...]`` exists.
-
-    A quantized layer's dequantized past depends on the state alone, so XLA:CPU computes every
-    layer's at the start of a step and holds them all until their layers run (24 x 2 x 1.35
-    MiB for the released model). Adding an exact zero derived from ``dep`` (the layer's
-    current K or V) ties each to its layer. ``0 * nan_to_num(.)`` is +-0 for any ``dep``, and
-    XLA does not fold a float product with zero.
-    """
-    zero = 0 * jnp.nan_to_num(jax.lax.stop_gradient(dep[:, :1, :1, :1]).astype(x.dtype))
-    return x + zero
-
-
 def _write(buf: Array, new: Array, at: Array, axis: int) -> Array:
     return jax.lax.dynamic_update_slice_in_dim(buf, new.astype(buf.dtype), at, axis=axis)
 
@@ -313,8 +300,8 @@ class LayerCache:
         out = []
         for stored, new in ((self.k, k_new), (self.v, v_new)):
             past = _materialize(stored, new.dtype)
-            if not isinstance(stored, (jax.Array, np.ndarray)):
-                past = _no_earlier_than(past, new)
+            if not isinstance(stored, (jax.Array, np.ndarray)):      # see computed_after
+                past = computed_after(past, new)
             if cap.work > cap.store:
                 past = jnp.pad(past, ((0, 0), (0, 0), (0, cap.work - cap.store), (0, 0)))
             out.append(_write(past, new, self.length, axis=2))

@@ -181,6 +181,21 @@ def dot_product_attention(q: Array, k: Array, v: Array, key_valid: Optional[Arra
     return jnp.einsum("bhnl,bhld->bhnd", weights, v)
 
 
+def computed_after(x: Array, dep: Array) -> Array:
+    """``x [B, heads, L, D]`` unchanged, computed no earlier than ``dep [B, heads, N, D]`` exists.
+
+    XLA:CPU's scheduler computes work that depends on the state alone (a cached layer's masked
+    or dequantized past) at the start of a step, for every layer at once, and holds each until
+    its layer runs: tens of MiB of temporaries for the released model. Adding an exact zero
+    derived from ``dep`` (the layer's current queries or keys) ties such work to its layer.
+    ``0 * nan_to_num(.)`` is +-0 for any ``dep`` and XLA does not fold a float product with
+    zero, so ``x`` keeps its value (a -0 may become +0); the zero is read from ``dep[:, :, :1]``,
+    on the same devices as ``x`` under any batch / head sharding.
+    """
+    zero = 0 * jnp.nan_to_num(jax.lax.stop_gradient(dep[:, :, :1, :]).astype(x.dtype))
+    return x + zero
+
+
 def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK,
                      current: Optional[tuple[Array, Array]] = None, span_blocks: int = ATTENTION_SPAN_BLOCKS
                      ) -> Array:
@@ -212,7 +227,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
         valid = jnp.arange(length) < valid_len
         # slots past the valid length may hold anything (NaN included): their weight is 0 and
         # their values are zeroed, so 0 * NaN never reaches the output
-        v = jnp.where(valid[:, None], v, zero)
+        v = computed_after(jnp.where(valid[:, None], v, zero), q)
         if current is None:
             return dot_product_attention(q, k, v, valid[None, None, None, :])
         k_cur, v_cur = current
