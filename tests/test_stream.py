@@ -5,7 +5,6 @@ import dataclasses
 
 import chex
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -167,31 +166,15 @@ def test_stream_scan_embeds_a_chunk_of_frames_at_once(model):
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
 
     def patch_embed_batches(chunk):
-        """Leading sizes of the patch-embedding convolutions' inputs in the traced scan."""
+        """Leading sizes of the patch-embedding convolutions' inputs (the convolutions of RGB
+        input) in the traced scan."""
         jaxpr = jax.make_jaxpr(lambda p, v: stream_mod.scan_frames(p, v, None, config, cache, chunk=chunk))(
             params, video[None, :6])
-        sizes = []
-
-        def visit(jx):
-            for eqn in jx.eqns:
-                if eqn.primitive.name == "conv_general_dilated" and eqn.invars[0].aval.shape[-1] == 3:
-                    sizes.append(eqn.invars[0].aval.shape[0])      # the RGB input: the patch embedding
-                for sub in _subjaxprs(eqn):
-                    visit(sub)
-        visit(jaxpr.jaxpr)
-        return sizes
+        return [eqn.invars[0].aval.shape[0] for eqn in jaxpr_eqns(jaxpr.jaxpr)
+                if eqn.primitive.name == "conv_general_dilated" and eqn.invars[0].aval.shape[-1] == 3]
 
     assert patch_embed_batches(4) == [4] and patch_embed_batches(1) == [1]
     assert patch_embed_batches(8) == [6]          # a chunk never exceeds the video
-
-
-def _subjaxprs(eqn):
-    for value in eqn.params.values():
-        for item in (value if isinstance(value, (list, tuple)) else (value,)):
-            if isinstance(item, jax.extend.core.ClosedJaxpr):
-                yield item.jaxpr
-            elif isinstance(item, jax.extend.core.Jaxpr):
-                yield item
 
 
 def _count_primitive(jaxpr, name: str) -> int:

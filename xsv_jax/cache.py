@@ -211,17 +211,19 @@ class CacheSpec:
 Stored = Union[Array, quant.QuantCache]
 
 
-def _materialize(stored: Stored, dtype) -> Array:
-    """Stored K or V -> float ``[B, heads, store, head_dim]``.
+def _materialize(stored: Stored, new: Array) -> Array:
+    """Stored K or V -> float ``[B, heads, store, head_dim]`` in the dtype of ``new`` (the
+    current call's K or V ``[B, heads, N, head_dim]``).
 
     Float storage passes through unchanged (with its gradient). Packed quantized storage is
     dequantized under ``stop_gradient``: its codes and zero points are integers, so the past it
     holds is a constant to autodiff (see "Gradients through the cache" in the module docstring;
-    use ``CacheConfig(straight_through=True)`` for a gradient through quantization).
+    use ``CacheConfig(straight_through=True)`` for a gradient through quantization); the
+    dequantization runs with the layer, once ``new`` exists (:func:`computed_after`).
     """
     if isinstance(stored, (jax.Array, np.ndarray)):
         return stored
-    return jax.lax.stop_gradient(quant.dequantize(stored, dtype))
+    return computed_after(jax.lax.stop_gradient(quant.dequantize(stored, new.dtype)), new)
 
 
 def _straight_through(x_work: Array, stored: quant.QuantCache, valid_len: Array) -> Array:
@@ -299,9 +301,7 @@ class LayerCache:
         cap = self.spec.cap
         out = []
         for stored, new in ((self.k, k_new), (self.v, v_new)):
-            past = _materialize(stored, new.dtype)
-            if not isinstance(stored, (jax.Array, np.ndarray)):      # see computed_after
-                past = computed_after(past, new)
+            past = _materialize(stored, new)
             if cap.work > cap.store:
                 past = jnp.pad(past, ((0, 0), (0, 0), (0, cap.work - cap.store), (0, 0)))
             out.append(_write(past, new, self.length, axis=2))

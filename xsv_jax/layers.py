@@ -297,9 +297,10 @@ class Attention(nn.Module):
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None).
 
         ``pos``: the tokens' RoPE positions ``[N, 2]`` / ``[B, N, 2]``, or their
-        :func:`rope_tables` (a stack of blocks computes them once). ``key_valid``: bool broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this
-        layer's :class:`xsv_jax.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the
-        current tokens, when the cache records them.
+        :func:`rope_tables` (a stack of blocks computes them once). ``key_valid``: bool
+        broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this layer's
+        :class:`xsv_jax.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the current
+        tokens, when the cache records them.
         """
         b, n, c = x.shape
         hd = c // self.num_heads
