@@ -209,6 +209,22 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
         np.testing.assert_array_equal(np.asarray(ours[name]), np.asarray(theirs[name]))
 
 
+def test_step_holds_the_camera_trunk_once_for_all_iterations(model):
+    """The camera head's refinement iterations are one loop: the step's program holds the
+    trunk's products once, however many iterations there are (the weights are the same in
+    each; tests/test_parity.py checks every iteration's pose against the reference)."""
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+
+    def step_jaxpr(iterations):
+        cfg = dataclasses.replace(config, camera_head=dataclasses.replace(config.camera_head,
+                                                                          num_iterations=iterations))
+        state = xsv_jax.init_state(cfg, cache, image_hw=HW)
+        return jax.make_jaxpr(lambda p, s, f: stream_mod._step(p, s, f, cfg, True))(params, state, video[:1]).jaxpr
+
+    assert _count_primitive(step_jaxpr(4), "dot_general") == _count_primitive(step_jaxpr(1), "dot_general")
+
+
 def test_bounded_memory_20_vs_200_frames(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)

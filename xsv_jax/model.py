@@ -163,7 +163,7 @@ def forward_batched(params, video, query_points, *, config: ModelConfig, causal:
         poses = camera_batch(params["camera_head"], last[:, :, 0], config.camera_head, causal=causal, remat=remat)
         out["pose_enc"] = poses[-1]
         if return_intermediates:
-            out["pose_enc_iters"] = jnp.stack(poses, axis=-2)
+            out["pose_enc_iters"] = jnp.moveaxis(poses, 0, -2)
     out.update(dense_heads(params, inter, config, (h, w)))
     if query_points is not None:
         out.update(track_outputs(params, inter, config, video, query_points))

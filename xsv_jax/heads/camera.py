@@ -73,7 +73,8 @@ class CameraParts(nn.Module):
         return self.token_norm(camera_tokens)
 
     def modulate(self, pose_tokens: Array, pred_raw: Optional[Array]) -> Array:
-        """Trunk input of one iteration; ``pred_raw`` ``[B, S, 9]`` or None at iteration 0."""
+        """Trunk input of one iteration; ``pred_raw`` ``[B, S, 9]`` (the empty pose tokens at
+        iteration 0), or None for the empty pose tokens."""
         if pred_raw is None:
             pred_raw = jnp.broadcast_to(self.empty_pose_tokens, (*pose_tokens.shape[:-1], POSE_DIM))
         m = self.embed_pose(jax.lax.stop_gradient(pred_raw))
@@ -104,22 +105,33 @@ def _parts(params: dict, cfg: CameraHeadConfig) -> dict:
 
 def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk, carry=None):
     """The iteration loop; ``run_trunk(x, iteration, carry) -> (x, carry)`` runs the trunk blocks
-    (``carry``: the streaming caches). Returns ``(per-iteration poses, carry)``."""
+    (``iteration``: int32 ``[]``; ``carry``: the streaming caches). Returns ``(per-iteration poses
+    [num_iterations, B, S, 9], carry)``.
+
+    One ``lax.scan`` over the iterations, so the program holds the trunk once, not once per
+    iteration (its weights are the same in every iteration). Iteration 0 embeds the empty pose
+    tokens and its ``pred_raw`` is ``0 + delta`` (= ``delta``, the reference's first value).
+    """
     parts, variables = CameraParts(cfg), _parts(params, cfg)
     tok = parts.apply(variables, camera_tokens, method=CameraParts.normalize)
-    pred_raw, outputs = None, []
-    for it in range(cfg.num_iterations):
-        x = parts.apply(variables, tok, pred_raw, method=CameraParts.modulate)
+
+    def iteration(state, it):
+        embedded, pred_raw, carry = state
+        x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)
         x, carry = run_trunk(x, it, carry)
-        delta = parts.apply(variables, x, method=CameraParts.predict)
-        pred_raw = delta if pred_raw is None else pred_raw + delta
-        outputs.append(activate_pose(pred_raw, cfg))
-    return outputs, carry
+        pred_raw = pred_raw + parts.apply(variables, x, method=CameraParts.predict)
+        return (pred_raw, pred_raw, carry), activate_pose(pred_raw, cfg)
+
+    empty = jnp.broadcast_to(params["empty_pose_tokens"], (*tok.shape[:-1], POSE_DIM))
+    start = (empty, jnp.zeros_like(empty), carry)
+    (_, _, carry), poses = jax.lax.scan(iteration, start, jnp.arange(cfg.num_iterations, dtype=jnp.int32))
+    return poses, carry
 
 
 def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, causal: bool = True,
-                 remat: bool = False) -> list[Array]:
-    """All frames at once. ``camera_tokens`` ``[B, S, C]`` -> per-iteration poses ``[B, S, 9]``."""
+                 remat: bool = False) -> Array:
+    """All frames at once. ``camera_tokens`` ``[B, S, C]`` -> per-iteration poses
+    ``[num_iterations, B, S, 9]``."""
     s = camera_tokens.shape[1]
     mask = jnp.tril(jnp.ones((s, s), bool)) if causal else None
     block = trunk_block(cfg)
@@ -131,9 +143,10 @@ def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, c
 
 
 def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache,
-                  frame: Array) -> tuple[list[Array], KVCache]:
+                  frame: Array) -> tuple[Array, KVCache]:
     """One streaming frame. ``camera_tokens`` ``[B, 1, C]``; ``kv`` one cache per trunk block
-    (each gains one token per iteration). Returns the per-iteration poses and the caches."""
+    (each gains one token per iteration). Returns the per-iteration poses
+    ``[num_iterations, B, 1, 9]`` and the caches."""
     block = trunk_block(cfg)
     batch = camera_tokens.shape[0]
     names = layer_names("trunk", cfg.trunk_depth)
