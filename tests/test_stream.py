@@ -225,6 +225,24 @@ def test_step_holds_the_camera_trunk_once_for_all_iterations(model):
     assert _count_primitive(step_jaxpr(4), "dot_general") == _count_primitive(step_jaxpr(1), "dot_general")
 
 
+def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, monkeypatch):
+    """The empty packed caches come from one compiled program per cache family (the global
+    blocks', the camera trunk's), traced once, not quantized op by op for every layer."""
+    from xsv_jax import cache as kvcache
+    from xsv_jax import quant
+
+    config, _, _ = model
+    kvcache._empty_stored.clear_cache()
+    quantized = count_calls(monkeypatch, quant, "quantize_work")
+    state = xsv_jax.init_state(config, xsv_jax.CacheConfig(max_tokens=20, pool_size=4), image_hw=HW)
+    families = (state.global_kv, state.camera_kv)
+    assert all(layer.spec.packed for family in families for layer in family)
+    assert min(len(family) for family in families) > 1
+    assert quantized["n"] == 2 * len(families)                   # K and V, once per family
+    leaves = [leaf for family in families for layer in family for leaf in jax.tree.leaves((layer.k, layer.v))]
+    assert len({leaf.unsafe_buffer_pointer() for leaf in leaves}) == len(leaves)   # each layer its own buffers
+
+
 def test_bounded_memory_20_vs_200_frames(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)

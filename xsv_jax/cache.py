@@ -84,6 +84,7 @@ The cache is an ordinary part of the differentiated program (``jax.grad`` throug
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Optional, Union
 
 import jax
@@ -468,8 +469,11 @@ class FrameChunk:
         return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
-    """Zero-filled K, V in the stored form."""
+    """Zero-filled K, V in the stored form (new buffers at each call). Compiled: run op by op,
+    the quantizer of the empty packed caches compiled some 80 small programs at every
+    ``init_state`` after ``jax.clear_caches()`` (about 3 s on 2 cores)."""
     cap = spec.cap
     if not spec.packed:
         # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).

@@ -93,7 +93,7 @@ def random_params(config: ModelConfig, seed: int = 0, method: str = "numpy") -> 
         raise ValueError(f"method must be 'numpy' or 'flax', got {method!r}")
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map_with_path(
-        lambda path, leaf: jnp.asarray(_random_leaf(tuple(k.key for k in path), tuple(leaf.shape), rng)),
+        lambda path, leaf: jax.device_put(_random_leaf(tuple(k.key for k in path), tuple(leaf.shape), rng)),
         abstract_params(config))
 
 
