@@ -239,8 +239,11 @@ def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, 
     assert all(layer.spec.packed for family in families for layer in family)
     assert min(len(family) for family in families) > 1
     assert quantized["n"] == 2 * len(families)                   # K and V, once per family
-    leaves = [leaf for family in families for layer in family for leaf in jax.tree.leaves((layer.k, layer.v))]
-    assert len({leaf.unsafe_buffer_pointer() for leaf in leaves}) == len(leaves)   # each layer its own buffers
+    float_state = xsv_jax.init_state(config, xsv_jax.CacheConfig(max_tokens=20, quant=None), image_hw=HW)
+    for st in (state, float_state):                              # each K and V its own buffers (steps donate them)
+        leaves = [leaf for family in (st.global_kv, st.camera_kv) for layer in family
+                  for leaf in jax.tree.leaves((layer.k, layer.v))]
+        assert len({leaf.unsafe_buffer_pointer() for leaf in leaves}) == len(leaves)
 
 
 def test_bounded_memory_20_vs_200_frames(model):
