@@ -471,9 +471,8 @@ class FrameChunk:
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
-    """Zero-filled K, V in the stored form (new buffers at each call). Compiled: run op by op,
-    the quantizer of the empty packed caches compiled some 80 small programs at every
-    ``init_state`` after ``jax.clear_caches()`` (about 3 s on 2 cores)."""
+    """Zero-filled K, V in the stored form (new buffers at each call). Jitted: op by op, the
+    quantizer would compile dozens of small programs at every ``init_state``."""
     cap = spec.cap
     if not spec.packed:
         # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).

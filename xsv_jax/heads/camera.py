@@ -16,8 +16,6 @@ frame t (the reference's streaming recurrence, which differs from batch even at 
 
 from __future__ import annotations
 
-from typing import Optional
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -72,11 +70,12 @@ class CameraParts(nn.Module):
         """``[B, S, C]`` camera tokens of the last aggregator layer -> token_norm'd."""
         return self.token_norm(camera_tokens)
 
-    def modulate(self, pose_tokens: Array, pred_raw: Optional[Array]) -> Array:
-        """Trunk input of one iteration; ``pred_raw`` ``[B, S, 9]`` (the empty pose tokens at
-        iteration 0), or None for the empty pose tokens."""
-        if pred_raw is None:
-            pred_raw = jnp.broadcast_to(self.empty_pose_tokens, (*pose_tokens.shape[:-1], POSE_DIM))
+    def empty_pose(self, pose_tokens: Array) -> Array:
+        """What iteration 0 embeds: the empty pose tokens, ``[B, S, 9]`` for ``pose_tokens [B, S, C]``."""
+        return jnp.broadcast_to(self.empty_pose_tokens, (*pose_tokens.shape[:-1], POSE_DIM))
+
+    def modulate(self, pose_tokens: Array, pred_raw: Array) -> Array:
+        """Trunk input of one iteration; ``pred_raw`` ``[B, S, 9]`` (:meth:`empty_pose` at iteration 0)."""
         m = self.embed_pose(jax.lax.stop_gradient(pred_raw))
         shift, scale, gate = jnp.split(self.poseLN_modulation_1(jax.nn.silu(m)), 3, axis=-1)
         return gate * (self.adaln_norm(pose_tokens) * (1 + scale) + shift) + pose_tokens
@@ -87,7 +86,7 @@ class CameraParts(nn.Module):
 
     def __call__(self, camera_tokens: Array) -> Array:  # used by init only
         tok = self.normalize(camera_tokens)
-        return self.predict(self.modulate(tok, None))
+        return self.predict(self.modulate(tok, self.empty_pose(tok)))
 
 
 def init_camera_head(cfg: CameraHeadConfig, key: Array) -> dict:
@@ -122,7 +121,7 @@ def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk
         pred_raw = pred_raw + parts.apply(variables, x, method=CameraParts.predict)
         return (pred_raw, pred_raw, carry), activate_pose(pred_raw, cfg)
 
-    empty = jnp.broadcast_to(params["empty_pose_tokens"], (*tok.shape[:-1], POSE_DIM))
+    empty = parts.apply(variables, tok, method=CameraParts.empty_pose)
     start = (empty, jnp.zeros_like(empty), carry)
     (_, _, carry), poses = jax.lax.scan(iteration, start, jnp.arange(cfg.num_iterations, dtype=jnp.int32))
     return poses, carry
