@@ -182,8 +182,9 @@ def _count_primitive(jaxpr, name: str) -> int:
 
 
 def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
-    """One cosine table for the frame blocks and one for the global blocks (not one per block,
-    head and layer); the same bits as each block computing its own."""
+    """The cosine tables are computed when the step is traced, so the compiled program holds
+    no cosine (XLA:CPU fuses a table computed in the program into every q / k fusion, once per
+    block, head and layer); the same bits as each block computing its own."""
     import xsv_jax.aggregator as aggregator
 
     config, params, video = model
@@ -194,7 +195,9 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
     def step(p, s, f):
         return stream_mod._step(p, s, f, config, True)
 
-    assert _count_primitive(jax.make_jaxpr(step)(params, state, frame).jaxpr, "cos") == 2
+    assert _count_primitive(jax.make_jaxpr(step)(params, state, frame).jaxpr, "cos") == 0
+    compiled = jax.jit(step).lower(params, state, frame).compile().as_text()
+    assert "cosine(" not in compiled and "sine(" not in compiled
     _, ours = jax.jit(step)(params, state, frame)
     monkeypatch.setattr(aggregator, "rope_tables", lambda pos, head_dim, base: jnp.asarray(pos))
     jax.clear_caches()                           # inner jitted functions were traced with the tables
