@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 
 import chex
 import jax
@@ -201,6 +203,21 @@ def test_conv_transpose_matches_direct_loop():
     ref += b
     y = dpt.conv_transpose_stride(jnp.asarray(x), jnp.asarray(k), jnp.asarray(b))
     np.testing.assert_allclose(np.asarray(y), ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("s, c", [(4, 64), (2, 128)])
+def test_conv_transpose_reads_its_kernel_in_place(s, c):
+    """The compiled ConvTranspose holds no kernel-sized array but the kernel itself: its
+    per-tap products read the ``[C_in, C_out]`` slices where they lie (as one product over
+    ``[C_in, s s C_out]``, XLA:CPU copies the kernel into that layout on every call)."""
+    x = jax.ShapeDtypeStruct((1, 3, 5, c), jnp.float32)     # no other array of the kernel's size
+    k = jax.ShapeDtypeStruct((s, s, c, c), jnp.float32)
+    hlo = jax.jit(dpt.conv_transpose_stride).lower(x, k).compile().as_text()
+    kernel_sized = [line for line in hlo.splitlines()
+                    if re.search(r"= f32\[([\d,]+)\]", line) and " parameter(" not in line
+                    and " bitcast(" not in line
+                    and math.prod(map(int, re.search(r"= f32\[([\d,]+)\]", line).group(1).split(","))) == s * s * c * c]
+    assert not kernel_sized, kernel_sized
 
 
 @pytest.mark.parametrize("h", [4, 5, 6, 7])

@@ -157,9 +157,12 @@ def bilinear_align_corners(x: Array, out_hw: tuple[int, int]) -> Array:
 
 def conv_transpose_stride(x: Array, kernel: Array, bias: Optional[Array] = None,
                           precision: Any = None) -> Array:
-    """ConvTranspose2d with ``kernel_size == stride``, no padding, as einsum + depth-to-space.
+    """ConvTranspose2d with ``kernel_size == stride``, no padding, as products + depth-to-space.
 
-    ``y[n, s*i + a, s*j + b, o] = sum_c x[n, i, j, c] * kernel[a, b, c, o] + bias[o]``.
+    ``y[n, s*i + a, s*j + b, o] = sum_c x[n, i, j, c] * kernel[a, b, c, o] + bias[o]``: one
+    product per kernel tap ``(a, b)``, batched over the taps, so each reads its ``[C_in, C_out]``
+    slice of the kernel in place (as one product over ``[C_in, s s C_out]``, XLA:CPU copies the
+    kernel into that layout on every call: 3x the time of the products).
 
     Args:
       x: ``[N, H, W, C_in]``.
@@ -169,10 +172,12 @@ def conv_transpose_stride(x: Array, kernel: Array, bias: Optional[Array] = None,
     Returns:
       ``[N, s*H, s*W, C_out]``.
     """
-    n, h, w, _ = x.shape
+    n, h, w, c = x.shape
     kh, kw, _, co = kernel.shape
-    y = jnp.einsum("nijc,abco->niajbo", x, kernel, precision=precision)
-    y = y.reshape(n, h * kh, w * kw, co)
+    taps = jnp.broadcast_to(x.reshape(1, n * h * w, c), (kh * kw, n * h * w, c))
+    y = jax.lax.dot_general(taps, kernel.reshape(kh * kw, c, co), (((2,), (1,)), ((0,), (0,))),
+                            precision=precision)                                  # [s s, N H W, C_out]
+    y = y.reshape(kh, kw, n, h, w, co).transpose(2, 3, 0, 4, 1, 5).reshape(n, h * kh, w * kw, co)
     if bias is not None:
         y = y + bias
     return y
