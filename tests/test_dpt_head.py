@@ -213,10 +213,8 @@ def test_conv_transpose_reads_its_kernel_in_place(s, c):
     x = jax.ShapeDtypeStruct((1, 3, 5, c), jnp.float32)     # no other array of the kernel's size
     k = jax.ShapeDtypeStruct((s, s, c, c), jnp.float32)
     hlo = jax.jit(dpt.conv_transpose_stride).lower(x, k).compile().as_text()
-    kernel_sized = [line for line in hlo.splitlines()
-                    if re.search(r"= f32\[([\d,]+)\]", line) and " parameter(" not in line
-                    and " bitcast(" not in line
-                    and math.prod(map(int, re.search(r"= f32\[([\d,]+)\]", line).group(1).split(","))) == s * s * c * c]
+    made = re.findall(r"= f32\[([\d,]+)\]\S* (?!parameter\(|bitcast\()([\w-]+)\(", hlo)   # (dims, op)
+    kernel_sized = [op for dims, op in made if math.prod(map(int, dims.split(","))) == s * s * c * c]
     assert not kernel_sized, kernel_sized
 
 
