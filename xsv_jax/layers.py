@@ -115,25 +115,32 @@ class RopeTables(NamedTuple):
     sin: Array
 
 
+@jax.jit
+def _cos_sin(angles: Array) -> tuple[Array, Array]:
+    return jnp.cos(angles), jnp.sin(angles)
+
+
 def rope_tables(pos: Array, head_dim: int, base: float) -> RopeTables:
     """:class:`RopeTables` of ``pos`` (``[B, N, 2]`` or ``[N, 2]`` integer (y, x)).
 
-    A stack of blocks computes them once and hands them to every block. Positions known when
-    a program is traced (NumPy, as the frame's patch grid is) give tables computed then, with
-    XLA's own cosine (:func:`jax.ensure_compile_time_eval`), that the program reads as
-    constants: computed inside the program, XLA:CPU fuses the cosines into every q / k fusion
-    and evaluates them once per head and layer (about 30 ms a frame at the released size).
-    Traced positions give tables computed in the program.
+    A stack of blocks computes them once and hands them to every block. NumPy positions (the
+    frame's patch grid) give tables computed when a program is traced, with XLA's own cosine
+    (one small compiled program per shape, run at once under
+    :func:`jax.ensure_compile_time_eval`), that the program reads as constants: computed inside
+    the program, XLA:CPU fuses the cosines into every q / k fusion and evaluates them once per
+    head and layer (about 30 ms a frame at the released size). Traced positions give tables
+    computed in the program.
     """
     d = head_dim // 2
     inv_freq = 1.0 / (base ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))
+    xp = np if isinstance(pos, np.ndarray) else jnp
+    pos = xp.asarray(pos, xp.float32)
+    if pos.ndim == 2:
+        pos = pos[None]
+    angles = pos[..., None] * inv_freq.astype(np.float32)                       # [B, N, 2, d/2]
+    angles = xp.moveaxis(xp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]   # [2, B, 1, N, d]
     with jax.ensure_compile_time_eval():
-        pos = jnp.asarray(pos, jnp.float32)
-        if pos.ndim == 2:
-            pos = pos[None]
-        angles = pos[..., None] * jnp.asarray(inv_freq, jnp.float32)             # [B, N, 2, d/2]
-        angles = jnp.moveaxis(jnp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]   # [2, B, 1, N, d]
-        return RopeTables(jnp.cos(angles), jnp.sin(angles))
+        return RopeTables(*_cos_sin(angles))
 
 
 def rope_2d(x: Array, pos: Array | RopeTables, base: float) -> Array:
