@@ -249,6 +249,22 @@ def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, 
         assert len({leaf.unsafe_buffer_pointer() for leaf in leaves}) == len(leaves)
 
 
+def test_empty_packed_caches_are_quantized_at_run_time(monkeypatch):
+    """The empty-cache program quantizes at run time: over constant zeros (and a constant
+    valid length) XLA evaluates the quantizer while it compiles, a cost that grows with the
+    cache (20 s for 100 000 tokens), and the compiled program is left without its reductions."""
+    from xsv_jax import cache as kvcache
+
+    program, calls = kvcache._empty_stored, []
+    monkeypatch.setattr(kvcache, "_empty_stored", lambda *args: calls.append(args) or program(*args))
+    cache = xsv_jax.CacheConfig(max_tokens=256, pool_size=4, quant="KCVT", group_size=16)
+    (layer,) = kvcache.init_kv_cache(cache, layers=1, batch=1, heads=2, head_dim=64, tokens_per_call=8)
+    assert layer.spec.packed
+    (args,) = calls
+    hlo = program.lower(*args).compile().as_text()
+    assert " reduce(" in hlo or "reduce-window(" in hlo or "_reduce" in hlo, "the quantizer was evaluated at compile time"
+
+
 def test_bounded_memory_20_vs_200_frames(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)

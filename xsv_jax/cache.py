@@ -470,18 +470,22 @@ class FrameChunk:
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
+def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype, zero: Array
+                  ) -> tuple[Stored, Stored]:
     """Zero-filled K, V in the stored form (new buffers at each call). Jitted: op by op, the
-    quantizer would compile dozens of small programs at every ``init_state``."""
+    quantizer would compile dozens of small programs at every ``init_state``. ``zero`` (an
+    int32 0 passed at run time, the values' zeros and the valid length) keeps XLA from
+    evaluating the quantizer while it compiles: over constants it folds every reduction (20 s
+    for a 100 000-token cache)."""
     cap = spec.cap
     if not spec.packed:
         # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).
         # K and V are separate buffers (a step donates and updates them in place).
         return tuple(jnp.zeros((batch, heads, cap.store, head_dim), dtype) for _ in "kv")
-    zeros = jnp.zeros((batch, heads, cap.work, head_dim), dtype)
+    zeros = jnp.broadcast_to(zero.astype(dtype), (batch, heads, cap.work, head_dim))
     qz = spec.quantizer
     idx = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (batch, cap.store))
-    length = jnp.zeros((), jnp.int32)
+    length = zero
     out = []
     for per_channel in (qz.k_per_channel, qz.v_per_channel):
         qt = qz.quantize(zeros, length, per_channel=per_channel)
@@ -496,7 +500,7 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
                      cache.capacity(tokens_per_call, max_calls), tokens_per_call)
     out = []
     for _ in range(layers):
-        k, v = _empty_stored(spec, batch, heads, head_dim, dtype)
+        k, v = _empty_stored(spec, batch, heads, head_dim, dtype, jnp.zeros((), jnp.int32))
         ids = jnp.full((batch, spec.cap.store), -1, jnp.int32) if cache.record_ids else None
         out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec))
     return tuple(out)
