@@ -196,9 +196,9 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
         return stream_mod._step(p, s, f, config, True)
 
     assert _count_primitive(jax.make_jaxpr(step)(params, state, frame).jaxpr, "cos") == 0
-    compiled = jax.jit(step).lower(params, state, frame).compile().as_text()
-    assert "cosine(" not in compiled and "sine(" not in compiled
-    _, ours = jax.jit(step)(params, state, frame)
+    compiled = jax.jit(step).lower(params, state, frame).compile()
+    assert "cosine(" not in compiled.as_text() and "sine(" not in compiled.as_text()
+    _, ours = compiled(params, state, frame)
     monkeypatch.setattr(aggregator, "rope_tables", lambda pos, head_dim, base: jnp.asarray(pos))
     jax.clear_caches()                           # inner jitted functions were traced with the tables
     try:
