@@ -498,9 +498,9 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``."""
     spec = CacheSpec(cache.selector, cache.quantizer(head_dim), cache.straight_through,
                      cache.capacity(tokens_per_call, max_calls), tokens_per_call)
-    out = []
+    zero, out = jnp.zeros((), jnp.int32), []
     for _ in range(layers):
-        k, v = _empty_stored(spec, batch, heads, head_dim, dtype, jnp.zeros((), jnp.int32))
+        k, v = _empty_stored(spec, batch, heads, head_dim, dtype, zero)
         ids = jnp.full((batch, spec.cap.store), -1, jnp.int32) if cache.record_ids else None
         out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec))
     return tuple(out)
