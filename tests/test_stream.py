@@ -262,7 +262,20 @@ def test_empty_packed_caches_are_quantized_at_run_time(monkeypatch):
     assert layer.spec.packed
     (args,) = calls
     hlo = program.lower(*args).compile().as_text()
-    assert " reduce(" in hlo or "reduce-window(" in hlo or "_reduce" in hlo, "the quantizer was evaluated at compile time"
+    assert " reduce(" in hlo, "the quantizer was evaluated at compile time"
+
+
+def test_stream_scan_quantizes_its_empty_caches_at_run_time(model):
+    """stream_scan builds its initial state inside its own program, where the empty caches'
+    zeros are constants too: the compiled program still holds the quantizer's reductions of
+    the empty caches (folded, they cost 7 -> 45 s of compiling at a 40 000-token budget)."""
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    assert cache.quant == "KCVT"
+    hlo = stream_mod._scan_jit.lower(params, video[None, :1], None, config, cache, False, True, 1).compile().as_text()
+    empty = [line for line in hlo.splitlines() if "_empty_stored" in line]
+    assert empty, "the empty caches are not in the program"
+    assert any(" reduce(" in line for line in empty), "the empty caches' quantizer was evaluated at compile time"
 
 
 def test_bounded_memory_20_vs_200_frames(model):

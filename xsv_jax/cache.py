@@ -470,18 +470,18 @@ class FrameChunk:
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
-def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype, zero: Array
-                  ) -> tuple[Stored, Stored]:
+def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
     """Zero-filled K, V in the stored form (new buffers at each call). Jitted: op by op, the
-    quantizer would compile dozens of small programs at every ``init_state``. ``zero`` (an
-    int32 0 passed at run time, the values' zeros and the valid length) keeps XLA from
-    evaluating the quantizer while it compiles: over constants it folds every reduction (20 s
-    for a 100 000-token cache)."""
+    quantizer would compile dozens of small programs at every ``init_state``."""
     cap = spec.cap
     if not spec.packed:
         # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).
         # K and V are separate buffers (a step donates and updates them in place).
         return tuple(jnp.zeros((batch, heads, cap.store, head_dim), dtype) for _ in "kv")
+    # The zeros (values and valid length) pass through an optimization barrier, here and inside
+    # any program that builds a state (stream_scan, training): over constants XLA evaluates the
+    # whole quantizer while it compiles, 20 s for a 100 000-token cache.
+    zero = jax.lax.optimization_barrier(jnp.zeros((), jnp.int32))
     zeros = jnp.broadcast_to(zero.astype(dtype), (batch, heads, cap.work, head_dim))
     qz = spec.quantizer
     idx = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (batch, cap.store))
@@ -498,9 +498,9 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``."""
     spec = CacheSpec(cache.selector, cache.quantizer(head_dim), cache.straight_through,
                      cache.capacity(tokens_per_call, max_calls), tokens_per_call)
-    zero, out = jnp.zeros((), jnp.int32), []
+    out = []
     for _ in range(layers):
-        k, v = _empty_stored(spec, batch, heads, head_dim, dtype, zero)
+        k, v = _empty_stored(spec, batch, heads, head_dim, dtype)
         ids = jnp.full((batch, spec.cap.store), -1, jnp.int32) if cache.record_ids else None
         out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec))
     return tuple(out)
