@@ -77,3 +77,22 @@ def test_runner_saves_outputs_and_the_driver_compares_them(smoke_run, tmp_path):
     assert all(e < 1e-5 for e in errs["scan_vs_step"].values())      # the scan equals the stream
     text = side_by_side.format_agreement({"policies": {"xstream_int4": {"agreement": errs}}})
     assert len(text.splitlines()) == 2 + 3 and "scan_vs_step" in text
+
+
+def test_kernel_benchmark_times_every_kernel_and_sums_a_step():
+    import kernels
+
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "kernels.py"), "--worker", "jax", "--quick"]
+    done = subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env(), capture_output=True, text=True)
+    run = json.loads(done.stdout.strip().splitlines()[-1])
+    assert run["schema"] == kernels.SCHEMA and run["impl"] == "jax"
+    assert set(run["kernels"]) == set(kernels.kernel_shapes(quick=True))
+    assert all(k["ms"] > 0 and k["rate"] > 0 for k in run["kernels"].values())
+    # a torch round twice as slow on every kernel: ratio 2; a step of 2 qkv GEMMs and 3 attentions
+    slow = dict(run, impl="torch", kernels={n: dict(k, ms=2 * k["ms"]) for n, k in run["kernels"].items()})
+    summary = kernels.summarize([{"jax": run, "torch": slow}], per_frame={"step": {"gemm_qkv": 2, "attention_9": 3}})
+    assert summary["kernels"]["gemm_fc1"]["torch_over_jax"] == pytest.approx(2.0)
+    ours = (2 * run["kernels"]["gemm_qkv"]["ms"] + 3 * run["kernels"]["attention_9"]["ms"]) / 1e3
+    assert summary["per_frame_s"]["step"] == pytest.approx({"jax": ours, "torch": 2 * ours})
+    table = kernels.format_table(summary)
+    assert "torch/ours" in table and "attention_9" in table and "step: jax" in table
