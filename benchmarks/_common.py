@@ -25,6 +25,15 @@ RUN_KEYS = ("schema", "impl", "policy", "frames", "image_hw", "tokens_per_frame"
             "components_note", "peak_rss_bytes", "stream_peak_rss_bytes", "load_s", "compile_s", "versions")
 
 
+def xsv_env() -> dict:
+    """This environment with the repository root first on ``PYTHONPATH``, for an xsv_jax child
+    process (the benchmarks run from a checkout, installed or not)."""
+    root = str(pathlib.Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
 def pin_threads(threads: Optional[int]) -> list[int]:
     """Restricts this process to the first ``threads`` CPUs it may run on; returns the CPU set.
 

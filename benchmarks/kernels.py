@@ -47,8 +47,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
-HERE = pathlib.Path(__file__).resolve().parent
-ROOT = HERE.parent
 SCHEMA = "xsv-kernels/1"
 
 TOKENS, HEADS, HEAD_DIM, WIDTH, CAMERA_WIDTH = 69, 16, 64, 1024, 2048
@@ -205,9 +203,7 @@ def worker(impl: str, threads: int, quick: bool) -> dict:
 
 def _run_worker(python: str, impl: str, args) -> dict:
     cmd = [python, str(pathlib.Path(__file__).resolve()), "--worker", impl, "--threads", str(args.threads)]
-    env = dict(os.environ)
-    if impl == "jax":
-        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env = _common.xsv_env() if impl == "jax" else None
     print("  $ " + " ".join(cmd), flush=True)
     done = subprocess.run(cmd, check=True, env=env, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -38,7 +38,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
-ROOT = HERE.parent
 CHECKOUT_ARG = {"unbounded": "streamvggt", "xstream_prune": "xstream", "xstream_int4": "xstream_quant"}
 SHORT = {"patch_embed": "dino", "frame_blocks": "frame", "global_blocks": "global",
          "camera_head": "camera", "depth_head": "depth", "point_head": "point"}
@@ -58,12 +57,6 @@ def _run(cmd: list[str], env: Optional[dict] = None) -> float:
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, env=env)
     return time.perf_counter() - t0
-
-
-def _xsv_env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    return env
 
 
 def _run_stem(args, policy: str, impl: str) -> str:
@@ -90,7 +83,7 @@ def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pa
     (work / f"{ours_stem}.npz").unlink(missing_ok=True)
     _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
           "--out", str(work / f"{ours_stem}.json"), "--outputs", str(work / f"{ours_stem}.npz")]
-         + common + extra, env=_xsv_env())
+         + common + extra, env=_common.xsv_env())
     out["xsv_jax"] = json.loads((work / f"{ours_stem}.json").read_text())
     for run in out.values():
         _common.validate_run(run)

@@ -24,7 +24,7 @@ def smoke_run(tmp_path_factory):
     cmd = [sys.executable, str(ROOT / "benchmarks" / "_xsv_runner.py"), "--tiny", "--frames-count", "2",
            "--size", "28", "28", "--policy", "xstream_int4", "--scan-chunk", "2", "--out", str(out),
            "--outputs", str(out.with_suffix(".npz"))]
-    subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env())
+    subprocess.run(cmd, check=True, cwd=ROOT, env=_common.xsv_env())
     return dict(json.loads(out.read_text()), outputs_file=str(out.with_suffix(".npz")))
 
 
@@ -83,7 +83,7 @@ def test_kernel_benchmark_times_every_kernel_and_sums_a_step():
     import kernels
 
     cmd = [sys.executable, str(ROOT / "benchmarks" / "kernels.py"), "--worker", "jax", "--quick"]
-    done = subprocess.run(cmd, check=True, cwd=ROOT, env=side_by_side._xsv_env(), capture_output=True, text=True)
+    done = subprocess.run(cmd, check=True, cwd=ROOT, env=_common.xsv_env(), capture_output=True, text=True)
     run = json.loads(done.stdout.strip().splitlines()[-1])
     assert run["schema"] == kernels.SCHEMA and run["impl"] == "jax"
     assert set(run["kernels"]) == set(kernels.kernel_shapes(quick=True))
