@@ -10,14 +10,20 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install -q -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: setup stream test bench
+.PHONY: setup stream test test-all bench
 setup: $(STAMP)
 
 stream: $(STAMP)
 	$(VENV)/bin/xsv-stream $(ARGS)
 
+PYTEST := JAX_PLATFORMS=cpu $(VENV)/bin/python -m pytest -q -n 2 --dist loadfile
+
+# the default tier; `make test-all` adds the slow tier (what CI runs)
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(VENV)/bin/python -m pytest -q -n 2 --dist loadfile
+	$(PYTEST) -m "not slow"
+
+test-all: $(STAMP)
+	$(PYTEST)
 
 bench: $(STAMP)
 	$(VENV)/bin/xsv-bench $(ARGS)
