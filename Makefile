@@ -1,5 +1,5 @@
 # Quick start: `make stream` runs the main job, `make test` runs the test suite.
-# Both create ./.venv and install the package (with its test extra) on first use.
+# Both create ./.venv and install the package (with its test and video extras) on first use.
 PYTHON ?= python3
 VENV   := .venv
 STAMP  := $(VENV)/.installed-stamp
@@ -7,7 +7,7 @@ ARGS   ?=
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install -q -e ".[test]"
+	$(VENV)/bin/python -m pip install -q -e ".[test,video]"
 	touch $(STAMP)
 
 .PHONY: setup stream test test-all bench

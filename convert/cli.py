@@ -19,7 +19,9 @@ import threading
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="xsv-convert", description=__doc__.split("\n\n")[0])
+    from xsv_jax.cli import ArgumentParser, add_verbosity_args
+
+    p = ArgumentParser(prog="xsv-convert", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="a .pth (torch.save state_dict) or .safetensors checkpoint")
     p.add_argument("out_dir", help="directory to create (must not exist or be empty)")
     p.add_argument("--config", help="architecture JSON in the reference schema (constructor arguments per "
@@ -29,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out a head (camera_head, depth_head, point_head, track_head); repeatable")
     p.add_argument("--no-strict", action="store_true",
                    help="load what matches and report the rest instead of failing")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
+    add_verbosity_args(p)   # -q (--quiet): no progress bar, no report on stdout; -v: the full report of an error
     return p
 
 
@@ -61,7 +63,10 @@ def _signals_raise():
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a one-line argument error (2)
+        return int(exit_.code or 0)
     try:
         with _signals_raise():
             from xsv_jax.config import ModelConfig
@@ -78,10 +83,12 @@ def main(argv=None) -> int:
         return 130
     except Exception as e:  # one-line reason; the full report is in the exception text
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        print(f"xsv-convert: error: {first}", file=sys.stderr)
-        if "\n" in str(e) and not args.quiet:
+        from xsv_jax.cli.stream import config_hint
+
+        print(f"xsv-convert: error: {first}{config_hint(e, args.config)}", file=sys.stderr)
+        if "\n" in str(e) and args.verbose:   # the whole report (every missing / mis-shaped key) with -v
             print(str(e), file=sys.stderr)
-        return 1
+        return 2
     if not args.quiet:
         summary = {"out_dir": args.out_dir, "keys_loaded": len(report["loaded"]),
                    "num_params": report["num_params"], "skipped_keys": len(report["skipped"]),

@@ -54,6 +54,11 @@ def check_outputs(out: pathlib.Path, frames: int, hw) -> dict:
     assert np.all(np.diff(arrays["cache_len"]) >= 0) and arrays["cache_len"][0] == 5 + (h // 14) * (w // 14)
     stamps, extr = read_tum(out / "trajectory.txt")
     np.testing.assert_array_equal(stamps, arrays["frame_index"])
+    # the world frame is the first camera's: frame 0 is the identity, exactly, in the store and the file
+    identity = np.eye(3, 4, dtype=np.float32)
+    np.testing.assert_array_equal(arrays["extrinsic"][0], identity)
+    first = next(x for x in (out / "trajectory.txt").read_text().splitlines() if not x.startswith("#"))
+    assert first.split()[1:] == ["0", "0", "0", "0", "0", "0", "1"], first
     np.testing.assert_allclose(extr, arrays["extrinsic"], atol=1e-4 * (1 + np.abs(arrays["extrinsic"]).max()))
     vertex = read_ply(out / "points.ply")
     assert len(vertex) > 0
@@ -192,13 +197,24 @@ def test_single_file_loads_like_a_folder(tmp_path, mode):
 
 
 def test_checkpoint_and_ground_truth(tmp_path):
+    """A trained-layout checkpoint: finite cameras, so --export colmap writes a model that
+    pycolmap reads back and whose cameras pass COLMAP's own checks."""
     from conftest import tiny_path
 
     weights, config = tiny_path("weights.safetensors"), tiny_path("config.json")
     out = tmp_path / "ckpt"
     assert cli.main(["--checkpoint", str(weights), "--config", str(config), "--out", str(out),
-                     "--frames", str(FRAMES), "--size", SIZE, "--no-progress"]) == 0
-    summary = check_outputs(out, FRAMES, HW)["summary"]
+                     "--frames", str(FRAMES), "--size", SIZE, "--no-progress", "--export", "colmap"]) == 0
+    res = check_outputs(out, FRAMES, HW)
+    summary = res["summary"]
+    assert summary["files"]["colmap"] == "colmap/" and "refused" not in summary
+    pycolmap = pytest.importorskip("pycolmap")
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert len(rec.images) == FRAMES and len(rec.cameras) == FRAMES and len(rec.points3D) == len(res["vertex"])
+    for camera in rec.cameras.values():
+        assert camera.verify_params() and camera.width == HW[1] and camera.height == HW[0]
+    first = min(rec.images)                      # the first camera is the world frame
+    np.testing.assert_allclose(rec.images[first].cam_from_world().matrix(), np.eye(3, 4), atol=1e-12)
     assert not summary["model"]["random"]
     gt = summary["ground_truth"]
     for key in ("depth_abs_rel", "depth_delta1", "points_rel_err", "rotation_err_deg", "center_err_rel"):
@@ -392,13 +408,20 @@ def test_unreadable_folder_image_is_skipped(tmp_path, capsys):
     assert res["summary"]["input"]["skipped"] == ["001.png"]
 
 
-def test_exports(tmp_path):
+def test_exports(tmp_path, capsys):
+    """--export glb,colmap from the random model: points.ply and scene.glb are written (ply is
+    always), and COLMAP is refused in one line (exit code 2): the random cameras' focal lengths
+    are infinite, which no COLMAP model may hold."""
     trimesh = pytest.importorskip("trimesh")
     folder = _frames_folder(tmp_path / "frames", FRAMES)
     out = tmp_path / "o"
-    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--export", "glb,colmap,ply",
-                     "--max-points", "500", "--no-progress"]) == 0
+    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--export", "glb,colmap",
+                     "--max-points", "500", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("xsv-stream: error: --export colmap: the model's intrinsics are not finite")
+    assert "\n" not in err and not (out / "colmap").exists()
     res = check_outputs(out, FRAMES, HW)
+    assert res["summary"]["files"]["point_cloud"] == "points.ply" and "colmap" in res["summary"]["refused"]
     scene = trimesh.load(out / "scene.glb")
     clouds = [g for g in scene.geometry.values() if isinstance(g, trimesh.PointCloud)]
     assert len(clouds) == 1 and len(clouds[0].vertices) == len(res["vertex"]) == 500
@@ -410,8 +433,54 @@ def test_exports(tmp_path):
     centres = camera_to_world(res["arrays"]["extrinsic"])[1]  # each frustum's apex is its camera centre
     gap = np.linalg.norm(paths[0].vertices[None] - centres[:, None], axis=-1).min(axis=1)
     assert gap.max() < 1e-4 * (1 + np.abs(centres).max())
-    lines = {n: [x for x in (out / "colmap" / n).read_text().splitlines() if not x.startswith("#")]
-             for n in ("cameras.txt", "images.txt", "points3D.txt")}
-    assert len(lines["cameras.txt"]) == FRAMES and len(lines["points3D.txt"]) == 500
-    assert [x.split()[-1] for x in lines["images.txt"][::2]] == ["000.png", "001.png", "002.png"]
-    assert all(x.split()[1:4] == ["PINHOLE", "84", "56"] for x in lines["cameras.txt"])
+
+
+def test_colmap_model_of_finite_cameras(tmp_path):
+    """write_colmap's text model, read back by pycolmap: names, cameras (principal point +0.5),
+    poses and points."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from xsv_jax.io.export import write_colmap
+    from xsv_jax.io.trajectory import quaternion_to_rotation
+
+    rot = quaternion_to_rotation(np.array([[1.0, 0, 0, 0], [0.9, 0.1, -0.3, 0.2]]))
+    extr = np.concatenate([rot, np.array([[0.0, 0, 0], [0.5, -1.0, 2.0]])[:, :, None]], -1).astype(np.float32)
+    intr = np.array([[[60.0, 0, 41.5], [0, 62.0, 27.5], [0, 0, 1]]] * 2, np.float32)
+    xyz = np.arange(12, dtype=np.float32).reshape(4, 3)
+    write_colmap(tmp_path / "colmap", extr, intr, HW, ["a.png", "b.png"], xyz, np.full((4, 3), 7, np.uint8))
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    assert sorted(im.name for im in rec.images.values()) == ["a.png", "b.png"]
+    for im in rec.images.values():
+        i = ["a.png", "b.png"].index(im.name)
+        np.testing.assert_allclose(im.cam_from_world().matrix(), extr[i], atol=1e-6)
+        cam = rec.cameras[im.camera_id]
+        assert cam.verify_params() and cam.model.name == "PINHOLE"
+        np.testing.assert_allclose(cam.params, [60.0, 62.0, 42.0, 28.0])
+    np.testing.assert_allclose(sorted(p.xyz[0] for p in rec.points3D.values()), xyz[:, 0], atol=1e-6)
+
+
+def test_one_line_errors_for_inputs_and_arguments(tmp_path, capfd):
+    """A file that is not an image or a video, a bad flag value (named), an unknown or
+    mistyped argument: one line each, exit code 2, no usage; --help prints the usage (exit 0)."""
+    out = ["--out", str(tmp_path / "o")]
+    (tmp_path / "notes.txt").write_text("not a video")
+    assert "notes.txt is not an image or a video" in _error(capfd, [str(tmp_path / "notes.txt")] + out)
+    assert "--max-frames must be >= 1, got -3" in _error(capfd, ["--max-frames", "-3"] + out)
+    assert "--stride must be >= 1, got 0" in _error(capfd, ["--stride", "0"] + out)
+    assert "unrecognized arguments: --bogus" in _error(capfd, ["--bogus"] + out)
+    assert "invalid int value: 'x'" in _error(capfd, ["--max-frames", "x"] + out)
+    assert "invalid choice: 'nope'" in _error(capfd, ["--cache-policy", "nope"] + out)
+    assert cli.main(["--help"]) == 0 and "usage: xsv-stream" in capfd.readouterr().out
+    assert not (tmp_path / "o").exists()
+    # a capture device that does not exist: one line, and no warning of OpenCV's before it (on fd 2)
+    capfd.readouterr()
+    assert cli.main(["--camera", "5"] + out + ["--no-progress"]) == 2
+    err = capfd.readouterr().err.strip()
+    assert err.startswith("xsv-stream: error:") and "capture device 5" in err and "\n" not in err, err
+
+
+def test_mismatched_checkpoint_hints_at_config(tmp_path, capsys):
+    """The tiny checkpoint loaded as the released architecture: the one-line error says to pass --config."""
+    from conftest import tiny_path
+
+    err = _error(capsys, ["--checkpoint", str(tiny_path("weights.safetensors")), "--out", str(tmp_path / "o")])
+    assert "does not match the model" in err and "pass --config ARCH.json" in err

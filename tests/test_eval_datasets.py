@@ -200,7 +200,12 @@ def test_oracle_depth_is_perfect(tmp_path, scene, capsys):
     assert saved["Abs Rel"] == video["abs_rel"]
     assert json.loads((tmp_path / "out_m" / "metric.json").read_text())["δ < 1.25"] == 1.0
     assert len(json.loads((tmp_path / "out_v" / "per_sequence.json").read_text())) == len(SINTEL_SEQUENCES)
-    assert "Abs Rel" in (tmp_path / "out_v" / "table.md").read_text()
+    table = (tmp_path / "out_v" / "table.md").read_text()
+    # δ in percent in the table (as the paper and docs/evaluation.md), a fraction in the JSON files
+    assert "δ < 1.25 (%) ↑" in table and "| ground truth | 0.000 | 100.0 |" in table, table
+    run = json.loads((tmp_path / "out_v" / "run.json").read_text())
+    assert run["model"]["weights"] == "ground truth (--oracle)" and run["settings"]["size"] == 42
+    assert run["sequences"] == list(SINTEL_SEQUENCES) and run["mean"]["delta_1.25"] == 1.0
     assert (tmp_path / "out_v" / "alley_2" / "frame_0000.npy").exists()
 
 
@@ -218,6 +223,49 @@ def test_oracle_pose_and_recon_are_perfect(tmp_path, scene, capsys):
     assert recon["nc"] > 0.95
 
 
+def test_max_sequences_reads_only_those_sequences(tmp_path, scene, capsys):
+    """Bonn with only its first sequence on disk: --max-sequences 1 needs nothing else."""
+    _write_bonn(tmp_path, scene)
+    for seq in BONN_SEQUENCES[1:]:
+        base = tmp_path / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}"
+        for f in sorted(base.rglob("*"), reverse=True):
+            f.unlink() if f.is_file() else f.rmdir()
+        base.rmdir()
+    res = _run(capsys, "video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--oracle", "--size", "42",
+               "--max-sequences", "1", "--out", str(tmp_path / "out"))
+    assert res["abs_rel"] == pytest.approx(0.0, abs=1e-9)
+    assert list(json.loads((tmp_path / "out" / "per_sequence.json").read_text())) == [BONN_SEQUENCES[0]]
+
+
+def test_missing_sequence_is_found_before_streaming(tmp_path, scene):
+    """A later sequence's folder is missing: the run stops naming it before predicting anything."""
+    from xsv_jax.evaluation.runner import run_benchmark
+
+    _write_bonn(tmp_path, scene)
+    missing = tmp_path / "rgbd_bonn_dataset" / f"rgbd_bonn_{BONN_SEQUENCES[2]}" / "depth_110"
+    for f in missing.iterdir():
+        f.unlink()
+    missing.rmdir()
+    calls = []
+
+    def predict(seq, images):
+        calls.append(seq.name)
+        raise AssertionError("streamed before every sequence was found")
+
+    with pytest.raises(FileNotFoundError, match="depth_110"):
+        run_benchmark("video-depth", "bonn", tmp_path, tmp_path / "out", predict, progress=False, long_side=42)
+    assert calls == []
+
+
+def test_argument_errors_are_one_line(tmp_path, capsys):
+    for argv, text in ((["video-depth", "--root", str(tmp_path)], "the following arguments are required: --dataset"),
+                       (["video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--max-sequences", "0"],
+                        "--max-sequences must be >= 1, got 0")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("xsv-eval: error:") and text in err and "\n" not in err, err
+
+
 def test_wrong_task_for_dataset_is_refused(tmp_path, capsys):
     assert main(["pose", "--dataset", "bonn", "--root", str(tmp_path), "--oracle", "--no-progress"]) == 2
     assert "pose runs on" in capsys.readouterr().err
@@ -227,8 +275,16 @@ def test_model_depth_and_pose_are_finite_and_in_range(tmp_path, scene, capsys):
     _write_bonn(tmp_path / "bonn", scene)
     _write_tum(tmp_path / "tum", scene)
     common = ["--size", "42", "--cache-policy", "xstream", "--max-tokens", "16"]
-    depth = _run(capsys, "video-depth", "--dataset", "bonn", "--root", str(tmp_path / "bonn"), "--max-sequences",
-                 "1", "--out", str(tmp_path / "out_v"), *common)
+    assert main(["video-depth", "--dataset", "bonn", "--root", str(tmp_path / "bonn"), "--max-sequences", "1",
+                 "--out", str(tmp_path / "out_v"), "--no-progress", *common]) == 0
+    captured = capsys.readouterr()
+    depth = json.loads(captured.out)
+    assert "RANDOM weights" in captured.err                 # said, and recorded with the settings
+    run = json.loads((tmp_path / "out_v" / "run.json").read_text())
+    assert run["model"]["random"] and run["model"]["weights"] == "random" and run["model"]["num_params"] > 0
+    assert run["settings"]["cache_policy"] == "xstream" and run["settings"]["max_tokens"] == 16
+    assert run["settings"]["max_sequences"] == 1 and run["sequences"] == [BONN_SEQUENCES[0]]
+    assert "RANDOM weights" in (tmp_path / "out_v" / "table.md").read_text()
     assert np.isfinite(depth["abs_rel"]) and depth["abs_rel"] >= 0
     assert 0.0 <= depth["delta_1.25"] <= depth["delta_1.25^2"] <= depth["delta_1.25^3"] <= 1.0
     pose = _run(capsys, "pose", "--dataset", "tum", "--root", str(tmp_path / "tum"),

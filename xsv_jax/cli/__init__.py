@@ -4,15 +4,23 @@
 :func:`add_distributed_args` and :func:`join_distributed` are the one way ``xsv-stream`` and
 ``xsv-eval`` join a ``jax.distributed`` job (``--distributed [--coordinator HOST:PORT
 --num-processes N --process-id I]``, ``docs/distributed.md``);
-the model helpers the programs use (``ModelConfig.tiny``, ``xsv_jax.random_params``,
+:class:`ArgumentParser` makes every argument error one line (exit code 2), :class:`Console` and
+:func:`add_verbosity_args` are ``-q/-v``, :func:`enable_compile_cache` turns on JAX's persistent
+compilation cache (``--no-compile-cache`` turns it off); the model helpers the programs use (``ModelConfig.tiny``, ``xsv_jax.random_params``,
 ``xsv_jax.cache_bytes_in_use``, ``xsv_jax.format_bytes``) are part of the library's API.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import pathlib
+import sys
 from typing import Optional
 
-__all__ = ["add_distributed_args", "cache_config", "join_distributed"]
+__all__ = ["ArgumentParser", "COMPILE_CACHE", "Console", "add_compile_cache_args", "add_distributed_args",
+           "add_verbosity_args", "cache_config", "compile_cache_dir", "enable_compile_cache", "join_distributed",
+           "one_line"]
 
 
 def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int = 16,
@@ -84,3 +92,173 @@ def join_distributed(args) -> tuple[int, int]:
         text = str(err).strip().splitlines()
         raise ValueError(f"cannot join the jax.distributed job: {text[0] if text else type(err).__name__}") from err
     return jax.process_index(), jax.process_count()
+
+
+# ----------------------------------------------------------------------------- shared by every CLI
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose argument errors are one line on stderr,
+    ``PROG: error: MESSAGE``, with exit code 2; the usage is printed only by ``--help``."""
+
+    def error(self, message: str):  # noqa: D102 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message.strip().splitlines()[0] if message.strip() else 'bad arguments'}"
+                     f" (--help for usage)\n")
+
+
+def add_verbosity_args(parser) -> None:
+    """Adds ``-q/--quiet`` and ``-v/--verbose`` (each may be repeated); see :class:`Console`."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="count", default=0,
+                   help="less output: -q prints only the result line, warnings and errors (no progress bar); "
+                        "-qq only errors")
+    g.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more output: -v adds the settings, the compilation cache and per-chunk progress; "
+                        "-vv also JAX's log of every compilation")
+
+
+class Console:
+    """What a CLI prints, by verbosity level ``verbose - quiet`` (``-q`` -1, ``-qq`` -2, ``-v`` 1):
+
+    * :meth:`result` (level >= -1): the one line that says what was written;
+    * :meth:`info` (level >= 0, the default): progress messages, the random-model warning;
+    * :meth:`debug` (level >= 1): settings, the compilation cache, per-chunk progress;
+    * warnings are shown at level >= -1; the progress bar at level >= 0; errors always.
+    """
+
+    def __init__(self, level: int = 0, stream=None):
+        self.level = int(level)
+        self._stream = stream
+
+    @classmethod
+    def from_args(cls, args) -> "Console":
+        """The console of parsed arguments with :func:`add_verbosity_args`'s flags."""
+        return cls(getattr(args, "verbose", 0) - getattr(args, "quiet", 0))
+
+    def _print(self, message: str) -> None:
+        print(message, file=self._stream if self._stream is not None else sys.stdout, flush=True)
+
+    def result(self, message: str) -> None:
+        """The run's outcome (shown unless ``-qq``)."""
+        if self.level >= -1:
+            self._print(message)
+
+    def info(self, message: str) -> None:
+        """A normal message (hidden by ``-q``)."""
+        if self.level >= 0:
+            self._print(message)
+
+    def debug(self, message: str) -> None:
+        """A detail (shown with ``-v``)."""
+        if self.level >= 1:
+            self._print(message)
+
+    @property
+    def progress(self) -> bool:
+        """Whether a progress bar is shown."""
+        return self.level >= 0
+
+    @property
+    def warnings(self) -> bool:
+        """Whether warnings are shown."""
+        return self.level >= -1
+
+    def configure_jax(self) -> None:
+        """``-vv``: JAX logs every compilation (``jax_log_compiles``)."""
+        if self.level >= 2:
+            import jax
+
+            jax.config.update("jax_log_compiles", True)
+
+
+#: the compilation cache's folder under ``$XSV_CACHE`` (default ``~/.cache/xsv_jax``)
+COMPILE_CACHE_SUBDIR = "jax_compilation_cache"
+
+
+def add_compile_cache_args(parser) -> None:
+    """Adds ``--no-compile-cache`` (see :func:`enable_compile_cache`)."""
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not read or write the persistent JAX compilation cache (default: "
+                             f"$XSV_CACHE/{COMPILE_CACHE_SUBDIR}, or $JAX_COMPILATION_CACHE_DIR when set)")
+
+
+def compile_cache_dir() -> pathlib.Path:
+    """The CLIs' persistent compilation cache: ``$JAX_COMPILATION_CACHE_DIR`` when set, else
+    ``$XSV_CACHE/jax_compilation_cache`` (``XSV_CACHE`` defaults to ``~/.cache/xsv_jax``)."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).expanduser()
+    from xsv_jax.loading.hub import cache_root
+
+    return cache_root() / COMPILE_CACHE_SUBDIR
+
+
+class CompileCacheStats:
+    """Counts the persistent cache's hits and misses of this process (JAX's monitoring events)."""
+
+    _EVENTS = {"/jax/compilation_cache/cache_hits": "hits", "/jax/compilation_cache/cache_misses": "misses"}
+
+    def __init__(self):
+        self.hits = 0
+        self.misses = 0
+        self.enabled = False
+        self.dir: Optional[str] = None
+        self._registered = False
+
+    def register(self) -> None:
+        if self._registered:
+            return
+        import jax
+
+        def listen(event, **_):
+            name = self._EVENTS.get(event)
+            if name is not None:
+                setattr(self, name, getattr(self, name) + 1)
+
+        jax.monitoring.register_event_listener(listen)
+        self._registered = True
+
+    def snapshot(self) -> dict:
+        """``{"enabled", "dir", "hits", "misses"}`` (JSON-able)."""
+        return {"enabled": self.enabled, "dir": self.dir, "hits": self.hits, "misses": self.misses}
+
+
+COMPILE_CACHE = CompileCacheStats()
+
+
+def enable_compile_cache(enabled: bool = True) -> dict:
+    """Turns on JAX's persistent compilation cache for this process (the CLIs call it first).
+
+    The folder is :func:`compile_cache_dir`; every program is cached, however small or quick to
+    compile (``jax_persistent_cache_min_compile_time_secs`` and
+    ``jax_persistent_cache_min_entry_size_bytes`` 0), so a second run of the same shapes reads
+    its programs back instead of compiling them. A cache folder already configured in this
+    process (``jax.config.jax_compilation_cache_dir``) is kept. ``enabled=False`` turns JAX's
+    persistent cache off (``jax_enable_compilation_cache``), whatever folder is configured.
+    Returns :data:`COMPILE_CACHE`'s snapshot (hits and misses are counted from here on).
+    """
+    import jax
+
+    COMPILE_CACHE.register()
+    if not enabled:
+        jax.config.update("jax_enable_compilation_cache", False)
+        COMPILE_CACHE.enabled, COMPILE_CACHE.dir = False, None
+        return COMPILE_CACHE.snapshot()
+    configured = jax.config.jax_compilation_cache_dir
+    path = pathlib.Path(configured) if configured else compile_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        COMPILE_CACHE.enabled, COMPILE_CACHE.dir = False, None   # an unwritable cache: compile as before
+        return COMPILE_CACHE.snapshot()
+    if not configured:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    COMPILE_CACHE.enabled, COMPILE_CACHE.dir = True, str(path)
+    return COMPILE_CACHE.snapshot()
+
+
+def one_line(err: BaseException) -> str:
+    """The first line of an exception's message (its type's name if it has none)."""
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__

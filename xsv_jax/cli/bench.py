@@ -190,7 +190,9 @@ def format_table(result: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``xsv-bench``."""
-    p = argparse.ArgumentParser(prog=PROG, description=(
+    from xsv_jax.cli import ArgumentParser, add_compile_cache_args, add_verbosity_args
+
+    p = ArgumentParser(prog=PROG, description=(
         "Per-frame latency, cache memory and FLOPs of the streaming model as the stream grows, for the "
         "unbounded, XStreamVGGT (prune, prune + INT4) and sliding-window caches. Random weights."))
     p.add_argument("--small", action="store_true",
@@ -207,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default="bench_results/bench.json", help="output JSON (default bench_results/bench.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
+    add_verbosity_args(p)
+    add_compile_cache_args(p)
     return p
 
 
@@ -227,20 +231,25 @@ def run(args: argparse.Namespace) -> dict:
     image_hw = tuple(args.size) if args.size else preset["image_hw"]
     if frames < 1 or any(x <= 0 or x % 14 for x in image_hw):
         raise ValueError("--frames must be >= 1 and --size two positive multiples of 14")
+    from xsv_jax.cli import COMPILE_CACHE, Console
+
+    console = Console.from_args(args)
     config, name = _model(args)
     t0 = time.perf_counter()
     params = random_params(config, args.seed)
-    print(f"{PROG}: {name}, random weights ({time.perf_counter() - t0:.1f} s to initialise); "
+    console.info(f"{PROG}: {name}, random weights ({time.perf_counter() - t0:.1f} s to initialise); "
           f"{frames} frames of {image_hw[0]}x{image_hw[1]} ({config.tokens_per_frame(image_hw)} tokens per frame)")
     result = run_benchmark(config, params, image_hw=image_hw, frames=frames, max_tokens=args.max_tokens,
                            policies=args.policies, pool_size=args.pool_size, model_name=name,
-                           progress=not args.no_progress)
-    print(f"bounded policies: max_tokens {result['max_tokens']}; device {result['machine']['device']}")
-    print(format_table(result))
+                           progress=not args.no_progress and console.progress)
+    # a warm persistent cache turns compile_s into the time to read the program back
+    result["compile_cache"] = COMPILE_CACHE.snapshot()
+    console.info(f"bounded policies: max_tokens {result['max_tokens']}; device {result['machine']['device']}")
+    console.result(format_table(result))
     path = pathlib.Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    console.result(f"wrote {path}")
     return result
 
 
@@ -249,8 +258,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exit_:
+    except SystemExit as exit_:  # --help (0) or a one-line argument error (2)
         return int(exit_.code or 0)
+    from xsv_jax.cli import Console, enable_compile_cache
+
+    enable_compile_cache(not args.no_compile_cache)
+    Console.from_args(args).configure_jax()
     try:
         run(args)
     except (FileNotFoundError, ValueError) as err:

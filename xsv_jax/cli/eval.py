@@ -12,7 +12,8 @@ Streams each sequence of the benchmark under ``--root`` (layouts in
 in memory at a time, and writes under ``--out`` (default ``eval_results/<task>/<dataset>``)
 the reference's result file, ``per_sequence.json`` and ``table.md`` (see
 :mod:`xsv_jax.evaluation.runner`). Without ``--checkpoint`` a random tiny model runs (a smoke
-test of the pipeline, not a result). ``--oracle`` uses the ground truth as the prediction, which
+test of the pipeline, not a result: the program says so, and ``run.json`` / ``table.md`` record
+it with the model and the settings). ``--oracle`` uses the ground truth as the prediction, which
 checks a data root: every metric comes out perfect. With ``--distributed`` each process of a
 ``jax.distributed`` job evaluates its contiguous block of the sequences and process 0 writes
 the merged files (``docs/distributed.md``).
@@ -26,7 +27,8 @@ import pathlib
 import sys
 from typing import Optional, Sequence
 
-from xsv_jax.cli import add_distributed_args, cache_config, join_distributed
+from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_distributed_args, add_verbosity_args,
+                         cache_config, enable_compile_cache, join_distributed)
 from xsv_jax.evaluation.datasets import BENCHMARKS
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
 from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
@@ -38,7 +40,7 @@ PROG = "xsv-eval"
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line (see the module docstring)."""
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("task", choices=sorted(TASKS))
     p.add_argument("--dataset", required=True, choices=sorted(BENCHMARKS))
     p.add_argument("--root", required=True, help="the benchmark's data folder")
@@ -57,50 +59,77 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"))
     p.add_argument("--seed", type=int, default=0, help="random weights")
     p.add_argument("--no-progress", action="store_true")
+    add_verbosity_args(p)
+    add_compile_cache_args(p)
     add_distributed_args(p, "sequences")
     return p
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run one benchmark; print the mean metrics as JSON. Exit 2 on a usage or data error."""
-    args = build_parser().parse_args(argv)
-    if args.size <= 0 or args.size % 14:
-        print(f"{PROG}: error: --size must be a positive multiple of 14, got {args.size}", file=sys.stderr)
-        return 2
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a one-line argument error (2)
+        return int(exit_.code or 0)
+    console = Console.from_args(args)
+    for flag, value in (("--size", args.size), ("--max-sequences", args.max_sequences)):
+        if flag == "--size" and (value <= 0 or value % 14):
+            print(f"{PROG}: error: --size must be a positive multiple of 14, got {value}", file=sys.stderr)
+            return 2
+        if flag == "--max-sequences" and value is not None and value < 1:
+            print(f"{PROG}: error: --max-sequences must be >= 1, got {value}", file=sys.stderr)
+            return 2
+    enable_compile_cache(not args.no_compile_cache)
+    console.configure_jax()
     try:
         index, count = join_distributed(args)      # before any other JAX call
     except ValueError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    settings = {"align": args.align, "size": args.size, "max_sequences": args.max_sequences}
     if args.oracle:
         predict, method = oracle_predictor, "ground truth"
+        run_info = {"model": {"weights": "ground truth (--oracle)", "random": False}, "settings": settings}
     else:
-        from xsv_jax.cli.stream import UsageError, load_model
+        import jax
+        import numpy as np
+
+        from xsv_jax.cli.stream import RANDOM_WARNING, UsageError, load_model
 
         try:
-            params, config, _ = load_model(args.checkpoint, args.config, args.seed)
+            params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
         except UsageError as err:
             print(f"{PROG}: error: {err}", file=sys.stderr)
             return 2
+        if model_info["random"] and console.warnings:
+            print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
         cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant)
         predict, method = model_predictor(params, config, cache), args.cache_policy
+        model_info = dict(model_info, num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+                          seed=args.seed if model_info["random"] else None)
+        settings.update(cache_policy=cache.policy, max_tokens=cache.max_tokens, pool_size=cache.pool_size,
+                        quant=cache.quant, bits=cache.bits, group_size=cache.group_size)
+        run_info = {"model": model_info, "settings": settings}
     out = pathlib.Path(args.out or pathlib.Path("eval_results") / args.task / args.dataset)
     try:
         result = run_benchmark(args.task, args.dataset, args.root, out, predict, align=args.align,
                                method=args.method or method, long_side=args.size,
-                               progress=not args.no_progress, max_sequences=args.max_sequences,
-                               process_index=index, processes=count)
+                               progress=not args.no_progress and console.progress,
+                               max_sequences=args.max_sequences, process_index=index, processes=count,
+                               run_info=run_info)
     except (FileNotFoundError, ValueError) as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     if count > 1:
         here = result["evaluated_here"]
-        print(f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
-              f"sequences: {', '.join(here)}", file=sys.stderr)
+        if console.level >= 0:
+            print(f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
+                  f"sequences: {', '.join(here)}", file=sys.stderr)
     if index != 0:
         return 0
-    print(json.dumps(result["mean"], indent=1, ensure_ascii=False))
-    print(f"wrote {out}", file=sys.stderr)
+    print(json.dumps(result["mean"], indent=1, ensure_ascii=False))     # the result itself: always
+    if console.warnings:
+        print(f"wrote {out}", file=sys.stderr)
     return 0
 
 

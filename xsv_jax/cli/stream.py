@@ -60,7 +60,8 @@ from typing import Optional
 
 import numpy as np
 
-from xsv_jax.cli import add_distributed_args, cache_config, check_distributed_args, join_distributed
+from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_distributed_args, add_verbosity_args,
+                         cache_config, check_distributed_args, enable_compile_cache, join_distributed)
 from xsv_jax.config import ModelConfig
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud
@@ -96,7 +97,7 @@ class UsageError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``xsv-stream``."""
-    p = argparse.ArgumentParser(prog=PROG, description=(
+    p = ArgumentParser(prog=PROG, description=(
         "Stream images, a video or a camera through StreamVGGT with XStreamVGGT's bounded KV cache; "
         "write per-frame predictions (a chunked .npz store), the trajectory, a point cloud and summary.json."))
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="folder of images, an image, or a video "
@@ -152,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bfloat16: the dense layers' weights in bfloat16 with float32 accumulation (half the "
                         "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.precision)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verbosity_args(p)
+    add_compile_cache_args(p)
     add_distributed_args(p, "inputs")
     return p
 
@@ -183,7 +186,8 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
             except hub.HubCheckpointNotFoundError as err:
                 raise UsageError(_one_line(err)) from err
             except Exception as err:  # noqa: BLE001 - e.g. no huggingface_hub, or a mismatching --config
-                raise UsageError(f"cannot load checkpoint {checkpoint}: {_one_line(err)}") from err
+                raise UsageError(f"cannot load checkpoint {checkpoint}: {_one_line(err)}"
+                                 f"{config_hint(err, config_path)}") from err
             info["converted"] = str(path)
         else:
             path = pathlib.Path(checkpoint)
@@ -193,12 +197,28 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
             params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",),
                                                      matmul_dtype=matmul_dtype)
         except Exception as err:  # noqa: BLE001 - any failure to read it is the checkpoint's
-            raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}") from err
+            raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}{config_hint(err, config_path)}") from err
         return params, config, info
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
     info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny",
             "precision": precision}
     return xsv_jax.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
+
+
+def config_hint(err: BaseException, config_path: Optional[str]) -> str:
+    """For a checkpoint whose keys do not fit the model (``CheckpointMismatchError`` anywhere in
+    ``err``'s chain), the advice to append to its one-line message; else ``""``."""
+    from xsv_jax.loading.errors import CheckpointMismatchError
+
+    seen = err
+    while seen is not None and not isinstance(seen, CheckpointMismatchError):
+        seen = seen.__cause__ or seen.__context__
+    if seen is None:
+        return ""
+    if config_path:
+        return f"; does --config {config_path} describe this checkpoint's architecture?"
+    return ("; the checkpoint has another architecture than the released StreamVGGT: pass --config ARCH.json "
+            "(the reference constructor's arguments or a ModelConfig JSON)")
 
 
 def check_out_dir(path: pathlib.Path) -> None:
@@ -215,12 +235,13 @@ def check_out_dir(path: pathlib.Path) -> None:
 
 
 def parse_exports(text: str) -> tuple:
-    """``--export`` as a tuple of names from ``EXPORTS``."""
+    """``--export`` as a tuple of names from ``EXPORTS``; ``ply`` is always among them (the point
+    cloud is written by every run, the other exports come in addition to it)."""
     names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
     bad = [n for n in names if n not in EXPORTS]
     if bad:
         raise UsageError(f"--export: unknown {', '.join(bad)} (choose from {', '.join(EXPORTS)})")
-    return names
+    return tuple(dict.fromkeys(("ply", *names)))
 
 
 def check_percentile(percentile: float) -> None:
@@ -307,6 +328,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             on_chunk(arrays)
 
     latency, interrupted, last_len = [], False, 0
+    reference = {}  # the first valid frame's predicted camera (rebase_rows)
     bar = tqdm(total=source.length, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
     pending = []  # rows of the chunk being filled, before their cameras are decoded
     step = None
@@ -335,7 +357,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
                 if on_frame is not None:
                     on_frame(row)
                 if len(pending) >= chunk_frames:
-                    write_chunk(_write_rows(writer, pending, (h, w)))
+                    write_chunk(_write_rows(writer, pending, (h, w), reference))
                     pending = []
             bar.set_postfix_str(f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
                                 f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
@@ -345,7 +367,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         interrupted = True
     finally:
         bar.close()
-        write_chunk(_write_rows(writer, pending, (h, w)))
+        write_chunk(_write_rows(writer, pending, (h, w), reference))
         writer.close(interrupted=interrupted, skipped=list(source.skipped), stopped=source.stopped)
         trajectory.close()
     return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
@@ -374,14 +396,52 @@ def _padded(images: np.ndarray, c: int) -> np.ndarray:
     return np.concatenate([images, np.repeat(images[-1:], c - len(images), axis=0)])
 
 
-def _write_rows(writer: ChunkWriter, rows: list, image_hw) -> Optional[dict]:
-    """Adds the cameras to ``rows`` and writes them as one chunk; returns its arrays."""
+def _write_rows(writer: ChunkWriter, rows: list, image_hw, reference: Optional[dict] = None) -> Optional[dict]:
+    """Adds the cameras to ``rows``, expresses them in the first camera's frame
+    (:func:`rebase_rows`, ``reference`` its state) and writes them as one chunk; returns its arrays."""
     if not rows:
         return None
     extr, intr = cameras(np.stack([r["pose_enc"] for r in rows]), image_hw)
     for r, e, k in zip(rows, extr, intr):
         r["extrinsic"], r["intrinsic"] = e, k
+    rebase_rows(rows, {} if reference is None else reference)
     return writer.write(rows)
+
+
+def _homogeneous(extrinsic: np.ndarray) -> np.ndarray:
+    """``[R | t]`` [..., 3, 4] as [..., 4, 4] float64."""
+    e = np.asarray(extrinsic, np.float64)
+    out = np.zeros(e.shape[:-2] + (4, 4))
+    out[..., :3, :] = e
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rebase_rows(rows: list, reference: dict) -> None:
+    """Expresses the rows' cameras and point maps in the frame of the stream's first camera, in place.
+
+    The model predicts every camera and point in its own world frame, which is meant to be the
+    first frame's camera; its prediction for that camera is close to, but not exactly, the
+    identity (and far from it for random weights). So the first valid frame's predicted
+    camera-from-world ``M0`` is held in ``reference["m0"]`` (4x4) and each frame's
+    ``extrinsic`` becomes ``M M0^-1`` (the first frame's: the identity, exactly) and its
+    ``world_points`` ``M0 X``: cameras and points move together, so every export (trajectory,
+    point cloud, GLB, COLMAP, points from depth) agrees, with the first camera at the origin.
+    ``pose_enc`` stays the model's raw output. Rows before the first valid frame are left as
+    predicted.
+    """
+    for r in rows:
+        if "m0" not in reference:
+            if not bool(r["frame_valid"]):
+                continue
+            reference["m0"] = _homogeneous(r["extrinsic"])
+            rel = np.eye(4)
+        else:
+            rel = _homogeneous(r["extrinsic"]) @ np.linalg.inv(reference["m0"])
+        m0 = reference["m0"]
+        r["extrinsic"] = rel[:3].astype(np.float32)
+        pts = np.asarray(r["world_points"], np.float64)
+        r["world_points"] = (pts @ m0[:3, :3].T + m0[:3, 3]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- outputs from the store
@@ -479,6 +539,7 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
     """Point cloud and exports from the store in ``out_dir/frames``; returns their summary."""
     store = out_dir / "frames"
     files = {"store": "frames/manifest.json", "trajectory": "trajectory.txt"}
+    refused = {}
     xyz = rgb = None
     if args.voxel_size > 0 or "glb" in exports or "colmap" in exports:
         xyz, rgb, threshold = pointcloud.store_point_cloud(store, args.conf_percentile, args.max_points,
@@ -499,13 +560,32 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
             write_glb(out_dir / "scene.glb", xyz, rgb, extr, intr, image_hw)
             files["glb"] = "scene.glb"
         if "colmap" in exports:
-            from xsv_jax.io.export import write_colmap
+            problem = colmap_camera_problem(index, intr)
+            if problem is not None:
+                refused["colmap"] = problem
+            else:
+                from xsv_jax.io.export import write_colmap
 
-            write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(folder_files, index), xyz, rgb)
-            files["colmap"] = "colmap/"
+                write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(folder_files, index), xyz, rgb)
+                files["colmap"] = "colmap/"
     cloud = {"points": int(count), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
              "max_points": args.max_points, "voxel_size": args.voxel_size}
-    return {"point_cloud": cloud, "files": files}
+    return {"point_cloud": cloud, "files": files, **({"refused": refused} if refused else {})}
+
+
+def colmap_camera_problem(index: np.ndarray, intrinsic: np.ndarray) -> Optional[str]:
+    """Why the cameras cannot make a valid COLMAP model (``PINHOLE`` needs finite, positive focal
+    lengths and a finite principal point), in one line; None when they can."""
+    k = np.asarray(intrinsic, np.float64)
+    params = np.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], -1) if len(k) else np.zeros((0, 4))
+    bad = ~np.isfinite(params).all(-1) | (params[:, 0] <= 0) | (params[:, 1] <= 0)
+    if not bad.any():
+        return None
+    i = int(np.flatnonzero(bad)[0])
+    fx, fy, cx, cy = (f"{v:.4g}" for v in params[i])
+    return (f"--export colmap: the model's intrinsics are not finite positive (frame {int(index[i])}: fx {fx}, "
+            f"fy {fy}, cx {cx}, cy {cy}; {int(bad.sum())} of {len(k)} frames), which COLMAP refuses; no colmap/ "
+            f"was written (the other outputs were)")
 
 
 def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
@@ -519,6 +599,12 @@ def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
 def check_settings(args: argparse.Namespace) -> tuple:
     """Checks the settings that need no input or model; returns the ``--export`` names."""
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
+    for flag, value, low in (("--max-frames", args.max_frames, 1), ("--stride", args.stride, 1),
+                             ("--start", args.start, 0)):
+        if value is not None and value < low:
+            raise UsageError(f"{flag} must be >= {low}, got {value}")
+    if args.size is not None and (args.size <= 0 or args.size % 14):
+        raise UsageError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
     if args.max_points < 0:
         raise UsageError(f"--max-points must be >= 0 (0: all), got {args.max_points}")
     if args.voxel_size < 0:
@@ -603,7 +689,7 @@ def run_all(args: argparse.Namespace) -> list:
 
     mine = jobs[share(len(jobs), index, count)]
     if count > 1:
-        print(f"{PROG}: process {index} of {count}: {len(mine)} of {len(jobs)} inputs"
+        Console.from_args(args).info(f"{PROG}: process {index} of {count}: {len(mine)} of {len(jobs)} inputs"
               + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else ""))
     for _, out_dir in mine:
         check_out_dir(out_dir)
@@ -647,6 +733,11 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     max_frames = args.max_frames
     if path is None and args.camera is None and max_frames is None:
         max_frames = DEFAULT_SCENE_FRAMES
+    console = Console.from_args(args)
+    if path is not None:
+        check_input_kind(path)
+    if args.camera is not None:
+        check_camera(args.camera)
     source = open_source(path, size, camera=args.camera, start=args.start, stride=args.stride,
                          max_frames=max_frames, frame_cap=None if args.no_frame_cap else image_utils.DEFAULT_FRAME_CAP)
     folder_files = None
@@ -655,12 +746,16 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     params, config, model_info = (load_model(args.checkpoint, args.config, args.seed, args.precision)
                                   if model is None else model())
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-    print(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
-          f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
+    console.info(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
+                 f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
     if model_info["random"]:
-        print(RANDOM_WARNING)
-    print(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
-          f"{cache.max_tokens}, quant {cache.quant}")
+        console.result(RANDOM_WARNING)
+    console.info(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
+                 f"{cache.max_tokens}, quant {cache.quant}")
+    from xsv_jax.cli import COMPILE_CACHE
+
+    console.debug(f"compilation cache: {COMPILE_CACHE.dir if COMPILE_CACHE.enabled else 'off'}; settings: "
+                  + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items()) if v not in (None, False, [])))
 
     view = open_view(args)
     try:
@@ -676,22 +771,26 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
     """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes;
     ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
+    from xsv_jax.cli import COMPILE_CACHE
 
     per_step = resolve_frames_per_step(args, source)
+    console = Console.from_args(args)
     res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
-                          frames_per_step=per_step, progress=not args.no_progress,
-                          on_frame=None if view is None else view_feeder(view))
+                          frames_per_step=per_step, progress=not args.no_progress and console.progress,
+                          on_frame=None if view is None else view_feeder(view),
+                          on_chunk=lambda arrays: console.debug(
+                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}..{int(arrays['frame_index'][-1])}"))
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
     if res["interrupted"]:
         print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
     timings = timing_summary(latency, per_step)
-    print(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
+    console.info(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
           f"first {'frame' if per_step == 1 else 'step'} {timings['first_frame_s']:.2f} s (includes the jit compile)"
           + (f"; then {timings['steady_ms_mean']:.1f} ms per frame ({timings['steady_fps']:.1f} fps)"
              if timings["steady_ms_mean"] is not None else ""))
-    print(xsv_jax.memory_summary(state))
+    console.info(xsv_jax.memory_summary(state))
     in_use = cache_bytes_in_use(state)
-    print(f"  in use after {s} frames: {format_bytes(in_use['total'])} ({res['cache_len_last']} "
+    console.info(f"  in use after {s} frames: {format_bytes(in_use['total'])} ({res['cache_len_last']} "
           f"global tokens per layer)")
     outputs = write_outputs(out_dir, exports, args, (h, w), folder_files)
     summary = {
@@ -701,7 +800,7 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
         "cache": {"policy": cache.policy, "max_tokens": cache.max_tokens, "pool_size": cache.pool_size,
                   "quant": cache.quant, "bits": cache.bits, "group_size": cache.group_size},
         "timings": timings, "cache_bytes_allocated": xsv_jax.cache_nbytes(state), "cache_bytes_in_use": in_use,
-        "cache_len_last": res["cache_len_last"], **outputs,
+        "cache_len_last": res["cache_len_last"], "compile_cache": COMPILE_CACHE.snapshot(), **outputs,
     }
     if job is not None:
         summary["job"] = dict(job)
@@ -710,12 +809,15 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
         summary["view"] = {"url": view.url, "frames": len(view.frames), "points_per_frame": view.points_per_frame}
     if source.ground_truth is not None and not model_info["random"]:
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
-        print("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
+        console.info("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(f"wrote {out_dir}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
+    console.result(f"wrote {out_dir}: {', '.join(summary['files'].values())} "
+                   f"({summary['point_cloud']['points']} points)")
+    if summary.get("refused"):
+        raise UsageError(next(iter(summary["refused"].values())))
     if view is not None and not args.view_exit and not res["interrupted"]:
-        print(f"{PROG}: the live view stays up at {view.url}; Ctrl-C to quit", flush=True)
+        console.result(f"{PROG}: the live view stays up at {view.url}; Ctrl-C to quit")
         wait_for_interrupt()
     return summary
 
@@ -756,7 +858,7 @@ def open_view(args):
                         conf_percentile=args.conf_percentile, seed=args.seed)
     except OSError as err:
         raise UsageError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {_one_line(err)}") from err
-    print(f"live view: {view.url}", flush=True)
+    Console.from_args(args).result(f"live view: {view.url}")
     return view
 
 
@@ -773,6 +875,37 @@ def view_feeder(view):
     return feed
 
 
+def check_input_kind(path: str) -> None:
+    """Raises UsageError for an input file that is neither an image nor a video by its suffix
+    (a folder is checked when it is listed; a missing path when it is opened)."""
+    from xsv_jax.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+
+    p = pathlib.Path(path)
+    if not p.is_file():
+        return
+    known = tuple(dict.fromkeys((*IMAGE_EXTENSIONS, ".gif", ".apng", *VIDEO_EXTENSIONS)))
+    if p.suffix.lower() not in known:
+        raise UsageError(f"{p} is not an image or a video (its suffix {p.suffix or '(none)'!r} is none of "
+                         f"{' '.join(known)})")
+
+
+def check_camera(device: int) -> None:
+    """Raises UsageError for a capture device that cannot exist, before OpenCV is asked (on
+    Linux: no ``/dev/videoN``), and keeps OpenCV's own log to errors (its warnings about a
+    device that does not open would come before the one-line error)."""
+    if device < 0:
+        raise UsageError(f"--camera must be >= 0, got {device}")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")      # read when cv2 is imported
+    if sys.platform.startswith("linux") and not os.path.exists(f"/dev/video{device}"):
+        raise UsageError(f"cannot open capture device {device}: there is no /dev/video{device}")
+    try:
+        import cv2  # noqa: PLC0415 - optional dependency
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # imported before: set it now
+    except (ImportError, AttributeError):
+        pass
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Warnings as one ``xsv-stream: warning: ...`` line on stderr (no source location)."""
     print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
@@ -783,11 +916,16 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exit_:  # argparse: --help (0) or a usage error (2)
+    except SystemExit as exit_:  # argparse: --help (0) or a usage error (2, one line: cli.ArgumentParser)
         return int(exit_.code or 0)
+    console = Console.from_args(args)
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
+            if not console.warnings:
+                warnings.simplefilter("ignore")
+            enable_compile_cache(not args.no_compile_cache)
+            console.configure_jax()
             summaries = run_all(args)
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)

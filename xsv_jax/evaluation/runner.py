@@ -20,12 +20,17 @@ Protocols (as the reference scripts):
   on corresponding pixels and then point-to-point ICP (threshold 0.1); :func:`recon_metrics`;
   mean over sequences; writes ``<seq>.npz`` and ``result.json``.
 
-Every task also writes ``per_sequence.json`` and ``table.md``.
+Every task also writes ``per_sequence.json``, ``table.md`` (the paper's columns; δ in percent,
+as the paper prints it, while the JSON files hold it as a fraction, as the reference's do) and
+``run.json`` (what produced the numbers: the model, whether its weights are random, the
+cache and the settings, with the mean metrics). Every sequence is found (its files listed and
+checked) before the first one is streamed, so a missing one stops the run before any work.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import pathlib
 from typing import Callable, Optional
@@ -46,12 +51,14 @@ TASKS = {"video-depth": "depth", "mono-depth": "depth", "pose": "pose", "recon":
 REFERENCE_DEPTH_KEYS = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "log_rmse": "Log RMSE",
                         "delta_1.25": "δ < 1.25", "delta_1.25^2": "δ < 1.25^2", "delta_1.25^3": "δ < 1.25^3"}
 _TABLE_COLUMNS = {
-    "depth": (("abs_rel", "Abs Rel ↓"), ("delta_1.25", "δ < 1.25 ↑")),
+    "depth": (("abs_rel", "Abs Rel ↓"), ("delta_1.25", "δ < 1.25 (%) ↑")),
     "pose": (("ate", "ATE ↓"), ("rpe_trans", "RPE trans ↓"), ("rpe_rot", "RPE rot ↓")),
     "recon": (("acc", "Acc ↓"), ("acc_med", "Acc med ↓"), ("comp", "Comp ↓"), ("comp_med", "Comp med ↓"),
               ("nc", "NC ↑"), ("nc_med", "NC med ↑")),
 }
 _CROP = 224
+#: metrics that table.md prints in percent (the JSON files keep fractions)
+PERCENT_METRICS = ("delta_1.25", "delta_1.25^2", "delta_1.25^3")
 
 Predictor = Callable[[SequenceData, np.ndarray], dict]
 
@@ -196,13 +203,23 @@ _RUNNERS = {"video-depth": _video_depth, "mono-depth": _mono_depth, "pose": _pos
 # ----------------------------------------------------------------------------- results
 
 
-def markdown_table(task: str, dataset: str, method: str, mean: dict) -> str:
-    """A one-row Markdown table with the paper's columns for ``task``."""
+def markdown_table(task: str, dataset: str, method: str, mean: dict, run_info: Optional[dict] = None) -> str:
+    """A one-row Markdown table with the paper's columns for ``task`` (δ in percent, one
+    decimal, as the paper; the rest with three decimals), and below it, from ``run_info``,
+    the model and settings that produced it."""
     cols = _TABLE_COLUMNS[TASKS[task]]
     head = "| Method | " + " | ".join(f"{dataset} {label}" for _, label in cols) + " |"
     rule = "|---|" + "---|" * len(cols)
-    row = f"| {method} | " + " | ".join(f"{mean[key]:.3f}" for key, _ in cols) + " |"
-    return "\n".join([head, rule, row]) + "\n"
+    row = f"| {method} | " + " | ".join(f"{100 * mean[key]:.1f}" if key in PERCENT_METRICS else f"{mean[key]:.3f}"
+                                        for key, _ in cols) + " |"
+    lines = [head, rule, row]
+    if run_info:
+        model = run_info.get("model", {})
+        lines += ["", f"Model: {model.get('weights', '?')}"
+                      + (" (RANDOM weights: a smoke test of the pipeline, not a result)" if model.get("random") else "")
+                      + "; settings: " + ", ".join(f"{k} {v}" for k, v in run_info.get("settings", {}).items())
+                      + " (all in run.json)"]
+    return "\n".join(lines) + "\n"
 
 
 def _mean(task: str, per_seq: dict) -> dict:
@@ -245,7 +262,8 @@ def _merge_processes(per_seq: dict, out_dir: pathlib.Path, index: int, count: in
 
 def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *, align: str = "scale",
                   method: str = "xsv_jax", long_side: int = 518, progress: bool = True,
-                  max_sequences: Optional[int] = None, process_index: int = 0, processes: int = 1) -> dict:
+                  max_sequences: Optional[int] = None, process_index: int = 0, processes: int = 1,
+                  run_info: Optional[dict] = None) -> dict:
     """Evaluate ``predict`` on one benchmark; write the result files under ``out_dir``.
 
     Args:
@@ -262,6 +280,8 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
             process evaluates its contiguous block of the sequences; the per-sequence metrics
             meet through ``out_dir`` (which every process must see: a shared file system) and
             process 0 writes the summary files. Every process returns the whole result.
+        run_info: what produced the predictions (``{"model": {...}, "settings": {...}}``),
+            written to ``run.json`` with the task, data and mean metrics, and under ``table.md``.
 
     Returns:
         ``{"per_sequence": {name: metrics}, "mean": metrics}``; with ``processes > 1`` also
@@ -276,12 +296,14 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     per_seq = {}
-    sequences = iter_sequences(dataset, root)
+    if max_sequences is not None and max_sequences < 1:
+        raise ValueError(f"--max-sequences must be >= 1, got {max_sequences}")
+    # every sequence taken is found (its files listed and checked) before the first is streamed,
+    # and none after the first max_sequences is looked at
+    sequences = list(itertools.islice(iter_sequences(dataset, root), max_sequences))
     if processes > 1:       # this process's contiguous block of the sequences
-        sequences = _process_share(list(sequences)[:max_sequences], process_index, processes)
-    for i, seq in enumerate(tqdm(sequences, desc=f"{task} {dataset}", unit="seq", disable=not progress)):
-        if max_sequences is not None and i >= max_sequences:
-            break
+        sequences = _process_share(sequences, process_index, processes)
+    for seq in tqdm(sequences, desc=f"{task} {dataset}", unit="seq", disable=not progress):
         images = load_eval_images(seq.image_paths, long_side=long_side)
         per_seq[seq.name] = _RUNNERS[task](seq, images, predict, out_dir, bench.depth_options, align)
     here = {"evaluated_here": list(per_seq)} if processes > 1 else {}
@@ -295,5 +317,9 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     name, content = _reference_layout(task, mean)
     (out_dir / (name or f"result_{align}.json")).write_text(json.dumps(content, ensure_ascii=False))
     (out_dir / "per_sequence.json").write_text(json.dumps(per_seq, indent=1, ensure_ascii=False))
-    (out_dir / "table.md").write_text(markdown_table(task, dataset, method, mean))
+    (out_dir / "table.md").write_text(markdown_table(task, dataset, method, mean, run_info))
+    info = {"schema": "xsv-eval/1", "task": task, "dataset": dataset, "root": str(root), "method": method,
+            "align": align, "long_side": long_side, "max_sequences": max_sequences,
+            "sequences": list(per_seq), **(run_info or {}), "mean": mean}
+    (out_dir / "run.json").write_text(json.dumps(info, indent=1, ensure_ascii=False))
     return {"per_sequence": per_seq, "mean": mean, **here}

@@ -56,7 +56,7 @@ def tum_lines(timestamps: np.ndarray, extrinsic: np.ndarray) -> str:
     """TUM lines (``timestamp tx ty tz qx qy qz qw`` + newline each) for ``extrinsic`` [S, 3, 4]."""
     rot, centre = camera_to_world(extrinsic)
     q = rotation_to_quaternion(rot)
-    rows = np.concatenate([np.asarray(timestamps, np.float64)[:, None], centre, q[:, 1:], q[:, :1]], -1)
+    rows = np.concatenate([np.asarray(timestamps, np.float64)[:, None], centre, q[:, 1:], q[:, :1]], -1) + 0.0  # no -0
     return "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows)
 
 
