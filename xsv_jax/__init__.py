@@ -31,5 +31,6 @@ __all__ = [
 __version__ = "0.2.0"
 
 from xsv_jax.loading import convert_checkpoint, load_pretrained  # noqa: E402
+from xsv_jax.state_io import load_state, save_state  # noqa: E402
 
-__all__ += ["convert_checkpoint", "load_pretrained"]
+__all__ += ["convert_checkpoint", "load_pretrained", "load_state", "save_state"]
