@@ -66,7 +66,7 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
-from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames
+from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
 from xsv_jax.model import random_params
 from xsv_jax.policies import policy_names
@@ -74,12 +74,14 @@ from xsv_jax.quant import QUANT_MODES
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
 PROG = "xsv-stream"
+STATE_FILE_NAME = "stream_state.npz"
+DEFAULT_STATE_EVERY = 64
 DEFAULT_SIZE_CHECKPOINT = 518
 DEFAULT_SIZE_DEMO = 112
 DEFAULT_SCENE_FRAMES = 8
 FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
-EXPORTS = ("ply", "glb", "colmap")
+EXPORTS = ("ply", "glb", "colmap", "depth")
 OUTPUT_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 RANDOM_WARNING = ("WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
                   "cameras are meaningless (this run shows the pipeline, the latency and the cache).")
@@ -136,7 +138,24 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--max-points", type=int, default=1_000_000, help="subsample to at most this many (0: all)")
     o.add_argument("--voxel-size", type=float, default=0.0,
                    help="average the kept points per voxel of this side first (default 0: off)")
-    o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply)")
+    o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply; "
+                   "points.ply is always written; depth: per-frame depth and confidence as 16-bit PNG)")
+    o.add_argument("--mask", default="", metavar="LIST", help="drop background pixels in every export: comma-separated, "
+                   "from sky,black,white (sky: a colour heuristic)")
+    o.add_argument("--conf-per-frame", action="store_true", help="take --conf-percentile per frame (each frame keeps "
+                   "its own best points) instead of over the whole run")
+    o.add_argument("--points-from", default="points", choices=("points", "depth"), help="the cloud from the "
+                   "predicted point map (default) or from the depth map unprojected with the predicted cameras")
+    s_ = p.add_argument_group("store and resume")
+    s_.add_argument("--keep", metavar="LIST", help="the arrays the store keeps, comma-separated (default all; "
+                    "frame_index, frame_valid, extrinsic and intrinsic always)")
+    s_.add_argument("--compress", action="store_true", help="compressed store chunks (np.savez_compressed)")
+    s_.add_argument("--save-state-every", type=int, metavar="N", help="save the stream state beside the store "
+                    f"({STATE_FILE_NAME}) every N frames and at the end, for --resume (default 64; 0: never; "
+                    "--cache-policy unbounded: 0, its state grows with the video)")
+    s_.add_argument("--resume", metavar="OUT", help="continue the run whose outputs are in OUT from its last saved "
+                    "state, with its settings (only -q/-v, --no-progress, --no-compile-cache and a larger "
+                    "--max-frames may be given with it)")
     v = p.add_argument_group("live 3-D view (viser, the view extra)")
     v.add_argument("--view", action="store_true", help="serve a web page showing the point cloud and cameras "
                    "growing frame by frame, with confidence and frame sliders")
@@ -244,6 +263,18 @@ def parse_exports(text: str) -> tuple:
     return tuple(dict.fromkeys(("ply", *names)))
 
 
+def parse_keep(text: Optional[str]) -> Optional[tuple]:
+    """``--keep`` as a tuple of store keys (None: all); the cameras, ``frame_index`` and
+    ``frame_valid`` are always added."""
+    if text is None:
+        return None
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in STORE_KEYS]
+    if bad:
+        raise UsageError(f"--keep: unknown {', '.join(bad)} (choose from {', '.join(STORE_KEYS)})")
+    return tuple(dict.fromkeys((*ALWAYS_KEPT, *names)))
+
+
 def check_percentile(percentile: float) -> None:
     """Raises UsageError unless ``0 <= percentile < 100`` (100 would keep no point)."""
     if not 0.0 <= percentile < 100.0:
@@ -280,7 +311,9 @@ def timing_summary(latency_ms: np.ndarray, frames_per_step: int = 1) -> dict:
 
 
 def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path, *, chunk_frames: int = 16,
-                    frames_per_step: int = 1, progress: bool = True, on_chunk=None, on_frame=None) -> dict:
+                    frames_per_step: int = 1, progress: bool = True, on_chunk=None, on_frame=None,
+                    keep: Optional[tuple] = None, compress: bool = False, state_every: int = 0,
+                    state_extra: Optional[dict] = None, resume: bool = False) -> dict:
     """Streams ``source`` ``frames_per_step`` frames a call, writing each frame's outputs as it comes.
 
     One frame a call is :func:`xsv_jax.stream_step`; more is :func:`xsv_jax.stream_chunk` (the
@@ -291,33 +324,60 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     (the store's keys but the cameras, without the frame axis). A KeyboardInterrupt stops the
     stream after writing what is done.
 
-    Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last"}``:
-    each frame's latency is its call's time over the frames of the call; the first call's
-    include the one-off jit compile.
+    ``keep``: the arrays the store keeps (None: all; the cameras and ``frame_index`` /
+    ``frame_valid`` always); ``compress``: ``np.savez_compressed`` chunks. ``state_every`` > 0
+    saves the stream state (:func:`xsv_jax.save_state`, with ``state_extra`` and the store's
+    position) to ``out_dir/stream_state.npz`` whenever at least that many frames were written
+    since the last save and every streamed frame is in the store, and once more at the end.
+    ``resume``: continue from that file instead of starting empty (the store is cut back to the
+    state's frames, the trajectory rewritten from it, and as many frames of ``source`` skipped).
+
+    Returns ``{"frames", "image_hw", "latency_ms" [S], "state", "interrupted", "cache_len_last",
+    "resumed_from"}``: each frame's latency is its call's time over the frames of the call (the
+    frames streamed by this call of the function); the first call's include the one-off jit
+    compile; ``resumed_from``: the frames the store held from before (0 without ``resume``).
     """
     import jax
     from tqdm import tqdm
 
     import xsv_jax
 
+    from xsv_jax.state_io import read_state_meta
+
+    state_path = out_dir / STATE_FILE
+    saved = read_state_meta(state_path)["extra"] if resume else {}
     frames = iter(source.frames)
+    if resume:       # the frames the saved state has seen are in the store: skip them in the source
+        frames = itertools.islice(frames, saved["frames"], None)
     first = next(frames, None)  # decoding errors of the first frame reach the caller before any output
-    if first is None:
+    if first is None and not resume:
         raise UsageError(f"no frames to stream from {source.path or source.kind}")
-    h, w = first.image.shape[:2]
+    h, w = first.image.shape[:2] if first is not None else saved["image_hw"]
     c = frames_per_step
     unbounded = cache.policy == "unbounded"
     if unbounded and source.length is None:
         raise UsageError("--cache-policy unbounded grows with every frame: give --max-frames")
     # an unbounded cache also holds the last call's padding frames (written, then dropped)
     capacity = -(-source.length // c) * c if unbounded else None
-    state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=capacity)
+    if resume:
+        state = xsv_jax.load_state(state_path, params, config, cache, image_hw=(h, w), max_frames=capacity)
+    else:
+        state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=capacity)
     try:
-        writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]})
-        trajectory = open(out_dir / "trajectory.txt", "w")
+        if resume:
+            writer = reopen_store(out_dir / "frames", chunk_frames, saved["chunks"], compress=compress)
+            trajectory = open(out_dir / "trajectory.txt", "w")
+            trajectory.write(TRAJECTORY_HEADER)
+            for arrays in iter_chunks(out_dir / "frames", ("frame_index", "extrinsic")):
+                trajectory.write(tum_lines(arrays["frame_index"], arrays["extrinsic"]))
+        else:
+            writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]}, compress=compress)
+            trajectory = open(out_dir / "trajectory.txt", "w")
+            trajectory.write(TRAJECTORY_HEADER)
     except OSError as err:
         raise UsageError(f"cannot write to {out_dir}: {_one_line(err)}") from err
-    trajectory.write("# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = source frame index)\n")
+    resumed_from = writer.frames
+    keep = None if keep is None else tuple(dict.fromkeys((*ALWAYS_KEPT, *keep)))
 
     def write_chunk(arrays):
         if arrays is None:
@@ -328,12 +388,27 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             on_chunk(arrays)
 
     latency, interrupted, last_len = [], False, 0
-    reference = {}  # the first valid frame's predicted camera (rebase_rows)
+    # the first valid frame's predicted camera (rebase_rows)
+    reference = {"m0": np.asarray(saved["reference"])} if saved.get("reference") is not None else {}
+    if resume:
+        last_len = int(saved.get("cache_len_last", 0))
+    streamed = [writer.frames, writer.frames]   # frames whose rows are all pending or written; at the last save
+
+    def save_state(force: bool = False):
+        if state_every <= 0 or pending or writer.frames != streamed[0]:
+            return                        # the state must describe exactly the frames in the store
+        if not force and writer.frames - streamed[1] < state_every:
+            return
+        extra = dict(state_extra or {}, frames=writer.frames, chunks=len(writer.chunks), image_hw=[h, w],
+                     cache_len_last=last_len,
+                     reference=None if "m0" not in reference else np.asarray(reference["m0"]).tolist())
+        xsv_jax.save_state(state_path, state, params, config, cache, extra=extra)
+        streamed[1] = writer.frames
     bar = tqdm(total=source.length, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
     pending = []  # rows of the chunk being filled, before their cameras are decoded
     step = None
     try:
-        group = [first]
+        group = [first] if first is not None else []
         while group:
             group += list(itertools.islice(frames, c - len(group)))
             t0 = time.perf_counter()
@@ -357,8 +432,10 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
                 if on_frame is not None:
                     on_frame(row)
                 if len(pending) >= chunk_frames:
-                    write_chunk(_write_rows(writer, pending, (h, w), reference))
+                    write_chunk(_write_rows(writer, pending, (h, w), reference, keep))
                     pending = []
+            streamed[0] += len(group)
+            save_state()
             bar.set_postfix_str(f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
                                 f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
             bar.update(len(group))
@@ -367,11 +444,46 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         interrupted = True
     finally:
         bar.close()
-        write_chunk(_write_rows(writer, pending, (h, w), reference))
+        write_chunk(_write_rows(writer, pending, (h, w), reference, keep))
+        pending = []
         writer.close(interrupted=interrupted, skipped=list(source.skipped), stopped=source.stopped)
         trajectory.close()
+        save_state(force=True)
     return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
-            "interrupted": interrupted, "cache_len_last": last_len}
+            "interrupted": interrupted, "cache_len_last": last_len, "resumed_from": resumed_from}
+
+
+STATE_FILE = STATE_FILE_NAME
+TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = source frame index)\n"
+#: arrays every store keeps, whatever --keep says (the trajectory and the cameras need them)
+ALWAYS_KEPT = ("frame_index", "frame_valid", "extrinsic", "intrinsic")
+STORE_KEYS = ("frame_index", "images", "pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
+              "world_points_conf", "cache_len", "latency_ms", "frame_valid")
+
+
+def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: bool = False) -> ChunkWriter:
+    """A :class:`ChunkWriter` that continues the store in ``root`` after its first ``chunks``
+    chunks (any later ones, written after the state that is resumed, are dropped)."""
+    manifest = read_manifest(root)
+    if len(manifest["chunks"]) < chunks:
+        raise UsageError(f"{root} holds {len(manifest['chunks'])} chunks, fewer than the {chunks} of the saved "
+                         f"state: the store and the state are not of the same run")
+    kept = manifest["chunks"][:chunks]
+    aside = []
+    for chunk in kept:                    # out of the new writer's way while it clears the folder
+        tmp = root / f".resume_{chunk['file']}"
+        os.replace(root / chunk["file"], tmp)
+        aside.append((tmp, root / chunk["file"]))
+    meta = {k: v for k, v in manifest.items() if k not in ("version", "frames", "complete", "chunk_frames", "keys",
+                                                           "chunks", "interrupted", "skipped", "stopped")}
+    writer = ChunkWriter(root, chunk_frames, meta=meta, compress=compress)
+    for tmp, name in aside:
+        os.replace(tmp, name)
+    writer.chunks = [dict(c) for c in kept]
+    writer.frames = sum(c["frames"] for c in kept)
+    writer.keys = manifest["keys"] if kept else {}
+    writer._write_manifest(complete=False)
+    return writer
 
 
 def _rows(out: dict, group: list, latency_ms: float) -> list:
@@ -396,15 +508,19 @@ def _padded(images: np.ndarray, c: int) -> np.ndarray:
     return np.concatenate([images, np.repeat(images[-1:], c - len(images), axis=0)])
 
 
-def _write_rows(writer: ChunkWriter, rows: list, image_hw, reference: Optional[dict] = None) -> Optional[dict]:
+def _write_rows(writer: ChunkWriter, rows: list, image_hw, reference: Optional[dict] = None,
+                keep: Optional[tuple] = None) -> Optional[dict]:
     """Adds the cameras to ``rows``, expresses them in the first camera's frame
-    (:func:`rebase_rows`, ``reference`` its state) and writes them as one chunk; returns its arrays."""
+    (:func:`rebase_rows`, ``reference`` its state) and writes them (the ``keep`` arrays, default
+    all) as one chunk; returns its arrays."""
     if not rows:
         return None
     extr, intr = cameras(np.stack([r["pose_enc"] for r in rows]), image_hw)
     for r, e, k in zip(rows, extr, intr):
         r["extrinsic"], r["intrinsic"] = e, k
     rebase_rows(rows, {} if reference is None else reference)
+    if keep is not None:
+        rows = [{k: r[k] for k in keep} for r in rows]
     return writer.write(rows)
 
 
@@ -535,20 +651,43 @@ def _frame_names(source_names: Optional[list], indices: np.ndarray) -> list:
     return [f"frame_{int(i):06d}.png" for i in indices]
 
 
+def point_selection(args):
+    """The :class:`~xsv_jax.io.select.PointSelection` of ``--points-from``, ``--mask`` and
+    ``--conf-per-frame``, and the run-wide percentile left to apply (0 with ``--conf-per-frame``)."""
+    from xsv_jax.io.select import PointSelection
+
+    masks = tuple(dict.fromkeys(m.strip().lower() for m in (getattr(args, "mask", "") or "").split(",") if m.strip()))
+    per_frame = getattr(args, "conf_per_frame", False)
+    try:
+        sel = PointSelection(getattr(args, "points_from", "points") or "points", masks,
+                             args.conf_percentile if per_frame else None)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    return sel, (0.0 if per_frame else args.conf_percentile)
+
+
 def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_files=None) -> dict:
     """Point cloud and exports from the store in ``out_dir/frames``; returns their summary."""
     store = out_dir / "frames"
     files = {"store": "frames/manifest.json", "trajectory": "trajectory.txt"}
     refused = {}
     xyz = rgb = None
+    sel, percentile = point_selection(args)
+    select = None if sel.is_identity else sel
     if args.voxel_size > 0 or "glb" in exports or "colmap" in exports:
-        xyz, rgb, threshold = pointcloud.store_point_cloud(store, args.conf_percentile, args.max_points,
-                                                           args.voxel_size, args.seed)
+        xyz, rgb, threshold = pointcloud.store_point_cloud(store, percentile, args.max_points,
+                                                           args.voxel_size, args.seed, select=select)
         count = len(xyz)
+    if "depth" in exports:
+        from xsv_jax.io.select import write_depth_pngs
+
+        write_depth_pngs(store, out_dir, sel)
+        files["depth"] = "depth/"
+        files["depth_conf"] = "depth_conf/"
     if "ply" in exports:
         if xyz is None:  # streamed from the store, one chunk at a time
-            count, threshold = pointcloud.write_store_ply(out_dir / "points.ply", store, args.conf_percentile,
-                                                          args.max_points, args.seed)
+            count, threshold = pointcloud.write_store_ply(out_dir / "points.ply", store, percentile,
+                                                          args.max_points, args.seed, select=select)
         else:
             pointcloud.write_ply(out_dir / "points.ply", xyz, rgb)
         files["point_cloud"] = "points.ply"
@@ -569,7 +708,8 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
                 write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(folder_files, index), xyz, rgb)
                 files["colmap"] = "colmap/"
     cloud = {"points": int(count), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
-             "max_points": args.max_points, "voxel_size": args.voxel_size}
+             "max_points": args.max_points, "voxel_size": args.voxel_size, "points_from": sel.points_from,
+             "masks": list(sel.masks), "conf_per_frame": sel.frame_percentile is not None}
     return {"point_cloud": cloud, "files": files, **({"refused": refused} if refused else {})}
 
 
@@ -586,6 +726,50 @@ def colmap_camera_problem(index: np.ndarray, intrinsic: np.ndarray) -> Optional[
     return (f"--export colmap: the model's intrinsics are not finite positive (frame {int(index[i])}: fx {fx}, "
             f"fy {fy}, cx {cx}, cy {cy}; {int(bad.sum())} of {len(k)} frames), which COLMAP refuses; no colmap/ "
             f"was written (the other outputs were)")
+
+
+def state_every(args, cache) -> int:
+    """``--save-state-every``: default :data:`DEFAULT_STATE_EVERY` frames, 0 (never) for the
+    unbounded cache, whose state grows with every frame."""
+    if args.save_state_every is not None:
+        return args.save_state_every
+    return 0 if cache.policy == "unbounded" else DEFAULT_STATE_EVERY
+
+
+#: the flags that may be given with --resume (the rest come from the saved run)
+RESUME_FLAGS = ("quiet", "verbose", "no_progress", "no_compile_cache", "max_frames", "resume")
+
+
+def resume_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> argparse.Namespace:
+    """The settings of the run ``--resume OUT`` continues: those saved with its state, the
+    allowed flags given now (:data:`RESUME_FLAGS`) on top. Raises UsageError in one line."""
+    from xsv_jax.state_io import read_state_meta
+
+    out = pathlib.Path(args.resume)
+    path = out / STATE_FILE
+    given = sorted(f"--{k.replace('_', '-')}" for k, v in vars(args).items()
+                   if k not in RESUME_FLAGS and v != parser.get_default(k) and v not in (None, []))
+    if given:
+        raise UsageError(f"--resume takes the run's own settings: give no {', '.join(given)} with it (only -q/-v, "
+                         f"--no-progress, --no-compile-cache and --max-frames)")
+    try:
+        extra = read_state_meta(path)["extra"]
+    except FileNotFoundError as err:
+        raise UsageError(f"--resume {out}: no saved state ({path} does not exist; a run saves one unless "
+                         f"--save-state-every 0)") from err
+    except ValueError as err:
+        raise UsageError(f"--resume {out}: {_one_line(err)}") from err
+    if extra.get("args", {}).get("camera") is not None:
+        raise UsageError(f"--resume {out}: a camera's run cannot be resumed (its next frames are not the ones it missed)")
+    merged = vars(parser.parse_args([]))
+    merged.update({k: v for k, v in extra.get("args", {}).items() if k in merged})
+    merged.update(inputs=[extra["input"]] if extra.get("input") else [], input_list=None, out=str(out),
+                  distributed=False, coordinator=None, num_processes=None, process_id=None, resume=str(out))
+    for k in ("quiet", "verbose", "no_progress", "no_compile_cache"):
+        merged[k] = getattr(args, k)
+    if args.max_frames is not None:
+        merged["max_frames"] = args.max_frames
+    return argparse.Namespace(**merged)
 
 
 def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
@@ -619,6 +803,18 @@ def check_settings(args: argparse.Namespace) -> tuple:
     except ValueError as err:
         raise UsageError(str(err)) from err
     exports = parse_exports(args.export)
+    sel, _ = point_selection(args)
+    if args.save_state_every is not None and args.save_state_every < 0:
+        raise UsageError(f"--save-state-every must be >= 0 (0: never), got {args.save_state_every}")
+    keep = parse_keep(args.keep)
+    if keep is not None:
+        need = {"the point cloud": sel.keys}
+        if "depth" in exports:
+            need["--export depth"] = ("depth", "depth_conf", "images")
+        for what, keys in need.items():
+            missing = [k for k in keys if k not in keep]
+            if missing:
+                raise UsageError(f"--keep leaves out {', '.join(missing)}, which {what} is made from")
     if "glb" in exports:
         try:
             import trimesh  # noqa: F401, PLC0415
@@ -759,15 +955,16 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
 
     view = open_view(args)
     try:
+        state_extra = {"args": {k: v for k, v in vars(args).items() if k != "resume"}, "input": path}
         return _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames,
-                                 model_info, n_params, view, job)
+                                 model_info, n_params, view, job, state_extra=state_extra)
     finally:
         if view is not None:
             view.close()
 
 
 def _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames, model_info,
-                      n_params, view, job) -> dict:
+                      n_params, view, job, state_extra=None) -> dict:
     """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes;
     ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
@@ -779,10 +976,15 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
                           frames_per_step=per_step, progress=not args.no_progress and console.progress,
                           on_frame=None if view is None else view_feeder(view),
                           on_chunk=lambda arrays: console.debug(
-                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}..{int(arrays['frame_index'][-1])}"))
+                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}..{int(arrays['frame_index'][-1])}"),
+                          keep=parse_keep(args.keep), compress=args.compress,
+                          state_every=state_every(args, cache), state_extra=state_extra, resume=bool(args.resume))
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
     if res["interrupted"]:
         print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
+    if res["resumed_from"]:
+        console.info(f"{PROG}: resumed after frame {res['resumed_from']} of the store; {s - res['resumed_from']} "
+                     f"frames streamed now")
     timings = timing_summary(latency, per_step)
     console.info(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
           f"first {'frame' if per_step == 1 else 'step'} {timings['first_frame_s']:.2f} s (includes the jit compile)"
@@ -807,7 +1009,12 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
     summary["files"]["summary"] = "summary.json"
     if view is not None:
         summary["view"] = {"url": view.url, "frames": len(view.frames), "points_per_frame": view.points_per_frame}
-    if source.ground_truth is not None and not model_info["random"]:
+    if res["resumed_from"]:
+        summary["resumed_from"] = res["resumed_from"]
+    if state_every(args, cache) and (out_dir / STATE_FILE).exists():
+        summary["files"]["state"] = STATE_FILE
+    stored = read_manifest(out_dir / "frames")["keys"]
+    if source.ground_truth is not None and not model_info["random"] and {"depth", "world_points"} <= set(stored):
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
         console.info("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
@@ -924,6 +1131,8 @@ def main(argv=None) -> int:
             warnings.showwarning = _show_warning
             if not console.warnings:
                 warnings.simplefilter("ignore")
+            if args.resume:
+                args = resume_args(args, parser)
             enable_compile_cache(not args.no_compile_cache)
             console.configure_jax()
             summaries = run_all(args)

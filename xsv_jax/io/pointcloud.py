@@ -10,6 +10,11 @@ subsample of at most ``max_points``, holding one chunk (plus the result) at a ti
    chunk by chunk with hypergeometric counts (uniform over all kept points, without
    replacement); with a voxel grid of side ``voxel_size``, each voxel's points are averaged
    (position and colour) and the voxels are subsampled the same way.
+
+Every function takes ``select``: a :class:`xsv_jax.io.select.PointSelection` (or any callable
+with a ``keys`` attribute) that turns each chunk's arrays into the ``world_points``,
+``world_points_conf`` and ``images`` used here -- the points unprojected from depth, and
+background or per-frame confidence masks (dropped points get a NaN confidence).
 """
 
 from __future__ import annotations
@@ -21,6 +26,15 @@ from xsv_jax.io.store import iter_chunks, read_manifest
 __all__ = ["point_cloud", "store_point_cloud", "write_store_ply", "write_ply", "read_ply", "to_rgb8"]
 
 _KEYS = ("world_points", "world_points_conf", "images")
+
+
+def _chunks(root, keys, select=None):
+    """The store's chunks (``keys``), or ``select``'s view of them."""
+    if select is None:
+        yield from iter_chunks(root, keys)
+        return
+    for arrays in iter_chunks(root, select.keys):
+        yield select(arrays)
 
 
 def to_rgb8(images: np.ndarray) -> np.ndarray:
@@ -58,13 +72,13 @@ def _chunk_points(arrays: dict):
     return xyz, conf, to_rgb8(arrays["images"].reshape(-1, 3)), finite
 
 
-def _threshold(root, percentile: float, max_samples: int) -> float:
+def _threshold(root, percentile: float, max_samples: int, select=None) -> float:
     manifest = read_manifest(root)
     pixels = int(np.prod(manifest["keys"]["world_points_conf"][0])) if manifest["keys"] else 0
     total = manifest["frames"] * pixels
     step = max(1, -(-total // max_samples))
     samples, offset = [], 0
-    for arrays in iter_chunks(root, _KEYS):
+    for arrays in _chunks(root, _KEYS, select):
         xyz, conf, _, finite = _chunk_points(arrays)
         picked = np.arange((-offset) % step, conf.size, step)
         offset += conf.size
@@ -102,7 +116,7 @@ def _voxel_merge(acc, keys, xyz, rgb):
 
 
 def store_point_cloud(root, percentile: float = 50.0, max_points: int = 0, voxel_size: float = 0.0,
-                      seed: int = 0, max_samples: int = 1 << 21):
+                      seed: int = 0, max_samples: int = 1 << 21, select=None):
     """The point cloud of a store: ``(xyz [M,3] float32, rgb [M,3] uint8, threshold)``.
 
     Args:
@@ -112,14 +126,15 @@ def store_point_cloud(root, percentile: float = 50.0, max_points: int = 0, voxel
         voxel_size: > 0: average the kept points per cube of this side first (0: off).
         seed: the subsample's random draw.
         max_samples: confidences the percentile is taken over, at most.
+        select: which points (see the module docstring; None: the point map as stored).
     """
     if not 0.0 <= percentile < 100.0:
         raise ValueError(f"--conf-percentile must be in [0, 100), got {percentile}")
-    threshold = _threshold(root, percentile, max_samples)
+    threshold = _threshold(root, percentile, max_samples, select)
     rng = np.random.default_rng(seed)
     if voxel_size > 0:
         acc = None
-        for arrays in iter_chunks(root, _KEYS):
+        for arrays in _chunks(root, _KEYS, select):
             xyz, conf, rgb, finite = _chunk_points(arrays)
             keep = finite & (conf >= threshold)
             pts = xyz[keep].astype(np.float64)
@@ -132,16 +147,16 @@ def store_point_cloud(root, percentile: float = 50.0, max_points: int = 0, voxel
             pick = np.sort(rng.choice(len(xyz), max_points, replace=False))
             xyz, rgb = xyz[pick], rgb[pick]
         return xyz, rgb, threshold
-    parts = list(iter_selected(root, threshold, max_points, seed))
+    parts = list(iter_selected(root, threshold, max_points, seed, select))
     if not parts:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), threshold
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), threshold
 
 
-def selection_counts(root, threshold: float, max_points: int, seed: int = 0) -> tuple[list, list]:
+def selection_counts(root, threshold: float, max_points: int, seed: int = 0, select=None) -> tuple[list, list]:
     """Per chunk: points at or above ``threshold`` and how many of them the subsample takes."""
     counts = []
-    for arrays in iter_chunks(root, ("world_points", "world_points_conf")):
+    for arrays in _chunks(root, ("world_points", "world_points_conf"), select):
         xyz = arrays["world_points"].reshape(-1, 3)
         conf = arrays["world_points_conf"].reshape(-1)
         counts.append(int(np.count_nonzero(np.isfinite(xyz).all(axis=1) & np.isfinite(conf) & (conf >= threshold))))
@@ -150,11 +165,11 @@ def selection_counts(root, threshold: float, max_points: int, seed: int = 0) -> 
     return counts, takes
 
 
-def iter_selected(root, threshold: float, max_points: int, seed: int = 0):
+def iter_selected(root, threshold: float, max_points: int, seed: int = 0, select=None):
     """Yields each chunk's selected ``(xyz [m,3] float32, rgb [m,3] uint8)`` (no voxel grid)."""
-    counts, takes = selection_counts(root, threshold, max_points, seed)
+    counts, takes = selection_counts(root, threshold, max_points, seed, select)
     rng = np.random.default_rng(seed)
-    for arrays, n, take in zip(iter_chunks(root, _KEYS), counts, takes):
+    for arrays, n, take in zip(_chunks(root, _KEYS, select), counts, takes):
         xyz, conf, rgb, finite = _chunk_points(arrays)
         idx = np.flatnonzero(finite & (conf >= threshold))
         if take < n:
@@ -163,17 +178,17 @@ def iter_selected(root, threshold: float, max_points: int, seed: int = 0):
 
 
 def write_store_ply(path, root, percentile: float = 50.0, max_points: int = 0, seed: int = 0,
-                    max_samples: int = 1 << 21) -> tuple[int, float]:
+                    max_samples: int = 1 << 21, select=None) -> tuple[int, float]:
     """``store_point_cloud`` without a voxel grid, written to a PLY one chunk at a time.
 
     Returns ``(points written, threshold)``; the points equal ``store_point_cloud``'s.
     """
-    threshold = _threshold(root, percentile, max_samples)
-    _, takes = selection_counts(root, threshold, max_points, seed)
+    threshold = _threshold(root, percentile, max_samples, select)
+    _, takes = selection_counts(root, threshold, max_points, seed, select)
     total = sum(takes)
     with open(path, "wb") as f:
         f.write(_ply_header(total))
-        for xyz, rgb in iter_selected(root, threshold, max_points, seed):
+        for xyz, rgb in iter_selected(root, threshold, max_points, seed, select):
             f.write(_vertices(xyz, rgb).tobytes())
     return total, threshold
 

@@ -44,9 +44,10 @@ class ChunkWriter:
             removed).
         chunk_frames: frames per chunk (>= 1).
         meta: extra JSON-able entries for the manifest.
+        compress: write the chunks with ``np.savez_compressed`` (read the same way).
     """
 
-    def __init__(self, root, chunk_frames: int = 16, meta: Optional[dict] = None):
+    def __init__(self, root, chunk_frames: int = 16, meta: Optional[dict] = None, compress: bool = False):
         if chunk_frames < 1:
             raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
         self.root = pathlib.Path(root)
@@ -54,6 +55,7 @@ class ChunkWriter:
         for old in list(self.root.glob("chunk_*.npz")) + [self.root / MANIFEST]:
             old.unlink(missing_ok=True)
         self.chunk_frames = chunk_frames
+        self.compress = compress
         self.meta = dict(meta or {})
         self.chunks: list[dict] = []
         self.frames = 0
@@ -84,7 +86,7 @@ class ChunkWriter:
         if not self.keys:
             self.keys = {k: [list(v.shape[1:]), str(v.dtype)] for k, v in arrays.items()}
         name = f"chunk_{len(self.chunks):06d}.npz"
-        _atomic_write(self.root / name, lambda f: np.savez(f, **arrays))
+        _atomic_write(self.root / name, lambda f: (np.savez_compressed if self.compress else np.savez)(f, **arrays))
         self.chunks.append({"file": name, "first": self.frames, "frames": len(self._rows)})
         self.frames += len(self._rows)
         self._rows = []
