@@ -74,7 +74,8 @@ def _chunk_points(arrays: dict):
 
 def _threshold(root, percentile: float, max_samples: int, select=None) -> float:
     manifest = read_manifest(root)
-    pixels = int(np.prod(manifest["keys"]["world_points_conf"][0])) if manifest["keys"] else 0
+    conf_key = "world_points_conf" if "world_points_conf" in manifest["keys"] else "depth_conf"
+    pixels = int(np.prod(manifest["keys"][conf_key][0])) if manifest["keys"] else 0
     total = manifest["frames"] * pixels
     step = max(1, -(-total // max_samples))
     samples, offset = [], 0
