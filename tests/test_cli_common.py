@@ -99,3 +99,10 @@ def test_compilation_cache_is_persistent_and_can_be_turned_off(tmp_path, monkeyp
     off = _stream_process(tmp_path, "off", "--no-compile-cache")["compile_cache"]
     assert not off["enabled"] and off["hits"] == off["misses"] == 0
     assert sorted(p.name for p in folder.iterdir()) == entries
+
+
+def test_make_stream_installs_the_video_extra():
+    """`make stream` streams an .mp4 on a fresh machine: its install line has the video extra."""
+    makefile = (REPO / "Makefile").read_text()
+    install = [line for line in makefile.splitlines() if "pip install" in line]
+    assert install and all('".[test,video]"' in line for line in install), install
