@@ -36,6 +36,9 @@ from xsv_jax.model import random_params
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 from xsv_jax.policies import policy_names
 
+__all__ = ["DEFAULT", "POLICIES", "SCHEMA", "SMALL", "bench_policy", "build_parser", "format_table", "machine_info",
+           "main", "policy_cache", "report_frames", "run", "run_benchmark"]
+
 PROG = "xsv-bench"
 SCHEMA = "xsv-bench/1"
 
