@@ -907,12 +907,13 @@ def run_all(args: argparse.Namespace) -> list:
 
 
 def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[pathlib.Path] = None, *,
-        exports: Optional[tuple] = None, model=None, job: Optional[dict] = None) -> dict:
+        exports: Optional[tuple] = None, model=None, job: Optional[dict] = None, view=None) -> dict:
     """Streams one input into ``out_dir`` and writes its outputs; returns the summary.
 
     Without ``exports`` (the checked settings) it runs ``args`` as a one-input invocation
     (``path`` and ``out_dir`` from ``args``). ``model``: a callable giving ``load_model``'s result
-    (default: load it here); ``job``: recorded as the summary's ``"job"`` (a run over a list).
+    (default: load it here); ``job``: recorded as the summary's ``"job"`` (a run over a list);
+    ``view``: an open :class:`~xsv_jax.io.view.LiveView` to feed (left open; else ``--view``'s own).
     """
     import jax
 
@@ -953,13 +954,14 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     console.debug(f"compilation cache: {COMPILE_CACHE.dir if COMPILE_CACHE.enabled else 'off'}; settings: "
                   + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items()) if v not in (None, False, [])))
 
-    view = open_view(args)
+    own_view = view is None
+    view = open_view(args) if own_view else view
     try:
         state_extra = {"args": {k: v for k, v in vars(args).items() if k != "resume"}, "input": path}
         return _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames,
                                  model_info, n_params, view, job, state_extra=state_extra)
     finally:
-        if view is not None:
+        if view is not None and own_view:
             view.close()
 
 

@@ -228,6 +228,20 @@ class LiveView:
         with self._lock:
             return int(sum(int(confident(f.conf, self.conf_percentile).sum()) for f in self.frames[:self.shown]))
 
+    def clear(self) -> None:
+        """Removes every frame (points and cameras) for a new stream; the sliders stay."""
+        with self._lock:
+            for frame in self.frames:
+                for node in (frame.cloud, frame.frustum):
+                    if node is not None:
+                        node.remove()
+            self.frames = []
+            self.shown = 0
+            self._scale = None
+            self.frame_slider.max = 0
+            self.frame_slider.value = 0
+            self.info.content = "waiting for the first frame"
+
     def close(self) -> None:
         """Stops the server."""
         self.server.stop()
