@@ -32,14 +32,23 @@ Every output is written as it comes, into DIR (default ``./xsv_out``):
   ``chunk_NNNNNN.npz`` per ``--chunk-frames`` frames holding ``frame_index``, ``images``
   (uint8), ``pose_enc``, ``extrinsic``, ``intrinsic``, ``depth``, ``depth_conf``,
   ``world_points``, ``world_points_conf``, ``cache_len``, ``latency_ms``, ``frame_valid``;
-* ``trajectory.txt``: camera-to-world poses in the TUM format, a line per frame;
-* ``points.ply``: the confidence-filtered coloured point cloud, built from the store at the end;
-* ``scene.glb``, ``colmap/``: with ``--export glb,colmap``;
+* ``trajectory.txt``: camera-to-world poses in the TUM format, a line per frame (the first
+  camera is the world frame: its line is the identity; :func:`rebase_rows`);
+* ``points.ply``: the confidence-filtered coloured point cloud, built from the store at the end
+  (always; ``--mask``, ``--conf-per-frame`` and ``--points-from depth`` choose its points);
+* ``scene.glb``, ``colmap/``, ``depth/`` + ``depth_conf/`` (16-bit PNG): with ``--export
+  glb,colmap,depth`` (COLMAP is refused in one line, exit code 2, when the intrinsics are not
+  finite);
+* ``stream_state.npz``: the stream state every ``--save-state-every`` frames, for ``--resume OUT``;
 * ``summary.json``: the run's settings, timings, cache memory and outputs.
 
-Errors a user can cause (missing input, empty folder, unreadable input, bad checkpoint, bad
-settings, an output directory that cannot be written) print one line on stderr and exit with
-code 2. An image of a folder that cannot be read is skipped with a warning; a video or camera
+``--keep`` chooses the store's arrays and ``--compress`` compresses its chunks; ``-q`` / ``-v``
+set how much is printed; the persistent JAX compilation cache (:func:`xsv_jax.cli.enable_compile_cache`)
+is on unless ``--no-compile-cache``.
+
+Errors a user can cause (missing input, empty folder, unreadable input, a file that is not an
+image or a video, bad checkpoint, bad settings or arguments, an output directory that cannot be
+written) print one line on stderr and exit with code 2. An image of a folder that cannot be read is skipped with a warning; a video or camera
 whose next frame cannot be decoded ends the stream there with a warning, and the run finishes
 normally with the frames before it. Ctrl-C stops the stream: the frames done so far are in the
 store (``manifest.json`` has ``"complete": false`` only while a run is writing), the point
