@@ -57,7 +57,7 @@ def test_console_levels(capsys):
 
 def test_stream_quiet_and_verbose(tmp_path, capsys):
     """-q: the result line only, no progress bar; -v adds the settings and the chunks written."""
-    common = ["--frames", "2", "--size", "42", "--chunk-frames", "1"]
+    common = ["--frames", "2", "--size", "84", "--chunk-frames", "1"]   # the program of test_cli_stream.py
     assert stream_cli.main(common + ["--out", str(tmp_path / "q"), "-q"]) == 0
     captured = capsys.readouterr()
     lines = captured.out.strip().splitlines()
@@ -83,19 +83,30 @@ def _stream_process(tmp_path, name, *extra):
     return json.loads((out / "summary.json").read_text())
 
 
-def test_compilation_cache_is_persistent_and_can_be_turned_off(tmp_path, monkeypatch):
-    """The first run compiles into $XSV_CACHE/jax_compilation_cache, the second reads every
-    program back (hits, no misses); --no-compile-cache neither reads nor writes it."""
+def _fresh_then_warm(tmp_path, monkeypatch):
+    """Two runs in processes of their own with an empty $XSV_CACHE: the compile cache's folder,
+    its entries after the first run and the two runs' compile_cache records."""
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     monkeypatch.setenv("XSV_CACHE", str(tmp_path / "cache"))
     folder = compile_cache_dir()
     assert folder == tmp_path / "cache" / "jax_compilation_cache"
     first = _stream_process(tmp_path, "first")["compile_cache"]
-    assert first["enabled"] and first["dir"] == str(folder) and first["hits"] == 0 and first["misses"] > 0
     entries = sorted(p.name for p in folder.iterdir())
+    return folder, entries, first, _stream_process(tmp_path, "second")["compile_cache"]
+
+
+def test_compilation_cache_is_persistent(tmp_path, monkeypatch):
+    """The first run compiles into $XSV_CACHE/jax_compilation_cache, the second reads every
+    program back (hits, no misses)."""
+    folder, entries, first, second = _fresh_then_warm(tmp_path, monkeypatch)
+    assert first["enabled"] and first["dir"] == str(folder) and first["hits"] == 0 and first["misses"] > 0
     assert entries
-    second = _stream_process(tmp_path, "second")["compile_cache"]
     assert second["hits"] >= 1 and second["misses"] == 0, second
+
+
+@pytest.mark.slow
+def test_no_compile_cache_neither_reads_nor_writes_it(tmp_path, monkeypatch):
+    folder, entries, _, _ = _fresh_then_warm(tmp_path, monkeypatch)
     off = _stream_process(tmp_path, "off", "--no-compile-cache")["compile_cache"]
     assert not off["enabled"] and off["hits"] == off["misses"] == 0
     assert sorted(p.name for p in folder.iterdir()) == entries

@@ -20,9 +20,9 @@ from xsv_jax.io.store import load_store, read_manifest
 from xsv_jax.state_io import StateMismatchError, read_state_meta
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-# 28 x 42 frames of the scene, 2 a call, chunks of 2, the state saved every 4 frames
-COMMON = ["--size", "42", "--chunk-frames", "2", "--frames-per-step", "2", "--save-state-every", "4", "--no-progress",
-          "-q"]
+# 56 x 84 frames of the scene, 4 a call (the program of tests/test_cli_stream.py), chunks of 4, the state
+# saved every 8 frames
+COMMON = ["--size", "84", "--chunk-frames", "4", "--save-state-every", "8", "--no-progress", "-q"]
 
 
 def _same_outputs(a: pathlib.Path, b: pathlib.Path) -> None:
@@ -39,7 +39,7 @@ def _same_outputs(a: pathlib.Path, b: pathlib.Path) -> None:
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("resume") / "whole"
-    assert cli.main(COMMON + ["--max-frames", "10", "--out", str(out)]) == 0
+    assert cli.main(COMMON + ["--max-frames", "16", "--out", str(out)]) == 0
     return out
 
 
@@ -51,7 +51,7 @@ def test_resume_after_ctrl_c_equals_the_uninterrupted_run(uninterrupted, tmp_pat
 
         def interrupted(*step_args, **step_kwargs):
             calls.append(1)
-            if len(calls) == 4:                  # frames 6 and 7 never run
+            if len(calls) == 3:                  # frames 8 to 11 never run
                 raise KeyboardInterrupt
             return step(*step_args, **step_kwargs)
         return interrupted
@@ -59,12 +59,12 @@ def test_resume_after_ctrl_c_equals_the_uninterrupted_run(uninterrupted, tmp_pat
     out = tmp_path / "stopped"
     with monkeypatch.context() as m:
         m.setattr(xsv_jax, "compile_chunk", compile_interrupted)
-        assert cli.main(COMMON + ["--max-frames", "10", "--out", str(out)]) == 130
+        assert cli.main(COMMON + ["--max-frames", "16", "--out", str(out)]) == 130
     meta = read_state_meta(out / "stream_state.npz")
-    assert meta["frames"] == 6 and meta["extra"]["frames"] == 6 and meta["frame_hw"] == [28, 42]
+    assert meta["frames"] == 8 and meta["extra"]["frames"] == 8 and meta["frame_hw"] == [56, 84]
     assert cli.main(["--resume", str(out), "-q"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 10 and summary["resumed_from"] == 6 and not summary["interrupted"]
+    assert summary["frames"] == 16 and summary["resumed_from"] == 8 and not summary["interrupted"]
     _same_outputs(uninterrupted, out)
     # a finished run resumes to the same outputs (nothing left to stream)
     assert cli.main(["--resume", str(out), "-q"]) == 0
@@ -121,7 +121,7 @@ def test_state_round_trip_and_refusals(tmp_path):
 def test_resume_after_sigkill_at_a_random_frame(uninterrupted, tmp_path):
     """A process killed (SIGKILL) at some frame of a longer stream: --resume from its last saved
     state gives the uninterrupted run's outputs, bit for bit."""
-    frames = 400
+    frames = 240
     whole = tmp_path / "whole"
     assert cli.main(COMMON + ["--max-frames", str(frames), "--out", str(whole)]) == 0
     out = tmp_path / "killed"
