@@ -1,7 +1,13 @@
 """xsv-demo: an upload streamed into the live view, the downloads (GLB, PLY, trajectory) at the
 confidence slider's percentile, bounded uploads, and one-line errors."""
 
+import asyncio
 import io
+import json
+import pathlib
+import subprocess
+import time
+import urllib.request
 import zipfile
 
 import numpy as np
@@ -107,3 +113,91 @@ def test_argument_errors(capsys):
         assert demo_cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("xsv-demo: error: ") and text in err and "\n" not in err
+
+
+CHROMIUM = pathlib.Path("/usr/bin/chromium")
+
+
+class _Page:
+    """A page of headless Chromium driven through the DevTools protocol (websockets, viser's own
+    dependency): evaluate JavaScript, set a file input's files."""
+
+    def __init__(self, ws):
+        self.ws, self._ids = ws, iter(range(1, 1 << 30))
+
+    async def call(self, method, **params):
+        i = next(self._ids)
+        await self.ws.send(json.dumps({"id": i, "method": method, "params": params}))
+        while True:
+            msg = json.loads(await self.ws.recv())
+            if msg.get("id") == i:
+                assert "error" not in msg, msg
+                return msg.get("result", {})
+
+    async def js(self, expression):
+        res = await self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        return res.get("result", {}).get("value")
+
+    async def wait(self, expression, timeout=120.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            value = await self.js(expression)
+            if value:
+                return value
+            await asyncio.sleep(0.2)
+        raise AssertionError(f"timed out waiting for {expression}")
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs /usr/bin/chromium (apt-get install chromium)")
+def test_upload_and_download_in_chromium(demo, tmp_path):
+    """The page in headless Chromium: a GIF given to the upload button streams (the page says
+    how many frames came), and each download button saves its file, equal to the demo's export."""
+    websockets = pytest.importorskip("websockets")
+    clip = tmp_path / "clip.gif"
+    clip.write_bytes(_gif())
+    downloads = tmp_path / "downloads"
+    downloads.mkdir()
+    profile = tmp_path / "profile"
+    proc = subprocess.Popen([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+                             "--remote-debugging-port=0", f"--user-data-dir={profile}", "--window-size=1280,900",
+                             "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (port_file.exists() and port_file.read_text().strip()):
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/json/new?{demo.url}", method="PUT")
+        target = json.loads(urllib.request.urlopen(request, timeout=30).read())
+        before = demo._uploads
+
+        async def drive():
+            async with websockets.connect(target["webSocketDebuggerUrl"], max_size=None) as ws:
+                page = _Page(ws)
+                await page.call("Page.enable")
+                await page.call("Page.setDownloadBehavior", behavior="allow", downloadPath=str(downloads))
+                await page.wait("document.querySelector('input[type=file]') !== null")
+                doc = await page.call("DOM.getDocument", depth=-1, pierce=True)
+                node = await page.call("DOM.querySelector", nodeId=doc["root"]["nodeId"], selector="input[type=file]")
+                await page.call("DOM.setFileInputFiles", files=[str(clip)], nodeId=node["nodeId"])
+                # the live view's panel counts the frames as they come; the demo's status says when it is done
+                await page.wait(f"document.body.innerText.includes('{FRAMES} frames (last: source frame {FRAMES - 1})')")
+                await page.wait("document.body.innerText.includes('clip.gif: 3 frames')")
+                for name in demo_cli.DOWNLOADS:
+                    clicked = await page.js(f"(() => {{ const b = [...document.querySelectorAll('button')]"
+                                            f".find(b => b.innerText.includes('download {name}')); "
+                                            f"if (!b || b.disabled) return false; b.click(); return true; }})()")
+                    assert clicked, name
+                    deadline = time.monotonic() + 60
+                    while time.monotonic() < deadline and not (downloads / name).exists():
+                        await asyncio.sleep(0.2)
+
+        asyncio.run(drive())
+    finally:
+        proc.kill()
+        proc.wait()
+    assert demo._uploads == before + 1 and len(demo.view.frames) == FRAMES
+    for name in demo_cli.DOWNLOADS:
+        assert (downloads / name).read_bytes() == demo.export(name), name
