@@ -223,7 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
                    f"a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)")
     p.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, help="frames streamed of an upload, at most "
                    f"(default {DEFAULT_MAX_FRAMES})")
-    p.add_argument("--cache-policy", default="xstream", help="the KV cache policy (as xsv-stream's)")
+    from xsv_jax.policies import policy_names
+
+    p.add_argument("--cache-policy", default="xstream", choices=[n for n in policy_names() if n != "unbounded"],
+                   help="the KV cache policy (as xsv-stream's; the bounded ones: an upload's length is not known)")
     p.add_argument("--max-tokens", type=int, default=2048)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free port)")
