@@ -278,8 +278,11 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
     if current is not None:                 # first, so every later update has seen a valid key
         carry = update(carry, *current)
     span = span_blocks * block
-    spans = valid_len // span if span <= length else jnp.zeros((), jnp.int32)
-    carry = whole(carry, 0, spans, span)
+    if span <= length:                 # static: a buffer shorter than one span has no span loop
+        spans = valid_len // span
+        carry = whole(carry, 0, spans, span)
+    else:
+        spans = jnp.zeros((), jnp.int32)
     blocks = (valid_len - spans * span) // block
     carry = whole(carry, spans * span, blocks, block)
     first = spans * span + blocks * block             # the rest: fewer than `block` keys

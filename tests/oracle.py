@@ -1,0 +1,154 @@
+"""Slow, obviously correct NumPy re-statements of the streaming cache's rules.
+
+Each function says what the reference (StreamVGGT's concatenating cache, XStreamVGGT's
+``prune_kv_cache`` and ``fake_quant_preserve_tokens``) does, written as plainly as possible:
+Python lists of frames, ``np.concatenate``, ``np.argsort``. The property tests compare the
+library's fixed-shape, packed, blockwise implementation against them.
+
+Shapes: ``[heads, tokens, head_dim]`` for one batch row (the oracle runs row by row).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import numpy as np
+
+NUM_SPECIAL = 5      # the reference hard-codes 5 special query tokens
+
+
+def fake_quant(x: np.ndarray, *, per_channel: bool, bits: int, group_size: int) -> np.ndarray:
+    """KIVI-style fake quantization of ``x [heads, T, D]`` float32, as the reference computes it.
+
+    Per-channel: groups of ``group_size`` consecutive tokens for each channel; per-token: groups
+    of ``group_size`` channels for each token. A partial last group is zero-padded and the zeros
+    take part in min / max. ``scale = max((max - min) / (2^b - 1), 1e-12)``, ``zero =
+    clip(round(-min / scale))``, codes ``clip(round(x / scale) + zero)``, ``round`` half to even.
+    """
+    x = np.asarray(x, np.float32)
+    maxq = np.float32((1 << bits) - 1)
+    xt = np.swapaxes(x, -1, -2) if per_channel else x           # groups run along the last axis
+    length = xt.shape[-1]
+    pad = -length % group_size
+    xg = np.pad(xt, [(0, 0)] * (xt.ndim - 1) + [(0, pad)])
+    xg = xg.reshape(*xg.shape[:-1], -1, group_size)
+    xmax = xg.max(-1, keepdims=True)
+    xmin = xg.min(-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        scale = np.maximum((xmax - xmin) / maxq, np.float32(1e-12)).astype(np.float32)
+        zero = np.clip(np.nan_to_num(np.round(-xmin / scale), nan=0.0, posinf=maxq, neginf=0.0), 0, maxq)
+        codes = np.clip(np.nan_to_num(np.round(xg / scale) + zero, nan=0.0, posinf=maxq, neginf=0.0), 0, maxq)
+    deq = (scale * (codes - zero)).astype(np.float32).reshape(*xt.shape[:-1], -1)[..., :length]
+    return np.swapaxes(deq, -1, -2) if per_channel else deq
+
+
+def pooled_queries(q: np.ndarray, pool_size: int) -> np.ndarray:
+    """The reference's ``q_score`` of ``q [heads, N, D]``: the 5 special queries, then means of
+    ``pool_size`` consecutive other queries (a partial last group averaged on its own; one other
+    query used raw), averaged over heads. ``[R, D]`` float64."""
+    q = q.astype(np.float64)
+    rows = [q[:, :NUM_SPECIAL]]
+    normal = q[:, NUM_SPECIAL:]
+    n = normal.shape[1]
+    if n > 1:
+        for start in range(0, n, pool_size):
+            rows.append(normal[:, start:start + pool_size].mean(1, keepdims=True))
+    else:
+        rows.append(normal)
+    return np.concatenate(rows, 1).mean(0)
+
+
+def xstream_keep(q: np.ndarray, k: np.ndarray, cache_size: int, pool_size: int) -> list[int]:
+    """XStreamVGGT's kept positions of ``k [heads, T, D]`` for the current queries ``q [heads, N, D]``:
+    everything while ``T <= cache_size`` (or no middle exists), else the first and the current
+    frame (``N`` tokens each) plus the ``cache_size - 2N`` middle tokens with the largest score
+    ``mean_r(q_score_r . mean_heads(k_j))``."""
+    t, n = k.shape[1], q.shape[1]
+    if t <= cache_size or t - 2 * n <= 0:
+        return list(range(t))
+    middle_keep = max(0, cache_size - 2 * n)
+    k_mean = k.astype(np.float64)[:, n:t - n].mean(0)
+    scores = (pooled_queries(q, pool_size) @ k_mean.T).mean(0)
+    top = (np.argsort(-scores, kind="stable")[:middle_keep] + n).tolist()
+    return sorted(set(range(n)) | set(top) | set(range(t - n, t)))
+
+
+def sliding_window_keep(t: int, window: int) -> list[int]:
+    return list(range(max(t - window, 0), t))
+
+
+def sink_window_keep(t: int, n: int, store: int) -> list[int]:
+    if t <= store:
+        return list(range(t))
+    return list(range(n)) + list(range(t - (store - n), t))
+
+
+def attention(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """softmax(q kᵀ / sqrt(D)) v in float64, ``q [heads, N, D]``, ``k, v [heads, L, D]``."""
+    q, k, v = (a.astype(np.float64) for a in (q, k, v))
+    s = np.einsum("hnd,hld->hnl", q, k) / np.sqrt(q.shape[-1])
+    s = s - s.max(-1, keepdims=True)
+    p = np.exp(s)
+    return np.einsum("hnl,hld->hnd", p / p.sum(-1, keepdims=True), v)
+
+
+@dataclasses.dataclass
+class ConcatCache:
+    """The reference's cache of one attention layer and one batch row: the stored K / V as
+    concatenated arrays ``[heads, L, D]`` and the stored tokens' ids, pruned after every call."""
+
+    policy: str
+    max_tokens: int
+    pool_size: int
+    quant: Optional[tuple[bool, bool]]       # (K per-channel, V per-channel), or None
+    bits: int = 4
+    group_size: int = 64
+    k: Optional[np.ndarray] = None
+    v: Optional[np.ndarray] = None
+    ids: Optional[np.ndarray] = None
+
+    def store_size(self, n: int) -> int:
+        if self.policy == "sliding_window":
+            return self.max_tokens
+        return max(self.max_tokens, 2 * n)
+
+    def keep(self, q: np.ndarray, k: np.ndarray) -> list[int]:
+        t, n = k.shape[1], q.shape[1]
+        if self.policy == "unbounded":
+            return list(range(t))
+        if self.policy == "xstream":
+            return xstream_keep(q, k, self.max_tokens, self.pool_size)
+        if self.policy == "sliding_window":
+            return sliding_window_keep(t, self.max_tokens)
+        if self.policy == "sink_window":
+            return sink_window_keep(t, n, self.store_size(n))
+        raise ValueError(self.policy)
+
+    def call(self, q: np.ndarray, k: np.ndarray, v: np.ndarray, ids: np.ndarray, store: bool = True
+             ) -> np.ndarray:
+        """One call: the current queries attend over the stored past and their own K / V; then
+        (when ``store``) the whole is fake-quantized (a quantized cache), pruned and kept.
+        Returns the attention output ``[heads, N, D]`` float64."""
+        if self.k is None:
+            self.k = np.zeros((k.shape[0], 0, k.shape[2]), np.float32)
+            self.v = np.zeros_like(self.k)
+            self.ids = np.zeros((0,), np.int64)
+        full_k = np.concatenate([self.k, k], 1)
+        full_v = np.concatenate([self.v, v], 1)
+        full_ids = np.concatenate([self.ids, ids])
+        out = attention(q, full_k, full_v)
+        if store:
+            if self.quant is not None:
+                k_pc, v_pc = self.quant
+                full_k = fake_quant(full_k, per_channel=k_pc, bits=self.bits, group_size=self.group_size)
+                full_v = fake_quant(full_v, per_channel=v_pc, bits=self.bits, group_size=self.group_size)
+            kept = self.keep(q, full_k)            # scores read the stored (quantized) keys
+            self.k, self.v, self.ids = full_k[:, kept], full_v[:, kept], full_ids[kept]
+        return out
+
+
+def lower_median(x: np.ndarray) -> float:
+    """The lower middle of the sorted values (torch.median's rule), not their average."""
+    x = np.sort(np.asarray(x).ravel())
+    return float(x[(x.size - 1) // 2])

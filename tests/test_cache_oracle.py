@@ -1,0 +1,171 @@
+"""Every cache policy and storage format against a NumPy re-statement of its rule, over drawn
+settings (Hypothesis): tokens per call, heads, batch, budget in every range of the blockwise
+attention, pool size, quantization mode / bits / group, frames per call (the one-frame path and
+chunks) and frames the stream leaves out.
+
+Bounds: kept ids and stored K / V **identical** (the oracle's float32 fake quantization is the
+reference's arithmetic, so even a quantized cache's stored values are the same bits); the
+attention output within 1e-5 relative (float32 blockwise online softmax against a float64
+softmax over the concatenated keys).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import oracle
+from conftest import rel_err
+from xsv_jax import quant
+from xsv_jax.cache import CacheConfig, FrameChunk, init_kv_cache
+from xsv_jax.layers import ATTENTION_BLOCK, ATTENTION_SPAN_BLOCKS
+from xsv_jax.policies import policy_names
+
+SPAN = ATTENTION_BLOCK * ATTENTION_SPAN_BLOCKS
+#: Buffer sizes in every range of ``prefix_attention``: under one block, one to two blocks (one
+#: masked pass), two blocks to one span (blocks only: the 513-1023-slot crash), spans plus a rest.
+STORE_RANGES = {"under_block": (2, ATTENTION_BLOCK - 1), "one_two_blocks": (ATTENTION_BLOCK, 2 * ATTENTION_BLOCK),
+                "blocks_to_span": (2 * ATTENTION_BLOCK + 1, SPAN - 1), "spans_rest": (SPAN + 1, SPAN + 400)}
+MODES = (None, "KCVT", "KTVT", "KTVC", "KCVC")
+MAX_CALLS = 40
+
+
+@st.composite
+def cache_settings(draw):
+    policy = draw(st.sampled_from(policy_names()))
+    n = draw(st.sampled_from([1, 5, 6, 29, 77, 130]))
+    lo, hi = STORE_RANGES[draw(st.sampled_from(tuple(STORE_RANGES)))]
+    target = draw(st.integers(max(lo, n), max(hi, n)))
+    c = draw(st.integers(1, 5))
+    if policy == "unbounded":
+        max_calls = max(1, math.ceil(target / n))
+        max_calls = min(max_calls, MAX_CALLS)
+        frames = draw(st.integers(1, max_calls))
+        max_tokens = n
+    else:
+        max_calls = 1
+        max_tokens = target
+        store = max_tokens if policy == "sliding_window" else max(max_tokens, 2 * n)
+        fill = math.ceil((store + 1) / n)                  # frames until the first selection
+        frames = draw(st.integers(1, min(fill + 6, MAX_CALLS)))
+    mode = draw(st.sampled_from(MODES))
+    return dict(policy=policy, n=n, max_tokens=max_tokens, max_calls=max_calls, frames=frames, c=c,
+                heads=draw(st.integers(1, 2)), batch=draw(st.integers(1, 3)),
+                head_dim=draw(st.sampled_from([64, 64, 128])), pool=draw(st.sampled_from([1, 4, 7, 16])),
+                quant=mode, bits=draw(st.sampled_from([4, 2])), group=draw(st.sampled_from([64, 32])),
+                stored=draw(st.lists(st.booleans(), min_size=frames, max_size=frames).map(
+                    lambda xs: [x or i % 3 for i, x in enumerate(xs)])),   # about a sixth left out
+                seed=draw(st.integers(0, 2**31 - 1)))
+
+
+@functools.partial(jax.jit, static_argnames=())
+def _one_frame(layer, q, k, v, ids, keep):
+    out, new = layer.attend(q, k, v, ids)
+    return out, new.keep_if(keep, layer)
+
+
+@jax.jit
+def _chunk(layer, q, k, v, ids, keep):
+    out, chunk = FrameChunk(layer, keep).attend(q, k, v, ids)
+    return out, chunk.layer
+
+
+def _frames(s, seed, b, h, n, d):
+    """Random per-frame q, k, v ``[S, B, heads, N, D]``; keys with per-channel offsets (what makes
+    per-channel quantization of K worth it) and a few outlier channels."""
+    rng = np.random.default_rng(seed)
+    q = rng.standard_normal((s, b, h, n, d), np.float32)
+    offset = rng.standard_normal((1, 1, h, 1, d)).astype(np.float32) * 2
+    k = rng.standard_normal((s, b, h, n, d), np.float32) + offset
+    k[..., :: max(d // 4, 1)] *= 4
+    v = rng.standard_normal((s, b, h, n, d), np.float32)
+    return q, k, v
+
+
+def check_against_oracle(p: dict) -> None:
+    s, b, h, n, d, c = p["frames"], p["batch"], p["heads"], p["n"], p["head_dim"], p["c"]
+    cfg = CacheConfig(policy=p["policy"], max_tokens=p["max_tokens"], pool_size=p["pool"], quant=p["quant"],
+                      bits=p["bits"], group_size=p["group"], record_ids=True)
+    try:
+        cfg.check_tokens(n, d, "test attention")
+    except ValueError as err:                          # refused up front, naming the setting
+        assert "group_size" in str(err) or "max_tokens" in str(err), err
+        assert "\n" not in str(err)
+        return
+    (layer,) = init_kv_cache(cfg, layers=1, batch=b, heads=h, head_dim=d, tokens_per_call=n,
+                             max_calls=p["max_calls"])
+    qz = cfg.quantizer(d)
+    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    refs = [oracle.ConcatCache(p["policy"], p["max_tokens"], p["pool"], flags, p["bits"], p["group"]) for _ in range(b)]
+    q, k, v = _frames(s, p["seed"], b, h, n, d)
+    stored = np.asarray(p["stored"], bool)
+    for start in range(0, s, c):
+        stop = min(start + c, s)
+        ids = np.arange(start * n, stop * n, dtype=np.int32)
+        if c == 1:
+            out, layer = _one_frame(layer, q[start], k[start], v[start], np.broadcast_to(ids, (b, n)),
+                                    jnp.asarray(stored[start]))
+            outs = [np.asarray(out)]
+        else:
+            pad = c - (stop - start)                 # the last chunk is padded with left-out frames
+            def cat(x):
+                x = np.concatenate([x[start:stop], np.repeat(x[stop - 1:stop], pad, 0)])
+                return np.moveaxis(x, 0, 2).reshape(b, h, c * n, d)      # frame-major tokens
+            keep = np.concatenate([stored[start:stop], np.zeros(pad, bool)])
+            all_ids = np.concatenate([ids, np.full(pad * n, -7, np.int32)])
+            out, layer = _chunk(layer, cat(q), cat(k), cat(v), np.broadcast_to(all_ids, (b, c * n)), keep)
+            outs = list(np.moveaxis(np.asarray(out).reshape(b, h, c, n, d), 2, 0)[: stop - start])
+        for f, out_f in zip(range(start, stop), outs):
+            for row in range(b):
+                ref_out = refs[row].call(q[f, row], k[f, row], v[f, row], np.arange(f * n, (f + 1) * n),
+                                         store=bool(stored[f]))
+                assert rel_err(out_f[row], ref_out) < 1e-5, (p, f, row)
+        length = int(layer.length)
+        where = f"{p} after frame {stop - 1}"
+        for row in range(b):
+            ref = refs[row]
+            assert length == ref.ids.size, where
+            np.testing.assert_array_equal(np.asarray(layer.ids)[row, :length], ref.ids, err_msg=where)
+            k_st, v_st = layer.k, layer.v
+            if not isinstance(k_st, jax.Array):
+                k_st, v_st = quant.dequantize(k_st), quant.dequantize(v_st)
+            np.testing.assert_array_equal(np.asarray(k_st)[row, :, :length], ref.k, err_msg=where)
+            np.testing.assert_array_equal(np.asarray(v_st)[row, :, :length], ref.v, err_msg=where)
+
+
+_SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
+                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@settings(max_examples=int(os.environ.get("XSV_CACHE_ORACLE_EXAMPLES", 60)), **_SETTINGS)
+@given(cache_settings())
+def test_every_policy_and_format_equals_the_numpy_rule(p):
+    check_against_oracle(p)
+
+
+@pytest.mark.slow
+@settings(max_examples=500, **_SETTINGS)
+@given(cache_settings())
+def test_every_policy_and_format_equals_the_numpy_rule_many(p):
+    check_against_oracle(p)
+
+
+@pytest.mark.parametrize("policy", ["unbounded", "xstream"])
+def test_a_buffer_between_two_blocks_and_one_span_attends(policy):
+    """Regression: a cache buffer of 513-1023 slots (two attention blocks to one span) traced a
+    span-sized slice that did not fit (``TypeError: slice slice_sizes must be less than or equal
+    to operand shape``): the README's ``CacheConfig(policy="unbounded")`` on 9 frames of 84 x 112."""
+    n = 53                                                     # 6 x 8 patches + 5 special tokens
+    p = dict(policy=policy, n=n, max_tokens=600 if policy == "xstream" else n, max_calls=12, frames=12, c=1,
+             heads=2, batch=1, head_dim=64, pool=16, quant=None, bits=4, group=64, stored=[True] * 12, seed=3)
+    work = 12 * n if policy == "unbounded" else 600
+    assert 2 * ATTENTION_BLOCK < work < SPAN
+    check_against_oracle(p)
