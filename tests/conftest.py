@@ -22,11 +22,17 @@ import pathlib
 import shutil
 import tempfile
 
+import hypothesis
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+# The mutation check (tools/mutants.py) runs the property tests without shrinking: it only needs
+# to know that a mutant fails them.
+hypothesis.settings.register_profile("mutants", phases=[hypothesis.Phase.explicit, hypothesis.Phase.generate])
+hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURES = pathlib.Path(

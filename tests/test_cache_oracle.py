@@ -169,3 +169,31 @@ def test_a_buffer_between_two_blocks_and_one_span_attends(policy):
     work = 12 * n if policy == "unbounded" else 600
     assert 2 * ATTENTION_BLOCK < work < SPAN
     check_against_oracle(p)
+
+
+def test_a_quantized_cache_ranks_by_its_stored_codes():
+    """One step where ranking the float keys and ranking their INT2 codes keep different tokens:
+    the cache keeps what the codes say (the reference scores the fake-quantized keys)."""
+    n, h, d, store = 6, 2, 64, 20
+    cfg = CacheConfig(policy="xstream", max_tokens=store, pool_size=1, quant="KCVT", bits=2, record_ids=True)
+    for seed in range(50):
+        q, k, v = _frames(1, seed, 1, h, store + n, d)
+        q_new = q[0, 0, :, -n:]                                        # the current call's queries
+        k_full, v_full = k[0, 0], v[0, 0]                              # [h, T, D], T = store + n
+        k_codes = oracle.fake_quant(k_full, per_channel=True, bits=2, group_size=64)
+        by_codes = oracle.xstream_keep(q_new, k_codes, store, 1)
+        if by_codes != oracle.xstream_keep(q_new, k_full, store, 1):
+            break
+    else:
+        pytest.fail("no seed separates the two rankings")
+    (layer,) = init_kv_cache(cfg, layers=1, batch=1, heads=h, head_dim=d, tokens_per_call=n)
+    past = store
+    ids = np.arange(store + n, dtype=np.int32)[None]
+    layer = layer.replace(length=jnp.int32(past),
+                          ids=jnp.asarray(ids[:, :past]))
+    k_work = np.zeros((1, h, layer.spec.cap.work, d), np.float32)
+    v_work = np.zeros_like(k_work)
+    k_work[0, :, :store + n], v_work[0, :, :store + n] = k_full, v_full
+    new = jax.jit(lambda c, q, kw, vw, i: c.compress(q, kw, vw, i))(layer, q_new[None], k_work, v_work,
+                                                                   jnp.asarray(ids[:, past:]))
+    np.testing.assert_array_equal(np.asarray(new.ids)[0, :int(new.length)], by_codes)

@@ -149,3 +149,29 @@ def test_quantized_cache_is_packed(tiny_model):
     assert type(k).__name__ == "PerChannelQuant" and type(v).__name__ == "PerTokenQuant"
     # the camera trunk (head_dim 128) is never quantized, as in the reference
     assert state.camera_kv[0].k.dtype == np.float32
+
+
+@pytest.mark.parametrize("run", _runs(quantized=True))
+def test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge(tiny_model, run):
+    """The quantized run's kept ids against the reference's, at every layer of every frame up to
+    the first frame whose next outputs the quantizer's chaos (see the module docstring) has
+    moved beyond 1e-5: that prefix must hold the first frame that prunes, so the selection on
+    the *stored codes* (what the reference ranks) is compared, not only the growth."""
+    config, _, images, _ = tiny_model
+    ref, cache = _run(run, images)
+    ours, ids, _ = _stream_by_steps(tiny_model, cache)
+    n = load_json("config.json")["tokens_per_frame"]
+    store = cache.capacity(n).store
+    first_prune = next((s for s in range(len(images)) if (s + 1) * n > store), None)
+    if first_prune is None:              # a budget never reached: every frame keeps every token
+        for s in range(len(images)):
+            np.testing.assert_array_equal(ids[s][0], _unpad(ref["kept_ids_global"][s, 0]))
+        return
+    agree = [max(rel_err(ours[name][s + 1], ref[name][s + 1]) for name in OUTPUTS) <= 1e-5
+             for s in range(len(images) - 1)]
+    checked = agree.index(False) if False in agree else len(agree)
+    assert checked > first_prune, f"outputs diverge at frame {checked + 1}, before the first pruned frame's successor"
+    for s in range(checked):
+        for layer in range(config.aggregator.depth):
+            np.testing.assert_array_equal(ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]),
+                                          err_msg=f"frame {s} layer {layer}")

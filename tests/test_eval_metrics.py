@@ -29,6 +29,19 @@ def test_torch_median_is_the_lower_middle():
     assert torch_median(np.array([5.0, 1.0, 3.0])) == 3.0
 
 
+def test_median_alignment_takes_the_lower_middle_of_an_even_count():
+    """Hand case that separates the two medians: of an even count the reference (torch.median)
+    takes the lower middle value, not the mean of the two middle ones (``np.median``)."""
+    from xsv_jax.evaluation.metrics_depth import align_depth
+
+    gt = np.array([1.0, 2.0, 4.0, 8.0])                  # lower middle 2; np.median would say 3
+    pred = np.array([1.0, 1.0, 3.0, 5.0])                # lower middle 1; np.median would say 2
+    np.testing.assert_array_equal(align_depth(pred, gt, "median"), pred * 2.0)
+    # through depth_metrics: every pixel valid, so abs_rel is the mean of |2 p - g| / g
+    res = depth_metrics(pred.reshape(1, 2, 2), gt.reshape(1, 2, 2), align="median")
+    assert res["abs_rel"] == pytest.approx(np.mean(np.abs(2 * pred - gt) / gt), rel=1e-12)
+
+
 @pytest.mark.parametrize("align", ["median", "scale", "lstsq"])
 def test_known_scale_is_removed(align):
     gt = _gt_depth()

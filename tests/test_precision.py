@@ -1,11 +1,13 @@
 """Mixed precision (xsv_jax.precision): bfloat16 dense weights, float32 everything else.
 
-Parity bound of the bf16 run: every output within 5e-2 of its float32 range. bf16 keeps 8
-significant bits, so each rounded product input is off by at most 2^-9 (2e-3) relative; the
-errors of the rounded inputs of 2 x 4 aggregator blocks, the DINO blocks and the heads add up
-through the residual stream to about 1e-2 on this model, and 5e-2 leaves room for that sum
-without admitting a wrong computation (a dense layer that drops its bias or reads the wrong
-weights is off by O(1)). The float32 model stays bit-for-bit what it was (the first test).
+Parity bounds of the bf16 run, measured against the float32 run over the same *float* cache
+(``quant=None``: an INT4 cache would add its own rounding noise and eat the margin), pruned to
+two frames' tokens, on the tiny reference model's 10 frames. Measured (max |bf16 - f32| / max
+|f32|): pose_enc 5.1e-3, depth 2.3e-3, depth_conf 2.8e-3, world_points 7.0e-3,
+world_points_conf 3.7e-3. Each bound is three times its measurement. bf16 keeps 8 significant
+bits, so each rounded product input is off by at most 2^-9 (2e-3) relative; a dense layer that
+drops its bias or reads the wrong weights is off by O(1). The float32 model stays bit-for-bit
+what it was (the first test).
 """
 
 import flax.linen as nn
@@ -19,7 +21,9 @@ from xsv_jax import precision
 from xsv_jax.layers import Dense
 from conftest import rel_err, tiny_path
 
-BF16_BOUND = 5e-2
+#: Three times the measured bf16 error of each output (module docstring).
+BF16_BOUNDS = {"pose_enc": 1.6e-2, "depth": 7e-3, "depth_conf": 9e-3, "world_points": 2.1e-2,
+               "world_points_conf": 1.2e-2}
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
@@ -85,7 +89,8 @@ def test_unknown_matmul_dtype_is_refused(dtype):
 @pytest.fixture(scope="module")
 def runs(tiny_model):
     config, params, images, _ = tiny_model
-    cache = xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(images.shape[1:3]), record_ids=True)
+    cache = xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(images.shape[1:3]), quant=None,
+                                record_ids=True)
     bf16 = precision.cast_matmul_weights(params, "bfloat16")
     return {name: xsv_jax.stream_scan(p, images, config=config, cache=cache)
             for name, p in (("float32", params), ("bfloat16", bf16))}
@@ -97,7 +102,7 @@ def test_bf16_stream_within_bound_of_float32(runs, name):
     assert ours.dtype == np.float32 and ours.shape == ref.shape
     assert np.isfinite(ours).all()
     err = rel_err(ours, ref)
-    assert err <= BF16_BOUND
+    assert err <= BF16_BOUNDS[name]
     assert err > 1e-6          # the products really ran in bf16 (float32 agrees to ~1e-7 with itself)
 
 

@@ -1,0 +1,194 @@
+"""The mutation check: one-line changes to core rules, each of which the suite must catch.
+
+Each mutant replaces one line fragment of the library (the text must occur exactly once) in a
+scratch copy of the repository, then runs the tests named to guard that rule there; the
+mutant is *caught* when at least one of them fails. The report lists mutant -> failing tests,
+and the exit code is 1 if any mutant survives (or no longer applies: the rule moved, so the
+table must follow it).
+
+    python tools/mutants.py                 # every mutant
+    python tools/mutants.py -k top_k       # those whose name contains a word
+    python tools/mutants.py --list         # the table
+    python tools/mutants.py --json report.json
+
+The slow tier runs it (``tests/test_mutants.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Mutant:
+    name: str
+    path: str          # a file of the library, relative to the repository root
+    old: str           # the text replaced (exactly one occurrence)
+    new: str
+    tests: tuple[str, ...]   # pytest node ids (or files) that must catch it
+
+
+MUTANTS = (
+    Mutant("top_k_direction", "xsv_jax/prune.py", "_, idx = lax.top_k(scores, keep)",
+           "_, idx = lax.top_k(-scores, keep)",
+           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
+    Mutant("first_frame_not_protected", "xsv_jax/prune.py", "return (j < n_new) | ((j >= valid_len",
+           "return (j < 0) | ((j >= valid_len",
+           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
+    Mutant("current_frame_not_protected", "xsv_jax/prune.py", "((j >= valid_len - n_new) & (j < valid_len))",
+           "((j >= valid_len) & (j < valid_len))",
+           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
+    Mutant("pool_size_off_by_one", "xsv_jax/policies.py", "step.scores(self.pool_size)",
+           "step.scores(self.pool_size + 1)",
+           ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
+    Mutant("pooled_query_order_strided", "xsv_jax/prune.py",
+           ".reshape(b, h, n_pool, pool_size, d)", ".reshape(b, h, pool_size, n_pool, d).swapaxes(2, 3)",
+           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
+    Mutant("k_per_token_in_kcvt", "xsv_jax/quant.py", '"KCVT": (True, False),', '"KCVT": (False, False),',
+           ("tests/test_quant.py::test_reference_quant_steps",)),
+    Mutant("zero_point_sign", "xsv_jax/quant.py", "zero = jnp.round(_ieee_div(-xmin, scale))",
+           "zero = jnp.round(_ieee_div(xmin, scale))",
+           ("tests/test_quant.py::test_fake_quant_unit_bit_exact",)),
+    Mutant("rounding_floor", "xsv_jax/quant.py", "q = jnp.round(_ieee_div(xg, scale)) + zero",
+           "q = jnp.floor(_ieee_div(xg, scale)) + zero",
+           ("tests/test_quant.py::test_fake_quant_unit_bit_exact",)),
+    Mutant("group_size_halved", "xsv_jax/cache.py",
+           "return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size,",
+           "return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size // 2,",
+           ("tests/test_quant.py::test_reference_quant_steps",)),
+    Mutant("nibble_order", "xsv_jax/quant.py", "packed = packed | (codes[..., i] << np.uint8(bits * i))",
+           "packed = packed | (codes[..., per - 1 - i] << np.uint8(bits * i))",
+           ("tests/test_quant.py::test_pack_unpack_round_trip",)),
+    Mutant("rope_positions_from_zero", "xsv_jax/layers.py",
+           "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 1",
+           "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 0",
+           ("tests/test_parity.py",)),
+    Mutant("causal_mask_strict", "xsv_jax/aggregator.py", "return frame[None, :] <= frame[:, None]",
+           "return frame[None, :] <= frame[:, None] + 1",
+           ("tests/test_parity.py",)),
+    Mutant("cache_length_update", "xsv_jax/cache.py",
+           "        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)\n        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+           "        new_length = jnp.minimum(total, spec.cap.store - 1).astype(jnp.int32)\n        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+           ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
+    Mutant("overflow_not_poisoned", "xsv_jax/stream.py", "overflow = before + n > state.global_kv[0].store",
+           "overflow = before + n > state.global_kv[0].store + n",
+           ("tests/test_stream.py",)),
+    Mutant("nan_stored_one_frame_path", "xsv_jax/stream.py", "keep = valid if skip_nonfinite else present",
+           "keep = present",
+           ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",)),
+    Mutant("nan_stored_chunk_path", "xsv_jax/stream.py", "        if skip_nonfinite:\n            def attempt",
+           "        if False:\n            def attempt",
+           ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",)),
+    Mutant("camera_trunk_cache_order", "xsv_jax/heads/camera.py", "for name, layer_cache in zip(names, caches):",
+           "for name, layer_cache in zip(names, caches[::-1]):",
+           ("tests/test_parity.py",)),
+    Mutant("scores_on_float_keys", "xsv_jax/cache.py",
+           "scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool))",
+           "scores=lambda pool: prune.xstream_scores(q_new, k_work, total, n, pool))",
+           ("tests/test_quant.py::test_reference_quant_steps",
+            "tests/test_compression_parity.py::test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge",
+            "tests/test_cache_oracle.py::test_a_quantized_cache_ranks_by_its_stored_codes")),
+    Mutant("sink_window_drops_sink", "xsv_jax/policies.py", "start = jnp.maximum(step.total - window, step.n)",
+           "start = jnp.maximum(step.total - window, 0)",
+           ("tests/test_policies.py",)),
+    Mutant("sliding_window_off_by_one", "xsv_jax/prune.py",
+           "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep, 0)",
+           "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep + 1, 0)",
+           ("tests/test_prune.py::test_sliding_window_indices",)),
+    Mutant("median_is_np_median", "xsv_jax/evaluation/metrics_depth.py",
+           "return p * (torch_median(g) / torch_median(p))", "return p * (np.median(g) / np.median(p))",
+           ("tests/test_eval_metrics.py::test_median_alignment_takes_the_lower_middle_of_an_even_count",)),
+    Mutant("span_loop_past_the_buffer", "xsv_jax/layers.py",
+           "if span <= length:                 # static", "if True:                 # static",
+           ("tests/test_cache_oracle.py::test_a_buffer_between_two_blocks_and_one_span_attends",)),
+)
+
+
+def _copy_tree(dest: pathlib.Path) -> None:
+    """The repository's tracked and untracked-but-not-ignored files, copied to ``dest``."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
+                           capture_output=True).stdout.decode().split("\0")
+    for name in filter(None, files):
+        src = ROOT / name
+        if src.is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / name)
+
+
+def apply(mutant: Mutant, root: pathlib.Path) -> None:
+    path = root / mutant.path
+    text = path.read_text()
+    count = text.count(mutant.old)
+    if count != 1:
+        raise LookupError(f"{mutant.name}: {mutant.path} holds its text {count} times (expected once)")
+    path.write_text(text.replace(mutant.old, mutant.new))
+
+
+def run(mutant: Mutant, timeout: float) -> dict:
+    """Applies ``mutant`` in a scratch copy and runs its tests there."""
+    with tempfile.TemporaryDirectory(prefix=f"xsv-mutant-{mutant.name}-") as tmp:
+        scratch = pathlib.Path(tmp) / ROOT.name
+        scratch.mkdir()
+        _copy_tree(scratch)
+        try:
+            apply(mutant, scratch)
+        except LookupError as err:
+            return {"name": mutant.name, "caught": False, "failed": [], "error": str(err)}
+        env = dict(os.environ, PYTHONPATH=str(scratch), JAX_PLATFORMS="cpu", HYPOTHESIS_PROFILE="mutants")
+        env.setdefault("XSV_FIXTURES", str(ROOT.parent / "shared" / "fixtures"))
+        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
+               "-o", "addopts=", *mutant.tests]
+        start = time.time()
+        try:
+            proc = subprocess.run(cmd, cwd=scratch, env=env, capture_output=True, text=True, timeout=timeout)
+            out, code = proc.stdout + proc.stderr, proc.returncode
+        except subprocess.TimeoutExpired:
+            return {"name": mutant.name, "caught": False, "failed": [], "error": f"timed out after {timeout:.0f} s"}
+        failed = sorted(set(re.findall(r"^FAILED (\S+)", out, re.M)))
+        result = {"name": mutant.name, "caught": code == 1 and bool(failed), "failed": failed,
+                  "seconds": round(time.time() - start, 1)}
+        if code not in (0, 1):
+            result["error"] = f"pytest exit code {code}: " + out.strip().splitlines()[-1] if out.strip() else ""
+        return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Mutation check of the core rules (see the module docstring).")
+    parser.add_argument("-k", dest="match", default="", help="only mutants whose name contains this")
+    parser.add_argument("--list", action="store_true", help="print the table and exit")
+    parser.add_argument("--json", type=pathlib.Path, help="write the report here")
+    parser.add_argument("--timeout", type=float, default=900, help="seconds per mutant")
+    args = parser.parse_args(argv)
+    chosen = [m for m in MUTANTS if args.match in m.name]
+    if args.list:
+        for m in chosen:
+            print(f"{m.name:32s} {m.path}: {m.old!r} -> {m.new!r}  [{', '.join(m.tests)}]")
+        return 0
+    results = []
+    for m in chosen:
+        r = run(m, args.timeout)
+        results.append(r)
+        verdict = "caught by " + ", ".join(r["failed"]) if r["caught"] else "SURVIVED " + r.get("error", "")
+        print(f"{m.name:32s} {verdict}", flush=True)
+    survivors = [r["name"] for r in results if not r["caught"]]
+    print(f"{len(results) - len(survivors)} of {len(results)} mutants caught"
+          + (f"; survivors: {', '.join(survivors)}" if survivors else ""))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
