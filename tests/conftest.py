@@ -170,3 +170,23 @@ def tiny_model():
     inputs = load_npz("inputs.npz")
     images = inputs["images"].transpose(0, 2, 3, 1)
     return config, params, images, inputs["query_points"]
+
+
+@pytest.fixture(autouse=True)
+def _cli_keeps_jax_caches(request, monkeypatch):
+    """The stream CLI empties JAX's caches after its first step (``release_host_memory(
+    clear_jax_caches=True)``): in a test worker that would make every later test trace and
+    compile its programs again. Run in-process by a test, the CLI releases host memory but
+    keeps the caches; a test marked ``real_release`` (one keeps the CLI's own call) is left alone."""
+    if request.node.get_closest_marker("real_release"):
+        return
+    try:
+        from xsv_jax.cli import stream as cli
+    except Exception:                      # the CLI's optional imports: nothing to patch
+        return
+    original = cli.release_host_memory
+
+    def keep_caches(*args, clear_jax_caches=False, **kw):
+        return original(*args, **kw)
+
+    monkeypatch.setattr(cli, "release_host_memory", keep_caches)

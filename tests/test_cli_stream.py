@@ -66,11 +66,13 @@ def check_outputs(out: pathlib.Path, frames: int, hw) -> dict:
     return {"arrays": arrays, "vertex": vertex, "summary": summary}
 
 
+@pytest.mark.real_release
 def test_builtin_scene(tmp_path, capsys, monkeypatch):
     out = tmp_path / "scene"
-    released = count_calls(monkeypatch, cli, "release_host_memory")
+    released, real = [], cli.release_host_memory
+    monkeypatch.setattr(cli, "release_host_memory", lambda *a, **kw: released.append(kw) or real(*a, **kw))
     assert cli.main(["--out", str(out), "--frames", str(FRAMES), "--size", SIZE, "--no-progress"]) == 0
-    assert released["n"] == 1                           # once, after the compiling first step
+    assert released == [{"clear_jax_caches": True}]     # once, after the compiling first step
     printed = capsys.readouterr().out
     assert "RANDOM weights" in printed and "includes the jit compile" in printed
     res = check_outputs(out, FRAMES, HW)

@@ -328,3 +328,78 @@ def test_a_bad_frame_is_left_out_on_every_path(program, bad):
     outputs are those of the stream without it (``check_stream``'s oracles)."""
     assert program.skip_nonfinite
     check_stream(program, 6, bad, seed=11)
+
+
+# ------------------------------------------------------------------------------ the validator
+SETTING_VALUES = dict(
+    policy=["xstream", "sliding_window", "sink_window", "unbounded", "lru"],
+    max_tokens=[0, 5, 11, 29, 100, 2048, -3],
+    pool_size=[1, 16, 0],
+    quant=[None, "auto", "KCVT", "KTVT", "KTVC", "KCVC", "K8V8"],
+    bits=[2, 4, 3, 8],
+    group_size=[64, 32, 48, 0],
+    scale_dtype=["float32", "float16", "bfloat16", "float64"],
+    hw=[(28, 42), (14, 14), (30, 42), (0, 28), (42, 13)],
+    max_frames=[None, 4],
+    chunk=[1, 4, 0, -2, 2.5, True],
+)
+
+
+def _refusal(s: dict, config) -> Optional[str]:
+    """The setting a correct validator must refuse (None: it must accept), stated independently."""
+    from xsv_jax.policies import policy_names
+
+    if s["policy"] not in policy_names():
+        return "policy"
+    if s["quant"] not in (None, "auto", "KCVT", "KTVT", "KTVC", "KCVC"):
+        return "quant"
+    if s["bits"] not in (2, 4):
+        return "bits"
+    if s["group_size"] <= 0:
+        return "group_size"
+    if s["max_tokens"] <= 0:
+        return "max_tokens"
+    if s["pool_size"] <= 0:
+        return "pool_size"
+    if s["scale_dtype"] not in ("float32", "float16", "bfloat16"):
+        return "scale_dtype"
+    h, w = s["hw"]
+    p = config.patch_size
+    if h <= 0 or w <= 0 or h % p or w % p:
+        return "image_hw"
+    n = config.tokens_per_frame((h, w))
+    bounded = s["policy"] != "unbounded"
+    if not bounded and s["max_frames"] is None:
+        return "max_frames"
+    if bounded and s["max_tokens"] < n:
+        return "max_tokens"
+    quant = s["quant"] if s["quant"] != "auto" else ("KCVT" if s["policy"] == "xstream" else None)
+    per_token = quant is not None and "T" in quant            # K or V per token (KT.. or ..VT)
+    if per_token and config.aggregator.head_dim % s["group_size"]:
+        return "group_size"
+    if isinstance(s["chunk"], bool) or not isinstance(s["chunk"], int) or s["chunk"] < 1:
+        return "chunk"
+    return None
+
+
+@settings(max_examples=300, **_SETTINGS)
+@given(st.fixed_dictionaries({k: st.sampled_from(v) for k, v in SETTING_VALUES.items()}))
+def test_the_validator_accepts_what_runs_and_refuses_the_rest_in_one_line(s):
+    """A setting the validator refuses raises ``ValueError`` up front, in one line naming it; one
+    it accepts builds a stream state (traced: shapes only) without raising."""
+    config = micro_model()[0]
+    expected = _refusal(s, config)
+    try:
+        cache = xsv_jax.CacheConfig(policy=s["policy"], max_tokens=s["max_tokens"], pool_size=s["pool_size"],
+                                    quant=s["quant"], bits=s["bits"], group_size=s["group_size"],
+                                    scale_dtype=s["scale_dtype"])
+        jax.eval_shape(lambda: xsv_jax.init_state(config, cache, image_hw=s["hw"], max_frames=s["max_frames"]))
+        xsv_jax.stream._check_chunk(s["chunk"])
+    except ValueError as err:
+        message = str(err)
+        assert expected is not None, f"{s} refused: {message}"
+        assert "\n" not in message, message
+        named = {"image_hw": ("image_hw", "multiple", "patch"), "quant": ("quant",)}.get(expected, (expected,))
+        assert any(word in message for word in named), f"{s}: {message!r} does not name {expected}"
+    else:
+        assert expected is None, f"{s} accepted, but {expected} is invalid"

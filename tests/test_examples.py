@@ -8,6 +8,9 @@ import pathlib
 import re
 import subprocess
 import sys
+import pytest
+
+pytestmark = pytest.mark.slow          # the slow tier: the distillation example (make test-all)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STEP = re.compile(r"^step\s+(\d+)\s+loss\s+(\S+)\s+depth_l1\s+(\S+)\s+pmap_l1\s+(\S+)\s+camera\s+(\S+)")

@@ -1,7 +1,7 @@
-"""Sharded runs on 8 host devices against the one-device run.
+"""Sharded runs on 4 host devices against the one-device run.
 
 The rest of the suite sees one device, so ``test_suite_on_forced_host_devices`` runs this
-module again in a child pytest process with ``XLA_FLAGS=--xla_force_host_platform_device_count=8``;
+module again in a child pytest process with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``;
 there (and only there) the mesh tests run.
 """
 
@@ -20,7 +20,7 @@ import xsv_jax
 from xsv_jax import quant, sharding, stream
 from xsv_jax.loading.converted import CONFIG_FILE, PARAMS_FILE, save_params
 
-DEVICES = 8
+DEVICES = 4                    # every mesh below fits: data x model <= 4
 CHILD_ENV = "XSV_SHARDING_CHILD"
 IN_CHILD = os.environ.get(CHILD_ENV) == "1"
 on_mesh = pytest.mark.skipif(not IN_CHILD, reason="runs in the child process of test_suite_on_forced_host_devices")
@@ -323,7 +323,7 @@ def test_rule_table_splits_blocks_megatron_style():
 def test_load_pretrained_places_each_leaf_on_the_mesh(tmp_path, params):
     save_params(params, tmp_path / PARAMS_FILE)
     (tmp_path / CONFIG_FILE).write_text(CONFIG.to_json())
-    mesh = xsv_jax.make_mesh(2, 4)
+    mesh = xsv_jax.make_mesh(1, 4)
     loaded, config = xsv_jax.load_pretrained(tmp_path, mesh=mesh)
     assert config == CONFIG
     qkv = loaded["aggregator"]["global_blocks_0"]["attn"]["qkv"]["kernel"]
@@ -338,6 +338,6 @@ def test_load_pretrained_places_each_leaf_on_the_mesh(tmp_path, params):
 @on_mesh
 def test_make_mesh_shapes_and_errors():
     assert dict(xsv_jax.make_mesh().shape) == {"data": DEVICES, "model": 1}
-    assert dict(xsv_jax.make_mesh(model=4).shape) == {"data": 2, "model": 4}
+    assert dict(xsv_jax.make_mesh(model=2).shape) == {"data": 2, "model": 2}
     with pytest.raises(ValueError, match="needs"):
-        xsv_jax.make_mesh(4, 4)
+        xsv_jax.make_mesh(4, 2)

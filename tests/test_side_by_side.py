@@ -17,6 +17,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import _common  # noqa: E402
 import side_by_side  # noqa: E402
 
+pytestmark = pytest.mark.slow          # the slow tier: the kernel and side-by-side benchmark smoke runs (make test-all)
+
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):

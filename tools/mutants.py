@@ -53,8 +53,13 @@ MUTANTS = (
     Mutant("pool_size_off_by_one", "xsv_jax/policies.py", "step.scores(self.pool_size)",
            "step.scores(self.pool_size + 1)",
            ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
-    Mutant("pooled_query_order_strided", "xsv_jax/prune.py",
-           ".reshape(b, h, n_pool, pool_size, d)", ".reshape(b, h, pool_size, n_pool, d).swapaxes(2, 3)",
+    # (pooling consecutive vs strided queries is not observable: the score is linear in the
+    # pooled rows, so only where the groups start and how a partial group weighs can change it)
+    Mutant("pooled_groups_start_inside_the_special_queries", "xsv_jax/prune.py",
+           "normal = q_new[:, :, num_special:, :]", "normal = q_new[:, :, num_special - 1:, :]",
+           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
+    Mutant("pooled_partial_group_dropped", "xsv_jax/prune.py",
+           "        if n % pool_size:\n            rows.append(", "        if False:\n            rows.append(",
            ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
     Mutant("k_per_token_in_kcvt", "xsv_jax/quant.py", '"KCVT": (True, False),', '"KCVT": (False, False),',
            ("tests/test_quant.py::test_reference_quant_steps",)),
