@@ -48,10 +48,15 @@ def pytest_addoption(parser):
                           "(implied by a set CI environment variable)")
 
 
+def in_ci() -> bool:
+    """Whether ``$CI`` is set to anything but ``""``, ``0``, ``false`` or ``no``: nothing that
+    guards a claim may skip there."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
 def fixtures_required(config) -> bool:
     """Whether absent fixtures fail the run: ``--require-fixtures`` or a truthy ``$CI``."""
-    ci = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
-    return bool(config.getoption("--require-fixtures")) or ci
+    return bool(config.getoption("--require-fixtures")) or in_ci()
 
 
 def pytest_configure(config):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import chex
@@ -290,17 +291,11 @@ def test_read_video_missing_file(tmp_path):
         im.read_video_frames(tmp_path)
 
 
-def test_read_video_without_decoder_says_what_to_install(tmp_path):
-    try:
-        import cv2  # noqa: F401
-        pytest.skip("OpenCV is installed")
-    except ImportError:
-        pass
-    try:
-        import imageio.v3  # noqa: F401
-        pytest.skip("imageio is installed")
-    except ImportError:
-        pass
+def test_read_video_without_decoder_says_what_to_install(tmp_path, monkeypatch):
+    # neither decoder importable, whatever this environment has installed (None in sys.modules
+    # makes an import raise ImportError)
+    for name in ("cv2", "imageio", "imageio.v3", "av"):
+        monkeypatch.setitem(sys.modules, name, None)
     path = tmp_path / "clip.mp4"
     path.write_bytes(b"\x00" * 16)
     with pytest.raises(ImportError, match="opencv-python"):

@@ -246,13 +246,11 @@ def _check_steps(fname: str, mode: str, cache_size: int, cfg: dict) -> None:
 
 @pytest.mark.parametrize("prefix, cache_key", [("xstream_quant", "kv_cache_size"), ("xstream_quant_only", "quant_only_cache_size")])
 def test_reference_quant_steps(prefix, cache_key):
+    """Every mode the fixture set lists has its file (read through the required-fixture helper:
+    under CI a missing one fails, it does not skip)."""
     cfg = load_json("config.json")
-    checked = 0
+    assert cfg["quant_modes"], "the fixture set lists no quantization mode"
     for mode in cfg["quant_modes"]:
         fname = f"{prefix}_{mode}.npz"
-        if not (tiny_path("config.json").parent / fname).exists():
-            continue
+        tiny_path(fname)
         _check_steps(fname, mode, cfg[cache_key], cfg)
-        checked += 1
-    if not checked:
-        pytest.skip(f"no {prefix}_<MODE>.npz fixture")

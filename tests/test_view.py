@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import count_calls, in_ci
 from xsv_jax.cli import stream as cli
-from conftest import count_calls
 
 pytest.importorskip("viser", reason="the view extra (viser) is not installed")
 from xsv_jax.io.view import LiveView, camera_pose, confident, frustum_fov, subsample_frame  # noqa: E402
@@ -179,7 +179,8 @@ def screenshot(url: str, tmp_path: pathlib.Path, name: str) -> pathlib.Path:
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs /usr/bin/chromium (apt-get install chromium)")
+@pytest.mark.skipif(not CHROMIUM.exists() and not in_ci(),
+                    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)")
 def test_page_shows_the_points_in_chromium(view, tmp_path):
     empty = red_pixels(screenshot(view.url, tmp_path, "empty.png"))
     for i in range(4):
