@@ -123,13 +123,19 @@ def test_a_file_cannot_change_the_objects_of_later_loads():
     assert vars(target) == {} and target() == 0
 
 
-def test_build_sets_only_plain_ordered_dict_attributes(tmp_path):
+def test_build_accepts_only_a_state_dicts_metadata(tmp_path):
     od = _global("collections", "OrderedDict") + b")R"
     ok = _sd(model=od + _s("w") + _tensor() + b"s" + b"}" + _s("_metadata") + b"}sb")
     assert list(read_pth(_archive(tmp_path, ok))) == ["w"]
-    dunder = _sd(model=od + b"}" + _s("__class__") + _i(1) + b"sb")
-    with pytest.raises(UnsafeCheckpointError, match="other than plain attributes"):
-        read_pth(_archive(tmp_path, dunder, name="dunder.pth"))
+    for i, state in enumerate([b"}" + _s("__class__") + _i(1) + b"s",
+                               b"}" + _s("tag") + _i(1) + b"s",
+                               b"}" + _s("_metadata") + _i(1) + b"s"]):
+        bad = _sd(model=od + state + b"b")
+        with pytest.raises(UnsafeCheckpointError, match="state other than a state_dict's"):
+            read_pth(_archive(tmp_path, bad, name=f"state{i}.pth"))
+    plain = _sd(model=b"}" + b"}" + _s("_metadata") + b"}sb")  # a dict the file made itself
+    with pytest.raises(UnsafeCheckpointError, match=r"sets state \(BUILD\) on a dict"):
+        read_pth(_archive(tmp_path, plain, name="plain.pth"))
 
 
 # ----------------------------------------------------------------------------- EXT opcodes
@@ -157,22 +163,26 @@ def test_extension_codes_never_reach_the_copyreg_cache(tmp_path):
 
 
 def test_a_compressed_pickle_may_not_inflate_past_the_cap(tmp_path):
-    big = b"\x80\x02" + b"N0" * pickle_cap(8) + b"}."
+    big = b"\x80\x02" + b"N0" * pickle_cap(1 << 20) + b"}."
     path = tmp_path / "bomb.pth"
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("bomb/data.pkl", big)
         zf.writestr("bomb/byteorder", b"little")
     assert path.stat().st_size < len(big) // 100
-    with pytest.raises(CheckpointLimitError, match=r"data.pkl inflates to \d+ bytes; an archive "
-                                                   r"of 2 records may hold at most"):
+    with pytest.raises(CheckpointLimitError, match=r"data.pkl inflates to \d+ bytes; a file "
+                                                   r"of \d+ bytes may hold at most"):
         read_pth(path)
 
 
 def test_a_zero_stride_view_cannot_copy_more_than_its_storage(tmp_path):
     path = _archive(tmp_path, _sd(w=_tensor((1000,), (0,), numel=1)),
                     {"0": np.ones(1, np.float32)})
-    with pytest.raises(CorruptCheckpointError, match="has 1000 elements, more than the 1"):
+    with pytest.raises(CorruptCheckpointError, match="stride 0 on dimension 0"):
         read_pth(path)
+    overlapping = _archive(tmp_path, _sd(w=_tensor((4, 4), (1, 1), numel=7)),
+                           {"0": np.ones(7, np.float32)}, name="o.pth")
+    with pytest.raises(CorruptCheckpointError, match="has 16 elements, more than the 7"):
+        read_pth(overlapping)
 
 
 def test_storage_size_is_bounded_by_its_record(tmp_path):
@@ -210,7 +220,7 @@ def test_memo_shared_tuples_are_neither_hashed_nor_printed(tmp_path):
     huge = _shared_tuples(64)
     with pytest.raises(CorruptCheckpointError, match="unexpected persistent id"):
         read_pth(_archive(tmp_path, b"\x80\x02" + huge + b"Q."))
-    with pytest.raises(CorruptCheckpointError, match="as a dict key"):
+    with pytest.raises(CorruptCheckpointError, match="as a dict key; only strings"):
         read_pth(_archive(tmp_path, b"\x80\x02}" + huge + b"Ns.", name="key.pth"))
     with pytest.raises(CorruptCheckpointError, match="is not a tuple of at most 32"):
         read_pth(_archive(tmp_path, _sd(w=_global("torch", "Size") + _t(huge) + b"R"),
@@ -225,6 +235,8 @@ def test_memo_shared_tuples_are_neither_hashed_nor_printed(tmp_path):
     (_sd(w=_tensor((1,) * 70, (1,) * 70)), CorruptCheckpointError, "at most 32"),
     (b"\x80\x02}(" + _s("w") + _tensor() + _i(3) + _tensor() + b"u.", NotAStateDictError,
      r"the keys 3 \(int\) are not strings"),
+    (b"\x80\x02}(" + _s("w") + _tensor() + b"G" + struct.pack(">d", 0.5) + _tensor() + b"u.",
+     CorruptCheckpointError, r"uses a float 0.5 as a dict key; only strings"),
     (b"\x80\x02" + _s("x" * 10**6) + b".", NotAStateDictError, "holds a str"),
     (b"\x80\x02" + _global("os" + "x" * 300, "system"), CorruptCheckpointError,
      "longer than 256 bytes"),

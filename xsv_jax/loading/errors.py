@@ -93,25 +93,28 @@ def describe(obj: Any, limit: int = 80) -> str:
         return budget[0] > 0
 
     def walk(x: Any, depth: int) -> None:
-        if isinstance(x, bool) or x is None or isinstance(x, float):
+        # exact built-in types only (a subclass could override __repr__ or __iter__), and
+        # their methods called through the type
+        kind = type(x)
+        if kind is bool or x is None or kind is float:
             emit(repr(x))
-        elif isinstance(x, int):
+        elif kind is int:
             emit(repr(x) if x.bit_length() <= 64 else f"<int of {x.bit_length()} bits>")
-        elif isinstance(x, (str, bytes)):
+        elif kind is str or kind is bytes:
             emit(repr(x[:limit]) + ("..." if len(x) > limit else ""))
-        elif isinstance(x, (tuple, list, dict, set, frozenset)):
-            open_, close = {tuple: "()", list: "[]", dict: "{}"}.get(type(x), "{}")
+        elif kind in (tuple, list, dict, set, frozenset):
+            open_, close = {tuple: "()", list: "[]", dict: "{}"}.get(kind, "{}")
             if depth >= 3:
-                emit(f"<{type(x).__name__} of {len(x)}>")
+                emit(f"<{kind.__name__} of {len(x)}>")
                 return
             emit(open_)
-            items = x.items() if isinstance(x, dict) else x
+            items = dict.items(x) if kind is dict else x
             for i, item in enumerate(items):
                 if i and not emit(", "):
                     return
                 if budget[0] <= 0:
                     return
-                if isinstance(x, dict):
+                if kind is dict:
                     walk(item[0], depth + 1)
                     emit(": ")
                     walk(item[1], depth + 1)
@@ -119,7 +122,7 @@ def describe(obj: Any, limit: int = 80) -> str:
                     walk(item, depth + 1)
             emit(close)
         else:
-            emit(f"<{type(x).__name__}>")
+            emit(f"<{kind.__name__}>")
 
     walk(obj, 0)
     text = "".join(out)

@@ -11,11 +11,20 @@ the ``torch.*Storage`` type names, ``collections.OrderedDict``, ``torch.Size``) 
 inert stand-ins; any other global or a code-reaching opcode fails the load with
 :class:`UnsafeCheckpointError`, so nothing from the file is ever executed.
 
-Every size is bounded by what the archive holds: ``data.pkl`` by :func:`pickle_cap` (tied to
-the number of records), a storage's element count by its record's size, a tensor's
-elements by its storage's, and every record's bytes by the file's. Tensors are first
-described (:class:`~xsv_jax.loading.lazy.LazyStateDict`) and read only when asked for, one
-storage at a time, each view re-checked against the bytes actually read.
+The objects the pickle can make are the machine's built-in values and containers plus the
+stand-ins below, all frozen, slotted dataclasses of this module (no instance attributes, so
+nothing can be set on them) and module functions; ``OrderedDict()`` gives a plain dict. Every
+check on what the pickle built is ``type(x) is T``, dict methods are called through the type
+(``dict.items(d)``), and a tensor view is validated from its immutable ints when it is made
+and again against the bytes read, before numpy sees it.
+
+Every size is bounded by bytes the archive holds, never by a count it declares: ``data.pkl``
+by :func:`pickle_cap` (tied to the file's size), a storage's element count by its record's
+size, a tensor's elements by its storage's, every record's bytes by the file's, and all the
+arrays one load returns by :data:`MAX_VIEW_FACTOR` times the storage bytes it reads (plus
+:data:`VIEW_SLACK_BYTES`). Tensors
+are first described (:class:`~xsv_jax.loading.lazy.LazyStateDict`) and read only when asked
+for, one storage at a time, each view re-checked against the bytes actually read.
 """
 
 from __future__ import annotations
@@ -29,7 +38,6 @@ import re
 import sys
 import zipfile
 import zlib
-from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -49,7 +57,8 @@ from xsv_jax.loading.files import PathLike, check_path, sniff, wrong_kind_error
 from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
 from xsv_jax.loading.unpickler import unpickle
 
-__all__ = ["MAX_RANK", "STORAGE_DTYPES", "open_pth", "pickle_cap", "read_pth"]
+__all__ = ["MAX_PICKLE_BYTES", "MAX_RANK", "MAX_VIEW_FACTOR", "STORAGE_DTYPES",
+           "VIEW_SLACK_BYTES", "open_pth", "pickle_cap", "read_pth"]
 
 #: ``torch.<Name>Storage`` -> element dtype (UntypedStorage holds bytes, loaded as uint8).
 STORAGE_DTYPES: Mapping[str, np.dtype] = {
@@ -69,8 +78,14 @@ STORAGE_DTYPES: Mapping[str, np.dtype] = {
 }
 
 MAX_RANK = 32  # numpy's own limit is 64; no checkpoint tensor comes near either
+#: The most bytes ``data.pkl`` may inflate to in any file (about 300 000 tensors).
+MAX_PICKLE_BYTES = 64 << 20
+#: The arrays one load returns hold at most this many times the bytes of the storages it
+#: reads (2: a weight tied to another, both full views of one storage), plus
+#: :data:`VIEW_SLACK_BYTES` (small tensors viewing one small storage in many ways).
+MAX_VIEW_FACTOR = 2
+VIEW_SLACK_BYTES = 16 << 20
 _PICKLE_BASE = 1 << 20
-_PICKLE_PER_RECORD = 4096
 _SMALL_RECORD = 64  # byteorder and the like
 _MAX_EMPTY_ELEMENTS = 1 << 62  # an empty tensor's other dimensions, as numpy can hold them
 _STORAGE_KEY = re.compile(r"[A-Za-z0-9_.-]{1,128}")
@@ -78,20 +93,22 @@ _ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotI
                zlib.error)
 
 
-def pickle_cap(num_records: int) -> int:
-    """The most bytes ``data.pkl`` may inflate to in an archive of ``num_records`` records.
+def pickle_cap(file_size: int) -> int:
+    """The most bytes ``data.pkl`` may inflate to in a file of ``file_size`` bytes.
 
-    A state_dict pickle takes about 150 bytes per tensor and torch writes one record per
-    storage, so 1 MiB plus 4 KiB per record leaves a wide margin while bounding a
-    compressed ``data.pkl`` that would inflate to gigabytes.
+    1 MiB plus half the file's bytes, and never more than :data:`MAX_PICKLE_BYTES`. A
+    state_dict pickle takes about 150 bytes per tensor, far less than its storages, and
+    torch.save stores it uncompressed; the bound depends only on bytes the file holds, so
+    neither a compressed ``data.pkl`` nor a central directory of many cheap records can
+    raise it.
     """
-    return _PICKLE_BASE + _PICKLE_PER_RECORD * num_records
+    return min(MAX_PICKLE_BYTES, _PICKLE_BASE + max(file_size, 0) // 2)
 
 
 # --------------------------------------------------------------------------- stand-ins
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, slots=True)
 class _StorageType:
     """Inert stand-in for a ``torch.<Name>Storage`` class named in the pickle."""
 
@@ -99,7 +116,7 @@ class _StorageType:
     dtype: np.dtype
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, slots=True)
 class _StorageRef:
     """Record ``<archive>/data/<key>``: ``numel`` elements of ``dtype``."""
 
@@ -112,7 +129,7 @@ class _StorageRef:
         return self.numel * self.dtype.itemsize
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, slots=True)
 class _TensorRef:
     """A tensor still to be read: a strided view (in elements) of a storage."""
 
@@ -122,7 +139,7 @@ class _TensorRef:
     stride: tuple[int, ...]
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, slots=True)
 class _TorchType:
     """Inert stand-in for ``torch.Tensor`` / ``torch.nn.Parameter`` (only used as a marker)."""
 
@@ -134,8 +151,8 @@ def _is_int(x: Any) -> bool:
 
 
 def _int_tuple(value: Any, what: str) -> tuple[int, ...]:
-    if type(value) not in (tuple, list) or len(value) > MAX_RANK or not all(
-            _is_int(v) and 0 <= v < 2**63 for v in value):
+    if (type(value) is not tuple and type(value) is not list) or len(value) > MAX_RANK \
+            or not all(_is_int(v) and 0 <= v < 2**63 for v in value):
         raise CorruptCheckpointError(f"tensor {what} {describe(value, 100)} is not a tuple of "
                                      f"at most {MAX_RANK} non-negative 64-bit ints")
     return tuple(value)
@@ -145,10 +162,21 @@ def _check_view(numel: int, offset: int, size: tuple[int, ...], stride: tuple[in
                itemsize: int, where: str) -> None:
     """Refuse a strided view that reads outside ``numel`` elements or copies more than them.
 
-    A non-empty view must end inside the storage and hold no more elements than it (so a
-    stride-0 view cannot turn a few bytes into gigabytes); an empty view may sit at the very
-    end, with dimensions numpy can represent.
+    Every number must be an exact non-negative ``int`` below 2**63 (so no negative stride
+    can step before the storage, and none can overflow numpy's byte strides). A non-empty
+    view must end inside the storage, hold no more elements than it, and have a non-zero
+    stride on every dimension longer than 1 (so a stride-0 view cannot repeat a few bytes
+    into gigabytes); an empty view may sit at the very end, with dimensions numpy can
+    represent.
     """
+    if not (_is_int(numel) and _is_int(offset) and _is_int(itemsize)
+            and type(size) is tuple and type(stride) is tuple and len(size) == len(stride)
+            and len(size) <= MAX_RANK
+            and all(_is_int(v) and 0 <= v < 2**63 for v in (numel, offset, itemsize, *size,
+                                                            *stride))):
+        raise CorruptCheckpointError(
+            f"tensor view of {where} is not made of non-negative 64-bit ints (offset "
+            f"{describe(offset, 30)}, size {describe(size, 100)}, stride {describe(stride, 100)})")
     count = math.prod(size)
     if count == 0:
         if offset > numel or math.prod(max(n, 1) for n in size) * itemsize > _MAX_EMPTY_ELEMENTS:
@@ -156,8 +184,13 @@ def _check_view(numel: int, offset: int, size: tuple[int, ...], stride: tuple[in
                 f"empty tensor of size {size} at offset {offset} does not fit {where}, which "
                 f"holds {numel} elements")
         return
+    zero = [i for i, (n, s) in enumerate(zip(size, stride)) if n > 1 and s == 0]
+    if zero:
+        raise CorruptCheckpointError(
+            f"tensor of size {size} has stride 0 on dimension {zero[0]} of {where} (a view "
+            f"repeating data is not accepted)")
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
-    if last >= numel:
+    if last >= numel or (last + 1) * itemsize >= 2**63:
         raise CorruptCheckpointError(
             f"tensor of size {size}, stride {stride} and offset {offset} reaches element "
             f"{last} of {where}, which holds only {numel} elements")
@@ -212,6 +245,13 @@ def _torch_size(sizes=()) -> tuple[int, ...]:
     return _int_tuple(sizes, "size")
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class _OrderedDictType:
+    """Inert stand-in for ``collections.OrderedDict``: calling it with no arguments (through
+    :func:`_call`) gives a plain dict."""
+
+
+_ORDERED_DICT = _OrderedDictType()
 _TENSOR_REBUILDERS = (_rebuild_tensor_v2, _rebuild_tensor)
 
 
@@ -232,7 +272,7 @@ _GLOBALS: Mapping[tuple[str, str], Any] = {
     ("torch", "Tensor"): _TorchType("torch.Tensor"),
     ("torch.nn.parameter", "Parameter"): _TorchType("torch.nn.parameter.Parameter"),
     ("torch", "Size"): _torch_size,
-    ("collections", "OrderedDict"): OrderedDict,
+    ("collections", "OrderedDict"): _ORDERED_DICT,
 }
 _CALLABLES = (_rebuild_tensor_v2, _rebuild_tensor, _rebuild_parameter,
               _rebuild_parameter_with_state, _rebuild_from_type_v2, _torch_size)
@@ -250,12 +290,13 @@ def _find_class(module: str, name: str) -> Any:
 
 
 def _call(func: Any, args: tuple) -> Any:
-    """A call the pickle asks for: only the stand-ins, and ``OrderedDict()`` without items."""
-    if func is OrderedDict:
+    """A call the pickle asks for: only the stand-ins, and ``OrderedDict()`` without items,
+    which gives a plain (insertion-ordered) dict: no instance attributes can be set on it."""
+    if func is _ORDERED_DICT:
         if args:
             raise CorruptCheckpointError("OrderedDict is called with arguments; torch.save "
                                          "pickles it empty, then adds items")
-        return OrderedDict()
+        return {}
     if not any(func is f for f in _CALLABLES):
         what = func.name if type(func) in (_StorageType, _TorchType) else type(func).__name__
         raise UnsafeCheckpointError(f"checkpoint calls {what}, which a tensor state_dict "
@@ -277,7 +318,8 @@ class _Storages:
         self.known: dict[str, _StorageRef] = {}
 
     def __call__(self, pid: Any) -> _StorageRef:
-        if not (type(pid) is tuple and len(pid) == 5 and pid[0] == "storage"):
+        if not (type(pid) is tuple and len(pid) == 5 and type(pid[0]) is str
+                and pid[0] == "storage"):
             raise CorruptCheckpointError(f"unexpected persistent id {describe(pid, 200)}")
         _, storage_type, key, _location, numel = pid
         if not (type(storage_type) is _StorageType and type(key) is str
@@ -370,11 +412,11 @@ def _read_byteorder(zf: zipfile.ZipFile, prefix: str, file_size: int) -> str:
 def _read_pickle(zf: zipfile.ZipFile, prefix: str, file_size: int) -> bytes:
     info = zf.NameToInfo[prefix + "data.pkl"]
     _check_record(info, file_size)
-    cap = pickle_cap(len(zf.infolist()))
+    cap = pickle_cap(file_size)
     if info.file_size > cap:
         raise CheckpointLimitError(
-            f"data.pkl inflates to {info.file_size} bytes; an archive of "
-            f"{len(zf.infolist())} records may hold at most {cap}")
+            f"data.pkl inflates to {info.file_size} bytes; a file of {file_size} bytes may "
+            f"hold at most {cap}")
     return _read(zf, info)
 
 
@@ -382,27 +424,29 @@ def _read_pickle(zf: zipfile.ZipFile, prefix: str, file_size: int) -> bytes:
 
 
 def _is_tensor_dict(obj: Any) -> bool:
-    return type(obj) in (dict, OrderedDict) and all(
-        type(k) is str and type(v) is _TensorRef for k, v in obj.items())
+    # exact types only, and the dict's methods through its type: nothing the file built is
+    # asked for an attribute
+    return type(obj) is dict and all(
+        type(k) is str and type(v) is _TensorRef for k, v in dict.items(obj))
 
 
 def _select_state_dict(obj: Any) -> dict[str, _TensorRef]:
     """The dict of tensors: the top-level object, or its ``model`` / ``state_dict`` entry."""
-    if type(obj) not in (dict, OrderedDict):
+    if type(obj) is not dict:
         raise NotAStateDictError(f"holds a {type(obj).__name__}, not a state_dict (a dict of "
                                  f"tensors)")
     if _is_tensor_dict(obj):
         return obj
-    nested = [k for k in ("model", "state_dict") if _is_tensor_dict(obj.get(k))]
+    nested = [k for k in ("model", "state_dict") if _is_tensor_dict(dict.get(obj, k))]
     if len(nested) == 1:
-        return obj[nested[0]]
+        return dict.__getitem__(obj, nested[0])
     if nested:
         raise NotAStateDictError("has both 'model' and 'state_dict' entries holding tensors; "
                                  "extract the one you want and re-save it")
     odd_values = [f"{describe(k, 60)} ({type(v).__name__})" for k, v in itertools.islice(
-        ((k, v) for k, v in obj.items() if type(v) is not _TensorRef), 5)]
+        ((k, v) for k, v in dict.items(obj) if type(v) is not _TensorRef), 5)]
     odd_keys = [f"{describe(k, 60)} ({type(k).__name__})" for k in itertools.islice(
-        (k for k in obj if type(k) is not str), 5)]
+        (k for k in dict.keys(obj) if type(k) is not str), 5)]
     problems = []
     if odd_values:
         problems.append(f"the values of {', '.join(odd_values)} are not tensors")
@@ -426,6 +470,8 @@ def _decode_storage(raw: bytes, dtype: np.dtype, byteorder: str) -> np.ndarray:
 
 def _materialize_view(flat: np.ndarray, t: _TensorRef) -> np.ndarray:
     """A C-contiguous, writable copy of the view ``t`` of ``flat``, re-checked against it."""
+    if type(t) is not _TensorRef:  # never a record the file could have shaped
+        raise CorruptCheckpointError(f"a {type(t).__name__} is taken for a tensor")
     _check_view(flat.size, t.offset, t.size, t.stride, flat.itemsize,
                f"storage {t.storage.key!r} as read")
     if math.prod(t.size) == 0:
@@ -467,6 +513,12 @@ def _materialize(zf: zipfile.ZipFile, prefix: str, refs: Mapping[str, _TensorRef
         by_storage.setdefault(t.storage.key, []).append(name)
     out: dict[str, Any] = dict.fromkeys(refs)
     total = sum(refs[names[0]].storage.nbytes for names in by_storage.values())
+    returned = sum(math.prod(t.size) * t.storage.dtype.itemsize for t in refs.values())
+    if returned > MAX_VIEW_FACTOR * total + VIEW_SLACK_BYTES:
+        raise CheckpointLimitError(
+            f"its tensors would return {returned} bytes from {total} bytes of storage; at "
+            f"most {MAX_VIEW_FACTOR} times the storage bytes read (plus {VIEW_SLACK_BYTES}) "
+            f"are accepted (many views of one storage)")
     with _progress_bar(total, desc, progress) as bar:
         for key, names in by_storage.items():
             storage = refs[names[0]].storage

@@ -8,44 +8,52 @@ methods of arbitrary objects. Here:
 
 * globals (GLOBAL, STACK_GLOBAL, INST, OBJ) resolve only through the caller's
   ``find_class``, and calls (REDUCE, NEWOBJ, INST, OBJ) go only through its ``call``;
-* BUILD applies only to an ``OrderedDict`` (made by ``call``) and only sets plain instance
-  attributes from a dict of non-dunder names (how ``Module.state_dict()`` carries
-  ``_metadata``); nothing else on the stack can be mutated, so one file cannot change the
-  allowed objects for a later load;
-* APPEND(S), SETITEM(S) and ADDITEMS apply only to the list, dict and set made by this load;
-* dict keys and set items must be scalars or flat tuples of scalars, so hashing them costs
-  time linear in the pickle, however memo references nest tuples;
-* integers hold at most 8 bytes (LONG1); LONG4, EXT1/2/4, PERSID, the protocol-5 buffer
-  opcodes and the protocol-0 text opcodes are refused: a state_dict never needs them.
+* the machine itself creates only ``None``, ``bool``, ``int`` (at most 8 bytes), ``float``,
+  ``str``, ``bytes``, ``tuple``, ``list`` and ``dict``, all of their exact built-in types
+  (none has instance attributes); everything else comes from the three callbacks, which must
+  hand out immutable objects of their own exact types (or plain dicts);
+* it never calls a method or reads an attribute of an object on its stack: every check is
+  ``type(x) is T``, and the only mutations are ``list.append``/``extend`` and
+  ``dict.__setitem__`` of built-in lists and dicts, called through the type
+  (``list.append(obj, v)``), never through the object;
+* BUILD is refused except in the one case ``Module.state_dict()`` needs: a dict that ``call``
+  returned, with ``None`` or ``{"_metadata": <dict>}`` as state. That state is checked and
+  dropped: nothing is set, so no object can be given attributes (e.g. an ``items`` that
+  hides the dict's method) and no file can change the objects of a later load;
+* dict keys must be ``str`` (a state_dict's are; string hashes are randomised per process)
+  or ``int`` (an optimizer's per-parameter state; an int's hash is ``n mod 2**61 - 1``, so of
+  the 8-byte ints the machine makes at most 8 share one), so no file can make a dict
+  quadratic with keys crafted to collide (tuples, floats and the like are refused), and a
+  dict holds at most :data:`MAX_DICT_ENTRIES` entries;
+* integers hold at most 8 bytes (LONG1); LONG4, EXT1/2/4, PERSID, the set opcodes, the
+  protocol-5 buffer opcodes and the protocol-0 text opcodes are refused: a state_dict never
+  needs them.
 
 The opcodes accepted are those of ``torch.load(weights_only=True)``'s unpickler plus the
-protocol 3-4 data opcodes (bytes, short strings, frames, memoize, sets).
+protocol 3-4 data opcodes (bytes, short strings, frames, memoize), less the set opcodes.
 """
 
 from __future__ import annotations
 
 import struct
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
-from xsv_jax.loading.errors import CorruptCheckpointError, UnsafeCheckpointError, describe
+from xsv_jax.loading.errors import (
+    CheckpointLimitError,
+    CorruptCheckpointError,
+    UnsafeCheckpointError,
+    describe,
+)
 
-__all__ = ["MAX_INT_BYTES", "MAX_LINE", "unpickle"]
+__all__ = ["MAX_DICT_ENTRIES", "MAX_INT_BYTES", "MAX_LINE", "METADATA_STATE", "unpickle"]
 
 MAX_INT_BYTES = 8  # LONG1 payload: |n| < 2**63, enough for every size, offset and counter
 MAX_LINE = 256  # a GLOBAL / INST module or name line
-_SCALARS = (str, int, float, bool, bytes, type(None))
-_MAX_KEY_TUPLE = 64
-
-_MARK = object()  # sentinel for the stack, never exposed
-
-
-def _key_ok(k: Any) -> bool:
-    if isinstance(k, _SCALARS):
-        return True
-    return (type(k) is tuple and len(k) <= _MAX_KEY_TUPLE
-            and all(isinstance(x, _SCALARS) for x in k))
+#: The most entries one dict may hold (a state_dict has thousands).
+MAX_DICT_ENTRIES = 1 << 20
+#: The one attribute BUILD may carry: ``Module.state_dict()`` pickles ``{"_metadata": ...}``.
+METADATA_STATE = "_metadata"
 
 
 class _Machine:
@@ -59,6 +67,9 @@ class _Machine:
         self.find_class = find_class
         self.persistent_load = persistent_load
         self.call = call
+        # what ``call`` returned, by id (kept alive so that an id is never reused): the only
+        # objects BUILD may be applied to
+        self.called: dict[int, Any] = {}
 
     # input -------------------------------------------------------------------
     def read(self, n: int) -> bytes:
@@ -108,18 +119,28 @@ class _Machine:
         items, self.stack = self.stack, self.marks.pop()
         return items
 
-    def target(self, kind: type | tuple[type, ...], op: str) -> Any:
+    def target(self, kind: type, op: str) -> Any:
         obj = self.top()
-        if type(obj) not in (kind if isinstance(kind, tuple) else (kind,)):
+        if type(obj) is not kind:
             raise CorruptCheckpointError(f"data.pkl applies {op} to a {type(obj).__name__}")
         return obj
 
-    def check_key(self, k: Any) -> Any:
-        if not _key_ok(k):
-            raise CorruptCheckpointError(f"data.pkl uses a {type(k).__name__} "
-                                         f"{describe(k, 40)} as a dict key or set item; only "
-                                         f"scalars and flat tuples of scalars are accepted")
-        return k
+    def set_items(self, d: dict, items: list) -> None:
+        """``d[k] = v`` for the (key, value) pairs of ``items``: str keys, bounded size."""
+        if len(items) % 2:
+            raise CorruptCheckpointError("data.pkl's SETITEMS or DICT has an odd number of "
+                                         "items")
+        for i in range(0, len(items), 2):
+            key = items[i]
+            if type(key) is not str and type(key) is not int:
+                raise CorruptCheckpointError(
+                    f"data.pkl uses a {type(key).__name__} {describe(key, 40)} as a dict key; "
+                    f"only strings (and integers) are accepted: a state_dict's keys are "
+                    f"strings")
+            dict.__setitem__(d, key, items[i + 1])
+            if len(d) > MAX_DICT_ENTRIES:
+                raise CheckpointLimitError(f"data.pkl builds a dict of more than "
+                                           f"{MAX_DICT_ENTRIES} entries")
 
     def int_value(self, raw: bytes) -> int:
         if len(raw) > MAX_INT_BYTES:
@@ -131,7 +152,9 @@ class _Machine:
         if type(args) is not tuple:
             raise CorruptCheckpointError(f"data.pkl calls with {type(args).__name__} "
                                          f"arguments instead of a tuple")
-        self.stack.append(self.call(func, args))
+        obj = self.call(func, args)
+        self.called[id(obj)] = obj
+        self.stack.append(obj)
 
     # the loop ----------------------------------------------------------------
     def run(self) -> Any:
@@ -156,7 +179,7 @@ def _refusal(op: int) -> str:
 
 _REFUSED = {
     0x82: "EXT1", 0x83: "EXT2", 0x84: "EXT4", ord("P"): "PERSID", 0x8B: "LONG4",
-    0x96: "BYTEARRAY8", 0x97: "NEXT_BUFFER", 0x98: "READONLY_BUFFER",
+    0x8F: "EMPTY_SET", 0x90: "ADDITEMS", 0x91: "FROZENSET", 0x96: "BYTEARRAY8", 0x97: "NEXT_BUFFER", 0x98: "READONLY_BUFFER",
     ord("I"): "INT", ord("L"): "LONG", ord("F"): "FLOAT", ord("S"): "STRING",
     ord("V"): "UNICODE", ord("g"): "GET", ord("p"): "PUT",
 }
@@ -186,31 +209,29 @@ def _op_pop(m: _Machine) -> None:
 
 def _op_setitems(m: _Machine) -> None:
     items = m.pop_mark()
-    if len(items) % 2:
-        raise CorruptCheckpointError("data.pkl's SETITEMS has an odd number of items")
-    d = m.target((dict, OrderedDict), "SETITEMS")
-    for i in range(0, len(items), 2):
-        d[m.check_key(items[i])] = items[i + 1]
+    m.set_items(m.target(dict, "SETITEMS"), items)
 
 
 def _op_setitem(m: _Machine) -> None:
     value, key = m.pop(), m.pop()
-    m.target((dict, OrderedDict), "SETITEM")[m.check_key(key)] = value
+    m.set_items(m.target(dict, "SETITEM"), [key, value])
 
 
 def _op_dict(m: _Machine) -> None:
     items = m.pop_mark()
-    if len(items) % 2:
-        raise CorruptCheckpointError("data.pkl's DICT has an odd number of items")
     d: dict = {}
-    for i in range(0, len(items), 2):
-        d[m.check_key(items[i])] = items[i + 1]
+    m.set_items(d, items)
     m.stack.append(d)
+
+
+def _op_append(m: _Machine) -> None:
+    value = m.pop()
+    list.append(m.target(list, "APPEND"), value)
 
 
 def _op_appends(m: _Machine) -> None:
     items = m.pop_mark()
-    m.target(list, "APPENDS").extend(items)
+    list.extend(m.target(list, "APPENDS"), items)
 
 
 def _push(m: _Machine, value: object) -> None:
@@ -221,32 +242,24 @@ def _op_list(m: _Machine) -> None:
     _push(m, m.pop_mark())
 
 
-def _op_additems(m: _Machine) -> None:
-    items = m.pop_mark()
-    s = m.target(set, "ADDITEMS")
-    for x in items:
-        s.add(m.check_key(x))
-
-
-def _op_frozenset(m: _Machine) -> None:
-    items = m.pop_mark()
-    _push(m, frozenset(m.check_key(x) for x in items))
-
-
 def _op_build(m: _Machine) -> None:
+    """BUILD: only ``OrderedDict`` state as ``Module.state_dict()`` pickles it; dropped."""
     state = m.pop()
     inst = m.top()
-    if type(inst) is not OrderedDict:
+    if type(inst) is not dict or m.called.get(id(inst)) is not inst:
         raise UnsafeCheckpointError(
-            f"data.pkl sets state (BUILD) on a {type(inst).__name__}; only an OrderedDict's "
-            f"attributes may be set, refusing to load (nothing from the file was executed)")
+            f"data.pkl sets state (BUILD) on a {type(inst).__name__}; only a state_dict's "
+            f"OrderedDict may carry state, refusing to load (nothing from the file was "
+            f"executed)")
     if state is None:
         return
-    if type(state) is not dict or not all(
-            type(k) is str and not k.startswith("__") for k in state):
-        raise UnsafeCheckpointError("data.pkl sets OrderedDict state other than plain "
-                                    "attributes; refusing to load")
-    inst.__dict__.update(state)
+    if not (type(state) is dict and len(state) == 1 and METADATA_STATE in state
+            and type(state[METADATA_STATE]) is dict):
+        raise UnsafeCheckpointError(
+            f"data.pkl sets OrderedDict state other than a state_dict's "
+            f"{{{METADATA_STATE!r}: dict}} ({describe(state, 60)}); refusing to load "
+            f"(nothing from the file was executed)")
+    # the state is dropped: the reader needs no metadata, and sets no attribute
 
 
 def _op_global(m: _Machine) -> None:
@@ -360,15 +373,12 @@ _DISPATCH: dict[int, Callable[[_Machine], Any]] = {
     ord("t"): lambda m: _push(m, tuple(m.pop_mark())),
     ord("]"): lambda m: m.stack.append([]),
     ord("l"): _op_list,
-    ord("a"): lambda m: (lambda v: m.target(list, "APPEND").append(v))(m.pop()),
+    ord("a"): _op_append,
     ord("e"): _op_appends,
     ord("}"): lambda m: m.stack.append({}),
     ord("d"): _op_dict,
     ord("s"): _op_setitem,
     ord("u"): _op_setitems,
-    0x8F: lambda m: m.stack.append(set()),
-    0x90: _op_additems,
-    0x91: _op_frozenset,
     ord("h"): lambda m: _op_get(m, m.read(1)[0]),
     ord("j"): lambda m: _op_get(m, m.unpack("<I")),
     ord("q"): lambda m: _op_put(m, m.read(1)[0]),
@@ -398,7 +408,8 @@ def unpickle(data: bytes, *, find_class: Callable[[str, str], Any],
         refuse every callable it did not hand out through ``find_class``.
 
     Raises:
-      UnsafeCheckpointError for a refused opcode or BUILD target, CorruptCheckpointError for
-      malformed data, and whatever the three callbacks raise.
+      UnsafeCheckpointError for a refused opcode or BUILD, CorruptCheckpointError for
+      malformed data (a dict key that is neither a str nor an int included), CheckpointLimitError for a dict
+      of more than MAX_DICT_ENTRIES entries, and whatever the three callbacks raise.
     """
     return _Machine(data, find_class, persistent_load, call).run()

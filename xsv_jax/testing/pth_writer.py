@@ -25,7 +25,7 @@ import numpy as np
 
 from xsv_jax.loading.pth import STORAGE_DTYPES
 
-__all__ = ["Global", "Reduce", "StorageSpec", "TensorSpec", "dumps", "torch_records",
+__all__ = ["Global", "Reduce", "StorageSpec", "TensorSpec", "dumps", "ops", "torch_records",
            "write_archive", "write_state_dict_pth"]
 
 PathLike = str | os.PathLike
@@ -413,3 +413,82 @@ def write_state_dict_pth(state_dict: Mapping[str, Any], path: PathLike) -> pathl
     obj = planner.plan(state_dict)
     storages = {key: _as_bytes(flat) for key, flat in planner.storages.items()}
     return write_archive(path, torch_records(dumps(obj), storages))
+
+
+class ops:
+    """Single pickle opcodes as bytes, for building hostile ``data.pkl`` files opcode by
+    opcode in tests (each helper pushes exactly one value, unless it says otherwise)."""
+
+    PROTO2 = b"\x80\x02"
+    STOP = b"."
+    MARK = b"("
+    EMPTY_DICT = b"}"
+    EMPTY_LIST = b"]"
+    EMPTY_TUPLE = b")"
+    NONE = b"N"
+    TRUE = b"\x88"
+    FALSE = b"\x89"
+    BUILD = b"b"
+    REDUCE = b"R"
+    SETITEM = b"s"
+    SETITEMS = b"u"
+    APPEND = b"a"
+    APPENDS = b"e"
+    TUPLE = b"t"
+    BINPERSID = b"Q"
+
+    @staticmethod
+    def str(text: str) -> bytes:
+        """BINUNICODE ``text``."""
+        data = text.encode("utf-8", "surrogatepass")
+        return b"X" + struct.pack("<I", len(data)) + data
+
+    @staticmethod
+    def int(n: int) -> bytes:
+        """BININT for 32-bit values, LONG1 otherwise."""
+        if -(2**31) <= n < 2**31:
+            return b"J" + struct.pack("<i", n)
+        data = _encode_long(n)
+        return b"\x8a" + bytes([len(data)]) + data
+
+    @staticmethod
+    def float(x: float) -> bytes:
+        """BINFLOAT ``x``."""
+        return b"G" + struct.pack(">d", x)
+
+    @staticmethod
+    def tuple(*items: bytes) -> bytes:
+        """MARK items TUPLE."""
+        return b"(" + b"".join(items) + b"t"
+
+    @staticmethod
+    def glob(module: str, name: str) -> bytes:
+        """GLOBAL ``module.name``."""
+        return b"c" + f"{module}\n{name}\n".encode()
+
+    @classmethod
+    def ordered_dict(cls) -> bytes:
+        """``OrderedDict()``, as torch.save pickles it before its SETITEMS and BUILD."""
+        return cls.glob("collections", "OrderedDict") + b")R"
+
+    @classmethod
+    def storage(cls, key: str = "0", numel: int = 6, kind: str = "FloatStorage") -> bytes:
+        """The persistent id ``('storage', torch.<kind>, key, 'cpu', numel)`` + BINPERSID."""
+        return cls.tuple(cls.str("storage"), cls.glob("torch", kind), cls.str(key),
+                         cls.str("cpu"), cls.int(numel)) + b"Q"
+
+    @classmethod
+    def tensor(cls, size=(6,), stride=(1,), offset=0, key="0", numel=6,
+               kind="FloatStorage") -> bytes:
+        """``_rebuild_tensor_v2(storage, offset, size, stride, False, OrderedDict())``."""
+        return (cls.glob("torch._utils", "_rebuild_tensor_v2")
+                + cls.tuple(cls.storage(key, numel, kind), cls.int(offset),
+                            cls.tuple(*map(cls.int, size)), cls.tuple(*map(cls.int, stride)),
+                            cls.FALSE, cls.ordered_dict())
+                + b"R")
+
+    @classmethod
+    def state_dict(cls, **entries: bytes) -> bytes:
+        """A whole protocol-2 pickle of ``{name: <the value's opcodes>}``."""
+        return (cls.PROTO2 + b"}(" + b"".join(cls.str(k) + v for k, v in entries.items())
+                + b"u.")
