@@ -306,3 +306,34 @@ def test_a_dict_holds_a_bounded_number_of_entries(monkeypatch):
     with pytest.raises(CheckpointLimitError, match="a dict of more than 100 entries"):
         _machine(o.PROTO2 + o.EMPTY_DICT + o.MARK + entries + o.SETITEMS + o.STOP)
     assert MAX_DICT_ENTRIES >= 100_000  # far above a state_dict's thousands of keys
+
+
+def test_many_cheap_records_do_not_raise_the_pickle_cap(tmp_path):
+    import zipfile
+
+    # a deflated data.pkl of 3 MiB, next to 20 000 empty records of ~100 bytes each: a bound
+    # per record would have let it through (1 MiB + 4 KiB a record)
+    pkl = o.PROTO2 + b"N0" * (3 << 19) + o.EMPTY_DICT + o.STOP
+    path = tmp_path / "records.pth"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("records/data.pkl", pkl)
+        for i in range(20_000):
+            zf.writestr(f"records/r{i}", b"")
+    assert path.stat().st_size < 4 << 20
+    with pytest.raises(CheckpointLimitError, match=r"data.pkl inflates to \d+ bytes; a file of "
+                                                   r"\d+ bytes may hold at most"):
+        read_pth(path)
+    assert pth.pickle_cap(path.stat().st_size) < len(pkl)
+    assert pth.pickle_cap(10**12) == pth.MAX_PICKLE_BYTES
+
+
+def test_many_full_views_of_one_storage_are_refused(tmp_path):
+    numel = 1 << 18  # 1 MiB of float32
+    views = {f"v{i}": o.tensor((numel,), (1,), numel=numel) for i in range(40)}
+    path = _archive(tmp_path, o.state_dict(**views), numel=numel)
+    with pytest.raises(CheckpointLimitError, match=r"would return 41943040 bytes from 1048576 "
+                                                   r"bytes of storage"):
+        read_pth(path)
+    tied = _archive(tmp_path, o.state_dict(a=views["v0"], b=views["v1"]), "tied.pth", numel)
+    got = read_pth(tied)  # a weight tied to another: two full views are fine
+    np.testing.assert_array_equal(got["a"], got["b"])
