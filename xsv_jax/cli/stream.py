@@ -63,7 +63,7 @@ import numpy as np
 from xsv_jax.cli import add_distributed_args, cache_config, check_distributed_args, join_distributed
 from xsv_jax.config import ModelConfig
 from xsv_jax.hostmem import release_host_memory
-from xsv_jax.io import pointcloud
+from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
 from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames
 from xsv_jax.io.trajectory import tum_lines
@@ -104,7 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input-list", metavar="FILE", help="a text file of inputs, one a line (blank lines "
                    "and lines starting with # are skipped; relative paths from the current directory)")
     p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
-    p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out)")
+    p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out); a non-empty "
+                   "folder must hold a previous run (frames/manifest.json) unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out that holds no "
+                   "previous run: files of the same names are replaced, no other file is removed")
     p.add_argument("--checkpoint", help="converted directory (xsv-convert), a .pth / .safetensors checkpoint, or "
                    "released weights by name: hf:lch01/StreamVGGT (huggingface_hub; converted once into $XSV_CACHE)")
     p.add_argument("--config", help="architecture JSON (ModelConfig or reference schema); without "
@@ -214,6 +217,15 @@ def check_out_dir(path: pathlib.Path) -> None:
         raise UsageError(f"output directory {path} is not writable ({probe})")
 
 
+def claim_out_dir(path: pathlib.Path, args) -> None:
+    """Raises UsageError unless ``path`` is absent, empty, a previous run's, or ``--overwrite``
+    is given (see :func:`xsv_jax.io.safe_files.claim_output_dir`)."""
+    try:
+        safe_files.claim_output_dir(path, overwrite=getattr(args, "overwrite", False))
+    except safe_files.OutputPathError as err:
+        raise UsageError(str(err)) from None
+
+
 def parse_exports(text: str) -> tuple:
     """``--export`` as a tuple of names from ``EXPORTS``."""
     names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
@@ -292,8 +304,10 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     capacity = -(-source.length // c) * c if unbounded else None
     state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=capacity)
     try:
-        writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]})
-        trajectory = open(out_dir / "trajectory.txt", "w")
+        writer = ChunkWriter(safe_files.ensure_dir(out_dir / "frames"), chunk_frames, meta={"image_hw": [h, w]})
+        trajectory = safe_files.create_new(out_dir / "trajectory.txt")
+    except safe_files.OutputPathError as err:
+        raise UsageError(str(err)) from None
     except OSError as err:
         raise UsageError(f"cannot write to {out_dir}: {_one_line(err)}") from err
     trajectory.write("# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = source frame index)\n")
@@ -607,6 +621,7 @@ def run_all(args: argparse.Namespace) -> list:
               + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else ""))
     for _, out_dir in mine:
         check_out_dir(out_dir)
+        claim_out_dir(out_dir, args)
     loaded = []
 
     def model():                # loaded once, after the first input opened (its errors come first)
@@ -642,6 +657,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
         (path, out_dir), = list_inputs(args)[:1]
     out_dir = pathlib.Path(args.out) if out_dir is None else out_dir
     check_out_dir(out_dir)
+    claim_out_dir(out_dir, args)
     cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
     max_frames = args.max_frames
@@ -712,7 +728,8 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
         print("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    text = json.dumps(summary, indent=1)
+    safe_files.atomic_write(out_dir / "summary.json", lambda f: f.write(text), mode="w")
     print(f"wrote {out_dir}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
     if view is not None and not args.view_exit and not res["interrupted"]:
         print(f"{PROG}: the live view stays up at {view.url}; Ctrl-C to quit", flush=True)
@@ -757,7 +774,26 @@ def open_view(args):
     except OSError as err:
         raise UsageError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {_one_line(err)}") from err
     print(f"live view: {view.url}", flush=True)
+    warn_if_public(args.view_host, view.url)
     return view
+
+
+def warn_if_public(host: str, url: str) -> None:
+    """Warns when ``--view-host`` serves on every interface, with the address others reach."""
+    if host not in ("0.0.0.0", "::", ""):
+        return
+    import socket
+    import urllib.parse
+
+    name = socket.gethostname()
+    try:
+        address = socket.gethostbyname(name)
+    except OSError:
+        address = name
+    port = urllib.parse.urlsplit(url).port
+    warnings.warn(f"--view-host {host or '0.0.0.0'} serves the live view on every network interface: "
+                  f"anyone who can reach this machine can watch it at http://{address}:{port} "
+                  f"(use 127.0.0.1, the default, to keep it local)")
 
 
 def view_feeder(view):

@@ -21,6 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
+from xsv_jax.io.safe_files import atomic_write, create_new, ensure_dir
 from xsv_jax.io.trajectory import camera_to_world, rotation_to_quaternion
 
 __all__ = ["write_colmap", "write_glb", "frustum_segments"]
@@ -29,13 +30,12 @@ __all__ = ["write_colmap", "write_glb", "frustum_segments"]
 def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw, names: Sequence[str],
                  xyz: np.ndarray, rgb: np.ndarray) -> pathlib.Path:
     """Writes a COLMAP text model into ``folder`` (created); returns it. Shapes: see module."""
-    folder = pathlib.Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = ensure_dir(folder)
     h, w = (int(v) for v in image_hw)
     e = np.asarray(extrinsic, np.float64)
     k = np.asarray(intrinsic, np.float64)
     n = len(e)
-    with open(folder / "cameras.txt", "w") as f:
+    with create_new(folder / "cameras.txt") as f:
         f.write("# Camera list with one line of data per camera:\n"
                 "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
                 f"# Number of cameras: {n}\n")
@@ -43,7 +43,7 @@ def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw,
             f.write(f"{i + 1} PINHOLE {w} {h} {k[i, 0, 0]:.9g} {k[i, 1, 1]:.9g} "
                     f"{k[i, 0, 2] + 0.5:.9g} {k[i, 1, 2] + 0.5:.9g}\n")
     q = rotation_to_quaternion(e[:, :, :3])
-    with open(folder / "images.txt", "w") as f:
+    with create_new(folder / "images.txt") as f:
         f.write("# Image list with two lines of data per image:\n"
                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
                 "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
@@ -51,7 +51,7 @@ def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw,
         for i in range(n):
             vals = " ".join(f"{v:.12g}" for v in (*q[i], *e[i, :, 3]))
             f.write(f"{i + 1} {vals} {i + 1} {names[i]}\n\n")
-    with open(folder / "points3D.txt", "w") as f:
+    with create_new(folder / "points3D.txt") as f:
         f.write("# 3D point list with one line of data per point:\n"
                 "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
                 f"# Number of points: {len(xyz)}, mean track length: 0\n")
@@ -93,4 +93,5 @@ def write_glb(path, xyz: np.ndarray, rgb: np.ndarray, extrinsic: np.ndarray, int
         seg = frustum_segments(np.asarray(extrinsic)[pick], np.asarray(intrinsic)[pick], image_hw,
                                depth=0.05 * max(extent, 1e-6))
         scene.add_geometry(trimesh.load_path(seg.reshape(-1, 2, 3)), geom_name="cameras")
-    pathlib.Path(path).write_bytes(scene.export(file_type="glb"))
+    data = scene.export(file_type="glb")
+    atomic_write(pathlib.Path(path), lambda f: f.write(data))

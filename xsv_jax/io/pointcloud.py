@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from xsv_jax.io.safe_files import create_new
 from xsv_jax.io.store import iter_chunks, read_manifest
 
 __all__ = ["point_cloud", "store_point_cloud", "write_store_ply", "write_ply", "read_ply", "to_rgb8"]
@@ -171,7 +172,7 @@ def write_store_ply(path, root, percentile: float = 50.0, max_points: int = 0, s
     threshold = _threshold(root, percentile, max_samples)
     _, takes = selection_counts(root, threshold, max_points, seed)
     total = sum(takes)
-    with open(path, "wb") as f:
+    with create_new(path, "wb") as f:
         f.write(_ply_header(total))
         for xyz, rgb in iter_selected(root, threshold, max_points, seed):
             f.write(_vertices(xyz, rgb).tobytes())
@@ -199,7 +200,7 @@ def _ply_header(count: int) -> bytes:
 
 def write_ply(path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     """Writes a binary little-endian PLY of ``x y z`` float and ``red green blue`` uchar vertices."""
-    with open(path, "wb") as f:
+    with create_new(path, "wb") as f:
         f.write(_ply_header(len(xyz)))
         f.write(_vertices(xyz, rgb).tobytes())
 

@@ -16,11 +16,13 @@ listing, and hold one chunk at a time (``iter_chunks``).
 from __future__ import annotations
 
 import json
-import os
 import pathlib
+import re
 from typing import Iterable, Iterator, Optional, Sequence
 
 import numpy as np
+
+from xsv_jax.io.safe_files import atomic_write
 
 __all__ = ["ChunkWriter", "read_manifest", "iter_chunks", "load_store", "read_frames", "STORE_VERSION"]
 
@@ -28,20 +30,33 @@ STORE_VERSION = 1
 MANIFEST = "manifest.json"
 
 
+_CHUNK_NAME = re.compile(r"chunk_\d{6}\.npz")
+
+
 def _atomic_write(path: pathlib.Path, write) -> None:
-    """Calls ``write(file)`` on a temporary file next to ``path``, then renames it to ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    """Calls ``write(file)`` on a temporary file next to ``path``, then renames it to ``path``
+    (the temporary is created exclusively, never through a symlink; see
+    :func:`xsv_jax.io.safe_files.atomic_write`)."""
+    atomic_write(path, write)
+
+
+def _listed_chunks(root: pathlib.Path) -> list[pathlib.Path]:
+    """The chunk files an earlier store's manifest in ``root`` lists (names checked): the only
+    files of that store a new one removes."""
+    try:
+        chunks = json.loads((root / MANIFEST).read_text()).get("chunks", [])
+        names = [c.get("file") for c in chunks]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return []
+    return [root / n for n in names if type(n) is str and _CHUNK_NAME.fullmatch(n)]
 
 
 class ChunkWriter:
     """Appends frames to a store, ``chunk_frames`` frames per ``.npz``.
 
     Args:
-        root: the store directory (created; chunks and manifest of an earlier store there are
-            removed).
+        root: the store directory (created; the chunks an earlier store's manifest there lists,
+            and that manifest, are removed: no other file).
         chunk_frames: frames per chunk (>= 1).
         meta: extra JSON-able entries for the manifest.
     """
@@ -51,7 +66,7 @@ class ChunkWriter:
             raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
         self.root = pathlib.Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        for old in list(self.root.glob("chunk_*.npz")) + [self.root / MANIFEST]:
+        for old in _listed_chunks(self.root) + [self.root / MANIFEST]:
             old.unlink(missing_ok=True)
         self.chunk_frames = chunk_frames
         self.meta = dict(meta or {})
