@@ -21,7 +21,10 @@ channels-first tensor:
 
 A 4:3 image gives 392 x 518 (H x W) in crop mode.
 
-Inputs are bounded: PIL's decompression-bomb limit (``PIL.Image.MAX_IMAGE_PIXELS``) becomes a
+Inputs are bounded: an image (or an animation's canvas) of more than ``MAX_DECODED_PIXELS``
+pixels, or whose decoded pixels x channels x bytes would exceed ``MAX_DECODED_BYTES``, is
+refused from its header, before anything is decoded (:func:`check_decode_size`); PIL's
+decompression-bomb limit (``PIL.Image.MAX_IMAGE_PIXELS``) becomes a
 ValueError naming the file, an image whose resized (pre-crop) size would exceed
 ``MAX_RESIZED_PIXELS`` is refused, and ``read_video_frames`` stops at ``DEFAULT_FRAME_CAP``
 frames unless told otherwise.
@@ -40,7 +43,10 @@ from PIL import Image, ImageSequence, UnidentifiedImageError
 __all__ = [
     "DEFAULT_FRAME_CAP",
     "IMAGE_EXTENSIONS",
+    "MAX_DECODED_BYTES",
+    "MAX_DECODED_PIXELS",
     "MAX_RESIZED_PIXELS",
+    "check_decode_size",
     "VIDEO_EXTENSIONS",
     "VideoInfo",
     "list_image_files",
@@ -64,12 +70,21 @@ _PIL_ANIMATED_EXTENSIONS = (".gif", ".webp", ".png", ".apng", ".tif", ".tiff")
 #: (e.g. 1 x 2000) in crop mode would otherwise be resized to 518 x 1,036,000 (GBs) only to
 #: keep its middle 518 rows; this allows 16 full 518 x 518 frames' worth (~17 MB as uint8).
 MAX_RESIZED_PIXELS = 16 * 518 * 518
+#: Most pixels an input image, or an animation's canvas, may have; read from its header before
+#: it is decoded. The working size is at most 518 wide, so this is ~190 times what a frame
+#: needs, and keeps every camera photo (48 Mpx) while refusing a small file that decodes to
+#: gigabytes.
+MAX_DECODED_PIXELS = 50_000_000
+#: Most bytes an input's decoded pixels may take: pixels x channels x bytes per channel (a
+#: 50 Mpx RGBA image; 16-bit channels count 2 bytes, 32-bit ones 4).
+MAX_DECODED_BYTES = 200_000_000
 #: Frames ``read_video_frames`` keeps at most unless ``max_frames`` or ``frame_cap`` say otherwise
 #: (a small animated file can decode to any number of full-size frames).
 DEFAULT_FRAME_CAP = 500
 
 _MULTIPLE = 14  # the reference rounds sizes to multiples of 14 (the patch size)
-_READ_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError)
+_READ_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
+                MemoryError)
 _MODES = ("crop", "pad")
 
 
@@ -119,14 +134,48 @@ def _check_options(mode: str, target: int) -> None:
         )
 
 
+_WIDE_MODES = {"I;16": 2, "I;16L": 2, "I;16B": 2, "I;16N": 2, "I": 4, "F": 4}
+
+
+def check_decode_size(img: Image.Image, name, channels: int | None = None) -> None:
+    """Raise ValueError (one line) unless the opened, not yet decoded ``img`` fits
+    ``MAX_DECODED_PIXELS`` and ``MAX_DECODED_BYTES``.
+
+    ``channels`` overrides the mode's (an animation's later frames may be decoded as RGBA).
+    """
+    width, height = img.size
+    pixels = width * height
+    bands = channels if channels is not None else len(img.getbands())
+    nbytes = pixels * bands * _WIDE_MODES.get(img.mode, 1)
+    if pixels > MAX_DECODED_PIXELS or nbytes > MAX_DECODED_BYTES:
+        raise ValueError(
+            f"{name} is {width}x{height} {img.mode}: decoding it would take {nbytes / 1e6:.0f} MB "
+            f"for {pixels / 1e6:.1f} Mpx, more than an input may ({MAX_DECODED_PIXELS / 1e6:.0f} Mpx, "
+            f"{MAX_DECODED_BYTES / 1e6:.0f} MB; frames are worked at most 518 wide): downscale it first")
+
+
+def _check_regular(path: pathlib.Path) -> None:
+    """Refuse a FIFO, socket or device before opening it (a FIFO would block the open)."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return  # the open reports it
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise ValueError(f"cannot read image file {path}: not a regular file (a FIFO, socket or device)")
+
+
 def _open_rgb(path: pathlib.Path) -> Image.Image:
     """Open an image file as a fully loaded PIL RGB image (RGBA composited on white)."""
     if not path.exists():
         raise FileNotFoundError(f"image file not found: {path}")
     if path.is_dir():
         raise IsADirectoryError(f"expected an image file, got a directory: {path}")
+    _check_regular(path)
     try:
         with Image.open(path) as img:
+            check_decode_size(img, path)
             img.load()
             return _to_rgb(img)
     except _READ_ERRORS as err:
@@ -150,9 +199,12 @@ def _to_rgb(img: Image.Image) -> Image.Image:
     """The colour rule: 16-bit grey -> 8 bits, transparency composited on white, then RGB."""
     if img.mode in _SIXTEEN_BIT_MODES:
         # PIL's own conversion clips 16-bit values to 255; scale instead (65535 -> 255, and
-        # an 8-bit image widened by 257 comes back exactly).
-        grey = np.asarray(img).astype(np.float64)
-        img = Image.fromarray(np.round(np.clip(grey, 0, 65535) / 257.0).astype(np.uint8), "L")
+        # an 8-bit image widened by 257 comes back exactly). (v + 128) // 257 is round(v / 257)
+        # for every integer v (no ties), in 4 bytes a pixel rather than float64's 8.
+        grey = np.clip(np.asarray(img), 0, 65535).astype(np.uint32)
+        grey += 128
+        grey //= 257
+        img = Image.fromarray(grey.astype(np.uint8), "L")
     if img.mode in _ALPHA_MODES or "transparency" in img.info:
         background = Image.new("RGBA", img.size, (255, 255, 255, 255))
         img = Image.alpha_composite(background, img.convert("RGBA"))
@@ -336,8 +388,11 @@ def _video_frames_imageio(path: pathlib.Path) -> Iterable[Image.Image]:
 
 def _video_frames_pil(path: pathlib.Path) -> Iterable[Image.Image]:
     """Decode an animated image (GIF, animated WebP/PNG/TIFF) with PIL, yielding RGB frames."""
+    _check_regular(path)
     try:
         with Image.open(path) as img:
+            # later frames may be decoded as RGBA on the whole canvas
+            check_decode_size(img, path, channels=max(4, len(img.getbands())))
             for frame in ImageSequence.Iterator(img):
                 yield _to_rgb(frame)
     except _READ_ERRORS as err:
@@ -376,6 +431,7 @@ def _video_path(path) -> pathlib.Path:
         raise FileNotFoundError(f"video file not found: {path}")
     if path.is_dir():
         raise IsADirectoryError(f"{path} is a directory; use load_and_preprocess_images for a folder of frames")
+    _check_regular(path)
     return path
 
 

@@ -558,6 +558,8 @@ def check_settings(args: argparse.Namespace) -> tuple:
 def read_input_list(path: str) -> list:
     """The inputs listed in ``path``: one a line, blank lines and ``#`` comments skipped."""
     try:
+        if pathlib.Path(path).exists() and not pathlib.Path(path).is_file():  # a FIFO would block the read
+            raise OSError(f"{path} is not a regular file")
         lines = pathlib.Path(path).read_text().splitlines()
     except (OSError, UnicodeDecodeError) as err:
         raise UsageError(f"cannot read --input-list {path}: {_one_line(err)}") from err

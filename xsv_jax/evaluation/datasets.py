@@ -133,9 +133,15 @@ def write_sintel_dpt(path: PathLike, depth: np.ndarray) -> None:
 
 def read_depth_png(path: PathLike, divisor: float, max_valid: Optional[float] = None) -> np.ndarray:
     """16-bit depth PNG -> [H, W] float64 ``png / divisor``; 0 (and 65535) -> -1; beyond ``max_valid`` -> 0."""
+    from xsv_jax.images import check_decode_size
+
     path = _need(pathlib.Path(path), "depth file")
-    with Image.open(path) as img:
-        raw = np.array(img, dtype=np.int64)
+    try:
+        with Image.open(path) as img:
+            check_decode_size(img, path)  # from the header: a small PNG can decode to GBs
+            raw = np.array(img, dtype=np.int64)
+    except (OSError, SyntaxError, Image.DecompressionBombError, MemoryError) as err:
+        raise ValueError(f"cannot read depth file {path}: {str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
     depth = raw / divisor
     depth[(raw == 0) | (raw == 65535)] = -1.0
     if max_valid is not None:
