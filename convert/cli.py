@@ -77,7 +77,9 @@ def main(argv=None) -> int:
         print("xsv-convert: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # one-line reason; the full report is in the exception text
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        from xsv_jax.io.safe_files import printable
+
+        first = printable(str(e).splitlines()[0]) if str(e) else type(e).__name__
         print(f"xsv-convert: error: {first}", file=sys.stderr)
         if "\n" in str(e) and not args.quiet:
             print(str(e), file=sys.stderr)

@@ -33,6 +33,28 @@ _INT_RANGES = {
 _FLOAT_RANGES = {"mlp_ratio": (1e-3, 64.0), "ln_eps": (0.0, 1.0), "adaln_eps": (0.0, 1.0),
                  "rope_freq": (1e-6, 1e12), "interpolate_offset": (-1.0, 1.0)}
 _MAX_CONFIG_BYTES = 1 << 20
+# The reference constructors' arguments this model does not use, by section of the reference
+# schema (the fixtures' config.json); any other key is refused, as in the project's schema.
+_DPT_REFERENCE = ("conf_activation", "feature_only", "out_channels", "intermediate_layer_idx",
+                  "pos_embed", "down_ratio", "patch_size", "features", "dim_in", "output_dim",
+                  "activation")
+_REFERENCE_EXTRA = {
+    "aggregator": ("aa_block_size", "aa_order", "patch_embed", "qk_norm", "init_values",
+                   "proj_bias", "ffn_bias", "qkv_bias"),
+    "patch_embed_dino": ("block_chunks", "drop_path_rate", "drop_path_uniform", "ffn_layer",
+                         "in_chans", "init_values", "qk_norm"),
+    "camera_head": ("fl_act", "init_values", "pose_encoding_type", "quat_act", "trans_act"),
+    "depth_head": _DPT_REFERENCE, "point_head": _DPT_REFERENCE,
+    "track_head_feature_extractor": _DPT_REFERENCE,
+    "track_head": ("corr_levels", "corr_radius", "predict_conf", "hidden_size", "iters"),
+    "track_head_tracker_effective": ("cls", "stride", "corr_levels", "corr_radius", "latent_dim",
+                                     "hidden_size", "use_spaceatt", "depth", "max_scale",
+                                     "predict_conf", "updateformer"),
+    "updateformer": ("space_depth", "time_depth", "input_dim", "hidden_size", "num_heads",
+                     "output_dim", "mlp_ratio", "add_space_attn", "num_virtual_tracks"),
+    "runtime": ("batch_size", "camera_num_iterations", "device", "dpt_frames_chunk_size", "dtype",
+                "torch_threads"),
+}
 
 
 def _is_int(v: Any) -> bool:
@@ -233,6 +255,24 @@ def _tuple(x: Any) -> Any:
     return tuple(x) if isinstance(x, (list, tuple)) else x
 
 
+def _reference_section(d: Any, section: str, cls: Any = None, optional: bool = True) -> Any:
+    """Section ``section`` of a reference-schema dict ``d``: an object (or, when ``optional``,
+    absent / null -> None) whose keys are ``cls``'s fields or the reference arguments this
+    model ignores (:data:`_REFERENCE_EXTRA`); raises ValueError naming what is wrong."""
+    value = d.get(section)
+    if value is None and optional:
+        return None
+    _check(isinstance(value, dict), f"reference config section {section!r} must be an object, "
+                                    f"got {_short(value)}")
+    known = set(_REFERENCE_EXTRA.get(section, ()))
+    if cls is not None:
+        known |= {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(str(k) for k in value if k not in known)
+    _check(not unknown, f"reference config section {section!r} has unknown keys "
+                        f"{_short(unknown)}; known: {sorted(known)}")
+    return dict(value)
+
+
 def _pick(cls, d: dict, section: str = "", strict: bool = False) -> Any:
     """Builds dataclass ``cls`` from the entries of ``d`` that name its fields.
 
@@ -356,36 +396,40 @@ class ModelConfig:
         """
         if not isinstance(d, dict) or "aggregator" not in d:
             raise ValueError("reference config must be a dict with at least an 'aggregator' section")
-        agg_d = dict(d["aggregator"])
-        if "rope_freq" in agg_d and agg_d["rope_freq"] is not None and agg_d["rope_freq"] <= 0:
-            raise ValueError("aggregator.rope_freq must be positive (RoPE is part of the released model)")
+        agg_d = _reference_section(d, "aggregator", AggregatorConfig, optional=False)
+        rope = agg_d.get("rope_freq")
+        if rope is not None and (not isinstance(rope, (int, float)) or isinstance(rope, bool) or rope <= 0):
+            raise ValueError(f"aggregator.rope_freq must be a positive number (RoPE is part of the released "
+                             f"model), got {_short(rope)}")
         aggregator = _pick(AggregatorConfig, agg_d)
         if "patch_embed_dino" in d:
-            dino = _pick(DinoConfig, d["patch_embed_dino"])
+            dino = _pick(DinoConfig, _reference_section(d, "patch_embed_dino", DinoConfig, optional=False))
         else:
             base = {1024: (24, 16), 768: (12, 12), 384: (12, 6), 1536: (40, 24)}
             depth, heads = base.get(aggregator.embed_dim, (24, 16))
             dino = DinoConfig(img_size=aggregator.img_size, patch_size=aggregator.patch_size,
                               embed_dim=aggregator.embed_dim, depth=depth, num_heads=heads)
-        iters = d.get("runtime", {}).get("camera_num_iterations", 4)
+        iters = (_reference_section(d, "runtime") or {}).get("camera_num_iterations", 4)
         camera = None
         if d.get("camera_head") is not None:
-            cam_d = dict(d["camera_head"])
+            cam_d = _reference_section(d, "camera_head", CameraHeadConfig)
             if cam_d.get("pose_encoding_type", "absT_quaR_FoV") != "absT_quaR_FoV":
                 raise ValueError(f"camera_head: unsupported pose_encoding_type {cam_d['pose_encoding_type']!r}")
             camera = dataclasses.replace(_pick(CameraHeadConfig, cam_d), num_iterations=iters)
-        depth_head = _pick(DPTHeadConfig, d["depth_head"]) if d.get("depth_head") is not None else None
-        point_head = _pick(DPTHeadConfig, d["point_head"]) if d.get("point_head") is not None else None
+        depth_d = _reference_section(d, "depth_head", DPTHeadConfig)
+        point_d = _reference_section(d, "point_head", DPTHeadConfig)
+        depth_head = _pick(DPTHeadConfig, depth_d) if depth_d is not None else None
+        point_head = _pick(DPTHeadConfig, point_d) if point_d is not None else None
         track = None
         if d.get("track_head") is not None:
-            tr = dict(d["track_head"])
-            fe = d.get("track_head_feature_extractor")
+            tr = _reference_section(d, "track_head", TrackHeadConfig)
+            fe = _reference_section(d, "track_head_feature_extractor", DPTHeadConfig)
             if fe is None:
                 fe = dict(dim_in=tr.get("dim_in", 2048), patch_size=tr.get("patch_size", 14),
                           features=tr.get("features", 128), output_dim=4, activation="inv_log",
                           pos_embed=False, feature_only=True, down_ratio=2)
-            eff = d.get("track_head_tracker_effective", {})
-            uf = eff.get("updateformer", {})
+            eff = _reference_section(d, "track_head_tracker_effective") or {}
+            uf = _reference_section(eff, "updateformer") or {}
             track = dataclasses.replace(
                 _pick(TrackHeadConfig, tr),
                 feature_extractor=_pick(DPTHeadConfig, fe),

@@ -479,7 +479,7 @@ def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict)
 
 def _one_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
-    return text[0] if text else type(err).__name__
+    return safe_files.printable(text[0]) if text else type(err).__name__
 
 
 def _frame_names(source_names: Optional[list], indices: np.ndarray) -> list:
@@ -673,7 +673,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     params, config, model_info = (load_model(args.checkpoint, args.config, args.seed, args.precision)
                                   if model is None else model())
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-    print(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
+    print(f"{PROG}: streaming {source.kind}{' ' + safe_files.printable(source.path) if source.path else ''}"
           f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
     if model_info["random"]:
         print(RANDOM_WARNING)
@@ -828,7 +828,7 @@ def main(argv=None) -> int:
             warnings.showwarning = _show_warning
             summaries = run_all(args)
     except UsageError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {safe_files.printable(str(err))}", file=sys.stderr)
         return 2
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, ValueError, ImportError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)

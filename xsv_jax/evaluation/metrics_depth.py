@@ -183,5 +183,8 @@ def weighted_mean_metrics(per_item: list[dict], weight_key: str = "valid_pixels"
     if not per_item:
         raise ValueError("no results to average")
     weights = np.array([m[weight_key] for m in per_item], dtype=np.float64)
+    if not np.isfinite(weights).all() or weights.sum() <= 0:
+        raise ValueError(f"no item has a positive {weight_key} (the ground truth is NaN, zero or beyond "
+                         f"max_depth everywhere): nothing to average")
     keys = [k for k in per_item[0] if k != weight_key]
     return {k: float(np.average([m[k] for m in per_item], weights=weights)) for k in keys}

@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from xsv_jax.io.safe_files import atomic_write, create_new, ensure_dir
+from xsv_jax.io.safe_files import atomic_write, create_new, ensure_dir, printable
 from xsv_jax.io.trajectory import camera_to_world, rotation_to_quaternion
 
 __all__ = ["write_colmap", "write_glb", "frustum_segments"]
@@ -50,7 +50,8 @@ def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw,
                 f"# Number of images: {n}, mean observations per image: 0\n")
         for i in range(n):
             vals = " ".join(f"{v:.12g}" for v in (*q[i], *e[i, :, 3]))
-            f.write(f"{i + 1} {vals} {i + 1} {names[i]}\n\n")
+            # a name holding a newline would forge a record: control characters escaped
+            f.write(f"{i + 1} {vals} {i + 1} {printable(names[i])}\n\n")
     with create_new(folder / "points3D.txt") as f:
         f.write("# 3D point list with one line of data per point:\n"
                 "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"

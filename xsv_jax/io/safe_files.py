@@ -24,13 +24,20 @@ import stat
 from typing import IO, Callable
 
 __all__ = ["OutputPathError", "RUN_MARKER", "atomic_write", "claim_output_dir", "create_new",
-           "ensure_dir", "is_previous_run"]
+           "ensure_dir", "is_previous_run", "printable"]
 
 #: A folder holding this (a chunk store's manifest) was written by a previous run.
 RUN_MARKER = ("frames", "manifest.json")
 _FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(
     os, "O_CLOEXEC", 0)
 _MAX_MARKER_BYTES = 64 << 20
+
+
+def printable(text: str) -> str:
+    """``text`` with every control character (newline, escape, ...) written as ``\\xNN`` /
+    ``\\uNNNN``: safe to print to a terminal or to put on one line of a text format."""
+    return "".join(c if c.isprintable() or c == " " else (
+        f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}") for c in str(text))
 
 
 class OutputPathError(ValueError):

@@ -138,15 +138,20 @@ def convert_state_dict(path: PathLike, config: Optional[ModelConfig] = None, *, 
     return params, config, report
 
 
+_MAX_PID = 1 << 22  # Linux's pid_max ceiling; a larger "pid" names no process of ours
+
+
 def _pid_alive(pid: int) -> bool:
+    if not 0 < pid <= _MAX_PID:
+        return True  # not a pid a conversion could have had: keep what it names
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # it exists, under another user
         return True
-    except OSError as e:
-        return e.errno != errno.ESRCH
+    except (OSError, OverflowError) as e:
+        return getattr(e, "errno", None) != errno.ESRCH
     return True
 
 
@@ -154,7 +159,7 @@ def remove_stale_partials(out_dir: PathLike) -> list[pathlib.Path]:
     """Remove the partial directories of conversions into ``out_dir`` whose process is gone
     (killed by SIGKILL or a power cut). Returns the directories removed."""
     out_dir = pathlib.Path(out_dir)
-    pattern = re.compile(re.escape(f".{out_dir.name}.{_PARTIAL}-") + r"(\d+)-[^/]*")
+    pattern = re.compile(re.escape(f".{out_dir.name}.{_PARTIAL}-") + r"(\d{1,10})-[^/]*")
     removed = []
     if not out_dir.parent.is_dir():
         return removed

@@ -116,6 +116,16 @@ def wrong_kind_error(p: pathlib.Path, kind: str, head: bytes, wanted: str) -> Ch
         return NotACheckpointError(
             f"{name!r} is a safetensors file, not {wanted}; use read_safetensors or "
             f"read_checkpoint")
+    # the file's bytes are never echoed: a wrong path (a symlink to a key file) must not
+    # print what it holds
     return NotACheckpointError(
-        f"{name!r} is not a checkpoint: its first bytes {head[:16]!r} match neither "
-        f"torch.save's zip format nor safetensors")
+        f"{name!r} is not a checkpoint: its content matches neither torch.save's zip format "
+        f"nor safetensors ({'text' if _looks_like_text(head) else 'binary'} data)")
+
+
+def _looks_like_text(head: bytes) -> bool:
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
