@@ -84,6 +84,8 @@ OPCODES: dict[str, bytes] = {
     "NEWOBJ": b"{})\x81",
     "NEWOBJ_EX": b"{})}\x92",
     "OBJ": b"({}o",
+    "INST": b"({}itorch\nSize\n",
+    "INST OrderedDict": b"({}icollections\nOrderedDict\n",
     "BINPERSID": b"{}Q",
     "STACK_GLOBAL": b"{}{}\x93",
     "MEMOIZE BINGET": b"{}\x940h\x00",

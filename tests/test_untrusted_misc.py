@@ -18,7 +18,7 @@ from xsv_jax.evaluation.metrics_depth import depth_metrics, weighted_mean_metric
 from xsv_jax.io.export import write_colmap
 from xsv_jax.io.safe_files import printable
 from xsv_jax.loading import NotACheckpointError
-from xsv_jax.loading.converted import PARAMS_FILE, load_pretrained, remove_stale_partials
+from xsv_jax.loading.converted import PARAMS_FILE, load_params, remove_stale_partials
 
 
 def test_a_name_with_a_newline_cannot_forge_a_colmap_record(tmp_path):
@@ -115,6 +115,6 @@ def test_a_symlinked_params_file_never_prints_what_it_points_to(tmp_path):
     converted.mkdir()
     os.symlink(secret, converted / PARAMS_FILE)
     with pytest.raises(NotACheckpointError) as info:
-        load_pretrained(converted)
+        load_params(converted / PARAMS_FILE)  # what load_pretrained(converted) reads
     assert "OPENSSH" not in str(info.value) and "BEGIN" not in str(info.value)
     assert "matches neither torch.save's zip format nor safetensors (text data)" in str(info.value)
