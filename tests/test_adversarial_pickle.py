@@ -339,3 +339,36 @@ def test_many_full_views_of_one_storage_are_refused(tmp_path):
     tied = _archive(tmp_path, o.state_dict(a=views["v0"], b=views["v1"]), "tied.pth", numel)
     got = read_pth(tied)  # a weight tied to another: two full views are fine
     np.testing.assert_array_equal(got["a"], got["b"])
+
+
+def _records_bomb(path):
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("records/data.pkl", o.PROTO2 + b"N0" * (3 << 19) + o.EMPTY_DICT + o.STOP)
+        for i in range(2000):
+            zf.writestr(f"records/r{i}", b"")
+    return path
+
+
+@pytest.mark.parametrize("probe,match", [
+    ("masquerade", "state other than"),
+    ("colliding keys", "as a dict key; only strings"),
+    ("negative stride", "non-negative 64-bit ints"),
+    ("records", "data.pkl inflates to"),
+])
+def test_each_probe_ends_xsv_convert_in_one_line(tmp_path, capsys, probe, match):
+    p = 2**61 - 1
+    if probe == "records":
+        path = _records_bomb(tmp_path / "records.pth")
+    else:
+        pkl = {"masquerade": _masquerade(),
+               "colliding keys": o.PROTO2 + o.EMPTY_DICT + o.MARK + b"".join(
+                   o.tuple(o.int(k * p + 5), o.int((3 - k) * p + 9)) + o.NONE for k in range(3))
+                   + o.SETITEMS + o.STOP,
+               "negative stride": o.state_dict(w=o.tensor((128,), (-1,), numel=128))}[probe]
+        path = _archive(tmp_path, pkl)
+    assert convert_main([str(path), str(tmp_path / "out"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("xsv-convert: error: ") and match in err
+    assert not (tmp_path / "out").exists()
