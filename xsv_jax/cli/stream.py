@@ -732,7 +732,7 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
                                               if isinstance(v, float)))
     text = json.dumps(summary, indent=1)
     safe_files.atomic_write(out_dir / "summary.json", lambda f: f.write(text), mode="w")
-    print(f"wrote {out_dir}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
+    print(f"wrote {safe_files.printable(out_dir)}: {', '.join(summary['files'].values())} ({summary['point_cloud']['points']} points)")
     if view is not None and not args.view_exit and not res["interrupted"]:
         print(f"{PROG}: the live view stays up at {view.url}; Ctrl-C to quit", flush=True)
         wait_for_interrupt()
