@@ -127,3 +127,18 @@ def test_a_fifo_as_input_list_is_refused_without_blocking(tmp_path, capsys):
     assert _with_fifo(fifo, body) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "is not a regular file" in err
+
+
+def test_a_video_too_large_to_decode_is_refused_from_its_header(tmp_path, monkeypatch):
+    cv2 = pytest.importorskip("cv2")
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5, (32, 24))
+    if not writer.isOpened():
+        pytest.skip("OpenCV cannot write MJPG here")
+    for _ in range(2):
+        writer.write(np.zeros((24, 32, 3), np.uint8))
+    writer.release()
+    assert len(list(images.iter_video_frames(path, "crop", 28))) == 2
+    monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 32 * 24 - 1)  # as a huge video would be
+    with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):
+        list(images.iter_video_frames(path, "crop", 28))

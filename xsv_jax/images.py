@@ -137,6 +137,16 @@ def _check_options(mode: str, target: int) -> None:
 _WIDE_MODES = {"I;16": 2, "I;16L": 2, "I;16B": 2, "I;16N": 2, "I": 4, "F": 4}
 
 
+class _Header(NamedTuple):
+    """What :func:`check_decode_size` reads of an image: its size and mode."""
+
+    size: tuple[int, int]
+    mode: str
+
+    def getbands(self) -> tuple[str, ...]:
+        return ("?",) * Image.getmodebands(self.mode)
+
+
 def check_decode_size(img: Image.Image, name, channels: int | None = None) -> None:
     """Raise ValueError (one line) unless the opened, not yet decoded ``img`` fits
     ``MAX_DECODED_PIXELS`` and ``MAX_DECODED_BYTES``.
@@ -369,6 +379,9 @@ def _video_frames_cv2(path: pathlib.Path) -> Iterable[Image.Image]:
     if not cap.isOpened():
         raise ValueError(f"cannot open video file {path} with OpenCV")
     try:
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        # from the container's header, before a frame is decoded (3 bytes a pixel, BGR)
+        check_decode_size(_Header((width, height), "RGB"), path)
         while True:
             ok, frame = cap.read()
             if not ok:
