@@ -78,8 +78,10 @@ STORAGE_DTYPES: Mapping[str, np.dtype] = {
 }
 
 MAX_RANK = 32  # numpy's own limit is 64; no checkpoint tensor comes near either
-#: The most bytes ``data.pkl`` may inflate to in any file (about 300 000 tensors).
-MAX_PICKLE_BYTES = 64 << 20
+#: The most bytes ``data.pkl`` may inflate to in any file (about 100 000 tensors). The pickle
+#: machine's objects take up to ~70 bytes of memory per pickle byte (an empty list memoized
+#: every 2 bytes), so this also bounds the memory of reading one to about 1 GiB.
+MAX_PICKLE_BYTES = 16 << 20
 #: The arrays one load returns hold at most this many times the bytes of the storages it
 #: reads (2: a weight tied to another, both full views of one storage), plus
 #: :data:`VIEW_SLACK_BYTES` (small tensors viewing one small storage in many ways).
@@ -96,13 +98,12 @@ _ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotI
 def pickle_cap(file_size: int) -> int:
     """The most bytes ``data.pkl`` may inflate to in a file of ``file_size`` bytes.
 
-    1 MiB plus half the file's bytes, and never more than :data:`MAX_PICKLE_BYTES`. A
-    state_dict pickle takes about 150 bytes per tensor, far less than its storages, and
-    torch.save stores it uncompressed; the bound depends only on bytes the file holds, so
-    neither a compressed ``data.pkl`` nor a central directory of many cheap records can
-    raise it.
+    1 MiB (some 6 000 tensors) plus an eighth of the file's bytes, and never more than
+    :data:`MAX_PICKLE_BYTES`. A state_dict pickle takes about 170 bytes per tensor, far less
+    than its storages; the bound depends only on bytes the file holds, so neither a
+    compressed ``data.pkl`` nor a central directory of many cheap records can raise it.
     """
-    return min(MAX_PICKLE_BYTES, _PICKLE_BASE + max(file_size, 0) // 2)
+    return min(MAX_PICKLE_BYTES, _PICKLE_BASE + max(file_size, 0) // 8)
 
 
 # --------------------------------------------------------------------------- stand-ins
