@@ -170,3 +170,14 @@ def test_overwrite_writes_into_a_foreign_folder_and_removes_nothing(tmp_path, ca
     assert (out / "frames" / "chunk_000099.npz").read_bytes() == b"mine too"
     assert load_store(out / "frames")["images"].shape[0] == 1
     assert safe_files.is_previous_run(out)
+
+
+def test_a_planted_fifo_manifest_neither_blocks_nor_deletes(tmp_path):
+    store = tmp_path / "frames"
+    store.mkdir()
+    (store / "chunk_000000.npz").write_bytes(b"foreign")
+    os.mkfifo(store / "manifest.json")
+    writer = ChunkWriter(store, chunk_frames=1)  # would block reading the FIFO
+    writer.close()
+    assert not (store / "manifest.json").is_fifo() and (store / "manifest.json").is_file()
+    assert (store / "chunk_000000.npz").read_bytes() == b"foreign"  # listed nowhere: kept

@@ -43,8 +43,11 @@ def _atomic_write(path: pathlib.Path, write) -> None:
 def _listed_chunks(root: pathlib.Path) -> list[pathlib.Path]:
     """The chunk files an earlier store's manifest in ``root`` lists (names checked): the only
     files of that store a new one removes."""
+    path = root / MANIFEST
     try:
-        chunks = json.loads((root / MANIFEST).read_text()).get("chunks", [])
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > 64 << 20:
+            return []  # not a manifest a store of ours wrote (a FIFO would block the read)
+        chunks = json.loads(path.read_text()).get("chunks", [])
         names = [c.get("file") for c in chunks]
     except (OSError, ValueError, AttributeError, TypeError):
         return []
