@@ -108,7 +108,7 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
     """The opcodes of one expression: they push exactly one value (if they run at all)."""
     if depth >= _MAX_DEPTH:
         return _scalar(choose)
-    kind = choose(18)
+    kind = choose(19)
     if kind <= 2:
         return _scalar(choose)
     if kind == 3:
@@ -128,7 +128,7 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
         return o.EMPTY_DICT + o.MARK + _dict_items(choose, depth) + o.SETITEMS
     if kind in (9, 10):
         return o.ordered_dict() + o.MARK + _dict_items(choose, depth) + o.SETITEMS
-    if kind in (11, 12):  # BUILD on anything, OrderedDict()s most often
+    if kind in (11, 12, 18):  # BUILD on anything, OrderedDict()s most often
         target = o.ordered_dict() + o.MARK + _dict_items(choose, depth) + o.SETITEMS \
             if choose(2) else _value(choose, depth + 1)
         return target + _state(choose, depth) + o.BUILD
