@@ -72,9 +72,10 @@ def pytest_configure(config):
 #: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
 #: hands out whole modules in collection order, so starting these first keeps one long module
 #: from running alone at the end. Modules not listed follow in their usual order.
-SLOW_MODULES_FIRST = ("test_sharding.py", "test_train.py", "test_stream.py", "test_cli_stream.py",
+SLOW_MODULES_FIRST = ("test_mutants.py", "test_config_space.py", "test_sharding.py", "test_train.py",
+                      "test_cache_oracle.py", "test_stream.py", "test_stream_programs.py", "test_cli_stream.py",
                       "test_distributed.py", "test_compression_parity.py", "test_train_stream.py",
-                      "test_notebooks.py", "test_examples.py")
+                      "test_readme.py", "test_notebooks.py", "test_examples.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
