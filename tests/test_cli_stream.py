@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import count_calls, rel_err
+from conftest import rel_err
 from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source

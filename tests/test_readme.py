@@ -11,9 +11,7 @@ name loads that conversion without converting again, as the README says).
 from __future__ import annotations
 
 import os
-import pathlib
 import re
-import shutil
 import subprocess
 import sys
 

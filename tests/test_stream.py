@@ -22,12 +22,17 @@ def small_config() -> ModelConfig:
     return ModelConfig.tiny(width=64, depth=2)
 
 
-@pytest.fixture(scope="module")
-def model():
+def small_model():
+    """(config, params, video [12, H, W, 3]) of the streaming tests (test_stream_programs.py too)."""
     config = small_config()
     params = xsv_jax.random_params(config, seed=0)      # NumPy draws: no compiled flax init
     video = jax.random.uniform(jax.random.PRNGKey(1), (12, *HW, 3))
     return config, params, video
+
+
+@pytest.fixture(scope="module")
+def model():
+    return small_model()
 
 
 def test_stream_scan_output_shapes(model):

@@ -13,8 +13,13 @@ import pytest
 import xsv_jax
 from xsv_jax import stream as stream_mod
 from conftest import count_calls, jaxpr_eqns, rel_err
-from test_stream import HW, model  # noqa: F401  (model: test_stream's module fixture, shared)
+from test_stream import HW, small_model
 from xsv_jax.config import ModelConfig
+
+
+@pytest.fixture(scope="module")
+def model():
+    return small_model()
 
 
 @pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
