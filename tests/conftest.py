@@ -22,11 +22,17 @@ import pathlib
 import shutil
 import tempfile
 
+import hypothesis
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+# The mutation check (tools/mutants.py) runs the property tests without shrinking: it only needs
+# to know that a mutant fails them.
+hypothesis.settings.register_profile("mutants", phases=[hypothesis.Phase.explicit, hypothesis.Phase.generate])
+hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURES = pathlib.Path(
@@ -42,10 +48,15 @@ def pytest_addoption(parser):
                           "(implied by a set CI environment variable)")
 
 
+def in_ci() -> bool:
+    """Whether ``$CI`` is set to anything but ``""``, ``0``, ``false`` or ``no``: nothing that
+    guards a claim may skip there."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
 def fixtures_required(config) -> bool:
     """Whether absent fixtures fail the run: ``--require-fixtures`` or a truthy ``$CI``."""
-    ci = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
-    return bool(config.getoption("--require-fixtures")) or ci
+    return bool(config.getoption("--require-fixtures")) or in_ci()
 
 
 def pytest_configure(config):
@@ -61,9 +72,10 @@ def pytest_configure(config):
 #: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
 #: hands out whole modules in collection order, so starting these first keeps one long module
 #: from running alone at the end. Modules not listed follow in their usual order.
-SLOW_MODULES_FIRST = ("test_sharding.py", "test_train.py", "test_stream.py", "test_cli_stream.py",
+SLOW_MODULES_FIRST = ("test_mutants.py", "test_config_space.py", "test_sharding.py", "test_train.py",
+                      "test_cache_oracle.py", "test_stream.py", "test_stream_programs.py", "test_cli_stream.py",
                       "test_distributed.py", "test_compression_parity.py", "test_train_stream.py",
-                      "test_notebooks.py", "test_examples.py")
+                      "test_readme.py", "test_notebooks.py", "test_examples.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -164,3 +176,23 @@ def tiny_model():
     inputs = load_npz("inputs.npz")
     images = inputs["images"].transpose(0, 2, 3, 1)
     return config, params, images, inputs["query_points"]
+
+
+@pytest.fixture(autouse=True)
+def _cli_keeps_jax_caches(request, monkeypatch):
+    """The stream CLI empties JAX's caches after its first step (``release_host_memory(
+    clear_jax_caches=True)``): in a test worker that would make every later test trace and
+    compile its programs again. Run in-process by a test, the CLI releases host memory but
+    keeps the caches; a test marked ``real_release`` (one keeps the CLI's own call) is left alone."""
+    if request.node.get_closest_marker("real_release"):
+        return
+    try:
+        from xsv_jax.cli import stream as cli
+    except Exception:                      # the CLI's optional imports: nothing to patch
+        return
+    original = cli.release_host_memory
+
+    def keep_caches(*args, clear_jax_caches=False, **kw):
+        return original(*args, **kw)
+
+    monkeypatch.setattr(cli, "release_host_memory", keep_caches)

@@ -100,7 +100,7 @@ def test_state_round_trip_and_refusals(tmp_path):
 
     state = jax.tree.map(fill, state)
     path = xsv_jax.save_state(tmp_path / "s.npz", state, params, config, cache, extra={"note": 1})
-    assert not list(tmp_path.glob(".*.tmp"))                  # written under a temporary name, then renamed
+    assert not list(tmp_path.glob(".*tmp"))                   # written under a temporary name, then renamed
     back = xsv_jax.load_state(path, params, config, cache, image_hw=(28, 42))
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(back)):
         assert np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(np.asarray(a), np.asarray(b))

@@ -112,12 +112,14 @@ def save_state(path, state, params, config, cache, extra: Optional[dict] = None)
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    from xsv_jax.io.safe_files import atomic_write
+
+    def write(f):
         f.write(buf.getbuffer())
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
+
+    atomic_write(path, write)     # a new temporary (never through a symlink), then renamed
     return path
 
 

@@ -73,7 +73,7 @@ from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_di
                          cache_config, check_distributed_args, enable_compile_cache, join_distributed)
 from xsv_jax.config import ModelConfig
 from xsv_jax.hostmem import release_host_memory
-from xsv_jax.io import pointcloud
+from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
 from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
@@ -116,7 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input-list", metavar="FILE", help="a text file of inputs, one a line (blank lines "
                    "and lines starting with # are skipped; relative paths from the current directory)")
     p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
-    p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out)")
+    p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out); a non-empty "
+                   "folder must hold a previous run (frames/manifest.json) unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out that holds no "
+                   "previous run: files of the same names are replaced, no other file is removed")
     p.add_argument("--checkpoint", help="converted directory (xsv-convert), a .pth / .safetensors checkpoint, or "
                    "released weights by name: hf:lch01/StreamVGGT (huggingface_hub; converted once into $XSV_CACHE)")
     p.add_argument("--config", help="architecture JSON (ModelConfig or reference schema); without "
@@ -262,6 +265,15 @@ def check_out_dir(path: pathlib.Path) -> None:
         raise UsageError(f"output directory {path} is not writable ({probe})")
 
 
+def claim_out_dir(path: pathlib.Path, args) -> None:
+    """Raises UsageError unless ``path`` is absent, empty, a previous run's, or ``--overwrite``
+    is given (see :func:`xsv_jax.io.safe_files.claim_output_dir`)."""
+    try:
+        safe_files.claim_output_dir(path, overwrite=getattr(args, "overwrite", False))
+    except safe_files.OutputPathError as err:
+        raise UsageError(str(err)) from None
+
+
 def parse_exports(text: str) -> tuple:
     """``--export`` as a tuple of names from ``EXPORTS``; ``ply`` is always among them (the point
     cloud is written by every run, the other exports come in addition to it)."""
@@ -373,16 +385,19 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     else:
         state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=capacity)
     try:
+        frames_dir = safe_files.ensure_dir(out_dir / "frames")
         if resume:
-            writer = reopen_store(out_dir / "frames", chunk_frames, saved["chunks"], compress=compress)
-            trajectory = open(out_dir / "trajectory.txt", "w")
+            writer = reopen_store(frames_dir, chunk_frames, saved["chunks"], compress=compress)
+            trajectory = safe_files.create_new(out_dir / "trajectory.txt")
             trajectory.write(TRAJECTORY_HEADER)
-            for arrays in iter_chunks(out_dir / "frames", ("frame_index", "extrinsic")):
+            for arrays in iter_chunks(frames_dir, ("frame_index", "extrinsic")):
                 trajectory.write(tum_lines(arrays["frame_index"], arrays["extrinsic"]))
         else:
-            writer = ChunkWriter(out_dir / "frames", chunk_frames, meta={"image_hw": [h, w]}, compress=compress)
-            trajectory = open(out_dir / "trajectory.txt", "w")
+            writer = ChunkWriter(frames_dir, chunk_frames, meta={"image_hw": [h, w]}, compress=compress)
+            trajectory = safe_files.create_new(out_dir / "trajectory.txt")
             trajectory.write(TRAJECTORY_HEADER)
+    except safe_files.OutputPathError as err:
+        raise UsageError(str(err)) from None
     except OSError as err:
         raise UsageError(f"cannot write to {out_dir}: {_one_line(err)}") from err
     resumed_from = writer.frames
@@ -650,7 +665,7 @@ def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict)
 
 def _one_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
-    return text[0] if text else type(err).__name__
+    return safe_files.printable(text[0]) if text else type(err).__name__
 
 
 def _frame_names(source_names: Optional[list], indices: np.ndarray) -> list:
@@ -835,6 +850,8 @@ def check_settings(args: argparse.Namespace) -> tuple:
 def read_input_list(path: str) -> list:
     """The inputs listed in ``path``: one a line, blank lines and ``#`` comments skipped."""
     try:
+        if pathlib.Path(path).exists() and not pathlib.Path(path).is_file():  # a FIFO would block the read
+            raise OSError(f"{path} is not a regular file")
         lines = pathlib.Path(path).read_text().splitlines()
     except (OSError, UnicodeDecodeError) as err:
         raise UsageError(f"cannot read --input-list {path}: {_one_line(err)}") from err
@@ -898,6 +915,7 @@ def run_all(args: argparse.Namespace) -> list:
               + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else ""))
     for _, out_dir in mine:
         check_out_dir(out_dir)
+        claim_out_dir(out_dir, args)
     loaded = []
 
     def model():                # loaded once, after the first input opened (its errors come first)
@@ -934,6 +952,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
         (path, out_dir), = list_inputs(args)[:1]
     out_dir = pathlib.Path(args.out) if out_dir is None else out_dir
     check_out_dir(out_dir)
+    claim_out_dir(out_dir, args)
     cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
     max_frames = args.max_frames
@@ -952,7 +971,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     params, config, model_info = (load_model(args.checkpoint, args.config, args.seed, args.precision)
                                   if model is None else model())
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-    console.info(f"{PROG}: streaming {source.kind}{' ' + source.path if source.path else ''}"
+    console.info(f"{PROG}: streaming {source.kind}{' ' + safe_files.printable(source.path) if source.path else ''}"
                  f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
     if model_info["random"]:
         console.result(RANDOM_WARNING)
@@ -1029,8 +1048,9 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
         console.info("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
                                               if isinstance(v, float)))
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    console.result(f"wrote {out_dir}: {', '.join(summary['files'].values())} "
+    text = json.dumps(summary, indent=1)
+    safe_files.atomic_write(out_dir / "summary.json", lambda f: f.write(text), mode="w")
+    console.result(f"wrote {safe_files.printable(out_dir)}: {', '.join(summary['files'].values())} "
                    f"({summary['point_cloud']['points']} points)")
     if summary.get("refused"):
         raise UsageError(next(iter(summary["refused"].values())))
@@ -1077,7 +1097,26 @@ def open_view(args):
     except OSError as err:
         raise UsageError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {_one_line(err)}") from err
     Console.from_args(args).result(f"live view: {view.url}")
+    warn_if_public(args.view_host, view.url)
     return view
+
+
+def warn_if_public(host: str, url: str) -> None:
+    """Warns when ``--view-host`` serves on every interface, with the address others reach."""
+    if host not in ("0.0.0.0", "::", ""):
+        return
+    import socket
+    import urllib.parse
+
+    name = socket.gethostname()
+    try:
+        address = socket.gethostbyname(name)
+    except OSError:
+        address = name
+    port = urllib.parse.urlsplit(url).port
+    warnings.warn(f"--view-host {host or '0.0.0.0'} serves the live view on every network interface: "
+                  f"anyone who can reach this machine can watch it at http://{address}:{port} "
+                  f"(use 127.0.0.1, the default, to keep it local)")
 
 
 def view_feeder(view):
@@ -1148,7 +1187,7 @@ def main(argv=None) -> int:
             console.configure_jax()
             summaries = run_all(args)
     except UsageError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {safe_files.printable(str(err))}", file=sys.stderr)
         return 2
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, ValueError, ImportError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)

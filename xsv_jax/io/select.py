@@ -152,6 +152,7 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
     """
     from PIL import Image
 
+    from xsv_jax.io.safe_files import atomic_write, create_new, ensure_dir
     from xsv_jax.io.store import iter_chunks
 
     selection = selection or PointSelection()
@@ -172,8 +173,8 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
             dmax, cmax = max(dmax, float(d[keep].max())), max(cmax, float(c[keep].max()))
     d_scale = dmax / 65535.0 if dmax > 0 else 1.0
     c_scale = cmax / 65535.0 if cmax > 0 else 1.0
-    (out_dir / "depth").mkdir(parents=True, exist_ok=True)
-    (out_dir / "depth_conf").mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir / "depth")
+    ensure_dir(out_dir / "depth_conf")
     files, position = [], 0
     for arrays in iter_chunks(store, keys):
         d, c, keep = kept(arrays)
@@ -182,7 +183,8 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
             position += 1
             for folder, values, scale in (("depth", d[i], d_scale), ("depth_conf", c[i], c_scale)):
                 q = np.where(keep[i], np.clip(np.round(np.where(keep[i], values, 0) / scale), 1, 65535), 0)
-                Image.fromarray(q.astype(np.uint16)).save(out_dir / folder / f"{name}.png")
+                with create_new(out_dir / folder / f"{name}.png", "wb") as f:   # never through a symlink
+                    Image.fromarray(q.astype(np.uint16)).save(f, format="PNG")
             files.append({"frame_index": int(arrays["frame_index"][i]), "file": f"{name}.png"})
     sidecar = {
         "format": "16-bit greyscale PNG per frame: depth/<file> and depth_conf/<file>",
@@ -193,5 +195,6 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
         "masks": list(selection.masks), "frame_conf_percentile": selection.frame_percentile,
         "frames": files,
     }
-    (out_dir / "depth" / "depth.json").write_text(json.dumps(sidecar, indent=1))
+    text = json.dumps(sidecar, indent=1)
+    atomic_write(out_dir / "depth" / "depth.json", lambda f: f.write(text), mode="w")
     return sidecar
