@@ -9,8 +9,6 @@ import re
 
 import pytest
 
-pytestmark = pytest.mark.slow          # the slow tier: the notebooks, executed (make test-all)
-
 nbformat = pytest.importorskip("nbformat")
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
