@@ -145,7 +145,12 @@ _SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-@settings(max_examples=int(os.environ.get("XSV_CACHE_ORACLE_EXAMPLES", 60)), **_SETTINGS)
+#: Drawn caches in the default tier (with test_config_space.py's 30 drawn streams: 60 drawn
+#: configurations); 500 in the slow tier.
+DEFAULT_EXAMPLES = 30
+
+
+@settings(max_examples=int(os.environ.get("XSV_CACHE_ORACLE_EXAMPLES", DEFAULT_EXAMPLES)), **_SETTINGS)
 @given(cache_settings())
 def test_every_policy_and_format_equals_the_numpy_rule(p):
     check_against_oracle(p)

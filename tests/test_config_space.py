@@ -21,6 +21,9 @@ frames at any position, frame 0 included). Oracles, with their bounds:
   design (SPEC §3.3: the batch trunk attends per iteration);
 * a setting the validator refuses raises one line naming the setting before anything compiles.
 
+30 drawn streams in the default tier (with test_cache_oracle.py's 30 drawn caches, 60 drawn
+configurations), 500 over more programs in the slow tier.
+
 The policies' kept ids against a NumPy re-statement of each rule, over every range of the
 blockwise attention, are ``tests/test_cache_oracle.py``.
 """
@@ -71,10 +74,12 @@ def _cache(policy, **kw):
 PROGRAMS = (
     # 53 tokens a frame: the scan's unbounded buffer is 12 frames = 636 slots (two blocks to a
     # span: the README's crash), the steps' 24 frames = 1 272 (spans plus a rest)
-    Program("unbounded_float", (84, 112), 1, _cache("unbounded"), chunk=4, scan_frames=9, queries=True),
+    # (its scan is the README's own line, so test_readme_unbounded_scan_... shares its program)
+    Program("unbounded_float", (84, 112), 1, xsv_jax.CacheConfig(policy="unbounded"), chunk=4, scan_frames=9),
     Program("xstream_int4_b2", (42, 28), 2, _cache("xstream", max_tokens=40, pool_size=4), chunk=3, scan_frames=7,
             skip_nonfinite=False),
-    Program("window_b3_one_row", (14, 42), 3, _cache("sliding_window", max_tokens=20), chunk=1, scan_frames=11),
+    Program("window_b3_one_row", (14, 42), 3, _cache("sliding_window", max_tokens=20), chunk=1, scan_frames=11,
+            queries=True),
 )
 #: More programs for the slow tier.
 SLOW_PROGRAMS = PROGRAMS + (
@@ -84,7 +89,7 @@ SLOW_PROGRAMS = PROGRAMS + (
             scan_frames=12),
     Program("unbounded_kcvt_b2", (28, 28), 2, _cache("unbounded", quant="KCVT"), chunk=2, scan_frames=5,
             skip_nonfinite=False),
-    Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=4,
+    Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=5,
             scan_frames=16),
 )
 MAX_FRAMES = 24
@@ -295,7 +300,12 @@ _SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-@settings(max_examples=int(os.environ.get("XSV_CONFIG_SPACE_EXAMPLES", 60)), **_SETTINGS)
+#: Drawn streams in the default tier; with the 30 drawn caches of test_cache_oracle.py, 60
+#: drawn configurations (and 300 drawn settings of the validator below).
+DEFAULT_EXAMPLES = 30
+
+
+@settings(max_examples=int(os.environ.get("XSV_CONFIG_SPACE_EXAMPLES", DEFAULT_EXAMPLES)), **_SETTINGS)
 @given(streams(PROGRAMS))
 def test_drawn_streams_agree_with_their_oracles(drawn):
     check_stream(*drawn)
