@@ -59,18 +59,33 @@ def pooled_queries(q: np.ndarray, pool_size: int) -> np.ndarray:
     return np.concatenate(rows, 1).mean(0)
 
 
+#: Relative score gap below which float32 arithmetic cannot decide a ranking (a few ulp).
+TIE_GAP = 1e-6
+
+
+class Undecidable(Exception):
+    """The kept set hangs on scores closer than float32 can tell apart: any implementation in
+    float32 may keep either token, so the case says nothing about the rule."""
+
+
 def xstream_keep(q: np.ndarray, k: np.ndarray, cache_size: int, pool_size: int) -> list[int]:
     """XStreamVGGT's kept positions of ``k [heads, T, D]`` for the current queries ``q [heads, N, D]``:
     everything while ``T <= cache_size`` (or no middle exists), else the first and the current
     frame (``N`` tokens each) plus the ``cache_size - 2N`` middle tokens with the largest score
-    ``mean_r(q_score_r . mean_heads(k_j))``."""
+    ``mean_r(q_score_r . mean_heads(k_j))``. Raises :class:`Undecidable` when the last kept and
+    the first dropped score are within :data:`TIE_GAP` of each other (relative to the scores)."""
     t, n = k.shape[1], q.shape[1]
     if t <= cache_size or t - 2 * n <= 0:
         return list(range(t))
     middle_keep = max(0, cache_size - 2 * n)
     k_mean = k.astype(np.float64)[:, n:t - n].mean(0)
     scores = (pooled_queries(q, pool_size) @ k_mean.T).mean(0)
-    top = (np.argsort(-scores, kind="stable")[:middle_keep] + n).tolist()
+    order = np.argsort(-scores, kind="stable")
+    if 0 < middle_keep < scores.size:
+        gap = scores[order[middle_keep - 1]] - scores[order[middle_keep]]
+        if gap <= TIE_GAP * max(np.max(np.abs(scores)), 1e-30):
+            raise Undecidable(f"scores {scores[order[middle_keep - 1]]!r} and {scores[order[middle_keep]]!r}")
+    top = (order[:middle_keep] + n).tolist()
     return sorted(set(range(n)) | set(top) | set(range(t - n, t)))
 
 

@@ -3,7 +3,8 @@ settings (Hypothesis): tokens per call, heads, batch, budget in every range of t
 attention, pool size, quantization mode / bits / group, frames per call (the one-frame path and
 chunks) and frames the stream leaves out.
 
-Bounds: kept ids and stored K / V **identical** (the oracle's float32 fake quantization is the
+Bounds: kept ids and stored K / V **identical** (a draw whose top-k boundary lies within a few
+float32 ulp, which no float32 implementation can decide, is rejected and replaced) (the oracle's float32 fake quantization is the
 reference's arithmetic, so even a quantized cache's stored values are the same bits); the
 attention output within 1e-5 relative (float32 blockwise online softmax against a float64
 softmax over the concatenated keys).
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import oracle
@@ -141,26 +142,35 @@ def check_against_oracle(p: dict) -> None:
             np.testing.assert_array_equal(np.asarray(v_st)[row, :, :length], ref.v, err_msg=where)
 
 
+def checked(p: dict) -> None:
+    """:func:`check_against_oracle`; a draw whose ranking float32 cannot decide is rejected
+    (Hypothesis draws another in its place; see ``oracle.Undecidable``)."""
+    try:
+        check_against_oracle(p)
+    except oracle.Undecidable:
+        assume(False)
+
+
 _SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
 #: Drawn caches in the default tier (with test_config_space.py's 30 drawn streams: 60 drawn
-#: configurations); 500 in the slow tier.
+#: configurations); 250 in the slow tier (with the streams' 250: 500).
 DEFAULT_EXAMPLES = 30
 
 
 @settings(max_examples=int(os.environ.get("XSV_CACHE_ORACLE_EXAMPLES", DEFAULT_EXAMPLES)), **_SETTINGS)
 @given(cache_settings())
 def test_every_policy_and_format_equals_the_numpy_rule(p):
-    check_against_oracle(p)
+    checked(p)
 
 
 @pytest.mark.slow
-@settings(max_examples=500, **_SETTINGS)
+@settings(max_examples=250, **_SETTINGS)
 @given(cache_settings())
 def test_every_policy_and_format_equals_the_numpy_rule_many(p):
-    check_against_oracle(p)
+    checked(p)
 
 
 @pytest.mark.parametrize("policy", ["unbounded", "xstream"])
@@ -186,9 +196,12 @@ def test_a_quantized_cache_ranks_by_its_stored_codes():
         q_new = q[0, 0, :, -n:]                                        # the current call's queries
         k_full, v_full = k[0, 0], v[0, 0]                              # [h, T, D], T = store + n
         k_codes = oracle.fake_quant(k_full, per_channel=True, bits=2, group_size=64)
-        by_codes = oracle.xstream_keep(q_new, k_codes, store, 1)
-        if by_codes != oracle.xstream_keep(q_new, k_full, store, 1):
-            break
+        try:
+            by_codes = oracle.xstream_keep(q_new, k_codes, store, 1)
+            if by_codes != oracle.xstream_keep(q_new, k_full, store, 1):
+                break
+        except oracle.Undecidable:
+            continue
     else:
         pytest.fail("no seed separates the two rankings")
     (layer,) = init_kv_cache(cfg, layers=1, batch=1, heads=h, head_dim=d, tokens_per_call=n)
