@@ -215,3 +215,15 @@ def test_a_quantized_cache_ranks_by_its_stored_codes():
     new = jax.jit(lambda c, q, kw, vw, i: c.compress(q, kw, vw, i))(layer, q_new[None], k_work, v_work,
                                                                    jnp.asarray(ids[:, past:]))
     np.testing.assert_array_equal(np.asarray(new.ids)[0, :int(new.length)], by_codes)
+
+
+@pytest.mark.parametrize("quant", ["KCVT", "KTVC"])
+def test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was(quant):
+    """Regression: a frame an unbounded *quantized* cache leaves out (a padding frame, a NaN
+    frame) was written past the valid length and the whole buffer re-quantized; restoring the
+    old length did not undo it, because the groups' scales had seen the frame's tokens (the
+    stored past dequantized to other values). Found by the slow tier's drawn caches."""
+    p = dict(policy="unbounded", n=29, max_tokens=29, max_calls=2, frames=2, c=3, heads=1, batch=1, head_dim=64,
+             pool=4, quant=quant, bits=4, group=64, stored=[False, True], seed=5)
+    check_against_oracle(p)
+    check_against_oracle(dict(p, c=1, frames=3, max_calls=3, stored=[True, False, True]))

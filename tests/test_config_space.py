@@ -87,8 +87,7 @@ SLOW_PROGRAMS = PROGRAMS + (
             scan_frames=6, queries=True),
     Program("xstream_float_c1", (56, 84), 1, _cache("xstream", max_tokens=300, quant=None, pool_size=16), chunk=1,
             scan_frames=12),
-    Program("unbounded_kcvt_b2", (28, 28), 2, _cache("unbounded", quant="KCVT"), chunk=2, scan_frames=5,
-            skip_nonfinite=False),
+    Program("unbounded_kcvt_b2", (28, 28), 2, _cache("unbounded", quant="KCVT"), chunk=2, scan_frames=5),
     Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=5,
             scan_frames=16),
 )

@@ -414,10 +414,12 @@ class LayerCache:
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
         def select(a, b):
             return jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
-        if self.spec.policy.bounded:
+        if self.spec.policy.bounded or self.spec.quantizer is not None:
+            # (a quantized call re-quantizes the whole buffer: its groups' scales saw the call's
+            # tokens, so the stored past changed too and only the old buffers undo it)
             return select(self, old)
-        # an unbounded call only wrote past the old valid prefix: keeping the old length undoes
-        # it without touching (or copying) the buffers
+        # an unbounded float call only wrote past the old valid prefix: keeping the old length
+        # undoes it without touching (or copying) the buffers
         return self.replace(length=jnp.where(keep, self.length, old.length), ids=select(self.ids, old.ids))
 
 
