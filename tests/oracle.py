@@ -1,7 +1,8 @@
 """Slow, obviously correct NumPy re-statements of the streaming cache's rules.
 
 Each function says what the reference (StreamVGGT's concatenating cache, XStreamVGGT's
-``prune_kv_cache`` and ``fake_quant_preserve_tokens``) does, written as plainly as possible:
+``prune_kv_cache`` and ``fake_quant_preserve_tokens``, InfiniteVGGT's ``eviction`` and
+``_calculate_dynamic_budgets``) does, written as plainly as possible:
 Python lists of frames, ``np.concatenate``, ``np.argsort``. The property tests compare the
 library's fixed-shape, packed, blockwise implementation against them.
 
@@ -84,6 +85,31 @@ def sink_window_keep(t: int, n: int, store: int) -> list[int]:
     return list(range(n)) + list(range(t - (store - n), t))
 
 
+def infinite_keep(k: np.ndarray, n_anchor: int, budget: int) -> tuple[list[list[int]], Optional[float]]:
+    """InfiniteVGGT's kept positions of ``k [heads, T, D]`` (past and current keys), per head, and
+    the mean similarity score (None when nothing is evicted): everything while ``T <= budget``;
+    else the anchor (the first ``n_anchor`` positions) plus, per head, the ``budget - n_anchor``
+    candidates (every later position) whose unit key has the smallest dot product with the mean
+    of the candidates' unit keys."""
+    h, t, _ = k.shape
+    budget = max(budget, n_anchor)
+    if t <= budget:
+        return [list(range(t))] * h, None
+    cand = k[:, n_anchor:].astype(np.float64)
+    unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
+    scores = (unit * unit.mean(1, keepdims=True)).sum(-1)                  # [heads, candidates]
+    kept = [sorted(range(n_anchor)) + sorted((np.argsort(row, kind="stable")[:budget - n_anchor] + n_anchor).tolist())
+            for row in scores]
+    return kept, float(scores.mean())
+
+
+def infinite_budgets(scores: np.ndarray, total: int, temperature: float = 0.5) -> np.ndarray:
+    """Each layer's budget: ``floor(softmax((1 - score) / temperature) * total)`` in float32."""
+    x = (np.float32(1) - np.asarray(scores, np.float32)) / np.float32(temperature)
+    e = np.exp(x - x.max())
+    return np.floor(e / e.sum() * np.float32(total)).astype(np.int64)
+
+
 def attention(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     """softmax(q kᵀ / sqrt(D)) v in float64, ``q [heads, N, D]``, ``k, v [heads, L, D]``."""
     q, k, v = (a.astype(np.float64) for a in (q, k, v))
@@ -107,10 +133,15 @@ class ConcatCache:
     k: Optional[np.ndarray] = None
     v: Optional[np.ndarray] = None
     ids: Optional[np.ndarray] = None
+    #: InfiniteVGGT: this frame's budget (None: ``max_tokens``) and the last mean score.
+    budget: Optional[int] = None
+    score: float = 0.0
 
     def store_size(self, n: int) -> int:
         if self.policy == "sliding_window":
             return self.max_tokens
+        if self.policy == "infinite":
+            return max(self.max_tokens, n)
         return max(self.max_tokens, 2 * n)
 
     def keep(self, q: np.ndarray, k: np.ndarray) -> list[int]:
@@ -134,6 +165,8 @@ class ConcatCache:
             self.k = np.zeros((k.shape[0], 0, k.shape[2]), np.float32)
             self.v = np.zeros_like(self.k)
             self.ids = np.zeros((0,), np.int64)
+        if self.policy == "infinite":
+            return self._call_infinite(q, k, v, ids, store)
         full_k = np.concatenate([self.k, k], 1)
         full_v = np.concatenate([self.v, v], 1)
         full_ids = np.concatenate([self.ids, ids])
@@ -145,6 +178,31 @@ class ConcatCache:
                 full_v = fake_quant(full_v, per_channel=v_pc, bits=self.bits, group_size=self.group_size)
             kept = self.keep(q, full_k)            # scores read the stored (quantized) keys
             self.k, self.v, self.ids = full_k[:, kept], full_v[:, kept], full_ids[kept]
+        return out
+
+    def _call_infinite(self, q, k, v, ids, store):
+        """InfiniteVGGT: evict first (per head), attend over what is kept, then (when ``store``)
+        fake-quantize the kept K / V (a quantized cache) and keep them. ``ids`` are per head."""
+        if self.ids.ndim == 1:
+            self.ids = np.zeros((k.shape[0], 0), np.int64)
+        full_k = np.concatenate([self.k, k], 1)
+        full_v = np.concatenate([self.v, v], 1)
+        full_ids = np.concatenate([self.ids, np.broadcast_to(ids, (k.shape[0], ids.size))], 1)
+        budget = self.max_tokens if self.budget is None else self.budget
+        kept, score = infinite_keep(full_k, q.shape[1], budget)
+        heads = range(k.shape[0])
+        kk = np.stack([full_k[h, kept[h]] for h in heads])
+        vv = np.stack([full_v[h, kept[h]] for h in heads])
+        out = attention(q, kk, vv)
+        if store:
+            if self.quant is not None:
+                k_pc, v_pc = self.quant
+                kk = fake_quant(kk, per_channel=k_pc, bits=self.bits, group_size=self.group_size)
+                vv = fake_quant(vv, per_channel=v_pc, bits=self.bits, group_size=self.group_size)
+            self.k, self.v = kk, vv
+            self.ids = np.stack([full_ids[h, kept[h]] for h in heads])
+            if score is not None:
+                self.score = score
         return out
 
 

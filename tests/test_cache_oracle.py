@@ -53,7 +53,7 @@ def cache_settings(draw):
     else:
         max_calls = 1
         max_tokens = target
-        store = max_tokens if policy == "sliding_window" else max(max_tokens, 2 * n)
+        store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n)}.get(policy, max(max_tokens, 2 * n))
         fill = math.ceil((store + 1) / n)                  # frames until the first selection
         frames = draw(st.integers(1, min(fill + 6, MAX_CALLS)))
     mode = draw(st.sampled_from(MODES))
@@ -132,8 +132,8 @@ def check_against_oracle(p: dict) -> None:
         where = f"{p} after frame {stop - 1}"
         for row in range(b):
             ref = refs[row]
-            assert length == ref.ids.size, where
-            np.testing.assert_array_equal(np.asarray(layer.ids)[row, :length], ref.ids, err_msg=where)
+            assert length == ref.ids.shape[-1], where
+            np.testing.assert_array_equal(np.asarray(layer.ids)[row, ..., :length], ref.ids, err_msg=where)
             k_st, v_st = layer.k, layer.v
             if not isinstance(k_st, jax.Array):
                 k_st, v_st = quant.dequantize(k_st), quant.dequantize(v_st)

@@ -7,10 +7,14 @@ owns one :class:`LayerCache`; a family of layers is a tuple of them (``StreamSta
 ``StreamState.camera_kv``), so each layer's buffers are separate arrays that a step updates in
 place::
 
-    k, v    # [B, heads, store, head_dim] float, or the packed form of xsv_jax.quant
-    ids     # [B, store] int32 token identity (frame * tokens_per_frame + token), or None
-    length  # int32 []: slots [0, length) are valid (the same in every layer of a family)
-    spec    # static: the policy, the quantizer, the capacities (part of the tree's structure)
+    k, v          # [B, heads, store, head_dim] float, or the packed form of xsv_jax.quant
+    ids           # [B, store] int32 token identity (frame * tokens_per_frame + token), or None;
+                  # [B, heads, store] under a policy that keeps tokens per head (infinite)
+    length        # int32 []: slots [0, length) are valid (the same in every layer of a
+                  # family, except under policy="infinite": each layer its own budget)
+    spec          # static: the policy, the quantizer, the capacities (part of the tree's structure)
+    policy_state  # the policy's own carried pytree (None for most; infinite: RollingState,
+                  # the layer's last mean score and this frame's budget)
 
 Slots are a *valid prefix*: stored tokens sit at ``[0, length)`` in stream order, the rest is
 garbage that attention never reads. Keys are stored after q/k-norm and RoPE (the positions of
@@ -36,6 +40,16 @@ the gather reads each kept slot from its part. The kept slots and stored values 
 bits as through the work buffer (``tests/test_attention.py``); the attention output differs
 only in summation order.
 
+A policy that evicts *before* attention (``evicts_before_attention``: ``infinite``,
+InfiniteVGGT) reorders the step: the work buffer of step 1, then the policy's per-head kept
+slots (``[B, heads, store]``, the first ``new_length`` of each head valid, ascending) from the
+work buffer's keys and the layer's ``policy_state``, gathered per head; the current queries
+attend over the kept slots only; the kept K/V are stored as they are, or quantized over
+``[0, new_length)`` (:meth:`LayerCache._evict_and_attend`). Its layers share one budget: once a
+frame, before the frame's first layer, :func:`begin_frame` lets the policy re-plan every
+layer's ``policy_state`` (the budgets) from what the previous frame left in them, so such a
+stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
+
 A chunk of frames (:class:`FrameChunk`, used by ``stream_scan`` and ``stream_chunk``) goes
 through the same step once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see
 all its frames at once, the cache sees them one by one; a frame the stream does not keep
@@ -51,6 +65,9 @@ policy             store                      work
 ``xstream``        ``max(max_tokens, 2N)``    ``store + N``
 ``sliding_window`` ``max_tokens``             ``store + N``
 ``sink_window``    ``max(max_tokens, 2N)``    ``store + N``
+``infinite``       the largest budget a layer ``store + N``
+                   can get (a share of
+                   ``max_tokens * layers``)
 =================  =========================  ======================
 
 Gradients through the cache
@@ -94,7 +111,7 @@ from flax import struct
 
 from xsv_jax import prune, quant
 from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import Capacity, CachePolicy, SelectionStep, get_policy, policy_names
+from xsv_jax.policies import Capacity, CachePolicy, EvictionStep, SelectionStep, get_policy, policy_names
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
 Array = jax.Array
@@ -112,9 +129,13 @@ class CacheConfig:
     Attributes:
       policy: a registered policy name (:mod:`xsv_jax.policies`): ``"xstream"`` (XStreamVGGT
         top-k pruning, the default), ``"sliding_window"`` (keep the last ``max_tokens``
-        positions), ``"sink_window"`` (the first frame plus the most recent tokens) or
-        ``"unbounded"`` (StreamVGGT: keep everything; capacity ``max_frames`` frames).
-      max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``).
+        positions), ``"sink_window"`` (the first frame plus the most recent tokens),
+        ``"infinite"`` (InfiniteVGGT: the first frame plus the most diverse keys, per head, in
+        per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
+        ``max_frames`` frames).
+      max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``); under
+        ``"infinite"`` the global layers share ``max_tokens * layers`` (the reference's
+        ``total_budget``) and each camera trunk layer has ``max_tokens``.
       pool_size: query pooling group for the pruning scores (``KV_POOL_SIZE``).
       quant: ``"KCVT"`` | ``"KTVT"`` | ``"KTVC"`` | ``"KCVC"`` | ``None``; ``"auto"`` (default)
         means the policy's default: ``"KCVT"`` for ``policy="xstream"`` (the paper's setting),
@@ -129,6 +150,10 @@ class CacheConfig:
         as float with a straight-through gradient instead of packed codes (values bit-equal
         to the packed storage; memory of an unquantized cache). No effect without ``quant``.
         See "Gradients through the cache" in the module docstring.
+      budget_cap: ``policy="infinite"`` only: each layer's buffer holds at most ``budget_cap *
+        max_tokens`` tokens (>= 1), and a larger budget is cut to it (the rest of the total is
+        left unused). None (default): the largest budget the rule can give (``5.85 *
+        max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
     """
 
     policy: str = "xstream"
@@ -140,6 +165,7 @@ class CacheConfig:
     scale_dtype: str = "float32"
     record_ids: bool = False
     straight_through: bool = False
+    budget_cap: Optional[float] = None
 
     def __post_init__(self):
         policy_cls = get_policy(self.policy)
@@ -153,6 +179,11 @@ class CacheConfig:
             raise ValueError(f"group_size must be positive, got {self.group_size}")
         if self.max_tokens <= 0 or self.pool_size <= 0:
             raise ValueError("max_tokens and pool_size must be positive")
+        if self.budget_cap is not None and not policy_cls.shares_budget:
+            raise ValueError(f"budget_cap applies to policy='infinite' only, not {self.policy!r}")
+        if self.budget_cap is not None and not (isinstance(self.budget_cap, (int, float))
+                                                and not isinstance(self.budget_cap, bool) and self.budget_cap >= 1):
+            raise ValueError(f"budget_cap must be None or a number >= 1 (times max_tokens), got {self.budget_cap!r}")
         if self.scale_dtype not in SCALE_DTYPES:
             raise ValueError(f"scale_dtype must be float32, float16 or bfloat16, got {self.scale_dtype!r}")
 
@@ -285,6 +316,7 @@ class LayerCache:
     ids: Optional[Array]
     length: Array
     spec: CacheSpec = struct.field(pytree_node=False)
+    policy_state: Any = None
 
     @property
     def store(self) -> int:
@@ -357,9 +389,12 @@ class LayerCache:
         ids, cap = self.ids, self.spec.cap
         if ids is None:
             return None
+        axis = ids.ndim - 1                       # [B, store], or [B, heads, store] (per-head ids)
         if cap.work > cap.store:
-            ids = jnp.pad(ids, ((0, 0), (0, cap.work - cap.store)), constant_values=-1)
-        return _write(ids, new_ids, self.length, axis=1)
+            ids = jnp.pad(ids, [(0, 0)] * axis + [(0, cap.work - cap.store)], constant_values=-1)
+        if axis == 2:
+            new_ids = jnp.broadcast_to(new_ids[:, None], (*ids.shape[:2], new_ids.shape[-1]))
+        return _write(ids, new_ids, self.length, axis=axis)
 
     @property
     def attends_in_parts(self) -> bool:
@@ -380,6 +415,8 @@ class LayerCache:
         Returns:
           ``(out [B, heads, N, D], the layer's cache after this step)``.
         """
+        if self.spec.policy.evicts_before_attention:
+            return self._evict_and_attend(q, k_new, v_new, new_ids)
         if self.attends_in_parts:
             out = prefix_attention(q, self.k, self.v, self.length, current=(k_new, v_new))
             return out, self._compress_parts(q, k_new, v_new, new_ids)
@@ -409,6 +446,41 @@ class LayerCache:
         ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
+
+    def _evict_and_attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
+                          ) -> tuple[Array, "LayerCache"]:
+        """:meth:`attend` for a policy that evicts before attention (see the module docstring):
+        the work buffer, the policy's per-head kept slots, attention over them, then the kept
+        K/V stored (quantized over their new valid length when the cache quantizes)."""
+        spec = self.spec
+        cap = spec.cap
+        k_work, v_work, total = self.extend(k_new, v_new)
+        step = EvictionStep(k=k_work, total=total, n=q.shape[2], store=cap.store, state=self.policy_state)
+        idx, new_length, policy_state = spec.policy.evict(step)
+        idx = jax.lax.stop_gradient(idx)
+        k_kept, v_kept = prune.gather_per_head(k_work, idx), prune.gather_per_head(v_work, idx)
+        out = prefix_attention(q, k_kept, v_kept, new_length)
+        ids = self._work_ids(new_ids)
+        ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=2)
+        k_s, v_s = self._store_kept(k_kept, new_length, "k"), self._store_kept(v_kept, new_length, "v")
+        return out, LayerCache(k_s, v_s, ids, new_length, spec, policy_state)
+
+    def _store_kept(self, kept: Array, length: Array, which: str) -> Stored:
+        """``kept [B, heads, store, D]`` (valid ``[0, length)``) in the stored form: as it is, or
+        quantized over a work-sized buffer and cut to ``store`` slots (the layout of every
+        quantized cache, so the state keeps its structure)."""
+        spec = self.spec
+        qz = spec.quantizer
+        if qz is None:
+            return kept
+        cap = spec.cap
+        per_channel = qz.k_per_channel if which == "k" else qz.v_per_channel
+        work = jnp.pad(kept, ((0, 0), (0, 0), (0, cap.work - cap.store), (0, 0)))
+        stored = qz.quantize(work, length, per_channel=per_channel)
+        if spec.straight_through:
+            stored = _straight_through(work, stored, length)
+        first = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (kept.shape[0], cap.store))
+        return _gather(stored, first)
 
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
@@ -494,16 +566,34 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
 
 
 def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
-                  tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32) -> KVCache:
-    """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``."""
-    spec = CacheSpec(cache.selector, cache.quantizer(head_dim), cache.straight_through,
-                     cache.capacity(tokens_per_call, max_calls), tokens_per_call)
+                  tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32,
+                  shared_budget: bool = False) -> KVCache:
+    """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
+
+    ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
+    :func:`begin_frame`); otherwise each layer is a family of one.
+    """
+    policy = cache.selector.for_family(layers if shared_budget else 1)
+    spec = CacheSpec(policy, cache.quantizer(head_dim), cache.straight_through,
+                     policy.capacity(tokens_per_call, cache.max_tokens, max_calls), tokens_per_call)
+    ids_shape = (batch, heads, spec.cap.store) if policy.evicts_before_attention else (batch, spec.cap.store)
     out = []
-    for _ in range(layers):
+    for i in range(layers):
         k, v = _empty_stored(spec, batch, heads, head_dim, dtype)
-        ids = jnp.full((batch, spec.cap.store), -1, jnp.int32) if cache.record_ids else None
-        out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec))
+        ids = jnp.full(ids_shape, -1, jnp.int32) if cache.record_ids else None
+        state = policy.init_state(i if shared_budget else 0)
+        out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec, state))
     return tuple(out)
+
+
+def begin_frame(kv: KVCache) -> KVCache:
+    """A family's caches before a frame: its policy re-plans the layers' states from what they
+    carried out of the previous frame (InfiniteVGGT's budgets); unchanged for the others."""
+    policy = kv[0].spec.policy
+    if not (policy.shares_budget and policy.layers > 1):
+        return kv
+    states = policy.begin_frame(tuple(layer.policy_state for layer in kv))
+    return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
 
 
 def cache_length(kv: KVCache) -> Array:
@@ -532,4 +622,4 @@ def kv_elements(kv: KVCache) -> int:
 
 
 __all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
-           "cache_length", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]
+           "begin_frame", "cache_length", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]

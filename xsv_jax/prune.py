@@ -204,3 +204,16 @@ def gather_tokens(x: jax.Array, idx: jax.Array) -> jax.Array:
       ``[B, heads, keep, ...]``.
     """
     return jax.vmap(lambda xb, ib: jnp.take(xb, ib, axis=1))(x, idx)
+
+
+def gather_per_head(x: jax.Array, idx: jax.Array) -> jax.Array:
+    """Gather along the token axis with each head's own indices.
+
+    Args:
+      x: ``[B, heads, Cap, D]``.
+      idx: ``[B, heads, keep]`` int indices into ``Cap``.
+
+    Returns:
+      ``[B, heads, keep, D]``.
+    """
+    return jnp.take_along_axis(x, idx[..., None].astype(jnp.int32), axis=2)

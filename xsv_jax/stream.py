@@ -80,7 +80,8 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     calls = max_frames or 1
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
-                                      head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls)
+                                      head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls,
+                                      shared_budget=True)
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
@@ -180,7 +181,13 @@ def _through_caches(params, state: StreamState, frames: Array, patches: Array, c
     ids = None
     if state.global_kv[0].ids is not None:
         ids = jnp.broadcast_to((index[:, None] * n + jnp.arange(n, dtype=jnp.int32)).reshape(1, c * n), (b, c * n))
-    global_kv = state.global_kv if keep is None else tuple(FrameChunk(x, keep) for x in state.global_kv)
+    global_kv = state.global_kv
+    if global_kv[0].spec.policy.shares_budget:
+        if c > 1:
+            raise ValueError(f"policy {global_kv[0].spec.policy.name!r} plans every layer's budget frame by "
+                             f"frame: it streams one frame at a time (got a chunk of {c} frames)")
+        global_kv = kvcache.begin_frame(global_kv)
+    global_kv = global_kv if keep is None else tuple(FrameChunk(x, keep) for x in global_kv)
     layers = layers_needed(config, track=state.queries is not None)
     inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=layers,
                                   global_kv=global_kv, cache_ids=ids)
@@ -558,7 +565,7 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state")
     if frame.shape[0] != state.batch:
         raise ValueError(f"the stream was started with batch {state.batch}, got a frame batch of {frame.shape[0]}")
-    if cache is not None and cache.selector != state.global_kv[0].spec.policy:
+    if cache is not None and cache.selector.for_family(len(state.global_kv)) != state.global_kv[0].spec.policy:
         raise ValueError(f"cache {cache} is not the one this stream was started with "
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
@@ -580,10 +587,13 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     global block takes the frames through its cache one by one (:class:`xsv_jax.cache.FrameChunk`),
     then the camera head and tracking step frame by frame. The last chunk is padded by
     repeating the last frame; padding frames leave the state as it was and are dropped from the
-    outputs.
+    outputs. A policy whose layers share one budget (``policy="infinite"``) scans frame by frame
+    (``chunk`` 1): each frame's budgets read every layer of the frame before.
     """
     b, s, h, w, _ = video.shape
     c = min(_check_chunk(chunk), s)
+    if cache.selector.shares_budget:        # each frame's budgets need every layer's last frame
+        c = 1
     chunks = -(-s // c)
     pad = chunks * c - s
     # an unbounded cache holds the padding frames too (written, then dropped): no overflow
@@ -696,7 +706,8 @@ def cache_bytes_in_use(state: StreamState) -> dict[str, int]:
             out[name] = 0
             continue
         slots = kv[0].store
-        used = min(int(kvcache.cache_length(kv)), slots)
+        # the layers' mean valid length (each layer has its own under policy="infinite")
+        used = sum(min(int(layer.length), slots) for layer in kv) / len(kv)
         out[name] = int(round(kvcache.tree_nbytes(kv) * used / slots))
     out["total"] = out["global"] + out["camera"]
     return out
