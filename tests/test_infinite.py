@@ -170,14 +170,18 @@ def test_shared_budgets_equal_the_numpy_rule(mode, bits):
 
 
 def test_a_budget_above_the_cap_is_cut_to_it(reference):
-    """With ``budget_cap=1.0`` the layers given 65 tokens keep 64: lengths leave the reference's."""
+    """With ``budget_cap=1.0`` no layer keeps more than 64 tokens: up to the first frame whose
+    budgets the cap cuts the stream is the reference's, from there on it is not (the cut layers
+    keep other tokens, so the next scores and budgets move)."""
     meta, golden, params, config = reference
     cache = xsv_jax.CacheConfig(policy="infinite", max_tokens=meta["max_tokens"], quant=None, record_ids=True,
                                 budget_cap=1.0)
     lengths = np.asarray([[int(layer.length) for layer in kv] for _, _, kv, _ in _stream(meta, golden, params,
                                                                                           config, cache)])
     assert lengths.max() == 64 and golden["lengths"].max() == 65
-    np.testing.assert_array_equal(lengths, np.minimum(golden["lengths"], 64))
+    first = int(np.argmax((golden["lengths"] > 64).any(axis=1)))          # the first cut frame
+    np.testing.assert_array_equal(lengths[:first + 1], np.minimum(golden["lengths"][:first + 1], 64))
+    assert (lengths[first + 1:] != np.minimum(golden["lengths"][first + 1:], 64)).any()
     with pytest.raises(ValueError, match="budget_cap applies to policy='infinite' only"):
         xsv_jax.CacheConfig(budget_cap=2.0)
     with pytest.raises(ValueError, match="budget_cap must be None or a number >= 1"):

@@ -12,10 +12,11 @@ the layer's output tokens.
 
 Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
 
-    git --git-dir=<InfiniteVGGT clone>/.git archive 7f9a5a26c2e2f9603151d1dcc61fd402ef3f6a27 src/streamvggt \\
-        | tar -x -C /tmp/infinitevggt
-    python -m venv /tmp/refenv && /tmp/refenv/bin/pip install torch==2.13.0 numpy einops safetensors
-    /tmp/refenv/bin/python tools/make_family_fixtures.py --reference /tmp/infinitevggt \\
+    git clone https://github.com/AutoLab-SAI-SJTU/InfiniteVGGT ref/InfiniteVGGT
+    mkdir -p ref/infinitevggt-src && git -C ref/InfiniteVGGT archive \\
+        7f9a5a26c2e2f9603151d1dcc61fd402ef3f6a27 src/streamvggt | tar -x -C ref/infinitevggt-src
+    python -m venv ref/env && ref/env/bin/pip install torch==2.13.0 numpy einops safetensors
+    ref/env/bin/python tools/make_family_fixtures.py --reference ref/infinitevggt-src \\
         --commit 7f9a5a26c2e2f9603151d1dcc61fd402ef3f6a27 --out tests/data/infinitevggt
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
