@@ -121,13 +121,17 @@ def test_parity_fails_without_the_reallocation(reference, monkeypatch):
 MODES = (None, "KCVT", "KTVT", "KTVC", "KCVC")
 
 
-@pytest.mark.parametrize("mode,bits", [(None, 4), ("KCVT", 4), ("KTVT", 2), ("KCVC", 4)])
-def test_shared_budgets_equal_the_numpy_rule(mode, bits):
+@pytest.mark.parametrize("mode,bits,straight", [(None, 4, False), ("KCVT", 4, False),
+                                                pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
+                                                pytest.param("KTVT", 2, False, marks=pytest.mark.slow),
+                                                pytest.param("KCVC", 4, False, marks=pytest.mark.slow)])
+def test_shared_budgets_equal_the_numpy_rule(mode, bits, straight):
     """Three layers sharing one budget on random K/V, every storage format: the budgets, the
     per-head kept ids and stored K / V equal the oracle's (each layer an ``oracle.ConcatCache``,
     the budgets from ``oracle.infinite_budgets`` of their last scores); outputs within 1e-5."""
     layers, b, h, n, d, frames, max_tokens = 3, 1, 2, 9, 64, 24, 30
-    cfg = xsv_jax.CacheConfig(policy="infinite", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True)
+    cfg = xsv_jax.CacheConfig(policy="infinite", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
+                              straight_through=straight)
     kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
                                shared_budget=True)
     qz = cfg.quantizer(d)
@@ -253,3 +257,18 @@ def test_stream_step_compiles_once(monkeypatch):
         state, _ = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         budgets.add(tuple(int(layer.policy_state.budget) for layer in state.global_kv))
     assert traces["n"] == 1 and len(budgets) > 1          # budgets moved, one program
+
+
+def test_the_command_line_offers_it_and_streams_it_one_frame_a_step():
+    import argparse
+    import types
+
+    from xsv_jax.cli import stream as cli
+    action = next(a for a in cli.build_parser()._actions if a.dest == "cache_policy")
+    assert "infinite" in action.choices
+    recorded = types.SimpleNamespace(kind="file")
+    one = cli.resolve_frames_per_step(argparse.Namespace(frames_per_step=None, cache_policy="infinite"), recorded)
+    several = cli.resolve_frames_per_step(argparse.Namespace(frames_per_step=None, cache_policy="xstream"), recorded)
+    assert one == 1 and several == cli.FRAMES_PER_STEP > 1
+    with pytest.raises(cli.UsageError, match="one frame a step"):
+        cli.resolve_frames_per_step(argparse.Namespace(frames_per_step=2, cache_policy="infinite"), recorded)

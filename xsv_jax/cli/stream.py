@@ -524,10 +524,17 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
 
 def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
     """``--frames-per-step``, else :data:`FRAMES_PER_STEP` for a recorded source and 1 for a camera
-    (a live frame is not held back to wait for the next ones)."""
+    (a live frame is not held back to wait for the next ones) or a policy whose layers share
+    one budget (``infinite``: each frame's budgets need the whole previous frame)."""
+    from xsv_jax.policies import get_policy
+
+    one_at_a_time = get_policy(args.cache_policy).shares_budget
     if args.frames_per_step is not None:
+        if one_at_a_time and args.frames_per_step > 1:
+            raise UsageError(f"--cache-policy {args.cache_policy} takes one frame a step (its budgets are planned "
+                             f"frame by frame); drop --frames-per-step {args.frames_per_step}")
         return args.frames_per_step
-    return 1 if source.kind == "camera" else FRAMES_PER_STEP
+    return 1 if source.kind == "camera" or one_at_a_time else FRAMES_PER_STEP
 
 
 def check_settings(args: argparse.Namespace) -> tuple:
