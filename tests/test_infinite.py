@@ -272,3 +272,17 @@ def test_the_command_line_offers_it_and_streams_it_one_frame_a_step():
     assert one == 1 and several == cli.FRAMES_PER_STEP > 1
     with pytest.raises(cli.UsageError, match="one frame a step"):
         cli.resolve_frames_per_step(argparse.Namespace(frames_per_step=2, cache_policy="infinite"), recorded)
+
+
+def test_xsv_stream_runs_it(tmp_path):
+    """``xsv-stream --cache-policy infinite`` streams the built-in scene to the end, one frame a
+    step, with its caches bounded (the summary's last cache length: layer 0's)."""
+    from xsv_jax.cli import stream as cli
+    out = tmp_path / "run"
+    assert cli.main(["--out", str(out), "--frames", "6", "--size", "56", "--no-progress",
+                     "--cache-policy", "infinite", "--max-tokens", "40"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cache"]["policy"] == "infinite" and summary["frames"] == 6
+    n = summary["tokens_per_frame"]
+    assert n <= summary["cache_len_last"] < 6 * n          # the anchor kept, the stream evicted
+    assert summary["cache_bytes_in_use"]["global"] < summary["cache_bytes_allocated"]["global"]
