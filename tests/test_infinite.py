@@ -6,8 +6,8 @@ budget code, ``tools/make_family_fixtures.py``, commit in ``meta.json``) did on 
 at each frame, whether it evicted, the mean score the next frame's budgets read, the per-head
 kept token ids and the layers' output tokens. The library, from the same weights and patches,
 gives every layer the **same budgets**, keeps the **same ids** per head at every frame, and its
-outputs are within 1e-5 relative (float32 both) -- over 180 evictions and 17 changes of the
-budget vector.
+outputs are within 1e-5 relative (float32 both) -- over 180 evictions, with the budget vector
+changing at 40 of the 47 frames after the first (17 distinct vectors).
 
 Rule: the multi-layer NumPy oracle (``tests/oracle.py``) on random K/V, every storage format;
 the single-layer rule is in the property test of ``tests/test_cache_oracle.py``.
