@@ -597,7 +597,8 @@ def begin_frame(kv: KVCache) -> KVCache:
 
 
 def cache_length(kv: KVCache) -> Array:
-    """Valid slots of a family (every layer holds the same number)."""
+    """Valid slots of a family (every layer holds the same number; under ``policy="infinite"``,
+    whose layers have their own budgets, the first layer's)."""
     return kv[0].length
 
 

@@ -361,7 +361,8 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
     Returns:
       ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
       [B, H, W]``, ``world_points [B, H, W, 3]``, ``world_points_conf [B, H, W]``,
-      ``cache_len []`` (valid global-cache tokens after this frame), ``frame_valid []`` bool and,
+      ``cache_len []`` (valid global-cache tokens after this frame; the first global layer's
+      under ``policy="infinite"``), ``frame_valid []`` bool and,
       when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
       frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
     """
