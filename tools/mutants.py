@@ -154,7 +154,9 @@ def run(mutant: Mutant, timeout: float) -> dict:
             apply(mutant, scratch)
         except LookupError as err:
             return {"name": mutant.name, "caught": False, "failed": [], "error": str(err)}
-        env = dict(os.environ, PYTHONPATH=str(scratch), JAX_PLATFORMS="cpu", HYPOTHESIS_PROFILE="mutants")
+        env = {k: v for k, v in os.environ.items()           # not an xdist worker's test, when run by one
+               if not k.startswith("PYTEST_XDIST") and k != "PYTEST_CURRENT_TEST"}
+        env.update(PYTHONPATH=str(scratch), JAX_PLATFORMS="cpu", HYPOTHESIS_PROFILE="mutants")
         env.setdefault("XSV_FIXTURES", str(ROOT.parent / "shared" / "fixtures"))
         cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
                "-o", "addopts=", *mutant.tests]
