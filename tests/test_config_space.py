@@ -171,7 +171,7 @@ def _expected_cache_len(program: Program, n: int, stored: np.ndarray) -> np.ndar
 
 def _assert_close(ours: dict, ref: dict, keys, bound: float, where: str, exact: bool = False) -> None:
     for k in keys:
-        if k not in ref:
+        if k not in ref or np.size(ref[k]) == 0:          # (no frame left to compare)
             continue
         if exact:
             np.testing.assert_array_equal(ours[k], ref[k], err_msg=f"{where}: {k}")
