@@ -89,7 +89,7 @@ MUTANTS = (
            ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
     Mutant("overflow_not_poisoned", "xsv_jax/stream.py", "overflow = before + n > state.global_kv[0].store",
            "overflow = before + n > state.global_kv[0].store + n",
-           ("tests/test_stream.py::test_unbounded_overflow_poisons_instead_of_overwriting",)),
+           ("tests/test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",)),
     Mutant("nan_stored_one_frame_path", "xsv_jax/stream.py", "keep = valid if skip_nonfinite else present",
            "keep = present",
            ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",)),
