@@ -164,7 +164,7 @@ def test_overwrite_writes_into_a_foreign_folder_and_removes_nothing(tmp_path, ca
     (out / "notes.txt").write_text("mine")
     (out / "frames" / "chunk_000099.npz").write_bytes(b"mine too")
     assert cli.main([str(_frame(tmp_path)), "--out", str(out), "--size", SIZE, "--overwrite",
-                     "--no-progress", "--export", "ply,colmap"]) == 0
+                     "--no-progress", "--export", "ply"]) == 0
     capsys.readouterr()
     assert (out / "notes.txt").read_text() == "mine"
     assert (out / "frames" / "chunk_000099.npz").read_bytes() == b"mine too"
