@@ -187,13 +187,19 @@ class ConcatCache:
         full_ids = np.concatenate([self.ids, ids])
         out = attention(q, full_k, full_v)
         if store:
-            if self.quant is not None:
-                k_pc, v_pc = self.quant
-                full_k = fake_quant(full_k, per_channel=k_pc, bits=self.bits, group_size=self.group_size)
-                full_v = fake_quant(full_v, per_channel=v_pc, bits=self.bits, group_size=self.group_size)
+            full_k, full_v = self.stored_form(full_k, full_v)
             kept = self.keep(q, full_k)            # scores read the stored (quantized) keys
             self.k, self.v, self.ids = full_k[:, kept], full_v[:, kept], full_ids[kept]
         return out
+
+    def stored_form(self, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``k, v [heads, L, D]`` as the cache stores them: fake-quantized (a quantized cache) or as
+        they are."""
+        if self.quant is None:
+            return k, v
+        k_pc, v_pc = self.quant
+        return (fake_quant(k, per_channel=k_pc, bits=self.bits, group_size=self.group_size),
+                fake_quant(v, per_channel=v_pc, bits=self.bits, group_size=self.group_size))
 
     def _call_infinite(self, q, k, v, ids, store):
         """InfiniteVGGT: evict first (per head), attend over what is kept, then (when ``store``)
@@ -210,11 +216,7 @@ class ConcatCache:
         vv = np.stack([full_v[h, kept[h]] for h in heads])
         out = attention(q, kk, vv)
         if store:
-            if self.quant is not None:
-                k_pc, v_pc = self.quant
-                kk = fake_quant(kk, per_channel=k_pc, bits=self.bits, group_size=self.group_size)
-                vv = fake_quant(vv, per_channel=v_pc, bits=self.bits, group_size=self.group_size)
-            self.k, self.v = kk, vv
+            self.k, self.v = self.stored_form(kk, vv)
             self.ids = np.stack([full_ids[h, kept[h]] for h in heads])
             if score is not None:
                 self.score = score

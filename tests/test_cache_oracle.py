@@ -12,7 +12,6 @@ softmax over the concatenated keys).
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 
@@ -67,7 +66,7 @@ def cache_settings(draw):
                 seed=draw(st.integers(0, 2**31 - 1)))
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def _one_frame(layer, q, k, v, ids, keep):
     out, new = layer.attend(q, k, v, ids)
     return out, new.keep_if(keep, layer)
