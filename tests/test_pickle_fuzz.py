@@ -79,7 +79,11 @@ _ATHERIS = textwrap.dedent('''
     import sys
     import atheris
 
-    with atheris.instrument_imports():
+    # The libraries are imported first, uninstrumented: instrumenting jax and flax takes
+    # gigabytes of memory (over the run's limit) and covers nothing of the reader.
+    import flax, jax, ml_dtypes, numpy  # noqa: F401
+
+    with atheris.instrument_imports(include=["xsv_jax"]):
         from xsv_jax.loading import pth, unpickler
         from xsv_jax.testing import pickle_grammar as grammar
 
