@@ -20,6 +20,7 @@ import threading
 
 def build_parser() -> argparse.ArgumentParser:
     from xsv_jax.cli import ArgumentParser, add_verbosity_args
+    from xsv_jax.heads import registry
 
     p = ArgumentParser(prog="xsv-convert", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="a .pth (torch.save state_dict) or .safetensors checkpoint")
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "module, as the fixtures' config.json) or the project's own schema; "
                                     "default: the released StreamVGGT")
     p.add_argument("--skip", action="append", default=[], metavar="HEAD",
-                   help="leave out a head (camera_head, depth_head, point_head, track_head); repeatable")
+                   help=f"leave out a head ({', '.join(registry.skippable())}); repeatable")
     p.add_argument("--no-strict", action="store_true",
                    help="load what matches and report the rest instead of failing")
     add_verbosity_args(p)   # -q (--quiet): no progress bar, no report on stdout; -v: the full report of an error

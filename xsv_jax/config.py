@@ -13,6 +13,9 @@ import dataclasses
 import json
 from typing import Any, Optional, Sequence
 
+from xsv_jax.heads import activations
+from xsv_jax.heads.registry import HEADS
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -38,18 +41,28 @@ _MAX_CONFIG_BYTES = 1 << 20
 _DPT_REFERENCE = ("conf_activation", "feature_only", "out_channels", "intermediate_layer_idx",
                   "pos_embed", "down_ratio", "patch_size", "features", "dim_in", "output_dim",
                   "activation")
+_CAMERA_REFERENCE = ("fl_act", "init_values", "pose_encoding_type", "quat_act", "trans_act")
+_TRACK_REFERENCE = ("corr_levels", "corr_radius", "predict_conf", "hidden_size", "iters")
+_TRACKER_REFERENCE = ("cls", "stride", "corr_levels", "corr_radius", "latent_dim", "hidden_size", "use_spaceatt",
+                      "depth", "max_scale", "predict_conf", "updateformer")
+
+
+def _head_reference_extra(name: str, kind: str) -> dict:
+    """The reference sections of one head (see :mod:`xsv_jax.heads.registry`) and their unused keys."""
+    if kind == "camera":
+        return {name: _CAMERA_REFERENCE}
+    if kind == "dense":
+        return {name: _DPT_REFERENCE}
+    return {f"{name}_feature_extractor": _DPT_REFERENCE, name: _TRACK_REFERENCE,
+            f"{name}_tracker_effective": _TRACKER_REFERENCE}
+
+
 _REFERENCE_EXTRA = {
     "aggregator": ("aa_block_size", "aa_order", "patch_embed", "qk_norm", "init_values",
                    "proj_bias", "ffn_bias", "qkv_bias"),
     "patch_embed_dino": ("block_chunks", "drop_path_rate", "drop_path_uniform", "ffn_layer",
                          "in_chans", "init_values", "qk_norm"),
-    "camera_head": ("fl_act", "init_values", "pose_encoding_type", "quat_act", "trans_act"),
-    "depth_head": _DPT_REFERENCE, "point_head": _DPT_REFERENCE,
-    "track_head_feature_extractor": _DPT_REFERENCE,
-    "track_head": ("corr_levels", "corr_radius", "predict_conf", "hidden_size", "iters"),
-    "track_head_tracker_effective": ("cls", "stride", "corr_levels", "corr_radius", "latent_dim",
-                                     "hidden_size", "use_spaceatt", "depth", "max_scale",
-                                     "predict_conf", "updateformer"),
+    **{k: v for h in HEADS for k, v in _head_reference_extra(h.name, h.kind).items()},
     "updateformer": ("space_depth", "time_depth", "input_dim", "hidden_size", "num_heads",
                      "output_dim", "mlp_ratio", "add_space_attn", "num_virtual_tracks"),
     "runtime": ("batch_size", "camera_num_iterations", "device", "dpt_frames_chunk_size", "dtype",
@@ -198,7 +211,7 @@ class CameraHeadConfig:
         _check(self.dim_in % self.num_heads == 0,
                f"camera_head: dim_in {self.dim_in} is not divisible by num_heads {self.num_heads}")
         for name in ("trans_act", "quat_act", "fl_act"):
-            _check(getattr(self, name) in ("linear", "inv_log", "exp", "relu"),
+            _check(getattr(self, name) in activations.POSE,
                    f"camera_head: unknown activation {name}={getattr(self, name)!r}")
 
 
@@ -227,6 +240,12 @@ class DPTHeadConfig:
         if self.pos_embed:
             _check(all(c % 4 == 0 for c in self.out_channels) and self.features % 8 == 0,
                    "DPT head: the position embedding needs out_channels divisible by 4 and features by 8")
+        if not self.feature_only:
+            _check(self.activation in activations.DENSE,
+                   f"DPT head: unknown activation {self.activation!r}, one of {sorted(activations.DENSE)}")
+            _check(self.conf_activation in activations.CONFIDENCE,
+                   f"DPT head: unknown conf_activation {self.conf_activation!r}, "
+                   f"one of {sorted(activations.CONFIDENCE)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,16 +307,92 @@ def _pick(cls, d: dict, section: str = "", strict: bool = False) -> Any:
     return cls(**{k: _tuple(v) for k, v in d.items() if k in fields})
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """The whole model. ``ModelConfig()`` is the released StreamVGGT architecture."""
+#: The config section class of each kind of head (:data:`xsv_jax.heads.registry.KINDS`).
+HEAD_CONFIGS = {"camera": CameraHeadConfig, "dense": DPTHeadConfig, "track": TrackHeadConfig}
 
-    patch_embed: DinoConfig = DinoConfig()
-    aggregator: AggregatorConfig = AggregatorConfig()
-    camera_head: Optional[CameraHeadConfig] = CameraHeadConfig()
-    depth_head: Optional[DPTHeadConfig] = DPTHeadConfig(output_dim=2, activation="exp")
-    point_head: Optional[DPTHeadConfig] = DPTHeadConfig(output_dim=4, activation="inv_log")
-    track_head: Optional[TrackHeadConfig] = TrackHeadConfig()
+
+def _released(head) -> Any:
+    return None if head.released is None else HEAD_CONFIGS[head.kind](**head.released)
+
+
+# The sections of ModelConfig: the trunk's, then one optional section per head of the registry.
+_Sections = dataclasses.make_dataclass(
+    "_Sections",
+    [("patch_embed", DinoConfig, dataclasses.field(default=DinoConfig())),
+     ("aggregator", AggregatorConfig, dataclasses.field(default=AggregatorConfig()))]
+    + [(h.name, Optional[HEAD_CONFIGS[h.kind]], dataclasses.field(default=_released(h))) for h in HEADS],
+    frozen=True, namespace={"__module__": __name__})
+
+
+def _validate_head(head, cfg: Any, agg: AggregatorConfig) -> None:
+    """The checks of one head's section ``cfg`` against the aggregator, by the head's kind."""
+    if head.kind in ("camera", "dense"):
+        cfg.validate() if head.kind == "camera" else cfg.validate(agg.depth)
+        _check(cfg.dim_in == 2 * agg.embed_dim,
+               f"{head.name}.dim_in {cfg.dim_in} must be 2*embed_dim = {2 * agg.embed_dim}")
+
+
+def _tiny_head(head, width: int, depth: int, layers: tuple, camera_heads: int) -> Any:
+    """The small section of ``head`` in :meth:`ModelConfig.tiny`."""
+    extra = dict(head.tiny or {})
+    if head.kind == "camera":
+        return CameraHeadConfig(dim_in=2 * width, trunk_depth=min(depth, 2), num_heads=camera_heads,
+                                mlp_ratio=1.0, **extra)
+    if head.kind == "dense":
+        return DPTHeadConfig(dim_in=2 * width, features=24, out_channels=(12, 24, 48, 48),
+                             intermediate_layer_idx=layers, **extra)
+    return TrackHeadConfig(
+        dim_in=2 * width, features=16, iters=2, corr_levels=2, corr_radius=1, hidden_size=32,
+        depth=1, num_heads=2, num_virtual_tracks=4,
+        feature_extractor=DPTHeadConfig(dim_in=2 * width, features=16, out_channels=(8, 16, 32, 32),
+                                        intermediate_layer_idx=layers, output_dim=4,
+                                        activation="inv_log", pos_embed=False, feature_only=True,
+                                        down_ratio=2), **extra)
+
+
+def _reference_head(head, d: dict, camera_iterations: Any) -> Any:
+    """The section of ``head`` from the reference schema ``d`` (None when absent), by its kind."""
+    name = head.name
+    if head.kind == "camera":
+        if d.get(name) is None:
+            return None
+        cam_d = _reference_section(d, name, CameraHeadConfig)
+        if cam_d.get("pose_encoding_type", "absT_quaR_FoV") != "absT_quaR_FoV":
+            raise ValueError(f"{name}: unsupported pose_encoding_type {cam_d['pose_encoding_type']!r}")
+        return dataclasses.replace(_pick(CameraHeadConfig, cam_d), num_iterations=camera_iterations)
+    if head.kind == "dense":
+        section = _reference_section(d, name, DPTHeadConfig)
+        return _pick(DPTHeadConfig, section) if section is not None else None
+    if d.get(name) is None:
+        return None
+    tr = _reference_section(d, name, TrackHeadConfig)
+    fe = _reference_section(d, f"{name}_feature_extractor", DPTHeadConfig)
+    if fe is None:
+        fe = dict(dim_in=tr.get("dim_in", 2048), patch_size=tr.get("patch_size", 14),
+                  features=tr.get("features", 128), output_dim=4, activation="inv_log",
+                  pos_embed=False, feature_only=True, down_ratio=2)
+    eff = _reference_section(d, f"{name}_tracker_effective") or {}
+    uf = _reference_section(eff, "updateformer") or {}
+    return dataclasses.replace(
+        _pick(TrackHeadConfig, tr),
+        feature_extractor=_pick(DPTHeadConfig, fe),
+        depth=eff.get("depth", 6),
+        num_heads=uf.get("num_heads", 8),
+        mlp_ratio=uf.get("mlp_ratio", 4.0),
+        num_virtual_tracks=uf.get("num_virtual_tracks", 64),
+        max_scale=eff.get("max_scale", 518),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig(_Sections):
+    """The whole model. ``ModelConfig()`` is the released StreamVGGT architecture.
+
+    Sections ``patch_embed`` (:class:`DinoConfig`), ``aggregator`` (:class:`AggregatorConfig`) and
+    one optional section per head of :data:`xsv_jax.heads.registry.HEADS`: ``camera_head``
+    (:class:`CameraHeadConfig`), ``depth_head`` and ``point_head`` (:class:`DPTHeadConfig`),
+    ``track_head`` (:class:`TrackHeadConfig`); None leaves that head out.
+    """
 
     def __post_init__(self):
         self.validate()
@@ -314,9 +409,9 @@ class ModelConfig:
 
     def validate(self) -> None:
         """Types, ranges and consistency of every section; raises ValueError."""
-        for name, cls in (("patch_embed", DinoConfig), ("aggregator", AggregatorConfig),
-                          ("camera_head", CameraHeadConfig), ("depth_head", DPTHeadConfig),
-                          ("point_head", DPTHeadConfig), ("track_head", TrackHeadConfig)):
+        sections = [("patch_embed", DinoConfig), ("aggregator", AggregatorConfig)]
+        sections += [(h.name, HEAD_CONFIGS[h.kind]) for h in HEADS]
+        for name, cls in sections:
             sub = getattr(self, name)
             if sub is None and name not in ("patch_embed", "aggregator"):
                 continue
@@ -331,16 +426,10 @@ class ModelConfig:
         _check(self.patch_embed.embed_dim == agg.embed_dim,
                f"patch_embed.embed_dim {self.patch_embed.embed_dim} != aggregator.embed_dim {agg.embed_dim}")
         _check(self.patch_embed.patch_size == agg.patch_size, "patch_embed and aggregator patch sizes differ")
-        if self.camera_head is not None:
-            self.camera_head.validate()
-            _check(self.camera_head.dim_in == 2 * agg.embed_dim,
-                   f"camera_head.dim_in {self.camera_head.dim_in} must be 2*embed_dim = {2 * agg.embed_dim}")
-        for name in ("depth_head", "point_head"):
-            head = getattr(self, name)
-            if head is not None:
-                head.validate(agg.depth)
-                _check(head.dim_in == 2 * agg.embed_dim,
-                       f"{name}.dim_in {head.dim_in} must be 2*embed_dim = {2 * agg.embed_dim}")
+        for head in HEADS:
+            cfg = getattr(self, head.name)
+            if cfg is not None:
+                _validate_head(head, cfg, agg)
 
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
@@ -363,24 +452,12 @@ class ModelConfig:
         """
         heads = max(width // 64, 1)
         layers = tuple(min(i, depth - 1) for i in (0, 1, 2, 3))
-        dpt = dict(dim_in=2 * width, features=24, out_channels=(12, 24, 48, 48), intermediate_layer_idx=layers)
-        track = None
-        if track_head:
-            track = TrackHeadConfig(
-                dim_in=2 * width, features=16, iters=2, corr_levels=2, corr_radius=1, hidden_size=32,
-                depth=1, num_heads=2, num_virtual_tracks=4,
-                feature_extractor=DPTHeadConfig(dim_in=2 * width, features=16, out_channels=(8, 16, 32, 32),
-                                                intermediate_layer_idx=layers, output_dim=4,
-                                                activation="inv_log", pos_embed=False, feature_only=True,
-                                                down_ratio=2))
+        sections = {h.name: _tiny_head(h, width, depth, layers, camera_heads) if h.tiny is not None
+                    or (track_head and h.kind == "track") else None for h in HEADS}
         return cls(
             patch_embed=DinoConfig(embed_dim=width, depth=min(depth, 2), num_heads=heads, mlp_ratio=2.0),
             aggregator=AggregatorConfig(embed_dim=width, depth=depth, num_heads=heads, mlp_ratio=2.0),
-            camera_head=CameraHeadConfig(dim_in=2 * width, trunk_depth=min(depth, 2), num_heads=camera_heads,
-                                         mlp_ratio=1.0, trans_act="linear", quat_act="linear", fl_act="relu"),
-            depth_head=DPTHeadConfig(output_dim=2, activation="exp", **dpt),
-            point_head=DPTHeadConfig(output_dim=4, activation="inv_log", **dpt),
-            track_head=track)
+            **sections)
 
     # ------------------------------------------------------------------ serialisation
     @classmethod
@@ -389,9 +466,9 @@ class ModelConfig:
 
         ``d`` has the schema of the fixtures' ``config.json``: sections ``aggregator``,
         ``patch_embed_dino`` (optional: defaults to DINOv2 ViT-L/14-reg at the aggregator's
-        width), ``camera_head``, ``depth_head``, ``point_head``, ``track_head`` (and
-        ``track_head_feature_extractor``, ``track_head_tracker_effective``). A missing head
-        section disables that head; the ``runtime`` section may set
+        width), and one per head (``camera_head``, ``depth_head``, ``point_head``, ``track_head``,
+        the last with ``track_head_feature_extractor`` and ``track_head_tracker_effective``). A
+        missing head section disables that head; the ``runtime`` section may set
         ``camera_num_iterations``.
         """
         if not isinstance(d, dict) or "aggregator" not in d:
@@ -410,37 +487,8 @@ class ModelConfig:
             dino = DinoConfig(img_size=aggregator.img_size, patch_size=aggregator.patch_size,
                               embed_dim=aggregator.embed_dim, depth=depth, num_heads=heads)
         iters = (_reference_section(d, "runtime") or {}).get("camera_num_iterations", 4)
-        camera = None
-        if d.get("camera_head") is not None:
-            cam_d = _reference_section(d, "camera_head", CameraHeadConfig)
-            if cam_d.get("pose_encoding_type", "absT_quaR_FoV") != "absT_quaR_FoV":
-                raise ValueError(f"camera_head: unsupported pose_encoding_type {cam_d['pose_encoding_type']!r}")
-            camera = dataclasses.replace(_pick(CameraHeadConfig, cam_d), num_iterations=iters)
-        depth_d = _reference_section(d, "depth_head", DPTHeadConfig)
-        point_d = _reference_section(d, "point_head", DPTHeadConfig)
-        depth_head = _pick(DPTHeadConfig, depth_d) if depth_d is not None else None
-        point_head = _pick(DPTHeadConfig, point_d) if point_d is not None else None
-        track = None
-        if d.get("track_head") is not None:
-            tr = _reference_section(d, "track_head", TrackHeadConfig)
-            fe = _reference_section(d, "track_head_feature_extractor", DPTHeadConfig)
-            if fe is None:
-                fe = dict(dim_in=tr.get("dim_in", 2048), patch_size=tr.get("patch_size", 14),
-                          features=tr.get("features", 128), output_dim=4, activation="inv_log",
-                          pos_embed=False, feature_only=True, down_ratio=2)
-            eff = _reference_section(d, "track_head_tracker_effective") or {}
-            uf = _reference_section(eff, "updateformer") or {}
-            track = dataclasses.replace(
-                _pick(TrackHeadConfig, tr),
-                feature_extractor=_pick(DPTHeadConfig, fe),
-                depth=eff.get("depth", 6),
-                num_heads=uf.get("num_heads", 8),
-                mlp_ratio=uf.get("mlp_ratio", 4.0),
-                num_virtual_tracks=uf.get("num_virtual_tracks", 64),
-                max_scale=eff.get("max_scale", 518),
-            )
-        return cls(patch_embed=dino, aggregator=aggregator, camera_head=camera,
-                   depth_head=depth_head, point_head=point_head, track_head=track)
+        sections = {h.name: _reference_head(h, d, iters) for h in HEADS}
+        return cls(patch_embed=dino, aggregator=aggregator, **sections)
 
     def to_dict(self) -> dict:
         """A JSON-able dict (the project's own schema); inverse of :meth:`from_dict`."""
@@ -468,18 +516,15 @@ class ModelConfig:
             _check(isinstance(value, dict), f"config section {section!r} must be an object "
                                             f"or null, got {_short(value)}")
             value = dict(value)
-            if sub_cls is TrackHeadConfig and isinstance(value.get("feature_extractor"), dict):
-                value["feature_extractor"] = build(DPTHeadConfig, value["feature_extractor"],
-                                                   f"{section}.feature_extractor")
+            for f in dataclasses.fields(sub_cls):       # a nested section (the track head's feature extractor)
+                if dataclasses.is_dataclass(f.default) and isinstance(value.get(f.name), dict):
+                    value[f.name] = build(type(f.default), value[f.name], f"{section}.{f.name}")
             return _pick(sub_cls, value, section, strict=True)
 
         return cls(
             patch_embed=build(DinoConfig, d.get("patch_embed", {}), "patch_embed"),
             aggregator=build(AggregatorConfig, d.get("aggregator", {}), "aggregator"),
-            camera_head=build(CameraHeadConfig, d.get("camera_head"), "camera_head"),
-            depth_head=build(DPTHeadConfig, d.get("depth_head"), "depth_head"),
-            point_head=build(DPTHeadConfig, d.get("point_head"), "point_head"),
-            track_head=build(TrackHeadConfig, d.get("track_head"), "track_head"),
+            **{h.name: build(HEAD_CONFIGS[h.kind], d.get(h.name), h.name) for h in HEADS},
         )
 
     def to_json(self) -> str:

@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import Optional, Sequence
 
 from xsv_jax.config import DPTHeadConfig, ModelConfig
+from xsv_jax.heads.registry import HEADS
 
 __all__ = ["block_flops", "camera_head_flops", "dpt_head_flops", "flops_per_frame", "stream_keys"]
 
@@ -102,8 +103,9 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
     Returns:
       FLOPs (floats) under ``patch_embed``, ``linear`` (every block of DINO, frame and global
       attention), ``frame_attention`` (DINO + frame blocks' QK^T / AV), ``global_attention``,
-      ``aggregator`` (the sum of those four), ``camera_head``, ``depth_head``, ``point_head``
-      and ``total``.
+      ``aggregator`` (the sum of those four), one entry per counted head of
+      :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``; 0 for a
+      head the config leaves out) and ``total``.
     """
     dino, agg = config.patch_embed, config.aggregator
     p = config.patch_size
@@ -120,11 +122,24 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
         "global_attention": agg.depth * glob_att,
     }
     out["aggregator"] = sum(out.values())
-    out["camera_head"] = camera_head_flops(config, camera_keys)
-    out["depth_head"] = dpt_head_flops(config.depth_head, image_hw) if config.depth_head else 0.0
-    out["point_head"] = dpt_head_flops(config.point_head, image_hw) if config.point_head else 0.0
-    out["total"] = out["aggregator"] + out["camera_head"] + out["depth_head"] + out["point_head"]
+    total = out["aggregator"]
+    for head in HEADS:
+        if head.flops:
+            out[head.name] = _head_flops(config, head, image_hw, camera_keys)
+            total += out[head.name]
+    out["total"] = total
     return out
+
+
+def _head_flops(config: ModelConfig, head, image_hw: Sequence[int], camera_keys: Optional[Sequence[int]]) -> float:
+    """FLOPs of one head of :data:`~xsv_jax.heads.registry.HEADS` for one frame, by its kind (0 when
+    the config leaves it out)."""
+    if head.kind == "camera":
+        return camera_head_flops(config, camera_keys)
+    cfg = getattr(config, head.name)
+    if head.kind == "dense":
+        return dpt_head_flops(cfg, image_hw) if cfg else 0.0
+    raise NotImplementedError(f"no FLOP formula for a head of kind {head.kind!r} ({head.name})")
 
 
 def stream_keys(config: ModelConfig, cache, image_hw: Sequence[int], frame: int) -> tuple[int, list[int]]:

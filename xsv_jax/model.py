@@ -1,7 +1,8 @@
 """The whole model: parameter initialisation and the all-frames-at-once forward.
 
-``params`` is a plain nested dict with one subtree per reference module: ``aggregator``,
-``camera_head``, ``depth_head``, ``point_head`` and ``track_head`` (see :mod:`xsv_jax.loading.keymap`).
+``params`` is a plain nested dict with one subtree per reference module: ``aggregator`` and one
+per head of :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``,
+``track_head``; see :mod:`xsv_jax.loading.keymap`).
 """
 
 from __future__ import annotations
@@ -18,17 +19,15 @@ from xsv_jax import sharding
 from xsv_jax.aggregator import causal_frame_mask, embed_frames, init_aggregator, layers_needed, run_layers
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_batch, init_camera_head
+from xsv_jax.heads import registry
 from xsv_jax.heads.dpt import DPTHead
 from xsv_jax.heads.track import TrackHead
 
 Array = jax.Array
 
 #: The dense (DPT) heads: ``ModelConfig`` field / params subtree -> (prediction, confidence)
-#: output names. A new dense head is a ``DPTHeadConfig`` field on ``ModelConfig`` and one row here.
-DENSE_HEADS: dict[str, tuple[str, str]] = {
-    "depth_head": ("depth", "depth_conf"),
-    "point_head": ("world_points", "world_points_conf"),
-}
+#: output names, read from :data:`xsv_jax.heads.registry.HEADS` (a new dense head is one row there).
+DENSE_HEADS: dict[str, tuple[str, str]] = registry.dense_outputs()
 
 
 def init_params(config: ModelConfig, key: Array, image_hw: Optional[tuple[int, int]] = None) -> dict:

@@ -31,14 +31,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from xsv_jax.heads import registry
+
 #: Dtypes the dense layers' weights may be stored in (``None`` / ``"float32"``: unchanged).
 MATMUL_DTYPES = ("float32", "bfloat16")
 
-#: Top-level modules whose dense layers keep float32 weights. The camera head's trunk and
-#: modulation run on one token per frame: matrix-vector products bound by reading the weights,
-#: for which XLA:CPU has no bf16 kernel (it would convert the 216 M trunk weights to float32
-#: on every pass: 4x slower than keeping them float32).
-FLOAT32_MODULES = ("camera_head",)
+#: Top-level modules whose dense layers keep float32 weights: the heads marked ``float32`` in
+#: :data:`xsv_jax.heads.registry.HEADS`. The camera head's trunk and modulation run on one token
+#: per frame: matrix-vector products bound by reading the weights, for which XLA:CPU has no bf16
+#: kernel (it would convert the trunk's weights to float32 on every pass).
+FLOAT32_MODULES = registry.float32_modules()
 
 
 def check_matmul_dtype(dtype: Optional[str]) -> Optional[str]:

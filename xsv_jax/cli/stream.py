@@ -72,6 +72,7 @@ import numpy as np
 from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_distributed_args, add_verbosity_args,
                          cache_config, check_distributed_args, enable_compile_cache, join_distributed)
 from xsv_jax.config import ModelConfig
+from xsv_jax.heads import registry
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
@@ -91,7 +92,10 @@ DEFAULT_SCENE_FRAMES = 8
 FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
 EXPORTS = ("ply", "glb", "colmap", "depth")
-OUTPUT_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+#: every frame's head outputs, from :data:`xsv_jax.heads.registry.HEADS`
+OUTPUT_KEYS = registry.frame_outputs()
+#: the confidence outputs of the dense heads (one [H, W] map per frame)
+_DENSE_CONF = tuple(conf for _, conf in registry.dense_outputs().values())
 RANDOM_WARNING = ("WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
                   "cameras are meaningless (this run shows the pipeline, the latency and the cache).")
 
@@ -481,8 +485,10 @@ STATE_FILE = STATE_FILE_NAME
 TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw (camera-to-world; timestamp = source frame index)\n"
 #: arrays every store keeps, whatever --keep says (the trajectory and the cameras need them)
 ALWAYS_KEPT = ("frame_index", "frame_valid", "extrinsic", "intrinsic")
-STORE_KEYS = ("frame_index", "images", "pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
-              "world_points_conf", "cache_len", "latency_ms", "frame_valid")
+_POSE_KEYS = registry.by_name("camera_head").outputs
+#: every array a store can hold: the cameras follow the camera head's outputs, then the other heads'
+STORE_KEYS = ("frame_index", "images", *_POSE_KEYS, "extrinsic", "intrinsic",
+              *(k for k in OUTPUT_KEYS if k not in _POSE_KEYS), "cache_len", "latency_ms", "frame_valid")
 
 
 def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: bool = False) -> ChunkWriter:
@@ -521,8 +527,8 @@ def _rows(out: dict, group: list, latency_ms: float) -> list:
         h, w = frame.image.shape[:2]
         row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
                    cache_len=np.int32(cache_len[i]), latency_ms=np.float32(latency_ms),
-                   frame_valid=np.bool_(frame_valid[i]),
-                   depth_conf=row["depth_conf"].reshape(h, w), world_points_conf=row["world_points_conf"].reshape(h, w))
+                   frame_valid=np.bool_(frame_valid[i]))
+        row.update({k: row[k].reshape(h, w) for k in _DENSE_CONF})
         rows.append(row)
     return rows
 

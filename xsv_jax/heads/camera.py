@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from xsv_jax.cache import KVCache
 from xsv_jax.config import CameraHeadConfig
+from xsv_jax.heads import activations
 from xsv_jax.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
 Array = jax.Array
@@ -34,15 +35,9 @@ def trunk_block(cfg: CameraHeadConfig) -> Block:
 
 
 def _act(x: Array, kind: str) -> Array:
-    if kind == "linear":
-        return x
-    if kind == "inv_log":
-        return jnp.sign(x) * jnp.expm1(jnp.abs(x))
-    if kind == "exp":
-        return jnp.exp(x)
-    if kind == "relu":
-        return jax.nn.relu(x)
-    raise ValueError(f"unknown pose activation {kind!r}")
+    if kind not in activations.POSE:
+        raise ValueError(f"unknown pose activation {kind!r}")
+    return activations.POSE[kind](x)
 
 
 def activate_pose(pred: Array, cfg: CameraHeadConfig) -> Array:

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsv_jax.config import DPTHeadConfig
+from xsv_jax.heads import activations
+from xsv_jax.heads.activations import inverse_log_transform
 
 Array = jax.Array
 TokenLayers = Union[Sequence[Array], Mapping[int, Array], Array]
@@ -188,53 +190,25 @@ def stride2_out_size(n: int) -> int:
     return (n - 1) // 2 + 1
 
 
-def inverse_log_transform(y: Array) -> Array:
-    """``sign(y) * expm1(|y|)``."""
-    return jnp.sign(y) * jnp.expm1(jnp.abs(y))
-
-
 def activate_head(out: Array, activation: str, conf_activation: str) -> tuple[Array, Array]:
     """Splits the head output on the last axis and activates it (reference ``activate_head``).
 
     Args:
       out: ``[..., D]``; channels ``[:-1]`` are the prediction, channel ``-1`` the confidence.
-      activation: one of norm_exp, norm, exp, relu, inv_log, xy_inv_log, sigmoid, linear.
-      conf_activation: one of expp1 (1 + exp), expp0 (exp), sigmoid.
+      activation: a key of :data:`xsv_jax.heads.activations.DENSE` (norm_exp, norm, exp, relu,
+        inv_log, xy_inv_log, sigmoid, linear).
+      conf_activation: a key of :data:`xsv_jax.heads.activations.CONFIDENCE` (expp1 = 1 + exp,
+        expp0 = exp, sigmoid).
 
     Returns:
       ``(pred [..., D-1], conf [...])``.
     """
-    xyz, conf = out[..., :-1], out[..., -1]
-    if activation == "norm_exp":
-        d = jnp.maximum(jnp.linalg.norm(xyz, axis=-1, keepdims=True), 1e-8)
-        pts = xyz / d * jnp.expm1(d)
-    elif activation == "norm":
-        pts = xyz / jnp.linalg.norm(xyz, axis=-1, keepdims=True)
-    elif activation == "exp":
-        pts = jnp.exp(xyz)
-    elif activation == "relu":
-        pts = jax.nn.relu(xyz)
-    elif activation == "inv_log":
-        pts = inverse_log_transform(xyz)
-    elif activation == "xy_inv_log":
-        xy, z = xyz[..., :2], inverse_log_transform(xyz[..., 2:3])
-        pts = jnp.concatenate([xy * z, z], axis=-1)
-    elif activation == "sigmoid":
-        pts = jax.nn.sigmoid(xyz)
-    elif activation == "linear":
-        pts = xyz
-    else:
+    if activation not in activations.DENSE:
         raise ValueError(f"unknown DPT activation {activation!r}")
-
-    if conf_activation == "expp1":
-        conf = 1 + jnp.exp(conf)
-    elif conf_activation == "expp0":
-        conf = jnp.exp(conf)
-    elif conf_activation == "sigmoid":
-        conf = jax.nn.sigmoid(conf)
-    else:
+    if conf_activation not in activations.CONFIDENCE:
         raise ValueError(f"unknown DPT conf_activation {conf_activation!r}")
-    return pts, conf
+    xyz, conf = out[..., :-1], out[..., -1]
+    return activations.DENSE[activation](xyz), activations.CONFIDENCE[conf_activation](conf)
 
 
 def select_layers(tokens: TokenLayers, layer_idx: Sequence[int]) -> list[Array]:

@@ -23,6 +23,7 @@ from typing import Optional, Union
 import numpy as np
 
 from xsv_jax.config import ModelConfig
+from xsv_jax.heads import registry
 from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError, describe
 from xsv_jax.loading.lazy import TensorInfo
 from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
@@ -37,7 +38,8 @@ PathLike = Union[str, os.PathLike]
 PARAMS_FILE = "params.safetensors"
 CONFIG_FILE = "config.json"
 REPORT_FILE = "report.json"
-HEADS = ("camera_head", "depth_head", "point_head", "track_head")
+#: The heads a load may leave out (``skip=``), from :data:`xsv_jax.heads.registry.HEADS`.
+HEADS = registry.skippable()
 _PARTIAL = "xsv-partial"
 
 
