@@ -30,7 +30,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common  # noqa: E402
+import _common
 
 COMPONENT_REPEATS = 3
 
@@ -237,7 +237,8 @@ def run(args) -> dict:
         "image_hw": [h, w], "tokens_per_frame": n, "threads": args.threads, "cpus": cpus,
         "max_tokens": None if args.policy == "unbounded" else max_tokens,
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
-        "model": "tiny" if args.tiny else "weights", "precision": args.precision, "device": getattr(dev, "device_kind", str(dev)),
+        "model": "tiny" if args.tiny else "weights", "precision": args.precision,
+        "device": getattr(dev, "device_kind", str(dev)),
         "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
         "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components, "components_note": note,

@@ -14,14 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import os
+import pathlib
 import statistics
 import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common  # noqa: E402
+import _common
+
 
 def run_once(per_step: int, args, out: pathlib.Path, config: str | None) -> dict:
     """One ``xsv-stream`` run in a fresh process; its timings and peak RSS."""

@@ -45,7 +45,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common  # noqa: E402
+import _common
 
 SCHEMA = "xsv-kernels/1"
 
@@ -239,7 +239,8 @@ def format_table(summary: dict) -> str:
     lines = [head, "-" * len(head)]
     for name, r in summary["kernels"].items():
         unit = "GB" if r["unit"] == "GB/s" else "GFLOP"
-        torch_ms = f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}" if "torch_ms" in r else ""
+        torch_ms = (f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}"
+                    if "torch_ms" in r else "")
         lines.append(f"{name:<16}{r['amount']:>8.4f} {unit:<5}{r['jax_ms']:>12.3f}{r['jax_rate']:>9.1f}{torch_ms}")
     lines.append("")
     lines.append("per frame (s, these kernels only): " + "; ".join(

@@ -35,7 +35,7 @@ import time
 from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common  # noqa: E402
+import _common
 
 HERE = pathlib.Path(__file__).resolve().parent
 CHECKOUT_ARG = {"unbounded": "streamvggt", "xstream_prune": "xstream", "xstream_int4": "xstream_quant"}
@@ -160,8 +160,9 @@ def format_table(result: dict) -> str:
     """One row per (policy, implementation) plus a ``ref/ours`` ratio row; seconds per frame.
 
     ``video``: seconds per frame of the whole video (xsv_jax: ``stream_scan`` in chunks,
-    ``--scan-chunk``; the reference: its mean step). ``min10``: the fastest of the last 10 frames. ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other
-    load on the machine inflates much less than the wall-clock columns.
+    ``--scan-chunk``; the reference: its mean step). ``min10``: the fastest of the last 10 frames.
+    ``cpu10``: median CPU seconds (all threads) per frame over the last 10 frames, which other load
+    on the machine inflates much less than the wall-clock columns.
     """
     comps = "".join(f"{SHORT[k]:>8}" for k in _common.COMPONENTS)
     head = (f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'video':>8}"
@@ -279,7 +280,8 @@ def run(args) -> dict:
     result = {"schema": _common.RESULT_SCHEMA, "command": " ".join(sys.argv),
               "protocol": {"frames": args.frames, "image_hw": [h, w], "tokens_per_frame": n,
                            "threads": args.threads, "max_tokens": max_tokens, "pool_size": args.pool_size,
-                           "rounds": args.rounds, "precision": args.precision, "weights": f"StreamVGGT() default init, torch seed {args.seed}",
+                           "rounds": args.rounds, "precision": args.precision,
+                           "weights": f"StreamVGGT() default init, torch seed {args.seed}",
                            "frames_source": "xsv_jax.scene.synthetic_scene(seed=0)",
                            "summary": "median seconds per frame of frames 1-10 and of the last 10"},
               "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),

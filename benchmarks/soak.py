@@ -82,9 +82,11 @@ def main() -> None:
         "cache_bytes_in_use_end": xsv_jax.cache_bytes_in_use(res["state"])["total"],
         "cache_len_constant_after_fill": len({r["cache_len"] for r in records[1:]}) == 1,
         "all_finite": all(r["finite"] for r in records),
-        "latency_ms_first_tenth": mean(head, "latency_ms_median"), "latency_ms_last_tenth": mean(tail, "latency_ms_median"),
+        "latency_ms_first_tenth": mean(head, "latency_ms_median"),
+        "latency_ms_last_tenth": mean(tail, "latency_ms_median"),
         "rss_mib_first_tenth": mean(head, "rss_mib"), "rss_mib_last_tenth": mean(tail, "rss_mib"),
-        "device_bytes_first_last": [records[1]["device_bytes"] if len(records) > 1 else None, records[-1]["device_bytes"]],
+        "device_bytes_first_last": [records[1]["device_bytes"] if len(records) > 1 else None,
+                                    records[-1]["device_bytes"]],
     }
     print(json.dumps(verdict, indent=1))
     if args.json:

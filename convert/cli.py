@@ -17,6 +17,8 @@ import signal
 import sys
 import threading
 
+__all__ = ["build_parser", "main"]
+
 
 def build_parser() -> argparse.ArgumentParser:
     from xsv_jax.cli import ArgumentParser, add_verbosity_args

@@ -21,9 +21,9 @@ from xsv_jax.loading import (
     CheckpointLimitError,
     CorruptCheckpointError,
     UnsafeCheckpointError,
+    pth,
     read_pth,
 )
-from xsv_jax.loading import pth
 from xsv_jax.loading.unpickler import MAX_DICT_ENTRIES, unpickle
 from xsv_jax.testing import pth_writer as pw
 
@@ -222,9 +222,9 @@ def test_the_ordered_dict_masquerade_is_refused(tmp_path, capsys):
 
 
 def test_the_stream_cli_refuses_the_masquerade_in_one_line(tmp_path, capsys):
-    from xsv_jax.cli.stream import main as stream_main
-
     from PIL import Image
+
+    from xsv_jax.cli.stream import main as stream_main
 
     path = _archive(tmp_path, _masquerade())
     Image.new("RGB", (16, 12)).save(tmp_path / "frame.png")

@@ -46,8 +46,9 @@ def test_prefix_attention_takes_a_long_prefix_a_span_at_a_time():
     """Whole spans of ``span_blocks * block`` valid keys go in one product each (fewer, larger
     products than block by block); the rest block by block."""
     q, k, v = _inputs(3)
-    f = lambda span_blocks: jax.make_jaxpr(lambda q, k, v, t: layers.prefix_attention(
-        q, k, v, t, block=32, span_blocks=span_blocks))(q, k, v, jnp.int32(150)).jaxpr
+    def f(span_blocks):
+        return jax.make_jaxpr(lambda q, k, v, t: layers.prefix_attention(
+            q, k, v, t, block=32, span_blocks=span_blocks))(q, k, v, jnp.int32(150)).jaxpr
     assert _key_lengths_of_products(f(4)) == {32, 128}
     assert _key_lengths_of_products(f(1)) == {32}
     out = jax.jit(lambda q, k, v, t: layers.prefix_attention(q, k, v, t, block=32, span_blocks=4))(

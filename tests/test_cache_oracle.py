@@ -4,9 +4,9 @@ attention, pool size, quantization mode / bits / group, frames per call (the one
 chunks) and frames the stream leaves out.
 
 Bounds: kept ids and stored K / V **identical** (a draw whose top-k boundary lies within a few
-float32 ulp, which no float32 implementation can decide, is rejected and replaced) (the oracle's float32 fake quantization is the
-reference's arithmetic, so even a quantized cache's stored values are the same bits); the
-attention output within 1e-5 relative (float32 blockwise online softmax against a float64
+float32 ulp, which no float32 implementation can decide, is rejected and replaced) (the oracle's
+float32 fake quantization is the reference's arithmetic, so even a quantized cache's stored
+values are the same bits); the attention output within 1e-5 relative (float32 blockwise online softmax against a float64
 softmax over the concatenated keys).
 """
 

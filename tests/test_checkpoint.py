@@ -13,14 +13,23 @@ import numpy as np
 import pytest
 
 import xsv_jax
+from conftest import fixture_path, load_json, load_npz, rel_err, tiny_path
 from convert.cli import main as convert_main
-from xsv_jax.loading import (CheckpointMismatchError, CorruptCheckpointError, flatten, load_params,
-                             open_checkpoint, params_to_state_dict, read_pth, read_safetensors, save_params,
-                             state_dict_to_params)
+from xsv_jax.loading import (
+    CheckpointMismatchError,
+    CorruptCheckpointError,
+    flatten,
+    load_params,
+    open_checkpoint,
+    params_to_state_dict,
+    read_pth,
+    read_safetensors,
+    save_params,
+    state_dict_to_params,
+)
 from xsv_jax.loading.converted import remove_stale_partials
 from xsv_jax.loading.keymap import TRANSFORMS, flax_path_to_torch, torch_key_to_flax
 from xsv_jax.testing.pth_writer import write_state_dict_pth
-from conftest import fixture_path, load_json, load_npz, rel_err, tiny_path
 
 
 @pytest.fixture(scope="module")
@@ -317,7 +326,8 @@ def test_sigterm_during_conversion_leaves_no_partial_directory(tmp_path):
     (lambda c: c["aggregator"].__setitem__("num_heads", 0), r"aggregator\.num_heads must be an integer in \[1, "),
     (lambda c: c["aggregator"].__setitem__("depth", 10**9), r"aggregator\.depth must be an integer in \[1, "),
     (lambda c: c["patch_embed"].__setitem__("embed_dim", 2**70), r"patch_embed\.embed_dim must be an integer"),
-    (lambda c: c["camera_head"].__setitem__("mystery", 1), r"config section 'camera_head' has unknown keys \['mystery'\]"),
+    (lambda c: c["camera_head"].__setitem__("mystery", 1),
+     r"config section 'camera_head' has unknown keys \['mystery'\]"),
     (lambda c: c.__setitem__("extra", {}), r"model config has unknown sections \['extra'\]"),
     (lambda c: c["depth_head"].__setitem__("features", "wide"), r"depth_head\.features must be an integer"),
 ])

@@ -358,6 +358,7 @@ def test_unbounded_capacity_holds_the_last_calls_padding_frames(tmp_path):
     buffer they would be written over the 6th frame's slots; being copies of that frame, they
     would store the same values there, so only the capacity tells the two apart.)"""
     import jax
+
     import xsv_jax
     from xsv_jax.cli import cache_config
 

@@ -149,7 +149,8 @@ def _by_chunks(params, config, program: Program, video: np.ndarray) -> dict:
         state, out = xsv_jax.stream_chunk(params, state, piece, present=present, config=config,
                                           cache=program.cache, skip_nonfinite=program.skip_nonfinite)
         parts.append({k: _take_frames(k, np.asarray(v), real) for k, v in out.items()})
-    return {k: np.concatenate([p[k] for p in parts], axis=0 if k in ("cache_len", "frame_valid") else 1) for k in parts[0]}
+    return {k: np.concatenate([p[k] for p in parts], axis=0 if k in ("cache_len", "frame_valid") else 1)
+            for k in parts[0]}
 
 
 def _take_frames(key: str, v: np.ndarray, real: int) -> np.ndarray:

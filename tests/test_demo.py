@@ -183,7 +183,8 @@ def test_upload_and_download_in_chromium(demo, tmp_path):
                 node = await page.call("DOM.querySelector", nodeId=doc["root"]["nodeId"], selector="input[type=file]")
                 await page.call("DOM.setFileInputFiles", files=[str(clip)], nodeId=node["nodeId"])
                 # the live view's panel counts the frames as they come; the demo's status says when it is done
-                await page.wait(f"document.body.innerText.includes('{FRAMES} frames (last: source frame {FRAMES - 1})')")
+                await page.wait(
+                    f"document.body.innerText.includes('{FRAMES} frames (last: source frame {FRAMES - 1})')")
                 await page.wait("document.body.innerText.includes('clip.gif: 3 frames')")
                 for name in demo_cli.DOWNLOADS:
                     clicked = await page.js(f"(() => {{ const b = [...document.querySelectorAll('button')]"

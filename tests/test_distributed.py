@@ -175,7 +175,6 @@ def test_xsv_stream_splits_its_inputs_over_two_processes(tmp_path):
 
 def test_xsv_eval_splits_the_sequences_over_two_processes(tmp_path):
     from test_eval_datasets import _write_bonn
-
     from xsv_jax.evaluation.datasets import BONN_SEQUENCES
     from xsv_jax.scene import synthetic_scene
 

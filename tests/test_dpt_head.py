@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import load_npz, rel_err
-from xsv_jax.loading.params import flatten, unflatten
 from xsv_jax.config import DPTHeadConfig
 from xsv_jax.heads import dpt
 from xsv_jax.heads.dpt import DPTHead
+from xsv_jax.loading.params import flatten, unflatten
 
 TOL = 1e-5
 HEAD_OUTPUTS = {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}
@@ -260,7 +260,8 @@ def test_conv2d_formulation_by_map_size_gives_the_convolution(k, stride, hw, cha
     p = k // 2
     ref = jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((p, p), (p, p)),
                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    fn = lambda x, w: dpt.conv2d(x, w, stride)
+    def fn(x, w):
+        return dpt.conv2d(x, w, stride)
     used = _primitives(fn, x, kernel)
     assert formulation in used and ({"dot_general", "conv_general_dilated"} - {formulation}).isdisjoint(used)
     y = jax.jit(fn)(x, kernel)

@@ -13,8 +13,15 @@ import pytest
 from PIL import Image
 
 from xsv_jax.cli.eval import main
-from xsv_jax.evaluation.datasets import (BONN_SEQUENCES, NRGBD_K, SINTEL_SEQUENCES, iter_sequences, load_eval_images,
-                                         read_sintel_dpt, write_sintel_dpt)
+from xsv_jax.evaluation.datasets import (
+    BONN_SEQUENCES,
+    NRGBD_K,
+    SINTEL_SEQUENCES,
+    iter_sequences,
+    load_eval_images,
+    read_sintel_dpt,
+    write_sintel_dpt,
+)
 from xsv_jax.evaluation.runner import gt_points
 from xsv_jax.scene import synthetic_scene
 

@@ -3,8 +3,15 @@
 import numpy as np
 import pytest
 
-from xsv_jax.evaluation import (depth_metrics, estimate_normals, icp_point_to_point, pose_metrics, recon_metrics,
-                                umeyama, weighted_mean_metrics)
+from xsv_jax.evaluation import (
+    depth_metrics,
+    estimate_normals,
+    icp_point_to_point,
+    pose_metrics,
+    recon_metrics,
+    umeyama,
+    weighted_mean_metrics,
+)
 from xsv_jax.evaluation.metrics_depth import torch_median
 from xsv_jax.evaluation.metrics_pose import apply_sim3
 from xsv_jax.evaluation.resize import resize_cubic

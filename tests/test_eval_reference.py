@@ -10,8 +10,14 @@ import pathlib
 import numpy as np
 import pytest
 
-from xsv_jax.evaluation import DEPTH_METRIC_KEYS, depth_metrics, estimate_normals, icp_point_to_point, pose_metrics, \
-    recon_metrics
+from xsv_jax.evaluation import (
+    DEPTH_METRIC_KEYS,
+    depth_metrics,
+    estimate_normals,
+    icp_point_to_point,
+    pose_metrics,
+    recon_metrics,
+)
 from xsv_jax.evaluation.resize import resize_cubic
 
 REF = np.load(pathlib.Path(__file__).parent / "data" / "eval_reference.npz")

@@ -8,6 +8,7 @@ import pathlib
 import re
 import subprocess
 import sys
+
 import pytest
 
 pytestmark = pytest.mark.slow          # the slow tier: the distillation example (make test-all)

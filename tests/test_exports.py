@@ -102,7 +102,8 @@ def test_store_keeps_only_the_chosen_arrays_compressed(run):
 
 
 def test_keep_must_hold_what_the_exports_need(tmp_path, capsys):
-    for argv, text in ((["--keep", "images"], "--keep leaves out world_points, world_points_conf, which the point cloud"),
+    for argv, text in ((["--keep", "images"],
+                        "--keep leaves out world_points, world_points_conf, which the point cloud"),
                        (["--keep", "world_points,world_points_conf,images", "--export", "depth"],
                         "--keep leaves out depth, depth_conf, which --export depth"),
                        (["--keep", "nope"], "--keep: unknown nope"),

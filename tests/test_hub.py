@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import xsv_jax
+from conftest import count_calls, load_json, tiny_path
 from xsv_jax.cli import stream as cli
 from xsv_jax.loading import CheckpointError, CheckpointMismatchError, HubCheckpointNotFoundError, flatten, hub
 from xsv_jax.loading.converted import sha256_of
-from conftest import count_calls, load_json, tiny_path
 
 huggingface_hub = pytest.importorskip("huggingface_hub", reason="the hub extra (huggingface_hub) is not installed")
 

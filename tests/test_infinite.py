@@ -138,7 +138,8 @@ def test_shared_budgets_equal_the_numpy_rule(mode, bits, straight):
     flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
     rng = np.random.default_rng(5)
-    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array([0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)
+    scale = np.array([0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)
+    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * scale
 
     @jax.jit
     def step(kv, q, k, v, ids):

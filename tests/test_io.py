@@ -5,7 +5,7 @@ import pytest
 
 from xsv_jax.io import pointcloud
 from xsv_jax.io.store import ChunkWriter, iter_chunks, load_store, read_frames, read_manifest
-from xsv_jax.io.trajectory import read_tum, rotation_to_quaternion, quaternion_to_rotation, tum_lines
+from xsv_jax.io.trajectory import quaternion_to_rotation, read_tum, rotation_to_quaternion, tum_lines
 from xsv_jax.scene import camera_path, scene_intrinsic, synthetic_scene
 
 

@@ -3,13 +3,13 @@ outputs, and a store holding every frame."""
 
 import jax
 import numpy as np
+import pytest
 
 import xsv_jax
 from xsv_jax.cli import cache_config
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
 from xsv_jax.io.store import iter_chunks, read_manifest
-import pytest
 
 pytestmark = pytest.mark.slow          # the slow tier: the 500-frame stream (make test-all)
 

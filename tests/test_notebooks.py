@@ -32,7 +32,8 @@ def _figures(nb) -> dict:
 
 
 def _errors(nb) -> list:
-    return [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    return [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+            if o.get("output_type") == "error"]
 
 
 @pytest.mark.parametrize("name", sorted(FIGURES))

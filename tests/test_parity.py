@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import xsv_jax
+from conftest import load_npz, rel_err
 from xsv_jax.aggregator import frame_positions
 from xsv_jax.dino import dino_forward, interpolate_pos_embed
-from conftest import load_npz, rel_err
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 BOUND = 1e-5

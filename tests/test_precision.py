@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import xsv_jax
+from conftest import rel_err, tiny_path
 from xsv_jax import precision
 from xsv_jax.layers import Dense
-from conftest import rel_err, tiny_path
 
 #: Three times the measured bf16 error of each output (module docstring).
 BF16_BOUNDS = {"pose_enc": 1.6e-2, "depth": 7e-3, "depth_conf": 9e-3, "world_points": 2.1e-2,

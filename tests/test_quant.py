@@ -244,7 +244,8 @@ def _check_steps(fname: str, mode: str, cache_size: int, cfg: dict) -> None:
         np.testing.assert_array_equal(np.asarray(v_st)[:, :, :l_post], data[f"step{f}_v_stored"], err_msg=msg)
 
 
-@pytest.mark.parametrize("prefix, cache_key", [("xstream_quant", "kv_cache_size"), ("xstream_quant_only", "quant_only_cache_size")])
+@pytest.mark.parametrize("prefix, cache_key", [("xstream_quant", "kv_cache_size"),
+                                               ("xstream_quant_only", "quant_only_cache_size")])
 def test_reference_quant_steps(prefix, cache_key):
     """Every mode the fixture set lists has its file (read through the required-fixture helper:
     under CI a missing one fails, it does not skip)."""

@@ -106,7 +106,8 @@ def test_state_round_trip_and_refusals(tmp_path):
         assert np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(np.asarray(a), np.asarray(b))
     assert read_state_meta(path)["extra"] == {"note": 1}
     for kwargs, text in ((dict(params=xsv_jax.random_params(config, 1)), "another model"),
-                         (dict(cache=cache_config("sliding_window", max_tokens=64)), "policy 'xstream', not 'sliding_window'"),
+                         (dict(cache=cache_config("sliding_window", max_tokens=64)),
+                          "policy 'xstream', not 'sliding_window'"),
                          (dict(image_hw=(42, 42)), "frames of 28x42, not 42x42")):
         args = {"params": params, "cache": cache, "image_hw": (28, 42), **kwargs}
         with pytest.raises(StateMismatchError, match=text) as err:
@@ -125,7 +126,8 @@ def test_resume_after_sigkill_at_a_random_frame(uninterrupted, tmp_path):
     whole = tmp_path / "whole"
     assert cli.main(COMMON + ["--max-frames", str(frames), "--out", str(whole)]) == 0
     out = tmp_path / "killed"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "xsv_jax.cli.stream", *COMMON, "--max-frames", str(frames),
                              "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     target = int(np.random.default_rng().integers(8, frames // 2))

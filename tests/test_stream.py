@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import xsv_jax
-from xsv_jax import stream as stream_mod
 from conftest import count_calls, jaxpr_eqns, rel_err
+from xsv_jax import stream as stream_mod
 from xsv_jax.config import AggregatorConfig, ModelConfig
 
 HW = (28, 42)   # a 2x3 patch grid

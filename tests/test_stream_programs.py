@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import xsv_jax
-from xsv_jax import stream as stream_mod
 from conftest import count_calls, jaxpr_eqns, rel_err
 from test_stream import HW, small_model
+from xsv_jax import stream as stream_mod
 from xsv_jax.config import ModelConfig
 
 

@@ -16,7 +16,18 @@ import numpy as np
 import pytest
 
 from conftest import load_json, tiny_path
-from xsv_jax.loading import CheckpointError, CheckpointNotFoundError, CorruptCheckpointError, LegacyTorchFormatError, NotACheckpointError, NotAStateDictError, UnsafeCheckpointError, read_checkpoint, read_pth, read_safetensors  # noqa: E501
+from xsv_jax.loading import (
+    CheckpointError,
+    CheckpointNotFoundError,
+    CorruptCheckpointError,
+    LegacyTorchFormatError,
+    NotACheckpointError,
+    NotAStateDictError,
+    UnsafeCheckpointError,
+    read_checkpoint,
+    read_pth,
+    read_safetensors,
+)
 from xsv_jax.testing import pth_writer as pw
 from xsv_jax.testing.pth_writer import write_state_dict_pth
 

@@ -10,6 +10,7 @@ another.
 
 
 import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -17,8 +18,8 @@ import numpy as np
 import pytest
 
 import xsv_jax
-from xsv_jax import scene, train
 from conftest import count_calls
+from xsv_jax import scene, train
 from xsv_jax.config import ModelConfig
 
 HW = (28, 42)        # a 2x3 patch grid: 11 tokens per frame

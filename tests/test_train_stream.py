@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import xsv_jax
+from test_train import HW, make_setup, paths
 from xsv_jax import cache as kvcache
 from xsv_jax import quant
-from test_train import HW, make_setup, paths
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from conftest import count_calls, in_ci
 from xsv_jax.cli import stream as cli
 
 pytest.importorskip("viser", reason="the view extra (viser) is not installed")
-from xsv_jax.io.view import LiveView, camera_pose, confident, frustum_fov, subsample_frame  # noqa: E402
+from xsv_jax.io.view import LiveView, camera_pose, confident, frustum_fov, subsample_frame
 
 CHROMIUM = pathlib.Path("/usr/bin/chromium")
 H, W = 30, 40

@@ -48,9 +48,9 @@ def main() -> None:
     args = ap.parse_args()
     sys.path.insert(0, str(pathlib.Path(args.reference) / "src"))
     import torch
-    from torch import nn
     from streamvggt.layers.attention import Attention
     from streamvggt.models.aggregator import Aggregator
+    from torch import nn
 
     torch.manual_seed(SEED)
     torch.set_num_threads(1)
@@ -84,7 +84,6 @@ def main() -> None:
         return out
 
     Attention.eviction = recording_eviction
-    attn_layer = {id(blk.attn): i for i, blk in enumerate(agg.global_blocks)}
 
     rng = np.random.default_rng(SEED)
     scene = rng.standard_normal((gh * gw, ARCH["embed_dim"])).astype(np.float32)

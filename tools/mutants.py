@@ -84,8 +84,10 @@ MUTANTS = (
            "return frame[None, :] <= frame[:, None] + 1",
            ("tests/test_parity.py",)),
     Mutant("cache_length_update", "xsv_jax/cache.py",
-           "        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)\n        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
-           "        new_length = jnp.minimum(total, spec.cap.store - 1).astype(jnp.int32)\n        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+           "        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)\n"
+           "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+           "        new_length = jnp.minimum(total, spec.cap.store - 1).astype(jnp.int32)\n"
+           "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
            ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
     Mutant("overflow_not_poisoned", "xsv_jax/stream.py", "overflow = before + n > state.global_kv[0].store",
            "overflow = before + n > state.global_kv[0].store + n",

@@ -12,15 +12,27 @@ The public API::
 """
 
 from xsv_jax import hostmem, precision
-from xsv_jax.hostmem import release_host_memory
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
+from xsv_jax.hostmem import release_host_memory
 from xsv_jax.model import abstract_params, forward, init_params, random_params
 from xsv_jax.policies import CachePolicy, register_policy
 from xsv_jax.sharding import make_mesh
-from xsv_jax.stream import (CompiledChunk, CompiledStep, StreamState, cache_bytes_in_use, cache_nbytes, compile_chunk,
-                            compile_step, format_bytes, init_state, memory_summary, stream_chunk, stream_scan,
-                            stream_step)
+from xsv_jax.stream import (
+                            CompiledChunk,
+                            CompiledStep,
+                            StreamState,
+                            cache_bytes_in_use,
+                            cache_nbytes,
+                            compile_chunk,
+                            compile_step,
+                            format_bytes,
+                            init_state,
+                            memory_summary,
+                            stream_chunk,
+                            stream_scan,
+                            stream_step,
+)
 
 __all__ = [
     "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
@@ -30,7 +42,7 @@ __all__ = [
 ]
 __version__ = "0.2.0"
 
-from xsv_jax.loading import convert_checkpoint, load_pretrained  # noqa: E402
-from xsv_jax.state_io import load_state, save_state  # noqa: E402
+from xsv_jax.loading import convert_checkpoint, load_pretrained
+from xsv_jax.state_io import load_state, save_state
 
 __all__ += ["convert_checkpoint", "load_pretrained", "load_state", "save_state"]

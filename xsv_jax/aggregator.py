@@ -15,10 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from xsv_jax.cache import KVCache
 from xsv_jax.config import AggregatorConfig, DPTHeadConfig, ModelConfig
 from xsv_jax.dino import dino_forward, init_dino
-from xsv_jax.cache import KVCache
 from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions, rope_tables
+
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "SpecialTokens", "add_special_tokens", "aggregator_block",
+           "causal_frame_mask", "embed_frames", "frame_positions", "init_aggregator", "layers_needed", "patch_tokens",
+           "run_layers"]
 
 Array = jax.Array
 

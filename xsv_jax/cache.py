@@ -111,7 +111,7 @@ from flax import struct
 
 from xsv_jax import prune, quant
 from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import Capacity, CachePolicy, EvictionStep, SelectionStep, get_policy, policy_names
+from xsv_jax.policies import CachePolicy, Capacity, EvictionStep, SelectionStep, get_policy, policy_names
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
 Array = jax.Array

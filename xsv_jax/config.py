@@ -16,6 +16,9 @@ from typing import Any, Optional, Sequence
 from xsv_jax.heads import activations
 from xsv_jax.heads.registry import HEADS
 
+__all__ = ["AggregatorConfig", "CameraHeadConfig", "DPTHeadConfig", "DinoConfig", "HEAD_CONFIGS", "ModelConfig",
+           "TrackHeadConfig"]
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:

@@ -11,7 +11,9 @@ import jax
 import jax.numpy as jnp
 
 from xsv_jax.config import DinoConfig
-from xsv_jax.layers import Block, apply_layers, init_layers, layer_norm, layer_names
+from xsv_jax.layers import Block, apply_layers, init_layers, layer_names, layer_norm
+
+__all__ = ["DinoEmbed", "DinoNorm", "PatchConv", "dino_block", "dino_forward", "init_dino", "interpolate_pos_embed"]
 
 Array = jax.Array
 

@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+__all__ = ["NORM_EPS", "evict", "layer_budgets", "max_budget", "similarity_scores"]
+
 Array = jax.Array
 
 #: ``F.normalize``'s floor on the norm.

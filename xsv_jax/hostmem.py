@@ -21,6 +21,8 @@ import ctypes.util
 import functools
 from typing import Optional
 
+__all__ = ["release_host_memory", "resident_bytes"]
+
 
 @functools.lru_cache(maxsize=1)
 def _libc_trim():

@@ -373,7 +373,7 @@ def preprocess_array(
 
 def _video_frames_cv2(path: pathlib.Path) -> Iterable[Image.Image]:
     """Decode a video with OpenCV, yielding PIL RGB frames."""
-    import cv2  # noqa: PLC0415 - optional dependency
+    import cv2
 
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
@@ -393,7 +393,7 @@ def _video_frames_cv2(path: pathlib.Path) -> Iterable[Image.Image]:
 
 def _video_frames_imageio(path: pathlib.Path) -> Iterable[Image.Image]:
     """Decode a video with imageio v3 (needs a backend such as pyav), yielding PIL frames."""
-    import imageio.v3 as iio  # noqa: PLC0415 - optional dependency
+    import imageio.v3 as iio
 
     for frame in iio.imiter(path):
         yield Image.fromarray(np.asarray(frame)[..., :3])
@@ -417,13 +417,13 @@ def _video_backend(path: pathlib.Path):
     if path.suffix.lower() in _PIL_ANIMATED_EXTENSIONS:
         return _video_frames_pil
     try:
-        import cv2  # noqa: F401, PLC0415
+        import cv2  # noqa: F401
 
         return _video_frames_cv2
     except ImportError:
         pass
     try:
-        import imageio.v3  # noqa: F401, PLC0415
+        import imageio.v3  # noqa: F401
 
         return _video_frames_imageio
     except ImportError:
@@ -484,7 +484,7 @@ def iter_video_frames(
             return
         except ImportError:
             raise
-        except Exception as err:  # noqa: BLE001 - decoders raise anything on corrupt data
+        except Exception as err:
             raise ValueError(f"{path.name}: cannot decode frame {index}: {_first_line(err)}") from err
         if index >= start and (index - start) % stride == 0:
             yield index, _preprocess_pil(frame, mode, target, f"{path.name} frame {index}")
@@ -571,7 +571,7 @@ class VideoInfo(NamedTuple):
 def _is_float_dtype(dtype) -> bool:
     """True for numpy/jax floating dtypes (float16/32/64 and ml_dtypes bfloat16 etc.)."""
     try:
-        import jax.numpy as jnp  # noqa: PLC0415
+        import jax.numpy as jnp
 
         return bool(jnp.issubdtype(dtype, jnp.floating))
     except ImportError:  # pragma: no cover - jax is a dependency of the package

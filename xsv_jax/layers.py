@@ -24,6 +24,10 @@ import numpy as np
 
 from xsv_jax import sharding
 
+__all__ = ["ATTENTION_BLOCK", "ATTENTION_SPAN_BLOCKS", "Attention", "Block", "Dense", "LayerScale", "Mlp",
+           "RopeTables", "apply_block", "apply_layers", "computed_after", "dot_product_attention", "gelu",
+           "init_layers", "layer_names", "layer_norm", "patch_positions", "prefix_attention", "rope_2d", "rope_tables"]
+
 Array = jax.Array
 
 #: Keys per block of :func:`prefix_attention` (its cost is rounded up to whole blocks).
@@ -253,7 +257,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
     q_scaled = q * jnp.asarray(scale, q.dtype)
 
     def update(carry, kb, vb, keep=None):
-        m, l, acc = carry
+        m, row_sum, acc = carry
         s = jnp.einsum("bhnd,bhld->bhnl", q_scaled, kb).astype(acc_dtype)
         if keep is not None:
             vb = jnp.where(keep[:, None], vb, zero)
@@ -261,9 +265,9 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
         m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: a valid key came first
         p = jnp.exp(s - m_new[..., None])
         corr = jnp.exp(m - m_new)
-        l = l * corr + jnp.sum(p, axis=-1)
+        row_sum = row_sum * corr + jnp.sum(p, axis=-1)
         acc = acc * corr[..., None] + jnp.einsum("bhnl,bhld->bhnd", p.astype(v.dtype), vb).astype(acc_dtype)
-        return m_new, l, acc
+        return m_new, row_sum, acc
 
     def whole(carry, first, count, size):
         """``count`` unmasked blocks of ``size`` valid keys from slot ``first``."""
@@ -290,8 +294,8 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
     pos = start + jnp.arange(block, dtype=jnp.int32)
     carry = update(carry, jax.lax.dynamic_slice_in_dim(k, start, block, axis=2),
                    jax.lax.dynamic_slice_in_dim(v, start, block, axis=2), (pos >= first) & (pos < valid_len))
-    _, l, acc = carry
-    return (acc / l[..., None]).astype(q.dtype)
+    _, row_sum, acc = carry
+    return (acc / row_sum[..., None]).astype(q.dtype)
 
 
 class Attention(nn.Module):

@@ -18,10 +18,13 @@ from xsv_jax import images as image_utils
 from xsv_jax import sharding
 from xsv_jax.aggregator import causal_frame_mask, embed_frames, init_aggregator, layers_needed, run_layers
 from xsv_jax.config import ModelConfig
-from xsv_jax.heads.camera import camera_batch, init_camera_head
 from xsv_jax.heads import registry
+from xsv_jax.heads.camera import camera_batch, init_camera_head
 from xsv_jax.heads.dpt import DPTHead
 from xsv_jax.heads.track import TrackHead
+
+__all__ = ["DENSE_HEADS", "abstract_params", "dense_heads", "forward", "forward_batched", "init_params",
+           "prepare_inputs", "prepare_queries", "random_params", "track_outputs"]
 
 Array = jax.Array
 
@@ -225,5 +228,6 @@ def prepare_queries(query_points, batch: int, config: ModelConfig):
     if qp.ndim == 2:
         qp = jnp.broadcast_to(qp[None], (batch, *qp.shape))
     if qp.ndim != 3 or qp.shape[-1] != 2 or qp.shape[0] != batch:
-        raise ValueError(f"query_points must be [N, 2] or [B={batch}, N, 2] pixel (x, y), got {tuple(np.shape(query_points))}")
+        raise ValueError(f"query_points must be [N, 2] or [B={batch}, N, 2] pixel (x, y), "
+                         f"got {tuple(np.shape(query_points))}")
     return qp

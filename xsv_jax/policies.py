@@ -40,6 +40,9 @@ import jax.numpy as jnp
 
 from xsv_jax import diversity, prune
 
+__all__ = ["CachePolicy", "Capacity", "EvictionStep", "InfiniteVGGT", "POLICIES", "RollingState", "SelectionStep",
+           "SinkWindow", "SlidingWindow", "Unbounded", "XStream", "get_policy", "policy_names", "register_policy"]
+
 Array = jax.Array
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -106,5 +105,5 @@ def matmul_dtype(params: dict) -> str:
     return dtypes.pop() if len(dtypes) == 1 else "mixed"
 
 
-__all__ = ["FLOAT32_MODULES", "MATMUL_DTYPES", "cast_leaf", "cast_matmul_weights", "check_matmul_dtype", "is_matmul_weight",
-           "matmul_dtype"]
+__all__ = ["FLOAT32_MODULES", "MATMUL_DTYPES", "cast_leaf", "cast_matmul_weights", "check_matmul_dtype",
+           "is_matmul_weight", "matmul_dtype"]

@@ -22,6 +22,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+__all__ = ["NUM_SPECIAL", "gather_per_head", "gather_tokens", "head_mean", "keep_indices", "pooled_queries",
+           "protected_mask", "sliding_window_indices", "xstream_scores", "xstream_scores_from_mean"]
+
 #: The reference hard-codes 5 "special" query tokens (camera + 4 registers), also for N = 1.
 NUM_SPECIAL = 5
 

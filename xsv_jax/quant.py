@@ -53,6 +53,9 @@ from jax import lax
 
 from xsv_jax.prune import gather_tokens
 
+__all__ = ["PerChannelQuant", "PerTokenQuant", "QUANT_MODES", "QuantCache", "Quantizer", "dequantize", "fake_quant",
+           "gather_quant", "group_id_dtype", "logical_shape", "pack_codes", "quantize_work", "unpack_codes"]
+
 _BITS = (2, 4)
 
 

@@ -131,7 +131,7 @@ def read_state_meta(path) -> dict:
             meta = json.loads(bytes(z[_META]).decode())
     except FileNotFoundError:
         raise
-    except Exception as err:  # noqa: BLE001 - a truncated or foreign file: one line
+    except Exception as err:
         raise StateMismatchError(f"{path} is not a saved stream state ({type(err).__name__})") from err
     if meta.get("version") != STATE_VERSION:
         raise StateMismatchError(f"{path}: unsupported state version {meta.get('version')!r}")
@@ -142,8 +142,9 @@ def load_state(path, params, config, cache, *, image_hw=None, max_frames: Option
                mesh=None):
     """The state saved by :func:`save_state` in ``path``, for ``params`` / ``config`` and ``cache``.
 
-    ``image_hw`` (H, W), when given, must be the state's frame size; ``max_frames`` (the capacity of an ``unbounded`` cache) and ``batch`` must be those the state
-    was made with; ``mesh`` places it like :func:`~xsv_jax.init_state`.
+    ``image_hw`` (H, W), when given, must be the state's frame size; ``max_frames`` (the capacity
+    of an ``unbounded`` cache) and ``batch`` must be those the state was made with; ``mesh`` places
+    it like :func:`~xsv_jax.init_state`.
 
     Raises:
         StateMismatchError: in one line, when the state is of another model (architecture or

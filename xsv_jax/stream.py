@@ -24,6 +24,10 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
 from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
 
+__all__ = ["CompiledChunk", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK", "StreamState", "cache_bytes_in_use",
+           "cache_nbytes", "compile_chunk", "compile_step", "format_bytes", "init_state", "memory_summary",
+           "scan_frames", "stream_chunk", "stream_scan", "stream_step"]
+
 Array = jax.Array
 
 

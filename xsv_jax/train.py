@@ -48,8 +48,8 @@ below zero once the student matches the teacher closely (the optimum confidence 
 
 Optimizer
 ---------
-As the reference (``src/train.py``, ``croco.utils.misc``), :func:`make_optimizer`: AdamW with ``b1 = 0.9, b2 = 0.95`` and weight decay only on weights
-that are neither biases nor 1-D, global-norm
+As the reference (``src/train.py``, ``croco.utils.misc``), :func:`make_optimizer`: AdamW with
+``b1 = 0.9, b2 = 0.95`` and weight decay only on weights that are neither biases nor 1-D, global-norm
 gradient clipping at 1.0, and a linear warm-up to ``lr`` followed by a half-cycle cosine down
 to ``min_lr``. Frozen leaves (:func:`freeze_mask`, default the reference's freeze: the whole
 ``aggregator/patch_embed``, ``aggregator/camera_token`` and ``aggregator/register_token``)

@@ -6,8 +6,9 @@
 --num-processes N --process-id I]``, ``docs/distributed.md``);
 :class:`ArgumentParser` makes every argument error one line (exit code 2), :class:`Console` and
 :func:`add_verbosity_args` are ``-q/-v``, :func:`enable_compile_cache` turns on JAX's persistent
-compilation cache (``--no-compile-cache`` turns it off); the model helpers the programs use (``ModelConfig.tiny``, ``xsv_jax.random_params``,
-``xsv_jax.cache_bytes_in_use``, ``xsv_jax.format_bytes``) are part of the library's API.
+compilation cache (``--no-compile-cache`` turns it off); the model helpers the programs use
+(``ModelConfig.tiny``, ``xsv_jax.random_params``, ``xsv_jax.cache_bytes_in_use``,
+``xsv_jax.format_bytes``) are part of the library's API.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def join_distributed(args) -> tuple[int, int]:
 
     try:
         initialize(args.coordinator, args.num_processes, args.process_id)
-    except Exception as err:  # noqa: BLE001 - no coordinator, a bad environment: one line for the user
+    except Exception as err:
         text = str(err).strip().splitlines()
         raise ValueError(f"cannot join the jax.distributed job: {text[0] if text else type(err).__name__}") from err
     return jax.process_index(), jax.process_count()
@@ -101,7 +102,7 @@ class ArgumentParser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` whose argument errors are one line on stderr,
     ``PROG: error: MESSAGE``, with exit code 2; the usage is printed only by ``--help``."""
 
-    def error(self, message: str):  # noqa: D102 - argparse's hook
+    def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message.strip().splitlines()[0] if message.strip() else 'bad arguments'}"
                      f" (--help for usage)\n")
 

@@ -33,8 +33,8 @@ import numpy as np
 from xsv_jax.cli import cache_config
 from xsv_jax.config import ModelConfig
 from xsv_jax.model import random_params
-from xsv_jax.stream import cache_bytes_in_use, format_bytes
 from xsv_jax.policies import policy_names
+from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
 __all__ = ["DEFAULT", "POLICIES", "SCHEMA", "SMALL", "bench_policy", "build_parser", "format_table", "machine_info",
            "main", "policy_cache", "report_frames", "run", "run_benchmark"]

@@ -37,8 +37,15 @@ import warnings
 import zipfile
 from typing import Optional
 
-from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_verbosity_args, cache_config,
-                         enable_compile_cache, one_line)
+from xsv_jax.cli import (
+    ArgumentParser,
+    Console,
+    add_compile_cache_args,
+    add_verbosity_args,
+    cache_config,
+    enable_compile_cache,
+    one_line,
+)
 
 __all__ = ["DOWNLOADS", "Demo", "build_parser", "main"]
 

@@ -27,13 +27,23 @@ import pathlib
 import sys
 from typing import Optional, Sequence
 
-from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_distributed_args, add_verbosity_args,
-                         cache_config, enable_compile_cache, join_distributed)
+from xsv_jax.cli import (
+    ArgumentParser,
+    Console,
+    add_compile_cache_args,
+    add_distributed_args,
+    add_verbosity_args,
+    cache_config,
+    enable_compile_cache,
+    join_distributed,
+)
 from xsv_jax.evaluation.datasets import BENCHMARKS
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
 from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
 from xsv_jax.policies import policy_names
 from xsv_jax.quant import QUANT_MODES
+
+__all__ = ["PROG", "build_parser", "main"]
 
 PROG = "xsv-eval"
 

@@ -48,11 +48,12 @@ is on unless ``--no-compile-cache``.
 
 Errors a user can cause (missing input, empty folder, unreadable input, a file that is not an
 image or a video, bad checkpoint, bad settings or arguments, an output directory that cannot be
-written) print one line on stderr and exit with code 2. An image of a folder that cannot be read is skipped with a warning; a video or camera
-whose next frame cannot be decoded ends the stream there with a warning, and the run finishes
-normally with the frames before it. Ctrl-C stops the stream: the frames done so far are in the
-store (``manifest.json`` has ``"complete": false`` only while a run is writing), the point
-cloud and summary are written from them, and the exit code is 130.
+written) print one line on stderr and exit with code 2. An image of a folder that cannot be read
+is skipped with a warning; a video or camera whose next frame cannot be decoded ends the stream
+there with a warning, and the run finishes normally with the frames before it. Ctrl-C stops the
+stream: the frames done so far are in the store (``manifest.json`` has ``"complete": false``
+only while a run is writing), the point cloud and summary are written from them, and the exit
+code is 130.
 """
 
 from __future__ import annotations
@@ -69,19 +70,39 @@ from typing import Optional
 
 import numpy as np
 
-from xsv_jax.cli import (ArgumentParser, Console, add_compile_cache_args, add_distributed_args, add_verbosity_args,
-                         cache_config, check_distributed_args, enable_compile_cache, join_distributed)
+from xsv_jax.cli import (
+    ArgumentParser,
+    Console,
+    add_compile_cache_args,
+    add_distributed_args,
+    add_verbosity_args,
+    cache_config,
+    check_distributed_args,
+    enable_compile_cache,
+    join_distributed,
+)
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads import registry
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud, safe_files
-from xsv_jax.io.sources import Source, open_source, scene_hw  # noqa: F401 - scene_hw is part of the CLI's API
+from xsv_jax.io.sources import Source, open_source, scene_hw
 from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
 from xsv_jax.model import random_params
 from xsv_jax.policies import policy_names
 from xsv_jax.quant import QUANT_MODES
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
+
+__all__ = ["ALWAYS_KEPT", "DEFAULT_SCENE_FRAMES", "DEFAULT_SIZE_CHECKPOINT", "DEFAULT_SIZE_DEMO",
+           "DEFAULT_STATE_EVERY", "EXPORTS", "FRAMES_PER_STEP", "GROUND_TRUTH_FRAMES", "OUTPUT_KEYS", "PROG",
+           "RANDOM_WARNING", "RESUME_FLAGS", "STATE_FILE", "STATE_FILE_NAME", "STORE_KEYS", "TRAJECTORY_HEADER",
+           "UsageError", "build_parser", "cameras", "check_camera", "check_input_kind", "check_out_dir",
+           "check_percentile", "check_settings", "check_view_args", "claim_out_dir", "colmap_camera_problem",
+           "compare_with_ground_truth", "config_hint", "ground_truth_errors", "input_name", "list_inputs",
+           "load_model", "main", "open_view", "parse_exports", "parse_keep", "point_cloud", "point_selection",
+           "read_input_list", "rebase_rows", "reopen_store", "resolve_frames_per_step", "resume_args", "run",
+           "run_all", "scene_hw", "state_every", "store_cameras", "stream_to_store", "timing_summary", "view_feeder",
+           "wait_for_interrupt", "warn_if_public", "write_outputs", "write_ply"]
 
 PROG = "xsv-stream"
 STATE_FILE_NAME = "stream_state.npz"
@@ -156,8 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="average the kept points per voxel of this side first (default 0: off)")
     o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply; "
                    "points.ply is always written; depth: per-frame depth and confidence as 16-bit PNG)")
-    o.add_argument("--mask", default="", metavar="LIST", help="drop background pixels in every export: comma-separated, "
-                   "from sky,black,white (sky: a colour heuristic)")
+    o.add_argument("--mask", default="", metavar="LIST",
+                   help="drop background pixels in every export: comma-separated, "
+                        "from sky,black,white (sky: a colour heuristic)")
     o.add_argument("--conf-per-frame", action="store_true", help="take --conf-percentile per frame (each frame keeps "
                    "its own best points) instead of over the whole run")
     o.add_argument("--points-from", default="points", choices=("points", "depth"), help="the cloud from the "
@@ -209,7 +231,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     if config_path:
         try:
             arch = xsv_jax.ModelConfig.from_json_file(config_path)
-        except Exception as err:  # noqa: BLE001 - a wrong file or schema, reported in one line
+        except Exception as err:
             raise UsageError(f"cannot read --config {config_path}: {_one_line(err)}") from err
     if checkpoint:
         from xsv_jax.loading import hub
@@ -220,7 +242,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
                 path = hub.load_from_hub(checkpoint, arch)  # downloads and converts only what is missing
             except hub.HubCheckpointNotFoundError as err:
                 raise UsageError(_one_line(err)) from err
-            except Exception as err:  # noqa: BLE001 - e.g. no huggingface_hub, or a mismatching --config
+            except Exception as err:
                 raise UsageError(f"cannot load checkpoint {checkpoint}: {_one_line(err)}"
                                  f"{config_hint(err, config_path)}") from err
             info["converted"] = str(path)
@@ -231,7 +253,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
         try:
             params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",),
                                                      matmul_dtype=matmul_dtype)
-        except Exception as err:  # noqa: BLE001 - any failure to read it is the checkpoint's
+        except Exception as err:
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}{config_hint(err, config_path)}") from err
         return params, config, info
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
@@ -366,7 +388,6 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     from tqdm import tqdm
 
     import xsv_jax
-
     from xsv_jax.state_io import read_state_meta
 
     state_path = out_dir / STATE_FILE
@@ -790,7 +811,8 @@ def resume_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ar
     except ValueError as err:
         raise UsageError(f"--resume {out}: {_one_line(err)}") from err
     if extra.get("args", {}).get("camera") is not None:
-        raise UsageError(f"--resume {out}: a camera's run cannot be resumed (its next frames are not the ones it missed)")
+        raise UsageError(f"--resume {out}: a camera's run cannot be resumed "
+                         f"(its next frames are not the ones it missed)")
     merged = vars(parser.parse_args([]))
     merged.update({k: v for k, v in extra.get("args", {}).items() if k in merged})
     merged.update(inputs=[extra["input"]] if extra.get("input") else [], input_list=None, out=str(out),
@@ -854,7 +876,7 @@ def check_settings(args: argparse.Namespace) -> tuple:
                 raise UsageError(f"--keep leaves out {', '.join(missing)}, which {what} is made from")
     if "glb" in exports:
         try:
-            import trimesh  # noqa: F401, PLC0415
+            import trimesh  # noqa: F401
         except ImportError as err:
             raise UsageError("--export glb needs trimesh: pip install trimesh (the export extra)") from err
     return exports
@@ -957,7 +979,6 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     """
     import jax
 
-    import xsv_jax
     from xsv_jax import images as image_utils
 
     if exports is None:
@@ -985,7 +1006,8 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
                                   if model is None else model())
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     console.info(f"{PROG}: streaming {source.kind}{' ' + safe_files.printable(source.path) if source.path else ''}"
-                 f"{f' ({source.length} frames at most)' if source.length is not None else ' (until its end or Ctrl-C)'}")
+                 + (f" ({source.length} frames at most)" if source.length is not None
+                    else " (until its end or Ctrl-C)"))
     if model_info["random"]:
         console.result(RANDOM_WARNING)
     console.info(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
@@ -1019,7 +1041,8 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
                           frames_per_step=per_step, progress=not args.no_progress and console.progress,
                           on_frame=None if view is None else view_feeder(view),
                           on_chunk=lambda arrays: console.debug(
-                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}..{int(arrays['frame_index'][-1])}"),
+                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}.."
+                              f"{int(arrays['frame_index'][-1])}"),
                           keep=parse_keep(args.keep), compress=args.compress,
                           state_every=state_every(args, cache), state_extra=state_extra, resume=bool(args.resume))
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
@@ -1093,7 +1116,7 @@ def check_view_args(args) -> None:
         raise UsageError(f"--view-points must be >= 1, got {args.view_points}")
     if args.view:
         try:
-            import viser  # noqa: F401, PLC0415
+            import viser  # noqa: F401
         except ImportError as err:
             raise UsageError("--view needs viser: pip install viser (the view extra)") from err
 
@@ -1169,7 +1192,7 @@ def check_camera(device: int) -> None:
     if sys.platform.startswith("linux") and not os.path.exists(f"/dev/video{device}"):
         raise UsageError(f"cannot open capture device {device}: there is no /dev/video{device}")
     try:
-        import cv2  # noqa: PLC0415 - optional dependency
+        import cv2
 
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # imported before: set it now
     except (ImportError, AttributeError):

@@ -141,7 +141,8 @@ def read_depth_png(path: PathLike, divisor: float, max_valid: Optional[float] = 
             check_decode_size(img, path)  # from the header: a small PNG can decode to GBs
             raw = np.array(img, dtype=np.int64)
     except (OSError, SyntaxError, Image.DecompressionBombError, MemoryError) as err:
-        raise ValueError(f"cannot read depth file {path}: {str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ValueError(f"cannot read depth file {path}: {reason}") from None
     depth = raw / divisor
     depth[(raw == 0) | (raw == 65535)] = -1.0
     if max_valid is not None:

@@ -25,6 +25,9 @@ from xsv_jax.config import CameraHeadConfig
 from xsv_jax.heads import activations
 from xsv_jax.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
+__all__ = ["CameraParts", "POSE_DIM", "activate_pose", "camera_batch", "camera_stream", "init_camera_head",
+           "trunk_block"]
+
 Array = jax.Array
 POSE_DIM = 9
 

@@ -35,6 +35,11 @@ from xsv_jax.config import DPTHeadConfig
 from xsv_jax.heads import activations
 from xsv_jax.heads.activations import inverse_log_transform
 
+__all__ = ["Conv2d", "ConvTransposeStride", "DPTHead", "DPTScratch", "FEATURES_2", "FeatureFusionBlock",
+           "PATCH_GEMM_MIN_CHANNELS", "POS_EMBED_RATIO", "ResidualConvUnit", "SMALL_MAP_PIXELS", "TokenLayers",
+           "activate_head", "add_pos_embed", "bilinear_align_corners", "conv2d", "conv_transpose_stride",
+           "inverse_log_transform", "select_layers", "stride2_out_size", "uv_grid", "uv_position_embedding"]
+
 Array = jax.Array
 TokenLayers = Union[Sequence[Array], Mapping[int, Array], Array]
 

@@ -32,6 +32,10 @@ from xsv_jax.config import TrackHeadConfig
 from xsv_jax.heads.dpt import DPTHead, select_layers
 from xsv_jax.layers import Dense, Mlp, gelu, layer_norm
 
+__all__ = ["AttnBlock", "BaseTrackerPredictor", "CrossAttnBlock", "EfficientUpdateFormer", "MultiheadAttention",
+           "TrackHead", "avg_pool2x2", "bilinear_sample", "check_query_points", "corr_offsets", "corr_pyramid",
+           "corr_sample", "flow_embedding", "sincos_pos_embed_2d"]
+
 _LN_EPS = 1e-5  # torch nn.LayerNorm / nn.GroupNorm default
 
 

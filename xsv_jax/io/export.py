@@ -82,7 +82,7 @@ def frustum_segments(extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw, dep
 def write_glb(path, xyz: np.ndarray, rgb: np.ndarray, extrinsic: np.ndarray, intrinsic: np.ndarray,
               image_hw, max_frusta: int = 200) -> None:
     """Writes a GLB scene: the point cloud (``points``) and camera frusta (``cameras``)."""
-    import trimesh  # noqa: PLC0415 - optional dependency (the export extra)
+    import trimesh
 
     scene = trimesh.Scene()
     if len(xyz):

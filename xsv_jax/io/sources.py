@@ -141,7 +141,7 @@ def _decoded_frames(frames: Iterator, source: Source, limit_note: str) -> Iterat
 def _camera_frames(device: int, size: int) -> Iterator[Frame]:
     """Frames of capture device ``device`` through OpenCV (the ``video`` extra)."""
     try:
-        import cv2  # noqa: PLC0415 - optional dependency
+        import cv2
     except ImportError as err:
         raise ImportError(f"reading capture device {device} needs OpenCV: pip install "
                           f"opencv-python-headless (or the package's video extra)") from err

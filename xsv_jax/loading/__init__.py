@@ -40,7 +40,6 @@ from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
 from xsv_jax.loading.params import (
     check_tree,
     flatten,
-
     params_to_state_dict,
     state_dict_to_params,
     unflatten,

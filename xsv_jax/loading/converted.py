@@ -1,10 +1,11 @@
 """The converted-parameters directory, and loading checkpoints into a model.
 
 A converted directory holds ``params.safetensors`` (Flax leaves under their ``/``-joined
-paths; the dense kernels' layout in its metadata, :data:`LAYOUT_KEY`), ``config.json`` (the project's :class:`~xsv_jax.config.ModelConfig` schema) and
-``report.json`` (what was loaded, skipped, and the source's sha256). It is written to a
-hidden sibling directory ``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the
-end; a later conversion removes such directories whose process is gone.
+paths; the dense kernels' layout in its metadata, :data:`LAYOUT_KEY`), ``config.json`` (the
+project's :class:`~xsv_jax.config.ModelConfig` schema) and ``report.json`` (what was loaded,
+skipped, and the source's sha256). It is written to a hidden sibling directory
+``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the end; a later conversion
+removes such directories whose process is gone.
 """
 
 from __future__ import annotations

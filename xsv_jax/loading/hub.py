@@ -156,7 +156,7 @@ def download(spec: HubSpec, *, revision: Optional[str] = None, cache_dir: Option
     try:
         path = hf_hub_download(spec.repo_id, spec.filename, revision=revision, cache_dir=cache_dir,
                                local_files_only=local_files_only)
-    except Exception as err:  # noqa: BLE001 - the hub's errors, told apart by name across its versions
+    except Exception as err:
         raise HubCheckpointNotFoundError(_download_error(spec, revision, err, local_files_only)) from None
     return pathlib.Path(path)
 

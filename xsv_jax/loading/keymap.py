@@ -19,6 +19,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+__all__ = ["Rule", "TRANSFORMS", "Target", "flax_path_to_torch", "torch_key_to_flax"]
+
 
 def _conv(w: np.ndarray) -> np.ndarray:        # [out, in, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 1, 0)
