@@ -9,40 +9,59 @@ The public API::
     state = xsv_jax.init_state(config, cache, image_hw=(H, W))
     state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
     state, out = xsv_jax.stream_chunk(params, state, frames, config=config)  # the next frames [c, H, W, 3]
+
+The documented submodules are attributes of the package: ``xsv_jax.geometry`` (cameras and pose
+encodings), ``xsv_jax.scene`` (the synthetic scene), ``xsv_jax.io`` (sources, stores, exports),
+``xsv_jax.evaluation`` (the benchmarks' metrics) and ``xsv_jax.train``. They are imported on first
+use, so ``import xsv_jax`` does not pay for SciPy and Optax.
 """
+
+import importlib
 
 from xsv_jax import hostmem, precision
 from xsv_jax.cache import CacheConfig
 from xsv_jax.config import ModelConfig
 from xsv_jax.hostmem import release_host_memory
+from xsv_jax.loading import convert_checkpoint, load_pretrained
 from xsv_jax.model import abstract_params, forward, init_params, random_params
 from xsv_jax.policies import CachePolicy, register_policy
 from xsv_jax.sharding import make_mesh
+from xsv_jax.state_io import load_state, save_state
 from xsv_jax.stream import (
-                            CompiledChunk,
-                            CompiledStep,
-                            StreamState,
-                            cache_bytes_in_use,
-                            cache_nbytes,
-                            compile_chunk,
-                            compile_step,
-                            format_bytes,
-                            init_state,
-                            memory_summary,
-                            stream_chunk,
-                            stream_scan,
-                            stream_step,
+    CompiledChunk,
+    CompiledStep,
+    StreamState,
+    cache_bytes_in_use,
+    cache_nbytes,
+    compile_chunk,
+    compile_step,
+    format_bytes,
+    init_state,
+    memory_summary,
+    stream_chunk,
+    stream_scan,
+    stream_step,
 )
+
+#: The submodules imported on first access (``xsv_jax.geometry``, ...).
+SUBMODULES = ("evaluation", "geometry", "io", "scene", "train")
 
 __all__ = [
     "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
     "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_step", "format_bytes", "forward", "init_params",
     "init_state", "make_mesh", "memory_summary", "hostmem", "precision", "random_params", "register_policy",
-    "release_host_memory", "stream_chunk", "stream_scan", "stream_step",
+    "release_host_memory", "stream_chunk", "stream_scan", "stream_step", *SUBMODULES,
+    "convert_checkpoint", "load_pretrained", "load_state", "save_state",
 ]
 __version__ = "0.2.0"
 
-from xsv_jax.loading import convert_checkpoint, load_pretrained
-from xsv_jax.state_io import load_state, save_state
 
-__all__ += ["convert_checkpoint", "load_pretrained", "load_state", "save_state"]
+def __getattr__(name: str):
+    """``xsv_jax.geometry`` and the other :data:`SUBMODULES`, imported on first access."""
+    if name in SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list:
+    return sorted(set(globals()) | set(SUBMODULES))

@@ -113,8 +113,10 @@ DEFAULT_SCENE_FRAMES = 8
 FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
 EXPORTS = ("ply", "glb", "colmap", "depth")
-#: every frame's head outputs, from :data:`xsv_jax.heads.registry.HEADS`
-OUTPUT_KEYS = registry.frame_outputs()
+#: every frame's head outputs under the released architecture (:data:`xsv_jax.heads.registry.HEADS`);
+#: the store also keeps those of other heads of the registry that the model has
+OUTPUT_KEYS = registry.frame_outputs(released=True)
+_OTHER_OUTPUTS = tuple(k for k in registry.frame_outputs() if k not in OUTPUT_KEYS)
 #: the confidence outputs of the dense heads (one [H, W] map per frame)
 _DENSE_CONF = tuple(conf for _, conf in registry.dense_outputs().values())
 RANDOM_WARNING = ("WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
@@ -509,7 +511,7 @@ ALWAYS_KEPT = ("frame_index", "frame_valid", "extrinsic", "intrinsic")
 _POSE_KEYS = registry.by_name("camera_head").outputs
 #: every array a store can hold: the cameras follow the camera head's outputs, then the other heads'
 STORE_KEYS = ("frame_index", "images", *_POSE_KEYS, "extrinsic", "intrinsic",
-              *(k for k in OUTPUT_KEYS if k not in _POSE_KEYS), "cache_len", "latency_ms", "frame_valid")
+              *(k for k in registry.frame_outputs() if k not in _POSE_KEYS), "cache_len", "latency_ms", "frame_valid")
 
 
 def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: bool = False) -> ChunkWriter:
@@ -544,12 +546,12 @@ def _rows(out: dict, group: list, latency_ms: float) -> list:
     frame_valid = np.asarray(out["frame_valid"]).reshape(-1)
     rows = []
     for i, frame in enumerate(group):
-        row = {k: np.asarray(out[k])[i] for k in OUTPUT_KEYS}
+        row = {k: np.asarray(out[k])[i] for k in (*OUTPUT_KEYS, *(k for k in _OTHER_OUTPUTS if k in out))}
         h, w = frame.image.shape[:2]
         row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
                    cache_len=np.int32(cache_len[i]), latency_ms=np.float32(latency_ms),
                    frame_valid=np.bool_(frame_valid[i]))
-        row.update({k: row[k].reshape(h, w) for k in _DENSE_CONF})
+        row.update({k: row[k].reshape(h, w) for k in _DENSE_CONF if k in row})
         rows.append(row)
     return rows
 

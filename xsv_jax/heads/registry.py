@@ -108,9 +108,11 @@ def dense_outputs() -> dict[str, tuple[str, str]]:
     return {h.name: tuple(h.outputs) for h in HEADS if h.kind == "dense"}
 
 
-def frame_outputs() -> tuple[str, ...]:
-    """Every head output that each frame has (those of the heads that need no query points)."""
-    return tuple(o for h in HEADS if not h.needs_queries for o in h.outputs)
+def frame_outputs(released: bool = False) -> tuple[str, ...]:
+    """The head outputs that every frame has (those of the heads that need no query points); with
+    ``released``, only those of the heads the released model has."""
+    return tuple(o for h in HEADS if not h.needs_queries and not (released and h.released is None)
+                 for o in h.outputs)
 
 
 def skippable() -> tuple[str, ...]:
