@@ -198,7 +198,7 @@ def test_build_is_refused_on_everything_but_the_state_dict_case():
 
 
 def _masquerade() -> bytes:
-    """The issue's payload: a state_dict OrderedDict whose BUILD hides ``items`` (so the
+    """The masquerading payload: a state_dict OrderedDict whose BUILD hides ``items`` (so the
     tensor-dict check sees nothing), holding an OrderedDict whose BUILD gives it a storage,
     offset, size and a negative stride, to be taken for a tensor reading before its storage."""
     fake = o.ordered_dict() + _MASQUERADE_STATE + o.BUILD

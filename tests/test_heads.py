@@ -17,12 +17,13 @@ from xsv_jax.heads import activations, camera, dpt, registry
 from xsv_jax.loading import converted
 from xsv_jax.model import DENSE_HEADS
 
+#: the released model's heads (a new row, absent from the released model, leaves them as they are)
 NAMES = ("camera_head", "depth_head", "point_head", "track_head")
 
 
 def test_the_table_holds_the_released_heads():
-    assert registry.names() == NAMES
-    assert registry.names("dense") == ("depth_head", "point_head")
+    assert tuple(h.name for h in registry.HEADS if h.released is not None) == NAMES
+    assert set(registry.names("dense")) >= {"depth_head", "point_head"}
     assert registry.by_name("point_head").outputs == ("world_points", "world_points_conf")
     with pytest.raises(KeyError, match="no head 'normal_head'"):
         registry.by_name("normal_head")
@@ -30,8 +31,9 @@ def test_the_table_holds_the_released_heads():
 
 def test_config_sections_come_from_the_table():
     fields = [f.name for f in dataclasses.fields(ModelConfig)]
-    assert fields == ["patch_embed", "aggregator", *NAMES]
+    assert fields == ["patch_embed", "aggregator", *registry.names()]
     released = ModelConfig()
+    assert all((getattr(released, h.name) is None) == (h.released is None) for h in registry.HEADS)
     assert released.depth_head == DPTHeadConfig(output_dim=2, activation="exp")
     assert released.point_head == DPTHeadConfig(output_dim=4, activation="inv_log")
     assert released.camera_head == CameraHeadConfig()
@@ -43,17 +45,19 @@ def test_config_sections_come_from_the_table():
 
 
 def test_every_consumer_reads_the_table():
-    assert DENSE_HEADS == {"depth_head": ("depth", "depth_conf"),
-                           "point_head": ("world_points", "world_points_conf")}
-    assert converted.HEADS == NAMES == registry.skippable()
+    assert DENSE_HEADS == registry.dense_outputs()
+    assert {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}.items() \
+        <= DENSE_HEADS.items()
+    assert converted.HEADS == registry.skippable() == registry.names()
     assert cli.OUTPUT_KEYS == ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
     assert cli.STORE_KEYS[2:9] == ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
                                    "world_points_conf")
     assert precision.FLOAT32_MODULES == ("camera_head",)
     counted = [k for k in flops.flops_per_frame(ModelConfig(), (392, 518), 1041) if k.endswith("_head")]
-    assert counted == [h.name for h in registry.HEADS if h.flops] == ["camera_head", "depth_head", "point_head"]
-    help_text = convert.cli.build_parser().format_help()
-    assert all(name in help_text for name in NAMES)
+    assert counted == [h.name for h in registry.HEADS if h.flops]
+    assert {"camera_head", "depth_head", "point_head"} <= set(counted) and "track_head" not in counted
+    help_text = " ".join(convert.cli.build_parser().format_help().split())
+    assert f"leave out a head ({', '.join(registry.skippable())})" in help_text
 
 
 def test_a_skipped_head_is_left_out_and_only_heads_can_be_skipped():

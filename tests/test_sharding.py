@@ -41,9 +41,9 @@ CACHES = {
 }
 # Each cache on a data axis alone, a model axis alone and both. (A (1, 2) mesh is not run: its
 # blocks are those of data2_model2's model axis, two heads a device, with the batch unsplit as
-# on model4; the issue's bound for it, 1e-5, is the one these two are held to.)
+# on model4; it would be held to 1e-5, as these two are.)
 MESHES = {"data4": (4, 1), "model4": (1, 4), "data2_model2": (2, 2)}
-RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # the issue's bounds
+RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # relative, against one device
 # INT4 caches on a model axis. Why they differ from one device by more than float rounding:
 # the row-split attn.proj / mlp.fc2 end in an all-reduce of per-device partial sums, so the
 # residual stream, and with it every K/V the quantizer sees, differs from the one-device run in
@@ -55,8 +55,8 @@ RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # the issue's bou
 # decides and a one-ulp difference rounds the other way: a code (or a zero point, moving a group
 # of codes) changes by one. Both runs are correct roundings of the same tie; they then hold
 # caches that differ by one quantization step in those elements, and the later frames differ by
-# whatever that step does downstream, which depends on the data, not on the sharding (measured
-# 1.7e-5 to 2.7e-5 on the pose by the fourth frame of the former 2-layer test model). So a
+# whatever that step does downstream, which depends on the data, not on the sharding (a few
+# 1e-5 on the pose within a few frames, on a 2-layer model). So a
 # model axis with INT4 is held to: (1) step by step, from the same incoming cache, the float
 # bound RTOL on every output, identical kept ids, and caches whose elements differ by float
 # rounding or by exactly one quantization step (test_int4_on_a_model_axis_steps_as_one_device);

@@ -76,8 +76,8 @@ def embed_frames(params: dict, images: Array, cfg: ModelConfig, first_frame: Arr
 def patch_tokens(params: dict, images: Array, cfg: ModelConfig, *, remat: bool = False) -> Array:
     """The DINO patch tokens of each frame on its own: ``[B, S, H, W, 3]`` in [0, 1] -> ``[B, S, P, C]``.
 
-    Frames do not interact here, so a stream may embed several frames in one batch (larger
-    GEMMs over the same weights) before running them through the cache one by one.
+    Frames do not interact here, so a stream may embed a chunk of frames in one batch
+    ("Chunks of frames" in :mod:`xsv_jax.stream`).
     """
     b, s, h, w, _ = images.shape
     # constants in the images' dtype, so a bf16 forward stays bf16
@@ -135,8 +135,8 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
       global_mask: bool ``[S*N, S*N]`` (True = may attend) for the batch forward, or None.
       global_kv: streaming: one cache per global block; the global blocks attend over them and
         return them updated. :class:`xsv_jax.cache.LayerCache` s take one frame (S = 1);
-        :class:`xsv_jax.cache.FrameChunk` s take S frames one by one while every block's GEMMs
-        run on the S frames at once (the result is that of S streaming calls).
+        :class:`xsv_jax.cache.FrameChunk` s take a chunk of S frames ("Chunks of frames" in
+        :mod:`xsv_jax.stream`; the result is that of S streaming calls).
       cache_ids: ``[B, S*N]`` identities of the current tokens (when the caches record them).
     Returns:
       ``({layer: [B, S, N, 2C]}, the updated global caches (of the kind given) or None)``.

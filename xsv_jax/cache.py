@@ -50,10 +50,9 @@ frame, before the frame's first layer, :func:`begin_frame` lets the policy re-pl
 layer's ``policy_state`` (the budgets) from what the previous frame left in them, so such a
 stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
 
-A chunk of frames (:class:`FrameChunk`, used by ``stream_scan`` and ``stream_chunk``) goes
-through the same step once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see
-all its frames at once, the cache sees them one by one; a frame the stream does not keep
-attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
+A chunk of frames (:class:`FrameChunk`; "Chunks of frames" in :mod:`xsv_jax.stream`) goes
+through the same step once per frame, in a ``lax.scan`` over the chunk; a frame the stream
+does not keep attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
 
 Capacities (all static, so ``lax.scan`` over frames compiles once; each policy's
 ``capacity`` in :mod:`xsv_jax.policies`):
@@ -553,8 +552,8 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
         # K and V are separate buffers (a step donates and updates them in place).
         return tuple(jnp.zeros((batch, heads, cap.store, head_dim), dtype) for _ in "kv")
     # The zeros (values and valid length) pass through an optimization barrier, here and inside
-    # any program that builds a state (stream_scan, training): over constants XLA evaluates the
-    # whole quantizer while it compiles, 20 s for a 100 000-token cache.
+    # any program that builds a state (stream_scan, training): over constants XLA would evaluate
+    # the whole quantizer while it compiles, which grows with the cache.
     zero = jax.lax.optimization_barrier(jnp.zeros((), jnp.int32))
     zeros = jnp.broadcast_to(zero.astype(dtype), (batch, heads, cap.work, head_dim))
     qz = spec.quantizer

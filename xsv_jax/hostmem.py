@@ -1,15 +1,14 @@
 """Host memory the process no longer uses, handed back to the operating system.
 
-XLA:CPU's compiler and the checkpoint loader allocate and free a few hundred MB of small
-objects (HLO, LLVM IR, pickle buffers). glibc keeps freed small blocks in its heap for
-reuse, so the process's resident memory stays at its high-water mark after a compile or a
-load although nothing uses that memory. :func:`release_host_memory` asks glibc to return
-it (``malloc_trim(0)``); it frees nothing that is in use and takes a few milliseconds.
+XLA:CPU's compiler and the checkpoint loader allocate and free many small objects (HLO, LLVM
+IR, pickle buffers). glibc keeps freed small blocks in its heap for reuse, so the process's
+resident memory stays at its high-water mark after a compile or a load although nothing uses
+that memory. :func:`release_host_memory` asks glibc to return it (``malloc_trim(0)``); it
+frees nothing that is in use.
 
 :func:`xsv_jax.load_pretrained` calls it after loading, ``xsv-stream`` after its first
 (compiling) step. Call it after your own first ``stream_step`` / ``stream_scan`` in a long
-running process; measured on the released model (112 x 112, float32), it returns 0.4 GiB
-after loading and 0.4-0.8 GiB after the step's compile (``docs/benchmark.md``). With the step
+running process (``docs/benchmark.md`` has what it returns on the released model). With the step
 compiled ahead of time (:func:`xsv_jax.compile_step`), ``release_host_memory(clear_jax_caches=
 True)`` also drops what JAX keeps of the trace and the compile besides the program.
 """
@@ -55,9 +54,8 @@ def release_host_memory(clear_jax_caches: bool = False) -> int:
 
     ``clear_jax_caches`` first drops JAX's trace, lowering and compile caches
     (:func:`jax.clear_caches`): every ``jax.jit`` function, ``stream_step`` included, compiles
-    again on its next call, but a :class:`xsv_jax.stream.CompiledStep` keeps its program. On
-    the released model that is about 0.25 GiB more (``xsv-stream`` does it after its first
-    frame).
+    again on its next call, but a :class:`xsv_jax.stream.CompiledStep` keeps its program
+    (``xsv-stream`` does it after its first frame).
     """
     if clear_jax_caches:
         import gc

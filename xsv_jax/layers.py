@@ -48,8 +48,8 @@ class Dense(nn.Module):
     """``x @ kernel.T + bias`` that multiplies in the kernel's dtype and accumulates in float32.
 
     The kernel is stored ``[features, in]``: ``torch.nn.Linear``'s layout, kept as the
-    checkpoint has it. XLA:CPU's GEMMs contracting both operands' last axis run 7-13 % faster
-    at these shapes than over a ``[in, features]`` kernel (``docs/benchmark.md``), and the
+    checkpoint has it. XLA:CPU's GEMMs contracting both operands' last axis run faster at these
+    shapes than over a ``[in, features]`` kernel (``docs/benchmark.md``), and the
     converter copies the weights without a transpose. With float32 weights this is
     ``flax.linen.Dense`` with its kernel transposed (same initial values for a key). With
     bfloat16 kernels (:func:`xsv_jax.precision.cast_matmul_weights`) the input is rounded to
@@ -132,7 +132,7 @@ def rope_tables(pos: Array, head_dim: int, base: float) -> RopeTables:
     (one small compiled program per shape, run at once under
     :func:`jax.ensure_compile_time_eval`), that the program reads as constants: computed inside
     the program, XLA:CPU fuses the cosines into every q / k fusion and evaluates them once per
-    head and layer (about 30 ms a frame at the released size). Traced positions give tables
+    head and layer. Traced positions give tables
     computed in the program.
     """
     d = head_dim // 2

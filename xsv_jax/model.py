@@ -102,7 +102,8 @@ def random_params(config: ModelConfig, seed: int = 0, method: str = "numpy") -> 
 def _random_leaf(path: tuple, shape: tuple, rng: np.random.Generator) -> np.ndarray:
     name = path[-1]
     if name == "kernel" and len(shape) == 2:
-        # A dense [out, in] kernel is drawn [in, out] (the layout before 0.2): a seed gives the same model.
+        # A dense [out, in] kernel is drawn as its [in, out] transpose: the draws, and so a seed's
+        # model, do not depend on the layout the kernel is stored in.
         return np.ascontiguousarray(_uniform(shape[::-1], 1.0 / np.sqrt(max(shape[1], 1)), rng).T)
     if name == "kernel":
         return _uniform(shape, 1.0 / np.sqrt(max(int(np.prod(shape[:-1])), 1)), rng)

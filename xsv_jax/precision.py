@@ -56,8 +56,7 @@ def is_matmul_weight(path: tuple, value: Any) -> bool:
     """Whether the leaf at ``path`` (a tuple of keys) is a dense layer's ``[out, in]`` kernel
     that mixed precision stores in bfloat16. Convolution kernels (4-D) stay float32: XLA:CPU's
     bf16 convolution is no faster than its float32 one, and a GEMM over patches is faster
-    only on the small feature maps (measured: 3.2 vs 5.1 ms at 32 x 32 x 256, 30 vs 9 ms at
-    64 x 64). So do the modules of :data:`FLOAT32_MODULES`."""
+    only on the small feature maps. So do the modules of :data:`FLOAT32_MODULES`."""
     return (bool(path) and path[-1] == "kernel" and np.ndim(value) == 2
             and path[0] not in FLOAT32_MODULES)
 

@@ -36,7 +36,7 @@ def _exact_mean(x: jax.Array, axis: int, *, sequential: bool = False) -> jax.Arr
     bit-equal to torch's ``mean`` for non-power-of-two counts; the barrier hides the constant.
     ``sequential`` adds the slices one by one in index order (the order torch and XLA use for a
     reduction over a leading axis, so the bits are the same): XLA:CPU runs a reduction over a
-    non-minor axis of a large array an order of magnitude slower than these element-wise adds.
+    non-minor axis of a large array much slower than these element-wise adds.
     """
     if sequential:
         parts = [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]

@@ -3,6 +3,17 @@
 ``stream_step`` is a pure function of ``(params, state, frame)``: its state keeps the same
 pytree structure, shapes and dtypes from step to step, so an online loop compiles once.
 ``stream_scan`` runs a whole video with ``lax.scan`` inside one ``jit``.
+
+Chunks of frames
+----------------
+``stream_chunk``, ``stream_scan`` (``chunk=c``) and ``xsv-stream --frames-per-step c`` take
+``c`` frames of one stream per call. The DINO patch embedding, every aggregator block's GEMMs
+and the dense heads run on the ``c`` frames at once (each weight read once per chunk instead
+of once per frame, ``docs/benchmark.md``), while every cache takes the frames one by one, in
+order (:class:`xsv_jax.cache.FrameChunk`): frame ``i`` attends over the frames before it
+exactly as in :func:`stream_step`. The camera head and tracking step frame by frame. The
+outputs are those of ``c`` single-frame steps up to float rounding (XLA may round a batched op
+differently).
 """
 
 from __future__ import annotations
@@ -124,9 +135,8 @@ def _chunk(params, state: StreamState, frames: Array, config: ModelConfig, skip_
            present: Optional[Array] = None):
     """``c`` frames ``[c, B, H, W, 3]`` through the model and the caches (pure; jit by the callers).
 
-    The DINO patch embedding, the aggregator's GEMMs and the dense heads run on the ``c``
-    frames at once, the caches take them one by one (:func:`_cached_chunk`; ``present`` as
-    there). Returns ``(new_state, out {name: [c, ...]})``.
+    A chunk as the module doc says (:func:`_cached_chunk`; ``present`` as there). Returns
+    ``(new_state, out {name: [c, ...]})``.
     """
     patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
     new_state, out, inter, overflow = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
@@ -172,8 +182,7 @@ def _through_caches(params, state: StreamState, frames: Array, patches: Array, c
 
     ``frames [c, B, H, W, 3]``, ``patches [B, c, P, C]`` (their DINO tokens); ``keep`` bool ``[c]``:
     which frames the caches take in (the others attend but are not stored), or None for one
-    frame (c = 1), stored. With ``c > 1`` the aggregator's GEMMs run on the chunk's frames at
-    once (:class:`xsv_jax.cache.FrameChunk`), the camera head and tracking frame by frame.
+    frame (c = 1), stored. With ``c > 1``, a chunk as the module doc says.
     Returns ``(new_state, out {name: [c, B, ...]}, inter {layer: [B, c, N, 2C]}, tokens_finite
     bool [c], cache_len int32 [c])``.
     """
@@ -388,13 +397,10 @@ def stream_chunk(params: dict, state: StreamState, frames, *, present=None, conf
                  cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
                  ) -> tuple[StreamState, dict]:
     """Streams the next ``c`` frames of a stream in one call: what ``c`` :func:`stream_step`
-    calls do, with the model's GEMMs run on the ``c`` frames at once.
+    calls do, as one chunk ("Chunks of frames" in the module doc).
 
-    For a recorded video read piece by piece (``xsv-stream`` on a file): the DINO patch
-    embedding, the aggregator blocks' GEMMs and the dense heads see ``c`` times the rows over
-    the same weights, while every cache takes the frames one by one, in order (frame ``i``
-    attends over the frames before it, as in :func:`stream_step`). The outputs are those of
-    ``c`` steps up to float rounding, as :func:`stream_scan` with ``chunk=c`` says; the state
+    For a recorded video read piece by piece (``xsv-stream`` on a file). The outputs are those
+    of ``c`` steps up to float rounding, as :func:`stream_scan` with ``chunk=c`` says; the state
     is *donated* as in :func:`stream_step`.
 
     Args:
@@ -496,7 +502,7 @@ def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig
     frame then ``[B, H, W, 3]``) will do. Returns a
     :class:`CompiledStep`. Holding the program yourself lets a long-running process drop
     JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
-    clear_jax_caches=True)``: about 0.25 GiB for the released model on CPU) and keep streaming.
+    clear_jax_caches=True)``) and keep streaming.
     The programs of the last four signatures are kept (not emptied by ``jax.clear_caches``),
     so a second stream of the same shapes does not compile again.
     """
@@ -587,10 +593,8 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     chunk run again without a non-finite frame has the derivative of its final run; under
     ``jax.grad``, ``skip_nonfinite=True`` costs one more forward pass of each chunk).
 
-    A ``lax.scan`` over chunks of ``chunk`` frames. Per chunk: the DINO patch embedding, every
-    aggregator block's GEMMs and the dense heads run on all its frames at once, while each
-    global block takes the frames through its cache one by one (:class:`xsv_jax.cache.FrameChunk`),
-    then the camera head and tracking step frame by frame. The last chunk is padded by
+    A ``lax.scan`` over chunks of ``chunk`` frames, each as the module doc's "Chunks of frames"
+    says. The last chunk is padded by
     repeating the last frame; padding frames leave the state as it was and are dropped from the
     outputs. A policy whose layers share one budget (``policy="infinite"``) scans frame by frame
     (``chunk`` 1): each frame's budgets read every layer of the frame before.
@@ -652,13 +656,9 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       skip_nonfinite: see :func:`stream_step`.
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
         ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
-      chunk: frames that run through the model together. The DINO patch embedding, the
-        aggregator blocks' GEMMs and the dense heads run on the chunk's frames at once (each
-        weight read once per chunk instead of once per frame, ``docs/benchmark.md``), while
-        every cache still takes the frames one by one, in order: frame ``i`` attends over the
-        frames before it exactly as in :func:`stream_step`. So the outputs are those of
-        ``chunk=1`` up to float rounding (XLA may round a batched op differently); under an
-        unquantized cache they agree to ~1e-6. Under a quantized cache a rounding difference
+      chunk: frames that run through the model together ("Chunks of frames" in the module
+        doc). The outputs are those of ``chunk=1`` up to float rounding; under an unquantized
+        cache they agree to ~1e-6. Under a quantized cache a rounding difference
         can move a stored value across an INT4 rounding boundary, and the pruning selection
         after it can then differ: the outputs agree to the quantizer's own noise, not bit for
         bit. ``chunk=1`` is :func:`stream_step` frame after frame, bit for bit. A chunk holds

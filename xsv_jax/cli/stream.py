@@ -24,8 +24,8 @@ and compiled once. With ``--distributed`` the process joins a ``jax.distributed`
 every process), again into ``DIR/<name>/``; ``summary.json`` records the process.
 
 Frames are read and preprocessed one at a time and go through the model ``--frames-per-step``
-at a time (default 4 from a file, a folder or the scene: the model's GEMMs run on those frames
-at once while the cache takes them one by one, :func:`xsv_jax.stream_chunk`; 1 from a camera).
+at a time (default 4 from a file, a folder or the scene, :func:`xsv_jax.stream_chunk`; "Chunks of
+frames" in :mod:`xsv_jax.stream`; 1 from a camera).
 Every output is written as it comes, into DIR (default ``./xsv_out``):
 
 * ``frames/``: the chunked store (``xsv_jax.io.store``): ``manifest.json`` and one
@@ -365,9 +365,8 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
                     state_extra: Optional[dict] = None, resume: bool = False) -> dict:
     """Streams ``source`` ``frames_per_step`` frames a call, writing each frame's outputs as it comes.
 
-    One frame a call is :func:`xsv_jax.stream_step`; more is :func:`xsv_jax.stream_chunk` (the
-    model's GEMMs on those frames at once, the caches taking them one by one; the last call
-    padded to the same size). Writes ``out_dir/frames`` (the store) and
+    One frame a call is :func:`xsv_jax.stream_step`; more is :func:`xsv_jax.stream_chunk` (a chunk,
+    see :mod:`xsv_jax.stream`; the last call padded to the same size). Writes ``out_dir/frames`` (the store) and
     ``out_dir/trajectory.txt``; holds at most one chunk of outputs. ``on_chunk(arrays)`` is
     called after each chunk is written, and ``on_frame(row)`` after each frame with its outputs
     (the store's keys but the cameras, without the frame axis). A KeyboardInterrupt stops the

@@ -12,7 +12,7 @@ by frame. The Flax parameter tree mirrors the PyTorch names (list indices become
     scratch/output_conv1/...                3x3 conv
     scratch/output_conv2_{0,2}/...          3x3 conv -> ReLU -> 1x1 conv (not when feature_only)
 
-Reference semantics reproduced here (see the spec, section 4.2):
+Reference semantics reproduced here (those of the reference's DPT head):
 
 * ``ResidualConvUnit`` starts with an in-place ReLU, so its skip connection adds relu(x).
 * Every bilinear resize uses ``align_corners=True`` (``jax.image.resize`` is half-pixel).
@@ -266,8 +266,8 @@ def conv2d(x: Array, kernel: Array, stride: int = 1, precision: Any = None) -> A
     sum in another order): a 1 x 1 conv is a matrix product over the channels; a k x k conv of
     a small, deep map (at most :data:`SMALL_MAP_PIXELS` output pixels, at least
     :data:`PATCH_GEMM_MIN_CHANNELS` input channels: the DPT heads' 8 x 8 and 4 x 4 maps of
-    1 024 channels at 112 x 112) is one GEMM over its k * k patches, 1.3-3x faster there than
-    the direct convolution on a 2-core CPU; the rest use the convolution.
+    1 024 channels at 112 x 112) is one GEMM over its k * k patches, which XLA:CPU runs faster
+    there than the direct convolution; the rest use the convolution.
     """
     k, _, c_in, c_out = kernel.shape
     p = k // 2
