@@ -329,10 +329,14 @@ _Sections = dataclasses.make_dataclass(
 
 def _validate_head(head, cfg: Any, agg: AggregatorConfig) -> None:
     """The checks of one head's section ``cfg`` against the aggregator, by the head's kind."""
-    if head.kind in ("camera", "dense"):
-        cfg.validate() if head.kind == "camera" else cfg.validate(agg.depth)
-        _check(cfg.dim_in == 2 * agg.embed_dim,
-               f"{head.name}.dim_in {cfg.dim_in} must be 2*embed_dim = {2 * agg.embed_dim}")
+    if head.kind == "track":
+        return                     # the track head's section has no checks beyond its fields'
+    if head.kind == "camera":
+        cfg.validate()
+    else:
+        cfg.validate(agg.depth)
+    _check(cfg.dim_in == 2 * agg.embed_dim,
+           f"{head.name}.dim_in {cfg.dim_in} must be 2*embed_dim = {2 * agg.embed_dim}")
 
 
 def _tiny_head(head, width: int, depth: int, layers: tuple, camera_heads: int) -> Any:
