@@ -4,6 +4,7 @@ are all read from it; the activation tables are what the heads apply and what va
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -113,3 +114,22 @@ def test_names_outside_the_tables_are_refused_by_validation_and_by_the_heads():
     with pytest.raises(ValueError, match="unknown pose activation 'tanh'"):
         camera.activate_pose(jnp.zeros((1, 9)), CameraHeadConfig(trans_act="tanh"))
     assert set(activations.CONFIDENCE) == {"expp1", "expp0", "sigmoid"}
+
+
+def test_the_stream_state_column_says_which_heads_the_stream_state_carries():
+    """Leaving a head out changes the stream state's structure exactly when its row says it
+    carries stream state (the camera trunk's caches, the track queries)."""
+    base = ModelConfig.tiny(width=64, depth=2, track_head=True)
+    queries = np.zeros((1, 2), np.float32)
+
+    def structure(config):
+        q = queries if config.track_head is not None else None
+        return jax.tree.structure(xsv_jax.init_state(config, image_hw=(28, 42), query_points=q))
+
+    full = structure(base)
+    checked = 0
+    for head in registry.HEADS:
+        if getattr(base, head.name) is not None:
+            assert (structure(base.replace(**{head.name: None})) != full) == head.stream_state, head.name
+            checked += 1
+    assert checked >= 4
