@@ -26,8 +26,8 @@ def test_the_table_holds_the_released_heads():
     assert tuple(h.name for h in registry.HEADS if h.released is not None) == NAMES
     assert set(registry.names("dense")) >= {"depth_head", "point_head"}
     assert registry.by_name("point_head").outputs == ("world_points", "world_points_conf")
-    with pytest.raises(KeyError, match="no head 'normal_head'"):
-        registry.by_name("normal_head")
+    with pytest.raises(KeyError, match="no head 'no_such_head'"):
+        registry.by_name("no_such_head")
 
 
 def test_config_sections_come_from_the_table():
