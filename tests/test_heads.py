@@ -55,7 +55,7 @@ def test_every_consumer_reads_the_table():
                                    "world_points_conf")
     assert precision.FLOAT32_MODULES == ("camera_head",)
     counted = [k for k in flops.flops_per_frame(ModelConfig(), (392, 518), 1041) if k.endswith("_head")]
-    assert counted == [h.name for h in registry.HEADS if h.flops]
+    assert counted == [h.name for h in registry.HEADS if h.flops and h.released is not None]
     assert {"camera_head", "depth_head", "point_head"} <= set(counted) and "track_head" not in counted
     help_text = " ".join(convert.cli.build_parser().format_help().split())
     assert f"leave out a head ({', '.join(registry.skippable())})" in help_text

@@ -104,8 +104,9 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
       FLOPs (floats) under ``patch_embed``, ``linear`` (every block of DINO, frame and global
       attention), ``frame_attention`` (DINO + frame blocks' QK^T / AV), ``global_attention``,
       ``aggregator`` (the sum of those four), one entry per counted head of
-      :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``; 0 for a
-      head the config leaves out) and ``total``.
+      :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``: those
+      of the released model always, 0 when the config leaves one out; any other head when the
+      config has it) and ``total``.
     """
     dino, agg = config.patch_embed, config.aggregator
     p = config.patch_size
@@ -123,8 +124,8 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
     }
     out["aggregator"] = sum(out.values())
     total = out["aggregator"]
-    for head in HEADS:
-        if head.flops:
+    for head in HEADS:       # the released model's heads always (0 when left out), others when configured
+        if head.flops and (head.released is not None or getattr(config, head.name) is not None):
             out[head.name] = _head_flops(config, head, image_hw, camera_keys)
             total += out[head.name]
     out["total"] = total
