@@ -154,6 +154,8 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
         f, _ = apply_block(block, params[frame_names[i]], x.reshape(b * s, n, c), rope_frame, remat=remat)
         f = f.reshape(b, s, n, c)
         layer_kv = None if global_kv is None else global_kv[i]
+        if layer_kv is not None and i:               # what the layer before left for this one
+            layer_kv = layer_kv.follow(new_kv[i - 1])
         g, layer_kv = apply_block(block, params[global_names[i]], f.reshape(b, s * n, c), rope_global,
                                   global_mask, layer_kv, cache_ids, remat=remat)
         new_kv.append(layer_kv)

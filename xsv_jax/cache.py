@@ -111,7 +111,8 @@ from flax import struct
 
 from xsv_jax import prune, quant
 from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import Capacity, CachePolicy, EvictionStep, SelectionStep, get_policy, policy_names
+from xsv_jax.policies import (BlockSignals, Capacity, CachePolicy, EvictionStep, SelectionStep, get_policy,
+                              policy_names)
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
 Array = jax.Array
@@ -482,6 +483,21 @@ class LayerCache:
         first = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (kept.shape[0], cap.store))
         return _gather(stored, first)
 
+    def observe(self, ffn_residual: Array) -> "LayerCache":
+        """This cache after its block's FFN: a policy that ranks by the block's FFN residual
+        (``"ffn_residual"`` in its ``signals``) takes it into its state; unchanged otherwise.
+
+        ``ffn_residual``: ``[B, N, C]`` what the FFN added to the current call's tokens."""
+        policy = self.spec.policy
+        if "ffn_residual" not in policy.signals:
+            return self
+        return self.replace(policy_state=policy.observe(BlockSignals(ffn_residual), self.policy_state))
+
+    def follow(self, previous: "LayerCache") -> "LayerCache":
+        """This cache before its step, given the layer before it in the family after its block
+        in the same frame (the policy's :meth:`~xsv_jax.policies.CachePolicy.follow`)."""
+        return self.replace(policy_state=self.spec.policy.follow(previous.policy_state, self.policy_state))
+
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
         def select(a, b):
@@ -542,6 +558,18 @@ class FrameChunk:
                                              (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep))
         return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
+    def observe(self, ffn_residual: Array) -> "FrameChunk":
+        """:meth:`LayerCache.observe`; a chunk's block signals mix its frames, so a policy that
+        reads them streams one frame at a time."""
+        if "ffn_residual" in self.layer.spec.policy.signals:
+            raise ValueError(f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
+                             f"it streams one frame at a time")
+        return self
+
+    def follow(self, previous: "FrameChunk") -> "FrameChunk":
+        """:meth:`LayerCache.follow` (see :meth:`observe`)."""
+        return self.observe(None)
+
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
@@ -569,13 +597,18 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
 
 def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
                   tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32,
-                  shared_budget: bool = False) -> KVCache:
+                  shared_budget: bool = False, frame_layout: Optional[tuple[int, tuple[int, int]]] = None
+                  ) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
-    :func:`begin_frame`); otherwise each layer is a family of one.
+    :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
+    (gh, gw))`` when each call is a frame of ``special`` tokens and a ``gh x gw`` patch grid
+    (the policy's :meth:`~xsv_jax.policies.CachePolicy.for_frames`).
     """
     policy = cache.selector.for_family(layers if shared_budget else 1)
+    if frame_layout is not None:
+        policy = policy.for_frames(*frame_layout)
     spec = CacheSpec(policy, cache.quantizer(head_dim), cache.straight_through,
                      policy.capacity(tokens_per_call, cache.max_tokens, max_calls), tokens_per_call)
     ids_shape = (batch, heads, spec.cap.store) if policy.evicts_before_attention else (batch, spec.cap.store)
@@ -583,7 +616,7 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     for i in range(layers):
         k, v = _empty_stored(spec, batch, heads, head_dim, dtype)
         ids = jnp.full(ids_shape, -1, jnp.int32) if cache.record_ids else None
-        state = policy.init_state(i if shared_budget else 0)
+        state = policy.init_state(i if shared_budget else 0, batch)
         out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec, state))
     return tuple(out)
 

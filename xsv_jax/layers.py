@@ -360,8 +360,10 @@ class Block(nn.Module):
             layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
         x = x + LayerScale(self.dim, self.init_values, name="ls1")(h)
         h = Mlp(self.mlp_hidden, self.dim, self.ffn_bias, name="mlp")(layer_norm(self.ln_eps, "norm2")(x))
-        x = x + LayerScale(self.dim, self.init_values, name="ls2")(h)
-        return x, cache
+        h = LayerScale(self.dim, self.init_values, name="ls2")(h)
+        if cache is not None:                     # a policy may rank by the FFN residual
+            cache = cache.observe(h)
+        return x + h, cache
 
 
 def layer_names(prefix: str, depth: int) -> list[str]:

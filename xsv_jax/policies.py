@@ -17,6 +17,16 @@ own carried state (:meth:`CachePolicy.init_state`, a pytree held in
 re-plans every layer's state once a frame, before the frame's first layer
 (:meth:`CachePolicy.begin_frame`, called by :func:`xsv_jax.cache.begin_frame`).
 
+A policy declares the signals it ranks by (:attr:`CachePolicy.signals`, names from
+:data:`SIGNALS`) and receives them through its hooks: the current queries and the work
+buffer's keys come in the step (:class:`SelectionStep`, :class:`EvictionStep`), its own carried
+state in ``EvictionStep.state``; a policy that declares ``"ffn_residual"`` is also handed, after
+each cached block's FFN, the block's FFN residual (:meth:`CachePolicy.observe`, a
+:class:`BlockSignals`), and each layer of a family may read what the layer before it left in
+its state in the same frame (:meth:`CachePolicy.follow`, called before the layer's step). A
+policy that works on frames (patch grid, anchors by frame) is bound to the frame layout of
+its family (:meth:`CachePolicy.for_frames`).
+
 Policies are registered by name, so ``CacheConfig(policy="sink_window")`` and the command
 lines find them. Adding one is one class::
 
@@ -38,7 +48,7 @@ from typing import Any, Callable, ClassVar, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from xsv_jax import diversity, prune
+from xsv_jax import diversity, prune, selective
 
 Array = jax.Array
 
@@ -88,6 +98,23 @@ class EvictionStep(NamedTuple):
     state: Any
 
 
+#: The signals a policy may rank by (:attr:`CachePolicy.signals`): the current call's queries
+#: and the work buffer's keys (in the step), the block's FFN residual (:meth:`CachePolicy.observe`)
+#: and the policy's own carried state (:meth:`CachePolicy.init_state`).
+SIGNALS = ("queries", "keys", "ffn_residual", "state")
+
+
+class BlockSignals(NamedTuple):
+    """What a cached block hands its policy after its FFN (:meth:`CachePolicy.observe`).
+
+    Attributes:
+      ffn_residual: ``[B, N, C]`` the FFN residual added to the current call's tokens
+        (``ls2(mlp(norm2(x)))``).
+    """
+
+    ffn_residual: Array
+
+
 class CachePolicy(abc.ABC):
     """A cache policy (see the module docstring)."""
 
@@ -102,15 +129,37 @@ class CachePolicy(abc.ABC):
     #: Whether the layers of a family share one budget (:meth:`for_family`, :meth:`begin_frame`);
     #: such a family streams one frame at a time (the next frame's budgets need every layer).
     shares_budget: ClassVar[bool] = False
+    #: The signals the policy ranks by (a subset of :data:`SIGNALS`); the cache hands over only
+    #: what is declared (``"ffn_residual"``: :meth:`observe` is called).
+    signals: ClassVar[tuple[str, ...]] = ()
 
     def for_family(self, layers: int) -> "CachePolicy":
         """This policy for a family of ``layers`` cached layers that share its budget."""
         return self
 
-    def init_state(self, layer: int) -> Any:
-        """The policy's carried state of layer ``layer`` of its family, before the first call
-        (a pytree of arrays; None: nothing carried)."""
+    def for_frames(self, special: int, grid: tuple[int, int]) -> "CachePolicy":
+        """This policy for a family whose calls are frames of ``special`` tokens (camera and
+        registers) followed by a ``grid = (gh, gw)`` of patches (the aggregator's global layers)."""
+        return self
+
+    def without_frames(self) -> "CachePolicy":
+        """This policy as :meth:`for_frames` found it (what a ``CacheConfig`` describes)."""
+        return self
+
+    def init_state(self, layer: int, batch: int = 1) -> Any:
+        """The policy's carried state of layer ``layer`` of its family for ``batch`` streams,
+        before the first call (a pytree of arrays; None: nothing carried)."""
         return None
+
+    def observe(self, block: BlockSignals, state: Any) -> Any:
+        """The layer's state after its block's FFN (called when ``"ffn_residual"`` is in
+        :attr:`signals`), from what the block hands over."""
+        return state
+
+    def follow(self, previous: Any, state: Any) -> Any:
+        """A layer's state before its step in a frame, given the state the layer before it in
+        the same family left after its block (``previous``); the first layer is not called."""
+        return state
 
     def begin_frame(self, states: tuple) -> tuple:
         """Every layer's state before a frame, from their states after the previous one."""
@@ -177,6 +226,7 @@ class XStream(CachePolicy):
 
     name: ClassVar[str] = "xstream"
     default_quant: ClassVar[Optional[str]] = "KCVT"
+    signals: ClassVar[tuple[str, ...]] = ("queries", "keys")
     pool_size: int = 16
 
     @classmethod
@@ -267,6 +317,7 @@ class InfiniteVGGT(CachePolicy):
     name: ClassVar[str] = "infinite"
     evicts_before_attention: ClassVar[bool] = True
     shares_budget: ClassVar[bool] = True
+    signals: ClassVar[tuple[str, ...]] = ("keys", "state")
     max_tokens: int = 2048
     temperature: float = 0.5
     layers: int = 1
@@ -299,7 +350,7 @@ class InfiniteVGGT(CachePolicy):
     def _budgets(self, scores: Array) -> Array:
         return diversity.layer_budgets(scores, self.total_budget, self.temperature)
 
-    def init_state(self, layer):
+    def init_state(self, layer, batch=1):
         budgets = self._budgets(jnp.zeros((self.layers,), jnp.float32))
         return RollingState(jnp.zeros((), jnp.float32), budgets[layer])
 
@@ -315,3 +366,118 @@ class InfiniteVGGT(CachePolicy):
 
     def select(self, step):
         raise NotImplementedError("policy 'infinite' evicts before attention (evict)")
+
+
+class SelectiveState(NamedTuple):
+    """OVGGT's carried state of one layer."""
+
+    score: Array           # float32 []: the ranking's mean score at the layer's last eviction (0 before)
+    budget: Array          # int32 []: the layer's budget for the current frame
+    calls: Array           # int32 []: calls (frames) the layer has taken in
+    importance: Array      # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
+    has_importance: Array  # bool []: whether ``importance`` came from the layer before, this frame
+
+
+#: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid.
+OVGGT_SCORERS = ("repr_shift", "repr_shift_spatial")
+#: OVGGT's history-anchor strategies (``coverage`` needs the heads' depth and poses fed back).
+OVGGT_ANCHORS = ("none", "fixed_interval")
+
+
+@register_policy
+@dataclasses.dataclass(frozen=True)
+class OVGGT(InfiniteVGGT):
+    """OVGGT's self-selective caching with dynamic anchor protection (VAISR/OVGGT).
+
+    Each global layer protects a prefix of its cache: the first frame plus ``floor(h * N *
+    anchor_keep_ratio)`` slots for ``h`` history anchors (one more every ``anchor_interval``
+    frames up to ``max_anchors``, then first in, first out: the count stays). When the layer's
+    past plus current tokens exceed its budget, it keeps the prefix and its best candidates
+    before the frame's attention (:func:`xsv_jax.selective.evict`): ranked by the weighted mix
+    of the old tokens' key diversity and the current tokens' importance -- the norm of the
+    previous global layer's FFN residual for the same tokens (:meth:`observe`,
+    :meth:`follow`; ``scorer="repr_shift_spatial"`` smooths it over the patch grid) -- or, in
+    the first global layer of a frame, each head by key diversity alone. The per-layer
+    budgets are InfiniteVGGT's (:class:`InfiniteVGGT`: shares of ``max_tokens * layers`` from
+    the layers' last mean scores, here the scores the ranking used).
+
+    Defaults are the reference's (``OVGGT.__init__`` and ``OVGGT.inference``), except the
+    anchor strategy: the reference's default ``coverage`` needs the model's depth and poses,
+    which this cache does not see (``fixed_interval`` with its interval of 250 frames instead).
+    A family without a frame layout (the camera trunk) keeps its first call and ranks by key
+    diversity alone.
+    """
+
+    name: ClassVar[str] = "ovggt"
+    signals: ClassVar[tuple[str, ...]] = ("keys", "ffn_residual", "state")
+    importance_weight: float = 0.5
+    scorer: str = "repr_shift_spatial"
+    spatial_alpha: float = 0.5
+    anchors: str = "fixed_interval"
+    anchor_interval: int = 250
+    max_anchors: int = 3
+    anchor_keep_ratio: float = 0.05
+    special: Optional[int] = None
+    grid: Optional[tuple[int, int]] = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.scorer not in OVGGT_SCORERS:
+            raise ValueError(f"unknown OVGGT scorer {self.scorer!r}; expected one of {OVGGT_SCORERS}")
+        if self.anchors == "coverage":
+            raise ValueError("OVGGT's coverage anchors need the depth and poses the heads predict for each "
+                             "frame, which the cache does not receive; use anchors='fixed_interval'")
+        if self.anchors not in OVGGT_ANCHORS:
+            raise ValueError(f"unknown OVGGT anchor strategy {self.anchors!r}; expected one of {OVGGT_ANCHORS}")
+        if not 0.0 <= self.importance_weight <= 1.0:
+            raise ValueError(f"importance_weight must be in [0, 1], got {self.importance_weight}")
+        if self.anchor_interval < 1 or self.max_anchors < 0 or not 0.0 <= self.anchor_keep_ratio <= 1.0:
+            raise ValueError("need anchor_interval >= 1, max_anchors >= 0 and anchor_keep_ratio in [0, 1]")
+
+    def for_frames(self, special, grid):
+        return dataclasses.replace(self, special=int(special), grid=(int(grid[0]), int(grid[1])))
+
+    def without_frames(self):
+        return dataclasses.replace(self, special=None, grid=None)
+
+    @property
+    def tokens(self) -> int:
+        """Tokens of one frame (0 without a frame layout)."""
+        return 0 if self.grid is None else self.special + self.grid[0] * self.grid[1]
+
+    def init_state(self, layer, batch=1):
+        rolling = super().init_state(layer)
+        return SelectiveState(rolling.score, rolling.budget, jnp.zeros((), jnp.int32),
+                              jnp.zeros((batch, self.tokens), jnp.float32), jnp.zeros((), bool))
+
+    def observe(self, block, state):
+        if self.grid is None:
+            return state
+        alpha = self.spatial_alpha if self.scorer == "repr_shift_spatial" else None
+        return state._replace(importance=selective.ffn_importance(block.ffn_residual, self.special, self.grid, alpha))
+
+    def follow(self, previous, state):
+        if self.grid is None:
+            return state
+        return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))
+
+    def history_anchors(self, frame: Array) -> Array:
+        """History anchors registered by frame ``frame`` (0-based; int32 ``[]``)."""
+        if self.grid is None or self.anchors == "none":
+            return jnp.zeros((), jnp.int32)
+        return jnp.minimum(jnp.asarray(frame, jnp.int32) // self.anchor_interval, self.max_anchors)
+
+    def protected(self, n: int, frame: Array) -> Array:
+        """The protected prefix of a layer at frame ``frame`` (int32 ``[]``)."""
+        return selective.protected_count(n, self.history_anchors(frame), self.anchor_keep_ratio, self.max_anchors)
+
+    def evict(self, step):
+        st = step.state
+        anchor = self.protected(step.n, st.calls)
+        importance = st.importance if self.grid is not None else None
+        idx, length, scored, mean, _ = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store,
+                                                       importance, st.has_importance, self.importance_weight)
+        return idx, length, st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1)
+
+    def select(self, step):
+        raise NotImplementedError("policy 'ovggt' evicts before attention (evict)")

@@ -81,7 +81,7 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
                                       head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls,
-                                      shared_budget=True)
+                                      shared_budget=True, frame_layout=(agg.patch_start_idx, (h // p, w // p)))
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
@@ -566,7 +566,8 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state")
     if frame.shape[0] != state.batch:
         raise ValueError(f"the stream was started with batch {state.batch}, got a frame batch of {frame.shape[0]}")
-    if cache is not None and cache.selector.for_family(len(state.global_kv)) != state.global_kv[0].spec.policy:
+    if cache is not None and (cache.selector.for_family(len(state.global_kv))
+                              != state.global_kv[0].spec.policy.without_frames()):
         raise ValueError(f"cache {cache} is not the one this stream was started with "
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
