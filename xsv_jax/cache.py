@@ -155,6 +155,8 @@ class CacheConfig:
         max_tokens`` tokens (>= 1), and a larger budget is cut to it (the rest of the total is
         left unused). None (default): the largest budget the rule can give (``5.85 *
         max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
+      policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
+        in :mod:`xsv_jax.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
     """
 
     policy: str = "xstream"
@@ -167,6 +169,7 @@ class CacheConfig:
     record_ids: bool = False
     straight_through: bool = False
     budget_cap: Optional[float] = None
+    policy_options: tuple = ()
 
     def __post_init__(self):
         policy_cls = get_policy(self.policy)
@@ -187,6 +190,13 @@ class CacheConfig:
             raise ValueError(f"budget_cap must be None or a number >= 1 (times max_tokens), got {self.budget_cap!r}")
         if self.scale_dtype not in SCALE_DTYPES:
             raise ValueError(f"scale_dtype must be float32, float16 or bfloat16, got {self.scale_dtype!r}")
+        if self.policy_options:
+            object.__setattr__(self, "policy_options", tuple((str(k), v) for k, v in self.policy_options))
+            fields = {f.name for f in dataclasses.fields(policy_cls)} if dataclasses.is_dataclass(policy_cls) else set()
+            unknown = [k for k, _ in self.policy_options if k not in fields]
+            if unknown:
+                raise ValueError(f"policy {self.policy!r} has no option {unknown[0]!r}; its options: {sorted(fields)}")
+            self.selector                     # the policy checks the values
 
     def replace(self, **changes) -> "CacheConfig":
         return dataclasses.replace(self, **changes)
@@ -194,7 +204,8 @@ class CacheConfig:
     @property
     def selector(self) -> CachePolicy:
         """The policy object (from the registry in :mod:`xsv_jax.policies`)."""
-        return get_policy(self.policy).from_config(self)
+        policy = get_policy(self.policy).from_config(self)
+        return dataclasses.replace(policy, **dict(self.policy_options)) if self.policy_options else policy
 
     @property
     def bounded(self) -> bool:

@@ -65,7 +65,10 @@ def model_fingerprint(params, config) -> str:
 
 
 def _cache_dict(cache) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cache), default=str))
+    d = dataclasses.asdict(cache)
+    if not d.get("policy_options"):           # as states saved before the field existed
+        d.pop("policy_options", None)
+    return json.loads(json.dumps(d, default=str))
 
 
 def _leaves(state):

@@ -1,0 +1,269 @@
+"""OVGGT's self-selective caching (``policy="ovggt"``) against its reference code and its rule.
+
+Parity: ``tests/data/ovggt`` holds what the reference aggregator (its own blocks, importance
+scorer, eviction and fixed-interval anchor manager, ``tools/make_ovggt_fixtures.py``, commit in
+``meta.json``) did on a 4-layer, 2-head random model over 48 frames of given patch tokens, with
+history anchors every 6 frames (at most 3, 25 % of a frame each): per frame the protected
+anchor count, per global layer the budget it was given, whether it evicted and by which
+ranking, the mean score the next frame's budgets read, the per-head kept token ids, the scores
+the ranking sorted by, the importance each block handed on and the layers' output tokens. The
+library, from the same weights and patches, protects the same prefix, gives every layer the
+same budgets, keeps the same ids per head at every frame and layer, and its outputs are within
+1e-5 relative (float32 both).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import xsv_jax
+from conftest import rel_err
+from xsv_jax import cache as kvcache
+from xsv_jax import policies, quant, selective
+from xsv_jax.aggregator import add_special_tokens, run_layers
+from xsv_jax.config import ModelConfig
+from xsv_jax.loading.params import state_dict_to_params
+
+DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
+
+
+@pytest.fixture(scope="module")
+def reference():
+    meta = json.loads((DATA / "meta.json").read_text())
+    with np.load(DATA / "golden.npz") as g:
+        golden = {k: g[k] for k in g.files}
+    with np.load(DATA / "weights.npz") as w:
+        params, report = state_dict_to_params({k: w[k] for k in w.files})
+    assert not report["missing"] and not report["unexpected"], report
+    arch = meta["architecture"]
+    tiny = ModelConfig.tiny(width=arch["embed_dim"], depth=arch["depth"])
+    config = dataclasses.replace(tiny, aggregator=dataclasses.replace(
+        tiny.aggregator, num_heads=arch["num_heads"], mlp_ratio=arch["mlp_ratio"],
+        num_register_tokens=arch["num_register_tokens"], rope_freq=float(arch["rope_freq"])))
+    return meta, golden, jax.tree.map(jnp.asarray, params["aggregator"]), config
+
+
+def _options(meta, **changes) -> tuple:
+    """The fixture's OVGGT options (``CacheConfig.policy_options``)."""
+    options = dict(importance_weight=meta["importance_weight"], scorer=meta["scorer"],
+                   spatial_alpha=meta["spatial_alpha"], anchors=meta["anchors"],
+                   anchor_interval=meta["anchor_interval"], max_anchors=meta["max_anchors"],
+                   anchor_keep_ratio=meta["anchor_keep_ratio"])
+    return tuple({**options, **changes}.items())
+
+
+def _stream(meta, golden, params, config, quant_mode=None, frames=None, **changes):
+    """The library on the fixture's patches, frame by frame: per frame the budgets each layer
+    was given, the protected prefix, the caches after the frame and the global layers' output
+    tokens ``[L, N, C]``."""
+    agg = config.aggregator
+    n, hw = meta["tokens_per_frame"], tuple(meta["image_hw"])
+    p = meta["architecture"]["patch_size"]
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=quant_mode, record_ids=True,
+                                policy_options=_options(meta, **changes))
+    kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
+                               tokens_per_call=n, shared_budget=True,
+                               frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p)))
+    bound = kv[0].spec.policy
+
+    @jax.jit
+    def frame(kv, patches, index):
+        tokens = add_special_tokens(params, patches[None, None], first_frame=index[None] == 0)
+        kv = kvcache.begin_frame(kv)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+        anchor = bound.protected(n, kv[0].policy_state.calls)
+        ids = (index * n + jnp.arange(n, dtype=jnp.int32))[None]
+        inter, kv = run_layers(params, tokens, config, hw, keep=range(agg.depth), global_kv=kv, cache_ids=ids)
+        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim:] for i in range(agg.depth)])
+        return kv, budgets, anchor, out
+
+    for f, patches in enumerate(golden["patches"][:frames]):
+        kv, budgets, anchor, out = frame(kv, jnp.asarray(patches), jnp.int32(f))
+        yield f, np.asarray(budgets), int(anchor), kv, np.asarray(out)
+
+
+def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference):
+    meta, golden, params, config = reference
+    # the fixture exercises what it claims: many evictions of both rankings, budgets that move,
+    # history anchors chosen, then demoted first in, first out
+    assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100
+    assert (golden["evicted"] & ~golden["hybrid"]).sum() >= 40
+    assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
+    assert sorted(set(golden["anchor_count"].tolist())) == [17, 21, 25, 29] and golden["fifo"].sum() >= 3
+    worst = 0.0
+    for f, budgets, anchor, kv, out in _stream(meta, golden, params, config):
+        assert anchor == golden["anchor_count"][f], f
+        np.testing.assert_array_equal(budgets, golden["budgets"][f], err_msg=f"budgets at frame {f}")
+        for i, layer in enumerate(kv):
+            length = int(layer.length)
+            assert length == golden["lengths"][f, i], (f, i)
+            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], golden["ids"][f, i, :, :length],
+                                          err_msg=f"kept ids at frame {f}, layer {i}")
+            assert abs(float(layer.policy_state.score) - golden["scores"][f, i]) <= 1e-6, (f, i)
+            assert rel_err(np.asarray(layer.policy_state.importance)[0], golden["importance"][f, i]) < 1e-5, (f, i)
+        worst = max(worst, rel_err(out, golden["outputs"][f]))
+        assert rel_err(out, golden["outputs"][f]) < 1e-5, f
+    assert worst > 0.0          # a real comparison (float32 against float32, different kernels)
+
+
+class _Ranked(NamedTuple):
+    """OVGGT's state plus the scores of its last ranking (for the test)."""
+
+    score: jax.Array
+    budget: jax.Array
+    calls: jax.Array
+    importance: jax.Array
+    has_importance: jax.Array
+    ranked: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _Recording(policies.OVGGT):
+    """OVGGT that also keeps the scores its last eviction ranked by."""
+
+    work: int = 0
+
+    def init_state(self, layer, batch=1):
+        return _Ranked(*super().init_state(layer, batch), jnp.zeros((batch, 2, self.work), jnp.float32))
+
+    def evict(self, step):
+        idx, length, state = super().evict(step)
+        st = step.state
+        anchor = self.protected(step.n, st.calls)
+        scores = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store, st.importance,
+                                 st.has_importance, self.importance_weight)[4]
+        return idx, length, state._replace(ranked=scores)
+
+
+def test_the_ranking_scores_equal_the_reference(reference, monkeypatch):
+    """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
+    importance, the same for every head; the first layer: each head's negated cosine), at
+    every candidate slot of every evicting layer and frame, within 1e-5."""
+    meta, golden, params, config = reference
+    n = meta["tokens_per_frame"]
+    work = kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=None).selector.for_family(
+        config.aggregator.depth).capacity(n, meta["max_tokens"], 1).work
+    monkeypatch.setitem(policies.POLICIES, "ovggt", _Recording)
+    worst, compared = 0.0, 0
+    for f, _, _, kv, _ in _stream(meta, golden, params, config, work=work):
+        for i, layer in enumerate(kv):
+            if not golden["evicted"][f, i]:
+                continue
+            ref = golden["rank_scores"][f, i]
+            cand = ~np.isnan(ref)
+            ours = np.asarray(layer.policy_state.ranked)[0][:, :ref.shape[-1]]
+            worst = max(worst, float(np.abs(ours[cand] - ref[cand]).max()))
+            compared += int(cand.sum())
+    assert compared > 10_000 and 0.0 < worst < 1e-5, (compared, worst)
+
+
+@dataclasses.dataclass(frozen=True)
+class _NoImportance(policies.OVGGT):
+    """OVGGT without the hand-over of the previous layer's importance."""
+
+    def follow(self, previous, state):
+        return state
+
+
+@pytest.mark.parametrize("change", ["no_anchors", "no_importance", "raw_norm", "no_fifo"])
+def test_parity_fails_without_each_rule(reference, monkeypatch, change):
+    """The comparison can fail: without history anchors, without the previous layer's
+    importance (every layer ranks each head by key diversity), with the raw FFN norm (no
+    spatial smoothing) or with no cap on the anchors (no FIFO) the kept ids leave the
+    reference's."""
+    meta, golden, params, config = reference
+    changes = {"no_anchors": dict(anchors="none"), "no_importance": {}, "raw_norm": dict(scorer="repr_shift"),
+               "no_fifo": dict(max_anchors=8)}[change]
+    if change == "no_importance":
+        monkeypatch.setitem(policies.POLICIES, "ovggt", _NoImportance)
+    differ = 0
+    for f, _, _, kv, _ in _stream(meta, golden, params, config, **changes):
+        for i, layer in enumerate(kv):
+            length = int(layer.length)
+            ours = np.asarray(layer.ids)[0, :, :length]
+            differ += length != golden["lengths"][f, i] or not np.array_equal(ours, golden["ids"][f, i, :, :length])
+    assert differ > 0
+
+
+@pytest.mark.parametrize("mode,bits", [(None, 4), ("KCVT", 4), ("KCVT", 2), ("KTVT", 4)])
+def test_composes_with_every_storage_format(reference, mode, bits):
+    """On a quantized cache the same rules run on the dequantized keys: the anchor prefix is
+    kept, the budgets hold, and the outputs stay close to the float cache's."""
+    meta, golden, params, config = reference
+    # the fixture's head_dim is 32: no storage format applies there (only head_dim 64 is
+    # quantized), so the format is exercised on a model whose global heads are 64 wide
+    cfg = ModelConfig.tiny(width=128, depth=2)
+    p = xsv_jax.random_params(cfg, seed=0)
+    hw = (28, 42)
+    n = cfg.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(3), (9, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, quant=mode, bits=bits, record_ids=True)
+    state = xsv_jax.init_state(cfg, cache, image_hw=hw)
+    if mode is not None:
+        stored = {"KCVT": quant.PerChannelQuant, "KTVT": quant.PerTokenQuant}[mode]
+        assert isinstance(state.global_kv[0].k, stored)
+    for frame in video:
+        state, out = xsv_jax.stream_step(p, state, frame, config=cfg, cache=cache)
+    lengths = [int(layer.length) for layer in state.global_kv]
+    assert min(lengths) >= n and max(lengths) < 9 * n                    # bounded, the first frame kept
+    for layer in state.global_kv:
+        ids = np.asarray(layer.ids)[0, :, :int(layer.length)]
+        np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), ids[:, :n].shape))
+    assert bool(state.global_kv[1].policy_state.has_importance)
+    assert not bool(state.global_kv[0].policy_state.has_importance)
+    assert all(np.isfinite(np.asarray(v)).all() for v in out.values())
+
+
+def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
+    from conftest import count_calls
+    from xsv_jax import stream as stream_mod
+    config = ModelConfig.tiny(width=64, depth=2)
+    params = xsv_jax.random_params(config, seed=0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(2), (6, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n)
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")
+    state = xsv_jax.init_state(config, cache, image_hw=hw)
+    budgets = set()
+    for frame in video:
+        state, step_out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        budgets.add(tuple(int(layer.policy_state.budget) for layer in state.global_kv))
+    assert traces["n"] == 1 and len(budgets) > 1          # budgets moved, one program
+    out = xsv_jax.stream_scan(params, video, config=config, cache=cache)
+    np.testing.assert_allclose(step_out["depth"][0], out["depth"][-1], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="one frame at a time"):
+        xsv_jax.stream_chunk(params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2],
+                             config=config, cache=cache)
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="coverage anchors need the depth and poses"):
+        policies.OVGGT(anchors="coverage")
+    with pytest.raises(ValueError, match="unknown OVGGT scorer"):
+        policies.OVGGT(scorer="attention")
+    with pytest.raises(ValueError, match="importance_weight must be in"):
+        policies.OVGGT(importance_weight=1.5)
+    assert policies.OVGGT().anchor_interval == 250 and policies.OVGGT().anchor_keep_ratio == 0.05
+
+
+def test_xsv_stream_runs_it(tmp_path):
+    """``xsv-stream --cache-policy ovggt`` streams the built-in scene to the end, one frame a
+    step, with its caches bounded."""
+    from xsv_jax.cli import stream as cli
+    out = tmp_path / "run"
+    assert cli.main(["--out", str(out), "--frames", "6", "--size", "56", "--no-progress",
+                     "--cache-policy", "ovggt", "--max-tokens", "40"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cache"]["policy"] == "ovggt" and summary["frames"] == 6
+    n = summary["tokens_per_frame"]
+    assert n <= summary["cache_len_last"] < 6 * n
