@@ -14,7 +14,8 @@ place::
                   # family, except under policy="infinite": each layer its own budget)
     spec          # static: the policy, the quantizer, the capacities (part of the tree's structure)
     policy_state  # the policy's own carried pytree (None for most; infinite: RollingState,
-                  # the layer's last mean score and this frame's budget)
+                  # the layer's last mean score and this frame's budget; ovggt: SelectiveState,
+                  # also the frames taken in and the current frame's token importance)
 
 Slots are a *valid prefix*: stored tokens sit at ``[0, length)`` in stream order, the rest is
 garbage that attention never reads. Keys are stored after q/k-norm and RoPE (the positions of
@@ -50,6 +51,13 @@ frame, before the frame's first layer, :func:`begin_frame` lets the policy re-pl
 layer's ``policy_state`` (the budgets) from what the previous frame left in them, so such a
 stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
 
+A policy that ranks by the block's FFN residual (``"ffn_residual"`` in its ``signals``:
+``ovggt``) is handed it after the block's FFN (:meth:`LayerCache.observe`, called by
+:class:`xsv_jax.layers.Block`), and each global layer's cache reads what the layer before it
+left in its state in the same frame before its step (:meth:`LayerCache.follow`, called by
+:func:`xsv_jax.aggregator.run_layers`): OVGGT's current-frame importance travels from layer to
+layer that way.
+
 A chunk of frames (:class:`FrameChunk`, used by ``stream_scan`` and ``stream_chunk``) goes
 through the same step once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see
 all its frames at once, the cache sees them one by one; a frame the stream does not keep
@@ -68,6 +76,7 @@ policy             store                      work
 ``infinite``       the largest budget a layer ``store + N``
                    can get (a share of
                    ``max_tokens * layers``)
+``ovggt``          as ``infinite``            ``store + N``
 =================  =========================  ======================
 
 Gradients through the cache
@@ -132,7 +141,9 @@ class CacheConfig:
         top-k pruning, the default), ``"sliding_window"`` (keep the last ``max_tokens``
         positions), ``"sink_window"`` (the first frame plus the most recent tokens),
         ``"infinite"`` (InfiniteVGGT: the first frame plus the most diverse keys, per head, in
-        per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
+        per-layer budgets), ``"ovggt"`` (OVGGT: a protected prefix of the first frame and history
+        anchors, then the old tokens' key diversity mixed with the current tokens' FFN-residual
+        importance, in InfiniteVGGT's per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
         ``max_frames`` frames).
       max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``); under
         ``"infinite"`` the global layers share ``max_tokens * layers`` (the reference's
@@ -151,7 +162,7 @@ class CacheConfig:
         as float with a straight-through gradient instead of packed codes (values bit-equal
         to the packed storage; memory of an unquantized cache). No effect without ``quant``.
         See "Gradients through the cache" in the module docstring.
-      budget_cap: ``policy="infinite"`` only: each layer's buffer holds at most ``budget_cap *
+      budget_cap: ``policy="infinite"`` (and ``"ovggt"``, whose budgets are the same) only: each layer's buffer holds at most ``budget_cap *
         max_tokens`` tokens (>= 1), and a larger budget is cut to it (the rest of the total is
         left unused). None (default): the largest budget the rule can give (``5.85 *
         max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
