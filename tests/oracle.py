@@ -134,6 +134,12 @@ def attention(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("hnl,hld->hnd", p / p.sum(-1, keepdims=True), v)
 
 
+#: Policies whose single layer follows InfiniteVGGT's rule: ``ovggt`` on a layer with no frame
+#: layout and no layer before it (no importance, no history anchors) keeps the first call and
+#: each head's most diverse candidates, exactly as ``infinite``.
+FAMILY_BUDGET = ("infinite", "ovggt")
+
+
 @dataclasses.dataclass
 class ConcatCache:
     """The reference's cache of one attention layer and one batch row: the stored K / V as
@@ -155,7 +161,7 @@ class ConcatCache:
     def store_size(self, n: int) -> int:
         if self.policy == "sliding_window":
             return self.max_tokens
-        if self.policy == "infinite":
+        if self.policy in FAMILY_BUDGET:
             return max(self.max_tokens, n)
         return max(self.max_tokens, 2 * n)
 
@@ -180,7 +186,7 @@ class ConcatCache:
             self.k = np.zeros((k.shape[0], 0, k.shape[2]), np.float32)
             self.v = np.zeros_like(self.k)
             self.ids = np.zeros((0,), np.int64)
-        if self.policy == "infinite":
+        if self.policy in FAMILY_BUDGET:
             return self._call_infinite(q, k, v, ids, store)
         full_k = np.concatenate([self.k, k], 1)
         full_v = np.concatenate([self.v, v], 1)

@@ -53,7 +53,8 @@ def cache_settings(draw):
     else:
         max_calls = 1
         max_tokens = target
-        store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n)}.get(policy, max(max_tokens, 2 * n))
+        store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n),
+                 "ovggt": max(max_tokens, n)}.get(policy, max(max_tokens, 2 * n))
         fill = math.ceil((store + 1) / n)                  # frames until the first selection
         frames = draw(st.integers(1, min(fill + 6, MAX_CALLS)))
     mode = draw(st.sampled_from(MODES))
