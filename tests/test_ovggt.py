@@ -60,7 +60,7 @@ def _options(meta, **changes) -> tuple:
     return tuple({**options, **changes}.items())
 
 
-def _stream(meta, golden, params, config, quant_mode=None, frames=None, **changes):
+def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_cap=None, **changes):
     """The library on the fixture's patches, frame by frame: per frame the budgets each layer
     was given, the protected prefix, the caches after the frame and the global layers' output
     tokens ``[L, N, C]``."""
@@ -68,7 +68,7 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, **change
     n, hw = meta["tokens_per_frame"], tuple(meta["image_hw"])
     p = meta["architecture"]["patch_size"]
     cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=quant_mode, record_ids=True,
-                                policy_options=_options(meta, **changes))
+                                budget_cap=budget_cap, policy_options=_options(meta, **changes))
     kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
                                tokens_per_call=n, shared_budget=True,
                                frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p)))
@@ -90,8 +90,14 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, **change
         yield f, np.asarray(budgets), int(anchor), kv, np.asarray(out)
 
 
-def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference):
+@pytest.mark.parametrize("budget_cap", [None, 1.5])
+def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference, budget_cap):
+    """Also with ``budget_cap=1.5`` (96 slots a layer instead of 184): the fixture's budgets
+    (49-89) never reach the cap, so nothing changes but the allocation."""
     meta, golden, params, config = reference
+    cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
+    assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
+        184 if budget_cap is None else 96)
     # the fixture exercises what it claims: many evictions of both rankings, budgets that move,
     # history anchors chosen, then demoted first in, first out
     assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100
@@ -99,7 +105,7 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference):
     assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
     assert sorted(set(golden["anchor_count"].tolist())) == [17, 21, 25, 29] and golden["fifo"].sum() >= 3
     worst = 0.0
-    for f, budgets, anchor, kv, out in _stream(meta, golden, params, config):
+    for f, budgets, anchor, kv, out in _stream(meta, golden, params, config, budget_cap=budget_cap):
         assert anchor == golden["anchor_count"][f], f
         np.testing.assert_array_equal(budgets, golden["budgets"][f], err_msg=f"budgets at frame {f}")
         for i, layer in enumerate(kv):
