@@ -233,3 +233,48 @@ def lower_median(x: np.ndarray) -> float:
     """The lower middle of the sorted values (torch.median's rule), not their average."""
     x = np.sort(np.asarray(x).ravel())
     return float(x[(x.size - 1) // 2])
+
+
+def ffn_importance(residual: np.ndarray, special: int, grid: tuple[int, int], alpha: Optional[float]) -> np.ndarray:
+    """OVGGT's token importance of ``residual [N, C]``: the L2 norm, the patches' (after
+    ``special`` tokens, a ``grid``) mixed ``alpha`` with their 3 x 3 binomial smoothing over the
+    zero-padded grid (None: the raw norm)."""
+    shift = np.linalg.norm(residual.astype(np.float64), axis=-1)
+    if alpha is None:
+        return shift
+    gh, gw = grid
+    g = np.pad(shift[special:].reshape(gh, gw), 1)
+    w = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float64) / 16
+    smooth = sum(w[i, j] * g[i:i + gh, j:j + gw] for i in range(3) for j in range(3))
+    return np.concatenate([shift[:special], (alpha * smooth + (1 - alpha) * shift[special:].reshape(gh, gw)).ravel()])
+
+
+def ovggt_keep(k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray],
+               weight: float = 0.5) -> tuple[list[list[int]], Optional[float]]:
+    """OVGGT's kept positions of ``k [heads, T, D]`` (the current call's ``n`` keys last), per
+    head, and the ranking's mean score (None when nothing was ranked): everything while ``T <=
+    budget`` or the budget holds every candidate; the prefix ``[0, anchor)`` alone when the
+    budget is within it; else the prefix plus the ``budget - anchor`` best candidates -- with
+    ``importance [n]`` and old candidates, by ``(1 - w) * minmax(head-mean diversity)`` (old)
+    and ``w * minmax(importance)`` (new), one set for every head; otherwise each head by the
+    smallest cosine with the candidates' mean unit key."""
+    h, t, _ = k.shape
+    cands = t - anchor
+    keep = min(max(budget - anchor, 0), cands)
+    if t <= budget or keep >= cands:
+        return [list(range(t))] * h, None
+    if keep <= 0:
+        return [list(range(anchor))] * h, None
+    cand = k[:, anchor:].astype(np.float64)
+    unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
+    cos = (unit * unit.mean(1, keepdims=True)).sum(-1)                      # [heads, candidates]
+    old = cands - n
+    if importance is not None and old > 0:
+        div = (1 - cos).mean(0)[:old]
+        imp = importance.astype(np.float64)
+        mixed = np.concatenate([(1 - weight) * (div - div.min()) / (div.max() - div.min() + 1e-8),
+                                weight * (imp - imp.min()) / (imp.max() - imp.min() + 1e-8)])
+        best = sorted((np.argsort(-mixed, kind="stable")[:keep] + anchor).tolist())
+        return [list(range(anchor)) + best] * h, float(mixed.mean())
+    kept = [list(range(anchor)) + sorted((np.argsort(row, kind="stable")[:keep] + anchor).tolist()) for row in cos]
+    return kept, float(cos.mean())

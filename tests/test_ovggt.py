@@ -273,3 +273,81 @@ def test_xsv_stream_runs_it(tmp_path):
     assert summary["cache"]["policy"] == "ovggt" and summary["frames"] == 6
     n = summary["tokens_per_frame"]
     assert n <= summary["cache_len_last"] < 6 * n
+
+
+@pytest.mark.parametrize("mode,bits,straight", [(None, 4, False), ("KCVT", 4, False), ("KTVT", 2, False),
+                                                pytest.param("KCVT", 2, False, marks=pytest.mark.slow),
+                                                pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
+                                                pytest.param("KCVC", 4, False, marks=pytest.mark.slow)])
+def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight):
+    """Three layers sharing one budget on random K/V and FFN residuals, frames of 1 special token
+    and a 2 x 4 patch grid, anchors every 3 frames (at most 2, half a frame each), every storage
+    format: the protected prefix, the budgets, the per-head kept ids and stored K equal the
+    oracle's (``oracle.ovggt_keep`` on the stored keys, importance from ``oracle.ffn_importance``
+    of the previous layer's residual); outputs within 1e-5."""
+    import oracle
+    layers, b, h, n, d, c, frames, max_tokens = 3, 1, 2, 9, 64, 16, 24, 30
+    options = (("anchor_interval", 3), ("max_anchors", 2), ("anchor_keep_ratio", 0.5))
+    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
+                              straight_through=straight, policy_options=options)
+    kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
+                               shared_budget=True, frame_layout=(1, (2, 4)))
+    qz = cfg.quantizer(d)
+    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
+    rng = np.random.default_rng(7)
+    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array(
+        [0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)
+
+    @jax.jit
+    def step(kv, q, k, v, residual, ids):
+        kv = kvcache.begin_frame(kv)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+        anchor = kv[0].spec.policy.protected(n, kv[0].policy_state.calls)
+        outs, new = [], []
+        for i, layer in enumerate(kv):
+            if i:
+                layer = layer.follow(new[-1])
+            out, layer = layer.attend(q[i], k[i], v[i], ids)
+            new.append(layer.observe(residual[i]))
+            outs.append(out)
+        return tuple(new), budgets, anchor, jnp.stack(outs)
+
+    anchors, changes, hybrid = set(), set(), 0
+    for f in range(frames):
+        q = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
+        k = rng.standard_normal((layers, b, h, n, d)).astype(np.float32) + offset
+        v = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
+        residual = rng.standard_normal((layers, b, n, c)).astype(np.float32) * rng.random((1, 1, n, 1)).astype(np.float32)
+        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)
+        kv, budgets, anchor, outs = step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)))
+        expected = oracle.infinite_budgets([r.score for r in refs], max_tokens * layers)
+        np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"frame {f}")
+        want_anchor = n + int(min(f // 3, 2) * n * 0.5)
+        assert int(anchor) == want_anchor, f
+        anchors.add(want_anchor)
+        changes.add(tuple(expected.tolist()))
+        for i, (layer, ref) in enumerate(zip(kv, refs)):
+            if ref.k is None:
+                ref.k = np.zeros((h, 0, d), np.float32)
+                ref.v = np.zeros_like(ref.k)
+                ref.ids = np.zeros((h, 0), np.int64)
+            full_k = np.concatenate([ref.k, k[i, 0]], 1)
+            full_v = np.concatenate([ref.v, v[i, 0]], 1)
+            full_ids = np.concatenate([ref.ids, np.broadcast_to(ids, (h, n))], 1)
+            importance = None if i == 0 else oracle.ffn_importance(residual[i - 1, 0], 1, (2, 4), 0.5)
+            kept, score = oracle.ovggt_keep(full_k, n, want_anchor, int(expected[i]), importance)
+            hybrid += importance is not None and score is not None
+            kk = np.stack([full_k[x, kept[x]] for x in range(h)])
+            vv = np.stack([full_v[x, kept[x]] for x in range(h)])
+            assert rel_err(np.asarray(outs)[i, 0], oracle.attention(q[i, 0], kk, vv)) < 1e-5, (f, i)
+            ref.k, ref.v = ref.stored_form(kk, vv)
+            ref.ids = np.stack([full_ids[x, kept[x]] for x in range(h)])
+            if score is not None:
+                ref.score = score
+            length = int(layer.length)
+            assert length == ref.ids.shape[-1], (f, i)
+            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
+            k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
+            np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
+    assert len(changes) >= 3 and anchors == {9, 13, 18} and hybrid >= 20
