@@ -71,7 +71,7 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_c
                                 budget_cap=budget_cap, policy_options=_options(meta, **changes))
     kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
                                tokens_per_call=n, shared_budget=True,
-                               frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p)))
+                               frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p), hw))
     bound = kv[0].spec.policy
 
     @jax.jit
@@ -79,7 +79,7 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_c
         tokens = add_special_tokens(params, patches[None, None], first_frame=index[None] == 0)
         kv = kvcache.begin_frame(kv)
         budgets = jnp.stack([layer.policy_state.budget for layer in kv])
-        anchor = bound.protected(n, kv[0].policy_state.calls)
+        anchor = bound.protected(n, kv[0].policy_state)
         ids = (index * n + jnp.arange(n, dtype=jnp.int32))[None]
         inter, kv = run_layers(params, tokens, config, hw, keep=range(agg.depth), global_kv=kv, cache_ids=ids)
         out = jnp.stack([inter[i][0, 0, :, agg.embed_dim:] for i in range(agg.depth)])
@@ -128,6 +128,9 @@ class _Ranked(NamedTuple):
     calls: jax.Array
     importance: jax.Array
     has_importance: jax.Array
+    anchors: jax.Array
+    anchor_depth: jax.Array
+    anchor_pose: jax.Array
     ranked: jax.Array
 
 
@@ -143,7 +146,7 @@ class _Recording(policies.OVGGT):
     def evict(self, step):
         idx, length, state = super().evict(step)
         st = step.state
-        anchor = self.protected(step.n, st.calls)
+        anchor = self.protected(step.n, st)
         scores = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store, st.importance,
                                  st.has_importance, self.importance_weight)[4]
         return idx, length, state._replace(ranked=scores)
@@ -253,8 +256,8 @@ def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
 
 
 def test_options_are_checked():
-    with pytest.raises(ValueError, match="coverage anchors need the depth and poses"):
-        policies.OVGGT(anchors="coverage")
+    with pytest.raises(ValueError, match="unknown OVGGT anchor strategy"):
+        policies.OVGGT(anchors="confidence")
     with pytest.raises(ValueError, match="unknown OVGGT scorer"):
         policies.OVGGT(scorer="attention")
     with pytest.raises(ValueError, match="importance_weight must be in"):
@@ -291,7 +294,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
     cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
                               straight_through=straight, policy_options=options)
     kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
-                               shared_budget=True, frame_layout=(1, (2, 4)))
+                               shared_budget=True, frame_layout=(1, (2, 4), (28, 56)))
     qz = cfg.quantizer(d)
     flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
@@ -303,7 +306,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
     def step(kv, q, k, v, residual, ids):
         kv = kvcache.begin_frame(kv)
         budgets = jnp.stack([layer.policy_state.budget for layer in kv])
-        anchor = kv[0].spec.policy.protected(n, kv[0].policy_state.calls)
+        anchor = kv[0].spec.policy.protected(n, kv[0].policy_state)
         outs, new = [], []
         for i, layer in enumerate(kv):
             if i:
@@ -351,3 +354,99 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
             k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
             np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
     assert len(changes) >= 3 and anchors == {9, 13, 18} and hybrid >= 20
+
+
+def test_coverage_equals_the_reference():
+    """``selective.coverage`` against the reference's ``compute_coverage`` on every valid pixel
+    (``coverage.npz``: 24 random depths, a tenth of the pixels without depth, and pose pairs
+    from close to far apart), within 1e-6."""
+    with np.load(DATA / "coverage.npz") as c:
+        case = {k: c[k] for k in c.files}
+    ours = np.asarray(selective.coverage(jnp.asarray(case["depth"]), jnp.asarray(case["anchor_pose"]),
+                                         jnp.asarray(case["current_pose"]), case["depth"].shape[1:]))
+    np.testing.assert_allclose(ours, case["coverage"], rtol=0, atol=1e-6)
+    assert case["coverage"].min() == 0.0 and case["coverage"].max() > 0.8          # the range is exercised
+    assert ((case["coverage"] > 0.05) & (case["coverage"] < 0.95)).sum() >= 10
+
+
+def _coverage_rule(depths, poses, hw, threshold, max_anchors):
+    """The reference's coverage anchors (``should_become_anchor_coverage`` after each frame) on
+    given predictions ``depths [F, H, W]``, ``poses [F, 9]``: the count after each frame."""
+    counts, latest, count = [], None, 0
+    for t, (d, p) in enumerate(zip(depths, poses)):
+        if t == 0:
+            latest = (d, p)
+        else:
+            seen = float(selective.coverage(jnp.asarray(latest[0])[None], jnp.asarray(latest[1])[None],
+                                            jnp.asarray(p)[None], hw)[0])
+            if seen < threshold:
+                count = min(count + 1, max_anchors)
+                latest = (d, p)
+        counts.append(count)
+    return counts
+
+
+def test_coverage_anchors_follow_the_rule_on_given_predictions():
+    """``OVGGT.end_frame`` on a sequence whose camera turns away from the first frame and back:
+    the anchor count after each frame is the reference rule's, the latest anchor moves with each
+    registration, and the count stops at ``max_anchors``."""
+    with np.load(DATA / "coverage.npz") as c:
+        depth, anchor_pose, current_pose = c["depth"], c["anchor_pose"], c["current_pose"]
+    hw = depth.shape[1:]
+    order = [0, 1, 2, 3, 5, 4, 7, 8, 9, 11, 13, 20, 10, 12, 14, 16]
+    poses = np.concatenate([anchor_pose[:1], current_pose[order]])
+    depths = np.concatenate([depth[:1], depth[order]])
+    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=60, quant=None,
+                              policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.3),
+                                              ("max_anchors", 3)))
+    kv = kvcache.init_kv_cache(cfg, layers=2, batch=1, heads=2, head_dim=64, tokens_per_call=17, shared_budget=True,
+                               frame_layout=(5, (3, 4), hw))
+    assert kv[0].policy_state.anchor_depth.shape == (1, *hw) and kv[1].policy_state.anchor_depth.shape == (1, 0, 0)
+    end = jax.jit(lambda kv, d, p: kvcache.end_frame(kv, d, p, hw))
+    counts = []
+    for d, p in zip(depths, poses):
+        kv = tuple(layer.replace(policy_state=layer.policy_state._replace(calls=layer.policy_state.calls + 1))
+                   for layer in kv)                       # the frame was taken in
+        kv = end(kv, jnp.asarray(d)[None], jnp.asarray(p)[None])
+        counts.append([int(layer.policy_state.anchors) for layer in kv])
+    expected = _coverage_rule(depths, poses, hw, 0.3, 3)
+    assert [c[0] for c in counts] == expected and all(a == b for a, b in counts)
+    assert 0 < expected.index(max(expected)) < len(expected) - 1 and max(expected) == 3   # capped, with frames after
+    with pytest.raises(ValueError, match="need the depth and camera heads"):
+        kvcache.end_frame(kv, None, None, hw)
+
+
+def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
+    """A stream with ``anchors="coverage"`` registers anchors from its own depth and pose
+    outputs, one frame late as the reference does (the count after frame ``t`` protects frame
+    ``t + 1``'s prefix); the protected prefix is never evicted; one program for every frame."""
+    from conftest import count_calls
+    from xsv_jax import stream as stream_mod
+    config = ModelConfig.tiny(width=64, depth=2)
+    params = xsv_jax.random_params(config, seed=0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(4), (8, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, record_ids=True,
+                                policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.5),
+                                                ("max_anchors", 3), ("anchor_keep_ratio", 0.25)))
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")
+    state = xsv_jax.init_state(config, cache, image_hw=hw)
+    depths, poses, counts, prefixes = [], [], [], []
+    policy = state.global_kv[0].spec.policy
+    for frame in video:
+        protected = int(policy.protected(n, state.global_kv[0].policy_state))
+        prefixes.append(protected)
+        before = [(np.asarray(layer.ids), int(layer.length)) for layer in state.global_kv]   # (the step donates)
+        state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        depths.append(np.asarray(out["depth"])[0, ..., 0])
+        poses.append(np.asarray(out["pose_enc"])[0])
+        counts.append(int(state.global_kv[0].policy_state.anchors))
+        for (ids, length), new in zip(before, state.global_kv):     # the prefix survives the frame
+            keep = min(protected, length)
+            np.testing.assert_array_equal(np.asarray(new.ids)[0, :, :keep], ids[0, :, :keep])
+    assert traces["n"] == 1
+    assert counts == _coverage_rule(np.stack(depths), np.stack(poses), hw, 0.5, 3)
+    assert prefixes == [n + int(c * n * 0.25) for c in [0] + counts[:-1]]
+    assert max(counts) > 0

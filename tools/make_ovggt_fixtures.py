@@ -23,7 +23,8 @@ Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
         --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
-embedding left out), ``golden.npz`` and ``meta.json`` (architecture, budget, anchors, commit).
+embedding left out), ``golden.npz``, ``meta.json`` (architecture, budget, anchors, commit) and
+``coverage.npz`` (the coverage-anchor rule's ``compute_coverage`` on random depths and poses).
 """
 
 from __future__ import annotations
@@ -217,10 +218,47 @@ def main() -> None:
                 anchor_interval=ANCHOR_INTERVAL, max_anchors=MAX_ANCHORS, anchor_keep_ratio=ANCHOR_KEEP_RATIO,
                 seed=SEED)
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    coverage_cases(out)
     print(f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames, "
           f"{int(golden['hybrid'].sum())} hybrid; budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
           f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors; anchor counts "
           f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions")
+
+
+def coverage_cases(out: pathlib.Path, cases: int = 24, hw: tuple[int, int] = (28, 42), draws: int = 20) -> None:
+    """``coverage.npz``: the reference's ``compute_coverage`` on random anchor depths (a tenth of
+    the pixels without depth) and pairs of poses that move further apart case by case, on every
+    valid pixel (``sample_ratio=1.0``: the reference then takes them all, in a random order that
+    does not change the mean) and on its default random tenth (``draws`` times per case)."""
+    import torch
+    from ovggt.utils.history_anchor import compute_coverage
+
+    rng = np.random.default_rng(SEED + 1)
+    depth = rng.uniform(0.5, 4.0, (cases, *hw)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    step = np.linspace(0.0, 1.0, cases, dtype=np.float32)[:, None]
+
+    def poses(scale):
+        t = rng.standard_normal((cases, 3)).astype(np.float32) * scale
+        q = np.concatenate([rng.standard_normal((cases, 3)).astype(np.float32) * scale,
+                            np.ones((cases, 1), np.float32)], 1)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        fov = rng.uniform(0.8, 1.2, (cases, 2)).astype(np.float32)
+        return np.concatenate([t, q, fov], 1)
+
+    anchor, current = poses(0.05), poses(step)
+    full = np.zeros(cases, np.float32)
+    sampled = np.zeros((cases, draws), np.float32)
+    for i in range(cases):
+        args = (torch.from_numpy(depth[i]), torch.from_numpy(anchor[i]), torch.from_numpy(current[i]), hw)
+        full[i] = compute_coverage(*args, sample_ratio=1.0)
+        for j in range(draws):
+            torch.manual_seed(j)
+            sampled[i, j] = compute_coverage(*args)
+    np.savez_compressed(out / "coverage.npz", depth=depth, anchor_pose=anchor, current_pose=current,
+                        coverage=full, sampled=sampled)
+    print(f"coverage {full.min():.3f}..{full.max():.3f}; the default tenth's spread around it: "
+          f"max {np.abs(sampled - full[:, None]).max():.4f}")
 
 
 if __name__ == "__main__":

@@ -120,8 +120,8 @@ from flax import struct
 
 from xsv_jax import prune, quant
 from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import (BlockSignals, Capacity, CachePolicy, EvictionStep, SelectionStep, get_policy,
-                              policy_names)
+from xsv_jax.policies import (BlockSignals, Capacity, CachePolicy, EvictionStep, FramePredictions, SelectionStep,
+                              get_policy, policy_names)
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
 Array = jax.Array
@@ -619,14 +619,14 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
 
 def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
                   tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32,
-                  shared_budget: bool = False, frame_layout: Optional[tuple[int, tuple[int, int]]] = None
-                  ) -> KVCache:
+                  shared_budget: bool = False,
+                  frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
     :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
-    (gh, gw))`` when each call is a frame of ``special`` tokens and a ``gh x gw`` patch grid
-    (the policy's :meth:`~xsv_jax.policies.CachePolicy.for_frames`).
+    (gh, gw), (H, W))`` when each call is a frame of ``H x W`` pixels, ``special`` tokens and a
+    ``gh x gw`` patch grid (the policy's :meth:`~xsv_jax.policies.CachePolicy.for_frames`).
     """
     policy = cache.selector.for_family(layers if shared_budget else 1)
     if frame_layout is not None:
@@ -650,6 +650,20 @@ def begin_frame(kv: KVCache) -> KVCache:
     if not (policy.shares_budget and policy.layers > 1):
         return kv
     states = policy.begin_frame(tuple(layer.policy_state for layer in kv))
+    return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
+
+
+def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], image_hw: tuple[int, int]
+              ) -> KVCache:
+    """A family's caches after a stored frame, given what the heads predicted of it (``depth``
+    ``[B, H, W]``, ``pose_enc`` ``[B, 9]``, or None): a policy that reads predictions
+    (``"predictions"`` in its ``signals``: OVGGT's coverage anchors) updates the layers' states;
+    unchanged for the others."""
+    policy = kv[0].spec.policy
+    if "predictions" not in policy.signals:
+        return kv
+    states = policy.end_frame(tuple(layer.policy_state for layer in kv),
+                              FramePredictions(depth, pose_enc, tuple(image_hw)))
     return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
 
 
@@ -680,4 +694,4 @@ def kv_elements(kv: KVCache) -> int:
 
 
 __all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
-           "begin_frame", "cache_length", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]
+           "begin_frame", "cache_length", "end_frame", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]

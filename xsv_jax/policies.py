@@ -100,8 +100,9 @@ class EvictionStep(NamedTuple):
 
 #: The signals a policy may rank by (:attr:`CachePolicy.signals`): the current call's queries
 #: and the work buffer's keys (in the step), the block's FFN residual (:meth:`CachePolicy.observe`)
-#: and the policy's own carried state (:meth:`CachePolicy.init_state`).
-SIGNALS = ("queries", "keys", "ffn_residual", "state")
+#: and the policy's own carried state (:meth:`CachePolicy.init_state`), and the heads' predictions
+#: of a frame after it (:meth:`CachePolicy.end_frame`).
+SIGNALS = ("queries", "keys", "ffn_residual", "state", "predictions")
 
 
 class BlockSignals(NamedTuple):
@@ -113,6 +114,20 @@ class BlockSignals(NamedTuple):
     """
 
     ffn_residual: Array
+
+
+class FramePredictions(NamedTuple):
+    """What the heads predicted of the frame a stream just took in (:meth:`CachePolicy.end_frame`).
+
+    Attributes:
+      depth: ``[B, H, W]`` the depth head's depth, or None without a depth head.
+      pose_enc: ``[B, 9]`` the camera head's pose encoding, or None without a camera head.
+      image_hw: static ``(H, W)``.
+    """
+
+    depth: Optional[Array]
+    pose_enc: Optional[Array]
+    image_hw: tuple[int, int]
 
 
 class CachePolicy(abc.ABC):
@@ -137,9 +152,10 @@ class CachePolicy(abc.ABC):
         """This policy for a family of ``layers`` cached layers that share its budget."""
         return self
 
-    def for_frames(self, special: int, grid: tuple[int, int]) -> "CachePolicy":
-        """This policy for a family whose calls are frames of ``special`` tokens (camera and
-        registers) followed by a ``grid = (gh, gw)`` of patches (the aggregator's global layers)."""
+    def for_frames(self, special: int, grid: tuple[int, int], image_hw: tuple[int, int]) -> "CachePolicy":
+        """This policy for a family whose calls are frames of ``image_hw`` pixels, ``special``
+        tokens (camera and registers) followed by a ``grid = (gh, gw)`` of patches (the
+        aggregator's global layers)."""
         return self
 
     def without_frames(self) -> "CachePolicy":
@@ -160,6 +176,11 @@ class CachePolicy(abc.ABC):
         """A layer's state before its step in a frame, given the state the layer before it in
         the same family left after its block (``previous``); the first layer is not called."""
         return state
+
+    def end_frame(self, states: tuple, predictions: FramePredictions) -> tuple:
+        """Every layer's state after a stored frame, given the heads' predictions of it (called
+        when ``"predictions"`` is in :attr:`signals`)."""
+        return states
 
     def begin_frame(self, states: tuple) -> tuple:
         """Every layer's state before a frame, from their states after the previous one."""
@@ -376,12 +397,15 @@ class SelectiveState(NamedTuple):
     calls: Array           # int32 []: calls (frames) the layer has taken in
     importance: Array      # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
     has_importance: Array  # bool []: whether ``importance`` came from the layer before, this frame
+    anchors: Array         # int32 []: history anchors registered (coverage anchors)
+    anchor_depth: Array    # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
+    anchor_pose: Array     # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
 
 
 #: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid.
 OVGGT_SCORERS = ("repr_shift", "repr_shift_spatial")
 #: OVGGT's history-anchor strategies (``coverage`` needs the heads' depth and poses fed back).
-OVGGT_ANCHORS = ("none", "fixed_interval")
+OVGGT_ANCHORS = ("none", "fixed_interval", "coverage")
 
 
 @register_policy
@@ -401,15 +425,16 @@ class OVGGT(InfiniteVGGT):
     budgets are InfiniteVGGT's (:class:`InfiniteVGGT`: shares of ``max_tokens * layers`` from
     the layers' last mean scores, here the scores the ranking used).
 
-    Defaults are the reference's (``OVGGT.__init__`` and ``OVGGT.inference``), except the
-    anchor strategy: the reference's default ``coverage`` needs the model's depth and poses,
-    which this cache does not see (``fixed_interval`` with its interval of 250 frames instead).
+    History anchors: ``anchors="fixed_interval"`` (default) or ``"coverage"`` (a new anchor
+    when less than ``coverage_threshold`` of the latest anchor's predicted depth points fall in
+    the current predicted camera, :meth:`end_frame`) or ``"none"``. The defaults are the
+    reference's (``OVGGT.__init__`` and ``OVGGT.inference``), except the anchor strategy:
+    the reference's default is ``coverage``, which needs the stream's depth and camera heads.
     A family without a frame layout (the camera trunk) keeps its first call and ranks by key
     diversity alone.
     """
 
     name: ClassVar[str] = "ovggt"
-    signals: ClassVar[tuple[str, ...]] = ("keys", "ffn_residual", "state")
     importance_weight: float = 0.5
     scorer: str = "repr_shift_spatial"
     spatial_alpha: float = 0.5
@@ -417,16 +442,15 @@ class OVGGT(InfiniteVGGT):
     anchor_interval: int = 250
     max_anchors: int = 3
     anchor_keep_ratio: float = 0.05
+    coverage_threshold: float = 0.2
     special: Optional[int] = None
     grid: Optional[tuple[int, int]] = None
+    image_hw: Optional[tuple[int, int]] = None
 
     def __post_init__(self):
         super().__post_init__()
         if self.scorer not in OVGGT_SCORERS:
             raise ValueError(f"unknown OVGGT scorer {self.scorer!r}; expected one of {OVGGT_SCORERS}")
-        if self.anchors == "coverage":
-            raise ValueError("OVGGT's coverage anchors need the depth and poses the heads predict for each "
-                             "frame, which the cache does not receive; use anchors='fixed_interval'")
         if self.anchors not in OVGGT_ANCHORS:
             raise ValueError(f"unknown OVGGT anchor strategy {self.anchors!r}; expected one of {OVGGT_ANCHORS}")
         if not 0.0 <= self.importance_weight <= 1.0:
@@ -434,21 +458,56 @@ class OVGGT(InfiniteVGGT):
         if self.anchor_interval < 1 or self.max_anchors < 0 or not 0.0 <= self.anchor_keep_ratio <= 1.0:
             raise ValueError("need anchor_interval >= 1, max_anchors >= 0 and anchor_keep_ratio in [0, 1]")
 
-    def for_frames(self, special, grid):
-        return dataclasses.replace(self, special=int(special), grid=(int(grid[0]), int(grid[1])))
+    @property
+    def signals(self) -> tuple[str, ...]:
+        """Also the heads' predictions with coverage anchors."""
+        return ("keys", "ffn_residual", "state") + (("predictions",) if self.anchors == "coverage" else ())
+
+    def for_frames(self, special, grid, image_hw):
+        return dataclasses.replace(self, special=int(special), grid=(int(grid[0]), int(grid[1])),
+                                   image_hw=(int(image_hw[0]), int(image_hw[1])))
 
     def without_frames(self):
-        return dataclasses.replace(self, special=None, grid=None)
+        return dataclasses.replace(self, special=None, grid=None, image_hw=None)
 
     @property
     def tokens(self) -> int:
         """Tokens of one frame (0 without a frame layout)."""
         return 0 if self.grid is None else self.special + self.grid[0] * self.grid[1]
 
+    def _covers(self, layer: int) -> bool:
+        """Whether layer ``layer`` holds the latest coverage anchor (the first of a frame family)."""
+        return self.anchors == "coverage" and self.grid is not None and layer == 0
+
     def init_state(self, layer, batch=1):
         rolling = super().init_state(layer)
+        hw = self.image_hw if self._covers(layer) else (0, 0)
         return SelectiveState(rolling.score, rolling.budget, jnp.zeros((), jnp.int32),
-                              jnp.zeros((batch, self.tokens), jnp.float32), jnp.zeros((), bool))
+                              jnp.zeros((batch, self.tokens), jnp.float32), jnp.zeros((), bool),
+                              jnp.zeros((), jnp.int32), jnp.zeros((batch, *hw), jnp.float32),
+                              jnp.zeros((batch, 9 if self._covers(layer) else 0), jnp.float32))
+
+    def end_frame(self, states, predictions):
+        """Coverage anchors (the reference's ``should_become_anchor_coverage`` after each frame):
+        the first frame becomes the latest anchor; a later frame registers a history anchor
+        (and becomes the latest) when the share of the latest anchor's depth points its camera
+        sees (:func:`xsv_jax.selective.coverage`) is below ``coverage_threshold`` -- for a
+        batch, when it is in any of its streams."""
+        if not self._covers(0):
+            return states
+        if predictions.depth is None or predictions.pose_enc is None:
+            raise ValueError("OVGGT's coverage anchors need the depth and camera heads' predictions")
+        first = states[0]
+        depth = predictions.depth.astype(jnp.float32)
+        pose = predictions.pose_enc.astype(jnp.float32)
+        seen = selective.coverage(first.anchor_depth, first.anchor_pose, pose, predictions.image_hw)
+        frame = first.calls - 1                                   # the frame just taken in
+        register = (frame > 0) & jnp.any(seen < self.coverage_threshold)
+        renew = (frame == 0) | register
+        anchors = jnp.where(register, jnp.minimum(first.anchors + 1, self.max_anchors), first.anchors)
+        first = first._replace(anchor_depth=jnp.where(renew, depth, first.anchor_depth),
+                               anchor_pose=jnp.where(renew, pose, first.anchor_pose))
+        return tuple(s._replace(anchors=anchors) for s in (first, *states[1:]))
 
     def observe(self, block, state):
         if self.grid is None:
@@ -461,19 +520,23 @@ class OVGGT(InfiniteVGGT):
             return state
         return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))
 
-    def history_anchors(self, frame: Array) -> Array:
-        """History anchors registered by frame ``frame`` (0-based; int32 ``[]``)."""
+    def history_anchors(self, state: SelectiveState) -> Array:
+        """History anchors registered before the layer's next frame (int32 ``[]``): fixed
+        interval, one at each multiple of ``anchor_interval`` frames; coverage, as counted by
+        :meth:`end_frame`; at most ``max_anchors``."""
         if self.grid is None or self.anchors == "none":
             return jnp.zeros((), jnp.int32)
-        return jnp.minimum(jnp.asarray(frame, jnp.int32) // self.anchor_interval, self.max_anchors)
+        if self.anchors == "coverage":
+            return state.anchors
+        return jnp.minimum(state.calls // self.anchor_interval, self.max_anchors)
 
-    def protected(self, n: int, frame: Array) -> Array:
-        """The protected prefix of a layer at frame ``frame`` (int32 ``[]``)."""
-        return selective.protected_count(n, self.history_anchors(frame), self.anchor_keep_ratio, self.max_anchors)
+    def protected(self, n: int, state: SelectiveState) -> Array:
+        """The protected prefix of a layer before its next frame (int32 ``[]``)."""
+        return selective.protected_count(n, self.history_anchors(state), self.anchor_keep_ratio, self.max_anchors)
 
     def evict(self, step):
         st = step.state
-        anchor = self.protected(step.n, st.calls)
+        anchor = self.protected(step.n, st)
         importance = st.importance if self.grid is not None else None
         idx, length, scored, mean, _ = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store,
                                                        importance, st.has_importance, self.importance_weight)

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from xsv_jax.diversity import NORM_EPS
+from xsv_jax.geometry import closed_form_inverse_se3, pose_encoding_to_extri_intri
 
 Array = jax.Array
 
@@ -179,3 +180,41 @@ def evict(k_work: Array, total: Array, n: int, anchor: Array, budget: Array, sto
     kept = jnp.minimum(jnp.sort(chosen, axis=-1), w - 1)
     idx = jnp.where(evicted, kept, jnp.broadcast_to(r, (b, h, store)))
     return idx, new_length, scored, mean, scores
+
+
+def coverage(anchor_depth: Array, anchor_pose: Array, current_pose: Array, image_hw: tuple[int, int]) -> Array:
+    """The share of an anchor frame's depth points that the current camera sees (OVGGT's
+    ``compute_coverage``, on every valid pixel instead of a random sample of them).
+
+    Each pixel ``(u, v)`` of the anchor with depth ``> 1e-6`` is lifted into the anchor camera
+    (``((u - cx) d / fx, (v - cy) d / fy, d)``, integer pixel coordinates), taken to the world
+    and into the current camera (poses as 9-D encodings, :func:`xsv_jax.geometry.
+    pose_encoding_to_extri_intri`), and counts as covered when it lies in front of it (``z >
+    1e-6``) and projects inside ``[0, W) x [0, H)``.
+
+    Args:
+      anchor_depth: ``[B, H, W]``; anchor_pose, current_pose: ``[B, 9]``.
+
+    Returns:
+      ``[B]`` float32 in ``[0, 1]`` (0 for an anchor without a valid depth).
+    """
+    h, w = image_hw
+    depth = anchor_depth.astype(jnp.float32)
+    ext_a, int_a = pose_encoding_to_extri_intri(anchor_pose.astype(jnp.float32), (h, w))
+    ext_c, int_c = pose_encoding_to_extri_intri(current_pose.astype(jnp.float32), (h, w))
+    a2w = closed_form_inverse_se3(ext_a)                                    # [B, 4, 4]
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    fx, fy = int_a[:, 0, 0, None, None], int_a[:, 1, 1, None, None]
+    cx, cy = int_a[:, 0, 2, None, None], int_a[:, 1, 2, None, None]
+    cam = jnp.stack([(u - cx) * depth / fx, (v - cy) * depth / fy, depth], axis=-1)        # [B, H, W, 3]
+    world = jnp.einsum("bhwj,bij->bhwi", cam, a2w[:, :3, :3]) + a2w[:, None, None, :3, 3]
+    cur = jnp.einsum("bhwj,bij->bhwi", world, ext_c[:, :3, :3]) + ext_c[:, None, None, :3, 3]
+    z = cur[..., 2]
+    in_front = z > 1e-6
+    safe_z = jnp.where(in_front, z, 1.0)
+    u_p = jnp.where(in_front, cur[..., 0] / safe_z * int_c[:, 0, 0, None, None] + int_c[:, 0, 2, None, None], 0.0)
+    v_p = jnp.where(in_front, cur[..., 1] / safe_z * int_c[:, 1, 1, None, None] + int_c[:, 1, 2, None, None], 0.0)
+    seen = in_front & (u_p >= 0) & (u_p < w) & (v_p >= 0) & (v_p < h)
+    valid = depth > 1e-6
+    count = jnp.sum(valid, axis=(1, 2))
+    return jnp.where(count > 0, jnp.sum(seen & valid, axis=(1, 2)) / jnp.maximum(count, 1), 0.0).astype(jnp.float32)

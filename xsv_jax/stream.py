@@ -81,7 +81,8 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
                                       head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls,
-                                      shared_budget=True, frame_layout=(agg.patch_start_idx, (h // p, w // p)))
+                                      shared_budget=True,
+                                      frame_layout=(agg.patch_start_idx, (h // p, w // p), (h, w)))
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
@@ -127,8 +128,21 @@ def _chunk(params, state: StreamState, frames: Array, config: ModelConfig, skip_
     patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
     new_state, out, inter, overflow = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
     heads = dense_heads(params, {i: inter[i] for i in layers_needed(config)}, config, frames.shape[2:4])
+    new_state = _after_predictions(new_state, heads, out, frames.shape[2:4])
     out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))   # [c, B, ...]
     return new_state, out
+
+
+def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> StreamState:
+    """The state after a stored frame for a cache policy that reads the heads' predictions of it
+    (``"predictions"`` in its signals; such a policy streams one frame a chunk): its depth
+    ``[B, H, W]`` and pose encoding ``[B, 9]`` (:func:`xsv_jax.cache.end_frame`)."""
+    if "predictions" not in state.global_kv[0].spec.policy.signals:
+        return state
+    depth = heads["depth"][:, -1, ..., 0] if "depth" in heads else None
+    pose = out["pose_enc"][-1] if "pose_enc" in out else None
+    kv = kvcache.end_frame(state.global_kv, depth, pose, image_hw)
+    return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv), state)
 
 
 def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
