@@ -369,21 +369,21 @@ def test_coverage_equals_the_reference():
     assert ((case["coverage"] > 0.05) & (case["coverage"] < 0.95)).sum() >= 10
 
 
-def _coverage_rule(depths, poses, hw, threshold, max_anchors):
+def _coverage_rule(depths, poses, hw, threshold, max_anchors, with_latest=False):
     """The reference's coverage anchors (``should_become_anchor_coverage`` after each frame) on
-    given predictions ``depths [F, H, W]``, ``poses [F, 9]``: the count after each frame."""
-    counts, latest, count = [], None, 0
-    for t, (d, p) in enumerate(zip(depths, poses)):
-        if t == 0:
-            latest = (d, p)
-        else:
-            seen = float(selective.coverage(jnp.asarray(latest[0])[None], jnp.asarray(latest[1])[None],
+    given predictions ``depths [F, H, W]``, ``poses [F, 9]``: the count after each frame (and,
+    with ``latest``, also the frame that is the latest anchor after each frame)."""
+    counts, chosen, latest, count = [], [], 0, 0
+    for t, p in enumerate(poses):
+        if t:
+            seen = float(selective.coverage(jnp.asarray(depths[latest])[None], jnp.asarray(poses[latest])[None],
                                             jnp.asarray(p)[None], hw)[0])
             if seen < threshold:
                 count = min(count + 1, max_anchors)
-                latest = (d, p)
+                latest = t
         counts.append(count)
-    return counts
+        chosen.append(latest)
+    return (counts, chosen) if with_latest else counts
 
 
 def test_coverage_anchors_follow_the_rule_on_given_predictions():
@@ -393,7 +393,9 @@ def test_coverage_anchors_follow_the_rule_on_given_predictions():
     with np.load(DATA / "coverage.npz") as c:
         depth, anchor_pose, current_pose = c["depth"], c["anchor_pose"], c["current_pose"]
     hw = depth.shape[1:]
-    order = [0, 1, 2, 3, 5, 4, 7, 8, 9, 11, 13, 20, 10, 12, 14, 16]
+    # the camera moves away (11), stays there (the new anchor sees itself), moves again (14, 18),
+    # stays, comes back (0): the count depends on the latest anchor moving with each registration
+    order = [0, 1, 11, 11, 11, 14, 14, 18, 18, 0, 0, 16, 16]
     poses = np.concatenate([anchor_pose[:1], current_pose[order]])
     depths = np.concatenate([depth[:1], depth[order]])
     cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=60, quant=None,
@@ -433,7 +435,7 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     stream_mod._step_jit.clear_cache()
     traces = count_calls(monkeypatch, stream_mod, "_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
-    depths, poses, counts, prefixes = [], [], [], []
+    depths, poses, counts, prefixes, latest = [], [], [], [], []
     policy = state.global_kv[0].spec.policy
     for frame in video:
         protected = int(policy.protected(n, state.global_kv[0].policy_state))
@@ -443,10 +445,14 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
         depths.append(np.asarray(out["depth"])[0, ..., 0])
         poses.append(np.asarray(out["pose_enc"])[0])
         counts.append(int(state.global_kv[0].policy_state.anchors))
+        latest.append(np.asarray(state.global_kv[0].policy_state.anchor_depth)[0])
         for (ids, length), new in zip(before, state.global_kv):     # the prefix survives the frame
             keep = min(protected, length)
             np.testing.assert_array_equal(np.asarray(new.ids)[0, :, :keep], ids[0, :, :keep])
     assert traces["n"] == 1
-    assert counts == _coverage_rule(np.stack(depths), np.stack(poses), hw, 0.5, 3)
+    expected, chosen = _coverage_rule(np.stack(depths), np.stack(poses), hw, 0.5, 3, with_latest=True)
+    assert counts == expected
+    for t, frame in enumerate(chosen):            # the latest anchor is that frame's own depth output
+        np.testing.assert_array_equal(latest[t], depths[frame], err_msg=str(t))
     assert prefixes == [n + int(c * n * 0.25) for c in [0] + counts[:-1]]
     assert max(counts) > 0
