@@ -56,7 +56,9 @@ A policy that ranks by the block's FFN residual (``"ffn_residual"`` in its ``sig
 :class:`xsv_jax.layers.Block`), and each global layer's cache reads what the layer before it
 left in its state in the same frame before its step (:meth:`LayerCache.follow`, called by
 :func:`xsv_jax.aggregator.run_layers`): OVGGT's current-frame importance travels from layer to
-layer that way.
+layer that way. A policy that reads the heads' predictions (``"predictions"``: OVGGT's
+coverage anchors) gets a stored frame's depth and pose after the frame (:func:`end_frame`,
+called by the stream).
 
 A chunk of frames (:class:`FrameChunk`, used by ``stream_scan`` and ``stream_chunk``) goes
 through the same step once per frame, in a ``lax.scan`` over the chunk: the blocks' GEMMs see
