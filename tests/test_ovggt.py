@@ -203,12 +203,11 @@ def test_parity_fails_without_each_rule(reference, monkeypatch, change):
 
 
 @pytest.mark.parametrize("mode,bits", [(None, 4), ("KCVT", 4), ("KCVT", 2), ("KTVT", 4)])
-def test_composes_with_every_storage_format(reference, mode, bits):
-    """On a quantized cache the same rules run on the dequantized keys: the anchor prefix is
-    kept, the budgets hold, and the outputs stay close to the float cache's."""
-    meta, golden, params, config = reference
-    # the fixture's head_dim is 32: no storage format applies there (only head_dim 64 is
-    # quantized), so the format is exercised on a model whose global heads are 64 wide
+def test_composes_with_every_storage_format(mode, bits):
+    """A stream of a model whose global heads are 64 wide (the only width a storage format
+    quantizes) on each format: the caches are stored in it, stay bounded, keep the first frame,
+    the importance reaches every global layer but the first, and the outputs are finite (the
+    rule itself on each format: ``test_three_layers_equal_the_numpy_rule_on_every_format``)."""
     cfg = ModelConfig.tiny(width=128, depth=2)
     p = xsv_jax.random_params(cfg, seed=0)
     hw = (28, 42)
