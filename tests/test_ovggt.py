@@ -262,6 +262,12 @@ def test_options_are_checked():
     with pytest.raises(ValueError, match="importance_weight must be in"):
         policies.OVGGT(importance_weight=1.5)
     assert policies.OVGGT().anchor_interval == 250 and policies.OVGGT().anchor_keep_ratio == 0.05
+    with pytest.raises(ValueError, match="has no option 'anchor_every'"):
+        xsv_jax.CacheConfig(policy="ovggt", policy_options=(("anchor_every", 5),))
+    with pytest.raises(ValueError, match="unknown OVGGT scorer"):
+        xsv_jax.CacheConfig(policy="ovggt", policy_options=(("scorer", "attention"),))
+    chosen = xsv_jax.CacheConfig(policy="ovggt", max_tokens=99, policy_options=(("anchor_interval", 7),)).selector
+    assert chosen == policies.OVGGT(max_tokens=99, anchor_interval=7)
 
 
 def test_xsv_stream_runs_it(tmp_path):
@@ -320,7 +326,8 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
         q = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
         k = rng.standard_normal((layers, b, h, n, d)).astype(np.float32) + offset
         v = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
-        residual = rng.standard_normal((layers, b, n, c)).astype(np.float32) * rng.random((1, 1, n, 1)).astype(np.float32)
+        scale = rng.random((1, 1, n, 1)).astype(np.float32)
+        residual = rng.standard_normal((layers, b, n, c)).astype(np.float32) * scale
         ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)
         kv, budgets, anchor, outs = step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)))
         expected = oracle.infinite_budgets([r.score for r in refs], max_tokens * layers)

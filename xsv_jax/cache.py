@@ -164,9 +164,9 @@ class CacheConfig:
         as float with a straight-through gradient instead of packed codes (values bit-equal
         to the packed storage; memory of an unquantized cache). No effect without ``quant``.
         See "Gradients through the cache" in the module docstring.
-      budget_cap: ``policy="infinite"`` (and ``"ovggt"``, whose budgets are the same) only: each layer's buffer holds at most ``budget_cap *
-        max_tokens`` tokens (>= 1), and a larger budget is cut to it (the rest of the total is
-        left unused). None (default): the largest budget the rule can give (``5.85 *
+      budget_cap: ``policy="infinite"`` (and ``"ovggt"``, whose budgets are the same) only:
+        each layer's buffer holds at most ``budget_cap * max_tokens`` tokens (>= 1), and a
+        larger budget is cut to it (the rest of the total is left unused). None (default): the largest budget the rule can give (``5.85 *
         max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
       policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
         in :mod:`xsv_jax.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
@@ -209,7 +209,7 @@ class CacheConfig:
             unknown = [k for k, _ in self.policy_options if k not in fields]
             if unknown:
                 raise ValueError(f"policy {self.policy!r} has no option {unknown[0]!r}; its options: {sorted(fields)}")
-            self.selector                     # the policy checks the values
+            _ = self.selector                 # the policy checks the values
 
     def replace(self, **changes) -> "CacheConfig":
         return dataclasses.replace(self, **changes)
@@ -696,4 +696,5 @@ def kv_elements(kv: KVCache) -> int:
 
 
 __all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
-           "begin_frame", "cache_length", "end_frame", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]
+           "begin_frame", "cache_length", "end_frame", "init_kv_cache", "kv_elements", "policy_names", "stacked",
+           "tree_nbytes"]
