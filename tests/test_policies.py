@@ -95,3 +95,54 @@ def test_a_registered_policy_is_usable_by_name(model):
         np.testing.assert_array_equal(ids[-1][0], np.arange(2 * n))
     finally:
         del policies.POLICIES["test_first_frames"]
+
+
+@pytest.mark.parametrize("quant", [None, "KCVT"])
+def test_a_policy_ranks_by_the_keys_it_is_handed(monkeypatch, quant):
+    """A selecting policy that declares ``"keys"`` ranks by the work buffer's keys as stored
+    (``SelectionStep.keys()``, dequantized when quantized): one class keeping the first call and
+    the largest head-mean key norms keeps what NumPy says, on float storage (whose steps never
+    build the work buffer otherwise) and on a packed cache."""
+    from xsv_jax import cache as kvcache, quant as quant_mod
+
+    @dataclasses.dataclass(frozen=True)
+    class KeyNorm(policies.CachePolicy):
+        name: ClassVar[str] = "test_key_norm"
+        signals: ClassVar[tuple] = ("keys",)
+
+        def capacity(self, n, max_tokens, max_calls):
+            return policies.Capacity(max(max_tokens, n), max(max_tokens, n) + n)
+
+        def select(self, step):
+            k = step.keys()
+            j = jnp.arange(k.shape[2])
+            norm = jnp.where(j < step.n, jnp.inf, jnp.where(j < step.total, jnp.linalg.norm(k, axis=-1).mean(1),
+                                                             -jnp.inf))
+            return jnp.sort(jax.lax.top_k(norm, step.store)[1], axis=-1).astype(jnp.int32)
+
+    monkeypatch.setitem(policies.POLICIES, "test_key_norm", KeyNorm)
+    n, h, d, store = 5, 2, 64, 12
+    cfg = xsv_jax.CacheConfig(policy="test_key_norm", max_tokens=store, quant=quant, record_ids=True)
+    (layer,) = kvcache.init_kv_cache(cfg, layers=1, batch=1, heads=h, head_dim=d, tokens_per_call=n)
+    rng = np.random.default_rng(0)
+    kept_k = np.zeros((h, 0, d), np.float32)
+    kept_ids = np.zeros(0, np.int64)
+    step = jax.jit(lambda layer, q, k, v, ids: layer.attend(q, k, v, ids))
+    for f in range(6):
+        q, k, v = (rng.standard_normal((1, h, n, d)).astype(np.float32) for _ in range(3))
+        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)[None]
+        _, layer = step(layer, q, k, v, ids)
+        full_k = np.concatenate([kept_k, k[0]], 1)
+        if quant is not None:                             # what the cache ranks: the stored codes
+            full_k = np.asarray(quant_mod.dequantize(cfg.quantizer(d).quantize(
+                jnp.asarray(np.pad(full_k, ((0, 0), (0, store + n - full_k.shape[1]), (0, 0))))[None],
+                full_k.shape[1], per_channel=True)))[0, :, :full_k.shape[1]]
+        full_ids = np.concatenate([kept_ids, ids[0]])
+        norms = np.linalg.norm(full_k.astype(np.float64), axis=-1).mean(0)
+        order = [i for i in np.argsort(-norms, kind="stable") if i >= n]
+        keep = list(range(len(norms)))
+        if len(norms) > store:
+            keep = sorted(list(range(n)) + order[:store - n])
+        kept_k, kept_ids = full_k[:, keep], full_ids[keep]
+        length = int(layer.length)
+        np.testing.assert_array_equal(np.asarray(layer.ids)[0, :length], kept_ids, err_msg=str(f))

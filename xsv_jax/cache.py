@@ -166,8 +166,9 @@ class CacheConfig:
         See "Gradients through the cache" in the module docstring.
       budget_cap: ``policy="infinite"`` (and ``"ovggt"``, whose budgets are the same) only:
         each layer's buffer holds at most ``budget_cap * max_tokens`` tokens (>= 1), and a
-        larger budget is cut to it (the rest of the total is left unused). None (default): the largest budget the rule can give (``5.85 *
-        max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
+        larger budget is cut to it (the rest of the total is left unused). None (default): the
+        largest budget the rule can give (``5.85 * max_tokens`` a layer for 24 layers), never
+        cut: the reference's rule exactly.
       policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
         in :mod:`xsv_jax.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
     """
@@ -401,7 +402,8 @@ class LayerCache:
         ids = self._work_ids(new_ids)
 
         step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_work.shape[0],
-                             scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool))
+                             scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),
+                             queries=q_new, keys=lambda: k_score)
         idx = spec.policy.select(step)
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
@@ -464,7 +466,12 @@ class LayerCache:
             k_mean = _write(k_mean, prune.head_mean(k_new), self.length, axis=1)
             return prune.xstream_scores_from_mean(q_new, k_mean, total, n, pool)
 
-        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores)
+        def keys():
+            past = jnp.pad(self.k, ((0, 0), (0, 0), (0, spec.cap.work - spec.cap.store), (0, 0)))
+            return _write(past, k_new, self.length, axis=2)
+
+        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores,
+                             queries=q_new, keys=keys)
         idx = spec.policy.select(step)
         k_s = _gather_parts(self.k, k_new, idx, self.length)
         v_s = _gather_parts(self.v, v_new, idx, self.length)

@@ -70,6 +70,9 @@ class SelectionStep(NamedTuple):
       batch: static batch size.
       scores: ``scores(pool_size) -> [B, work]`` XStreamVGGT scores of the work buffer (computed
         only if called).
+      queries: ``[B, heads, n, D]`` the current call's queries (post-norm, post-RoPE).
+      keys: ``keys() -> [B, heads, work, D]`` the work buffer's keys as the cache stores them
+        (dequantized when it quantizes; built only if called); slots ``>= total`` hold anything.
     """
 
     total: Array
@@ -77,6 +80,8 @@ class SelectionStep(NamedTuple):
     store: int
     batch: int
     scores: Callable[[int], Array]
+    queries: Optional[Array] = None
+    keys: Optional[Callable[[], Array]] = None
 
 
 class EvictionStep(NamedTuple):
