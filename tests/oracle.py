@@ -134,6 +134,12 @@ def attention(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("hnl,hld->hnd", p / p.sum(-1, keepdims=True), v)
 
 
+#: Policies whose single layer follows InfiniteVGGT's rule: ``ovggt`` on a layer with no frame
+#: layout and no layer before it (no importance, no history anchors) keeps the first call and
+#: each head's most diverse candidates, exactly as ``infinite``.
+FAMILY_BUDGET = ("infinite", "ovggt")
+
+
 @dataclasses.dataclass
 class ConcatCache:
     """The reference's cache of one attention layer and one batch row: the stored K / V as
@@ -155,7 +161,7 @@ class ConcatCache:
     def store_size(self, n: int) -> int:
         if self.policy == "sliding_window":
             return self.max_tokens
-        if self.policy == "infinite":
+        if self.policy in FAMILY_BUDGET:
             return max(self.max_tokens, n)
         return max(self.max_tokens, 2 * n)
 
@@ -180,7 +186,7 @@ class ConcatCache:
             self.k = np.zeros((k.shape[0], 0, k.shape[2]), np.float32)
             self.v = np.zeros_like(self.k)
             self.ids = np.zeros((0,), np.int64)
-        if self.policy == "infinite":
+        if self.policy in FAMILY_BUDGET:
             return self._call_infinite(q, k, v, ids, store)
         full_k = np.concatenate([self.k, k], 1)
         full_v = np.concatenate([self.v, v], 1)
@@ -227,3 +233,48 @@ def lower_median(x: np.ndarray) -> float:
     """The lower middle of the sorted values (torch.median's rule), not their average."""
     x = np.sort(np.asarray(x).ravel())
     return float(x[(x.size - 1) // 2])
+
+
+def ffn_importance(residual: np.ndarray, special: int, grid: tuple[int, int], alpha: Optional[float]) -> np.ndarray:
+    """OVGGT's token importance of ``residual [N, C]``: the L2 norm, the patches' (after
+    ``special`` tokens, a ``grid``) mixed ``alpha`` with their 3 x 3 binomial smoothing over the
+    zero-padded grid (None: the raw norm)."""
+    shift = np.linalg.norm(residual.astype(np.float64), axis=-1)
+    if alpha is None:
+        return shift
+    gh, gw = grid
+    g = np.pad(shift[special:].reshape(gh, gw), 1)
+    w = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float64) / 16
+    smooth = sum(w[i, j] * g[i:i + gh, j:j + gw] for i in range(3) for j in range(3))
+    return np.concatenate([shift[:special], (alpha * smooth + (1 - alpha) * shift[special:].reshape(gh, gw)).ravel()])
+
+
+def ovggt_keep(k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray],
+               weight: float = 0.5) -> tuple[list[list[int]], Optional[float]]:
+    """OVGGT's kept positions of ``k [heads, T, D]`` (the current call's ``n`` keys last), per
+    head, and the ranking's mean score (None when nothing was ranked): everything while ``T <=
+    budget`` or the budget holds every candidate; the prefix ``[0, anchor)`` alone when the
+    budget is within it; else the prefix plus the ``budget - anchor`` best candidates -- with
+    ``importance [n]`` and old candidates, by ``(1 - w) * minmax(head-mean diversity)`` (old)
+    and ``w * minmax(importance)`` (new), one set for every head; otherwise each head by the
+    smallest cosine with the candidates' mean unit key."""
+    h, t, _ = k.shape
+    cands = t - anchor
+    keep = min(max(budget - anchor, 0), cands)
+    if t <= budget or keep >= cands:
+        return [list(range(t))] * h, None
+    if keep <= 0:
+        return [list(range(anchor))] * h, None
+    cand = k[:, anchor:].astype(np.float64)
+    unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
+    cos = (unit * unit.mean(1, keepdims=True)).sum(-1)                      # [heads, candidates]
+    old = cands - n
+    if importance is not None and old > 0:
+        div = (1 - cos).mean(0)[:old]
+        imp = importance.astype(np.float64)
+        mixed = np.concatenate([(1 - weight) * (div - div.min()) / (div.max() - div.min() + 1e-8),
+                                weight * (imp - imp.min()) / (imp.max() - imp.min() + 1e-8)])
+        best = sorted((np.argsort(-mixed, kind="stable")[:keep] + anchor).tolist())
+        return [list(range(anchor)) + best] * h, float(mixed.mean())
+    kept = [list(range(anchor)) + sorted((np.argsort(row, kind="stable")[:keep] + anchor).tolist()) for row in cos]
+    return kept, float(cos.mean())

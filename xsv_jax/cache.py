@@ -14,7 +14,8 @@ place::
                   # family, except under policy="infinite": each layer its own budget)
     spec          # static: the policy, the quantizer, the capacities (part of the tree's structure)
     policy_state  # the policy's own carried pytree (None for most; infinite: RollingState,
-                  # the layer's last mean score and this frame's budget)
+                  # the layer's last mean score and this frame's budget; ovggt: SelectiveState,
+                  # also the frames taken in and the current frame's token importance)
 
 Slots are a *valid prefix*: stored tokens sit at ``[0, length)`` in stream order, the rest is
 garbage that attention never reads. Keys are stored after q/k-norm and RoPE (the positions of
@@ -50,6 +51,15 @@ frame, before the frame's first layer, :func:`begin_frame` lets the policy re-pl
 layer's ``policy_state`` (the budgets) from what the previous frame left in them, so such a
 stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
 
+A policy that ranks by the block's FFN residual (``"ffn_residual"`` in its ``signals``:
+``ovggt``) is handed it after the block's FFN (:meth:`LayerCache.observe`, called by
+:class:`xsv_jax.layers.Block`), and each global layer's cache reads what the layer before it
+left in its state in the same frame before its step (:meth:`LayerCache.follow`, called by
+:func:`xsv_jax.aggregator.run_layers`): OVGGT's current-frame importance travels from layer to
+layer that way. A policy that reads the heads' predictions (``"predictions"``: OVGGT's
+coverage anchors) gets a stored frame's depth and pose after the frame (:func:`end_frame`,
+called by the stream).
+
 A chunk of frames (:class:`FrameChunk`; "Chunks of frames" in :mod:`xsv_jax.stream`) goes
 through the same step once per frame, in a ``lax.scan`` over the chunk; a frame the stream
 does not keep attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
@@ -67,6 +77,7 @@ policy             store                      work
 ``infinite``       the largest budget a layer ``store + N``
                    can get (a share of
                    ``max_tokens * layers``)
+``ovggt``          as ``infinite``            ``store + N``
 =================  =========================  ======================
 
 Gradients through the cache
@@ -110,7 +121,16 @@ from flax import struct
 
 from xsv_jax import prune, quant
 from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import CachePolicy, Capacity, EvictionStep, SelectionStep, get_policy, policy_names
+from xsv_jax.policies import (
+    BlockSignals,
+    CachePolicy,
+    Capacity,
+    EvictionStep,
+    FramePredictions,
+    SelectionStep,
+    get_policy,
+    policy_names,
+)
 from xsv_jax.quant import QUANT_MODES, Quantizer
 
 Array = jax.Array
@@ -130,7 +150,9 @@ class CacheConfig:
         top-k pruning, the default), ``"sliding_window"`` (keep the last ``max_tokens``
         positions), ``"sink_window"`` (the first frame plus the most recent tokens),
         ``"infinite"`` (InfiniteVGGT: the first frame plus the most diverse keys, per head, in
-        per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
+        per-layer budgets), ``"ovggt"`` (OVGGT: a protected prefix of the first frame and history
+        anchors, then the old tokens' key diversity mixed with the current tokens' FFN-residual
+        importance, in InfiniteVGGT's per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
         ``max_frames`` frames).
       max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``); under
         ``"infinite"`` the global layers share ``max_tokens * layers`` (the reference's
@@ -149,10 +171,13 @@ class CacheConfig:
         as float with a straight-through gradient instead of packed codes (values bit-equal
         to the packed storage; memory of an unquantized cache). No effect without ``quant``.
         See "Gradients through the cache" in the module docstring.
-      budget_cap: ``policy="infinite"`` only: each layer's buffer holds at most ``budget_cap *
-        max_tokens`` tokens (>= 1), and a larger budget is cut to it (the rest of the total is
-        left unused). None (default): the largest budget the rule can give (``5.85 *
-        max_tokens`` a layer for 24 layers), never cut: the reference's rule exactly.
+      budget_cap: ``policy="infinite"`` (and ``"ovggt"``, whose budgets are the same) only:
+        each layer's buffer holds at most ``budget_cap * max_tokens`` tokens (>= 1), and a
+        larger budget is cut to it (the rest of the total is left unused). None (default): the
+        largest budget the rule can give (``5.85 * max_tokens`` a layer for 24 layers), never
+        cut: the reference's rule exactly.
+      policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
+        in :mod:`xsv_jax.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
     """
 
     policy: str = "xstream"
@@ -165,6 +190,7 @@ class CacheConfig:
     record_ids: bool = False
     straight_through: bool = False
     budget_cap: Optional[float] = None
+    policy_options: tuple = ()
 
     def __post_init__(self):
         policy_cls = get_policy(self.policy)
@@ -185,6 +211,13 @@ class CacheConfig:
             raise ValueError(f"budget_cap must be None or a number >= 1 (times max_tokens), got {self.budget_cap!r}")
         if self.scale_dtype not in SCALE_DTYPES:
             raise ValueError(f"scale_dtype must be float32, float16 or bfloat16, got {self.scale_dtype!r}")
+        if self.policy_options:
+            object.__setattr__(self, "policy_options", tuple((str(k), v) for k, v in self.policy_options))
+            fields = {f.name for f in dataclasses.fields(policy_cls)} if dataclasses.is_dataclass(policy_cls) else set()
+            unknown = [k for k, _ in self.policy_options if k not in fields]
+            if unknown:
+                raise ValueError(f"policy {self.policy!r} has no option {unknown[0]!r}; its options: {sorted(fields)}")
+            _ = self.selector                 # the policy checks the values
 
     def replace(self, **changes) -> "CacheConfig":
         return dataclasses.replace(self, **changes)
@@ -192,7 +225,8 @@ class CacheConfig:
     @property
     def selector(self) -> CachePolicy:
         """The policy object (from the registry in :mod:`xsv_jax.policies`)."""
-        return get_policy(self.policy).from_config(self)
+        policy = get_policy(self.policy).from_config(self)
+        return dataclasses.replace(policy, **dict(self.policy_options)) if self.policy_options else policy
 
     @property
     def bounded(self) -> bool:
@@ -375,7 +409,8 @@ class LayerCache:
         ids = self._work_ids(new_ids)
 
         step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_work.shape[0],
-                             scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool))
+                             scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),
+                             queries=q_new, keys=lambda: k_score)
         idx = spec.policy.select(step)
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
@@ -438,7 +473,12 @@ class LayerCache:
             k_mean = _write(k_mean, prune.head_mean(k_new), self.length, axis=1)
             return prune.xstream_scores_from_mean(q_new, k_mean, total, n, pool)
 
-        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores)
+        def keys():
+            past = jnp.pad(self.k, ((0, 0), (0, 0), (0, spec.cap.work - spec.cap.store), (0, 0)))
+            return _write(past, k_new, self.length, axis=2)
+
+        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores,
+                             queries=q_new, keys=keys)
         idx = spec.policy.select(step)
         k_s = _gather_parts(self.k, k_new, idx, self.length)
         v_s = _gather_parts(self.v, v_new, idx, self.length)
@@ -480,6 +520,21 @@ class LayerCache:
             stored = _straight_through(work, stored, length)
         first = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (kept.shape[0], cap.store))
         return _gather(stored, first)
+
+    def observe(self, ffn_residual: Array) -> "LayerCache":
+        """This cache after its block's FFN: a policy that ranks by the block's FFN residual
+        (``"ffn_residual"`` in its ``signals``) takes it into its state; unchanged otherwise.
+
+        ``ffn_residual``: ``[B, N, C]`` what the FFN added to the current call's tokens."""
+        policy = self.spec.policy
+        if "ffn_residual" not in policy.signals:
+            return self
+        return self.replace(policy_state=policy.observe(BlockSignals(ffn_residual), self.policy_state))
+
+    def follow(self, previous: "LayerCache") -> "LayerCache":
+        """This cache before its step, given the layer before it in the family after its block
+        in the same frame (the policy's :meth:`~xsv_jax.policies.CachePolicy.follow`)."""
+        return self.replace(policy_state=self.spec.policy.follow(previous.policy_state, self.policy_state))
 
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
@@ -541,6 +596,18 @@ class FrameChunk:
                                              (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep))
         return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
+    def observe(self, ffn_residual: Array) -> "FrameChunk":
+        """:meth:`LayerCache.observe`; a chunk's block signals mix its frames, so a policy that
+        reads them streams one frame at a time."""
+        if "ffn_residual" in self.layer.spec.policy.signals:
+            raise ValueError(f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
+                             f"it streams one frame at a time")
+        return self
+
+    def follow(self, previous: "FrameChunk") -> "FrameChunk":
+        """:meth:`LayerCache.follow` (see :meth:`observe`)."""
+        return self.observe(None)
+
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
 def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype) -> tuple[Stored, Stored]:
@@ -568,13 +635,18 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
 
 def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
                   tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32,
-                  shared_budget: bool = False) -> KVCache:
+                  shared_budget: bool = False,
+                  frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
-    :func:`begin_frame`); otherwise each layer is a family of one.
+    :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
+    (gh, gw), (H, W))`` when each call is a frame of ``H x W`` pixels, ``special`` tokens and a
+    ``gh x gw`` patch grid (the policy's :meth:`~xsv_jax.policies.CachePolicy.for_frames`).
     """
     policy = cache.selector.for_family(layers if shared_budget else 1)
+    if frame_layout is not None:
+        policy = policy.for_frames(*frame_layout)
     spec = CacheSpec(policy, cache.quantizer(head_dim), cache.straight_through,
                      policy.capacity(tokens_per_call, cache.max_tokens, max_calls), tokens_per_call)
     ids_shape = (batch, heads, spec.cap.store) if policy.evicts_before_attention else (batch, spec.cap.store)
@@ -582,7 +654,7 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     for i in range(layers):
         k, v = _empty_stored(spec, batch, heads, head_dim, dtype)
         ids = jnp.full(ids_shape, -1, jnp.int32) if cache.record_ids else None
-        state = policy.init_state(i if shared_budget else 0)
+        state = policy.init_state(i if shared_budget else 0, batch)
         out.append(LayerCache(k, v, ids, jnp.zeros((), jnp.int32), spec, state))
     return tuple(out)
 
@@ -594,6 +666,20 @@ def begin_frame(kv: KVCache) -> KVCache:
     if not (policy.shares_budget and policy.layers > 1):
         return kv
     states = policy.begin_frame(tuple(layer.policy_state for layer in kv))
+    return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
+
+
+def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], image_hw: tuple[int, int]
+              ) -> KVCache:
+    """A family's caches after a stored frame, given what the heads predicted of it (``depth``
+    ``[B, H, W]``, ``pose_enc`` ``[B, 9]``, or None): a policy that reads predictions
+    (``"predictions"`` in its ``signals``: OVGGT's coverage anchors) updates the layers' states;
+    unchanged for the others."""
+    policy = kv[0].spec.policy
+    if "predictions" not in policy.signals:
+        return kv
+    states = policy.end_frame(tuple(layer.policy_state for layer in kv),
+                              FramePredictions(depth, pose_enc, tuple(image_hw)))
     return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
 
 
@@ -624,4 +710,5 @@ def kv_elements(kv: KVCache) -> int:
 
 
 __all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
-           "begin_frame", "cache_length", "init_kv_cache", "kv_elements", "policy_names", "stacked", "tree_nbytes"]
+           "begin_frame", "cache_length", "end_frame", "init_kv_cache", "kv_elements", "policy_names", "stacked",
+           "tree_nbytes"]

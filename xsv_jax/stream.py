@@ -96,7 +96,8 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
                                       head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls,
-                                      shared_budget=True)
+                                      shared_budget=True,
+                                      frame_layout=(agg.patch_start_idx, (h // p, w // p), (h, w)))
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
@@ -141,8 +142,21 @@ def _chunk(params, state: StreamState, frames: Array, config: ModelConfig, skip_
     patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
     new_state, out, inter, overflow = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
     heads = dense_heads(params, {i: inter[i] for i in layers_needed(config)}, config, frames.shape[2:4])
+    new_state = _after_predictions(new_state, heads, out, frames.shape[2:4])
     out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))   # [c, B, ...]
     return new_state, out
+
+
+def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> StreamState:
+    """The state after a stored frame for a cache policy that reads the heads' predictions of it
+    (``"predictions"`` in its signals; such a policy streams one frame a chunk): its depth
+    ``[B, H, W]`` and pose encoding ``[B, 9]`` (:func:`xsv_jax.cache.end_frame`)."""
+    if "predictions" not in state.global_kv[0].spec.policy.signals:
+        return state
+    depth = heads["depth"][:, -1, ..., 0] if "depth" in heads else None
+    pose = out["pose_enc"][-1] if "pose_enc" in out else None
+    kv = kvcache.end_frame(state.global_kv, depth, pose, image_hw)
+    return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv), state)
 
 
 def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
@@ -576,7 +590,8 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state")
     if frame.shape[0] != state.batch:
         raise ValueError(f"the stream was started with batch {state.batch}, got a frame batch of {frame.shape[0]}")
-    if cache is not None and cache.selector.for_family(len(state.global_kv)) != state.global_kv[0].spec.policy:
+    if cache is not None and (cache.selector.for_family(len(state.global_kv))
+                              != state.global_kv[0].spec.policy.without_frames()):
         raise ValueError(f"cache {cache} is not the one this stream was started with "
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 

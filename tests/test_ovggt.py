@@ -1,0 +1,464 @@
+"""OVGGT's self-selective caching (``policy="ovggt"``) against its reference code and its rule.
+
+Parity: ``tests/data/ovggt`` holds what the reference aggregator (its own blocks, importance
+scorer, eviction and fixed-interval anchor manager, ``tools/make_ovggt_fixtures.py``, commit in
+``meta.json``) did on a 4-layer, 2-head random model over 48 frames of given patch tokens, with
+history anchors every 6 frames (at most 3, 25 % of a frame each): per frame the protected
+anchor count, per global layer the budget it was given, whether it evicted and by which
+ranking, the mean score the next frame's budgets read, the per-head kept token ids, the scores
+the ranking sorted by, the importance each block handed on and the layers' output tokens. The
+library, from the same weights and patches, protects the same prefix, gives every layer the
+same budgets, keeps the same ids per head at every frame and layer, and its outputs are within
+1e-5 relative (float32 both).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import xsv_jax
+from conftest import rel_err
+from xsv_jax import cache as kvcache
+from xsv_jax import policies, quant, selective
+from xsv_jax.aggregator import add_special_tokens, run_layers
+from xsv_jax.config import ModelConfig
+from xsv_jax.loading.params import state_dict_to_params
+
+DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
+
+
+@pytest.fixture(scope="module")
+def reference():
+    meta = json.loads((DATA / "meta.json").read_text())
+    with np.load(DATA / "golden.npz") as g:
+        golden = {k: g[k] for k in g.files}
+    with np.load(DATA / "weights.npz") as w:
+        params, report = state_dict_to_params({k: w[k] for k in w.files})
+    assert not report["missing"] and not report["unexpected"], report
+    arch = meta["architecture"]
+    tiny = ModelConfig.tiny(width=arch["embed_dim"], depth=arch["depth"])
+    config = dataclasses.replace(tiny, aggregator=dataclasses.replace(
+        tiny.aggregator, num_heads=arch["num_heads"], mlp_ratio=arch["mlp_ratio"],
+        num_register_tokens=arch["num_register_tokens"], rope_freq=float(arch["rope_freq"])))
+    return meta, golden, jax.tree.map(jnp.asarray, params["aggregator"]), config
+
+
+def _options(meta, **changes) -> tuple:
+    """The fixture's OVGGT options (``CacheConfig.policy_options``)."""
+    options = dict(importance_weight=meta["importance_weight"], scorer=meta["scorer"],
+                   spatial_alpha=meta["spatial_alpha"], anchors=meta["anchors"],
+                   anchor_interval=meta["anchor_interval"], max_anchors=meta["max_anchors"],
+                   anchor_keep_ratio=meta["anchor_keep_ratio"])
+    return tuple({**options, **changes}.items())
+
+
+def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_cap=None, **changes):
+    """The library on the fixture's patches, frame by frame: per frame the budgets each layer
+    was given, the protected prefix, the caches after the frame and the global layers' output
+    tokens ``[L, N, C]``."""
+    agg = config.aggregator
+    n, hw = meta["tokens_per_frame"], tuple(meta["image_hw"])
+    p = meta["architecture"]["patch_size"]
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=quant_mode, record_ids=True,
+                                budget_cap=budget_cap, policy_options=_options(meta, **changes))
+    kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
+                               tokens_per_call=n, shared_budget=True,
+                               frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p), hw))
+    bound = kv[0].spec.policy
+
+    @jax.jit
+    def frame(kv, patches, index):
+        tokens = add_special_tokens(params, patches[None, None], first_frame=index[None] == 0)
+        kv = kvcache.begin_frame(kv)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+        anchor = bound.protected(n, kv[0].policy_state)
+        ids = (index * n + jnp.arange(n, dtype=jnp.int32))[None]
+        inter, kv = run_layers(params, tokens, config, hw, keep=range(agg.depth), global_kv=kv, cache_ids=ids)
+        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim:] for i in range(agg.depth)])
+        return kv, budgets, anchor, out
+
+    for f, patches in enumerate(golden["patches"][:frames]):
+        kv, budgets, anchor, out = frame(kv, jnp.asarray(patches), jnp.int32(f))
+        yield f, np.asarray(budgets), int(anchor), kv, np.asarray(out)
+
+
+@pytest.mark.parametrize("budget_cap", [None, 1.5])
+def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference, budget_cap):
+    """Also with ``budget_cap=1.5`` (96 slots a layer instead of 184): the fixture's budgets
+    (49-89) never reach the cap, so nothing changes but the allocation."""
+    meta, golden, params, config = reference
+    cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
+    assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
+        184 if budget_cap is None else 96)
+    # the fixture exercises what it claims: many evictions of both rankings, budgets that move,
+    # history anchors chosen, then demoted first in, first out
+    assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100
+    assert (golden["evicted"] & ~golden["hybrid"]).sum() >= 40
+    assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
+    assert sorted(set(golden["anchor_count"].tolist())) == [17, 21, 25, 29] and golden["fifo"].sum() >= 3
+    worst = 0.0
+    for f, budgets, anchor, kv, out in _stream(meta, golden, params, config, budget_cap=budget_cap):
+        assert anchor == golden["anchor_count"][f], f
+        np.testing.assert_array_equal(budgets, golden["budgets"][f], err_msg=f"budgets at frame {f}")
+        for i, layer in enumerate(kv):
+            length = int(layer.length)
+            assert length == golden["lengths"][f, i], (f, i)
+            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], golden["ids"][f, i, :, :length],
+                                          err_msg=f"kept ids at frame {f}, layer {i}")
+            assert abs(float(layer.policy_state.score) - golden["scores"][f, i]) <= 1e-6, (f, i)
+            assert rel_err(np.asarray(layer.policy_state.importance)[0], golden["importance"][f, i]) < 1e-5, (f, i)
+        worst = max(worst, rel_err(out, golden["outputs"][f]))
+        assert rel_err(out, golden["outputs"][f]) < 1e-5, f
+    assert worst > 0.0          # a real comparison (float32 against float32, different kernels)
+
+
+class _Ranked(NamedTuple):
+    """OVGGT's state plus the scores of its last ranking (for the test)."""
+
+    score: jax.Array
+    budget: jax.Array
+    calls: jax.Array
+    importance: jax.Array
+    has_importance: jax.Array
+    anchors: jax.Array
+    anchor_depth: jax.Array
+    anchor_pose: jax.Array
+    ranked: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _Recording(policies.OVGGT):
+    """OVGGT that also keeps the scores its last eviction ranked by."""
+
+    work: int = 0
+
+    def init_state(self, layer, batch=1):
+        return _Ranked(*super().init_state(layer, batch), jnp.zeros((batch, 2, self.work), jnp.float32))
+
+    def evict(self, step):
+        idx, length, state = super().evict(step)
+        st = step.state
+        anchor = self.protected(step.n, st)
+        scores = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store, st.importance,
+                                 st.has_importance, self.importance_weight)[4]
+        return idx, length, state._replace(ranked=scores)
+
+
+def test_the_ranking_scores_equal_the_reference(reference, monkeypatch):
+    """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
+    importance, the same for every head; the first layer: each head's negated cosine), at
+    every candidate slot of every evicting layer and frame, within 1e-5."""
+    meta, golden, params, config = reference
+    n = meta["tokens_per_frame"]
+    work = kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=None).selector.for_family(
+        config.aggregator.depth).capacity(n, meta["max_tokens"], 1).work
+    monkeypatch.setitem(policies.POLICIES, "ovggt", _Recording)
+    worst, compared = 0.0, 0
+    for f, _, _, kv, _ in _stream(meta, golden, params, config, work=work):
+        for i, layer in enumerate(kv):
+            if not golden["evicted"][f, i]:
+                continue
+            ref = golden["rank_scores"][f, i]
+            cand = ~np.isnan(ref)
+            ours = np.asarray(layer.policy_state.ranked)[0][:, :ref.shape[-1]]
+            worst = max(worst, float(np.abs(ours[cand] - ref[cand]).max()))
+            compared += int(cand.sum())
+    assert compared > 10_000 and 0.0 < worst < 1e-5, (compared, worst)
+
+
+@dataclasses.dataclass(frozen=True)
+class _NoImportance(policies.OVGGT):
+    """OVGGT without the hand-over of the previous layer's importance."""
+
+    def follow(self, previous, state):
+        return state
+
+
+@pytest.mark.parametrize("change", ["no_anchors", "no_importance", "raw_norm", "no_fifo"])
+def test_parity_fails_without_each_rule(reference, monkeypatch, change):
+    """The comparison can fail: without history anchors, without the previous layer's
+    importance (every layer ranks each head by key diversity), with the raw FFN norm (no
+    spatial smoothing) or with no cap on the anchors (no FIFO) the kept ids leave the
+    reference's."""
+    meta, golden, params, config = reference
+    changes = {"no_anchors": dict(anchors="none"), "no_importance": {}, "raw_norm": dict(scorer="repr_shift"),
+               "no_fifo": dict(max_anchors=8)}[change]
+    if change == "no_importance":
+        monkeypatch.setitem(policies.POLICIES, "ovggt", _NoImportance)
+    differ = 0
+    for f, _, _, kv, _ in _stream(meta, golden, params, config, **changes):
+        for i, layer in enumerate(kv):
+            length = int(layer.length)
+            ours = np.asarray(layer.ids)[0, :, :length]
+            differ += length != golden["lengths"][f, i] or not np.array_equal(ours, golden["ids"][f, i, :, :length])
+    assert differ > 0
+
+
+@pytest.mark.parametrize("mode,bits", [(None, 4), ("KCVT", 4), ("KCVT", 2), ("KTVT", 4)])
+def test_composes_with_every_storage_format(mode, bits):
+    """A stream of a model whose global heads are 64 wide (the only width a storage format
+    quantizes) on each format: the caches are stored in it, stay bounded, keep the first frame,
+    the importance reaches every global layer but the first, and the outputs are finite (the
+    rule itself on each format: ``test_three_layers_equal_the_numpy_rule_on_every_format``)."""
+    cfg = ModelConfig.tiny(width=128, depth=2)
+    p = xsv_jax.random_params(cfg, seed=0)
+    hw = (28, 42)
+    n = cfg.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(3), (9, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, quant=mode, bits=bits, record_ids=True)
+    state = xsv_jax.init_state(cfg, cache, image_hw=hw)
+    if mode is not None:
+        stored = {"KCVT": quant.PerChannelQuant, "KTVT": quant.PerTokenQuant}[mode]
+        assert isinstance(state.global_kv[0].k, stored)
+    for frame in video:
+        state, out = xsv_jax.stream_step(p, state, frame, config=cfg, cache=cache)
+    lengths = [int(layer.length) for layer in state.global_kv]
+    assert min(lengths) >= n and max(lengths) < 9 * n                    # bounded, the first frame kept
+    for layer in state.global_kv:
+        ids = np.asarray(layer.ids)[0, :, :int(layer.length)]
+        np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), ids[:, :n].shape))
+    assert bool(state.global_kv[1].policy_state.has_importance)
+    assert not bool(state.global_kv[0].policy_state.has_importance)
+    assert all(np.isfinite(np.asarray(v)).all() for v in out.values())
+
+
+def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
+    from conftest import count_calls
+    from xsv_jax import stream as stream_mod
+    config = ModelConfig.tiny(width=64, depth=2)
+    params = xsv_jax.random_params(config, seed=0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(2), (6, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n)
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")
+    state = xsv_jax.init_state(config, cache, image_hw=hw)
+    budgets = set()
+    for frame in video:
+        state, step_out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        budgets.add(tuple(int(layer.policy_state.budget) for layer in state.global_kv))
+    assert traces["n"] == 1 and len(budgets) > 1          # budgets moved, one program
+    out = xsv_jax.stream_scan(params, video, config=config, cache=cache)
+    np.testing.assert_allclose(step_out["depth"][0], out["depth"][-1], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="one frame at a time"):
+        xsv_jax.stream_chunk(params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2],
+                             config=config, cache=cache)
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="unknown OVGGT anchor strategy"):
+        policies.OVGGT(anchors="confidence")
+    with pytest.raises(ValueError, match="unknown OVGGT scorer"):
+        policies.OVGGT(scorer="attention")
+    with pytest.raises(ValueError, match="importance_weight must be in"):
+        policies.OVGGT(importance_weight=1.5)
+    assert policies.OVGGT().anchor_interval == 250 and policies.OVGGT().anchor_keep_ratio == 0.05
+    with pytest.raises(ValueError, match="has no option 'anchor_every'"):
+        xsv_jax.CacheConfig(policy="ovggt", policy_options=(("anchor_every", 5),))
+    with pytest.raises(ValueError, match="unknown OVGGT scorer"):
+        xsv_jax.CacheConfig(policy="ovggt", policy_options=(("scorer", "attention"),))
+    chosen = xsv_jax.CacheConfig(policy="ovggt", max_tokens=99, policy_options=(("anchor_interval", 7),)).selector
+    assert chosen == policies.OVGGT(max_tokens=99, anchor_interval=7)
+
+
+def test_xsv_stream_runs_it(tmp_path):
+    """``xsv-stream --cache-policy ovggt`` streams the built-in scene to the end, one frame a
+    step, with its caches bounded."""
+    from xsv_jax.cli import stream as cli
+    out = tmp_path / "run"
+    assert cli.main(["--out", str(out), "--frames", "6", "--size", "56", "--no-progress",
+                     "--cache-policy", "ovggt", "--max-tokens", "40"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cache"]["policy"] == "ovggt" and summary["frames"] == 6
+    n = summary["tokens_per_frame"]
+    assert n <= summary["cache_len_last"] < 6 * n
+
+
+@pytest.mark.parametrize("mode,bits,straight", [(None, 4, False), ("KCVT", 4, False), ("KTVT", 2, False),
+                                                pytest.param("KCVT", 2, False, marks=pytest.mark.slow),
+                                                pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
+                                                pytest.param("KCVC", 4, False, marks=pytest.mark.slow)])
+def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight):
+    """Three layers sharing one budget on random K/V and FFN residuals, frames of 1 special token
+    and a 2 x 4 patch grid, anchors every 3 frames (at most 2, half a frame each), every storage
+    format: the protected prefix, the budgets, the per-head kept ids and stored K equal the
+    oracle's (``oracle.ovggt_keep`` on the stored keys, importance from ``oracle.ffn_importance``
+    of the previous layer's residual); outputs within 1e-5."""
+    import oracle
+    layers, b, h, n, d, c, frames, max_tokens = 3, 1, 2, 9, 64, 16, 24, 30
+    options = (("anchor_interval", 3), ("max_anchors", 2), ("anchor_keep_ratio", 0.5))
+    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
+                              straight_through=straight, policy_options=options)
+    kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
+                               shared_budget=True, frame_layout=(1, (2, 4), (28, 56)))
+    qz = cfg.quantizer(d)
+    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
+    rng = np.random.default_rng(7)
+    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array(
+        [0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)
+
+    @jax.jit
+    def step(kv, q, k, v, residual, ids):
+        kv = kvcache.begin_frame(kv)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+        anchor = kv[0].spec.policy.protected(n, kv[0].policy_state)
+        outs, new = [], []
+        for i, layer in enumerate(kv):
+            if i:
+                layer = layer.follow(new[-1])
+            out, layer = layer.attend(q[i], k[i], v[i], ids)
+            new.append(layer.observe(residual[i]))
+            outs.append(out)
+        return tuple(new), budgets, anchor, jnp.stack(outs)
+
+    anchors, changes, hybrid = set(), set(), 0
+    for f in range(frames):
+        q = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
+        k = rng.standard_normal((layers, b, h, n, d)).astype(np.float32) + offset
+        v = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
+        scale = rng.random((1, 1, n, 1)).astype(np.float32)
+        residual = rng.standard_normal((layers, b, n, c)).astype(np.float32) * scale
+        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)
+        kv, budgets, anchor, outs = step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)))
+        expected = oracle.infinite_budgets([r.score for r in refs], max_tokens * layers)
+        np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"frame {f}")
+        want_anchor = n + int(min(f // 3, 2) * n * 0.5)
+        assert int(anchor) == want_anchor, f
+        anchors.add(want_anchor)
+        changes.add(tuple(expected.tolist()))
+        for i, (layer, ref) in enumerate(zip(kv, refs)):
+            if ref.k is None:
+                ref.k = np.zeros((h, 0, d), np.float32)
+                ref.v = np.zeros_like(ref.k)
+                ref.ids = np.zeros((h, 0), np.int64)
+            full_k = np.concatenate([ref.k, k[i, 0]], 1)
+            full_v = np.concatenate([ref.v, v[i, 0]], 1)
+            full_ids = np.concatenate([ref.ids, np.broadcast_to(ids, (h, n))], 1)
+            importance = None if i == 0 else oracle.ffn_importance(residual[i - 1, 0], 1, (2, 4), 0.5)
+            kept, score = oracle.ovggt_keep(full_k, n, want_anchor, int(expected[i]), importance)
+            hybrid += importance is not None and score is not None
+            kk = np.stack([full_k[x, kept[x]] for x in range(h)])
+            vv = np.stack([full_v[x, kept[x]] for x in range(h)])
+            assert rel_err(np.asarray(outs)[i, 0], oracle.attention(q[i, 0], kk, vv)) < 1e-5, (f, i)
+            ref.k, ref.v = ref.stored_form(kk, vv)
+            ref.ids = np.stack([full_ids[x, kept[x]] for x in range(h)])
+            if score is not None:
+                ref.score = score
+            length = int(layer.length)
+            assert length == ref.ids.shape[-1], (f, i)
+            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
+            k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
+            np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
+    assert len(changes) >= 3 and anchors == {9, 13, 18} and hybrid >= 20
+
+
+def test_coverage_equals_the_reference():
+    """``selective.coverage`` against the reference's ``compute_coverage`` on every valid pixel
+    (``coverage.npz``: 24 random depths, a tenth of the pixels without depth, and pose pairs
+    from close to far apart), within 1e-6."""
+    with np.load(DATA / "coverage.npz") as c:
+        case = {k: c[k] for k in c.files}
+    ours = np.asarray(selective.coverage(jnp.asarray(case["depth"]), jnp.asarray(case["anchor_pose"]),
+                                         jnp.asarray(case["current_pose"]), case["depth"].shape[1:]))
+    np.testing.assert_allclose(ours, case["coverage"], rtol=0, atol=1e-6)
+    assert case["coverage"].min() == 0.0 and case["coverage"].max() > 0.8          # the range is exercised
+    assert ((case["coverage"] > 0.05) & (case["coverage"] < 0.95)).sum() >= 10
+
+
+def _coverage_rule(depths, poses, hw, threshold, max_anchors, with_latest=False):
+    """The reference's coverage anchors (``should_become_anchor_coverage`` after each frame) on
+    given predictions ``depths [F, H, W]``, ``poses [F, 9]``: the count after each frame (and,
+    with ``latest``, also the frame that is the latest anchor after each frame)."""
+    counts, chosen, latest, count = [], [], 0, 0
+    for t, p in enumerate(poses):
+        if t:
+            seen = float(selective.coverage(jnp.asarray(depths[latest])[None], jnp.asarray(poses[latest])[None],
+                                            jnp.asarray(p)[None], hw)[0])
+            if seen < threshold:
+                count = min(count + 1, max_anchors)
+                latest = t
+        counts.append(count)
+        chosen.append(latest)
+    return (counts, chosen) if with_latest else counts
+
+
+def test_coverage_anchors_follow_the_rule_on_given_predictions():
+    """``OVGGT.end_frame`` on a sequence whose camera turns away from the first frame and back:
+    the anchor count after each frame is the reference rule's, the latest anchor moves with each
+    registration, and the count stops at ``max_anchors``."""
+    with np.load(DATA / "coverage.npz") as c:
+        depth, anchor_pose, current_pose = c["depth"], c["anchor_pose"], c["current_pose"]
+    hw = depth.shape[1:]
+    # the camera moves away (11), stays there (the new anchor sees itself), moves again (14, 18),
+    # stays, comes back (0): the count depends on the latest anchor moving with each registration
+    order = [0, 1, 11, 11, 11, 14, 14, 18, 18, 0, 0, 16, 16]
+    poses = np.concatenate([anchor_pose[:1], current_pose[order]])
+    depths = np.concatenate([depth[:1], depth[order]])
+    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=60, quant=None,
+                              policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.3),
+                                              ("max_anchors", 3)))
+    kv = kvcache.init_kv_cache(cfg, layers=2, batch=1, heads=2, head_dim=64, tokens_per_call=17, shared_budget=True,
+                               frame_layout=(5, (3, 4), hw))
+    assert kv[0].policy_state.anchor_depth.shape == (1, *hw) and kv[1].policy_state.anchor_depth.shape == (1, 0, 0)
+    end = jax.jit(lambda kv, d, p: kvcache.end_frame(kv, d, p, hw))
+    counts = []
+    for d, p in zip(depths, poses):
+        kv = tuple(layer.replace(policy_state=layer.policy_state._replace(calls=layer.policy_state.calls + 1))
+                   for layer in kv)                       # the frame was taken in
+        kv = end(kv, jnp.asarray(d)[None], jnp.asarray(p)[None])
+        counts.append([int(layer.policy_state.anchors) for layer in kv])
+    expected = _coverage_rule(depths, poses, hw, 0.3, 3)
+    assert [c[0] for c in counts] == expected and all(a == b for a, b in counts)
+    assert 0 < expected.index(max(expected)) < len(expected) - 1 and max(expected) == 3   # capped, with frames after
+    with pytest.raises(ValueError, match="need the depth and camera heads"):
+        kvcache.end_frame(kv, None, None, hw)
+
+
+def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
+    """A stream with ``anchors="coverage"`` registers anchors from its own depth and pose
+    outputs, one frame late as the reference does (the count after frame ``t`` protects frame
+    ``t + 1``'s prefix); the protected prefix is never evicted; one program for every frame."""
+    from conftest import count_calls
+    from xsv_jax import stream as stream_mod
+    config = ModelConfig.tiny(width=64, depth=2)
+    params = xsv_jax.random_params(config, seed=0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    video = jax.random.uniform(jax.random.PRNGKey(4), (8, *hw, 3))
+    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, record_ids=True,
+                                policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.5),
+                                                ("max_anchors", 3), ("anchor_keep_ratio", 0.25)))
+    stream_mod._step_jit.clear_cache()
+    traces = count_calls(monkeypatch, stream_mod, "_step")
+    state = xsv_jax.init_state(config, cache, image_hw=hw)
+    depths, poses, counts, prefixes, latest = [], [], [], [], []
+    policy = state.global_kv[0].spec.policy
+    for frame in video:
+        protected = int(policy.protected(n, state.global_kv[0].policy_state))
+        prefixes.append(protected)
+        before = [(np.asarray(layer.ids), int(layer.length)) for layer in state.global_kv]   # (the step donates)
+        state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        depths.append(np.asarray(out["depth"])[0, ..., 0])
+        poses.append(np.asarray(out["pose_enc"])[0])
+        counts.append(int(state.global_kv[0].policy_state.anchors))
+        latest.append(np.asarray(state.global_kv[0].policy_state.anchor_depth)[0])
+        for (ids, length), new in zip(before, state.global_kv):     # the prefix survives the frame
+            keep = min(protected, length)
+            np.testing.assert_array_equal(np.asarray(new.ids)[0, :, :keep], ids[0, :, :keep])
+    assert traces["n"] == 1
+    expected, chosen = _coverage_rule(np.stack(depths), np.stack(poses), hw, 0.5, 3, with_latest=True)
+    assert counts == expected
+    for t, frame in enumerate(chosen):            # the latest anchor is that frame's own depth output
+        np.testing.assert_array_equal(latest[t], depths[frame], err_msg=str(t))
+    assert prefixes == [n + int(c * n * 0.25) for c in [0] + counts[:-1]]
+    assert max(counts) > 0
