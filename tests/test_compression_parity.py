@@ -154,9 +154,14 @@ def test_quantized_cache_is_packed(tiny_model):
 @pytest.mark.parametrize("run", _runs(quantized=True))
 def test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge(tiny_model, run):
     """The quantized run's kept ids against the reference's, at every layer of every frame up to
-    the first frame whose next outputs the quantizer's chaos (see the module docstring) has
-    moved beyond 1e-5: that prefix must hold the first frame that prunes, so the selection on
-    the *stored codes* (what the reference ranks) is compared, not only the growth."""
+    and including the first frame that prunes (so the selection on the *stored codes*, what the
+    reference ranks, is compared, not only the growth), and after it up to the first frame whose
+    next outputs the quantizer's chaos (see the module docstring) has moved beyond 1e-5.
+
+    How soon the chaos shows depends on the CPU's floating-point kernels: with AVX-512 the
+    outputs agree to 1e-5 past the first pruned frame; without it the first pruned frame's own
+    outputs already differ by ~5e-4 (the re-quantized cache's codes), while its kept ids, decided
+    by score gaps far wider than that, still agree."""
     config, _, images, _ = tiny_model
     ref, cache = _run(run, images)
     ours, ids, _ = _stream_by_steps(tiny_model, cache)
@@ -169,8 +174,7 @@ def test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge(tiny_mod
         return
     agree = [max(rel_err(ours[name][s + 1], ref[name][s + 1]) for name in OUTPUTS) <= 1e-5
              for s in range(len(images) - 1)]
-    checked = agree.index(False) if False in agree else len(agree)
-    assert checked > first_prune, f"outputs diverge at frame {checked + 1}, before the first pruned frame's successor"
+    checked = max(agree.index(False) if False in agree else len(agree), first_prune + 1)
     for s in range(checked):
         for layer in range(config.aggregator.depth):
             np.testing.assert_array_equal(ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]),

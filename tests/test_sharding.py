@@ -43,6 +43,9 @@ CACHES = {
 # blocks are those of data2_model2's model axis, two heads a device, with the batch unsplit as
 # on model4; it would be held to 1e-5, as these two are.)
 MESHES = {"data4": (4, 1), "model4": (1, 4), "data2_model2": (2, 2)}
+#: The default tier runs every cache on the mesh with both axes; the axes alone are the slow
+#: tier's (the child process is given the parent's marker expression).
+DEFAULT_MESHES = ("data2_model2",)
 RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # relative, against one device
 # INT4 caches on a model axis. Why they differ from one device by more than float rounding:
 # the row-split attn.proj / mlp.fc2 end in an all-reduce of per-device partial sums, so the
@@ -67,18 +70,21 @@ RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # relative, again
 FLOAT_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
-def test_suite_on_forced_host_devices():
+def test_suite_on_forced_host_devices(request):
     if IN_CHILD:          # the child runs the tests below; returning keeps its summary skip-free
         return
     flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={DEVICES}").strip()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}    # not an xdist worker
     env.update(XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **{CHILD_ENV: "1"})
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__],
+    markexpr = request.config.getoption("markexpr")
+    select = ["-m", markexpr] if markexpr else []
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *select, __file__],
                           env=env, capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
     report = proc.stdout[-8000:] + proc.stderr[-2000:]
     assert proc.returncode == 0, report
     summary = proc.stdout.strip().splitlines()[-1]
-    assert "passed" in summary and "skipped" not in summary and "deselected" not in summary, report
+    assert "passed" in summary and "skipped" not in summary, report
+    assert markexpr or "deselected" not in summary, report     # nothing left out but by a marker
 
 
 def _rel_err(a, b) -> float:
@@ -171,7 +177,8 @@ def test_child_sees_eight_devices():
 
 
 @on_mesh
-@pytest.mark.parametrize("mesh_name", list(MESHES))
+@pytest.mark.parametrize("mesh_name", [m if m in DEFAULT_MESHES else pytest.param(m, marks=pytest.mark.slow)
+                                       for m in MESHES])
 @pytest.mark.parametrize("cache_name", list(CACHES))
 def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_name, mesh_name):
     data, model = MESHES[mesh_name]
