@@ -18,13 +18,9 @@ stream: $(STAMP)
 
 PYTEST := JAX_PLATFORMS=cpu $(VENV)/bin/python -m pytest -q -n 2 --dist loadfile
 
-# The default tier; `make test-all` adds the slow tier (what CI runs). The default tier's time is
-# XLA's compile time (its models are tiny), so it compiles with LLVM's optimisation off: the same
-# programs, 40% less compile time; `make test-all` compiles as users do (docs/testing.md).
-FAST_COMPILE := --xla_backend_optimization_level=0
-
+# the default tier; `make test-all` adds the slow tier (what CI runs)
 test: $(STAMP)
-	XLA_FLAGS="$(FAST_COMPILE) $$XLA_FLAGS" $(PYTEST) -m "not slow"
+	$(PYTEST) -m "not slow"
 
 test-all: $(STAMP)
 	$(PYTEST)

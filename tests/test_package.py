@@ -24,11 +24,12 @@ def _run(code: str) -> str:
 
 def test_documented_submodules_are_attributes_imported_on_first_use():
     """``xsv_jax.geometry.pose_encoding_to_extri_intri`` (as the README writes it) works after a
-    bare ``import xsv_jax``, which itself imports none of the lazy submodules (nor Optax)."""
+    bare ``import xsv_jax``, which itself imports none of the lazy submodules (nor Optax) but
+    ``geometry``, which the cache policies need (OVGGT's coverage anchors)."""
     out = _run(
         "import sys, xsv_jax\n"
         "print(sorted(m for m in sys.modules if m in ('optax', 'scipy') or m in "
-        "{'xsv_jax.' + s for s in xsv_jax.SUBMODULES}))\n"
+        "{'xsv_jax.' + s for s in xsv_jax.SUBMODULES if s != 'geometry'}))\n"
         "f = xsv_jax.geometry.pose_encoding_to_extri_intri\n"
         "print(xsv_jax.scene.synthetic_scene.__module__, xsv_jax.io.load_store.__module__,\n"
         "      xsv_jax.evaluation.__name__, xsv_jax.train.__name__, 'xsv_jax.train' in sys.modules)\n")

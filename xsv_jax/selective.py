@@ -39,6 +39,8 @@ from xsv_jax.geometry import closed_form_inverse_se3, pose_encoding_to_extri_int
 
 Array = jax.Array
 
+__all__ = ["coverage", "evict", "ffn_importance", "protected_count", "rank_scores"]
+
 #: The reference's 3x3 smoothing kernel (a binomial / Gaussian-like one, sum 1).
 SMOOTHING_KERNEL = ((1.0, 2.0, 1.0), (2.0, 4.0, 2.0), (1.0, 2.0, 1.0))
 #: The reference's guard in the min-max normalisation.
