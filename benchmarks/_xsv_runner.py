@@ -181,7 +181,7 @@ def run(args) -> dict:
     n = config.tokens_per_frame((h, w))
     max_tokens = args.max_tokens or 4 * n
     cache = policy_cache(args.policy, max_tokens, args.pool_size)
-    max_frames = s if cache.policy == "unbounded" else None
+    max_frames = None if cache.bounded else s
     frames = [jax.device_put(np.ascontiguousarray(video[i][None])) for i in range(s)]
 
     def fresh():

@@ -97,7 +97,7 @@ def bench_policy(params, config, cache, video: np.ndarray, *, progress: bool = F
     from xsv_jax.flops import flops_per_frame, stream_keys
 
     s, h, w, _ = video.shape
-    max_frames = s if cache.policy == "unbounded" else None
+    max_frames = None if cache.bounded else s
     fresh = lambda: xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=max_frames)  # noqa: E731
     _, _, first_call = _step(params, fresh(), video[0], config, cache)   # compile + one step
     state, n, prev_len, rows = fresh(), config.tokens_per_frame((h, w)), 0, []

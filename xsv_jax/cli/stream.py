@@ -401,7 +401,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         raise UsageError(f"no frames to stream from {source.path or source.kind}")
     h, w = first.image.shape[:2] if first is not None else saved["image_hw"]
     c = frames_per_step
-    unbounded = cache.policy == "unbounded"
+    unbounded = not cache.bounded
     if unbounded and source.length is None:
         raise UsageError("--cache-policy unbounded grows with every frame: give --max-frames")
     # an unbounded cache also holds the last call's padding frames (written, then dropped)
@@ -785,7 +785,7 @@ def state_every(args, cache) -> int:
     unbounded cache, whose state grows with every frame."""
     if args.save_state_every is not None:
         return args.save_state_every
-    return 0 if cache.policy == "unbounded" else DEFAULT_STATE_EVERY
+    return 0 if not cache.bounded else DEFAULT_STATE_EVERY
 
 
 #: the flags that may be given with --resume (the rest come from the saved run)
