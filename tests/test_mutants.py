@@ -1,5 +1,6 @@
 """The mutation check (``tools/mutants.py``) in the slow tier: every one-line change to a core
-rule that it lists makes at least one of the tests named beside it fail."""
+rule that it lists makes at least one of the tests named beside it fail (slow tier); the table
+itself (each mutant's text found once, its tests where it names them) in the default tier."""
 
 from __future__ import annotations
 
@@ -10,8 +11,6 @@ import sys
 import pytest
 
 from conftest import REPO_ROOT
-
-pytestmark = pytest.mark.slow          # the slow tier: each mutant runs its tests in a scratch copy
 
 
 def test_the_table_names_at_least_fifteen_rules_each_with_tests():
@@ -30,6 +29,7 @@ def test_the_table_names_at_least_fifteen_rules_each_with_tests():
                 assert f"def {name.split('[')[0]}(" in (REPO_ROOT / path).read_text(), f"{m.name}: {test} moved"
 
 
+@pytest.mark.slow          # each mutant runs its tests in a scratch copy
 def test_every_mutant_is_caught(tmp_path):
     report = tmp_path / "mutants.json"
     proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "mutants.py"), "--json", str(report)],
