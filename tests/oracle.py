@@ -105,7 +105,8 @@ def infinite_keep(k: np.ndarray, n_anchor: int, budget: int) -> tuple[list[list[
     the mean similarity score (None when nothing is evicted): everything while ``T <= budget``;
     else the anchor (the first ``n_anchor`` positions) plus, per head, the ``budget - n_anchor``
     candidates (every later position) whose unit key has the smallest dot product with the mean
-    of the candidates' unit keys."""
+    of the candidates' unit keys. Raises :class:`Undecidable` when a head's last kept and first
+    evicted score are within :data:`TIE_GAP` of each other (relative to its scores)."""
     h, t, _ = k.shape
     budget = max(budget, n_anchor)
     if t <= budget:
@@ -113,6 +114,12 @@ def infinite_keep(k: np.ndarray, n_anchor: int, budget: int) -> tuple[list[list[
     cand = k[:, n_anchor:].astype(np.float64)
     unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
     scores = (unit * unit.mean(1, keepdims=True)).sum(-1)                  # [heads, candidates]
+    keep = budget - n_anchor
+    if 0 < keep < scores.shape[1]:
+        for row in scores:
+            ranked = np.sort(row)
+            if ranked[keep] - ranked[keep - 1] <= TIE_GAP * max(np.max(np.abs(row)), 1e-30):
+                raise Undecidable(f"scores {ranked[keep - 1]!r} and {ranked[keep]!r}")
     kept = [sorted(range(n_anchor)) + sorted((np.argsort(row, kind="stable")[:budget - n_anchor] + n_anchor).tolist())
             for row in scores]
     return kept, float(scores.mean())
