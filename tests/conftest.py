@@ -161,6 +161,32 @@ def count_calls(monkeypatch, module, name: str) -> dict:
     return calls
 
 
+def load_family_fixture(folder: pathlib.Path):
+    """``(meta, golden, aggregator params, config)`` of a family policy's fixture folder
+    (``tests/data/<policy>``, written by ``tools/make_*_fixtures.py``): its ``meta.json``, its
+    golden arrays, the reference's random weights as aggregator params, and the config of its
+    small architecture."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from xsv_jax import ModelConfig
+    from xsv_jax.loading.params import state_dict_to_params
+
+    meta = json.loads((folder / "meta.json").read_text())
+    with np.load(folder / "golden.npz") as g:
+        golden = {k: g[k] for k in g.files}
+    with np.load(folder / "weights.npz") as w:
+        params, report = state_dict_to_params({k: w[k] for k in w.files})
+    assert not report["missing"] and not report["unexpected"], report
+    arch = meta["architecture"]
+    tiny = ModelConfig.tiny(width=arch["embed_dim"], depth=arch["depth"])
+    config = dataclasses.replace(tiny, aggregator=dataclasses.replace(
+        tiny.aggregator, num_heads=arch["num_heads"], mlp_ratio=arch["mlp_ratio"],
+        num_register_tokens=arch["num_register_tokens"], rope_freq=float(arch["rope_freq"])))
+    return meta, golden, jax.tree.map(jnp.asarray, params["aggregator"]), config
+
+
 @pytest.fixture(scope="session")
 def tiny_model():
     """(config, params, images [S,H,W,3], query_points) of the tiny reference model."""

@@ -25,30 +25,18 @@ import numpy as np
 import pytest
 
 import xsv_jax
-from conftest import rel_err
+from conftest import load_family_fixture, rel_err
 from xsv_jax import cache as kvcache
 from xsv_jax import policies, quant, selective
 from xsv_jax.aggregator import add_special_tokens, run_layers
 from xsv_jax.config import ModelConfig
-from xsv_jax.loading.params import state_dict_to_params
 
 DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
 
 
 @pytest.fixture(scope="module")
 def reference():
-    meta = json.loads((DATA / "meta.json").read_text())
-    with np.load(DATA / "golden.npz") as g:
-        golden = {k: g[k] for k in g.files}
-    with np.load(DATA / "weights.npz") as w:
-        params, report = state_dict_to_params({k: w[k] for k in w.files})
-    assert not report["missing"] and not report["unexpected"], report
-    arch = meta["architecture"]
-    tiny = ModelConfig.tiny(width=arch["embed_dim"], depth=arch["depth"])
-    config = dataclasses.replace(tiny, aggregator=dataclasses.replace(
-        tiny.aggregator, num_heads=arch["num_heads"], mlp_ratio=arch["mlp_ratio"],
-        num_register_tokens=arch["num_register_tokens"], rope_freq=float(arch["rope_freq"])))
-    return meta, golden, jax.tree.map(jnp.asarray, params["aggregator"]), config
+    return load_family_fixture(DATA)
 
 
 def _options(meta, **changes) -> tuple:

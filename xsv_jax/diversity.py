@@ -41,7 +41,8 @@ def similarity_scores(k_work: Array, total: Array, n_anchor: int) -> tuple[Array
     Args:
       k_work: ``[B, heads, W, D]`` keys; slots ``>= total`` hold anything (even NaN).
       total: int32 ``[]`` valid slots ``T``.
-      n_anchor: static anchor slots ``[0, n_anchor)`` (not candidates).
+      n_anchor: anchor slots ``[0, n_anchor)`` (not candidates); static, or int32 ``[]``
+        (OVGGT's protected prefix grows with its anchors).
 
     Returns:
       ``(scores [B, heads, W] float32, candidate [W] bool, mean_score [] float32)``: ``scores_j =

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from xsv_jax.diversity import NORM_EPS
+from xsv_jax.diversity import similarity_scores
 from xsv_jax.geometry import closed_form_inverse_se3, pose_encoding_to_extri_intri
 
 Array = jax.Array
@@ -113,14 +113,8 @@ def rank_scores(k_work: Array, total: Array, n: int, anchor: Array, importance: 
     b, h, w, _ = k_work.shape
     j = jnp.arange(w, dtype=jnp.int32)
     total = jnp.asarray(total, jnp.int32)
-    candidate = (j >= anchor) & (j < total)
-    k = k_work.astype(jnp.float32)
-    norm = jnp.sqrt(jnp.sum(k * k, axis=-1, keepdims=True))
-    k_hat = jnp.where(candidate[:, None], k / jnp.maximum(norm, NORM_EPS), 0.0)
+    cos, candidate, cos_mean = similarity_scores(k_work, total, anchor)      # InfiniteVGGT's cosines
     count = jnp.maximum(total - anchor, 1).astype(jnp.float32)
-    mean = jnp.sum(k_hat, axis=2, keepdims=True) / count                     # [B, heads, 1, D]
-    cos = jnp.where(candidate, jnp.sum(k_hat * mean, axis=-1), 0.0)           # [B, heads, W]
-    cos_mean = jnp.sum(cos) / (count * (b * h))
     if importance is None:
         return -cos, candidate, cos_mean
     old = candidate & (j < total - n)
