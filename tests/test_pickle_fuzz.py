@@ -102,8 +102,12 @@ def test_atheris_fuzzes_the_grammar(tmp_path):
     pytest.importorskip("atheris")
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
+    # libFuzzer's memory limit reads the process's peak RSS, which Linux carries across
+    # exec: a child exec'd straight from a big test worker starts "over the limit". A shell
+    # that forks the fuzzer (the command is not its last) gives it a fresh peak.
     proc = subprocess.run(
-        [sys.executable, "-c", _ATHERIS, "-runs=20000", "-rss_limit_mb=2048", "-max_len=512",
+        ["/bin/sh", "-c", '"$@"; exit $?', "sh",
+         sys.executable, "-c", _ATHERIS, "-runs=20000", "-rss_limit_mb=2048", "-max_len=512",
          "-seed=1", f"-artifact_prefix={tmp_path}/"],
         env=env, capture_output=True, text=True, timeout=900, cwd=os.getcwd())
     assert proc.returncode == 0, proc.stderr[-3000:]
