@@ -75,6 +75,30 @@ def test_the_oracle_flags_what_the_masquerade_needs():
         grammar.reader_objects_ok(Shady(), strict_types=True)
 
 
+def test_the_oracle_reports_a_fake_tensor_after_a_wrong_type(monkeypatch):
+    import collections
+
+    from xsv_jax.loading import pth
+
+    # a reader fooled twice: it made a real OrderedDict, and takes it for a tensor
+    monkeypatch.setattr(grammar, "unpickle", lambda *a, **k: {"w": collections.OrderedDict()})
+    monkeypatch.setattr(pth, "_select_state_dict", lambda obj: obj)
+    with pytest.raises(AssertionError) as err:
+        grammar.check(o.PROTO2 + o.EMPTY_DICT + o.STOP)
+    assert "the reader made a OrderedDict" in str(err.value)
+    assert "'w': a OrderedDict is taken for a tensor" in str(err.value)
+
+
+def test_the_oracle_flags_a_stand_in_given_attributes_and_puts_it_back():
+    from xsv_jax.loading import pth
+
+    pth._rebuild_tensor_v2.items = "planted"   # what a BUILD on the global would leave
+    with pytest.raises(AssertionError, match="reader's stand-ins: .*_rebuild_tensor_v2: .*items"):
+        grammar.check(o.PROTO2 + o.NONE + o.STOP)
+    assert not hasattr(pth._rebuild_tensor_v2, "items")
+    assert grammar.check(o.PROTO2 + o.NONE + o.STOP) == "refused"
+
+
 _ATHERIS = textwrap.dedent('''
     import sys
     import atheris

@@ -11,7 +11,9 @@ so Hypothesis (``data.draw``) and atheris (``FuzzedDataProvider``) drive the sam
 :func:`check` runs the reader's pickle machine on one program and raises ``AssertionError``
 if an invariant of ``docs/security.md`` breaks: an exception that is not a documented
 ``CheckpointError``, an object of a type the reader does not create or carrying instance
-attributes, or a state_dict value that is not a genuine, in-bounds tensor record.
+attributes, a stand-in of the reader given attributes (refused loads included), or a
+state_dict value that is not a genuine, in-bounds tensor record. It reports every breach of
+one program at once, so a value taken for a tensor is named even after a wrong-type object.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from xsv_jax.loading.errors import CheckpointError
 from xsv_jax.loading.unpickler import unpickle
 from xsv_jax.testing.pth_writer import ops as o
 
-__all__ = ["Choose", "check", "generate", "reader_objects_ok"]
+__all__ = ["Choose", "check", "generate", "reader_objects_ok", "standins_unchanged"]
 
 Choose = Callable[[int], int]
 
@@ -92,15 +94,48 @@ def _dict_items(choose: Choose, depth: int) -> bytes:
     return out
 
 
+#: a BUILD state making a dict look like a tensor (the masquerade of issue 31)
+_TENSOR_ATTRIBUTES = (o.EMPTY_DICT + o.MARK + o.str("storage") + o.storage(numel=128)
+                      + o.str("offset") + o.int(0) + o.str("size") + o.tuple(o.int(128))
+                      + o.str("stride") + o.tuple(o.int(-1)) + o.SETITEMS)
+
+
 def _state(choose: Choose, depth: int) -> bytes:
-    """A BUILD state: a dict of attribute names, a slot-state pair, None or anything."""
-    kind = choose(5)
+    """A BUILD state: a dict of attribute names, a slot-state pair, None, a state_dict's
+    ``{"_metadata": {...}}``, tensor-like attributes or anything."""
+    kind = choose(7)
     if kind <= 1:
         return o.EMPTY_DICT + o.MARK + _dict_items(choose, depth) + o.SETITEMS
     if kind == 2:
         return o.tuple(o.NONE, o.EMPTY_DICT + o.MARK + _dict_items(choose, depth) + o.SETITEMS)
     if kind == 3:
         return o.NONE
+    if kind == 4:  # what Module.state_dict() pickles: {"_metadata": {"": {"version": 1}}}
+        return (o.EMPTY_DICT + o.str("_metadata") + o.EMPTY_DICT + o.MARK
+                + _dict_items(choose, depth) + o.SETITEMS + o.SETITEM)
+    if kind == 5:
+        return _TENSOR_ATTRIBUTES
+    return _value(choose, depth + 1)
+
+
+def _state_dict(choose: Choose, depth: int) -> bytes:
+    """``OrderedDict()`` filled with names -> tensors (or anything), maybe BUILT with a state:
+    the shape torch.save gives a state_dict."""
+    items = b""
+    for _ in range(choose(4)):
+        items += o.str(_pick(choose, _NAMES)) + (_tensor(choose, depth) if choose(3)
+                                                   else _value(choose, depth + 1))
+    out = o.ordered_dict() + o.MARK + items + o.SETITEMS
+    return out + _state(choose, depth) + o.BUILD if choose(2) else out
+
+
+def _build_target(choose: Choose, depth: int) -> bytes:
+    """What BUILD is applied to: a state_dict, one of the reader's globals or anything."""
+    kind = choose(4)
+    if kind <= 1:
+        return o.ordered_dict() + o.MARK + _dict_items(choose, depth) + o.SETITEMS
+    if kind == 2:
+        return o.glob(*_pick(choose, _GLOBALS))
     return _value(choose, depth + 1)
 
 
@@ -108,7 +143,7 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
     """The opcodes of one expression: they push exactly one value (if they run at all)."""
     if depth >= _MAX_DEPTH:
         return _scalar(choose)
-    kind = choose(19)
+    kind = choose(22)
     if kind <= 2:
         return _scalar(choose)
     if kind == 3:
@@ -129,9 +164,7 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
     if kind in (9, 10):
         return o.ordered_dict() + o.MARK + _dict_items(choose, depth) + o.SETITEMS
     if kind in (11, 12, 18):  # BUILD on anything, OrderedDict()s most often
-        target = o.ordered_dict() + o.MARK + _dict_items(choose, depth) + o.SETITEMS \
-            if choose(2) else _value(choose, depth + 1)
-        return target + _state(choose, depth) + o.BUILD
+        return _build_target(choose, depth) + _state(choose, depth) + o.BUILD
     if kind == 13:  # a call of anything with anything
         return (_value(choose, depth + 1) + _value(choose, depth + 1)
                 + _pick(choose, [o.REDUCE, b"\x81"]))
@@ -144,6 +177,10 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
         return target + _pick(choose, [o.str("k") + _value(choose, depth + 1) + o.SETITEM,
                                        _value(choose, depth + 1) + o.APPEND,
                                        b"2" + b"0"])
+    if kind == 19:  # a bare OrderedDict(), as torch.save passes backward hooks
+        return o.ordered_dict()
+    if kind in (20, 21):
+        return _state_dict(choose, depth)
     return _value(choose, depth + 1) + _pick(choose, _RAW)  # a raw opcode after a value
 
 
@@ -188,17 +225,50 @@ def reader_objects_ok(obj, strict_types: bool = True) -> None:
 
 
 _MAX_MATERIALIZE = 1 << 16
+_STANDINS = {name: f for name, f in pth._GLOBALS.items() if isinstance(f, types.FunctionType)}
+_STANDIN_ATTRS = {name: dict(vars(f)) for name, f in _STANDINS.items()}
+
+
+def standins_unchanged() -> None:
+    """Asserts that no load gave the reader's stand-in functions attributes (a file must not
+    change the objects of a later load); puts them back as they were first."""
+    changed = []
+    for name, f in _STANDINS.items():
+        if vars(f) != _STANDIN_ATTRS[name]:
+            diff = sorted(map(repr, set(vars(f)) ^ set(_STANDIN_ATTRS[name])))
+            changed.append(f"{'.'.join(name)}: {diff[:5]}")
+            vars(f).clear()
+            vars(f).update(_STANDIN_ATTRS[name])
+    assert not changed, f"the file set attributes of the reader's stand-ins: {changed}"
 
 
 def check(pkl: bytes, strict_types: bool = True) -> str:
     """Runs the reader on ``pkl``; returns ``"refused"`` or ``"loaded"``, or raises
-    AssertionError when an invariant breaks (see the module docstring)."""
+    AssertionError when an invariant breaks (see the module docstring). Every breach found
+    is reported: a state_dict value taken for a tensor even after an object of a wrong type."""
     try:
         obj = unpickle(pkl, find_class=pth._find_class,
                        persistent_load=pth._Storages({}, "f/", 1 << 50), call=pth._call)
     except CheckpointError:
+        standins_unchanged()
         return "refused"
-    reader_objects_ok(obj, strict_types)
+    breaches = []
+    for test in (standins_unchanged, lambda: reader_objects_ok(obj, strict_types)):
+        try:
+            test()
+        except AssertionError as err:
+            breaches.append(str(err))
+    try:
+        outcome = _state_dict_ok(obj)
+    except AssertionError as err:
+        breaches.append(str(err))
+    except Exception as err:  # a reader fooled may fail anywhere: reported with the rest
+        breaches.append(f"checking the state_dict raised {type(err).__name__}: {err}")
+    assert not breaches, "; ".join(breaches)
+    return outcome
+
+
+def _state_dict_ok(obj) -> str:
     try:
         refs = pth._select_state_dict(obj)
     except CheckpointError:
