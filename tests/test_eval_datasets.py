@@ -298,3 +298,39 @@ def test_model_depth_and_pose_are_finite_and_in_range(tmp_path, scene, capsys):
                 "--out", str(tmp_path / "out_p"), *common)
     assert all(np.isfinite(v) and v >= 0 for v in pose.values())
     assert pose["rpe_rot"] <= 180.0
+
+
+# ----------------------------------------------------------------------------- untrusted data roots
+
+
+def test_an_all_nan_ground_truth_ends_in_one_line(tmp_path, scene, capsys):
+    """A Sintel sequence whose every depth value is NaN: nothing to score, said in one line."""
+    root = tmp_path / "sintel"
+    seq = SINTEL_SEQUENCES[0]
+    for i in range(FRAMES):
+        _save_rgb(root / "training" / "final" / seq / f"frame_{i + 1:04d}.png", scene["images"][i])
+        (root / "training" / "depth" / seq).mkdir(parents=True, exist_ok=True)
+        write_sintel_dpt(root / "training" / "depth" / seq / f"frame_{i + 1:04d}.dpt",
+                         np.full(HW, np.nan, np.float32))
+    assert main(["video-depth", "--dataset", "sintel", "--root", str(root), "--oracle", "--size", "42",
+                 "--max-sequences", "1", "--no-progress", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("xsv-eval: error:") and "valid_pixels" in err, err
+
+
+def test_a_depth_png_bomb_ends_in_one_escaped_line(tmp_path, scene, capsys):
+    """A ground-truth depth PNG whose header says 9000x9000 (a few hundred bytes on disk) under a
+    data root whose name holds a newline and an escape sequence: refused from the header, in
+    one line with the name escaped."""
+    from test_input_bounds import _png
+
+    root = tmp_path / "bonn\x1b[2J\nforged"
+    _write_bonn(root, scene)
+    bomb = root / "rgbd_bonn_dataset" / f"rgbd_bonn_{BONN_SEQUENCES[0]}" / "depth_110" / "00001.png"
+    bomb.write_bytes(_png("I;16", 9000, 9000))
+    assert main(["video-depth", "--dataset", "bonn", "--root", str(root), "--oracle", "--size", "42",
+                 "--max-sequences", "1", "--no-progress", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("xsv-eval: error:"), err
+    assert "9000x9000" in err and "downscale it first" in err and "\x1b" not in err
+    assert "bonn\\x1b[2J\\x0aforged" in err

@@ -40,6 +40,7 @@ from xsv_jax.cli import (
 from xsv_jax.evaluation.datasets import BENCHMARKS
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
 from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
+from xsv_jax.io.safe_files import printable
 from xsv_jax.policies import policy_names
 from xsv_jax.quant import QUANT_MODES
 
@@ -75,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(err: BaseException) -> str:
+    """The error's message on one line, every control character escaped (newlines too, so a
+    path from the data root holding one is shown whole): nothing from the data can forge a
+    line or send an escape sequence to the terminal."""
+    return printable(str(err).strip()) or type(err).__name__
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run one benchmark; print the mean metrics as JSON. Exit 2 on a usage or data error."""
     try:
@@ -94,7 +102,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         index, count = join_distributed(args)      # before any other JAX call
     except ValueError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     settings = {"align": args.align, "size": args.size, "max_sequences": args.max_sequences}
     if args.oracle:
@@ -109,7 +117,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         try:
             params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
         except UsageError as err:
-            print(f"{PROG}: error: {err}", file=sys.stderr)
+            print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
             return 2
         if model_info["random"] and console.warnings:
             print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
@@ -128,18 +136,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                max_sequences=args.max_sequences, process_index=index, processes=count,
                                run_info=run_info)
     except (FileNotFoundError, ValueError) as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     if count > 1:
         here = result["evaluated_here"]
         if console.level >= 0:
             print(f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
-                  f"sequences: {', '.join(here)}", file=sys.stderr)
+                  f"sequences: {printable(', '.join(here))}", file=sys.stderr)
     if index != 0:
         return 0
     print(json.dumps(result["mean"], indent=1, ensure_ascii=False))     # the result itself: always
     if console.warnings:
-        print(f"wrote {out}", file=sys.stderr)
+        print(f"wrote {printable(out)}", file=sys.stderr)
     return 0
 
 
