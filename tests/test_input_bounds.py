@@ -142,3 +142,22 @@ def test_a_video_too_large_to_decode_is_refused_from_its_header(tmp_path, monkey
     monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 32 * 24 - 1)  # as a huge video would be
     with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):
         list(images.iter_video_frames(path, "crop", 28))
+
+
+def test_a_video_read_with_imageio_is_refused_from_its_header(tmp_path, monkeypatch):
+    iio = pytest.importorskip("imageio.v3")
+    pytest.importorskip("av")
+    path = tmp_path / "clip.avi"
+    iio.imwrite(path, np.zeros((2, 24, 32, 3), np.uint8), plugin="pyav", codec="mpeg4", fps=5)
+    monkeypatch.setattr(images, "_video_backend", lambda p: images._video_frames_imageio)  # not OpenCV
+    assert len(list(images.iter_video_frames(path, "crop", 28))) == 2
+    decoded = []
+    monkeypatch.setattr(images.Image, "fromarray", lambda *a, **k: decoded.append(a) or Image.new("RGB", (1, 1)))
+    monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 32 * 24 - 1)  # as a huge video would be
+    with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):
+        list(images.iter_video_frames(path, "crop", 28))
+    assert decoded == []                                             # refused before the first frame
+    monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 10**9)
+    monkeypatch.setattr(images, "MAX_DECODED_BYTES", 32 * 24 * 3 - 1)  # 3 bytes a pixel, counted
+    with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):
+        list(images.iter_video_frames(path, "crop", 28))

@@ -147,16 +147,18 @@ class _Header(NamedTuple):
         return ("?",) * Image.getmodebands(self.mode)
 
 
-def check_decode_size(img: Image.Image, name, channels: int | None = None) -> None:
+def check_decode_size(img: Image.Image, name, channels: int | None = None,
+                      itemsize: int | None = None) -> None:
     """Raise ValueError (one line) unless the opened, not yet decoded ``img`` fits
     ``MAX_DECODED_PIXELS`` and ``MAX_DECODED_BYTES``.
 
-    ``channels`` overrides the mode's (an animation's later frames may be decoded as RGBA).
+    ``channels`` overrides the mode's (an animation's later frames may be decoded as RGBA),
+    ``itemsize`` the bytes a channel takes (a decoder's array dtype).
     """
     width, height = img.size
     pixels = width * height
     bands = channels if channels is not None else len(img.getbands())
-    nbytes = pixels * bands * _WIDE_MODES.get(img.mode, 1)
+    nbytes = pixels * bands * (itemsize if itemsize is not None else _WIDE_MODES.get(img.mode, 1))
     if pixels > MAX_DECODED_PIXELS or nbytes > MAX_DECODED_BYTES:
         raise ValueError(
             f"{name} is {width}x{height} {img.mode}: decoding it would take {nbytes / 1e6:.0f} MB "
@@ -395,8 +397,19 @@ def _video_frames_imageio(path: pathlib.Path) -> Iterable[Image.Image]:
     """Decode a video with imageio v3 (needs a backend such as pyav), yielding PIL frames."""
     import imageio.v3 as iio
 
-    for frame in iio.imiter(path):
-        yield Image.fromarray(np.asarray(frame)[..., :3])
+    with iio.imopen(path, "r", legacy_mode=False) as video:
+        # a frame's shape and dtype from the container's header, before any pixel is decoded
+        # (pyav's properties read the stream's codec context only)
+        props = video.properties(index=0)
+        shape = tuple(int(n) for n in props.shape)
+        if len(shape) not in (2, 3):
+            raise ValueError(f"cannot read video file {path}: its frames are {shape} arrays, not images")
+        channels = shape[2] if len(shape) == 3 else 1
+        mode = {1: "L", 3: "RGB", 4: "RGBA"}.get(channels, f"{channels}-channel")
+        check_decode_size(_Header((shape[1], shape[0]), mode), path, channels=channels,
+                          itemsize=np.dtype(props.dtype).itemsize)
+        for frame in video.iter():
+            yield Image.fromarray(np.asarray(frame)[..., :3])
 
 
 def _video_frames_pil(path: pathlib.Path) -> Iterable[Image.Image]:
