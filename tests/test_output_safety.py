@@ -181,3 +181,53 @@ def test_a_planted_fifo_manifest_neither_blocks_nor_deletes(tmp_path):
     writer.close()
     assert not (store / "manifest.json").is_fifo() and (store / "manifest.json").is_file()
     assert (store / "chunk_000000.npz").read_bytes() == b"foreign"  # listed nowhere: kept
+
+
+def _two_chunk_store(tmp_path):
+    store = tmp_path / "out" / "frames"
+    writer = ChunkWriter(store, chunk_frames=1)
+    writer.append({"x": np.arange(2)})
+    writer.append({"x": np.arange(2) + 1})
+    writer.close()
+    return store
+
+
+@pytest.mark.parametrize("plant", ["outside the store", "a symlinked chunk", "not a chunk name",
+                                   "another position's chunk", "frames not an int"])
+def test_resume_moves_only_the_chunks_its_store_wrote(tmp_path, plant):
+    """``--resume`` (``reopen_store``) renames the chunks the manifest lists: each name is
+    checked as the store checks it (and must be the chunk of its position) before any moves."""
+    store = _two_chunk_store(tmp_path)
+    manifest = json.loads((store / "manifest.json").read_text())
+    victim = tmp_path / "out" / "victim.npz"
+    victim.write_bytes(b"precious")
+    first = manifest["chunks"][0]
+    if plant == "outside the store":
+        (store / ".resume_..").mkdir()          # so that the rename outside the store would succeed
+        first["file"] = "../victim.npz"
+    elif plant == "a symlinked chunk":
+        (store / "chunk_000000.npz").unlink()
+        (store / "chunk_000000.npz").symlink_to(victim)
+    elif plant == "not a chunk name":
+        (store / "notes.txt").write_text("mine")
+        first["file"] = "notes.txt"
+    elif plant == "another position's chunk":
+        first["file"] = "chunk_000001.npz"
+    else:
+        first["frames"] = "1"
+    (store / "manifest.json").write_text(json.dumps(manifest))
+    before = {p.name: (p.is_symlink(), p.read_bytes() if p.is_file() else None) for p in store.iterdir()}
+    with pytest.raises(cli.UsageError, match="not a chunk file this store wrote .*refusing to resume"):
+        cli.reopen_store(store, 1, 2)
+    assert victim.read_bytes() == b"precious"
+    assert {p.name: (p.is_symlink(), p.read_bytes() if p.is_file() else None) for p in store.iterdir()} == before
+
+
+def test_resume_reopens_a_store_of_ours(tmp_path):
+    store = _two_chunk_store(tmp_path)
+    writer = cli.reopen_store(store, 1, 1)                      # the second chunk came after the state
+    writer.append({"x": np.arange(2) + 5})
+    writer.close()
+    assert [c["file"] for c in json.loads((store / "manifest.json").read_text())["chunks"]] == [
+        "chunk_000000.npz", "chunk_000001.npz"]
+    np.testing.assert_array_equal(load_store(store)["x"], [[0, 1], [5, 6]])

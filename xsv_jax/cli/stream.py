@@ -86,7 +86,7 @@ from xsv_jax.heads import registry
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw
-from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
+from xsv_jax.io.store import ChunkWriter, is_chunk_name, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
 from xsv_jax.model import random_params
 from xsv_jax.policies import policy_names
@@ -517,10 +517,19 @@ def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: b
     """A :class:`ChunkWriter` that continues the store in ``root`` after its first ``chunks``
     chunks (any later ones, written after the state that is resumed, are dropped)."""
     manifest = read_manifest(root)
+    if type(manifest.get("chunks")) is not list:
+        raise UsageError(f"the manifest of {root} holds no list of chunks: not a store of ours, refusing to resume")
     if len(manifest["chunks"]) < chunks:
         raise UsageError(f"{root} holds {len(manifest['chunks'])} chunks, fewer than the {chunks} of the saved "
                          f"state: the store and the state are not of the same run")
     kept = manifest["chunks"][:chunks]
+    for i, chunk in enumerate(kept):      # names checked as the store checks them, before anything moves
+        name = chunk.get("file") if type(chunk) is dict else None
+        frames = chunk.get("frames") if type(chunk) is dict else None
+        if not (is_chunk_name(name) and name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0) \
+                or (root / name).is_symlink() or not (root / name).is_file():
+            raise UsageError(f"the manifest of {root} lists {str(chunk)[:80]} as chunk {i}, which is not a chunk "
+                             f"file this store wrote (chunk_{i:06d}.npz, a regular file): refusing to resume")
     aside = []
     for chunk in kept:                    # out of the new writer's way while it clears the folder
         tmp = root / f".resume_{chunk['file']}"

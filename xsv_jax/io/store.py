@@ -24,13 +24,20 @@ import numpy as np
 
 from xsv_jax.io.safe_files import atomic_write
 
-__all__ = ["ChunkWriter", "read_manifest", "iter_chunks", "load_store", "read_frames", "STORE_VERSION"]
+__all__ = ["ChunkWriter", "read_manifest", "iter_chunks", "load_store", "read_frames", "is_chunk_name",
+           "STORE_VERSION"]
 
 STORE_VERSION = 1
 MANIFEST = "manifest.json"
 
 
 _CHUNK_NAME = re.compile(r"chunk_\d{6}\.npz")
+
+
+def is_chunk_name(name) -> bool:
+    """Whether ``name`` is the name of a chunk a store writes (``chunk_NNNNNN.npz``, no folder):
+    the only names of a manifest a new store removes, or a resumed run moves."""
+    return type(name) is str and _CHUNK_NAME.fullmatch(name) is not None
 
 
 def _atomic_write(path: pathlib.Path, write) -> None:
@@ -51,7 +58,7 @@ def _listed_chunks(root: pathlib.Path) -> list[pathlib.Path]:
         names = [c.get("file") for c in chunks]
     except (OSError, ValueError, AttributeError, TypeError):
         return []
-    return [root / n for n in names if type(n) is str and _CHUNK_NAME.fullmatch(n)]
+    return [root / n for n in names if is_chunk_name(n)]
 
 
 class ChunkWriter:
