@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import in_ci
+
 pytest.importorskip("viser", reason="the view extra (viser) is not installed")
 trimesh = pytest.importorskip("trimesh")
 
@@ -150,7 +152,8 @@ class _Page:
 
 @pytest.mark.slow
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs /usr/bin/chromium (apt-get install chromium)")
+@pytest.mark.skipif(not CHROMIUM.exists() and not in_ci(),
+                    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)")
 def test_upload_and_download_in_chromium(demo, tmp_path):
     """The page in headless Chromium: a GIF given to the upload button streams (the page says
     how many frames came), and each download button saves its file, equal to the demo's export."""
