@@ -11,11 +11,12 @@ import pytest
 
 from convert.cli import main as convert_main
 from xsv_jax.cli import Console, bench, compile_cache_dir
+from xsv_jax.cli import demo as demo_cli
 from xsv_jax.cli import eval as eval_cli
 from xsv_jax.cli import stream as stream_cli
 
 MAINS = {"xsv-stream": stream_cli.main, "xsv-convert": convert_main, "xsv-bench": bench.main,
-         "xsv-eval": eval_cli.main}
+         "xsv-eval": eval_cli.main, "xsv-demo": demo_cli.main}   # each refuses these before any model or server
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
