@@ -3,7 +3,9 @@
 Usage::
 
     xsv-demo [--checkpoint PATH | hf:OWNER/NAME] [--config ARCH.json] [--size W] [--max-frames N]
-             [--host HOST] [--port P] [--points-per-frame N] [--max-upload-mb M] [-q | -v]
+             [--cache-policy {xstream,sliding_window,sink_window,infinite,ovggt}] [--max-tokens T]
+             [--host HOST] [--port P] [--points-per-frame N] [--max-upload-mb M] [--work-dir DIR]
+             [--seed S] [-q | -v] [--no-compile-cache]
 
 Serves a page (viser, the ``view`` extra; ``http://127.0.0.1:8080`` by default) with the live
 3-D view of :mod:`xsv_jax.io.view` and, in its panel:
