@@ -147,3 +147,49 @@ def test_resume_after_sigkill_at_a_random_frame(uninterrupted, tmp_path):
     assert 0 < saved < frames, saved       # killed in the middle, after a state was saved
     assert cli.main(["--resume", str(out), "-q"]) == 0
     _same_outputs(whole, out)
+
+
+@pytest.mark.parametrize("policy, options", [
+    ("infinite", ()),
+    # coverage anchors: the most state a policy carries (the latest anchor's depth and pose, the count)
+    ("ovggt", (("anchors", "coverage"), ("coverage_threshold", 0.5), ("max_anchors", 3), ("anchor_keep_ratio", 0.25))),
+])
+def test_family_policies_continue_bit_for_bit_from_a_saved_state(policy, options, tmp_path):
+    """A stream under InfiniteVGGT's or OVGGT's policy saved mid-way (tokens evicted, the policy's
+    bookkeeping moved off its initial values) and loaded continues exactly as the uninterrupted
+    stream: every output and, at the end, every leaf of the state (the model and frames of
+    test_state_round_trip_and_refusals)."""
+    config = xsv_jax.ModelConfig.tiny().replace(track_head=None)
+    params = xsv_jax.random_params(config, 0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    cache = xsv_jax.CacheConfig(policy=policy, max_tokens=2 * n, policy_options=options)   # frame 0 + a choice
+    video = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (6, *hw, 3)))
+    saved_at = 3
+
+    def leaves(state):
+        return [np.array(leaf) for leaf in jax.tree.leaves(state)]       # copies: the next step donates
+
+    def bookkeeping(state):
+        return leaves([layer.policy_state for layer in state.global_kv])
+
+    state, whole = xsv_jax.init_state(config, cache, image_hw=hw), []
+    initial = bookkeeping(state)
+    for t, frame in enumerate(video):
+        if t == saved_at:
+            xsv_jax.save_state(tmp_path / "s.npz", state, params, config, cache)
+            evicted = int(state.global_kv[0].length) < saved_at * n
+            moved = [i for i, (a, b) in enumerate(zip(initial, bookkeeping(state))) if not np.array_equal(a, b)]
+        state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        whole.append(jax.tree.map(np.array, out))
+    end = leaves(state)
+    assert evicted and moved                  # the saved state is one the policy has worked on
+    state = xsv_jax.load_state(tmp_path / "s.npz", params, config, cache, image_hw=hw)
+    for t in range(saved_at, len(video)):
+        state, out = xsv_jax.stream_step(params, state, video[t], config=config, cache=cache)
+        for key, value in out.items():
+            assert np.array_equal(np.asarray(value), whole[t][key], equal_nan=True), (t, key)
+    resumed = leaves(state)
+    assert len(resumed) == len(end)
+    for i, (a, b) in enumerate(zip(end, resumed)):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), i
