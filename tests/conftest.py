@@ -78,9 +78,26 @@ SLOW_MODULES_FIRST = ("test_mutants.py", "test_config_space.py", "test_sharding.
                       "test_readme.py", "test_notebooks.py", "test_examples.py")
 
 
+@pytest.hookimpl(tryfirst=True)          # before ``-m`` deselects by marker
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(SLOW_MODULES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))    # stable: order within a module kept
+    _mark_the_slow_tier(config, items)
+
+
+def _mark_the_slow_tier(config, items) -> None:
+    """Marks ``slow`` the tests :data:`tiers.SLOW_TESTS` leaves to the slow tier; on a run that
+    collects whole folders, an entry naming no collected test stops the run (it would move
+    nothing, silently)."""
+    import tiers
+
+    for item in items:
+        if tiers.slow_reason(item.nodeid) is not None:
+            item.add_marker(pytest.mark.slow)
+    whole_suite = all(os.path.isdir(str(a)) for a in config.args)      # folders, not modules or ids
+    stale = tiers.unmatched(item.nodeid for item in items) if whole_suite and not config.option.keyword else []
+    if stale:
+        raise pytest.UsageError(f"tests/tiers.py names tests that were not collected: {stale}")
 
 
 def _share_compilations() -> None:

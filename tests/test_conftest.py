@@ -84,3 +84,45 @@ def test_slow_modules_listed_first_exist_and_run_first(request):
     order = list(dict.fromkeys(item.path.name for item in request.session.items))
     listed = [name for name in order if name in conftest.SLOW_MODULES_FIRST]
     assert order[:len(listed)] == listed == [n for n in conftest.SLOW_MODULES_FIRST if n in order]
+
+
+def test_the_tier_table_names_whole_tests_or_single_cases(monkeypatch):
+    import tiers
+
+    monkeypatch.setattr(tiers, "SLOW_TESTS", {"test_a.py::test_x": "all cases", "test_a.py::test_y[2]": "one case",
+                                              "test_b.py::test_gone": "renamed"})
+    assert tiers.slow_reason("tests/test_a.py::test_x[1-2]") == "all cases"
+    assert tiers.slow_reason("tests/test_a.py::test_y[2]") == "one case"
+    assert tiers.slow_reason("tests/test_a.py::test_y[3]") is None
+    assert tiers.slow_reason("tests/test_a.py::test_xx") is None
+    assert tiers.unmatched(["tests/test_a.py::test_x[1]", "tests/test_a.py::test_y[2]"]) == ["test_b.py::test_gone"]
+
+
+def _tier_probe(root: pathlib.Path, table: dict, *args: str):
+    """pytest on a probe with its own ``tiers.py`` (first on the path, so the conftest reads it)."""
+    (root / "test_probe.py").write_text("def test_keep():\n    pass\n\n\ndef test_move():\n    pass\n")
+    (root / "tiers.py").write_text(
+        (TESTS / "tiers.py").read_text().split("SLOW_TESTS: dict[str, str] = {")[0]
+        + f"SLOW_TESTS = {table!r}\n"
+        + "def slow_reason(nodeid):\n" + "    return SLOW_TESTS.get(nodeid.split('[', 1)[0])\n"
+        + "def unmatched(nodeids):\n" + "    ids = set(nodeids)\n"
+        + "    return [k for k in SLOW_TESTS if k not in ids]\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS")}
+    env.update(JAX_PLATFORMS="cpu", XSV_FIXTURES=str(root),
+               PYTHONPATH=os.pathsep.join([str(root), str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", "-p", "no:xdist",
+           "--rootdir", str(root), *args]
+    return subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=120)
+
+
+def test_the_tier_table_moves_what_it_names_to_the_slow_tier(tmp_path):
+    res = _tier_probe(tmp_path, {"test_probe.py::test_move": "test_keep covers it"}, "-m", "not slow")
+    assert res.returncode == 0 and "1 passed, 1 deselected" in res.stdout, res.stdout + res.stderr
+    res = _tier_probe(tmp_path, {"test_probe.py::test_move": "test_keep covers it"}, "-m", "slow")
+    assert res.returncode == 0 and "1 passed, 1 deselected" in res.stdout, res.stdout + res.stderr
+
+
+def test_a_tier_entry_naming_no_test_stops_a_whole_suite_run(tmp_path):
+    res = _tier_probe(tmp_path, {"test_probe.py::test_move": "ok", "test_probe.py::test_renamed": "stale"})
+    assert res.returncode != 0 and "test_probe.py::test_renamed" in res.stdout + res.stderr, res.stdout
+    assert "passed" not in res.stdout

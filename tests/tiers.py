@@ -1,0 +1,120 @@
+"""The default tier's budget: tests that ``make test`` leaves to the slow tier.
+
+``make test`` (the default tier) must run in under 8 minutes on 2 cores; ``make test-all``
+(what CI runs) runs everything. Almost all of a test's time here is XLA compiling a program
+the rest of the default tier does not share (another storage format, cache size, frame size or
+chunk), so the tests below are the ones whose claim the default tier already checks on a shared
+program, at one shape or one format; they still run, in the slow tier, on every CI run. A test
+that is the only check of a claim stays in the default tier however long it takes.
+
+Keys are node ids under ``tests/`` (``module.py::test`` for every case of a test, or
+``module.py::test[case]`` for one); each value says which default-tier test covers the claim.
+``tests/conftest.py`` marks them ``slow`` and refuses an entry that names no collected test.
+Tests marked ``@pytest.mark.slow`` in their module are slow for reasons of their own (long
+streams, fuzzing, notebooks, subprocess smoke runs) and are not listed here.
+"""
+
+from __future__ import annotations
+
+SLOW_TESTS: dict[str, str] = {
+    # the stream: one shape and cache per claim in the default tier
+    "test_stream.py::test_stream_scan_in_chunks_equals_frame_by_frame[cache1]":
+        "[cache0] (unbounded); chunk equivalence over every policy: test_config_space",
+    "test_stream.py::test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it[nan_pixel_ends_a_chunk-unbounded]":
+        "the xstream_int4 case and test_config_space's bad frames on every path",
+    "test_stream.py::test_stream_step_state_is_fixed_shape[cache2]": "[cache0], [cache1] (unbounded, prune + INT4)",
+    "test_stream.py::test_stream_step_state_is_fixed_shape[cache3]": "[cache0], [cache1] (unbounded, prune + INT4)",
+    "test_stream_programs.py::test_stream_scan_traces_once_and_does_not_grow[cache0]":
+        "[cache1] (prune + INT4); test_stream_step_compiles_once_over_a_loop",
+    "test_stream_programs.py::test_step_computes_the_rope_tables_once_for_all_blocks":
+        "compiles the step twice (with and without the shared tables) to compare the programs' bits",
+    "test_stream_programs.py::test_stream_scan_quantizes_its_empty_caches_at_run_time":
+        "test_empty_packed_caches_are_quantized_at_run_time, test_init_state_quantizes_the_empty_caches_...",
+    "test_stream_programs.py::test_bfloat16_compute_stays_bfloat16":
+        "test_precision.py's bfloat16 layout and kernel tests",
+    "test_train_stream.py::test_stream_gradient_straight_through_reaches_earlier_frames":
+        "test_prune_selection_is_stop_gradient_and_gather_passes_gradient",
+    # the reference's compressed caches: prune and prune + INT4 in the default tier
+    "test_compression_parity.py::test_unquantized_compression_matches_reference[xstream_window]":
+        "[xstream_prune]",
+    "test_compression_parity.py::test_unquantized_compression_tracks_match_reference":
+        "test_parity.py::test_stream_tracks_match_streamvggt (the track head on the stream)",
+    "test_compression_parity.py::test_quantized_stream_within_10x_of_sensitivity_probe":
+        "test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge[xstream_quant_KCVT]",
+    "test_compression_parity.py::test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge"
+    "[xstream_quant_only_KCVT]": "[xstream_quant_KCVT] (quantized and pruned)",
+    # the family policies: parity with the reference and the NumPy rule on one storage format
+    "test_ovggt.py::test_composes_with_every_storage_format[KCVT-2]": "[None-4]; the NumPy rule on KCVT",
+    "test_ovggt.py::test_composes_with_every_storage_format[KCVT-4]": "[None-4]; the NumPy rule on KCVT",
+    "test_ovggt.py::test_composes_with_every_storage_format[KTVT-4]": "[None-4]; the NumPy rule on KCVT",
+    "test_ovggt.py::test_stream_scan_equals_stream_step_and_compiles_once":
+        "test_config_space draws ovggt over step, chunk and scan",
+    "test_ovggt.py::test_xsv_stream_runs_it": "test_ovggt.py::test_options_are_checked; the CLI's cache flags",
+    "test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format[KTVT-2-False]":
+        "[None-4-False]; test_cache_oracle draws ovggt on every format",
+    "test_ovggt.py::test_coverage_anchors_stream_from_the_heads_predictions":
+        "test_coverage_anchors_follow_the_rule_on_given_predictions, test_coverage_equals_the_reference",
+    "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[1.5]": "[None]",
+    "test_infinite.py::test_streams_from_step_and_scan_on_a_packed_cache":
+        "test_stream_step_compiles_once; test_config_space draws infinite over step, chunk and scan",
+    "test_infinite.py::test_shared_budgets_equal_the_numpy_rule[KCVT-4-False]":
+        "[None-4-False]; test_cache_oracle draws infinite on every format",
+    "test_infinite.py::test_xsv_stream_runs_it": "test_the_command_line_offers_it_and_streams_it_one_frame_a_step",
+    "test_infinite.py::test_a_budget_above_the_cap_is_cut_to_it": "test_capacity_holds_every_budget",
+    "test_policies.py::test_sink_window_differs_from_sliding_window_and_keeps_outputs_finite":
+        "test_sink_window_keeps_first_frame_and_most_recent_tokens",
+    # training: one compiled train step in the default tier
+    "test_train.py::test_gradients_finite_and_nonzero_for_every_leaf":
+        "test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves",
+    "test_train.py::test_remat_gradients_equal_plain_gradients":
+        "test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves",
+    "test_train.py::test_bf16_compute_is_the_inference_mixed_precision":
+        "test_precision.py's bfloat16 kernel tests",
+    "test_train.py::test_stream_student_matches_batch_student_on_dense_terms":
+        "the loss terms' own tests in test_train.py",
+    # the command line: one run per feature in the default tier
+    "test_cli_stream.py::test_frames_per_step_takes_frames_as_one_at_a_time":
+        "test_stream.py::test_stream_chunk_takes_frames_as_stream_step_and_padding_leaves_the_state",
+    "test_cli_stream.py::test_precision_bfloat16": "test_precision.py",
+    "test_cli_stream.py::test_unbounded_capacity_holds_the_last_calls_padding_frames":
+        "test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",
+    "test_cli_stream.py::test_cache_input_and_point_cloud_options[extra0-cache0]": "[extra1-cache1]",
+    "test_cli_common.py::test_compilation_cache_is_persistent":
+        "test_cli_common.py's flag tests (two full CLI runs in subprocesses)",
+    "test_checkpoint.py::test_sigterm_during_conversion_leaves_no_partial_directory":
+        "test_checkpoint.py's partial-output tests",
+    "test_checkpoint.py::test_params_file_of_the_old_layout_loads_transposed":
+        "test_params_safetensors_round_trip_is_exact",
+    "test_track_head.py::test_batch_track_parity": "test_stream_track_parity",
+    "test_precision.py::test_bf16_stream_within_bound_of_float32":
+        "test_bf16_keeps_the_cache_layout and the bfloat16 kernel tests",
+    "test_eval_datasets.py::test_model_depth_and_pose_are_finite_and_in_range":
+        "test_oracle_depth_is_perfect and the metric tests",
+    "test_hub.py::test_load_pretrained_by_name_converts_once": "test_cli_streams_hub_checkpoint",
+    "test_bench.py::test_small_run_writes_the_schema": "xsv-bench's argument tests",
+    # two processes: one in the default tier
+    "test_distributed.py::test_xsv_stream_splits_its_inputs_over_two_processes":
+        "test_two_processes_split_a_batch_and_gather_the_same_outputs",
+    "test_distributed.py::test_xsv_eval_splits_the_sequences_over_two_processes":
+        "test_two_processes_split_a_batch_and_gather_the_same_outputs",
+    # the 4-device child (test_sharding.py): the prune + INT4 cache on the data x model mesh
+    "test_sharding.py::test_stream_scan_on_mesh_equals_one_device[unbounded-data2_model2]":
+        "[xstream_int4-data2_model2]",
+    "test_sharding.py::test_stream_scan_on_mesh_equals_one_device[xstream-data2_model2]":
+        "[xstream_int4-data2_model2]",
+}
+
+
+def slow_reason(nodeid: str) -> str | None:
+    """The entry's reason if ``nodeid`` (``tests/module.py::test[case]``) is listed, else None."""
+    name = nodeid.split("/", 1)[1] if nodeid.startswith("tests/") else nodeid
+    if name in SLOW_TESTS:
+        return SLOW_TESTS[name]
+    return SLOW_TESTS.get(name.split("[", 1)[0])
+
+
+def unmatched(nodeids) -> list[str]:
+    """Entries of :data:`SLOW_TESTS` that name none of ``nodeids`` (a renamed or removed test)."""
+    names = {n.split("/", 1)[1] if n.startswith("tests/") else n for n in nodeids}
+    bases = {n.split("[", 1)[0] for n in names}
+    return [key for key in SLOW_TESTS if key not in names and key not in bases]
