@@ -44,9 +44,6 @@ SLOW_TESTS: dict[str, str] = {
     "test_compression_parity.py::test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge"
     "[xstream_quant_only_KCVT]": "[xstream_quant_KCVT] (quantized and pruned)",
     # the family policies: parity with the reference and the NumPy rule on one storage format
-    "test_ovggt.py::test_composes_with_every_storage_format[KCVT-2]": "[None-4]; the NumPy rule on KCVT",
-    "test_ovggt.py::test_composes_with_every_storage_format[KCVT-4]": "[None-4]; the NumPy rule on KCVT",
-    "test_ovggt.py::test_composes_with_every_storage_format[KTVT-4]": "[None-4]; the NumPy rule on KCVT",
     "test_ovggt.py::test_stream_scan_equals_stream_step_and_compiles_once":
         "test_config_space draws ovggt over step, chunk and scan",
     "test_ovggt.py::test_xsv_stream_runs_it": "test_ovggt.py::test_options_are_checked; the CLI's cache flags",
@@ -78,7 +75,6 @@ SLOW_TESTS: dict[str, str] = {
     "test_cli_stream.py::test_precision_bfloat16": "test_precision.py",
     "test_cli_stream.py::test_unbounded_capacity_holds_the_last_calls_padding_frames":
         "test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",
-    "test_cli_stream.py::test_cache_input_and_point_cloud_options[extra0-cache0]": "[extra1-cache1]",
     "test_cli_common.py::test_compilation_cache_is_persistent":
         "test_cli_common.py's flag tests (two full CLI runs in subprocesses)",
     "test_checkpoint.py::test_sigterm_during_conversion_leaves_no_partial_directory":
@@ -87,7 +83,7 @@ SLOW_TESTS: dict[str, str] = {
         "test_params_safetensors_round_trip_is_exact",
     "test_track_head.py::test_batch_track_parity": "test_stream_track_parity",
     "test_precision.py::test_bf16_stream_within_bound_of_float32":
-        "test_bf16_keeps_the_cache_layout and the bfloat16 kernel tests",
+        "test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32 and the other bfloat16 kernel tests",
     "test_eval_datasets.py::test_model_depth_and_pose_are_finite_and_in_range":
         "test_oracle_depth_is_perfect and the metric tests",
     "test_hub.py::test_load_pretrained_by_name_converts_once": "test_cli_streams_hub_checkpoint",
@@ -97,11 +93,32 @@ SLOW_TESTS: dict[str, str] = {
         "test_two_processes_split_a_batch_and_gather_the_same_outputs",
     "test_distributed.py::test_xsv_eval_splits_the_sequences_over_two_processes":
         "test_two_processes_split_a_batch_and_gather_the_same_outputs",
-    # the 4-device child (test_sharding.py): the prune + INT4 cache on the data x model mesh
-    "test_sharding.py::test_stream_scan_on_mesh_equals_one_device[unbounded-data2_model2]":
-        "[xstream_int4-data2_model2]",
-    "test_sharding.py::test_stream_scan_on_mesh_equals_one_device[xstream-data2_model2]":
-        "[xstream_int4-data2_model2]",
+    # the mesh tests run in a child process with 4 host devices, every program compiled anew
+    "test_sharding.py::test_suite_on_forced_host_devices":
+        "test_distributed.py::test_two_processes_split_a_batch_and_gather_the_same_outputs (devices of two "
+        "processes); test_rule_table_splits_blocks_megatron_style (the sharding rules)",
+    # second cases of one claim
+    "test_stream.py::test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it"
+    "[overflow_inside_a_chunk-unbounded]": "the xstream_int4 cases; test_config_space's bad frames on every path",
+    "test_stream.py::test_forward_shapes_both_modes":
+        "test_parity.py's batch forward against the reference; test_config_space's forward(causal=True) oracle",
+    "test_stream.py::test_batched_video_has_leading_batch": "test_config_space draws batches of 2 and 3",
+    "test_train_stream.py::test_stream_gradient_packed_quantized_cache_is_constant":
+        "test_packed_quantized_cache_passes_no_gradient_straight_through_is_bit_equal",
+    "test_precision.py::test_bf16_keeps_the_cache_layout":
+        "test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32, test_cast_matmul_weights_casts_dense_kernels_only",
+    "test_compression_parity.py::test_quantized_stream_before_pruning_within_10x_of_quant_only_probe":
+        "test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge[xstream_quant_KCVT]",
+    "test_resume.py::test_family_policies_continue_bit_for_bit_from_a_saved_state":
+        "test_resume_after_ctrl_c_equals_the_uninterrupted_run, test_state_round_trip_and_refusals",
+    "test_conftest.py::test_missing_fixtures_skip_locally": "test_missing_fixture_directory_fails_the_run_in_ci",
+    "test_conftest.py::test_the_tier_table_moves_what_it_names_to_the_slow_tier":
+        "test_the_tier_table_names_whole_tests_or_single_cases, test_a_tier_entry_naming_no_test_stops_...",
+    "test_cli_stream.py::test_ctrl_c_leaves_a_readable_store[1-compile_step-5]": "[4-compile_chunk-8]",
+    "test_cli_stream.py::test_cache_input_and_point_cloud_options":
+        "test_policy_options_and_budget_cap_reach_the_cache_config, test_builtin_scene",
+    "test_ovggt.py::test_composes_with_every_storage_format":
+        "test_three_layers_equal_the_numpy_rule_on_every_format; test_cache_oracle draws ovggt on every format",
 }
 
 
