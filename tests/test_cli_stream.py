@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import xsv_jax
 from conftest import rel_err
-from xsv_jax import ModelConfig
+from xsv_jax import ModelConfig, policies
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
 from xsv_jax.io.store import load_store, read_manifest
@@ -472,6 +473,11 @@ def test_one_line_errors_for_inputs_and_arguments(tmp_path, capfd):
     assert "unrecognized arguments: --bogus" in _error(capfd, ["--bogus"] + out)
     assert "invalid int value: 'x'" in _error(capfd, ["--max-frames", "x"] + out)
     assert "invalid choice: 'nope'" in _error(capfd, ["--cache-policy", "nope"] + out)
+    assert "has no option 'anchor_every'" in _error(
+        capfd, ["--cache-policy", "ovggt", "--policy-option", "anchor_every=5"] + out)
+    assert "unknown OVGGT scorer" in _error(capfd, ["--cache-policy", "ovggt", "--policy-option", "scorer=x"] + out)
+    assert "--policy-option expects NAME=VALUE" in _error(capfd, ["--policy-option", "anchors"] + out)
+    assert "budget_cap applies to policy='infinite' only" in _error(capfd, ["--budget-cap", "2"] + out)
     assert cli.main(["--help"]) == 0 and "usage: xsv-stream" in capfd.readouterr().out
     assert not (tmp_path / "o").exists()
     # a capture device that does not exist: one line, and no warning of OpenCV's before it (on fd 2)
@@ -479,6 +485,29 @@ def test_one_line_errors_for_inputs_and_arguments(tmp_path, capfd):
     assert cli.main(["--camera", "5"] + out + ["--no-progress"]) == 2
     err = capfd.readouterr().err.strip()
     assert err.startswith("xsv-stream: error:") and "capture device 5" in err and "\n" not in err, err
+
+
+def test_policy_options_and_budget_cap_reach_the_cache_config():
+    args = cli.build_parser().parse_args(
+        ["--cache-policy", "ovggt", "--max-tokens", "99", "--budget-cap", "1.5", "--policy-option", "anchors=coverage",
+         "--policy-option", "anchor_interval=7", "--policy-option", "coverage_threshold=0.3"])
+    cache = cli.cache_from_args(args)
+    assert cache.budget_cap == 1.5
+    assert cache.selector == policies.OVGGT(max_tokens=99, budget_cap=1.5, anchors="coverage", anchor_interval=7,
+                                            coverage_threshold=0.3)
+    assert cli.cache_from_args(cli.build_parser().parse_args([])) == xsv_jax.CacheConfig(scale_dtype="float32")
+
+
+def test_policy_option_values_are_literals_or_text():
+    from xsv_jax.cli import parse_policy_options
+
+    assert parse_policy_options(["a=1", "b=0.5", "c=None", "d=coverage", "e = True "]) == (
+        ("a", 1), ("b", 0.5), ("c", None), ("d", "coverage"), ("e", True))
+    assert parse_policy_options([]) == ()
+    with pytest.raises(ValueError, match="given twice"):
+        parse_policy_options(["a=1", "a=2"])
+    with pytest.raises(ValueError, match="expects NAME=VALUE"):
+        parse_policy_options(["=1"])
 
 
 def test_mismatched_checkpoint_hints_at_config(tmp_path, capsys):

@@ -1,6 +1,7 @@
 """Command-line programs (``xsv-stream``, ``xsv-bench``, ``xsv-eval``) and the helpers they share.
 
-:func:`cache_config` builds a :class:`~xsv_jax.CacheConfig` from command-line style values;
+:func:`cache_config` builds a :class:`~xsv_jax.CacheConfig` from command-line style values
+(:func:`parse_policy_options` reads ``--policy-option NAME=VALUE``);
 :func:`add_distributed_args` and :func:`join_distributed` are the one way ``xsv-stream`` and
 ``xsv-eval`` join a ``jax.distributed`` job (``--distributed [--coordinator HOST:PORT
 --num-processes N --process-id I]``, ``docs/distributed.md``);
@@ -21,18 +22,44 @@ from typing import Optional
 
 __all__ = ["ArgumentParser", "COMPILE_CACHE", "Console", "add_compile_cache_args", "add_distributed_args",
            "add_verbosity_args", "cache_config", "compile_cache_dir", "enable_compile_cache", "join_distributed",
-           "one_line"]
+           "one_line", "parse_policy_options"]
 
 
 def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int = 16,
-                 quant: Optional[str] = "auto", bits: int = 4, group_size: int = 64):
-    """A :class:`~xsv_jax.CacheConfig`; ``quant`` may also be ``"none"`` (no quantization)."""
+                 quant: Optional[str] = "auto", bits: int = 4, group_size: int = 64,
+                 budget_cap: Optional[float] = None, policy_options: tuple = ()):
+    """A :class:`~xsv_jax.CacheConfig`; ``quant`` may also be ``"none"`` (no quantization).
+    ``policy_options`` as :func:`parse_policy_options` gives them. Raises ``ValueError`` (one
+    line) for settings the config refuses."""
     from xsv_jax.cache import CacheConfig
 
     if isinstance(quant, str) and quant.lower() == "none":
         quant = None
     return CacheConfig(policy=policy, max_tokens=max_tokens, pool_size=pool_size, quant=quant,
-                       bits=bits, group_size=group_size, scale_dtype="float32")
+                       bits=bits, group_size=group_size, scale_dtype="float32", budget_cap=budget_cap,
+                       policy_options=tuple(policy_options))
+
+
+def parse_policy_options(items) -> tuple:
+    """``--policy-option NAME=VALUE`` items -> ``((name, value), ...)`` for
+    ``CacheConfig(policy_options=...)``. A value is read as a Python literal (``250``, ``0.5``,
+    ``None``, ``True``) and otherwise kept as text (``coverage``); the policy checks the names and
+    values. Raises ``ValueError`` for an item without ``=`` or a name given twice."""
+    import ast
+
+    options = {}
+    for item in items or ():
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"--policy-option expects NAME=VALUE, got {item!r}")
+        if name in options:
+            raise ValueError(f"--policy-option {name} given twice")
+        try:
+            options[name] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            options[name] = text.strip()
+    return tuple(options.items())
 
 
 def add_distributed_args(parser, what: str) -> None:

@@ -80,6 +80,7 @@ from xsv_jax.cli import (
     check_distributed_args,
     enable_compile_cache,
     join_distributed,
+    parse_policy_options,
 )
 from xsv_jax.config import ModelConfig
 from xsv_jax.heads import registry
@@ -171,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cache quantization (auto: KCVT for xstream, none otherwise)")
     g.add_argument("--bits", type=int, default=4, choices=(2, 4))
     g.add_argument("--group-size", type=int, default=64)
+    g.add_argument("--budget-cap", type=float, metavar="X", help="infinite / ovggt: a layer holds at most "
+                   "X * --max-tokens tokens (CacheConfig.budget_cap; default: the rule's largest budget)")
+    g.add_argument("--policy-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="an option of the cache policy (CacheConfig.policy_options), repeatable, e.g. "
+                   "--policy-option anchors=coverage --policy-option anchor_interval=50 for ovggt "
+                   "(docs/usage.md lists each policy's options)")
     o = p.add_argument_group("point cloud and exports")
     o.add_argument("--conf-percentile", type=float, default=50.0,
                    help="keep points whose world_points_conf is at or above this percentile (default 50)")
@@ -849,9 +856,20 @@ def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
     return 1 if source.kind == "camera" or one_at_a_time else FRAMES_PER_STEP
 
 
+def cache_from_args(args: argparse.Namespace):
+    """The run's :class:`~xsv_jax.CacheConfig` from the KV-cache flags; ``UsageError`` (one line
+    naming the setting) for one the config or the policy refuses."""
+    try:
+        return cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits,
+                            args.group_size, args.budget_cap, parse_policy_options(args.policy_option))
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+
+
 def check_settings(args: argparse.Namespace) -> tuple:
     """Checks the settings that need no input or model; returns the ``--export`` names."""
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
+    cache_from_args(args)
     for flag, value, low in (("--max-frames", args.max_frames, 1), ("--stride", args.stride, 1),
                              ("--start", args.start, 0)):
         if value is not None and value < low:
@@ -997,7 +1015,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
     out_dir = pathlib.Path(args.out) if out_dir is None else out_dir
     check_out_dir(out_dir)
     claim_out_dir(out_dir, args)
-    cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits, args.group_size)
+    cache = cache_from_args(args)
     size = args.size or (DEFAULT_SIZE_CHECKPOINT if args.checkpoint else DEFAULT_SIZE_DEMO)
     max_frames = args.max_frames
     if path is None and args.camera is None and max_frames is None:
