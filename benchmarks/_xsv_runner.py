@@ -128,12 +128,12 @@ def time_scan(params, config, cache, video, chunk: int) -> tuple[float, dict]:
     time), compiled ahead of time, one timed run; and its outputs ``{name: [S, ...]}``."""
     import jax
 
-    from xsv_jax import stream
+    import xsv_jax
 
     v = jax.device_put(video[None])
-    compiled = stream._scan_jit.lower(params, v, None, config, cache, False, True, chunk).compile()
+    scan = xsv_jax.compile_scan(params, v, config=config, cache=cache, chunk=chunk)
     t0 = time.perf_counter()
-    out, _ = jax.block_until_ready(compiled(params, v, None))
+    out = jax.block_until_ready(scan(params, v))
     seconds = (time.perf_counter() - t0) / video.shape[0]
     return seconds, saved_outputs(out)
 

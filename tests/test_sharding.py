@@ -18,6 +18,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 import xsv_jax
+from conftest import count_calls
 from xsv_jax import quant, sharding, stream
 from xsv_jax.loading.converted import CONFIG_FILE, PARAMS_FILE, save_params
 
@@ -204,15 +205,15 @@ def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_n
 
 
 @on_mesh
-def test_stream_scan_on_mesh_compiles_once_per_shape(params, video):
+def test_stream_scan_on_mesh_compiles_once_per_shape(params, video, monkeypatch):
     mesh = xsv_jax.make_mesh(2, 2)
     cache = CACHES["xstream_int4"]
     xsv_jax.stream_scan(params, video, config=CONFIG, cache=cache, mesh=mesh, return_state=True)  # as above
-    before = stream._scan_jit._cache_size()
+    traces = count_calls(monkeypatch, stream, "scan_frames")            # called once per trace
     xsv_jax.stream_scan(params, video[:, ::-1].copy(), config=CONFIG, cache=cache, mesh=mesh, return_state=True)
     xsv_jax.stream_scan(params, video * 0.5, config=CONFIG, cache=cache, mesh=xsv_jax.make_mesh(2, 2),
                         return_state=True)
-    assert stream._scan_jit._cache_size() == before
+    assert traces["n"] == 0
 
 
 def _kv_leaves(state):

@@ -26,19 +26,19 @@ def model():
                                    xsv_jax.CacheConfig(max_tokens=20, pool_size=4)])
 def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
     config, params, video = model
-    stream_mod._scan_jit.clear_cache()
     traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
     # 6 frames: the shape of the later tests' clips (they reuse the last compilations here)
     for frames in (6, 12):
         before = traces["n"]
-        for scale in (1.0, 0.5, 0.25):
+        xsv_jax.stream_scan(params, video[:frames], config=config, cache=cache)   # traced here or earlier
+        first = traces["n"]
+        for scale in (0.5, 0.25):
             xsv_jax.stream_scan(params, video[:frames] * scale, config=config, cache=cache)
-        assert traces["n"] - before == 1                                 # once per shape, not per call
+        assert first - before <= 1 and traces["n"] == first               # once per shape, not per call
 
-    def program_lines(frames):
-        lowered = stream_mod._scan_jit.lower(params, video[None, :frames], None, config, cache, False, True,
-                                             stream_mod.SCAN_CHUNK)
-        return len(lowered.as_text().splitlines())
+    def program_lines(frames):                                           # stream_scan's program, traced only
+        scan = jax.jit(lambda p, v: stream_mod.scan_frames(p, v, None, config, cache))
+        return len(scan.lower(params, video[None, :frames]).as_text().splitlines())
 
     # chunks of 4 frames: 6 and 10 frames end in a padded chunk, 8 and 12 do not
     assert program_lines(6) == program_lines(10) and program_lines(8) == program_lines(12)
@@ -152,7 +152,7 @@ def test_stream_scan_quantizes_its_empty_caches_at_run_time(model):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
     assert cache.quant == "KCVT"
-    hlo = stream_mod._scan_jit.lower(params, video[None, :1], None, config, cache, False, True, 1).compile().as_text()
+    hlo = xsv_jax.compile_scan(params, video[:1], config=config, cache=cache, chunk=1).compiled.as_text()
     empty = [line for line in hlo.splitlines() if "_empty_stored" in line]
     assert empty, "the empty caches are not in the program"
     assert any(" reduce(" in line for line in empty), "the empty caches' quantizer was evaluated at compile time"
@@ -231,3 +231,27 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
     assert traces["n"] == 1           # stream_step traced again after the clear
     with pytest.raises(ValueError, match="frame size changed"):
         step(params, a, video[0, :14])
+
+
+def test_compiled_scan_equals_stream_scan_and_compiles_once(model, monkeypatch):
+    """compile_scan: the program of stream_scan (the 6-frame clip and cache compiled above), bit for
+    bit; a second call traces nothing; a video of another shape is one line of error."""
+    config, params, video = model
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
+    clip = video[:6]
+    traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
+    scan = xsv_jax.compile_scan(params, clip, config=config, cache=cache)
+    compiled = traces["n"]
+    assert compiled <= 1                                 # traced once (or not: stream_scan compiled it above)
+    ours = scan(params, clip)
+    again = scan(params, clip * 0.5)
+    assert traces["n"] == compiled                       # the calls run the program: nothing traced
+    assert xsv_jax.compile_scan(params, clip, config=config, cache=cache).compiled is scan.compiled
+    assert traces["n"] == compiled                       # the same shapes: kept, not compiled again
+    theirs = xsv_jax.stream_scan(params, clip, config=config, cache=cache)
+    assert ours.keys() == theirs.keys() and again.keys() == theirs.keys()
+    for k in theirs:
+        np.testing.assert_array_equal(np.asarray(ours[k]), np.asarray(theirs[k]), err_msg=k)
+    with pytest.raises(ValueError, match="compiled for a video of") as err:
+        scan(params, video[:5])
+    assert "\n" not in str(err.value)

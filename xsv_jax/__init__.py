@@ -29,11 +29,13 @@ from xsv_jax.sharding import make_mesh
 from xsv_jax.state_io import load_state, save_state
 from xsv_jax.stream import (
     CompiledChunk,
+    CompiledScan,
     CompiledStep,
     StreamState,
     cache_bytes_in_use,
     cache_nbytes,
     compile_chunk,
+    compile_scan,
     compile_step,
     format_bytes,
     init_state,
@@ -47,8 +49,9 @@ from xsv_jax.stream import (
 SUBMODULES = ("evaluation", "geometry", "io", "scene", "train")
 
 __all__ = [
-    "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledStep", "ModelConfig", "StreamState", "abstract_params",
-    "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_step", "format_bytes", "forward", "init_params",
+    "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledScan", "CompiledStep", "ModelConfig", "StreamState",
+    "abstract_params", "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_scan", "compile_step",
+    "format_bytes", "forward", "init_params",
     "init_state", "make_mesh", "memory_summary", "hostmem", "precision", "random_params", "register_policy",
     "release_host_memory", "stream_chunk", "stream_scan", "stream_step", *SUBMODULES,
     "convert_checkpoint", "load_pretrained", "load_state", "save_state",

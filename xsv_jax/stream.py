@@ -35,9 +35,9 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
 from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
 
-__all__ = ["CompiledChunk", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK", "StreamState", "cache_bytes_in_use",
-           "cache_nbytes", "compile_chunk", "compile_step", "format_bytes", "init_state", "memory_summary",
-           "scan_frames", "stream_chunk", "stream_scan", "stream_step"]
+__all__ = ["CompiledChunk", "CompiledScan", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK", "StreamState",
+           "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_scan", "compile_step", "format_bytes",
+           "init_state", "memory_summary", "scan_frames", "stream_chunk", "stream_scan", "stream_step"]
 
 Array = jax.Array
 
@@ -557,23 +557,30 @@ def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConf
 def _compiled(jitted, args: tuple, config: ModelConfig, skip_nonfinite: bool, mesh):
     """``jitted`` (``_step_jit`` / ``_chunk_jit``) compiled for ``args = (params, state, frames,
     ...)``, from :data:`_COMPILED` when it holds the signature."""
-    key = (jitted, config, skip_nonfinite, mesh, _signature(args))
+    params, state, frames, *rest = args
+
+    def lower():
+        with sharding.use(mesh):
+            return jitted.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
+                                sharding.shard_batch(frames, mesh), *rest, config, skip_nonfinite)
+
+    return _kept((jitted, config, skip_nonfinite, mesh, _signature(args)), lower)
+
+
+def _kept(key, lower):
+    """The program of ``key`` from :data:`_COMPILED`, else ``lower().compile()``, kept there."""
     compiled = _COMPILED.pop(key, None)
     if compiled is None:
-        params, state, frames, *rest = args
-        with sharding.use(mesh):
-            lowered = jitted.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                                   sharding.shard_batch(frames, mesh), *rest, config, skip_nonfinite)
-        compiled = lowered.compile()
+        compiled = lower().compile()
     _COMPILED[key] = compiled                    # most recent last
     while len(_COMPILED) > _COMPILED_KEEP:
         _COMPILED.pop(next(iter(_COMPILED)))
     return compiled
 
 
-#: The programs of the last few :func:`compile_step` / :func:`compile_chunk` signatures, so a process that starts
-#: several streams of one shape compiles once (as ``jit`` would); kept apart from JAX's own
-#: caches, which ``jax.clear_caches()`` empties.
+#: The programs of the last few :func:`compile_step` / :func:`compile_chunk` / :func:`compile_scan` signatures,
+#: so a process that starts several streams of one shape compiles once (as ``jit`` would); kept apart from
+#: JAX's own caches, which ``jax.clear_caches()`` empties.
 _COMPILED: dict = {}
 _COMPILED_KEEP = 4
 
@@ -699,6 +706,65 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
     if not batched:
         out = _unbatched(out)
     return (out, state) if return_state else out
+
+
+class CompiledScan:
+    """:func:`stream_scan` compiled ahead of time for one video's shapes (see :func:`compile_scan`).
+
+    ``scan(params, video, query_points=None)`` checks its inputs as :func:`stream_scan` does
+    and returns what :func:`stream_scan` with the arguments given to :func:`compile_scan` returns
+    (the outputs dict, plus the final state when compiled with ``return_state=True``), from the
+    same program. The video must have the shape it was compiled for (``[S, H, W, 3]`` or
+    ``[B, S, H, W, 3]``, ``B`` 1 for the former) and the queries ``[Q, 2]`` / ``[B, Q, 2]`` the same
+    ``Q`` (or be None when compiled without), else a one-line ``ValueError`` says what it was
+    compiled for. ``compiled`` is the executable (``compiled.as_text()``: its HLO); the program lives
+    as long as this object, so :func:`jax.clear_caches` does not make it compile again.
+    """
+
+    def __init__(self, compiled, video_shape: tuple, queries_shape: Optional[tuple], config: ModelConfig,
+                 return_state: bool, mesh):
+        self.compiled, self.config, self.return_state, self.mesh = compiled, config, return_state, mesh
+        self.video_shape, self.queries_shape = video_shape, queries_shape
+
+    def __call__(self, params: dict, video, query_points=None):
+        video, qp, batched = prepare_inputs(video, query_points, self.config)
+        got_q = None if qp is None else tuple(qp.shape)
+        if tuple(video.shape) != self.video_shape or got_q != self.queries_shape:
+            raise ValueError(f"this scan was compiled for a video of {self.video_shape} [B, S, H, W, 3] and queries "
+                             f"{self.queries_shape}, got {tuple(video.shape)} and {got_q}; "
+                             f"call compile_scan for these shapes")
+        with sharding.use(self.mesh):
+            out, state = self.compiled(sharding.shard_params(params, self.mesh), sharding.shard_batch(video, self.mesh),
+                                       sharding.shard_batch(qp, self.mesh))
+        if not batched:
+            out = _unbatched(out)
+        return (out, state) if self.return_state else out
+
+
+def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
+                 query_points=None, return_state: bool = False, skip_nonfinite: bool = True,
+                 chunk: int = SCAN_CHUNK, mesh=None) -> CompiledScan:
+    """Compiles :func:`stream_scan` for the shapes of ``(params, video, query_points)`` without running it.
+
+    Arguments as for :func:`stream_scan` (``video [S, H, W, 3]`` or ``[B, S, H, W, 3]``,
+    ``query_points [Q, 2]`` / ``[B, Q, 2]`` or None); their values are not used. Returns a
+    :class:`CompiledScan`, whose call runs the program on a video of that shape. The programs of the
+    last four signatures are kept, as :func:`compile_step` keeps its own, so compiling the same
+    shapes again does not compile again.
+    """
+    chunk = _check_chunk(chunk)
+    video, qp, _ = prepare_inputs(video, query_points, config)
+    args = (params, video, qp)
+
+    def lower():
+        with sharding.use(mesh):
+            return _scan_jit.lower(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
+                                   sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite,
+                                   chunk)
+
+    compiled = _kept((_scan_jit, config, cache, return_state, skip_nonfinite, chunk, mesh, _signature(args)), lower)
+    return CompiledScan(compiled, tuple(video.shape), None if qp is None else tuple(qp.shape), config,
+                        return_state, mesh)
 
 
 def cache_nbytes(state: StreamState) -> dict[str, int]:
