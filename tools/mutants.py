@@ -143,7 +143,7 @@ MUTANTS = (
     Mutant("span_loop_past_the_buffer", "xsv_jax/layers.py",
            "if span <= length:                 # static", "if True:                 # static",
            ("tests/test_cache_oracle.py::test_a_buffer_between_two_blocks_and_one_span_attends",)),
-    # the pickle reader's fix of issue 31, one layer at a time: the grammar fuzzer must find each
+    # the pickle reader's safety by construction, one layer at a time: the grammar fuzzer must find each
     Mutant("pickle_ordered_dict_is_real", "xsv_jax/loading/pth.py",
            "        return {}\n", "        return __import__('collections').OrderedDict()\n",
            ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",)),

@@ -94,7 +94,7 @@ def _dict_items(choose: Choose, depth: int) -> bytes:
     return out
 
 
-#: a BUILD state making a dict look like a tensor (the masquerade of issue 31)
+#: a BUILD state making a dict look like a tensor (the OrderedDict masquerade, docs/security.md)
 _TENSOR_ATTRIBUTES = (o.EMPTY_DICT + o.MARK + o.str("storage") + o.storage(numel=128)
                       + o.str("offset") + o.int(0) + o.str("size") + o.tuple(o.int(128))
                       + o.str("stride") + o.tuple(o.int(-1)) + o.SETITEMS)
