@@ -122,16 +122,20 @@ SLOW_TESTS: dict[str, str] = {
 }
 
 
+def _keys(nodeid: str) -> tuple[str, str]:
+    """The two keys an entry may use for ``nodeid`` (``tests/module.py::test[case]``): the case's
+    and the whole test's."""
+    name = nodeid.removeprefix("tests/")
+    return name, name.split("[", 1)[0]
+
+
 def slow_reason(nodeid: str) -> str | None:
-    """The entry's reason if ``nodeid`` (``tests/module.py::test[case]``) is listed, else None."""
-    name = nodeid.split("/", 1)[1] if nodeid.startswith("tests/") else nodeid
-    if name in SLOW_TESTS:
-        return SLOW_TESTS[name]
-    return SLOW_TESTS.get(name.split("[", 1)[0])
+    """The entry's reason if ``nodeid`` is listed (as itself or as its whole test), else None."""
+    case, test = _keys(nodeid)
+    return SLOW_TESTS.get(case, SLOW_TESTS.get(test))
 
 
 def unmatched(nodeids) -> list[str]:
     """Entries of :data:`SLOW_TESTS` that name none of ``nodeids`` (a renamed or removed test)."""
-    names = {n.split("/", 1)[1] if n.startswith("tests/") else n for n in nodeids}
-    bases = {n.split("[", 1)[0] for n in names}
-    return [key for key in SLOW_TESTS if key not in names and key not in bases]
+    named = {key for nodeid in nodeids for key in _keys(nodeid)}
+    return [key for key in SLOW_TESTS if key not in named]

@@ -700,9 +700,19 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
     chunk = _check_chunk(chunk)
     video, qp, batched = prepare_inputs(video, query_points, config)
     with sharding.use(mesh):
-        out, state = _scan_jit(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
-                               sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite,
+        out, state = _scan_jit(*_scan_inputs(params, video, qp, mesh), config, cache, return_state, skip_nonfinite,
                                chunk)
+    return _scan_result(out, state, batched, return_state)
+
+
+def _scan_inputs(params: dict, video: Array, query_points: Optional[Array], mesh) -> tuple:
+    """``(params, video, query_points)`` placed on ``mesh`` as the scan takes them (no-op without)."""
+    return (sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
+            sharding.shard_batch(query_points, mesh))
+
+
+def _scan_result(out: dict, state: StreamState, batched: bool, return_state: bool):
+    """What :func:`stream_scan` returns from the scan's ``(out, state)``."""
     if not batched:
         out = _unbatched(out)
     return (out, state) if return_state else out
@@ -734,11 +744,8 @@ class CompiledScan:
                              f"{self.queries_shape}, got {tuple(video.shape)} and {got_q}; "
                              f"call compile_scan for these shapes")
         with sharding.use(self.mesh):
-            out, state = self.compiled(sharding.shard_params(params, self.mesh), sharding.shard_batch(video, self.mesh),
-                                       sharding.shard_batch(qp, self.mesh))
-        if not batched:
-            out = _unbatched(out)
-        return (out, state) if self.return_state else out
+            out, state = self.compiled(*_scan_inputs(params, video, qp, self.mesh))
+        return _scan_result(out, state, batched, self.return_state)
 
 
 def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
@@ -749,8 +756,8 @@ def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), ca
     Arguments as for :func:`stream_scan` (``video [S, H, W, 3]`` or ``[B, S, H, W, 3]``,
     ``query_points [Q, 2]`` / ``[B, Q, 2]`` or None); their values are not used. Returns a
     :class:`CompiledScan`, whose call runs the program on a video of that shape. The programs of the
-    last four signatures are kept, as :func:`compile_step` keeps its own, so compiling the same
-    shapes again does not compile again.
+    last four signatures of :func:`compile_step`, :func:`compile_chunk` and this function are kept
+    (one store), so compiling the same shapes again does not compile again.
     """
     chunk = _check_chunk(chunk)
     video, qp, _ = prepare_inputs(video, query_points, config)
@@ -758,9 +765,8 @@ def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), ca
 
     def lower():
         with sharding.use(mesh):
-            return _scan_jit.lower(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
-                                   sharding.shard_batch(qp, mesh), config, cache, return_state, skip_nonfinite,
-                                   chunk)
+            return _scan_jit.lower(*_scan_inputs(params, video, qp, mesh), config, cache, return_state,
+                                   skip_nonfinite, chunk)
 
     compiled = _kept((_scan_jit, config, cache, return_state, skip_nonfinite, chunk, mesh, _signature(args)), lower)
     return CompiledScan(compiled, tuple(video.shape), None if qp is None else tuple(qp.shape), config,

@@ -21,8 +21,8 @@ import sys
 from typing import Optional
 
 __all__ = ["ArgumentParser", "COMPILE_CACHE", "Console", "add_compile_cache_args", "add_distributed_args",
-           "add_verbosity_args", "cache_config", "compile_cache_dir", "enable_compile_cache", "join_distributed",
-           "one_line", "parse_policy_options"]
+           "add_verbosity_args", "cache_config", "compile_cache_dir", "enable_compile_cache", "escaped_message",
+           "join_distributed", "one_line", "parse_policy_options"]
 
 
 def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int = 16,
@@ -290,3 +290,12 @@ def one_line(err: BaseException) -> str:
     """The first line of an exception's message (its type's name if it has none)."""
     text = str(err).strip().splitlines()
     return text[0] if text else type(err).__name__
+
+
+def escaped_message(err: BaseException) -> str:
+    """An exception's whole message on one line, every control character escaped (newlines too,
+    so a path holding one is shown whole): nothing from the data can forge a line or send an
+    escape sequence to the terminal. Its type's name if it has no message."""
+    from xsv_jax.io.safe_files import printable
+
+    return printable(str(err).strip()) or type(err).__name__

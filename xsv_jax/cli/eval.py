@@ -35,6 +35,7 @@ from xsv_jax.cli import (
     add_verbosity_args,
     cache_config,
     enable_compile_cache,
+    escaped_message,
     join_distributed,
 )
 from xsv_jax.evaluation.datasets import BENCHMARKS
@@ -76,13 +77,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _one_line(err: BaseException) -> str:
-    """The error's message on one line, every control character escaped (newlines too, so a
-    path from the data root holding one is shown whole): nothing from the data can forge a
-    line or send an escape sequence to the terminal."""
-    return printable(str(err).strip()) or type(err).__name__
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run one benchmark; print the mean metrics as JSON. Exit 2 on a usage or data error."""
     try:
@@ -102,7 +96,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         index, count = join_distributed(args)      # before any other JAX call
     except ValueError as err:
-        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
         return 2
     settings = {"align": args.align, "size": args.size, "max_sequences": args.max_sequences}
     if args.oracle:
@@ -117,7 +111,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         try:
             params, config, model_info = load_model(args.checkpoint, args.config, args.seed)
         except UsageError as err:
-            print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+            print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
             return 2
         if model_info["random"] and console.warnings:
             print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
@@ -136,7 +130,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                max_sequences=args.max_sequences, process_index=index, processes=count,
                                run_info=run_info)
     except (FileNotFoundError, ValueError) as err:
-        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
         return 2
     if count > 1:
         here = result["evaluated_here"]

@@ -87,7 +87,7 @@ from xsv_jax.heads import registry
 from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw
-from xsv_jax.io.store import ChunkWriter, is_chunk_name, iter_chunks, read_frames, read_manifest
+from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
 from xsv_jax.model import random_params
 from xsv_jax.policies import policy_names
@@ -533,7 +533,7 @@ def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: b
     for i, chunk in enumerate(kept):      # names checked as the store checks them, before anything moves
         name = chunk.get("file") if type(chunk) is dict else None
         frames = chunk.get("frames") if type(chunk) is dict else None
-        if not (is_chunk_name(name) and name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0) \
+        if not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0) \
                 or (root / name).is_symlink() or not (root / name).is_file():
             raise UsageError(f"the manifest of {root} lists {str(chunk)[:80]} as chunk {i}, which is not a chunk "
                              f"file this store wrote (chunk_{i:06d}.npz, a regular file): refusing to resume")
