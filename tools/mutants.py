@@ -153,6 +153,21 @@ MUTANTS = (
            "        return inst.__dict__.update(state)\n"
            "    if type(inst) is not dict or m.called.get(id(inst)) is not inst:\n",
            ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",)),
+    # the command line, the compiled scan, a resumed store and the test tiers
+    Mutant("policy_options_dropped", "xsv_jax/cli/stream.py",
+           "args.group_size, args.budget_cap, parse_policy_options(args.policy_option))",
+           "args.group_size, args.budget_cap, ())",
+           ("tests/test_cli_stream.py::test_policy_options_and_budget_cap_reach_the_cache_config",)),
+    Mutant("compiled_scan_any_shape", "xsv_jax/stream.py",
+           "if tuple(video.shape) != self.video_shape or got_q != self.queries_shape:", "if False:",
+           ("tests/test_stream_programs.py::test_compiled_scan_equals_stream_scan_and_compiles_once",)),
+    Mutant("resume_moves_any_listed_file", "xsv_jax/cli/stream.py",
+           'if not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
+           'if False and not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
+           ("tests/test_output_safety.py::test_resume_moves_only_the_chunks_its_store_wrote",)),
+    Mutant("tier_table_ignored", "tests/conftest.py",
+           "if tiers.slow_reason(item.nodeid) is not None:", "if False:",
+           ("tests/test_conftest.py::test_the_tier_table_moves_what_it_names_to_the_slow_tier",)),
 )
 
 
