@@ -75,6 +75,23 @@ def test_the_params_tree_has_one_subtree_per_configured_head():
         ["aggregator", "camera_head", "depth_head"]
 
 
+def test_abstract_params_is_traced_once_per_config_and_returns_new_containers(monkeypatch):
+    """The loaders and ``random_params`` call it on every load: the second call of a config
+    does not trace the model again, and what a caller does to the returned tree does not reach
+    the next call."""
+    import xsv_jax.model as model
+
+    config = ModelConfig.tiny(width=64, depth=1, camera_heads=1)
+    first = xsv_jax.abstract_params(config)
+    traced = []
+    monkeypatch.setattr(model, "_init_params", lambda *a: traced.append(a))
+    first["aggregator"].clear()
+    second = xsv_jax.abstract_params(config)
+    assert not traced
+    assert second["aggregator"] and jax.tree.structure(second) != jax.tree.structure(first)
+    assert jax.tree.leaves(second) == jax.tree.leaves(xsv_jax.abstract_params(config))
+
+
 def test_a_bad_row_is_refused():
     with pytest.raises(ValueError, match="unknown kind"):
         registry.Head("normal_head", "conv", ("normals", "normals_conf"))

@@ -125,7 +125,15 @@ def _uniform(shape: tuple, std: float, rng: np.random.Generator) -> np.ndarray:
 
 
 def abstract_params(config: ModelConfig) -> dict:
-    """The params tree as ``jax.ShapeDtypeStruct`` leaves (no allocation)."""
+    """The params tree as ``jax.ShapeDtypeStruct`` leaves (no allocation).
+
+    Traced once per config and process (the containers are new on every call; the leaves are
+    immutable and shared)."""
+    return jax.tree.map(lambda leaf: leaf, _abstract_params(config))
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract_params(config: ModelConfig) -> dict:
     return jax.eval_shape(lambda: _init_params(config, jax.random.PRNGKey(0), _dummy_hw(config)))
 
 
