@@ -52,6 +52,13 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_coverage_anchors_stream_from_the_heads_predictions":
         "test_coverage_anchors_follow_the_rule_on_given_predictions, test_coverage_equals_the_reference",
     "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[1.5]": "[None]",
+    # the fixtures' power to fail (each rule left out, the parity comparison must fail): a
+    # property of the committed fixture, held every CI run; the default tier holds the parity
+    # itself, and the mutation check's ovggt_* mutants fail the default-tier parity test
+    "test_ovggt.py::test_parity_fails_without_each_rule":
+        "test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[None]; tools/mutants.py ovggt_*",
+    "test_infinite.py::test_parity_fails_without_the_reallocation":
+        "test_budgets_kept_ids_and_outputs_equal_the_reference[None]",
     "test_infinite.py::test_streams_from_step_and_scan_on_a_packed_cache":
         "test_stream_step_compiles_once; test_config_space draws infinite over step, chunk and scan",
     "test_infinite.py::test_shared_budgets_equal_the_numpy_rule[KCVT-4-False]":
