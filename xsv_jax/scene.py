@@ -17,14 +17,30 @@ pitch and roll. ``synthetic_scene`` runs the path once over its frames; ``scene_
 renders an endless stream, one frame at a time, on which the camera runs the path in
 ``span`` frames, then back, and so on. The seed changes colours, textures and small offsets of the objects.
 Shading is Lambertian with a fixed light, so the images are consistent across views.
+
+Procedural scenes (``procedural_scene``, ``procedural_frames``, ``ProceduralScene``; built in
+``xsv_jax.scenes``): per seed, two or three connected rooms of varied sizes joined by
+doorways, boxes, spheres, capped cylinders, tables and paintings, textures with noise,
+checkers and stripes at several scales, seeded lighting, and a camera trajectory of one of
+``TRAJECTORIES`` (walk, orbit, handheld, fast_turns, revisit), with the same ground truth and
+conventions as the fixed scene here.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from xsv_jax.scenes.procedural import (
+    PROCEDURAL_SPAN,
+    TRAJECTORIES,
+    ProceduralScene,
+    procedural_frames,
+    procedural_scene,
+)
+
 __all__ = ["synthetic_scene", "scene_frames", "scene_frame", "camera_pose", "camera_path", "scene_intrinsic",
-           "DEFAULT_SPAN"]
+           "DEFAULT_SPAN", "ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES",
+           "PROCEDURAL_SPAN"]
 
 _PATCH = 14
 _ROOM_LO = np.array([-4.0, -2.5, -3.0])  # x (left), y (ceiling), z (behind the start)
