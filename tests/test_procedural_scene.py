@@ -129,8 +129,9 @@ def test_points_are_the_centre_plus_depth_times_the_pixel_ray(seed, kind, hw):
 def _reprojection(scene, out, i, j):
     """Points X of frame i seen by frame j, against frame j's own points around X's projection.
 
-    Where the 4 pixels around the projection (u, v) hold coplanar points (one flat surface), the
-    ray of (u, v) from camera j meets their plane at X itself. Returns (distance from X relative
+    Where the 4 pixels around the projection (u, v) hold coplanar points (one flat surface; the
+    points from frame j's depth and camera), the ray of (u, v) from camera j meets their plane at
+    X itself. Returns (distance from X relative
     to its depth [M], that ray's depth over X's camera-j depth [M], fraction of frame i visible).
     """
     height, width = out["depth"].shape[1:]
@@ -145,8 +146,14 @@ def _reprojection(scene, out, i, j):
     visible = (np.abs(t - 1) < 1e-5) & (cam[:, 2] > 0) & (u >= 0) & (u < width - 1) & (v >= 0) & (v < height - 1)
     u, v, x, z = u[visible], v[visible], x[visible], cam[visible, 2]
     u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
-    pts = out["points"][j].astype(np.float64)
-    a, b, c, d = pts[v0, u0], pts[v0, u0 + 1], pts[v0 + 1, u0], pts[v0 + 1, u0 + 1]
+    # frame j's surface from its own depth and camera: the point of pixel (c, r) is c_j + depth * ray
+    dep = out["depth"][j].astype(np.float64)
+
+    def unproject(col, row):
+        pix = np.stack([col, row, np.ones_like(col)], axis=-1).astype(np.float64)
+        return cj + dep[row, col][:, None] * (pix @ np.linalg.inv(k).T @ ext[:, :3])
+
+    a, b, c, d = unproject(u0, v0), unproject(u0 + 1, v0), unproject(u0, v0 + 1), unproject(u0 + 1, v0 + 1)
     normal = np.cross(b - a, c - a)
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     flat = np.abs(np.sum(normal * (d - a), axis=-1)) < 1e-4 * z
