@@ -20,6 +20,7 @@ from xsv_jax.scene import (
     synthetic_scene,
 )
 from xsv_jax.scenes.layout import Box, Cylinder, Panel, Sphere
+from xsv_jax.scenes.shading import albedo
 
 _SETTINGS = dict(derandomize=True, deadline=None)
 SEEDS = st.integers(0, 10_000)
@@ -214,6 +215,18 @@ def test_every_pixel_hits_a_surface_and_the_camera_stays_in_free_space(seed, kin
     inside = (np.add(solid.lo, solid.hi) / 2) if isinstance(solid, Box) else np.array(solid.center)
     w = scene.world_from_scene
     assert not scene.is_free((w[:, :3] @ inside + w[:, 3])[None])[0]
+
+
+def test_textures_vary_at_fine_and_coarse_scales():
+    scene = _scene(4)
+    along = np.arange(800) * 0.01  # 8 m at 1 cm
+    uv = np.stack([along, 0.37 + 0.31 * along], axis=-1)
+    fine, coarse = [], []
+    for material in range(scene.geometry.num_materials):
+        lum = albedo(scene.materials, np.full(len(uv), material), uv).mean(axis=-1)
+        fine.append(np.mean(np.abs(np.diff(lum))))  # grain and fast stripes, centimetres
+        coarse.append(lum.reshape(40, 20).mean(axis=1).std())  # noise and checkers over 20 cm windows
+    assert min(fine) > 1e-3 and np.median(coarse) > 0.02, (min(fine), np.median(coarse))
 
 
 def test_images_are_textured_and_lit():
