@@ -3,6 +3,7 @@ kinds, lazy streaming, and the fixed scene's outputs left as they were."""
 
 from __future__ import annotations
 
+import dataclasses
 import tracemalloc
 from functools import lru_cache
 
@@ -280,7 +281,8 @@ def test_handheld_differs_from_its_smooth_path_by_small_nonzero_amounts(seed, sp
     assert turned.max() > 0.05 and turned.max() < 3
     assert np.max(np.abs(np.diff(moved))) < 0.03  # smooth: no jumps between frames
     traj = scene.trajectory  # the smooth base is the walk's path (scene coordinates)
-    np.testing.assert_allclose(traj.base_state(7, span)[0], traj._walk(7, span)[0], atol=1e-12)
+    walk = dataclasses.replace(traj, kind="walk", jitter=None)
+    np.testing.assert_allclose(traj.base_state(7, span)[0], walk.state(7, span)[0], atol=1e-12)
 
 
 def test_orbit_circles_a_point_looking_at_it():

@@ -11,7 +11,7 @@ The public API::
     state, out = xsv_jax.stream_chunk(params, state, frames, config=config)  # the next frames [c, H, W, 3]
 
 The documented submodules are attributes of the package: ``xsv_jax.geometry`` (cameras and pose
-encodings), ``xsv_jax.scene`` (the synthetic scene), ``xsv_jax.io`` (sources, stores, exports),
+encodings), ``xsv_jax.scene`` (the synthetic scenes), ``xsv_jax.io`` (sources, stores, exports),
 ``xsv_jax.evaluation`` (the benchmarks' metrics) and ``xsv_jax.train``. They are imported on first
 use, so ``import xsv_jax`` does not pay for SciPy and Optax.
 """

@@ -9,7 +9,7 @@ field of view, square pixels, principal point (W/2, H/2), integer pixel coordina
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterator
 
@@ -76,9 +76,9 @@ class ProceduralScene:
 
     seed: int
     layout: Layout
-    materials: Materials
-    lighting: Lighting
-    trajectory: Trajectory
+    materials: Materials = field(repr=False)
+    lighting: Lighting = field(repr=False)
+    trajectory: Trajectory = field(repr=False)
     fov_deg: float = 60.0
 
     @classmethod
