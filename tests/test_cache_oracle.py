@@ -104,7 +104,7 @@ def check_against_oracle(p: dict) -> None:
     (layer,) = init_kv_cache(cfg, layers=1, batch=b, heads=h, head_dim=d, tokens_per_call=n,
                              max_calls=p["max_calls"])
     qz = cfg.quantizer(d)
-    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache(p["policy"], p["max_tokens"], p["pool"], flags, p["bits"], p["group"]) for _ in range(b)]
     q, k, v = _frames(s, p["seed"], b, h, n, d)
     stored = np.asarray(p["stored"], bool)

@@ -122,7 +122,7 @@ def test_shared_budgets_equal_the_numpy_rule(mode, bits, straight):
     kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
                                shared_budget=True)
     qz = cfg.quantizer(d)
-    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
     rng = np.random.default_rng(5)
     scale = np.array([0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)

@@ -289,7 +289,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
     kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
                                shared_budget=True, frame_layout=(1, (2, 4), (28, 56)))
     qz = cfg.quantizer(d)
-    flags = None if qz is None else (qz.k_per_channel, qz.v_per_channel)
+    flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
     rng = np.random.default_rng(7)
     offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array(

@@ -137,7 +137,7 @@ def test_a_policy_ranks_by_the_keys_it_is_handed(monkeypatch, quant):
         if quant is not None:                             # what the cache ranks: the stored codes
             full_k = np.asarray(quant_mod.dequantize(cfg.quantizer(d).quantize(
                 jnp.asarray(np.pad(full_k, ((0, 0), (0, store + n - full_k.shape[1]), (0, 0))))[None],
-                full_k.shape[1], per_channel=True)))[0, :, :full_k.shape[1]]
+                full_k.shape[1], "k")))[0, :, :full_k.shape[1]]
         full_ids = np.concatenate([kept_ids, ids[0]])
         norms = np.linalg.norm(full_k.astype(np.float64), axis=-1).mean(0)
         order = [i for i in np.argsort(-norms, kind="stable") if i >= n]

@@ -27,8 +27,8 @@ def _axis(per_channel: bool) -> int:
     return -2 if per_channel else -1
 
 
-def _mode_flags(mode: str) -> tuple[bool, bool]:
-    """(K per-channel, V per-channel) for a mode string ``K?V?``."""
+def _mode_formats(mode: str) -> tuple[str, str]:
+    """(K's storage format, V's) for a mode string ``K?V?``."""
     return quant.QUANT_MODES[mode]
 
 
@@ -122,9 +122,9 @@ def _garbage_buffer(x: np.ndarray, cap: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([x, junk], axis=2)
 
 
-@functools.partial(jax.jit, static_argnames=("per_channel", "bits", "group_size"))
-def _store_and_read(x_work, valid_len, idx, *, per_channel, bits, group_size):
-    qt = quant.quantize_work(x_work, valid_len, per_channel=per_channel, bits=bits, group_size=group_size)
+@functools.partial(jax.jit, static_argnames=("storage", "bits", "group_size"))
+def _store_and_read(x_work, valid_len, idx, *, storage, bits, group_size):
+    qt = quant.quantize_work(x_work, valid_len, storage=storage, bits=bits, group_size=group_size)
     kept = quant.gather_quant(qt, idx)
     return kept, quant.dequantize(kept)
 
@@ -137,10 +137,11 @@ def test_stored_form_equals_fake_quant(mode, bits):
     k = (rng.standard_normal((b, h, t, d)) * np.linspace(0.2, 4.0, d) + np.linspace(-1, 1, d)).astype(np.float32)
     v = (rng.standard_normal((b, h, t, d)) * 2.0).astype(np.float32)
     idx = np.stack([np.sort(rng.choice(t, keep, replace=False)) for _ in range(b)]).astype(np.int32)
-    for x, per_channel in zip((k, v), _mode_flags(mode)):
+    for x, storage in zip((k, v), _mode_formats(mode)):
+        per_channel = storage == "per_channel"
         for gs in (64, 32):
             kept, deq = _store_and_read(
-                _garbage_buffer(x, cap), jnp.int32(t), idx, per_channel=per_channel, bits=bits, group_size=gs
+                _garbage_buffer(x, cap), jnp.int32(t), idx, storage=storage, bits=bits, group_size=gs
             )
             ref = np.asarray(_fake_quant_jit(x, axis=_axis(per_channel), bits=bits, group_size=gs))
             ref = np.stack([ref[i][:, idx[i]] for i in range(b)])
@@ -163,18 +164,18 @@ def test_stored_form_equals_fake_quant(mode, bits):
 def test_quantize_work_errors_and_dtypes():
     x = jnp.zeros((1, 2, 10, 64), jnp.float32)
     with pytest.raises(ValueError, match="divide"):
-        quant.quantize_work(x, 5, per_channel=False, group_size=48)
+        quant.quantize_work(x, 5, storage="per_token", group_size=48)
     with pytest.raises(ValueError, match="bits"):
-        quant.quantize_work(x, 5, per_channel=True, bits=8)
+        quant.quantize_work(x, 5, storage="per_channel", bits=8)
     with pytest.raises(ValueError, match="floating"):
-        quant.quantize_work(x.astype(jnp.int8), 5, per_channel=True)
+        quant.quantize_work(x.astype(jnp.int8), 5, storage="per_channel")
     big = jax.eval_shape(
-        lambda a: quant.quantize_work(a, 1, per_channel=True),
+        lambda a: quant.quantize_work(a, 1, storage="per_channel"),
         jax.ShapeDtypeStruct((1, 1, 64 * 300, 64), jnp.float32),
     )
     assert big.group_id.dtype == jnp.int16
     small = jax.eval_shape(
-        lambda a: quant.quantize_work(a, 1, per_channel=True, scale_dtype=jnp.bfloat16),
+        lambda a: quant.quantize_work(a, 1, storage="per_channel", scale_dtype=jnp.bfloat16),
         jax.ShapeDtypeStruct((1, 1, 3123, 64), jnp.float32),
     )
     assert small.group_id.dtype == jnp.uint8 and small.scale.dtype == jnp.bfloat16
@@ -182,9 +183,9 @@ def test_quantize_work_errors_and_dtypes():
 
 def test_bf16_scales_close():
     x = jax.random.normal(jax.random.PRNGKey(1), (1, 2, 100, 64), jnp.float32)
-    for per_channel in (True, False):
-        qt = quant.quantize_work(x, 100, per_channel=per_channel, scale_dtype=jnp.bfloat16)
-        ref = quant.fake_quant(x, axis=_axis(per_channel))
+    for storage in ("per_channel", "per_token"):
+        qt = quant.quantize_work(x, 100, storage=storage, scale_dtype=jnp.bfloat16)
+        ref = quant.fake_quant(x, axis=_axis(storage == "per_channel"))
         np.testing.assert_allclose(np.asarray(quant.dequantize(qt)), np.asarray(ref), rtol=1e-2, atol=1e-2)
 
 
@@ -193,8 +194,8 @@ def test_storage_bytes_per_element_at_2k():
     b, h, d, s_sat, cap = 1, 16, 64, 2082, 3123
 
     def store(k_work, v_work, idx):
-        k = quant.gather_quant(quant.quantize_work(k_work, cap, per_channel=True), idx)
-        v = quant.gather_quant(quant.quantize_work(v_work, cap, per_channel=False), idx)
+        k = quant.gather_quant(quant.quantize_work(k_work, cap, storage="per_channel"), idx)
+        v = quant.gather_quant(quant.quantize_work(v_work, cap, storage="per_token"), idx)
         return k, v
 
     work = jax.ShapeDtypeStruct((b, h, cap, d), jnp.float32)

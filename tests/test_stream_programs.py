@@ -116,12 +116,12 @@ def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, 
 
     config, _, _ = model
     kvcache._empty_stored.clear_cache()
-    quantized = count_calls(monkeypatch, quant, "quantize_work")
+    quantized = [count_calls(monkeypatch, fmt, "quantize") for fmt in (quant.PerChannelQuant, quant.PerTokenQuant)]
     state = xsv_jax.init_state(config, xsv_jax.CacheConfig(max_tokens=20, pool_size=4), image_hw=HW)
     families = (state.global_kv, state.camera_kv)
     assert all(layer.spec.packed for family in families for layer in family)
     assert min(len(family) for family in families) > 1
-    assert quantized["n"] == 2 * len(families)                   # K and V, once per family
+    assert sum(c["n"] for c in quantized) == 2 * len(families)   # K and V, once per family
     float_state = xsv_jax.init_state(config, xsv_jax.CacheConfig(max_tokens=20, quant=None), image_hw=HW)
     for st in (state, float_state):                              # each K and V its own buffers (steps donate them)
         leaves = [leaf for family in (st.global_kv, st.camera_kv) for layer in family

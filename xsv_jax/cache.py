@@ -7,7 +7,8 @@ owns one :class:`LayerCache`; a family of layers is a tuple of them (``StreamSta
 ``StreamState.camera_kv``), so each layer's buffers are separate arrays that a step updates in
 place::
 
-    k, v          # [B, heads, store, head_dim] float, or the packed form of xsv_jax.quant
+    k, v          # [B, heads, store, head_dim] float, or a storage format's stored form
+                  # (xsv_jax.formats: "per_channel" / "per_token" of xsv_jax.quant)
     ids           # [B, store] int32 token identity (frame * tokens_per_frame + token), or None;
                   # [B, heads, store] under a policy that keeps tokens per head (infinite)
     length        # int32 []: slots [0, length) are valid (the same in every layer of a
@@ -119,7 +120,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from xsv_jax import prune, quant
+from xsv_jax import formats, prune
 from xsv_jax.layers import computed_after, prefix_attention
 from xsv_jax.policies import (
     BlockSignals,
@@ -248,9 +249,8 @@ class CacheConfig:
         """Clear errors for settings that cannot work with ``n`` tokens per call."""
         self.selector.check(n, self.max_tokens, what)
         qz = self.quantizer(head_dim)
-        if qz is not None and qz.per_token and head_dim % self.group_size:
-            raise ValueError(f"group_size={self.group_size} does not divide head_dim={head_dim}, "
-                             f"which per-token quantization ({self.quant}) needs")
+        if qz is not None:
+            qz.check(head_dim, self.quant)
 
     def capacity(self, n: int, max_calls: int = 1) -> Capacity:
         """Static slot counts for ``n`` tokens per call (``max_calls`` calls when unbounded)."""
@@ -273,7 +273,7 @@ class CacheSpec:
         return self.quantizer is not None and not self.straight_through
 
 
-Stored = Union[Array, quant.QuantCache]
+Stored = Union[Array, formats.StorageFormat]
 
 
 def _materialize(stored: Stored, new: Array) -> Array:
@@ -286,22 +286,22 @@ def _materialize(stored: Stored, new: Array) -> Array:
     use ``CacheConfig(straight_through=True)`` for a gradient through quantization); the
     dequantization runs with the layer, once ``new`` exists (:func:`computed_after`).
     """
-    if isinstance(stored, (jax.Array, np.ndarray)):
+    if not formats.is_stored(stored):
         return stored
-    return computed_after(jax.lax.stop_gradient(quant.dequantize(stored, new.dtype)), new)
+    return computed_after(jax.lax.stop_gradient(stored.dequantize(new.dtype)), new)
 
 
-def _straight_through(x_work: Array, stored: quant.QuantCache, valid_len: Array) -> Array:
+def _straight_through(x_work: Array, stored: formats.StorageFormat, valid_len: Array) -> Array:
     """Fake-quantized ``x_work`` as float with the identity Jacobian on valid slots.
 
     ``sg(dequantize(stored)) + (x - sg(x))`` with ``x`` = ``x_work`` zeroed at slots
-    ``>= valid_len`` (as :func:`xsv_jax.quant.quantize_work` zeroes them before quantizing).
+    ``>= valid_len`` (a format's ``quantize`` ignores them).
     The added term is an exact 0.0 in the forward pass, so the value is bit-equal to
     ``dequantize(stored)``; its derivative w.r.t. ``x_work`` is 1 on valid slots, 0 elsewhere.
 
     Args:
       x_work: ``[B, heads, Cap, D]`` float work buffer.
-      stored: ``quantize_work(x_work, valid_len, ...)``.
+      stored: the quantizer's ``quantize(x_work, valid_len, ...)``.
       valid_len: int32 scalar T.
 
     Returns:
@@ -309,7 +309,7 @@ def _straight_through(x_work: Array, stored: quant.QuantCache, valid_len: Array)
     """
     valid = jnp.arange(x_work.shape[2], dtype=jnp.int32) < jnp.asarray(valid_len, jnp.int32)
     x = jnp.where(valid[:, None], x_work, jnp.zeros((), x_work.dtype))
-    fq = jax.lax.stop_gradient(quant.dequantize(stored, x_work.dtype))
+    fq = jax.lax.stop_gradient(stored.dequantize(x_work.dtype))
     return fq + (x - jax.lax.stop_gradient(x))
 
 
@@ -335,9 +335,9 @@ def _gather_parts(past: Array, new: Array, idx: Array, length: Array) -> Array:
 
 
 def _gather(stored: Stored, idx: Array) -> Stored:
-    if isinstance(stored, (jax.Array, np.ndarray)):
-        return prune.gather_tokens(stored, idx)
-    return quant.gather_quant(stored, idx)
+    if formats.is_stored(stored):
+        return stored.gather(idx)
+    return prune.gather_tokens(stored, idx)
 
 
 @struct.dataclass
@@ -394,13 +394,9 @@ class LayerCache:
         n = q_new.shape[2]
         total = self.length + n
         qz = spec.quantizer
-        if qz is not None:
-            if jnp.dtype(qz.scale_dtype) == k_work.dtype:     # the values come with the codes
-                k_s, k_score = qz.quantize(k_work, total, per_channel=qz.k_per_channel, return_values=True)
-            else:                                            # scores read the stored (rounded) scales
-                k_s = qz.quantize(k_work, total, per_channel=qz.k_per_channel)
-                k_score = quant.dequantize(k_s, k_work.dtype)
-            v_s = qz.quantize(v_work, total, per_channel=qz.v_per_channel)
+        if qz is not None:                                   # scores read the stored keys' values
+            k_s, k_score = qz.quantize(k_work, total, "k", return_values=True)
+            v_s = qz.quantize(v_work, total, "v")
             if spec.straight_through:
                 k_s, v_s = _straight_through(k_work, k_s, total), _straight_through(v_work, v_s, total)
         else:
@@ -513,9 +509,8 @@ class LayerCache:
         if qz is None:
             return kept
         cap = spec.cap
-        per_channel = qz.k_per_channel if which == "k" else qz.v_per_channel
         work = jnp.pad(kept, ((0, 0), (0, 0), (0, cap.work - cap.store), (0, 0)))
-        stored = qz.quantize(work, length, per_channel=per_channel)
+        stored = qz.quantize(work, length, which)
         if spec.straight_through:
             stored = _straight_through(work, stored, length)
         first = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (kept.shape[0], cap.store))
@@ -618,19 +613,9 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
         # straight-through storage is float: the zeros equal dequantize(quantize(zeros)).
         # K and V are separate buffers (a step donates and updates them in place).
         return tuple(jnp.zeros((batch, heads, cap.store, head_dim), dtype) for _ in "kv")
-    # The zeros (values and valid length) pass through an optimization barrier, here and inside
-    # any program that builds a state (stream_scan, training): over constants XLA would evaluate
-    # the whole quantizer while it compiles, which grows with the cache.
-    zero = jax.lax.optimization_barrier(jnp.zeros((), jnp.int32))
-    zeros = jnp.broadcast_to(zero.astype(dtype), (batch, heads, cap.work, head_dim))
-    qz = spec.quantizer
-    idx = jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (batch, cap.store))
-    length = zero
-    out = []
-    for per_channel in (qz.k_per_channel, qz.v_per_channel):
-        qt = qz.quantize(zeros, length, per_channel=per_channel)
-        out.append(qt if cap.work == cap.store else quant.gather_quant(qt, idx))
-    return tuple(out)
+    # each format's empty form (quantized at run time, here and inside any program that builds
+    # a state: stream_scan, training)
+    return tuple(spec.quantizer.empty(which, batch, heads, cap.work, cap.store, head_dim, dtype) for which in "kv")
 
 
 def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
@@ -696,17 +681,15 @@ def stacked(kv: KVCache, field: str) -> Any:
 
 # ------------------------------------------------------------------------------ accounting
 def tree_nbytes(tree: Any) -> int:
-    """Bytes of every array leaf of ``tree`` (arrays or ``jax.ShapeDtypeStruct``)."""
-    return int(sum(np.dtype(x.dtype).itemsize * int(np.prod(x.shape)) for x in jax.tree.leaves(tree)))
+    """Bytes of ``tree`` (arrays or ``jax.ShapeDtypeStruct``): each stored K/V as its format
+    counts it, every other leaf's size times itemsize (:func:`xsv_jax.formats.tree_nbytes`)."""
+    return formats.tree_nbytes(tree)
 
 
 def kv_elements(kv: KVCache) -> int:
     """K and V elements the caches can store (``2 * layers * B * heads * store * head_dim``)."""
-    def count(x):
-        if isinstance(x, (jax.Array, np.ndarray, jax.ShapeDtypeStruct)):
-            return int(np.prod(x.shape))
-        return int(np.prod(quant.logical_shape(x)))
-    return sum(count(layer.k) + count(layer.v) for layer in kv)
+    return sum(int(np.prod(formats.logical_shape(layer.k))) + int(np.prod(formats.logical_shape(layer.v)))
+               for layer in kv)
 
 
 __all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",

@@ -14,8 +14,11 @@ Grouping (B = batch, h = heads, T/Cap = tokens, D = head_dim, gs = group size):
 * per-token (``axis=-1``): for each (head, token), groups of ``gs`` consecutive channels
   (``gs = D = 64`` in the reference: one group per (token, head)).
 
-The stored form keeps ``bits``-bit codes packed ``8 // bits`` per uint8 along the channel axis
-(low bits = even channel) and computes the group parameters on a fixed-capacity work buffer
+The two stored forms, :class:`PerChannelQuant` (registered as the storage format
+``"per_channel"``) and :class:`PerTokenQuant` (``"per_token"``), are storage formats of
+:mod:`xsv_jax.formats`; ``QUANT_MODES`` names K's and V's format in each mode. They keep
+``bits``-bit codes packed ``8 // bits`` per uint8 along the channel axis
+(low bits = even channel) and compute the group parameters on a fixed-capacity work buffer
 whose slots ``>= T`` are zeroed, which reproduces the reference's zero padding exactly since
 groups start at slot 0. Per-channel parameters form a table of ``G = ceil(Cap / gs)`` groups of
 the *pre-prune* grouping plus a per-token group id, so kept tokens dequantize with the
@@ -51,6 +54,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
+from xsv_jax.formats import BATCH, BATCH_HEADS, StorageFormat, get_format, register_format
 from xsv_jax.prune import gather_tokens
 
 __all__ = ["PerChannelQuant", "PerTokenQuant", "QUANT_MODES", "QuantCache", "Quantizer", "dequantize", "fake_quant",
@@ -262,9 +266,37 @@ def group_id_dtype(num_groups: int):
     return jnp.int32
 
 
+def _zero_invalid(x_work: jax.Array, valid_len: jax.Array) -> jax.Array:
+    """Set token slots ``>= valid_len`` of ``[B, heads, Cap, D]`` to 0.0 (NaN garbage included)."""
+    valid = jnp.arange(x_work.shape[2], dtype=jnp.int32) < jnp.asarray(valid_len, jnp.int32)
+    return jnp.where(valid[:, None], x_work, jnp.zeros((), x_work.dtype))
+
+
+def _check_work(x_work: jax.Array, bits: int, group_size: int) -> None:
+    """The checks every packed format makes of its work buffer and settings."""
+    _check_bits(bits)
+    _check_float(x_work)
+    _check_group_size(group_size)
+    d = x_work.shape[-1]
+    if (d * bits) % 8:
+        raise ValueError(f"head_dim {d} does not pack into whole bytes at {bits} bits")
+
+
+def _packed_shape(codes, bits: int) -> tuple[int, ...]:
+    """``(..., K, D)`` of codes ``[..., K, D * bits / 8]`` packed ``8 // bits`` per byte."""
+    *lead, nbytes = codes.shape
+    return (*lead, nbytes * 8 // bits)
+
+
+@register_format("per_channel")
 @struct.dataclass
-class PerChannelQuant:
-    """A per-channel quantized K or V cache (groups run along tokens).
+class PerChannelQuant(StorageFormat):
+    """Per-channel quantized K or V (groups of ``gs`` consecutive tokens for each (head,
+    channel), counted from slot 0: KIVI's K layout, the reference's "KC" / "VC").
+
+    The group parameters form a table of the *pre-prune* grouping of the work buffer, and each
+    stored token keeps the row it was quantized with, so :meth:`gather` moves codes and group
+    ids and keeps the table whole.
 
     Attributes:
       codes: ``[B, heads, K, D * bits / 8]`` uint8 packed codes of the K stored tokens.
@@ -280,10 +312,66 @@ class PerChannelQuant:
     zero: jax.Array
     bits: int = struct.field(pytree_node=False, default=4)
 
+    @classmethod
+    def quantize(cls, x_work: jax.Array, valid_len: jax.Array, *, bits: int = 4, group_size: int = 64,
+                 scale_dtype=jnp.float32, return_values: bool = False):
+        """:func:`quantize_work` with groups along tokens: ``K = Cap``, group ids ``j // group_size``,
+        a table of ``ceil(Cap / group_size)`` groups."""
+        _check_work(x_work, bits, group_size)
+        b, h, cap, d = x_work.shape
+        x = _zero_invalid(x_work, valid_len)
+        # groups of gs consecutive tokens, in place (no transposes): [B, h, G, gs, D]
+        num_groups = -(-cap // group_size)
+        xg = jnp.pad(x, ((0, 0), (0, 0), (0, num_groups * group_size - cap), (0, 0)))
+        xg = xg.reshape(b, h, num_groups, group_size, d)
+        scale, zero = _group_params(xg, bits, axis=-2)                         # [B, h, G, 1, D]
+        codes_g = _group_codes(xg, scale, zero, bits)                         # [B, h, G, gs, D]
+        codes = codes_g.reshape(b, h, num_groups * group_size, d)[:, :, :cap]
+        gid = (jnp.arange(cap, dtype=jnp.int32) // group_size).astype(group_id_dtype(num_groups))
+        stored = cls(
+            codes=pack_codes(codes.astype(jnp.uint8), bits),
+            group_id=jnp.broadcast_to(gid, (b, cap)),
+            scale=scale[:, :, :, 0].astype(scale_dtype),
+            zero=zero[:, :, :, 0].astype(jnp.uint8),
+            bits=bits,
+        )
+        if not return_values:
+            return stored
+        if jnp.dtype(scale_dtype) != x_work.dtype:           # the values read the stored (rounded) scales
+            return stored, stored.dequantize(x_work.dtype)
+        values = (scale * (codes_g - zero)).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
+        return stored, values
 
+    def gather(self, idx: jax.Array) -> "PerChannelQuant":
+        """Codes and group ids of the slots ``idx [B, keep]``; the table kept whole."""
+        return self.replace(
+            codes=gather_tokens(self.codes, idx),
+            group_id=jnp.take_along_axis(self.group_id, idx.astype(jnp.int32), axis=1),
+        )
+
+    def dequantize(self, dtype=jnp.float32) -> jax.Array:
+        """``scale[group_id] * (q - zero[group_id])``: ``[B, heads, K, D]`` in ``dtype``."""
+        d = _packed_shape(self.codes, self.bits)[-1]
+        q = unpack_codes(self.codes, self.bits, d).astype(dtype)  # [B, h, K, D]
+        gid = self.group_id.astype(jnp.int32)
+        scale = gather_tokens(self.scale, gid).astype(dtype)  # [B, h, K, D]
+        zero = gather_tokens(self.zero, gid).astype(dtype)
+        return scale * (q - zero)
+
+    def logical_shape(self) -> tuple[int, ...]:
+        """``(B, heads, K, D)`` (leading axes such as a layer axis kept)."""
+        return _packed_shape(self.codes, self.bits)
+
+    def partition_specs(self) -> "PerChannelQuant":
+        """Codes and the table by batch and heads, group ids by batch."""
+        return self.replace(codes=BATCH_HEADS, group_id=BATCH, scale=BATCH_HEADS, zero=BATCH_HEADS)
+
+
+@register_format("per_token")
 @struct.dataclass
-class PerTokenQuant:
-    """A per-token quantized K or V cache (groups run along channels).
+class PerTokenQuant(StorageFormat):
+    """Per-token quantized K or V (groups of ``gs`` consecutive channels for each (head, token);
+    ``gs = D = 64`` in the reference: one group per (token, head)).
 
     Attributes:
       codes: ``[B, heads, K, D * bits / 8]`` uint8 packed codes.
@@ -297,41 +385,83 @@ class PerTokenQuant:
     zero: jax.Array
     bits: int = struct.field(pytree_node=False, default=4)
 
+    @classmethod
+    def check(cls, head_dim: int, *, bits: int, group_size: int, mode: str) -> None:
+        """Groups run along channels: ``group_size`` must divide ``head_dim``."""
+        if head_dim % group_size:
+            raise ValueError(f"group_size={group_size} does not divide head_dim={head_dim}, "
+                             f"which per-token quantization ({mode}) needs")
 
-QuantCache = Union[PerChannelQuant, PerTokenQuant]
+    @classmethod
+    def quantize(cls, x_work: jax.Array, valid_len: jax.Array, *, bits: int = 4, group_size: int = 64,
+                 scale_dtype=jnp.float32, return_values: bool = False):
+        """:func:`quantize_work` with groups along channels (``group_size`` must divide D): ``K = Cap``."""
+        _check_work(x_work, bits, group_size)
+        b, h, cap, d = x_work.shape
+        x = _zero_invalid(x_work, valid_len)
+        if d % group_size:
+            raise ValueError(f"per-token group_size {group_size} must divide head_dim {d}")
+        codes, scale, zero = _quantize_last(x, bits, group_size)  # [B, h, Cap, D/gs, gs|1]
+        stored = cls(
+            codes=pack_codes(codes.reshape(b, h, cap, d).astype(jnp.uint8), bits),
+            scale=scale[..., 0].astype(scale_dtype),
+            zero=zero[..., 0].astype(jnp.uint8),
+            bits=bits,
+        )
+        if not return_values:
+            return stored
+        if jnp.dtype(scale_dtype) != x_work.dtype:           # the values read the stored (rounded) scales
+            return stored, stored.dequantize(x_work.dtype)
+        return stored, (scale * (codes - zero)).reshape(b, h, cap, d)
+
+    def gather(self, idx: jax.Array) -> "PerTokenQuant":
+        """Codes and parameters of the slots ``idx [B, keep]``."""
+        return self.replace(
+            codes=gather_tokens(self.codes, idx),
+            scale=gather_tokens(self.scale, idx),
+            zero=gather_tokens(self.zero, idx),
+        )
+
+    def dequantize(self, dtype=jnp.float32) -> jax.Array:
+        """``scale * (q - zero)`` per channel group: ``[B, heads, K, D]`` in ``dtype``."""
+        b, h, k, d = _packed_shape(self.codes, self.bits)
+        q = unpack_codes(self.codes, self.bits, d).astype(dtype)  # [B, h, K, D]
+        groups = self.scale.shape[-1]
+        qg = q.reshape(b, h, k, groups, d // groups)
+        scale = self.scale.astype(dtype)[..., None]
+        zero = self.zero.astype(dtype)[..., None]
+        return (scale * (qg - zero)).reshape(b, h, k, d)
+
+    def logical_shape(self) -> tuple[int, ...]:
+        """``(B, heads, K, D)`` (leading axes such as a layer axis kept)."""
+        return _packed_shape(self.codes, self.bits)
+
+    def partition_specs(self) -> "PerTokenQuant":
+        """Every leaf by batch and heads."""
+        return self.replace(codes=BATCH_HEADS, scale=BATCH_HEADS, zero=BATCH_HEADS)
 
 
-def logical_shape(stored: QuantCache) -> tuple[int, ...]:
-    """Shape of the float tensor a stored cache represents.
-
-    Args:
-      stored: a stored form whose codes are ``[..., K, D * bits / 8]`` (leading axes such as a
-        layer axis allowed; arrays or ``jax.ShapeDtypeStruct`` leaves).
-
-    Returns:
-      ``(..., K, D)``.
-    """
-    *lead, nbytes = stored.codes.shape
-    return (*lead, nbytes * 8 // stored.bits)
+#: The stored form of a quantized K or V (any registered format).
+QuantCache = StorageFormat
 
 
-def _zero_invalid(x_work: jax.Array, valid_len: jax.Array) -> jax.Array:
-    """Set token slots ``>= valid_len`` of ``[B, heads, Cap, D]`` to 0.0 (NaN garbage included)."""
-    valid = jnp.arange(x_work.shape[2], dtype=jnp.int32) < jnp.asarray(valid_len, jnp.int32)
-    return jnp.where(valid[:, None], x_work, jnp.zeros((), x_work.dtype))
+def logical_shape(stored: StorageFormat) -> tuple[int, ...]:
+    """Shape of the float tensor a stored cache represents: ``(..., K, D)`` (leading axes such as
+    a layer axis allowed; arrays or ``jax.ShapeDtypeStruct`` leaves)."""
+    return stored.logical_shape()
 
 
 def quantize_work(
     x_work: jax.Array,
     valid_len: jax.Array,
     *,
-    per_channel: bool,
+    storage: str,
     bits: int = 4,
     group_size: int = 64,
     scale_dtype=jnp.float32,
     return_values: bool = False,
 ):
-    """Quantize a fixed-capacity work buffer into the stored form, over all Cap slots.
+    """Quantize a fixed-capacity work buffer into the stored form of the format ``storage``.
 
     Slots ``>= valid_len`` are zeroed first, which equals the reference's zero padding of the
     length-T cache (groups start at slot 0), so ``dequantize`` of any slot ``< valid_len`` is
@@ -340,118 +470,42 @@ def quantize_work(
     Args:
       x_work: ``[B, heads, Cap, D]`` floating; slots ``[0, valid_len)`` valid.
       valid_len: int32 scalar T (traced).
-      per_channel: True for groups along tokens, False for groups along channels.
+      storage: a registered format name (:func:`xsv_jax.formats.format_names`): ``"per_channel"``
+        (groups along tokens) or ``"per_token"`` (groups along channels).
       bits: 2 or 4. group_size: group length (per-token: must divide D).
       scale_dtype: storage dtype of the scales (math runs in ``x_work.dtype``).
-      return_values: also return the fake-quantized values ``[B, heads, Cap, D]`` (computed from
-        the codes before packing; equal to ``dequantize`` of the result when ``scale_dtype`` is
-        ``x_work.dtype``), saving the unpack when the caller needs both.
+      return_values: also return the fake-quantized values ``[B, heads, Cap, D]`` in
+        ``x_work.dtype``, bit-equal to ``dequantize`` of the result (computed from the codes
+        before packing when ``scale_dtype`` is ``x_work.dtype``, saving the unpack).
 
     Returns:
-      :class:`PerChannelQuant` with ``K = Cap`` (group ids ``j // group_size``, a table of
-      ``ceil(Cap / group_size)`` groups), or :class:`PerTokenQuant` with ``K = Cap``.
+      The format's stored form (:class:`PerChannelQuant`, :class:`PerTokenQuant`) with ``K = Cap``.
     """
-    _check_bits(bits)
-    _check_float(x_work)
-    _check_group_size(group_size)
-    b, h, cap, d = x_work.shape
-    if (d * bits) % 8:
-        raise ValueError(f"head_dim {d} does not pack into whole bytes at {bits} bits")
-    x = _zero_invalid(x_work, valid_len)
-    if per_channel:
-        # groups of gs consecutive tokens, in place (no transposes): [B, h, G, gs, D]
-        num_groups = -(-cap // group_size)
-        xg = jnp.pad(x, ((0, 0), (0, 0), (0, num_groups * group_size - cap), (0, 0)))
-        xg = xg.reshape(b, h, num_groups, group_size, d)
-        scale, zero = _group_params(xg, bits, axis=-2)                         # [B, h, G, 1, D]
-        codes_g = _group_codes(xg, scale, zero, bits)                         # [B, h, G, gs, D]
-        codes = codes_g.reshape(b, h, num_groups * group_size, d)[:, :, :cap]
-        gid = (jnp.arange(cap, dtype=jnp.int32) // group_size).astype(group_id_dtype(num_groups))
-        stored = PerChannelQuant(
-            codes=pack_codes(codes.astype(jnp.uint8), bits),
-            group_id=jnp.broadcast_to(gid, (b, cap)),
-            scale=scale[:, :, :, 0].astype(scale_dtype),
-            zero=zero[:, :, :, 0].astype(jnp.uint8),
-            bits=bits,
-        )
-        if not return_values:
-            return stored
-        values = (scale * (codes_g - zero)).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
-        return stored, values
-    if d % group_size:
-        raise ValueError(f"per-token group_size {group_size} must divide head_dim {d}")
-    codes, scale, zero = _quantize_last(x, bits, group_size)  # [B, h, Cap, D/gs, gs|1]
-    stored = PerTokenQuant(
-        codes=pack_codes(codes.reshape(b, h, cap, d).astype(jnp.uint8), bits),
-        scale=scale[..., 0].astype(scale_dtype),
-        zero=zero[..., 0].astype(jnp.uint8),
-        bits=bits,
-    )
-    if not return_values:
-        return stored
-    return stored, (scale * (codes - zero)).reshape(b, h, cap, d)
+    return get_format(storage).quantize(x_work, valid_len, bits=bits, group_size=group_size,
+                                        scale_dtype=scale_dtype, return_values=return_values)
 
 
-def gather_quant(qt: QuantCache, idx: jax.Array) -> QuantCache:
-    """Keep the slots ``idx`` of a stored cache (same indices for every head).
-
-    Codes, per-token parameters and group ids are gathered; the per-channel table is kept whole
-    (it belongs to the pre-prune grouping).
-
-    Args:
-      qt: stored cache with K tokens.
-      idx: ``[B, keep]`` int indices into K.
-
-    Returns:
-      The same type with ``keep`` tokens.
-    """
-    if isinstance(qt, PerChannelQuant):
-        return qt.replace(
-            codes=gather_tokens(qt.codes, idx),
-            group_id=jnp.take_along_axis(qt.group_id, idx.astype(jnp.int32), axis=1),
-        )
-    return qt.replace(
-        codes=gather_tokens(qt.codes, idx),
-        scale=gather_tokens(qt.scale, idx),
-        zero=gather_tokens(qt.zero, idx),
-    )
+def gather_quant(qt: StorageFormat, idx: jax.Array) -> StorageFormat:
+    """Keep the slots ``idx [B, keep]`` of a stored cache (same indices for every head): the same
+    format with ``keep`` tokens (:meth:`~xsv_jax.formats.StorageFormat.gather`)."""
+    return qt.gather(idx)
 
 
-def dequantize(stored: QuantCache, dtype=jnp.float32) -> jax.Array:
-    """Dequantized values ``scale * (q - zero)``.
-
-    Bit-equal to ``gather(fake_quant(full), idx)`` for fp32 inputs stored with fp32 scales.
-
-    Args:
-      stored: :class:`PerChannelQuant` or :class:`PerTokenQuant` with K tokens.
-      dtype: compute / output dtype.
-
-    Returns:
-      ``[B, heads, K, D]`` in ``dtype``.
-    """
-    b, h, k, nbytes = stored.codes.shape
-    d = nbytes * 8 // stored.bits
-    q = unpack_codes(stored.codes, stored.bits, d).astype(dtype)  # [B, h, K, D]
-    if isinstance(stored, PerChannelQuant):
-        gid = stored.group_id.astype(jnp.int32)
-        scale = gather_tokens(stored.scale, gid).astype(dtype)  # [B, h, K, D]
-        zero = gather_tokens(stored.zero, gid).astype(dtype)
-        return scale * (q - zero)
-    groups = stored.scale.shape[-1]
-    qg = q.reshape(b, h, k, groups, d // groups)
-    scale = stored.scale.astype(dtype)[..., None]
-    zero = stored.zero.astype(dtype)[..., None]
-    return (scale * (qg - zero)).reshape(b, h, k, d)
+def dequantize(stored: StorageFormat, dtype=jnp.float32) -> jax.Array:
+    """Dequantized values ``[B, heads, K, D]`` in ``dtype``; bit-equal to
+    ``gather(fake_quant(full), idx)`` for fp32 inputs stored with fp32 scales."""
+    return stored.dequantize(dtype)
 
 
 # ------------------------------------------------------------------------------ description
 
-#: The reference's mode names: K per-Channel or per-Token, V per-Channel or per-Token.
-QUANT_MODES: dict[str, tuple[bool, bool]] = {
-    "KCVT": (True, False),
-    "KTVT": (False, False),
-    "KTVC": (False, True),
-    "KCVC": (True, True),
+#: The reference's mode names -> (K's storage format, V's): K per-Channel or per-Token, V
+#: per-Channel or per-Token (names registered in :mod:`xsv_jax.formats`).
+QUANT_MODES: dict[str, tuple[str, str]] = {
+    "KCVT": ("per_channel", "per_token"),
+    "KTVT": ("per_token", "per_token"),
+    "KTVC": ("per_token", "per_channel"),
+    "KCVC": ("per_channel", "per_channel"),
 }
 
 
@@ -461,34 +515,48 @@ class Quantizer:
 
     Attributes:
       bits: code width, 2 or 4.
-      k_per_channel, v_per_channel: groups along tokens (per-channel, KIVI's K layout) or along
-        channels (per-token).
+      k_format, v_format: registered storage format names (:mod:`xsv_jax.formats`) of K and V.
       group_size: elements per group.
       scale_dtype: storage dtype of the scales (``"float32"`` is bit-exact with the reference).
     """
 
     bits: int = 4
-    k_per_channel: bool = True
-    v_per_channel: bool = False
+    k_format: str = "per_channel"
+    v_format: str = "per_token"
     group_size: int = 64
     scale_dtype: str = "float32"
+
+    def __post_init__(self):
+        get_format(self.k_format), get_format(self.v_format)          # unknown names refused here
 
     @classmethod
     def from_mode(cls, mode: str, **kw) -> "Quantizer":
         """``Quantizer.from_mode("KCVT", bits=4)``: a reference mode name (see ``QUANT_MODES``)."""
         if mode not in QUANT_MODES:
             raise ValueError(f"unknown quantization mode {mode!r}; expected one of {tuple(QUANT_MODES)} or None")
-        k_pc, v_pc = QUANT_MODES[mode]
-        return cls(k_per_channel=k_pc, v_per_channel=v_pc, **kw)
+        k_format, v_format = QUANT_MODES[mode]
+        return cls(k_format=k_format, v_format=v_format, **kw)
 
-    @property
-    def per_token(self) -> bool:
-        """Whether K or V groups run along channels (then ``group_size`` must divide head_dim)."""
-        return not (self.k_per_channel and self.v_per_channel)
+    def storage(self, which: str) -> type:
+        """The :class:`~xsv_jax.formats.StorageFormat` class of K (``which="k"``) or V (``"v"``)."""
+        return get_format({"k": self.k_format, "v": self.v_format}[which])
 
-    def quantize(self, x_work: jax.Array, valid_len: jax.Array, *, per_channel: bool,
-                 return_values: bool = False):
-        """:func:`quantize_work` with this quantizer's settings."""
-        return quantize_work(x_work, valid_len, per_channel=per_channel, bits=self.bits,
-                             group_size=self.group_size, scale_dtype=jnp.dtype(self.scale_dtype),
-                             return_values=return_values)
+    def _settings(self) -> dict:
+        return dict(bits=self.bits, group_size=self.group_size, scale_dtype=jnp.dtype(self.scale_dtype))
+
+    def check(self, head_dim: int, mode: str) -> None:
+        """Raise a one-line ``ValueError`` when K's or V's format cannot store a ``head_dim``-wide
+        attention with these settings (``mode`` names the setting in the message)."""
+        for which in "kv":
+            self.storage(which).check(head_dim, bits=self.bits, group_size=self.group_size, mode=mode)
+
+    def quantize(self, x_work: jax.Array, valid_len: jax.Array, which: str, *, return_values: bool = False):
+        """``x_work [B, heads, Cap, D]`` (valid ``[0, valid_len)``) in K's (``which="k"``) or V's
+        stored form (:func:`quantize_work` with this quantizer's settings)."""
+        return self.storage(which).quantize(x_work, valid_len, return_values=return_values, **self._settings())
+
+    def empty(self, which: str, batch: int, heads: int, work: int, store: int, head_dim: int, dtype
+              ) -> StorageFormat:
+        """K's or V's empty stored form: ``store`` slots, tables laid out for ``work`` slots
+        (:meth:`~xsv_jax.formats.StorageFormat.empty`)."""
+        return self.storage(which).empty(batch, heads, work, store, head_dim, dtype, **self._settings())

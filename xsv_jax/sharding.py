@@ -119,20 +119,40 @@ def shard_params(params: Any, mesh: Optional[Mesh]) -> Any:
 
 # ------------------------------------------------------------------------- cache / state
 def state_spec(path, shape: Sequence[int], mesh) -> P:
-    """Placement of one stream-state leaf: K/V leaves ``[B, heads, ...]`` by batch and heads,
-    every other leaf with axes (ids, group ids, queries) by batch, scalars replicated."""
-    names = {str(getattr(k, "name", getattr(k, "key", ""))) for k in path}
+    """Placement of one stream-state leaf outside a stored (quantized) K/V: a float K/V
+    ``[B, heads, store, D]`` (a ``k`` / ``v`` field) by batch and heads, every other leaf with
+    axes (ids, policy state, queries) by batch, scalars replicated. A stored K/V's leaves are
+    placed as its format says (:func:`state_specs`)."""
     if not shape:
         return P()
-    if names & {"k", "v"} and len(shape) == 4:
+    last = str(getattr(path[-1], "name", getattr(path[-1], "key", ""))) if path else ""
+    if last in ("k", "v") and len(shape) == 4:
         return fit_spec(shape, P(DATA, MODEL), _axis_sizes(mesh))
     return fit_spec(shape, P(DATA), _axis_sizes(mesh))
 
 
+def _is_stored(node: Any) -> bool:
+    # a storage format's stored form (xsv_jax.formats.StorageFormat) gives its leaves' specs
+    return callable(getattr(node, "partition_specs", None))
+
+
+def state_specs(state: Any, mesh) -> Any:
+    """The ``PartitionSpec`` of every leaf of a stream state (or any cache tree), in a tree of
+    the state's structure: a stored K/V's leaves from its format's ``partition_specs()`` (a
+    leaf ``[B, heads, ...]`` by batch and heads, ``[B, ...]`` by batch), every other leaf by
+    :func:`state_spec`; each fitted to its shape on ``mesh`` (a mesh or its axis sizes)."""
+    sizes = _axis_sizes(mesh)
+
+    def spec(path, node):
+        if _is_stored(node):
+            return jax.tree.map(lambda leaf, s: fit_spec(np.shape(leaf), s, sizes), node, node.partition_specs())
+        return state_spec(path, np.shape(node), mesh)
+    return jax.tree_util.tree_map_with_path(spec, state, is_leaf=_is_stored)
+
+
 def state_shardings(state: Any, mesh: Mesh) -> Any:
     """``NamedSharding`` of every leaf of a :class:`~xsv_jax.StreamState` (or any cache tree)."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, leaf: NamedSharding(mesh, state_spec(path, np.shape(leaf), mesh)), state)
+    return jax.tree.map(lambda s: NamedSharding(mesh, s), state_specs(state, mesh))
 
 
 def shard_state(state: Any, mesh: Optional[Mesh]) -> Any:
@@ -173,8 +193,7 @@ def constrain_state(state: Any) -> Any:
     mesh = _context_mesh()
     if mesh is None:
         return state
-    return jax.tree_util.tree_map_with_path(
-        lambda path, leaf: jax.lax.with_sharding_constraint(leaf, state_spec(path, leaf.shape, mesh)), state)
+    return jax.tree.map(jax.lax.with_sharding_constraint, state, state_specs(state, mesh))
 
 
 def per_device_nbytes(tree: Any) -> int:
@@ -189,4 +208,4 @@ def per_device_nbytes(tree: Any) -> int:
 
 __all__ = ["DATA", "MODEL", "PARAM_RULES", "constrain", "constrain_state", "fit_spec", "heads", "make_mesh",
            "param_shardings", "param_spec", "per_device_nbytes", "shard_batch", "shard_params", "shard_state",
-           "state_shardings", "state_spec", "use"]
+           "state_shardings", "state_spec", "state_specs", "use"]

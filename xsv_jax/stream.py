@@ -27,8 +27,8 @@ import numpy as np
 from flax import struct
 
 from xsv_jax import cache as kvcache
+from xsv_jax import formats, sharding
 from xsv_jax import images as image_utils
-from xsv_jax import sharding
 from xsv_jax.aggregator import add_special_tokens, layers_needed, patch_tokens, run_layers
 from xsv_jax.cache import CacheConfig, FrameChunk, KVCache
 from xsv_jax.config import ModelConfig
@@ -824,7 +824,7 @@ def memory_summary(state: StreamState) -> str:
     def describe(name, kv):
         if kv is None:
             return f"{name}: none"
-        batch, heads, slots = jax.tree.leaves(kv[0].k)[0].shape[:3]
+        batch, heads, slots = formats.logical_shape(kv[0].k)[:3]
         nbytes = kvcache.tree_nbytes(kv)
         return (f"{name}: {len(kv)} layers x batch {batch} x {heads} heads x {slots} slots, "
                 f"K {kind(kv[0].k)} / V {kind(kv[0].v)}: {fmt(nbytes)} "
