@@ -404,7 +404,7 @@ def test_the_validator_accepts_what_runs_and_refuses_the_rest_in_one_line(s):
                                     quant=s["quant"], bits=s["bits"], group_size=s["group_size"],
                                     scale_dtype=s["scale_dtype"])
         jax.eval_shape(lambda: xsv_jax.init_state(config, cache, image_hw=s["hw"], max_frames=s["max_frames"]))
-        xsv_jax.stream._check_chunk(s["chunk"])
+        xsv_jax.stream.check_chunk(s["chunk"])
     except ValueError as err:
         message = str(err)
         assert expected is not None, f"{s} refused: {message}"

@@ -237,8 +237,8 @@ def test_stream_step_compiles_once(monkeypatch):
     n = config.tokens_per_frame(hw)
     video = jax.random.uniform(jax.random.PRNGKey(2), (6, *hw, 3))
     cache = xsv_jax.CacheConfig(policy="infinite", max_tokens=2 * n)
-    stream_mod._step_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_step")
+    stream_mod.clear_programs()
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
     budgets = set()
     for frame in video:

@@ -227,8 +227,8 @@ def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
     n = config.tokens_per_frame(hw)
     video = jax.random.uniform(jax.random.PRNGKey(2), (6, *hw, 3))
     cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n)
-    stream_mod._step_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_step")
+    stream_mod.clear_programs()
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
     budgets = set()
     for frame in video:
@@ -426,8 +426,8 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, record_ids=True,
                                 policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.5),
                                                 ("max_anchors", 3), ("anchor_keep_ratio", 0.25)))
-    stream_mod._step_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_step")
+    stream_mod.clear_programs()
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
     depths, poses, counts, prefixes, latest = [], [], [], [], []
     policy = state.global_kv[0].spec.policy

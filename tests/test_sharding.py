@@ -248,9 +248,9 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
         return outs, state
 
     ref, ref_state = run(None)
-    before = stream._step_jit._cache_size()
+    before = stream.compiled_programs()
     got, state = run(mesh)
-    assert stream._step_jit._cache_size() == before + 1         # one compilation for every frame
+    assert stream.compiled_programs() == before + 1             # one compilation for every frame
     for o, r in zip(got, ref):
         _assert_same(o, r, RTOL["data2_model2"])
     for g, w in zip(_kept_ids(state), _kept_ids(ref_state)):

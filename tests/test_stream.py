@@ -221,7 +221,7 @@ def test_stream_chunk_takes_frames_as_stream_step_and_padding_leaves_the_state(m
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)                  # prune + INT4
     scanned = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache, chunk=4)
-    traces = count_calls(monkeypatch, stream_mod, "_chunk")             # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
     state = xsv_jax.init_state(config, cache, image_hw=HW)
     # 6 frames as a full chunk and one of 2 frames padded with copies of the last
     state, first = xsv_jax.stream_chunk(params, state, video[None, :4], config=config, cache=cache)

@@ -47,8 +47,8 @@ def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
 def test_stream_step_compiles_once_over_a_loop(model, monkeypatch):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
-    stream_mod._step_jit.clear_cache()
-    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
+    stream_mod.clear_programs()
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
     state = xsv_jax.init_state(config, cache, image_hw=HW)
     for t in range(6):
         state, out = xsv_jax.stream_step(params, state, video[t], config=config)
@@ -71,7 +71,7 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
     frame = video[:1]
 
     def step(p, s, f):
-        return stream_mod._step(p, s, f, config, True)
+        return stream_mod.chunk_step(p, s, f[None], config)
 
     assert _count_primitive(jax.make_jaxpr(step)(params, state, frame).jaxpr, "cos") == 0
     compiled = jax.jit(step).lower(params, state, frame).compile()
@@ -80,7 +80,7 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
     monkeypatch.setattr(aggregator, "rope_tables", lambda pos, head_dim, base: jnp.asarray(pos))
 
     def step_per_block(p, s, f):              # a new function: nothing traced with the tables is reused
-        return stream_mod._step(p, s, f, config, True)
+        return stream_mod.chunk_step(p, s, f[None], config)
 
     try:
         per_block = jax.make_jaxpr(step_per_block)(params, state, frame).jaxpr
@@ -103,7 +103,7 @@ def test_step_holds_the_camera_trunk_once_for_all_iterations(model):
         cfg = dataclasses.replace(config, camera_head=dataclasses.replace(config.camera_head,
                                                                           num_iterations=iterations))
         state = xsv_jax.init_state(cfg, cache, image_hw=HW)
-        return jax.make_jaxpr(lambda p, s, f: stream_mod._step(p, s, f, cfg, True))(params, state, video[:1]).jaxpr
+        return jax.make_jaxpr(lambda p, s, f: stream_mod.chunk_step(p, s, f[None], cfg))(params, state, video[:1]).jaxpr
 
     assert _count_primitive(step_jaxpr(4), "dot_general") == _count_primitive(step_jaxpr(1), "dot_general")
 
@@ -214,7 +214,7 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
         return xsv_jax.init_state(config, cache, image_hw=HW)
 
     step = xsv_jax.compile_step(params, jax.eval_shape(fresh), video[0], config=config, cache=cache)
-    traces = count_calls(monkeypatch, stream_mod, "_step")              # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
     assert xsv_jax.release_host_memory(clear_jax_caches=True) >= 0
     again = xsv_jax.compile_step(params, fresh(), video[0], config=config, cache=cache)
     assert again.compiled is step.compiled and traces["n"] == 0         # same shapes: kept, not compiled

@@ -561,8 +561,10 @@ class FrameChunk:
     the blocks' GEMMs batched over the chunk) still attends frame after frame: frame ``i``'s
     queries see the cache as frames ``0 .. i-1`` of the chunk left it, exactly as ``c`` calls of
     :meth:`LayerCache.attend` would, in a ``lax.scan`` over the chunk. A frame with ``keep``
-    False attends but is not stored. Same interface as :class:`LayerCache` for
-    :class:`xsv_jax.layers.Attention`.
+    False attends but is not stored. A chunk of one frame is the layer's own step: its block
+    signals are that frame's, so :meth:`observe` and :meth:`follow` hand them to the layer's
+    policy as :class:`LayerCache` does (a longer chunk refuses a policy that reads them). Same
+    interface as :class:`LayerCache` for :class:`xsv_jax.layers.Attention`.
 
     Attributes:
       layer: the layer's cache (before the chunk; after it, in what :meth:`attend` returns).
@@ -596,16 +598,25 @@ class FrameChunk:
                                              (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep))
         return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
+    @property
+    def frames(self) -> int:
+        """``c``, the frames of the chunk."""
+        return self.keep.shape[0]
+
     def observe(self, ffn_residual: Array) -> "FrameChunk":
-        """:meth:`LayerCache.observe`; a chunk's block signals mix its frames, so a policy that
-        reads them streams one frame at a time."""
+        """:meth:`LayerCache.observe` of a chunk of one frame; a longer chunk's block signals mix
+        its frames, so a policy that reads them streams one frame at a time."""
+        if self.frames == 1:
+            return self.replace(layer=self.layer.observe(ffn_residual))
         if "ffn_residual" in self.layer.spec.policy.signals:
             raise ValueError(f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
                              f"it streams one frame at a time")
         return self
 
     def follow(self, previous: "FrameChunk") -> "FrameChunk":
-        """:meth:`LayerCache.follow` (see :meth:`observe`)."""
+        """:meth:`LayerCache.follow` of a chunk of one frame (see :meth:`observe`)."""
+        if self.frames == 1:
+            return self.replace(layer=self.layer.follow(previous.layer))
         return self.observe(None)
 
 

@@ -1,25 +1,43 @@
-"""Streaming inference: one frame at a time through a fixed-shape KV cache.
+"""Streaming inference: a stream takes its frames a chunk at a time through a fixed-shape KV cache.
 
-``stream_step`` is a pure function of ``(params, state, frame)``: its state keeps the same
-pytree structure, shapes and dtypes from step to step, so an online loop compiles once.
-``stream_scan`` runs a whole video with ``lax.scan`` inside one ``jit``.
+A chunk
+-------
+Every entry point runs one pure function, :func:`chunk_step`: ``c`` frames ``[c, B, H, W, 3]``
+of a stream, from one :class:`StreamState` to the next (the same pytree structure, shapes and
+dtypes, so a loop over chunks compiles once). :func:`stream_step` is a chunk of one frame (the
+program of :func:`stream_chunk` with ``c = 1``), :func:`stream_chunk` and ``xsv-stream
+--frames-per-step c`` take ``c`` frames, and :func:`stream_scan` runs a whole video as a
+``lax.scan`` of chunks inside one ``jit``.
 
-Chunks of frames
-----------------
-``stream_chunk``, ``stream_scan`` (``chunk=c``) and ``xsv-stream --frames-per-step c`` take
-``c`` frames of one stream per call. The DINO patch embedding, every aggregator block's GEMMs
-and the dense heads run on the ``c`` frames at once (each weight read once per chunk instead
-of once per frame, ``docs/benchmark.md``), while every cache takes the frames one by one, in
-order (:class:`xsv_jax.cache.FrameChunk`): frame ``i`` attends over the frames before it
-exactly as in :func:`stream_step`. The camera head and tracking step frame by frame. The
-outputs are those of ``c`` single-frame steps up to float rounding (XLA may round a batched op
+In a chunk, the DINO patch embedding, every aggregator block's GEMMs and the dense heads run on
+the ``c`` frames at once (each weight read once per chunk instead of once per frame,
+``docs/benchmark.md``), while every cache takes the frames one by one, in order
+(:class:`xsv_jax.cache.FrameChunk`): frame ``i`` attends over the frames before it exactly as
+it would in a chunk of its own. The camera head and tracking step frame by frame. The outputs
+are those of ``c`` one-frame chunks up to float rounding (XLA may round a batched op
 differently).
+
+A frame the stream does not store -- a padding frame (``present`` False) or, with
+``skip_nonfinite``, a frame with a non-finite pixel or whose tokens turn non-finite -- runs but
+leaves the state as it found it, and comes out with ``frame_valid`` False. One frame alone
+reaches no other frame: it goes through the caches once and the state before it is restored
+if it is not to be stored (:func:`_one_try`). In a longer chunk frame ``i`` has reached the
+frames after it by the time its tokens are seen, so the chunk runs again from the state before
+it without that frame (:func:`_store_finite_frames`). A frame past the capacity of an
+unbounded cache gives NaN outputs instead of overwriting the cache. A policy whose layers share
+one budget (``infinite``, ``ovggt``) takes one frame a chunk (:func:`chunk_frames`).
+
+Every entry point reaches its jitted program through :class:`_Program`: the inputs placed on
+a mesh (:mod:`xsv_jax.sharding`), the ``jit``, and the compiled programs kept by
+:func:`compile_step`, :func:`compile_chunk` and :func:`compile_scan`; the outputs' shape for
+the caller is the entry point's (:func:`_run_chunk`, :func:`_run_scan`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -35,8 +53,9 @@ from xsv_jax.config import ModelConfig
 from xsv_jax.heads.camera import camera_stream
 from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
 
-__all__ = ["CompiledChunk", "CompiledScan", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK", "StreamState",
-           "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_scan", "compile_step", "format_bytes",
+__all__ = ["CachePass", "CompiledChunk", "CompiledScan", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK",
+           "StreamState", "cache_bytes_in_use", "cache_nbytes", "check_chunk", "chunk_frames", "chunk_step",
+           "clear_programs", "compile_chunk", "compile_scan", "compile_step", "compiled_programs", "format_bytes",
            "init_state", "memory_summary", "scan_frames", "stream_chunk", "stream_scan", "stream_step"]
 
 Array = jax.Array
@@ -132,17 +151,72 @@ def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
                        queries=_select(valid, new.queries, old.queries))
 
 
-def _chunk(params, state: StreamState, frames: Array, config: ModelConfig, skip_nonfinite: bool,
-           present: Optional[Array] = None):
-    """``c`` frames ``[c, B, H, W, 3]`` through the model and the caches (pure; jit by the callers).
+# ------------------------------------------------------------------------------ the chunk step
+class CachePass(NamedTuple):
+    """A chunk of ``c`` frames after the caches (:func:`_through_caches`); a pytree.
 
-    A chunk as the module doc says (:func:`_cached_chunk`; ``present`` as there). Returns
-    ``(new_state, out {name: [c, ...]})``.
+    Attributes:
+      state: the :class:`StreamState` after the chunk.
+      out: ``{name: [c, B, ...]}`` the recurrent heads' outputs (``pose_enc``; ``track``,
+        ``vis``, ``track_conf`` when tracking), before the dense heads.
+      inter: ``{layer: [B, c, N, 2C]}`` the aggregator intermediates the heads read.
+      tokens_finite: bool ``[c]``, whether each frame's last-layer tokens and pose are finite.
+      cache_len: int32 ``[c]``, the global caches' valid slots after each frame.
     """
+
+    state: StreamState
+    out: dict
+    inter: dict
+    tokens_finite: Array
+    cache_len: Array
+
+
+def check_chunk(chunk) -> int:
+    """``chunk`` (frames a step) as an int, or a one-line ``ValueError`` unless a whole number >= 1."""
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a whole number of frames >= 1, got {chunk!r}")
+    return int(chunk)
+
+
+def chunk_frames(policy, chunk: int) -> int:
+    """The frames a chunk takes under ``policy`` (a :class:`~xsv_jax.policies.CachePolicy`) when
+    ``chunk`` are asked for: ``chunk``, or 1 for a policy whose layers share one budget
+    (``shares_budget``: each frame's budgets are planned from every layer of the frame before,
+    :func:`xsv_jax.cache.begin_frame`)."""
+    chunk = check_chunk(chunk)
+    return 1 if policy.shares_budget else chunk
+
+
+def _one_try(c: int) -> bool:
+    """Whether a chunk of ``c`` frames goes through the caches once with every frame taken in,
+    the state before it restored afterwards if its frame is not to be stored: for one frame,
+    which reaches no other frame. A longer chunk tells its caches which frames to take in and,
+    with ``skip_nonfinite``, runs again without a frame found non-finite
+    (:func:`_store_finite_frames`)."""
+    return c == 1
+
+
+def chunk_step(params, state: StreamState, frames: Array, config: ModelConfig, *, skip_nonfinite: bool = True,
+               present: Optional[Array] = None) -> tuple[StreamState, dict]:
+    """The streaming core: ``c`` frames ``frames [c, B, H, W, 3]`` of a stream through the model
+    and its caches, as the module doc's "A chunk" says. Pure and traceable (every entry point
+    jit-compiles it, :func:`scan_frames` scans it); differentiable (see :func:`scan_frames`).
+
+    ``present``: bool ``[c]``, False for padding frames (None: every frame is present).
+    Returns ``(state after the chunk, out {name: [c, B, ...]})``: the keys of
+    :func:`stream_step` with a leading frame axis (``cache_len``, ``frame_valid`` ``[c]``).
+    """
+    c, hw = frames.shape[0], frames.shape[2:4]
+    if chunk_frames(state.global_kv[0].spec.policy, c) != c:
+        raise ValueError(f"policy {state.global_kv[0].spec.policy.name!r} plans every layer's budget frame by "
+                         f"frame: it streams one frame at a time (got a chunk of {c} frames)")
+    present = jnp.ones((c,), bool) if present is None else present
     patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
-    new_state, out, inter, overflow = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
-    heads = dense_heads(params, {i: inter[i] for i in layers_needed(config)}, config, frames.shape[2:4])
-    new_state = _after_predictions(new_state, heads, out, frames.shape[2:4])
+    passed = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
+    overflow = _overflowed(state, passed.cache_len, config.tokens_per_frame(hw))
+    out = _poisoned(overflow, passed.out)
+    heads = dense_heads(params, {i: passed.inter[i] for i in layers_needed(config)}, config, hw)
+    new_state = _after_predictions(passed.state, heads, out, hw)
     out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))   # [c, B, ...]
     return new_state, out
 
@@ -157,12 +231,6 @@ def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> 
     pose = out["pose_enc"][-1] if "pose_enc" in out else None
     kv = kvcache.end_frame(state.global_kv, depth, pose, image_hw)
     return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv), state)
-
-
-def _step(params, state: StreamState, frame: Array, config: ModelConfig, skip_nonfinite: bool):
-    """One frame ``[B, H, W, 3]``: :func:`_chunk` with ``c = 1``, without the frame axis."""
-    new_state, out = _chunk(params, state, frame[None], config, skip_nonfinite)
-    return new_state, {k: v[0] for k, v in out.items()}
 
 
 def _frame_heads(params, config: ModelConfig, camera_kv: Optional[KVCache], queries: Optional[Array],
@@ -191,88 +259,72 @@ def _frame_heads(params, config: ModelConfig, camera_kv: Optional[KVCache], quer
 
 
 def _through_caches(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
-                    keep: Optional[Array]):
+                    keep: Array) -> CachePass:
     """``c`` frames through the aggregator's and the heads' caches, in stream order.
 
     ``frames [c, B, H, W, 3]``, ``patches [B, c, P, C]`` (their DINO tokens); ``keep`` bool ``[c]``:
-    which frames the caches take in (the others attend but are not stored), or None for one
-    frame (c = 1), stored. With ``c > 1``, a chunk as the module doc says.
-    Returns ``(new_state, out {name: [c, B, ...]}, inter {layer: [B, c, N, 2C]}, tokens_finite
-    bool [c], cache_len int32 [c])``.
+    which frames the caches take in (the others attend but are not stored).
     """
     c, b, h, w, _ = frames.shape
     n = config.tokens_per_frame((h, w))
-    stored = jnp.ones((c,), jnp.int32) if keep is None else keep.astype(jnp.int32)
+    stored = keep.astype(jnp.int32)
     index = state.frame + jnp.cumsum(stored) - stored                # each frame's place in the stream
     tokens = add_special_tokens(params["aggregator"], patches, first_frame=index == 0)
     ids = None
     if state.global_kv[0].ids is not None:
         ids = jnp.broadcast_to((index[:, None] * n + jnp.arange(n, dtype=jnp.int32)).reshape(1, c * n), (b, c * n))
-    global_kv = state.global_kv
-    if global_kv[0].spec.policy.shares_budget:
-        if c > 1:
-            raise ValueError(f"policy {global_kv[0].spec.policy.name!r} plans every layer's budget frame by "
-                             f"frame: it streams one frame at a time (got a chunk of {c} frames)")
-        global_kv = kvcache.begin_frame(global_kv)
-    global_kv = global_kv if keep is None else tuple(FrameChunk(x, keep) for x in global_kv)
+    global_kv = tuple(FrameChunk(x, keep) for x in kvcache.begin_frame(state.global_kv))
     layers = layers_needed(config, track=state.queries is not None)
     inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=layers,
                                   global_kv=global_kv, cache_ids=ids)
-    if keep is None:
-        cache_len = global_kv[0].length[None]
-    else:
-        cache_len, global_kv = global_kv[0].lengths, tuple(x.layer for x in global_kv)
+    cache_len, global_kv = global_kv[0].lengths, tuple(x.layer for x in global_kv)
     # what the recurrent heads read of each frame
     read = [config.aggregator.depth - 1]
     if state.queries is not None:
         read += list(config.track_head.feature_extractor.intermediate_layer_idx)
-    inter_read = {i: inter[i] for i in read}
 
-    if keep is None:
-        camera_kv, queries, out, finite = _frame_heads(params, config, state.camera_kv, state.queries,
-                                                       frames[0], inter_read, index[0])
-        out, finite = jax.tree.map(lambda v: v[None], (out, finite))
-    else:
-        def frame(carry, xs):
-            camera_kv, queries = carry
-            frame_f, inter_f, index_f, keep_f = xs
-            new_kv, new_q, out, finite = _frame_heads(params, config, camera_kv, queries, frame_f,
-                                                      {i: x[:, None] for i, x in inter_f.items()}, index_f)
-            carry = (_keep_family_if(keep_f, new_kv, camera_kv), _select(keep_f, new_q, queries))
-            return carry, (out, finite)
+    def frame(carry, xs):
+        camera_kv, queries = carry
+        frame_f, inter_f, index_f, keep_f = xs
+        new_kv, new_q, out, finite = _frame_heads(params, config, camera_kv, queries, frame_f,
+                                                  {i: x[:, None] for i, x in inter_f.items()}, index_f)
+        carry = (_keep_family_if(keep_f, new_kv, camera_kv), _select(keep_f, new_q, queries))
+        return carry, (out, finite)
 
-        per_frame = {i: jnp.moveaxis(x, 1, 0) for i, x in inter_read.items()}       # [c, B, N, 2C]
-        (camera_kv, queries), (out, finite) = jax.lax.scan(frame, (state.camera_kv, state.queries),
-                                                           (frames, per_frame, index, keep))
+    per_frame = {i: jnp.moveaxis(inter[i], 1, 0) for i in read}                      # [c, B, N, 2C]
+    (camera_kv, queries), (out, finite) = jax.lax.scan(frame, (state.camera_kv, state.queries),
+                                                       (frames, per_frame, index, keep))
     new_state = StreamState(state.frame + jnp.sum(stored), global_kv, camera_kv, queries, state.frame_hw)
-    return new_state, out, inter, finite, cache_len
+    return CachePass(new_state, out, inter, finite, cache_len)
 
 
-def _retry_until_finite(attempt, args: tuple, keep: Array):
+def _retry_until_finite(attempt, args: tuple, keep: Array) -> tuple[CachePass, Array]:
     """The retry loop of :func:`_store_finite_frames` (a ``while_loop``: not reverse-differentiable)."""
     state = args[1]
 
     def again(carry):
         keep, result, tried = carry
-        return ~tried | jnp.any(keep & ~result[3])
+        return ~tried | jnp.any(keep & ~result.tokens_finite)
 
     def attempt_once(carry):
         keep, result, _ = carry
-        bad = keep & ~result[3]
+        bad = keep & ~result.tokens_finite
         keep = keep & ~(bad & (jnp.cumsum(bad) == 1))          # no frame dropped on the first try
         # ``state`` again, as a skipped frame restores it: an unbounded cache keeps the tried
         # buffers with the old lengths (a try only wrote past them), so they are not held twice
-        start = (args[0], _keep_if(jnp.zeros((), bool), result[0], state), *args[2:])
+        start = (args[0], _keep_if(jnp.zeros((), bool), result.state, state), *args[2:])
         return keep, attempt(*start, keep), jnp.ones((), bool)
 
+    def zeros(tree):
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)
+
     shapes = jax.eval_shape(attempt, *args, keep)
-    none_yet = (state, *jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes[1:3]),
-                jnp.ones_like(keep), jnp.zeros(shapes[4].shape, shapes[4].dtype))
+    none_yet = CachePass(state, zeros(shapes.out), zeros(shapes.inter), jnp.ones_like(keep), zeros(shapes.cache_len))
     keep, result, _ = jax.lax.while_loop(again, attempt_once, (keep, none_yet, jnp.zeros((), bool)))
     return result, keep
 
 
-def _store_finite_frames(attempt, args: tuple, keep: Array):
+def _store_finite_frames(attempt, args: tuple, keep: Array) -> tuple[CachePass, Array]:
     """Takes a chunk through the caches, leaving out every frame whose tokens turn non-finite.
 
     ``attempt(params, state, frames, patches, keep)`` is :func:`_through_caches` on the chunk
@@ -298,57 +350,50 @@ def _store_finite_frames(attempt, args: tuple, keep: Array):
 
 
 def _cached_chunk(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
-                  skip_nonfinite: bool, present: Optional[Array] = None):
-    """The part of a stream that reads and writes the caches, on ``c`` frames: everything but
-    the DINO patch embedding (``patches [B, c, P, C]`` of ``frames [c, B, H, W, 3]``, given) and
-    the dense heads.
+                  skip_nonfinite: bool, present: Array) -> CachePass:
+    """The part of a chunk that reads and writes the caches: everything but the DINO patch
+    embedding (``patches [B, c, P, C]`` of ``frames [c, B, H, W, 3]``, given) and the dense heads.
 
-    ``present``: bool ``[c]``, False for padding frames, which leave the state as they found it
-    (None: all present). With ``skip_nonfinite`` a frame with a non-finite pixel, or whose
-    tokens turn non-finite, is not stored either.
-    Returns ``(new_state, out {name: [c, B, ...]}, inter {layer: [B, c, N, 2C]}, overflow)``:
-    ``out`` without the dense heads, the aggregator intermediates they read, and per frame
-    whether it overflowed an unbounded cache (bool ``[c]``, None for a bounded one; its outputs
-    are then NaN).
+    ``present``: bool ``[c]``, False for padding frames. With ``skip_nonfinite`` a frame with a
+    non-finite pixel, or whose tokens turn non-finite, is not stored either. The result's
+    ``out`` holds ``frame_valid`` and ``cache_len`` (``[c]``) too.
     """
     c = frames.shape[0]
-    n = config.tokens_per_frame(frames.shape[2:4])
     pixels_finite = jnp.all(jnp.isfinite(frames), axis=tuple(range(1, frames.ndim)))     # [c]
-    if c == 1:
-        new_state, out, inter, finite, cache_len = _through_caches(params, state, frames, patches, config, None)
-        valid = pixels_finite & finite
-        if present is not None:
-            valid &= present
+
+    def attempt(params, state, frames, patches, keep):
+        return _through_caches(params, state, frames, patches, config, keep)
+
+    if _one_try(c):
+        passed = attempt(params, state, frames, patches, jnp.ones((c,), bool))
+        valid = present & pixels_finite & passed.tokens_finite
         keep = valid if skip_nonfinite else present
-        if keep is not None:
-            new_state = _keep_if(keep[0], new_state, state)
-            cache_len = kvcache.cache_length(new_state.global_kv)[None]
+        new_state = _keep_if(keep[0], passed.state, state)
+        passed = passed._replace(state=new_state, cache_len=kvcache.cache_length(new_state.global_kv)[None])
+    elif skip_nonfinite:
+        passed, valid = _store_finite_frames(attempt, (params, state, frames, patches), present & pixels_finite)
     else:
-        keep = jnp.ones((c,), bool) if present is None else present
-        if skip_nonfinite:
-            def attempt(params, state, frames, patches, keep):
-                return _through_caches(params, state, frames, patches, config, keep)
-            (new_state, out, inter, finite, cache_len), keep = _store_finite_frames(
-                attempt, (params, state, frames, patches), keep & pixels_finite)
-            valid = keep
-        else:
-            new_state, out, inter, finite, cache_len = _through_caches(params, state, frames, patches, config, keep)
-            valid = keep & pixels_finite & finite
-    out["frame_valid"] = valid
-    out["cache_len"] = cache_len
-    # An unbounded cache that ran out of room would silently overwrite itself: poison instead.
-    overflow = None
-    if not state.global_kv[0].spec.policy.bounded:
-        before = jnp.concatenate([state.global_kv[0].length[None], cache_len[:-1]])
-        overflow = before + n > state.global_kv[0].store
-    return new_state, _poisoned(overflow, out), inter, overflow
+        passed = attempt(params, state, frames, patches, present)
+        valid = present & pixels_finite & passed.tokens_finite
+    return passed._replace(out={**passed.out, "frame_valid": valid, "cache_len": passed.cache_len})
+
+
+def _overflowed(state: StreamState, cache_len: Array, n: int) -> Optional[Array]:
+    """Per frame of a chunk (bool ``[c]``), whether it ran out of room in an unbounded cache, which
+    would silently overwrite itself (its outputs are poisoned instead); None for a bounded cache.
+    ``cache_len`` int32 ``[c]``: the valid slots after each frame; ``n`` tokens a frame."""
+    if state.global_kv[0].spec.policy.bounded:
+        return None
+    before = jnp.concatenate([state.global_kv[0].length[None], cache_len[:-1]])
+    overflow = before + n > state.global_kv[0].store
+    return overflow
 
 
 def _poisoned(overflow: Array, out: dict) -> dict:
     """``out`` with its float arrays NaN where ``overflow`` (bool ``[]``, or one per leading
     index; None: ``out`` as it is)."""
     if overflow is None:
-        return out
+        return dict(out)
 
     def poison(v):
         if not jnp.issubdtype(v.dtype, jnp.floating):
@@ -358,88 +403,7 @@ def _poisoned(overflow: Array, out: dict) -> dict:
     return {k: poison(v) for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
-def _step_jit(params, state, frame, config, skip_nonfinite):
-    new_state, out = _step(params, state, frame, config, skip_nonfinite)
-    return sharding.constrain_state(new_state), out
-
-
-def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                ) -> tuple[StreamState, dict]:
-    """Streams one frame.
-
-    The cache settings travel in ``state`` (from :func:`init_state`); ``cache``, if given, must
-    be the one the state was made with. The state passed in is *donated*: its buffers are
-    reused for the returned state (the caches are updated in place), so use only the returned
-    state afterwards.
-
-    Args:
-      params: model params.
-      state: from :func:`init_state` or the previous step.
-      frame: ``[B, H, W, 3]`` (or ``[H, W, 3]`` for B = 1) float RGB in [0, 1].
-      skip_nonfinite: a frame with a NaN/Inf pixel, or whose tokens turn non-finite, is not
-        stored (the returned state equals ``state``) and is flagged ``frame_valid = False``;
-        with False it is stored like any other frame (and poisons the cache).
-      mesh: a ``("data", "model")`` mesh, best the one the state was made on
-        (``init_state(..., mesh=)``): the state and the frame's batch are split as
-        :mod:`xsv_jax.sharding` says, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
-
-    Returns:
-      ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
-      [B, H, W]``, ``world_points [B, H, W, 3]``, ``world_points_conf [B, H, W]``,
-      ``cache_len []`` (valid global-cache tokens after this frame; the first global layer's
-      under ``policy="infinite"``), ``frame_valid []`` bool and,
-      when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
-      frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
-    """
-    frame = _prepare_frame(state, frame, config, cache)
-    with sharding.use(mesh):
-        return _step_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                         sharding.shard_batch(frame, mesh),
-                         config, skip_nonfinite)
-
-
-@functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
-def _chunk_jit(params, state, frames, present, config, skip_nonfinite):
-    """``frames [B, c, H, W, 3]`` (batch first, as the mesh splits it)."""
-    new_state, out = _chunk(params, state, jnp.moveaxis(frames, 1, 0), config, skip_nonfinite, present)
-    return sharding.constrain_state(new_state), out
-
-
-def stream_chunk(params: dict, state: StreamState, frames, *, present=None, config: ModelConfig = ModelConfig(),
-                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                 ) -> tuple[StreamState, dict]:
-    """Streams the next ``c`` frames of a stream in one call: what ``c`` :func:`stream_step`
-    calls do, as one chunk ("Chunks of frames" in the module doc).
-
-    For a recorded video read piece by piece (``xsv-stream`` on a file). The outputs are those
-    of ``c`` steps up to float rounding, as :func:`stream_scan` with ``chunk=c`` says; the state
-    is *donated* as in :func:`stream_step`.
-
-    Args:
-      params, state, config, cache, skip_nonfinite, mesh: as for :func:`stream_step`
-        (``skip_nonfinite``: a frame found non-finite after the chunk ran makes it run again
-        without that frame).
-      frames: ``[c, H, W, 3]`` (B = 1) or ``[B, c, H, W, 3]`` float RGB in [0, 1].
-      present: bool ``[c]``, False for padding frames (e.g. to fill the last chunk of a video
-        to the compiled size): they run but leave the state as they found it, come out with
-        ``frame_valid`` False, and their outputs are to be dropped. None: every frame is
-        present. Under ``policy="unbounded"`` padding frames need room in the cache too
-        (``max_frames`` counts them).
-
-    Returns:
-      ``(state, out)``: the keys of :func:`stream_step`, each with a frame axis after the
-      batch (``pose_enc [B, c, 9]``, ``depth [B, c, H, W, 1]``, ...; no batch axis for 4-D
-      ``frames``), and ``cache_len [c]``, ``frame_valid [c]``.
-    """
-    frames, present, batched = _prepare_frames(state, frames, present, config, cache)
-    with sharding.use(mesh):
-        state, out = _chunk_jit(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                                sharding.shard_batch(frames, mesh), present, config, skip_nonfinite)
-    return state, _chunk_outputs(out, batched)
-
-
+# ------------------------------------------------------------------------------ programs
 #: Outputs with one value per frame for the whole batch (no batch axis).
 PER_FRAME_KEYS = ("cache_len", "frame_valid")
 
@@ -449,122 +413,55 @@ def _batch_first(out: dict) -> dict:
     return {k: (v if k in PER_FRAME_KEYS else jnp.moveaxis(v, 0, 1)) for k, v in out.items()}
 
 
-def _unbatched(out: dict) -> dict:
-    """Outputs of a B = 1 input given without its batch axis, without it."""
-    return {k: (v if k in PER_FRAME_KEYS else v[0]) for k, v in out.items()}
+@functools.partial(jax.jit, static_argnames=("config", "skip_nonfinite"), donate_argnames=("state",))
+def _chunk_jit(params, state, frames, present, config, skip_nonfinite):
+    """The program of :func:`stream_step` and :func:`stream_chunk`: ``frames [B, c, H, W, 3]``
+    (batch first, as the mesh splits it) -> ``(state, out {name: [B, c, ...]})``."""
+    new_state, out = chunk_step(params, state, jnp.moveaxis(frames, 1, 0), config, skip_nonfinite=skip_nonfinite,
+                                present=present)
+    return sharding.constrain_state(new_state), _batch_first(out)
 
 
-def _chunk_outputs(out: dict, batched: bool) -> dict:
-    """The chunk's ``{name: [c, B, ...]}`` as :func:`stream_chunk` returns them."""
-    out = _batch_first(out)
-    return out if batched else _unbatched(out)
+@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite", "chunk"))
+def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk):
+    """The program of :func:`stream_scan`."""
+    return scan_frames(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk)
 
 
-def _prepare_frames(state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig]):
-    """``(frames [B, c, H, W, 3], present bool [c], batched)`` after the checks of a chunk."""
-    info = image_utils.validate_video(frames, patch_size=config.patch_size, name="frames")
-    frames = jnp.asarray(frames).reshape(info.shape)
-    b, c, h, w, _ = info.shape
-    _check_frame(state, jax.ShapeDtypeStruct((b, h, w, 3), frames.dtype), cache)     # shapes only: no slice
-    if present is None:
-        present = np.ones((c,), bool)
-    if not hasattr(present, "shape") or tuple(present.shape) != (c,) or present.dtype != np.bool_:
-        raise ValueError(f"present must be a bool array of shape ({c},) (one flag a frame), got "
-                         f"{getattr(present, 'dtype', type(present).__name__)} {tuple(getattr(present, 'shape', ()))}")
-    return frames, jnp.asarray(present), info.batched
+#: How a mesh places each kind of argument of a streaming program.
+_PLACEMENTS = {"params": sharding.shard_params, "state": sharding.shard_state, "batch": sharding.shard_batch,
+               "as_is": lambda x, mesh: x}
 
 
-def _prepare_frame(state: StreamState, frame, config: ModelConfig, cache: Optional[CacheConfig]) -> Array:
-    """The frame, validated and batched ``[B, H, W, 3]``, after the checks against the stream."""
-    info = image_utils.validate_video(frame, patch_size=config.patch_size, single_frame=True, name="frame")
-    frame = jnp.asarray(frame)
-    if not info.batched:
-        frame = frame[None]
-    _check_frame(state, frame, cache)
-    return frame
+@dataclasses.dataclass(frozen=True)
+class _Program:
+    """A jitted streaming program as every entry point calls it: ``places`` says how a mesh
+    places each array argument (a key of :data:`_PLACEMENTS`), ``static`` are its static
+    arguments, ``mesh`` the mesh (None: one device)."""
 
+    jitted: Any
+    places: tuple
+    static: tuple
+    mesh: Any = None
 
-class CompiledStep:
-    """:func:`stream_step` compiled ahead of time for one stream's shapes (see :func:`compile_step`).
+    def _placed(self, args: tuple) -> tuple:
+        return tuple(_PLACEMENTS[place](x, self.mesh) for place, x in zip(self.places, args))
 
-    ``step(params, state, frame) -> (state, out)`` checks the frame as :func:`stream_step`
-    does and runs the program it holds; ``state`` is donated. Params, state and frame must
-    have the shapes, dtypes (and placement) it was compiled for, else a ``TypeError`` /
-    ``ValueError`` names the difference. The program lives as long as this object, so
-    :func:`jax.clear_caches` (as in ``release_host_memory(clear_jax_caches=True)``) does not
-    make it compile again.
-    """
-
-    def __init__(self, compiled, config: ModelConfig, cache: Optional[CacheConfig], mesh):
-        self.compiled, self.config, self.cache, self.mesh = compiled, config, cache, mesh
-
-    def __call__(self, params: dict, state: StreamState, frame) -> tuple[StreamState, dict]:
-        frame = _prepare_frame(state, frame, self.config, self.cache)
+    def __call__(self, *args, compiled=None):
+        """The program on ``args``, placed on the mesh: jit-compiled for their signature, or
+        ``compiled`` (from :meth:`compile`)."""
         with sharding.use(self.mesh):
-            return self.compiled(sharding.shard_params(params, self.mesh),
-                                 sharding.shard_state(state, self.mesh),
-                                 sharding.shard_batch(frame, self.mesh))
+            placed = self._placed(args)
+            return self.jitted(*placed, *self.static) if compiled is None else compiled(*placed)
 
+    def compile(self, *args):
+        """The program compiled for the signature of ``args`` (their values unused), from
+        :data:`_COMPILED` when it holds it."""
+        def lower():
+            with sharding.use(self.mesh):
+                return self.jitted.lower(*self._placed(args), *self.static)
 
-def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                 ) -> CompiledStep:
-    """Compiles :func:`stream_step` for the shapes of ``(params, state, frame)`` without running it.
-
-    Arguments as for :func:`stream_step`; their values are not used and ``state`` is not
-    donated here, so without a mesh ``jax.ShapeDtypeStruct`` leaves (``jax.eval_shape``; the
-    frame then ``[B, H, W, 3]``) will do. Returns a
-    :class:`CompiledStep`. Holding the program yourself lets a long-running process drop
-    JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
-    clear_jax_caches=True)``) and keep streaming.
-    The programs of the last four signatures are kept (not emptied by ``jax.clear_caches``),
-    so a second stream of the same shapes does not compile again.
-    """
-    frame = _prepare_frame(state, frame, config, cache) if not isinstance(frame, jax.ShapeDtypeStruct) else frame
-    return CompiledStep(_compiled(_step_jit, (params, state, frame), config, skip_nonfinite, mesh),
-                        config, cache, mesh)
-
-
-class CompiledChunk(CompiledStep):
-    """:func:`stream_chunk` compiled ahead of time for one stream's shapes and ``c`` (see
-    :func:`compile_chunk`): ``step(params, state, frames, present=None) -> (state, out)``, as
-    :func:`stream_chunk`; the rest as :class:`CompiledStep`."""
-
-    def __call__(self, params: dict, state: StreamState, frames, present=None) -> tuple[StreamState, dict]:
-        frames, present, batched = _prepare_frames(state, frames, present, self.config, self.cache)
-        with sharding.use(self.mesh):
-            state, out = self.compiled(sharding.shard_params(params, self.mesh),
-                                       sharding.shard_state(state, self.mesh),
-                                       sharding.shard_batch(frames, self.mesh), present)
-        return state, _chunk_outputs(out, batched)
-
-
-def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConfig = ModelConfig(),
-                  cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                  ) -> CompiledChunk:
-    """Compiles :func:`stream_chunk` for the shapes of ``(params, state, frames)`` (``c`` frames)
-    without running it, as :func:`compile_step` does for :func:`stream_step` (a
-    ``jax.ShapeDtypeStruct`` ``frames`` is ``[B, c, H, W, 3]``). Returns a :class:`CompiledChunk`,
-    which takes any ``present`` mask without compiling again."""
-    if isinstance(frames, jax.ShapeDtypeStruct):
-        present = jax.ShapeDtypeStruct((frames.shape[1],), jnp.bool_)
-    else:
-        frames, present, _ = _prepare_frames(state, frames, None, config, cache)
-    return CompiledChunk(_compiled(_chunk_jit, (params, state, frames, present), config, skip_nonfinite, mesh),
-                         config, cache, mesh)
-
-
-def _compiled(jitted, args: tuple, config: ModelConfig, skip_nonfinite: bool, mesh):
-    """``jitted`` (``_step_jit`` / ``_chunk_jit``) compiled for ``args = (params, state, frames,
-    ...)``, from :data:`_COMPILED` when it holds the signature."""
-    params, state, frames, *rest = args
-
-    def lower():
-        with sharding.use(mesh):
-            return jitted.lower(sharding.shard_params(params, mesh), sharding.shard_state(state, mesh),
-                                sharding.shard_batch(frames, mesh), *rest, config, skip_nonfinite)
-
-    return _kept((jitted, config, skip_nonfinite, mesh, _signature(args)), lower)
+        return _kept((self.jitted, self.static, self.mesh, _signature(args)), lower)
 
 
 def _kept(key, lower):
@@ -590,6 +487,69 @@ def _signature(tree) -> tuple:
     return treedef, tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves)
 
 
+def compiled_programs() -> int:
+    """How many streaming programs this process holds compiled: one for each input signature
+    (shapes, dtypes, placement) and setting :func:`stream_step` / :func:`stream_chunk` (one
+    program for both) and :func:`stream_scan` were called with, plus those kept by
+    :func:`compile_step`, :func:`compile_chunk` and :func:`compile_scan`."""
+    return _chunk_jit._cache_size() + _scan_jit._cache_size() + len(_COMPILED)
+
+
+def clear_programs() -> None:
+    """Drops every program :func:`compiled_programs` counts: the next call of an entry point
+    traces and compiles again (a :class:`CompiledStep` or :class:`CompiledScan` already made
+    keeps its own)."""
+    _chunk_jit.clear_cache()
+    _scan_jit.clear_cache()
+    _COMPILED.clear()
+
+
+def _chunk_program(config: ModelConfig, skip_nonfinite: bool, mesh) -> _Program:
+    return _Program(_chunk_jit, ("params", "state", "batch", "as_is"), (config, skip_nonfinite), mesh)
+
+
+# ------------------------------------------------------------------------------ frames and chunks
+def _frames_in(state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig],
+               one_frame: bool) -> tuple[Array, Array, bool]:
+    """``(frames [B, c, H, W, 3], present bool [c], batched)`` after the checks of a call: one frame
+    (``[B, H, W, 3]`` / ``[H, W, 3]``, ``c = 1``) or a chunk (``[B, c, H, W, 3]`` / ``[c, H, W, 3]``)."""
+    name = "frame" if one_frame else "frames"
+    info = image_utils.validate_video(frames, patch_size=config.patch_size, single_frame=one_frame, name=name)
+    frames = jnp.asarray(frames).reshape(info.shape)
+    b, c, h, w, _ = info.shape
+    _check_frame(state, jax.ShapeDtypeStruct((b, h, w, 3), frames.dtype), cache)     # shapes only: no slice
+    if present is None:
+        present = np.ones((c,), bool)
+    if not hasattr(present, "shape") or tuple(present.shape) != (c,) or present.dtype != np.bool_:
+        raise ValueError(f"present must be a bool array of shape ({c},) (one flag a frame), got "
+                         f"{getattr(present, 'dtype', type(present).__name__)} {tuple(getattr(present, 'shape', ()))}")
+    return frames, jnp.asarray(present), info.batched
+
+
+def _frames_out(out: dict, batched: bool, one_frame: bool) -> dict:
+    """The program's ``{name: [B, c, ...]}`` as the caller gets them: one frame without the frame
+    axis (``[B, ...]``, whether or not it came with a batch axis), a chunk given without a batch
+    axis without it."""
+    if one_frame:
+        return {k: (v.reshape(()) if k in PER_FRAME_KEYS else v.reshape(v.shape[:1] + v.shape[2:]))
+                for k, v in out.items()}
+    return out if batched else _unbatched(out)
+
+
+def _unbatched(out: dict) -> dict:
+    """Outputs of a B = 1 input given without its batch axis, without it."""
+    return {k: (v if k in PER_FRAME_KEYS else v[0]) for k, v in out.items()}
+
+
+def _run_chunk(program: _Program, params: dict, state: StreamState, frames, present, config: ModelConfig,
+               cache: Optional[CacheConfig], one_frame: bool, compiled=None) -> tuple[StreamState, dict]:
+    """:func:`stream_step` (``one_frame``) or :func:`stream_chunk`: the checks, ``program`` (or
+    ``compiled``), the outputs' shape."""
+    frames, present, batched = _frames_in(state, frames, present, config, cache, one_frame)
+    state, out = program(params, state, frames, present, compiled=compiled)
+    return state, _frames_out(out, batched, one_frame)
+
+
 def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:
     hw = tuple(state.frame_hw)
     if tuple(frame.shape[1:3]) != hw:
@@ -603,6 +563,136 @@ def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> Non
                          f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
 
 
+def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
+                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                ) -> tuple[StreamState, dict]:
+    """Streams one frame: a chunk of one (the program of :func:`stream_chunk` with one frame).
+
+    The cache settings travel in ``state`` (from :func:`init_state`); ``cache``, if given, must
+    be the one the state was made with. The state passed in is *donated*: its buffers are
+    reused for the returned state (the caches are updated in place), so use only the returned
+    state afterwards.
+
+    Args:
+      params: model params.
+      state: from :func:`init_state` or the previous step.
+      frame: ``[B, H, W, 3]`` (or ``[H, W, 3]`` for B = 1) float RGB in [0, 1].
+      skip_nonfinite: a frame with a NaN/Inf pixel, or whose tokens turn non-finite, is not
+        stored (the returned state equals ``state``) and is flagged ``frame_valid = False``;
+        with False it is stored like any other frame (and poisons the cache).
+      mesh: a ``("data", "model")`` mesh, best the one the state was made on
+        (``init_state(..., mesh=)``): the state and the frame's batch are split as
+        :mod:`xsv_jax.sharding` says, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
+
+    Returns:
+      ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
+      [B, H, W]``, ``world_points [B, H, W, 3]``, ``world_points_conf [B, H, W]``,
+      ``cache_len []`` (valid global-cache tokens after this frame; the first global layer's
+      under ``policy="infinite"``), ``frame_valid []`` bool and,
+      when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
+      frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
+    """
+    return _run_chunk(_chunk_program(config, skip_nonfinite, mesh), params, state, frame, None, config, cache,
+                      one_frame=True)
+
+
+def stream_chunk(params: dict, state: StreamState, frames, *, present=None, config: ModelConfig = ModelConfig(),
+                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                 ) -> tuple[StreamState, dict]:
+    """Streams the next ``c`` frames of a stream in one call, as one chunk (the module doc's
+    "A chunk"): what ``c`` :func:`stream_step` calls do.
+
+    For a recorded video read piece by piece (``xsv-stream`` on a file). The outputs are those
+    of ``c`` steps up to float rounding, as :func:`stream_scan` with ``chunk=c`` says; the state
+    is *donated* as in :func:`stream_step`.
+
+    Args:
+      params, state, config, cache, skip_nonfinite, mesh: as for :func:`stream_step`
+        (``skip_nonfinite``: a frame found non-finite after the chunk ran makes it run again
+        without that frame).
+      frames: ``[c, H, W, 3]`` (B = 1) or ``[B, c, H, W, 3]`` float RGB in [0, 1].
+      present: bool ``[c]``, False for padding frames (e.g. to fill the last chunk of a video
+        to the compiled size): they run but leave the state as they found it, come out with
+        ``frame_valid`` False, and their outputs are to be dropped. None: every frame is
+        present. Under ``policy="unbounded"`` padding frames need room in the cache too
+        (``max_frames`` counts them).
+
+    Returns:
+      ``(state, out)``: the keys of :func:`stream_step`, each with a frame axis after the
+      batch (``pose_enc [B, c, 9]``, ``depth [B, c, H, W, 1]``, ...; no batch axis for 4-D
+      ``frames``), and ``cache_len [c]``, ``frame_valid [c]``.
+    """
+    return _run_chunk(_chunk_program(config, skip_nonfinite, mesh), params, state, frames, present, config, cache,
+                      one_frame=False)
+
+
+class CompiledStep:
+    """:func:`stream_step` or :func:`stream_chunk` compiled ahead of time for one stream's shapes
+    (see :func:`compile_step`, :func:`compile_chunk`; ``CompiledChunk`` is this class).
+
+    ``step(params, state, frames, present=None) -> (state, out)`` checks its input as the
+    function it was compiled for does (one frame ``[B, H, W, 3]`` / ``[H, W, 3]`` from
+    :func:`compile_step`; ``c`` frames from :func:`compile_chunk`, with any ``present`` mask) and
+    runs the program it holds; ``state`` is donated. Params, state and frames must have the
+    shapes, dtypes (and placement) it was compiled for, else a ``TypeError`` / ``ValueError``
+    names the difference. ``compiled`` is the executable; the program lives as long as this
+    object, so :func:`jax.clear_caches` (as in ``release_host_memory(clear_jax_caches=True)``)
+    does not make it compile again.
+    """
+
+    def __init__(self, compiled, program: _Program, config: ModelConfig, cache: Optional[CacheConfig],
+                 one_frame: bool):
+        self.compiled, self.program, self.one_frame = compiled, program, one_frame
+        self.config, self.cache = config, cache
+
+    def __call__(self, params: dict, state: StreamState, frames, present=None) -> tuple[StreamState, dict]:
+        return _run_chunk(self.program, params, state, frames, present, self.config, self.cache, self.one_frame,
+                          compiled=self.compiled)
+
+
+#: :func:`compile_chunk`'s result: the class of :func:`compile_step`'s.
+CompiledChunk = CompiledStep
+
+
+def _compiled_chunk(params, state, frames, config, cache, skip_nonfinite, mesh, one_frame: bool) -> CompiledStep:
+    """:func:`compile_step` (``one_frame``) / :func:`compile_chunk`."""
+    if isinstance(frames, jax.ShapeDtypeStruct):
+        shape = frames.shape[:1] + (1,) + frames.shape[1:] if one_frame else frames.shape
+        frames, present = jax.ShapeDtypeStruct(shape, frames.dtype), jax.ShapeDtypeStruct(shape[1:2], jnp.bool_)
+    else:
+        frames, present, _ = _frames_in(state, frames, None, config, cache, one_frame)
+    program = _chunk_program(config, skip_nonfinite, mesh)
+    return CompiledStep(program.compile(params, state, frames, present), program, config, cache, one_frame)
+
+
+def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
+                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                 ) -> CompiledStep:
+    """Compiles :func:`stream_step` for the shapes of ``(params, state, frame)`` without running it.
+
+    Arguments as for :func:`stream_step`; their values are not used and ``state`` is not
+    donated here, so without a mesh ``jax.ShapeDtypeStruct`` leaves (``jax.eval_shape``; the
+    frame then ``[B, H, W, 3]``) will do. Returns a :class:`CompiledStep`, the program of
+    :func:`compile_chunk` for one frame. Holding the program yourself lets a long-running
+    process drop JAX's trace and compile caches after the compile (``xsv_jax.release_host_memory(
+    clear_jax_caches=True)``) and keep streaming.
+    The programs of the last four signatures are kept (not emptied by ``jax.clear_caches``),
+    so a second stream of the same shapes does not compile again.
+    """
+    return _compiled_chunk(params, state, frame, config, cache, skip_nonfinite, mesh, one_frame=True)
+
+
+def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConfig = ModelConfig(),
+                  cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
+                  ) -> CompiledStep:
+    """Compiles :func:`stream_chunk` for the shapes of ``(params, state, frames)`` (``c`` frames)
+    without running it, as :func:`compile_step` does for :func:`stream_step` (a
+    ``jax.ShapeDtypeStruct`` ``frames`` is ``[B, c, H, W, 3]``). Returns a :class:`CompiledStep`
+    that takes ``c`` frames and any ``present`` mask without compiling again."""
+    return _compiled_chunk(params, state, frames, config, cache, skip_nonfinite, mesh, one_frame=False)
+
+
+# ------------------------------------------------------------------------------ whole videos
 #: Frames whose frame-independent work :func:`stream_scan` runs as one batch by default.
 SCAN_CHUNK = 4
 
@@ -615,16 +705,13 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     chunk run again without a non-finite frame has the derivative of its final run; under
     ``jax.grad``, ``skip_nonfinite=True`` costs one more forward pass of each chunk).
 
-    A ``lax.scan`` over chunks of ``chunk`` frames, each as the module doc's "Chunks of frames"
-    says. The last chunk is padded by
-    repeating the last frame; padding frames leave the state as it was and are dropped from the
-    outputs. A policy whose layers share one budget (``policy="infinite"``) scans frame by frame
-    (``chunk`` 1): each frame's budgets read every layer of the frame before.
+    A ``lax.scan`` of :func:`chunk_step` over chunks of ``chunk`` frames (:func:`chunk_frames`:
+    one for a policy whose layers share one budget; never more than the video). The last chunk
+    is padded by repeating the last frame; padding frames leave the state as it was and are
+    dropped from the outputs.
     """
     b, s, h, w, _ = video.shape
-    c = min(_check_chunk(chunk), s)
-    if cache.selector.shares_budget:        # each frame's budgets need every layer's last frame
-        c = 1
+    c = min(chunk_frames(cache.selector, chunk), s)
     chunks = -(-s // c)
     pad = chunks * c - s
     # an unbounded cache holds the padding frames too (written, then dropped): no overflow
@@ -640,7 +727,7 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
 
     def chunk_body(st, xs):
         frames_c, present_c = xs                                         # [c, B, H, W, 3], [c] or None
-        st, out = _chunk(params, st, frames_c, config, skip_nonfinite, present_c)
+        st, out = chunk_step(params, st, frames_c, config, skip_nonfinite=skip_nonfinite, present=present_c)
         return sharding.constrain_state(st), out                                  # [c, ...] per output
 
     state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))
@@ -648,15 +735,19 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     return (outs, state) if return_state else (outs, None)
 
 
-def _check_chunk(chunk) -> int:
-    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-        raise ValueError(f"chunk must be a whole number of frames >= 1, got {chunk!r}")
-    return int(chunk)
+def _scan_program(config: ModelConfig, cache: CacheConfig, return_state: bool, skip_nonfinite: bool, chunk,
+                  mesh) -> _Program:
+    return _Program(_scan_jit, ("params", "batch", "batch"),
+                    (config, cache, return_state, skip_nonfinite, check_chunk(chunk)), mesh)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "cache", "return_state", "skip_nonfinite", "chunk"))
-def _scan_jit(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk):
-    return scan_frames(params, video, query_points, config, cache, return_state, skip_nonfinite, chunk)
+def _run_scan(program: _Program, params: dict, video: Array, query_points: Optional[Array], batched: bool,
+              return_state: bool, compiled=None):
+    """:func:`stream_scan` on prepared inputs: ``program`` (or ``compiled``), the result's shape."""
+    out, state = program(params, video, query_points, compiled=compiled)
+    if not batched:
+        out = _unbatched(out)
+    return (out, state) if return_state else out
 
 
 def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
@@ -678,17 +769,16 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       skip_nonfinite: see :func:`stream_step`.
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
         ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
-      chunk: frames that run through the model together ("Chunks of frames" in the module
-        doc). The outputs are those of ``chunk=1`` up to float rounding; under an unquantized
-        cache they agree to ~1e-6. Under a quantized cache a rounding difference
+      chunk: frames a chunk (the module doc's "A chunk"; one under a policy whose layers share
+        one budget). The outputs are those of ``chunk=1`` up to float rounding; under an
+        unquantized cache they agree to ~1e-6. Under a quantized cache a rounding difference
         can move a stored value across an INT4 rounding boundary, and the pruning selection
         after it can then differ: the outputs agree to the quantizer's own noise, not bit for
         bit. ``chunk=1`` is :func:`stream_step` frame after frame, bit for bit. A chunk holds
         its activations for ``chunk`` frames at a time (the dense heads' full-resolution
-        feature maps, at large frames: lower it where memory is tight). With
-        ``skip_nonfinite`` a frame found non-finite after its chunk ran (its later frames have
-        attended over it) makes the chunk run again without it. Under ``policy="unbounded"``
-        the returned state's capacity is the video's length rounded up to whole chunks.
+        feature maps, at large frames: lower it where memory is tight). Under
+        ``policy="unbounded"`` the returned state's capacity is the video's length rounded up
+        to whole chunks.
 
     Returns:
       A dict with ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf [..., S, H, W]``,
@@ -697,25 +787,9 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       ``track [..., S, Q, 2]``, ``vis``, ``track_conf`` (leading B only when given); plus the
       state if asked.
     """
-    chunk = _check_chunk(chunk)
+    program = _scan_program(config, cache, return_state, skip_nonfinite, chunk, mesh)
     video, qp, batched = prepare_inputs(video, query_points, config)
-    with sharding.use(mesh):
-        out, state = _scan_jit(*_scan_inputs(params, video, qp, mesh), config, cache, return_state, skip_nonfinite,
-                               chunk)
-    return _scan_result(out, state, batched, return_state)
-
-
-def _scan_inputs(params: dict, video: Array, query_points: Optional[Array], mesh) -> tuple:
-    """``(params, video, query_points)`` placed on ``mesh`` as the scan takes them (no-op without)."""
-    return (sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
-            sharding.shard_batch(query_points, mesh))
-
-
-def _scan_result(out: dict, state: StreamState, batched: bool, return_state: bool):
-    """What :func:`stream_scan` returns from the scan's ``(out, state)``."""
-    if not batched:
-        out = _unbatched(out)
-    return (out, state) if return_state else out
+    return _run_scan(program, params, video, qp, batched, return_state)
 
 
 class CompiledScan:
@@ -731,9 +805,9 @@ class CompiledScan:
     as long as this object, so :func:`jax.clear_caches` does not make it compile again.
     """
 
-    def __init__(self, compiled, video_shape: tuple, queries_shape: Optional[tuple], config: ModelConfig,
-                 return_state: bool, mesh):
-        self.compiled, self.config, self.return_state, self.mesh = compiled, config, return_state, mesh
+    def __init__(self, compiled, program: _Program, video_shape: tuple, queries_shape: Optional[tuple],
+                 config: ModelConfig, return_state: bool):
+        self.compiled, self.program, self.config, self.return_state = compiled, program, config, return_state
         self.video_shape, self.queries_shape = video_shape, queries_shape
 
     def __call__(self, params: dict, video, query_points=None):
@@ -743,9 +817,7 @@ class CompiledScan:
             raise ValueError(f"this scan was compiled for a video of {self.video_shape} [B, S, H, W, 3] and queries "
                              f"{self.queries_shape}, got {tuple(video.shape)} and {got_q}; "
                              f"call compile_scan for these shapes")
-        with sharding.use(self.mesh):
-            out, state = self.compiled(*_scan_inputs(params, video, qp, self.mesh))
-        return _scan_result(out, state, batched, self.return_state)
+        return _run_scan(self.program, params, video, qp, batched, self.return_state, compiled=self.compiled)
 
 
 def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
@@ -759,18 +831,10 @@ def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), ca
     last four signatures of :func:`compile_step`, :func:`compile_chunk` and this function are kept
     (one store), so compiling the same shapes again does not compile again.
     """
-    chunk = _check_chunk(chunk)
+    program = _scan_program(config, cache, return_state, skip_nonfinite, chunk, mesh)
     video, qp, _ = prepare_inputs(video, query_points, config)
-    args = (params, video, qp)
-
-    def lower():
-        with sharding.use(mesh):
-            return _scan_jit.lower(*_scan_inputs(params, video, qp, mesh), config, cache, return_state,
-                                   skip_nonfinite, chunk)
-
-    compiled = _kept((_scan_jit, config, cache, return_state, skip_nonfinite, chunk, mesh, _signature(args)), lower)
-    return CompiledScan(compiled, tuple(video.shape), None if qp is None else tuple(qp.shape), config,
-                        return_state, mesh)
+    return CompiledScan(program.compile(params, video, qp), program, tuple(video.shape),
+                        None if qp is None else tuple(qp.shape), config, return_state)
 
 
 def cache_nbytes(state: StreamState) -> dict[str, int]:
