@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from xsv_jax.scenes.frames import check_image_hw, frame_stream
 from xsv_jax.scenes.procedural import (
     PROCEDURAL_SPAN,
     TRAJECTORIES,
@@ -42,7 +43,6 @@ __all__ = ["synthetic_scene", "scene_frames", "scene_frame", "camera_pose", "cam
            "DEFAULT_SPAN", "ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES",
            "PROCEDURAL_SPAN"]
 
-_PATCH = 14
 _ROOM_LO = np.array([-4.0, -2.5, -3.0])  # x (left), y (ceiling), z (behind the start)
 _ROOM_HI = np.array([4.0, 1.5, 10.0])  # x (right), y (floor), z (back wall)
 _LIGHT = np.array([0.35, -0.8, -0.45]) / np.linalg.norm([0.35, -0.8, -0.45])
@@ -273,15 +273,6 @@ def _shade(points, material, axis, direction, objects, rng) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
-def _check_hw(image_hw) -> tuple[int, int]:
-    height, width = (int(v) for v in image_hw)
-    if height <= 0 or width <= 0 or height % _PATCH or width % _PATCH:
-        raise ValueError(
-            f"image_hw must be positive multiples of {_PATCH}, got {tuple(image_hw)}"
-        )
-    return height, width
-
-
 def _render(extrinsic: np.ndarray, image_hw: tuple[int, int], seed: int) -> dict:
     """Ray-cast the scene from cameras ``extrinsic`` [S, 3, 4]; see ``synthetic_scene``."""
     height, width = image_hw
@@ -331,7 +322,7 @@ def synthetic_scene(num_frames: int = 8, image_hw: tuple[int, int] = (168, 224),
           ``unproject_depth_map_to_point_map(depth, extrinsic, intrinsic)`` up to float32
           rounding.
     """
-    height, width = _check_hw(image_hw)
+    height, width = check_image_hw(image_hw)
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     return _render(camera_path(num_frames), (height, width), seed)
@@ -357,18 +348,11 @@ def scene_frames(image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: in
         without the frame axis (``images`` [H, W, 3], ``depth`` [H, W], ``extrinsic`` [3, 4],
         ``intrinsic`` [3, 3], ``points`` [H, W, 3]).
     """
-    _check_hw(image_hw)
-    if span < 1 or start < 0 or stride < 1:
-        raise ValueError(f"span and stride must be >= 1 and start >= 0, got span={span}, "
-                         f"stride={stride}, start={start}")
-    index = start
-    while True:
-        yield index, scene_frame(index, image_hw, seed, span)
-        index += stride
+    yield from frame_stream(lambda index: scene_frame(index, image_hw, seed, span), image_hw, span, start, stride)
 
 
 def scene_frame(index: int, image_hw: tuple[int, int] = (168, 224), seed: int = 0,
                 span: int = DEFAULT_SPAN) -> dict:
     """Frame ``index`` of ``scene_frames(image_hw, seed, span)`` (keys without the frame axis)."""
-    frame = _render(camera_pose(index, span)[None], _check_hw(image_hw), seed)
+    frame = _render(camera_pose(index, span)[None], check_image_hw(image_hw), seed)
     return {k: v[0] for k, v in frame.items()}

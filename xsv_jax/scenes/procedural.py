@@ -15,6 +15,7 @@ from typing import Iterator
 
 import numpy as np
 
+from xsv_jax.scenes.frames import check_image_hw, frame_stream
 from xsv_jax.scenes.layout import Box, Cylinder, Layout, Sphere, generate_layout
 from xsv_jax.scenes.raycast import Geometry, cast_rays, compile_layout
 from xsv_jax.scenes.shading import Lighting, Materials, draw_lighting, draw_materials, shade
@@ -29,7 +30,6 @@ TRAJECTORIES = KINDS
 PROCEDURAL_SPAN = 64
 #: Distance (metres) the trajectories keep between the camera centre and every surface.
 CAMERA_CLEARANCE = 0.3
-_PATCH = 14
 
 
 def _fibonacci_sphere(num: int) -> np.ndarray:
@@ -42,13 +42,6 @@ def _fibonacci_sphere(num: int) -> np.ndarray:
 
 
 _PROBES = _fibonacci_sphere(128)
-
-
-def _check_hw(image_hw) -> tuple[int, int]:
-    height, width = (int(v) for v in image_hw)
-    if height <= 0 or width <= 0 or height % _PATCH or width % _PATCH:
-        raise ValueError(f"image_hw must be positive multiples of {_PATCH}, got {tuple(image_hw)}")
-    return height, width
 
 
 def _inside_solids(layout: Layout, points: np.ndarray) -> np.ndarray:
@@ -201,7 +194,7 @@ class ProceduralScene:
 
     def render_pose(self, extrinsic: np.ndarray, image_hw: tuple[int, int]) -> dict:
         """Ray-cast the camera ``extrinsic`` (camera-from-world [3, 4]) at (H, W); keys as ``render``."""
-        height, width = _check_hw(image_hw)
+        height, width = check_image_hw(image_hw)
         k = self.intrinsic((height, width))
         v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
         dir_cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones((height, width))],
@@ -238,14 +231,7 @@ class ProceduralScene:
                stride: int = 1) -> Iterator[tuple[int, dict]]:
         """Endless stream of ``(index, frame)``, each frame rendered when drawn (constant memory);
         frame ``i`` equals ``render(i, image_hw, span)``."""
-        _check_hw(image_hw)
-        if span < 1 or start < 0 or stride < 1:
-            raise ValueError(f"span and stride must be >= 1 and start >= 0, got span={span}, "
-                             f"stride={stride}, start={start}")
-        index = start
-        while True:
-            yield index, self.render(index, image_hw, span)
-            index += stride
+        yield from frame_stream(lambda index: self.render(index, image_hw, span), image_hw, span, start, stride)
 
     def sequence(self, num_frames: int = 8, image_hw: tuple[int, int] = (112, 112), span: int | None = None) -> dict:
         """Frames 0..S-1 stacked: the keys of ``render`` with a leading [S] axis; ``span``
