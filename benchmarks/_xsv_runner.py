@@ -55,10 +55,10 @@ def component_fns(params, config, cache, state, frame):
     import jax
     import jax.numpy as jnp
 
-    from xsv_jax.aggregator import aggregator_block, embed_frames, frame_positions, layers_needed
-    from xsv_jax.heads.camera import camera_stream
-    from xsv_jax.layers import apply_block, layer_names, rope_tables
-    from xsv_jax.model import dense_heads
+    from xsv_jax.model.aggregator import aggregator_block, embed_frames, frame_positions, layers_needed
+    from xsv_jax.model.heads.camera import camera_stream
+    from xsv_jax.model.layers import apply_block, layer_names, rope_tables
+    from xsv_jax.model.network import dense_heads
 
     b, h, w, _ = frame.shape
     agg = config.aggregator
@@ -158,7 +158,7 @@ def _load(args):
         config = xsv_jax.ModelConfig.tiny()
         params = xsv_jax.random_params(config, 0)
         if args.precision != "float32":
-            params = xsv_jax.precision.cast_matmul_weights(params, args.precision)
+            params = xsv_jax.model.precision.cast_matmul_weights(params, args.precision)
         video = synthetic_scene(args.frames_count, tuple(args.size), seed=0)["images"]
         return params, config, video
     matmul_dtype = None if args.precision == "float32" else args.precision
@@ -192,7 +192,7 @@ def run(args) -> dict:
     jax.block_until_ready(step(params, fresh(), frames[0]))
     first_call = time.perf_counter() - t0
     step_temp = step.compiled.memory_analysis().temp_size_in_bytes     # XLA's temporaries of one step
-    xsv_jax.hostmem.release_host_memory(clear_jax_caches=True)
+    xsv_jax.stream.hostmem.release_host_memory(clear_jax_caches=True)
 
     _common.reset_peak_rss()
     state, latency, cpu = fresh(), [], []
@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scan-chunk", type=int, default=0,
                    help="also time stream_scan over the whole video in chunks of this many frames (0: no)")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.precision)")
+                   help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.model.precision)")
     return p
 
 

@@ -14,11 +14,11 @@ Each kernel runs at the released model's shapes for 112 x 112 frames (69 tokens,
   GEMMs and camera layers cycle through 8 weight sets, so that their weights come from DRAM
   as in a step.
 * ``attention_69``: a DINO / frame block's attention (69 queries, 69 keys): xsv_jax's
-  ``layers.dot_product_attention``, torch's ``F.scaled_dot_product_attention`` (the
+  ``attention.dot_product_attention``, torch's ``F.scaled_dot_product_attention`` (the
   reference's fused path).
 * ``attention_345`` / ``attention_2760``: a global block's attention over the cache and the
   current frame's keys, 276 + 69 (a pruned cache at budget 276) and 2 691 + 69 (the unbounded
-  cache at frame 40): xsv_jax's ``layers.prefix_attention`` over the cache buffer with the
+  cache at frame 40): xsv_jax's ``attention.prefix_attention`` over the cache buffer with the
   current keys apart, torch's SDPA over the concatenated keys (as the reference attends).
 * ``camera_layer``: one camera-trunk layer's four matrix-vector products (one token, 54 M
   weights).
@@ -108,7 +108,7 @@ def _jax_kernels(shapes: dict):
     import jax.numpy as jnp
     import numpy as np
 
-    from xsv_jax import layers
+    from xsv_jax.model import attention
 
     rng = np.random.default_rng(0)
 
@@ -126,11 +126,11 @@ def _jax_kernels(shapes: dict):
         elif s["kind"] == "attention":
             q, k_cur, v_cur = (arr(1, s["heads"], s["queries"], s["head_dim"]) for _ in range(3))
             if not s["past"]:
-                f = jax.jit(layers.dot_product_attention)
+                f = jax.jit(attention.dot_product_attention)
                 yield name, (lambda f=f, q=q, k=k_cur, v=v_cur: f(q, k, v))
             else:
                 k, v = (arr(1, s["heads"], s["past"], s["head_dim"]) for _ in range(2))
-                f = jax.jit(lambda q, k, v, n, kc, vc: layers.prefix_attention(q, k, v, n, current=(kc, vc)))
+                f = jax.jit(lambda q, k, v, n, kc, vc: attention.prefix_attention(q, k, v, n, current=(kc, vc)))
                 valid = jnp.int32(s["past"])
                 yield name, (lambda f=f, a=(q, k, v, valid, k_cur, v_cur): f(*a))
         else:

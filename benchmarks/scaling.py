@@ -26,7 +26,7 @@ CHILD = r"""
 import json, statistics, sys, time
 import jax, numpy as np
 import xsv_jax
-from xsv_jax import sharding
+from xsv_jax.parallel import sharding
 
 a = json.loads(sys.argv[1])
 config = xsv_jax.ModelConfig.tiny(width=a["width"], depth=a["depth"], camera_heads=max(a["width"] // 64, 1))

@@ -22,7 +22,7 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     from xsv_jax.cli import ArgumentParser, add_verbosity_args
-    from xsv_jax.heads import registry
+    from xsv_jax.model.heads import registry
 
     p = ArgumentParser(prog="xsv-convert", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="a .pth (torch.save state_dict) or .safetensors checkpoint")
@@ -72,8 +72,8 @@ def main(argv=None) -> int:
         return int(exit_.code or 0)
     try:
         with _signals_raise():
-            from xsv_jax.config import ModelConfig
             from xsv_jax.loading.converted import convert_checkpoint
+            from xsv_jax.model.config import ModelConfig
 
             config = ModelConfig.from_json_file(args.config) if args.config else ModelConfig()
             report = convert_checkpoint(args.checkpoint, args.out_dir, config, strict=not args.no_strict,

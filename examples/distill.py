@@ -34,7 +34,7 @@ import numpy as np
 
 import xsv_jax
 from xsv_jax import scene, train
-from xsv_jax.config import ModelConfig
+from xsv_jax.model.config import ModelConfig
 
 
 def make_batches(num_scenes: int, frames: int, image_hw) -> list[dict]:

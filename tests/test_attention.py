@@ -1,4 +1,4 @@
-"""Attention over a cache's valid prefix (``layers.prefix_attention``): what the cached blocks run."""
+"""Attention over a cache's valid prefix (``attention.prefix_attention``): what the cached blocks run."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import count_calls, jaxpr_eqns
-from xsv_jax import layers
+from xsv_jax.model import attention
 
 B, H, N, D, L = 1, 2, 5, 16, 200
 
@@ -20,7 +20,7 @@ def _inputs(seed=0):
 
 
 def _reference(q, k, v, valid_len):
-    return layers.dot_product_attention(q, k[:, :, :valid_len], v[:, :, :valid_len])
+    return attention.dot_product_attention(q, k[:, :, :valid_len], v[:, :, :valid_len])
 
 
 @pytest.mark.parametrize("block", [32, 48, 256])       # spans and blocks (the last one overlapping), one block
@@ -30,7 +30,7 @@ def test_prefix_attention_equals_attention_over_the_valid_keys(block, valid_len)
     # garbage past the valid length, NaN included, must not reach the output
     k = k.at[:, :, valid_len:].set(jnp.nan)
     v = v.at[:, :, valid_len:].set(jnp.nan)
-    out = jax.jit(layers.prefix_attention, static_argnames="block")(q, k, v, jnp.int32(valid_len), block=block)
+    out = jax.jit(attention.prefix_attention, static_argnames="block")(q, k, v, jnp.int32(valid_len), block=block)
     ref = _reference(q, k, v, valid_len)
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-6, atol=2e-6)
 
@@ -47,19 +47,19 @@ def test_prefix_attention_takes_a_long_prefix_a_span_at_a_time():
     products than block by block); the rest block by block."""
     q, k, v = _inputs(3)
     def f(span_blocks):
-        return jax.make_jaxpr(lambda q, k, v, t: layers.prefix_attention(
+        return jax.make_jaxpr(lambda q, k, v, t: attention.prefix_attention(
             q, k, v, t, block=32, span_blocks=span_blocks))(q, k, v, jnp.int32(150)).jaxpr
     assert _key_lengths_of_products(f(4)) == {32, 128}
     assert _key_lengths_of_products(f(1)) == {32}
-    out = jax.jit(lambda q, k, v, t: layers.prefix_attention(q, k, v, t, block=32, span_blocks=4))(
+    out = jax.jit(lambda q, k, v, t: attention.prefix_attention(q, k, v, t, block=32, span_blocks=4))(
         q, k, v, jnp.int32(150))
     np.testing.assert_allclose(np.asarray(out), np.asarray(_reference(q, k, v, 150)), rtol=2e-6, atol=2e-6)
 
 
 def test_prefix_attention_compiles_once_for_every_valid_length(monkeypatch):
     q, k, v = _inputs(1)
-    traces = count_calls(monkeypatch, layers, "dot_product_attention")     # not used on the block path
-    f = jax.jit(lambda q, k, v, t: layers.prefix_attention(q, k, v, t, block=32))
+    traces = count_calls(monkeypatch, attention, "dot_product_attention")     # not used on the block path
+    f = jax.jit(lambda q, k, v, t: attention.prefix_attention(q, k, v, t, block=32))
     outs = [f(q, k, v, jnp.int32(t)) for t in (10, 64, 200)]
     assert f._cache_size() == 1 and traces["n"] == 0
     np.testing.assert_allclose(np.asarray(outs[0]), np.asarray(_reference(q, k, v, 10)), rtol=2e-6, atol=2e-6)
@@ -72,16 +72,16 @@ def test_prefix_attention_with_current_keys_equals_attention_over_both(block, va
     k_cur, v_cur = k[:, :, :N] + 1.0, v[:, :, :N] - 1.0
     k = k.at[:, :, valid_len:].set(jnp.nan)
     v = v.at[:, :, valid_len:].set(jnp.nan)
-    f = jax.jit(layers.prefix_attention, static_argnames="block")
+    f = jax.jit(attention.prefix_attention, static_argnames="block")
     out = f(q, k, v, jnp.int32(valid_len), block=block, current=(k_cur, v_cur))
-    ref = layers.dot_product_attention(q, jnp.concatenate([k[:, :, :valid_len], k_cur], 2),
+    ref = attention.dot_product_attention(q, jnp.concatenate([k[:, :, :valid_len], k_cur], 2),
                                        jnp.concatenate([v[:, :, :valid_len], v_cur], 2))
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-6, atol=2e-6)
 
 
 def _layer_cache(policy, store_tokens, n, fill, seed):
     """A float bounded LayerCache after ``fill`` random calls of ``n`` tokens (and its spec)."""
-    from xsv_jax.cache import CacheConfig, init_kv_cache
+    from xsv_jax.kvcache.cache import CacheConfig, init_kv_cache
 
     cfg = CacheConfig(policy=policy, max_tokens=store_tokens, quant=None, record_ids=True, pool_size=2)
     layer = init_kv_cache(cfg, layers=1, batch=B, heads=H, head_dim=D, tokens_per_call=n)[0]
@@ -108,7 +108,7 @@ def test_attend_in_parts_equals_the_work_buffer_path(policy, fill):
     ids = jnp.broadcast_to(fill * n + jnp.arange(n, dtype=jnp.int32), (B, n))
     out, parts = jax.jit(lambda c, q, k, v, i: c.attend(q, k, v, i))(layer, q, k, v, ids)
     k_work, v_work, total = layer.extend(k, v)
-    ref_out = layers.prefix_attention(q, k_work, v_work, total)
+    ref_out = attention.prefix_attention(q, k_work, v_work, total)
     ref = layer.compress(q, k_work, v_work, ids)
     valid = int(ref.length)
     assert int(parts.length) == valid
@@ -125,8 +125,8 @@ def test_computed_after_returns_x_and_keeps_the_dependency_through_xla():
     x = jnp.asarray([[[[1.5, -2.0, jnp.nan, jnp.inf], [0.0, 3.0, -jnp.inf, 7.0]]]])     # [1, 1, 2, 4]
     dep = jnp.asarray([[[[jnp.nan, jnp.inf, -jnp.inf, 1.0]]]])                           # [1, 1, 1, 4]
     for d in (dep, jnp.full_like(dep, jnp.inf), jnp.full_like(dep, -jnp.inf), jnp.ones_like(dep)):
-        np.testing.assert_array_equal(np.asarray(jax.jit(layers.computed_after)(x, d)), np.asarray(x))
-    hlo = jax.jit(layers.computed_after).lower(x, dep).compile().as_text()
+        np.testing.assert_array_equal(np.asarray(jax.jit(attention.computed_after)(x, d)), np.asarray(x))
+    hlo = jax.jit(attention.computed_after).lower(x, dep).compile().as_text()
     entry = hlo[hlo.index("ENTRY"):]
     dep_param = next(line.split("=")[0].strip().lstrip("%") for line in entry.splitlines()
                      if "parameter(1)" in line)

@@ -6,7 +6,7 @@ import pytest
 
 from xsv_jax import ModelConfig
 from xsv_jax.cli import bench
-from xsv_jax.flops import flops_per_frame
+from xsv_jax.model.flops import flops_per_frame
 
 ROW_KEYS = {"frame", "latency_ms", "cache_len", "keys_attended", "cache_bytes", "cache_bytes_allocated",
             "flops", "flops_per_s"}

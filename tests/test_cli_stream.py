@@ -9,11 +9,12 @@ from PIL import Image
 
 import xsv_jax
 from conftest import rel_err
-from xsv_jax import ModelConfig, policies
+from xsv_jax import ModelConfig
 from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
 from xsv_jax.io.store import load_store, read_manifest
 from xsv_jax.io.trajectory import read_tum
+from xsv_jax.kvcache import policies
 
 # All runs use 56 x 84 frames and the default cache, so the step compiles once per session.
 FRAMES, HW, SIZE = 3, (56, 84), "84"

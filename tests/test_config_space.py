@@ -44,8 +44,8 @@ from hypothesis import strategies as st
 
 import xsv_jax
 from conftest import rel_err
-from xsv_jax.heads.camera import CameraParts, activate_pose, trunk_block
-from xsv_jax.layers import layer_names
+from xsv_jax.model.heads.camera import CameraParts, activate_pose, trunk_block
+from xsv_jax.model.layers import layer_names
 
 FLOAT_KEYS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 DENSE_KEYS = ("depth", "depth_conf", "world_points", "world_points_conf")
@@ -357,7 +357,7 @@ SETTING_VALUES = dict(
 
 def _refusal(s: dict, config) -> Optional[str]:
     """The setting a correct validator must refuse (None: it must accept), stated independently."""
-    from xsv_jax.policies import policy_names
+    from xsv_jax.kvcache.policies import policy_names
 
     if s["policy"] not in policy_names():
         return "policy"

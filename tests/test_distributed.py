@@ -16,8 +16,8 @@ import pytest
 from PIL import Image
 
 import xsv_jax
-from xsv_jax import distributed
 from xsv_jax.cli import stream as stream_cli
+from xsv_jax.parallel import distributed
 
 # the smallest model whose global and camera caches are both quantized (heads of 64) and pruned
 CONFIG = xsv_jax.ModelConfig.tiny(width=64, depth=1, camera_heads=2)
@@ -29,7 +29,7 @@ SCENE_FRAMES = 3
 WORKER = r"""
 import sys
 import numpy as np
-from xsv_jax import distributed
+from xsv_jax.parallel import distributed
 distributed.initialize(sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
 import jax
 jax.config.update("jax_default_matmul_precision", "highest")   # as the test suite

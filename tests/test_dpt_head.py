@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import load_npz, rel_err
-from xsv_jax.config import DPTHeadConfig
-from xsv_jax.heads import dpt
-from xsv_jax.heads.dpt import DPTHead
 from xsv_jax.loading.params import flatten, unflatten
+from xsv_jax.model.config import DPTHeadConfig
+from xsv_jax.model.heads import dpt
+from xsv_jax.model.heads.dpt import DPTHead
 
 TOL = 1e-5
 HEAD_OUTPUTS = {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}

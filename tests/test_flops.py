@@ -3,7 +3,7 @@
 import pytest
 
 from xsv_jax import CacheConfig, ModelConfig
-from xsv_jax.flops import dpt_head_flops, flops_per_frame, stream_keys
+from xsv_jax.model.flops import dpt_head_flops, flops_per_frame, stream_keys
 
 G, M = 1e9, 1e6
 RELEASED = ModelConfig()

@@ -1,4 +1,4 @@
-"""The storage-format protocol (xsv_jax.formats): every registered format quantizes, gathers,
+"""The storage-format protocol (xsv_jax.kvcache.formats): every registered format quantizes, gathers,
 dequantizes, builds its empty form, counts its bytes and places its leaves as the protocol
 says; the registry refuses a taken name; the modes, the cache and the sharding reach the
 stored arrays through it."""
@@ -15,8 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jax.sharding import PartitionSpec as P
 
-from xsv_jax import formats, quant, sharding
-from xsv_jax.cache import CacheConfig, init_kv_cache
+from xsv_jax.kvcache import formats, quant
+from xsv_jax.kvcache.cache import CacheConfig, init_kv_cache
+from xsv_jax.parallel import sharding
 
 FORMATS = formats.format_names()
 _SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True, max_examples=6,

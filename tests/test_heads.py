@@ -1,4 +1,4 @@
-"""The head registry (``xsv_jax.heads.registry``) is the one list of heads: the config's sections,
+"""The head registry (``xsv_jax.model.heads.registry``) is the one list of heads: the config's sections,
 the params tree, the loadable heads, the CLI's outputs, the FLOP totals and the float32 modules
 are all read from it; the activation tables are what the heads apply and what validation accepts."""
 
@@ -11,12 +11,12 @@ import pytest
 
 import convert.cli
 import xsv_jax
-from xsv_jax import flops, precision
 from xsv_jax.cli import stream as cli
-from xsv_jax.config import CameraHeadConfig, DPTHeadConfig, ModelConfig
-from xsv_jax.heads import activations, camera, dpt, registry
 from xsv_jax.loading import converted
-from xsv_jax.model import DENSE_HEADS
+from xsv_jax.model import flops, precision
+from xsv_jax.model.config import CameraHeadConfig, DPTHeadConfig, ModelConfig
+from xsv_jax.model.heads import activations, camera, dpt, registry
+from xsv_jax.model.network import DENSE_HEADS
 
 #: the released model's heads (a new row, absent from the released model, leaves them as they are)
 NAMES = ("camera_head", "depth_head", "point_head", "track_head")
@@ -79,7 +79,7 @@ def test_abstract_params_is_traced_once_per_config_and_returns_new_containers(mo
     """The loaders and ``random_params`` call it on every load: the second call of a config
     does not trace the model again, and what a caller does to the returned tree does not reach
     the next call."""
-    import xsv_jax.model as model
+    import xsv_jax.model.network as model
 
     config = ModelConfig.tiny(width=64, depth=1, camera_heads=1)
     first = xsv_jax.abstract_params(config)

@@ -1,4 +1,4 @@
-"""Handing freed heap memory back to the OS (``xsv_jax.hostmem``)."""
+"""Handing freed heap memory back to the OS (``xsv_jax.stream.hostmem``)."""
 
 import sys
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import count_calls, load_json, tiny_path
-from xsv_jax import hostmem
+from xsv_jax.stream import hostmem
 
 glibc = pytest.mark.skipif(not sys.platform.startswith("linux") or hostmem._libc_trim() is None,
                            reason="malloc_trim is glibc's (Linux)")

@@ -26,10 +26,10 @@ import pytest
 import oracle
 import xsv_jax
 from conftest import load_family_fixture, rel_err
-from xsv_jax import cache as kvcache
-from xsv_jax import diversity, policies, quant
-from xsv_jax.aggregator import add_special_tokens, run_layers
-from xsv_jax.config import ModelConfig
+from xsv_jax.kvcache import cache as kvcache
+from xsv_jax.kvcache import diversity, policies, quant
+from xsv_jax.model.aggregator import add_special_tokens, run_layers
+from xsv_jax.model.config import ModelConfig
 
 DATA = pathlib.Path(__file__).parent / "data" / "infinitevggt"
 
@@ -230,7 +230,7 @@ def test_streams_from_step_and_scan_on_every_format():
 
 def test_stream_step_compiles_once(monkeypatch):
     from conftest import count_calls
-    from xsv_jax import stream as stream_mod
+    from xsv_jax.stream import core as stream_mod
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)

@@ -26,10 +26,10 @@ import pytest
 
 import xsv_jax
 from conftest import load_family_fixture, rel_err
-from xsv_jax import cache as kvcache
-from xsv_jax import policies, quant, selective
-from xsv_jax.aggregator import add_special_tokens, run_layers
-from xsv_jax.config import ModelConfig
+from xsv_jax.kvcache import cache as kvcache
+from xsv_jax.kvcache import policies, quant, selective
+from xsv_jax.model.aggregator import add_special_tokens, run_layers
+from xsv_jax.model.config import ModelConfig
 
 DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
 
@@ -220,7 +220,7 @@ def test_composes_with_every_storage_format(mode, bits):
 
 def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
     from conftest import count_calls
-    from xsv_jax import stream as stream_mod
+    from xsv_jax.stream import core as stream_mod
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)
@@ -417,7 +417,7 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     outputs, one frame late as the reference does (the count after frame ``t`` protects frame
     ``t + 1``'s prefix); the protected prefix is never evicted; one program for every frame."""
     from conftest import count_calls
-    from xsv_jax import stream as stream_mod
+    from xsv_jax.stream import core as stream_mod
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)

@@ -10,8 +10,8 @@ import pytest
 
 import xsv_jax
 from conftest import load_npz, rel_err
-from xsv_jax.aggregator import frame_positions
-from xsv_jax.dino import dino_forward, interpolate_pos_embed
+from xsv_jax.model.aggregator import frame_positions
+from xsv_jax.model.dino import dino_forward, interpolate_pos_embed
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 BOUND = 1e-5
@@ -80,7 +80,7 @@ def test_pos_embed_interpolation(tiny_model):
 def test_dino_patch_tokens(tiny_model):
     config, params, images, _ = tiny_model
     inter = load_npz("intermediates.npz")
-    x = (images[[0, -1]] - xsv_jax.aggregator.IMAGENET_MEAN) / xsv_jax.aggregator.IMAGENET_STD
+    x = (images[[0, -1]] - xsv_jax.model.aggregator.IMAGENET_MEAN) / xsv_jax.model.aggregator.IMAGENET_STD
     ours = dino_forward(params["aggregator"]["patch_embed"], x, config.patch_embed)
     assert rel_err(ours[0], inter["patch_tokens_f0"]) <= BOUND
     assert rel_err(ours[1], inter["patch_tokens_flast"]) <= BOUND
@@ -100,8 +100,8 @@ def test_camera_iterations_streaming(tiny_model):
     """Every refinement iteration of frame 0, from the reference's own layer-(depth-1) tokens."""
     import jax.numpy as jnp
 
-    from xsv_jax import cache as kvcache
-    from xsv_jax.heads.camera import camera_stream
+    from xsv_jax.kvcache import cache as kvcache
+    from xsv_jax.model.heads.camera import camera_stream
 
     config, params, _, _ = tiny_model
     inter = load_npz("intermediates.npz")

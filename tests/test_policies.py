@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import xsv_jax
-from xsv_jax import policies
-from xsv_jax.config import ModelConfig
+from xsv_jax.kvcache import policies
+from xsv_jax.model.config import ModelConfig
 
 HW = (28, 42)       # a 2x3 patch grid: N = 11 tokens per frame
 FRAMES = 7
@@ -103,8 +103,8 @@ def test_a_policy_ranks_by_the_keys_it_is_handed(monkeypatch, quant):
     (``SelectionStep.keys()``, dequantized when quantized): one class keeping the first call and
     the largest head-mean key norms keeps what NumPy says, on float storage (whose steps never
     build the work buffer otherwise) and on a packed cache."""
-    from xsv_jax import cache as kvcache
-    from xsv_jax import quant as quant_mod
+    from xsv_jax.kvcache import cache as kvcache
+    from xsv_jax.kvcache import quant as quant_mod
 
     @dataclasses.dataclass(frozen=True)
     class KeyNorm(policies.CachePolicy):

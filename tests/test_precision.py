@@ -1,4 +1,4 @@
-"""Mixed precision (xsv_jax.precision): bfloat16 dense weights, float32 everything else.
+"""Mixed precision (xsv_jax.model.precision): bfloat16 dense weights, float32 everything else.
 
 Parity bounds of the bf16 run, measured against the float32 run over the same *float* cache
 (``quant=None``: an INT4 cache would add its own rounding noise and eat the margin), pruned to
@@ -18,8 +18,8 @@ import pytest
 
 import xsv_jax
 from conftest import rel_err, tiny_path
-from xsv_jax import precision
-from xsv_jax.layers import Dense
+from xsv_jax.model import precision
+from xsv_jax.model.layers import Dense
 
 #: Three times the measured bf16 error of each output (module docstring).
 BF16_BOUNDS = {"pose_enc": 1.6e-2, "depth": 7e-3, "depth_conf": 9e-3, "world_points": 2.1e-2,
@@ -77,7 +77,8 @@ def test_cast_matmul_weights_casts_dense_kernels_only():
     assert precision.matmul_dtype(cast) == "bfloat16"
     assert precision.matmul_dtype(precision.cast_matmul_weights(cast, "float32")) == "float32"
     # each cast element takes 2 bytes instead of 4
-    assert xsv_jax.cache.tree_nbytes(cast) == xsv_jax.cache.tree_nbytes(params) - 2 * seen["cast_elements"]
+    tree_nbytes = xsv_jax.kvcache.cache.tree_nbytes
+    assert tree_nbytes(cast) == tree_nbytes(params) - 2 * seen["cast_elements"]
 
 
 @pytest.mark.parametrize("dtype", ["float16", "int8", "fp8"])

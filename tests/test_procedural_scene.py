@@ -13,13 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from xsv_jax import geometry as geo
-from xsv_jax.scene import (
-    TRAJECTORIES,
-    ProceduralScene,
-    procedural_frames,
-    procedural_scene,
-    synthetic_scene,
-)
+from xsv_jax.scene import TRAJECTORIES, ProceduralScene, procedural_frames, procedural_scene, synthetic_scene
 from xsv_jax.scenes.layout import Box, Cylinder, Panel, Sphere
 from xsv_jax.scenes.shading import albedo
 

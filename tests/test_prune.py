@@ -1,4 +1,4 @@
-"""XStreamVGGT token selection with fixed shapes (xsv_jax.prune) against the reference."""
+"""XStreamVGGT token selection with fixed shapes (xsv_jax.kvcache.prune) against the reference."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import load_npz
-from xsv_jax import prune
+from xsv_jax.kvcache import prune
 
 
 @functools.partial(jax.jit, static_argnames=("n_new", "pool_size", "keep"))

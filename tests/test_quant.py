@@ -1,4 +1,4 @@
-"""KIVI-style quantization (xsv_jax.quant): bit-exact against the reference's fake quantization."""
+"""KIVI-style quantization (xsv_jax.kvcache.quant): bit-exact against the reference's fake quantization."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from conftest import load_json, load_npz, tiny_path
-from xsv_jax import quant
-from xsv_jax.cache import CacheConfig, init_kv_cache
+from xsv_jax.kvcache import quant
+from xsv_jax.kvcache.cache import CacheConfig, init_kv_cache
 
 MODES = ("KCVT", "KTVT", "KTVC", "KCVC")
 

@@ -19,8 +19,10 @@ from jax.sharding import PartitionSpec as P
 
 import xsv_jax
 from conftest import count_calls
-from xsv_jax import quant, sharding, stream
+from xsv_jax.kvcache import quant
 from xsv_jax.loading.converted import CONFIG_FILE, PARAMS_FILE, save_params
+from xsv_jax.parallel import sharding
+from xsv_jax.stream import core as stream
 
 DEVICES = 4                    # every mesh below fits: data x model <= 4
 CHILD_ENV = "XSV_SHARDING_CHILD"

@@ -11,8 +11,8 @@ import pytest
 
 import xsv_jax
 from conftest import count_calls, jaxpr_eqns, rel_err
-from xsv_jax import stream as stream_mod
-from xsv_jax.config import AggregatorConfig, ModelConfig
+from xsv_jax.model.config import AggregatorConfig, ModelConfig
+from xsv_jax.stream import core as stream_mod
 
 HW = (28, 42)   # a 2x3 patch grid
 

@@ -13,8 +13,8 @@ import pytest
 import xsv_jax
 from conftest import count_calls, jaxpr_eqns, rel_err
 from test_stream import HW, small_model
-from xsv_jax import stream as stream_mod
-from xsv_jax.config import ModelConfig
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.stream import core as stream_mod
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
     """The cosine tables are computed when the step is traced, so the compiled program holds
     no cosine (XLA:CPU fuses a table computed in the program into every q / k fusion, once per
     block, head and layer); the same bits as each block computing its own."""
-    import xsv_jax.aggregator as aggregator
+    import xsv_jax.model.aggregator as aggregator
 
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
@@ -111,8 +111,8 @@ def test_step_holds_the_camera_trunk_once_for_all_iterations(model):
 def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, monkeypatch):
     """The empty packed caches come from one compiled program per cache family (the global
     blocks', the camera trunk's), traced once, not quantized op by op for every layer."""
-    from xsv_jax import cache as kvcache
-    from xsv_jax import quant
+    from xsv_jax.kvcache import cache as kvcache
+    from xsv_jax.kvcache import quant
 
     config, _, _ = model
     kvcache._empty_stored.clear_cache()
@@ -133,7 +133,7 @@ def test_empty_packed_caches_are_quantized_at_run_time(monkeypatch):
     """The empty-cache program quantizes at run time: over constant zeros (and a constant
     valid length) XLA evaluates the quantizer while it compiles, a cost that grows with the
     cache (20 s for 100 000 tokens), and the compiled program is left without its reductions."""
-    from xsv_jax import cache as kvcache
+    from xsv_jax.kvcache import cache as kvcache
 
     program, calls = kvcache._empty_stored, []
     monkeypatch.setattr(kvcache, "_empty_stored", lambda *args: calls.append(args) or program(*args))
@@ -185,7 +185,7 @@ def test_released_int4_cache_is_under_0_6_bytes_per_element():
     config = ModelConfig()
     cache = xsv_jax.CacheConfig(max_tokens=2048)        # paper default: xstream + KCVT INT4
     state = jax.eval_shape(lambda: xsv_jax.init_state(config, cache, image_hw=(392, 518)))
-    from xsv_jax.cache import kv_elements, tree_nbytes
+    from xsv_jax.kvcache.cache import kv_elements, tree_nbytes
 
     per_element = tree_nbytes(state.global_kv) / kv_elements(state.global_kv)
     assert per_element <= 0.6

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 
 from conftest import load_npz
-from xsv_jax.heads import track
-from xsv_jax.heads.track import TrackHead
 from xsv_jax.loading.params import flatten
+from xsv_jax.model.heads import track
+from xsv_jax.model.heads.track import TrackHead
 
 TOL = 1e-5  # relative, fp32
 

@@ -20,7 +20,7 @@ import pytest
 import xsv_jax
 from conftest import count_calls
 from xsv_jax import scene, train
-from xsv_jax.config import ModelConfig
+from xsv_jax.model.config import ModelConfig
 
 HW = (28, 42)        # a 2x3 patch grid: 11 tokens per frame
 FRAMES = 3
@@ -152,7 +152,7 @@ def test_stream_student_matches_batch_student_on_dense_terms(setup, plain):
 
 
 def test_bf16_compute_is_the_inference_mixed_precision(setup, plain):
-    """compute_dtype=bf16 casts the dense kernels as xsv_jax.precision does: their products
+    """compute_dtype=bf16 casts the dense kernels as xsv_jax.model.precision does: their products
     run in bf16 (with float32 accumulation), the master params and gradients stay float32."""
     config, teacher, student, batch = setup
 

@@ -14,8 +14,8 @@ import pytest
 
 import xsv_jax
 from test_train import HW, make_setup, paths
-from xsv_jax import cache as kvcache
-from xsv_jax import quant
+from xsv_jax.kvcache import cache as kvcache
+from xsv_jax.kvcache import quant
 
 
 @pytest.fixture(scope="module")

@@ -13,12 +13,12 @@ import pytest
 
 from conftest import load_json
 from xsv_jax.cli import stream as cli
-from xsv_jax.config import ModelConfig
 from xsv_jax.evaluation.metrics_depth import depth_metrics, weighted_mean_metrics
 from xsv_jax.io.export import write_colmap
 from xsv_jax.io.safe_files import printable
 from xsv_jax.loading import NotACheckpointError
 from xsv_jax.loading.converted import PARAMS_FILE, load_params, remove_stale_partials
+from xsv_jax.model.config import ModelConfig
 
 
 def test_a_name_with_a_newline_cannot_forge_a_colmap_record(tmp_path):

@@ -18,15 +18,12 @@ use, so ``import xsv_jax`` does not pay for SciPy and Optax.
 
 import importlib
 
-from xsv_jax import hostmem, precision
-from xsv_jax.cache import CacheConfig
-from xsv_jax.config import ModelConfig
-from xsv_jax.hostmem import release_host_memory
+from xsv_jax.kvcache.cache import CacheConfig
+from xsv_jax.kvcache.policies import CachePolicy, register_policy
 from xsv_jax.loading import convert_checkpoint, load_pretrained
-from xsv_jax.model import abstract_params, forward, init_params, random_params
-from xsv_jax.policies import CachePolicy, register_policy
-from xsv_jax.sharding import make_mesh
-from xsv_jax.state_io import load_state, save_state
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.network import abstract_params, forward, init_params, random_params
+from xsv_jax.parallel.sharding import make_mesh
 from xsv_jax.stream import (
     CompiledChunk,
     CompiledScan,
@@ -44,7 +41,11 @@ from xsv_jax.stream import (
     stream_scan,
     stream_step,
 )
+from xsv_jax.stream.hostmem import release_host_memory
+from xsv_jax.stream.state_io import load_state, save_state
 
+#: The subpackages ``import xsv_jax`` loads (the model, its cache, the stream, devices, checkpoints).
+SUBPACKAGES = ("kvcache", "loading", "model", "parallel", "stream")
 #: The submodules imported on first access (``xsv_jax.geometry``, ...).
 SUBMODULES = ("evaluation", "geometry", "io", "scene", "train")
 
@@ -52,9 +53,10 @@ __all__ = [
     "CacheConfig", "CachePolicy", "CompiledChunk", "CompiledScan", "CompiledStep", "ModelConfig", "StreamState",
     "abstract_params", "cache_bytes_in_use", "cache_nbytes", "compile_chunk", "compile_scan", "compile_step",
     "format_bytes", "forward", "init_params",
-    "init_state", "make_mesh", "memory_summary", "hostmem", "precision", "random_params", "register_policy",
+    "init_state", "make_mesh", "memory_summary", "random_params", "register_policy",
     "release_host_memory", "stream_chunk", "stream_scan", "stream_step", *SUBMODULES,
     "convert_checkpoint", "load_pretrained", "load_state", "save_state",
+    *SUBPACKAGES,
 ]
 __version__ = "0.2.0"
 
@@ -67,4 +69,4 @@ def __getattr__(name: str):
 
 
 def __dir__() -> list:
-    return sorted(set(globals()) | set(SUBMODULES))
+    return sorted(set(globals()) | set(SUBMODULES) | set(SUBPACKAGES))

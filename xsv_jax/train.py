@@ -66,7 +66,7 @@ ones up to float reassociation (``tests/test_train.py`` checks this).
 
 Through the stream (``stream_scan`` / ``stream_step``, also as the student here:
 ``distillation_loss(..., student_cache=CacheConfig(...))``) the KV cache is part of the
-differentiated program (details in :mod:`xsv_jax.cache`, "Gradients through the cache"):
+differentiated program (details in :mod:`xsv_jax.kvcache.cache`, "Gradients through the cache"):
 
 * every float cache entry carries its exact gradient to the frame that produced it;
 * pruning selects with ``lax.top_k`` on scores -- the selection is a stop-gradient (no
@@ -87,9 +87,9 @@ differentiated program (details in :mod:`xsv_jax.cache`, "Gradients through the 
 Precision
 ---------
 fp32 by default. ``compute_dtype=jnp.bfloat16`` (in :func:`distillation_loss` and
-:func:`make_train_step`) is the mixed precision of inference (:mod:`xsv_jax.precision`): the
+:func:`make_train_step`) is the mixed precision of inference (:mod:`xsv_jax.model.precision`): the
 dense layers' kernels are cast to bfloat16 before both forward passes
-(:func:`xsv_jax.precision.cast_matmul_weights`), so their GEMMs multiply in bf16 and
+(:func:`xsv_jax.model.precision.cast_matmul_weights`), so their GEMMs multiply in bf16 and
 accumulate in float32, while the images, activations, norms, softmax, convolutions and the
 camera head stay float32. The cast is differentiated: the master params, gradients and
 optimizer state stay float32.
@@ -105,11 +105,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from xsv_jax import model as model_mod
-from xsv_jax import precision
 from xsv_jax import stream as stream_mod
-from xsv_jax.cache import CacheConfig
-from xsv_jax.config import ModelConfig
+from xsv_jax.kvcache.cache import CacheConfig
+from xsv_jax.model import network as model_mod
+from xsv_jax.model import precision
+from xsv_jax.model.config import ModelConfig
 
 Array = jax.Array
 

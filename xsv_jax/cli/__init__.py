@@ -31,7 +31,7 @@ def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int
     """A :class:`~xsv_jax.CacheConfig`; ``quant`` may also be ``"none"`` (no quantization).
     ``policy_options`` as :func:`parse_policy_options` gives them. Raises ``ValueError`` (one
     line) for settings the config refuses."""
-    from xsv_jax.cache import CacheConfig
+    from xsv_jax.kvcache.cache import CacheConfig
 
     if isinstance(quant, str) and quant.lower() == "none":
         quant = None
@@ -102,7 +102,7 @@ def check_distributed_args(args) -> None:
 
 def join_distributed(args) -> tuple[int, int]:
     """``(process index, process count)`` of this run: ``(0, 1)`` without ``--distributed``;
-    with it, joins the job (:func:`xsv_jax.distributed.initialize`, before any other JAX call)
+    with it, joins the job (:func:`xsv_jax.parallel.distributed.initialize`, before any other JAX call)
     first.
 
     Raises ``ValueError`` with a one-line message for bad flags or a job that cannot be joined.
@@ -112,7 +112,7 @@ def join_distributed(args) -> tuple[int, int]:
         return 0, 1
     import jax
 
-    from xsv_jax.distributed import initialize
+    from xsv_jax.parallel.distributed import initialize
 
     try:
         initialize(args.coordinator, args.num_processes, args.process_id)

@@ -10,7 +10,7 @@ synthetic scene is streamed frame by frame with ``stream_step``. The first call 
 policy (on a throwaway state) is timed as the compile step; the measured stream then starts
 again from an empty state, every step timed with ``jax.block_until_ready``. Each frame's row
 holds its latency, the cache's valid tokens and bytes in use (and allocated), the model FLOPs
-(:func:`xsv_jax.flops.flops_per_frame` at the keys actually attended) and the achieved FLOP/s.
+(:func:`xsv_jax.model.flops.flops_per_frame` at the keys actually attended) and the achieved FLOP/s.
 
 The default model is the released architecture (random weights, no track head) at 112 x 154;
 ``--small`` uses the built-in tiny model at 56 x 84 for quick runs. Prints a table and writes
@@ -31,9 +31,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from xsv_jax.cli import cache_config
-from xsv_jax.config import ModelConfig
-from xsv_jax.model import random_params
-from xsv_jax.policies import policy_names
+from xsv_jax.kvcache.policies import policy_names
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.network import random_params
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
 __all__ = ["DEFAULT", "POLICIES", "SCHEMA", "SMALL", "bench_policy", "build_parser", "format_table", "machine_info",
@@ -94,7 +94,7 @@ def bench_policy(params, config, cache, video: np.ndarray, *, progress: bool = F
     from tqdm import tqdm
 
     import xsv_jax
-    from xsv_jax.flops import flops_per_frame, stream_keys
+    from xsv_jax.model.flops import flops_per_frame, stream_keys
 
     s, h, w, _ = video.shape
     max_frames = None if cache.bounded else s

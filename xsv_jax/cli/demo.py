@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                    f"a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)")
     p.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, help="frames streamed of an upload, at most "
                    f"(default {DEFAULT_MAX_FRAMES})")
-    from xsv_jax.policies import policy_names
+    from xsv_jax.kvcache.policies import policy_names
 
     p.add_argument("--cache-policy", default="xstream", choices=[n for n in policy_names() if n != "unbounded"],
                    help="the KV cache policy (as xsv-stream's; the bounded ones: an upload's length is not known)")

@@ -42,8 +42,8 @@ from xsv_jax.evaluation.datasets import BENCHMARKS
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS
 from xsv_jax.evaluation.runner import TASKS, model_predictor, oracle_predictor, run_benchmark
 from xsv_jax.io.safe_files import printable
-from xsv_jax.policies import policy_names
-from xsv_jax.quant import QUANT_MODES
+from xsv_jax.kvcache.policies import policy_names
+from xsv_jax.kvcache.quant import QUANT_MODES
 
 __all__ = ["PROG", "build_parser", "main"]
 

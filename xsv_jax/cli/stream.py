@@ -20,7 +20,7 @@ other, each into ``DIR/<name>/`` (``<name>``: the folder's name, or the file's n
 suffix; two inputs of the same name are an error) with the outputs below; the model is loaded
 and compiled once. With ``--distributed`` the process joins a ``jax.distributed`` job
 (``docs/distributed.md``) and streams only its share: the contiguous block
-:func:`xsv_jax.distributed.share` gives it of the inputs in the order given (the same list on
+:func:`xsv_jax.parallel.distributed.share` gives it of the inputs in the order given (the same list on
 every process), again into ``DIR/<name>/``; ``summary.json`` records the process.
 
 Frames are read and preprocessed one at a time and go through the model ``--frames-per-step``
@@ -82,17 +82,17 @@ from xsv_jax.cli import (
     join_distributed,
     parse_policy_options,
 )
-from xsv_jax.config import ModelConfig
-from xsv_jax.heads import registry
-from xsv_jax.hostmem import release_host_memory
 from xsv_jax.io import pointcloud, safe_files
 from xsv_jax.io.sources import Source, open_source, scene_hw
 from xsv_jax.io.store import ChunkWriter, iter_chunks, read_frames, read_manifest
 from xsv_jax.io.trajectory import tum_lines
-from xsv_jax.model import random_params
-from xsv_jax.policies import policy_names
-from xsv_jax.quant import QUANT_MODES
+from xsv_jax.kvcache.policies import policy_names
+from xsv_jax.kvcache.quant import QUANT_MODES
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.heads import registry
+from xsv_jax.model.network import random_params
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
+from xsv_jax.stream.hostmem import release_host_memory
 
 __all__ = ["ALWAYS_KEPT", "DEFAULT_SCENE_FRAMES", "DEFAULT_SIZE_CHECKPOINT", "DEFAULT_SIZE_DEMO",
            "DEFAULT_STATE_EVERY", "EXPORTS", "FRAMES_PER_STEP", "GROUND_TRUTH_FRAMES", "OUTPUT_KEYS", "PROG",
@@ -114,7 +114,7 @@ DEFAULT_SCENE_FRAMES = 8
 FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
 EXPORTS = ("ply", "glb", "colmap", "depth")
-#: every frame's head outputs under the released architecture (:data:`xsv_jax.heads.registry.HEADS`);
+#: every frame's head outputs under the released architecture (:data:`xsv_jax.model.heads.registry.HEADS`);
 #: the store also keeps those of other heads of the registry that the model has
 OUTPUT_KEYS = registry.frame_outputs(released=True)
 _OTHER_OUTPUTS = tuple(k for k in registry.frame_outputs() if k not in OUTPUT_KEYS)
@@ -217,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                    help="bfloat16: the dense layers' weights in bfloat16 with float32 accumulation (half the "
-                        "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.precision)")
+                        "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.model.precision)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbosity_args(p)
     add_compile_cache_args(p)
@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
 def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0,
                precision: str = "float32"):
     """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``),
-    with the dense weights in ``precision`` (:mod:`xsv_jax.precision`)."""
+    with the dense weights in ``precision`` (:mod:`xsv_jax.model.precision`)."""
     import xsv_jax
 
     matmul_dtype = None if precision == "float32" else precision
@@ -268,7 +268,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
     info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny",
             "precision": precision}
-    return xsv_jax.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
+    return xsv_jax.model.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
 
 
 def config_hint(err: BaseException, config_path: Optional[str]) -> str:
@@ -396,7 +396,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     from tqdm import tqdm
 
     import xsv_jax
-    from xsv_jax.state_io import read_state_meta
+    from xsv_jax.stream.state_io import read_state_meta
 
     state_path = out_dir / STATE_FILE
     saved = read_state_meta(state_path)["extra"] if resume else {}
@@ -811,7 +811,7 @@ RESUME_FLAGS = ("quiet", "verbose", "no_progress", "no_compile_cache", "max_fram
 def resume_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> argparse.Namespace:
     """The settings of the run ``--resume OUT`` continues: those saved with its state, the
     allowed flags given now (:data:`RESUME_FLAGS`) on top. Raises UsageError in one line."""
-    from xsv_jax.state_io import read_state_meta
+    from xsv_jax.stream.state_io import read_state_meta
 
     out = pathlib.Path(args.resume)
     path = out / STATE_FILE
@@ -845,7 +845,7 @@ def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
     """``--frames-per-step``, else :data:`FRAMES_PER_STEP` for a recorded source and 1 for a camera
     (a live frame is not held back to wait for the next ones) or a policy whose layers share
     one budget (``infinite``: each frame's budgets need the whole previous frame)."""
-    from xsv_jax.policies import get_policy
+    from xsv_jax.kvcache.policies import get_policy
 
     one_at_a_time = get_policy(args.cache_policy).shares_budget
     if args.frames_per_step is not None:
@@ -970,7 +970,7 @@ def run_all(args: argparse.Namespace) -> list:
         index, count = join_distributed(args)      # before any other JAX call
     except ValueError as err:
         raise UsageError(str(err)) from err
-    from xsv_jax.distributed import share
+    from xsv_jax.parallel.distributed import share
 
     mine = jobs[share(len(jobs), index, count)]
     if count > 1:

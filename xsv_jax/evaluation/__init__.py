@@ -11,11 +11,11 @@ The metrics are plain NumPy (SciPy for nearest neighbours)::
 from xsv_jax.evaluation.metrics_depth import ALIGNMENTS, DEPTH_METRIC_KEYS, depth_metrics, weighted_mean_metrics
 from xsv_jax.evaluation.metrics_pose import POSE_METRIC_KEYS, pose_metrics, umeyama
 from xsv_jax.evaluation.metrics_recon import (
-                                              RECON_METRIC_KEYS,
-                                              align_reconstruction,
-                                              estimate_normals,
-                                              icp_point_to_point,
-                                              recon_metrics,
+    RECON_METRIC_KEYS,
+    align_reconstruction,
+    estimate_normals,
+    icp_point_to_point,
+    recon_metrics,
 )
 
 __all__ = [

@@ -241,13 +241,13 @@ def _reference_layout(task: str, mean: dict) -> tuple[str, dict]:
 
 
 def _process_share(items: list, index: int, count: int) -> list:
-    from xsv_jax.distributed import share
+    from xsv_jax.parallel.distributed import share
     return items[share(len(items), index, count)]
 
 
 def _merge_processes(per_seq: dict, out_dir: pathlib.Path, index: int, count: int) -> dict:
     """Every process's per-sequence metrics, in process (= sequence) order, on every process."""
-    from xsv_jax.distributed import barrier
+    from xsv_jax.parallel.distributed import barrier
 
     part = out_dir / f"per_sequence.process{index}.json"
     part.write_text(json.dumps(per_seq, ensure_ascii=False))
@@ -276,7 +276,7 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
         method: the row name in ``table.md``.
         long_side: the eval loader's long side (518 as the reference).
         max_sequences: evaluate only the first n sequences.
-        process_index, processes: under ``jax.distributed`` (:mod:`xsv_jax.distributed`), this
+        process_index, processes: under ``jax.distributed`` (:mod:`xsv_jax.parallel.distributed`), this
             process evaluates its contiguous block of the sequences; the per-sequence metrics
             meet through ``out_dir`` (which every process must see: a shared file system) and
             process 0 writes the summary files. Every process returns the whole result.

@@ -17,13 +17,7 @@ One module per job:
   with ``huggingface_hub`` and converted once into a local cache.
 """
 
-from xsv_jax.loading.converted import (
-    convert_checkpoint,
-    convert_state_dict,
-    load_params,
-    load_pretrained,
-    save_params,
-)
+from xsv_jax.loading.converted import convert_checkpoint, convert_state_dict, load_params, load_pretrained, save_params
 from xsv_jax.loading.errors import (
     CheckpointError,
     CheckpointLimitError,
@@ -37,13 +31,7 @@ from xsv_jax.loading.errors import (
 )
 from xsv_jax.loading.hub import HubCheckpointNotFoundError, HubUnavailableError, load_from_hub
 from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
-from xsv_jax.loading.params import (
-    check_tree,
-    flatten,
-    params_to_state_dict,
-    state_dict_to_params,
-    unflatten,
-)
+from xsv_jax.loading.params import check_tree, flatten, params_to_state_dict, state_dict_to_params, unflatten
 from xsv_jax.loading.pth import open_pth, read_pth
 from xsv_jax.loading.read import open_checkpoint, read_checkpoint
 from xsv_jax.loading.safetensors_io import open_safetensors, read_safetensors

@@ -2,7 +2,7 @@
 
 A converted directory holds ``params.safetensors`` (Flax leaves under their ``/``-joined
 paths; the dense kernels' layout in its metadata, :data:`LAYOUT_KEY`), ``config.json`` (the
-project's :class:`~xsv_jax.config.ModelConfig` schema) and ``report.json`` (what was loaded,
+project's :class:`~xsv_jax.model.config.ModelConfig` schema) and ``report.json`` (what was loaded,
 skipped, and the source's sha256). It is written to a hidden sibling directory
 ``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the end; a later conversion
 removes such directories whose process is gone.
@@ -23,13 +23,13 @@ from typing import Optional, Union
 
 import numpy as np
 
-from xsv_jax.config import ModelConfig
-from xsv_jax.heads import registry
 from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError, describe
 from xsv_jax.loading.lazy import TensorInfo
 from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
 from xsv_jax.loading.read import open_checkpoint
 from xsv_jax.loading.safetensors_io import open_safetensors
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.heads import registry
 
 __all__ = ["CONFIG_FILE", "HEADS", "LAYOUT", "LAYOUT_KEY", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
            "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
@@ -39,13 +39,13 @@ PathLike = Union[str, os.PathLike]
 PARAMS_FILE = "params.safetensors"
 CONFIG_FILE = "config.json"
 REPORT_FILE = "report.json"
-#: The heads a load may leave out (``skip=``), from :data:`xsv_jax.heads.registry.HEADS`.
+#: The heads a load may leave out (``skip=``), from :data:`xsv_jax.model.heads.registry.HEADS`.
 HEADS = registry.skippable()
 _PARTIAL = "xsv-partial"
 
 
 #: The safetensors metadata key naming the layout of a params file's dense kernels, and the
-#: layout this version writes (torch's ``[out, in]``; see :class:`xsv_jax.layers.Dense`). Files
+#: layout this version writes (torch's ``[out, in]``; see :class:`xsv_jax.model.layers.Dense`). Files
 #: written by xsv_jax 0.1 have no such key and hold them ``[in, out]``: :func:`load_params`
 #: transposes those as it reads them, so older converted directories keep working.
 LAYOUT_KEY = "xsv_jax.dense_kernel_layout"
@@ -130,7 +130,7 @@ def convert_state_dict(path: PathLike, config: Optional[ModelConfig] = None, *, 
     checked before any tensor is read. Returns ``(numpy params, config, report)``; see
     :func:`~xsv_jax.loading.params.state_dict_to_params` for the report and the checks.
     """
-    from xsv_jax.model import abstract_params
+    from xsv_jax.model.network import abstract_params
 
     config = _without(config or ModelConfig(), skip)
     lazy = open_checkpoint(path)
@@ -238,18 +238,18 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
       strict: fail on any missing, unexpected or mis-shaped key (all reported together).
       skip: top-level modules to leave out, e.g. ``("track_head",)``: their keys are neither
         loaded nor reported missing, and they are removed from the returned config.
-      mesh: place each leaf on this mesh as :data:`xsv_jax.sharding.PARAM_RULES` says, as it
+      mesh: place each leaf on this mesh as :data:`xsv_jax.parallel.sharding.PARAM_RULES` says, as it
         is loaded (the full params never sit on one device).
       matmul_dtype: ``"bfloat16"`` stores the dense layers' weights in bfloat16 (cast leaf by
-        leaf as they are moved to the device; see :mod:`xsv_jax.precision`); None keeps float32.
+        leaf as they are moved to the device; see :mod:`xsv_jax.model.precision`); None keeps float32.
     Returns:
       ``(params, config)`` with params as jax arrays. The memory the reading took beyond them
-      is handed back to the OS (:func:`xsv_jax.hostmem.release_host_memory`).
+      is handed back to the OS (:func:`xsv_jax.stream.hostmem.release_host_memory`).
     """
-    from xsv_jax.hostmem import release_host_memory
     from xsv_jax.loading import hub
-    from xsv_jax.model import abstract_params
-    from xsv_jax.precision import check_matmul_dtype
+    from xsv_jax.model.network import abstract_params
+    from xsv_jax.model.precision import check_matmul_dtype
+    from xsv_jax.stream.hostmem import release_host_memory
 
     matmul_dtype = check_matmul_dtype(matmul_dtype)
     if hub.is_hub_spec(path):
@@ -275,12 +275,12 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
     """Moves a nested dict of numpy leaves to jax arrays *in place*, leaf by leaf: each host
     array is released as soon as its device copy exists, so loading never holds two copies of
     the params (peak: the params plus one leaf). With ``mesh`` each leaf goes straight to its
-    shards (:func:`xsv_jax.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
-    the way (:func:`xsv_jax.precision.cast_leaf`)."""
+    shards (:func:`xsv_jax.parallel.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
+    the way (:func:`xsv_jax.model.precision.cast_leaf`)."""
     import jax
 
-    from xsv_jax import sharding
-    from xsv_jax.precision import cast_leaf
+    from xsv_jax.model.precision import cast_leaf
+    from xsv_jax.parallel import sharding
 
     for key, value in tree.items():
         path = f"{prefix}/{key}" if prefix else str(key)

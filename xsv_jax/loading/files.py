@@ -10,12 +10,7 @@ import stat
 import struct
 from typing import Any
 
-from xsv_jax.loading.errors import (
-    CheckpointError,
-    CheckpointNotFoundError,
-    LegacyTorchFormatError,
-    NotACheckpointError,
-)
+from xsv_jax.loading.errors import CheckpointError, CheckpointNotFoundError, LegacyTorchFormatError, NotACheckpointError
 
 __all__ = ["PathLike", "SAFETENSORS_MAX_HEADER", "check_path", "sniff", "wrong_kind_error"]
 

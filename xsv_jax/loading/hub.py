@@ -29,9 +29,9 @@ import pathlib
 import re
 from typing import NamedTuple, Optional, Union
 
-from xsv_jax.config import ModelConfig
 from xsv_jax.loading.converted import PARAMS_FILE, convert_checkpoint, sha256_of
 from xsv_jax.loading.errors import CheckpointError, CheckpointNotFoundError
+from xsv_jax.model.config import ModelConfig
 
 __all__ = ["CACHE_ENV", "HUB_PREFIX", "KNOWN_REPOS", "HubCheckpointNotFoundError", "HubUnavailableError",
            "HubSpec", "cache_root", "converted_dir", "download", "file_sha256", "is_hub_spec",

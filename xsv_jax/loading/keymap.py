@@ -6,7 +6,7 @@ Flax module names mirror the PyTorch module names, so most keys map mechanically
 * a list index inside a name (``projects.0``, ``output_conv2.2``) becomes ``projects_0``;
   the repeated transformer blocks included: ``aggregator.frame_blocks.3.attn.qkv.weight`` ->
   ``("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")`` (every repeated block is held per
-  layer; see :mod:`xsv_jax.layers`).
+  layer; see :mod:`xsv_jax.model.layers`).
 
 What changes is the leaf: ``TRANSFORMS`` is the whole table of (key pattern -> Flax leaf name,
 array transform). The first matching row wins.
@@ -55,7 +55,7 @@ TRANSFORMS: tuple[Rule, ...] = (
     Rule(r"_head\.(feature_extractor\.)?resize_layers\.[01]\.weight$", "kernel", _conv_t, _inv_conv_t),
     # Every other 4-D weight is a Conv2d.
     Rule(r"\.weight$:4", "kernel", _conv, _inv_conv),
-    # nn.Linear: the kernel keeps torch's [out, in] layout (see xsv_jax.layers.Dense).
+    # nn.Linear: the kernel keeps torch's [out, in] layout (see xsv_jax.model.layers.Dense).
     Rule(r"\.weight$:2", "kernel", _same, _same),
     # LayerNorm / GroupNorm affine weight.
     Rule(r"\.weight$:1", "scale", _same, _same),

@@ -39,12 +39,7 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from xsv_jax.loading.errors import (
-    CheckpointLimitError,
-    CorruptCheckpointError,
-    UnsafeCheckpointError,
-    describe,
-)
+from xsv_jax.loading.errors import CheckpointLimitError, CorruptCheckpointError, UnsafeCheckpointError, describe
 
 __all__ = ["MAX_DICT_ENTRIES", "MAX_INT_BYTES", "MAX_LINE", "METADATA_STATE", "unpickle"]
 

@@ -10,8 +10,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from xsv_jax.config import DinoConfig
-from xsv_jax.layers import Block, apply_layers, init_layers, layer_names, layer_norm
+from xsv_jax.model.config import DinoConfig
+from xsv_jax.model.layers import Block, apply_layers, init_layers, layer_names, layer_norm
 
 __all__ = ["DinoEmbed", "DinoNorm", "PatchConv", "dino_block", "dino_forward", "init_dino", "interpolate_pos_embed"]
 

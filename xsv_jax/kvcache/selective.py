@@ -19,7 +19,7 @@ stored past and the current frame's ``N`` tokens, ``T`` growing):
 
 The eviction happens before the frame's attention, which sees only what is kept. The mean of
 the scores the ranking used (the hybrid scores, or the cosines) is the layer's statistic for
-the next frame's per-layer budgets (:func:`xsv_jax.diversity.layer_budgets`).
+the next frame's per-layer budgets (:func:`xsv_jax.kvcache.diversity.layer_budgets`).
 
 Here the work buffer has ``work`` static slots with ``[0, T)`` valid; ``A``, ``T`` and the budget
 are traced int32 scalars, so :func:`evict` returns ``[B, heads, store]`` slot indices of which
@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from xsv_jax.diversity import similarity_scores
 from xsv_jax.geometry import closed_form_inverse_se3, pose_encoding_to_extri_intri
+from xsv_jax.kvcache.diversity import similarity_scores
 
 Array = jax.Array
 

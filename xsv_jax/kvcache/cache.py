@@ -8,7 +8,7 @@ owns one :class:`LayerCache`; a family of layers is a tuple of them (``StreamSta
 place::
 
     k, v          # [B, heads, store, head_dim] float, or a storage format's stored form
-                  # (xsv_jax.formats: "per_channel" / "per_token" of xsv_jax.quant)
+                  # (xsv_jax.kvcache.formats: "per_channel" / "per_token" of xsv_jax.kvcache.quant)
     ids           # [B, store] int32 token identity (frame * tokens_per_frame + token), or None;
                   # [B, heads, store] under a policy that keeps tokens per head (infinite)
     length        # int32 []: slots [0, length) are valid (the same in every layer of a
@@ -28,7 +28,7 @@ holds the stored past at ``[0, length)`` and the current K/V at ``[length, T)``:
 
 1. :meth:`LayerCache.extend`: the work buffer is materialised (the past dequantized, the
    current K/V written at ``[length, T)``);
-2. the current queries attend over slots ``< T`` only: :func:`xsv_jax.layers.prefix_attention`
+2. the current queries attend over slots ``< T`` only: :func:`xsv_jax.model.attention.prefix_attention`
    visits key blocks up to ``T`` (a dynamic trip count), so attention costs what is valid, not
    what is allocated;
 3. :meth:`LayerCache.compress`: optionally quantize the whole work buffer (slots ``>= T``
@@ -54,9 +54,9 @@ stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
 
 A policy that ranks by the block's FFN residual (``"ffn_residual"`` in its ``signals``:
 ``ovggt``) is handed it after the block's FFN (:meth:`LayerCache.observe`, called by
-:class:`xsv_jax.layers.Block`), and each global layer's cache reads what the layer before it
+:class:`xsv_jax.model.layers.Block`), and each global layer's cache reads what the layer before it
 left in its state in the same frame before its step (:meth:`LayerCache.follow`, called by
-:func:`xsv_jax.aggregator.run_layers`): OVGGT's current-frame importance travels from layer to
+:func:`xsv_jax.model.aggregator.run_layers`): OVGGT's current-frame importance travels from layer to
 layer that way. A policy that reads the heads' predictions (``"predictions"``: OVGGT's
 coverage anchors) gets a stored frame's depth and pose after the frame (:func:`end_frame`,
 called by the stream).
@@ -66,7 +66,7 @@ through the same step once per frame, in a ``lax.scan`` over the chunk; a frame 
 does not keep attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
 
 Capacities (all static, so ``lax.scan`` over frames compiles once; each policy's
-``capacity`` in :mod:`xsv_jax.policies`):
+``capacity`` in :mod:`xsv_jax.kvcache.policies`):
 
 =================  =========================  ======================
 policy             store                      work
@@ -120,9 +120,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from xsv_jax import formats, prune
-from xsv_jax.layers import computed_after, prefix_attention
-from xsv_jax.policies import (
+from xsv_jax.kvcache import formats, prune
+from xsv_jax.kvcache.policies import (
     BlockSignals,
     CachePolicy,
     Capacity,
@@ -132,7 +131,8 @@ from xsv_jax.policies import (
     get_policy,
     policy_names,
 )
-from xsv_jax.quant import QUANT_MODES, Quantizer
+from xsv_jax.kvcache.quant import QUANT_MODES, Quantizer
+from xsv_jax.model.attention import computed_after, prefix_attention
 
 Array = jax.Array
 
@@ -147,7 +147,7 @@ class CacheConfig:
     """How the streaming KV cache is bounded and stored.
 
     Attributes:
-      policy: a registered policy name (:mod:`xsv_jax.policies`): ``"xstream"`` (XStreamVGGT
+      policy: a registered policy name (:mod:`xsv_jax.kvcache.policies`): ``"xstream"`` (XStreamVGGT
         top-k pruning, the default), ``"sliding_window"`` (keep the last ``max_tokens``
         positions), ``"sink_window"`` (the first frame plus the most recent tokens),
         ``"infinite"`` (InfiniteVGGT: the first frame plus the most diverse keys, per head, in
@@ -178,7 +178,7 @@ class CacheConfig:
         largest budget the rule can give (``5.85 * max_tokens`` a layer for 24 layers), never
         cut: the reference's rule exactly.
       policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
-        in :mod:`xsv_jax.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
+        in :mod:`xsv_jax.kvcache.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
     """
 
     policy: str = "xstream"
@@ -225,7 +225,7 @@ class CacheConfig:
 
     @property
     def selector(self) -> CachePolicy:
-        """The policy object (from the registry in :mod:`xsv_jax.policies`)."""
+        """The policy object (from the registry in :mod:`xsv_jax.kvcache.policies`)."""
         policy = get_policy(self.policy).from_config(self)
         return dataclasses.replace(policy, **dict(self.policy_options)) if self.policy_options else policy
 
@@ -528,7 +528,7 @@ class LayerCache:
 
     def follow(self, previous: "LayerCache") -> "LayerCache":
         """This cache before its step, given the layer before it in the family after its block
-        in the same frame (the policy's :meth:`~xsv_jax.policies.CachePolicy.follow`)."""
+        in the same frame (the policy's :meth:`~xsv_jax.kvcache.policies.CachePolicy.follow`)."""
         return self.replace(policy_state=self.spec.policy.follow(previous.policy_state, self.policy_state))
 
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
@@ -559,7 +559,7 @@ class FrameChunk:
     False attends but is not stored. A chunk of one frame is the layer's own step: its block
     signals are that frame's, so :meth:`observe` and :meth:`follow` hand them to the layer's
     policy as :class:`LayerCache` does (a longer chunk refuses a policy that reads them). Same
-    interface as :class:`LayerCache` for :class:`xsv_jax.layers.Attention`.
+    interface as :class:`LayerCache` for :class:`xsv_jax.model.layers.Attention`.
 
     Attributes:
       layer: the layer's cache (before the chunk; after it, in what :meth:`attend` returns).
@@ -638,7 +638,7 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
     :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
     (gh, gw), (H, W))`` when each call is a frame of ``H x W`` pixels, ``special`` tokens and a
-    ``gh x gw`` patch grid (the policy's :meth:`~xsv_jax.policies.CachePolicy.for_frames`).
+    ``gh x gw`` patch grid (the policy's :meth:`~xsv_jax.kvcache.policies.CachePolicy.for_frames`).
     """
     policy = cache.selector.for_family(layers if shared_budget else 1)
     if frame_layout is not None:
@@ -693,7 +693,7 @@ def stacked(kv: KVCache, field: str) -> Any:
 # ------------------------------------------------------------------------------ accounting
 def tree_nbytes(tree: Any) -> int:
     """Bytes of ``tree`` (arrays or ``jax.ShapeDtypeStruct``): each stored K/V as its format
-    counts it, every other leaf's size times itemsize (:func:`xsv_jax.formats.tree_nbytes`)."""
+    counts it, every other leaf's size times itemsize (:func:`xsv_jax.kvcache.formats.tree_nbytes`)."""
     return formats.tree_nbytes(tree)
 
 

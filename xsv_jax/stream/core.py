@@ -12,7 +12,7 @@ program of :func:`stream_chunk` with ``c = 1``), :func:`stream_chunk` and ``xsv-
 In a chunk, the DINO patch embedding, every aggregator block's GEMMs and the dense heads run on
 the ``c`` frames at once (each weight read once per chunk instead of once per frame,
 ``docs/benchmark.md``), while every cache takes the frames one by one, in order
-(:class:`xsv_jax.cache.FrameChunk`): frame ``i`` attends over the frames before it exactly as
+(:class:`xsv_jax.kvcache.cache.FrameChunk`): frame ``i`` attends over the frames before it exactly as
 it would in a chunk of its own. The camera head and tracking step frame by frame. The outputs
 are those of ``c`` one-frame chunks up to float rounding (XLA may round a batched op
 differently).
@@ -28,7 +28,7 @@ unbounded cache gives NaN outputs instead of overwriting the cache. A policy who
 one budget (``infinite``, ``ovggt``) takes one frame a chunk (:func:`chunk_frames`).
 
 Every entry point reaches its jitted program through :class:`_Program`: the inputs placed on
-a mesh (:mod:`xsv_jax.sharding`), the ``jit``, and the compiled programs kept by
+a mesh (:mod:`xsv_jax.parallel.sharding`), the ``jit``, and the compiled programs kept by
 :func:`compile_step`, :func:`compile_chunk` and :func:`compile_scan`; the outputs' shape for
 the caller is the entry point's (:func:`_run_chunk`, :func:`_run_scan`).
 """
@@ -44,14 +44,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from xsv_jax import cache as kvcache
-from xsv_jax import formats, sharding
 from xsv_jax import images as image_utils
-from xsv_jax.aggregator import add_special_tokens, layers_needed, patch_tokens, run_layers
-from xsv_jax.cache import CacheConfig, FrameChunk, KVCache
-from xsv_jax.config import ModelConfig
-from xsv_jax.heads.camera import camera_stream
-from xsv_jax.model import dense_heads, prepare_inputs, prepare_queries, track_outputs
+from xsv_jax.kvcache import cache as kvcache
+from xsv_jax.kvcache import formats
+from xsv_jax.kvcache.cache import CacheConfig, FrameChunk, KVCache
+from xsv_jax.model.aggregator import add_special_tokens, layers_needed, patch_tokens, run_layers
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.heads.camera import camera_stream
+from xsv_jax.model.network import dense_heads, prepare_inputs, prepare_queries, track_outputs
+from xsv_jax.parallel import sharding
 
 __all__ = ["CachePass", "CompiledChunk", "CompiledScan", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK",
            "StreamState", "cache_bytes_in_use", "cache_nbytes", "check_chunk", "chunk_frames", "chunk_step",
@@ -68,7 +69,7 @@ class StreamState:
     Attributes:
       frame: int32 ``[]`` frames stored so far (a skipped non-finite frame does not count).
       global_kv: the aggregator's global-attention caches, one
-        :class:`~xsv_jax.cache.LayerCache` per layer (``depth`` of them).
+        :class:`~xsv_jax.kvcache.cache.LayerCache` per layer (``depth`` of them).
       camera_kv: the camera trunk caches (``trunk_depth``), or None without a camera head.
       queries: ``[B, Q, 2]`` track queries for the next frame, or None.
       frame_hw: static ``(H, W)`` of the stream's frames.
@@ -104,7 +105,7 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     ``max_frames`` is required for ``policy="unbounded"`` (its capacity); the bounded
     policies ignore it. ``query_points`` (``[Q, 2]`` or ``[B, Q, 2]`` pixels) start tracking.
     With ``mesh`` (:func:`xsv_jax.make_mesh`) the caches are placed on it: batch over ``data``,
-    heads over ``model`` (:mod:`xsv_jax.sharding`).
+    heads over ``model`` (:mod:`xsv_jax.parallel.sharding`).
     """
     h, w = (int(x) for x in image_hw)
     p = config.patch_size
@@ -179,10 +180,10 @@ def check_chunk(chunk) -> int:
 
 
 def chunk_frames(policy, chunk: int) -> int:
-    """The frames a chunk takes under ``policy`` (a :class:`~xsv_jax.policies.CachePolicy`) when
+    """The frames a chunk takes under ``policy`` (a :class:`~xsv_jax.kvcache.policies.CachePolicy`) when
     ``chunk`` are asked for: ``chunk``, or 1 for a policy whose layers share one budget
     (``shares_budget``: each frame's budgets are planned from every layer of the frame before,
-    :func:`xsv_jax.cache.begin_frame`)."""
+    :func:`xsv_jax.kvcache.cache.begin_frame`)."""
     chunk = check_chunk(chunk)
     return 1 if policy.shares_budget else chunk
 
@@ -224,7 +225,7 @@ def chunk_step(params, state: StreamState, frames: Array, config: ModelConfig, *
 def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> StreamState:
     """The state after a stored frame for a cache policy that reads the heads' predictions of it
     (``"predictions"`` in its signals; such a policy streams one frame a chunk): its depth
-    ``[B, H, W]`` and pose encoding ``[B, 9]`` (:func:`xsv_jax.cache.end_frame`)."""
+    ``[B, H, W]`` and pose encoding ``[B, 9]`` (:func:`xsv_jax.kvcache.cache.end_frame`)."""
     if "predictions" not in state.global_kv[0].spec.policy.signals:
         return state
     depth = heads["depth"][:, -1, ..., 0] if "depth" in heads else None
@@ -582,7 +583,7 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
         with False it is stored like any other frame (and poisons the cache).
       mesh: a ``("data", "model")`` mesh, best the one the state was made on
         (``init_state(..., mesh=)``): the state and the frame's batch are split as
-        :mod:`xsv_jax.sharding` says, the params placed by :data:`xsv_jax.sharding.PARAM_RULES`.
+        :mod:`xsv_jax.parallel.sharding` says, the params placed by :data:`xsv_jax.parallel.sharding.PARAM_RULES`.
 
     Returns:
       ``(state, out)``; ``out`` holds ``pose_enc [B, 9]``, ``depth [B, H, W, 1]``, ``depth_conf
@@ -768,7 +769,7 @@ def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cac
       return_state: also return the final :class:`StreamState`.
       skip_nonfinite: see :func:`stream_step`.
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the streams (batch) split over
-        ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.sharding`).
+        ``data``, heads, MLP units and the caches over ``model`` (:mod:`xsv_jax.parallel.sharding`).
       chunk: frames a chunk (the module doc's "A chunk"; one under a policy whose layers share
         one budget). The outputs are those of ``chunk=1`` up to float rounding; under an
         unquantized cache they agree to ~1e-6. Under a quantized cache a rounding difference

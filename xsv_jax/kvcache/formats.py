@@ -2,16 +2,16 @@
 
 A storage format is one class: a ``flax.struct`` dataclass whose pytree fields are the stored
 arrays (codes, scales, zero points, group ids, ...), subclassing :class:`StorageFormat`,
-registered under a name with :func:`register_format`. ``xsv_jax.quant.QUANT_MODES`` names a
+registered under a name with :func:`register_format`. ``xsv_jax.kvcache.quant.QUANT_MODES`` names a
 format for K and one for V in each quantization mode (``"KCVT"``: ``("per_channel",
-"per_token")``), and the cache (:mod:`xsv_jax.cache`), the byte accounting
-(``xsv_jax.cache_nbytes``) and the placement on a mesh (:mod:`xsv_jax.sharding`) reach the
+"per_token")``), and the cache (:mod:`xsv_jax.kvcache.cache`), the byte accounting
+(``xsv_jax.cache_nbytes``) and the placement on a mesh (:mod:`xsv_jax.parallel.sharding`) reach the
 stored arrays only through the methods below, so a new format is its class (and a
 ``QUANT_MODES`` row naming it), nothing else.
 
 The protocol (``x_work`` ``[B, heads, Cap, D]`` a fixed-capacity work buffer whose slots
 ``[0, valid_len)`` are valid; ``bits``, ``group_size``, ``scale_dtype`` from the
-:class:`~xsv_jax.quant.Quantizer`):
+:class:`~xsv_jax.kvcache.quant.Quantizer`):
 
 * ``quantize(x_work, valid_len, *, bits, group_size, scale_dtype, return_values=False)``
   (classmethod): the stored form of all ``Cap`` slots (slots ``>= valid_len`` are garbage and
@@ -29,11 +29,11 @@ The protocol (``x_work`` ``[B, heads, Cap, D]`` a fixed-capacity work buffer who
 * ``logical_shape()``: ``(B, heads, K, D)``, the float tensor it represents.
 * ``partition_specs()``: the same class with a ``PartitionSpec`` in place of every array:
   ``P("data", "model")`` for a leaf ``[B, heads, ...]``, ``P("data")`` for a leaf ``[B, ...]``
-  (:func:`xsv_jax.sharding.state_shardings` fits them to the mesh).
+  (:func:`xsv_jax.parallel.sharding.state_shardings` fits them to the mesh).
 * ``nbytes``: bytes held (by default the leaves' bytes).
 
 Float (unquantized) K/V are not a format: they are stored as the ``[B, heads, store, D]``
-arrays themselves (see :mod:`xsv_jax.cache`).
+arrays themselves (see :mod:`xsv_jax.kvcache.cache`).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from xsv_jax.sharding import DATA, MODEL
+from xsv_jax.parallel.sharding import DATA, MODEL
 
 __all__ = ["BATCH", "BATCH_HEADS", "StorageFormat", "format_names", "get_format", "is_stored", "logical_shape",
            "register_format", "tree_nbytes"]

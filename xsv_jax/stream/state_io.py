@@ -156,7 +156,7 @@ def load_state(path, params, config, cache, *, image_hw=None, max_frames: Option
     """
     import jax
 
-    from xsv_jax import sharding
+    from xsv_jax.parallel import sharding
     from xsv_jax.stream import init_state
 
     path = pathlib.Path(path)

@@ -16,7 +16,7 @@ Grouping (B = batch, h = heads, T/Cap = tokens, D = head_dim, gs = group size):
 
 The two stored forms, :class:`PerChannelQuant` (registered as the storage format
 ``"per_channel"``) and :class:`PerTokenQuant` (``"per_token"``), are storage formats of
-:mod:`xsv_jax.formats`; ``QUANT_MODES`` names K's and V's format in each mode. They keep
+:mod:`xsv_jax.kvcache.formats`; ``QUANT_MODES`` names K's and V's format in each mode. They keep
 ``bits``-bit codes packed ``8 // bits`` per uint8 along the channel axis
 (low bits = even channel) and compute the group parameters on a fixed-capacity work buffer
 whose slots ``>= T`` are zeroed, which reproduces the reference's zero padding exactly since
@@ -54,8 +54,8 @@ import numpy as np
 from flax import struct
 from jax import lax
 
-from xsv_jax.formats import BATCH, BATCH_HEADS, StorageFormat, get_format, register_format
-from xsv_jax.prune import gather_tokens
+from xsv_jax.kvcache.formats import BATCH, BATCH_HEADS, StorageFormat, get_format, register_format
+from xsv_jax.kvcache.prune import gather_tokens
 
 __all__ = ["PerChannelQuant", "PerTokenQuant", "QUANT_MODES", "QuantCache", "Quantizer", "dequantize", "fake_quant",
            "gather_quant", "group_id_dtype", "logical_shape", "pack_codes", "quantize_work", "unpack_codes"]
@@ -470,7 +470,7 @@ def quantize_work(
     Args:
       x_work: ``[B, heads, Cap, D]`` floating; slots ``[0, valid_len)`` valid.
       valid_len: int32 scalar T (traced).
-      storage: a registered format name (:func:`xsv_jax.formats.format_names`): ``"per_channel"``
+      storage: a registered format name (:func:`xsv_jax.kvcache.formats.format_names`): ``"per_channel"``
         (groups along tokens) or ``"per_token"`` (groups along channels).
       bits: 2 or 4. group_size: group length (per-token: must divide D).
       scale_dtype: storage dtype of the scales (math runs in ``x_work.dtype``).
@@ -487,7 +487,7 @@ def quantize_work(
 
 def gather_quant(qt: StorageFormat, idx: jax.Array) -> StorageFormat:
     """Keep the slots ``idx [B, keep]`` of a stored cache (same indices for every head): the same
-    format with ``keep`` tokens (:meth:`~xsv_jax.formats.StorageFormat.gather`)."""
+    format with ``keep`` tokens (:meth:`~xsv_jax.kvcache.formats.StorageFormat.gather`)."""
     return qt.gather(idx)
 
 
@@ -500,7 +500,7 @@ def dequantize(stored: StorageFormat, dtype=jnp.float32) -> jax.Array:
 # ------------------------------------------------------------------------------ description
 
 #: The reference's mode names -> (K's storage format, V's): K per-Channel or per-Token, V
-#: per-Channel or per-Token (names registered in :mod:`xsv_jax.formats`).
+#: per-Channel or per-Token (names registered in :mod:`xsv_jax.kvcache.formats`).
 QUANT_MODES: dict[str, tuple[str, str]] = {
     "KCVT": ("per_channel", "per_token"),
     "KTVT": ("per_token", "per_token"),
@@ -515,7 +515,7 @@ class Quantizer:
 
     Attributes:
       bits: code width, 2 or 4.
-      k_format, v_format: registered storage format names (:mod:`xsv_jax.formats`) of K and V.
+      k_format, v_format: registered storage format names (:mod:`xsv_jax.kvcache.formats`) of K and V.
       group_size: elements per group.
       scale_dtype: storage dtype of the scales (``"float32"`` is bit-exact with the reference).
     """
@@ -538,7 +538,7 @@ class Quantizer:
         return cls(k_format=k_format, v_format=v_format, **kw)
 
     def storage(self, which: str) -> type:
-        """The :class:`~xsv_jax.formats.StorageFormat` class of K (``which="k"``) or V (``"v"``)."""
+        """The :class:`~xsv_jax.kvcache.formats.StorageFormat` class of K (``which="k"``) or V (``"v"``)."""
         return get_format({"k": self.k_format, "v": self.v_format}[which])
 
     def _settings(self) -> dict:
@@ -558,5 +558,5 @@ class Quantizer:
     def empty(self, which: str, batch: int, heads: int, work: int, store: int, head_dim: int, dtype
               ) -> StorageFormat:
         """K's or V's empty stored form: ``store`` slots, tables laid out for ``work`` slots
-        (:meth:`~xsv_jax.formats.StorageFormat.empty`)."""
+        (:meth:`~xsv_jax.kvcache.formats.StorageFormat.empty`)."""
         return self.storage(which).empty(batch, heads, work, store, head_dim, dtype, **self._settings())

@@ -14,7 +14,7 @@ Every parameter's placement comes from :data:`PARAM_RULES`, one table from the p
 names is replicated (norms, LayerScales, the DPT heads, the camera head's embeddings, the
 track head). A dimension that the mesh axis does not divide is left whole.
 
-Dense kernels are ``[out, in]`` (:class:`xsv_jax.layers.Dense`): output features are the
+Dense kernels are ``[out, in]`` (:class:`xsv_jax.model.layers.Dense`): output features are the
 kernel's rows. The qkv kernel is ``[3C, C]`` with its rows laid out ``(q|k|v) x heads x
 head_dim``, so a contiguous split of the rows does not hand each device whole heads. The rows
 are split anyway (the weights spread over the devices) and :func:`heads` constrains q, k and v to whole heads
@@ -132,7 +132,7 @@ def state_spec(path, shape: Sequence[int], mesh) -> P:
 
 
 def _is_stored(node: Any) -> bool:
-    # a storage format's stored form (xsv_jax.formats.StorageFormat) gives its leaves' specs
+    # a storage format's stored form (xsv_jax.kvcache.formats.StorageFormat) gives its leaves' specs
     return callable(getattr(node, "partition_specs", None))
 
 

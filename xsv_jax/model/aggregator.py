@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.cache import KVCache
-from xsv_jax.config import AggregatorConfig, DPTHeadConfig, ModelConfig
-from xsv_jax.dino import dino_forward, init_dino
-from xsv_jax.layers import Block, apply_block, init_layers, layer_names, patch_positions, rope_tables
+from xsv_jax.kvcache.cache import KVCache
+from xsv_jax.model.config import AggregatorConfig, DPTHeadConfig, ModelConfig
+from xsv_jax.model.dino import dino_forward, init_dino
+from xsv_jax.model.layers import Block, apply_block, init_layers, layer_names, patch_positions, rope_tables
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "SpecialTokens", "add_special_tokens", "aggregator_block",
            "causal_frame_mask", "embed_frames", "frame_positions", "init_aggregator", "layers_needed", "patch_tokens",
@@ -134,8 +134,8 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
       keep: layer indices whose intermediates to return.
       global_mask: bool ``[S*N, S*N]`` (True = may attend) for the batch forward, or None.
       global_kv: streaming: one cache per global block; the global blocks attend over them and
-        return them updated. :class:`xsv_jax.cache.LayerCache` s take one frame (S = 1);
-        :class:`xsv_jax.cache.FrameChunk` s take a chunk of S frames ("Chunks of frames" in
+        return them updated. :class:`xsv_jax.kvcache.cache.LayerCache` s take one frame (S = 1);
+        :class:`xsv_jax.kvcache.cache.FrameChunk` s take a chunk of S frames ("Chunks of frames" in
         :mod:`xsv_jax.stream`; the result is that of S streaming calls).
       cache_ids: ``[B, S*N]`` identities of the current tokens (when the caches record them).
     Returns:

@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.config import DPTHeadConfig
-from xsv_jax.heads import activations
-from xsv_jax.heads.activations import inverse_log_transform
+from xsv_jax.model.config import DPTHeadConfig
+from xsv_jax.model.heads import activations
+from xsv_jax.model.heads.activations import inverse_log_transform
 
 __all__ = ["Conv2d", "ConvTransposeStride", "DPTHead", "DPTScratch", "FEATURES_2", "FeatureFusionBlock",
            "PATCH_GEMM_MIN_CHANNELS", "POS_EMBED_RATIO", "ResidualConvUnit", "SMALL_MAP_PIXELS", "TokenLayers",
@@ -200,9 +200,9 @@ def activate_head(out: Array, activation: str, conf_activation: str) -> tuple[Ar
 
     Args:
       out: ``[..., D]``; channels ``[:-1]`` are the prediction, channel ``-1`` the confidence.
-      activation: a key of :data:`xsv_jax.heads.activations.DENSE` (norm_exp, norm, exp, relu,
+      activation: a key of :data:`xsv_jax.model.heads.activations.DENSE` (norm_exp, norm, exp, relu,
         inv_log, xy_inv_log, sigmoid, linear).
-      conf_activation: a key of :data:`xsv_jax.heads.activations.CONFIDENCE` (expp1 = 1 + exp,
+      conf_activation: a key of :data:`xsv_jax.model.heads.activations.CONFIDENCE` (expp1 = 1 + exp,
         expp0 = exp, sigmoid).
 
     Returns:

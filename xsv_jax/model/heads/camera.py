@@ -20,10 +20,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from xsv_jax.cache import KVCache
-from xsv_jax.config import CameraHeadConfig
-from xsv_jax.heads import activations
-from xsv_jax.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
+from xsv_jax.kvcache.cache import KVCache
+from xsv_jax.model.config import CameraHeadConfig
+from xsv_jax.model.heads import activations
+from xsv_jax.model.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
 __all__ = ["CameraParts", "POSE_DIM", "activate_pose", "camera_batch", "camera_stream", "init_camera_head",
            "trunk_block"]

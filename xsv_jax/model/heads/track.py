@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.config import TrackHeadConfig
-from xsv_jax.heads.dpt import DPTHead, select_layers
-from xsv_jax.layers import Dense, Mlp, gelu, layer_norm
+from xsv_jax.model.config import TrackHeadConfig
+from xsv_jax.model.heads.dpt import DPTHead, select_layers
+from xsv_jax.model.layers import Dense, Mlp, gelu, layer_norm
 
 __all__ = ["AttnBlock", "BaseTrackerPredictor", "CrossAttnBlock", "EfficientUpdateFormer", "MultiheadAttention",
            "TrackHead", "avg_pool2x2", "bilinear_sample", "check_query_points", "corr_offsets", "corr_pyramid",

@@ -1,7 +1,7 @@
 """Cache policies: how many slots a cached attention keeps, and which.
 
 A policy is a small frozen object with two jobs (the cache's layout and update live in
-:mod:`xsv_jax.cache`, which calls them):
+:mod:`xsv_jax.kvcache.cache`, which calls them):
 
 * :meth:`CachePolicy.capacity` -- the static slot counts for ``n`` tokens per call;
 * :meth:`CachePolicy.select` -- after a step has written its ``n`` tokens at ``[T - n, T)`` of
@@ -12,10 +12,10 @@ A policy that evicts *before* the step's attention (``evicts_before_attention``,
 implements :meth:`CachePolicy.evict` instead of ``select``: per-head kept slots
 (``[B, heads, store]``) and the new valid length, from the work buffer's keys and the layer's
 own carried state (:meth:`CachePolicy.init_state`, a pytree held in
-:attr:`xsv_jax.cache.LayerCache.policy_state`). A policy whose layers share one budget
+:attr:`xsv_jax.kvcache.cache.LayerCache.policy_state`). A policy whose layers share one budget
 (``shares_budget``) is bound to its family's layer count (:meth:`CachePolicy.for_family`) and
 re-plans every layer's state once a frame, before the frame's first layer
-(:meth:`CachePolicy.begin_frame`, called by :func:`xsv_jax.cache.begin_frame`).
+(:meth:`CachePolicy.begin_frame`, called by :func:`xsv_jax.kvcache.cache.begin_frame`).
 
 A policy declares the signals it ranks by (:attr:`CachePolicy.signals`, names from
 :data:`SIGNALS`) and receives them through its hooks: the current queries and the work
@@ -48,7 +48,7 @@ from typing import Any, Callable, ClassVar, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from xsv_jax import diversity, prune, selective
+from xsv_jax.kvcache import diversity, prune, selective
 
 __all__ = ["CachePolicy", "Capacity", "EvictionStep", "InfiniteVGGT", "POLICIES", "RollingState", "SelectionStep",
            "SinkWindow", "SlidingWindow", "Unbounded", "XStream", "get_policy", "policy_names", "register_policy"]
@@ -249,8 +249,8 @@ def _bounded_capacity(store: int, n: int) -> Capacity:
 class XStream(CachePolicy):
     """XStreamVGGT: keep the first and the current frame, and the top-scoring middle tokens.
 
-    Scores are pooled query-key products (:func:`xsv_jax.prune.xstream_scores`); the kept set is
-    ``top_k`` of ``store = max(max_tokens, 2n)`` slots (:func:`xsv_jax.prune.keep_indices`).
+    Scores are pooled query-key products (:func:`xsv_jax.kvcache.prune.xstream_scores`); the kept set is
+    ``top_k`` of ``store = max(max_tokens, 2n)`` slots (:func:`xsv_jax.kvcache.prune.keep_indices`).
     """
 
     name: ClassVar[str] = "xstream"
@@ -333,13 +333,13 @@ class InfiniteVGGT(CachePolicy):
     The first call's tokens (the first frame) are an anchor that is never evicted; when a
     layer's past plus current tokens exceed its budget, each head keeps the anchor and its
     ``budget - N`` candidates whose normalised keys are least similar to the candidates' mean
-    normalised key (:func:`xsv_jax.diversity.evict`), before the frame's attention, so the frame
+    normalised key (:func:`xsv_jax.kvcache.diversity.evict`), before the frame's attention, so the frame
     attends only to what is kept. The layers of a family share ``total = max_tokens * layers``:
     layer ``i``'s budget for a frame is ``floor(softmax((1 - s) / temperature)_i * total)`` with
-    ``s`` each layer's mean score at its last eviction (:func:`xsv_jax.diversity.layer_budgets`).
+    ``s`` each layer's mean score at its last eviction (:func:`xsv_jax.kvcache.diversity.layer_budgets`).
 
     Capacity: every layer's ``store`` is the largest budget it can be given
-    (:func:`xsv_jax.diversity.max_budget`), or ``ceil(budget_cap * max_tokens)`` when that is
+    (:func:`xsv_jax.kvcache.diversity.max_budget`), or ``ceil(budget_cap * max_tokens)`` when that is
     smaller (a larger budget is then cut to it), ``work = store + N``.
     """
 
@@ -425,7 +425,7 @@ class OVGGT(InfiniteVGGT):
     anchor_keep_ratio)`` slots for ``h`` history anchors (one more every ``anchor_interval``
     frames up to ``max_anchors``, then first in, first out: the count stays). When the layer's
     past plus current tokens exceed its budget, it keeps the prefix and its best candidates
-    before the frame's attention (:func:`xsv_jax.selective.evict`): ranked by the weighted mix
+    before the frame's attention (:func:`xsv_jax.kvcache.selective.evict`): ranked by the weighted mix
     of the old tokens' key diversity and the current tokens' importance -- the norm of the
     previous global layer's FFN residual for the same tokens (:meth:`observe`,
     :meth:`follow`; ``scorer="repr_shift_spatial"`` smooths it over the patch grid) -- or, in
@@ -499,7 +499,7 @@ class OVGGT(InfiniteVGGT):
         """Coverage anchors (the reference's ``should_become_anchor_coverage`` after each frame):
         the first frame becomes the latest anchor; a later frame registers a history anchor
         (and becomes the latest) when the share of the latest anchor's depth points its camera
-        sees (:func:`xsv_jax.selective.coverage`) is below ``coverage_threshold`` -- for a
+        sees (:func:`xsv_jax.kvcache.selective.coverage`) is below ``coverage_threshold`` -- for a
         batch, when it is in any of its streams."""
         if not self._covers(0):
             return states

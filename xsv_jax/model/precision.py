@@ -1,11 +1,11 @@
 """Mixed precision: the matmul weights in bfloat16, everything else in float32.
 
-The compute follows the weights. Every dense layer (:class:`xsv_jax.layers.Dense`: the qkv,
+The compute follows the weights. Every dense layer (:class:`xsv_jax.model.layers.Dense`: the qkv,
 proj and MLP layers of DINO and the aggregator, the track head's projections; the camera head
 keeps float32, see :data:`FLOAT32_MODULES`) multiplies in its kernel's dtype and accumulates in
 float32, so casting those kernels to bfloat16 is all it takes::
 
-    params = xsv_jax.precision.cast_matmul_weights(params, "bfloat16")
+    params = xsv_jax.model.precision.cast_matmul_weights(params, "bfloat16")
     params, config = xsv_jax.load_pretrained("checkpoints.pth", matmul_dtype="bfloat16")
 
 What changes: the inputs and weights of those layers are rounded to bfloat16 (8 significant
@@ -30,13 +30,13 @@ from typing import Any, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.heads import registry
+from xsv_jax.model.heads import registry
 
 #: Dtypes the dense layers' weights may be stored in (``None`` / ``"float32"``: unchanged).
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 #: Top-level modules whose dense layers keep float32 weights: the heads marked ``float32`` in
-#: :data:`xsv_jax.heads.registry.HEADS`. The camera head's trunk and modulation run on one token
+#: :data:`xsv_jax.model.heads.registry.HEADS`. The camera head's trunk and modulation run on one token
 #: per frame: matrix-vector products bound by reading the weights, for which XLA:CPU has no bf16
 #: kernel (it would convert the trunk's weights to float32 on every pass).
 FLOAT32_MODULES = registry.float32_modules()

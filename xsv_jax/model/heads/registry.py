@@ -2,21 +2,21 @@
 
 Each :class:`Head` row names a head and says what is particular to it. From this table come:
 
-* :class:`~xsv_jax.config.ModelConfig`'s head sections (one optional field per row, its default
-  the released model's section), their validation, :meth:`~xsv_jax.config.ModelConfig.from_reference`,
-  ``to_dict`` / ``from_dict`` and :meth:`~xsv_jax.config.ModelConfig.tiny`;
-* the params tree (one subtree per row, named as the row) and :data:`xsv_jax.model.DENSE_HEADS`;
+* :class:`~xsv_jax.model.config.ModelConfig`'s head sections (one optional field per row, its default
+  the released model's section), their validation, :meth:`~xsv_jax.model.config.ModelConfig.from_reference`,
+  ``to_dict`` / ``from_dict`` and :meth:`~xsv_jax.model.config.ModelConfig.tiny`;
+* the params tree (one subtree per row, named as the row) and :data:`xsv_jax.model.network.DENSE_HEADS`;
 * the heads that ``load_pretrained(skip=...)`` and ``xsv-convert --skip`` may leave out
   (:data:`xsv_jax.loading.converted.HEADS`);
 * the per-frame outputs that ``xsv-stream`` stores (``OUTPUT_KEYS`` of :mod:`xsv_jax.cli.stream`);
-* the FLOP totals of :func:`xsv_jax.flops.flops_per_frame`;
-* the modules whose matmuls stay float32 (:data:`xsv_jax.precision.FLOAT32_MODULES`).
+* the FLOP totals of :func:`xsv_jax.model.flops.flops_per_frame`;
+* the modules whose matmuls stay float32 (:data:`xsv_jax.model.precision.FLOAT32_MODULES`).
 
 A head's *kind* names the module that computes it and its config section class: ``"camera"``
-(:mod:`xsv_jax.heads.camera`, :class:`~xsv_jax.config.CameraHeadConfig`), ``"dense"``
-(:mod:`xsv_jax.heads.dpt`, :class:`~xsv_jax.config.DPTHeadConfig`) and ``"track"``
-(:mod:`xsv_jax.heads.track`, :class:`~xsv_jax.config.TrackHeadConfig`). A new dense head is one
-row of kind ``"dense"``; a new activation is one entry of :mod:`xsv_jax.heads.activations`.
+(:mod:`xsv_jax.model.heads.camera`, :class:`~xsv_jax.model.config.CameraHeadConfig`), ``"dense"``
+(:mod:`xsv_jax.model.heads.dpt`, :class:`~xsv_jax.model.config.DPTHeadConfig`) and ``"track"``
+(:mod:`xsv_jax.model.heads.track`, :class:`~xsv_jax.model.config.TrackHeadConfig`). A new dense head is one
+row of kind ``"dense"``; a new activation is one entry of :mod:`xsv_jax.model.heads.activations`.
 
 This module imports nothing of the package, so every layer (the config included) can read it.
 """
@@ -38,7 +38,7 @@ class Head:
     """One head.
 
     Attributes:
-      name: the :class:`~xsv_jax.config.ModelConfig` field, the params subtree, the checkpoint's
+      name: the :class:`~xsv_jax.model.config.ModelConfig` field, the params subtree, the checkpoint's
         key prefix and the reference schema's config section (all the same name).
       kind: one of :data:`KINDS`: the module that computes it and its config section class.
       outputs: the names of its outputs in ``forward`` / ``stream_*`` results. A dense head has
@@ -47,13 +47,13 @@ class Head:
         (``{}``: its defaults); None: the released model has no such head (the field defaults to
         None, and configs, checkpoints and stores without it stay valid).
       tiny: the keyword arguments this head adds to the kind's small section in
-        :meth:`~xsv_jax.config.ModelConfig.tiny` (None: ``tiny()`` leaves it out unless asked).
+        :meth:`~xsv_jax.model.config.ModelConfig.tiny` (None: ``tiny()`` leaves it out unless asked).
       skippable: ``load_pretrained(skip=...)`` and ``xsv-convert --skip`` may leave it out.
       stream_state: it carries state from one streamed frame to the next in
         :class:`~xsv_jax.stream.StreamState` (the camera trunk's caches, the track queries).
       needs_queries: its outputs exist only for query points (not part of every frame's outputs).
-      flops: counted in :func:`xsv_jax.flops.flops_per_frame` (by its kind's formula).
-      float32: its matmuls stay float32 under a bfloat16 matmul dtype (:mod:`xsv_jax.precision`).
+      flops: counted in :func:`xsv_jax.model.flops.flops_per_frame` (by its kind's formula).
+      float32: its matmuls stay float32 under a bfloat16 matmul dtype (:mod:`xsv_jax.model.precision`).
     """
 
     name: str

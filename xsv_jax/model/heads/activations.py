@@ -2,7 +2,7 @@
 
 The config sections name their activations by these keys (``DPTHeadConfig.activation`` /
 ``conf_activation``, ``CameraHeadConfig.trans_act`` / ``quat_act`` / ``fl_act``), the heads apply
-the function found here, and :meth:`xsv_jax.config.ModelConfig.validate` accepts exactly these
+the function found here, and :meth:`xsv_jax.model.config.ModelConfig.validate` accepts exactly these
 names. A new activation is one entry in one table.
 """
 

@@ -1,7 +1,7 @@
 """The whole model: parameter initialisation and the all-frames-at-once forward.
 
 ``params`` is a plain nested dict with one subtree per reference module: ``aggregator`` and one
-per head of :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``,
+per head of :data:`xsv_jax.model.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``,
 ``track_head``; see :mod:`xsv_jax.loading.keymap`).
 """
 
@@ -15,13 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from xsv_jax import images as image_utils
-from xsv_jax import sharding
-from xsv_jax.aggregator import causal_frame_mask, embed_frames, init_aggregator, layers_needed, run_layers
-from xsv_jax.config import ModelConfig
-from xsv_jax.heads import registry
-from xsv_jax.heads.camera import camera_batch, init_camera_head
-from xsv_jax.heads.dpt import DPTHead
-from xsv_jax.heads.track import TrackHead
+from xsv_jax.model.aggregator import causal_frame_mask, embed_frames, init_aggregator, layers_needed, run_layers
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.heads import registry
+from xsv_jax.model.heads.camera import camera_batch, init_camera_head
+from xsv_jax.model.heads.dpt import DPTHead
+from xsv_jax.model.heads.track import TrackHead
+from xsv_jax.parallel import sharding
 
 __all__ = ["DENSE_HEADS", "abstract_params", "dense_heads", "forward", "forward_batched", "init_params",
            "prepare_inputs", "prepare_queries", "random_params", "track_outputs"]
@@ -29,7 +29,7 @@ __all__ = ["DENSE_HEADS", "abstract_params", "dense_heads", "forward", "forward_
 Array = jax.Array
 
 #: The dense (DPT) heads: ``ModelConfig`` field / params subtree -> (prediction, confidence)
-#: output names, read from :data:`xsv_jax.heads.registry.HEADS` (a new dense head is one row there).
+#: output names, read from :data:`xsv_jax.model.heads.registry.HEADS` (a new dense head is one row there).
 DENSE_HEADS: dict[str, tuple[str, str]] = registry.dense_outputs()
 
 
@@ -203,7 +203,7 @@ def forward(params: dict, video, *, config: ModelConfig = ModelConfig(), causal:
         every camera iteration (``pose_enc_iters [B, S, iters, 9]``).
       remat: rematerialise each block in the backward pass (training memory).
       mesh: a ``("data", "model")`` mesh (:func:`xsv_jax.make_mesh`): the batch over ``data``,
-        heads and MLP units over ``model`` (:mod:`xsv_jax.sharding`).
+        heads and MLP units over ``model`` (:mod:`xsv_jax.parallel.sharding`).
 
     Returns a dict: ``pose_enc [..., S, 9]``, ``depth [..., S, H, W, 1]``, ``depth_conf``,
     ``world_points [..., S, H, W, 3]``, ``world_points_conf``; with query points ``track

@@ -13,8 +13,8 @@ import dataclasses
 import json
 from typing import Any, Optional, Sequence
 
-from xsv_jax.heads import activations
-from xsv_jax.heads.registry import HEADS
+from xsv_jax.model.heads import activations
+from xsv_jax.model.heads.registry import HEADS
 
 __all__ = ["AggregatorConfig", "CameraHeadConfig", "DPTHeadConfig", "DinoConfig", "HEAD_CONFIGS", "ModelConfig",
            "TrackHeadConfig"]
@@ -51,7 +51,7 @@ _TRACKER_REFERENCE = ("cls", "stride", "corr_levels", "corr_radius", "latent_dim
 
 
 def _head_reference_extra(name: str, kind: str) -> dict:
-    """The reference sections of one head (see :mod:`xsv_jax.heads.registry`) and their unused keys."""
+    """The reference sections of one head (see :mod:`xsv_jax.model.heads.registry`) and their unused keys."""
     if kind == "camera":
         return {name: _CAMERA_REFERENCE}
     if kind == "dense":
@@ -310,7 +310,7 @@ def _pick(cls, d: dict, section: str = "", strict: bool = False) -> Any:
     return cls(**{k: _tuple(v) for k, v in d.items() if k in fields})
 
 
-#: The config section class of each kind of head (:data:`xsv_jax.heads.registry.KINDS`).
+#: The config section class of each kind of head (:data:`xsv_jax.model.heads.registry.KINDS`).
 HEAD_CONFIGS = {"camera": CameraHeadConfig, "dense": DPTHeadConfig, "track": TrackHeadConfig}
 
 
@@ -396,7 +396,7 @@ class ModelConfig(_Sections):
     """The whole model. ``ModelConfig()`` is the released StreamVGGT architecture.
 
     Sections ``patch_embed`` (:class:`DinoConfig`), ``aggregator`` (:class:`AggregatorConfig`) and
-    one optional section per head of :data:`xsv_jax.heads.registry.HEADS`: ``camera_head``
+    one optional section per head of :data:`xsv_jax.model.heads.registry.HEADS`: ``camera_head``
     (:class:`CameraHeadConfig`), ``depth_head`` and ``point_head`` (:class:`DPTHeadConfig`),
     ``track_head`` (:class:`TrackHeadConfig`); None leaves that head out.
     """

@@ -3,7 +3,7 @@
 Counted: every linear layer, the attention products (QK^T and AV), every convolution of the
 DPT heads and the patch embedding. LayerNorm, RoPE, softmax, activations, resizes, pooling and
 the pruning scores are below 1 % and ignored. The formulas are derived from a
-:class:`~xsv_jax.config.ModelConfig`, so they hold for any depth, width or head size; for the
+:class:`~xsv_jax.model.config.ModelConfig`, so they hold for any depth, width or head size; for the
 released model at 392 x 518 (N = 1041 tokens) they give (checked against torch's FLOP counter): patch embed
 1.25 G, all linear layers 1886.2 G, DINO + frame attention 213.1 G, global attention
 102.3 M per attended key, depth / point head 225.7 / 225.8 G, camera head (first frame) 1.73 G.
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
-from xsv_jax.config import DPTHeadConfig, ModelConfig
-from xsv_jax.heads.registry import HEADS
+from xsv_jax.model.config import DPTHeadConfig, ModelConfig
+from xsv_jax.model.heads.registry import HEADS
 
 __all__ = ["block_flops", "camera_head_flops", "dpt_head_flops", "flops_per_frame", "stream_keys"]
 
@@ -104,7 +104,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
       FLOPs (floats) under ``patch_embed``, ``linear`` (every block of DINO, frame and global
       attention), ``frame_attention`` (DINO + frame blocks' QK^T / AV), ``global_attention``,
       ``aggregator`` (the sum of those four), one entry per counted head of
-      :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``: those
+      :data:`xsv_jax.model.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``: those
       of the released model always, 0 when the config leaves one out; any other head when the
       config has it) and ``total``.
     """
@@ -133,7 +133,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
 
 
 def _head_flops(config: ModelConfig, head, image_hw: Sequence[int], camera_keys: Optional[Sequence[int]]) -> float:
-    """FLOPs of one head of :data:`~xsv_jax.heads.registry.HEADS` for one frame, by its kind (0 when
+    """FLOPs of one head of :data:`~xsv_jax.model.heads.registry.HEADS` for one frame, by its kind (0 when
     the config leaves it out)."""
     if head.kind == "camera":
         return camera_head_flops(config, camera_keys)
@@ -147,7 +147,7 @@ def stream_keys(config: ModelConfig, cache, image_hw: Sequence[int], frame: int)
     """Keys attended at 0-based ``frame`` of a stream under ``cache`` (a ``CacheConfig``).
 
     Returns ``(global L, per-iteration camera keys)``: the valid cache before the call (capped by
-    the policy's store, see :mod:`xsv_jax.cache`) plus the call's own tokens.
+    the policy's store, see :mod:`xsv_jax.kvcache.cache`) plus the call's own tokens.
     """
     n = config.tokens_per_frame(image_hw)
     big = 1 << 62

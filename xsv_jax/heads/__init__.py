@@ -1,4 +1,0 @@
-"""The model's heads: the table of heads (:mod:`~xsv_jax.heads.registry`), their activations
-(:mod:`~xsv_jax.heads.activations`) and one module per kind of head (``camera``, ``dpt``, ``track``)."""
-
-__all__ = ["activations", "camera", "dpt", "registry", "track"]
