@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install -q -e ".[test,video]"
 	touch $(STAMP)
 
-.PHONY: setup stream test test-all bench
+.PHONY: setup stream test test-all bench format
 setup: $(STAMP)
 
 stream: $(STAMP)
@@ -27,3 +27,9 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/xsv-bench $(ARGS)
+
+# what tests/test_lint.py checks: ruff's formatter, then its lint rules with their fixes
+LINTED := xsv_jax convert tests tools benchmarks examples notebooks
+format: $(STAMP)
+	$(VENV)/bin/ruff format $(LINTED)
+	$(VENV)/bin/ruff check --fix $(LINTED)

@@ -20,9 +20,27 @@ RESULT_SCHEMA = "xsv-side-by-side/1"
 POLICIES = ("unbounded", "xstream_prune", "xstream_int4")
 COMPONENTS = ("patch_embed", "frame_blocks", "global_blocks", "camera_head", "depth_head", "point_head")
 # keys every runner's JSON holds (see docs/benchmark.md)
-RUN_KEYS = ("schema", "impl", "policy", "frames", "image_hw", "tokens_per_frame", "threads", "max_tokens",
-            "pool_size", "latency_s", "first10_median_s", "last10_median_s", "components_s",
-            "components_note", "peak_rss_bytes", "stream_peak_rss_bytes", "load_s", "compile_s", "versions")
+RUN_KEYS = (
+    "schema",
+    "impl",
+    "policy",
+    "frames",
+    "image_hw",
+    "tokens_per_frame",
+    "threads",
+    "max_tokens",
+    "pool_size",
+    "latency_s",
+    "first10_median_s",
+    "last10_median_s",
+    "components_s",
+    "components_note",
+    "peak_rss_bytes",
+    "stream_peak_rss_bytes",
+    "load_s",
+    "compile_s",
+    "versions",
+)
 
 
 def xsv_env() -> dict:
@@ -139,7 +157,7 @@ def run_xsv_stream(argv: Sequence[str]) -> int:
 
     proc = subprocess.run([sys.executable, "-c", _CLI_CHILD, *argv], capture_output=True, text=True, check=False)
     line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
-    result = None if line is None else json.loads(line[len("RESULT "):])
+    result = None if line is None else json.loads(line[len("RESULT ") :])
     if result is None or result["rc"] != 0:
         raise RuntimeError(f"xsv-stream {' '.join(argv)} failed:\n{proc.stderr[-2000:]}")
     return result["peak_rss_kib"] * 1024

@@ -46,6 +46,7 @@ def _import_reference(checkout: str):
     try:
         import transformers.file_utils  # noqa: F401
     except ImportError:
+
         class ModelOutput:  # the dataclass subclass only needs a base class
             pass
 
@@ -110,9 +111,14 @@ class _FrameFeed:
 def _component_modules(model) -> dict:
     """Component name -> the reference modules whose forward time it sums."""
     agg = model.aggregator
-    return {"patch_embed": [agg.patch_embed], "frame_blocks": list(agg.frame_blocks),
-            "global_blocks": list(agg.global_blocks), "camera_head": [model.camera_head],
-            "depth_head": [model.depth_head], "point_head": [model.point_head]}
+    return {
+        "patch_embed": [agg.patch_embed],
+        "frame_blocks": list(agg.frame_blocks),
+        "global_blocks": list(agg.global_blocks),
+        "camera_head": [model.camera_head],
+        "depth_head": [model.depth_head],
+        "point_head": [model.point_head],
+    }
 
 
 def _attach_timers(model, clock, totals: dict) -> list:
@@ -120,6 +126,7 @@ def _attach_timers(model, clock, totals: dict) -> list:
     handles = []
     for name, modules in _component_modules(model).items():
         for m in modules:
+
             def pre(_mod, _inp, _name=name, _m=m):
                 _m._bench_t0 = clock()
 
@@ -150,10 +157,11 @@ def run(args) -> dict:
     model = model.to(device).eval()
     load_s = time.perf_counter() - t0
 
-    video = np.load(args.frames)                                          # [S, H, W, 3] in [0, 1]
+    video = np.load(args.frames)  # [S, H, W, 3] in [0, 1]
     s, h, w, _ = video.shape
-    frames = [{"img": torch.from_numpy(np.ascontiguousarray(video[i].transpose(2, 0, 1)))[None].to(device)}
-              for i in range(s)]
+    frames = [
+        {"img": torch.from_numpy(np.ascontiguousarray(video[i].transpose(2, 0, 1)))[None].to(device)} for i in range(s)
+    ]
 
     per_frame: list[dict] = []
     totals: dict = {}
@@ -168,20 +176,27 @@ def run(args) -> dict:
     handles.append(model.point_head.register_forward_hook(lambda *_: per_frame.append(dict(totals))))
 
     _common.reset_peak_rss()
-    autocast = (torch.autocast(device_type=device.type, dtype=torch.bfloat16) if args.precision == "bfloat16"
-                else contextlib.nullcontext())
+    autocast = (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        if args.precision == "bfloat16"
+        else contextlib.nullcontext()
+    )
     with torch.no_grad(), autocast, open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
-        result = model.inference(feed)          # the quantizing branch prints per layer: silenced
+        result = model.inference(feed)  # the quantizing branch prints per layer: silenced
         end, end_cpu = clock(), time.process_time()
     stream_peak = _common.hwm_rss_bytes()
     for hnd in handles:
         hnd.remove()
 
     if args.outputs:
-        _common.save_outputs(args.outputs, {
-            "pose_enc": [r["camera_pose"][0].float().cpu().numpy() for r in result.ress],
-            "depth": [r["depth"][0, ..., 0].float().cpu().numpy() for r in result.ress],
-            "world_points": [r["pts3d_in_other_view"][0].float().cpu().numpy() for r in result.ress]})
+        _common.save_outputs(
+            args.outputs,
+            {
+                "pose_enc": [r["camera_pose"][0].float().cpu().numpy() for r in result.ress],
+                "depth": [r["depth"][0, ..., 0].float().cpu().numpy() for r in result.ress],
+                "world_points": [r["pts3d_in_other_view"][0].float().cpu().numpy() for r in result.ress],
+            },
+        )
     stamps = feed.taken + [end]
     latency = [b - a for a, b in zip(stamps[:-1], stamps[1:])]
     cpu_stamps = feed.cpu + [end_cpu]
@@ -191,19 +206,35 @@ def run(args) -> dict:
     components = {k: _common.median_of([f.get(k, 0.0) for f in tail]) for k in _common.COMPONENTS}
     tokens = (h // 14) * (w // 14) + 5
     return {
-        "schema": _common.RUN_SCHEMA, "impl": "reference", "policy": args.policy, "frames": s,
-        "image_hw": [h, w], "tokens_per_frame": tokens, "threads": args.threads, "cpus": cpus,
+        "schema": _common.RUN_SCHEMA,
+        "impl": "reference",
+        "policy": args.policy,
+        "frames": s,
+        "image_hw": [h, w],
+        "tokens_per_frame": tokens,
+        "threads": args.threads,
+        "cpus": cpus,
         "max_tokens": None if args.policy == "unbounded" else args.max_tokens,
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
-        "reference": str(args.reference), "device": str(device), "precision": args.precision,
-        "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
-        "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
+        "reference": str(args.reference),
+        "device": str(device),
+        "precision": args.precision,
+        "latency_s": latency,
+        "first10_median_s": first10,
+        "last10_median_s": last10,
+        "cpu_s": cpu,
+        "last10_cpu_median_s": _common.first_last(cpu)[1],
         "components_s": components,
         "components_note": "forward hooks on the reference modules; median over the last 10 frames",
-        "peak_rss_bytes": _common.peak_rss_bytes(), "stream_peak_rss_bytes": stream_peak,
-        "load_s": load_s, "compile_s": None,
-        "versions": {"torch": torch.__version__, "python": platform.python_version(),
-                     "torch_threads": torch.get_num_threads()},
+        "peak_rss_bytes": _common.peak_rss_bytes(),
+        "stream_peak_rss_bytes": stream_peak,
+        "load_s": load_s,
+        "compile_s": None,
+        "versions": {
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "torch_threads": torch.get_num_threads(),
+        },
     }
 
 
@@ -225,8 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-tokens", type=int, default=2048)
     r.add_argument("--pool-size", type=int, default=16)
     r.add_argument("--device", default="cpu")
-    r.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="bfloat16: run under torch.autocast(dtype=torch.bfloat16)")
+    r.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: run under torch.autocast(dtype=torch.bfloat16)",
+    )
     return p
 
 

@@ -39,9 +39,11 @@ def policy_cache(policy: str, max_tokens: int, pool_size: int):
     """The :class:`xsv_jax.CacheConfig` matching a reference run of ``policy``."""
     import xsv_jax
 
-    settings = {"unbounded": dict(policy="unbounded", quant=None),
-                "xstream_prune": dict(policy="xstream", quant=None),
-                "xstream_int4": dict(policy="xstream", quant="KCVT")}
+    settings = {
+        "unbounded": dict(policy="unbounded", quant=None),
+        "xstream_prune": dict(policy="xstream", quant=None),
+        "xstream_int4": dict(policy="xstream", quant="KCVT"),
+    }
     return xsv_jax.CacheConfig(max_tokens=max_tokens, pool_size=pool_size, **settings[policy])
 
 
@@ -68,7 +70,7 @@ def component_fns(params, config, cache, state, frame):
     kv = state.global_kv
 
     embed = jax.jit(lambda p, x: embed_frames(p, x[:, None], config, first_frame=False))
-    tokens = embed(params["aggregator"], frame)                          # [B, 1, N, C]
+    tokens = embed(params["aggregator"], frame)  # [B, 1, N, C]
     x = tokens[:, 0]
 
     @jax.jit
@@ -88,7 +90,7 @@ def component_fns(params, config, cache, state, frame):
             x, kv[i] = apply_block(block, p[name], x, pos, None, kv[i], ids)
         return x, tuple(kv)
 
-    both = jnp.concatenate([tokens, tokens], axis=-1)                    # [B, 1, N, 2C]
+    both = jnp.concatenate([tokens, tokens], axis=-1)  # [B, 1, N, 2C]
     inter = {i: both for i in layers_needed(config)}
     camera = jax.jit(lambda p, t, ckv, f: camera_stream(p, t, config.camera_head, ckv, f))
     depth_cfg, point_cfg = config.replace(point_head=None), config.replace(depth_head=None)
@@ -143,8 +145,11 @@ def saved_outputs(out: dict) -> dict:
     ``depth`` without its channel axis (as the reference runner saves them)."""
     import numpy as np
 
-    return {"pose_enc": np.asarray(out["pose_enc"][0]), "depth": np.asarray(out["depth"][0, ..., 0]),
-            "world_points": np.asarray(out["world_points"][0])}
+    return {
+        "pose_enc": np.asarray(out["pose_enc"][0]),
+        "depth": np.asarray(out["depth"][0, ..., 0]),
+        "world_points": np.asarray(out["world_points"][0]),
+    }
 
 
 def _load(args):
@@ -191,7 +196,7 @@ def run(args) -> dict:
     step = xsv_jax.compile_step(params, fresh(), frames[0], config=config, cache=cache)
     jax.block_until_ready(step(params, fresh(), frames[0]))
     first_call = time.perf_counter() - t0
-    step_temp = step.compiled.memory_analysis().temp_size_in_bytes     # XLA's temporaries of one step
+    step_temp = step.compiled.memory_analysis().temp_size_in_bytes  # XLA's temporaries of one step
     xsv_jax.stream.hostmem.release_host_memory(clear_jax_caches=True)
 
     _common.reset_peak_rss()
@@ -203,7 +208,7 @@ def run(args) -> dict:
         jax.block_until_ready(out)
         latency.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-        if args.outputs:                                   # after the clock: a copy to the host
+        if args.outputs:  # after the clock: a copy to the host
             for k, v in saved_outputs(out).items():
                 saved[k].append(v)
     stream_peak = _common.hwm_rss_bytes()
@@ -233,20 +238,41 @@ def run(args) -> dict:
     first10, last10 = _common.first_last(latency)
     dev = jax.devices()[0]
     return {
-        "schema": _common.RUN_SCHEMA, "impl": "xsv_jax", "policy": args.policy, "frames": s,
-        "image_hw": [h, w], "tokens_per_frame": n, "threads": args.threads, "cpus": cpus,
+        "schema": _common.RUN_SCHEMA,
+        "impl": "xsv_jax",
+        "policy": args.policy,
+        "frames": s,
+        "image_hw": [h, w],
+        "tokens_per_frame": n,
+        "threads": args.threads,
+        "cpus": cpus,
         "max_tokens": None if args.policy == "unbounded" else max_tokens,
         "pool_size": None if args.policy == "unbounded" else args.pool_size,
-        "model": "tiny" if args.tiny else "weights", "precision": args.precision,
+        "model": "tiny" if args.tiny else "weights",
+        "precision": args.precision,
         "device": getattr(dev, "device_kind", str(dev)),
-        "latency_s": latency, "first10_median_s": first10, "last10_median_s": last10,
-        "cpu_s": cpu, "last10_cpu_median_s": _common.first_last(cpu)[1],
-        "components_s": components, "components_note": note,
-        "scan_chunk": args.scan_chunk or None, "scan_s_per_frame": scan, "scan_peak_rss_bytes": scan_peak,
-        "peak_rss_bytes": peak_before_scan, "stream_peak_rss_bytes": stream_peak, "step_temp_bytes": step_temp,
-        "load_s": load_s, "compile_s": max(first_call - (last10 or 0.0), 0.0), "cache_len": cache_len,
-        "versions": {"jax": jax.__version__, "xsv_jax": xsv_jax.__version__, "python": platform.python_version(),
-                     "backend": jax.default_backend()},
+        "latency_s": latency,
+        "first10_median_s": first10,
+        "last10_median_s": last10,
+        "cpu_s": cpu,
+        "last10_cpu_median_s": _common.first_last(cpu)[1],
+        "components_s": components,
+        "components_note": note,
+        "scan_chunk": args.scan_chunk or None,
+        "scan_s_per_frame": scan,
+        "scan_peak_rss_bytes": scan_peak,
+        "peak_rss_bytes": peak_before_scan,
+        "stream_peak_rss_bytes": stream_peak,
+        "step_temp_bytes": step_temp,
+        "load_s": load_s,
+        "compile_s": max(first_call - (last10 or 0.0), 0.0),
+        "cache_len": cache_len,
+        "versions": {
+            "jax": jax.__version__,
+            "xsv_jax": xsv_jax.__version__,
+            "python": platform.python_version(),
+            "backend": jax.default_backend(),
+        },
     }
 
 
@@ -259,16 +285,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=(28, 28), metavar=("H", "W"), help="--tiny: frame size")
     p.add_argument("--policy", required=True, choices=_common.POLICIES)
     p.add_argument("--out", required=True)
-    p.add_argument("--outputs", help="also save the per-frame pose, depth and points of the stream "
-                   "(and, with --scan-chunk, of the scan: keys scan_*) here (.npz)")
+    p.add_argument(
+        "--outputs",
+        help="also save the per-frame pose, depth and points of the stream "
+        "(and, with --scan-chunk, of the scan: keys scan_*) here (.npz)",
+    )
     p.add_argument("--threads", type=int)
     p.add_argument("--max-tokens", type=int, help="bounded budget (default: 4 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--no-components", action="store_true", help="skip the per-component timings")
-    p.add_argument("--scan-chunk", type=int, default=0,
-                   help="also time stream_scan over the whole video in chunks of this many frames (0: no)")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.model.precision)")
+    p.add_argument(
+        "--scan-chunk",
+        type=int,
+        default=0,
+        help="also time stream_scan over the whole video in chunks of this many frames (0: no)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: dense-layer weights in bfloat16 (xsv_jax.model.precision)",
+    )
     return p
 
 

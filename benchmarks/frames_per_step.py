@@ -26,13 +26,29 @@ import _common
 
 def run_once(per_step: int, args, out: pathlib.Path, config: str | None) -> dict:
     """One ``xsv-stream`` run in a fresh process; its timings and peak RSS."""
-    argv = ["--max-frames", str(args.frames), "--size", str(args.size), "--out", str(out), "--no-progress",
-            "--frames-per-step", str(per_step), "--export", "ply", *(["--config", config] if config else []),
-            *args.extra]
+    argv = [
+        "--max-frames",
+        str(args.frames),
+        "--size",
+        str(args.size),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--frames-per-step",
+        str(per_step),
+        "--export",
+        "ply",
+        *(["--config", config] if config else []),
+        *args.extra,
+    ]
     peak = _common.run_xsv_stream(argv)
     timings = json.loads((out / "summary.json").read_text())["timings"]
-    return {"frames_per_step": per_step, "peak_rss_gib": peak / 2**30,
-            "steady_s_per_frame": timings["steady_ms_mean"] / 1e3, "first_call_s": timings["first_frame_s"]}
+    return {
+        "frames_per_step": per_step,
+        "peak_rss_gib": peak / 2**30,
+        "steady_s_per_frame": timings["steady_ms_mean"] / 1e3,
+        "first_call_s": timings["first_frame_s"],
+    }
 
 
 def main() -> None:
@@ -57,10 +73,14 @@ def main() -> None:
             for per_step in args.per_step:
                 res = dict(run_once(per_step, args, pathlib.Path(tmp) / f"r{r}_{per_step}", config), round=r)
                 runs.append(res)
-                print(f"round {r}  {per_step} a call: {res['steady_s_per_frame']:.3f} s/frame, first call "
-                      f"{res['first_call_s']:.1f} s, peak RSS {res['peak_rss_gib']:.2f} GiB", flush=True)
-    medians = {n: statistics.median(x["steady_s_per_frame"] for x in runs if x["frames_per_step"] == n)
-               for n in args.per_step}
+                print(
+                    f"round {r}  {per_step} a call: {res['steady_s_per_frame']:.3f} s/frame, first call "
+                    f"{res['first_call_s']:.1f} s, peak RSS {res['peak_rss_gib']:.2f} GiB",
+                    flush=True,
+                )
+    medians = {
+        n: statistics.median(x["steady_s_per_frame"] for x in runs if x["frames_per_step"] == n) for n in args.per_step
+    }
     base = medians[args.per_step[0]]
     print(f"\n{'frames a call':>13}  {'s/frame':>8}  {'speed-up':>8}")
     for n, t in medians.items():

@@ -74,10 +74,24 @@ def kernel_shapes(quick: bool) -> dict:
 
 # How many of each kernel one step of the released model runs at 112 x 112 (name -> count).
 PER_FRAME = {
-    "prune": {"gemm_qkv": 72, "gemm_proj": 72, "gemm_fc1": 72, "gemm_fc2": 72,
-              "attention_69": 48, "attention_345": 24, "camera_layer": 16},
-    "unbounded_frame_40": {"gemm_qkv": 72, "gemm_proj": 72, "gemm_fc1": 72, "gemm_fc2": 72,
-                           "attention_69": 48, "attention_2760": 24, "camera_layer": 16},
+    "prune": {
+        "gemm_qkv": 72,
+        "gemm_proj": 72,
+        "gemm_fc1": 72,
+        "gemm_fc2": 72,
+        "attention_69": 48,
+        "attention_345": 24,
+        "camera_layer": 16,
+    },
+    "unbounded_frame_40": {
+        "gemm_qkv": 72,
+        "gemm_proj": 72,
+        "gemm_fc1": 72,
+        "gemm_fc2": 72,
+        "attention_69": 48,
+        "attention_2760": 24,
+        "camera_layer": 16,
+    },
 }
 
 
@@ -115,7 +129,7 @@ def _jax_kernels(shapes: dict):
     def arr(*shape):
         return jnp.asarray(rng.standard_normal(shape, np.float32) * 0.1)
 
-    def linear(x, w):                                     # w [out, in], as the model stores it
+    def linear(x, w):  # w [out, in], as the model stores it
         return jax.lax.dot_general(x, w, (((x.ndim - 1,), (1,)), ((), ())))
 
     for name, s in shapes.items():
@@ -174,6 +188,7 @@ def _torch_kernels(shapes: dict):
             def layer(x=x, turn=turn):
                 qkv, proj, fc1, fc2 = weights[next(turn) % len(weights)]
                 return F.linear(F.linear(F.linear(F.linear(x, qkv)[:, :w], proj), fc1), fc2)
+
             yield name, layer
 
 
@@ -229,8 +244,11 @@ def summarize(rounds: list[dict], per_frame: dict = PER_FRAME) -> dict:
     sums = {}
     for step, counts in per_frame.items():
         if all(name in kernels for name in counts):
-            sums[step] = {impl: sum(kernels[n][impl + "_ms"] * c for n, c in counts.items()) / 1e3
-                          for impl in ("jax", "torch") if impl + "_ms" in kernels[next(iter(counts))]}
+            sums[step] = {
+                impl: sum(kernels[n][impl + "_ms"] * c for n, c in counts.items()) / 1e3
+                for impl in ("jax", "torch")
+                if impl + "_ms" in kernels[next(iter(counts))]
+            }
     return {"kernels": kernels, "per_frame_s": sums}
 
 
@@ -239,13 +257,18 @@ def format_table(summary: dict) -> str:
     lines = [head, "-" * len(head)]
     for name, r in summary["kernels"].items():
         unit = "GB" if r["unit"] == "GB/s" else "GFLOP"
-        torch_ms = (f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}"
-                    if "torch_ms" in r else "")
+        torch_ms = (
+            f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}" if "torch_ms" in r else ""
+        )
         lines.append(f"{name:<16}{r['amount']:>8.4f} {unit:<5}{r['jax_ms']:>12.3f}{r['jax_rate']:>9.1f}{torch_ms}")
     lines.append("")
-    lines.append("per frame (s, these kernels only): " + "; ".join(
-        f"{step}: " + ", ".join(f"{impl} {s:.3f}" for impl, s in sides.items())
-        for step, sides in summary["per_frame_s"].items()))
+    lines.append(
+        "per frame (s, these kernels only): "
+        + "; ".join(
+            f"{step}: " + ", ".join(f"{impl} {s:.3f}" for impl, s in sides.items())
+            for step, sides in summary["per_frame_s"].items()
+        )
+    )
     return "\n".join(lines)
 
 
@@ -269,8 +292,13 @@ def main(argv=None) -> int:
     summary = summarize(rounds)
     print(format_table(summary))
     if args.json:
-        result = {"schema": SCHEMA, "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-                  "threads": args.threads, "rounds": rounds, **summary}
+        result = {
+            "schema": SCHEMA,
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "threads": args.threads,
+            "rounds": rounds,
+            **summary,
+        }
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
 

@@ -67,14 +67,16 @@ def run_child(devices: int, args, model_bytes: bool) -> dict:
     else:
         env["JAX_PLATFORMS"] = args.backend
         env["CUDA_VISIBLE_DEVICES"] = ",".join(str(i) for i in range(devices))
-    spec = {k: getattr(args, k) for k in ("width", "depth", "policy", "max_tokens", "per_device", "frames",
-                                          "size", "repeats")}
+    spec = {
+        k: getattr(args, k)
+        for k in ("width", "depth", "policy", "max_tokens", "per_device", "frames", "size", "repeats")
+    }
     spec["model_bytes"] = model_bytes
     proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, capture_output=True, text=True)
     line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
     if line is None:
         raise RuntimeError(f"{devices}-device run failed:\n{proc.stderr[-3000:]}")
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 def main() -> None:
@@ -99,11 +101,16 @@ def main() -> None:
         cache_rows = res["cache"] or cache_rows
         kind = res["device_kind"]
         r = res["throughput"]
-        print(f"{n} devices: {r['streams']} streams, {r['frames_per_s']:.2f} frames/s "
-              f"(median {r['median_s']:.3f} s, first run {r['first_run_s']:.1f} s)", flush=True)
+        print(
+            f"{n} devices: {r['streams']} streams, {r['frames_per_s']:.2f} frames/s "
+            f"(median {r['median_s']:.3f} s, first run {r['first_run_s']:.1f} s)",
+            flush=True,
+        )
     base = rows[0]["frames_per_s"]
-    print(f"\ndata parallel ({kind}, {args.per_device} stream(s) per device, {args.frames} frames of "
-          f"{args.size}x{args.size}, policy {args.policy}):")
+    print(
+        f"\ndata parallel ({kind}, {args.per_device} stream(s) per device, {args.frames} frames of "
+        f"{args.size}x{args.size}, policy {args.policy}):"
+    )
     print(f"{'devices':>8} {'streams':>8} {'frames/s':>10} {'speed-up':>9}")
     for r in rows:
         print(f"{r['devices']:>8} {r['streams']:>8} {r['frames_per_s']:>10.2f} {r['frames_per_s'] / base:>9.2f}")
@@ -112,8 +119,11 @@ def main() -> None:
     for c in cache_rows:
         print(f"{c['model']:>6} {c['cache_bytes']:>10} {c['per_device_bytes']:>13} {c['per_device_kv_bytes']:>17}")
     with open(args.json, "w") as f:
-        json.dump({"args": vars(args), "device_kind": kind, "data_parallel": rows, "model_parallel_cache": cache_rows},
-                  f, indent=1)
+        json.dump(
+            {"args": vars(args), "device_kind": kind, "data_parallel": rows, "model_parallel_cache": cache_rows},
+            f,
+            indent=1,
+        )
     print(f"\nwrote {args.json}")
 
 

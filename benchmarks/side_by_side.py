@@ -39,8 +39,14 @@ import _common
 
 HERE = pathlib.Path(__file__).resolve().parent
 CHECKOUT_ARG = {"unbounded": "streamvggt", "xstream_prune": "xstream", "xstream_int4": "xstream_quant"}
-SHORT = {"patch_embed": "dino", "frame_blocks": "frame", "global_blocks": "global",
-         "camera_head": "camera", "depth_head": "depth", "point_head": "point"}
+SHORT = {
+    "patch_embed": "dino",
+    "frame_blocks": "frame",
+    "global_blocks": "global",
+    "camera_head": "camera",
+    "depth_head": "depth",
+    "point_head": "point",
+}
 
 
 def make_frames(path: pathlib.Path, frames: int, image_hw) -> None:
@@ -64,26 +70,67 @@ def _run_stem(args, policy: str, impl: str) -> str:
     return f"run_{policy}_{impl}_{args.frames}f_{args.size[0]}x{args.size[1]}{tag}"
 
 
-def run_pair(args, policy: str, checkout: str, weights: pathlib.Path, frames: pathlib.Path,
-             max_tokens: int, round_: int) -> dict:
+def run_pair(
+    args, policy: str, checkout: str, weights: pathlib.Path, frames: pathlib.Path, max_tokens: int, round_: int
+) -> dict:
     """The reference run, then the xsv_jax run, of one policy; returns both run dicts."""
-    common = ["--policy", policy, "--threads", str(args.threads), "--max-tokens", str(max_tokens),
-              "--pool-size", str(args.pool_size)]
+    common = [
+        "--policy",
+        policy,
+        "--threads",
+        str(args.threads),
+        "--max-tokens",
+        str(max_tokens),
+        "--pool-size",
+        str(args.pool_size),
+    ]
     out = {}
     work = pathlib.Path(args.workdir)
     ref_stem, ours_stem = (f"{_run_stem(args, policy, impl)}_{round_}" for impl in ("reference", "xsv_jax"))
-    _run([args.torch_python, str(HERE / "_reference_runner.py"), "run", "--reference", checkout,
-          "--weights", str(weights), "--frames", str(frames), "--out", str(work / f"{ref_stem}.json"),
-          "--outputs", str(work / f"{ref_stem}.npz"), "--device", args.device, "--precision", args.precision]
-         + common)
+    _run(
+        [
+            args.torch_python,
+            str(HERE / "_reference_runner.py"),
+            "run",
+            "--reference",
+            checkout,
+            "--weights",
+            str(weights),
+            "--frames",
+            str(frames),
+            "--out",
+            str(work / f"{ref_stem}.json"),
+            "--outputs",
+            str(work / f"{ref_stem}.npz"),
+            "--device",
+            args.device,
+            "--precision",
+            args.precision,
+        ]
+        + common
+    )
     out["reference"] = json.loads((work / f"{ref_stem}.json").read_text())
     extra = ["--no-components"] if args.no_components else []
     extra += ["--scan-chunk", str(args.scan_chunk)]
     extra += ["--precision", args.precision]
     (work / f"{ours_stem}.npz").unlink(missing_ok=True)
-    _run([sys.executable, str(HERE / "_xsv_runner.py"), "--weights", str(weights), "--frames", str(frames),
-          "--out", str(work / f"{ours_stem}.json"), "--outputs", str(work / f"{ours_stem}.npz")]
-         + common + extra, env=_common.xsv_env())
+    _run(
+        [
+            sys.executable,
+            str(HERE / "_xsv_runner.py"),
+            "--weights",
+            str(weights),
+            "--frames",
+            str(frames),
+            "--out",
+            str(work / f"{ours_stem}.json"),
+            "--outputs",
+            str(work / f"{ours_stem}.npz"),
+        ]
+        + common
+        + extra,
+        env=_common.xsv_env(),
+    )
     out["xsv_jax"] = json.loads((work / f"{ours_stem}.json").read_text())
     for run in out.values():
         _common.validate_run(run)
@@ -143,8 +190,7 @@ def compare(ref: dict, ours: dict) -> dict:
         "video": _ratio(_video_s(ref), _video_s(ours)),
         "peak_rss": _ratio(ref["peak_rss_bytes"], ours["peak_rss_bytes"]),
         "stream_peak_rss": _ratio(ref["stream_peak_rss_bytes"], ours["stream_peak_rss_bytes"]),
-        "components": {k: _ratio(ref["components_s"].get(k), ours["components_s"].get(k))
-                       for k in _common.COMPONENTS},
+        "components": {k: _ratio(ref["components_s"].get(k), ours["components_s"].get(k)) for k in _common.COMPONENTS},
     }
 
 
@@ -165,23 +211,29 @@ def format_table(result: dict) -> str:
     on the machine inflates much less than the wall-clock columns.
     """
     comps = "".join(f"{SHORT[k]:>8}" for k in _common.COMPONENTS)
-    head = (f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'video':>8}"
-            f"{'peak RSS':>10}{'stream RSS':>11}{comps}")
+    head = (
+        f"{'policy':<14}{'impl':<10}{'first10':>9}{'last10':>9}{'min10':>8}{'cpu10':>8}{'video':>8}"
+        f"{'peak RSS':>10}{'stream RSS':>11}{comps}"
+    )
     lines = [head, "-" * len(head)]
     for policy, entry in result["policies"].items():
         for impl in ("reference", "xsv_jax"):
             r = entry[impl]
             c = "".join(f"{_num(r['components_s'].get(k)):>8}" for k in _common.COMPONENTS)
-            lines.append(f"{policy:<14}{impl:<10}{_num(r['first10_median_s']):>9}{_num(r['last10_median_s']):>9}"
-                         f"{_num(_min10(r)):>8}"
-                         f"{_num(r.get('last10_cpu_median_s'), '.2f'):>8}{_num(_video_s(r)):>8}"
-                         f"{_gib(r['peak_rss_bytes']):>10}{_gib(r['stream_peak_rss_bytes']):>11}{c}")
+            lines.append(
+                f"{policy:<14}{impl:<10}{_num(r['first10_median_s']):>9}{_num(r['last10_median_s']):>9}"
+                f"{_num(_min10(r)):>8}"
+                f"{_num(r.get('last10_cpu_median_s'), '.2f'):>8}{_num(_video_s(r)):>8}"
+                f"{_gib(r['peak_rss_bytes']):>10}{_gib(r['stream_peak_rss_bytes']):>11}{c}"
+            )
         q = entry["ratio_ref_over_ours"]
         c = "".join(f"{_num(q['components'].get(k), '.2f'):>8}" for k in _common.COMPONENTS)
-        lines.append(f"{policy:<14}{'ref/ours':<10}{_num(q['first10'], '.2f'):>9}{_num(q['last10'], '.2f'):>9}"
-                     f"{_num(q.get('last10_min'), '.2f'):>8}"
-                     f"{_num(q.get('last10_cpu'), '.2f'):>8}{_num(q.get('video'), '.2f'):>8}"
-                     f"{_num(q['peak_rss'], '.2f'):>10}{_num(q['stream_peak_rss'], '.2f'):>11}{c}")
+        lines.append(
+            f"{policy:<14}{'ref/ours':<10}{_num(q['first10'], '.2f'):>9}{_num(q['last10'], '.2f'):>9}"
+            f"{_num(q.get('last10_min'), '.2f'):>8}"
+            f"{_num(q.get('last10_cpu'), '.2f'):>8}{_num(q.get('video'), '.2f'):>8}"
+            f"{_num(q['peak_rss'], '.2f'):>10}{_num(q['stream_peak_rss'], '.2f'):>11}{c}"
+        )
     return "\n".join(lines)
 
 
@@ -194,36 +246,55 @@ def _merge_rounds(runs: list[dict]) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description="Streams the same frames through the PyTorch reference and "
-                                "xsv_jax, in separate processes, on the same weights; prints a table, writes JSON.")
-    p.add_argument("--torch-python", default=os.environ.get("XSV_TORCH_PYTHON"),
-                   help="Python of an environment with torch, numpy, einops, huggingface_hub "
-                   "(default $XSV_TORCH_PYTHON)")
+    p = argparse.ArgumentParser(
+        description="Streams the same frames through the PyTorch reference and "
+        "xsv_jax, in separate processes, on the same weights; prints a table, writes JSON."
+    )
+    p.add_argument(
+        "--torch-python",
+        default=os.environ.get("XSV_TORCH_PYTHON"),
+        help="Python of an environment with torch, numpy, einops, huggingface_hub (default $XSV_TORCH_PYTHON)",
+    )
     p.add_argument("--streamvggt", help="StreamVGGT checkout (runs the unbounded policy)")
     p.add_argument("--xstream", help="XStreamVGGT checkout, branch main (runs xstream_prune)")
     p.add_argument("--xstream-quant", help="XStreamVGGT checkout, branch prune_and_quantize (runs xstream_int4)")
-    p.add_argument("--policies", nargs="+", choices=_common.POLICIES,
-                   help="default: every policy whose checkout is given")
+    p.add_argument(
+        "--policies", nargs="+", choices=_common.POLICIES, help="default: every policy whose checkout is given"
+    )
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
     p.add_argument("--threads", type=int, default=2, help="CPUs each process is pinned to (default 2)")
-    p.add_argument("--max-tokens", type=int,
-                   help="bounded policies' budget (default 4 frames' tokens, so pruning selects middle tokens)")
+    p.add_argument(
+        "--max-tokens",
+        type=int,
+        help="bounded policies' budget (default 4 frames' tokens, so pruning selects middle tokens)",
+    )
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--rounds", type=int, default=1, help="alternate reference / xsv_jax this many times per policy")
     p.add_argument("--seed", type=int, default=0, help="torch seed of the weights")
     p.add_argument("--device", default="cpu", help="torch device of the reference (cpu, cuda)")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="bfloat16: the reference under torch.autocast(dtype=bfloat16), xsv_jax with "
-                        "load_pretrained(matmul_dtype='bfloat16') (default float32 on both sides)")
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: the reference under torch.autocast(dtype=bfloat16), xsv_jax with "
+        "load_pretrained(matmul_dtype='bfloat16') (default float32 on both sides)",
+    )
     p.add_argument("--no-components", action="store_true", help="skip xsv_jax's per-component timings")
-    p.add_argument("--scan-chunk", type=int, default=4,
-                   help="also time xsv_jax's stream_scan over the whole video in chunks of this many frames "
-                        "(the 'video' column; 0: skip)")
+    p.add_argument(
+        "--scan-chunk",
+        type=int,
+        default=4,
+        help="also time xsv_jax's stream_scan over the whole video in chunks of this many frames "
+        "(the 'video' column; 0: skip)",
+    )
     p.add_argument("--workdir", default="bench_results/side_by_side", help="weights, frames and per-run JSON")
     p.add_argument("--json", help="output JSON (default WORKDIR/side_by_side.json)")
-    p.add_argument("--report-only", action="store_true",
-                   help="run nothing: rebuild the table and JSON from the per-run JSON already in WORKDIR")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: rebuild the table and JSON from the per-run JSON already in WORKDIR",
+    )
     return p
 
 
@@ -257,8 +328,9 @@ def run(args) -> dict:
     policies = args.policies or [p for p in _common.POLICIES if checkouts[p]]
     missing = [p for p in policies if not checkouts[p]]
     if not policies or missing:
-        raise SystemExit(f"no reference checkout for {missing or 'any policy'}: give --streamvggt / --xstream / "
-                         "--xstream-quant")
+        raise SystemExit(
+            f"no reference checkout for {missing or 'any policy'}: give --streamvggt / --xstream / --xstream-quant"
+        )
     h, w = args.size
     if args.frames < 1 or h % 14 or w % 14:
         raise SystemExit("--frames must be >= 1 and --size two multiples of 14")
@@ -270,36 +342,60 @@ def run(args) -> dict:
     t_start = time.perf_counter()
     weights = work / f"streamvggt_seed{args.seed}.pth"
     if not weights.exists():
-        _run([args.torch_python, str(HERE / "_reference_runner.py"), "make-weights",
-              "--reference", checkouts[policies[0]], "--out", str(weights), "--seed", str(args.seed)])
+        _run(
+            [
+                args.torch_python,
+                str(HERE / "_reference_runner.py"),
+                "make-weights",
+                "--reference",
+                checkouts[policies[0]],
+                "--out",
+                str(weights),
+                "--seed",
+                str(args.seed),
+            ]
+        )
     frames = work / f"frames_{args.frames}_{h}x{w}.npy"
     if not frames.exists():
         make_frames(frames, args.frames, (h, w))
 
     load_before = os.getloadavg()
-    result = {"schema": _common.RESULT_SCHEMA, "command": " ".join(sys.argv),
-              "protocol": {"frames": args.frames, "image_hw": [h, w], "tokens_per_frame": n,
-                           "threads": args.threads, "max_tokens": max_tokens, "pool_size": args.pool_size,
-                           "rounds": args.rounds, "precision": args.precision,
-                           "weights": f"StreamVGGT() default init, torch seed {args.seed}",
-                           "frames_source": "xsv_jax.scene.synthetic_scene(seed=0)",
-                           "summary": "median seconds per frame of frames 1-10 and of the last 10"},
-              "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                          "loadavg_start": load_before},
-              "policies": {}}
+    result = {
+        "schema": _common.RESULT_SCHEMA,
+        "command": " ".join(sys.argv),
+        "protocol": {
+            "frames": args.frames,
+            "image_hw": [h, w],
+            "tokens_per_frame": n,
+            "threads": args.threads,
+            "max_tokens": max_tokens,
+            "pool_size": args.pool_size,
+            "rounds": args.rounds,
+            "precision": args.precision,
+            "weights": f"StreamVGGT() default init, torch seed {args.seed}",
+            "frames_source": "xsv_jax.scene.synthetic_scene(seed=0)",
+            "summary": "median seconds per frame of frames 1-10 and of the last 10",
+        },
+        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "loadavg_start": load_before},
+        "policies": {},
+    }
     for policy in policies:
         print(f"{policy}:", flush=True)
-        rounds = [run_pair(args, policy, checkouts[policy], weights, frames, max_tokens, r)
-                  for r in range(args.rounds)]
+        rounds = [run_pair(args, policy, checkouts[policy], weights, frames, max_tokens, r) for r in range(args.rounds)]
         ref = _merge_rounds([r["reference"] for r in rounds])
         ours = _merge_rounds([r["xsv_jax"] for r in rounds])
-        result["policies"][policy] = {"reference": ref, "xsv_jax": ours,
-                                      "ratio_ref_over_ours": compare(ref, ours),
-                                      "agreement": rounds[-1]["agreement"]}
+        result["policies"][policy] = {
+            "reference": ref,
+            "xsv_jax": ours,
+            "ratio_ref_over_ours": compare(ref, ours),
+            "agreement": rounds[-1]["agreement"],
+        }
     result["machine"]["loadavg_end"] = os.getloadavg()
     result["wall_s"] = time.perf_counter() - t_start
-    print(f"\n{args.frames} frames of {h}x{w} ({n} tokens per frame), {args.threads} threads each, "
-          f"bounded budget {max_tokens} / pool {args.pool_size}; seconds per frame (medians)")
+    print(
+        f"\n{args.frames} frames of {h}x{w} ({n} tokens per frame), {args.threads} threads each, "
+        f"bounded budget {max_tokens} / pool {args.pool_size}; seconds per frame (medians)"
+    )
     print(format_table(result))
     print("\noutputs, relative error ||a - b|| / ||b|| over all frames (same weights and frames)")
     print(format_agreement(result))

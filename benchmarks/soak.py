@@ -59,34 +59,56 @@ def main() -> None:
     def on_chunk(arrays):
         finite = all(np.isfinite(arrays[k]).all() for k in cli.OUTPUT_KEYS)
         done = int(arrays["frame_index"][-1]) + 1
-        records.append({"frames": done, "rss_mib": rss_mib(), "device_bytes": device_bytes(),
-                        "latency_ms_median": float(np.median(arrays["latency_ms"])),
-                        "cache_len": int(arrays["cache_len"][-1]), "finite": bool(finite)})
+        records.append(
+            {
+                "frames": done,
+                "rss_mib": rss_mib(),
+                "device_bytes": device_bytes(),
+                "latency_ms_median": float(np.median(arrays["latency_ms"])),
+                "cache_len": int(arrays["cache_len"][-1]),
+                "finite": bool(finite),
+            }
+        )
         if done % args.report < len(arrays["frame_index"]):
             r = records[-1]
-            print(f"{done:>6} frames: RSS {r['rss_mib']:.1f} MiB, device {r['device_bytes']}, "
-                  f"{r['latency_ms_median']:.1f} ms/frame, cache_len {r['cache_len']}, finite {finite}", flush=True)
+            print(
+                f"{done:>6} frames: RSS {r['rss_mib']:.1f} MiB, device {r['device_bytes']}, "
+                f"{r['latency_ms_median']:.1f} ms/frame, cache_len {r['cache_len']}, finite {finite}",
+                flush=True,
+            )
 
     source = open_source(None, args.size, max_frames=args.frames)
     with tempfile.TemporaryDirectory() as tmp:
-        res = cli.stream_to_store(params, config, cache, source, __import__("pathlib").Path(tmp),
-                                  chunk_frames=args.chunk_frames, progress=False, on_chunk=on_chunk)
+        res = cli.stream_to_store(
+            params,
+            config,
+            cache,
+            source,
+            __import__("pathlib").Path(tmp),
+            chunk_frames=args.chunk_frames,
+            progress=False,
+            on_chunk=on_chunk,
+        )
     tenth = max(1, len(records) // 10)
-    head, tail = records[1:1 + tenth], records[-tenth:]  # the first chunk includes the compile
+    head, tail = records[1 : 1 + tenth], records[-tenth:]  # the first chunk includes the compile
 
     def mean(rows, key):
         return float(np.mean([r[key] for r in rows]))
 
     verdict = {
-        "frames": res["frames"], "cache_bytes_allocated": xsv_jax.cache_nbytes(res["state"])["total"],
+        "frames": res["frames"],
+        "cache_bytes_allocated": xsv_jax.cache_nbytes(res["state"])["total"],
         "cache_bytes_in_use_end": xsv_jax.cache_bytes_in_use(res["state"])["total"],
         "cache_len_constant_after_fill": len({r["cache_len"] for r in records[1:]}) == 1,
         "all_finite": all(r["finite"] for r in records),
         "latency_ms_first_tenth": mean(head, "latency_ms_median"),
         "latency_ms_last_tenth": mean(tail, "latency_ms_median"),
-        "rss_mib_first_tenth": mean(head, "rss_mib"), "rss_mib_last_tenth": mean(tail, "rss_mib"),
-        "device_bytes_first_last": [records[1]["device_bytes"] if len(records) > 1 else None,
-                                    records[-1]["device_bytes"]],
+        "rss_mib_first_tenth": mean(head, "rss_mib"),
+        "rss_mib_last_tenth": mean(tail, "rss_mib"),
+        "device_bytes_first_last": [
+            records[1]["device_bytes"] if len(records) > 1 else None,
+            records[-1]["device_bytes"],
+        ],
     }
     print(json.dumps(verdict, indent=1))
     if args.json:

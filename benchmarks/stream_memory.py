@@ -24,8 +24,11 @@ def peak_rss(frames: int, size: int, out: str, extra: list) -> dict:
     argv = ["--max-frames", str(frames), "--size", str(size), "--out", out, "--no-progress", *extra]
     result = {"rc": 0, "peak_rss_mib": _common.run_xsv_stream(argv) / 2**20}
     summary = json.load(open(f"{out}/summary.json"))
-    result.update(frames=summary["frames"], steady_ms_mean=summary["timings"]["steady_ms_mean"],
-                  points=summary["point_cloud"]["points"])
+    result.update(
+        frames=summary["frames"],
+        steady_ms_mean=summary["timings"]["steady_ms_mean"],
+        points=summary["point_cloud"]["points"],
+    )
     return result
 
 
@@ -41,8 +44,11 @@ def main() -> None:
         for n in args.frames:
             res = peak_rss(n, args.size, args.out or f"{tmp}/run{n}", args.extra)
             rows.append(res)
-            print(f"{n:>6} frames: peak RSS {res['peak_rss_mib']:.1f} MiB, {res['steady_ms_mean']:.1f} ms/frame, "
-                  f"{res['points']} points", flush=True)
+            print(
+                f"{n:>6} frames: peak RSS {res['peak_rss_mib']:.1f} MiB, {res['steady_ms_mean']:.1f} ms/frame, "
+                f"{res['points']} points",
+                flush=True,
+            )
     base = rows[0]["peak_rss_mib"]
     for r in rows[1:]:
         print(f"peak RSS at {r['frames']} frames / at {rows[0]['frames']}: {r['peak_rss_mib'] / base:.3f}")

@@ -86,8 +86,14 @@ def _run(tree: pathlib.Path, args: dict, threads: int) -> dict:
     """One measurement in a process of its own, on the first ``threads`` CPUs this one may use."""
     env = dict(os.environ, PYTHONPATH=str(tree), JAX_PLATFORMS="cpu")
     cpus = sorted(os.sched_getaffinity(0))[:threads]
-    proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(args)], cwd=tree, env=env, capture_output=True,
-                          text=True, preexec_fn=lambda: os.sched_setaffinity(0, cpus))
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, json.dumps(args)],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        preexec_fn=lambda: os.sched_setaffinity(0, cpus),
+    )
     if proc.returncode != 0:
         raise RuntimeError(f"the run at {tree} failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -110,8 +116,14 @@ def main(argv=None) -> int:
     a = parser.parse_args(argv)
 
     revs = {"before": _git("rev-parse", "--short", a.before), "after": _git("rev-parse", "--short", a.after)}
-    child = {"width": a.width, "depth": a.depth, "size": a.size, "frames": a.frames, "max_tokens": a.max_tokens,
-             "pool_size": a.pool_size}
+    child = {
+        "width": a.width,
+        "depth": a.depth,
+        "size": a.size,
+        "frames": a.frames,
+        "max_tokens": a.max_tokens,
+        "pool_size": a.pool_size,
+    }
     results = {p: {"before": [], "after": []} for p in a.policies}
     with tempfile.TemporaryDirectory(prefix="xsv-versions-") as tmp:
         trees = {}
@@ -124,9 +136,12 @@ def main(argv=None) -> int:
                     for side in ("before", "after"):
                         run = _run(trees[side], dict(child, cache=POLICIES[policy]), a.threads)
                         results[policy][side].append(run)
-                        print(f"round {r + 1}/{a.rounds}  {policy:14s} {side:6s} {revs[side]}  "
-                              f"step {run['step_s'] * 1e3:8.1f} ms  scan {run['scan_s_per_frame'] * 1e3:8.1f} ms/frame",
-                              file=sys.stderr, flush=True)
+                        print(
+                            f"round {r + 1}/{a.rounds}  {policy:14s} {side:6s} {revs[side]}  "
+                            f"step {run['step_s'] * 1e3:8.1f} ms  scan {run['scan_s_per_frame'] * 1e3:8.1f} ms/frame",
+                            file=sys.stderr,
+                            flush=True,
+                        )
         finally:
             for tree in trees.values():
                 _git("worktree", "remove", "--force", str(tree))
@@ -141,19 +156,35 @@ def main(argv=None) -> int:
         row["cache_len"] = {side: sides[side][-1]["cache_len"] for side in sides}
         rows.append(row)
 
-    print(f"\n{revs['before']} -> {revs['after']}: ModelConfig.tiny(width={a.width}, depth={a.depth}), "
-          f"{a.size[0]}x{a.size[1]}, {a.frames} frames, max_tokens {a.max_tokens}, {a.threads} threads, "
-          f"median of {a.rounds} rounds; {platform.processor() or platform.machine()}")
+    print(
+        f"\n{revs['before']} -> {revs['after']}: ModelConfig.tiny(width={a.width}, depth={a.depth}), "
+        f"{a.size[0]}x{a.size[1]}, {a.frames} frames, max_tokens {a.max_tokens}, {a.threads} threads, "
+        f"median of {a.rounds} rounds; {platform.processor() or platform.machine()}"
+    )
     print("| policy | step before (ms) | step after (ms) | ratio | scan before (ms/frame) | scan after | ratio |")
     print("|---|---|---|---|---|---|---|")
     for row in rows:
         s, c = row["step_s"], row["scan_s_per_frame"]
-        print(f"| {row['policy']} | {s['before'] * 1e3:.1f} | {s['after'] * 1e3:.1f} | x{s['ratio']:.3f} | "
-              f"{c['before'] * 1e3:.1f} | {c['after'] * 1e3:.1f} | x{c['ratio']:.3f} |")
+        print(
+            f"| {row['policy']} | {s['before'] * 1e3:.1f} | {s['after'] * 1e3:.1f} | x{s['ratio']:.3f} | "
+            f"{c['before'] * 1e3:.1f} | {c['after'] * 1e3:.1f} | x{c['ratio']:.3f} |"
+        )
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps({"schema": "xsv-versions/1", "revisions": revs, "settings": child,
-                                 "threads": a.threads, "rounds": a.rounds, "cpu": _cpu_name(),
-                                 "rows": rows, "runs": results}, indent=1))
+    a.out.write_text(
+        json.dumps(
+            {
+                "schema": "xsv-versions/1",
+                "revisions": revs,
+                "settings": child,
+                "threads": a.threads,
+                "rounds": a.rounds,
+                "cpu": _cpu_name(),
+                "rows": rows,
+                "runs": results,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {a.out}")
     return 0
 

@@ -27,14 +27,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="xsv-convert", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="a .pth (torch.save state_dict) or .safetensors checkpoint")
     p.add_argument("out_dir", help="directory to create (must not exist or be empty)")
-    p.add_argument("--config", help="architecture JSON in the reference schema (constructor arguments per "
-                                    "module, as the fixtures' config.json) or the project's own schema; "
-                                    "default: the released StreamVGGT")
-    p.add_argument("--skip", action="append", default=[], metavar="HEAD",
-                   help=f"leave out a head ({', '.join(registry.skippable())}); repeatable")
-    p.add_argument("--no-strict", action="store_true",
-                   help="load what matches and report the rest instead of failing")
-    add_verbosity_args(p)   # -q (--quiet): no progress bar, no report on stdout; -v: the full report of an error
+    p.add_argument(
+        "--config",
+        help="architecture JSON in the reference schema (constructor arguments per "
+        "module, as the fixtures' config.json) or the project's own schema; "
+        "default: the released StreamVGGT",
+    )
+    p.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        metavar="HEAD",
+        help=f"leave out a head ({', '.join(registry.skippable())}); repeatable",
+    )
+    p.add_argument("--no-strict", action="store_true", help="load what matches and report the rest instead of failing")
+    add_verbosity_args(p)  # -q (--quiet): no progress bar, no report on stdout; -v: the full report of an error
     return p
 
 
@@ -76,8 +83,14 @@ def main(argv=None) -> int:
             from xsv_jax.model.config import ModelConfig
 
             config = ModelConfig.from_json_file(args.config) if args.config else ModelConfig()
-            report = convert_checkpoint(args.checkpoint, args.out_dir, config, strict=not args.no_strict,
-                                        skip=args.skip, progress=not args.quiet)
+            report = convert_checkpoint(
+                args.checkpoint,
+                args.out_dir,
+                config,
+                strict=not args.no_strict,
+                skip=args.skip,
+                progress=not args.quiet,
+            )
     except _Terminated as e:
         print(f"xsv-convert: terminated by signal {e.signum}; no output written", file=sys.stderr)
         return 128 + e.signum
@@ -90,14 +103,20 @@ def main(argv=None) -> int:
 
         first = printable(str(e).splitlines()[0]) if str(e) else type(e).__name__
         print(f"xsv-convert: error: {first}{config_hint(e, args.config)}", file=sys.stderr)
-        if "\n" in str(e) and args.verbose:   # the whole report (every missing / mis-shaped key) with -v
+        if "\n" in str(e) and args.verbose:  # the whole report (every missing / mis-shaped key) with -v
             print(str(e), file=sys.stderr)
         return 2
     if not args.quiet:
-        summary = {"out_dir": args.out_dir, "keys_loaded": len(report["loaded"]),
-                   "num_params": report["num_params"], "skipped_keys": len(report["skipped"]),
-                   "missing": len(report["missing"]), "unexpected": len(report["unexpected"]),
-                   "mismatched": len(report["mismatched"]), "sha256": report["sha256"]}
+        summary = {
+            "out_dir": args.out_dir,
+            "keys_loaded": len(report["loaded"]),
+            "num_params": report["num_params"],
+            "skipped_keys": len(report["skipped"]),
+            "missing": len(report["missing"]),
+            "unexpected": len(report["unexpected"]),
+            "mismatched": len(report["mismatched"]),
+            "sha256": report["sha256"],
+        }
         print(json.dumps(summary, indent=1))
     return 0
 

@@ -39,14 +39,24 @@ from xsv_jax.model.config import ModelConfig
 
 def make_batches(num_scenes: int, frames: int, image_hw) -> list[dict]:
     """``num_scenes`` renderings of the synthetic scene, each ``{"images": [1, S, H, W, 3]}``."""
-    return [{"images": jnp.asarray(scene.synthetic_scene(num_frames=frames, image_hw=image_hw,
-                                                         seed=s)["images"])[None]}
-            for s in range(num_scenes)]
+    return [
+        {"images": jnp.asarray(scene.synthetic_scene(num_frames=frames, image_hw=image_hw, seed=s)["images"])[None]}
+        for s in range(num_scenes)
+    ]
 
 
-def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 42), scenes: int = 4,
-            seed: int = 0, student_init: str = "random", stream: bool = False,
-            log_every: int = 25, verbose: bool = True) -> list[dict]:
+def distill(
+    steps: int = 300,
+    lr: float = 1e-3,
+    frames: int = 3,
+    image_hw=(28, 42),
+    scenes: int = 4,
+    seed: int = 0,
+    student_init: str = "random",
+    stream: bool = False,
+    log_every: int = 25,
+    verbose: bool = True,
+) -> list[dict]:
     """Runs the distillation; returns the metrics (floats) of every step."""
     config = ModelConfig.tiny(width=64, depth=1, camera_heads=2)
     # NumPy draws with the checkpoint's tree (xsv_jax.random_params): no compiled Flax init
@@ -56,11 +66,11 @@ def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 4
     else:
         student = xsv_jax.random_params(config, seed + 1)
     batches = make_batches(scenes, frames, image_hw)
-    optimizer = train.make_optimizer(lr=lr, warmup_steps=max(steps // 10, 1), total_steps=steps,
-                                     weight_decay=0.05)
+    optimizer = train.make_optimizer(lr=lr, warmup_steps=max(steps // 10, 1), total_steps=steps, weight_decay=0.05)
     opt_state = optimizer.init(student)
-    cache = xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(image_hw),
-                                straight_through=True) if stream else None
+    cache = (
+        xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(image_hw), straight_through=True) if stream else None
+    )
     step = train.make_train_step(config, optimizer, student_cache=cache)
 
     history = []
@@ -73,14 +83,19 @@ def distill(steps: int = 300, lr: float = 1e-3, frames: int = 3, image_hw=(28, 4
             t0 = time.time()
         if verbose and (i % log_every == 0 or i == steps - 1):
             m = history[-1]
-            print(f"step {i + 1:4d}  loss {m['loss']:9.4f}  depth_l1 {m['depth_l1']:.4f}  "
-                  f"pmap_l1 {m['pmap_l1']:.4f}  camera {m['camera_unweighted']:.4f}  "
-                  f"grad_norm {m['grad_norm']:9.2f}", flush=True)
+            print(
+                f"step {i + 1:4d}  loss {m['loss']:9.4f}  depth_l1 {m['depth_l1']:.4f}  "
+                f"pmap_l1 {m['pmap_l1']:.4f}  camera {m['camera_unweighted']:.4f}  "
+                f"grad_norm {m['grad_norm']:9.2f}",
+                flush=True,
+            )
     if verbose:
         run_s = time.time() - t0
         first, last = history[0], history[-1]
-        print(f"compile + first step {compile_s:.1f} s, {steps - 1} more steps {run_s:.1f} s "
-              f"({1e3 * run_s / max(steps - 1, 1):.1f} ms/step)")
+        print(
+            f"compile + first step {compile_s:.1f} s, {steps - 1} more steps {run_s:.1f} s "
+            f"({1e3 * run_s / max(steps - 1, 1):.1f} ms/step)"
+        )
         for key in ("loss", "depth_l1", "pmap_l1", "camera_unweighted"):
             print(f"  {key:18s} {first[key]:10.4f} -> {last[key]:10.4f}")
     return history
@@ -96,13 +111,25 @@ def main(argv=None) -> None:
     ap.add_argument("--scenes", type=int, default=4, help="synthetic renderings to cycle over")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--student-init", choices=("random", "teacher"), default="random")
-    ap.add_argument("--stream", action="store_true",
-                    help="train the student through stream_scan (pruned INT4 cache, straight-through)")
+    ap.add_argument(
+        "--stream",
+        action="store_true",
+        help="train the student through stream_scan (pruned INT4 cache, straight-through)",
+    )
     ap.add_argument("--log-every", type=int, default=25)
     args = ap.parse_args(argv)
     np.set_printoptions(precision=4)
-    distill(args.steps, args.lr, args.frames, (args.height, args.width), args.scenes, args.seed,
-            args.student_init, args.stream, args.log_every)
+    distill(
+        args.steps,
+        args.lr,
+        args.frames,
+        (args.height, args.width),
+        args.scenes,
+        args.seed,
+        args.student_init,
+        args.stream,
+        args.log_every,
+    )
 
 
 if __name__ == "__main__":

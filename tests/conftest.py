@@ -35,17 +35,18 @@ hypothesis.settings.register_profile("mutants", phases=[hypothesis.Phase.explici
 hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-FIXTURES = pathlib.Path(
-    os.environ.get("XSV_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures")
-)
+FIXTURES = pathlib.Path(os.environ.get("XSV_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures"))
 TINY = FIXTURES / "tiny"
 _REQUIRED = {"fixtures": False}  # set from the command line and CI at configure time
 
 
 def pytest_addoption(parser):
-    parser.addoption("--require-fixtures", action="store_true",
-                     help="fail, instead of skipping, when the reference fixtures are absent "
-                          "(implied by a set CI environment variable)")
+    parser.addoption(
+        "--require-fixtures",
+        action="store_true",
+        help="fail, instead of skipping, when the reference fixtures are absent "
+        "(implied by a set CI environment variable)",
+    )
 
 
 def in_ci() -> bool:
@@ -61,27 +62,40 @@ def fixtures_required(config) -> bool:
 
 def pytest_configure(config):
     _REQUIRED["fixtures"] = fixtures_required(config)
-    if not hasattr(config, "workerinput"):            # the main process, before xdist starts workers
+    if not hasattr(config, "workerinput"):  # the main process, before xdist starts workers
         _share_compilations()
     if _REQUIRED["fixtures"] and not TINY.is_dir():
         raise pytest.UsageError(
             f"reference fixtures required (--require-fixtures or CI set) but {TINY} is not a "
-            f"directory; set XSV_FIXTURES to the fixture root")
+            f"directory; set XSV_FIXTURES to the fixture root"
+        )
 
 
 #: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
 #: hands out whole modules in collection order, so starting these first keeps one long module
 #: from running alone at the end. Modules not listed follow in their usual order.
-SLOW_MODULES_FIRST = ("test_mutants.py", "test_config_space.py", "test_sharding.py", "test_train.py",
-                      "test_cache_oracle.py", "test_stream.py", "test_stream_programs.py", "test_cli_stream.py",
-                      "test_distributed.py", "test_compression_parity.py", "test_train_stream.py",
-                      "test_readme.py", "test_notebooks.py", "test_examples.py")
+SLOW_MODULES_FIRST = (
+    "test_mutants.py",
+    "test_config_space.py",
+    "test_sharding.py",
+    "test_train.py",
+    "test_cache_oracle.py",
+    "test_stream.py",
+    "test_stream_programs.py",
+    "test_cli_stream.py",
+    "test_distributed.py",
+    "test_compression_parity.py",
+    "test_train_stream.py",
+    "test_readme.py",
+    "test_notebooks.py",
+    "test_examples.py",
+)
 
 
-@pytest.hookimpl(tryfirst=True)          # before ``-m`` deselects by marker
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(SLOW_MODULES_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))    # stable: order within a module kept
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a module kept
     _mark_the_slow_tier(config, items)
 
 
@@ -94,7 +108,7 @@ def _mark_the_slow_tier(config, items) -> None:
     for item in items:
         if tiers.slow_reason(item.nodeid) is not None:
             item.add_marker(pytest.mark.slow)
-    whole_suite = all(os.path.isdir(str(a)) for a in config.args)      # folders, not modules or ids
+    whole_suite = all(os.path.isdir(str(a)) for a in config.args)  # folders, not modules or ids
     stale = tiers.unmatched(item.nodeid for item in items) if whole_suite and not config.option.keyword else []
     if stale:
         raise pytest.UsageError(f"tests/tiers.py names tests that were not collected: {stale}")
@@ -109,11 +123,12 @@ def _share_compilations() -> None:
         return
     path = tempfile.mkdtemp(prefix="xsv-jax-test-compilations-")
     atexit.register(shutil.rmtree, path, True)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = path                      # inherited by every process
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # inherited by every process
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-    jax.config.update("jax_compilation_cache_dir", path)                # this one imported JAX already
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+    jax.config.update("jax_compilation_cache_dir", path)  # this one imported JAX already
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+    )
 
 
 def fixture_path(name: str) -> pathlib.Path:
@@ -198,9 +213,16 @@ def load_family_fixture(folder: pathlib.Path):
     assert not report["missing"] and not report["unexpected"], report
     arch = meta["architecture"]
     tiny = ModelConfig.tiny(width=arch["embed_dim"], depth=arch["depth"])
-    config = dataclasses.replace(tiny, aggregator=dataclasses.replace(
-        tiny.aggregator, num_heads=arch["num_heads"], mlp_ratio=arch["mlp_ratio"],
-        num_register_tokens=arch["num_register_tokens"], rope_freq=float(arch["rope_freq"])))
+    config = dataclasses.replace(
+        tiny,
+        aggregator=dataclasses.replace(
+            tiny.aggregator,
+            num_heads=arch["num_heads"],
+            mlp_ratio=arch["mlp_ratio"],
+            num_register_tokens=arch["num_register_tokens"],
+            rope_freq=float(arch["rope_freq"]),
+        ),
+    )
     return meta, golden, jax.tree.map(jnp.asarray, params["aggregator"]), config
 
 
@@ -231,7 +253,7 @@ def _cli_keeps_jax_caches(request, monkeypatch):
         return
     try:
         from xsv_jax.cli import stream as cli
-    except Exception:                      # the CLI's optional imports: nothing to patch
+    except Exception:  # the CLI's optional imports: nothing to patch
         return
     original = cli.release_host_memory
 

@@ -16,7 +16,7 @@ from typing import Optional
 
 import numpy as np
 
-NUM_SPECIAL = 5      # the reference hard-codes 5 special query tokens
+NUM_SPECIAL = 5  # the reference hard-codes 5 special query tokens
 
 
 def fake_quant(x: np.ndarray, *, per_channel: bool, bits: int, group_size: int) -> np.ndarray:
@@ -29,7 +29,7 @@ def fake_quant(x: np.ndarray, *, per_channel: bool, bits: int, group_size: int) 
     """
     x = np.asarray(x, np.float32)
     maxq = np.float32((1 << bits) - 1)
-    xt = np.swapaxes(x, -1, -2) if per_channel else x           # groups run along the last axis
+    xt = np.swapaxes(x, -1, -2) if per_channel else x  # groups run along the last axis
     length = xt.shape[-1]
     pad = -length % group_size
     xg = np.pad(xt, [(0, 0)] * (xt.ndim - 1) + [(0, pad)])
@@ -54,7 +54,7 @@ def pooled_queries(q: np.ndarray, pool_size: int) -> np.ndarray:
     n = normal.shape[1]
     if n > 1:
         for start in range(0, n, pool_size):
-            rows.append(normal[:, start:start + pool_size].mean(1, keepdims=True))
+            rows.append(normal[:, start : start + pool_size].mean(1, keepdims=True))
     else:
         rows.append(normal)
     return np.concatenate(rows, 1).mean(0)
@@ -79,7 +79,7 @@ def xstream_keep(q: np.ndarray, k: np.ndarray, cache_size: int, pool_size: int) 
     if t <= cache_size or t - 2 * n <= 0:
         return list(range(t))
     middle_keep = max(0, cache_size - 2 * n)
-    k_mean = k.astype(np.float64)[:, n:t - n].mean(0)
+    k_mean = k.astype(np.float64)[:, n : t - n].mean(0)
     scores = (pooled_queries(q, pool_size) @ k_mean.T).mean(0)
     order = np.argsort(-scores, kind="stable")
     if 0 < middle_keep < scores.size:
@@ -113,15 +113,17 @@ def infinite_keep(k: np.ndarray, n_anchor: int, budget: int) -> tuple[list[list[
         return [list(range(t))] * h, None
     cand = k[:, n_anchor:].astype(np.float64)
     unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
-    scores = (unit * unit.mean(1, keepdims=True)).sum(-1)                  # [heads, candidates]
+    scores = (unit * unit.mean(1, keepdims=True)).sum(-1)  # [heads, candidates]
     keep = budget - n_anchor
     if 0 < keep < scores.shape[1]:
         for row in scores:
             ranked = np.sort(row)
             if ranked[keep] - ranked[keep - 1] <= TIE_GAP * max(np.max(np.abs(row)), 1e-30):
                 raise Undecidable(f"scores {ranked[keep - 1]!r} and {ranked[keep]!r}")
-    kept = [sorted(range(n_anchor)) + sorted((np.argsort(row, kind="stable")[:budget - n_anchor] + n_anchor).tolist())
-            for row in scores]
+    kept = [
+        sorted(range(n_anchor)) + sorted((np.argsort(row, kind="stable")[: budget - n_anchor] + n_anchor).tolist())
+        for row in scores
+    ]
     return kept, float(scores.mean())
 
 
@@ -155,7 +157,7 @@ class ConcatCache:
     policy: str
     max_tokens: int
     pool_size: int
-    quant: Optional[tuple[bool, bool]]       # (K per-channel, V per-channel), or None
+    quant: Optional[tuple[bool, bool]]  # (K per-channel, V per-channel), or None
     bits: int = 4
     group_size: int = 64
     k: Optional[np.ndarray] = None
@@ -184,8 +186,7 @@ class ConcatCache:
             return sink_window_keep(t, n, self.store_size(n))
         raise ValueError(self.policy)
 
-    def call(self, q: np.ndarray, k: np.ndarray, v: np.ndarray, ids: np.ndarray, store: bool = True
-             ) -> np.ndarray:
+    def call(self, q: np.ndarray, k: np.ndarray, v: np.ndarray, ids: np.ndarray, store: bool = True) -> np.ndarray:
         """One call: the current queries attend over the stored past and their own K / V; then
         (when ``store``) the whole is fake-quantized (a quantized cache), pruned and kept.
         Returns the attention output ``[heads, N, D]`` float64."""
@@ -201,7 +202,7 @@ class ConcatCache:
         out = attention(q, full_k, full_v)
         if store:
             full_k, full_v = self.stored_form(full_k, full_v)
-            kept = self.keep(q, full_k)            # scores read the stored (quantized) keys
+            kept = self.keep(q, full_k)  # scores read the stored (quantized) keys
             self.k, self.v, self.ids = full_k[:, kept], full_v[:, kept], full_ids[kept]
         return out
 
@@ -211,8 +212,10 @@ class ConcatCache:
         if self.quant is None:
             return k, v
         k_pc, v_pc = self.quant
-        return (fake_quant(k, per_channel=k_pc, bits=self.bits, group_size=self.group_size),
-                fake_quant(v, per_channel=v_pc, bits=self.bits, group_size=self.group_size))
+        return (
+            fake_quant(k, per_channel=k_pc, bits=self.bits, group_size=self.group_size),
+            fake_quant(v, per_channel=v_pc, bits=self.bits, group_size=self.group_size),
+        )
 
     def _call_infinite(self, q, k, v, ids, store):
         """InfiniteVGGT: evict first (per head), attend over what is kept, then (when ``store``)
@@ -252,12 +255,13 @@ def ffn_importance(residual: np.ndarray, special: int, grid: tuple[int, int], al
     gh, gw = grid
     g = np.pad(shift[special:].reshape(gh, gw), 1)
     w = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float64) / 16
-    smooth = sum(w[i, j] * g[i:i + gh, j:j + gw] for i in range(3) for j in range(3))
+    smooth = sum(w[i, j] * g[i : i + gh, j : j + gw] for i in range(3) for j in range(3))
     return np.concatenate([shift[:special], (alpha * smooth + (1 - alpha) * shift[special:].reshape(gh, gw)).ravel()])
 
 
-def ovggt_keep(k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray],
-               weight: float = 0.5) -> tuple[list[list[int]], Optional[float]]:
+def ovggt_keep(
+    k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray], weight: float = 0.5
+) -> tuple[list[list[int]], Optional[float]]:
     """OVGGT's kept positions of ``k [heads, T, D]`` (the current call's ``n`` keys last), per
     head, and the ranking's mean score (None when nothing was ranked): everything while ``T <=
     budget`` or the budget holds every candidate; the prefix ``[0, anchor)`` alone when the
@@ -274,13 +278,17 @@ def ovggt_keep(k: np.ndarray, n: int, anchor: int, budget: int, importance: Opti
         return [list(range(anchor))] * h, None
     cand = k[:, anchor:].astype(np.float64)
     unit = cand / np.maximum(np.linalg.norm(cand, axis=-1, keepdims=True), 1e-12)
-    cos = (unit * unit.mean(1, keepdims=True)).sum(-1)                      # [heads, candidates]
+    cos = (unit * unit.mean(1, keepdims=True)).sum(-1)  # [heads, candidates]
     old = cands - n
     if importance is not None and old > 0:
         div = (1 - cos).mean(0)[:old]
         imp = importance.astype(np.float64)
-        mixed = np.concatenate([(1 - weight) * (div - div.min()) / (div.max() - div.min() + 1e-8),
-                                weight * (imp - imp.min()) / (imp.max() - imp.min() + 1e-8)])
+        mixed = np.concatenate(
+            [
+                (1 - weight) * (div - div.min()) / (div.max() - div.min() + 1e-8),
+                weight * (imp - imp.min()) / (imp.max() - imp.min() + 1e-8),
+            ]
+        )
         best = sorted((np.argsort(-mixed, kind="stable")[:keep] + anchor).tolist())
         return [list(range(anchor)) + best] * h, float(mixed.mean())
     kept = [list(range(anchor)) + sorted((np.argsort(row, kind="stable")[:keep] + anchor).tolist()) for row in cos]

@@ -46,8 +46,9 @@ KINDS: dict[str, bytes] = {
     "dict": o.EMPTY_DICT,
     "OrderedDict()": o.ordered_dict(),
     "tensor": o.tensor(),
-    "parameter": (o.glob("torch._utils", "_rebuild_parameter")
-                  + o.tuple(o.tensor(), o.FALSE, o.ordered_dict()) + o.REDUCE),
+    "parameter": (
+        o.glob("torch._utils", "_rebuild_parameter") + o.tuple(o.tensor(), o.FALSE, o.ordered_dict()) + o.REDUCE
+    ),
     "storage": o.storage(),
     "Size()": o.glob("torch", "Size") + o.tuple(o.tuple(o.int(2), o.int(3))) + o.REDUCE,
     "storage type": o.glob("torch", "FloatStorage"),
@@ -58,9 +59,19 @@ KINDS: dict[str, bytes] = {
     "Size function": o.glob("torch", "Size"),
 }
 
-_MASQUERADE_STATE = (o.EMPTY_DICT + o.MARK + o.str("storage") + o.storage(numel=128)
-                     + o.str("offset") + o.int(0) + o.str("size") + o.tuple(o.int(128))
-                     + o.str("stride") + o.tuple(o.int(-1)) + o.SETITEMS)
+_MASQUERADE_STATE = (
+    o.EMPTY_DICT
+    + o.MARK
+    + o.str("storage")
+    + o.storage(numel=128)
+    + o.str("offset")
+    + o.int(0)
+    + o.str("size")
+    + o.tuple(o.int(128))
+    + o.str("stride")
+    + o.tuple(o.int(-1))
+    + o.SETITEMS
+)
 
 #: every opcode that acts on the object on top of the stack (or takes it as an argument),
 #: as a template around the object's opcodes ``{}``; each leaves one value on the stack
@@ -69,8 +80,7 @@ OPCODES: dict[str, bytes] = {
     "BUILD tensor attributes": b"{}" + _MASQUERADE_STATE + b"b",
     "BUILD _metadata": b"{}" + o.EMPTY_DICT + o.str("_metadata") + o.EMPTY_DICT + b"sb",
     "BUILD None": b"{}Nb",
-    "BUILD slot state": b"{}" + o.tuple(o.NONE, o.EMPTY_DICT + o.str("offset") + o.int(1)
-                                        + b"s") + b"b",
+    "BUILD slot state": b"{}" + o.tuple(o.NONE, o.EMPTY_DICT + o.str("offset") + o.int(1) + b"s") + b"b",
     "BUILD dunder": b"{}" + o.EMPTY_DICT + o.str("__class__") + o.int(1) + b"sb",
     "APPEND": b"{}" + o.str("v") + b"a",
     "APPENDS": b"{}(" + o.str("v") + b"e",
@@ -108,15 +118,40 @@ def _expr(template: bytes, kind: str) -> bytes:
 
 def _placements(expr: bytes) -> dict[str, bytes]:
     """The expression as the whole pickle, and as an entry next to a genuine tensor."""
-    return {"top": o.PROTO2 + expr + o.STOP,
-            "entry": o.state_dict(w=_GOOD, evil=expr),
-            "model": o.PROTO2 + o.EMPTY_DICT + o.str("model") + o.ordered_dict() + o.MARK
-                     + o.str("w") + _GOOD + o.str("evil") + expr + o.SETITEMS + o.SETITEM
-                     + o.STOP}
+    return {
+        "top": o.PROTO2 + expr + o.STOP,
+        "entry": o.state_dict(w=_GOOD, evil=expr),
+        "model": o.PROTO2
+        + o.EMPTY_DICT
+        + o.str("model")
+        + o.ordered_dict()
+        + o.MARK
+        + o.str("w")
+        + _GOOD
+        + o.str("evil")
+        + expr
+        + o.SETITEMS
+        + o.SETITEM
+        + o.STOP,
+    }
 
 
-_ALLOWED = (type(None), bool, int, float, str, bytes, tuple, list, dict, pth._StorageRef,
-            pth._TensorRef, pth._StorageType, pth._TorchType, pth._OrderedDictType)
+_ALLOWED = (
+    type(None),
+    bool,
+    int,
+    float,
+    str,
+    bytes,
+    tuple,
+    list,
+    dict,
+    pth._StorageRef,
+    pth._TensorRef,
+    pth._StorageType,
+    pth._TorchType,
+    pth._OrderedDictType,
+)
 
 
 def assert_only_reader_objects(obj) -> None:
@@ -143,8 +178,9 @@ def assert_only_reader_objects(obj) -> None:
 
 
 def _machine(pkl: bytes):
-    return unpickle(pkl, find_class=pth._find_class,
-                    persistent_load=pth._Storages({}, "evil/", 1 << 40), call=pth._call)
+    return unpickle(
+        pkl, find_class=pth._find_class, persistent_load=pth._Storages({}, "evil/", 1 << 40), call=pth._call
+    )
 
 
 def _archive(tmp_path, pkl: bytes, name: str = "evil.pth", numel: int = 128):
@@ -186,8 +222,11 @@ _DEFAULTS = [f.__defaults__ for f in _STANDINS]
 
 def test_build_is_refused_on_everything_but_the_state_dict_case():
     for kind in KINDS:
-        for state in (o.EMPTY_DICT + o.str("items") + o.glob("torch", "Size") + o.SETITEM,
-                      o.tuple(o.NONE, o.EMPTY_DICT), o.int(1)):
+        for state in (
+            o.EMPTY_DICT + o.str("items") + o.glob("torch", "Size") + o.SETITEM,
+            o.tuple(o.NONE, o.EMPTY_DICT),
+            o.int(1),
+        ):
             with pytest.raises(UnsafeCheckpointError, match="BUILD|state other than"):
                 _machine(o.PROTO2 + KINDS[kind] + state + o.BUILD + o.STOP)
     metadata = o.EMPTY_DICT + o.str("_metadata") + o.ordered_dict() + o.SETITEM
@@ -202,16 +241,29 @@ def _masquerade() -> bytes:
     tensor-dict check sees nothing), holding an OrderedDict whose BUILD gives it a storage,
     offset, size and a negative stride, to be taken for a tensor reading before its storage."""
     fake = o.ordered_dict() + _MASQUERADE_STATE + o.BUILD
-    return (o.PROTO2 + o.ordered_dict() + o.MARK + o.str("w") + fake + o.SETITEMS
-            + o.EMPTY_DICT + o.str("items") + o.glob("torch", "Size") + o.SETITEM + o.BUILD
-            + o.STOP)
+    return (
+        o.PROTO2
+        + o.ordered_dict()
+        + o.MARK
+        + o.str("w")
+        + fake
+        + o.SETITEMS
+        + o.EMPTY_DICT
+        + o.str("items")
+        + o.glob("torch", "Size")
+        + o.SETITEM
+        + o.BUILD
+        + o.STOP
+    )
 
 
 def test_the_ordered_dict_masquerade_is_refused(tmp_path, capsys):
     path = _archive(tmp_path, _masquerade())
-    with pytest.raises(UnsafeCheckpointError,
-                       match=r"sets OrderedDict state other than a state_dict's "
-                             r"\{'_metadata': dict\}.*nothing from the file was executed"):
+    with pytest.raises(
+        UnsafeCheckpointError,
+        match=r"sets OrderedDict state other than a state_dict's "
+        r"\{'_metadata': dict\}.*nothing from the file was executed",
+    ):
         read_pth(path)
     for strict in ([], ["--no-strict"]):
         assert convert_main([str(path), str(tmp_path / "out"), "--quiet", *strict]) == 2
@@ -228,8 +280,7 @@ def test_the_stream_cli_refuses_the_masquerade_in_one_line(tmp_path, capsys):
 
     path = _archive(tmp_path, _masquerade())
     Image.new("RGB", (16, 12)).save(tmp_path / "frame.png")
-    code = stream_main([str(tmp_path / "frame.png"), "--checkpoint", str(path),
-                        "--out", str(tmp_path / "o")])
+    code = stream_main([str(tmp_path / "frame.png"), "--checkpoint", str(path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 2
     assert err.strip().count("\n") == 0 and "state other than" in err
@@ -245,19 +296,23 @@ def test_a_state_dict_can_never_be_a_dict_subclass_or_carry_attributes():
     assert not hasattr(obj["w"], "__dict__") and not hasattr(obj["w"].storage, "__dict__")
 
 
-@pytest.mark.parametrize("size,stride,offset,numel,match", [
-    ((128,), (-1,), 0, 128, "non-negative 64-bit ints"),
-    ((4,), (2**62,), 0, 8, "reaches element"),
-    ((2, 3), (0, 1), 0, 6, "stride 0 on dimension 0"),
-    ((3,), (1,), -1, 6, "offset -1"),
-    ((3,), (1,), 4, 6, "reaches element 6"),
-    ((2, 2**61), (2**61, 1), 0, 8, "reaches element"),
-])
+@pytest.mark.parametrize(
+    "size,stride,offset,numel,match",
+    [
+        ((128,), (-1,), 0, 128, "non-negative 64-bit ints"),
+        ((4,), (2**62,), 0, 8, "reaches element"),
+        ((2, 3), (0, 1), 0, 6, "stride 0 on dimension 0"),
+        ((3,), (1,), -1, 6, "offset -1"),
+        ((3,), (1,), 4, 6, "reaches element 6"),
+        ((2, 2**61), (2**61, 1), 0, 8, "reaches element"),
+    ],
+)
 def test_views_are_validated_from_immutable_ints(size, stride, offset, numel, match):
     with pytest.raises(CorruptCheckpointError, match=match):
         pth._tensor_ref(pth._StorageRef("0", np.dtype(np.float32), numel), offset, size, stride)
-    ref = pth._TensorRef(pth._StorageRef("0", np.dtype(np.float32), numel), offset,
-                         size, stride)  # a record that skipped the first check
+    ref = pth._TensorRef(
+        pth._StorageRef("0", np.dtype(np.float32), numel), offset, size, stride
+    )  # a record that skipped the first check
     with pytest.raises(CorruptCheckpointError):
         pth._materialize_view(np.zeros(numel, np.float32), ref)
 
@@ -282,8 +337,7 @@ def test_colliding_dict_keys_are_refused_before_they_are_hashed(tmp_path):
     assert len({hash(k) for k in keys}) == 1 and len(set(keys)) == 3
     entries = b"".join(o.tuple(o.int(a), o.int(b)) + o.NONE for a, b in keys)
     pkl = o.PROTO2 + o.EMPTY_DICT + o.MARK + entries + o.SETITEMS + o.STOP
-    with pytest.raises(CorruptCheckpointError, match="uses a tuple .* as a dict key; only "
-                                                     "strings"):
+    with pytest.raises(CorruptCheckpointError, match="uses a tuple .* as a dict key; only strings"):
         read_pth(_archive(tmp_path, pkl))
     floats = o.PROTO2 + o.EMPTY_DICT + o.float(2.0**-1000) + o.NONE + o.SETITEM + o.STOP
     with pytest.raises(CorruptCheckpointError, match="uses a float"):
@@ -295,8 +349,7 @@ def test_int_keys_that_share_a_hash_are_few(tmp_path):
     p = 2**61 - 1
     same = [5 + k * p for k in range(4)]  # and their negatives share -hash(5)
     assert len({hash(k) for k in same}) == 1 and len(same) <= 8
-    pkl = (o.PROTO2 + o.EMPTY_DICT + o.MARK + b"".join(o.int(k) + o.NONE for k in same)
-           + o.SETITEMS + o.STOP)
+    pkl = o.PROTO2 + o.EMPTY_DICT + o.MARK + b"".join(o.int(k) + o.NONE for k in same) + o.SETITEMS + o.STOP
     assert sorted(_machine(pkl)) == sorted(same)
 
 
@@ -322,8 +375,11 @@ def test_many_cheap_records_do_not_raise_the_pickle_cap(tmp_path):
         for i in range(20_000):
             zf.writestr(f"records/r{i}", b"")
     assert path.stat().st_size < 4 << 20
-    with pytest.raises(CheckpointLimitError, match=r"data.pkl inflates to \d+ bytes; a file of "
-                                                   r"\d+ bytes may hold at most"):
+    with pytest.raises(
+        CheckpointLimitError,
+        match=r"data.pkl inflates to \d+ bytes; a file of "
+        r"\d+ bytes may hold at most",
+    ):
         read_pth(path)
     assert pth.pickle_cap(path.stat().st_size) < len(pkl)
     assert pth.pickle_cap(10**12) == pth.MAX_PICKLE_BYTES
@@ -333,8 +389,11 @@ def test_many_full_views_of_one_storage_are_refused(tmp_path):
     numel = 1 << 18  # 1 MiB of float32
     views = {f"v{i}": o.tensor((numel,), (1,), numel=numel) for i in range(40)}
     path = _archive(tmp_path, o.state_dict(**views), numel=numel)
-    with pytest.raises(CheckpointLimitError, match=r"would return 41943040 bytes from 1048576 "
-                                                   r"bytes of storage"):
+    with pytest.raises(
+        CheckpointLimitError,
+        match=r"would return 41943040 bytes from 1048576 "
+        r"bytes of storage",
+    ):
         read_pth(path)
     tied = _archive(tmp_path, o.state_dict(a=views["v0"], b=views["v1"]), "tied.pth", numel)
     got = read_pth(tied)  # a weight tied to another: two full views are fine
@@ -351,22 +410,30 @@ def _records_bomb(path):
     return path
 
 
-@pytest.mark.parametrize("probe,match", [
-    ("masquerade", "state other than"),
-    ("colliding keys", "as a dict key; only strings"),
-    ("negative stride", "non-negative 64-bit ints"),
-    ("records", "data.pkl inflates to"),
-])
+@pytest.mark.parametrize(
+    "probe,match",
+    [
+        ("masquerade", "state other than"),
+        ("colliding keys", "as a dict key; only strings"),
+        ("negative stride", "non-negative 64-bit ints"),
+        ("records", "data.pkl inflates to"),
+    ],
+)
 def test_each_probe_ends_xsv_convert_in_one_line(tmp_path, capsys, probe, match):
     p = 2**61 - 1
     if probe == "records":
         path = _records_bomb(tmp_path / "records.pth")
     else:
-        pkl = {"masquerade": _masquerade(),
-               "colliding keys": o.PROTO2 + o.EMPTY_DICT + o.MARK + b"".join(
-                   o.tuple(o.int(k * p + 5), o.int((3 - k) * p + 9)) + o.NONE for k in range(3))
-                   + o.SETITEMS + o.STOP,
-               "negative stride": o.state_dict(w=o.tensor((128,), (-1,), numel=128))}[probe]
+        pkl = {
+            "masquerade": _masquerade(),
+            "colliding keys": o.PROTO2
+            + o.EMPTY_DICT
+            + o.MARK
+            + b"".join(o.tuple(o.int(k * p + 5), o.int((3 - k) * p + 9)) + o.NONE for k in range(3))
+            + o.SETITEMS
+            + o.STOP,
+            "negative stride": o.state_dict(w=o.tensor((128,), (-1,), numel=128)),
+        }[probe]
         path = _archive(tmp_path, pkl)
     assert convert_main([str(path), str(tmp_path / "out"), "--quiet"]) == 2
     err = capsys.readouterr().err

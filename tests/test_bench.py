@@ -8,8 +8,16 @@ from xsv_jax import ModelConfig
 from xsv_jax.cli import bench
 from xsv_jax.model.flops import flops_per_frame
 
-ROW_KEYS = {"frame", "latency_ms", "cache_len", "keys_attended", "cache_bytes", "cache_bytes_allocated",
-            "flops", "flops_per_s"}
+ROW_KEYS = {
+    "frame",
+    "latency_ms",
+    "cache_len",
+    "keys_attended",
+    "cache_bytes",
+    "cache_bytes_allocated",
+    "flops",
+    "flops_per_s",
+}
 
 
 def test_small_run_writes_the_schema(tmp_path, capsys):
@@ -35,7 +43,8 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
             assert set(r) == ROW_KEYS
             assert r["latency_ms"] >= 0 and r["flops"] > 0 and r["cache_bytes"] > 0
             assert r["flops"] == pytest.approx(
-                flops_per_frame(config, hw, r["keys_attended"])["total"], rel=1e-3)  # camera keys: tiny
+                flops_per_frame(config, hw, r["keys_attended"])["total"], rel=1e-3
+            )  # camera keys: tiny
             assert r["cache_bytes"] <= r["cache_bytes_allocated"]
         assert [r["keys_attended"] for r in rows][:2] == [n, 2 * n]
     unb, xs = res["policies"]["unbounded"]["rows"], res["policies"]["xstream_int4"]["rows"]

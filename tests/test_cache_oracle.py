@@ -32,8 +32,12 @@ from xsv_jax.model.attention import ATTENTION_BLOCK, ATTENTION_SPAN_BLOCKS
 SPAN = ATTENTION_BLOCK * ATTENTION_SPAN_BLOCKS
 #: Buffer sizes in every range of ``prefix_attention``: under one block, one to two blocks (one
 #: masked pass), two blocks to one span (blocks only: the 513-1023-slot crash), spans plus a rest.
-STORE_RANGES = {"under_block": (2, ATTENTION_BLOCK - 1), "one_two_blocks": (ATTENTION_BLOCK, 2 * ATTENTION_BLOCK),
-                "blocks_to_span": (2 * ATTENTION_BLOCK + 1, SPAN - 1), "spans_rest": (SPAN + 1, SPAN + 400)}
+STORE_RANGES = {
+    "under_block": (2, ATTENTION_BLOCK - 1),
+    "one_two_blocks": (ATTENTION_BLOCK, 2 * ATTENTION_BLOCK),
+    "blocks_to_span": (2 * ATTENTION_BLOCK + 1, SPAN - 1),
+    "spans_rest": (SPAN + 1, SPAN + 400),
+}
 MODES = (None, "KCVT", "KTVT", "KTVC", "KCVC")
 MAX_CALLS = 40
 
@@ -53,18 +57,33 @@ def cache_settings(draw):
     else:
         max_calls = 1
         max_tokens = target
-        store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n),
-                 "ovggt": max(max_tokens, n)}.get(policy, max(max_tokens, 2 * n))
-        fill = math.ceil((store + 1) / n)                  # frames until the first selection
+        store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n), "ovggt": max(max_tokens, n)}.get(
+            policy, max(max_tokens, 2 * n)
+        )
+        fill = math.ceil((store + 1) / n)  # frames until the first selection
         frames = draw(st.integers(1, min(fill + 6, MAX_CALLS)))
     mode = draw(st.sampled_from(MODES))
-    return dict(policy=policy, n=n, max_tokens=max_tokens, max_calls=max_calls, frames=frames, c=c,
-                heads=draw(st.integers(1, 2)), batch=draw(st.integers(1, 3)),
-                head_dim=draw(st.sampled_from([64, 64, 128])), pool=draw(st.sampled_from([1, 4, 7, 16])),
-                quant=mode, bits=draw(st.sampled_from([4, 2])), group=draw(st.sampled_from([64, 32])),
-                stored=draw(st.lists(st.booleans(), min_size=frames, max_size=frames).map(
-                    lambda xs: [x or i % 3 for i, x in enumerate(xs)])),   # about a sixth left out
-                seed=draw(st.integers(0, 2**31 - 1)))
+    return dict(
+        policy=policy,
+        n=n,
+        max_tokens=max_tokens,
+        max_calls=max_calls,
+        frames=frames,
+        c=c,
+        heads=draw(st.integers(1, 2)),
+        batch=draw(st.integers(1, 3)),
+        head_dim=draw(st.sampled_from([64, 64, 128])),
+        pool=draw(st.sampled_from([1, 4, 7, 16])),
+        quant=mode,
+        bits=draw(st.sampled_from([4, 2])),
+        group=draw(st.sampled_from([64, 32])),
+        stored=draw(
+            st.lists(st.booleans(), min_size=frames, max_size=frames).map(
+                lambda xs: [x or i % 3 for i, x in enumerate(xs)]
+            )
+        ),  # about a sixth left out
+        seed=draw(st.integers(0, 2**31 - 1)),
+    )
 
 
 @jax.jit
@@ -93,16 +112,22 @@ def _frames(s, seed, b, h, n, d):
 
 def check_against_oracle(p: dict) -> None:
     s, b, h, n, d, c = p["frames"], p["batch"], p["heads"], p["n"], p["head_dim"], p["c"]
-    cfg = CacheConfig(policy=p["policy"], max_tokens=p["max_tokens"], pool_size=p["pool"], quant=p["quant"],
-                      bits=p["bits"], group_size=p["group"], record_ids=True)
+    cfg = CacheConfig(
+        policy=p["policy"],
+        max_tokens=p["max_tokens"],
+        pool_size=p["pool"],
+        quant=p["quant"],
+        bits=p["bits"],
+        group_size=p["group"],
+        record_ids=True,
+    )
     try:
         cfg.check_tokens(n, d, "test attention")
-    except ValueError as err:                          # refused up front, naming the setting
+    except ValueError as err:  # refused up front, naming the setting
         assert "group_size" in str(err) or "max_tokens" in str(err), err
         assert "\n" not in str(err)
         return
-    (layer,) = init_kv_cache(cfg, layers=1, batch=b, heads=h, head_dim=d, tokens_per_call=n,
-                             max_calls=p["max_calls"])
+    (layer,) = init_kv_cache(cfg, layers=1, batch=b, heads=h, head_dim=d, tokens_per_call=n, max_calls=p["max_calls"])
     qz = cfg.quantizer(d)
     flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache(p["policy"], p["max_tokens"], p["pool"], flags, p["bits"], p["group"]) for _ in range(b)]
@@ -112,22 +137,26 @@ def check_against_oracle(p: dict) -> None:
         stop = min(start + c, s)
         ids = np.arange(start * n, stop * n, dtype=np.int32)
         if c == 1:
-            out, layer = _one_frame(layer, q[start], k[start], v[start], np.broadcast_to(ids, (b, n)),
-                                    jnp.asarray(stored[start]))
+            out, layer = _one_frame(
+                layer, q[start], k[start], v[start], np.broadcast_to(ids, (b, n)), jnp.asarray(stored[start])
+            )
             outs = [np.asarray(out)]
         else:
-            pad = c - (stop - start)                 # the last chunk is padded with left-out frames
+            pad = c - (stop - start)  # the last chunk is padded with left-out frames
+
             def cat(x):
-                x = np.concatenate([x[start:stop], np.repeat(x[stop - 1:stop], pad, 0)])
-                return np.moveaxis(x, 0, 2).reshape(b, h, c * n, d)      # frame-major tokens
+                x = np.concatenate([x[start:stop], np.repeat(x[stop - 1 : stop], pad, 0)])
+                return np.moveaxis(x, 0, 2).reshape(b, h, c * n, d)  # frame-major tokens
+
             keep = np.concatenate([stored[start:stop], np.zeros(pad, bool)])
             all_ids = np.concatenate([ids, np.full(pad * n, -7, np.int32)])
             out, layer = _chunk(layer, cat(q), cat(k), cat(v), np.broadcast_to(all_ids, (b, c * n)), keep)
             outs = list(np.moveaxis(np.asarray(out).reshape(b, h, c, n, d), 2, 0)[: stop - start])
         for f, out_f in zip(range(start, stop), outs):
             for row in range(b):
-                ref_out = refs[row].call(q[f, row], k[f, row], v[f, row], np.arange(f * n, (f + 1) * n),
-                                         store=bool(stored[f]))
+                ref_out = refs[row].call(
+                    q[f, row], k[f, row], v[f, row], np.arange(f * n, (f + 1) * n), store=bool(stored[f])
+                )
                 assert rel_err(out_f[row], ref_out) < 1e-5, (p, f, row)
         length = int(layer.length)
         where = f"{p} after frame {stop - 1}"
@@ -151,8 +180,13 @@ def checked(p: dict) -> None:
         assume(False)
 
 
-_SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_SETTINGS = dict(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 #: Drawn caches in the default tier (with test_config_space.py's 30 drawn streams: 60 drawn
@@ -178,9 +212,24 @@ def test_a_buffer_between_two_blocks_and_one_span_attends(policy):
     """Regression: a cache buffer of 513-1023 slots (two attention blocks to one span) traced a
     span-sized slice that did not fit (``TypeError: slice slice_sizes must be less than or equal
     to operand shape``): the README's ``CacheConfig(policy="unbounded")`` on 9 frames of 84 x 112."""
-    n = 53                                                     # 6 x 8 patches + 5 special tokens
-    p = dict(policy=policy, n=n, max_tokens=600 if policy == "xstream" else n, max_calls=12, frames=12, c=1,
-             heads=2, batch=1, head_dim=64, pool=16, quant=None, bits=4, group=64, stored=[True] * 12, seed=3)
+    n = 53  # 6 x 8 patches + 5 special tokens
+    p = dict(
+        policy=policy,
+        n=n,
+        max_tokens=600 if policy == "xstream" else n,
+        max_calls=12,
+        frames=12,
+        c=1,
+        heads=2,
+        batch=1,
+        head_dim=64,
+        pool=16,
+        quant=None,
+        bits=4,
+        group=64,
+        stored=[True] * 12,
+        seed=3,
+    )
     work = 12 * n if policy == "unbounded" else 600
     assert 2 * ATTENTION_BLOCK < work < SPAN
     check_against_oracle(p)
@@ -193,8 +242,8 @@ def test_a_quantized_cache_ranks_by_its_stored_codes():
     cfg = CacheConfig(policy="xstream", max_tokens=store, pool_size=1, quant="KCVT", bits=2, record_ids=True)
     for seed in range(50):
         q, k, v = _frames(1, seed, 1, h, store + n, d)
-        q_new = q[0, 0, :, -n:]                                        # the current call's queries
-        k_full, v_full = k[0, 0], v[0, 0]                              # [h, T, D], T = store + n
+        q_new = q[0, 0, :, -n:]  # the current call's queries
+        k_full, v_full = k[0, 0], v[0, 0]  # [h, T, D], T = store + n
         k_codes = oracle.fake_quant(k_full, per_channel=True, bits=2, group_size=64)
         try:
             by_codes = oracle.xstream_keep(q_new, k_codes, store, 1)
@@ -207,14 +256,14 @@ def test_a_quantized_cache_ranks_by_its_stored_codes():
     (layer,) = init_kv_cache(cfg, layers=1, batch=1, heads=h, head_dim=d, tokens_per_call=n)
     past = store
     ids = np.arange(store + n, dtype=np.int32)[None]
-    layer = layer.replace(length=jnp.int32(past),
-                          ids=jnp.asarray(ids[:, :past]))
+    layer = layer.replace(length=jnp.int32(past), ids=jnp.asarray(ids[:, :past]))
     k_work = np.zeros((1, h, layer.spec.cap.work, d), np.float32)
     v_work = np.zeros_like(k_work)
-    k_work[0, :, :store + n], v_work[0, :, :store + n] = k_full, v_full
-    new = jax.jit(lambda c, q, kw, vw, i: c.compress(q, kw, vw, i))(layer, q_new[None], k_work, v_work,
-                                                                   jnp.asarray(ids[:, past:]))
-    np.testing.assert_array_equal(np.asarray(new.ids)[0, :int(new.length)], by_codes)
+    k_work[0, :, : store + n], v_work[0, :, : store + n] = k_full, v_full
+    new = jax.jit(lambda c, q, kw, vw, i: c.compress(q, kw, vw, i))(
+        layer, q_new[None], k_work, v_work, jnp.asarray(ids[:, past:])
+    )
+    np.testing.assert_array_equal(np.asarray(new.ids)[0, : int(new.length)], by_codes)
 
 
 @pytest.mark.parametrize("quant", ["KCVT", "KTVC"])
@@ -223,7 +272,22 @@ def test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was(quant):
     frame) was written past the valid length and the whole buffer re-quantized; restoring the
     old length did not undo it, because the groups' scales had seen the frame's tokens (the
     stored past dequantized to other values). Found by the slow tier's drawn caches."""
-    p = dict(policy="unbounded", n=29, max_tokens=29, max_calls=2, frames=2, c=3, heads=1, batch=1, head_dim=64,
-             pool=4, quant=quant, bits=4, group=64, stored=[False, True], seed=5)
+    p = dict(
+        policy="unbounded",
+        n=29,
+        max_tokens=29,
+        max_calls=2,
+        frames=2,
+        c=3,
+        heads=1,
+        batch=1,
+        head_dim=64,
+        pool=4,
+        quant=quant,
+        bits=4,
+        group=64,
+        stored=[False, True],
+        seed=5,
+    )
     check_against_oracle(p)
     check_against_oracle(dict(p, c=1, frames=3, max_calls=3, stored=[True, False, True]))

@@ -44,22 +44,22 @@ def tiny_sd():
 
 def test_keymap_table_rules():
     t = torch_key_to_flax("aggregator.frame_blocks.3.attn.qkv.weight", 2)
-    assert t.path == ("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")        # held per layer
-    w = np.arange(6.0).reshape(3, 2)                           # nn.Linear [out, in], kept as it is
+    assert t.path == ("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")  # held per layer
+    w = np.arange(6.0).reshape(3, 2)  # nn.Linear [out, in], kept as it is
     np.testing.assert_array_equal(t.transform(w), w)
     t = torch_key_to_flax("depth_head.resize_layers.0.weight", 4)
     assert t.path == ("depth_head", "resize_layers_0", "kernel")
-    w = np.arange(2 * 3 * 4 * 4).reshape(2, 3, 4, 4)          # ConvTranspose [in, out, kh, kw]
+    w = np.arange(2 * 3 * 4 * 4).reshape(2, 3, 4, 4)  # ConvTranspose [in, out, kh, kw]
     assert t.transform(w).shape == (4, 4, 2, 3)
     t = torch_key_to_flax("depth_head.scratch.output_conv2.2.weight", 4)
     assert t.path == ("depth_head", "scratch", "output_conv2_2", "kernel")
-    assert t.transform(np.zeros((4, 32, 1, 1))).shape == (1, 1, 32, 4)        # Conv [out,in,kh,kw] -> HWIO
+    assert t.transform(np.zeros((4, 32, 1, 1))).shape == (1, 1, 32, 4)  # Conv [out,in,kh,kw] -> HWIO
     t = torch_key_to_flax("camera_head.trunk_norm.weight", 1)
     assert t.path[-1] == "scale"
     t = torch_key_to_flax("aggregator.patch_embed.blocks.1.ls2.gamma", 1)
     assert t.path == ("aggregator", "patch_embed", "blocks_1", "ls2", "gamma")
     assert flax_path_to_torch(t.path, 1)[0] == "aggregator.patch_embed.blocks.1.ls2.gamma"
-    assert len(TRANSFORMS) <= 8       # one small table
+    assert len(TRANSFORMS) <= 8  # one small table
 
 
 def test_full_manifest_maps_to_released_model_without_allocating():
@@ -71,7 +71,7 @@ def test_full_manifest_maps_to_released_model_without_allocating():
     assert report["num_params"] == manifest["total_params"]
     assert len(report["loaded"]) == manifest["num_keys"] and not report["missing"] and not report["unexpected"]
     covered = {p for p in flatten(params)}
-    assert covered == set(flatten(expected))               # every parameter of the model is covered
+    assert covered == set(flatten(expected))  # every parameter of the model is covered
     without_track = xsv_jax.abstract_params(xsv_jax.ModelConfig(track_head=None))
     _, rep = state_dict_to_params(shapes, without_track, skip=("track_head",), shapes_only=True)
     assert rep["num_params"] == sum(math.prod(s.shape) for k, s in shapes.items() if not k.startswith("track_head."))
@@ -162,9 +162,10 @@ def test_missing_extra_and_misshaped_keys_are_all_reported_together(tiny_config,
 
 def test_skip_and_non_strict(tiny_config, tiny_sd):
     sd = {k: v for k, v in tiny_sd.items() if not k.startswith("track_head.")}
-    _mismatch(sd, tiny_config)                                 # strict: the track head is missing
-    params, report = state_dict_to_params(sd, xsv_jax.abstract_params(tiny_config.replace(track_head=None)),
-                                          skip=("track_head",))
+    _mismatch(sd, tiny_config)  # strict: the track head is missing
+    params, report = state_dict_to_params(
+        sd, xsv_jax.abstract_params(tiny_config.replace(track_head=None)), skip=("track_head",)
+    )
     assert "track_head" not in params and not report["missing"]
     params, report = state_dict_to_params(sd, xsv_jax.abstract_params(tiny_config), strict=False)
     assert report["missing"] and all(k.startswith("track_head.") for k in report["missing"])
@@ -242,9 +243,11 @@ def test_cli_bad_inputs(tmp_path, capsys, monkeypatch, tiny_sd):
     (tmp_path / "notes.txt").write_text("hello")
     _convert_fails(tmp_path, capsys, tmp_path / "notes.txt", "--config", cfg)
     # missing key, extra key, mis-shaped tensor
-    for name, change in (("missing", lambda sd: sd.pop("depth_head.norm.bias")),
-                         ("extra", lambda sd: sd.__setitem__("depth_head.foo", np.zeros(2, np.float32))),
-                         ("shape", lambda sd: sd.__setitem__("depth_head.norm.bias", np.zeros(5, np.float32)))):
+    for name, change in (
+        ("missing", lambda sd: sd.pop("depth_head.norm.bias")),
+        ("extra", lambda sd: sd.__setitem__("depth_head.foo", np.zeros(2, np.float32))),
+        ("shape", lambda sd: sd.__setitem__("depth_head.norm.bias", np.zeros(5, np.float32))),
+    ):
         sd = dict(tiny_sd)
         change(sd)
         write_state_dict_pth(sd, tmp_path / f"{name}.pth")
@@ -264,8 +267,17 @@ def test_cli_safetensors_input_with_skip(tmp_path, tiny_config):
     stale = tmp_path / f".converted.xsv-partial-{_dead_pid()}-abc"
     stale.mkdir()
     (stale / "params.safetensors").write_bytes(b"partial")
-    rc = convert_main([str(tiny_path("weights.safetensors")), str(out), "--config", str(tiny_path("config.json")),
-                       "--skip", "track_head", "--quiet"])
+    rc = convert_main(
+        [
+            str(tiny_path("weights.safetensors")),
+            str(out),
+            "--config",
+            str(tiny_path("config.json")),
+            "--skip",
+            "track_head",
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert not stale.exists(), "the partial directory of a killed conversion is removed"
     keys = list(open_checkpoint(tiny_path("weights.safetensors")))
@@ -314,23 +326,41 @@ sys.exit(main(sys.argv[1:]))
 def test_sigterm_during_conversion_leaves_no_partial_directory(tmp_path):
     out = tmp_path / "out"
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
-    proc = subprocess.run([sys.executable, "-c", _SIGTERM_MIDWAY, str(tiny_path("weights.pth")), str(out),
-                           "--config", str(tiny_path("config.json")), "--quiet"],
-                          env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _SIGTERM_MIDWAY,
+            str(tiny_path("weights.pth")),
+            str(out),
+            "--config",
+            str(tiny_path("config.json")),
+            "--quiet",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-2000:]
     assert "terminated by signal" in proc.stderr
     assert not out.exists() and not list(tmp_path.glob(".out.*"))
 
 
-@pytest.mark.parametrize("change,match", [
-    (lambda c: c["aggregator"].__setitem__("num_heads", 0), r"aggregator\.num_heads must be an integer in \[1, "),
-    (lambda c: c["aggregator"].__setitem__("depth", 10**9), r"aggregator\.depth must be an integer in \[1, "),
-    (lambda c: c["patch_embed"].__setitem__("embed_dim", 2**70), r"patch_embed\.embed_dim must be an integer"),
-    (lambda c: c["camera_head"].__setitem__("mystery", 1),
-     r"config section 'camera_head' has unknown keys \['mystery'\]"),
-    (lambda c: c.__setitem__("extra", {}), r"model config has unknown sections \['extra'\]"),
-    (lambda c: c["depth_head"].__setitem__("features", "wide"), r"depth_head\.features must be an integer"),
-])
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (lambda c: c["aggregator"].__setitem__("num_heads", 0), r"aggregator\.num_heads must be an integer in \[1, "),
+        (lambda c: c["aggregator"].__setitem__("depth", 10**9), r"aggregator\.depth must be an integer in \[1, "),
+        (lambda c: c["patch_embed"].__setitem__("embed_dim", 2**70), r"patch_embed\.embed_dim must be an integer"),
+        (
+            lambda c: c["camera_head"].__setitem__("mystery", 1),
+            r"config section 'camera_head' has unknown keys \['mystery'\]",
+        ),
+        (lambda c: c.__setitem__("extra", {}), r"model config has unknown sections \['extra'\]"),
+        (lambda c: c["depth_head"].__setitem__("features", "wide"), r"depth_head\.features must be an integer"),
+    ],
+)
 def test_converted_directory_config_is_validated_first(tmp_path, tiny_config, change, match):
     d = tmp_path / "converted"
     d.mkdir()

@@ -15,8 +15,13 @@ from xsv_jax.cli import demo as demo_cli
 from xsv_jax.cli import eval as eval_cli
 from xsv_jax.cli import stream as stream_cli
 
-MAINS = {"xsv-stream": stream_cli.main, "xsv-convert": convert_main, "xsv-bench": bench.main,
-         "xsv-eval": eval_cli.main, "xsv-demo": demo_cli.main}   # each refuses these before any model or server
+MAINS = {
+    "xsv-stream": stream_cli.main,
+    "xsv-convert": convert_main,
+    "xsv-bench": bench.main,
+    "xsv-eval": eval_cli.main,
+    "xsv-demo": demo_cli.main,
+}  # each refuses these before any model or server
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -38,7 +43,7 @@ def test_convert_errors_exit_2_in_one_line_with_the_config_hint(tmp_path, capsys
     from conftest import tiny_path
 
     out = tmp_path / "out"
-    assert convert_main([str(tiny_path("weights.safetensors")), str(out), "-q"]) == 2   # the released architecture
+    assert convert_main([str(tiny_path("weights.safetensors")), str(out), "-q"]) == 2  # the released architecture
     err = capsys.readouterr().err.strip()
     assert err.startswith("xsv-convert: error: checkpoint does not match the model") and "\n" not in err, err
     assert "pass --config ARCH.json" in err and not out.exists()
@@ -58,7 +63,7 @@ def test_console_levels(capsys):
 
 def test_stream_quiet_and_verbose(tmp_path, capsys):
     """-q: the result line only, no progress bar; -v adds the settings and the chunks written."""
-    common = ["--frames", "2", "--size", "84", "--chunk-frames", "1"]   # the program of test_cli_stream.py
+    common = ["--frames", "2", "--size", "84", "--chunk-frames", "1"]  # the program of test_cli_stream.py
     assert stream_cli.main(common + ["--out", str(tmp_path / "q"), "-q"]) == 0
     captured = capsys.readouterr()
     lines = captured.out.strip().splitlines()
@@ -73,13 +78,24 @@ def test_stream_quiet_and_verbose(tmp_path, capsys):
 def _stream_process(tmp_path, name, *extra):
     """xsv-stream in a process of its own with XSV_CACHE in tmp_path and no compilation cache
     inherited (the default a user gets); returns its summary."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")
-           and not k.startswith("JAX_PERSISTENT_CACHE")}
-    env.update(XSV_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]))
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("JAX_COMPILATION_CACHE") and not k.startswith("JAX_PERSISTENT_CACHE")
+    }
+    env.update(
+        XSV_CACHE=str(tmp_path / "cache"),
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]),
+    )
     out = tmp_path / name
-    proc = subprocess.run([sys.executable, "-m", "xsv_jax.cli.stream", "--frames", "2", "--size", "28", "-q",
-                           "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "xsv_jax.cli.stream", "--frames", "2", "--size", "28", "-q", "--out", str(out), *extra],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     return json.loads((out / "summary.json").read_text())
 

@@ -45,10 +45,18 @@ def check_outputs(out: pathlib.Path, frames: int, hw) -> dict:
     assert manifest["complete"] and manifest["frames"] == frames
     arrays = load_store(out / "frames")
     expected = {
-        "images": (frames, h, w, 3), "pose_enc": (frames, 9), "extrinsic": (frames, 3, 4),
-        "intrinsic": (frames, 3, 3), "depth": (frames, h, w, 1), "depth_conf": (frames, h, w),
-        "world_points": (frames, h, w, 3), "world_points_conf": (frames, h, w), "cache_len": (frames,),
-        "frame_index": (frames,), "latency_ms": (frames,), "frame_valid": (frames,),
+        "images": (frames, h, w, 3),
+        "pose_enc": (frames, 9),
+        "extrinsic": (frames, 3, 4),
+        "intrinsic": (frames, 3, 3),
+        "depth": (frames, h, w, 1),
+        "depth_conf": (frames, h, w),
+        "world_points": (frames, h, w, 3),
+        "world_points_conf": (frames, h, w),
+        "cache_len": (frames,),
+        "frame_index": (frames,),
+        "latency_ms": (frames,),
+        "frame_valid": (frames,),
     }
     for key, shape in expected.items():
         assert arrays[key].shape == shape, key
@@ -79,7 +87,7 @@ def test_builtin_scene(tmp_path, capsys, monkeypatch):
     released, real = [], cli.release_host_memory
     monkeypatch.setattr(cli, "release_host_memory", lambda *a, **kw: released.append(kw) or real(*a, **kw))
     assert cli.main(["--out", str(out), "--frames", str(FRAMES), "--size", SIZE, "--no-progress"]) == 0
-    assert released == [{"clear_jax_caches": True}]     # once, after the compiling first step
+    assert released == [{"clear_jax_caches": True}]  # once, after the compiling first step
     printed = capsys.readouterr().out
     assert "RANDOM weights" in printed and "includes the jit compile" in printed
     res = check_outputs(out, FRAMES, HW)
@@ -118,8 +126,11 @@ def test_config_and_seed(tmp_path):
     arch.write_text(ModelConfig.tiny().to_json())
     base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
     runs = {}
-    for name, extra in (("builtin", []), ("config", ["--config", str(arch)]),
-                        ("seed", ["--config", str(arch), "--seed", "1"])):
+    for name, extra in (
+        ("builtin", []),
+        ("config", ["--config", str(arch)]),
+        ("seed", ["--config", str(arch), "--seed", "1"]),
+    ):
         assert cli.main(base + extra + ["--out", str(tmp_path / name)]) == 0
         runs[name] = check_outputs(tmp_path / name, FRAMES, HW)
     assert runs["config"]["summary"]["model"]["architecture"] == str(arch)
@@ -143,18 +154,45 @@ def test_precision_bfloat16(tmp_path):
         assert 1e-6 < err <= 5e-2, (key, err)
 
 
-@pytest.mark.parametrize("extra,cache", [
-    (["--cache-policy", "sliding_window", "--quant", "KTVC", "--bits", "2", "--group-size", "32"],
-     {"policy": "sliding_window", "pool_size": 16, "quant": "KTVC", "bits": 2, "group_size": 32}),
-    (["--cache-policy", "xstream", "--pool-size", "4", "--quant", "none"],
-     {"policy": "xstream", "pool_size": 4, "quant": None, "bits": 4, "group_size": 64}),
-])
+@pytest.mark.parametrize(
+    "extra,cache",
+    [
+        (
+            ["--cache-policy", "sliding_window", "--quant", "KTVC", "--bits", "2", "--group-size", "32"],
+            {"policy": "sliding_window", "pool_size": 16, "quant": "KTVC", "bits": 2, "group_size": 32},
+        ),
+        (
+            ["--cache-policy", "xstream", "--pool-size", "4", "--quant", "none"],
+            {"policy": "xstream", "pool_size": 4, "quant": None, "bits": 4, "group_size": 64},
+        ),
+    ],
+)
 def test_cache_input_and_point_cloud_options(tmp_path, extra, cache):
     folder = _frames_folder(tmp_path / "frames", 2 * FRAMES - 1)
     out = tmp_path / "out"
-    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--stride", "2", "--no-frame-cap",
-                     "--max-tokens", "58", "--conf-percentile", "90", "--max-points", "0",
-                     "--no-progress"] + extra) == 0
+    assert (
+        cli.main(
+            [
+                str(folder),
+                "--out",
+                str(out),
+                "--size",
+                SIZE,
+                "--stride",
+                "2",
+                "--no-frame-cap",
+                "--max-tokens",
+                "58",
+                "--conf-percentile",
+                "90",
+                "--max-points",
+                "0",
+                "--no-progress",
+            ]
+            + extra
+        )
+        == 0
+    )
     res = check_outputs(out, FRAMES, HW)
     summary = res["summary"]
     assert res["arrays"]["frame_index"].tolist() == [0, 2, 4]
@@ -207,8 +245,26 @@ def test_checkpoint_and_ground_truth(tmp_path):
 
     weights, config = tiny_path("weights.safetensors"), tiny_path("config.json")
     out = tmp_path / "ckpt"
-    assert cli.main(["--checkpoint", str(weights), "--config", str(config), "--out", str(out),
-                     "--frames", str(FRAMES), "--size", SIZE, "--no-progress", "--export", "colmap"]) == 0
+    assert (
+        cli.main(
+            [
+                "--checkpoint",
+                str(weights),
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+                "--frames",
+                str(FRAMES),
+                "--size",
+                SIZE,
+                "--no-progress",
+                "--export",
+                "colmap",
+            ]
+        )
+        == 0
+    )
     res = check_outputs(out, FRAMES, HW)
     summary = res["summary"]
     assert summary["files"]["colmap"] == "colmap/" and "refused" not in summary
@@ -217,7 +273,7 @@ def test_checkpoint_and_ground_truth(tmp_path):
     assert len(rec.images) == FRAMES and len(rec.cameras) == FRAMES and len(rec.points3D) == len(res["vertex"])
     for camera in rec.cameras.values():
         assert camera.verify_params() and camera.width == HW[1] and camera.height == HW[0]
-    first = min(rec.images)                      # the first camera is the world frame
+    first = min(rec.images)  # the first camera is the world frame
     np.testing.assert_allclose(rec.images[first].cam_from_world().matrix(), np.eye(3, 4), atol=1e-12)
     assert not summary["model"]["random"]
     gt = summary["ground_truth"]
@@ -291,8 +347,26 @@ def test_scene_start_stride_and_long_path(tmp_path):
 
     out = tmp_path / "o"
     start = 2 * DEFAULT_SPAN  # beyond the first pass along the path (and back)
-    assert cli.main(["--out", str(out), "--start", str(start), "--stride", "3", "--max-frames", str(FRAMES),
-                     "--size", SIZE, "--chunk-frames", "2", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "--out",
+                str(out),
+                "--start",
+                str(start),
+                "--stride",
+                "3",
+                "--max-frames",
+                str(FRAMES),
+                "--size",
+                SIZE,
+                "--chunk-frames",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     res = check_outputs(out, FRAMES, HW)
     assert res["arrays"]["frame_index"].tolist() == [start, start + 3, start + 6]
     assert [c["frames"] for c in read_manifest(out / "frames")["chunks"]] == [2, 1]
@@ -314,12 +388,29 @@ def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch, per_step,
             if len(calls) == done // int(per_step) + 1:
                 raise KeyboardInterrupt
             return step(*step_args, **step_kwargs)
+
         return interrupted
 
     monkeypatch.setattr(xsv_jax, compiler, compile_interrupted)
     out = tmp_path / "o"
-    assert cli.main(["--out", str(out), "--max-frames", "20", "--size", SIZE, "--chunk-frames", "2",
-                     "--frames-per-step", per_step, "--no-progress"]) == 130
+    assert (
+        cli.main(
+            [
+                "--out",
+                str(out),
+                "--max-frames",
+                "20",
+                "--size",
+                SIZE,
+                "--chunk-frames",
+                "2",
+                "--frames-per-step",
+                per_step,
+                "--no-progress",
+            ]
+        )
+        == 130
+    )
     assert f"interrupted after {done} frames" in capsys.readouterr().err
     manifest = read_manifest(out / "frames")
     assert manifest["interrupted"] and manifest["frames"] == done
@@ -338,8 +429,24 @@ def test_frames_per_step_takes_frames_as_one_at_a_time(tmp_path):
     runs = {}
     for per_step in ("1", "4"):
         out = tmp_path / per_step
-        assert cli.main(["--out", str(out), "--frames", "6", "--size", SIZE, "--frames-per-step", per_step,
-                         "--quant", "none", "--no-progress"]) == 0
+        assert (
+            cli.main(
+                [
+                    "--out",
+                    str(out),
+                    "--frames",
+                    "6",
+                    "--size",
+                    SIZE,
+                    "--frames-per-step",
+                    per_step,
+                    "--quant",
+                    "none",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
         runs[per_step] = check_outputs(out, 6, HW)
     by_frame, chunked = runs["1"]["arrays"], runs["4"]["arrays"]
     np.testing.assert_array_equal(chunked["frame_index"], by_frame["frame_index"])
@@ -369,16 +476,17 @@ def test_unbounded_capacity_holds_the_last_calls_padding_frames(tmp_path):
     cache = cache_config("unbounded")
     states = {}
     for per_step in (1, 4):
-        source = open_source(None, 42, max_frames=6)          # 28 x 42 frames of the scene
-        res = cli.stream_to_store(params, config, cache, source, tmp_path / str(per_step), frames_per_step=per_step,
-                                  progress=False)
+        source = open_source(None, 42, max_frames=6)  # 28 x 42 frames of the scene
+        res = cli.stream_to_store(
+            params, config, cache, source, tmp_path / str(per_step), frames_per_step=per_step, progress=False
+        )
         assert res["frames"] == 6
         states[per_step] = res["state"]
     n = config.tokens_per_frame((28, 42))
     for got, want in zip(states[4].global_kv, states[1].global_kv):
         assert got.store == 8 * n and want.store == 6 * n and int(got.length) == int(want.length) == 6 * n
         for a, b in zip(jax.tree.leaves((got.k, got.v)), jax.tree.leaves((want.k, want.v))):
-            assert rel_err(np.asarray(a)[:, :, :6 * n], np.asarray(b)) <= 1e-5
+            assert rel_err(np.asarray(a)[:, :, : 6 * n], np.asarray(b)) <= 1e-5
 
 
 def test_corrupt_video_stops_cleanly(tmp_path, capsys):
@@ -389,7 +497,7 @@ def test_corrupt_video_stops_cleanly(tmp_path, capsys):
     frames[0].save(gif, save_all=True, append_images=frames[1:], duration=40, loop=0)
     data = bytearray(gif.read_bytes())
     middle = len(data) // 2
-    data[middle:middle + 200] = b"\xff" * 200
+    data[middle : middle + 200] = b"\xff" * 200
     gif.write_bytes(bytes(data))
     out = tmp_path / "o"
     assert cli.main([str(gif), "--out", str(out), "--size", SIZE, "--no-progress"]) == 0
@@ -420,8 +528,23 @@ def test_exports(tmp_path, capsys):
     trimesh = pytest.importorskip("trimesh")
     folder = _frames_folder(tmp_path / "frames", FRAMES)
     out = tmp_path / "o"
-    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--export", "glb,colmap",
-                     "--max-points", "500", "--no-progress"]) == 2
+    assert (
+        cli.main(
+            [
+                str(folder),
+                "--out",
+                str(out),
+                "--size",
+                SIZE,
+                "--export",
+                "glb,colmap",
+                "--max-points",
+                "500",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.startswith("xsv-stream: error: --export colmap: the model's intrinsics are not finite")
     assert "\n" not in err and not (out / "colmap").exists()
@@ -475,7 +598,8 @@ def test_one_line_errors_for_inputs_and_arguments(tmp_path, capfd):
     assert "invalid int value: 'x'" in _error(capfd, ["--max-frames", "x"] + out)
     assert "invalid choice: 'nope'" in _error(capfd, ["--cache-policy", "nope"] + out)
     assert "has no option 'anchor_every'" in _error(
-        capfd, ["--cache-policy", "ovggt", "--policy-option", "anchor_every=5"] + out)
+        capfd, ["--cache-policy", "ovggt", "--policy-option", "anchor_every=5"] + out
+    )
     assert "unknown OVGGT scorer" in _error(capfd, ["--cache-policy", "ovggt", "--policy-option", "scorer=x"] + out)
     assert "--policy-option expects NAME=VALUE" in _error(capfd, ["--policy-option", "anchors"] + out)
     assert "budget_cap applies to policy='infinite' only" in _error(capfd, ["--budget-cap", "2"] + out)
@@ -490,12 +614,26 @@ def test_one_line_errors_for_inputs_and_arguments(tmp_path, capfd):
 
 def test_policy_options_and_budget_cap_reach_the_cache_config():
     args = cli.build_parser().parse_args(
-        ["--cache-policy", "ovggt", "--max-tokens", "99", "--budget-cap", "1.5", "--policy-option", "anchors=coverage",
-         "--policy-option", "anchor_interval=7", "--policy-option", "coverage_threshold=0.3"])
+        [
+            "--cache-policy",
+            "ovggt",
+            "--max-tokens",
+            "99",
+            "--budget-cap",
+            "1.5",
+            "--policy-option",
+            "anchors=coverage",
+            "--policy-option",
+            "anchor_interval=7",
+            "--policy-option",
+            "coverage_threshold=0.3",
+        ]
+    )
     cache = cli.cache_from_args(args)
     assert cache.budget_cap == 1.5
-    assert cache.selector == policies.OVGGT(max_tokens=99, budget_cap=1.5, anchors="coverage", anchor_interval=7,
-                                            coverage_threshold=0.3)
+    assert cache.selector == policies.OVGGT(
+        max_tokens=99, budget_cap=1.5, anchors="coverage", anchor_interval=7, coverage_threshold=0.3
+    )
     assert cli.cache_from_args(cli.build_parser().parse_args([])) == xsv_jax.CacheConfig(scale_dtype="float32")
 
 
@@ -503,7 +641,12 @@ def test_policy_option_values_are_literals_or_text():
     from xsv_jax.cli import parse_policy_options
 
     assert parse_policy_options(["a=1", "b=0.5", "c=None", "d=coverage", "e = True "]) == (
-        ("a", 1), ("b", 0.5), ("c", None), ("d", "coverage"), ("e", True))
+        ("a", 1),
+        ("b", 0.5),
+        ("c", None),
+        ("d", "coverage"),
+        ("e", True),
+    )
     assert parse_policy_options([]) == ()
     with pytest.raises(ValueError, match="given twice"):
         parse_policy_options(["a=1", "a=2"])

@@ -24,8 +24,9 @@ def _cache_for(run: str, cfg_json: dict, frames: int, tokens: int) -> xsv_jax.Ca
     # a budget the stream never reaches prunes nothing; any such budget gives the same result
     max_tokens = min(max_tokens, frames * tokens + tokens)
     quant = env.get("KV_QUANT_MODE") or None
-    return xsv_jax.CacheConfig(policy=policy, max_tokens=max_tokens, pool_size=int(env["KV_POOL_SIZE"]),
-                               quant=quant, record_ids=True)
+    return xsv_jax.CacheConfig(
+        policy=policy, max_tokens=max_tokens, pool_size=int(env["KV_POOL_SIZE"]), quant=quant, record_ids=True
+    )
 
 
 def _run(run: str, images) -> tuple[dict, xsv_jax.CacheConfig]:
@@ -57,7 +58,7 @@ def _runs(quantized: bool) -> list[str]:
     """The fixture's XStreamVGGT runs (read from config.json, so other fixture sets work too)."""
     try:
         runs = load_json("config.json")["runs"]
-    except BaseException:          # fixtures absent: the test itself skips with the reason
+    except BaseException:  # fixtures absent: the test itself skips with the reason
         return ["xstream_prune", "xstream_window"] if not quantized else ["xstream_quant_KCVT"]
     return sorted(r for r, spec in runs.items() if bool(spec["env"].get("KV_QUANT_MODE")) == quantized)
 
@@ -72,11 +73,12 @@ def test_unquantized_compression_matches_reference(tiny_model, run):
     np.testing.assert_array_equal(ours["cache_len"], ref["cache_len_global"][:, 0])
     for s in range(len(images)):
         for layer in range(config.aggregator.depth):
-            np.testing.assert_array_equal(ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]),
-                                          err_msg=f"frame {s} layer {layer}")
+            np.testing.assert_array_equal(
+                ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]), err_msg=f"frame {s} layer {layer}"
+            )
         for layer in range(config.camera_head.trunk_depth):
             np.testing.assert_array_equal(cam_ids[s][layer], _unpad(ref["kept_ids_camera"][s, layer]))
-    assert (ref["cache_len_global"] == ref["cache_len_global"][:, :1]).all()   # one length for all layers
+    assert (ref["cache_len_global"] == ref["cache_len_global"][:, :1]).all()  # one length for all layers
 
 
 @pytest.mark.parametrize("run", _runs(quantized=False))
@@ -101,6 +103,7 @@ def quantized_streams(tiny_model):
             ref, cache = _run(run, images)
             done[run] = ref, xsv_jax.stream_scan(params, images, config=config, cache=cache)
         return done[run]
+
     return get
 
 
@@ -139,13 +142,14 @@ def test_quantized_stream_before_pruning_within_10x_of_quant_only_probe(tiny_mod
 
 def test_quantized_cache_is_packed(tiny_model):
     config, params, images, _ = tiny_model
-    cache = xsv_jax.CacheConfig(max_tokens=100, pool_size=16)          # xstream + KCVT INT4
+    cache = xsv_jax.CacheConfig(max_tokens=100, pool_size=16)  # xstream + KCVT INT4
     # the state's layout after two frames, traced (jax.eval_shape) without compiling a program
-    _, state = jax.eval_shape(lambda p, v: xsv_jax.stream_scan(p, v, config=config, cache=cache, return_state=True),
-                              params, images[:2])
+    _, state = jax.eval_shape(
+        lambda p, v: xsv_jax.stream_scan(p, v, config=config, cache=cache, return_state=True), params, images[:2]
+    )
     k, v = state.global_kv[0].k, state.global_kv[0].v
     assert k.codes.dtype == np.uint8 and v.codes.dtype == np.uint8
-    assert k.codes.shape[-1] == config.aggregator.head_dim // 2          # two 4-bit codes a byte
+    assert k.codes.shape[-1] == config.aggregator.head_dim // 2  # two 4-bit codes a byte
     assert type(k).__name__ == "PerChannelQuant" and type(v).__name__ == "PerTokenQuant"
     # the camera trunk (head_dim 128) is never quantized, as in the reference
     assert state.camera_kv[0].k.dtype == np.float32
@@ -168,14 +172,16 @@ def test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge(tiny_mod
     n = load_json("config.json")["tokens_per_frame"]
     store = cache.capacity(n).store
     first_prune = next((s for s in range(len(images)) if (s + 1) * n > store), None)
-    if first_prune is None:              # a budget never reached: every frame keeps every token
+    if first_prune is None:  # a budget never reached: every frame keeps every token
         for s in range(len(images)):
             np.testing.assert_array_equal(ids[s][0], _unpad(ref["kept_ids_global"][s, 0]))
         return
-    agree = [max(rel_err(ours[name][s + 1], ref[name][s + 1]) for name in OUTPUTS) <= 1e-5
-             for s in range(len(images) - 1)]
+    agree = [
+        max(rel_err(ours[name][s + 1], ref[name][s + 1]) for name in OUTPUTS) <= 1e-5 for s in range(len(images) - 1)
+    ]
     checked = max(agree.index(False) if False in agree else len(agree), first_prune + 1)
     for s in range(checked):
         for layer in range(config.aggregator.depth):
-            np.testing.assert_array_equal(ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]),
-                                          err_msg=f"frame {s} layer {layer}")
+            np.testing.assert_array_equal(
+                ids[s][layer], _unpad(ref["kept_ids_global"][s, layer]), err_msg=f"frame {s} layer {layer}"
+            )

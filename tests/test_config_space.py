@@ -76,20 +76,40 @@ PROGRAMS = (
     # span: the README's crash), the steps' 24 frames = 1 272 (spans plus a rest)
     # (its scan is the README's own line, so test_readme_unbounded_scan_... shares its program)
     Program("unbounded_float", (84, 112), 1, xsv_jax.CacheConfig(policy="unbounded"), chunk=4, scan_frames=9),
-    Program("xstream_int4_b2", (42, 28), 2, _cache("xstream", max_tokens=40, pool_size=4), chunk=3, scan_frames=7,
-            skip_nonfinite=False),
-    Program("window_b3_one_row", (14, 42), 3, _cache("sliding_window", max_tokens=20), chunk=1, scan_frames=11,
-            queries=True),
+    Program(
+        "xstream_int4_b2",
+        (42, 28),
+        2,
+        _cache("xstream", max_tokens=40, pool_size=4),
+        chunk=3,
+        scan_frames=7,
+        skip_nonfinite=False,
+    ),
+    Program(
+        "window_b3_one_row", (14, 42), 3, _cache("sliding_window", max_tokens=20), chunk=1, scan_frames=11, queries=True
+    ),
 )
 #: More programs for the slow tier.
 SLOW_PROGRAMS = PROGRAMS + (
-    Program("sink_int2_ktvt", (28, 42), 1, _cache("sink_window", max_tokens=30, quant="KTVT", bits=2), chunk=2,
-            scan_frames=6, queries=True),
-    Program("xstream_float_c1", (56, 84), 1, _cache("xstream", max_tokens=300, quant=None, pool_size=16), chunk=1,
-            scan_frames=12),
+    Program(
+        "sink_int2_ktvt",
+        (28, 42),
+        1,
+        _cache("sink_window", max_tokens=30, quant="KTVT", bits=2),
+        chunk=2,
+        scan_frames=6,
+        queries=True,
+    ),
+    Program(
+        "xstream_float_c1",
+        (56, 84),
+        1,
+        _cache("xstream", max_tokens=300, quant=None, pool_size=16),
+        chunk=1,
+        scan_frames=12,
+    ),
     Program("unbounded_kcvt_b2", (28, 28), 2, _cache("unbounded", quant="KCVT"), chunk=2, scan_frames=5),
-    Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=5,
-            scan_frames=16),
+    Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=5, scan_frames=16),
 )
 MAX_FRAMES = 24
 
@@ -107,8 +127,13 @@ def _video(frames: int, program: Program, seed: int, bad: dict) -> np.ndarray:
     h, w = program.hw
     base = rng.random((program.batch, 1, h, w, 3), dtype=np.float32)
     drift = np.linspace(0, 0.3, frames, dtype=np.float32)[None, :, None, None, None]
-    video = np.clip(base + drift * rng.standard_normal((program.batch, frames, 1, 1, 3)).astype(np.float32)
-                    + 0.05 * rng.standard_normal((program.batch, frames, h, w, 3)).astype(np.float32), 0, 1)
+    video = np.clip(
+        base
+        + drift * rng.standard_normal((program.batch, frames, 1, 1, 3)).astype(np.float32)
+        + 0.05 * rng.standard_normal((program.batch, frames, h, w, 3)).astype(np.float32),
+        0,
+        1,
+    )
     for f, value in bad.items():
         video[:, f, (f * 7) % h, (f * 5) % w, f % 3] = value
     return video.astype(np.float32)
@@ -122,17 +147,23 @@ def _queries(program: Program) -> Optional[np.ndarray]:
 
 
 def _init(config, program: Program):
-    return xsv_jax.init_state(config, program.cache, image_hw=program.hw, batch=program.batch,
-                              max_frames=MAX_FRAMES if not program.cache.bounded else None,
-                              query_points=_queries(program))
+    return xsv_jax.init_state(
+        config,
+        program.cache,
+        image_hw=program.hw,
+        batch=program.batch,
+        max_frames=MAX_FRAMES if not program.cache.bounded else None,
+        query_points=_queries(program),
+    )
 
 
 def _by_steps(params, config, program: Program, video: np.ndarray) -> dict:
     state = _init(config, program)
     outs = []
     for f in range(video.shape[1]):
-        state, out = xsv_jax.stream_step(params, state, video[:, f], config=config, cache=program.cache,
-                                         skip_nonfinite=program.skip_nonfinite)
+        state, out = xsv_jax.stream_step(
+            params, state, video[:, f], config=config, cache=program.cache, skip_nonfinite=program.skip_nonfinite
+        )
         outs.append(jax.tree.map(np.asarray, out))
     return {k: np.stack([o[k] for o in outs], axis=0 if k in ("cache_len", "frame_valid") else 1) for k in outs[0]}
 
@@ -142,15 +173,23 @@ def _by_chunks(params, config, program: Program, video: np.ndarray) -> dict:
     c, s = program.chunk, video.shape[1]
     parts = []
     for start in range(0, s, c):
-        piece = video[:, start:start + c]
+        piece = video[:, start : start + c]
         real = piece.shape[1]
         present = np.arange(c) < real
         piece = np.concatenate([piece, np.repeat(piece[:, -1:], c - real, 1)], 1)
-        state, out = xsv_jax.stream_chunk(params, state, piece, present=present, config=config,
-                                          cache=program.cache, skip_nonfinite=program.skip_nonfinite)
+        state, out = xsv_jax.stream_chunk(
+            params,
+            state,
+            piece,
+            present=present,
+            config=config,
+            cache=program.cache,
+            skip_nonfinite=program.skip_nonfinite,
+        )
         parts.append({k: _take_frames(k, np.asarray(v), real) for k, v in out.items()})
-    return {k: np.concatenate([p[k] for p in parts], axis=0 if k in ("cache_len", "frame_valid") else 1)
-            for k in parts[0]}
+    return {
+        k: np.concatenate([p[k] for p in parts], axis=0 if k in ("cache_len", "frame_valid") else 1) for k in parts[0]
+    }
 
 
 def _take_frames(key: str, v: np.ndarray, real: int) -> np.ndarray:
@@ -172,7 +211,7 @@ def _expected_cache_len(program: Program, n: int, stored: np.ndarray) -> np.ndar
 
 def _assert_close(ours: dict, ref: dict, keys, bound: float, where: str, exact: bool = False) -> None:
     for k in keys:
-        if k not in ref or np.size(ref[k]) == 0:          # (no frame left to compare)
+        if k not in ref or np.size(ref[k]) == 0:  # (no frame left to compare)
             continue
         if exact:
             np.testing.assert_array_equal(ours[k], ref[k], err_msg=f"{where}: {k}")
@@ -200,7 +239,7 @@ def camera_recurrence(params: dict, cfg, camera_tokens: np.ndarray) -> np.ndarra
     def token(history, count, tok, embedded):
         """One iteration of one frame: ``history [depth, B, slots, C]`` holds the trunk inputs of
         every earlier token; this one is slot ``count``."""
-        x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)          # [B, 1, C]
+        x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)  # [B, 1, C]
         seen = jnp.arange(slots) <= count
         for layer, name in enumerate(names):
             history = history.at[layer, :, count].set(x[:, 0])
@@ -211,7 +250,7 @@ def camera_recurrence(params: dict, cfg, camera_tokens: np.ndarray) -> np.ndarra
     history = jnp.zeros((cfg.trunk_depth, b, slots, c), jnp.float32)
     poses, count = [], 0
     for f in range(s):
-        tok = parts.apply(variables, jnp.asarray(camera_tokens[:, f:f + 1]), method=CameraParts.normalize)
+        tok = parts.apply(variables, jnp.asarray(camera_tokens[:, f : f + 1]), method=CameraParts.normalize)
         embedded = parts.apply(variables, tok, method=CameraParts.empty_pose)
         pred = jnp.zeros_like(embedded)
         for _ in range(cfg.num_iterations):
@@ -243,7 +282,7 @@ def check_stream(program: Program, frames: int, bad: dict, seed: int) -> None:
     first_bad = int(np.argmax(is_bad)) if is_bad.any() else total
     if program.skip_nonfinite:
         np.testing.assert_array_equal(steps["frame_valid"], ~is_bad, err_msg=where)
-    else:                                  # stored, a bad frame poisons every later one
+    else:  # stored, a bad frame poisons every later one
         assert steps["frame_valid"][:first_bad].all() and not steps["frame_valid"][is_bad].any(), where
     stored = ~is_bad if program.skip_nonfinite else np.ones(total, bool)
     np.testing.assert_array_equal(steps["cache_len"], _expected_cache_len(program, n, stored), err_msg=where)
@@ -251,53 +290,89 @@ def check_stream(program: Program, frames: int, bad: dict, seed: int) -> None:
     # a stream_step loop against stream_chunk at c frames a call and stream_scan(chunk=c)
     quantized = program.cache.quantizes(config.aggregator.head_dim)
     agree = dict(bound=1e-5, exact=program.chunk == 1)
-    clean = ~is_bad                       # a bad frame's own outputs are not defined
-    upto = total if program.skip_nonfinite else first_bad    # a stored NaN frame poisons what follows
+    clean = ~is_bad  # a bad frame's own outputs are not defined
+    upto = total if program.skip_nonfinite else first_bad  # a stored NaN frame poisons what follows
     chunks = _by_chunks(params, config, program, video[:, :frames])
     np.testing.assert_array_equal(chunks["frame_valid"], steps["frame_valid"][:frames], err_msg=where)
     np.testing.assert_array_equal(chunks["cache_len"], steps["cache_len"][:frames], err_msg=where)
     if not quantized or program.chunk == 1:
         ok = slice(0, min(upto, frames))
-        _assert_close({k: v[:, ok][:, clean[ok]] for k, v in chunks.items() if k in FLOAT_KEYS},
-                      {k: v[:, ok][:, clean[ok]] for k, v in steps.items() if k in FLOAT_KEYS},
-                      FLOAT_KEYS, where=where + " (stream_chunk vs stream_step)", **agree)
-    scan = xsv_jax.stream_scan(params, video[:, :program.scan_frames], config=config, cache=program.cache,
-                               query_points=_queries(program), skip_nonfinite=program.skip_nonfinite,
-                               chunk=program.chunk)
+        _assert_close(
+            {k: v[:, ok][:, clean[ok]] for k, v in chunks.items() if k in FLOAT_KEYS},
+            {k: v[:, ok][:, clean[ok]] for k, v in steps.items() if k in FLOAT_KEYS},
+            FLOAT_KEYS,
+            where=where + " (stream_chunk vs stream_step)",
+            **agree,
+        )
+    scan = xsv_jax.stream_scan(
+        params,
+        video[:, : program.scan_frames],
+        config=config,
+        cache=program.cache,
+        query_points=_queries(program),
+        skip_nonfinite=program.skip_nonfinite,
+        chunk=program.chunk,
+    )
     scan = jax.tree.map(np.asarray, scan)
     s = program.scan_frames
     np.testing.assert_array_equal(scan["frame_valid"], steps["frame_valid"][:s], err_msg=where)
-    if program.cache.bounded:     # unbounded: the scan's capacity is its own length (cache_len alike)
+    if program.cache.bounded:  # unbounded: the scan's capacity is its own length (cache_len alike)
         np.testing.assert_array_equal(scan["cache_len"], steps["cache_len"][:s], err_msg=where)
     if not quantized or program.chunk == 1:
         ok = slice(0, min(upto, s))
-        _assert_close({k: scan[k][:, ok][:, clean[ok]] for k in FLOAT_KEYS},
-                      {k: steps[k][:, ok][:, clean[ok]] for k in FLOAT_KEYS},
-                      FLOAT_KEYS, where=where + " (stream_scan vs stream_step)", **agree)
+        _assert_close(
+            {k: scan[k][:, ok][:, clean[ok]] for k in FLOAT_KEYS},
+            {k: steps[k][:, ok][:, clean[ok]] for k in FLOAT_KEYS},
+            FLOAT_KEYS,
+            where=where + " (stream_scan vs stream_step)",
+            **agree,
+        )
 
-    if bad and program.skip_nonfinite:     # a skipped frame leaves the stream as if it never came
+    if bad and program.skip_nonfinite:  # a skipped frame leaves the stream as if it never came
         good = video[:, ~is_bad]
         if good.shape[1]:
             ref = _by_steps(params, config, program, good)
-            _assert_close({k: v[:, ~is_bad] for k, v in steps.items() if k in FLOAT_KEYS}, ref, FLOAT_KEYS,
-                          bound=0, where=where + " (skipped frames)", exact=True)
+            _assert_close(
+                {k: v[:, ~is_bad] for k, v in steps.items() if k in FLOAT_KEYS},
+                ref,
+                FLOAT_KEYS,
+                bound=0,
+                where=where + " (skipped frames)",
+                exact=True,
+            )
 
     if not program.cache.bounded and not quantized and not bad:
-        batch = xsv_jax.forward(params, video[:, :s], config=config, causal=True, return_intermediates=True,
-                                query_points=_queries(program))
+        batch = xsv_jax.forward(
+            params, video[:, :s], config=config, causal=True, return_intermediates=True, query_points=_queries(program)
+        )
         batch = jax.tree.map(np.asarray, batch)
-        _assert_close({k: steps[k][:, :s] for k in DENSE_KEYS}, batch, DENSE_KEYS, bound=1e-5,
-                      where=where + " (unbounded stream vs forward(causal=True))")
+        _assert_close(
+            {k: steps[k][:, :s] for k in DENSE_KEYS},
+            batch,
+            DENSE_KEYS,
+            bound=1e-5,
+            where=where + " (unbounded stream vs forward(causal=True))",
+        )
         camera_tokens = batch["intermediates"][-1][:, :, 0]
         poses = camera_recurrence(params["camera_head"], config.camera_head, camera_tokens)
-        _assert_close({"pose_enc": steps["pose_enc"][:, :s]}, {"pose_enc": poses}, ["pose_enc"], bound=1e-5,
-                      where=where + " (stream poses vs the re-stated recurrence)")
+        _assert_close(
+            {"pose_enc": steps["pose_enc"][:, :s]},
+            {"pose_enc": poses},
+            ["pose_enc"],
+            bound=1e-5,
+            where=where + " (stream poses vs the re-stated recurrence)",
+        )
 
 
 # no shrinking: an example costs seconds, and the failure message names the program and frames
-_SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
-                 phases=[Phase.explicit, Phase.generate],
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_SETTINGS = dict(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    print_blob=True,
+    phases=[Phase.explicit, Phase.generate],
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 #: Drawn streams in the default tier; with the 30 drawn caches of test_cache_oracle.py, 60
@@ -384,7 +459,7 @@ def _refusal(s: dict, config) -> Optional[str]:
     if bounded and s["max_tokens"] < n:
         return "max_tokens"
     quant = s["quant"] if s["quant"] != "auto" else ("KCVT" if s["policy"] == "xstream" else None)
-    per_token = quant is not None and "T" in quant            # K or V per token (KT.. or ..VT)
+    per_token = quant is not None and "T" in quant  # K or V per token (KT.. or ..VT)
     if per_token and config.aggregator.head_dim % s["group_size"]:
         return "group_size"
     if isinstance(s["chunk"], bool) or not isinstance(s["chunk"], int) or s["chunk"] < 1:
@@ -400,9 +475,15 @@ def test_the_validator_accepts_what_runs_and_refuses_the_rest_in_one_line(s):
     config = micro_model()[0]
     expected = _refusal(s, config)
     try:
-        cache = xsv_jax.CacheConfig(policy=s["policy"], max_tokens=s["max_tokens"], pool_size=s["pool_size"],
-                                    quant=s["quant"], bits=s["bits"], group_size=s["group_size"],
-                                    scale_dtype=s["scale_dtype"])
+        cache = xsv_jax.CacheConfig(
+            policy=s["policy"],
+            max_tokens=s["max_tokens"],
+            pool_size=s["pool_size"],
+            quant=s["quant"],
+            bits=s["bits"],
+            group_size=s["group_size"],
+            scale_dtype=s["scale_dtype"],
+        )
         jax.eval_shape(lambda: xsv_jax.init_state(config, cache, image_hw=s["hw"], max_frames=s["max_frames"]))
         xsv_jax.stream.check_chunk(s["chunk"])
     except ValueError as err:

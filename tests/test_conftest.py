@@ -14,7 +14,7 @@ import sys
 import pytest
 
 TESTS = pathlib.Path(__file__).resolve().parent
-PROBE = '''
+PROBE = """
 from conftest import tiny_path
 
 
@@ -24,7 +24,7 @@ def test_needs_fixture():
 
 def test_plain():
     pass
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +36,29 @@ def probe(tmp_path_factory):
 
 def _pytest(probe: pathlib.Path, fixtures: pathlib.Path, *args: str, ci: str | None = None):
     env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS")}
-    env.update(XSV_FIXTURES=str(fixtures), JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]))
+    env.update(
+        XSV_FIXTURES=str(fixtures),
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]),
+    )
     if ci is not None:
         env["CI"] = ci
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider",
-           "-p", "no:xdist", "--rootdir", str(probe), str(probe / "test_probe.py"), *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "conftest",
+        "-p",
+        "no:cacheprovider",
+        "-p",
+        "no:xdist",
+        "--rootdir",
+        str(probe),
+        str(probe / "test_probe.py"),
+        *args,
+    ]
     return subprocess.run(cmd, env=env, cwd=probe, capture_output=True, text=True, timeout=120)
 
 
@@ -83,14 +100,17 @@ def test_slow_modules_listed_first_exist_and_run_first(request):
     assert all((TESTS / name).is_file() for name in conftest.SLOW_MODULES_FIRST)
     order = list(dict.fromkeys(item.path.name for item in request.session.items))
     listed = [name for name in order if name in conftest.SLOW_MODULES_FIRST]
-    assert order[:len(listed)] == listed == [n for n in conftest.SLOW_MODULES_FIRST if n in order]
+    assert order[: len(listed)] == listed == [n for n in conftest.SLOW_MODULES_FIRST if n in order]
 
 
 def test_the_tier_table_names_whole_tests_or_single_cases(monkeypatch):
     import tiers
 
-    monkeypatch.setattr(tiers, "SLOW_TESTS", {"test_a.py::test_x": "all cases", "test_a.py::test_y[2]": "one case",
-                                              "test_b.py::test_gone": "renamed"})
+    monkeypatch.setattr(
+        tiers,
+        "SLOW_TESTS",
+        {"test_a.py::test_x": "all cases", "test_a.py::test_y[2]": "one case", "test_b.py::test_gone": "renamed"},
+    )
     assert tiers.slow_reason("tests/test_a.py::test_x[1-2]") == "all cases"
     assert tiers.slow_reason("tests/test_a.py::test_y[2]") == "one case"
     assert tiers.slow_reason("tests/test_a.py::test_y[3]") is None
@@ -104,14 +124,33 @@ def _tier_probe(root: pathlib.Path, table: dict, *args: str):
     (root / "tiers.py").write_text(
         (TESTS / "tiers.py").read_text().split("SLOW_TESTS: dict[str, str] = {")[0]
         + f"SLOW_TESTS = {table!r}\n"
-        + "def slow_reason(nodeid):\n" + "    return SLOW_TESTS.get(nodeid.split('[', 1)[0])\n"
-        + "def unmatched(nodeids):\n" + "    ids = set(nodeids)\n"
-        + "    return [k for k in SLOW_TESTS if k not in ids]\n")
+        + "def slow_reason(nodeid):\n"
+        + "    return SLOW_TESTS.get(nodeid.split('[', 1)[0])\n"
+        + "def unmatched(nodeids):\n"
+        + "    ids = set(nodeids)\n"
+        + "    return [k for k in SLOW_TESTS if k not in ids]\n"
+    )
     env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS")}
-    env.update(JAX_PLATFORMS="cpu", XSV_FIXTURES=str(root),
-               PYTHONPATH=os.pathsep.join([str(root), str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", "-p", "no:xdist",
-           "--rootdir", str(root), *args]
+    env.update(
+        JAX_PLATFORMS="cpu",
+        XSV_FIXTURES=str(root),
+        PYTHONPATH=os.pathsep.join([str(root), str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]),
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "conftest",
+        "-p",
+        "no:cacheprovider",
+        "-p",
+        "no:xdist",
+        "--rootdir",
+        str(root),
+        *args,
+    ]
     return subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=120)
 
 

@@ -45,7 +45,7 @@ def _zip() -> bytes:
         for i, img in enumerate(_pngs()):
             png = io.BytesIO()
             img.save(png, format="PNG")
-            z.writestr(f"clip/../{i:03d}.png", png.getvalue())     # a path: only the base name is used
+            z.writestr(f"clip/../{i:03d}.png", png.getvalue())  # a path: only the base name is used
         z.writestr("readme.txt", "not an image")
     return buf.getvalue()
 
@@ -53,9 +53,16 @@ def _zip() -> bytes:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     config = xsv_jax.ModelConfig.tiny().replace(track_head=None)
-    d = demo_cli.Demo(xsv_jax.random_params(config, 0), config, cache_config(), size=42, port=0,
-                      work_dir=tmp_path_factory.mktemp("demo"), max_upload_bytes=1 << 20,
-                      model_info={"weights": "random", "random": True, "precision": "float32"})
+    d = demo_cli.Demo(
+        xsv_jax.random_params(config, 0),
+        config,
+        cache_config(),
+        size=42,
+        port=0,
+        work_dir=tmp_path_factory.mktemp("demo"),
+        max_upload_bytes=1 << 20,
+        model_info={"weights": "random", "random": True, "precision": "float32"},
+    )
     yield d
     d.close()
 
@@ -70,11 +77,11 @@ def test_upload_streams_into_the_view_and_downloads(demo):
     assert not any(b.disabled for b in demo.download_buttons.values()) and "3 frames" in demo.status.content
     stamps, extr = read_tum(io.StringIO(demo.export("trajectory.txt").decode()))
     assert stamps.tolist() == [0, 1, 2]
-    np.testing.assert_allclose(extr[0], np.eye(3, 4), atol=1e-7)       # the first camera is the world frame
+    np.testing.assert_allclose(extr[0], np.eye(3, 4), atol=1e-7)  # the first camera is the world frame
     (demo.work_dir / "p.ply").write_bytes(demo.export("points.ply"))
     half = len(read_ply(demo.work_dir / "p.ply"))
     assert 0.4 * FRAMES * 28 * 42 <= half <= 0.6 * FRAMES * 28 * 42
-    demo.view.set_conf_percentile(90.0)                                 # the slider moved: fewer points
+    demo.view.set_conf_percentile(90.0)  # the slider moved: fewer points
     (demo.work_dir / "p.ply").write_bytes(demo.export("points.ply"))
     tenth = len(read_ply(demo.work_dir / "p.ply"))
     assert 0.05 * FRAMES * 28 * 42 <= tenth <= 0.15 * FRAMES * 28 * 42
@@ -88,16 +95,22 @@ def test_upload_streams_into_the_view_and_downloads(demo):
 def test_zip_of_images_replaces_the_reconstruction(demo):
     summary = demo.process("frames.zip", _zip())
     assert summary["frames"] == FRAMES and len(demo.view.frames) == FRAMES
-    assert sorted(p.name for p in (demo.run_dir.parent / "input" / "frames").iterdir()) == \
-        ["000.png", "001.png", "002.png"]
+    assert sorted(p.name for p in (demo.run_dir.parent / "input" / "frames").iterdir()) == [
+        "000.png",
+        "001.png",
+        "002.png",
+    ]
 
 
-@pytest.mark.parametrize("name, content, message", [
-    ("notes.txt", b"not a video", "is not an image or a video"),
-    ("big.gif", b"\0" * (2 << 20), "more than the 1 MB accepted"),
-    ("bad.zip", b"PK not a zip", "is not a readable zip file"),
-    ("empty.zip", None, "holds no image"),
-])
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("notes.txt", b"not a video", "is not an image or a video"),
+        ("big.gif", b"\0" * (2 << 20), "more than the 1 MB accepted"),
+        ("bad.zip", b"PK not a zip", "is not a readable zip file"),
+        ("empty.zip", None, "holds no image"),
+    ],
+)
 def test_bad_uploads_are_one_line_on_the_page(demo, name, content, message):
     if content is None:
         buf = io.BytesIO()
@@ -110,8 +123,10 @@ def test_bad_uploads_are_one_line_on_the_page(demo, name, content, message):
 
 
 def test_argument_errors(capsys):
-    for argv, text in ((["--size", "50"], "--size must be a positive multiple of 14, got 50"),
-                       (["--bogus"], "unrecognized arguments: --bogus")):
+    for argv, text in (
+        (["--size", "50"], "--size must be a positive multiple of 14, got 50"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ):
         assert demo_cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("xsv-demo: error: ") and text in err and "\n" not in err
@@ -152,8 +167,10 @@ class _Page:
 
 @pytest.mark.slow
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists() and not in_ci(),
-                    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)")
+@pytest.mark.skipif(
+    not CHROMIUM.exists() and not in_ci(),
+    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)",
+)
 def test_upload_and_download_in_chromium(demo, tmp_path):
     """The page in headless Chromium: a GIF given to the upload button streams (the page says
     how many frames came), and each download button saves its file, equal to the demo's export."""
@@ -163,9 +180,21 @@ def test_upload_and_download_in_chromium(demo, tmp_path):
     downloads = tmp_path / "downloads"
     downloads.mkdir()
     profile = tmp_path / "profile"
-    proc = subprocess.Popen([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-                             "--remote-debugging-port=0", f"--user-data-dir={profile}", "--window-size=1280,900",
-                             "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            str(CHROMIUM),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--use-angle=swiftshader",
+            "--remote-debugging-port=0",
+            f"--user-data-dir={profile}",
+            "--window-size=1280,900",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 60
@@ -187,12 +216,15 @@ def test_upload_and_download_in_chromium(demo, tmp_path):
                 await page.call("DOM.setFileInputFiles", files=[str(clip)], nodeId=node["nodeId"])
                 # the live view's panel counts the frames as they come; the demo's status says when it is done
                 await page.wait(
-                    f"document.body.innerText.includes('{FRAMES} frames (last: source frame {FRAMES - 1})')")
+                    f"document.body.innerText.includes('{FRAMES} frames (last: source frame {FRAMES - 1})')"
+                )
                 await page.wait("document.body.innerText.includes('clip.gif: 3 frames')")
                 for name in demo_cli.DOWNLOADS:
-                    clicked = await page.js(f"(() => {{ const b = [...document.querySelectorAll('button')]"
-                                            f".find(b => b.innerText.includes('download {name}')); "
-                                            f"if (!b || b.disabled) return false; b.click(); return true; }})()")
+                    clicked = await page.js(
+                        f"(() => {{ const b = [...document.querySelectorAll('button')]"
+                        f".find(b => b.innerText.includes('download {name}')); "
+                        f"if (!b || b.disabled) return false; b.click(); return true; }})()"
+                    )
                     assert clicked, name
                     deadline = time.monotonic() + 60
                     while time.monotonic() < deadline and not (downloads / name).exists():

@@ -50,8 +50,11 @@ distributed.barrier("done")
 def _env() -> dict:
     """The children's environment: CPU, this checkout first on the path, one device each."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join(
-        [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]),
+    )
     env.pop("XLA_FLAGS", None)
     return env
 
@@ -59,8 +62,10 @@ def _env() -> dict:
 def _run_together(commands: list) -> list:
     """Runs the ``commands`` (argv lists) at the same time; returns their logs (each must exit 0)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    procs = [subprocess.Popen(cmd, env=_env(), cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True) for cmd in commands]
+    procs = [
+        subprocess.Popen(cmd, env=_env(), cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for cmd in commands
+    ]
     logs = []
     for p in procs:
         try:
@@ -105,8 +110,9 @@ def test_two_processes_split_a_batch_and_gather_the_same_outputs(tmp_path):
     # one process running each share in turn (XLA's rounding depends on the batch size, so the
     # same blocks; tests/test_sharding.py says more)
     params, video = xsv_jax.random_params(CONFIG, seed=0), make_video()
-    runs = [xsv_jax.stream_scan(params, video[distributed.share(BATCH, i, 2)], config=CONFIG, cache=CACHE)
-            for i in range(2)]
+    runs = [
+        xsv_jax.stream_scan(params, video[distributed.share(BATCH, i, 2)], config=CONFIG, cache=CACHE) for i in range(2)
+    ]
     for k in OUTPUTS:
         ref = np.concatenate([np.asarray(r[k]) for r in runs])
         assert gathered[k].shape == ref.shape
@@ -115,7 +121,7 @@ def test_two_processes_split_a_batch_and_gather_the_same_outputs(tmp_path):
 
 
 # ------------------------------------------------------------------------- the command lines
-STREAM_INPUTS = {"a": 2, "b": 3, "c": 2}      # name -> frames; a GIF for "c", image folders else
+STREAM_INPUTS = {"a": 2, "b": 3, "c": 2}  # name -> frames; a GIF for "c", image folders else
 
 
 def _stream_inputs(tmp_path) -> list:
@@ -144,14 +150,37 @@ def test_xsv_stream_splits_its_inputs_over_two_processes(tmp_path):
     (tmp_path / "list.txt").write_text("# the inputs\n" + "\n".join(inputs[1:]) + "\n\n")
     config = tmp_path / "tiny.json"
     config.write_text(CONFIG.to_json())
-    base = [sys.executable, "-m", "xsv_jax.cli.stream", "--config", str(config), "--size", "42",
-            "--max-tokens", "24", "--group-size", "16", "--no-progress"]
+    base = [
+        sys.executable,
+        "-m",
+        "xsv_jax.cli.stream",
+        "--config",
+        str(config),
+        "--size",
+        "42",
+        "--max-tokens",
+        "24",
+        "--group-size",
+        "16",
+        "--no-progress",
+    ]
     addr = f"127.0.0.1:{_free_port()}"
     logs = _run_together(
-        [base + [inputs[0], "--input-list", str(tmp_path / "list.txt"), "--out", str(tmp_path / "two"),
-                 *_job_flags(addr, i)] for i in range(2)]
-        + [base + inputs + ["--out", str(tmp_path / "one")]])       # one process, the three in turn
-    shares = {0: ["a", "b"], 1: ["c"]}                               # distributed.share(3, i, 2)
+        [
+            base
+            + [
+                inputs[0],
+                "--input-list",
+                str(tmp_path / "list.txt"),
+                "--out",
+                str(tmp_path / "two"),
+                *_job_flags(addr, i),
+            ]
+            for i in range(2)
+        ]
+        + [base + inputs + ["--out", str(tmp_path / "one")]]
+    )  # one process, the three in turn
+    shares = {0: ["a", "b"], 1: ["c"]}  # distributed.share(3, i, 2)
     for i, names in shares.items():
         assert f"process {i} of 2: {len(names)} of 3 inputs" in logs[i], logs[i]
     for name, frames in STREAM_INPUTS.items():
@@ -161,12 +190,15 @@ def test_xsv_stream_splits_its_inputs_over_two_processes(tmp_path):
             assert manifest["complete"] and manifest["frames"] == frames, (out, manifest)
             assert (out / "points.ply").stat().st_size > 0 and (out / "trajectory.txt").exists()
         job = json.loads((two / "summary.json").read_text())["job"]
-        assert job == {"inputs": 3, "process_index": next(i for i, n in shares.items() if name in n),
-                       "process_count": 2}
+        assert job == {
+            "inputs": 3,
+            "process_index": next(i for i, n in shares.items() if name in n),
+            "process_count": 2,
+        }
         assert json.loads((one / "summary.json").read_text())["job"]["process_count"] == 1
         got, want = load_store(two / "frames"), load_store(one / "frames")
         assert set(got) == set(want)
-        for key in set(want) - {"latency_ms"}:   # the same program on the same inputs: the same bits
+        for key in set(want) - {"latency_ms"}:  # the same program on the same inputs: the same bits
             np.testing.assert_array_equal(got[key], want[key], err_msg=f"{name}/{key}")
         assert (two / "trajectory.txt").read_text() == (one / "trajectory.txt").read_text()
         assert (two / "points.ply").read_bytes() == (one / "points.ply").read_bytes()
@@ -181,34 +213,56 @@ def test_xsv_eval_splits_the_sequences_over_two_processes(tmp_path):
     _write_bonn(tmp_path / "bonn", synthetic_scene(num_frames=SCENE_FRAMES, image_hw=HW))
     config = tmp_path / "tiny.json"
     config.write_text(CONFIG.to_json())
-    base = [sys.executable, "-m", "xsv_jax.cli.eval", "video-depth", "--dataset", "bonn", "--root",
-            str(tmp_path / "bonn"), "--config", str(config), "--size", "42", "--max-tokens", "24", "--no-progress"]
+    base = [
+        sys.executable,
+        "-m",
+        "xsv_jax.cli.eval",
+        "video-depth",
+        "--dataset",
+        "bonn",
+        "--root",
+        str(tmp_path / "bonn"),
+        "--config",
+        str(config),
+        "--size",
+        "42",
+        "--max-tokens",
+        "24",
+        "--no-progress",
+    ]
     addr = f"127.0.0.1:{_free_port()}"
-    logs = _run_together([base + ["--out", str(tmp_path / "two"), *_job_flags(addr, i)] for i in range(2)]
-                         + [base + ["--out", str(tmp_path / "one")]])
+    logs = _run_together(
+        [base + ["--out", str(tmp_path / "two"), *_job_flags(addr, i)] for i in range(2)]
+        + [base + ["--out", str(tmp_path / "one")]]
+    )
     two = json.loads((tmp_path / "two" / "per_sequence.json").read_text())
     one = json.loads((tmp_path / "one" / "per_sequence.json").read_text())
     assert len(one) == len(BONN_SEQUENCES) and list(two) == list(one)
-    assert two == one           # each sequence's prediction and metrics, whichever process ran it
+    assert two == one  # each sequence's prediction and metrics, whichever process ran it
     names = list(one)
-    for i, block in enumerate((names[:3], names[3:])):          # distributed.share(5, i, 2)
+    for i, block in enumerate((names[:3], names[3:])):  # distributed.share(5, i, 2)
         assert f"process {i} of 2 evaluated {len(block)} of 5 sequences: {', '.join(block)}" in logs[i], logs[i]
     for name in ("result_scale.json", "table.md"):
         assert (tmp_path / "two" / name).read_text() == (tmp_path / "one" / name).read_text()
-    assert not list((tmp_path / "two").glob("per_sequence.process*.json"))     # the parts are merged
-    for seq in one:             # every sequence's predicted depth, written by the process that ran it
+    assert not list((tmp_path / "two").glob("per_sequence.process*.json"))  # the parts are merged
+    for seq in one:  # every sequence's predicted depth, written by the process that ran it
         for f in sorted((tmp_path / "one" / seq).glob("*.npy")):
             np.testing.assert_array_equal(np.load(tmp_path / "two" / seq / f.name), np.load(f))
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
-     "--process-id 2 is out of range for --num-processes 2"),
-    (["--distributed", "--num-processes", "0"], "--num-processes must be >= 1"),
-    (["--distributed", "--coordinator", "nohost"], "--coordinator must be HOST:PORT"),
-    (["--distributed", "--coordinator", "127.0.0.1:1"], "--coordinator needs --num-processes and --process-id"),
-    (["--process-id", "1"], "--process-id need --distributed"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (
+            ["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+            "--process-id 2 is out of range for --num-processes 2",
+        ),
+        (["--distributed", "--num-processes", "0"], "--num-processes must be >= 1"),
+        (["--distributed", "--coordinator", "nohost"], "--coordinator must be HOST:PORT"),
+        (["--distributed", "--coordinator", "127.0.0.1:1"], "--coordinator needs --num-processes and --process-id"),
+        (["--process-id", "1"], "--process-id need --distributed"),
+    ],
+)
 def test_bad_distributed_flags_are_one_line_errors(tmp_path, capsys, flags, message):
     from xsv_jax.cli import eval as eval_cli
 
@@ -226,10 +280,12 @@ def test_bad_distributed_flags_are_one_line_errors(tmp_path, capsys, flags, mess
 def test_xsv_stream_input_list_errors(tmp_path, capsys):
     (tmp_path / "a").mkdir()
     (tmp_path / "x" / "a").mkdir(parents=True)
-    cases = [([str(tmp_path / "a"), str(tmp_path / "x" / "a")], "would both write"),
-             ([str(tmp_path / "a"), str(tmp_path / "nope")], "input not found"),
-             (["--input-list", str(tmp_path / "missing.txt")], "cannot read --input-list"),
-             (["--camera", "0", str(tmp_path / "a")], "not both")]
+    cases = [
+        ([str(tmp_path / "a"), str(tmp_path / "x" / "a")], "would both write"),
+        ([str(tmp_path / "a"), str(tmp_path / "nope")], "input not found"),
+        (["--input-list", str(tmp_path / "missing.txt")], "cannot read --input-list"),
+        (["--camera", "0", str(tmp_path / "a")], "not both"),
+    ]
     (tmp_path / "empty.txt").write_text("# nothing\n\n")
     cases.append((["--input-list", str(tmp_path / "empty.txt")], "lists no input"))
     for argv, message in cases:

@@ -29,7 +29,7 @@ def _random_params(head: DPTHead, *args, seed: int = 0, **kw) -> dict:
     flat = {}
     for path, s in flatten(shapes).items():
         fan_in = int(np.prod(s.shape[:-1])) if path[-1] == "kernel" else 1
-        scale = fan_in ** -0.5 if path[-1] == "kernel" else 0.05
+        scale = fan_in**-0.5 if path[-1] == "kernel" else 0.05
         flat[path] = (rng.normal(0, scale, s.shape) + (path[-1] == "scale")).astype(np.float32)
     return unflatten(flat)
 
@@ -46,8 +46,14 @@ def tiny(tiny_model):
     tokens = [jnp.asarray(t) for t in stacked]
     ref = load_npz("streamvggt_stream.npz")
     image_hw = tuple(ref["depth"].shape[1:3])
-    return dict(cfg=cfg, params=params, tokens=tokens, ref=ref, image_hw=image_hw,
-                patch_start_idx=cfg.aggregator.patch_start_idx)
+    return dict(
+        cfg=cfg,
+        params=params,
+        tokens=tokens,
+        ref=ref,
+        image_hw=image_hw,
+        patch_start_idx=cfg.aggregator.patch_start_idx,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +62,7 @@ def head_outputs(tiny):
     out = {}
     for name in HEAD_OUTPUTS:
         head = DPTHead(getattr(tiny["cfg"], name))
-        fn = jax.jit(lambda p, t, head=head: head.apply({"params": p}, t, tiny["image_hw"],
-                                                       tiny["patch_start_idx"]))
+        fn = jax.jit(lambda p, t, head=head: head.apply({"params": p}, t, tiny["image_hw"], tiny["patch_start_idx"]))
         out[name] = jax.device_get(fn(tiny["params"][name], tiny["tokens"]))
     return out
 
@@ -68,8 +73,9 @@ def head_outputs(tiny):
 @pytest.mark.parametrize("name", list(HEAD_OUTPUTS))
 def test_param_tree_matches_checkpoint(tiny, name):
     cfg = getattr(tiny["cfg"], name)
-    shapes = jax.eval_shape(lambda k: DPTHead(cfg).init(k, tiny["tokens"], tiny["image_hw"],
-                                                        tiny["patch_start_idx"]), jax.random.key(0))
+    shapes = jax.eval_shape(
+        lambda k: DPTHead(cfg).init(k, tiny["tokens"], tiny["image_hw"], tiny["patch_start_idx"]), jax.random.key(0)
+    )
     ours = {p: tuple(s.shape) for p, s in flatten(shapes["params"]).items()}
     ckpt = {p: tuple(np.shape(a)) for p, a in flatten(tiny["params"][name]).items()}
     assert ours == ckpt
@@ -77,16 +83,18 @@ def test_param_tree_matches_checkpoint(tiny, name):
 
 def test_feature_extractor_param_tree_matches_checkpoint(tiny):
     cfg = tiny["cfg"].track_head.feature_extractor
-    shapes = jax.eval_shape(lambda k: DPTHead(cfg).init(k, tiny["tokens"], tiny["image_hw"],
-                                                        tiny["patch_start_idx"]), jax.random.key(0))
+    shapes = jax.eval_shape(
+        lambda k: DPTHead(cfg).init(k, tiny["tokens"], tiny["image_hw"], tiny["patch_start_idx"]), jax.random.key(0)
+    )
     ours = {p: tuple(s.shape) for p, s in flatten(shapes["params"]).items()}
     ckpt = {p: tuple(np.shape(a)) for p, a in flatten(tiny["params"]["track_head"]["feature_extractor"]).items()}
     assert ours == ckpt
 
 
 @pytest.mark.parametrize("frame", [0, -1], ids=["f0", "flast"])
-@pytest.mark.parametrize("name,which", [(n, w) for n in HEAD_OUTPUTS for w in (0, 1)],
-                         ids=[k for n in HEAD_OUTPUTS for k in HEAD_OUTPUTS[n]])
+@pytest.mark.parametrize(
+    "name,which", [(n, w) for n in HEAD_OUTPUTS for w in (0, 1)], ids=[k for n in HEAD_OUTPUTS for k in HEAD_OUTPUTS[n]]
+)
 def test_parity_with_reference(tiny, head_outputs, name, which, frame):
     key = HEAD_OUTPUTS[name][which]
     ours = head_outputs[name][which][0, 0 if frame == 0 else 1]
@@ -121,8 +129,9 @@ def test_select_layers_list_dict_stacked():
 def test_frame_chunks_match_unchunked(tiny, head_outputs):
     """lax.map over frame chunks (here 1 frame each, with the batch axis flattened) changes nothing."""
     head = DPTHead(tiny["cfg"].depth_head)
-    pred, conf = jax.jit(lambda p, t: head.apply({"params": p}, t, tiny["image_hw"], tiny["patch_start_idx"],
-                                                 frames_chunk_size=1))(tiny["params"]["depth_head"], tiny["tokens"])
+    pred, conf = jax.jit(
+        lambda p, t: head.apply({"params": p}, t, tiny["image_hw"], tiny["patch_start_idx"], frames_chunk_size=1)
+    )(tiny["params"]["depth_head"], tiny["tokens"])
     ref_pred, ref_conf = head_outputs["depth_head"]
     assert rel_err(pred, ref_pred) < 1e-6
     assert rel_err(conf, ref_conf) < 1e-6
@@ -131,16 +140,21 @@ def test_frame_chunks_match_unchunked(tiny, head_outputs):
 # ----------------------------------------------------------------------------- feature-only path
 
 
-SMALL = DPTHeadConfig(dim_in=32, output_dim=4, activation="inv_log", features=16,
-                      out_channels=(8, 8, 16, 16), intermediate_layer_idx=(0, 2, 3, 5))
+SMALL = DPTHeadConfig(
+    dim_in=32,
+    output_dim=4,
+    activation="inv_log",
+    features=16,
+    out_channels=(8, 8, 16, 16),
+    intermediate_layer_idx=(0, 2, 3, 5),
+)
 
 
 def test_feature_only_shape_down_ratio_2():
     """Odd patch grid 3x5 (42x70 px), down_ratio 2, no pos-embed: features [B,S,21,35,F]."""
     cfg = dataclasses.replace(SMALL, feature_only=True, pos_embed=False, down_ratio=2)
     B, S, hw = 2, 3, (3 * 14, 5 * 14)
-    tokens = [jnp.asarray(np.random.default_rng(i).normal(size=(B, S, 5 + 15, 32)), jnp.float32)
-              for i in range(6)]
+    tokens = [jnp.asarray(np.random.default_rng(i).normal(size=(B, S, 5 + 15, 32)), jnp.float32) for i in range(6)]
     head = DPTHead(cfg)
     params = _random_params(head, tokens, hw, 5)
     assert "output_conv2_0" not in params["scratch"]
@@ -177,9 +191,9 @@ def test_wrong_token_count_raises():
 def test_bilinear_align_corners_hand_example():
     x = np.array([[0.0, 1.0], [2.0, 3.0]], np.float32)[None, :, :, None]
     y = dpt.bilinear_align_corners(jnp.asarray(x), (3, 5))
-    expected = np.array([[0.0, 0.25, 0.5, 0.75, 1.0],
-                         [1.0, 1.25, 1.5, 1.75, 2.0],
-                         [2.0, 2.25, 2.5, 2.75, 3.0]], np.float32)
+    expected = np.array(
+        [[0.0, 0.25, 0.5, 0.75, 1.0], [1.0, 1.25, 1.5, 1.75, 2.0], [2.0, 2.25, 2.5, 2.75, 3.0]], np.float32
+    )
     np.testing.assert_allclose(np.asarray(y)[0, :, :, 0], expected, atol=1e-7)
     # 3 -> 2 samples the two corners only; 3 -> 4 samples at 0, 2/3, 4/3, 2
     z = dpt.bilinear_align_corners(jnp.asarray([[[[0.0], [3.0], [9.0]]]]), (1, 4))
@@ -210,10 +224,10 @@ def test_conv_transpose_reads_its_kernel_in_place(s, c):
     """The compiled ConvTranspose holds no kernel-sized array but the kernel itself: its
     per-tap products read the ``[C_in, C_out]`` slices where they lie (as one product over
     ``[C_in, s s C_out]``, XLA:CPU copies the kernel into that layout on every call)."""
-    x = jax.ShapeDtypeStruct((1, 3, 5, c), jnp.float32)     # no other array of the kernel's size
+    x = jax.ShapeDtypeStruct((1, 3, 5, c), jnp.float32)  # no other array of the kernel's size
     k = jax.ShapeDtypeStruct((s, s, c, c), jnp.float32)
     hlo = jax.jit(dpt.conv_transpose_stride).lower(x, k).compile().as_text()
-    made = re.findall(r"= f32\[([\d,]+)\]\S* (?!parameter\(|bitcast\()([\w-]+)\(", hlo)   # (dims, op)
+    made = re.findall(r"= f32\[([\d,]+)\]\S* (?!parameter\(|bitcast\()([\w-]+)\(", hlo)  # (dims, op)
     kernel_sized = [op for dims, op in made if math.prod(map(int, dims.split(","))) == s * s * c * c]
     assert not kernel_sized, kernel_sized
 
@@ -233,7 +247,7 @@ def test_stride2_conv_size_and_padding(h):
     ref = np.zeros((oh, ow, c))
     for i in range(oh):
         for j in range(ow):
-            ref[i, j] = np.einsum("abc,abco->o", xp[0, 2 * i:2 * i + 3, 2 * j:2 * j + 3], k)
+            ref[i, j] = np.einsum("abc,abco->o", xp[0, 2 * i : 2 * i + 3, 2 * j : 2 * j + 3], k)
     np.testing.assert_allclose(y[0], ref, rtol=1e-5, atol=1e-5)
 
 
@@ -244,13 +258,16 @@ def _primitives(fn, *args) -> set:
 DEEP = dpt.PATCH_GEMM_MIN_CHANNELS
 
 
-@pytest.mark.parametrize("k, stride, hw, channels, formulation", [
-    (1, 1, (9, 11), 16, "dot_general"),             # a 1 x 1 conv: a product over the channels
-    (3, 1, (8, 8), DEEP, "dot_general"),            # 64 output pixels, deep: one GEMM over the patches
-    (3, 2, (9, 14), DEEP, "dot_general"),           # stride 2: 5 x 7 out
-    (3, 1, (8, 8), DEEP - 1, "conv_general_dilated"),  # too few channels: the convolution
-    (3, 1, (9, 8), DEEP, "conv_general_dilated"),   # 72 output pixels: the convolution
-])
+@pytest.mark.parametrize(
+    "k, stride, hw, channels, formulation",
+    [
+        (1, 1, (9, 11), 16, "dot_general"),  # a 1 x 1 conv: a product over the channels
+        (3, 1, (8, 8), DEEP, "dot_general"),  # 64 output pixels, deep: one GEMM over the patches
+        (3, 2, (9, 14), DEEP, "dot_general"),  # stride 2: 5 x 7 out
+        (3, 1, (8, 8), DEEP - 1, "conv_general_dilated"),  # too few channels: the convolution
+        (3, 1, (9, 8), DEEP, "conv_general_dilated"),  # 72 output pixels: the convolution
+    ],
+)
 def test_conv2d_formulation_by_map_size_gives_the_convolution(k, stride, hw, channels, formulation):
     """conv2d computes lax's convolution (PyTorch's padding k // 2) in the formulation picked by
     the output map's size and depth, to float32 rounding (the products sum in another order)."""
@@ -258,10 +275,13 @@ def test_conv2d_formulation_by_map_size_gives_the_convolution(k, stride, hw, cha
     x = jnp.asarray(rng.normal(size=(2, *hw, channels)).astype(np.float32))
     kernel = jnp.asarray(rng.normal(size=(k, k, channels, 8)).astype(np.float32))
     p = k // 2
-    ref = jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((p, p), (p, p)),
-                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    ref = jax.lax.conv_general_dilated(
+        x, kernel, (stride, stride), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
     def fn(x, w):
         return dpt.conv2d(x, w, stride)
+
     used = _primitives(fn, x, kernel)
     assert formulation in used and ({"dot_general", "conv_general_dilated"} - {formulation}).isdisjoint(used)
     y = jax.jit(fn)(x, kernel)
@@ -274,18 +294,17 @@ def test_uv_position_embedding():
     pe = dpt.uv_position_embedding(h, w, c, aspect)
     assert pe.shape == (h, w, c) and pe.dtype == np.float32
     # independent float64 formula
-    diag = np.sqrt(aspect ** 2 + 1)
+    diag = np.sqrt(aspect**2 + 1)
     xs = np.linspace(-aspect / diag * (w - 1) / w, aspect / diag * (w - 1) / w, w)
     ys = np.linspace(-1 / diag * (h - 1) / h, 1 / diag * (h - 1) / h, h)
     om = 1.0 / 100.0 ** (np.arange(c // 4) / (c / 4))
     ex = np.concatenate([np.sin(xs[:, None] * om), np.cos(xs[:, None] * om)], -1)  # [w, c/2]
     ey = np.concatenate([np.sin(ys[:, None] * om), np.cos(ys[:, None] * om)], -1)  # [h, c/2]
-    ref = np.concatenate([np.broadcast_to(ex[None], (h, w, c // 2)),
-                          np.broadcast_to(ey[:, None], (h, w, c // 2))], -1)
+    ref = np.concatenate([np.broadcast_to(ex[None], (h, w, c // 2)), np.broadcast_to(ey[:, None], (h, w, c // 2))], -1)
     np.testing.assert_allclose(pe, ref, atol=1e-7)
     # the centre column has x = 0: sin 0, cos 1
     np.testing.assert_array_equal(pe[:, 2, : c // 4], 0.0)
-    np.testing.assert_array_equal(pe[:, 2, c // 4: c // 2], 1.0)
+    np.testing.assert_array_equal(pe[:, 2, c // 4 : c // 2], 1.0)
     with pytest.raises(ValueError, match="divisible by 4"):
         dpt.uv_position_embedding(2, 2, 6, 1.0)
 

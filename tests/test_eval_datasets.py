@@ -93,7 +93,8 @@ def _write_scannet(root, scene):
     for i in range(FRAMES):
         (root / "scene0707_00" / "color_90").mkdir(parents=True, exist_ok=True)
         Image.fromarray((scene["images"][i] * 255).astype(np.uint8)).save(
-            root / "scene0707_00" / "color_90" / f"{i:06d}.jpg", quality=95)
+            root / "scene0707_00" / "color_90" / f"{i:06d}.jpg", quality=95
+        )
     np.savetxt(root / "scene0707_00" / "pose_90.txt", c2w.reshape(FRAMES, 16))
     return c2w
 
@@ -149,8 +150,7 @@ def test_pose_readers_give_camera_to_world(tmp_path, scene):
     tum_gt = _write_tum(tmp_path / "tum", scene)
     scannet_gt = _write_scannet(tmp_path / "scannet", scene)
     np.testing.assert_allclose(next(iter_sequences("tum", tmp_path / "tum")).poses_c2w, tum_gt, atol=1e-6)
-    np.testing.assert_allclose(next(iter_sequences("scannet", tmp_path / "scannet")).poses_c2w, scannet_gt,
-                               atol=1e-6)
+    np.testing.assert_allclose(next(iter_sequences("scannet", tmp_path / "scannet")).poses_c2w, scannet_gt, atol=1e-6)
 
 
 def test_nrgbd_points_match_the_scene(tmp_path, scene):
@@ -186,8 +186,22 @@ def test_missing_file_is_named(tmp_path, scene, capsys):
     missing.rmdir()
     with pytest.raises(FileNotFoundError, match="depth_110"):
         next(iter_sequences("bonn", tmp_path))
-    assert main(["video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--oracle", "--no-progress",
-                 "--out", str(tmp_path / "out")]) == 2
+    assert (
+        main(
+            [
+                "video-depth",
+                "--dataset",
+                "bonn",
+                "--root",
+                str(tmp_path),
+                "--oracle",
+                "--no-progress",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     assert "depth_110" in capsys.readouterr().err
 
 
@@ -197,10 +211,32 @@ def test_missing_file_is_named(tmp_path, scene, capsys):
 def test_oracle_depth_is_perfect(tmp_path, scene, capsys):
     _write_sintel(tmp_path / "sintel", scene)
     _write_kitti(tmp_path / "kitti", scene)
-    video = _run(capsys, "video-depth", "--dataset", "sintel", "--root", str(tmp_path / "sintel"), "--oracle",
-                 "--size", "42", "--out", str(tmp_path / "out_v"))
-    mono = _run(capsys, "mono-depth", "--dataset", "kitti", "--root", str(tmp_path / "kitti"), "--oracle",
-                "--size", "42", "--out", str(tmp_path / "out_m"))
+    video = _run(
+        capsys,
+        "video-depth",
+        "--dataset",
+        "sintel",
+        "--root",
+        str(tmp_path / "sintel"),
+        "--oracle",
+        "--size",
+        "42",
+        "--out",
+        str(tmp_path / "out_v"),
+    )
+    mono = _run(
+        capsys,
+        "mono-depth",
+        "--dataset",
+        "kitti",
+        "--root",
+        str(tmp_path / "kitti"),
+        "--oracle",
+        "--size",
+        "42",
+        "--out",
+        str(tmp_path / "out_m"),
+    )
     for res in (video, mono):
         assert res["abs_rel"] == pytest.approx(0.0, abs=1e-9) and res["delta_1.25"] == 1.0
     saved = json.loads((tmp_path / "out_v" / "result_scale.json").read_text())  # the reference's keys
@@ -219,11 +255,33 @@ def test_oracle_depth_is_perfect(tmp_path, scene, capsys):
 def test_oracle_pose_and_recon_are_perfect(tmp_path, scene, capsys):
     _write_tum(tmp_path / "tum", scene)
     _write_nrgbd(tmp_path / "nrgbd", scene)
-    pose = _run(capsys, "pose", "--dataset", "tum", "--root", str(tmp_path / "tum"), "--oracle", "--size", "42",
-                "--out", str(tmp_path / "out_p"))
+    pose = _run(
+        capsys,
+        "pose",
+        "--dataset",
+        "tum",
+        "--root",
+        str(tmp_path / "tum"),
+        "--oracle",
+        "--size",
+        "42",
+        "--out",
+        str(tmp_path / "out_p"),
+    )
     assert pose["ate"] == pytest.approx(0.0, abs=1e-6) and pose["rpe_rot"] == pytest.approx(0.0, abs=1e-3)
-    recon = _run(capsys, "recon", "--dataset", "nrgbd", "--root", str(tmp_path / "nrgbd"), "--oracle",
-                 "--size", "42", "--out", str(tmp_path / "out_r"))
+    recon = _run(
+        capsys,
+        "recon",
+        "--dataset",
+        "nrgbd",
+        "--root",
+        str(tmp_path / "nrgbd"),
+        "--oracle",
+        "--size",
+        "42",
+        "--out",
+        str(tmp_path / "out_r"),
+    )
     assert recon["acc"] == pytest.approx(0.0, abs=1e-6) and recon["comp"] == pytest.approx(0.0, abs=1e-6)
     # the aligned copy differs from the ground truth by rounding, which breaks ties between
     # equally distant grid neighbours differently in the two normal estimates
@@ -238,8 +296,21 @@ def test_max_sequences_reads_only_those_sequences(tmp_path, scene, capsys):
         for f in sorted(base.rglob("*"), reverse=True):
             f.unlink() if f.is_file() else f.rmdir()
         base.rmdir()
-    res = _run(capsys, "video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--oracle", "--size", "42",
-               "--max-sequences", "1", "--out", str(tmp_path / "out"))
+    res = _run(
+        capsys,
+        "video-depth",
+        "--dataset",
+        "bonn",
+        "--root",
+        str(tmp_path),
+        "--oracle",
+        "--size",
+        "42",
+        "--max-sequences",
+        "1",
+        "--out",
+        str(tmp_path / "out"),
+    )
     assert res["abs_rel"] == pytest.approx(0.0, abs=1e-9)
     assert list(json.loads((tmp_path / "out" / "per_sequence.json").read_text())) == [BONN_SEQUENCES[0]]
 
@@ -265,9 +336,13 @@ def test_missing_sequence_is_found_before_streaming(tmp_path, scene):
 
 
 def test_argument_errors_are_one_line(tmp_path, capsys):
-    for argv, text in ((["video-depth", "--root", str(tmp_path)], "the following arguments are required: --dataset"),
-                       (["video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--max-sequences", "0"],
-                        "--max-sequences must be >= 1, got 0")):
+    for argv, text in (
+        (["video-depth", "--root", str(tmp_path)], "the following arguments are required: --dataset"),
+        (
+            ["video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--max-sequences", "0"],
+            "--max-sequences must be >= 1, got 0",
+        ),
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("xsv-eval: error:") and text in err and "\n" not in err, err
@@ -282,11 +357,27 @@ def test_model_depth_and_pose_are_finite_and_in_range(tmp_path, scene, capsys):
     _write_bonn(tmp_path / "bonn", scene)
     _write_tum(tmp_path / "tum", scene)
     common = ["--size", "42", "--cache-policy", "xstream", "--max-tokens", "16"]
-    assert main(["video-depth", "--dataset", "bonn", "--root", str(tmp_path / "bonn"), "--max-sequences", "1",
-                 "--out", str(tmp_path / "out_v"), "--no-progress", *common]) == 0
+    assert (
+        main(
+            [
+                "video-depth",
+                "--dataset",
+                "bonn",
+                "--root",
+                str(tmp_path / "bonn"),
+                "--max-sequences",
+                "1",
+                "--out",
+                str(tmp_path / "out_v"),
+                "--no-progress",
+                *common,
+            ]
+        )
+        == 0
+    )
     captured = capsys.readouterr()
     depth = json.loads(captured.out)
-    assert "RANDOM weights" in captured.err                 # said, and recorded with the settings
+    assert "RANDOM weights" in captured.err  # said, and recorded with the settings
     run = json.loads((tmp_path / "out_v" / "run.json").read_text())
     assert run["model"]["random"] and run["model"]["weights"] == "random" and run["model"]["num_params"] > 0
     assert run["settings"]["cache_policy"] == "xstream" and run["settings"]["max_tokens"] == 16
@@ -294,8 +385,9 @@ def test_model_depth_and_pose_are_finite_and_in_range(tmp_path, scene, capsys):
     assert "RANDOM weights" in (tmp_path / "out_v" / "table.md").read_text()
     assert np.isfinite(depth["abs_rel"]) and depth["abs_rel"] >= 0
     assert 0.0 <= depth["delta_1.25"] <= depth["delta_1.25^2"] <= depth["delta_1.25^3"] <= 1.0
-    pose = _run(capsys, "pose", "--dataset", "tum", "--root", str(tmp_path / "tum"),
-                "--out", str(tmp_path / "out_p"), *common)
+    pose = _run(
+        capsys, "pose", "--dataset", "tum", "--root", str(tmp_path / "tum"), "--out", str(tmp_path / "out_p"), *common
+    )
     assert all(np.isfinite(v) and v >= 0 for v in pose.values())
     assert pose["rpe_rot"] <= 180.0
 
@@ -310,10 +402,27 @@ def test_an_all_nan_ground_truth_ends_in_one_line(tmp_path, scene, capsys):
     for i in range(FRAMES):
         _save_rgb(root / "training" / "final" / seq / f"frame_{i + 1:04d}.png", scene["images"][i])
         (root / "training" / "depth" / seq).mkdir(parents=True, exist_ok=True)
-        write_sintel_dpt(root / "training" / "depth" / seq / f"frame_{i + 1:04d}.dpt",
-                         np.full(HW, np.nan, np.float32))
-    assert main(["video-depth", "--dataset", "sintel", "--root", str(root), "--oracle", "--size", "42",
-                 "--max-sequences", "1", "--no-progress", "--out", str(tmp_path / "out")]) == 2
+        write_sintel_dpt(root / "training" / "depth" / seq / f"frame_{i + 1:04d}.dpt", np.full(HW, np.nan, np.float32))
+    assert (
+        main(
+            [
+                "video-depth",
+                "--dataset",
+                "sintel",
+                "--root",
+                str(root),
+                "--oracle",
+                "--size",
+                "42",
+                "--max-sequences",
+                "1",
+                "--no-progress",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("xsv-eval: error:") and "valid_pixels" in err, err
 
@@ -328,8 +437,26 @@ def test_a_depth_png_bomb_ends_in_one_escaped_line(tmp_path, scene, capsys):
     _write_bonn(root, scene)
     bomb = root / "rgbd_bonn_dataset" / f"rgbd_bonn_{BONN_SEQUENCES[0]}" / "depth_110" / "00001.png"
     bomb.write_bytes(_png("I;16", 9000, 9000))
-    assert main(["video-depth", "--dataset", "bonn", "--root", str(root), "--oracle", "--size", "42",
-                 "--max-sequences", "1", "--no-progress", "--out", str(tmp_path / "out")]) == 2
+    assert (
+        main(
+            [
+                "video-depth",
+                "--dataset",
+                "bonn",
+                "--root",
+                str(root),
+                "--oracle",
+                "--size",
+                "42",
+                "--max-sequences",
+                "1",
+                "--no-progress",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("xsv-eval: error:"), err
     assert "9000x9000" in err and "downscale it first" in err and "\x1b" not in err

@@ -41,8 +41,8 @@ def test_median_alignment_takes_the_lower_middle_of_an_even_count():
     takes the lower middle value, not the mean of the two middle ones (``np.median``)."""
     from xsv_jax.evaluation.metrics_depth import align_depth
 
-    gt = np.array([1.0, 2.0, 4.0, 8.0])                  # lower middle 2; np.median would say 3
-    pred = np.array([1.0, 1.0, 3.0, 5.0])                # lower middle 1; np.median would say 2
+    gt = np.array([1.0, 2.0, 4.0, 8.0])  # lower middle 2; np.median would say 3
+    pred = np.array([1.0, 1.0, 3.0, 5.0])  # lower middle 1; np.median would say 2
     np.testing.assert_array_equal(align_depth(pred, gt, "median"), pred * 2.0)
     # through depth_metrics: every pixel valid, so abs_rel is the mean of |2 p - g| / g
     res = depth_metrics(pred.reshape(1, 2, 2), gt.reshape(1, 2, 2), align="median")

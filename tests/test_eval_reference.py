@@ -33,10 +33,9 @@ def test_every_alignment_has_a_case():
 @pytest.mark.parametrize("case", DEPTH_CASES)
 def test_depth_metrics_match_the_reference(case):
     prefix = f"depth/{case}/"
-    kwargs = {k[len(prefix) + 3:]: float(REF[k]) for k in REF.files if k.startswith(prefix + "kw_")}
+    kwargs = {k[len(prefix) + 3 :]: float(REF[k]) for k in REF.files if k.startswith(prefix + "kw_")}
     mask = REF[prefix + "mask"] if prefix + "mask" in REF.files else None
-    res = depth_metrics(REF[prefix + "pred"], REF[prefix + "gt"], align=str(REF[prefix + "align"]), mask=mask,
-                        **kwargs)
+    res = depth_metrics(REF[prefix + "pred"], REF[prefix + "gt"], align=str(REF[prefix + "align"]), mask=mask, **kwargs)
     assert res["valid_pixels"] == int(REF[prefix + "out_valid_pixels"])
     for key in DEPTH_METRIC_KEYS:
         expected = float(REF[prefix + "out_" + key])

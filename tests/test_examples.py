@@ -11,17 +11,28 @@ import sys
 
 import pytest
 
-pytestmark = pytest.mark.slow          # the slow tier: the distillation example (make test-all)
+pytestmark = pytest.mark.slow  # the slow tier: the distillation example (make test-all)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STEP = re.compile(r"^step\s+(\d+)\s+loss\s+(\S+)\s+depth_l1\s+(\S+)\s+pmap_l1\s+(\S+)\s+camera\s+(\S+)")
 
 
 def test_distill_runs_a_few_steps():
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, str(REPO / "examples" / "distill.py"), "--steps", "3", "--log-every", "1",
-           "--scenes", "2", "--frames", "2"]
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    )
+    cmd = [
+        sys.executable,
+        str(REPO / "examples" / "distill.py"),
+        "--steps",
+        "3",
+        "--log-every",
+        "1",
+        "--scenes",
+        "2",
+        "--frames",
+        "2",
+    ]
     # the timeout only guards against a hang; the train step's compile dominates the run
     res = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout + res.stderr

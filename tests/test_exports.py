@@ -37,12 +37,31 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("exports")
     folder = _frames(root / "frames")
     out = root / "out"
-    argv = [str(folder), "--out", str(out), "--size", SIZE, "--export", "depth", "--mask", "black,white",
-            "--conf-per-frame", "--conf-percentile", "50", "--points-from", "depth", "--max-points", "0",
-            "--keep", "images,depth,depth_conf,pose_enc", "--compress", "--no-progress", "-q"]
+    argv = [
+        str(folder),
+        "--out",
+        str(out),
+        "--size",
+        SIZE,
+        "--export",
+        "depth",
+        "--mask",
+        "black,white",
+        "--conf-per-frame",
+        "--conf-percentile",
+        "50",
+        "--points-from",
+        "depth",
+        "--max-points",
+        "0",
+        "--keep",
+        "images,depth,depth_conf,pose_enc",
+        "--compress",
+        "--no-progress",
+        "-q",
+    ]
     assert cli.main(argv) == 0
-    return {"out": out, "store": load_store(out / "frames"),
-            "summary": json.loads((out / "summary.json").read_text())}
+    return {"out": out, "store": load_store(out / "frames"), "summary": json.loads((out / "summary.json").read_text())}
 
 
 def test_depth_png16_decodes_to_the_stored_depth(run):
@@ -61,11 +80,11 @@ def test_depth_png16_decodes_to_the_stored_depth(run):
             assert value.shape == HW and value.max() <= 65535
             truth = store[key][i].reshape(HW).astype(np.float64)
             kept = value > 0
-            assert not kept[background[i]].any()            # masked pixels carry no depth
-            assert 0.3 < kept[~background[i]].mean() <= 0.6   # the per-frame median filter keeps about half
+            assert not kept[background[i]].any()  # masked pixels carry no depth
+            assert 0.3 < kept[~background[i]].mean() <= 0.6  # the per-frame median filter keeps about half
             np.testing.assert_allclose(value[kept] * sidecar[scale], truth[kept], atol=0.51 * sidecar[scale])
             top[folder] = max(top[folder], int(value.max()))
-    assert top == {"depth": 65535, "depth_conf": 65535}       # one scale per run: its largest value is 65535
+    assert top == {"depth": 65535, "depth_conf": 65535}  # one scale per run: its largest value is 65535
 
 
 def test_cloud_from_depth_with_masks_and_per_frame_filter(run):
@@ -75,7 +94,7 @@ def test_cloud_from_depth_with_masks_and_per_frame_filter(run):
     assert cloud["points_from"] == "depth" and cloud["masks"] == ["black", "white"] and cloud["conf_per_frame"]
     assert len(vertex) == cloud["points"] > 0
     rgb = np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1).astype(int)
-    assert (rgb.sum(-1) >= 16).all() and not (rgb > 240).all(-1).any()     # no background point
+    assert (rgb.sum(-1) >= 16).all() and not (rgb > 240).all(-1).any()  # no background point
     # the points are the depth unprojected with the stored (first-camera-frame) cameras
     sel = PointSelection("depth", ("black", "white"), 50.0)
     view = sel({k: store[k] for k in sel.keys})
@@ -102,12 +121,15 @@ def test_store_keeps_only_the_chosen_arrays_compressed(run):
 
 
 def test_keep_must_hold_what_the_exports_need(tmp_path, capsys):
-    for argv, text in ((["--keep", "images"],
-                        "--keep leaves out world_points, world_points_conf, which the point cloud"),
-                       (["--keep", "world_points,world_points_conf,images", "--export", "depth"],
-                        "--keep leaves out depth, depth_conf, which --export depth"),
-                       (["--keep", "nope"], "--keep: unknown nope"),
-                       (["--mask", "grass"], "--mask: unknown grass")):
+    for argv, text in (
+        (["--keep", "images"], "--keep leaves out world_points, world_points_conf, which the point cloud"),
+        (
+            ["--keep", "world_points,world_points_conf,images", "--export", "depth"],
+            "--keep leaves out depth, depth_conf, which --export depth",
+        ),
+        (["--keep", "nope"], "--keep: unknown nope"),
+        (["--mask", "grass"], "--mask: unknown grass"),
+    ):
         assert cli.main(argv + ["--out", str(tmp_path / "o"), "--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("xsv-stream: error: ") and text in err and "\n" not in err, err
@@ -116,20 +138,21 @@ def test_keep_must_hold_what_the_exports_need(tmp_path, capsys):
 
 def test_sky_mask_keeps_blue_regions_that_touch_the_top():
     img = np.zeros((1, 40, 30, 3), np.uint8)
-    img[0, :15] = (110, 160, 230)         # blue sky at the top
-    img[0, 15:] = (60, 120, 40)           # grass
+    img[0, :15] = (110, 160, 230)  # blue sky at the top
+    img[0, 15:] = (60, 120, 40)  # grass
     img[0, 30:35, 5:10] = (110, 160, 230)  # a blue object below, not touching the top
     mask = sky_mask(img)[0]
     assert mask[:15].all() and not mask[15:].any()
-    grey = np.full((1, 10, 10, 3), 235, np.uint8)   # an overcast sky fills the frame
+    grey = np.full((1, 10, 10, 3), 235, np.uint8)  # an overcast sky fills the frame
     assert sky_mask(grey).all()
 
 
 def test_per_frame_filter_takes_each_frames_own_percentile():
-    conf = np.stack([np.arange(100, dtype=np.float32).reshape(10, 10),
-                     1000 + np.arange(100, dtype=np.float32).reshape(10, 10)])
+    conf = np.stack(
+        [np.arange(100, dtype=np.float32).reshape(10, 10), 1000 + np.arange(100, dtype=np.float32).reshape(10, 10)]
+    )
     images = np.full((2, 10, 10, 3), 128, np.uint8)
     keep = PointSelection(frame_percentile=90.0).keep(conf, images)
-    assert keep.reshape(2, -1).sum(1).tolist() == [10, 10]     # the top tenth of each frame
+    assert keep.reshape(2, -1).sum(1).tolist() == [10, 10]  # the top tenth of each frame
     with pytest.raises(ValueError, match="--points-from"):
         PointSelection(points_from="mesh")

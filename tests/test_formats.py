@@ -20,8 +20,14 @@ from xsv_jax.kvcache.cache import CacheConfig, init_kv_cache
 from xsv_jax.parallel import sharding
 
 FORMATS = formats.format_names()
-_SETTINGS = dict(derandomize=True, deadline=None, database=None, print_blob=True, max_examples=6,
-                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_SETTINGS = dict(
+    derandomize=True,
+    deadline=None,
+    database=None,
+    print_blob=True,
+    max_examples=6,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 @st.composite
@@ -29,10 +35,17 @@ def buffers(draw):
     """A small work buffer's shape and settings: every format accepts them (the group size
     divides the head dim, so per-token groups fit)."""
     cap = draw(st.sampled_from([5, 19, 40]))
-    return dict(b=draw(st.sampled_from([1, 2])), h=draw(st.sampled_from([1, 2])), cap=cap,
-                d=draw(st.sampled_from([32, 64])), group_size=draw(st.sampled_from([8, 16, 32])),
-                bits=draw(st.sampled_from([2, 4])), valid=draw(st.integers(0, cap)),
-                keep=draw(st.integers(1, cap)), seed=draw(st.integers(0, 2 ** 16)))
+    return dict(
+        b=draw(st.sampled_from([1, 2])),
+        h=draw(st.sampled_from([1, 2])),
+        cap=cap,
+        d=draw(st.sampled_from([32, 64])),
+        group_size=draw(st.sampled_from([8, 16, 32])),
+        bits=draw(st.sampled_from([2, 4])),
+        valid=draw(st.integers(0, cap)),
+        keep=draw(st.integers(1, cap)),
+        seed=draw(st.integers(0, 2**16)),
+    )
 
 
 def _data(p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -60,8 +73,14 @@ def _through(dirty, clean, valid, idx, *, name, bits, group_size, scale_dtype):
     stored, values = fmt.quantize(dirty, valid, return_values=True, **kw)
     stored_clean = fmt.quantize(clean, valid, **kw)
     kept = stored.gather(idx)
-    return stored, values, stored.dequantize(jnp.float32), stored_clean.dequantize(jnp.float32), kept, \
-        kept.dequantize(jnp.float32)
+    return (
+        stored,
+        values,
+        stored.dequantize(jnp.float32),
+        stored_clean.dequantize(jnp.float32),
+        kept,
+        kept.dequantize(jnp.float32),
+    )
 
 
 @pytest.mark.parametrize("name", FORMATS)
@@ -76,8 +95,8 @@ def test_every_format_round_trips_and_gathers(name, p, scale_dtype):
     dirty, clean, idx = _data(p)
     b, h, cap, d, n = p["b"], p["h"], p["cap"], p["d"], p["valid"]
     stored, values, deq, deq_clean, kept, kept_deq = _through(
-        dirty, clean, jnp.int32(n), idx, name=name, bits=p["bits"], group_size=p["group_size"],
-        scale_dtype=scale_dtype)
+        dirty, clean, jnp.int32(n), idx, name=name, bits=p["bits"], group_size=p["group_size"], scale_dtype=scale_dtype
+    )
     assert isinstance(stored, formats.get_format(name)) and formats.is_stored(stored)
     assert stored.logical_shape() == formats.logical_shape(stored) == (b, h, cap, d)
     assert kept.logical_shape() == (b, h, p["keep"], d)
@@ -88,8 +107,8 @@ def test_every_format_round_trips_and_gathers(name, p, scale_dtype):
     if n:
         span = max(float(x.max()), 0.0) - min(float(x.min()), 0.0)
         bound = 0.5 * span / ((1 << p["bits"]) - 1) * (1 + 1e-5)
-        if scale_dtype == "float16":                   # the scale's rounding, times up to 2^bits - 1 steps
-            bound += span * 2.0 ** -10
+        if scale_dtype == "float16":  # the scale's rounding, times up to 2^bits - 1 steps
+            bound += span * 2.0**-10
         assert float(np.max(np.abs(deq[:, :, :n] - x))) <= bound
     want = np.stack([deq[i][:, idx[i]] for i in range(b)])
     np.testing.assert_array_equal(np.asarray(kept_deq), want)
@@ -110,21 +129,21 @@ def test_every_format_counts_its_bytes_places_its_leaves_and_builds_its_empty_fo
     def step(x, idx):
         return fmt.quantize(x, jnp.int32(p["valid"]), **kw).gather(idx)
 
-    abstract = jax.eval_shape(step, jax.ShapeDtypeStruct((b, h, cap, d), jnp.float32),
-                              jax.ShapeDtypeStruct((b, store), jnp.int32))
+    abstract = jax.eval_shape(
+        step, jax.ShapeDtypeStruct((b, h, cap, d), jnp.float32), jax.ShapeDtypeStruct((b, store), jnp.int32)
+    )
     empty = jax.jit(lambda: fmt.empty(b, h, cap, store, d, jnp.float32, **kw))()
     assert jax.tree.structure(empty) == jax.tree.structure(abstract)
     for got, want in zip(jax.tree.leaves(empty), jax.tree.leaves(abstract)):
         assert (got.shape, got.dtype) == (want.shape, want.dtype)
     assert empty.logical_shape() == abstract.logical_shape() == (b, h, store, d)
     leaf_bytes = sum(leaf.nbytes for leaf in jax.tree.leaves(empty))
-    assert empty.nbytes == abstract.nbytes == formats.tree_nbytes(empty) == formats.tree_nbytes(abstract) \
-        == leaf_bytes
+    assert empty.nbytes == abstract.nbytes == formats.tree_nbytes(empty) == formats.tree_nbytes(abstract) == leaf_bytes
     specs = empty.partition_specs()
     assert type(specs) is type(empty) and jax.tree.structure(specs) == jax.tree.structure(empty)
     for leaf, spec in zip(jax.tree.leaves(empty), jax.tree.leaves(specs)):
         assert spec in (formats.BATCH_HEADS, formats.BATCH), spec
-        assert leaf.shape[:len(spec)] == ((b, h) if spec == formats.BATCH_HEADS else (b,))
+        assert leaf.shape[: len(spec)] == ((b, h) if spec == formats.BATCH_HEADS else (b,))
 
 
 def test_the_registry_refuses_a_taken_name_and_names_the_registered_ones():
@@ -169,8 +188,9 @@ def test_sharding_places_a_stored_cache_as_its_format_says(mode):
                     assert got == (P("data", heads_axis) if heads_axis else P("data"))
                     continue
                 assert type(got) is type(stored)
-                want = jax.tree.map(lambda leaf, s: sharding.fit_spec(leaf.shape, s, mesh), stored,
-                                    stored.partition_specs())
+                want = jax.tree.map(
+                    lambda leaf, s: sharding.fit_spec(leaf.shape, s, mesh), stored, stored.partition_specs()
+                )
                 assert got == want
                 fields = {"codes": "heads", "scale": "heads", "zero": "heads", "group_id": "batch"}
                 for field, kind in fields.items():

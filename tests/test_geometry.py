@@ -55,9 +55,7 @@ def test_pose_encoding_batched_leading_dims(utils_npz, stream_depth):
 
 
 def test_extri_intri_to_pose_encoding_parity(utils_npz, stream_depth):
-    enc = geo.extri_intri_to_pose_encoding(
-        utils_npz["extrinsic"], utils_npz["intrinsic"], _hw(stream_depth)
-    )
+    enc = geo.extri_intri_to_pose_encoding(utils_npz["extrinsic"], utils_npz["intrinsic"], _hw(stream_depth))
     err = rel_err(enc, utils_npz["pose_enc_roundtrip"])
     print(f"pose_enc_roundtrip rel err {err:.2e}")
     assert err <= F32_TOL
@@ -73,16 +71,13 @@ def test_closed_form_inverse_parity(utils_npz):
     print(f"cam_to_world rel err {err:.2e}")
     assert err <= F32_TOL
     # the fixture came from the torch path (bmm); the NumPy path differs by float32 rounding
-    err_np = rel_err(geo.closed_form_inverse_se3_np(utils_npz["extrinsic"]),
-                     utils_npz["cam_to_world"])
+    err_np = rel_err(geo.closed_form_inverse_se3_np(utils_npz["extrinsic"]), utils_npz["cam_to_world"])
     print(f"cam_to_world (numpy path) rel err {err_np:.2e}")
     assert err_np <= F32_TOL
 
 
 def test_unproject_parity_float32(utils_npz, stream_depth):
-    pts = geo.unproject_depth_map_to_point_map(
-        stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"]
-    )
+    pts = geo.unproject_depth_map_to_point_map(stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"])
     chex.assert_shape(pts, stream_depth.shape[:3] + (3,))
     chex.assert_type(pts, jnp.float32)
     err = rel_err(pts, utils_npz["world_points_from_depth"])
@@ -91,9 +86,7 @@ def test_unproject_parity_float32(utils_npz, stream_depth):
 
 
 def test_unproject_parity_numpy_float64(utils_npz, stream_depth):
-    pts = geo.unproject_depth_map_to_point_map_np(
-        stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"]
-    )
+    pts = geo.unproject_depth_map_to_point_map_np(stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"])
     assert pts.dtype == np.float64
     ref = utils_npz["world_points_from_depth"]
     err = rel_err(pts.astype(np.float32), ref)
@@ -102,20 +95,14 @@ def test_unproject_parity_numpy_float64(utils_npz, stream_depth):
 
 
 def test_unproject_accepts_depth_without_channel(utils_npz, stream_depth):
-    a = geo.unproject_depth_map_to_point_map(
-        stream_depth[..., 0], utils_npz["extrinsic"], utils_npz["intrinsic"]
-    )
-    b = jax.jit(geo.unproject_depth_map_to_point_map)(
-        stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"]
-    )
+    a = geo.unproject_depth_map_to_point_map(stream_depth[..., 0], utils_npz["extrinsic"], utils_npz["intrinsic"])
+    b = jax.jit(geo.unproject_depth_map_to_point_map)(stream_depth, utils_npz["extrinsic"], utils_npz["intrinsic"])
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
 
 
 def test_unproject_rejects_bad_depth_shape():
     with pytest.raises(ValueError, match="depth"):
-        geo.unproject_depth_map_to_point_map(
-            np.ones((2, 4, 5, 3)), np.zeros((2, 3, 4)), np.eye(3)[None].repeat(2, 0)
-        )
+        geo.unproject_depth_map_to_point_map(np.ones((2, 4, 5, 3)), np.zeros((2, 3, 4)), np.eye(3)[None].repeat(2, 0))
 
 
 # ----------------------------------------------------------------------------- properties
@@ -148,11 +135,13 @@ def test_mat_to_quat_roundtrip_and_sign():
 
 
 def test_mat_to_quat_identity_and_half_turns():
-    mats = np.stack([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
-                     np.diag([-1.0, -1, 1])]).astype(np.float32)
+    mats = np.stack([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]).astype(
+        np.float32
+    )
     out = np.asarray(geo.mat_to_quat(mats))
-    np.testing.assert_allclose(out, np.array([[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0],
-                                              [0, 0, 1, 0]], np.float32), atol=1e-7)
+    np.testing.assert_allclose(
+        out, np.array([[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], np.float32), atol=1e-7
+    )
     chex.assert_tree_all_finite(jax.grad(lambda m: geo.mat_to_quat(m).sum())(jnp.eye(3)))
 
 
@@ -174,9 +163,7 @@ def test_pose_encoding_roundtrip_on_random_cameras():
     q = _random_quats(7, seed=5)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     q = np.where(q[:, 3:] < 0, -q, q)
-    enc = np.concatenate(
-        [rng.normal(size=(7, 3)), q, rng.uniform(0.5, 2.0, size=(7, 2))], axis=-1
-    ).astype(np.float32)
+    enc = np.concatenate([rng.normal(size=(7, 3)), q, rng.uniform(0.5, 2.0, size=(7, 2))], axis=-1).astype(np.float32)
     hw = (56, 84)
     ext, intr = geo.pose_encoding_to_extri_intri(enc, hw)
     back = geo.extri_intri_to_pose_encoding(ext, intr, hw)

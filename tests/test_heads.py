@@ -47,12 +47,21 @@ def test_config_sections_come_from_the_table():
 
 def test_every_consumer_reads_the_table():
     assert DENSE_HEADS == registry.dense_outputs()
-    assert {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}.items() \
-        <= DENSE_HEADS.items()
+    assert {
+        "depth_head": ("depth", "depth_conf"),
+        "point_head": ("world_points", "world_points_conf"),
+    }.items() <= DENSE_HEADS.items()
     assert converted.HEADS == registry.skippable() == registry.names()
     assert cli.OUTPUT_KEYS == ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
-    assert cli.STORE_KEYS[2:9] == ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
-                                   "world_points_conf")
+    assert cli.STORE_KEYS[2:9] == (
+        "pose_enc",
+        "extrinsic",
+        "intrinsic",
+        "depth",
+        "depth_conf",
+        "world_points",
+        "world_points_conf",
+    )
     assert precision.FLOAT32_MODULES == ("camera_head",)
     counted = [k for k in flops.flops_per_frame(ModelConfig(), (392, 518), 1041) if k.endswith("_head")]
     assert counted == [h.name for h in registry.HEADS if h.flops and h.released is not None]
@@ -71,8 +80,11 @@ def test_a_skipped_head_is_left_out_and_only_heads_can_be_skipped():
 def test_the_params_tree_has_one_subtree_per_configured_head():
     tree = xsv_jax.abstract_params(ModelConfig.tiny(track_head=True))
     assert sorted(tree) == sorted(("aggregator", *NAMES))
-    assert sorted(xsv_jax.abstract_params(ModelConfig.tiny().replace(point_head=None))) == \
-        ["aggregator", "camera_head", "depth_head"]
+    assert sorted(xsv_jax.abstract_params(ModelConfig.tiny().replace(point_head=None))) == [
+        "aggregator",
+        "camera_head",
+        "depth_head",
+    ]
 
 
 def test_abstract_params_is_traced_once_per_config_and_returns_new_containers(monkeypatch):
@@ -125,7 +137,7 @@ def test_names_outside_the_tables_are_refused_by_validation_and_by_the_heads():
         ModelConfig.tiny().replace(depth_head=dataclasses.replace(ModelConfig.tiny().depth_head, activation="tanh"))
     with pytest.raises(ValueError, match="unknown conf_activation 'softplus'"):
         DPTHeadConfig(conf_activation="softplus").validate(24)
-    DPTHeadConfig(activation="tanh", feature_only=True).validate(24)   # a feature head has no activation
+    DPTHeadConfig(activation="tanh", feature_only=True).validate(24)  # a feature head has no activation
     with pytest.raises(ValueError, match="unknown activation trans_act='tanh'"):
         CameraHeadConfig(trans_act="tanh").validate()
     with pytest.raises(ValueError, match="unknown pose activation 'tanh'"):

@@ -8,8 +8,9 @@ import pytest
 from conftest import count_calls, load_json, tiny_path
 from xsv_jax.stream import hostmem
 
-glibc = pytest.mark.skipif(not sys.platform.startswith("linux") or hostmem._libc_trim() is None,
-                           reason="malloc_trim is glibc's (Linux)")
+glibc = pytest.mark.skipif(
+    not sys.platform.startswith("linux") or hostmem._libc_trim() is None, reason="malloc_trim is glibc's (Linux)"
+)
 
 
 @glibc
@@ -25,7 +26,7 @@ def test_release_returns_freed_heap_blocks():
     after = hostmem.resident_bytes()
     assert released >= freed // 2, (released, freed)
     assert before - after >= freed // 2
-    assert keep[0] == 1.0                                  # what is in use stays
+    assert keep[0] == 1.0  # what is in use stays
 
 
 def test_release_is_a_no_op_without_malloc_trim(monkeypatch):
@@ -41,4 +42,3 @@ def test_load_pretrained_releases_the_readers_memory(monkeypatch):
     config = ModelConfig.from_reference(load_json("config.json"))
     xsv_jax.load_pretrained(tiny_path("weights.pth"), config, skip=("track_head",))
     assert calls["n"] == 1
-

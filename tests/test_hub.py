@@ -47,8 +47,7 @@ def offline(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HUB_CACHE", str(hf_cache))
     monkeypatch.setenv(hub.CACHE_ENV, str(xsv_cache))
-    return {"hf": hf_cache, "xsv": xsv_cache,
-            "downloads": count_calls(monkeypatch, huggingface_hub, "hf_hub_download")}
+    return {"hf": hf_cache, "xsv": xsv_cache, "downloads": count_calls(monkeypatch, huggingface_hub, "hf_hub_download")}
 
 
 def test_load_pretrained_by_name_converts_once(offline, monkeypatch, tiny_config):
@@ -66,11 +65,12 @@ def test_load_pretrained_by_name_converts_once(offline, monkeypatch, tiny_config
 
     stamp = (out / "params.safetensors").stat().st_mtime_ns
     again, config2 = xsv_jax.load_pretrained("hf:lch01/StreamVGGT", skip=("track_head",))  # config.json
-    assert conversions["n"] == 1 and offline["downloads"]["n"] == 2       # looked up again, not reconverted
+    assert conversions["n"] == 1 and offline["downloads"]["n"] == 2  # looked up again, not reconverted
     assert (out / "params.safetensors").stat().st_mtime_ns == stamp
     assert config2 == tiny_config.replace(track_head=None) and "track_head" not in again
-    np.testing.assert_array_equal(np.asarray(again["aggregator"]["camera_token"]),
-                                  np.asarray(params["aggregator"]["camera_token"]))
+    np.testing.assert_array_equal(
+        np.asarray(again["aggregator"]["camera_token"]), np.asarray(params["aggregator"]["camera_token"])
+    )
 
 
 def test_vggt_name_reads_model_pt(offline, tiny_config):
@@ -107,7 +107,7 @@ def test_is_hub_spec_prefers_local_paths(tmp_path, monkeypatch):
     assert hub.is_hub_spec("lch01/StreamVGGT") and hub.is_hub_spec("hf:x/y/z.pth")
     assert not hub.is_hub_spec("someone/other") and not hub.is_hub_spec(pathlib.Path("lch01/StreamVGGT"))
     (tmp_path / "lch01" / "StreamVGGT").mkdir(parents=True)
-    assert not hub.is_hub_spec("lch01/StreamVGGT")          # an existing local path wins
+    assert not hub.is_hub_spec("lch01/StreamVGGT")  # an existing local path wins
 
 
 def test_cache_root_and_blob_hash(tmp_path, monkeypatch):
@@ -130,8 +130,21 @@ def test_cache_root_and_blob_hash(tmp_path, monkeypatch):
 def test_cli_streams_hub_checkpoint(offline, tmp_path, capsys):
     make_hub_cache(offline["hf"], "lch01/StreamVGGT", "checkpoints.pth", tiny_path("weights.pth"))
     out = tmp_path / "out"
-    rc = cli.main(["--checkpoint", "hf:lch01/StreamVGGT", "--config", str(tiny_path("config.json")),
-                   "--frames", "2", "--size", "84", "--out", str(out), "--no-progress"])
+    rc = cli.main(
+        [
+            "--checkpoint",
+            "hf:lch01/StreamVGGT",
+            "--config",
+            str(tiny_path("config.json")),
+            "--frames",
+            "2",
+            "--size",
+            "84",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     assert "RANDOM" not in capsys.readouterr().out
     model = json.loads((out / "summary.json").read_text())["model"]
@@ -151,7 +164,7 @@ def test_cli_hub_name_not_cached_prints_one_line(offline, tmp_path, capsys):
 
 def test_failed_first_conversion_caches_nothing(offline, tiny_config):
     make_hub_cache(offline["hf"], "lch01/StreamVGGT", "checkpoints.pth", tiny_path("weights.pth"))
-    with pytest.raises(CheckpointMismatchError, match="unexpected"):   # a config without the file's track head
+    with pytest.raises(CheckpointMismatchError, match="unexpected"):  # a config without the file's track head
         xsv_jax.load_pretrained("lch01/StreamVGGT", tiny_config.replace(track_head=None))
     converted = offline["xsv"] / "converted"
     assert not converted.exists() or not any(converted.iterdir())

@@ -44,8 +44,15 @@ def _stream(meta, golden, params, config, cache):
     was given, the caches after the frame and the global layers' output tokens ``[L, N, C]``."""
     agg = config.aggregator
     n, hw = meta["tokens_per_frame"], tuple(meta["image_hw"])
-    kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
-                               tokens_per_call=n, shared_budget=True)
+    kv = kvcache.init_kv_cache(
+        cache,
+        layers=agg.depth,
+        batch=1,
+        heads=agg.num_heads,
+        head_dim=agg.head_dim,
+        tokens_per_call=n,
+        shared_budget=True,
+    )
 
     @jax.jit
     def frame(kv, patches, index):
@@ -54,7 +61,7 @@ def _stream(meta, golden, params, config, cache):
         budgets = jnp.stack([layer.policy_state.budget for layer in kv])
         ids = (index * n + jnp.arange(n, dtype=jnp.int32))[None]
         inter, kv = run_layers(params, tokens, config, hw, keep=range(agg.depth), global_kv=kv, cache_ids=ids)
-        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim:] for i in range(agg.depth)])
+        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim :] for i in range(agg.depth)])
         return kv, budgets, out
 
     for f, patches in enumerate(golden["patches"]):
@@ -67,8 +74,9 @@ def test_budgets_kept_ids_and_outputs_equal_the_reference(reference, budget_cap)
     """Also with ``budget_cap=1.25`` (80 slots a layer instead of 184): the fixture's budgets
     (62-65) never reach the cap, so nothing changes but the allocation."""
     meta, golden, params, config = reference
-    cache = xsv_jax.CacheConfig(policy="infinite", max_tokens=meta["max_tokens"], quant=None, record_ids=True,
-                                budget_cap=budget_cap)
+    cache = xsv_jax.CacheConfig(
+        policy="infinite", max_tokens=meta["max_tokens"], quant=None, record_ids=True, budget_cap=budget_cap
+    )
     store = cache.selector.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store
     assert store == (184 if budget_cap is None else 80)
     assert cache.selector.for_family(config.aggregator.depth).total_budget == meta["total_budget"]
@@ -81,13 +89,16 @@ def test_budgets_kept_ids_and_outputs_equal_the_reference(reference, budget_cap)
         for i, layer in enumerate(kv):
             length = int(layer.length)
             assert length == golden["lengths"][f, i], (f, i)
-            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], golden["ids"][f, i, :, :length],
-                                          err_msg=f"kept ids at frame {f}, layer {i}")
+            np.testing.assert_array_equal(
+                np.asarray(layer.ids)[0, :, :length],
+                golden["ids"][f, i, :, :length],
+                err_msg=f"kept ids at frame {f}, layer {i}",
+            )
             if golden["evicted"][f, i]:
                 assert abs(float(layer.policy_state.score) - golden["scores"][f, i]) <= 1e-6, (f, i)
         worst = max(worst, rel_err(out, golden["outputs"][f]))
         assert rel_err(out, golden["outputs"][f]) < 1e-5, f
-    assert worst > 0.0          # a real comparison (float32 against float32, different kernels)
+    assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
 
 
 def test_parity_fails_without_the_reallocation(reference, monkeypatch):
@@ -108,19 +119,25 @@ def test_parity_fails_without_the_reallocation(reference, monkeypatch):
 MODES = (None, "KCVT", "KTVT", "KTVC", "KCVC")
 
 
-@pytest.mark.parametrize("mode,bits,straight", [(None, 4, False), ("KCVT", 4, False),
-                                                pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
-                                                pytest.param("KTVT", 2, False, marks=pytest.mark.slow),
-                                                pytest.param("KCVC", 4, False, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "mode,bits,straight",
+    [
+        (None, 4, False),
+        ("KCVT", 4, False),
+        pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
+        pytest.param("KTVT", 2, False, marks=pytest.mark.slow),
+        pytest.param("KCVC", 4, False, marks=pytest.mark.slow),
+    ],
+)
 def test_shared_budgets_equal_the_numpy_rule(mode, bits, straight):
     """Three layers sharing one budget on random K/V, every storage format: the budgets, the
     per-head kept ids and stored K / V equal the oracle's (each layer an ``oracle.ConcatCache``,
     the budgets from ``oracle.infinite_budgets`` of their last scores); outputs within 1e-5."""
     layers, b, h, n, d, frames, max_tokens = 3, 1, 2, 9, 64, 24, 30
-    cfg = xsv_jax.CacheConfig(policy="infinite", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
-                              straight_through=straight)
-    kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
-                               shared_budget=True)
+    cfg = xsv_jax.CacheConfig(
+        policy="infinite", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True, straight_through=straight
+    )
+    kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n, shared_budget=True)
     qz = cfg.quantizer(d)
     flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
@@ -158,7 +175,7 @@ def test_shared_budgets_equal_the_numpy_rule(mode, bits, straight):
             np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
             k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
             np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
-    assert len(changes) >= 3          # the budgets moved
+    assert len(changes) >= 3  # the budgets moved
 
 
 def test_a_budget_above_the_cap_is_cut_to_it(reference):
@@ -166,14 +183,16 @@ def test_a_budget_above_the_cap_is_cut_to_it(reference):
     budgets the cap cuts the stream is the reference's, from there on it is not (the cut layers
     keep other tokens, so the next scores and budgets move)."""
     meta, golden, params, config = reference
-    cache = xsv_jax.CacheConfig(policy="infinite", max_tokens=meta["max_tokens"], quant=None, record_ids=True,
-                                budget_cap=1.0)
-    lengths = np.asarray([[int(layer.length) for layer in kv] for _, _, kv, _ in _stream(meta, golden, params,
-                                                                                          config, cache)])
+    cache = xsv_jax.CacheConfig(
+        policy="infinite", max_tokens=meta["max_tokens"], quant=None, record_ids=True, budget_cap=1.0
+    )
+    lengths = np.asarray(
+        [[int(layer.length) for layer in kv] for _, _, kv, _ in _stream(meta, golden, params, config, cache)]
+    )
     assert lengths.max() == 64 and golden["lengths"].max() == 65
-    first = int(np.argmax((golden["lengths"] > 64).any(axis=1)))          # the first cut frame
-    np.testing.assert_array_equal(lengths[:first + 1], np.minimum(golden["lengths"][:first + 1], 64))
-    assert (lengths[first + 1:] != np.minimum(golden["lengths"][first + 1:], 64)).any()
+    first = int(np.argmax((golden["lengths"] > 64).any(axis=1)))  # the first cut frame
+    np.testing.assert_array_equal(lengths[: first + 1], np.minimum(golden["lengths"][: first + 1], 64))
+    assert (lengths[first + 1 :] != np.minimum(golden["lengths"][first + 1 :], 64)).any()
     with pytest.raises(ValueError, match="budget_cap applies to policy='infinite' only"):
         xsv_jax.CacheConfig(budget_cap=2.0)
     with pytest.raises(ValueError, match="budget_cap must be None or a number >= 1"):
@@ -194,7 +213,7 @@ def test_capacity_holds_every_budget():
 def _entry_points(modes):
     """``stream_step`` and ``stream_scan`` (frame by frame) agree on each storage format, keep
     the anchor and stay bounded; a chunk of frames is refused in one line."""
-    config = ModelConfig.tiny(width=128, depth=2)            # 2 heads of 64: the caches quantize
+    config = ModelConfig.tiny(width=128, depth=2)  # 2 heads of 64: the caches quantize
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 28)
     n = config.tokens_per_frame(hw)
@@ -204,19 +223,25 @@ def _entry_points(modes):
         out = xsv_jax.stream_scan(params, video, config=config, cache=cache)
         assert all(np.isfinite(np.asarray(v)).all() for v in out.values())
         state = xsv_jax.init_state(config, cache, image_hw=hw)
-        stored = {None: jax.Array, "KCVT": quant.PerChannelQuant, "KCVC": quant.PerChannelQuant,
-                  "KTVT": quant.PerTokenQuant, "KTVC": quant.PerTokenQuant}[mode]
+        stored = {
+            None: jax.Array,
+            "KCVT": quant.PerChannelQuant,
+            "KCVC": quant.PerChannelQuant,
+            "KTVT": quant.PerTokenQuant,
+            "KTVC": quant.PerTokenQuant,
+        }[mode]
         assert isinstance(state.global_kv[0].k, stored)
         for frame in video:
             state, step_out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         np.testing.assert_allclose(step_out["depth"][0], out["depth"][-1], rtol=1e-4, atol=1e-5)
         lengths = [int(layer.length) for layer in state.global_kv]
-        assert max(lengths) <= 2 * 2 * n and min(lengths) >= n      # bounded, anchor kept
-        ids = np.asarray(state.global_kv[0].ids)[0, :, :lengths[0]]
-        np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), (2, n)))   # the anchor
+        assert max(lengths) <= 2 * 2 * n and min(lengths) >= n  # bounded, anchor kept
+        ids = np.asarray(state.global_kv[0].ids)[0, :, : lengths[0]]
+        np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), (2, n)))  # the anchor
     with pytest.raises(ValueError, match="one frame at a time"):
-        xsv_jax.stream_chunk(params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2],
-                             config=config, cache=cache)
+        xsv_jax.stream_chunk(
+            params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2], config=config, cache=cache
+        )
 
 
 def test_streams_from_step_and_scan_on_a_packed_cache():
@@ -231,6 +256,7 @@ def test_streams_from_step_and_scan_on_every_format():
 def test_stream_step_compiles_once(monkeypatch):
     from conftest import count_calls
     from xsv_jax.stream import core as stream_mod
+
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)
@@ -244,7 +270,7 @@ def test_stream_step_compiles_once(monkeypatch):
     for frame in video:
         state, _ = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         budgets.add(tuple(int(layer.policy_state.budget) for layer in state.global_kv))
-    assert traces["n"] == 1 and len(budgets) > 1          # budgets moved, one program
+    assert traces["n"] == 1 and len(budgets) > 1  # budgets moved, one program
 
 
 def test_the_command_line_offers_it_and_streams_it_one_frame_a_step():
@@ -252,6 +278,7 @@ def test_the_command_line_offers_it_and_streams_it_one_frame_a_step():
     import types
 
     from xsv_jax.cli import stream as cli
+
     action = next(a for a in cli.build_parser()._actions if a.dest == "cache_policy")
     assert "infinite" in action.choices
     recorded = types.SimpleNamespace(kind="file")
@@ -266,11 +293,28 @@ def test_xsv_stream_runs_it(tmp_path):
     """``xsv-stream --cache-policy infinite`` streams the built-in scene to the end, one frame a
     step, with its caches bounded (the summary's last cache length: layer 0's)."""
     from xsv_jax.cli import stream as cli
+
     out = tmp_path / "run"
-    assert cli.main(["--out", str(out), "--frames", "6", "--size", "56", "--no-progress",
-                     "--cache-policy", "infinite", "--max-tokens", "40"]) == 0
+    assert (
+        cli.main(
+            [
+                "--out",
+                str(out),
+                "--frames",
+                "6",
+                "--size",
+                "56",
+                "--no-progress",
+                "--cache-policy",
+                "infinite",
+                "--max-tokens",
+                "40",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cache"]["policy"] == "infinite" and summary["frames"] == 6
     n = summary["tokens_per_frame"]
-    assert n <= summary["cache_len_last"] < 6 * n          # the anchor kept, the stream evicted
+    assert n <= summary["cache_len_last"] < 6 * n  # the anchor kept, the stream evicted
     assert summary["cache_bytes_in_use"]["global"] < summary["cache_bytes_allocated"]["global"]

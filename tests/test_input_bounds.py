@@ -39,17 +39,23 @@ def _gif(width: int, height: int) -> bytes:
     return bytes(data)
 
 
-@pytest.mark.parametrize("mode,width,height", [
-    ("I;16", 9000, 9000),      # 81 Mpx of 16-bit grey: 162 MB decoded, 2.6 GB as float64
-    ("RGBA", 7200, 7200),      # 51.8 Mpx
-    ("RGB", 12000, 6000),      # 72 Mpx
-])
+@pytest.mark.parametrize(
+    "mode,width,height",
+    [
+        ("I;16", 9000, 9000),  # 81 Mpx of 16-bit grey: 162 MB decoded, 2.6 GB as float64
+        ("RGBA", 7200, 7200),  # 51.8 Mpx
+        ("RGB", 12000, 6000),  # 72 Mpx
+    ],
+)
 def test_an_image_bomb_is_refused_from_its_header(tmp_path, mode, width, height):
     path = tmp_path / "bomb.png"
     path.write_bytes(_png(mode, width, height))
     assert path.stat().st_size < 1000
-    with pytest.raises(ValueError, match=rf"bomb.png is {width}x{height} .*decoding it would take "
-                                         rf"\d+ MB .*downscale it first"):
+    with pytest.raises(
+        ValueError,
+        match=rf"bomb.png is {width}x{height} .*decoding it would take "
+        rf"\d+ MB .*downscale it first",
+    ):
         images.load_and_preprocess_images([path], target=518)
 
 
@@ -156,7 +162,7 @@ def test_a_video_read_with_imageio_is_refused_from_its_header(tmp_path, monkeypa
     monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 32 * 24 - 1)  # as a huge video would be
     with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):
         list(images.iter_video_frames(path, "crop", 28))
-    assert decoded == []                                             # refused before the first frame
+    assert decoded == []  # refused before the first frame
     monkeypatch.setattr(images, "MAX_DECODED_PIXELS", 10**9)
     monkeypatch.setattr(images, "MAX_DECODED_BYTES", 32 * 24 * 3 - 1)  # 3 bytes a pixel, counted
     with pytest.raises(ValueError, match=r"clip.avi is 32x24 RGB: decoding it would take"):

@@ -11,9 +11,15 @@ from xsv_jax.scene import camera_path, scene_intrinsic, synthetic_scene
 
 def _rows(n, hw=(4, 5), seed=0):
     rng = np.random.default_rng(seed)
-    return [{"frame_index": np.int64(i), "world_points": rng.normal(size=hw + (3,)).astype(np.float32),
-             "world_points_conf": rng.uniform(1, 2, size=hw).astype(np.float32),
-             "images": rng.integers(0, 256, hw + (3,), dtype=np.uint8)} for i in range(n)]
+    return [
+        {
+            "frame_index": np.int64(i),
+            "world_points": rng.normal(size=hw + (3,)).astype(np.float32),
+            "world_points_conf": rng.uniform(1, 2, size=hw).astype(np.float32),
+            "images": rng.integers(0, 256, hw + (3,), dtype=np.uint8),
+        }
+        for i in range(n)
+    ]
 
 
 def test_store_roundtrip_and_chunks(tmp_path):

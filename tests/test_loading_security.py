@@ -69,10 +69,18 @@ def _storage(key: str = "0", numel: int = 6, kind: str = "FloatStorage") -> byte
 
 def _tensor(size=(6,), stride=(1,), offset=0, key="0", numel=6) -> bytes:
     """``_rebuild_tensor_v2(storage, offset, size, stride, False, OrderedDict())``."""
-    return (_global("torch._utils", "_rebuild_tensor_v2")
-            + _t(_storage(key, numel), _i(offset), _t(*map(_i, size)), _t(*map(_i, stride)),
-                 b"\x89", _global("collections", "OrderedDict") + b")R")
-            + b"R")
+    return (
+        _global("torch._utils", "_rebuild_tensor_v2")
+        + _t(
+            _storage(key, numel),
+            _i(offset),
+            _t(*map(_i, size)),
+            _t(*map(_i, stride)),
+            b"\x89",
+            _global("collections", "OrderedDict") + b")R",
+        )
+        + b"R"
+    )
 
 
 def _sd(**entries: bytes) -> bytes:
@@ -114,12 +122,10 @@ def test_a_file_cannot_change_the_objects_of_later_loads():
     def target(a=0):
         return a
 
-    for state in (b"}" + _s("tag") + _i(1) + b"s", _t(b"N", b"}" + _s("__defaults__")
-                                                    + _t(_i(7)) + b"s")):
+    for state in (b"}" + _s("tag") + _i(1) + b"s", _t(b"N", b"}" + _s("__defaults__") + _t(_i(7)) + b"s")):
         pkl = b"\x80\x02cm\nf\n" + state + b"b."
         with pytest.raises(UnsafeCheckpointError, match="BUILD"):
-            unpickle(pkl, find_class=lambda m, n: target, persistent_load=None,
-                     call=lambda f, a: f(*a))
+            unpickle(pkl, find_class=lambda m, n: target, persistent_load=None, call=lambda f, a: f(*a))
     assert vars(target) == {} and target() == 0
 
 
@@ -127,9 +133,9 @@ def test_build_accepts_only_a_state_dicts_metadata(tmp_path):
     od = _global("collections", "OrderedDict") + b")R"
     ok = _sd(model=od + _s("w") + _tensor() + b"s" + b"}" + _s("_metadata") + b"}sb")
     assert list(read_pth(_archive(tmp_path, ok))) == ["w"]
-    for i, state in enumerate([b"}" + _s("__class__") + _i(1) + b"s",
-                               b"}" + _s("tag") + _i(1) + b"s",
-                               b"}" + _s("_metadata") + _i(1) + b"s"]):
+    for i, state in enumerate(
+        [b"}" + _s("__class__") + _i(1) + b"s", b"}" + _s("tag") + _i(1) + b"s", b"}" + _s("_metadata") + _i(1) + b"s"]
+    ):
         bad = _sd(model=od + state + b"b")
         with pytest.raises(UnsafeCheckpointError, match="state other than a state_dict's"):
             read_pth(_archive(tmp_path, bad, name=f"state{i}.pth"))
@@ -169,18 +175,21 @@ def test_a_compressed_pickle_may_not_inflate_past_the_cap(tmp_path):
         zf.writestr("bomb/data.pkl", big)
         zf.writestr("bomb/byteorder", b"little")
     assert path.stat().st_size < len(big) // 100
-    with pytest.raises(CheckpointLimitError, match=r"data.pkl inflates to \d+ bytes; a file "
-                                                   r"of \d+ bytes may hold at most"):
+    with pytest.raises(
+        CheckpointLimitError,
+        match=r"data.pkl inflates to \d+ bytes; a file "
+        r"of \d+ bytes may hold at most",
+    ):
         read_pth(path)
 
 
 def test_a_zero_stride_view_cannot_copy_more_than_its_storage(tmp_path):
-    path = _archive(tmp_path, _sd(w=_tensor((1000,), (0,), numel=1)),
-                    {"0": np.ones(1, np.float32)})
+    path = _archive(tmp_path, _sd(w=_tensor((1000,), (0,), numel=1)), {"0": np.ones(1, np.float32)})
     with pytest.raises(CorruptCheckpointError, match="stride 0 on dimension 0"):
         read_pth(path)
-    overlapping = _archive(tmp_path, _sd(w=_tensor((4, 4), (1, 1), numel=7)),
-                           {"0": np.ones(7, np.float32)}, name="o.pth")
+    overlapping = _archive(
+        tmp_path, _sd(w=_tensor((4, 4), (1, 1), numel=7)), {"0": np.ones(7, np.float32)}, name="o.pth"
+    )
     with pytest.raises(CorruptCheckpointError, match="has 16 elements, more than the 7"):
         read_pth(overlapping)
 
@@ -193,13 +202,20 @@ def test_storage_size_is_bounded_by_its_record(tmp_path):
 
 def test_keys_and_shapes_are_checked_before_any_tensor_is_read(tmp_path):
     # 'extra' and 'w' (mis-shaped) view a storage whose record is absent: reading it fails
-    pkl = _sd(**{"w.weight": _tensor((2, 3), (3, 1)), "b.bias": _tensor((5,), (1,), 0, "1", 5),
-                 "extra.weight": _tensor((5,), (1,), 0, "1", 5)})
+    pkl = _sd(
+        **{
+            "w.weight": _tensor((2, 3), (3, 1)),
+            "b.bias": _tensor((5,), (1,), 0, "1", 5),
+            "extra.weight": _tensor((5,), (1,), 0, "1", 5),
+        }
+    )
     path = _archive(tmp_path, pkl)
     import jax
 
-    expected = {"w": {"kernel": jax.ShapeDtypeStruct((2, 3), np.float32)},     # Linear: [out, in] kept
-                "b": {"bias": jax.ShapeDtypeStruct((4,), np.float32)}}
+    expected = {
+        "w": {"kernel": jax.ShapeDtypeStruct((2, 3), np.float32)},  # Linear: [out, in] kept
+        "b": {"bias": jax.ShapeDtypeStruct((4,), np.float32)},
+    }
     with pytest.raises(CheckpointMismatchError, match="0 missing, 1 unexpected, 1 mis-shaped"):
         state_dict_to_params(open_checkpoint(path), expected)
     params, report = state_dict_to_params(open_checkpoint(path), expected, strict=False)
@@ -223,34 +239,43 @@ def test_memo_shared_tuples_are_neither_hashed_nor_printed(tmp_path):
     with pytest.raises(CorruptCheckpointError, match="as a dict key; only strings"):
         read_pth(_archive(tmp_path, b"\x80\x02}" + huge + b"Ns.", name="key.pth"))
     with pytest.raises(CorruptCheckpointError, match="is not a tuple of at most 32"):
-        read_pth(_archive(tmp_path, _sd(w=_global("torch", "Size") + _t(huge) + b"R"),
-                          name="size.pth"))
+        read_pth(_archive(tmp_path, _sd(w=_global("torch", "Size") + _t(huge) + b"R"), name="size.pth"))
 
 
-@pytest.mark.parametrize("pkl,error,match", [
-    (_sd(w=_tensor((1,), (1,), 2**64)), CorruptCheckpointError, "integer of 9 bytes"),
-    (b"\x80\x02\x8b\x04\0\0\0\xff\xff\xff\x7f.", UnsafeCheckpointError, "opcode LONG4"),
-    (_sd(w=_tensor((0, 2**40, 2**40), (1, 1, 1))), CorruptCheckpointError,
-     r"empty tensor of size \(0, 1099511627776, 1099511627776\)"),
-    (_sd(w=_tensor((1,) * 70, (1,) * 70)), CorruptCheckpointError, "at most 32"),
-    (b"\x80\x02}(" + _s("w") + _tensor() + _i(3) + _tensor() + b"u.", NotAStateDictError,
-     r"the keys 3 \(int\) are not strings"),
-    (b"\x80\x02}(" + _s("w") + _tensor() + b"G" + struct.pack(">d", 0.5) + _tensor() + b"u.",
-     CorruptCheckpointError, r"uses a float 0.5 as a dict key; only strings"),
-    (b"\x80\x02" + _s("x" * 10**6) + b".", NotAStateDictError, "holds a str"),
-    (b"\x80\x02" + _global("os" + "x" * 300, "system"), CorruptCheckpointError,
-     "longer than 256 bytes"),
-    (b"\x80\x02" + _global("builtins", "eval") + _t(_s("1")) + b"R.", UnsafeCheckpointError,
-     "'builtins.eval'"),
-    (b"\x80\x02" + _global("torch", "FloatStorage") + b")R.", UnsafeCheckpointError,
-     "calls FloatStorage"),
-    (b"\x80\x02" + _global("collections", "OrderedDict") + _t(b"]") + b"R.",
-     CorruptCheckpointError, "called with arguments"),
-    (b"\x80\x02]" + _global("torch", "Size") + b"e.", CorruptCheckpointError,
-     "closes a MARK it never opened"),
-    (b"\x80\x02" + _global("torch", "Size") + b"(Ne.", CorruptCheckpointError,
-     "applies APPENDS to a function"),
-])
+@pytest.mark.parametrize(
+    "pkl,error,match",
+    [
+        (_sd(w=_tensor((1,), (1,), 2**64)), CorruptCheckpointError, "integer of 9 bytes"),
+        (b"\x80\x02\x8b\x04\0\0\0\xff\xff\xff\x7f.", UnsafeCheckpointError, "opcode LONG4"),
+        (
+            _sd(w=_tensor((0, 2**40, 2**40), (1, 1, 1))),
+            CorruptCheckpointError,
+            r"empty tensor of size \(0, 1099511627776, 1099511627776\)",
+        ),
+        (_sd(w=_tensor((1,) * 70, (1,) * 70)), CorruptCheckpointError, "at most 32"),
+        (
+            b"\x80\x02}(" + _s("w") + _tensor() + _i(3) + _tensor() + b"u.",
+            NotAStateDictError,
+            r"the keys 3 \(int\) are not strings",
+        ),
+        (
+            b"\x80\x02}(" + _s("w") + _tensor() + b"G" + struct.pack(">d", 0.5) + _tensor() + b"u.",
+            CorruptCheckpointError,
+            r"uses a float 0.5 as a dict key; only strings",
+        ),
+        (b"\x80\x02" + _s("x" * 10**6) + b".", NotAStateDictError, "holds a str"),
+        (b"\x80\x02" + _global("os" + "x" * 300, "system"), CorruptCheckpointError, "longer than 256 bytes"),
+        (b"\x80\x02" + _global("builtins", "eval") + _t(_s("1")) + b"R.", UnsafeCheckpointError, "'builtins.eval'"),
+        (b"\x80\x02" + _global("torch", "FloatStorage") + b")R.", UnsafeCheckpointError, "calls FloatStorage"),
+        (
+            b"\x80\x02" + _global("collections", "OrderedDict") + _t(b"]") + b"R.",
+            CorruptCheckpointError,
+            "called with arguments",
+        ),
+        (b"\x80\x02]" + _global("torch", "Size") + b"e.", CorruptCheckpointError, "closes a MARK it never opened"),
+        (b"\x80\x02" + _global("torch", "Size") + b"(Ne.", CorruptCheckpointError, "applies APPENDS to a function"),
+    ],
+)
 def test_hostile_pickles_give_documented_errors(tmp_path, pkl, error, match):
     with pytest.raises(error, match=match):
         read_pth(_archive(tmp_path, pkl))
@@ -264,7 +289,7 @@ def _set_flag(raw: bytearray, name: bytes, bit: int) -> None:
     for sig, flag_at, name_at in ((b"PK\x03\x04", 6, 30), (b"PK\x01\x02", 8, 46)):
         start = 0
         while (start := raw.find(sig, start)) >= 0:
-            if raw[start + name_at:start + name_at + len(name)] == name:
+            if raw[start + name_at : start + name_at + len(name)] == name:
                 raw[start + flag_at] |= bit
             start += 4
 
@@ -310,7 +335,7 @@ def test_a_fifo_is_refused_without_blocking(tmp_path):
 
 # ----------------------------------------------------------------------------- fuzzing
 
-_FUZZ = textwrap.dedent('''
+_FUZZ = textwrap.dedent("""
     import resource, struct, sys, zipfile
     from collections import OrderedDict
     import numpy as np, ml_dtypes
@@ -375,13 +400,13 @@ _FUZZ = textwrap.dedent('''
     print(f"loaded {loaded}; undocumented {len(bad)}")
     print("\\n".join(bad[:20]))
     sys.exit(1 if bad else 0)
-''')
+""")
 
 
 def test_fuzzed_checkpoints_load_or_raise_documented_errors(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
-    proc = subprocess.run([sys.executable, "-c", _FUZZ, str(tmp_path), "2000"], env=env,
-                          capture_output=True, text=True, timeout=600)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
+    proc = subprocess.run(
+        [sys.executable, "-c", _FUZZ, str(tmp_path), "2000"], env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     assert "undocumented 0" in proc.stdout

@@ -11,7 +11,7 @@ from xsv_jax.cli import stream as cli
 from xsv_jax.io import open_source
 from xsv_jax.io.store import iter_chunks, read_manifest
 
-pytestmark = pytest.mark.slow          # the slow tier: the 500-frame stream (make test-all)
+pytestmark = pytest.mark.slow  # the slow tier: the 500-frame stream (make test-all)
 
 FRAMES = 500
 
@@ -26,13 +26,14 @@ def test_500_frames(tmp_path, monkeypatch):
     cache = cache_config("xstream", max_tokens=64)
     layouts, real = [], xsv_jax.compile_step
 
-    def compile_recording(*args, **kw):         # the main job compiles its step ahead of time
+    def compile_recording(*args, **kw):  # the main job compiles its step ahead of time
         compiled = real(*args, **kw)
 
         def step(params, state, frame):
             state, out = compiled(params, state, frame)
             layouts.append(_layout(state))
             return state, out
+
         return step
 
     monkeypatch.setattr(xsv_jax, "compile_step", compile_recording)

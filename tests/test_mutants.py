@@ -22,18 +22,23 @@ def test_the_table_names_at_least_fifteen_rules_each_with_tests():
     for m in mutants.MUTANTS:
         assert m.tests and m.old != m.new, m.name
         assert (REPO_ROOT / m.path).read_text().count(m.old) == 1, f"{m.name}: its text moved"
-        for test in m.tests:                       # a test that moved would make its mutant 'survive'
+        for test in m.tests:  # a test that moved would make its mutant 'survive'
             path, _, name = test.partition("::")
             assert (REPO_ROOT / path).is_file(), f"{m.name}: {path} moved"
             if name:
                 assert f"def {name.split('[')[0]}(" in (REPO_ROOT / path).read_text(), f"{m.name}: {test} moved"
 
 
-@pytest.mark.slow          # each mutant runs its tests in a scratch copy
+@pytest.mark.slow  # each mutant runs its tests in a scratch copy
 def test_every_mutant_is_caught(tmp_path):
     report = tmp_path / "mutants.json"
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "mutants.py"), "--json", str(report)],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=3600)
+    proc = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "tools" / "mutants.py"), "--json", str(report)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
     print(proc.stdout)
     results = json.loads(report.read_text())
     survivors = [r for r in results if not r["caught"]]

@@ -32,8 +32,9 @@ def _figures(nb) -> dict:
 
 
 def _errors(nb) -> list:
-    return [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-            if o.get("output_type") == "error"]
+    return [
+        o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"
+    ]
 
 
 @pytest.mark.parametrize("name", sorted(FIGURES))
@@ -60,15 +61,19 @@ def test_notebook_imports_only_public_api(name):
             if isinstance(node, ast.ImportFrom) and node.module.startswith("xsv_jax"):
                 public = getattr(importlib.import_module(node.module), "__all__", ())
                 for alias in node.names:
-                    assert alias.name in public or f"{node.module}.{alias.name}" in _submodules(node.module), \
+                    assert alias.name in public or f"{node.module}.{alias.name}" in _submodules(node.module), (
                         f"{name}: {node.module}.{alias.name} is not public API"
+                    )
 
 
 def _submodules(module: str) -> set:
     mod = importlib.import_module(module)
     folder = pathlib.Path(mod.__file__).parent
-    return {f"{module}.{p.stem}" for p in folder.glob("*.py") if not p.stem.startswith("_")} if \
-        mod.__file__.endswith("__init__.py") else set()
+    return (
+        {f"{module}.{p.stem}" for p in folder.glob("*.py") if not p.stem.startswith("_")}
+        if mod.__file__.endswith("__init__.py")
+        else set()
+    )
 
 
 @pytest.fixture(scope="session")

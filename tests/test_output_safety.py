@@ -44,8 +44,9 @@ def test_a_planted_temporary_symlink_is_not_followed(tmp_path):
     writer.close()
     assert victim.read_text() == "precious"
     np.testing.assert_array_equal(load_store(store)["x"], [np.arange(3)])
-    assert not [p for p in os.listdir(store) if p.endswith(".tmp") and not
-                os.path.islink(store / p)]  # no temporary left behind
+    assert not [
+        p for p in os.listdir(store) if p.endswith(".tmp") and not os.path.islink(store / p)
+    ]  # no temporary left behind
 
 
 @pytest.mark.parametrize("writer", ["trajectory", "atomic", "ply", "colmap"])
@@ -53,8 +54,12 @@ def test_a_symlinked_output_file_is_refused(tmp_path, writer):
     victim = _victim(tmp_path)
     out = tmp_path / "out"
     out.mkdir()
-    target = {"trajectory": "trajectory.txt", "atomic": "summary.json", "ply": "points.ply",
-              "colmap": "colmap/images.txt"}[writer]
+    target = {
+        "trajectory": "trajectory.txt",
+        "atomic": "summary.json",
+        "ply": "points.ply",
+        "colmap": "colmap/images.txt",
+    }[writer]
     (out / target).parent.mkdir(exist_ok=True)
     os.symlink(victim, out / target)
     with pytest.raises(safe_files.OutputPathError, match="it is a symlink"):
@@ -66,8 +71,9 @@ def test_a_symlinked_output_file_is_refused(tmp_path, writer):
             write_ply(out / target, np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8))
         else:
             eye = np.eye(3, 4)[None]
-            write_colmap(out / "colmap", eye, np.eye(3)[None], (4, 4), ["a.png"],
-                         np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+            write_colmap(
+                out / "colmap", eye, np.eye(3)[None], (4, 4), ["a.png"], np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+            )
     assert victim.read_text() == "precious"
 
 
@@ -151,8 +157,7 @@ def test_a_rerun_refuses_a_planted_trajectory_link_in_one_line(tmp_path, capsys)
     ChunkWriter(out / "frames").close()  # a previous run of ours: no --overwrite needed
     victim = _victim(tmp_path)
     os.symlink(victim, out / "trajectory.txt")
-    err = _error(capsys, [str(_frame(tmp_path)), "--out", str(out), "--size", SIZE,
-                          "--no-progress"])
+    err = _error(capsys, [str(_frame(tmp_path)), "--out", str(out), "--size", SIZE, "--no-progress"])
     assert "trajectory.txt: it is a symlink" in err
     assert victim.read_text() == "precious"
 
@@ -163,8 +168,22 @@ def test_overwrite_writes_into_a_foreign_folder_and_removes_nothing(tmp_path, ca
     (out / "frames").mkdir(parents=True)
     (out / "notes.txt").write_text("mine")
     (out / "frames" / "chunk_000099.npz").write_bytes(b"mine too")
-    assert cli.main([str(_frame(tmp_path)), "--out", str(out), "--size", SIZE, "--overwrite",
-                     "--no-progress", "--export", "ply"]) == 0
+    assert (
+        cli.main(
+            [
+                str(_frame(tmp_path)),
+                "--out",
+                str(out),
+                "--size",
+                SIZE,
+                "--overwrite",
+                "--no-progress",
+                "--export",
+                "ply",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert (out / "notes.txt").read_text() == "mine"
     assert (out / "frames" / "chunk_000099.npz").read_bytes() == b"mine too"
@@ -192,8 +211,10 @@ def _two_chunk_store(tmp_path):
     return store
 
 
-@pytest.mark.parametrize("plant", ["outside the store", "a symlinked chunk", "not a chunk name",
-                                   "another position's chunk", "frames not an int"])
+@pytest.mark.parametrize(
+    "plant",
+    ["outside the store", "a symlinked chunk", "not a chunk name", "another position's chunk", "frames not an int"],
+)
 def test_resume_moves_only_the_chunks_its_store_wrote(tmp_path, plant):
     """``--resume`` (``reopen_store``) renames the chunks the manifest lists: each name is
     checked as the store checks it (and must be the chunk of its position) before any moves."""
@@ -203,7 +224,7 @@ def test_resume_moves_only_the_chunks_its_store_wrote(tmp_path, plant):
     victim.write_bytes(b"precious")
     first = manifest["chunks"][0]
     if plant == "outside the store":
-        (store / ".resume_..").mkdir()          # so that the rename outside the store would succeed
+        (store / ".resume_..").mkdir()  # so that the rename outside the store would succeed
         first["file"] = "../victim.npz"
     elif plant == "a symlinked chunk":
         (store / "chunk_000000.npz").unlink()
@@ -225,9 +246,11 @@ def test_resume_moves_only_the_chunks_its_store_wrote(tmp_path, plant):
 
 def test_resume_reopens_a_store_of_ours(tmp_path):
     store = _two_chunk_store(tmp_path)
-    writer = cli.reopen_store(store, 1, 1)                      # the second chunk came after the state
+    writer = cli.reopen_store(store, 1, 1)  # the second chunk came after the state
     writer.append({"x": np.arange(2) + 5})
     writer.close()
     assert [c["file"] for c in json.loads((store / "manifest.json").read_text())["chunks"]] == [
-        "chunk_000000.npz", "chunk_000001.npz"]
+        "chunk_000000.npz",
+        "chunk_000001.npz",
+    ]
     np.testing.assert_array_equal(load_store(store)["x"], [[0, 1], [5, 6]])

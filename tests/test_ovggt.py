@@ -41,10 +41,15 @@ def reference():
 
 def _options(meta, **changes) -> tuple:
     """The fixture's OVGGT options (``CacheConfig.policy_options``)."""
-    options = dict(importance_weight=meta["importance_weight"], scorer=meta["scorer"],
-                   spatial_alpha=meta["spatial_alpha"], anchors=meta["anchors"],
-                   anchor_interval=meta["anchor_interval"], max_anchors=meta["max_anchors"],
-                   anchor_keep_ratio=meta["anchor_keep_ratio"])
+    options = dict(
+        importance_weight=meta["importance_weight"],
+        scorer=meta["scorer"],
+        spatial_alpha=meta["spatial_alpha"],
+        anchors=meta["anchors"],
+        anchor_interval=meta["anchor_interval"],
+        max_anchors=meta["max_anchors"],
+        anchor_keep_ratio=meta["anchor_keep_ratio"],
+    )
     return tuple({**options, **changes}.items())
 
 
@@ -55,11 +60,24 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_c
     agg = config.aggregator
     n, hw = meta["tokens_per_frame"], tuple(meta["image_hw"])
     p = meta["architecture"]["patch_size"]
-    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=quant_mode, record_ids=True,
-                                budget_cap=budget_cap, policy_options=_options(meta, **changes))
-    kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=1, heads=agg.num_heads, head_dim=agg.head_dim,
-                               tokens_per_call=n, shared_budget=True,
-                               frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p), hw))
+    cache = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=meta["max_tokens"],
+        quant=quant_mode,
+        record_ids=True,
+        budget_cap=budget_cap,
+        policy_options=_options(meta, **changes),
+    )
+    kv = kvcache.init_kv_cache(
+        cache,
+        layers=agg.depth,
+        batch=1,
+        heads=agg.num_heads,
+        head_dim=agg.head_dim,
+        tokens_per_call=n,
+        shared_budget=True,
+        frame_layout=(agg.patch_start_idx, (hw[0] // p, hw[1] // p), hw),
+    )
     bound = kv[0].spec.policy
 
     @jax.jit
@@ -70,7 +88,7 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_c
         anchor = bound.protected(n, kv[0].policy_state)
         ids = (index * n + jnp.arange(n, dtype=jnp.int32))[None]
         inter, kv = run_layers(params, tokens, config, hw, keep=range(agg.depth), global_kv=kv, cache_ids=ids)
-        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim:] for i in range(agg.depth)])
+        out = jnp.stack([inter[i][0, 0, :, agg.embed_dim :] for i in range(agg.depth)])
         return kv, budgets, anchor, out
 
     for f, patches in enumerate(golden["patches"][:frames]):
@@ -85,7 +103,8 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference, bud
     meta, golden, params, config = reference
     cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
     assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
-        184 if budget_cap is None else 96)
+        184 if budget_cap is None else 96
+    )
     # the fixture exercises what it claims: many evictions of both rankings, budgets that move,
     # history anchors chosen, then demoted first in, first out
     assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100
@@ -99,13 +118,16 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference, bud
         for i, layer in enumerate(kv):
             length = int(layer.length)
             assert length == golden["lengths"][f, i], (f, i)
-            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], golden["ids"][f, i, :, :length],
-                                          err_msg=f"kept ids at frame {f}, layer {i}")
+            np.testing.assert_array_equal(
+                np.asarray(layer.ids)[0, :, :length],
+                golden["ids"][f, i, :, :length],
+                err_msg=f"kept ids at frame {f}, layer {i}",
+            )
             assert abs(float(layer.policy_state.score) - golden["scores"][f, i]) <= 1e-6, (f, i)
             assert rel_err(np.asarray(layer.policy_state.importance)[0], golden["importance"][f, i]) < 1e-5, (f, i)
         worst = max(worst, rel_err(out, golden["outputs"][f]))
         assert rel_err(out, golden["outputs"][f]) < 1e-5, f
-    assert worst > 0.0          # a real comparison (float32 against float32, different kernels)
+    assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
 
 
 class _Ranked(NamedTuple):
@@ -135,8 +157,17 @@ class _Recording(policies.OVGGT):
         idx, length, state = super().evict(step)
         st = step.state
         anchor = self.protected(step.n, st)
-        scores = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store, st.importance,
-                                 st.has_importance, self.importance_weight)[4]
+        scores = selective.evict(
+            step.k,
+            step.total,
+            step.n,
+            anchor,
+            st.budget,
+            step.store,
+            st.importance,
+            st.has_importance,
+            self.importance_weight,
+        )[4]
         return idx, length, state._replace(ranked=scores)
 
 
@@ -146,8 +177,12 @@ def test_the_ranking_scores_equal_the_reference(reference, monkeypatch):
     every candidate slot of every evicting layer and frame, within 1e-5."""
     meta, golden, params, config = reference
     n = meta["tokens_per_frame"]
-    work = kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=None).selector.for_family(
-        config.aggregator.depth).capacity(n, meta["max_tokens"], 1).work
+    work = (
+        kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=None)
+        .selector.for_family(config.aggregator.depth)
+        .capacity(n, meta["max_tokens"], 1)
+        .work
+    )
     monkeypatch.setitem(policies.POLICIES, "ovggt", _Recording)
     worst, compared = 0.0, 0
     for f, _, _, kv, _ in _stream(meta, golden, params, config, work=work):
@@ -156,7 +191,7 @@ def test_the_ranking_scores_equal_the_reference(reference, monkeypatch):
                 continue
             ref = golden["rank_scores"][f, i]
             cand = ~np.isnan(ref)
-            ours = np.asarray(layer.policy_state.ranked)[0][:, :ref.shape[-1]]
+            ours = np.asarray(layer.policy_state.ranked)[0][:, : ref.shape[-1]]
             worst = max(worst, float(np.abs(ours[cand] - ref[cand]).max()))
             compared += int(cand.sum())
     assert compared > 10_000 and 0.0 < worst < 1e-5, (compared, worst)
@@ -177,8 +212,12 @@ def test_parity_fails_without_each_rule(reference, monkeypatch, change):
     spatial smoothing) or with no cap on the anchors (no FIFO) the kept ids leave the
     reference's."""
     meta, golden, params, config = reference
-    changes = {"no_anchors": dict(anchors="none"), "no_importance": {}, "raw_norm": dict(scorer="repr_shift"),
-               "no_fifo": dict(max_anchors=8)}[change]
+    changes = {
+        "no_anchors": dict(anchors="none"),
+        "no_importance": {},
+        "raw_norm": dict(scorer="repr_shift"),
+        "no_fifo": dict(max_anchors=8),
+    }[change]
     if change == "no_importance":
         monkeypatch.setitem(policies.POLICIES, "ovggt", _NoImportance)
     differ = 0
@@ -209,9 +248,9 @@ def test_composes_with_every_storage_format(mode, bits):
     for frame in video:
         state, out = xsv_jax.stream_step(p, state, frame, config=cfg, cache=cache)
     lengths = [int(layer.length) for layer in state.global_kv]
-    assert min(lengths) >= n and max(lengths) < 9 * n                    # bounded, the first frame kept
+    assert min(lengths) >= n and max(lengths) < 9 * n  # bounded, the first frame kept
     for layer in state.global_kv:
-        ids = np.asarray(layer.ids)[0, :, :int(layer.length)]
+        ids = np.asarray(layer.ids)[0, :, : int(layer.length)]
         np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), ids[:, :n].shape))
     assert bool(state.global_kv[1].policy_state.has_importance)
     assert not bool(state.global_kv[0].policy_state.has_importance)
@@ -221,6 +260,7 @@ def test_composes_with_every_storage_format(mode, bits):
 def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
     from conftest import count_calls
     from xsv_jax.stream import core as stream_mod
+
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)
@@ -234,12 +274,13 @@ def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
     for frame in video:
         state, step_out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         budgets.add(tuple(int(layer.policy_state.budget) for layer in state.global_kv))
-    assert traces["n"] == 1 and len(budgets) > 1          # budgets moved, one program
+    assert traces["n"] == 1 and len(budgets) > 1  # budgets moved, one program
     out = xsv_jax.stream_scan(params, video, config=config, cache=cache)
     np.testing.assert_allclose(step_out["depth"][0], out["depth"][-1], rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="one frame at a time"):
-        xsv_jax.stream_chunk(params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2],
-                             config=config, cache=cache)
+        xsv_jax.stream_chunk(
+            params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2], config=config, cache=cache
+        )
 
 
 def test_options_are_checked():
@@ -262,19 +303,43 @@ def test_xsv_stream_runs_it(tmp_path):
     """``xsv-stream --cache-policy ovggt`` streams the built-in scene to the end, one frame a
     step, with its caches bounded."""
     from xsv_jax.cli import stream as cli
+
     out = tmp_path / "run"
-    assert cli.main(["--out", str(out), "--frames", "6", "--size", "56", "--no-progress",
-                     "--cache-policy", "ovggt", "--max-tokens", "40"]) == 0
+    assert (
+        cli.main(
+            [
+                "--out",
+                str(out),
+                "--frames",
+                "6",
+                "--size",
+                "56",
+                "--no-progress",
+                "--cache-policy",
+                "ovggt",
+                "--max-tokens",
+                "40",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cache"]["policy"] == "ovggt" and summary["frames"] == 6
     n = summary["tokens_per_frame"]
     assert n <= summary["cache_len_last"] < 6 * n
 
 
-@pytest.mark.parametrize("mode,bits,straight", [(None, 4, False), ("KCVT", 4, False), ("KTVT", 2, False),
-                                                pytest.param("KCVT", 2, False, marks=pytest.mark.slow),
-                                                pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
-                                                pytest.param("KCVC", 4, False, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "mode,bits,straight",
+    [
+        (None, 4, False),
+        ("KCVT", 4, False),
+        ("KTVT", 2, False),
+        pytest.param("KCVT", 2, False, marks=pytest.mark.slow),
+        pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
+        pytest.param("KCVC", 4, False, marks=pytest.mark.slow),
+    ],
+)
 def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight):
     """Three layers sharing one budget on random K/V and FFN residuals, frames of 1 special token
     and a 2 x 4 patch grid, anchors every 3 frames (at most 2, half a frame each), every storage
@@ -282,18 +347,35 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
     oracle's (``oracle.ovggt_keep`` on the stored keys, importance from ``oracle.ffn_importance``
     of the previous layer's residual); outputs within 1e-5."""
     import oracle
+
     layers, b, h, n, d, c, frames, max_tokens = 3, 1, 2, 9, 64, 16, 24, 30
     options = (("anchor_interval", 3), ("max_anchors", 2), ("anchor_keep_ratio", 0.5))
-    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=max_tokens, quant=mode, bits=bits, record_ids=True,
-                              straight_through=straight, policy_options=options)
-    kv = kvcache.init_kv_cache(cfg, layers=layers, batch=b, heads=h, head_dim=d, tokens_per_call=n,
-                               shared_budget=True, frame_layout=(1, (2, 4), (28, 56)))
+    cfg = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=max_tokens,
+        quant=mode,
+        bits=bits,
+        record_ids=True,
+        straight_through=straight,
+        policy_options=options,
+    )
+    kv = kvcache.init_kv_cache(
+        cfg,
+        layers=layers,
+        batch=b,
+        heads=h,
+        head_dim=d,
+        tokens_per_call=n,
+        shared_budget=True,
+        frame_layout=(1, (2, 4), (28, 56)),
+    )
     qz = cfg.quantizer(d)
     flags = None if qz is None else (qz.k_format == "per_channel", qz.v_format == "per_channel")
     refs = [oracle.ConcatCache("infinite", max_tokens, 16, flags, bits, 64) for _ in range(layers)]
     rng = np.random.default_rng(7)
-    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array(
-        [0.3, 1.0, 3.0])[:, None, None, None, None].astype(np.float32)
+    offset = rng.standard_normal((layers, 1, h, 1, d)).astype(np.float32) * np.array([0.3, 1.0, 3.0])[
+        :, None, None, None, None
+    ].astype(np.float32)
 
     @jax.jit
     def step(kv, q, k, v, residual, ids):
@@ -356,10 +438,16 @@ def test_coverage_equals_the_reference():
     from close to far apart), within 1e-6."""
     with np.load(DATA / "coverage.npz") as c:
         case = {k: c[k] for k in c.files}
-    ours = np.asarray(selective.coverage(jnp.asarray(case["depth"]), jnp.asarray(case["anchor_pose"]),
-                                         jnp.asarray(case["current_pose"]), case["depth"].shape[1:]))
+    ours = np.asarray(
+        selective.coverage(
+            jnp.asarray(case["depth"]),
+            jnp.asarray(case["anchor_pose"]),
+            jnp.asarray(case["current_pose"]),
+            case["depth"].shape[1:],
+        )
+    )
     np.testing.assert_allclose(ours, case["coverage"], rtol=0, atol=1e-6)
-    assert case["coverage"].min() == 0.0 and case["coverage"].max() > 0.8          # the range is exercised
+    assert case["coverage"].min() == 0.0 and case["coverage"].max() > 0.8  # the range is exercised
     assert ((case["coverage"] > 0.05) & (case["coverage"] < 0.95)).sum() >= 10
 
 
@@ -370,8 +458,11 @@ def _coverage_rule(depths, poses, hw, threshold, max_anchors, with_latest=False)
     counts, chosen, latest, count = [], [], 0, 0
     for t, p in enumerate(poses):
         if t:
-            seen = float(selective.coverage(jnp.asarray(depths[latest])[None], jnp.asarray(poses[latest])[None],
-                                            jnp.asarray(p)[None], hw)[0])
+            seen = float(
+                selective.coverage(
+                    jnp.asarray(depths[latest])[None], jnp.asarray(poses[latest])[None], jnp.asarray(p)[None], hw
+                )[0]
+            )
             if seen < threshold:
                 count = min(count + 1, max_anchors)
                 latest = t
@@ -392,22 +483,34 @@ def test_coverage_anchors_follow_the_rule_on_given_predictions():
     order = [0, 1, 11, 11, 11, 14, 14, 18, 18, 0, 0, 16, 16]
     poses = np.concatenate([anchor_pose[:1], current_pose[order]])
     depths = np.concatenate([depth[:1], depth[order]])
-    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=60, quant=None,
-                              policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.3),
-                                              ("max_anchors", 3)))
-    kv = kvcache.init_kv_cache(cfg, layers=2, batch=1, heads=2, head_dim=64, tokens_per_call=17, shared_budget=True,
-                               frame_layout=(5, (3, 4), hw))
+    cfg = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=60,
+        quant=None,
+        policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.3), ("max_anchors", 3)),
+    )
+    kv = kvcache.init_kv_cache(
+        cfg,
+        layers=2,
+        batch=1,
+        heads=2,
+        head_dim=64,
+        tokens_per_call=17,
+        shared_budget=True,
+        frame_layout=(5, (3, 4), hw),
+    )
     assert kv[0].policy_state.anchor_depth.shape == (1, *hw) and kv[1].policy_state.anchor_depth.shape == (1, 0, 0)
     end = jax.jit(lambda kv, d, p: kvcache.end_frame(kv, d, p, hw))
     counts = []
     for d, p in zip(depths, poses):
-        kv = tuple(layer.replace(policy_state=layer.policy_state._replace(calls=layer.policy_state.calls + 1))
-                   for layer in kv)                       # the frame was taken in
+        kv = tuple(
+            layer.replace(policy_state=layer.policy_state._replace(calls=layer.policy_state.calls + 1)) for layer in kv
+        )  # the frame was taken in
         kv = end(kv, jnp.asarray(d)[None], jnp.asarray(p)[None])
         counts.append([int(layer.policy_state.anchors) for layer in kv])
     expected = _coverage_rule(depths, poses, hw, 0.3, 3)
     assert [c[0] for c in counts] == expected and all(a == b for a, b in counts)
-    assert 0 < expected.index(max(expected)) < len(expected) - 1 and max(expected) == 3   # capped, with frames after
+    assert 0 < expected.index(max(expected)) < len(expected) - 1 and max(expected) == 3  # capped, with frames after
     with pytest.raises(ValueError, match="need the depth and camera heads"):
         kvcache.end_frame(kv, None, None, hw)
 
@@ -418,14 +521,23 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     ``t + 1``'s prefix); the protected prefix is never evicted; one program for every frame."""
     from conftest import count_calls
     from xsv_jax.stream import core as stream_mod
+
     config = ModelConfig.tiny(width=64, depth=2)
     params = xsv_jax.random_params(config, seed=0)
     hw = (28, 42)
     n = config.tokens_per_frame(hw)
     video = jax.random.uniform(jax.random.PRNGKey(4), (8, *hw, 3))
-    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, record_ids=True,
-                                policy_options=(("anchors", "coverage"), ("coverage_threshold", 0.5),
-                                                ("max_anchors", 3), ("anchor_keep_ratio", 0.25)))
+    cache = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=2 * n,
+        record_ids=True,
+        policy_options=(
+            ("anchors", "coverage"),
+            ("coverage_threshold", 0.5),
+            ("max_anchors", 3),
+            ("anchor_keep_ratio", 0.25),
+        ),
+    )
     stream_mod.clear_programs()
     traces = count_calls(monkeypatch, stream_mod, "chunk_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
@@ -434,19 +546,19 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     for frame in video:
         protected = int(policy.protected(n, state.global_kv[0].policy_state))
         prefixes.append(protected)
-        before = [(np.asarray(layer.ids), int(layer.length)) for layer in state.global_kv]   # (the step donates)
+        before = [(np.asarray(layer.ids), int(layer.length)) for layer in state.global_kv]  # (the step donates)
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         depths.append(np.asarray(out["depth"])[0, ..., 0])
         poses.append(np.asarray(out["pose_enc"])[0])
         counts.append(int(state.global_kv[0].policy_state.anchors))
         latest.append(np.asarray(state.global_kv[0].policy_state.anchor_depth)[0])
-        for (ids, length), new in zip(before, state.global_kv):     # the prefix survives the frame
+        for (ids, length), new in zip(before, state.global_kv):  # the prefix survives the frame
             keep = min(protected, length)
             np.testing.assert_array_equal(np.asarray(new.ids)[0, :, :keep], ids[0, :, :keep])
     assert traces["n"] == 1
     expected, chosen = _coverage_rule(np.stack(depths), np.stack(poses), hw, 0.5, 3, with_latest=True)
     assert counts == expected
-    for t, frame in enumerate(chosen):            # the latest anchor is that frame's own depth output
+    for t, frame in enumerate(chosen):  # the latest anchor is that frame's own depth output
         np.testing.assert_array_equal(latest[t], depths[frame], err_msg=str(t))
     assert prefixes == [n + int(c * n * 0.25) for c in [0] + counts[:-1]]
     assert max(counts) > 0

@@ -16,8 +16,14 @@ REPO = PACKAGE.parent
 
 
 def _run(code: str) -> str:
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300,
-                            env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)))
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO)),
+    )
     assert result.returncode == 0, result.stderr
     return result.stdout
 
@@ -32,7 +38,8 @@ def test_documented_submodules_are_attributes_imported_on_first_use():
         "{'xsv_jax.' + s for s in xsv_jax.SUBMODULES if s != 'geometry'}))\n"
         "f = xsv_jax.geometry.pose_encoding_to_extri_intri\n"
         "print(xsv_jax.scene.synthetic_scene.__module__, xsv_jax.io.load_store.__module__,\n"
-        "      xsv_jax.evaluation.__name__, xsv_jax.train.__name__, 'xsv_jax.train' in sys.modules)\n")
+        "      xsv_jax.evaluation.__name__, xsv_jax.train.__name__, 'xsv_jax.train' in sys.modules)\n"
+    )
     before, after = out.splitlines()
     assert before == "[]"
     assert after == "xsv_jax.scene xsv_jax.io.store xsv_jax.evaluation xsv_jax.train True"

@@ -20,8 +20,9 @@ BOUND = 1e-5
 @pytest.fixture(scope="module")
 def stream_out(tiny_model):
     config, params, images, queries = tiny_model
-    return xsv_jax.stream_scan(params, images, config=config, cache=xsv_jax.CacheConfig(policy="unbounded"),
-                               query_points=queries)
+    return xsv_jax.stream_scan(
+        params, images, config=config, cache=xsv_jax.CacheConfig(policy="unbounded"), query_points=queries
+    )
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +73,9 @@ def test_pos_embed_interpolation(tiny_model):
     config, params, images, _ = tiny_model
     ref = load_npz("intermediates.npz")["dino_interp_pos_embed"]
     p = config.patch_size
-    ours = interpolate_pos_embed(params["aggregator"]["patch_embed"]["pos_embed"],
-                                 (images.shape[1] // p, images.shape[2] // p))[0]
+    ours = interpolate_pos_embed(
+        params["aggregator"]["patch_embed"]["pos_embed"], (images.shape[1] // p, images.shape[2] // p)
+    )[0]
     assert rel_err(ours, ref) <= 1e-6
 
 
@@ -88,7 +90,7 @@ def test_dino_patch_tokens(tiny_model):
 
 def test_aggregator_intermediates_every_layer(batch_out):
     inter = load_npz("intermediates.npz")
-    ours = np.asarray(batch_out["intermediates"])        # [depth, S, N, 2C]
+    ours = np.asarray(batch_out["intermediates"])  # [depth, S, N, 2C]
     for frame, name in ((0, "agg_tokens_f0"), (-1, "agg_tokens_flast")):
         ref = inter[name]
         assert ours[:, frame].shape == ref.shape
@@ -107,13 +109,20 @@ def test_camera_iterations_streaming(tiny_model):
     inter = load_npz("intermediates.npz")
     cam = config.camera_head
     cc = xsv_jax.CacheConfig(policy="unbounded")
-    kv = kvcache.init_kv_cache(cc, layers=cam.trunk_depth, batch=1, heads=cam.num_heads, head_dim=cam.head_dim,
-                               tokens_per_call=1, max_calls=cam.num_iterations)
-    tokens = jnp.asarray(inter["agg_tokens_f0"][-1][None, None, 0])           # [B=1, S=1, 2C]
+    kv = kvcache.init_kv_cache(
+        cc,
+        layers=cam.trunk_depth,
+        batch=1,
+        heads=cam.num_heads,
+        head_dim=cam.head_dim,
+        tokens_per_call=1,
+        max_calls=cam.num_iterations,
+    )
+    tokens = jnp.asarray(inter["agg_tokens_f0"][-1][None, None, 0])  # [B=1, S=1, 2C]
     poses, kv = camera_stream(params["camera_head"], tokens, cam, kv, jnp.int32(0))
     ours = np.stack([np.asarray(p)[0, 0] for p in poses])
     assert rel_err(ours, inter["pose_enc_iters_f0"]) <= BOUND
-    assert [int(layer.length) for layer in kv] == [cam.num_iterations] * cam.trunk_depth   # a token per iteration
+    assert [int(layer.length) for layer in kv] == [cam.num_iterations] * cam.trunk_depth  # a token per iteration
 
 
 def test_frame_positions_layout(tiny_model):
@@ -121,7 +130,7 @@ def test_frame_positions_layout(tiny_model):
     pos = frame_positions(config, images.shape[1:3])
     assert (pos[:5] == 0).all()
     columns = images.shape[2] // config.patch_size
-    assert tuple(pos[5]) == (1, 1) and tuple(pos[5 + columns]) == (2, 1)   # row-major, +1 offsets
+    assert tuple(pos[5]) == (1, 1) and tuple(pos[5 + columns]) == (2, 1)  # row-major, +1 offsets
 
 
 def test_utils_parity():

@@ -58,8 +58,15 @@ def test_the_grammar_reaches_every_kind_and_outcome():
     outcomes = {grammar.check(p) for p in programs}
     assert outcomes == {"loaded", "refused"}
     joined = b"".join(programs)
-    for needle in (o.ordered_dict(), o.BUILD, o.BINPERSID, b"_rebuild_tensor_v2",
-                   o.str("items"), o.str("_metadata"), b"\x81"):
+    for needle in (
+        o.ordered_dict(),
+        o.BUILD,
+        o.BINPERSID,
+        b"_rebuild_tensor_v2",
+        o.str("items"),
+        o.str("_metadata"),
+        b"\x81",
+    ):
         assert needle in joined, needle
 
 
@@ -92,14 +99,14 @@ def test_the_oracle_reports_a_fake_tensor_after_a_wrong_type(monkeypatch):
 def test_the_oracle_flags_a_stand_in_given_attributes_and_puts_it_back():
     from xsv_jax.loading import pth
 
-    pth._rebuild_tensor_v2.items = "planted"   # what a BUILD on the global would leave
+    pth._rebuild_tensor_v2.items = "planted"  # what a BUILD on the global would leave
     with pytest.raises(AssertionError, match="reader's stand-ins: .*_rebuild_tensor_v2: .*items"):
         grammar.check(o.PROTO2 + o.NONE + o.STOP)
     assert not hasattr(pth._rebuild_tensor_v2, "items")
     assert grammar.check(o.PROTO2 + o.NONE + o.STOP) == "refused"
 
 
-_ATHERIS = textwrap.dedent('''
+_ATHERIS = textwrap.dedent("""
     import sys
     import atheris
 
@@ -118,21 +125,36 @@ _ATHERIS = textwrap.dedent('''
 
     atheris.Setup(sys.argv, one)
     atheris.Fuzz()
-''')
+""")
 
 
 @pytest.mark.slow
 def test_atheris_fuzzes_the_grammar(tmp_path):
     pytest.importorskip("atheris")
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([os.getcwd(), *sys.path]))
     # libFuzzer's memory limit reads the process's peak RSS, which Linux carries across
     # exec: a child exec'd straight from a big test worker starts "over the limit". A shell
     # that forks the fuzzer (the command is not its last) gives it a fresh peak.
     proc = subprocess.run(
-        ["/bin/sh", "-c", '"$@"; exit $?', "sh",
-         sys.executable, "-c", _ATHERIS, "-runs=20000", "-rss_limit_mb=2048", "-max_len=512",
-         "-seed=1", f"-artifact_prefix={tmp_path}/"],
-        env=env, capture_output=True, text=True, timeout=900, cwd=os.getcwd())
+        [
+            "/bin/sh",
+            "-c",
+            '"$@"; exit $?',
+            "sh",
+            sys.executable,
+            "-c",
+            _ATHERIS,
+            "-runs=20000",
+            "-rss_limit_mb=2048",
+            "-max_len=512",
+            "-seed=1",
+            f"-artifact_prefix={tmp_path}/",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=os.getcwd(),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Done 20000 runs" in proc.stderr

@@ -13,7 +13,7 @@ import xsv_jax
 from xsv_jax.kvcache import policies
 from xsv_jax.model.config import ModelConfig
 
-HW = (28, 42)       # a 2x3 patch grid: N = 11 tokens per frame
+HW = (28, 42)  # a 2x3 patch grid: N = 11 tokens per frame
 FRAMES = 7
 
 
@@ -45,7 +45,7 @@ def test_sink_window_keeps_first_frame_and_most_recent_tokens(model):
         seen = (s + 1) * n
         if seen <= store:
             expected = np.arange(seen)
-        else:                          # the sink (frame 0) + the last store - n tokens seen
+        else:  # the sink (frame 0) + the last store - n tokens seen
             expected = np.concatenate([np.arange(n), np.arange(seen - (store - n), seen)])
         for layer_ids in ids:
             np.testing.assert_array_equal(layer_ids, expected, err_msg=f"frame {s}")
@@ -67,7 +67,7 @@ def test_sink_window_differs_from_sliding_window_and_keeps_outputs_finite(model)
 def test_registry_builds_policies_and_lists_them():
     assert {"xstream", "sliding_window", "unbounded", "sink_window"} <= set(policies.policy_names())
     assert xsv_jax.CacheConfig(pool_size=8).selector == policies.XStream(pool_size=8)
-    assert xsv_jax.CacheConfig(policy="sink_window").quant is None          # "auto": the policy's default
+    assert xsv_jax.CacheConfig(policy="sink_window").quant is None  # "auto": the policy's default
     assert xsv_jax.CacheConfig().quant == "KCVT"
     with pytest.raises(ValueError, match="unknown cache policy 'nope'; expected one of"):
         xsv_jax.CacheConfig(policy="nope")
@@ -78,7 +78,7 @@ def test_a_registered_policy_is_usable_by_name(model):
     config, params, video = model
 
     @dataclasses.dataclass(frozen=True)
-    class FirstFrames(policies.CachePolicy):      # keeps the oldest tokens only
+    class FirstFrames(policies.CachePolicy):  # keeps the oldest tokens only
         name: ClassVar[str] = "test_first_frames"
 
         def capacity(self, n, max_tokens, max_calls):
@@ -117,8 +117,9 @@ def test_a_policy_ranks_by_the_keys_it_is_handed(monkeypatch, quant):
         def select(self, step):
             k = step.keys()
             j = jnp.arange(k.shape[2])
-            norm = jnp.where(j < step.n, jnp.inf, jnp.where(j < step.total, jnp.linalg.norm(k, axis=-1).mean(1),
-                                                             -jnp.inf))
+            norm = jnp.where(
+                j < step.n, jnp.inf, jnp.where(j < step.total, jnp.linalg.norm(k, axis=-1).mean(1), -jnp.inf)
+            )
             return jnp.sort(jax.lax.top_k(norm, step.store)[1], axis=-1).astype(jnp.int32)
 
     monkeypatch.setitem(policies.POLICIES, "test_key_norm", KeyNorm)
@@ -134,16 +135,22 @@ def test_a_policy_ranks_by_the_keys_it_is_handed(monkeypatch, quant):
         ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)[None]
         _, layer = step(layer, q, k, v, ids)
         full_k = np.concatenate([kept_k, k[0]], 1)
-        if quant is not None:                             # what the cache ranks: the stored codes
-            full_k = np.asarray(quant_mod.dequantize(cfg.quantizer(d).quantize(
-                jnp.asarray(np.pad(full_k, ((0, 0), (0, store + n - full_k.shape[1]), (0, 0))))[None],
-                full_k.shape[1], "k")))[0, :, :full_k.shape[1]]
+        if quant is not None:  # what the cache ranks: the stored codes
+            full_k = np.asarray(
+                quant_mod.dequantize(
+                    cfg.quantizer(d).quantize(
+                        jnp.asarray(np.pad(full_k, ((0, 0), (0, store + n - full_k.shape[1]), (0, 0))))[None],
+                        full_k.shape[1],
+                        "k",
+                    )
+                )
+            )[0, :, : full_k.shape[1]]
         full_ids = np.concatenate([kept_ids, ids[0]])
         norms = np.linalg.norm(full_k.astype(np.float64), axis=-1).mean(0)
         order = [i for i in np.argsort(-norms, kind="stable") if i >= n]
         keep = list(range(len(norms)))
         if len(norms) > store:
-            keep = sorted(list(range(n)) + order[:store - n])
+            keep = sorted(list(range(n)) + order[: store - n])
         kept_k, kept_ids = full_k[:, keep], full_ids[keep]
         length = int(layer.length)
         np.testing.assert_array_equal(np.asarray(layer.ids)[0, :length], kept_ids, err_msg=str(f))

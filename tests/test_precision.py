@@ -22,8 +22,13 @@ from xsv_jax.model import precision
 from xsv_jax.model.layers import Dense
 
 #: Three times the measured bf16 error of each output (module docstring).
-BF16_BOUNDS = {"pose_enc": 1.6e-2, "depth": 7e-3, "depth_conf": 9e-3, "world_points": 2.1e-2,
-               "world_points_conf": 1.2e-2}
+BF16_BOUNDS = {
+    "pose_enc": 1.6e-2,
+    "depth": 7e-3,
+    "depth_conf": 9e-3,
+    "world_points": 2.1e-2,
+    "world_points_conf": 1.2e-2,
+}
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
@@ -32,12 +37,13 @@ def test_float32_dense_is_flax_dense():
     ours, theirs = Dense(16), nn.Dense(16)
     p_ours = ours.init(jax.random.PRNGKey(1), x)["params"]
     p_theirs = theirs.init(jax.random.PRNGKey(1), x)["params"]
-    assert p_ours["kernel"].shape == (16, 24)                         # [out, in]: flax's, transposed
-    np.testing.assert_array_equal(p_ours["kernel"], p_theirs["kernel"].T)   # same initialiser draws
+    assert p_ours["kernel"].shape == (16, 24)  # [out, in]: flax's, transposed
+    np.testing.assert_array_equal(p_ours["kernel"], p_theirs["kernel"].T)  # same initialiser draws
     np.testing.assert_array_equal(p_ours["bias"], p_theirs["bias"])
     # The same sums over `in`; XLA may pick another GEMM kernel for the other operand layout.
-    np.testing.assert_allclose(ours.apply({"params": p_ours}, x), theirs.apply({"params": p_theirs}, x),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        ours.apply({"params": p_ours}, x), theirs.apply({"params": p_theirs}, x), rtol=1e-6, atol=1e-6
+    )
 
 
 def test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32():
@@ -45,7 +51,7 @@ def test_bf16_kernel_multiplies_in_bf16_and_accumulates_in_f32():
     layer = Dense(8)
     params = precision.cast_matmul_weights(layer.init(jax.random.PRNGKey(1), x))
     assert params["params"]["kernel"].dtype == jnp.bfloat16
-    assert params["params"]["kernel"].shape == (8, 32)          # [out, in], torch's nn.Linear layout
+    assert params["params"]["kernel"].shape == (8, 32)  # [out, in], torch's nn.Linear layout
     assert params["params"]["bias"].dtype == jnp.float32
     jaxpr = jax.make_jaxpr(layer.apply)(params, x)
     dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
@@ -71,6 +77,7 @@ def test_cast_matmul_weights_casts_dense_kernels_only():
         assert after.dtype == (jnp.bfloat16 if dense else before.dtype), keys
         seen["bf16" if dense else "f32"] += 1
         seen["cast_elements"] += before.size if dense else 0
+
     jax.tree_util.tree_map_with_path(check, params, cast)
     assert seen["bf16"] > 0 and seen["f32"] > 0
     assert precision.matmul_dtype(params) == "float32"
@@ -90,11 +97,12 @@ def test_unknown_matmul_dtype_is_refused(dtype):
 @pytest.fixture(scope="module")
 def runs(tiny_model):
     config, params, images, _ = tiny_model
-    cache = xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(images.shape[1:3]), quant=None,
-                                record_ids=True)
+    cache = xsv_jax.CacheConfig(max_tokens=2 * config.tokens_per_frame(images.shape[1:3]), quant=None, record_ids=True)
     bf16 = precision.cast_matmul_weights(params, "bfloat16")
-    return {name: xsv_jax.stream_scan(p, images, config=config, cache=cache)
-            for name, p in (("float32", params), ("bfloat16", bf16))}
+    return {
+        name: xsv_jax.stream_scan(p, images, config=config, cache=cache)
+        for name, p in (("float32", params), ("bfloat16", bf16))
+    }
 
 
 @pytest.mark.parametrize("name", OUTPUTS)
@@ -104,7 +112,7 @@ def test_bf16_stream_within_bound_of_float32(runs, name):
     assert np.isfinite(ours).all()
     err = rel_err(ours, ref)
     assert err <= BF16_BOUNDS[name]
-    assert err > 1e-6          # the products really ran in bf16 (float32 agrees to ~1e-7 with itself)
+    assert err > 1e-6  # the products really ran in bf16 (float32 agrees to ~1e-7 with itself)
 
 
 def test_bf16_keeps_the_cache_layout(runs, tiny_model):
@@ -114,9 +122,9 @@ def test_bf16_keeps_the_cache_layout(runs, tiny_model):
     state = xsv_jax.init_state(config, cache, image_hw=images.shape[1:3])
     structure = jax.tree.map(lambda a: (a.shape, a.dtype), state)
     step = jax.jit(lambda s, f: xsv_jax.stream_step(bf16, s, f, config=config, cache=cache))
-    for frame in images[:3]:             # traced (shapes and dtypes only): no program compiled
+    for frame in images[:3]:  # traced (shapes and dtypes only): no program compiled
         state, _ = jax.eval_shape(step, state, frame[None])
-    assert jax.tree.map(lambda a: (a.shape, a.dtype), state) == structure   # packed codes, f32 scales
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), state) == structure  # packed codes, f32 scales
 
 
 def test_load_pretrained_matmul_dtype(tiny_model):

@@ -239,7 +239,7 @@ def test_revisit_leaves_the_first_room_and_comes_back_to_its_views(seed, span):
     scene = _scene(seed, "revisit")
     ext = np.stack([scene.pose(i, span) for i in range(2 * span)])
     rooms = scene.room_of(_centers(ext))
-    assert rooms[0] == 0 and 1 in rooms[: span]
+    assert rooms[0] == 0 and 1 in rooms[:span]
     first_out = int(np.argmax(rooms == 1))
     back = first_out + int(np.argmax(rooms[first_out:] == 0))
     assert first_out < back < span  # into room 1, then back into room 0 within one loop
@@ -353,10 +353,16 @@ def test_the_fixed_scene_is_as_it_was():
     np.testing.assert_allclose(out["depth"].astype(np.float64).sum(), 33506.39125704765, rtol=1e-6)
     np.testing.assert_allclose(out["images"].astype(np.float64).mean(), 0.29358647880936356, rtol=1e-6)
     np.testing.assert_allclose(out["depth"][3, 5, 7], 8.508464, rtol=1e-6)
-    np.testing.assert_allclose(out["images"][2, 20, 30], [0.3300827145576477, 0.2572330832481384,
-                                                          0.24857808649539948], rtol=1e-6)
+    np.testing.assert_allclose(
+        out["images"][2, 20, 30], [0.3300827145576477, 0.2572330832481384, 0.24857808649539948], rtol=1e-6
+    )
     np.testing.assert_allclose(out["points"][1, 10, 40], [4.0, -1.4143579006195068, 8.564377784729004], rtol=1e-6)
-    np.testing.assert_allclose(out["extrinsic"][3], [
-        [0.9800665974617004, 0.0, 0.19866932928562164, -1.0409953594207764],
-        [0.0, 1.0, 0.0, 0.0],
-        [-0.19866932928562164, 0.0, 0.9800665974617004, -0.6052508354187012]], atol=1e-7)
+    np.testing.assert_allclose(
+        out["extrinsic"][3],
+        [
+            [0.9800665974617004, 0.0, 0.19866932928562164, -1.0409953594207764],
+            [0.0, 1.0, 0.0, 0.0],
+            [-0.19866932928562164, 0.0, 0.9800665974617004, -0.6052508354187012],
+        ],
+        atol=1e-7,
+    )

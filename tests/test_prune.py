@@ -74,9 +74,7 @@ def test_prune_unit_fixture_cases():
         else:
             assert case["mode"] == "XStreamVGGT", name
             keep = min(max(cache_size, 2 * n_new), cap)
-            _, idx, kept = _select(
-                q, k_work, jnp.int32(t), n_new=n_new, pool_size=case["pool_size"], keep=keep
-            )
+            _, idx, kept = _select(q, k_work, jnp.int32(t), n_new=n_new, pool_size=case["pool_size"], keep=keep)
         chex.assert_type(idx, jnp.int32)
         idx = np.asarray(idx)
         ref = data[f"{name}_keep_idx"]

@@ -232,8 +232,10 @@ def _check_steps(fname: str, mode: str, cache_size: int, cfg: dict) -> None:
         (layer,) = init_kv_cache(cache, layers=1, batch=b, heads=heads, head_dim=d, tokens_per_call=n_new)
         cap = layer.spec.cap
         # the stored past is slot-numbered, so the kept identities are the kept slots
-        layer = layer.replace(length=jnp.int32(l_pre - n_new),
-                              ids=jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (b, cap.store)))
+        layer = layer.replace(
+            length=jnp.int32(l_pre - n_new),
+            ids=jnp.broadcast_to(jnp.arange(cap.store, dtype=jnp.int32), (b, cap.store)),
+        )
         new = step(layer, q_new, _garbage_buffer(k_full, cap.work), _garbage_buffer(v_full, cap.work, 1))
         assert isinstance(new.k, quant.PerChannelQuant if mode[1] == "C" else quant.PerTokenQuant)
         assert isinstance(new.v, quant.PerChannelQuant if mode[3] == "C" else quant.PerTokenQuant)
@@ -245,8 +247,9 @@ def _check_steps(fname: str, mode: str, cache_size: int, cfg: dict) -> None:
         np.testing.assert_array_equal(np.asarray(v_st)[:, :, :l_post], data[f"step{f}_v_stored"], err_msg=msg)
 
 
-@pytest.mark.parametrize("prefix, cache_key", [("xstream_quant", "kv_cache_size"),
-                                               ("xstream_quant_only", "quant_only_cache_size")])
+@pytest.mark.parametrize(
+    "prefix, cache_key", [("xstream_quant", "kv_cache_size"), ("xstream_quant_only", "quant_only_cache_size")]
+)
 def test_reference_quant_steps(prefix, cache_key):
     """Every mode the fixture set lists has its file (read through the required-fixture helper:
     under CI a missing one fails, it does not skip)."""

@@ -23,7 +23,7 @@ import xsv_jax
 from conftest import REPO_ROOT, load_json, tiny_path
 from test_hub import make_hub_cache
 
-pytestmark = pytest.mark.slow          # the slow tier: the README's examples at 518 pixels wide
+pytestmark = pytest.mark.slow  # the slow tier: the README's examples at 518 pixels wide
 
 README = REPO_ROOT / "README.md"
 HUB_FILES = {"lch01/StreamVGGT": "checkpoints.pth", "facebook/VGGT-1B": "model.pt", "OWNER/NAME": "FILE.pth"}
@@ -51,13 +51,14 @@ def workdir(tmp_path_factory):
     for i in range(5):
         pixels = (rng.random((112, 518, 3)) * 255).astype(np.uint8)
         Image.fromarray(pixels).save(frames / f"{i:03d}.png")
-    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(root / "hf"), XSV_CACHE=str(root / "xsv"),
-               JAX_PLATFORMS="cpu")
+    env = dict(
+        os.environ, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(root / "hf"), XSV_CACHE=str(root / "xsv"), JAX_PLATFORMS="cpu"
+    )
     for repo, name in HUB_FILES.items():
         make_hub_cache(root / "hf", repo, name, tiny_path("weights.pth"))
     saved = {k: os.environ.get(k) for k in ("HF_HUB_OFFLINE", "HF_HUB_CACHE", "XSV_CACHE")}
     os.environ.update({k: env[k] for k in saved})
-    try:                                     # the one conversion each hub name was given
+    try:  # the one conversion each hub name was given
         for repo, name in HUB_FILES.items():
             spec = f"hf:{repo}/{name}" if repo == "OWNER/NAME" else repo
             hub.load_from_hub(spec, config)
@@ -76,6 +77,7 @@ def test_readme_python_block_runs(workdir, index):
     script = root / f"block_{index}.py"
     script.write_text(code)
     env = dict(env, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, str(script)], cwd=root, env=env, capture_output=True, text=True,
-                          timeout=1500)
+    proc = subprocess.run(
+        [sys.executable, str(script)], cwd=root, env=env, capture_output=True, text=True, timeout=1500
+    )
     assert proc.returncode == 0, f"README block {index} failed:\n{code}\n{proc.stderr[-4000:]}"

@@ -51,9 +51,10 @@ def test_resume_after_ctrl_c_equals_the_uninterrupted_run(uninterrupted, tmp_pat
 
         def interrupted(*step_args, **step_kwargs):
             calls.append(1)
-            if len(calls) == 3:                  # frames 8 to 11 never run
+            if len(calls) == 3:  # frames 8 to 11 never run
                 raise KeyboardInterrupt
             return step(*step_args, **step_kwargs)
+
         return interrupted
 
     out = tmp_path / "stopped"
@@ -73,9 +74,11 @@ def test_resume_after_ctrl_c_equals_the_uninterrupted_run(uninterrupted, tmp_pat
 
 
 def test_resume_refusals_are_one_line(uninterrupted, tmp_path, capsys):
-    for argv, text in ((["--resume", str(tmp_path)], "no saved state"),
-                       (["--resume", str(uninterrupted), "--size", "56"], "give no --size with it"),
-                       (["--resume", str(uninterrupted), "--save-state-every", "-1"], "give no --save-state-every")):
+    for argv, text in (
+        (["--resume", str(tmp_path)], "no saved state"),
+        (["--resume", str(uninterrupted), "--size", "56"], "give no --size with it"),
+        (["--resume", str(uninterrupted), "--save-state-every", "-1"], "give no --save-state-every"),
+    ):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("xsv-stream: error: ") and text in err and "\n" not in err, err
@@ -100,15 +103,16 @@ def test_state_round_trip_and_refusals(tmp_path):
 
     state = jax.tree.map(fill, state)
     path = xsv_jax.save_state(tmp_path / "s.npz", state, params, config, cache, extra={"note": 1})
-    assert not list(tmp_path.glob(".*tmp"))                   # written under a temporary name, then renamed
+    assert not list(tmp_path.glob(".*tmp"))  # written under a temporary name, then renamed
     back = xsv_jax.load_state(path, params, config, cache, image_hw=(28, 42))
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(back)):
         assert np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(np.asarray(a), np.asarray(b))
     assert read_state_meta(path)["extra"] == {"note": 1}
-    for kwargs, text in ((dict(params=xsv_jax.random_params(config, 1)), "another model"),
-                         (dict(cache=cache_config("sliding_window", max_tokens=64)),
-                          "policy 'xstream', not 'sliding_window'"),
-                         (dict(image_hw=(42, 42)), "frames of 28x42, not 42x42")):
+    for kwargs, text in (
+        (dict(params=xsv_jax.random_params(config, 1)), "another model"),
+        (dict(cache=cache_config("sliding_window", max_tokens=64)), "policy 'xstream', not 'sliding_window'"),
+        (dict(image_hw=(42, 42)), "frames of 28x42, not 42x42"),
+    ):
         args = {"params": params, "cache": cache, "image_hw": (28, 42), **kwargs}
         with pytest.raises(StateMismatchError, match=text) as err:
             xsv_jax.load_state(path, args["params"], config, args["cache"], image_hw=args["image_hw"])
@@ -126,10 +130,15 @@ def test_resume_after_sigkill_at_a_random_frame(uninterrupted, tmp_path):
     whole = tmp_path / "whole"
     assert cli.main(COMMON + ["--max-frames", str(frames), "--out", str(whole)]) == 0
     out = tmp_path / "killed"
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "xsv_jax.cli.stream", *COMMON, "--max-frames", str(frames),
-                             "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xsv_jax.cli.stream", *COMMON, "--max-frames", str(frames), "--out", str(out)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     target = int(np.random.default_rng().integers(8, frames // 2))
     deadline = time.monotonic() + 300
     try:
@@ -144,16 +153,22 @@ def test_resume_after_sigkill_at_a_random_frame(uninterrupted, tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     saved = read_state_meta(out / "stream_state.npz")["extra"]["frames"]
-    assert 0 < saved < frames, saved       # killed in the middle, after a state was saved
+    assert 0 < saved < frames, saved  # killed in the middle, after a state was saved
     assert cli.main(["--resume", str(out), "-q"]) == 0
     _same_outputs(whole, out)
 
 
-@pytest.mark.parametrize("policy, options", [
-    ("infinite", ()),
-    # coverage anchors: the most state a policy carries (the latest anchor's depth and pose, the count)
-    ("ovggt", (("anchors", "coverage"), ("coverage_threshold", 0.5), ("max_anchors", 3), ("anchor_keep_ratio", 0.25))),
-])
+@pytest.mark.parametrize(
+    "policy, options",
+    [
+        ("infinite", ()),
+        # coverage anchors: the most state a policy carries (the latest anchor's depth and pose, the count)
+        (
+            "ovggt",
+            (("anchors", "coverage"), ("coverage_threshold", 0.5), ("max_anchors", 3), ("anchor_keep_ratio", 0.25)),
+        ),
+    ],
+)
 def test_family_policies_continue_bit_for_bit_from_a_saved_state(policy, options, tmp_path):
     """A stream under InfiniteVGGT's or OVGGT's policy saved mid-way (tokens evicted, the policy's
     bookkeeping moved off its initial values) and loaded continues exactly as the uninterrupted
@@ -163,12 +178,12 @@ def test_family_policies_continue_bit_for_bit_from_a_saved_state(policy, options
     params = xsv_jax.random_params(config, 0)
     hw = (28, 42)
     n = config.tokens_per_frame(hw)
-    cache = xsv_jax.CacheConfig(policy=policy, max_tokens=2 * n, policy_options=options)   # frame 0 + a choice
+    cache = xsv_jax.CacheConfig(policy=policy, max_tokens=2 * n, policy_options=options)  # frame 0 + a choice
     video = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (6, *hw, 3)))
     saved_at = 3
 
     def leaves(state):
-        return [np.array(leaf) for leaf in jax.tree.leaves(state)]       # copies: the next step donates
+        return [np.array(leaf) for leaf in jax.tree.leaves(state)]  # copies: the next step donates
 
     def bookkeeping(state):
         return leaves([layer.policy_state for layer in state.global_kv])
@@ -183,7 +198,7 @@ def test_family_policies_continue_bit_for_bit_from_a_saved_state(policy, options
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         whole.append(jax.tree.map(np.array, out))
     end = leaves(state)
-    assert evicted and moved                  # the saved state is one the policy has worked on
+    assert evicted and moved  # the saved state is one the policy has worked on
     state = xsv_jax.load_state(tmp_path / "s.npz", params, config, cache, image_hw=hw)
     for t in range(saved_at, len(video)):
         state, out = xsv_jax.stream_step(params, state, video[t], config=config, cache=cache)

@@ -39,8 +39,7 @@ def test_cameras(scene):
     ext = scene["extrinsic"].astype(np.float64)
     np.testing.assert_array_equal(scene["extrinsic"][0], np.eye(3, 4, dtype=np.float32))
     rot = ext[:, :, :3]
-    np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape),
-                               atol=1e-6)
+    np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-6)
     np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-6)
     k = scene["intrinsic"]
     np.testing.assert_allclose(k[:, 0, 2], W / 2)
@@ -52,14 +51,10 @@ def test_cameras(scene):
 
 
 def test_unprojected_depth_equals_points(scene):
-    pts = geo.unproject_depth_map_to_point_map(
-        scene["depth"], scene["extrinsic"], scene["intrinsic"]
-    )
+    pts = geo.unproject_depth_map_to_point_map(scene["depth"], scene["extrinsic"], scene["intrinsic"])
     err = rel_err(pts, scene["points"])
     err_np = rel_err(
-        geo.unproject_depth_map_to_point_map_np(
-            scene["depth"][..., None], scene["extrinsic"], scene["intrinsic"]
-        ),
+        geo.unproject_depth_map_to_point_map_np(scene["depth"][..., None], scene["extrinsic"], scene["intrinsic"]),
         scene["points"],
     )
     print(f"scene unprojection rel err: jnp {err:.2e}, numpy {err_np:.2e}")

@@ -24,7 +24,7 @@ from xsv_jax.loading.converted import CONFIG_FILE, PARAMS_FILE, save_params
 from xsv_jax.parallel import sharding
 from xsv_jax.stream import core as stream
 
-DEVICES = 4                    # every mesh below fits: data x model <= 4
+DEVICES = 4  # every mesh below fits: data x model <= 4
 CHILD_ENV = "XSV_SHARDING_CHILD"
 IN_CHILD = os.environ.get(CHILD_ENV) == "1"
 on_mesh = pytest.mark.skipif(not IN_CHILD, reason="runs in the child process of test_suite_on_forced_host_devices")
@@ -34,13 +34,14 @@ on_mesh = pytest.mark.skipif(not IN_CHILD, reason="runs in the child process of 
 # runs every sharded code path, and 3 frames of 11 tokens overflow the 24-token budget (the
 # third step prunes and every step re-quantizes).
 CONFIG = xsv_jax.ModelConfig.tiny(width=256, depth=1, camera_heads=4)
-HW = (28, 42)                  # 2 x 3 patches: 11 tokens per frame
+HW = (28, 42)  # 2 x 3 patches: 11 tokens per frame
 BATCH, FRAMES = 4, 3
 CACHES = {
     "unbounded": xsv_jax.CacheConfig(policy="unbounded", record_ids=True),
     "xstream": xsv_jax.CacheConfig(policy="xstream", max_tokens=24, pool_size=4, quant=None, record_ids=True),
-    "xstream_int4": xsv_jax.CacheConfig(policy="xstream", max_tokens=24, pool_size=4, quant="KCVT",
-                                        group_size=16, record_ids=True),
+    "xstream_int4": xsv_jax.CacheConfig(
+        policy="xstream", max_tokens=24, pool_size=4, quant="KCVT", group_size=16, record_ids=True
+    ),
 }
 # Each cache on a data axis alone, a model axis alone and both. (A (1, 2) mesh is not run: its
 # blocks are those of data2_model2's model axis, two heads a device, with the batch unsplit as
@@ -49,7 +50,7 @@ MESHES = {"data4": (4, 1), "model4": (1, 4), "data2_model2": (2, 2)}
 #: The default tier runs every cache on the mesh with both axes; the axes alone are the slow
 #: tier's (the child process is given the parent's marker expression).
 DEFAULT_MESHES = ("data2_model2",)
-RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}   # relative, against one device
+RTOL = {"data4": 1e-6, "model4": 1e-5, "data2_model2": 1e-5}  # relative, against one device
 # INT4 caches on a model axis. Why they differ from one device by more than float rounding:
 # the row-split attn.proj / mlp.fc2 end in an all-reduce of per-device partial sums, so the
 # residual stream, and with it every K/V the quantizer sees, differs from the one-device run in
@@ -74,20 +75,25 @@ FLOAT_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_point
 
 
 def test_suite_on_forced_host_devices(request):
-    if IN_CHILD:          # the child runs the tests below; returning keeps its summary skip-free
+    if IN_CHILD:  # the child runs the tests below; returning keeps its summary skip-free
         return
     flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={DEVICES}").strip()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}    # not an xdist worker
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}  # not an xdist worker
     env.update(XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **{CHILD_ENV: "1"})
     markexpr = request.config.getoption("markexpr")
     select = ["-m", markexpr] if markexpr else []
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *select, __file__],
-                          env=env, capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *select, __file__],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+    )
     report = proc.stdout[-8000:] + proc.stderr[-2000:]
     assert proc.returncode == 0, report
     summary = proc.stdout.strip().splitlines()[-1]
     assert "passed" in summary and "skipped" not in summary, report
-    assert markexpr or "deselected" not in summary, report     # nothing left out but by a marker
+    assert markexpr or "deselected" not in summary, report  # nothing left out but by a marker
 
 
 def _rel_err(a, b) -> float:
@@ -162,15 +168,20 @@ def baselines(params, video):
 
     def get(cache_name):
         if cache_name not in done:
-            runs = [stream.stream_scan(params, video[i:i + 1], config=CONFIG, cache=CACHES[cache_name],
-                                       return_state=True) for i in range(BATCH)]
+            runs = [
+                stream.stream_scan(params, video[i : i + 1], config=CONFIG, cache=CACHES[cache_name], return_state=True)
+                for i in range(BATCH)
+            ]
             out = {k: np.concatenate([np.asarray(o[k]) for o, _ in runs]) for k in FLOAT_OUTPUTS}
             out["cache_len"] = runs[0][0]["cache_len"]
             ids = [np.concatenate(layer_ids) for layer_ids in zip(*[_kept_ids(s) for _, s in runs])]
-            state = jax.tree.map(lambda *xs: np.concatenate(xs) if np.ndim(xs[0]) else np.asarray(xs[0]),
-                                 *[jax.tree.map(np.asarray, s) for _, s in runs])
+            state = jax.tree.map(
+                lambda *xs: np.concatenate(xs) if np.ndim(xs[0]) else np.asarray(xs[0]),
+                *[jax.tree.map(np.asarray, s) for _, s in runs],
+            )
             done[cache_name] = out, ids, state
         return done[cache_name]
+
     return get
 
 
@@ -180,20 +191,25 @@ def test_child_sees_eight_devices():
 
 
 @on_mesh
-@pytest.mark.parametrize("mesh_name", [m if m in DEFAULT_MESHES else pytest.param(m, marks=pytest.mark.slow)
-                                       for m in MESHES])
+@pytest.mark.parametrize(
+    "mesh_name", [m if m in DEFAULT_MESHES else pytest.param(m, marks=pytest.mark.slow) for m in MESHES]
+)
 @pytest.mark.parametrize("cache_name", list(CACHES))
 def test_stream_scan_on_mesh_equals_one_device(params, video, baselines, cache_name, mesh_name):
     data, model = MESHES[mesh_name]
     ref, ref_ids, ref_state = baselines(cache_name)
     mesh = xsv_jax.make_mesh(data, model)
-    out, state = xsv_jax.stream_scan(params, video, config=CONFIG, cache=CACHES[cache_name],
-                                     return_state=True, mesh=mesh)
+    out, state = xsv_jax.stream_scan(
+        params, video, config=CONFIG, cache=CACHES[cache_name], return_state=True, mesh=mesh
+    )
     for got, want in zip(_kept_ids(state), ref_ids):
         np.testing.assert_array_equal(got, want)
-    if CACHES[cache_name].quant is not None and model > 1:      # see the INT4 note at the top
-        _assert_same({k: np.asarray(out[k])[:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": out["cache_len"]},
-                     {k: ref[k][:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": ref["cache_len"]}, RTOL[mesh_name])
+    if CACHES[cache_name].quant is not None and model > 1:  # see the INT4 note at the top
+        _assert_same(
+            {k: np.asarray(out[k])[:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": out["cache_len"]},
+            {k: ref[k][:, :1] for k in FLOAT_OUTPUTS} | {"cache_len": ref["cache_len"]},
+            RTOL[mesh_name],
+        )
         for name in FLOAT_OUTPUTS:
             assert np.all(np.isfinite(np.asarray(out[name]))), name
         _assert_caches_differ_at_most_one_step(state, ref_state, RTOL[mesh_name])
@@ -211,10 +227,11 @@ def test_stream_scan_on_mesh_compiles_once_per_shape(params, video, monkeypatch)
     mesh = xsv_jax.make_mesh(2, 2)
     cache = CACHES["xstream_int4"]
     xsv_jax.stream_scan(params, video, config=CONFIG, cache=cache, mesh=mesh, return_state=True)  # as above
-    traces = count_calls(monkeypatch, stream, "scan_frames")            # called once per trace
+    traces = count_calls(monkeypatch, stream, "scan_frames")  # called once per trace
     xsv_jax.stream_scan(params, video[:, ::-1].copy(), config=CONFIG, cache=cache, mesh=mesh, return_state=True)
-    xsv_jax.stream_scan(params, video * 0.5, config=CONFIG, cache=cache, mesh=xsv_jax.make_mesh(2, 2),
-                        return_state=True)
+    xsv_jax.stream_scan(
+        params, video * 0.5, config=CONFIG, cache=cache, mesh=xsv_jax.make_mesh(2, 2), return_state=True
+    )
     assert traces["n"] == 0
 
 
@@ -252,12 +269,12 @@ def test_stream_step_on_mesh_equals_one_device(params, video):
     ref, ref_state = run(None)
     before = stream.compiled_programs()
     got, state = run(mesh)
-    assert stream.compiled_programs() == before + 1             # one compilation for every frame
+    assert stream.compiled_programs() == before + 1  # one compilation for every frame
     for o, r in zip(got, ref):
         _assert_same(o, r, RTOL["data2_model2"])
     for g, w in zip(_kept_ids(state), _kept_ids(ref_state)):
         np.testing.assert_array_equal(g, w)
-    _assert_kv_split(state, mesh)                                # the steps keep the caches split
+    _assert_kv_split(state, mesh)  # the steps keep the caches split
     # compiled ahead of time on the mesh: the same program, placed the same way
     state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh)
     step = xsv_jax.compile_step(params, state, video[:, 0], config=CONFIG, cache=cache, mesh=mesh)
@@ -289,23 +306,23 @@ def test_int4_on_a_model_axis_steps_as_one_device(params, video):
     mesh = xsv_jax.make_mesh(2, 2)
     state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH)
     for t in range(FRAMES):
-        state = jax.tree.map(np.asarray, state)                  # the steps donate (delete) their input
+        state = jax.tree.map(np.asarray, state)  # the steps donate (delete) their input
         got_state, got = xsv_jax.stream_step(params, state, video[:, t], config=CONFIG, cache=cache, mesh=mesh)
         ref_state, ref = xsv_jax.stream_step(params, state, video[:, t], config=CONFIG, cache=cache)
         _assert_same(got, ref, RTOL["data2_model2"])
         for g, w in zip(_kept_ids(got_state), _kept_ids(ref_state)):
             np.testing.assert_array_equal(g, w)
         _assert_caches_differ_at_most_one_step(got_state, ref_state, RTOL["data2_model2"])
-        state = ref_state                                        # the next step starts from the same cache
+        state = ref_state  # the next step starts from the same cache
     _assert_kv_split(got_state, mesh)
 
 
 @on_mesh
 def test_forward_on_mesh_equals_one_device(params, video):
-    mesh_name = "data2_model2"             # both axes: the batch split and the Megatron blocks
+    mesh_name = "data2_model2"  # both axes: the batch split and the Megatron blocks
     data, model = MESHES[mesh_name]
-    n = BATCH // data                      # one-device calls on the block of streams of each data device
-    runs = [xsv_jax.forward(params, video[i:i + n], config=CONFIG, causal=True) for i in range(0, BATCH, n)]
+    n = BATCH // data  # one-device calls on the block of streams of each data device
+    runs = [xsv_jax.forward(params, video[i : i + n], config=CONFIG, causal=True) for i in range(0, BATCH, n)]
     ref = {k: np.concatenate([np.asarray(r[k]) for r in runs]) for k in FLOAT_OUTPUTS}
     mesh = xsv_jax.make_mesh(data, model)
     out = xsv_jax.forward(params, video, config=CONFIG, causal=True, mesh=mesh)
@@ -324,10 +341,10 @@ def test_rule_table_splits_blocks_megatron_style():
     assert spec("camera_head/trunk_0/attn/proj/kernel", (512, 512)) == P(None, "model")
     assert spec("aggregator/patch_embed/blocks_1/mlp/fc1/kernel", (512, 256)) == P("model")
     assert spec("aggregator/frame_blocks_0/mlp/fc2/kernel", (256, 512)) == P(None, "model")
-    assert spec("aggregator/frame_blocks_0/mlp/fc2/bias", (256,)) == P()         # added after the reduce
+    assert spec("aggregator/frame_blocks_0/mlp/fc2/bias", (256,)) == P()  # added after the reduce
     assert spec("aggregator/frame_blocks_0/norm1/scale", (256,)) == P()
     assert spec("depth_head/projects_0/kernel", (1, 1, 512, 12)) == P()
-    assert spec("aggregator/frame_blocks_0/mlp/fc1/kernel", (6, 256)) == P()     # 4 does not divide 6
+    assert spec("aggregator/frame_blocks_0/mlp/fc1/kernel", (6, 256)) == P()  # 4 does not divide 6
 
 
 @on_mesh

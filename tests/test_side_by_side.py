@@ -17,15 +17,30 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import _common  # noqa: E402
 import side_by_side  # noqa: E402
 
-pytestmark = pytest.mark.slow          # the slow tier: the kernel and side-by-side benchmark smoke runs (make test-all)
+pytestmark = pytest.mark.slow  # the slow tier: the kernel and side-by-side benchmark smoke runs (make test-all)
 
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sbs") / "run.json"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "_xsv_runner.py"), "--tiny", "--frames-count", "2",
-           "--size", "28", "28", "--policy", "xstream_int4", "--scan-chunk", "2", "--out", str(out),
-           "--outputs", str(out.with_suffix(".npz"))]
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "_xsv_runner.py"),
+        "--tiny",
+        "--frames-count",
+        "2",
+        "--size",
+        "28",
+        "28",
+        "--policy",
+        "xstream_int4",
+        "--scan-chunk",
+        "2",
+        "--out",
+        str(out),
+        "--outputs",
+        str(out.with_suffix(".npz")),
+    ]
     subprocess.run(cmd, check=True, cwd=ROOT, env=_common.xsv_env())
     return dict(json.loads(out.read_text()), outputs_file=str(out.with_suffix(".npz")))
 
@@ -33,13 +48,13 @@ def smoke_run(tmp_path_factory):
 def test_xsv_runner_writes_the_run_schema(smoke_run):
     _common.validate_run(smoke_run)
     assert smoke_run["impl"] == "xsv_jax" and smoke_run["frames"] == 2
-    assert smoke_run["tokens_per_frame"] == 9                       # 2 x 2 patches + 5 special tokens
-    assert smoke_run["max_tokens"] == 4 * 9                         # default budget: 4 frames' tokens
+    assert smoke_run["tokens_per_frame"] == 9  # 2 x 2 patches + 5 special tokens
+    assert smoke_run["max_tokens"] == 4 * 9  # default budget: 4 frames' tokens
     assert all(t > 0 for t in smoke_run["latency_s"])
     assert len(smoke_run["cpu_s"]) == 2 and smoke_run["last10_cpu_median_s"] > 0
     assert set(smoke_run["components_s"]) == set(_common.COMPONENTS), smoke_run["components_note"]
     assert smoke_run["peak_rss_bytes"] > 0
-    assert smoke_run["step_temp_bytes"] > 0                          # the compiled step's XLA temporaries
+    assert smoke_run["step_temp_bytes"] > 0  # the compiled step's XLA temporaries
     assert smoke_run["scan_chunk"] == 2 and smoke_run["scan_s_per_frame"] > 0
 
 
@@ -76,7 +91,7 @@ def test_runner_saves_outputs_and_the_driver_compares_them(smoke_run, tmp_path):
     assert set(errs) == {"step_vs_reference", "scan_vs_reference", "scan_vs_step"}
     assert errs["step_vs_reference"]["pose_enc"] == 0.0
     assert errs["step_vs_reference"]["depth"] == pytest.approx(0.01 / 1.01, rel=1e-4)
-    assert all(e < 1e-5 for e in errs["scan_vs_step"].values())      # the scan equals the stream
+    assert all(e < 1e-5 for e in errs["scan_vs_step"].values())  # the scan equals the stream
     text = side_by_side.format_agreement({"policies": {"xstream_int4": {"agreement": errs}}})
     assert len(text.splitlines()) == 2 + 3 and "scan_vs_step" in text
 

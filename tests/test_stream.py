@@ -14,7 +14,7 @@ from conftest import count_calls, jaxpr_eqns, rel_err
 from xsv_jax.model.config import AggregatorConfig, ModelConfig
 from xsv_jax.stream import core as stream_mod
 
-HW = (28, 42)   # a 2x3 patch grid
+HW = (28, 42)  # a 2x3 patch grid
 
 
 def small_config() -> ModelConfig:
@@ -25,7 +25,7 @@ def small_config() -> ModelConfig:
 def small_model():
     """(config, params, video [12, H, W, 3]) of the streaming tests (test_stream_programs.py too)."""
     config = small_config()
-    params = xsv_jax.random_params(config, seed=0)      # NumPy draws: no compiled flax init
+    params = xsv_jax.random_params(config, seed=0)  # NumPy draws: no compiled flax init
     video = jax.random.uniform(jax.random.PRNGKey(1), (12, *HW, 3))
     return config, params, video
 
@@ -78,10 +78,15 @@ def test_offline_forward_sees_future_frames(model):
     np.testing.assert_allclose(changed["depth"][:2], causal["depth"][:2], rtol=1e-5)
 
 
-@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4),
-                                   xsv_jax.CacheConfig(policy="sliding_window", max_tokens=20),
-                                   xsv_jax.CacheConfig(max_tokens=20, quant=None)])
+@pytest.mark.parametrize(
+    "cache",
+    [
+        xsv_jax.CacheConfig(policy="unbounded"),
+        xsv_jax.CacheConfig(max_tokens=20, pool_size=4),
+        xsv_jax.CacheConfig(policy="sliding_window", max_tokens=20),
+        xsv_jax.CacheConfig(max_tokens=20, quant=None),
+    ],
+)
 def test_stream_step_state_is_fixed_shape(model, cache):
     config, params, video = model
     state = xsv_jax.init_state(config, cache, image_hw=HW, max_frames=5)
@@ -106,8 +111,9 @@ def test_stream_step_matches_stream_scan(model):
         np.testing.assert_allclose(out["pose_enc"][0], scanned["pose_enc"][t], rtol=2e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4)])     # prune + INT4
+@pytest.mark.parametrize(
+    "cache", [xsv_jax.CacheConfig(policy="unbounded"), xsv_jax.CacheConfig(max_tokens=20, pool_size=4)]
+)  # prune + INT4
 def test_stream_scan_in_chunks_equals_frame_by_frame(model, cache):
     config, params, video = model
     # 6 frames in chunks of 4: one full chunk and one padded with 2 copies of the last frame
@@ -128,7 +134,7 @@ def test_stream_scan_in_chunks_equals_frame_by_frame(model, cache):
             a, b = np.asarray(a), np.asarray(b)
             if cache.bounded:
                 assert np.array_equal(a, b) if a.dtype.kind in "iu" else rel_err(a, b) <= 1e-5
-            else:                               # capacity rounded up to whole chunks: the prefix
+            else:  # capacity rounded up to whole chunks: the prefix
                 assert rel_err(a[:, :, :length], b[:, :, :length]) <= 1e-5
 
 
@@ -140,12 +146,16 @@ def test_stream_scan_embeds_a_chunk_of_frames_at_once(model):
         """Leading sizes of the patch-embedding convolutions' inputs (the convolutions of RGB
         input) in the traced scan."""
         jaxpr = jax.make_jaxpr(lambda p, v: stream_mod.scan_frames(p, v, None, config, cache, chunk=chunk))(
-            params, video[None, :6])
-        return [eqn.invars[0].aval.shape[0] for eqn in jaxpr_eqns(jaxpr.jaxpr)
-                if eqn.primitive.name == "conv_general_dilated" and eqn.invars[0].aval.shape[-1] == 3]
+            params, video[None, :6]
+        )
+        return [
+            eqn.invars[0].aval.shape[0]
+            for eqn in jaxpr_eqns(jaxpr.jaxpr)
+            if eqn.primitive.name == "conv_general_dilated" and eqn.invars[0].aval.shape[-1] == 3
+        ]
 
     assert patch_embed_batches(4) == [4] and patch_embed_batches(1) == [1]
-    assert patch_embed_batches(8) == [6]          # a chunk never exceeds the video
+    assert patch_embed_batches(8) == [6]  # a chunk never exceeds the video
 
 
 def test_bad_inputs_give_clear_errors(model):
@@ -186,15 +196,17 @@ def test_bad_configs_give_clear_errors():
         xsv_jax.init_state(small_config(), xsv_jax.CacheConfig(policy="unbounded"), image_hw=HW)
 
 
-@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4)],
-                         ids=["unbounded", "xstream_int4"])
+@pytest.mark.parametrize(
+    "cache",
+    [xsv_jax.CacheConfig(policy="unbounded"), xsv_jax.CacheConfig(max_tokens=20, pool_size=4)],
+    ids=["unbounded", "xstream_int4"],
+)
 @pytest.mark.parametrize("bad_frame", [3, 1], ids=["nan_pixel_ends_a_chunk", "overflow_inside_a_chunk"])
 def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(model, cache, bad_frame):
     config, params, video = model
     clip = video[:6]
     if bad_frame == 3:
-        bad = clip.at[3, 5, 7, 1].set(jnp.nan)                  # one NaN pixel in frame 3
+        bad = clip.at[3, 5, 7, 1].set(jnp.nan)  # one NaN pixel in frame 3
     else:
         # finite pixels whose tokens overflow, in frame 1 of the first chunk of 4: frames 2 and 3
         # attend over it in the same chunk, so the chunk must be run again without it
@@ -203,8 +215,9 @@ def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(mode
     # the clip without the bad frame, padded back to 6 frames with a copy of its last frame: the
     # same program as ``out`` (one compilation); a stream is causal, so its first 5 frames are
     # those of a 5-frame run
-    clean = xsv_jax.stream_scan(params, jnp.delete(clip, bad_frame, axis=0)[jnp.array([0, 1, 2, 3, 4, 4])],
-                                config=config, cache=cache)
+    clean = xsv_jax.stream_scan(
+        params, jnp.delete(clip, bad_frame, axis=0)[jnp.array([0, 1, 2, 3, 4, 4])], config=config, cache=cache
+    )
     clean = {k: np.asarray(v)[:5] for k, v in clean.items()}
     assert np.asarray(out["frame_valid"]).tolist() == [t != bad_frame for t in range(6)]
     kept = [t for t in range(6) if t != bad_frame]
@@ -219,21 +232,24 @@ def test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it(mode
 
 def test_stream_chunk_takes_frames_as_stream_step_and_padding_leaves_the_state(model, monkeypatch):
     config, params, video = model
-    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)                  # prune + INT4
+    cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)  # prune + INT4
     scanned = xsv_jax.stream_scan(params, video[:6], config=config, cache=cache, chunk=4)
-    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")  # called once per trace
     state = xsv_jax.init_state(config, cache, image_hw=HW)
     # 6 frames as a full chunk and one of 2 frames padded with copies of the last
     state, first = xsv_jax.stream_chunk(params, state, video[None, :4], config=config, cache=cache)
     padded = jnp.concatenate([video[4:6], jnp.broadcast_to(video[5:6], (2, *HW, 3))])
-    state, last = xsv_jax.stream_chunk(params, state, padded[None], present=np.array([True, True, False, False]),
-                                       config=config, cache=cache)
-    assert traces["n"] == 1                            # another mask, the same program
-    chex.assert_shape(first["pose_enc"], (1, 4, 9))    # [B, c, 9] for batched frames
+    state, last = xsv_jax.stream_chunk(
+        params, state, padded[None], present=np.array([True, True, False, False]), config=config, cache=cache
+    )
+    assert traces["n"] == 1  # another mask, the same program
+    chex.assert_shape(first["pose_enc"], (1, 4, 9))  # [B, c, 9] for batched frames
     np.testing.assert_array_equal(last["frame_valid"], [True, True, False, False])
-    assert int(state.frame) == 6                       # the padding frames were not stored
-    chunked = {k: np.concatenate([np.asarray(first[k][0]), np.asarray(last[k][0])[:2]])
-               for k in ("pose_enc", "depth", "world_points")}
+    assert int(state.frame) == 6  # the padding frames were not stored
+    chunked = {
+        k: np.concatenate([np.asarray(first[k][0]), np.asarray(last[k][0])[:2]])
+        for k in ("pose_enc", "depth", "world_points")
+    }
     for name, got in chunked.items():
         # the scan's chunk body is this program, run inside a lax.scan
         assert rel_err(got, np.asarray(scanned[name])) <= 1e-5, name

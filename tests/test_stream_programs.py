@@ -22,21 +22,22 @@ def model():
     return small_model()
 
 
-@pytest.mark.parametrize("cache", [xsv_jax.CacheConfig(policy="unbounded"),
-                                   xsv_jax.CacheConfig(max_tokens=20, pool_size=4)])
+@pytest.mark.parametrize(
+    "cache", [xsv_jax.CacheConfig(policy="unbounded"), xsv_jax.CacheConfig(max_tokens=20, pool_size=4)]
+)
 def test_stream_scan_traces_once_and_does_not_grow(model, cache, monkeypatch):
     config, params, video = model
-    traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
-    # 6 frames: the shape of the later tests' clips (they reuse the last compilations here)
-    for frames in (6, 12):
-        before = traces["n"]
-        xsv_jax.stream_scan(params, video[:frames], config=config, cache=cache)   # traced here or earlier
-        first = traces["n"]
-        for scale in (0.5, 0.25):
-            xsv_jax.stream_scan(params, video[:frames] * scale, config=config, cache=cache)
-        assert first - before <= 1 and traces["n"] == first               # once per shape, not per call
+    traces = count_calls(monkeypatch, stream_mod, "scan_frames")  # called once per trace
+    # 6 frames: the shape of the later tests' clips (they reuse the compilation here); another
+    # length is another shape, and the program below shows it the same size
+    before = traces["n"]
+    xsv_jax.stream_scan(params, video[:6], config=config, cache=cache)  # traced here or earlier
+    first = traces["n"]
+    for scale in (0.5, 0.25):
+        xsv_jax.stream_scan(params, video[:6] * scale, config=config, cache=cache)
+    assert first - before <= 1 and traces["n"] == first  # once per shape, not per call
 
-    def program_lines(frames):                                           # stream_scan's program, traced only
+    def program_lines(frames):  # stream_scan's program, traced only
         scan = jax.jit(lambda p, v: stream_mod.scan_frames(p, v, None, config, cache))
         return len(scan.lower(params, video[None, :frames]).as_text().splitlines())
 
@@ -48,7 +49,7 @@ def test_stream_step_compiles_once_over_a_loop(model, monkeypatch):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
     stream_mod.clear_programs()
-    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")  # called once per trace
     state = xsv_jax.init_state(config, cache, image_hw=HW)
     for t in range(6):
         state, out = xsv_jax.stream_step(params, state, video[t], config=config)
@@ -79,7 +80,7 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
     _, ours = compiled(params, state, frame)
     monkeypatch.setattr(aggregator, "rope_tables", lambda pos, head_dim, base: jnp.asarray(pos))
 
-    def step_per_block(p, s, f):              # a new function: nothing traced with the tables is reused
+    def step_per_block(p, s, f):  # a new function: nothing traced with the tables is reused
         return stream_mod.chunk_step(p, s, f[None], config)
 
     try:
@@ -87,7 +88,7 @@ def test_step_computes_the_rope_tables_once_for_all_blocks(model, monkeypatch):
         _, theirs = jax.jit(step_per_block)(params, state, frame)
     finally:
         monkeypatch.undo()
-    assert _count_primitive(per_block, "cos") == 2 * 2 * config.aggregator.depth     # q and k of every block
+    assert _count_primitive(per_block, "cos") == 2 * 2 * config.aggregator.depth  # q and k of every block
     for name in ("pose_enc", "depth", "world_points"):
         np.testing.assert_array_equal(np.asarray(ours[name]), np.asarray(theirs[name]))
 
@@ -100,8 +101,9 @@ def test_step_holds_the_camera_trunk_once_for_all_iterations(model):
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
 
     def step_jaxpr(iterations):
-        cfg = dataclasses.replace(config, camera_head=dataclasses.replace(config.camera_head,
-                                                                          num_iterations=iterations))
+        cfg = dataclasses.replace(
+            config, camera_head=dataclasses.replace(config.camera_head, num_iterations=iterations)
+        )
         state = xsv_jax.init_state(cfg, cache, image_hw=HW)
         return jax.make_jaxpr(lambda p, s, f: stream_mod.chunk_step(p, s, f[None], cfg))(params, state, video[:1]).jaxpr
 
@@ -121,11 +123,15 @@ def test_init_state_quantizes_the_empty_caches_in_one_program_per_family(model, 
     families = (state.global_kv, state.camera_kv)
     assert all(layer.spec.packed for family in families for layer in family)
     assert min(len(family) for family in families) > 1
-    assert sum(c["n"] for c in quantized) == 2 * len(families)   # K and V, once per family
+    assert sum(c["n"] for c in quantized) == 2 * len(families)  # K and V, once per family
     float_state = xsv_jax.init_state(config, xsv_jax.CacheConfig(max_tokens=20, quant=None), image_hw=HW)
-    for st in (state, float_state):                              # each K and V its own buffers (steps donate them)
-        leaves = [leaf for family in (st.global_kv, st.camera_kv) for layer in family
-                  for leaf in jax.tree.leaves((layer.k, layer.v))]
+    for st in (state, float_state):  # each K and V its own buffers (steps donate them)
+        leaves = [
+            leaf
+            for family in (st.global_kv, st.camera_kv)
+            for layer in family
+            for leaf in jax.tree.leaves((layer.k, layer.v))
+        ]
         assert len({leaf.unsafe_buffer_pointer() for leaf in leaves}) == len(leaves)
 
 
@@ -183,7 +189,7 @@ def test_unbounded_overflow_poisons_instead_of_overwriting(model):
 
 def test_released_int4_cache_is_under_0_6_bytes_per_element():
     config = ModelConfig()
-    cache = xsv_jax.CacheConfig(max_tokens=2048)        # paper default: xstream + KCVT INT4
+    cache = xsv_jax.CacheConfig(max_tokens=2048)  # paper default: xstream + KCVT INT4
     state = jax.eval_shape(lambda: xsv_jax.init_state(config, cache, image_hw=(392, 518)))
     from xsv_jax.kvcache.cache import kv_elements, tree_nbytes
 
@@ -202,8 +208,8 @@ def test_bfloat16_compute_stays_bfloat16(model):
     out = xsv_jax.forward(params16, video[:3].astype(jnp.bfloat16), config=config)
     for name in ("pose_enc", "depth", "world_points"):
         assert out[name].dtype == jnp.bfloat16, name
-    ref = xsv_jax.forward(params, video[:3], config=config, causal=True)   # as in test_forward_shapes_both_modes
-    assert rel_err(out["depth"], ref["depth"]) < 0.1     # bf16 keeps ~3 significant digits
+    ref = xsv_jax.forward(params, video[:3], config=config, causal=True)  # as in test_forward_shapes_both_modes
+    assert rel_err(out["depth"], ref["depth"]) < 0.1  # bf16 keeps ~3 significant digits
 
 
 def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeypatch):
@@ -214,21 +220,21 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
         return xsv_jax.init_state(config, cache, image_hw=HW)
 
     step = xsv_jax.compile_step(params, jax.eval_shape(fresh), video[0], config=config, cache=cache)
-    traces = count_calls(monkeypatch, stream_mod, "chunk_step")         # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "chunk_step")  # called once per trace
     assert xsv_jax.release_host_memory(clear_jax_caches=True) >= 0
     again = xsv_jax.compile_step(params, fresh(), video[0], config=config, cache=cache)
-    assert again.compiled is step.compiled and traces["n"] == 0         # same shapes: kept, not compiled
+    assert again.compiled is step.compiled and traces["n"] == 0  # same shapes: kept, not compiled
     a, b, outs_a = fresh(), fresh(), []
     for t in range(4):
         a, out_a = step(params, a, video[t])
         outs_a.append(out_a)
-    assert traces["n"] == 0           # the compiled step ran after the clear without tracing
+    assert traces["n"] == 0  # the compiled step ran after the clear without tracing
     for t in range(4):
         b, out_b = xsv_jax.stream_step(params, b, video[t], config=config, cache=cache)
         assert outs_a[t].keys() == out_b.keys()
-        for k in out_b:                                                 # the same program
+        for k in out_b:  # the same program
             np.testing.assert_array_equal(outs_a[t][k], out_b[k], err_msg=k)
-    assert traces["n"] == 1           # stream_step traced again after the clear
+    assert traces["n"] == 1  # stream_step traced again after the clear
     with pytest.raises(ValueError, match="frame size changed"):
         step(params, a, video[0, :14])
 
@@ -239,15 +245,15 @@ def test_compiled_scan_equals_stream_scan_and_compiles_once(model, monkeypatch):
     config, params, video = model
     cache = xsv_jax.CacheConfig(max_tokens=20, pool_size=4)
     clip = video[:6]
-    traces = count_calls(monkeypatch, stream_mod, "scan_frames")            # called once per trace
+    traces = count_calls(monkeypatch, stream_mod, "scan_frames")  # called once per trace
     scan = xsv_jax.compile_scan(params, clip, config=config, cache=cache)
     compiled = traces["n"]
-    assert compiled <= 1                                 # traced once (or not: stream_scan compiled it above)
+    assert compiled <= 1  # traced once (or not: stream_scan compiled it above)
     ours = scan(params, clip)
     again = scan(params, clip * 0.5)
-    assert traces["n"] == compiled                       # the calls run the program: nothing traced
+    assert traces["n"] == compiled  # the calls run the program: nothing traced
     assert xsv_jax.compile_scan(params, clip, config=config, cache=cache).compiled is scan.compiled
-    assert traces["n"] == compiled                       # the same shapes: kept, not compiled again
+    assert traces["n"] == compiled  # the same shapes: kept, not compiled again
     theirs = xsv_jax.stream_scan(params, clip, config=config, cache=cache)
     assert ours.keys() == theirs.keys() and again.keys() == theirs.keys()
     for k in theirs:

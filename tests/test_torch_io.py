@@ -70,8 +70,7 @@ def _spec(key="0", type_name="FloatStorage", numel=6, offset=0, size=(2, 3), str
 
 
 def _data_offset(raw: bytes, info: zipfile.ZipInfo) -> int:
-    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:
-                                                   info.header_offset + 30])
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26 : info.header_offset + 30])
     return info.header_offset + 30 + name_len + extra_len
 
 
@@ -156,16 +155,22 @@ def test_os_system_is_refused_and_never_called(tmp_path, monkeypatch):
     assert calls == ["echo pwned"]  # the payload is live
     calls.clear()
     path = pw.write_archive(tmp_path / "evil.pth", pw.torch_records(payload, {}))
-    with pytest.raises(UnsafeCheckpointError, match=r"global 'os\.system', which a tensor "
-                                                     r"state_dict never needs"):
+    with pytest.raises(
+        UnsafeCheckpointError,
+        match=r"global 'os\.system', which a tensor "
+        r"state_dict never needs",
+    ):
         read_checkpoint(path)
     assert calls == []
 
 
 def test_unknown_torch_global_is_refused(tmp_path):
     obj = {"w": pw.Reduce("torch._utils", "_rebuild_qtensor", ())}
-    with pytest.raises(UnsafeCheckpointError, match=r"global 'torch\._utils\._rebuild_qtensor', "
-                                                     r"which a tensor state_dict never needs"):
+    with pytest.raises(
+        UnsafeCheckpointError,
+        match=r"global 'torch\._utils\._rebuild_qtensor', "
+        r"which a tensor state_dict never needs",
+    ):
         read_pth(_write_raw(tmp_path / "q.pth", obj, {}))
 
 
@@ -202,8 +207,9 @@ def test_random_bytes_are_not_a_checkpoint(tmp_path):
 @pytest.mark.parametrize("protocol", [0, 2])
 def test_legacy_torch_format(tmp_path, protocol):
     path = tmp_path / "old.pth"
-    path.write_bytes(b"".join(pickle.dumps(x, protocol=protocol)
-                              for x in (0x1950A86A20F9469CFC6C, 1001, {"little_endian": True})))
+    path.write_bytes(
+        b"".join(pickle.dumps(x, protocol=protocol) for x in (0x1950A86A20F9469CFC6C, 1001, {"little_endian": True}))
+    )
     for reader in (read_pth, read_checkpoint):
         with pytest.raises(LegacyTorchFormatError, match=r"legacy .*non-zip.*torch\.save"):
             reader(path)
@@ -230,8 +236,7 @@ def test_missing_path_and_directory(tmp_path):
 
 
 def test_zip_without_data_pkl(tmp_path):
-    path = pw.write_archive(tmp_path / "nopkl.pth", [("byteorder", b"little"),
-                                                      ("data/0", b"\0" * 8)])
+    path = pw.write_archive(tmp_path / "nopkl.pth", [("byteorder", b"little"), ("data/0", b"\0" * 8)])
     with pytest.raises(NotACheckpointError, match=r"without an '<archive>/data\.pkl' record"):
         read_pth(path)
 
@@ -249,15 +254,17 @@ def test_storage_record_of_wrong_size(tmp_path):
         read_pth(path)
 
 
-@pytest.mark.parametrize("size,stride,offset,match", [
-    ((2, 3), (3, 2), 0, "reaches element 7"),
-    ((2, 3), (3, 1), 1, "reaches element 6"),
-    ((7,), (1,), 0, "reaches element 6"),
-    ((2, 3), (-3, 1), 0, r"stride \(-3, 1\) is not a tuple of at most 32 non-negative"),
-    ((2, 3), (3,), 0, r"size \(2, 3\) and stride \(3,\) differ in rank"),
-])
-def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, stride, offset,
-                                                           match):
+@pytest.mark.parametrize(
+    "size,stride,offset,match",
+    [
+        ((2, 3), (3, 2), 0, "reaches element 7"),
+        ((2, 3), (3, 1), 1, "reaches element 6"),
+        ((7,), (1,), 0, "reaches element 6"),
+        ((2, 3), (-3, 1), 0, r"stride \(-3, 1\) is not a tuple of at most 32 non-negative"),
+        ((2, 3), (3,), 0, r"size \(2, 3\) and stride \(3,\) differ in rank"),
+    ],
+)
+def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, stride, offset, match):
     obj = {"a": _spec(size=size, stride=stride, offset=offset)}
     path = _write_raw(tmp_path / "bad.pth", obj, {"0": np.zeros(6, np.float32)})
     with pytest.raises(CorruptCheckpointError, match=match):
@@ -265,8 +272,7 @@ def test_corrupt_stride_or_offset_cannot_read_out_of_range(tmp_path, size, strid
 
 
 def test_torchscript_archive_is_named(tmp_path):
-    records = [("data.pkl", pw.dumps({})), ("constants.pkl", pw.dumps(())),
-               ("code/__torch__.py", b"")]
+    records = [("data.pkl", pw.dumps({})), ("constants.pkl", pw.dumps(())), ("code/__torch__.py", b"")]
     with pytest.raises(NotAStateDictError, match=r"a TorchScript archive \(torch\.jit\.save\)"):
         read_pth(pw.write_archive(tmp_path / "scripted.pt", records))
 
@@ -278,8 +284,7 @@ def test_state_dict_nested_under_model_or_state_dict(tmp_path):
     sd = {"w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(3, np.float32)}
     opt = {"lr": 0.1, "state": {0: {"step": np.array(5.0)}}, "groups": [1, 2, None, True]}
     for key in ("model", "state_dict"):
-        path = write_state_dict_pth({key: sd, "epoch": 3, "optimizer": opt},
-                                    tmp_path / f"{key}.pth")
+        path = write_state_dict_pth({key: sd, "epoch": 3, "optimizer": opt}, tmp_path / f"{key}.pth")
         _assert_same(read_pth(path), sd)
 
 
@@ -346,8 +351,7 @@ def test_emitter_writes_what_cpython_pickle_writes():
     meta = OrderedDict([("", {"version": 1}), ("head", {"version": 2})])
     meta._extra = "attr"
     obj = {
-        "ints": [0, 255, 256, 65535, 65536, -1, -(2**31), 2**31, -(2**31) - 1, 2**100,
-                 -(2**100), -(2**63), 2**64],
+        "ints": [0, 255, 256, 65535, 65536, -1, -(2**31), 2**31, -(2**31) - 1, 2**100, -(2**100), -(2**63), 2**64],
         "scalars": (None, True, False, 1.5, -0.0, "héllo", "", "storage"),
         "tuples": [(), (1,), (1, 2), (1, 2, 3), (1, 2, 3, 4)],
         "batches": [list(range(1001)), list(range(1000)), [7], {i: i for i in range(1001)}],
@@ -362,8 +366,7 @@ def test_jax_arrays_are_written(tmp_path):
     import jax.numpy as jnp
 
     sd = {"j": jnp.arange(6, dtype=jnp.bfloat16).reshape(2, 3)}
-    _assert_same(read_pth(write_state_dict_pth(sd, tmp_path / "j.pth")),
-                 {"j": np.asarray(sd["j"])})
+    _assert_same(read_pth(write_state_dict_pth(sd, tmp_path / "j.pth")), {"j": np.asarray(sd["j"])})
 
 
 def test_strided_and_offset_views_share_one_storage(tmp_path):
@@ -399,29 +402,39 @@ def test_hand_built_views_parameters_and_torch_size(tmp_path):
     hooks = pw.Reduce("collections", "OrderedDict", ())
     obj = {
         "t": pw.TensorSpec(storage, 1, (3, 2), (1, 4)),
-        "param": pw.Reduce("torch._utils", "_rebuild_parameter",
-                             (pw.TensorSpec(storage, 0, (2, 2), (6, 1)), True, hooks)),
+        "param": pw.Reduce(
+            "torch._utils", "_rebuild_parameter", (pw.TensorSpec(storage, 0, (2, 2), (6, 1)), True, hooks)
+        ),
         "sized": pw.TensorSpec(storage, 2, pw.Reduce("torch", "Size", ((5,),)), (2,)),
-        "typed": pw.Reduce("torch._tensor", "_rebuild_from_type_v2", (
-            pw.Global("torch._utils", "_rebuild_tensor_v2"), pw.Global("torch", "Tensor"),
-            (storage, 3, (2,), (5,), False, hooks), {"extra": 1})),
+        "typed": pw.Reduce(
+            "torch._tensor",
+            "_rebuild_from_type_v2",
+            (
+                pw.Global("torch._utils", "_rebuild_tensor_v2"),
+                pw.Global("torch", "Tensor"),
+                (storage, 3, (2,), (5,), False, hooks),
+                {"extra": 1},
+            ),
+        ),
     }
     got = read_pth(_write_raw(tmp_path / "hand.pth", obj, {"0": values}))
     strided = np.lib.stride_tricks.as_strided
-    _assert_same(got, {
-        "t": strided(values[1:], (3, 2), (2, 8)).copy(),
-        "param": values.reshape(2, 6)[:, :2].copy(),
-        "sized": values[2:11:2].copy(),
-        "typed": values[[3, 8]],
-    })
+    _assert_same(
+        got,
+        {
+            "t": strided(values[1:], (3, 2), (2, 8)).copy(),
+            "param": values.reshape(2, 6)[:, :2].copy(),
+            "sized": values[2:11:2].copy(),
+            "typed": values[[3, 8]],
+        },
+    )
 
 
 def test_big_endian_archive(tmp_path):
     values = np.arange(6, dtype=np.float32) - 2.5
     halves = values.astype(ml_dtypes.bfloat16)
     obj = {"f": _spec(), "h": _spec("1", "BFloat16Storage", 6, 0, (6,), (1,))}
-    storages = {"0": values.astype(">f4").view(np.uint8),
-                "1": halves.view(np.uint16).byteswap().view(np.uint8)}
+    storages = {"0": values.astype(">f4").view(np.uint8), "1": halves.view(np.uint16).byteswap().view(np.uint8)}
     got = read_pth(_write_raw(tmp_path / "be.pth", obj, storages, byteorder=b"big"))
     _assert_same(got, {"f": values.reshape(2, 3), "h": halves})
 
@@ -444,8 +457,7 @@ def _write_safetensors_by_hand(path, tensors: dict[str, tuple[str, np.ndarray]])
     header, blobs, offset = {}, [], 0
     for name, (dtype, arr) in tensors.items():
         blob = _bits(arr)
-        header[name] = {"dtype": dtype, "shape": list(arr.shape),
-                        "data_offsets": [offset, offset + len(blob)]}
+        header[name] = {"dtype": dtype, "shape": list(arr.shape), "data_offsets": [offset, offset + len(blob)]}
         blobs.append(blob)
         offset += len(blob)
     text = json.dumps(header).encode()
@@ -456,10 +468,10 @@ def _write_safetensors_by_hand(path, tensors: dict[str, tuple[str, np.ndarray]])
 
 def test_safetensors_bf16_and_float8(tmp_path):
     f = np.linspace(-3, 3, 12, dtype=np.float32).reshape(3, 4)
-    want = {"bf16": f.astype(ml_dtypes.bfloat16), "f8": f.astype(ml_dtypes.float8_e4m3fn),
-            "f32": f}
-    path = _write_safetensors_by_hand(tmp_path / "m.safetensors", {
-        "bf16": ("BF16", want["bf16"]), "f8": ("F8_E4M3", want["f8"]), "f32": ("F32", f)})
+    want = {"bf16": f.astype(ml_dtypes.bfloat16), "f8": f.astype(ml_dtypes.float8_e4m3fn), "f32": f}
+    path = _write_safetensors_by_hand(
+        tmp_path / "m.safetensors", {"bf16": ("BF16", want["bf16"]), "f8": ("F8_E4M3", want["f8"]), "f32": ("F32", f)}
+    )
     got = read_safetensors(path)
     _assert_same({k: got[k] for k in want}, want)
 
@@ -489,6 +501,12 @@ def test_dispatch_by_content_not_extension(tmp_path):
 
 
 def test_error_hierarchy():
-    for cls in (CheckpointNotFoundError, NotACheckpointError, LegacyTorchFormatError,
-                CorruptCheckpointError, UnsafeCheckpointError, NotAStateDictError):
+    for cls in (
+        CheckpointNotFoundError,
+        NotACheckpointError,
+        LegacyTorchFormatError,
+        CorruptCheckpointError,
+        UnsafeCheckpointError,
+        NotAStateDictError,
+    ):
         assert issubclass(cls, CheckpointError) and issubclass(cls, ValueError)

@@ -32,7 +32,7 @@ TOL = 1e-5  # relative, fp32
 
 def _rmse(a, b) -> float:
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    return float(np.sqrt(np.mean(d ** 2)))
+    return float(np.sqrt(np.mean(d**2)))
 
 
 def _mae(a, b) -> float:
@@ -50,9 +50,13 @@ def _maxabs(a, b) -> float:
 def tiny(tiny_model):
     cfg, params, _, _ = tiny_model
     inputs = load_npz("inputs.npz")
-    return dict(cfg=cfg, params=params, inputs=inputs,
-                image_hw=tuple(int(x) for x in inputs["images"].shape[2:4]),
-                patch_start_idx=cfg.aggregator.patch_start_idx)
+    return dict(
+        cfg=cfg,
+        params=params,
+        inputs=inputs,
+        image_hw=tuple(int(x) for x in inputs["images"].shape[2:4]),
+        patch_start_idx=cfg.aggregator.patch_start_idx,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +69,7 @@ def stream_outputs(tiny):
     q = tiny["inputs"]["query_points"].astype(np.float32)
     queries = jnp.asarray(np.stack([q, q]))  # streaming feeds back the track == the queries
     head = TrackHead(tiny["cfg"].track_head)
-    fn = jax.jit(lambda p, t, qp: head.apply({"params": p}, t, tiny["image_hw"],
-                                             tiny["patch_start_idx"], qp))
+    fn = jax.jit(lambda p, t, qp: head.apply({"params": p}, t, tiny["image_hw"], tiny["patch_start_idx"], qp))
     preds, vis, conf = fn(tiny["params"]["track_head"], tokens, queries)
     return dict(preds=preds, vis=vis, conf=conf, queries=queries)
 
@@ -101,8 +104,7 @@ def test_output_shapes_and_dtypes(tiny, stream_outputs):
     assert len(stream_outputs["preds"]) == cfg.iters
     chex.assert_shape(list(stream_outputs["preds"]), (2, 1, n, 2))
     chex.assert_shape([stream_outputs["vis"], stream_outputs["conf"]], (2, 1, n))
-    chex.assert_type(list(stream_outputs["preds"]) + [stream_outputs["vis"], stream_outputs["conf"]],
-                     jnp.float32)
+    chex.assert_type(list(stream_outputs["preds"]) + [stream_outputs["vis"], stream_outputs["conf"]], jnp.float32)
     chex.assert_tree_all_finite(stream_outputs)
 
 
@@ -110,12 +112,12 @@ def test_params_tree_matches_checkpoint(tiny):
     """init (through the layer-stacking map) builds exactly the checkpoint's track_head tree."""
     cfg = tiny["cfg"]
     s, t = 2, cfg.tokens_per_frame(tiny["image_hw"])
-    tokens = [jax.ShapeDtypeStruct((1, s, t, cfg.track_head.dim_in), jnp.float32)
-              for _ in range(cfg.aggregator.depth)]
+    tokens = [jax.ShapeDtypeStruct((1, s, t, cfg.track_head.dim_in), jnp.float32) for _ in range(cfg.aggregator.depth)]
     q = jax.ShapeDtypeStruct((1, 3, 2), jnp.float32)
     head = TrackHead(cfg.track_head)
-    shapes = jax.eval_shape(lambda k, tk, qp: head.init(k, tk, tiny["image_hw"], tiny["patch_start_idx"], qp),
-                            jax.random.key(0), tokens, q)["params"]
+    shapes = jax.eval_shape(
+        lambda k, tk, qp: head.init(k, tk, tiny["image_hw"], tiny["patch_start_idx"], qp), jax.random.key(0), tokens, q
+    )["params"]
     ours = {k: v.shape for k, v in flatten(shapes).items()}
     theirs = {k: v.shape for k, v in flatten(tiny["params"]["track_head"]).items()}
     assert ours == theirs
@@ -124,7 +126,7 @@ def test_params_tree_matches_checkpoint(tiny):
 # Batch-mode bounds. The track's noise floor is measured (see the module docstring); these caps
 # keep a chaotic implementation from widening its own tolerance.
 FLOOR_RMSE_CAP = 0.3  # px: the reference's own perturbation moves its tracks 0.13-0.20 px RMSE
-FLOOR_MAX_CAP = 1.2   # px: errors grow along the sequence; the worst coordinate is 3.5-4.6x the
+FLOOR_MAX_CAP = 1.2  # px: errors grow along the sequence; the worst coordinate is 3.5-4.6x the
 #                       RMSE in every probe (0.43-0.96 px over five seeds)
 # Visibility and confidence (sigmoids, 0.63-0.70 and 0.16-0.18 in the fixture) follow the
 # tracks' noise through the correlation features; the 1e-7 weight probe moves them by at most
@@ -142,14 +144,14 @@ def test_batch_track_parity(tiny):
     iteration. Visibility and confidence are held to the fixed ``VIS_CONF_BOUNDS``.
     """
     import xsv_jax
+
     ref = load_npz("streamvggt_batch.npz")
     cfg, params = tiny["cfg"], tiny["params"]
     video = tiny["inputs"]["images"].transpose(0, 2, 3, 1)
     q = tiny["inputs"]["query_points"]
     out = xsv_jax.forward(params, video, config=cfg, query_points=q)
     rng = np.random.default_rng(0)
-    noisy = jax.tree_util.tree_map(
-        lambda w: (w * (1 + 1e-7 * rng.standard_normal(w.shape))).astype(w.dtype), params)
+    noisy = jax.tree_util.tree_map(lambda w: (w * (1 + 1e-7 * rng.standard_normal(w.shape))).astype(w.dtype), params)
     out_noisy = xsv_jax.forward(noisy, video, config=cfg, query_points=q)
 
     np.testing.assert_array_equal(np.asarray(out["track"])[0], q.astype(np.float32))
@@ -174,8 +176,7 @@ def test_query_points_shape_error(tiny):
     head = TrackHead(cfg.track_head)
     for bad in (jnp.zeros((8, 2)), jnp.zeros((1, 8, 3)), jnp.zeros((2, 8, 2))):
         with pytest.raises(ValueError, match="query_points must have shape"):
-            head.apply({"params": tiny["params"]["track_head"]}, tokens, tiny["image_hw"],
-                       tiny["patch_start_idx"], bad)
+            head.apply({"params": tiny["params"]["track_head"]}, tokens, tiny["image_hw"], tiny["patch_start_idx"], bad)
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -184,11 +185,11 @@ def test_query_points_shape_error(tiny):
 IMG = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]], np.float32)[None, :, :, None]  # [1, 2, 3, 1]
 # (x, y) -> (border, zeros), worked by hand with align_corners=True pixel centres.
 HAND = [
-    ((0.5, 0.5), 2.0, 2.0),        # mean of the four pixels
-    ((2.0, 1.0), 5.0, 5.0),        # exactly a pixel
-    ((-0.5, 1.0), 3.0, 1.5),       # half outside on the left: border clamps, zeros halves
-    ((2.5, 0.25), 2.75, 1.375),    # right edge, 1/4 down: 2*0.75 + 5*0.25 (zeros: times 1/2)
-    ((1.0, -3.0), 1.0, 0.0),       # far above
+    ((0.5, 0.5), 2.0, 2.0),  # mean of the four pixels
+    ((2.0, 1.0), 5.0, 5.0),  # exactly a pixel
+    ((-0.5, 1.0), 3.0, 1.5),  # half outside on the left: border clamps, zeros halves
+    ((2.5, 0.25), 2.75, 1.375),  # right edge, 1/4 down: 2*0.75 + 5*0.25 (zeros: times 1/2)
+    ((1.0, -3.0), 1.0, 0.0),  # far above
 ]
 
 
@@ -235,11 +236,11 @@ def test_corr_sample_offsets_and_shape():
     coords = jnp.asarray([[[[6.25, 5.0]]]])
     got = np.asarray(track.corr_sample(pyr, targets, coords, r))
     chex.assert_shape(got, (1, 1, 1, 2 * (2 * r + 1) ** 2))
-    lvl0 = got[0, 0, 0, :(2 * r + 1) ** 2].reshape(2 * r + 1, 2 * r + 1)
+    lvl0 = got[0, 0, 0, : (2 * r + 1) ** 2].reshape(2 * r + 1, 2 * r + 1)
     want = 6.25 + np.arange(-r, r + 1)[:, None] + np.zeros((1, 2 * r + 1))
     np.testing.assert_allclose(lvl0, want, atol=1e-5)
     # level 1: pooled ramp is 2*j + 0.5 at x = j; sampled at 6.25 / 2 + offset
-    lvl1 = got[0, 0, 0, (2 * r + 1) ** 2:].reshape(2 * r + 1, 2 * r + 1)
+    lvl1 = got[0, 0, 0, (2 * r + 1) ** 2 :].reshape(2 * r + 1, 2 * r + 1)
     np.testing.assert_allclose(lvl1[:, 0], 2 * (3.125 + np.arange(-r, r + 1)) + 0.5, atol=1e-5)
 
 
@@ -256,5 +257,4 @@ def test_sincos_pos_embed_and_flow_embedding():
     np.testing.assert_array_equal(fe[0, 0], [0, 1, 0, 1, 0, 1] * 2)
     fe = np.asarray(track.flow_embedding(jnp.asarray([[0.01, 0.0]]), 4))
     freqs = np.arange(0, 4, 2) * (1000.0 / 4)
-    np.testing.assert_allclose(fe[0, :4], np.stack([np.sin(0.01 * freqs), np.cos(0.01 * freqs)], -1).ravel(),
-                               atol=1e-6)
+    np.testing.assert_allclose(fe[0, :4], np.stack([np.sin(0.01 * freqs), np.cos(0.01 * freqs)], -1).ravel(), atol=1e-6)

@@ -8,7 +8,6 @@ aux terms and gradients come from one program, the packed stream's outputs and g
 another.
 """
 
-
 import functools
 
 import chex
@@ -22,7 +21,7 @@ from conftest import count_calls
 from xsv_jax import scene, train
 from xsv_jax.model.config import ModelConfig
 
-HW = (28, 42)        # a 2x3 patch grid: 11 tokens per frame
+HW = (28, 42)  # a 2x3 patch grid: 11 tokens per frame
 FRAMES = 3
 
 # Leaves whose gradient is zero by construction, not by a bug:
@@ -50,9 +49,9 @@ def make_setup():
     # NumPy draws (xsv_jax.random_params), not the compiled flax init: the same tree and shapes
     # without compiling the whole init (~25 s here; examples/distill.py still runs init_params)
     teacher = xsv_jax.random_params(config, seed=0)
-    student = xsv_jax.random_params(config, seed=1)                    # a different init
+    student = xsv_jax.random_params(config, seed=1)  # a different init
     images = scene.synthetic_scene(num_frames=FRAMES, image_hw=HW)["images"]
-    batch = {"images": jnp.asarray(images)[None]}                      # [1, S, H, W, 3]
+    batch = {"images": jnp.asarray(images)[None]}  # [1, S, H, W, 3]
     return config, teacher, student, batch
 
 
@@ -63,8 +62,10 @@ def setup():
 
 def _grad_fn(config, remat):
     """``(loss, aux), grads`` of the distillation loss w.r.t. the student."""
+
     def loss(student, teacher, batch):
         return train.distillation_loss(student, teacher, batch, config=config, remat=remat)
+
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
@@ -113,7 +114,7 @@ def test_confidence_regression_is_scale_shift_invariant(channels):
     k1, k2 = jax.random.split(jax.random.PRNGKey(0))
     pred = jax.random.uniform(k1, (1, 14, 14, channels), minval=0.5, maxval=2.0)
     shift = jnp.array([0.3] * channels) if channels == 1 else jnp.array([0.3, -0.2, 0.1])
-    target = 2.5 * pred + shift                                    # an exact affine copy
+    target = 2.5 * pred + shift  # an exact affine copy
     conf = jnp.full((1, 14, 14), np.e)
     valid = jnp.ones((1, 14, 14), bool)
     loss, parts = train.confidence_regression_loss(pred, target, conf, valid, alpha=0.1)
@@ -121,10 +122,9 @@ def test_confidence_regression_is_scale_shift_invariant(channels):
     floor = float(train.normal_loss(target, target)) if channels == 3 else 0.0
     assert float(parts["l1"]) < 1e-5 and float(parts["main"]) < 1e-4
     np.testing.assert_allclose(float(parts["grad"]), floor, atol=1e-3)
-    np.testing.assert_allclose(float(parts["reg"]), -0.1, rtol=1e-6)       # -alpha * log(e)
+    np.testing.assert_allclose(float(parts["reg"]), -0.1, rtol=1e-6)  # -alpha * log(e)
     np.testing.assert_allclose(float(loss), floor - 0.1, atol=1e-3)
-    worse, _ = train.confidence_regression_loss(pred, target + jax.random.normal(k2, target.shape),
-                                                conf, valid)
+    worse, _ = train.confidence_regression_loss(pred, target + jax.random.normal(k2, target.shape), conf, valid)
     assert float(worse) > float(loss) + 0.1
 
 
@@ -140,9 +140,12 @@ def test_normal_loss_zero_for_similar_maps_and_large_for_noise():
 
 def test_stream_student_matches_batch_student_on_dense_terms(setup, plain):
     config, teacher, student, batch = setup
-    g = jax.jit(lambda s, t, b: train.distillation_loss(
-        s, t, b, config=config, student_cache=xsv_jax.CacheConfig(policy="unbounded"))[1])
-    (_, batch_aux), _ = plain                   # the batch student's terms, from the gradient program
+    g = jax.jit(
+        lambda s, t, b: train.distillation_loss(
+            s, t, b, config=config, student_cache=xsv_jax.CacheConfig(policy="unbounded")
+        )[1]
+    )
+    (_, batch_aux), _ = plain  # the batch student's terms, from the gradient program
     stream_aux = g(student, teacher, batch)
     # (not pmap_grad: normals of the nearly planar, bilinearly upsampled point maps of a random
     # model turn 1e-7 output differences into 1e-3 changes of 1 - cos)
@@ -172,9 +175,10 @@ def test_bf16_compute_is_the_inference_mixed_precision(setup, plain):
                     if rhs.ndim == 2:
                         found.append((tuple(rhs.shape), str(rhs.dtype), str(eqn.outvars[0].aval.dtype)))
                 for value in eqn.params.values():
-                    for sub in (value if isinstance(value, (tuple, list)) else (value,)):
+                    for sub in value if isinstance(value, (tuple, list)) else (value,):
                         if hasattr(sub, "eqns") or hasattr(sub, "jaxpr"):
                             walk(getattr(sub, "jaxpr", sub))
+
         walk(jax.make_jaxpr(functools.partial(loss, dtype=dtype))(student, teacher, batch).jaxpr)
         return found, any(any_bf16)
 
@@ -190,15 +194,15 @@ def test_bf16_compute_is_the_inference_mixed_precision(setup, plain):
     mixed, _ = dense_dots(jnp.bfloat16)
     cast = [(d, out) for shape, d, out in mixed if shape in other - camera]
     kept = [d for shape, d, _ in mixed if shape in camera - other]
-    assert cast and set(cast) == {("bfloat16", "float32")}      # bf16 products, f32 results
-    assert kept and set(kept) == {"float32"}                    # the camera head stays float32
+    assert cast and set(cast) == {("bfloat16", "float32")}  # bf16 products, f32 results
+    assert kept and set(kept) == {"float32"}  # the camera head stays float32
     assert not dense_dots(None)[1]
     grads = jax.eval_shape(jax.grad(functools.partial(loss, dtype=jnp.bfloat16)), student, teacher, batch)
     assert {g.dtype for g in jax.tree.leaves(grads)} == {jnp.dtype(jnp.float32)}
     loss16 = float(jax.jit(functools.partial(loss, dtype=jnp.bfloat16))(student, teacher, batch))
-    loss32 = float(plain[0][0])                 # the float32 loss, from the gradient program
+    loss32 = float(plain[0][0])  # the float32 loss, from the gradient program
     assert loss16 != loss32
-    np.testing.assert_allclose(loss16, loss32, rtol=3e-2)   # a few bf16 roundings per block
+    np.testing.assert_allclose(loss16, loss32, rtol=3e-2)  # a few bf16 roundings per block
     with pytest.raises(ValueError, match="matmul_dtype"):
         loss(student, teacher, batch, jnp.float16)
 
@@ -215,24 +219,31 @@ def test_freeze_and_decay_masks(setup):
     decay = paths(train.decay_mask(params))
     assert decay["aggregator/global_blocks_0/attn/qkv/kernel"] and decay["depth_head/projects_0/kernel"]
     assert decay["aggregator/camera_token"] and decay["aggregator/patch_embed/pos_embed"]
-    for name in ("aggregator/global_blocks_0/attn/qkv/bias", "aggregator/global_blocks_0/ls1/gamma",
-                 "aggregator/frame_blocks_0/norm1/scale", "camera_head/token_norm/scale",
-                 "aggregator/patch_embed/norm/scale"):
+    for name in (
+        "aggregator/global_blocks_0/attn/qkv/bias",
+        "aggregator/global_blocks_0/ls1/gamma",
+        "aggregator/frame_blocks_0/norm1/scale",
+        "camera_head/token_norm/scale",
+        "aggregator/patch_embed/norm/scale",
+    ):
         assert not decay[name], name
 
 
 def test_schedule_warmup_then_cosine():
     sched = train.make_schedule(1e-3, warmup_steps=10, total_steps=110, min_lr=1e-5)
-    np.testing.assert_allclose([float(sched(0)), float(sched(5)), float(sched(10)), float(sched(110))],
-                               [0.0, 5e-4, 1e-3, 1e-5], rtol=1e-5)
+    np.testing.assert_allclose(
+        [float(sched(0)), float(sched(5)), float(sched(10)), float(sched(110))], [0.0, 5e-4, 1e-3, 1e-5], rtol=1e-5
+    )
     mid = [float(sched(i)) for i in range(10, 111, 10)]
     assert all(a > b for a, b in zip(mid, mid[1:]))
     np.testing.assert_allclose(float(sched(60)), 1e-5 + 0.5 * (1e-3 - 1e-5), rtol=1e-5)
 
 
 def test_optimizer_zero_updates_on_frozen_leaves():
-    params = {"aggregator": {"patch_embed": {"w": jnp.ones((3, 3))}, "camera_token": jnp.ones((1, 2))},
-              "head": {"kernel": jnp.ones((3, 3)), "bias": jnp.ones(3)}}
+    params = {
+        "aggregator": {"patch_embed": {"w": jnp.ones((3, 3))}, "camera_token": jnp.ones((1, 2))},
+        "head": {"kernel": jnp.ones((3, 3)), "bias": jnp.ones(3)},
+    }
     grads = jax.tree.map(lambda x: 100.0 * jnp.ones_like(x), params)
     opt = train.make_optimizer(lr=1e-2, warmup_steps=0, total_steps=10, weight_decay=0.0)
     state = opt.init(params)
@@ -254,7 +265,7 @@ def test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves(setup, mo
     opt_state = optimizer.init(student)
     step = train.make_train_step(config, optimizer)
     before = {k: np.asarray(v) for k, v in paths(student).items()}
-    traces = count_calls(monkeypatch, train, "distillation_loss")     # called once per trace
+    traces = count_calls(monkeypatch, train, "distillation_loss")  # called once per trace
     params, history = student, []
     for _ in range(steps):
         params, opt_state, metrics = step(params, opt_state, batch, teacher)

@@ -26,10 +26,12 @@ def setup():
 # ------------------------------------------------------------------------- gradients: stream
 def _stream_value_and_grad(config, cache):
     """d/d(params, video) of the mean outputs of frames 1.. of a stream_scan (frame 0 excluded)."""
+
     def loss(params, video):
         out = xsv_jax.stream_scan(params, video, config=config, cache=cache)
         dense = {k: v for k, v in out.items() if k != "cache_len"}
         return sum(jnp.mean(v[1:]) for v in dense.values()), dense
+
     return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
 
 
@@ -52,13 +54,18 @@ def packed_stream(stream_setup):
 
 def test_stream_gradient_straight_through_reaches_earlier_frames(stream_setup, packed_stream):
     config, params, video, cache = stream_setup
-    (loss, out), (g_params, g_video) = _stream_value_and_grad(
-        config, cache.replace(straight_through=True))(params, video)
+    (loss, out), (g_params, g_video) = _stream_value_and_grad(config, cache.replace(straight_through=True))(
+        params, video
+    )
     chex.assert_tree_all_finite((loss, g_params, g_video))
     grads = paths(g_params)
-    for name in ("aggregator/global_blocks_0/attn/qkv/kernel", "aggregator/frame_blocks_0/attn/qkv/kernel",
-                 "camera_head/trunk_0/attn/qkv/kernel", "depth_head/scratch/output_conv2_2/kernel",
-                 "point_head/norm/scale"):
+    for name in (
+        "aggregator/global_blocks_0/attn/qkv/kernel",
+        "aggregator/frame_blocks_0/attn/qkv/kernel",
+        "camera_head/trunk_0/attn/qkv/kernel",
+        "depth_head/scratch/output_conv2_2/kernel",
+        "point_head/norm/scale",
+    ):
         assert np.any(np.asarray(grads[name])), name
     # frame 0 reaches frames 1, 2 only through its quantized cached K/V: the straight-through
     # storage gives it a gradient (the packed cache gives exactly none, next test)
@@ -80,7 +87,7 @@ def test_stream_gradient_packed_quantized_cache_is_constant(packed_stream):
 
 
 # -------------------------------------------------------------- cache gradient semantics (unit)
-N_NEW, D = 6, 64     # tokens per call, head_dim (64: the quantized width)
+N_NEW, D = 6, 64  # tokens per call, head_dim (64: the quantized width)
 
 
 def _layer(cache, length, ids):
@@ -90,8 +97,8 @@ def _layer(cache, length, ids):
 
 
 def _compress_inputs(cache, key=0):
-    cap = cache.capacity(N_NEW)                                 # max_tokens 15 -> store 15, work 21
-    length = jnp.asarray(cap.store, jnp.int32)                  # a full past: T = 21 > store, prunes
+    cap = cache.capacity(N_NEW)  # max_tokens 15 -> store 15, work 21
+    length = jnp.asarray(cap.store, jnp.int32)  # a full past: T = 21 > store, prunes
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(key), 3)
     q = jax.random.normal(k1, (1, 1, N_NEW, D))
     k_work = jax.random.normal(k2, (1, 1, cap.work, D))
@@ -105,16 +112,17 @@ def _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids):
     """compress, then the next step's materialised past K (its first ``store`` work slots)."""
     upd = _layer(cache, length, ids).compress(q, k_work, v_work, new_ids)
     k_next, _, _ = upd.extend(jnp.zeros_like(q), jnp.zeros_like(q))
-    return k_next[:, :, :cap.store], upd.ids
+    return k_next[:, :, : cap.store], upd.ids
 
 
 @pytest.mark.parametrize("quantized", [False, True], ids=["float", "straight_through"])
 def test_prune_selection_is_stop_gradient_and_gather_passes_gradient(quantized):
-    cache = xsv_jax.CacheConfig(max_tokens=15, quant="KCVT" if quantized else None,
-                                straight_through=quantized, record_ids=True)
+    cache = xsv_jax.CacheConfig(
+        max_tokens=15, quant="KCVT" if quantized else None, straight_through=quantized, record_ids=True
+    )
     cap, length, q, k_work, v_work, ids, new_ids = _compress_inputs(cache)
     _, kept = _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids)
-    kept = np.asarray(kept[0])                                   # 15 of the 21 work slots
+    kept = np.asarray(kept[0])  # 15 of the 21 work slots
     assert len(set(kept.tolist())) == cap.store and set(range(N_NEW)) <= set(kept.tolist())
     cot = jax.random.normal(jax.random.PRNGKey(5), (1, 1, cap.store, D))
 
@@ -123,14 +131,14 @@ def test_prune_selection_is_stop_gradient_and_gather_passes_gradient(quantized):
         return jnp.sum(cot * k_next)
 
     g_q, g_k = jax.grad(f, argnums=(0, 1))(q, k_work)
-    np.testing.assert_array_equal(np.asarray(g_q), 0.0)          # the selection: no gradient
+    np.testing.assert_array_equal(np.asarray(g_q), 0.0)  # the selection: no gradient
     expected = np.zeros(k_work.shape, np.float32)
-    expected[0, 0, kept] = np.asarray(cot[0, 0])                  # identity on kept slots, 0 on dropped
+    expected[0, 0, kept] = np.asarray(cot[0, 0])  # identity on kept slots, 0 on dropped
     np.testing.assert_array_equal(np.asarray(g_k), expected)
 
 
 def test_packed_quantized_cache_passes_no_gradient_straight_through_is_bit_equal():
-    packed = xsv_jax.CacheConfig(max_tokens=15, record_ids=True)         # KCVT INT4, packed codes
+    packed = xsv_jax.CacheConfig(max_tokens=15, record_ids=True)  # KCVT INT4, packed codes
     ste = packed.replace(straight_through=True)
     cap, length, q, k_work, v_work, ids, new_ids = _compress_inputs(packed, key=1)
     upd = _layer(packed, length, ids).compress(q, k_work, v_work, new_ids)

@@ -26,8 +26,7 @@ def test_a_name_with_a_newline_cannot_forge_a_colmap_record(tmp_path):
     e = np.tile(np.eye(3, 4), (2, 1, 1))
     k = np.tile(np.diag([50.0, 50.0, 1.0]), (2, 1, 1))
     write_colmap(tmp_path, e, k, (8, 8), names, np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
-    records = [line for line in (tmp_path / "images.txt").read_text().split("\n")
-               if line and not line.startswith("#")]
+    records = [line for line in (tmp_path / "images.txt").read_text().split("\n") if line and not line.startswith("#")]
     assert len(records) == 2 and records[0].startswith("1 ") and records[1].startswith("2 ")
     assert records[0].endswith("a.png\\x0a3 1 0 0 0 9 9 9 1 forged.png")
     assert "\x1b" not in (tmp_path / "images.txt").read_text()
@@ -44,8 +43,11 @@ def test_names_are_escaped_before_they_reach_the_terminal(tmp_path, capsys):
 
 
 def test_a_public_live_view_warns_with_its_network_address():
-    with pytest.warns(UserWarning, match=r"every network interface: anyone who can reach this "
-                                         r"machine can watch it at http://\S+:8080"):
+    with pytest.warns(
+        UserWarning,
+        match=r"every network interface: anyone who can reach this "
+        r"machine can watch it at http://\S+:8080",
+    ):
         cli.warn_if_public("0.0.0.0", "http://127.0.0.1:8080")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -59,12 +61,15 @@ def _reference(**changes):
     return d
 
 
-@pytest.mark.parametrize("section,value,match", [
-    ("runtime", [1], "section 'runtime' must be an object"),
-    ("aggregator", "x", "section 'aggregator' must be an object"),
-    ("track_head_tracker_effective", {"updateformer": 5}, "section 'updateformer' must be an"),
-    ("aggregator", None, "section 'aggregator' must be an object"),
-])
+@pytest.mark.parametrize(
+    "section,value,match",
+    [
+        ("runtime", [1], "section 'runtime' must be an object"),
+        ("aggregator", "x", "section 'aggregator' must be an object"),
+        ("track_head_tracker_effective", {"updateformer": 5}, "section 'updateformer' must be an"),
+        ("aggregator", None, "section 'aggregator' must be an object"),
+    ],
+)
 def test_a_reference_config_of_the_wrong_shape_is_a_value_error(section, value, match):
     with pytest.raises(ValueError, match=match):
         ModelConfig.from_dict(_reference(**{section: value}))

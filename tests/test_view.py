@@ -57,48 +57,49 @@ def test_helpers():
     xyz, rgb, c = subsample_frame(points, conf, image, 100, rng)
     assert xyz.shape == (100, 3) and rgb.shape == (100, 3) and c.shape == (100,) and np.isfinite(xyz).all()
     assert (rgb == RED).all()
-    xyz, _, _ = subsample_frame(points, conf, image.astype(np.float32) / 255, 10 ** 6, rng)
-    assert len(xyz) == H * W - 1                                   # all finite points when fewer than n
+    xyz, _, _ = subsample_frame(points, conf, image.astype(np.float32) / 255, 10**6, rng)
+    assert len(xyz) == H * W - 1  # all finite points when fewer than n
     with pytest.raises(ValueError, match="same pixels"):
         subsample_frame(points, conf[:-1], image, 10, rng)
     assert confident(np.arange(10.0), 50).sum() == 5 and confident(np.arange(10.0), 0).all()
     # camera-from-world [R | t] -> camera centre -R^T t and the rotation R^T as a quaternion
-    for angle in (0.3, np.pi / 2, np.pi - 1e-9, np.pi):           # both branches of the conversion
+    for angle in (0.3, np.pi / 2, np.pi - 1e-9, np.pi):  # both branches of the conversion
         for axis in np.eye(3):
             rot = rotation(axis, angle) @ rotation([1.0, 1.0, 0.0], 0.2)
             wxyz, centre = camera_pose(np.concatenate([rot, [[1.0], [2.0], [3.0]]], 1))
             np.testing.assert_allclose(centre, -rot.T @ [1.0, 2.0, 3.0], atol=1e-12)
-            np.testing.assert_allclose(rotation(wxyz[1:], 2 * np.arctan2(np.linalg.norm(wxyz[1:]), wxyz[0])),
-                                       rot.T, atol=1e-9)
+            np.testing.assert_allclose(
+                rotation(wxyz[1:], 2 * np.arctan2(np.linalg.norm(wxyz[1:]), wxyz[0])), rot.T, atol=1e-9
+            )
     fov, aspect = frustum_fov(intrinsic, (H, W))
     assert fov == pytest.approx(2 * np.arctan(H / 2 / 30.0)) and aspect == W / H
 
 
 def test_view_accepts_frames_and_sliders_filter(view):
-    with urllib.request.urlopen(view.url, timeout=10) as page:     # the page is served
+    with urllib.request.urlopen(view.url, timeout=10) as page:  # the page is served
         assert page.status == 200 and b"<html" in page.read().lower()
     assert view.url.startswith("http://127.0.0.1:")
     for i in range(3):
         view.add_frame(*synthetic_frame(i), frame_index=10 + i)
     assert [f.index for f in view.frames] == [10, 11, 12] and all(len(f.xyz) == 500 for f in view.frames)
-    assert view.shown == 3 and view.frame_slider.max == 3 and view.frame_slider.value == 3   # follows the stream
-    assert view.visible_points() == 3 * 250                        # the initial 50th percentile
+    assert view.shown == 3 and view.frame_slider.max == 3 and view.frame_slider.value == 3  # follows the stream
+    assert view.visible_points() == 3 * 250  # the initial 50th percentile
     sent = [len(f.cloud.points) for f in view.frames]
     assert sent == [250] * 3
 
-    view.conf_slider.value = 90.0                                  # as the GUI does: its callback filters
+    view.conf_slider.value = 90.0  # as the GUI does: its callback filters
     assert view.conf_percentile == 90.0 and view.visible_points() == 3 * 50
     assert [len(f.cloud.points) for f in view.frames] == [50] * 3
 
-    view.frame_slider.value = 1                                    # the scrubber: only the first frame
+    view.frame_slider.value = 1  # the scrubber: only the first frame
     assert view.shown == 1 and view.visible_points() == 50
     assert [f.cloud.visible for f in view.frames] == [True, False, False]
     assert [f.frustum.visible for f in view.frames] == [True, False, False]
-    view.add_frame(*synthetic_frame(3))                            # scrubbed back: new frames stay hidden
+    view.add_frame(*synthetic_frame(3))  # scrubbed back: new frames stay hidden
     assert view.shown == 1 and not view.frames[3].cloud.visible and view.frame_slider.max == 4
     view.frame_slider.value = 4
     assert all(f.cloud.visible and f.frustum.visible for f in view.frames)
-    view.add_frame(*synthetic_frame(4))                            # at the newest again: follows
+    view.add_frame(*synthetic_frame(4))  # at the newest again: follows
     assert view.shown == 5 and view.frames[4].cloud.visible
 
 
@@ -117,8 +118,22 @@ def test_cli_feeds_the_view(tmp_path, monkeypatch, capsys):
     waited = {"n": 0}
     monkeypatch.setattr(cli, "wait_for_interrupt", lambda: waited.update(n=waited["n"] + 1))  # no Ctrl-C to wait for
     out = tmp_path / "out"
-    rc = cli.main(["--out", str(out), "--frames", "3", "--size", "84", "--no-progress", "--view", "--view-port", "0",
-                   "--view-points", "300"])
+    rc = cli.main(
+        [
+            "--out",
+            str(out),
+            "--frames",
+            "3",
+            "--size",
+            "84",
+            "--no-progress",
+            "--view",
+            "--view-port",
+            "0",
+            "--view-points",
+            "300",
+        ]
+    )
     printed = capsys.readouterr().out
     assert rc == 0
     assert added["n"] == 3 and waited["n"] == 1 and closed["n"] == 1
@@ -128,11 +143,14 @@ def test_cli_feeds_the_view(tmp_path, monkeypatch, capsys):
     assert summary["view"]["url"].startswith("http://127.0.0.1:")
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--view-port", "70000"], "--view-port must be in [0, 65535]"),
-    (["--view-points", "0"], "--view-points must be >= 1"),
-    (["--view-host", "no-such-host.invalid"], "--view: cannot serve on no-such-host.invalid"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--view-port", "70000"], "--view-port must be in [0, 65535]"),
+        (["--view-points", "0"], "--view-points must be >= 1"),
+        (["--view-host", "no-such-host.invalid"], "--view: cannot serve on no-such-host.invalid"),
+    ],
+)
 def test_cli_view_errors_are_one_line(tmp_path, capsys, argv, message):
     rc = cli.main(["--out", str(tmp_path / "out"), "--frames", "1", "--no-progress", "--view", *argv])
     err = capsys.readouterr().err
@@ -142,7 +160,7 @@ def test_cli_view_errors_are_one_line(tmp_path, capsys, argv, message):
 
 
 def test_cli_view_without_viser(tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "viser", None)               # import viser -> ImportError
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser -> ImportError
     rc = cli.main(["--out", str(tmp_path / "out"), "--view", "--no-progress"])
     assert rc == 2 and "--view needs viser: pip install viser" in capsys.readouterr().err
 
@@ -159,18 +177,33 @@ def red_pixels(png: pathlib.Path) -> int:
 def screenshot(url: str, tmp_path: pathlib.Path, name: str) -> pathlib.Path:
     """The page at ``url`` rendered by headless Chromium (software WebGL) as ``tmp_path/name``."""
     png = tmp_path / name
-    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-           "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run", "--disable-background-networking",
-           "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp_path / ('profile-' + name)}",
-           "--window-size=800,600", "--virtual-time-budget=20000", f"--screenshot={png}", url]
+    cmd = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / ('profile-' + name)}",
+        "--window-size=800,600",
+        "--virtual-time-budget=20000",
+        f"--screenshot={png}",
+        url,
+    ]
     for attempt in range(2):  # headless Chromium has been seen to hang, rarely, on a loaded machine
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+        )
         try:
             _, err = proc.communicate(timeout=60)
             break
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)   # the browser and its renderer / GPU processes
+            os.killpg(proc.pid, signal.SIGKILL)  # the browser and its renderer / GPU processes
             proc.communicate()
             if attempt:
                 raise
@@ -179,14 +212,16 @@ def screenshot(url: str, tmp_path: pathlib.Path, name: str) -> pathlib.Path:
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists() and not in_ci(),
-                    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)")
+@pytest.mark.skipif(
+    not CHROMIUM.exists() and not in_ci(),
+    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)",
+)
 def test_page_shows_the_points_in_chromium(view, tmp_path):
     empty = red_pixels(screenshot(view.url, tmp_path, "empty.png"))
     for i in range(4):
         view.add_frame(*synthetic_frame(i))
     shown = red_pixels(screenshot(view.url, tmp_path, "points.png"))
-    assert shown > empty + 5000, (empty, shown)                   # the points fill a good part of the canvas
-    view.frame_slider.value = 0                                    # scrubbed to no frame: the points go
+    assert shown > empty + 5000, (empty, shown)  # the points fill a good part of the canvas
+    view.frame_slider.value = 0  # scrubbed to no frame: the points go
     hidden = red_pixels(screenshot(view.url, tmp_path, "scrubbed.png"))
     assert hidden < empty + 0.1 * (shown - empty), (empty, shown, hidden)

@@ -16,6 +16,8 @@ streams, fuzzing, notebooks, subprocess smoke runs) and are not listed here.
 
 from __future__ import annotations
 
+# a table of node id -> why it is slow and what guards its claim in the default tier (kept as laid out)
+# fmt: off
 SLOW_TESTS: dict[str, str] = {
     # the stream: one shape and cache per claim in the default tier
     "test_stream.py::test_stream_scan_in_chunks_equals_frame_by_frame[cache1]":
@@ -127,6 +129,7 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_composes_with_every_storage_format":
         "test_three_layers_equal_the_numpy_rule_on_every_format; test_cache_oracle draws ovggt on every format",
 }
+# fmt: on
 
 
 def _keys(nodeid: str) -> tuple[str, str]:

@@ -38,11 +38,23 @@ DEPTH_CASES = {
     "metric": ("metric_scale", dict(max_depth=70, post_clip_min=1.0)),
     "scale_mask": ("align_with_scale", dict(max_depth=70, use_mask=True)),
 }
-OUR_ALIGN = {"median": "median", "align_with_scale": "scale", "align_with_lad2": "scale_shift",
-             "align_with_lstsq": "lstsq", "metric_scale": "metric"}
-DEPTH_KEYS = {"Abs Rel": "abs_rel", "Sq Rel": "sq_rel", "RMSE": "rmse", "Log RMSE": "log_rmse",
-              "δ < 1.25": "delta_1.25", "δ < 1.25^2": "delta_1.25^2", "δ < 1.25^3": "delta_1.25^3",
-              "valid_pixels": "valid_pixels"}
+OUR_ALIGN = {
+    "median": "median",
+    "align_with_scale": "scale",
+    "align_with_lad2": "scale_shift",
+    "align_with_lstsq": "lstsq",
+    "metric_scale": "metric",
+}
+DEPTH_KEYS = {
+    "Abs Rel": "abs_rel",
+    "Sq Rel": "sq_rel",
+    "RMSE": "rmse",
+    "Log RMSE": "log_rmse",
+    "δ < 1.25": "delta_1.25",
+    "δ < 1.25^2": "delta_1.25^2",
+    "δ < 1.25^3": "delta_1.25^3",
+    "valid_pixels": "valid_pixels",
+}
 
 
 def depth_cases(rng, depth_evaluation) -> dict:
@@ -111,14 +123,32 @@ def pose_cases(rng) -> dict:
     traj_est = PoseTrajectory3D(poses_se3=list(pred), timestamps=stamps)
     traj_ref, traj_est = sync.associate_trajectories(traj_ref, traj_est)
     rpe_kw = dict(delta=1, delta_unit=Unit.frames, rel_delta_tol=0.01, all_pairs=True)
-    ate = ape(traj_ref, traj_est, pose_relation=metrics.PoseRelation.translation_part,
-              align=True, correct_scale=True).stats["rmse"]
-    rot = rpe(traj_ref, traj_est, pose_relation=metrics.PoseRelation.rotation_angle_deg,
-              align=True, correct_scale=True, **rpe_kw).stats["rmse"]
-    trans = rpe(traj_ref, traj_est, pose_relation=metrics.PoseRelation.translation_part,
-                align=True, correct_scale=True, **rpe_kw).stats["rmse"]
-    return {"pose/pred": pred, "pose/gt": gt, "pose/out_ate": np.array(ate),
-            "pose/out_rpe_trans": np.array(trans), "pose/out_rpe_rot": np.array(rot)}
+    ate = ape(
+        traj_ref, traj_est, pose_relation=metrics.PoseRelation.translation_part, align=True, correct_scale=True
+    ).stats["rmse"]
+    rot = rpe(
+        traj_ref,
+        traj_est,
+        pose_relation=metrics.PoseRelation.rotation_angle_deg,
+        align=True,
+        correct_scale=True,
+        **rpe_kw,
+    ).stats["rmse"]
+    trans = rpe(
+        traj_ref,
+        traj_est,
+        pose_relation=metrics.PoseRelation.translation_part,
+        align=True,
+        correct_scale=True,
+        **rpe_kw,
+    ).stats["rmse"]
+    return {
+        "pose/pred": pred,
+        "pose/gt": gt,
+        "pose/out_ate": np.array(ate),
+        "pose/out_rpe_trans": np.array(trans),
+        "pose/out_rpe_rot": np.array(rot),
+    }
 
 
 def _surface(rng, n) -> np.ndarray:
@@ -140,7 +170,8 @@ def recon_cases(rng, accuracy, completion) -> dict:
     pcd.points = o3d.utility.Vector3dVector(pred)
     pcd_gt.points = o3d.utility.Vector3dVector(gt)
     icp = o3d.pipelines.registration.registration_icp(
-        pcd, pcd_gt, 0.1, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint())
+        pcd, pcd_gt, 0.1, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint()
+    )
     pcd = pcd.transform(icp.transformation)
     pcd.estimate_normals()
     pcd_gt.estimate_normals()
@@ -148,10 +179,17 @@ def recon_cases(rng, accuracy, completion) -> dict:
     n_pred, n_gt = np.asarray(pcd.normals), np.asarray(pcd_gt.normals)
     acc, acc_med, nc1, nc1_med = accuracy(np.asarray(pcd_gt.points), aligned, n_gt, n_pred)
     comp, comp_med, nc2, nc2_med = completion(np.asarray(pcd_gt.points), aligned, n_gt, n_pred)
-    out = {"recon/pred": pred, "recon/gt": gt, "recon/icp": np.asarray(icp.transformation),
-           "recon/aligned": aligned, "recon/normals_pred": n_pred, "recon/normals_gt": n_gt}
-    for key, value in dict(acc=acc, acc_med=acc_med, comp=comp, comp_med=comp_med, nc1=nc1,
-                           nc1_med=nc1_med, nc2=nc2, nc2_med=nc2_med).items():
+    out = {
+        "recon/pred": pred,
+        "recon/gt": gt,
+        "recon/icp": np.asarray(icp.transformation),
+        "recon/aligned": aligned,
+        "recon/normals_pred": n_pred,
+        "recon/normals_gt": n_gt,
+    }
+    for key, value in dict(
+        acc=acc, acc_med=acc_med, comp=comp, comp_med=comp_med, nc1=nc1, nc1_med=nc1_med, nc2=nc2, nc2_med=nc2_med
+    ).items():
         out["recon/out_" + key] = np.array(float(value))
     return out
 
@@ -161,8 +199,11 @@ def resize_cases(rng) -> dict:
     import cv2
 
     out = {}
-    for name, (src_hw, dst_hw) in {"up": ((7, 9), (16, 20)), "down": ((20, 26), (9, 11)),
-                                    "mixed": ((12, 10), (7, 23))}.items():
+    for name, (src_hw, dst_hw) in {
+        "up": ((7, 9), (16, 20)),
+        "down": ((20, 26), (9, 11)),
+        "mixed": ((12, 10), (7, 23)),
+    }.items():
         src = rng.uniform(0.5, 10, size=src_hw).astype(np.float32)
         out[f"resize/{name}/src"] = src
         out[f"resize/{name}/out"] = cv2.resize(src, (dst_hw[1], dst_hw[0]), interpolation=cv2.INTER_CUBIC)
@@ -172,10 +213,14 @@ def resize_cases(rng) -> dict:
 def main(argv=None) -> None:
     """Generate every case and write the ``.npz``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--streamvggt-src", required=True, type=pathlib.Path,
-                        help="the reference's src folder (holding eval/)")
-    parser.add_argument("--out", type=pathlib.Path,
-                        default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "eval_reference.npz")
+    parser.add_argument(
+        "--streamvggt-src", required=True, type=pathlib.Path, help="the reference's src folder (holding eval/)"
+    )
+    parser.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "eval_reference.npz",
+    )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(args.streamvggt_src))
     from eval.mv_recon.utils import accuracy, completion

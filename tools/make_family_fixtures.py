@@ -32,11 +32,20 @@ import sys
 
 import numpy as np
 
-ARCH = dict(embed_dim=64, depth=4, num_heads=2, mlp_ratio=1.0, num_register_tokens=4, patch_size=14,
-            qk_norm=True, rope_freq=100, init_values=0.01)
-IMAGE_HW = (42, 56)          # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
+ARCH = dict(
+    embed_dim=64,
+    depth=4,
+    num_heads=2,
+    mlp_ratio=1.0,
+    num_register_tokens=4,
+    patch_size=14,
+    qk_norm=True,
+    rope_freq=100,
+    init_values=0.01,
+)
+IMAGE_HW = (42, 56)  # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
 FRAMES = 48
-MAX_TOKENS = 64              # per layer on average: total_budget = MAX_TOKENS * depth
+MAX_TOKENS = 64  # per layer on average: total_budget = MAX_TOKENS * depth
 SEED = 0
 
 
@@ -54,8 +63,9 @@ def main() -> None:
 
     torch.manual_seed(SEED)
     torch.set_num_threads(1)
-    agg = Aggregator(img_size=IMAGE_HW[1], patch_embed="conv", aa_order=["frame", "global"], aa_block_size=1,
-                     **ARCH).eval()
+    agg = Aggregator(
+        img_size=IMAGE_HW[1], patch_embed="conv", aa_order=["frame", "global"], aa_block_size=1, **ARCH
+    ).eval()
     # random special tokens of a visible size (the reference initialises them at 1e-6)
     with torch.no_grad():
         agg.camera_token.normal_()
@@ -63,6 +73,7 @@ def main() -> None:
 
     class GivenPatches(nn.Module):
         """Stands in for the patch embedding: returns the tokens set before each call."""
+
         tokens = None
 
         def forward(self, images):
@@ -90,9 +101,10 @@ def main() -> None:
     patches = np.stack([scene + 0.7 * rng.standard_normal(scene.shape).astype(np.float32) for _ in range(FRAMES)])
 
     outputs = {i: [] for i in range(depth)}
-    hooks = [blk.register_forward_hook(
-        lambda mod, inp, out, i=i: outputs[i].append(out[0].detach().numpy().copy()))
-        for i, blk in enumerate(agg.global_blocks)]
+    hooks = [
+        blk.register_forward_hook(lambda mod, inp, out, i=i: outputs[i].append(out[0].detach().numpy().copy()))
+        for i, blk in enumerate(agg.global_blocks)
+    ]
 
     cap = total_budget + n
     ids = [np.zeros((heads, 0), np.int64) for _ in range(depth)]
@@ -104,8 +116,7 @@ def main() -> None:
             record.clear()
             agg.patch_embed.tokens = torch.from_numpy(patches[f][None])
             budgets = agg._calculate_dynamic_budgets(total_budget).numpy().copy()
-            _, _, past = agg(images, past_key_values=past, use_cache=True, past_frame_idx=f,
-                             total_budget=total_budget)
+            _, _, past = agg(images, past_key_values=past, use_cache=True, past_frame_idx=f, total_budget=total_budget)
             current = np.broadcast_to(np.arange(f * n, (f + 1) * n), (heads, n))
             lengths, evicted = [], []
             ids_f = np.full((depth, heads, cap), -1, np.int64)
@@ -123,14 +134,14 @@ def main() -> None:
                     # the ranking's scores, re-stated from the eviction's input (for the record)
                     cand = torch.nn.functional.normalize(k_in[:, :, anchor:], p=2, dim=-1)
                     s = torch.sum(cand * torch.mean(cand, dim=2, keepdim=True), dim=-1)[0].numpy()
-                    rank_f[layer, :, anchor:anchor + s.shape[1]] = s
+                    rank_f[layer, :, anchor : anchor + s.shape[1]] = s
                     evicted.append(True)
                 else:
                     ids[layer] = full
                     evicted.append(False)
                 assert past[layer][0].shape[2] == ids[layer].shape[1]
                 lengths.append(ids[layer].shape[1])
-                ids_f[layer, :, :lengths[-1]] = ids[layer]
+                ids_f[layer, :, : lengths[-1]] = ids[layer]
             rec["budgets"].append(budgets)
             rec["scores"].append(agg.last_scores.numpy().copy())
             rec["lengths"].append(lengths)
@@ -143,28 +154,43 @@ def main() -> None:
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    state = {k: v.numpy() for k, v in agg.state_dict().items() if not k.startswith("patch_embed")
-             and not k.startswith("_resnet")}
+    state = {
+        k: v.numpy()
+        for k, v in agg.state_dict().items()
+        if not k.startswith("patch_embed") and not k.startswith("_resnet")
+    }
     np.savez_compressed(out / "weights.npz", **{f"aggregator.{k}": v for k, v in state.items()})
     width = max(max(r) for r in rec["lengths"])
     golden = dict(
         patches=patches,
-        budgets=np.asarray(rec["budgets"], np.int64),            # [F, L] the budget each layer was given
-        scores=np.asarray(rec["scores"], np.float32),            # [F, L] last_scores after the frame
-        lengths=np.asarray(rec["lengths"], np.int64),            # [F, L] cache tokens after the frame
-        evicted=np.asarray(rec["evicted"], bool),                # [F, L]
-        ids=np.asarray(rec["ids"])[..., :width].astype(np.int32),            # [F, L, heads, width], -1 pad
-        rank_scores=np.asarray(rec["rank_scores"])[..., :width + n],         # [F, L, heads, slots], NaN pad
+        budgets=np.asarray(rec["budgets"], np.int64),  # [F, L] the budget each layer was given
+        scores=np.asarray(rec["scores"], np.float32),  # [F, L] last_scores after the frame
+        lengths=np.asarray(rec["lengths"], np.int64),  # [F, L] cache tokens after the frame
+        evicted=np.asarray(rec["evicted"], bool),  # [F, L]
+        ids=np.asarray(rec["ids"])[..., :width].astype(np.int32),  # [F, L, heads, width], -1 pad
+        rank_scores=np.asarray(rec["rank_scores"])[..., : width + n],  # [F, L, heads, slots], NaN pad
         outputs=np.stack([np.concatenate(outputs[i]) for i in range(depth)], 1).astype(np.float32),  # [F, L, N, C]
     )
     np.savez_compressed(out / "golden.npz", **golden)
-    meta = dict(reference="AutoLab-SAI-SJTU/InfiniteVGGT", commit=args.commit, torch=torch.__version__,
-                architecture=ARCH, image_hw=IMAGE_HW, frames=FRAMES, tokens_per_frame=n,
-                max_tokens=MAX_TOKENS, total_budget=total_budget, temperature=0.5, seed=SEED)
+    meta = dict(
+        reference="AutoLab-SAI-SJTU/InfiniteVGGT",
+        commit=args.commit,
+        torch=torch.__version__,
+        architecture=ARCH,
+        image_hw=IMAGE_HW,
+        frames=FRAMES,
+        tokens_per_frame=n,
+        max_tokens=MAX_TOKENS,
+        total_budget=total_budget,
+        temperature=0.5,
+        seed=SEED,
+    )
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
-    print(f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames; "
-          f"budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
-          f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors")
+    print(
+        f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames; "
+        f"budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
+        f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors"
+    )
 
 
 if __name__ == "__main__":

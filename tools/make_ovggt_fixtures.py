@@ -36,11 +36,20 @@ import sys
 
 import numpy as np
 
-ARCH = dict(embed_dim=64, depth=4, num_heads=2, mlp_ratio=1.0, num_register_tokens=4, patch_size=14,
-            qk_norm=True, rope_freq=100, init_values=0.01)
-IMAGE_HW = (42, 56)          # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
+ARCH = dict(
+    embed_dim=64,
+    depth=4,
+    num_heads=2,
+    mlp_ratio=1.0,
+    num_register_tokens=4,
+    patch_size=14,
+    qk_norm=True,
+    rope_freq=100,
+    init_values=0.01,
+)
+IMAGE_HW = (42, 56)  # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
 FRAMES = 48
-MAX_TOKENS = 64              # per layer on average: total_budget = MAX_TOKENS * depth
+MAX_TOKENS = 64  # per layer on average: total_budget = MAX_TOKENS * depth
 # the reference's defaults (OVGGT.__init__), but anchors every 6 frames (not 250) and a larger
 # share of each anchor protected (0.25, not 0.05: 5 % of 17 tokens rounds down to none)
 SCORER, SPATIAL_ALPHA, IMPORTANCE_WEIGHT = "repr_shift_spatial", 0.5, 0.5
@@ -64,15 +73,23 @@ def main() -> None:
 
     torch.manual_seed(SEED)
     torch.set_num_threads(1)
-    agg = Aggregator(img_size=IMAGE_HW[1], patch_embed="conv", aa_order=["frame", "global"], aa_block_size=1,
-                     eviction_strategy=SCORER, intra_frame_keep_ratio=1.0, spatial_alpha=SPATIAL_ALPHA,
-                     **ARCH).eval()
-    with torch.no_grad():                    # special tokens of a visible size (the reference: 1e-6)
+    agg = Aggregator(
+        img_size=IMAGE_HW[1],
+        patch_embed="conv",
+        aa_order=["frame", "global"],
+        aa_block_size=1,
+        eviction_strategy=SCORER,
+        intra_frame_keep_ratio=1.0,
+        spatial_alpha=SPATIAL_ALPHA,
+        **ARCH,
+    ).eval()
+    with torch.no_grad():  # special tokens of a visible size (the reference: 1e-6)
         agg.camera_token.normal_()
         agg.register_token.normal_()
 
     class GivenPatches(nn.Module):
         """Stands in for the patch embedding: returns the tokens set before each call."""
+
         tokens = None
 
         def forward(self, images):
@@ -88,13 +105,27 @@ def main() -> None:
     record = {}
     original = Attention.eviction
 
-    def recording_eviction(self, k, v, cache_budget, num_anchor_tokens, importance_scores=None,
-                           num_new_tokens=0, importance_weight=0.5):
-        out = original(self, k, v, cache_budget, num_anchor_tokens, importance_scores=importance_scores,
-                       num_new_tokens=num_new_tokens, importance_weight=importance_weight)
-        record[id(self)] = dict(k=k.detach().clone(), kept=out[0].detach().clone(), anchor=num_anchor_tokens,
-                                importance=None if importance_scores is None else importance_scores.clone(),
-                                new=num_new_tokens, weight=importance_weight)
+    def recording_eviction(
+        self, k, v, cache_budget, num_anchor_tokens, importance_scores=None, num_new_tokens=0, importance_weight=0.5
+    ):
+        out = original(
+            self,
+            k,
+            v,
+            cache_budget,
+            num_anchor_tokens,
+            importance_scores=importance_scores,
+            num_new_tokens=num_new_tokens,
+            importance_weight=importance_weight,
+        )
+        record[id(self)] = dict(
+            k=k.detach().clone(),
+            kept=out[0].detach().clone(),
+            anchor=num_anchor_tokens,
+            importance=None if importance_scores is None else importance_scores.clone(),
+            new=num_new_tokens,
+            weight=importance_weight,
+        )
         return out
 
     Attention.eviction = recording_eviction
@@ -110,31 +141,58 @@ def main() -> None:
         outputs[i].append(out[0].detach().numpy().copy())
         importance[i].append(out[3].detach().numpy().copy())
 
-    hooks = [blk.register_forward_hook(lambda mod, inp, out, i=i: hook(mod, inp, out, i))
-             for i, blk in enumerate(agg.global_blocks)]
+    hooks = [
+        blk.register_forward_hook(lambda mod, inp, out, i=i: hook(mod, inp, out, i))
+        for i, blk in enumerate(agg.global_blocks)
+    ]
 
-    manager = HistoryAnchorManager(HistoryAnchorConfig(strategy="fixed_interval", interval=ANCHOR_INTERVAL,
-                                                       max_anchors=MAX_ANCHORS,
-                                                       anchor_keep_ratio=ANCHOR_KEEP_RATIO), n)
+    manager = HistoryAnchorManager(
+        HistoryAnchorConfig(
+            strategy="fixed_interval",
+            interval=ANCHOR_INTERVAL,
+            max_anchors=MAX_ANCHORS,
+            anchor_keep_ratio=ANCHOR_KEEP_RATIO,
+        ),
+        n,
+    )
     cap = total_budget + n
     ids = [np.zeros((heads, 0), np.int64) for _ in range(depth)]
-    rec = {k: [] for k in ("budgets", "scores", "lengths", "evicted", "hybrid", "ids", "rank_scores",
-                           "anchor_count", "history_anchors", "fifo")}
+    rec = {
+        k: []
+        for k in (
+            "budgets",
+            "scores",
+            "lengths",
+            "evicted",
+            "hybrid",
+            "ids",
+            "rank_scores",
+            "anchor_count",
+            "history_anchors",
+            "fifo",
+        )
+    }
     past = [None] * depth
     images = torch.zeros(1, 1, 3, *IMAGE_HW)
     with torch.no_grad():
         for f in range(FRAMES):
             record.clear()
             fifo = False
-            registered, fifo, _ = manager.should_become_anchor(frame_idx=f)     # as OVGGT.inference
+            registered, fifo, _ = manager.should_become_anchor(frame_idx=f)  # as OVGGT.inference
             if registered:
                 manager.register_anchor(f)
             anchor_count = manager.get_protected_token_count()
             agg.patch_embed.tokens = torch.from_numpy(patches[f][None])
             budgets = agg._calculate_dynamic_budgets(total_budget).numpy().copy()
-            _, _, past = agg(images, past_key_values=past, use_cache=True, past_frame_idx=f,
-                             total_budget=total_budget, anchor_token_count=anchor_count,
-                             importance_weight=IMPORTANCE_WEIGHT)
+            _, _, past = agg(
+                images,
+                past_key_values=past,
+                use_cache=True,
+                past_frame_idx=f,
+                total_budget=total_budget,
+                anchor_token_count=anchor_count,
+                importance_weight=IMPORTANCE_WEIGHT,
+            )
             current = np.broadcast_to(np.arange(f * n, (f + 1) * n), (heads, n))
             lengths, evicted, hybrid = [], [], []
             ids_f = np.full((depth, heads, cap), -1, np.int64)
@@ -153,20 +211,22 @@ def main() -> None:
                     ids[layer] = np.stack([full[h, kept[h]] for h in range(heads)])
                     # the scores the ranking sorted by, re-stated from the eviction's inputs
                     cand = F.normalize(k_in[:, :, anchor:], p=2, dim=-1)
-                    cos = torch.sum(cand * torch.mean(cand, dim=2, keepdim=True), dim=-1)     # [1, H, cand]
+                    cos = torch.sum(cand * torch.mean(cand, dim=2, keepdim=True), dim=-1)  # [1, H, cand]
                     n_old = cos.shape[2] - r["new"]
                     used_hybrid = r["importance"] is not None and r["new"] > 0 and n_old > 0
                     if used_hybrid:
                         div = (1.0 - cos).mean(dim=1)[:, :n_old]
                         imp = r["importance"]
                         old_n = (div - div.min(-1, keepdim=True)[0]) / (
-                            div.max(-1, keepdim=True)[0] - div.min(-1, keepdim=True)[0] + 1e-8)
+                            div.max(-1, keepdim=True)[0] - div.min(-1, keepdim=True)[0] + 1e-8
+                        )
                         new_n = (imp - imp.min(-1, keepdim=True)[0]) / (
-                            imp.max(-1, keepdim=True)[0] - imp.min(-1, keepdim=True)[0] + 1e-8)
+                            imp.max(-1, keepdim=True)[0] - imp.min(-1, keepdim=True)[0] + 1e-8
+                        )
                         mixed = torch.cat([(1.0 - r["weight"]) * old_n, r["weight"] * new_n], dim=-1)[0]
-                        rank_f[layer, :, anchor:anchor + mixed.shape[0]] = mixed.numpy()
+                        rank_f[layer, :, anchor : anchor + mixed.shape[0]] = mixed.numpy()
                     else:
-                        rank_f[layer, :, anchor:anchor + cos.shape[2]] = -cos[0].numpy()
+                        rank_f[layer, :, anchor : anchor + cos.shape[2]] = -cos[0].numpy()
                     evicted.append(True)
                 else:
                     ids[layer] = full
@@ -174,7 +234,7 @@ def main() -> None:
                 hybrid.append(used_hybrid)
                 assert past[layer][0].shape[2] == ids[layer].shape[1]
                 lengths.append(ids[layer].shape[1])
-                ids_f[layer, :, :lengths[-1]] = ids[layer]
+                ids_f[layer, :, : lengths[-1]] = ids[layer]
             rec["budgets"].append(budgets)
             rec["scores"].append(agg.last_scores.numpy().copy())
             rec["lengths"].append(lengths)
@@ -191,38 +251,57 @@ def main() -> None:
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    state = {k: v.numpy() for k, v in agg.state_dict().items() if not k.startswith("patch_embed")
-             and not k.startswith("_resnet")}
+    state = {
+        k: v.numpy()
+        for k, v in agg.state_dict().items()
+        if not k.startswith("patch_embed") and not k.startswith("_resnet")
+    }
     np.savez_compressed(out / "weights.npz", **{f"aggregator.{k}": v for k, v in state.items()})
     width = max(max(r) for r in rec["lengths"])
     golden = dict(
         patches=patches,
-        budgets=np.asarray(rec["budgets"], np.int64),            # [F, L] the budget each layer was given
-        scores=np.asarray(rec["scores"], np.float32),            # [F, L] last_scores after the frame
-        lengths=np.asarray(rec["lengths"], np.int64),            # [F, L] cache tokens after the frame
-        evicted=np.asarray(rec["evicted"], bool),                # [F, L]
-        hybrid=np.asarray(rec["hybrid"], bool),                  # [F, L] ranked by the hybrid score
-        ids=np.asarray(rec["ids"])[..., :width].astype(np.int32),            # [F, L, heads, width], -1 pad
-        rank_scores=np.asarray(rec["rank_scores"])[..., :width + n],         # [F, L, heads, slots], NaN pad
+        budgets=np.asarray(rec["budgets"], np.int64),  # [F, L] the budget each layer was given
+        scores=np.asarray(rec["scores"], np.float32),  # [F, L] last_scores after the frame
+        lengths=np.asarray(rec["lengths"], np.int64),  # [F, L] cache tokens after the frame
+        evicted=np.asarray(rec["evicted"], bool),  # [F, L]
+        hybrid=np.asarray(rec["hybrid"], bool),  # [F, L] ranked by the hybrid score
+        ids=np.asarray(rec["ids"])[..., :width].astype(np.int32),  # [F, L, heads, width], -1 pad
+        rank_scores=np.asarray(rec["rank_scores"])[..., : width + n],  # [F, L, heads, slots], NaN pad
         importance=np.stack([np.concatenate(importance[i]) for i in range(depth)], 1).astype(np.float32),  # [F, L, N]
         anchor_count=np.asarray(rec["anchor_count"], np.int64),  # [F] protected prefix
         history_anchors=np.asarray(rec["history_anchors"], np.int64),  # [F]
-        fifo=np.asarray(rec["fifo"], bool),                      # [F] an anchor registered with the oldest demoted
+        fifo=np.asarray(rec["fifo"], bool),  # [F] an anchor registered with the oldest demoted
         outputs=np.stack([np.concatenate(outputs[i]) for i in range(depth)], 1).astype(np.float32),  # [F, L, N, C]
     )
     np.savez_compressed(out / "golden.npz", **golden)
-    meta = dict(reference="VAISR/OVGGT", commit=args.commit, torch=torch.__version__,
-                architecture=ARCH, image_hw=IMAGE_HW, frames=FRAMES, tokens_per_frame=n,
-                max_tokens=MAX_TOKENS, total_budget=total_budget, temperature=0.5, scorer=SCORER,
-                spatial_alpha=SPATIAL_ALPHA, importance_weight=IMPORTANCE_WEIGHT, anchors="fixed_interval",
-                anchor_interval=ANCHOR_INTERVAL, max_anchors=MAX_ANCHORS, anchor_keep_ratio=ANCHOR_KEEP_RATIO,
-                seed=SEED)
+    meta = dict(
+        reference="VAISR/OVGGT",
+        commit=args.commit,
+        torch=torch.__version__,
+        architecture=ARCH,
+        image_hw=IMAGE_HW,
+        frames=FRAMES,
+        tokens_per_frame=n,
+        max_tokens=MAX_TOKENS,
+        total_budget=total_budget,
+        temperature=0.5,
+        scorer=SCORER,
+        spatial_alpha=SPATIAL_ALPHA,
+        importance_weight=IMPORTANCE_WEIGHT,
+        anchors="fixed_interval",
+        anchor_interval=ANCHOR_INTERVAL,
+        max_anchors=MAX_ANCHORS,
+        anchor_keep_ratio=ANCHOR_KEEP_RATIO,
+        seed=SEED,
+    )
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     coverage_cases(out)
-    print(f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames, "
-          f"{int(golden['hybrid'].sum())} hybrid; budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
-          f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors; anchor counts "
-          f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions")
+    print(
+        f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames, "
+        f"{int(golden['hybrid'].sum())} hybrid; budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
+        f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors; anchor counts "
+        f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions"
+    )
 
 
 def coverage_cases(out: pathlib.Path, cases: int = 24, hw: tuple[int, int] = (28, 42), draws: int = 20) -> None:
@@ -240,8 +319,9 @@ def coverage_cases(out: pathlib.Path, cases: int = 24, hw: tuple[int, int] = (28
 
     def poses(scale):
         t = rng.standard_normal((cases, 3)).astype(np.float32) * scale
-        q = np.concatenate([rng.standard_normal((cases, 3)).astype(np.float32) * scale,
-                            np.ones((cases, 1), np.float32)], 1)
+        q = np.concatenate(
+            [rng.standard_normal((cases, 3)).astype(np.float32) * scale, np.ones((cases, 1), np.float32)], 1
+        )
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         fov = rng.uniform(0.8, 1.2, (cases, 2)).astype(np.float32)
         return np.concatenate([t, q, fov], 1)
@@ -255,10 +335,13 @@ def coverage_cases(out: pathlib.Path, cases: int = 24, hw: tuple[int, int] = (28
         for j in range(draws):
             torch.manual_seed(j)
             sampled[i, j] = compute_coverage(*args)
-    np.savez_compressed(out / "coverage.npz", depth=depth, anchor_pose=anchor, current_pose=current,
-                        coverage=full, sampled=sampled)
-    print(f"coverage {full.min():.3f}..{full.max():.3f}; the default tenth's spread around it: "
-          f"max {np.abs(sampled - full[:, None]).max():.4f}")
+    np.savez_compressed(
+        out / "coverage.npz", depth=depth, anchor_pose=anchor, current_pose=current, coverage=full, sampled=sampled
+    )
+    print(
+        f"coverage {full.min():.3f}..{full.max():.3f}; the default tenth's spread around it: "
+        f"max {np.abs(sampled - full[:, None]).max():.4f}"
+    )
 
 
 if __name__ == "__main__":

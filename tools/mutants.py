@@ -34,168 +34,329 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 @dataclasses.dataclass(frozen=True)
 class Mutant:
     name: str
-    path: str          # a file of the library, relative to the repository root
-    old: str           # the text replaced (exactly one occurrence)
+    path: str  # a file of the library, relative to the repository root
+    old: str  # the text replaced (exactly one occurrence)
     new: str
-    tests: tuple[str, ...]   # pytest node ids (or files) that must catch it
+    tests: tuple[str, ...]  # pytest node ids (or files) that must catch it
 
 
 MUTANTS = (
-    Mutant("top_k_direction", "xsv_jax/kvcache/prune.py", "_, idx = lax.top_k(scores, keep)",
-           "_, idx = lax.top_k(-scores, keep)",
-           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
-    Mutant("first_frame_not_protected", "xsv_jax/kvcache/prune.py", "return (j < n_new) | ((j >= valid_len",
-           "return (j < 0) | ((j >= valid_len",
-           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
-    Mutant("current_frame_not_protected", "xsv_jax/kvcache/prune.py", "((j >= valid_len - n_new) & (j < valid_len))",
-           "((j >= valid_len) & (j < valid_len))",
-           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
-    Mutant("pool_size_off_by_one", "xsv_jax/kvcache/policies.py", "step.scores(self.pool_size)",
-           "step.scores(self.pool_size + 1)",
-           ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
+    Mutant(
+        "top_k_direction",
+        "xsv_jax/kvcache/prune.py",
+        "_, idx = lax.top_k(scores, keep)",
+        "_, idx = lax.top_k(-scores, keep)",
+        ("tests/test_prune.py::test_prune_unit_fixture_cases",),
+    ),
+    Mutant(
+        "first_frame_not_protected",
+        "xsv_jax/kvcache/prune.py",
+        "return (j < n_new) | ((j >= valid_len",
+        "return (j < 0) | ((j >= valid_len",
+        ("tests/test_prune.py::test_prune_unit_fixture_cases",),
+    ),
+    Mutant(
+        "current_frame_not_protected",
+        "xsv_jax/kvcache/prune.py",
+        "((j >= valid_len - n_new) & (j < valid_len))",
+        "((j >= valid_len) & (j < valid_len))",
+        ("tests/test_prune.py::test_prune_unit_fixture_cases",),
+    ),
+    Mutant(
+        "pool_size_off_by_one",
+        "xsv_jax/kvcache/policies.py",
+        "step.scores(self.pool_size)",
+        "step.scores(self.pool_size + 1)",
+        ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",),
+    ),
     # (pooling consecutive vs strided queries is not observable: the score is linear in the
     # pooled rows, so only where the groups start and how a partial group weighs can change it)
-    Mutant("pooled_groups_start_inside_the_special_queries", "xsv_jax/kvcache/prune.py",
-           "normal = q_new[:, :, num_special:, :]", "normal = q_new[:, :, num_special - 1:, :]",
-           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
-    Mutant("pooled_partial_group_dropped", "xsv_jax/kvcache/prune.py",
-           "        if n % pool_size:\n            rows.append(", "        if False:\n            rows.append(",
-           ("tests/test_prune.py::test_prune_unit_fixture_cases",)),
-    Mutant("k_per_token_in_kcvt", "xsv_jax/kvcache/quant.py", '"KCVT": ("per_channel", "per_token"),',
-           '"KCVT": ("per_token", "per_token"),',
-           ("tests/test_quant.py::test_reference_quant_steps",)),
-    Mutant("zero_point_sign", "xsv_jax/kvcache/quant.py", "zero = jnp.round(_ieee_div(-xmin, scale))",
-           "zero = jnp.round(_ieee_div(xmin, scale))",
-           ("tests/test_quant.py::test_fake_quant_unit_bit_exact",)),
-    Mutant("rounding_floor", "xsv_jax/kvcache/quant.py", "q = jnp.round(_ieee_div(xg, scale)) + zero",
-           "q = jnp.floor(_ieee_div(xg, scale)) + zero",
-           ("tests/test_quant.py::test_fake_quant_unit_bit_exact",)),
-    Mutant("group_size_halved", "xsv_jax/kvcache/cache.py",
-           "return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size,",
-           "return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size // 2,",
-           ("tests/test_quant.py::test_reference_quant_steps",)),
-    Mutant("nibble_order", "xsv_jax/kvcache/quant.py", "packed = packed | (codes[..., i] << np.uint8(bits * i))",
-           "packed = packed | (codes[..., per - 1 - i] << np.uint8(bits * i))",
-           ("tests/test_quant.py::test_pack_unpack_round_trip",)),
-    Mutant("rope_positions_from_zero", "xsv_jax/model/layers.py",
-           "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 1",
-           "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 0",
-           ("tests/test_parity.py",)),
-    Mutant("causal_mask_strict", "xsv_jax/model/aggregator.py", "return frame[None, :] <= frame[:, None]",
-           "return frame[None, :] <= frame[:, None] + 1",
-           ("tests/test_parity.py",)),
-    Mutant("cache_length_update", "xsv_jax/kvcache/cache.py",
-           "        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)\n"
-           "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
-           "        new_length = jnp.minimum(total, spec.cap.store - 1).astype(jnp.int32)\n"
-           "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
-           ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",)),
-    Mutant("overflow_not_poisoned", "xsv_jax/stream/core.py", "overflow = before + n > state.global_kv[0].store",
-           "overflow = before + n > state.global_kv[0].store + n",
-           ("tests/test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",)),
-    Mutant("nan_stored_one_frame_path", "xsv_jax/stream/core.py", "keep = valid if skip_nonfinite else present",
-           "keep = present",
-           ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",)),
-    Mutant("nan_stored_chunk_path", "xsv_jax/stream/core.py",
-           "    elif skip_nonfinite:\n        passed, valid = _store_finite_frames",
-           "    elif False:\n        passed, valid = _store_finite_frames",
-           ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",)),
-    Mutant("camera_trunk_cache_order", "xsv_jax/model/heads/camera.py", "for name, layer_cache in zip(names, caches):",
-           "for name, layer_cache in zip(names, caches[::-1]):",
-           ("tests/test_parity.py",)),
-    Mutant("scores_on_float_keys", "xsv_jax/kvcache/cache.py",
-           "scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),",
-           "scores=lambda pool: prune.xstream_scores(q_new, k_work, total, n, pool),",
-           ("tests/test_quant.py::test_reference_quant_steps",
+    Mutant(
+        "pooled_groups_start_inside_the_special_queries",
+        "xsv_jax/kvcache/prune.py",
+        "normal = q_new[:, :, num_special:, :]",
+        "normal = q_new[:, :, num_special - 1 :, :]",
+        ("tests/test_prune.py::test_prune_unit_fixture_cases",),
+    ),
+    Mutant(
+        "pooled_partial_group_dropped",
+        "xsv_jax/kvcache/prune.py",
+        "        if n % pool_size:\n            rows.append(",
+        "        if False:\n            rows.append(",
+        ("tests/test_prune.py::test_prune_unit_fixture_cases",),
+    ),
+    Mutant(
+        "k_per_token_in_kcvt",
+        "xsv_jax/kvcache/quant.py",
+        '"KCVT": ("per_channel", "per_token"),',
+        '"KCVT": ("per_token", "per_token"),',
+        ("tests/test_quant.py::test_reference_quant_steps",),
+    ),
+    Mutant(
+        "zero_point_sign",
+        "xsv_jax/kvcache/quant.py",
+        "zero = jnp.round(_ieee_div(-xmin, scale))",
+        "zero = jnp.round(_ieee_div(xmin, scale))",
+        ("tests/test_quant.py::test_fake_quant_unit_bit_exact",),
+    ),
+    Mutant(
+        "rounding_floor",
+        "xsv_jax/kvcache/quant.py",
+        "q = jnp.round(_ieee_div(xg, scale)) + zero",
+        "q = jnp.floor(_ieee_div(xg, scale)) + zero",
+        ("tests/test_quant.py::test_fake_quant_unit_bit_exact",),
+    ),
+    Mutant(
+        "group_size_halved",
+        "xsv_jax/kvcache/cache.py",
+        "group_size=self.group_size, scale_dtype=self.scale_dtype)",
+        "group_size=self.group_size // 2, scale_dtype=self.scale_dtype)",
+        ("tests/test_quant.py::test_reference_quant_steps",),
+    ),
+    Mutant(
+        "nibble_order",
+        "xsv_jax/kvcache/quant.py",
+        "packed = packed | (codes[..., i] << np.uint8(bits * i))",
+        "packed = packed | (codes[..., per - 1 - i] << np.uint8(bits * i))",
+        ("tests/test_quant.py::test_pack_unpack_round_trip",),
+    ),
+    Mutant(
+        "rope_positions_from_zero",
+        "xsv_jax/model/layers.py",
+        "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 1",
+        "patches = np.stack([yy.ravel(), xx.ravel()], axis=-1) + 0",
+        ("tests/test_parity.py",),
+    ),
+    Mutant(
+        "causal_mask_strict",
+        "xsv_jax/model/aggregator.py",
+        "return frame[None, :] <= frame[:, None]",
+        "return frame[None, :] <= frame[:, None] + 1",
+        ("tests/test_parity.py",),
+    ),
+    Mutant(
+        "cache_length_update",
+        "xsv_jax/kvcache/cache.py",
+        "        new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)\n"
+        "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+        "        new_length = jnp.minimum(total, spec.cap.store - 1).astype(jnp.int32)\n"
+        "        return LayerCache(k_s, v_s, ids, new_length, spec)\n\n    def _work_ids",
+        ("tests/test_cache_oracle.py::test_every_policy_and_format_equals_the_numpy_rule",),
+    ),
+    Mutant(
+        "overflow_not_poisoned",
+        "xsv_jax/stream/core.py",
+        "overflow = before + n > state.global_kv[0].store",
+        "overflow = before + n > state.global_kv[0].store + n",
+        ("tests/test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",),
+    ),
+    Mutant(
+        "nan_stored_one_frame_path",
+        "xsv_jax/stream/core.py",
+        "keep = valid if skip_nonfinite else present",
+        "keep = present",
+        ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",),
+    ),
+    Mutant(
+        "nan_stored_chunk_path",
+        "xsv_jax/stream/core.py",
+        "    elif skip_nonfinite:\n        passed, valid = _store_finite_frames",
+        "    elif False:\n        passed, valid = _store_finite_frames",
+        ("tests/test_config_space.py::test_a_bad_frame_is_left_out_on_every_path",),
+    ),
+    Mutant(
+        "camera_trunk_cache_order",
+        "xsv_jax/model/heads/camera.py",
+        "for name, layer_cache in zip(names, caches):",
+        "for name, layer_cache in zip(names, caches[::-1]):",
+        ("tests/test_parity.py",),
+    ),
+    Mutant(
+        "scores_on_float_keys",
+        "xsv_jax/kvcache/cache.py",
+        "scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),",
+        "scores=lambda pool: prune.xstream_scores(q_new, k_work, total, n, pool),",
+        (
+            "tests/test_quant.py::test_reference_quant_steps",
             "tests/test_compression_parity.py::test_quantized_stream_keeps_the_reference_ids_until_outputs_diverge",
-            "tests/test_cache_oracle.py::test_a_quantized_cache_ranks_by_its_stored_codes")),
-    Mutant("sink_window_drops_sink", "xsv_jax/kvcache/policies.py", "jnp.where(j < step.n, j, recent))",
-           "jnp.where(j < 0, j, recent))",
-           ("tests/test_policies.py",)),
-    Mutant("sliding_window_off_by_one", "xsv_jax/kvcache/prune.py",
-           "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep, 0)",
-           "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep + 1, 0)",
-           ("tests/test_prune.py::test_sliding_window_indices",)),
-    Mutant("median_is_np_median", "xsv_jax/evaluation/metrics_depth.py",
-           "return p * (torch_median(g) / torch_median(p))", "return p * (np.median(g) / np.median(p))",
-           ("tests/test_eval_metrics.py::test_median_alignment_takes_the_lower_middle_of_an_even_count",)),
-    Mutant("left_out_frame_kept_in_quantized_unbounded", "xsv_jax/kvcache/cache.py",
-           "if self.spec.policy.bounded or self.spec.quantizer is not None:", "if self.spec.policy.bounded:",
-           ("tests/test_cache_oracle.py::test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was",)),
-    Mutant("ovggt_old_tokens_by_similarity", "xsv_jax/kvcache/selective.py",
-           "diversity = jnp.mean(1.0 - cos, axis=1)", "diversity = jnp.mean(cos, axis=1)",
-           ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",)),
-    Mutant("ovggt_anchor_interval_off_by_one", "xsv_jax/kvcache/policies.py",
-           "// self.anchor_interval, self.max_anchors)", "// (self.anchor_interval + 1), self.max_anchors)",
-           ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",)),
-    Mutant("ovggt_smoothing_edge_padded", "xsv_jax/kvcache/selective.py",
-           "padded = jnp.pad(patches, ((0, 0), (1, 1), (1, 1)))",
-           "padded = jnp.pad(patches, ((0, 0), (1, 1), (1, 1)), mode=\"edge\")",
-           ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",)),
-    Mutant("ovggt_importance_not_handed_on", "xsv_jax/kvcache/policies.py",
-           "return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))",
-           "return state",
-           ("tests/test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format",)),
-    Mutant("ovggt_coverage_width_for_height", "xsv_jax/kvcache/selective.py",
-           "(v_p >= 0) & (v_p < h)", "(v_p >= 0) & (v_p < w)",
-           ("tests/test_ovggt.py::test_coverage_equals_the_reference",)),
-    Mutant("ovggt_coverage_anchor_never_renewed", "xsv_jax/kvcache/policies.py",
-           "renew = (frame == 0) | register", "renew = frame == 0",
-           ("tests/test_ovggt.py::test_coverage_anchors_follow_the_rule_on_given_predictions",)),
-    Mutant("span_loop_past_the_buffer", "xsv_jax/model/attention.py",
-           "if span <= length:                 # static", "if True:                 # static",
-           ("tests/test_cache_oracle.py::test_a_buffer_between_two_blocks_and_one_span_attends",)),
+            "tests/test_cache_oracle.py::test_a_quantized_cache_ranks_by_its_stored_codes",
+        ),
+    ),
+    Mutant(
+        "sink_window_drops_sink",
+        "xsv_jax/kvcache/policies.py",
+        "jnp.where(j < step.n, j, recent))",
+        "jnp.where(j < 0, j, recent))",
+        ("tests/test_policies.py",),
+    ),
+    Mutant(
+        "sliding_window_off_by_one",
+        "xsv_jax/kvcache/prune.py",
+        "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep, 0)",
+        "start = jnp.maximum(jnp.asarray(valid_len, jnp.int32) - keep + 1, 0)",
+        ("tests/test_prune.py::test_sliding_window_indices",),
+    ),
+    Mutant(
+        "median_is_np_median",
+        "xsv_jax/evaluation/metrics_depth.py",
+        "return p * (torch_median(g) / torch_median(p))",
+        "return p * (np.median(g) / np.median(p))",
+        ("tests/test_eval_metrics.py::test_median_alignment_takes_the_lower_middle_of_an_even_count",),
+    ),
+    Mutant(
+        "left_out_frame_kept_in_quantized_unbounded",
+        "xsv_jax/kvcache/cache.py",
+        "if self.spec.policy.bounded or self.spec.quantizer is not None:",
+        "if self.spec.policy.bounded:",
+        ("tests/test_cache_oracle.py::test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was",),
+    ),
+    Mutant(
+        "ovggt_old_tokens_by_similarity",
+        "xsv_jax/kvcache/selective.py",
+        "diversity = jnp.mean(1.0 - cos, axis=1)",
+        "diversity = jnp.mean(cos, axis=1)",
+        ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",),
+    ),
+    Mutant(
+        "ovggt_anchor_interval_off_by_one",
+        "xsv_jax/kvcache/policies.py",
+        "// self.anchor_interval, self.max_anchors)",
+        "// (self.anchor_interval + 1), self.max_anchors)",
+        ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",),
+    ),
+    Mutant(
+        "ovggt_smoothing_edge_padded",
+        "xsv_jax/kvcache/selective.py",
+        "padded = jnp.pad(patches, ((0, 0), (1, 1), (1, 1)))",
+        'padded = jnp.pad(patches, ((0, 0), (1, 1), (1, 1)), mode="edge")',
+        ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference",),
+    ),
+    Mutant(
+        "ovggt_importance_not_handed_on",
+        "xsv_jax/kvcache/policies.py",
+        "return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))",
+        "return state",
+        ("tests/test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format",),
+    ),
+    Mutant(
+        "ovggt_coverage_width_for_height",
+        "xsv_jax/kvcache/selective.py",
+        "(v_p >= 0) & (v_p < h)",
+        "(v_p >= 0) & (v_p < w)",
+        ("tests/test_ovggt.py::test_coverage_equals_the_reference",),
+    ),
+    Mutant(
+        "ovggt_coverage_anchor_never_renewed",
+        "xsv_jax/kvcache/policies.py",
+        "renew = (frame == 0) | register",
+        "renew = frame == 0",
+        ("tests/test_ovggt.py::test_coverage_anchors_follow_the_rule_on_given_predictions",),
+    ),
+    Mutant(
+        "span_loop_past_the_buffer",
+        "xsv_jax/model/attention.py",
+        "if span <= length:  # static: a buffer shorter than one span has no span loop",
+        "if True:  # static: a buffer shorter than one span has no span loop",
+        ("tests/test_cache_oracle.py::test_a_buffer_between_two_blocks_and_one_span_attends",),
+    ),
     # the pickle reader's safety by construction, one layer at a time: the grammar fuzzer must find each
-    Mutant("pickle_ordered_dict_is_real", "xsv_jax/loading/pth.py",
-           "        return {}\n", "        return __import__('collections').OrderedDict()\n",
-           ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",)),
-    Mutant("pickle_build_on_anything", "xsv_jax/loading/unpickler.py",
-           "    if type(inst) is not dict or m.called.get(id(inst)) is not inst:\n",
-           "    if hasattr(inst, '__dict__') and type(state) is dict:  # the stdlib's BUILD\n"
-           "        return inst.__dict__.update(state)\n"
-           "    if type(inst) is not dict or m.called.get(id(inst)) is not inst:\n",
-           ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",)),
+    Mutant(
+        "pickle_ordered_dict_is_real",
+        "xsv_jax/loading/pth.py",
+        "return {}",
+        'return __import__("collections").OrderedDict()',
+        ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",),
+    ),
+    Mutant(
+        "pickle_build_on_anything",
+        "xsv_jax/loading/unpickler.py",
+        "if type(inst) is not dict or m.called.get(id(inst)) is not inst:",
+        (
+            'if hasattr(inst, "__dict__") and type(state) is dict:  # the stdlib\'s BUILD\n'
+            "        return inst.__dict__.update(state)\n"
+            "    if type(inst) is not dict or m.called.get(id(inst)) is not inst:"
+        ),
+        ("tests/test_pickle_fuzz.py::test_fuzzed_programs_load_or_are_refused",),
+    ),
     # the command line, the compiled scan, a resumed store and the test tiers
-    Mutant("policy_options_dropped", "xsv_jax/cli/stream.py",
-           "args.group_size, args.budget_cap, parse_policy_options(args.policy_option))",
-           "args.group_size, args.budget_cap, ())",
-           ("tests/test_cli_stream.py::test_policy_options_and_budget_cap_reach_the_cache_config",)),
-    Mutant("compiled_scan_any_shape", "xsv_jax/stream/core.py",
-           "if tuple(video.shape) != self.video_shape or got_q != self.queries_shape:", "if False:",
-           ("tests/test_stream_programs.py::test_compiled_scan_equals_stream_scan_and_compiles_once",)),
-    Mutant("resume_moves_any_listed_file", "xsv_jax/cli/stream.py",
-           'if not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
-           'if False and not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
-           ("tests/test_output_safety.py::test_resume_moves_only_the_chunks_its_store_wrote",)),
-    Mutant("tier_table_ignored", "tests/conftest.py",
-           "if tiers.slow_reason(item.nodeid) is not None:", "if False:",
-           ("tests/test_conftest.py::test_the_tier_table_moves_what_it_names_to_the_slow_tier",)),
-    Mutant("abstract_params_traced_every_call", "xsv_jax/model/network.py",
-           "return jax.tree.map(lambda leaf: leaf, _abstract_params(config))",
-           "return jax.tree.map(lambda leaf: leaf, _abstract_params.__wrapped__(config))",
-           ("tests/test_heads.py::test_abstract_params_is_traced_once_per_config_and_returns_new_containers",)),
-    Mutant("abstract_params_shares_its_containers", "xsv_jax/model/network.py",
-           "return jax.tree.map(lambda leaf: leaf, _abstract_params(config))", "return _abstract_params(config)",
-           ("tests/test_heads.py::test_abstract_params_is_traced_once_per_config_and_returns_new_containers",)),
-    Mutant("fast_turns_do_not_turn", "xsv_jax/scenes/trajectories.py",
-           "yaw = yaw + self._turn_offset(index)", "yaw = yaw + 0.0 * self._turn_offset(index)",
-           ("tests/test_procedural_scene.py::test_fast_turns_turn_by_tens_of_degrees_a_frame_and_the_walk_does_not",)),
-    Mutant("format_name_taken_twice", "xsv_jax/kvcache/formats.py",
-           "        if name in _FORMATS:\n            raise ValueError",
-           "        if False:\n            raise ValueError",
-           ("tests/test_formats.py::test_the_registry_refuses_a_taken_name_and_names_the_registered_ones",)),
-    Mutant("per_channel_group_ids_by_heads", "xsv_jax/kvcache/quant.py",
-           "codes=BATCH_HEADS, group_id=BATCH, scale=BATCH_HEADS",
-           "codes=BATCH_HEADS, group_id=BATCH_HEADS, scale=BATCH_HEADS",
-           ("tests/test_formats.py::test_every_format_counts_its_bytes_places_its_leaves_and_builds_its_empty_form",
-            "tests/test_formats.py::test_sharding_places_a_stored_cache_as_its_format_says")),
+    Mutant(
+        "policy_options_dropped",
+        "xsv_jax/cli/stream.py",
+        "parse_policy_options(args.policy_option),",
+        "(),",
+        ("tests/test_cli_stream.py::test_policy_options_and_budget_cap_reach_the_cache_config",),
+    ),
+    Mutant(
+        "compiled_scan_any_shape",
+        "xsv_jax/stream/core.py",
+        "if tuple(video.shape) != self.video_shape or got_q != self.queries_shape:",
+        "if False:",
+        ("tests/test_stream_programs.py::test_compiled_scan_equals_stream_scan_and_compiles_once",),
+    ),
+    Mutant(
+        "resume_moves_any_listed_file",
+        "xsv_jax/cli/stream.py",
+        'not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
+        'False\n            and not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)',
+        ("tests/test_output_safety.py::test_resume_moves_only_the_chunks_its_store_wrote",),
+    ),
+    Mutant(
+        "tier_table_ignored",
+        "tests/conftest.py",
+        "if tiers.slow_reason(item.nodeid) is not None:",
+        "if False:",
+        ("tests/test_conftest.py::test_the_tier_table_moves_what_it_names_to_the_slow_tier",),
+    ),
+    Mutant(
+        "abstract_params_traced_every_call",
+        "xsv_jax/model/network.py",
+        "return jax.tree.map(lambda leaf: leaf, _abstract_params(config))",
+        "return jax.tree.map(lambda leaf: leaf, _abstract_params.__wrapped__(config))",
+        ("tests/test_heads.py::test_abstract_params_is_traced_once_per_config_and_returns_new_containers",),
+    ),
+    Mutant(
+        "abstract_params_shares_its_containers",
+        "xsv_jax/model/network.py",
+        "return jax.tree.map(lambda leaf: leaf, _abstract_params(config))",
+        "return _abstract_params(config)",
+        ("tests/test_heads.py::test_abstract_params_is_traced_once_per_config_and_returns_new_containers",),
+    ),
+    Mutant(
+        "fast_turns_do_not_turn",
+        "xsv_jax/scenes/trajectories.py",
+        "yaw = yaw + self._turn_offset(index)",
+        "yaw = yaw + 0.0 * self._turn_offset(index)",
+        ("tests/test_procedural_scene.py::test_fast_turns_turn_by_tens_of_degrees_a_frame_and_the_walk_does_not",),
+    ),
+    Mutant(
+        "format_name_taken_twice",
+        "xsv_jax/kvcache/formats.py",
+        "        if name in _FORMATS:\n            raise ValueError",
+        "        if False:\n            raise ValueError",
+        ("tests/test_formats.py::test_the_registry_refuses_a_taken_name_and_names_the_registered_ones",),
+    ),
+    Mutant(
+        "per_channel_group_ids_by_heads",
+        "xsv_jax/kvcache/quant.py",
+        "codes=BATCH_HEADS, group_id=BATCH, scale=BATCH_HEADS",
+        "codes=BATCH_HEADS, group_id=BATCH_HEADS, scale=BATCH_HEADS",
+        (
+            "tests/test_formats.py::test_every_format_counts_its_bytes_places_its_leaves_and_builds_its_empty_form",
+            "tests/test_formats.py::test_sharding_places_a_stored_cache_as_its_format_says",
+        ),
+    ),
 )
 
 
 def _copy_tree(dest: pathlib.Path) -> None:
     """The repository's tracked and untracked-but-not-ignored files, copied to ``dest``."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
-                           capture_output=True).stdout.decode().split("\0")
+    files = (
+        subprocess.run(
+            ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True, capture_output=True
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for name in filter(None, files):
         src = ROOT / name
         if src.is_file():
@@ -222,12 +383,27 @@ def run(mutant: Mutant, timeout: float) -> dict:
             apply(mutant, scratch)
         except LookupError as err:
             return {"name": mutant.name, "caught": False, "failed": [], "error": str(err)}
-        env = {k: v for k, v in os.environ.items()           # not an xdist worker's test, when run by one
-               if not k.startswith("PYTEST_XDIST") and k != "PYTEST_CURRENT_TEST"}
+        env = {
+            k: v
+            for k, v in os.environ.items()  # not an xdist worker's test, when run by one
+            if not k.startswith("PYTEST_XDIST") and k != "PYTEST_CURRENT_TEST"
+        }
         env.update(PYTHONPATH=str(scratch), JAX_PLATFORMS="cpu", HYPOTHESIS_PROFILE="mutants")
         env.setdefault("XSV_FIXTURES", str(ROOT.parent / "shared" / "fixtures"))
-        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
-               "-o", "addopts=", *mutant.tests]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-x",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "no:randomly",
+            "-o",
+            "addopts=",
+            *mutant.tests,
+        ]
         start = time.time()
         try:
             proc = subprocess.run(cmd, cwd=scratch, env=env, capture_output=True, text=True, timeout=timeout)
@@ -235,8 +411,12 @@ def run(mutant: Mutant, timeout: float) -> dict:
         except subprocess.TimeoutExpired:
             return {"name": mutant.name, "caught": False, "failed": [], "error": f"timed out after {timeout:.0f} s"}
         failed = sorted(set(re.findall(r"^FAILED (\S+)", out, re.M)))
-        result = {"name": mutant.name, "caught": code == 1 and bool(failed), "failed": failed,
-                  "seconds": round(time.time() - start, 1)}
+        result = {
+            "name": mutant.name,
+            "caught": code == 1 and bool(failed),
+            "failed": failed,
+            "seconds": round(time.time() - start, 1),
+        }
         if code not in (0, 1):
             result["error"] = f"pytest exit code {code}: " + out.strip().splitlines()[-1] if out.strip() else ""
         return result
@@ -261,8 +441,10 @@ def main(argv=None) -> int:
         verdict = "caught by " + ", ".join(r["failed"]) if r["caught"] else "SURVIVED " + r.get("error", "")
         print(f"{m.name:32s} {verdict}", flush=True)
     survivors = [r["name"] for r in results if not r["caught"]]
-    print(f"{len(results) - len(survivors)} of {len(results)} mutants caught"
-          + (f"; survivors: {', '.join(survivors)}" if survivors else ""))
+    print(
+        f"{len(results) - len(survivors)} of {len(results)} mutants caught"
+        + (f"; survivors: {', '.join(survivors)}" if survivors else "")
+    )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 1 if survivors else 0

@@ -24,8 +24,9 @@ NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 def run(path: pathlib.Path, kernel_root: str) -> None:
     nb = nbformat.read(path, as_version=4)
     with tempfile.TemporaryDirectory() as cwd:
-        nbclient.NotebookClient(nb, kernel_name="python3", timeout=1800,
-                                resources={"metadata": {"path": cwd}}).execute()
+        nbclient.NotebookClient(
+            nb, kernel_name="python3", timeout=1800, resources={"metadata": {"path": cwd}}
+        ).execute()
     for cell in nb.cells:
         cell.metadata.pop("execution", None)
     nbformat.write(nb, path)

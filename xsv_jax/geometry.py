@@ -204,9 +204,7 @@ def _pose_encoding_to_extri_intri(pose_enc, image_size_hw):
     ones = jnp.ones_like(fx)
     cx = jnp.full_like(fx, width / 2)
     cy = jnp.full_like(fx, height / 2)
-    intrinsic = jnp.stack(
-        [fx, zeros, cx, zeros, fy, cy, zeros, zeros, ones], axis=-1
-    ).reshape(enc.shape[:-1] + (3, 3))
+    intrinsic = jnp.stack([fx, zeros, cx, zeros, fy, cy, zeros, zeros, ones], axis=-1).reshape(enc.shape[:-1] + (3, 3))
     return extrinsic, intrinsic
 
 
@@ -257,9 +255,7 @@ def closed_form_inverse_se3(se3) -> jnp.ndarray:
     rot_t = jnp.swapaxes(m[..., :3, :3], -1, -2)
     top_right = -_matvec(rot_t, m[..., :3, 3])
     top = jnp.concatenate([rot_t, top_right[..., None]], axis=-1)
-    bottom = jnp.broadcast_to(
-        jnp.array([0.0, 0.0, 0.0, 1.0], dtype=m.dtype), m.shape[:-2] + (1, 4)
-    )
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=m.dtype), m.shape[:-2] + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
 
 
@@ -268,9 +264,7 @@ def closed_form_inverse_se3(se3) -> jnp.ndarray:
 
 def _pixel_grid(height: int, width: int, dtype) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Integer pixel coordinates ``u`` (column) and ``v`` (row), each [H, W]."""
-    v, u = jnp.meshgrid(
-        jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij"
-    )
+    v, u = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype), indexing="ij")
     return u, v
 
 
@@ -326,9 +320,7 @@ def _squeeze_depth(depth, extrinsic_ndim: int):
     """Drop the trailing channel of depth [..., H, W, 1]; leave [..., H, W] unchanged."""
     if depth.ndim == extrinsic_ndim + 1:
         if depth.shape[-1] != 1:
-            raise ValueError(
-                f"depth with a channel axis must be [S, H, W, 1], got shape {depth.shape}"
-            )
+            raise ValueError(f"depth with a channel axis must be [S, H, W, 1], got shape {depth.shape}")
         return depth[..., 0]
     if depth.ndim != extrinsic_ndim:
         raise ValueError(

@@ -83,8 +83,7 @@ MAX_DECODED_BYTES = 200_000_000
 DEFAULT_FRAME_CAP = 500
 
 _MULTIPLE = 14  # the reference rounds sizes to multiples of 14 (the patch size)
-_READ_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
-                MemoryError)
+_READ_ERRORS = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError, MemoryError)
 _MODES = ("crop", "pad")
 
 
@@ -115,9 +114,7 @@ def list_image_files(folder: PathLike) -> list[pathlib.Path]:
         key=lambda p: p.name,
     )
     if not files:
-        raise ValueError(
-            f"no image files found in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)})"
-        )
+        raise ValueError(f"no image files found in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)})")
     return files
 
 
@@ -129,8 +126,7 @@ def _check_options(mode: str, target: int) -> None:
         raise ValueError(f"target must be an int multiple of {_MULTIPLE}, got {target!r}")
     if target <= 0 or target % _MULTIPLE:
         raise ValueError(
-            f"target must be a positive multiple of {_MULTIPLE} (the patch size), got {target}; "
-            f"e.g. 518 = 37 * 14"
+            f"target must be a positive multiple of {_MULTIPLE} (the patch size), got {target}; e.g. 518 = 37 * 14"
         )
 
 
@@ -147,8 +143,7 @@ class _Header(NamedTuple):
         return ("?",) * Image.getmodebands(self.mode)
 
 
-def check_decode_size(img: Image.Image, name, channels: int | None = None,
-                      itemsize: int | None = None) -> None:
+def check_decode_size(img: Image.Image, name, channels: int | None = None, itemsize: int | None = None) -> None:
     """Raise ValueError (one line) unless the opened, not yet decoded ``img`` fits
     ``MAX_DECODED_PIXELS`` and ``MAX_DECODED_BYTES``.
 
@@ -163,7 +158,8 @@ def check_decode_size(img: Image.Image, name, channels: int | None = None,
         raise ValueError(
             f"{name} is {width}x{height} {img.mode}: decoding it would take {nbytes / 1e6:.0f} MB "
             f"for {pixels / 1e6:.1f} Mpx, more than an input may ({MAX_DECODED_PIXELS / 1e6:.0f} Mpx, "
-            f"{MAX_DECODED_BYTES / 1e6:.0f} MB; frames are worked at most 518 wide): downscale it first")
+            f"{MAX_DECODED_BYTES / 1e6:.0f} MB; frames are worked at most 518 wide): downscale it first"
+        )
 
 
 def _check_regular(path: pathlib.Path) -> None:
@@ -272,8 +268,10 @@ def _stack(frames: list[np.ndarray]) -> np.ndarray:
     """Stack [h, w, 3] frames to [S, H, W, 3], padding with 1.0 to the largest H and W."""
     shapes = {f.shape[:2] for f in frames}
     if len(shapes) > 1:
-        warnings.warn(f"images have different shapes {sorted(shapes)}; padding with 1.0 "
-                      f"to the largest height and width", stacklevel=3)
+        warnings.warn(
+            f"images have different shapes {sorted(shapes)}; padding with 1.0 to the largest height and width",
+            stacklevel=3,
+        )
         height = max(s[0] for s in shapes)
         width = max(s[1] for s in shapes)
         frames = [_pad_to(f, height, width) for f in frames]
@@ -324,10 +322,7 @@ def _array_to_pil(frame: np.ndarray, index: int) -> Image.Image:
     elif np.issubdtype(frame.dtype, np.floating):
         data = np.round(np.clip(frame, 0.0, 1.0) * 255.0).astype(np.uint8)
     else:
-        raise ValueError(
-            f"frame {index}: dtype {frame.dtype} not supported; use uint8 in [0, 255] "
-            f"or floats in [0, 1]"
-        )
+        raise ValueError(f"frame {index}: dtype {frame.dtype} not supported; use uint8 in [0, 255] or floats in [0, 1]")
     return _to_rgb(Image.fromarray(np.ascontiguousarray(data)))  # RGB or RGBA from the shape
 
 
@@ -355,18 +350,13 @@ def preprocess_array(
         if arr.ndim == 3:
             arr = arr[None]
         if arr.ndim != 4:
-            raise ValueError(
-                f"images must be [S, H, W, 3] or [H, W, 3] (channels last), got shape {arr.shape}"
-            )
+            raise ValueError(f"images must be [S, H, W, 3] or [H, W, 3] (channels last), got shape {arr.shape}")
         frames = list(arr)
     else:
         frames = [np.asarray(f) for f in images]
     if not frames:
         raise ValueError("at least 1 image is required")
-    out = [
-        _preprocess_pil(_array_to_pil(f, i), mode, target, f"frame {i}")
-        for i, f in enumerate(frames)
-    ]
+    out = [_preprocess_pil(_array_to_pil(f, i), mode, target, f"frame {i}") for i, f in enumerate(frames)]
     return _stack(out)
 
 
@@ -406,8 +396,9 @@ def _video_frames_imageio(path: pathlib.Path) -> Iterable[Image.Image]:
             raise ValueError(f"cannot read video file {path}: its frames are {shape} arrays, not images")
         channels = shape[2] if len(shape) == 3 else 1
         mode = {1: "L", 3: "RGB", 4: "RGBA"}.get(channels, f"{channels}-channel")
-        check_decode_size(_Header((shape[1], shape[0]), mode), path, channels=channels,
-                          itemsize=np.dtype(props.dtype).itemsize)
+        check_decode_size(
+            _Header((shape[1], shape[0]), mode), path, channels=channels, itemsize=np.dtype(props.dtype).itemsize
+        )
         for frame in video.iter():
             yield Image.fromarray(np.asarray(frame)[..., :3])
 
@@ -543,8 +534,10 @@ def read_video_frames(
         if index % stride:
             continue
         if limit is not None and len(frames) >= limit:  # only the cap gets here: a frame beyond it
-            warnings.warn(f"{path.name} has more than {limit} frames; keeping the first "
-                          f"{limit} (frame_cap=None reads them all)", stacklevel=2)
+            warnings.warn(
+                f"{path.name} has more than {limit} frames; keeping the first {limit} (frame_cap=None reads them all)",
+                stacklevel=2,
+            )
             break
         frames.append(_preprocess_pil(frame, mode, target, f"{path.name} frame {index}"))
         if max_frames is not None and len(frames) >= max_frames:
@@ -591,9 +584,7 @@ def _is_float_dtype(dtype) -> bool:
         return np.issubdtype(dtype, np.floating)
 
 
-def validate_video(
-    video, patch_size: int = 14, single_frame: bool = False, name: str = "video"
-) -> VideoInfo:
+def validate_video(video, patch_size: int = 14, single_frame: bool = False, name: str = "video") -> VideoInfo:
     """Check that ``video`` is a float, channels-last RGB array the model can take.
 
     Accepted layouts:
@@ -633,13 +624,10 @@ def validate_video(
     if shape[-1] != 3:
         hint = ""
         if shape[-3] == 3:
-            hint = (" It looks channels-first; move the channel axis last"
-                    " (e.g. np.moveaxis(x, -3, -1)).")
+            hint = " It looks channels-first; move the channel axis last (e.g. np.moveaxis(x, -3, -1))."
         elif shape[-1] in (1, 4):
             hint = " Convert grayscale/RGBA images to RGB first."
-        raise ValueError(
-            f"{name} must be channels-last RGB {expected} with 3 channels, got shape {shape}.{hint}"
-        )
+        raise ValueError(f"{name} must be channels-last RGB {expected} with 3 channels, got shape {shape}.{hint}")
     if not _is_float_dtype(dtype):
         raise TypeError(
             f"{name} has dtype {dtype}; expected floating-point RGB in [0, 1]. "

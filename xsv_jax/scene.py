@@ -39,9 +39,20 @@ from xsv_jax.scenes.procedural import (
     procedural_scene,
 )
 
-__all__ = ["synthetic_scene", "scene_frames", "scene_frame", "camera_pose", "camera_path", "scene_intrinsic",
-           "DEFAULT_SPAN", "ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES",
-           "PROCEDURAL_SPAN"]
+__all__ = [
+    "synthetic_scene",
+    "scene_frames",
+    "scene_frame",
+    "camera_pose",
+    "camera_path",
+    "scene_intrinsic",
+    "DEFAULT_SPAN",
+    "ProceduralScene",
+    "procedural_scene",
+    "procedural_frames",
+    "TRAJECTORIES",
+    "PROCEDURAL_SPAN",
+]
 
 _ROOM_LO = np.array([-4.0, -2.5, -3.0])  # x (left), y (ceiling), z (behind the start)
 _ROOM_HI = np.array([4.0, 1.5, 10.0])  # x (right), y (floor), z (back wall)
@@ -175,10 +186,8 @@ def _objects(rng: np.random.Generator) -> dict:
     """Seeded object placement: two boxes resting on the floor and a sphere on the floor."""
     jit = rng.uniform(-0.15, 0.15, size=6)
     floor = _ROOM_HI[1]
-    box_a = (np.array([-2.2 + jit[0], floor - 1.2, 4.2 + jit[1]]),
-             np.array([-0.9 + jit[0], floor, 5.6 + jit[1]]))
-    box_b = (np.array([0.9 + jit[2], floor - 1.8, 6.2 + jit[3]]),
-             np.array([2.2 + jit[2], floor, 7.4 + jit[3]]))
+    box_a = (np.array([-2.2 + jit[0], floor - 1.2, 4.2 + jit[1]]), np.array([-0.9 + jit[0], floor, 5.6 + jit[1]]))
+    box_b = (np.array([0.9 + jit[2], floor - 1.8, 6.2 + jit[3]]), np.array([2.2 + jit[2], floor, 7.4 + jit[3]]))
     radius = 0.6
     sphere = (np.array([0.2 + jit[4], floor - radius, 3.6 + jit[5]]), radius)
     return {"boxes": (box_a, box_b), "sphere": sphere}
@@ -282,8 +291,8 @@ def _render(extrinsic: np.ndarray, image_hw: tuple[int, int], seed: int) -> dict
     intrinsic = scene_intrinsic((height, width))
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
     dir_cam = np.stack(
-        [(u - intrinsic[0, 2]) / intrinsic[0, 0], (v - intrinsic[1, 2]) / intrinsic[1, 1],
-         np.ones((height, width))], axis=-1
+        [(u - intrinsic[0, 2]) / intrinsic[0, 0], (v - intrinsic[1, 2]) / intrinsic[1, 1], np.ones((height, width))],
+        axis=-1,
     )  # z component 1, so the ray parameter t is the depth
     rot_c2w = np.swapaxes(extrinsic[:, :, :3], 1, 2)  # [S, 3, 3]
     centers = -np.einsum("sij,sj->si", rot_c2w, extrinsic[:, :, 3])  # [S, 3]
@@ -328,8 +337,9 @@ def synthetic_scene(num_frames: int = 8, image_hw: tuple[int, int] = (168, 224),
     return _render(camera_path(num_frames), (height, width), seed)
 
 
-def scene_frames(image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: int = DEFAULT_SPAN,
-                 start: int = 0, stride: int = 1):
+def scene_frames(
+    image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: int = DEFAULT_SPAN, start: int = 0, stride: int = 1
+):
     """The synthetic scene as an endless stream, rendered one frame at a time.
 
     The camera runs along the path of ``synthetic_scene`` in ``span`` frames, then back, and so
@@ -351,8 +361,7 @@ def scene_frames(image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: in
     yield from frame_stream(lambda index: scene_frame(index, image_hw, seed, span), image_hw, span, start, stride)
 
 
-def scene_frame(index: int, image_hw: tuple[int, int] = (168, 224), seed: int = 0,
-                span: int = DEFAULT_SPAN) -> dict:
+def scene_frame(index: int, image_hw: tuple[int, int] = (168, 224), seed: int = 0, span: int = DEFAULT_SPAN) -> dict:
     """Frame ``index`` of ``scene_frames(image_hw, seed, span)`` (keys without the frame axis)."""
     frame = _render(camera_pose(index, span)[None], check_image_hw(image_hw), seed)
     return {k: v[0] for k, v in frame.items()}

@@ -117,7 +117,6 @@ Array = jax.Array
 FROZEN_DEFAULT = ("aggregator/patch_embed", "aggregator/camera_token", "aggregator/register_token")
 
 
-
 @dataclasses.dataclass(frozen=True)
 class DistillWeights:
     """Weights and constants of :func:`distillation_loss` (defaults: StreamVGGT's ``DistillLoss``).
@@ -162,8 +161,9 @@ def huber(pred: Array, target: Array, delta: float) -> Array:
     return jnp.where(err <= delta, 0.5 * err * err / delta, err - 0.5 * delta)
 
 
-def camera_loss(pred_pose: Array, target_pose: Array, *, delta: float = 0.1,
-                weights: Sequence[float] = (1.0, 1.0, 0.5)) -> Array:
+def camera_loss(
+    pred_pose: Array, target_pose: Array, *, delta: float = 0.1, weights: Sequence[float] = (1.0, 1.0, 0.5)
+) -> Array:
     """Weighted Huber loss on pose-encoding components (the reference's ``CameraLoss``).
 
     Args:
@@ -223,7 +223,7 @@ def image_gradient_loss(pred: Array, target: Array, valid: Array) -> Array:
     dy_p, dy_t = pred[:, 1:] - pred[:, :-1], target[:, 1:] - target[:, :-1]
     mx = (valid[:, :, 1:] & valid[:, :, :-1])[:, :-1, :, None].astype(pred.dtype)
     my = (valid[:, 1:] & valid[:, :-1])[:, :, :-1, None].astype(pred.dtype)
-    dx_p, dx_t = dx_p[:, :-1], dx_t[:, :-1]           # crop both to [B, H-1, W-1, 1]
+    dx_p, dx_t = dx_p[:, :-1], dx_t[:, :-1]  # crop both to [B, H-1, W-1, 1]
     dy_p, dy_t = dy_p[:, :, :-1], dy_t[:, :, :-1]
     lx = jnp.mean(jnp.abs(dx_p * mx - dx_t * mx))
     ly = jnp.mean(jnp.abs(dy_p * my - dy_t * my))
@@ -246,8 +246,7 @@ def point_map_normals(points: Array, eps: float = 1e-6) -> Array:
     c = p[:, 1:-1, 1:-1]
     up, left = p[:, :-2, 1:-1] - c, p[:, 1:-1, :-2] - c
     down, right = p[:, 2:, 1:-1] - c, p[:, 1:-1, 2:] - c
-    n = jnp.stack([jnp.cross(up, left), jnp.cross(left, down), jnp.cross(down, right),
-                   jnp.cross(right, up)])
+    n = jnp.stack([jnp.cross(up, left), jnp.cross(left, down), jnp.cross(down, right), jnp.cross(right, up)])
     length = _safe_norm(n, axis=-1)[..., None]
     ok = length >= eps
     return jnp.where(ok, n / jnp.where(ok, length, 1.0), 0.0)
@@ -261,7 +260,7 @@ def normal_loss(pred: Array, target: Array, scales: int = 3) -> Array:
     maps score ``mean_s 1 / (H_s W_s)`` (the four zero corner normals), not 0."""
     total = 0.0
     for s in range(scales):
-        step = 2 ** s
+        step = 2**s
         a = point_map_normals(pred[:, ::step, ::step])
         b = point_map_normals(target[:, ::step, ::step])
         cos = jnp.sum(a * b, axis=-1) / jnp.maximum(_safe_norm(a) * _safe_norm(b), 1e-8)
@@ -269,9 +268,16 @@ def normal_loss(pred: Array, target: Array, scales: int = 3) -> Array:
     return total / scales
 
 
-def confidence_regression_loss(pred: Array, target: Array, conf: Array, valid: Array, *,
-                               alpha: float = 0.1, grad_weight: float = 1.0,
-                               normal_scales: int = 3) -> tuple[Array, dict]:
+def confidence_regression_loss(
+    pred: Array,
+    target: Array,
+    conf: Array,
+    valid: Array,
+    *,
+    alpha: float = 0.1,
+    grad_weight: float = 1.0,
+    normal_scales: int = 3,
+) -> tuple[Array, dict]:
     """One frame of the reference's ``DepthOrPmapLoss`` (training mode).
 
     Args:
@@ -305,20 +311,21 @@ def confidence_regression_loss(pred: Array, target: Array, conf: Array, valid: A
 
 def _per_frame_loss(pred, target, conf, valid, w: DistillWeights):
     """Mean over frames of :func:`confidence_regression_loss`; inputs ``[B, S, ...]``."""
-    fn = functools.partial(confidence_regression_loss, alpha=w.alpha, grad_weight=w.grad,
-                           normal_scales=w.normal_scales)
+    fn = functools.partial(confidence_regression_loss, alpha=w.alpha, grad_weight=w.grad, normal_scales=w.normal_scales)
     loss, parts = jax.vmap(fn, in_axes=1)(pred, target, conf, valid)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
 
-def _run_model(params, images, config: ModelConfig, *, causal: bool, remat: bool,
-               cache: Optional[CacheConfig], compute_dtype) -> dict:
+def _run_model(
+    params, images, config: ModelConfig, *, causal: bool, remat: bool, cache: Optional[CacheConfig], compute_dtype
+) -> dict:
     """Model outputs (float32) of ``images [B, S, H, W, 3]``: the batch forward, or the stream."""
     if compute_dtype is not None:
         params = precision.cast_matmul_weights(params, jnp.dtype(compute_dtype).name)
     if cache is None:
-        out = model_mod.forward_batched(params, images, None, config=config, causal=causal,
-                                 return_intermediates=False, remat=remat)
+        out = model_mod.forward_batched(
+            params, images, None, config=config, causal=causal, return_intermediates=False, remat=remat
+        )
     else:
         if remat:
             raise ValueError("remat applies to the batch forward; the stream has no remat option")
@@ -330,11 +337,18 @@ def _run_model(params, images, config: ModelConfig, *, causal: bool, remat: bool
 
 
 # ----------------------------------------------------------------------------- distillation
-def distillation_loss(student_params: dict, teacher_params: dict, batch: dict, *,
-                      config: ModelConfig, teacher_config: Optional[ModelConfig] = None,
-                      weights: DistillWeights = DistillWeights(), remat: bool = False,
-                      student_cache: Optional[CacheConfig] = None,
-                      compute_dtype=None) -> tuple[Array, dict]:
+def distillation_loss(
+    student_params: dict,
+    teacher_params: dict,
+    batch: dict,
+    *,
+    config: ModelConfig,
+    teacher_config: Optional[ModelConfig] = None,
+    weights: DistillWeights = DistillWeights(),
+    remat: bool = False,
+    student_cache: Optional[CacheConfig] = None,
+    compute_dtype=None,
+) -> tuple[Array, dict]:
     """StreamVGGT's distillation loss (see the module docstring for the terms).
 
     Pure and traceable: differentiate it w.r.t. ``student_params`` (the teacher's outputs are
@@ -364,11 +378,13 @@ def distillation_loss(student_params: dict, teacher_params: dict, batch: dict, *
     images = jnp.asarray(batch["images"])
     if images.ndim != 5 or images.shape[-1] != 3:
         raise ValueError(f"batch['images'] must be [B, S, H, W, 3], got {images.shape}")
-    teacher = _run_model(teacher_params, images, teacher_config, causal=False, remat=False,
-                         cache=None, compute_dtype=compute_dtype)
+    teacher = _run_model(
+        teacher_params, images, teacher_config, causal=False, remat=False, cache=None, compute_dtype=compute_dtype
+    )
     teacher = jax.tree.map(jax.lax.stop_gradient, teacher)
-    student = _run_model(student_params, images, config, causal=True, remat=remat,
-                         cache=student_cache, compute_dtype=compute_dtype)
+    student = _run_model(
+        student_params, images, config, causal=True, remat=remat, cache=student_cache, compute_dtype=compute_dtype
+    )
     b, s, h, w, _ = images.shape
     valid = batch.get("valid_mask")
     valid = jnp.ones((b, s, h, w), bool) if valid is None else jnp.asarray(valid, bool)
@@ -376,13 +392,16 @@ def distillation_loss(student_params: dict, teacher_params: dict, batch: dict, *
     aux = {}
     total = jnp.zeros((), jnp.float32)
     if "pose_enc" in student and "pose_enc" in teacher:
-        cam = camera_loss(student["pose_enc"], teacher["pose_enc"], delta=weights.huber_delta,
-                          weights=weights.camera_components)
+        cam = camera_loss(
+            student["pose_enc"], teacher["pose_enc"], delta=weights.huber_delta, weights=weights.camera_components
+        )
         aux["camera_unweighted"] = cam
         aux["camera"] = weights.camera * cam
         total = total + aux["camera"]
-    for name, key, conf_key, weight in (("depth", "depth", "depth_conf", weights.depth),
-                                        ("pmap", "world_points", "world_points_conf", weights.pmap)):
+    for name, key, conf_key, weight in (
+        ("depth", "depth", "depth_conf", weights.depth),
+        ("pmap", "world_points", "world_points_conf", weights.pmap),
+    ):
         if key not in student or key not in teacher:
             continue
         loss, parts = _per_frame_loss(student[key], teacher[key], student[conf_key], valid, weights)
@@ -427,12 +446,14 @@ def freeze_mask(params: Any, frozen: Sequence[str] = FROZEN_DEFAULT) -> Any:
 def decay_mask(params: Any) -> Any:
     """True where AdamW applies weight decay: the reference decays every parameter that is
     neither named ``bias`` nor 1-D."""
+
     def rule(path, x):
         p = _path_str(path)
         if p.split("/")[-1] == "bias":
             return False
         ndim = len(x.shape)
         return ndim > 1
+
     return jax.tree_util.tree_map_with_path(rule, params)
 
 
@@ -441,15 +462,22 @@ def make_schedule(lr: float, warmup_steps: int, total_steps: int, min_lr: float 
     ``min_lr`` at ``total_steps`` (the reference's ``adjust_learning_rate``, per step)."""
     total_steps = max(int(total_steps), int(warmup_steps) + 1)
     return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=lr, warmup_steps=int(warmup_steps), decay_steps=total_steps,
-        end_value=min_lr)
+        init_value=0.0, peak_value=lr, warmup_steps=int(warmup_steps), decay_steps=total_steps, end_value=min_lr
+    )
 
 
-def make_optimizer(lr: float = 1e-4, warmup_steps: int = 0, total_steps: int = 10_000,
-                   weight_decay: float = 0.05, *, min_lr: float = 0.0, b1: float = 0.9,
-                   b2: float = 0.95, clip_norm: Optional[float] = 1.0,
-                   frozen: Optional[Sequence[str]] = FROZEN_DEFAULT
-                   ) -> optax.GradientTransformation:
+def make_optimizer(
+    lr: float = 1e-4,
+    warmup_steps: int = 0,
+    total_steps: int = 10_000,
+    weight_decay: float = 0.05,
+    *,
+    min_lr: float = 0.0,
+    b1: float = 0.9,
+    b2: float = 0.95,
+    clip_norm: Optional[float] = 1.0,
+    frozen: Optional[Sequence[str]] = FROZEN_DEFAULT,
+) -> optax.GradientTransformation:
     """StreamVGGT's optimizer: clip -> AdamW on the trainable leaves, zero updates on the frozen.
 
     Args:
@@ -481,12 +509,18 @@ def make_optimizer(lr: float = 1e-4, warmup_steps: int = 0, total_steps: int = 1
 
 
 # ------------------------------------------------------------------------------- train step
-def make_train_step(config: ModelConfig, optimizer: optax.GradientTransformation, *,
-                    teacher_config: Optional[ModelConfig] = None,
-                    weights: DistillWeights = DistillWeights(),
-                    frozen: Optional[Sequence[str]] = FROZEN_DEFAULT, remat: bool = False,
-                    student_cache: Optional[CacheConfig] = None, compute_dtype=None,
-                    donate: bool = False) -> Callable:
+def make_train_step(
+    config: ModelConfig,
+    optimizer: optax.GradientTransformation,
+    *,
+    teacher_config: Optional[ModelConfig] = None,
+    weights: DistillWeights = DistillWeights(),
+    frozen: Optional[Sequence[str]] = FROZEN_DEFAULT,
+    remat: bool = False,
+    student_cache: Optional[CacheConfig] = None,
+    compute_dtype=None,
+    donate: bool = False,
+) -> Callable:
     """A jit-compiled distillation step.
 
     ``train_step(params, opt_state, batch, teacher_params) -> (params, opt_state, metrics)``
@@ -511,16 +545,23 @@ def make_train_step(config: ModelConfig, optimizer: optax.GradientTransformation
 
         def loss_fn(p):
             p = jax.tree.map(lambda x, f: jax.lax.stop_gradient(x) if f else x, p, mask)
-            return distillation_loss(p, teacher_params, batch, config=config,
-                                     teacher_config=teacher_config, weights=weights, remat=remat,
-                                     student_cache=student_cache, compute_dtype=compute_dtype)
+            return distillation_loss(
+                p,
+                teacher_params,
+                batch,
+                config=config,
+                teacher_config=teacher_config,
+                weights=weights,
+                remat=remat,
+                student_cache=student_cache,
+                compute_dtype=compute_dtype,
+            )
 
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         trainable = [g for g, f in zip(jax.tree.leaves(grads), jax.tree.leaves(mask)) if not f]
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics = dict(aux, loss=loss, grad_norm=optax.tree.norm(trainable),
-                       step=_step_count(opt_state))
+        metrics = dict(aux, loss=loss, grad_norm=optax.tree.norm(trainable), step=_step_count(opt_state))
         return params, opt_state, metrics
 
     return jax.jit(step, donate_argnums=(0, 1) if donate else ())
@@ -535,9 +576,20 @@ def _step_count(opt_state) -> Array:
 
 
 __all__ = [
-    "DistillWeights", "FROZEN_DEFAULT", "camera_loss",
-    "closed_form_scale_and_shift", "confidence_regression_loss", "decay_mask",
-    "distillation_loss", "freeze_mask", "huber", "image_gradient_loss", "make_optimizer",
-    "make_schedule", "make_train_step", "normal_loss", "normalize_pointcloud",
+    "DistillWeights",
+    "FROZEN_DEFAULT",
+    "camera_loss",
+    "closed_form_scale_and_shift",
+    "confidence_regression_loss",
+    "decay_mask",
+    "distillation_loss",
+    "freeze_mask",
+    "huber",
+    "image_gradient_loss",
+    "make_optimizer",
+    "make_schedule",
+    "make_train_step",
+    "normal_loss",
+    "normalize_pointcloud",
     "point_map_normals",
 ]

@@ -20,14 +20,33 @@ import pathlib
 import sys
 from typing import Optional
 
-__all__ = ["ArgumentParser", "COMPILE_CACHE", "Console", "add_compile_cache_args", "add_distributed_args",
-           "add_verbosity_args", "cache_config", "compile_cache_dir", "enable_compile_cache", "escaped_message",
-           "join_distributed", "one_line", "parse_policy_options"]
+__all__ = [
+    "ArgumentParser",
+    "COMPILE_CACHE",
+    "Console",
+    "add_compile_cache_args",
+    "add_distributed_args",
+    "add_verbosity_args",
+    "cache_config",
+    "compile_cache_dir",
+    "enable_compile_cache",
+    "escaped_message",
+    "join_distributed",
+    "one_line",
+    "parse_policy_options",
+]
 
 
-def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int = 16,
-                 quant: Optional[str] = "auto", bits: int = 4, group_size: int = 64,
-                 budget_cap: Optional[float] = None, policy_options: tuple = ()):
+def cache_config(
+    policy: str = "xstream",
+    max_tokens: int = 2048,
+    pool_size: int = 16,
+    quant: Optional[str] = "auto",
+    bits: int = 4,
+    group_size: int = 64,
+    budget_cap: Optional[float] = None,
+    policy_options: tuple = (),
+):
     """A :class:`~xsv_jax.CacheConfig`; ``quant`` may also be ``"none"`` (no quantization).
     ``policy_options`` as :func:`parse_policy_options` gives them. Raises ``ValueError`` (one
     line) for settings the config refuses."""
@@ -35,9 +54,17 @@ def cache_config(policy: str = "xstream", max_tokens: int = 2048, pool_size: int
 
     if isinstance(quant, str) and quant.lower() == "none":
         quant = None
-    return CacheConfig(policy=policy, max_tokens=max_tokens, pool_size=pool_size, quant=quant,
-                       bits=bits, group_size=group_size, scale_dtype="float32", budget_cap=budget_cap,
-                       policy_options=tuple(policy_options))
+    return CacheConfig(
+        policy=policy,
+        max_tokens=max_tokens,
+        pool_size=pool_size,
+        quant=quant,
+        bits=bits,
+        group_size=group_size,
+        scale_dtype="float32",
+        budget_cap=budget_cap,
+        policy_options=tuple(policy_options),
+    )
 
 
 def parse_policy_options(items) -> tuple:
@@ -66,21 +93,30 @@ def add_distributed_args(parser, what: str) -> None:
     """Adds ``--distributed``, ``--coordinator``, ``--num-processes`` and ``--process-id`` to
     ``parser``; ``what`` says what each process takes its share of (for the help text)."""
     d = parser.add_argument_group("several processes (jax.distributed; docs/distributed.md)")
-    d.add_argument("--distributed", action="store_true",
-                   help=f"join a jax.distributed job and run this process's share of the {what}")
-    d.add_argument("--coordinator", metavar="HOST:PORT",
-                   help="address of process 0 (default: from the cluster environment)")
-    d.add_argument("--num-processes", type=int, metavar="N",
-                   help="processes in the job (default: from the environment)")
-    d.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 .. N-1 "
-                   "(default: from the environment)")
+    d.add_argument(
+        "--distributed",
+        action="store_true",
+        help=f"join a jax.distributed job and run this process's share of the {what}",
+    )
+    d.add_argument(
+        "--coordinator", metavar="HOST:PORT", help="address of process 0 (default: from the cluster environment)"
+    )
+    d.add_argument(
+        "--num-processes", type=int, metavar="N", help="processes in the job (default: from the environment)"
+    )
+    d.add_argument(
+        "--process-id", type=int, metavar="I", help="this process's index, 0 .. N-1 (default: from the environment)"
+    )
 
 
 def check_distributed_args(args) -> None:
     """Raises ``ValueError`` (a one-line message naming the flag) for inconsistent
     ``--distributed`` flags; checks only, joins nothing."""
-    given = [f"--{name.replace('_', '-')}" for name in ("coordinator", "num_processes", "process_id")
-             if getattr(args, name) is not None]
+    given = [
+        f"--{name.replace('_', '-')}"
+        for name in ("coordinator", "num_processes", "process_id")
+        if getattr(args, name) is not None
+    ]
     if not args.distributed:
         if given:
             raise ValueError(f"{', '.join(given)} need --distributed")
@@ -130,19 +166,31 @@ class ArgumentParser(argparse.ArgumentParser):
     ``PROG: error: MESSAGE``, with exit code 2; the usage is printed only by ``--help``."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message.strip().splitlines()[0] if message.strip() else 'bad arguments'}"
-                     f" (--help for usage)\n")
+        self.exit(
+            2,
+            f"{self.prog}: error: {message.strip().splitlines()[0] if message.strip() else 'bad arguments'}"
+            f" (--help for usage)\n",
+        )
 
 
 def add_verbosity_args(parser) -> None:
     """Adds ``-q/--quiet`` and ``-v/--verbose`` (each may be repeated); see :class:`Console`."""
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("-q", "--quiet", action="count", default=0,
-                   help="less output: -q prints only the result line, warnings and errors (no progress bar); "
-                        "-qq only errors")
-    g.add_argument("-v", "--verbose", action="count", default=0,
-                   help="more output: -v adds the settings, the compilation cache and per-chunk progress; "
-                        "-vv also JAX's log of every compilation")
+    g.add_argument(
+        "-q",
+        "--quiet",
+        action="count",
+        default=0,
+        help="less output: -q prints only the result line, warnings and errors (no progress bar); -qq only errors",
+    )
+    g.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="more output: -v adds the settings, the compilation cache and per-chunk progress; "
+        "-vv also JAX's log of every compilation",
+    )
 
 
 class Console:
@@ -205,9 +253,12 @@ COMPILE_CACHE_SUBDIR = "jax_compilation_cache"
 
 def add_compile_cache_args(parser) -> None:
     """Adds ``--no-compile-cache`` (see :func:`enable_compile_cache`)."""
-    parser.add_argument("--no-compile-cache", action="store_true",
-                        help="do not read or write the persistent JAX compilation cache (default: "
-                             f"$XSV_CACHE/{COMPILE_CACHE_SUBDIR}, or $JAX_COMPILATION_CACHE_DIR when set)")
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not read or write the persistent JAX compilation cache (default: "
+        f"$XSV_CACHE/{COMPILE_CACHE_SUBDIR}, or $JAX_COMPILATION_CACHE_DIR when set)",
+    )
 
 
 def compile_cache_dir() -> pathlib.Path:
@@ -276,7 +327,7 @@ def enable_compile_cache(enabled: bool = True) -> dict:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
-        COMPILE_CACHE.enabled, COMPILE_CACHE.dir = False, None   # an unwritable cache: compile as before
+        COMPILE_CACHE.enabled, COMPILE_CACHE.dir = False, None  # an unwritable cache: compile as before
         return COMPILE_CACHE.snapshot()
     if not configured:
         jax.config.update("jax_compilation_cache_dir", str(path))

@@ -36,17 +36,30 @@ from xsv_jax.model.config import ModelConfig
 from xsv_jax.model.network import random_params
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 
-__all__ = ["DEFAULT", "POLICIES", "SCHEMA", "SMALL", "bench_policy", "build_parser", "format_table", "machine_info",
-           "main", "policy_cache", "report_frames", "run", "run_benchmark"]
+__all__ = [
+    "DEFAULT",
+    "POLICIES",
+    "SCHEMA",
+    "SMALL",
+    "bench_policy",
+    "build_parser",
+    "format_table",
+    "machine_info",
+    "main",
+    "policy_cache",
+    "report_frames",
+    "run",
+    "run_benchmark",
+]
 
 PROG = "xsv-bench"
 SCHEMA = "xsv-bench/1"
 
+
 def _benchmark_runs() -> dict[str, dict]:
     """Every registered cache policy unquantized (``xstream`` as ``xstream_prune``), plus
     ``xstream_int4`` (XStreamVGGT's packed INT4 KCVT)."""
-    runs = {("xstream_prune" if name == "xstream" else name): dict(policy=name, quant=None)
-            for name in policy_names()}
+    runs = {("xstream_prune" if name == "xstream" else name): dict(policy=name, quant=None) for name in policy_names()}
     runs["xstream_int4"] = dict(policy="xstream", quant="KCVT")
     return runs
 
@@ -99,21 +112,35 @@ def bench_policy(params, config, cache, video: np.ndarray, *, progress: bool = F
     s, h, w, _ = video.shape
     max_frames = None if cache.bounded else s
     fresh = lambda: xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=max_frames)  # noqa: E731
-    _, _, first_call = _step(params, fresh(), video[0], config, cache)   # compile + one step
+    _, _, first_call = _step(params, fresh(), video[0], config, cache)  # compile + one step
     state, n, prev_len, rows = fresh(), config.tokens_per_frame((h, w)), 0, []
     for t in tqdm(range(s), desc=cache.policy, unit="frame", disable=not progress, file=sys.stderr):
         state, out, dt = _step(params, state, video[t], config, cache)
-        keys = prev_len + n                        # the valid cache before this frame + its own tokens
+        keys = prev_len + n  # the valid cache before this frame + its own tokens
         cam_keys = stream_keys(config, cache, (h, w), t)[1]
         prev_len = int(out["cache_len"])
         flops = flops_per_frame(config, (h, w), keys, cam_keys or None)["total"]
-        rows.append({"frame": t + 1, "latency_ms": 1e3 * dt, "cache_len": prev_len, "keys_attended": keys,
-                     "cache_bytes": cache_bytes_in_use(state)["total"],
-                     "cache_bytes_allocated": xsv_jax.cache_nbytes(state)["total"],
-                     "flops": flops, "flops_per_s": flops / dt})
+        rows.append(
+            {
+                "frame": t + 1,
+                "latency_ms": 1e3 * dt,
+                "cache_len": prev_len,
+                "keys_attended": keys,
+                "cache_bytes": cache_bytes_in_use(state)["total"],
+                "cache_bytes_allocated": xsv_jax.cache_nbytes(state)["total"],
+                "flops": flops,
+                "flops_per_s": flops / dt,
+            }
+        )
     return {
-        "cache": {"policy": cache.policy, "max_tokens": cache.max_tokens, "pool_size": cache.pool_size,
-                  "quant": cache.quant, "bits": cache.bits, "group_size": cache.group_size},
+        "cache": {
+            "policy": cache.policy,
+            "max_tokens": cache.max_tokens,
+            "pool_size": cache.pool_size,
+            "quant": cache.quant,
+            "bits": cache.bits,
+            "group_size": cache.group_size,
+        },
         "first_call_s": first_call,
         "compile_s": max(first_call - rows[0]["latency_ms"] / 1e3, 0.0),
         "mean_latency_ms": float(np.mean([r["latency_ms"] for r in rows])),
@@ -127,14 +154,29 @@ def machine_info() -> dict:
     import jax
 
     dev = jax.devices()[0]
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
-            "device": getattr(dev, "device_kind", str(dev)), "python": platform.python_version()}
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "python": platform.python_version(),
+    }
 
 
-def run_benchmark(config, params, *, image_hw: Sequence[int], frames: int, max_tokens: Optional[int] = None,
-                  policies: Sequence[str] = POLICIES, pool_size: int = 16, model_name: str = "custom",
-                  progress: bool = False) -> dict:
+def run_benchmark(
+    config,
+    params,
+    *,
+    image_hw: Sequence[int],
+    frames: int,
+    max_tokens: Optional[int] = None,
+    policies: Sequence[str] = POLICIES,
+    pool_size: int = 16,
+    model_name: str = "custom",
+    progress: bool = False,
+) -> dict:
     """Benchmarks ``policies`` on the synthetic scene; returns the JSON-able result.
 
     Args:
@@ -159,11 +201,19 @@ def run_benchmark(config, params, *, image_hw: Sequence[int], frames: int, max_t
     max_tokens = max_tokens or default_max_tokens(config, image_hw)
     video = synthetic_scene(num_frames=frames, image_hw=image_hw)["images"]
     result = {
-        "schema": SCHEMA, "machine": machine_info(),
-        "model": {"name": model_name, "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
-                  "image_hw": list(image_hw), "tokens_per_frame": config.tokens_per_frame(image_hw),
-                  "weights": "random"},
-        "frames": frames, "max_tokens": max_tokens, "report_frames": report_frames(frames), "policies": {},
+        "schema": SCHEMA,
+        "machine": machine_info(),
+        "model": {
+            "name": model_name,
+            "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+            "image_hw": list(image_hw),
+            "tokens_per_frame": config.tokens_per_frame(image_hw),
+            "weights": "random",
+        },
+        "frames": frames,
+        "max_tokens": max_tokens,
+        "report_frames": report_frames(frames),
+        "policies": {},
     }
     for name in policies:
         cache = policy_cache(name, max_tokens, pool_size)
@@ -173,21 +223,27 @@ def run_benchmark(config, params, *, image_hw: Sequence[int], frames: int, max_t
 
 def format_table(result: dict) -> str:
     """The printed tables: rows at the report frames, then one summary line per policy."""
-    mib = lambda b: b / 2 ** 20  # noqa: E731
-    head = (f"{'policy':<15}{'frame':>6}{'latency ms':>12}{'cache tok':>11}{'in use MiB':>12}"
-            f"{'alloc MiB':>11}{'GFLOP':>9}{'GFLOP/s':>9}")
+    mib = lambda b: b / 2**20  # noqa: E731
+    head = (
+        f"{'policy':<15}{'frame':>6}{'latency ms':>12}{'cache tok':>11}{'in use MiB':>12}"
+        f"{'alloc MiB':>11}{'GFLOP':>9}{'GFLOP/s':>9}"
+    )
     lines = [head, "-" * len(head)]
     for name, res in result["policies"].items():
         for r in res["rows"]:
             if r["frame"] in result["report_frames"]:
-                lines.append(f"{name:<15}{r['frame']:>6}{r['latency_ms']:>12.1f}{r['cache_len']:>11}"
-                             f"{mib(r['cache_bytes']):>12.2f}{mib(r['cache_bytes_allocated']):>11.2f}"
-                             f"{r['flops'] / 1e9:>9.1f}{r['flops_per_s'] / 1e9:>9.1f}")
+                lines.append(
+                    f"{name:<15}{r['frame']:>6}{r['latency_ms']:>12.1f}{r['cache_len']:>11}"
+                    f"{mib(r['cache_bytes']):>12.2f}{mib(r['cache_bytes_allocated']):>11.2f}"
+                    f"{r['flops'] / 1e9:>9.1f}{r['flops_per_s'] / 1e9:>9.1f}"
+                )
     head2 = f"{'policy':<15}{'compile s':>10}{'mean ms/frame':>15}{'final in use':>14}{'GFLOP/s':>9}"
     lines += ["", head2, "-" * len(head2)]
     for name, res in result["policies"].items():
-        lines.append(f"{name:<15}{res['compile_s']:>10.1f}{res['mean_latency_ms']:>15.1f}"
-                     f"{format_bytes(res['rows'][-1]['cache_bytes']):>14}{res['mean_flops_per_s'] / 1e9:>9.1f}")
+        lines.append(
+            f"{name:<15}{res['compile_s']:>10.1f}{res['mean_latency_ms']:>15.1f}"
+            f"{format_bytes(res['rows'][-1]['cache_bytes']):>14}{res['mean_flops_per_s'] / 1e9:>9.1f}"
+        )
     return "\n".join(lines)
 
 
@@ -195,17 +251,29 @@ def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``xsv-bench``."""
     from xsv_jax.cli import ArgumentParser, add_compile_cache_args, add_verbosity_args
 
-    p = ArgumentParser(prog=PROG, description=(
-        "Per-frame latency, cache memory and FLOPs of the streaming model as the stream grows, for the "
-        "unbounded, XStreamVGGT (prune, prune + INT4) and sliding-window caches. Random weights."))
-    p.add_argument("--small", action="store_true",
-                   help=f"tiny built-in model at {SMALL['image_hw'][0]}x{SMALL['image_hw'][1]}, "
-                   f"{SMALL['frames']} frames (quick)")
+    p = ArgumentParser(
+        prog=PROG,
+        description=(
+            "Per-frame latency, cache memory and FLOPs of the streaming model as the stream grows, for the "
+            "unbounded, XStreamVGGT (prune, prune + INT4) and sliding-window caches. Random weights."
+        ),
+    )
+    p.add_argument(
+        "--small",
+        action="store_true",
+        help=f"tiny built-in model at {SMALL['image_hw'][0]}x{SMALL['image_hw'][1]}, {SMALL['frames']} frames (quick)",
+    )
     p.add_argument("--config", help="architecture JSON (default: the released StreamVGGT architecture)")
-    p.add_argument("--frames", type=int, help=f"stream length N (default {DEFAULT['frames']}; "
-                   f"--small {SMALL['frames']})")
-    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
-                   help=f"frame size (default {DEFAULT['image_hw'][0]} {DEFAULT['image_hw'][1]})")
+    p.add_argument(
+        "--frames", type=int, help=f"stream length N (default {DEFAULT['frames']}; --small {SMALL['frames']})"
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        help=f"frame size (default {DEFAULT['image_hw'][0]} {DEFAULT['image_hw'][1]})",
+    )
     p.add_argument("--max-tokens", type=int, help="budget of the bounded policies (default: 2 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES))
@@ -240,11 +308,21 @@ def run(args: argparse.Namespace) -> dict:
     config, name = _model(args)
     t0 = time.perf_counter()
     params = random_params(config, args.seed)
-    console.info(f"{PROG}: {name}, random weights ({time.perf_counter() - t0:.1f} s to initialise); "
-          f"{frames} frames of {image_hw[0]}x{image_hw[1]} ({config.tokens_per_frame(image_hw)} tokens per frame)")
-    result = run_benchmark(config, params, image_hw=image_hw, frames=frames, max_tokens=args.max_tokens,
-                           policies=args.policies, pool_size=args.pool_size, model_name=name,
-                           progress=not args.no_progress and console.progress)
+    console.info(
+        f"{PROG}: {name}, random weights ({time.perf_counter() - t0:.1f} s to initialise); "
+        f"{frames} frames of {image_hw[0]}x{image_hw[1]} ({config.tokens_per_frame(image_hw)} tokens per frame)"
+    )
+    result = run_benchmark(
+        config,
+        params,
+        image_hw=image_hw,
+        frames=frames,
+        max_tokens=args.max_tokens,
+        policies=args.policies,
+        pool_size=args.pool_size,
+        model_name=name,
+        progress=not args.no_progress and console.progress,
+    )
     # a warm persistent cache turns compile_s into the time to read the program back
     result["compile_cache"] = COMPILE_CACHE.snapshot()
     console.info(f"bounded policies: max_tokens {result['max_tokens']}; device {result['machine']['device']}")

@@ -77,10 +77,24 @@ class Demo:
         model_info: the model's description for the runs' summaries (``load_model``'s third item).
     """
 
-    def __init__(self, params, config, cache, *, size: int, work_dir, host: str = "127.0.0.1", port: int = 8080,
-                 max_frames: int = DEFAULT_MAX_FRAMES, max_upload_bytes: int = 512 << 20, points_per_frame: int = 2000,
-                 conf_percentile: float = 50.0, seed: int = 0, console: Optional[Console] = None,
-                 model_info: Optional[dict] = None):
+    def __init__(
+        self,
+        params,
+        config,
+        cache,
+        *,
+        size: int,
+        work_dir,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        max_frames: int = DEFAULT_MAX_FRAMES,
+        max_upload_bytes: int = 512 << 20,
+        points_per_frame: int = 2000,
+        conf_percentile: float = 50.0,
+        seed: int = 0,
+        console: Optional[Console] = None,
+        model_info: Optional[dict] = None,
+    ):
         from xsv_jax.io.view import LiveView
 
         self.params, self.config, self.cache = params, config, cache
@@ -88,8 +102,7 @@ class Demo:
         self.work_dir = pathlib.Path(work_dir)
         self.console = console or Console()
         self.model_info = dict(model_info or {"weights": "given", "random": False, "precision": "float32"})
-        self.view = LiveView(host, port, points_per_frame=points_per_frame, conf_percentile=conf_percentile,
-                             seed=seed)
+        self.view = LiveView(host, port, points_per_frame=points_per_frame, conf_percentile=conf_percentile, seed=seed)
         self.server = self.view.server
         self.run_dir: Optional[pathlib.Path] = None
         self.summary: Optional[dict] = None
@@ -130,11 +143,29 @@ class Demo:
             source = self._unpack(filename, content, run / "input")
             self.view.clear()
             self.status.content = f"Streaming **{pathlib.Path(filename).name}** ..."
-            args = cli.build_parser().parse_args([str(source), "--out", str(run / "out"), "--size", str(self.size),
-                                                  "--max-frames", str(self.max_frames), "--export", "ply,glb",
-                                                  "--conf-per-frame", "--conf-percentile",
-                                                  str(self.view.conf_percentile), "--seed", str(self.seed),
-                                                  "--no-progress", "-qq", "--save-state-every", "0", "--view-exit"])
+            args = cli.build_parser().parse_args(
+                [
+                    str(source),
+                    "--out",
+                    str(run / "out"),
+                    "--size",
+                    str(self.size),
+                    "--max-frames",
+                    str(self.max_frames),
+                    "--export",
+                    "ply,glb",
+                    "--conf-per-frame",
+                    "--conf-percentile",
+                    str(self.view.conf_percentile),
+                    "--seed",
+                    str(self.seed),
+                    "--no-progress",
+                    "-qq",
+                    "--save-state-every",
+                    "0",
+                    "--view-exit",
+                ]
+            )
             model = (self.params, self.config, self.model_info)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -142,8 +173,10 @@ class Demo:
             self.run_dir, self.summary = run / "out", summary
             for button in self.download_buttons.values():
                 button.disabled = False
-            self.status.content = (f"**{pathlib.Path(filename).name}**: {summary['frames']} frames of "
-                                   f"{summary['image_hw'][0]}x{summary['image_hw'][1]}; download below")
+            self.status.content = (
+                f"**{pathlib.Path(filename).name}**: {summary['frames']} frames of "
+                f"{summary['image_hw'][0]}x{summary['image_hw'][1]}; download below"
+            )
             self.console.info(f"{PROG}: streamed {filename}: {summary['frames']} frames")
             return summary
         except (cli.UsageError, DemoError, ValueError, OSError, ImportError) as err:
@@ -159,8 +192,10 @@ class Demo:
         from xsv_jax.images import IMAGE_EXTENSIONS
 
         if len(content) > self.max_upload_bytes:
-            raise DemoError(f"the upload is {len(content) >> 20} MB, more than the {self.max_upload_bytes >> 20} MB "
-                            f"accepted (--max-upload-mb)")
+            raise DemoError(
+                f"the upload is {len(content) >> 20} MB, more than the {self.max_upload_bytes >> 20} MB "
+                f"accepted (--max-upload-mb)"
+            )
         name = pathlib.Path(filename).name or "upload"
         folder.mkdir(parents=True, exist_ok=True)
         if not name.lower().endswith(".zip"):
@@ -174,8 +209,12 @@ class Demo:
             with zipfile.ZipFile(io.BytesIO(content)) as z:
                 for info in z.infolist():
                     base = pathlib.PurePosixPath(info.filename.replace("\\", "/")).name
-                    if info.is_dir() or not base or base.startswith(".") or \
-                            pathlib.Path(base).suffix.lower() not in IMAGE_EXTENSIONS:
+                    if (
+                        info.is_dir()
+                        or not base
+                        or base.startswith(".")
+                        or pathlib.Path(base).suffix.lower() not in IMAGE_EXTENSIONS
+                    ):
                         continue
                     total += info.file_size
                     if total > self.max_upload_bytes:
@@ -201,9 +240,15 @@ class Demo:
             raise DemoError("nothing streamed yet: upload a file first")
         if name != "trajectory.txt":
             with self._busy:
-                args = argparse.Namespace(conf_percentile=float(self.view.conf_percentile), conf_per_frame=True,
-                                          mask="", points_from="points", max_points=1_000_000, voxel_size=0.0,
-                                          seed=self.seed)
+                args = argparse.Namespace(
+                    conf_percentile=float(self.view.conf_percentile),
+                    conf_per_frame=True,
+                    mask="",
+                    points_from="points",
+                    max_points=1_000_000,
+                    voxel_size=0.0,
+                    seed=self.seed,
+                )
                 cli.write_outputs(self.run_dir, ("ply", "glb"), args, tuple(self.summary["image_hw"]))
         return (self.run_dir / name).read_bytes()
 
@@ -224,18 +269,33 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line of ``xsv-demo``."""
     from xsv_jax.cli.stream import DEFAULT_SIZE_CHECKPOINT, DEFAULT_SIZE_DEMO
 
-    p = ArgumentParser(prog=PROG, description="A browser demo: upload images or a video, watch the reconstruction "
-                       "grow, adjust the confidence filter, download GLB / PLY / the trajectory.")
+    p = ArgumentParser(
+        prog=PROG,
+        description="A browser demo: upload images or a video, watch the reconstruction "
+        "grow, adjust the confidence filter, download GLB / PLY / the trajectory.",
+    )
     p.add_argument("--checkpoint", help="as xsv-stream's (default: the tiny model with RANDOM weights)")
     p.add_argument("--config", help="architecture JSON (as xsv-stream's)")
-    p.add_argument("--size", type=int, help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} with "
-                   f"a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)")
-    p.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, help="frames streamed of an upload, at most "
-                   f"(default {DEFAULT_MAX_FRAMES})")
+    p.add_argument(
+        "--size",
+        type=int,
+        help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} with "
+        f"a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)",
+    )
+    p.add_argument(
+        "--max-frames",
+        type=int,
+        default=DEFAULT_MAX_FRAMES,
+        help=f"frames streamed of an upload, at most (default {DEFAULT_MAX_FRAMES})",
+    )
     from xsv_jax.kvcache.policies import policy_names
 
-    p.add_argument("--cache-policy", default="xstream", choices=[n for n in policy_names() if n != "unbounded"],
-                   help="the KV cache policy (as xsv-stream's; the bounded ones: an upload's length is not known)")
+    p.add_argument(
+        "--cache-policy",
+        default="xstream",
+        choices=[n for n in policy_names() if n != "unbounded"],
+        help="the KV cache policy (as xsv-stream's; the bounded ones: an upload's length is not known)",
+    )
     p.add_argument("--max-tokens", type=int, default=2048)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free port)")
@@ -259,10 +319,12 @@ def main(argv=None) -> int:
         return int(exit_.code or 0)
     console = Console.from_args(args)
     size = args.size or (cli.DEFAULT_SIZE_CHECKPOINT if args.checkpoint else cli.DEFAULT_SIZE_DEMO)
-    problems = [(size <= 0 or size % 14, f"--size must be a positive multiple of 14, got {size}"),
-                (args.max_frames < 1, f"--max-frames must be >= 1, got {args.max_frames}"),
-                (not 0 <= args.port <= 65535, f"--port must be in [0, 65535], got {args.port}"),
-                (args.max_upload_mb < 1, f"--max-upload-mb must be >= 1, got {args.max_upload_mb}")]
+    problems = [
+        (size <= 0 or size % 14, f"--size must be a positive multiple of 14, got {size}"),
+        (args.max_frames < 1, f"--max-frames must be >= 1, got {args.max_frames}"),
+        (not 0 <= args.port <= 65535, f"--port must be in [0, 65535], got {args.port}"),
+        (args.max_upload_mb < 1, f"--max-upload-mb must be >= 1, got {args.max_upload_mb}"),
+    ]
     bad = next((message for failed, message in problems if failed), None)
     if bad:
         print(f"{PROG}: error: {bad}", file=sys.stderr)
@@ -272,9 +334,21 @@ def main(argv=None) -> int:
     try:
         params, config, info = cli.load_model(args.checkpoint, args.config, args.seed)
         cache = cache_config(args.cache_policy, args.max_tokens)
-        demo = Demo(params, config, cache, size=size, work_dir=work, host=args.host, port=args.port,
-                    max_frames=args.max_frames, max_upload_bytes=args.max_upload_mb << 20,
-                    points_per_frame=args.points_per_frame, seed=args.seed, console=console, model_info=info)
+        demo = Demo(
+            params,
+            config,
+            cache,
+            size=size,
+            work_dir=work,
+            host=args.host,
+            port=args.port,
+            max_frames=args.max_frames,
+            max_upload_bytes=args.max_upload_mb << 20,
+            points_per_frame=args.points_per_frame,
+            seed=args.seed,
+            console=console,
+            model_info=info,
+        )
     except (cli.UsageError, ValueError, ImportError, OSError) as err:
         print(f"{PROG}: error: {one_line(err)}", file=sys.stderr)
         return 2

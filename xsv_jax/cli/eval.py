@@ -94,7 +94,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     enable_compile_cache(not args.no_compile_cache)
     console.configure_jax()
     try:
-        index, count = join_distributed(args)      # before any other JAX call
+        index, count = join_distributed(args)  # before any other JAX call
     except ValueError as err:
         print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
         return 2
@@ -117,29 +117,51 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
         cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant)
         predict, method = model_predictor(params, config, cache), args.cache_policy
-        model_info = dict(model_info, num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
-                          seed=args.seed if model_info["random"] else None)
-        settings.update(cache_policy=cache.policy, max_tokens=cache.max_tokens, pool_size=cache.pool_size,
-                        quant=cache.quant, bits=cache.bits, group_size=cache.group_size)
+        model_info = dict(
+            model_info,
+            num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+            seed=args.seed if model_info["random"] else None,
+        )
+        settings.update(
+            cache_policy=cache.policy,
+            max_tokens=cache.max_tokens,
+            pool_size=cache.pool_size,
+            quant=cache.quant,
+            bits=cache.bits,
+            group_size=cache.group_size,
+        )
         run_info = {"model": model_info, "settings": settings}
     out = pathlib.Path(args.out or pathlib.Path("eval_results") / args.task / args.dataset)
     try:
-        result = run_benchmark(args.task, args.dataset, args.root, out, predict, align=args.align,
-                               method=args.method or method, long_side=args.size,
-                               progress=not args.no_progress and console.progress,
-                               max_sequences=args.max_sequences, process_index=index, processes=count,
-                               run_info=run_info)
+        result = run_benchmark(
+            args.task,
+            args.dataset,
+            args.root,
+            out,
+            predict,
+            align=args.align,
+            method=args.method or method,
+            long_side=args.size,
+            progress=not args.no_progress and console.progress,
+            max_sequences=args.max_sequences,
+            process_index=index,
+            processes=count,
+            run_info=run_info,
+        )
     except (FileNotFoundError, ValueError) as err:
         print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
         return 2
     if count > 1:
         here = result["evaluated_here"]
         if console.level >= 0:
-            print(f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
-                  f"sequences: {printable(', '.join(here))}", file=sys.stderr)
+            print(
+                f"{PROG}: process {index} of {count} evaluated {len(here)} of {len(result['per_sequence'])} "
+                f"sequences: {printable(', '.join(here))}",
+                file=sys.stderr,
+            )
     if index != 0:
         return 0
-    print(json.dumps(result["mean"], indent=1, ensure_ascii=False))     # the result itself: always
+    print(json.dumps(result["mean"], indent=1, ensure_ascii=False))  # the result itself: always
     if console.warnings:
         print(f"wrote {printable(out)}", file=sys.stderr)
     return 0

@@ -94,16 +94,64 @@ from xsv_jax.model.network import random_params
 from xsv_jax.stream import cache_bytes_in_use, format_bytes
 from xsv_jax.stream.hostmem import release_host_memory
 
-__all__ = ["ALWAYS_KEPT", "DEFAULT_SCENE_FRAMES", "DEFAULT_SIZE_CHECKPOINT", "DEFAULT_SIZE_DEMO",
-           "DEFAULT_STATE_EVERY", "EXPORTS", "FRAMES_PER_STEP", "GROUND_TRUTH_FRAMES", "OUTPUT_KEYS", "PROG",
-           "RANDOM_WARNING", "RESUME_FLAGS", "STATE_FILE", "STATE_FILE_NAME", "STORE_KEYS", "TRAJECTORY_HEADER",
-           "UsageError", "build_parser", "cameras", "check_camera", "check_input_kind", "check_out_dir",
-           "check_percentile", "check_settings", "check_view_args", "claim_out_dir", "colmap_camera_problem",
-           "compare_with_ground_truth", "config_hint", "ground_truth_errors", "input_name", "list_inputs",
-           "load_model", "main", "open_view", "parse_exports", "parse_keep", "point_cloud", "point_selection",
-           "read_input_list", "rebase_rows", "reopen_store", "resolve_frames_per_step", "resume_args", "run",
-           "run_all", "scene_hw", "state_every", "store_cameras", "stream_to_store", "timing_summary", "view_feeder",
-           "wait_for_interrupt", "warn_if_public", "write_outputs", "write_ply"]
+__all__ = [
+    "ALWAYS_KEPT",
+    "DEFAULT_SCENE_FRAMES",
+    "DEFAULT_SIZE_CHECKPOINT",
+    "DEFAULT_SIZE_DEMO",
+    "DEFAULT_STATE_EVERY",
+    "EXPORTS",
+    "FRAMES_PER_STEP",
+    "GROUND_TRUTH_FRAMES",
+    "OUTPUT_KEYS",
+    "PROG",
+    "RANDOM_WARNING",
+    "RESUME_FLAGS",
+    "STATE_FILE",
+    "STATE_FILE_NAME",
+    "STORE_KEYS",
+    "TRAJECTORY_HEADER",
+    "UsageError",
+    "build_parser",
+    "cameras",
+    "check_camera",
+    "check_input_kind",
+    "check_out_dir",
+    "check_percentile",
+    "check_settings",
+    "check_view_args",
+    "claim_out_dir",
+    "colmap_camera_problem",
+    "compare_with_ground_truth",
+    "config_hint",
+    "ground_truth_errors",
+    "input_name",
+    "list_inputs",
+    "load_model",
+    "main",
+    "open_view",
+    "parse_exports",
+    "parse_keep",
+    "point_cloud",
+    "point_selection",
+    "read_input_list",
+    "rebase_rows",
+    "reopen_store",
+    "resolve_frames_per_step",
+    "resume_args",
+    "run",
+    "run_all",
+    "scene_hw",
+    "state_every",
+    "store_cameras",
+    "stream_to_store",
+    "timing_summary",
+    "view_feeder",
+    "wait_for_interrupt",
+    "warn_if_public",
+    "write_outputs",
+    "write_ply",
+]
 
 PROG = "xsv-stream"
 STATE_FILE_NAME = "stream_state.npz"
@@ -111,7 +159,7 @@ DEFAULT_STATE_EVERY = 64
 DEFAULT_SIZE_CHECKPOINT = 518
 DEFAULT_SIZE_DEMO = 112
 DEFAULT_SCENE_FRAMES = 8
-FRAMES_PER_STEP = 4          # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
+FRAMES_PER_STEP = 4  # as xsv_jax.stream_scan's chunk (docs/benchmark.md, "A recorded video")
 GROUND_TRUTH_FRAMES = 64
 EXPORTS = ("ply", "glb", "colmap", "depth")
 #: every frame's head outputs under the released architecture (:data:`xsv_jax.model.heads.registry.HEADS`);
@@ -120,8 +168,10 @@ OUTPUT_KEYS = registry.frame_outputs(released=True)
 _OTHER_OUTPUTS = tuple(k for k in registry.frame_outputs() if k not in OUTPUT_KEYS)
 #: the confidence outputs of the dense heads (one [H, W] map per frame)
 _DENSE_CONF = tuple(conf for _, conf in registry.dense_outputs().values())
-RANDOM_WARNING = ("WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
-                  "cameras are meaningless (this run shows the pipeline, the latency and the cache).")
+RANDOM_WARNING = (
+    "WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
+    "cameras are meaningless (this run shows the pipeline, the latency and the cache)."
+)
 
 point_cloud = pointcloud.point_cloud
 write_ply = pointcloud.write_ply
@@ -136,88 +186,204 @@ class UsageError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``xsv-stream``."""
-    p = ArgumentParser(prog=PROG, description=(
-        "Stream images, a video or a camera through StreamVGGT with XStreamVGGT's bounded KV cache; "
-        "write per-frame predictions (a chunked .npz store), the trajectory, a point cloud and summary.json."))
-    p.add_argument("inputs", nargs="*", metavar="INPUT", help="folder of images, an image, or a video "
-                   "file; several: each into OUT/<name>/ (default: the built-in synthetic scene)")
-    p.add_argument("--input-list", metavar="FILE", help="a text file of inputs, one a line (blank lines "
-                   "and lines starting with # are skipped; relative paths from the current directory)")
+    p = ArgumentParser(
+        prog=PROG,
+        description=(
+            "Stream images, a video or a camera through StreamVGGT with XStreamVGGT's bounded KV cache; "
+            "write per-frame predictions (a chunked .npz store), the trajectory, a point cloud and summary.json."
+        ),
+    )
+    p.add_argument(
+        "inputs",
+        nargs="*",
+        metavar="INPUT",
+        help="folder of images, an image, or a video "
+        "file; several: each into OUT/<name>/ (default: the built-in synthetic scene)",
+    )
+    p.add_argument(
+        "--input-list",
+        metavar="FILE",
+        help="a text file of inputs, one a line (blank lines "
+        "and lines starting with # are skipped; relative paths from the current directory)",
+    )
     p.add_argument("--camera", type=int, metavar="N", help="read capture device N (OpenCV, the video extra)")
-    p.add_argument("--out", default="xsv_out", help="output directory (default: ./xsv_out); a non-empty "
-                   "folder must hold a previous run (frames/manifest.json) unless --overwrite")
-    p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out that holds no "
-                   "previous run: files of the same names are replaced, no other file is removed")
-    p.add_argument("--checkpoint", help="converted directory (xsv-convert), a .pth / .safetensors checkpoint, or "
-                   "released weights by name: hf:lch01/StreamVGGT (huggingface_hub; converted once into $XSV_CACHE)")
-    p.add_argument("--config", help="architecture JSON (ModelConfig or reference schema); without "
-                   "--checkpoint: a random model of that architecture")
-    p.add_argument("--size", type=int, help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} "
-                   f"with a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)")
-    p.add_argument("--max-frames", "--frames", dest="max_frames", type=int, help="stream at most this many "
-                   f"frames (synthetic scene: default {DEFAULT_SCENE_FRAMES}; camera: until Ctrl-C)")
+    p.add_argument(
+        "--out",
+        default="xsv_out",
+        help="output directory (default: ./xsv_out); a non-empty "
+        "folder must hold a previous run (frames/manifest.json) unless --overwrite",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into a non-empty --out that holds no "
+        "previous run: files of the same names are replaced, no other file is removed",
+    )
+    p.add_argument(
+        "--checkpoint",
+        help="converted directory (xsv-convert), a .pth / .safetensors checkpoint, or "
+        "released weights by name: hf:lch01/StreamVGGT (huggingface_hub; converted once into $XSV_CACHE)",
+    )
+    p.add_argument(
+        "--config",
+        help="architecture JSON (ModelConfig or reference schema); without "
+        "--checkpoint: a random model of that architecture",
+    )
+    p.add_argument(
+        "--size",
+        type=int,
+        help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} "
+        f"with a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)",
+    )
+    p.add_argument(
+        "--max-frames",
+        "--frames",
+        dest="max_frames",
+        type=int,
+        help=f"stream at most this many frames (synthetic scene: default {DEFAULT_SCENE_FRAMES}; camera: until Ctrl-C)",
+    )
     p.add_argument("--start", type=int, default=0, help="skip the source's first frames")
     p.add_argument("--stride", type=int, default=1, help="keep every n-th frame")
-    p.add_argument("--no-frame-cap", action="store_true", help="without --max-frames, read every frame of a "
-                   "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)")
+    p.add_argument(
+        "--no-frame-cap",
+        action="store_true",
+        help="without --max-frames, read every frame of a "
+        "folder or video (default: at most xsv_jax.images.DEFAULT_FRAME_CAP, with a warning)",
+    )
     p.add_argument("--chunk-frames", type=int, default=16, help="frames per .npz chunk of the store (default 16)")
-    p.add_argument("--frames-per-step", type=int, metavar="N", help="frames the model takes per call "
-                   f"(xsv_jax.stream_chunk: its GEMMs on N frames at once, the cache still frame by frame; "
-                   f"default {FRAMES_PER_STEP} for a file, folder or the scene, 1 for --camera)")
+    p.add_argument(
+        "--frames-per-step",
+        type=int,
+        metavar="N",
+        help="frames the model takes per call "
+        f"(xsv_jax.stream_chunk: its GEMMs on N frames at once, the cache still frame by frame; "
+        f"default {FRAMES_PER_STEP} for a file, folder or the scene, 1 for --camera)",
+    )
     g = p.add_argument_group("KV cache (xsv_jax.CacheConfig)")
     g.add_argument("--cache-policy", default="xstream", choices=policy_names())
     g.add_argument("--max-tokens", type=int, default=2048, help="token budget per cached attention")
     g.add_argument("--pool-size", type=int, default=16, help="query pooling for the pruning scores")
-    g.add_argument("--quant", default="auto", choices=("auto", *QUANT_MODES, "none"),
-                   help="cache quantization (auto: KCVT for xstream, none otherwise)")
+    g.add_argument(
+        "--quant",
+        default="auto",
+        choices=("auto", *QUANT_MODES, "none"),
+        help="cache quantization (auto: KCVT for xstream, none otherwise)",
+    )
     g.add_argument("--bits", type=int, default=4, choices=(2, 4))
     g.add_argument("--group-size", type=int, default=64)
-    g.add_argument("--budget-cap", type=float, metavar="X", help="infinite / ovggt: a layer holds at most "
-                   "X * --max-tokens tokens (CacheConfig.budget_cap; default: the rule's largest budget)")
-    g.add_argument("--policy-option", action="append", default=[], metavar="NAME=VALUE",
-                   help="an option of the cache policy (CacheConfig.policy_options), repeatable, e.g. "
-                   "--policy-option anchors=coverage --policy-option anchor_interval=50 for ovggt "
-                   "(docs/usage.md lists each policy's options)")
+    g.add_argument(
+        "--budget-cap",
+        type=float,
+        metavar="X",
+        help="infinite / ovggt: a layer holds at most "
+        "X * --max-tokens tokens (CacheConfig.budget_cap; default: the rule's largest budget)",
+    )
+    g.add_argument(
+        "--policy-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an option of the cache policy (CacheConfig.policy_options), repeatable, e.g. "
+        "--policy-option anchors=coverage --policy-option anchor_interval=50 for ovggt "
+        "(docs/usage.md lists each policy's options)",
+    )
     o = p.add_argument_group("point cloud and exports")
-    o.add_argument("--conf-percentile", type=float, default=50.0,
-                   help="keep points whose world_points_conf is at or above this percentile (default 50)")
+    o.add_argument(
+        "--conf-percentile",
+        type=float,
+        default=50.0,
+        help="keep points whose world_points_conf is at or above this percentile (default 50)",
+    )
     o.add_argument("--max-points", type=int, default=1_000_000, help="subsample to at most this many (0: all)")
-    o.add_argument("--voxel-size", type=float, default=0.0,
-                   help="average the kept points per voxel of this side first (default 0: off)")
-    o.add_argument("--export", default="ply", help=f"comma-separated, from {','.join(EXPORTS)} (default ply; "
-                   "points.ply is always written; depth: per-frame depth and confidence as 16-bit PNG)")
-    o.add_argument("--mask", default="", metavar="LIST",
-                   help="drop background pixels in every export: comma-separated, "
-                        "from sky,black,white (sky: a colour heuristic)")
-    o.add_argument("--conf-per-frame", action="store_true", help="take --conf-percentile per frame (each frame keeps "
-                   "its own best points) instead of over the whole run")
-    o.add_argument("--points-from", default="points", choices=("points", "depth"), help="the cloud from the "
-                   "predicted point map (default) or from the depth map unprojected with the predicted cameras")
+    o.add_argument(
+        "--voxel-size",
+        type=float,
+        default=0.0,
+        help="average the kept points per voxel of this side first (default 0: off)",
+    )
+    o.add_argument(
+        "--export",
+        default="ply",
+        help=f"comma-separated, from {','.join(EXPORTS)} (default ply; "
+        "points.ply is always written; depth: per-frame depth and confidence as 16-bit PNG)",
+    )
+    o.add_argument(
+        "--mask",
+        default="",
+        metavar="LIST",
+        help="drop background pixels in every export: comma-separated, from sky,black,white (sky: a colour heuristic)",
+    )
+    o.add_argument(
+        "--conf-per-frame",
+        action="store_true",
+        help="take --conf-percentile per frame (each frame keeps its own best points) instead of over the whole run",
+    )
+    o.add_argument(
+        "--points-from",
+        default="points",
+        choices=("points", "depth"),
+        help="the cloud from the "
+        "predicted point map (default) or from the depth map unprojected with the predicted cameras",
+    )
     s_ = p.add_argument_group("store and resume")
-    s_.add_argument("--keep", metavar="LIST", help="the arrays the store keeps, comma-separated (default all; "
-                    "frame_index, frame_valid, extrinsic and intrinsic always)")
+    s_.add_argument(
+        "--keep",
+        metavar="LIST",
+        help="the arrays the store keeps, comma-separated (default all; "
+        "frame_index, frame_valid, extrinsic and intrinsic always)",
+    )
     s_.add_argument("--compress", action="store_true", help="compressed store chunks (np.savez_compressed)")
-    s_.add_argument("--save-state-every", type=int, metavar="N", help="save the stream state beside the store "
-                    f"({STATE_FILE_NAME}) every N frames and at the end, for --resume (default 64; 0: never; "
-                    "--cache-policy unbounded: 0, its state grows with the video)")
-    s_.add_argument("--resume", metavar="OUT", help="continue the run whose outputs are in OUT from its last saved "
-                    "state, with its settings (only -q/-v, --no-progress, --no-compile-cache and a larger "
-                    "--max-frames may be given with it)")
+    s_.add_argument(
+        "--save-state-every",
+        type=int,
+        metavar="N",
+        help="save the stream state beside the store "
+        f"({STATE_FILE_NAME}) every N frames and at the end, for --resume (default 64; 0: never; "
+        "--cache-policy unbounded: 0, its state grows with the video)",
+    )
+    s_.add_argument(
+        "--resume",
+        metavar="OUT",
+        help="continue the run whose outputs are in OUT from its last saved "
+        "state, with its settings (only -q/-v, --no-progress, --no-compile-cache and a larger "
+        "--max-frames may be given with it)",
+    )
     v = p.add_argument_group("live 3-D view (viser, the view extra)")
-    v.add_argument("--view", action="store_true", help="serve a web page showing the point cloud and cameras "
-                   "growing frame by frame, with confidence and frame sliders")
-    v.add_argument("--view-port", type=int, default=8080, metavar="P",
-                   help="port of the page (default 8080; 0: any free port; taken: the next free one)")
-    v.add_argument("--view-host", default="127.0.0.1", metavar="HOST",
-                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)")
-    v.add_argument("--view-points", type=int, default=2000, metavar="N", help="points per frame sent to the page "
-                   "(default 2000)")
-    v.add_argument("--view-exit", action="store_true", help="stop serving when the stream ends (default: keep "
-                   "the page up until Ctrl-C)")
+    v.add_argument(
+        "--view",
+        action="store_true",
+        help="serve a web page showing the point cloud and cameras "
+        "growing frame by frame, with confidence and frame sliders",
+    )
+    v.add_argument(
+        "--view-port",
+        type=int,
+        default=8080,
+        metavar="P",
+        help="port of the page (default 8080; 0: any free port; taken: the next free one)",
+    )
+    v.add_argument(
+        "--view-host",
+        default="127.0.0.1",
+        metavar="HOST",
+        help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)",
+    )
+    v.add_argument(
+        "--view-points", type=int, default=2000, metavar="N", help="points per frame sent to the page (default 2000)"
+    )
+    v.add_argument(
+        "--view-exit",
+        action="store_true",
+        help="stop serving when the stream ends (default: keep the page up until Ctrl-C)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random weights and point subsampling")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="bfloat16: the dense layers' weights in bfloat16 with float32 accumulation (half the "
-                        "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.model.precision)")
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: the dense layers' weights in bfloat16 with float32 accumulation (half the "
+        "weight memory, faster GEMMs on CPUs with bf16 units; see xsv_jax.model.precision)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbosity_args(p)
     add_compile_cache_args(p)
@@ -228,8 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------- model and output
 
 
-def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0,
-               precision: str = "float32"):
+def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0, precision: str = "float32"):
     """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``),
     with the dense weights in ``precision`` (:mod:`xsv_jax.model.precision`)."""
     import xsv_jax
@@ -252,22 +417,21 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
             except hub.HubCheckpointNotFoundError as err:
                 raise UsageError(_one_line(err)) from err
             except Exception as err:
-                raise UsageError(f"cannot load checkpoint {checkpoint}: {_one_line(err)}"
-                                 f"{config_hint(err, config_path)}") from err
+                raise UsageError(
+                    f"cannot load checkpoint {checkpoint}: {_one_line(err)}{config_hint(err, config_path)}"
+                ) from err
             info["converted"] = str(path)
         else:
             path = pathlib.Path(checkpoint)
             if not path.exists():
                 raise UsageError(f"checkpoint not found: {path}")
         try:
-            params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",),
-                                                     matmul_dtype=matmul_dtype)
+            params, config = xsv_jax.load_pretrained(path, config=arch, skip=("track_head",), matmul_dtype=matmul_dtype)
         except Exception as err:
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}{config_hint(err, config_path)}") from err
         return params, config, info
     config = (arch or ModelConfig.tiny()).replace(track_head=None)
-    info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny",
-            "precision": precision}
+    info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny", "precision": precision}
     return xsv_jax.model.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
 
 
@@ -283,8 +447,10 @@ def config_hint(err: BaseException, config_path: Optional[str]) -> str:
         return ""
     if config_path:
         return f"; does --config {config_path} describe this checkpoint's architecture?"
-    return ("; the checkpoint has another architecture than the released StreamVGGT: pass --config ARCH.json "
-            "(the reference constructor's arguments or a ModelConfig JSON)")
+    return (
+        "; the checkpoint has another architecture than the released StreamVGGT: pass --config ARCH.json "
+        "(the reference constructor's arguments or a ModelConfig JSON)"
+    )
 
 
 def check_out_dir(path: pathlib.Path) -> None:
@@ -366,10 +532,24 @@ def timing_summary(latency_ms: np.ndarray, frames_per_step: int = 1) -> dict:
 # ----------------------------------------------------------------------------- streaming
 
 
-def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path, *, chunk_frames: int = 16,
-                    frames_per_step: int = 1, progress: bool = True, on_chunk=None, on_frame=None,
-                    keep: Optional[tuple] = None, compress: bool = False, state_every: int = 0,
-                    state_extra: Optional[dict] = None, resume: bool = False) -> dict:
+def stream_to_store(
+    params,
+    config,
+    cache,
+    source: Source,
+    out_dir: pathlib.Path,
+    *,
+    chunk_frames: int = 16,
+    frames_per_step: int = 1,
+    progress: bool = True,
+    on_chunk=None,
+    on_frame=None,
+    keep: Optional[tuple] = None,
+    compress: bool = False,
+    state_every: int = 0,
+    state_extra: Optional[dict] = None,
+    resume: bool = False,
+) -> dict:
     """Streams ``source`` ``frames_per_step`` frames a call, writing each frame's outputs as it comes.
 
     One frame a call is :func:`xsv_jax.stream_step`; more is :func:`xsv_jax.stream_chunk` (a chunk,
@@ -401,7 +581,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     state_path = out_dir / STATE_FILE
     saved = read_state_meta(state_path)["extra"] if resume else {}
     frames = iter(source.frames)
-    if resume:       # the frames the saved state has seen are in the store: skip them in the source
+    if resume:  # the frames the saved state has seen are in the store: skip them in the source
         frames = itertools.islice(frames, saved["frames"], None)
     first = next(frames, None)  # decoding errors of the first frame reach the caller before any output
     if first is None and not resume:
@@ -449,18 +629,24 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
     reference = {"m0": np.asarray(saved["reference"])} if saved.get("reference") is not None else {}
     if resume:
         last_len = int(saved.get("cache_len_last", 0))
-    streamed = [writer.frames, writer.frames]   # frames whose rows are all pending or written; at the last save
+    streamed = [writer.frames, writer.frames]  # frames whose rows are all pending or written; at the last save
 
     def save_state(force: bool = False):
         if state_every <= 0 or pending or writer.frames != streamed[0]:
-            return                        # the state must describe exactly the frames in the store
+            return  # the state must describe exactly the frames in the store
         if not force and writer.frames - streamed[1] < state_every:
             return
-        extra = dict(state_extra or {}, frames=writer.frames, chunks=len(writer.chunks), image_hw=[h, w],
-                     cache_len_last=last_len,
-                     reference=None if "m0" not in reference else np.asarray(reference["m0"]).tolist())
+        extra = dict(
+            state_extra or {},
+            frames=writer.frames,
+            chunks=len(writer.chunks),
+            image_hw=[h, w],
+            cache_len_last=last_len,
+            reference=None if "m0" not in reference else np.asarray(reference["m0"]).tolist(),
+        )
         xsv_jax.save_state(state_path, state, params, config, cache, extra=extra)
         streamed[1] = writer.frames
+
     bar = tqdm(total=source.length, unit="frame", desc=PROG, disable=not progress, file=sys.stderr)
     pending = []  # rows of the chunk being filled, before their cameras are decoded
     step = None
@@ -469,11 +655,11 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         while group:
             group += list(itertools.islice(frames, c - len(group)))
             t0 = time.perf_counter()
-            images = np.stack([f.image for f in group])                                  # [n, H, W, 3]
+            images = np.stack([f.image for f in group])  # [n, H, W, 3]
             # stream_step's one frame (outputs [B = 1, ...]: the batch axis stands for the frame
             # axis), or the call's c frames, padded
             frames_in = images[0] if c == 1 else _padded(images, c)
-            if step is None:               # compiled ahead of time: the program outlives JAX's caches
+            if step is None:  # compiled ahead of time: the program outlives JAX's caches
                 compile_ = xsv_jax.compile_step if c == 1 else xsv_jax.compile_chunk
                 step = compile_(params, state, frames_in, config=config, cache=cache)
             present = {} if c == 1 else {"present": np.arange(c) < len(group)}
@@ -481,7 +667,7 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
             out = jax.device_get(jax.block_until_ready(out))
             latency += [1e3 * (time.perf_counter() - t0) / len(group)] * len(group)
             first_call = len(latency) == len(group)
-            if first_call:                 # the compiler's freed working memory and JAX's caches
+            if first_call:  # the compiler's freed working memory and JAX's caches
                 release_host_memory(clear_jax_caches=True)
             for row in _rows(out, group, latency[-1]):
                 last_len = int(row["cache_len"])
@@ -493,8 +679,10 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
                     pending = []
             streamed[0] += len(group)
             save_state()
-            bar.set_postfix_str(f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
-                                f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}")
+            bar.set_postfix_str(
+                f"{latency[-1]:.0f} ms/frame{' (compile)' if first_call else ''}, cache "
+                f"{last_len} tok / {format_bytes(cache_bytes_in_use(state)['total'])}"
+            )
             bar.update(len(group))
             group = list(itertools.islice(frames, 1))
     except KeyboardInterrupt:
@@ -506,8 +694,15 @@ def stream_to_store(params, config, cache, source: Source, out_dir: pathlib.Path
         writer.close(interrupted=interrupted, skipped=list(source.skipped), stopped=source.stopped)
         trajectory.close()
         save_state(force=True)
-    return {"frames": writer.frames, "image_hw": (h, w), "latency_ms": np.asarray(latency), "state": state,
-            "interrupted": interrupted, "cache_len_last": last_len, "resumed_from": resumed_from}
+    return {
+        "frames": writer.frames,
+        "image_hw": (h, w),
+        "latency_ms": np.asarray(latency),
+        "state": state,
+        "interrupted": interrupted,
+        "cache_len_last": last_len,
+        "resumed_from": resumed_from,
+    }
 
 
 STATE_FILE = STATE_FILE_NAME
@@ -516,8 +711,17 @@ TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw (camera-to-world; timestam
 ALWAYS_KEPT = ("frame_index", "frame_valid", "extrinsic", "intrinsic")
 _POSE_KEYS = registry.by_name("camera_head").outputs
 #: every array a store can hold: the cameras follow the camera head's outputs, then the other heads'
-STORE_KEYS = ("frame_index", "images", *_POSE_KEYS, "extrinsic", "intrinsic",
-              *(k for k in registry.frame_outputs() if k not in _POSE_KEYS), "cache_len", "latency_ms", "frame_valid")
+STORE_KEYS = (
+    "frame_index",
+    "images",
+    *_POSE_KEYS,
+    "extrinsic",
+    "intrinsic",
+    *(k for k in registry.frame_outputs() if k not in _POSE_KEYS),
+    "cache_len",
+    "latency_ms",
+    "frame_valid",
+)
 
 
 def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: bool = False) -> ChunkWriter:
@@ -527,23 +731,34 @@ def reopen_store(root: pathlib.Path, chunk_frames: int, chunks: int, compress: b
     if type(manifest.get("chunks")) is not list:
         raise UsageError(f"the manifest of {root} holds no list of chunks: not a store of ours, refusing to resume")
     if len(manifest["chunks"]) < chunks:
-        raise UsageError(f"{root} holds {len(manifest['chunks'])} chunks, fewer than the {chunks} of the saved "
-                         f"state: the store and the state are not of the same run")
+        raise UsageError(
+            f"{root} holds {len(manifest['chunks'])} chunks, fewer than the {chunks} of the saved "
+            f"state: the store and the state are not of the same run"
+        )
     kept = manifest["chunks"][:chunks]
-    for i, chunk in enumerate(kept):      # names checked as the store checks them, before anything moves
+    for i, chunk in enumerate(kept):  # names checked as the store checks them, before anything moves
         name = chunk.get("file") if type(chunk) is dict else None
         frames = chunk.get("frames") if type(chunk) is dict else None
-        if not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0) \
-                or (root / name).is_symlink() or not (root / name).is_file():
-            raise UsageError(f"the manifest of {root} lists {str(chunk)[:80]} as chunk {i}, which is not a chunk "
-                             f"file this store wrote (chunk_{i:06d}.npz, a regular file): refusing to resume")
+        if (
+            not (name == f"chunk_{i:06d}.npz" and type(frames) is int and frames >= 0)
+            or (root / name).is_symlink()
+            or not (root / name).is_file()
+        ):
+            raise UsageError(
+                f"the manifest of {root} lists {str(chunk)[:80]} as chunk {i}, which is not a chunk "
+                f"file this store wrote (chunk_{i:06d}.npz, a regular file): refusing to resume"
+            )
     aside = []
-    for chunk in kept:                    # out of the new writer's way while it clears the folder
+    for chunk in kept:  # out of the new writer's way while it clears the folder
         tmp = root / f".resume_{chunk['file']}"
         os.replace(root / chunk["file"], tmp)
         aside.append((tmp, root / chunk["file"]))
-    meta = {k: v for k, v in manifest.items() if k not in ("version", "frames", "complete", "chunk_frames", "keys",
-                                                           "chunks", "interrupted", "skipped", "stopped")}
+    meta = {
+        k: v
+        for k, v in manifest.items()
+        if k
+        not in ("version", "frames", "complete", "chunk_frames", "keys", "chunks", "interrupted", "skipped", "stopped")
+    }
     writer = ChunkWriter(root, chunk_frames, meta=meta, compress=compress)
     for tmp, name in aside:
         os.replace(tmp, name)
@@ -563,9 +778,13 @@ def _rows(out: dict, group: list, latency_ms: float) -> list:
     for i, frame in enumerate(group):
         row = {k: np.asarray(out[k])[i] for k in (*OUTPUT_KEYS, *(k for k in _OTHER_OUTPUTS if k in out))}
         h, w = frame.image.shape[:2]
-        row.update(frame_index=np.int64(frame.index), images=pointcloud.to_rgb8(frame.image),
-                   cache_len=np.int32(cache_len[i]), latency_ms=np.float32(latency_ms),
-                   frame_valid=np.bool_(frame_valid[i]))
+        row.update(
+            frame_index=np.int64(frame.index),
+            images=pointcloud.to_rgb8(frame.image),
+            cache_len=np.int32(cache_len[i]),
+            latency_ms=np.float32(latency_ms),
+            frame_valid=np.bool_(frame_valid[i]),
+        )
         row.update({k: row[k].reshape(h, w) for k in _DENSE_CONF if k in row})
         rows.append(row)
     return rows
@@ -576,8 +795,9 @@ def _padded(images: np.ndarray, c: int) -> np.ndarray:
     return np.concatenate([images, np.repeat(images[-1:], c - len(images), axis=0)])
 
 
-def _write_rows(writer: ChunkWriter, rows: list, image_hw, reference: Optional[dict] = None,
-                keep: Optional[tuple] = None) -> Optional[dict]:
+def _write_rows(
+    writer: ChunkWriter, rows: list, image_hw, reference: Optional[dict] = None, keep: Optional[tuple] = None
+) -> Optional[dict]:
     """Adds the cameras to ``rows``, expresses them in the first camera's frame
     (:func:`rebase_rows`, ``reference`` its state) and writes them (the ``keep`` arrays, default
     all) as one chunk; returns its arrays."""
@@ -660,8 +880,11 @@ def _rebase(scene: dict, first: dict) -> dict:
     pts = np.einsum("ij,...j->...i", r0, scene["points"].astype(np.float64)) + t0
     rot = scene["extrinsic"][:, :, :3].astype(np.float64) @ r0.T
     t = scene["extrinsic"][:, :, 3].astype(np.float64) - np.einsum("sij,j->si", rot, t0)
-    return {"depth": scene["depth"], "points": pts.astype(np.float32),
-            "extrinsic": np.concatenate([rot, t[:, :, None]], -1).astype(np.float32)}
+    return {
+        "depth": scene["depth"],
+        "points": pts.astype(np.float32),
+        "extrinsic": np.concatenate([rot, t[:, :, None]], -1).astype(np.float32),
+    }
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -727,8 +950,9 @@ def point_selection(args):
     masks = tuple(dict.fromkeys(m.strip().lower() for m in (getattr(args, "mask", "") or "").split(",") if m.strip()))
     per_frame = getattr(args, "conf_per_frame", False)
     try:
-        sel = PointSelection(getattr(args, "points_from", "points") or "points", masks,
-                             args.conf_percentile if per_frame else None)
+        sel = PointSelection(
+            getattr(args, "points_from", "points") or "points", masks, args.conf_percentile if per_frame else None
+        )
     except ValueError as err:
         raise UsageError(str(err)) from err
     return sel, (0.0 if per_frame else args.conf_percentile)
@@ -743,8 +967,9 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
     sel, percentile = point_selection(args)
     select = None if sel.is_identity else sel
     if args.voxel_size > 0 or "glb" in exports or "colmap" in exports:
-        xyz, rgb, threshold = pointcloud.store_point_cloud(store, percentile, args.max_points,
-                                                           args.voxel_size, args.seed, select=select)
+        xyz, rgb, threshold = pointcloud.store_point_cloud(
+            store, percentile, args.max_points, args.voxel_size, args.seed, select=select
+        )
         count = len(xyz)
     if "depth" in exports:
         from xsv_jax.io.select import write_depth_pngs
@@ -754,8 +979,9 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
         files["depth_conf"] = "depth_conf/"
     if "ply" in exports:
         if xyz is None:  # streamed from the store, one chunk at a time
-            count, threshold = pointcloud.write_store_ply(out_dir / "points.ply", store, percentile,
-                                                          args.max_points, args.seed, select=select)
+            count, threshold = pointcloud.write_store_ply(
+                out_dir / "points.ply", store, percentile, args.max_points, args.seed, select=select
+            )
         else:
             pointcloud.write_ply(out_dir / "points.ply", xyz, rgb)
         files["point_cloud"] = "points.ply"
@@ -775,9 +1001,16 @@ def write_outputs(out_dir: pathlib.Path, exports: tuple, args, image_hw, folder_
 
                 write_colmap(out_dir / "colmap", extr, intr, image_hw, _frame_names(folder_files, index), xyz, rgb)
                 files["colmap"] = "colmap/"
-    cloud = {"points": int(count), "conf_percentile": args.conf_percentile, "conf_threshold": threshold,
-             "max_points": args.max_points, "voxel_size": args.voxel_size, "points_from": sel.points_from,
-             "masks": list(sel.masks), "conf_per_frame": sel.frame_percentile is not None}
+    cloud = {
+        "points": int(count),
+        "conf_percentile": args.conf_percentile,
+        "conf_threshold": threshold,
+        "max_points": args.max_points,
+        "voxel_size": args.voxel_size,
+        "points_from": sel.points_from,
+        "masks": list(sel.masks),
+        "conf_per_frame": sel.frame_percentile is not None,
+    }
     return {"point_cloud": cloud, "files": files, **({"refused": refused} if refused else {})}
 
 
@@ -791,9 +1024,11 @@ def colmap_camera_problem(index: np.ndarray, intrinsic: np.ndarray) -> Optional[
         return None
     i = int(np.flatnonzero(bad)[0])
     fx, fy, cx, cy = (f"{v:.4g}" for v in params[i])
-    return (f"--export colmap: the model's intrinsics are not finite positive (frame {int(index[i])}: fx {fx}, "
-            f"fy {fy}, cx {cx}, cy {cy}; {int(bad.sum())} of {len(k)} frames), which COLMAP refuses; no colmap/ "
-            f"was written (the other outputs were)")
+    return (
+        f"--export colmap: the model's intrinsics are not finite positive (frame {int(index[i])}: fx {fx}, "
+        f"fy {fy}, cx {cx}, cy {cy}; {int(bad.sum())} of {len(k)} frames), which COLMAP refuses; no colmap/ "
+        f"was written (the other outputs were)"
+    )
 
 
 def state_every(args, cache) -> int:
@@ -815,25 +1050,40 @@ def resume_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ar
 
     out = pathlib.Path(args.resume)
     path = out / STATE_FILE
-    given = sorted(f"--{k.replace('_', '-')}" for k, v in vars(args).items()
-                   if k not in RESUME_FLAGS and v != parser.get_default(k) and v not in (None, []))
+    given = sorted(
+        f"--{k.replace('_', '-')}"
+        for k, v in vars(args).items()
+        if k not in RESUME_FLAGS and v != parser.get_default(k) and v not in (None, [])
+    )
     if given:
-        raise UsageError(f"--resume takes the run's own settings: give no {', '.join(given)} with it (only -q/-v, "
-                         f"--no-progress, --no-compile-cache and --max-frames)")
+        raise UsageError(
+            f"--resume takes the run's own settings: give no {', '.join(given)} with it (only -q/-v, "
+            f"--no-progress, --no-compile-cache and --max-frames)"
+        )
     try:
         extra = read_state_meta(path)["extra"]
     except FileNotFoundError as err:
-        raise UsageError(f"--resume {out}: no saved state ({path} does not exist; a run saves one unless "
-                         f"--save-state-every 0)") from err
+        raise UsageError(
+            f"--resume {out}: no saved state ({path} does not exist; a run saves one unless --save-state-every 0)"
+        ) from err
     except ValueError as err:
         raise UsageError(f"--resume {out}: {_one_line(err)}") from err
     if extra.get("args", {}).get("camera") is not None:
-        raise UsageError(f"--resume {out}: a camera's run cannot be resumed "
-                         f"(its next frames are not the ones it missed)")
+        raise UsageError(
+            f"--resume {out}: a camera's run cannot be resumed (its next frames are not the ones it missed)"
+        )
     merged = vars(parser.parse_args([]))
     merged.update({k: v for k, v in extra.get("args", {}).items() if k in merged})
-    merged.update(inputs=[extra["input"]] if extra.get("input") else [], input_list=None, out=str(out),
-                  distributed=False, coordinator=None, num_processes=None, process_id=None, resume=str(out))
+    merged.update(
+        inputs=[extra["input"]] if extra.get("input") else [],
+        input_list=None,
+        out=str(out),
+        distributed=False,
+        coordinator=None,
+        num_processes=None,
+        process_id=None,
+        resume=str(out),
+    )
     for k in ("quiet", "verbose", "no_progress", "no_compile_cache"):
         merged[k] = getattr(args, k)
     if args.max_frames is not None:
@@ -850,8 +1100,10 @@ def resolve_frames_per_step(args: argparse.Namespace, source: Source) -> int:
     one_at_a_time = get_policy(args.cache_policy).shares_budget
     if args.frames_per_step is not None:
         if one_at_a_time and args.frames_per_step > 1:
-            raise UsageError(f"--cache-policy {args.cache_policy} takes one frame a step (its budgets are planned "
-                             f"frame by frame); drop --frames-per-step {args.frames_per_step}")
+            raise UsageError(
+                f"--cache-policy {args.cache_policy} takes one frame a step (its budgets are planned "
+                f"frame by frame); drop --frames-per-step {args.frames_per_step}"
+            )
         return args.frames_per_step
     return 1 if source.kind == "camera" or one_at_a_time else FRAMES_PER_STEP
 
@@ -860,8 +1112,16 @@ def cache_from_args(args: argparse.Namespace):
     """The run's :class:`~xsv_jax.CacheConfig` from the KV-cache flags; ``UsageError`` (one line
     naming the setting) for one the config or the policy refuses."""
     try:
-        return cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant, args.bits,
-                            args.group_size, args.budget_cap, parse_policy_options(args.policy_option))
+        return cache_config(
+            args.cache_policy,
+            args.max_tokens,
+            args.pool_size,
+            args.quant,
+            args.bits,
+            args.group_size,
+            args.budget_cap,
+            parse_policy_options(args.policy_option),
+        )
     except ValueError as err:
         raise UsageError(str(err)) from err
 
@@ -870,8 +1130,11 @@ def check_settings(args: argparse.Namespace) -> tuple:
     """Checks the settings that need no input or model; returns the ``--export`` names."""
     check_percentile(args.conf_percentile)  # before any work, so a bad value writes nothing
     cache_from_args(args)
-    for flag, value, low in (("--max-frames", args.max_frames, 1), ("--stride", args.stride, 1),
-                             ("--start", args.start, 0)):
+    for flag, value, low in (
+        ("--max-frames", args.max_frames, 1),
+        ("--stride", args.stride, 1),
+        ("--start", args.start, 0),
+    ):
         if value is not None and value < low:
             raise UsageError(f"{flag} must be >= {low}, got {value}")
     if args.size is not None and (args.size <= 0 or args.size % 14):
@@ -967,27 +1230,32 @@ def run_all(args: argparse.Namespace) -> list:
     exports = check_settings(args)
     jobs = list_inputs(args)
     try:
-        index, count = join_distributed(args)      # before any other JAX call
+        index, count = join_distributed(args)  # before any other JAX call
     except ValueError as err:
         raise UsageError(str(err)) from err
     from xsv_jax.parallel.distributed import share
 
     mine = jobs[share(len(jobs), index, count)]
     if count > 1:
-        Console.from_args(args).info(f"{PROG}: process {index} of {count}: {len(mine)} of {len(jobs)} inputs"
-              + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else ""))
+        Console.from_args(args).info(
+            f"{PROG}: process {index} of {count}: {len(mine)} of {len(jobs)} inputs"
+            + (f" ({', '.join(str(x) for x, _ in mine)})" if mine else "")
+        )
     for _, out_dir in mine:
         check_out_dir(out_dir)
         claim_out_dir(out_dir, args)
     loaded = []
 
-    def model():                # loaded once, after the first input opened (its errors come first)
+    def model():  # loaded once, after the first input opened (its errors come first)
         if not loaded:
             loaded.append(load_model(args.checkpoint, args.config, args.seed, args.precision))
         return loaded[0]
 
-    job = None if len(jobs) == 1 and count == 1 and not args.input_list and not args.distributed else {
-        "inputs": len(jobs), "process_index": index, "process_count": count}
+    job = (
+        None
+        if len(jobs) == 1 and count == 1 and not args.input_list and not args.distributed
+        else {"inputs": len(jobs), "process_index": index, "process_count": count}
+    )
     summaries = []
     for path, out_dir in mine:
         summaries.append(run(args, path, out_dir, exports=exports, model=model, job=job))
@@ -996,8 +1264,16 @@ def run_all(args: argparse.Namespace) -> list:
     return summaries
 
 
-def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[pathlib.Path] = None, *,
-        exports: Optional[tuple] = None, model=None, job: Optional[dict] = None, view=None) -> dict:
+def run(
+    args: argparse.Namespace,
+    path: Optional[str] = None,
+    out_dir: Optional[pathlib.Path] = None,
+    *,
+    exports: Optional[tuple] = None,
+    model=None,
+    job: Optional[dict] = None,
+    view=None,
+) -> dict:
     """Streams one input into ``out_dir`` and writes its outputs; returns the summary.
 
     Without ``exports`` (the checked settings) it runs ``args`` as a one-input invocation
@@ -1011,7 +1287,7 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
 
     if exports is None:
         exports = check_settings(args)
-        (path, out_dir), = list_inputs(args)[:1]
+        ((path, out_dir),) = list_inputs(args)[:1]
     out_dir = pathlib.Path(args.out) if out_dir is None else out_dir
     check_out_dir(out_dir)
     claim_out_dir(out_dir, args)
@@ -1025,39 +1301,80 @@ def run(args: argparse.Namespace, path: Optional[str] = None, out_dir: Optional[
         check_input_kind(path)
     if args.camera is not None:
         check_camera(args.camera)
-    source = open_source(path, size, camera=args.camera, start=args.start, stride=args.stride,
-                         max_frames=max_frames, frame_cap=None if args.no_frame_cap else image_utils.DEFAULT_FRAME_CAP)
+    source = open_source(
+        path,
+        size,
+        camera=args.camera,
+        start=args.start,
+        stride=args.stride,
+        max_frames=max_frames,
+        frame_cap=None if args.no_frame_cap else image_utils.DEFAULT_FRAME_CAP,
+    )
     folder_files = None
     if source.kind == "image_folder":
         folder_files = [p.name for p in image_utils.list_image_files(source.path)]
-    params, config, model_info = (load_model(args.checkpoint, args.config, args.seed, args.precision)
-                                  if model is None else model())
+    params, config, model_info = (
+        load_model(args.checkpoint, args.config, args.seed, args.precision) if model is None else model()
+    )
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
-    console.info(f"{PROG}: streaming {source.kind}{' ' + safe_files.printable(source.path) if source.path else ''}"
-                 + (f" ({source.length} frames at most)" if source.length is not None
-                    else " (until its end or Ctrl-C)"))
+    console.info(
+        f"{PROG}: streaming {source.kind}{' ' + safe_files.printable(source.path) if source.path else ''}"
+        + (f" ({source.length} frames at most)" if source.length is not None else " (until its end or Ctrl-C)")
+    )
     if model_info["random"]:
         console.result(RANDOM_WARNING)
-    console.info(f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
-                 f"{cache.max_tokens}, quant {cache.quant}")
+    console.info(
+        f"model: {model_info['weights']} ({n_params / 1e6:.1f} M params); cache {cache.policy}, max_tokens "
+        f"{cache.max_tokens}, quant {cache.quant}"
+    )
     from xsv_jax.cli import COMPILE_CACHE
 
-    console.debug(f"compilation cache: {COMPILE_CACHE.dir if COMPILE_CACHE.enabled else 'off'}; settings: "
-                  + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items()) if v not in (None, False, [])))
+    console.debug(
+        f"compilation cache: {COMPILE_CACHE.dir if COMPILE_CACHE.enabled else 'off'}; settings: "
+        + ", ".join(f"{k}={v}" for k, v in sorted(vars(args).items()) if v not in (None, False, []))
+    )
 
     own_view = view is None
     view = open_view(args) if own_view else view
     try:
         state_extra = {"args": {k: v for k, v in vars(args).items() if k != "resume"}, "input": path}
-        return _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames,
-                                 model_info, n_params, view, job, state_extra=state_extra)
+        return _stream_and_write(
+            args,
+            params,
+            config,
+            cache,
+            source,
+            out_dir,
+            exports,
+            folder_files,
+            max_frames,
+            model_info,
+            n_params,
+            view,
+            job,
+            state_extra=state_extra,
+        )
     finally:
         if view is not None and own_view:
             view.close()
 
 
-def _stream_and_write(args, params, config, cache, source, out_dir, exports, folder_files, max_frames, model_info,
-                      n_params, view, job, state_extra=None) -> dict:
+def _stream_and_write(
+    args,
+    params,
+    config,
+    cache,
+    source,
+    out_dir,
+    exports,
+    folder_files,
+    max_frames,
+    model_info,
+    n_params,
+    view,
+    job,
+    state_extra=None,
+) -> dict:
     """The stream and the outputs of :func:`run`, feeding ``view`` (a LiveView or None) as it goes;
     ``job`` (or None) is recorded as the summary's ``"job"``."""
     import xsv_jax
@@ -1065,38 +1382,73 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
 
     per_step = resolve_frames_per_step(args, source)
     console = Console.from_args(args)
-    res = stream_to_store(params, config, cache, source, out_dir, chunk_frames=args.chunk_frames,
-                          frames_per_step=per_step, progress=not args.no_progress and console.progress,
-                          on_frame=None if view is None else view_feeder(view),
-                          on_chunk=lambda arrays: console.debug(
-                              f"{PROG}: wrote frames {int(arrays['frame_index'][0])}.."
-                              f"{int(arrays['frame_index'][-1])}"),
-                          keep=parse_keep(args.keep), compress=args.compress,
-                          state_every=state_every(args, cache), state_extra=state_extra, resume=bool(args.resume))
+    res = stream_to_store(
+        params,
+        config,
+        cache,
+        source,
+        out_dir,
+        chunk_frames=args.chunk_frames,
+        frames_per_step=per_step,
+        progress=not args.no_progress and console.progress,
+        on_frame=None if view is None else view_feeder(view),
+        on_chunk=lambda arrays: console.debug(
+            f"{PROG}: wrote frames {int(arrays['frame_index'][0])}..{int(arrays['frame_index'][-1])}"
+        ),
+        keep=parse_keep(args.keep),
+        compress=args.compress,
+        state_every=state_every(args, cache),
+        state_extra=state_extra,
+        resume=bool(args.resume),
+    )
     s, (h, w), latency, state = res["frames"], res["image_hw"], res["latency_ms"], res["state"]
     if res["interrupted"]:
         print(f"{PROG}: interrupted after {s} frames; writing the outputs of those", file=sys.stderr)
     if res["resumed_from"]:
-        console.info(f"{PROG}: resumed after frame {res['resumed_from']} of the store; {s - res['resumed_from']} "
-                     f"frames streamed now")
+        console.info(
+            f"{PROG}: resumed after frame {res['resumed_from']} of the store; {s - res['resumed_from']} "
+            f"frames streamed now"
+        )
     timings = timing_summary(latency, per_step)
-    console.info(f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
-          f"first {'frame' if per_step == 1 else 'step'} {timings['first_frame_s']:.2f} s (includes the jit compile)"
-          + (f"; then {timings['steady_ms_mean']:.1f} ms per frame ({timings['steady_fps']:.1f} fps)"
-             if timings["steady_ms_mean"] is not None else ""))
+    console.info(
+        f"{s} frames of {h}x{w}, {config.tokens_per_frame((h, w))} tokens per frame, {per_step} a step; "
+        f"first {'frame' if per_step == 1 else 'step'} {timings['first_frame_s']:.2f} s (includes the jit compile)"
+        + (
+            f"; then {timings['steady_ms_mean']:.1f} ms per frame ({timings['steady_fps']:.1f} fps)"
+            if timings["steady_ms_mean"] is not None
+            else ""
+        )
+    )
     console.info(xsv_jax.memory_summary(state))
     in_use = cache_bytes_in_use(state)
-    console.info(f"  in use after {s} frames: {format_bytes(in_use['total'])} ({res['cache_len_last']} "
-          f"global tokens per layer)")
+    console.info(
+        f"  in use after {s} frames: {format_bytes(in_use['total'])} ({res['cache_len_last']} global tokens per layer)"
+    )
     outputs = write_outputs(out_dir, exports, args, (h, w), folder_files)
     summary = {
-        "input": source.info(), "frames": s, "interrupted": res["interrupted"], "image_hw": [h, w],
-        "start": args.start, "stride": args.stride, "max_frames": max_frames,
-        "model": dict(model_info, num_params=n_params), "tokens_per_frame": config.tokens_per_frame((h, w)),
-        "cache": {"policy": cache.policy, "max_tokens": cache.max_tokens, "pool_size": cache.pool_size,
-                  "quant": cache.quant, "bits": cache.bits, "group_size": cache.group_size},
-        "timings": timings, "cache_bytes_allocated": xsv_jax.cache_nbytes(state), "cache_bytes_in_use": in_use,
-        "cache_len_last": res["cache_len_last"], "compile_cache": COMPILE_CACHE.snapshot(), **outputs,
+        "input": source.info(),
+        "frames": s,
+        "interrupted": res["interrupted"],
+        "image_hw": [h, w],
+        "start": args.start,
+        "stride": args.stride,
+        "max_frames": max_frames,
+        "model": dict(model_info, num_params=n_params),
+        "tokens_per_frame": config.tokens_per_frame((h, w)),
+        "cache": {
+            "policy": cache.policy,
+            "max_tokens": cache.max_tokens,
+            "pool_size": cache.pool_size,
+            "quant": cache.quant,
+            "bits": cache.bits,
+            "group_size": cache.group_size,
+        },
+        "timings": timings,
+        "cache_bytes_allocated": xsv_jax.cache_nbytes(state),
+        "cache_bytes_in_use": in_use,
+        "cache_len_last": res["cache_len_last"],
+        "compile_cache": COMPILE_CACHE.snapshot(),
+        **outputs,
     }
     if job is not None:
         summary["job"] = dict(job)
@@ -1110,12 +1462,16 @@ def _stream_and_write(args, params, config, cache, source, out_dir, exports, fol
     stored = read_manifest(out_dir / "frames")["keys"]
     if source.ground_truth is not None and not model_info["random"] and {"depth", "world_points"} <= set(stored):
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
-        console.info("vs ground truth: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items()
-                                              if isinstance(v, float)))
+        console.info(
+            "vs ground truth: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items() if isinstance(v, float))
+        )
     text = json.dumps(summary, indent=1)
     safe_files.atomic_write(out_dir / "summary.json", lambda f: f.write(text), mode="w")
-    console.result(f"wrote {safe_files.printable(out_dir)}: {', '.join(summary['files'].values())} "
-                   f"({summary['point_cloud']['points']} points)")
+    console.result(
+        f"wrote {safe_files.printable(out_dir)}: {', '.join(summary['files'].values())} "
+        f"({summary['point_cloud']['points']} points)"
+    )
     if summary.get("refused"):
         raise UsageError(next(iter(summary["refused"].values())))
     if view is not None and not args.view_exit and not res["interrupted"]:
@@ -1156,8 +1512,13 @@ def open_view(args):
     from xsv_jax.io.view import LiveView
 
     try:
-        view = LiveView(args.view_host, args.view_port, points_per_frame=args.view_points,
-                        conf_percentile=args.conf_percentile, seed=args.seed)
+        view = LiveView(
+            args.view_host,
+            args.view_port,
+            points_per_frame=args.view_points,
+            conf_percentile=args.conf_percentile,
+            seed=args.seed,
+        )
     except OSError as err:
         raise UsageError(f"--view: cannot serve on {args.view_host}:{args.view_port}: {_one_line(err)}") from err
     Console.from_args(args).result(f"live view: {view.url}")
@@ -1178,9 +1539,11 @@ def warn_if_public(host: str, url: str) -> None:
     except OSError:
         address = name
     port = urllib.parse.urlsplit(url).port
-    warnings.warn(f"--view-host {host or '0.0.0.0'} serves the live view on every network interface: "
-                  f"anyone who can reach this machine can watch it at http://{address}:{port} "
-                  f"(use 127.0.0.1, the default, to keep it local)")
+    warnings.warn(
+        f"--view-host {host or '0.0.0.0'} serves the live view on every network interface: "
+        f"anyone who can reach this machine can watch it at http://{address}:{port} "
+        f"(use 127.0.0.1, the default, to keep it local)"
+    )
 
 
 def view_feeder(view):
@@ -1190,8 +1553,9 @@ def view_feeder(view):
         if not bool(row["frame_valid"]):
             return
         extr, intr = cameras(row["pose_enc"][None], row["images"].shape[:2])
-        view.add_frame(row["world_points"], row["world_points_conf"], row["images"], extr[0], intr[0],
-                       int(row["frame_index"]))
+        view.add_frame(
+            row["world_points"], row["world_points_conf"], row["images"], extr[0], intr[0], int(row["frame_index"])
+        )
 
     return feed
 
@@ -1206,8 +1570,9 @@ def check_input_kind(path: str) -> None:
         return
     known = tuple(dict.fromkeys((*IMAGE_EXTENSIONS, ".gif", ".apng", *VIDEO_EXTENSIONS)))
     if p.suffix.lower() not in known:
-        raise UsageError(f"{p} is not an image or a video (its suffix {p.suffix or '(none)'!r} is none of "
-                         f"{' '.join(known)})")
+        raise UsageError(
+            f"{p} is not an image or a video (its suffix {p.suffix or '(none)'!r} is none of {' '.join(known)})"
+        )
 
 
 def check_camera(device: int) -> None:
@@ -1216,13 +1581,13 @@ def check_camera(device: int) -> None:
     device that does not open would come before the one-line error)."""
     if device < 0:
         raise UsageError(f"--camera must be >= 0, got {device}")
-    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")      # read when cv2 is imported
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # read when cv2 is imported
     if sys.platform.startswith("linux") and not os.path.exists(f"/dev/video{device}"):
         raise UsageError(f"cannot open capture device {device}: there is no /dev/video{device}")
     try:
         import cv2
 
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)   # imported before: set it now
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # imported before: set it now
     except (ImportError, AttributeError):
         pass
 

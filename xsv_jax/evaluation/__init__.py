@@ -19,7 +19,16 @@ from xsv_jax.evaluation.metrics_recon import (
 )
 
 __all__ = [
-    "ALIGNMENTS", "DEPTH_METRIC_KEYS", "POSE_METRIC_KEYS", "RECON_METRIC_KEYS", "align_reconstruction",
-    "depth_metrics", "estimate_normals", "icp_point_to_point", "pose_metrics", "recon_metrics", "umeyama",
+    "ALIGNMENTS",
+    "DEPTH_METRIC_KEYS",
+    "POSE_METRIC_KEYS",
+    "RECON_METRIC_KEYS",
+    "align_reconstruction",
+    "depth_metrics",
+    "estimate_normals",
+    "icp_point_to_point",
+    "pose_metrics",
+    "recon_metrics",
+    "umeyama",
     "weighted_mean_metrics",
 ]

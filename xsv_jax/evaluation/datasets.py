@@ -44,14 +44,38 @@ from PIL import Image
 
 from xsv_jax.images import _open_rgb
 
-__all__ = ["BENCHMARKS", "Benchmark", "SequenceData", "eval_image_size", "iter_sequences", "load_eval_images",
-           "read_depth_png", "read_pose_rows", "read_sintel_dpt", "read_tum_trajectory"]
+__all__ = [
+    "BENCHMARKS",
+    "Benchmark",
+    "SequenceData",
+    "eval_image_size",
+    "iter_sequences",
+    "load_eval_images",
+    "read_depth_png",
+    "read_pose_rows",
+    "read_sintel_dpt",
+    "read_tum_trajectory",
+]
 
 PathLike = os.PathLike | str
 _PATCH = 14
 _SINTEL_TAG = 202021.25
-SINTEL_SEQUENCES = ("alley_2", "ambush_4", "ambush_5", "ambush_6", "cave_2", "cave_4", "market_2", "market_5",
-                    "market_6", "shaman_3", "sleeping_1", "sleeping_2", "temple_2", "temple_3")
+SINTEL_SEQUENCES = (
+    "alley_2",
+    "ambush_4",
+    "ambush_5",
+    "ambush_6",
+    "cave_2",
+    "cave_4",
+    "market_2",
+    "market_5",
+    "market_6",
+    "shaman_3",
+    "sleeping_1",
+    "sleeping_2",
+    "temple_2",
+    "temple_3",
+)
 BONN_SEQUENCES = ("balloon2", "crowd2", "crowd3", "person_tracking2", "synchronous")
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -154,11 +178,20 @@ def _quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
     """Unit quaternions [N, 4] (x, y, z, w) -> rotation matrices [N, 3, 3]."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        axis=1,
+    ).reshape(-1, 3, 3)
 
 
 def read_tum_trajectory(path: PathLike) -> np.ndarray:
@@ -187,7 +220,7 @@ def _read_matrix_blocks(path: pathlib.Path) -> np.ndarray:
     lines = [ln for ln in _need(path, "pose file").read_text().splitlines() if ln.strip()]
     blocks = []
     for i in range(0, len(lines) - 3, 4):
-        block = np.array([[float(v) for v in ln.split()] for ln in lines[i:i + 4]])
+        block = np.array([[float(v) for v in ln.split()] for ln in lines[i : i + 4]])
         blocks.append(np.eye(4) if np.isnan(block).any() else block)
     return np.stack(blocks)
 
@@ -229,24 +262,34 @@ def load_eval_images(paths: Sequence[PathLike], long_side: int = 518) -> np.ndar
 
 def _sintel(root: pathlib.Path) -> Iterator[SequenceData]:
     for seq in SINTEL_SEQUENCES:
-        yield SequenceData(seq, _files(root / "training" / "final" / seq, "*.png", "Sintel image"),
-                           _files(root / "training" / "depth" / seq, "*.dpt", "Sintel depth"), read_sintel_dpt)
+        yield SequenceData(
+            seq,
+            _files(root / "training" / "final" / seq, "*.png", "Sintel image"),
+            _files(root / "training" / "depth" / seq, "*.dpt", "Sintel depth"),
+            read_sintel_dpt,
+        )
 
 
 def _bonn(root: pathlib.Path) -> Iterator[SequenceData]:
     for seq in BONN_SEQUENCES:
         base = root / "rgbd_bonn_dataset" / f"rgbd_bonn_{seq}"
-        yield SequenceData(seq, _files(base / "rgb_110", "*.png", "Bonn image"),
-                           _files(base / "depth_110", "*.png", "Bonn depth"),
-                           lambda p: read_depth_png(p, 5000.0))
+        yield SequenceData(
+            seq,
+            _files(base / "rgb_110", "*.png", "Bonn image"),
+            _files(base / "depth_110", "*.png", "Bonn depth"),
+            lambda p: read_depth_png(p, 5000.0),
+        )
 
 
 def _kitti(root: pathlib.Path) -> Iterator[SequenceData]:
     base = root / "depth_selection" / "val_selection_cropped"
     for seq in _subdirs(base / "image_gathered"):
-        yield SequenceData(seq, _files(base / "image_gathered" / seq, "*.png", "KITTI image"),
-                           _files(base / "groundtruth_depth_gathered" / seq, "*.png", "KITTI depth"),
-                           lambda p: read_depth_png(p, 256.0))
+        yield SequenceData(
+            seq,
+            _files(base / "image_gathered" / seq, "*.png", "KITTI image"),
+            _files(base / "groundtruth_depth_gathered" / seq, "*.png", "KITTI depth"),
+            lambda p: read_depth_png(p, 256.0),
+        )
 
 
 def _with_poses(name: str, images: list, poses: np.ndarray, source: pathlib.Path) -> SequenceData:
@@ -281,22 +324,32 @@ def _seven_scenes(root: pathlib.Path, kf_every: int = 200) -> Iterator[SequenceD
             count = len(_files(base, "frame-*.color.png", "7-Scenes image"))
             ids = [f"{i:06d}" for i in range(count)][::kf_every]
             poses = np.stack([np.loadtxt(_need(base / f"frame-{i}.pose.txt", "pose file")) for i in ids])
-            yield SequenceData(f"{scene}/{seq}", [_need(base / f"frame-{i}.color.png", "image") for i in ids],
-                               [_need(base / f"frame-{i}.depth.proj.png", "depth file") for i in ids],
-                               lambda p: read_depth_png(p, 1000.0, max_valid=10.0), poses, SEVEN_SCENES_K)
+            yield SequenceData(
+                f"{scene}/{seq}",
+                [_need(base / f"frame-{i}.color.png", "image") for i in ids],
+                [_need(base / f"frame-{i}.depth.proj.png", "depth file") for i in ids],
+                lambda p: read_depth_png(p, 1000.0, max_valid=10.0),
+                poses,
+                SEVEN_SCENES_K,
+            )
 
 
 def _nrgbd(root: pathlib.Path, kf_every: int = 500) -> Iterator[SequenceData]:
     for scene in _subdirs(root):
         base = root / scene
         count = len(_files(base / "images", "img*.png", "NRGBD image"))
-        ids = list(range(count))[::max(1, min(kf_every, count // 2))]
+        ids = list(range(count))[:: max(1, min(kf_every, count // 2))]
         poses = _read_matrix_blocks(base / "poses.txt")
         if len(poses) < count:
             raise ValueError(f"{base / 'poses.txt'} holds {len(poses)} poses for {count} frames")
-        yield SequenceData(scene, [_need(base / "images" / f"img{i}.png", "image") for i in ids],
-                           [_need(base / "depth" / f"depth{i}.png", "depth file") for i in ids],
-                           lambda p: read_depth_png(p, 1000.0, max_valid=10.0), poses[ids] @ _GL_TO_CV, NRGBD_K)
+        yield SequenceData(
+            scene,
+            [_need(base / "images" / f"img{i}.png", "image") for i in ids],
+            [_need(base / "depth" / f"depth{i}.png", "depth file") for i in ids],
+            lambda p: read_depth_png(p, 1000.0, max_valid=10.0),
+            poses[ids] @ _GL_TO_CV,
+            NRGBD_K,
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -38,8 +38,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["ALIGNMENTS", "DEPTH_METRIC_KEYS", "align_depth", "depth_metrics", "torch_median",
-           "weighted_mean_metrics"]
+__all__ = ["ALIGNMENTS", "DEPTH_METRIC_KEYS", "align_depth", "depth_metrics", "torch_median", "weighted_mean_metrics"]
 
 ALIGNMENTS = ("median", "scale", "scale_shift", "lstsq", "metric")
 DEPTH_METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "delta_1.25", "delta_1.25^2", "delta_1.25^3")
@@ -62,8 +61,9 @@ def _scale_irls(p: np.ndarray, g: np.ndarray, iters: int = 10) -> float:
     return float(max(s, 1e-3))
 
 
-def _scale_shift_adam(p: np.ndarray, g: np.ndarray, s: float, lr: float = 1e-4, max_iters: int = 1000,
-                      tol: float = 1e-6) -> tuple[float, float]:
+def _scale_shift_adam(
+    p: np.ndarray, g: np.ndarray, s: float, lr: float = 1e-4, max_iters: int = 1000, tol: float = 1e-6
+) -> tuple[float, float]:
     """``(s, t)`` descending ``L = sum |s p + t - g|`` with Adam, as ``torch.optim.Adam`` steps.
 
     ``dL/ds = sum(sign(r) p)``, ``dL/dt = sum(sign(r))`` with ``r = s p + t - g`` (sign(0) = 0).
@@ -121,10 +121,20 @@ def _clip(x: np.ndarray, lo: Optional[float], hi: Optional[float]) -> np.ndarray
     return x
 
 
-def depth_metrics(pred, gt, *, align: str, max_depth: Optional[float] = None, mask=None,
-                  pre_clip_min: Optional[float] = None, pre_clip_max: Optional[float] = None,
-                  post_clip_min: Optional[float] = None, post_clip_max: Optional[float] = None,
-                  lr: float = 1e-4, max_iters: int = 1000) -> dict:
+def depth_metrics(
+    pred,
+    gt,
+    *,
+    align: str,
+    max_depth: Optional[float] = None,
+    mask=None,
+    pre_clip_min: Optional[float] = None,
+    pre_clip_max: Optional[float] = None,
+    post_clip_min: Optional[float] = None,
+    post_clip_max: Optional[float] = None,
+    lr: float = 1e-4,
+    max_iters: int = 1000,
+) -> dict:
     """Depth errors of ``pred`` against ``gt`` after an alignment (formulas in the module docstring).
 
     Args:
@@ -184,7 +194,9 @@ def weighted_mean_metrics(per_item: list[dict], weight_key: str = "valid_pixels"
         raise ValueError("no results to average")
     weights = np.array([m[weight_key] for m in per_item], dtype=np.float64)
     if not np.isfinite(weights).all() or weights.sum() <= 0:
-        raise ValueError(f"no item has a positive {weight_key} (the ground truth is NaN, zero or beyond "
-                         f"max_depth everywhere): nothing to average")
+        raise ValueError(
+            f"no item has a positive {weight_key} (the ground truth is NaN, zero or beyond "
+            f"max_depth everywhere): nothing to average"
+        )
     keys = [k for k in per_item[0] if k != weight_key]
     return {k: float(np.average([m[k] for m in per_item], weights=weights)) for k in keys}

@@ -28,8 +28,7 @@ from scipy.spatial import cKDTree
 
 from xsv_jax.evaluation.metrics_pose import umeyama
 
-__all__ = ["RECON_METRIC_KEYS", "align_reconstruction", "estimate_normals", "icp_point_to_point",
-           "recon_metrics"]
+__all__ = ["RECON_METRIC_KEYS", "align_reconstruction", "estimate_normals", "icp_point_to_point", "recon_metrics"]
 
 RECON_METRIC_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc1", "nc1_med", "nc2", "nc2_med", "nc", "nc_med")
 _NORMAL_CHUNK = 65536
@@ -56,11 +55,11 @@ def estimate_normals(points, knn: int = 30) -> np.ndarray:
     idx = idx.reshape(points.shape[0], k)
     normals = np.empty_like(points)
     for start in range(0, points.shape[0], _NORMAL_CHUNK):
-        nbrs = points[idx[start:start + _NORMAL_CHUNK]]  # [C, k, 3]
+        nbrs = points[idx[start : start + _NORMAL_CHUNK]]  # [C, k, 3]
         centred = nbrs - nbrs.mean(axis=1, keepdims=True)
         cov = np.einsum("cki,ckj->cij", centred, centred) / k
         _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
-        normals[start:start + _NORMAL_CHUNK] = vecs[:, :, 0]
+        normals[start : start + _NORMAL_CHUNK] = vecs[:, :, 0]
     return normals
 
 
@@ -77,9 +76,15 @@ def _transform(points: np.ndarray, mat: np.ndarray) -> np.ndarray:
     return points @ mat[:3, :3].T + mat[:3, 3]
 
 
-def icp_point_to_point(source, target, threshold: float, init: Optional[np.ndarray] = None,
-                       max_iteration: int = 30, relative_fitness: float = 1e-6,
-                       relative_rmse: float = 1e-6) -> np.ndarray:
+def icp_point_to_point(
+    source,
+    target,
+    threshold: float,
+    init: Optional[np.ndarray] = None,
+    max_iteration: int = 30,
+    relative_fitness: float = 1e-6,
+    relative_rmse: float = 1e-6,
+) -> np.ndarray:
     """Point-to-point ICP of ``source`` [N, 3] onto ``target`` [M, 3], as Open3D's ``registration_icp``.
 
     Each iteration pairs every source point with its nearest target point when their distance
@@ -159,10 +164,14 @@ def recon_metrics(pred_points, gt_points, pred_normals=None, gt_normals=None) ->
     dot1 = np.abs(np.sum(n_gt[idx_acc] * n_pred, axis=-1))
     dot2 = np.abs(np.sum(n_gt * n_pred[idx_comp], axis=-1))
     out = {
-        "acc": np.mean(dist_acc), "acc_med": np.median(dist_acc),
-        "comp": np.mean(dist_comp), "comp_med": np.median(dist_comp),
-        "nc1": np.mean(dot1), "nc1_med": np.median(dot1),
-        "nc2": np.mean(dot2), "nc2_med": np.median(dot2),
+        "acc": np.mean(dist_acc),
+        "acc_med": np.median(dist_acc),
+        "comp": np.mean(dist_comp),
+        "comp_med": np.median(dist_comp),
+        "nc1": np.mean(dot1),
+        "nc1_med": np.median(dot1),
+        "nc2": np.mean(dot2),
+        "nc2_med": np.median(dot2),
     }
     out["nc"] = (out["nc1"] + out["nc2"]) / 2
     out["nc_med"] = (out["nc1_med"] + out["nc2_med"]) / 2

@@ -48,13 +48,26 @@ __all__ = ["TASKS", "gt_points", "model_predictor", "oracle_predictor", "run_ben
 
 TASKS = {"video-depth": "depth", "mono-depth": "depth", "pose": "pose", "recon": "recon"}
 #: the reference's names for the depth metrics in its JSON files
-REFERENCE_DEPTH_KEYS = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "log_rmse": "Log RMSE",
-                        "delta_1.25": "δ < 1.25", "delta_1.25^2": "δ < 1.25^2", "delta_1.25^3": "δ < 1.25^3"}
+REFERENCE_DEPTH_KEYS = {
+    "abs_rel": "Abs Rel",
+    "sq_rel": "Sq Rel",
+    "rmse": "RMSE",
+    "log_rmse": "Log RMSE",
+    "delta_1.25": "δ < 1.25",
+    "delta_1.25^2": "δ < 1.25^2",
+    "delta_1.25^3": "δ < 1.25^3",
+}
 _TABLE_COLUMNS = {
     "depth": (("abs_rel", "Abs Rel ↓"), ("delta_1.25", "δ < 1.25 (%) ↑")),
     "pose": (("ate", "ATE ↓"), ("rpe_trans", "RPE trans ↓"), ("rpe_rot", "RPE rot ↓")),
-    "recon": (("acc", "Acc ↓"), ("acc_med", "Acc med ↓"), ("comp", "Comp ↓"), ("comp_med", "Comp med ↓"),
-              ("nc", "NC ↑"), ("nc_med", "NC med ↑")),
+    "recon": (
+        ("acc", "Acc ↓"),
+        ("acc_med", "Acc med ↓"),
+        ("comp", "Comp ↓"),
+        ("comp_med", "Comp med ↓"),
+        ("nc", "NC ↑"),
+        ("nc_med", "NC med ↑"),
+    ),
 }
 _CROP = 224
 #: metrics that table.md prints in percent (the JSON files keep fractions)
@@ -85,9 +98,11 @@ def model_predictor(params, config, cache) -> Predictor:
     def predict(seq: SequenceData, images: np.ndarray) -> dict:
         out = stream_scan(params, jnp.asarray(images), config=config, cache=cache)
         extrinsic, _ = pose_encoding_to_extri_intri(out["pose_enc"], tuple(images.shape[1:3]))
-        return {"depth": np.asarray(out["depth"][..., 0], dtype=np.float64),
-                "c2w": _c2w_from_extrinsic(np.asarray(extrinsic, dtype=np.float64)),
-                "points": np.asarray(out["world_points"], dtype=np.float64)}
+        return {
+            "depth": np.asarray(out["depth"][..., 0], dtype=np.float64),
+            "c2w": _c2w_from_extrinsic(np.asarray(extrinsic, dtype=np.float64)),
+            "points": np.asarray(out["world_points"], dtype=np.float64),
+        }
 
     return predict
 
@@ -102,8 +117,8 @@ def gt_points(seq: SequenceData, hw: tuple[int, int]) -> tuple[np.ndarray, np.nd
     depth = seq.gt_depth()
     height, width = depth.shape[1:]
     h, w = hw
-    rows = (np.arange(h) * height // h)
-    cols = (np.arange(w) * width // w)
+    rows = np.arange(h) * height // h
+    cols = np.arange(w) * width // w
     depth = depth[:, rows][:, :, cols]
     k = seq.intrinsic * np.array([[w / width], [h / height], [1.0]])
     v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
@@ -147,7 +162,7 @@ def _mono_depth(seq, images, predict, out_dir, options, align) -> list:
     per_frame = []
     for i in range(len(images)):
         one = _frame(seq, i)
-        pred = predict(one, images[i:i + 1])["depth"]
+        pred = predict(one, images[i : i + 1])["depth"]
         np.save(out_dir / seq.name / f"frame_{i:04d}.npy", pred[0].astype(np.float32))
         gt = one.gt_depth()
         per_frame.append(depth_metrics(_resize_to(pred, gt.shape[1:]), gt, align="median", **options))
@@ -156,9 +171,12 @@ def _mono_depth(seq, images, predict, out_dir, options, align) -> list:
 
 def _frame(seq: SequenceData, i: int) -> SequenceData:
     """Frame ``i`` of a sequence as a one-frame sequence."""
-    return dataclasses.replace(seq, image_paths=seq.image_paths[i:i + 1],
-                               depth_paths=None if seq.depth_paths is None else seq.depth_paths[i:i + 1],
-                               poses_c2w=None if seq.poses_c2w is None else seq.poses_c2w[i:i + 1])
+    return dataclasses.replace(
+        seq,
+        image_paths=seq.image_paths[i : i + 1],
+        depth_paths=None if seq.depth_paths is None else seq.depth_paths[i : i + 1],
+        poses_c2w=None if seq.poses_c2w is None else seq.poses_c2w[i : i + 1],
+    )
 
 
 def _write_tum(path: pathlib.Path, c2w: np.ndarray) -> None:
@@ -181,7 +199,7 @@ def _central(x: np.ndarray) -> np.ndarray:
     """The central 224 x 224 pixels of [S, H, W, ...] (all of a smaller side)."""
     h, w = x.shape[1:3]
     top, left = max(0, h // 2 - _CROP // 2), max(0, w // 2 - _CROP // 2)
-    return x[:, top:top + _CROP, left:left + _CROP]
+    return x[:, top : top + _CROP, left : left + _CROP]
 
 
 def _recon(seq, images, predict, out_dir, options, align) -> dict:
@@ -192,8 +210,9 @@ def _recon(seq, images, predict, out_dir, options, align) -> dict:
     pred_pts, gt_pts = pred[keep], gt[keep]
     aligned = align_reconstruction(pred_pts, gt_pts, threshold=0.1, umeyama_first=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out_dir / f"{seq.name.replace('/', '_')}.npz", pred=aligned.astype(np.float32),
-                        gt=gt_pts.astype(np.float32))
+    np.savez_compressed(
+        out_dir / f"{seq.name.replace('/', '_')}.npz", pred=aligned.astype(np.float32), gt=gt_pts.astype(np.float32)
+    )
     return recon_metrics(aligned, gt_pts)
 
 
@@ -210,15 +229,22 @@ def markdown_table(task: str, dataset: str, method: str, mean: dict, run_info: O
     cols = _TABLE_COLUMNS[TASKS[task]]
     head = "| Method | " + " | ".join(f"{dataset} {label}" for _, label in cols) + " |"
     rule = "|---|" + "---|" * len(cols)
-    row = f"| {method} | " + " | ".join(f"{100 * mean[key]:.1f}" if key in PERCENT_METRICS else f"{mean[key]:.3f}"
-                                        for key, _ in cols) + " |"
+    row = (
+        f"| {method} | "
+        + " | ".join(f"{100 * mean[key]:.1f}" if key in PERCENT_METRICS else f"{mean[key]:.3f}" for key, _ in cols)
+        + " |"
+    )
     lines = [head, rule, row]
     if run_info:
         model = run_info.get("model", {})
-        lines += ["", f"Model: {model.get('weights', '?')}"
-                      + (" (RANDOM weights: a smoke test of the pipeline, not a result)" if model.get("random") else "")
-                      + "; settings: " + ", ".join(f"{k} {v}" for k, v in run_info.get("settings", {}).items())
-                      + " (all in run.json)"]
+        lines += [
+            "",
+            f"Model: {model.get('weights', '?')}"
+            + (" (RANDOM weights: a smoke test of the pipeline, not a result)" if model.get("random") else "")
+            + "; settings: "
+            + ", ".join(f"{k} {v}" for k, v in run_info.get("settings", {}).items())
+            + " (all in run.json)",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -235,13 +261,15 @@ def _mean(task: str, per_seq: dict) -> dict:
 def _reference_layout(task: str, mean: dict) -> tuple[str, dict]:
     """The reference's result file name and content for ``task``."""
     if TASKS[task] == "depth":
-        return ("metric.json" if task == "mono-depth" else None), {REFERENCE_DEPTH_KEYS[k]: mean[k]
-                                                                  for k in DEPTH_METRIC_KEYS}
+        return ("metric.json" if task == "mono-depth" else None), {
+            REFERENCE_DEPTH_KEYS[k]: mean[k] for k in DEPTH_METRIC_KEYS
+        }
     return "result.json", mean
 
 
 def _process_share(items: list, index: int, count: int) -> list:
     from xsv_jax.parallel.distributed import share
+
     return items[share(len(items), index, count)]
 
 
@@ -260,10 +288,22 @@ def _merge_processes(per_seq: dict, out_dir: pathlib.Path, index: int, count: in
     return merged
 
 
-def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *, align: str = "scale",
-                  method: str = "xsv_jax", long_side: int = 518, progress: bool = True,
-                  max_sequences: Optional[int] = None, process_index: int = 0, processes: int = 1,
-                  run_info: Optional[dict] = None) -> dict:
+def run_benchmark(
+    task: str,
+    dataset: str,
+    root,
+    out_dir,
+    predict: Predictor,
+    *,
+    align: str = "scale",
+    method: str = "xsv_jax",
+    long_side: int = 518,
+    progress: bool = True,
+    max_sequences: Optional[int] = None,
+    process_index: int = 0,
+    processes: int = 1,
+    run_info: Optional[dict] = None,
+) -> dict:
     """Evaluate ``predict`` on one benchmark; write the result files under ``out_dir``.
 
     Args:
@@ -301,7 +341,7 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     # every sequence taken is found (its files listed and checked) before the first is streamed,
     # and none after the first max_sequences is looked at
     sequences = list(itertools.islice(iter_sequences(dataset, root), max_sequences))
-    if processes > 1:       # this process's contiguous block of the sequences
+    if processes > 1:  # this process's contiguous block of the sequences
         sequences = _process_share(sequences, process_index, processes)
     for seq in tqdm(sequences, desc=f"{task} {dataset}", unit="seq", disable=not progress):
         images = load_eval_images(seq.image_paths, long_side=long_side)
@@ -309,7 +349,7 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     here = {"evaluated_here": list(per_seq)} if processes > 1 else {}
     if processes > 1:
         per_seq = _merge_processes(per_seq, out_dir, process_index, processes)
-        if process_index != 0:          # process 0 writes the summary files
+        if process_index != 0:  # process 0 writes the summary files
             return {"per_sequence": per_seq, "mean": _mean(task, per_seq), **here}
     if not per_seq:
         raise ValueError(f"no sequences evaluated under {root}")
@@ -318,8 +358,18 @@ def run_benchmark(task: str, dataset: str, root, out_dir, predict: Predictor, *,
     (out_dir / (name or f"result_{align}.json")).write_text(json.dumps(content, ensure_ascii=False))
     (out_dir / "per_sequence.json").write_text(json.dumps(per_seq, indent=1, ensure_ascii=False))
     (out_dir / "table.md").write_text(markdown_table(task, dataset, method, mean, run_info))
-    info = {"schema": "xsv-eval/1", "task": task, "dataset": dataset, "root": str(root), "method": method,
-            "align": align, "long_side": long_side, "max_sequences": max_sequences,
-            "sequences": list(per_seq), **(run_info or {}), "mean": mean}
+    info = {
+        "schema": "xsv-eval/1",
+        "task": task,
+        "dataset": dataset,
+        "root": str(root),
+        "method": method,
+        "align": align,
+        "long_side": long_side,
+        "max_sequences": max_sequences,
+        "sequences": list(per_seq),
+        **(run_info or {}),
+        "mean": mean,
+    }
     (out_dir / "run.json").write_text(json.dumps(info, indent=1, ensure_ascii=False))
     return {"per_sequence": per_seq, "mean": mean, **here}

@@ -8,6 +8,19 @@ from xsv_jax.io.select import PointSelection, write_depth_pngs
 from xsv_jax.io.sources import Frame, Source, open_source
 from xsv_jax.io.store import ChunkWriter, iter_chunks, load_store, read_frames, read_manifest
 
-__all__ = ["ChunkWriter", "Frame", "PointSelection", "Source", "iter_chunks", "load_store", "open_source",
-           "point_cloud", "read_frames", "read_manifest", "read_ply", "store_point_cloud", "write_depth_pngs",
-           "write_ply"]
+__all__ = [
+    "ChunkWriter",
+    "Frame",
+    "PointSelection",
+    "Source",
+    "iter_chunks",
+    "load_store",
+    "open_source",
+    "point_cloud",
+    "read_frames",
+    "read_manifest",
+    "read_ply",
+    "store_point_cloud",
+    "write_depth_pngs",
+    "write_ply",
+]

@@ -27,8 +27,15 @@ from xsv_jax.io.trajectory import camera_to_world, rotation_to_quaternion
 __all__ = ["write_colmap", "write_glb", "frustum_segments"]
 
 
-def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw, names: Sequence[str],
-                 xyz: np.ndarray, rgb: np.ndarray) -> pathlib.Path:
+def write_colmap(
+    folder,
+    extrinsic: np.ndarray,
+    intrinsic: np.ndarray,
+    image_hw,
+    names: Sequence[str],
+    xyz: np.ndarray,
+    rgb: np.ndarray,
+) -> pathlib.Path:
     """Writes a COLMAP text model into ``folder`` (created); returns it. Shapes: see module."""
     folder = ensure_dir(folder)
     h, w = (int(v) for v in image_hw)
@@ -36,31 +43,43 @@ def write_colmap(folder, extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw,
     k = np.asarray(intrinsic, np.float64)
     n = len(e)
     with create_new(folder / "cameras.txt") as f:
-        f.write("# Camera list with one line of data per camera:\n"
-                "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-                f"# Number of cameras: {n}\n")
+        f.write(
+            "# Camera list with one line of data per camera:\n"
+            "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+            f"# Number of cameras: {n}\n"
+        )
         for i in range(n):
-            f.write(f"{i + 1} PINHOLE {w} {h} {k[i, 0, 0]:.9g} {k[i, 1, 1]:.9g} "
-                    f"{k[i, 0, 2] + 0.5:.9g} {k[i, 1, 2] + 0.5:.9g}\n")
+            f.write(
+                f"{i + 1} PINHOLE {w} {h} {k[i, 0, 0]:.9g} {k[i, 1, 1]:.9g} "
+                f"{k[i, 0, 2] + 0.5:.9g} {k[i, 1, 2] + 0.5:.9g}\n"
+            )
     q = rotation_to_quaternion(e[:, :, :3])
     with create_new(folder / "images.txt") as f:
-        f.write("# Image list with two lines of data per image:\n"
-                "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
-                "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
-                f"# Number of images: {n}, mean observations per image: 0\n")
+        f.write(
+            "# Image list with two lines of data per image:\n"
+            "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+            "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+            f"# Number of images: {n}, mean observations per image: 0\n"
+        )
         for i in range(n):
             vals = " ".join(f"{v:.12g}" for v in (*q[i], *e[i, :, 3]))
             # a name holding a newline would forge a record: control characters escaped
             f.write(f"{i + 1} {vals} {i + 1} {printable(names[i])}\n\n")
     with create_new(folder / "points3D.txt") as f:
-        f.write("# 3D point list with one line of data per point:\n"
-                "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
-                f"# Number of points: {len(xyz)}, mean track length: 0\n")
+        f.write(
+            "# 3D point list with one line of data per point:\n"
+            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+            f"# Number of points: {len(xyz)}, mean track length: 0\n"
+        )
         step = 100_000
         for start in range(0, len(xyz), step):
-            p, c = xyz[start:start + step], rgb[start:start + step]
-            f.write("".join(f"{start + j + 1} {p[j, 0]:.7g} {p[j, 1]:.7g} {p[j, 2]:.7g} "
-                            f"{c[j, 0]} {c[j, 1]} {c[j, 2]} 0\n" for j in range(len(p))))
+            p, c = xyz[start : start + step], rgb[start : start + step]
+            f.write(
+                "".join(
+                    f"{start + j + 1} {p[j, 0]:.7g} {p[j, 1]:.7g} {p[j, 2]:.7g} {c[j, 0]} {c[j, 1]} {c[j, 2]} 0\n"
+                    for j in range(len(p))
+                )
+            )
     return folder
 
 
@@ -70,17 +89,32 @@ def frustum_segments(extrinsic: np.ndarray, intrinsic: np.ndarray, image_hw, dep
     rot, centre = camera_to_world(extrinsic)
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
     k = np.asarray(intrinsic, np.float64)
-    rays = np.stack([(corners[None, :, 0] - k[:, None, 0, 2]) / k[:, None, 0, 0],
-                     (corners[None, :, 1] - k[:, None, 1, 2]) / k[:, None, 1, 1],
-                     np.ones((len(k), 4))], -1) * depth  # [S, 4, 3] in the camera frame
+    rays = (
+        np.stack(
+            [
+                (corners[None, :, 0] - k[:, None, 0, 2]) / k[:, None, 0, 0],
+                (corners[None, :, 1] - k[:, None, 1, 2]) / k[:, None, 1, 1],
+                np.ones((len(k), 4)),
+            ],
+            -1,
+        )
+        * depth
+    )  # [S, 4, 3] in the camera frame
     world = np.einsum("sij,skj->ski", rot, rays) + centre[:, None]
     spokes = np.stack([np.repeat(centre[:, None], 4, 1), world], 2)
     rim = np.stack([world, np.roll(world, -1, axis=1)], 2)
     return np.concatenate([spokes, rim], 1)
 
 
-def write_glb(path, xyz: np.ndarray, rgb: np.ndarray, extrinsic: np.ndarray, intrinsic: np.ndarray,
-              image_hw, max_frusta: int = 200) -> None:
+def write_glb(
+    path,
+    xyz: np.ndarray,
+    rgb: np.ndarray,
+    extrinsic: np.ndarray,
+    intrinsic: np.ndarray,
+    image_hw,
+    max_frusta: int = 200,
+) -> None:
     """Writes a GLB scene: the point cloud (``points``) and camera frusta (``cameras``)."""
     import trimesh
 
@@ -91,8 +125,9 @@ def write_glb(path, xyz: np.ndarray, rgb: np.ndarray, extrinsic: np.ndarray, int
     if len(extrinsic):
         pick = np.unique(np.linspace(0, len(extrinsic) - 1, min(max_frusta, len(extrinsic))).round().astype(int))
         extent = float(np.linalg.norm(np.percentile(xyz, 95, 0) - np.percentile(xyz, 5, 0))) if len(xyz) else 1.0
-        seg = frustum_segments(np.asarray(extrinsic)[pick], np.asarray(intrinsic)[pick], image_hw,
-                               depth=0.05 * max(extent, 1e-6))
+        seg = frustum_segments(
+            np.asarray(extrinsic)[pick], np.asarray(intrinsic)[pick], image_hw, depth=0.05 * max(extent, 1e-6)
+        )
         scene.add_geometry(trimesh.load_path(seg.reshape(-1, 2, 3)), geom_name="cameras")
     data = scene.export(file_type="glb")
     atomic_write(pathlib.Path(path), lambda f: f.write(data))

@@ -45,8 +45,9 @@ def to_rgb8(images: np.ndarray) -> np.ndarray:
     return np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
 
 
-def point_cloud(points: np.ndarray, conf: np.ndarray, images: np.ndarray, percentile: float,
-                max_points: int = 0, seed: int = 0):
+def point_cloud(
+    points: np.ndarray, conf: np.ndarray, images: np.ndarray, percentile: float, max_points: int = 0, seed: int = 0
+):
     """Confidence-filtered points and colours of in-memory arrays.
 
     Keeps finite points whose confidence is at or above the ``percentile``-th percentile of
@@ -117,8 +118,15 @@ def _voxel_merge(acc, keys, xyz, rgb):
     return uniq, sums[0], sums[1], np.bincount(inverse, weights=count, minlength=len(uniq)).astype(np.int64)
 
 
-def store_point_cloud(root, percentile: float = 50.0, max_points: int = 0, voxel_size: float = 0.0,
-                      seed: int = 0, max_samples: int = 1 << 21, select=None):
+def store_point_cloud(
+    root,
+    percentile: float = 50.0,
+    max_points: int = 0,
+    voxel_size: float = 0.0,
+    seed: int = 0,
+    max_samples: int = 1 << 21,
+    select=None,
+):
     """The point cloud of a store: ``(xyz [M,3] float32, rgb [M,3] uint8, threshold)``.
 
     Args:
@@ -179,8 +187,9 @@ def iter_selected(root, threshold: float, max_points: int, seed: int = 0, select
         yield xyz[idx].astype(np.float32), rgb[idx]
 
 
-def write_store_ply(path, root, percentile: float = 50.0, max_points: int = 0, seed: int = 0,
-                    max_samples: int = 1 << 21, select=None) -> tuple[int, float]:
+def write_store_ply(
+    path, root, percentile: float = 50.0, max_points: int = 0, seed: int = 0, max_samples: int = 1 << 21, select=None
+) -> tuple[int, float]:
     """``store_point_cloud`` without a voxel grid, written to a PLY one chunk at a time.
 
     Returns ``(points written, threshold)``; the points equal ``store_point_cloud``'s.
@@ -208,10 +217,12 @@ def _vertices(xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
 
 
 def _ply_header(count: int) -> bytes:
-    return ("ply\nformat binary_little_endian 1.0\ncomment written by xsv-stream\n"
-            f"element vertex {count}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode("ascii")
+    return (
+        "ply\nformat binary_little_endian 1.0\ncomment written by xsv-stream\n"
+        f"element vertex {count}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    ).encode("ascii")
 
 
 def write_ply(path, xyz: np.ndarray, rgb: np.ndarray) -> None:
@@ -225,6 +236,7 @@ def read_ply(path) -> np.ndarray:
     """The vertices of a PLY written by ``write_ply`` (structured array x y z red green blue)."""
     data = open(path, "rb").read()
     end = data.index(b"end_header\n") + len(b"end_header\n")
-    count = next(int(line.split()[2]) for line in data[:end].decode("ascii").splitlines()
-                 if line.startswith("element vertex"))
+    count = next(
+        int(line.split()[2]) for line in data[:end].decode("ascii").splitlines() if line.startswith("element vertex")
+    )
     return np.frombuffer(data[end:], dtype=_PLY_DTYPE, count=count)

@@ -23,21 +23,30 @@ import secrets
 import stat
 from typing import IO, Callable
 
-__all__ = ["OutputPathError", "RUN_MARKER", "atomic_write", "claim_output_dir", "create_new",
-           "ensure_dir", "is_previous_run", "printable"]
+__all__ = [
+    "OutputPathError",
+    "RUN_MARKER",
+    "atomic_write",
+    "claim_output_dir",
+    "create_new",
+    "ensure_dir",
+    "is_previous_run",
+    "printable",
+]
 
 #: A folder holding this (a chunk store's manifest) was written by a previous run.
 RUN_MARKER = ("frames", "manifest.json")
-_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(
-    os, "O_CLOEXEC", 0)
+_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
 _MAX_MARKER_BYTES = 64 << 20
 
 
 def printable(text: str) -> str:
     """``text`` with every control character (newline, escape, ...) written as ``\\xNN`` /
     ``\\uNNNN``: safe to print to a terminal or to put on one line of a text format."""
-    return "".join(c if c.isprintable() or c == " " else (
-        f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}") for c in str(text))
+    return "".join(
+        c if c.isprintable() or c == " " else (f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
+        for c in str(text)
+    )
 
 
 class OutputPathError(ValueError):
@@ -51,8 +60,9 @@ def _refuse_symlink(path: pathlib.Path) -> os.stat_result | None:
     except FileNotFoundError:
         return None
     if stat.S_ISLNK(st.st_mode):
-        raise OutputPathError(f"refusing to write {path}: it is a symlink (to "
-                              f"{os.readlink(path)!r}); remove it or choose another --out")
+        raise OutputPathError(
+            f"refusing to write {path}: it is a symlink (to {os.readlink(path)!r}); remove it or choose another --out"
+        )
     if not stat.S_ISREG(st.st_mode):
         raise OutputPathError(f"refusing to write {path}: it exists and is not a regular file")
     return st
@@ -105,8 +115,7 @@ def ensure_dir(path) -> pathlib.Path:
     path = pathlib.Path(path)
     path.mkdir(parents=True, exist_ok=True)
     if path.is_symlink() or not path.is_dir():
-        raise OutputPathError(f"refusing to write into {path}: it is a symlink or not a "
-                              f"directory")
+        raise OutputPathError(f"refusing to write into {path}: it is a symlink or not a directory")
     return path
 
 
@@ -134,8 +143,7 @@ def claim_output_dir(path, overwrite: bool = False) -> None:
     ``overwrite`` given. Raises :class:`OutputPathError` (one line) otherwise."""
     path = pathlib.Path(path)
     if path.is_symlink() and not path.is_dir():
-        raise OutputPathError(f"output directory {path} is a symlink to something that is not "
-                              f"a directory")
+        raise OutputPathError(f"output directory {path} is a symlink to something that is not a directory")
     if not path.is_dir():
         return
     try:
@@ -145,7 +153,9 @@ def claim_output_dir(path, overwrite: bool = False) -> None:
         raise OutputPathError(f"output directory {path} cannot be listed: {e}") from None
     if empty or overwrite or is_previous_run(path):
         return
-    raise OutputPathError(f"output directory {path} is not empty and holds no previous run of "
-                          f"xsv-stream (no {'/'.join(RUN_MARKER)}); choose an empty or new "
-                          f"folder, or pass --overwrite to write there anyway (files of the "
-                          f"same names are replaced, no other file is removed)")
+    raise OutputPathError(
+        f"output directory {path} is not empty and holds no previous run of "
+        f"xsv-stream (no {'/'.join(RUN_MARKER)}); choose an empty or new "
+        f"folder, or pass --overwrite to write there anyway (files of the "
+        f"same names are replaced, no other file is removed)"
+    )

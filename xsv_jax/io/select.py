@@ -138,8 +138,9 @@ class PointSelection:
         return {"world_points": xyz, "world_points_conf": conf, "images": arrays["images"]}
 
 
-def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
-                     names: Optional[Sequence[str]] = None) -> dict:
+def write_depth_pngs(
+    store, out_dir, selection: Optional[PointSelection] = None, names: Optional[Sequence[str]] = None
+) -> dict:
     """Per-frame depth and confidence of a store as 16-bit greyscale PNG, with a JSON sidecar.
 
     Writes ``out_dir/depth/<name>.png`` and ``out_dir/depth_conf/<name>.png`` (``<name>``:
@@ -156,7 +157,7 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
     from xsv_jax.io.store import iter_chunks
 
     selection = selection or PointSelection()
-    view = dataclasses.replace(selection, points_from="depth")      # the keep mask judges depth_conf
+    view = dataclasses.replace(selection, points_from="depth")  # the keep mask judges depth_conf
     keys = ("frame_index", "depth", "depth_conf", "images")
     out_dir = pathlib.Path(out_dir)
 
@@ -183,16 +184,18 @@ def write_depth_pngs(store, out_dir, selection: Optional[PointSelection] = None,
             position += 1
             for folder, values, scale in (("depth", d[i], d_scale), ("depth_conf", c[i], c_scale)):
                 q = np.where(keep[i], np.clip(np.round(np.where(keep[i], values, 0) / scale), 1, 65535), 0)
-                with create_new(out_dir / folder / f"{name}.png", "wb") as f:   # never through a symlink
+                with create_new(out_dir / folder / f"{name}.png", "wb") as f:  # never through a symlink
                     Image.fromarray(q.astype(np.uint16)).save(f, format="PNG")
             files.append({"frame_index": int(arrays["frame_index"][i]), "file": f"{name}.png"})
     sidecar = {
         "format": "16-bit greyscale PNG per frame: depth/<file> and depth_conf/<file>",
-        "depth_scale": d_scale, "conf_scale": c_scale,
+        "depth_scale": d_scale,
+        "conf_scale": c_scale,
         "decode": "depth = value * depth_scale, conf = value * conf_scale; value 0: no depth (non-finite, "
-                  "or dropped by the masks / per-frame confidence filter)",
+        "or dropped by the masks / per-frame confidence filter)",
         "depth_unit": "the model's depth, in the scene's units (the camera's z distance)",
-        "masks": list(selection.masks), "frame_conf_percentile": selection.frame_percentile,
+        "masks": list(selection.masks),
+        "frame_conf_percentile": selection.frame_percentile,
         "frames": files,
     }
     text = json.dumps(sidecar, indent=1)

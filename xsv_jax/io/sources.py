@@ -78,7 +78,7 @@ def conform(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     ch, cw = min(h, hw[0]), min(w, hw[1])
     sy, sx = (h - ch) // 2, (w - cw) // 2
     dy, dx = (hw[0] - ch) // 2, (hw[1] - cw) // 2
-    out[dy:dy + ch, dx:dx + cw] = image[sy:sy + ch, sx:sx + cw]
+    out[dy : dy + ch, dx : dx + cw] = image[sy : sy + ch, sx : sx + cw]
     return out
 
 
@@ -90,9 +90,11 @@ def _same_shape(frames: Iterator[Frame], where: str) -> Iterator[Frame]:
             hw = frame.image.shape[:2]
         elif frame.image.shape[:2] != hw:
             if not warned:
-                warnings.warn(f"{where}: frame {frame.name} is {frame.image.shape[0]}x{frame.image.shape[1]}, "
-                              f"not {hw[0]}x{hw[1]} like the first; such frames are centre-padded or cropped",
-                              stacklevel=2)
+                warnings.warn(
+                    f"{where}: frame {frame.name} is {frame.image.shape[0]}x{frame.image.shape[1]}, "
+                    f"not {hw[0]}x{hw[1]} like the first; such frames are centre-padded or cropped",
+                    stacklevel=2,
+                )
                 warned = True
             frame = frame._replace(image=conform(frame.image, hw))
         yield frame
@@ -143,8 +145,10 @@ def _camera_frames(device: int, size: int) -> Iterator[Frame]:
     try:
         import cv2
     except ImportError as err:
-        raise ImportError(f"reading capture device {device} needs OpenCV: pip install "
-                          f"opencv-python-headless (or the package's video extra)") from err
+        raise ImportError(
+            f"reading capture device {device} needs OpenCV: pip install "
+            f"opencv-python-headless (or the package's video extra)"
+        ) from err
     cap = cv2.VideoCapture(device)
     if not cap.isOpened():
         cap.release()
@@ -174,9 +178,17 @@ def scene_hw(width: int) -> tuple[int, int]:
     return max(14, int(round(width * 0.75 / 14)) * 14), width
 
 
-def open_source(path: Optional[str], size: int, *, camera: Optional[int] = None, start: int = 0,
-                stride: int = 1, max_frames: Optional[int] = None, frame_cap: Optional[int] = None,
-                scene_seed: int = 0) -> Source:
+def open_source(
+    path: Optional[str],
+    size: int,
+    *,
+    camera: Optional[int] = None,
+    start: int = 0,
+    stride: int = 1,
+    max_frames: Optional[int] = None,
+    frame_cap: Optional[int] = None,
+    scene_seed: int = 0,
+) -> Source:
     """Open a source of frames; nothing is decoded until its ``frames`` are iterated.
 
     Args:
@@ -211,8 +223,9 @@ def open_source(path: Optional[str], size: int, *, camera: Optional[int] = None,
         source.frames = _decoded_frames(itertools.islice(frames, start, None, stride), source, f"camera {camera}")
     elif path is None:
         hw = scene_hw(size)
-        gen = (Frame(i, f"frame_{i:06d}", f["images"])
-               for i, f in scene_mod.scene_frames(hw, start=start, stride=stride))
+        gen = (
+            Frame(i, f"frame_{i:06d}", f["images"]) for i, f in scene_mod.scene_frames(hw, start=start, stride=stride)
+        )
         source = Source("synthetic_scene", None, gen, ground_truth=lambda i: scene_mod.scene_frame(i, hw))
     else:
         src = pathlib.Path(path)
@@ -227,8 +240,10 @@ def open_source(path: Optional[str], size: int, *, camera: Optional[int] = None,
             source.frames = _folder_frames([(0, src)][start:], size, source.skipped)
         else:
             source = Source("video", str(src), iter(()))
-            frames = (Frame(i, f"{src.stem}_{i:06d}", im)
-                      for i, im in image_utils.iter_video_frames(src, "crop", size, start=start, stride=stride))
+            frames = (
+                Frame(i, f"{src.stem}_{i:06d}", im)
+                for i, im in image_utils.iter_video_frames(src, "crop", size, start=start, stride=stride)
+            )
             source.frames = _decoded_frames(frames, source, src.name)
     frames = _same_shape(source.frames, source.path or source.kind)
     if limit is not None:
@@ -243,7 +258,10 @@ def _capped(frames: Iterator[Frame], limit: int, warn: bool, where) -> Iterator[
     for count, frame in enumerate(frames):
         if count == limit:
             if warn:
-                warnings.warn(f"{where} has more than {limit} frames; using the first {limit} "
-                              f"(--max-frames N or --no-frame-cap to change)", stacklevel=2)
+                warnings.warn(
+                    f"{where} has more than {limit} frames; using the first {limit} "
+                    f"(--max-frames N or --no-frame-cap to change)",
+                    stacklevel=2,
+                )
             return
         yield frame

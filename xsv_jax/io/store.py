@@ -24,8 +24,7 @@ import numpy as np
 
 from xsv_jax.io.safe_files import atomic_write
 
-__all__ = ["ChunkWriter", "read_manifest", "iter_chunks", "load_store", "read_frames", "is_chunk_name",
-           "STORE_VERSION"]
+__all__ = ["ChunkWriter", "read_manifest", "iter_chunks", "load_store", "read_frames", "is_chunk_name", "STORE_VERSION"]
 
 STORE_VERSION = 1
 MANIFEST = "manifest.json"
@@ -125,8 +124,15 @@ class ChunkWriter:
         self._write_manifest(complete=True)
 
     def _write_manifest(self, complete: bool) -> None:
-        manifest = dict(self.meta, version=STORE_VERSION, frames=self.frames, complete=complete,
-                        chunk_frames=self.chunk_frames, keys=self.keys, chunks=self.chunks)
+        manifest = dict(
+            self.meta,
+            version=STORE_VERSION,
+            frames=self.frames,
+            complete=complete,
+            chunk_frames=self.chunk_frames,
+            keys=self.keys,
+            chunks=self.chunks,
+        )
         text = json.dumps(manifest, indent=1).encode()
         _atomic_write(self.root / MANIFEST, lambda f: f.write(text))
 
@@ -169,6 +175,6 @@ def read_frames(root, positions: Iterable[int], keys: Optional[Sequence[str]] = 
         if not local:
             continue
         with np.load(root / chunk["file"]) as z:
-            for k in (keys if keys is not None else z.files):
+            for k in keys if keys is not None else z.files:
                 parts.setdefault(k, []).append(z[k][local])
     return {k: np.concatenate(v) for k, v in parts.items()}

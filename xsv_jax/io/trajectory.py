@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rotation_to_quaternion", "quaternion_to_rotation", "camera_to_world", "tum_lines",
-           "read_tum"]
+__all__ = ["rotation_to_quaternion", "quaternion_to_rotation", "camera_to_world", "tum_lines", "read_tum"]
 
 
 def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
@@ -23,12 +22,15 @@ def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
     s = np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], -1)[..., 0], 1e-300))
     d21, d02, d10 = r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]
     s21, s02, s10 = r[..., 2, 1] + r[..., 1, 2], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 0] + r[..., 0, 1]
-    q = np.stack([
-        np.stack([s * s, d21, d02, d10], -1),
-        np.stack([d21, s * s, s10, s02], -1),
-        np.stack([d02, s10, s * s, s21], -1),
-        np.stack([d10, s02, s21, s * s], -1),
-    ], -2)  # row k is 2 s * q when candidate k is the largest
+    q = np.stack(
+        [
+            np.stack([s * s, d21, d02, d10], -1),
+            np.stack([d21, s * s, s10, s02], -1),
+            np.stack([d02, s10, s * s, s21], -1),
+            np.stack([d10, s02, s21, s * s], -1),
+        ],
+        -2,
+    )  # row k is 2 s * q when candidate k is the largest
     q = np.take_along_axis(q, k[..., None, None], -2)[..., 0, :] / (2 * s[..., None])
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0, -q, q)
@@ -38,11 +40,14 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """Rotation matrices [..., 3, 3] of quaternions ``(w, x, y, z)`` [..., 4]."""
     q = np.asarray(q, np.float64)
     w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def camera_to_world(extrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,8 +27,17 @@ from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "POINTS_PER_FRAME", "LiveView", "camera_pose", "check_bindable", "confident",
-           "frustum_fov", "subsample_frame"]
+__all__ = [
+    "DEFAULT_HOST",
+    "DEFAULT_PORT",
+    "POINTS_PER_FRAME",
+    "LiveView",
+    "camera_pose",
+    "check_bindable",
+    "confident",
+    "frustum_fov",
+    "subsample_frame",
+]
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
@@ -36,8 +45,9 @@ POINTS_PER_FRAME = 2000
 FRUSTUM_COLOR = (40, 90, 200)
 
 
-def subsample_frame(world_points: np.ndarray, conf: np.ndarray, image: np.ndarray, n: int,
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def subsample_frame(
+    world_points: np.ndarray, conf: np.ndarray, image: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(xyz [k,3] float32, rgb [k,3] uint8, conf [k] float32)``: at most ``n`` of a frame's
     finite points, drawn uniformly without replacement.
 
@@ -51,8 +61,10 @@ def subsample_frame(world_points: np.ndarray, conf: np.ndarray, image: np.ndarra
         img = (np.clip(img.astype(np.float32), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     rgb = img.reshape(-1, 3)
     if not len(xyz) == len(c) == len(rgb):
-        raise ValueError(f"world_points {np.shape(world_points)}, conf {np.shape(conf)} and image "
-                         f"{np.shape(image)} do not describe the same pixels")
+        raise ValueError(
+            f"world_points {np.shape(world_points)}, conf {np.shape(conf)} and image "
+            f"{np.shape(image)} do not describe the same pixels"
+        )
     ok = np.flatnonzero(np.isfinite(xyz).all(-1) & np.isfinite(c))
     if len(ok) > n:
         ok = np.sort(rng.choice(ok, size=n, replace=False))
@@ -141,9 +153,16 @@ class LiveView:
       OSError: ``host`` is unknown or not an address of this machine.
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
-                 points_per_frame: int = POINTS_PER_FRAME, conf_percentile: float = 50.0, seed: int = 0,
-                 server=None):
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        points_per_frame: int = POINTS_PER_FRAME,
+        conf_percentile: float = 50.0,
+        seed: int = 0,
+        server=None,
+    ):
         if points_per_frame < 1:
             raise ValueError(f"points_per_frame must be >= 1, got {points_per_frame}")
         if not 0.0 <= conf_percentile < 100.0:
@@ -163,12 +182,16 @@ class LiveView:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
         self._scale: Optional[float] = None
-        self._shading = ({"point_shading": "flat"}
-                         if "point_shading" in inspect.signature(self.server.scene.add_point_cloud).parameters else {})
+        self._shading = (
+            {"point_shading": "flat"}
+            if "point_shading" in inspect.signature(self.server.scene.add_point_cloud).parameters
+            else {}
+        )
         self.server.scene.set_up_direction("-y")
         gui = self.server.gui
-        self.conf_slider = gui.add_slider("confidence percentile", min=0.0, max=99.0, step=1.0,
-                                          initial_value=self.conf_percentile)
+        self.conf_slider = gui.add_slider(
+            "confidence percentile", min=0.0, max=99.0, step=1.0, initial_value=self.conf_percentile
+        )
         self.frame_slider = gui.add_slider("frames shown", min=0, max=0, step=1, initial_value=0)
         self.info = gui.add_markdown("waiting for the first frame")
         self.conf_slider.on_update(lambda _event: self.set_conf_percentile(self.conf_slider.value))
@@ -180,8 +203,15 @@ class LiveView:
         host = self.server.get_host()
         return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.server.get_port()}"
 
-    def add_frame(self, world_points: np.ndarray, conf: np.ndarray, image: np.ndarray, extrinsic: np.ndarray,
-                  intrinsic: np.ndarray, frame_index: Optional[int] = None) -> None:
+    def add_frame(
+        self,
+        world_points: np.ndarray,
+        conf: np.ndarray,
+        image: np.ndarray,
+        extrinsic: np.ndarray,
+        intrinsic: np.ndarray,
+        frame_index: Optional[int] = None,
+    ) -> None:
         """Adds one frame: its points (``[H, W, 3]``, subsampled), confidences ``[H, W]``, colours
         (``image [H, W, 3]``) and camera (camera-from-world ``extrinsic [3, 4]``, ``intrinsic [3, 3]``).
         """
@@ -195,8 +225,14 @@ class LiveView:
             wxyz, center = camera_pose(extrinsic)
             fov, aspect = frustum_fov(intrinsic, (h, w))
             frame.frustum = self.server.scene.add_camera_frustum(
-                f"/cameras/{position:06d}", fov=fov, aspect=aspect, scale=0.05 * self._scale,
-                color=FRUSTUM_COLOR, wxyz=wxyz, position=center)
+                f"/cameras/{position:06d}",
+                fov=fov,
+                aspect=aspect,
+                scale=0.05 * self._scale,
+                color=FRUSTUM_COLOR,
+                wxyz=wxyz,
+                position=center,
+            )
             self.frames.append(frame)
             self._draw(position)
             following = self.shown == position
@@ -226,7 +262,7 @@ class LiveView:
     def visible_points(self) -> int:
         """How many points the page shows now (with both sliders applied)."""
         with self._lock:
-            return int(sum(int(confident(f.conf, self.conf_percentile).sum()) for f in self.frames[:self.shown]))
+            return int(sum(int(confident(f.conf, self.conf_percentile).sum()) for f in self.frames[: self.shown]))
 
     def clear(self) -> None:
         """Removes every frame (points and cameras) for a new stream; the sliders stay."""
@@ -265,8 +301,8 @@ class LiveView:
         f = self.frames[i]
         keep = confident(f.conf, self.conf_percentile)
         f.cloud = self.server.scene.add_point_cloud(
-            f"/points/{i:06d}", points=f.xyz[keep], colors=f.rgb[keep], point_size=0.01 * self._scale,
-            **self._shading)
+            f"/points/{i:06d}", points=f.xyz[keep], colors=f.rgb[keep], point_size=0.01 * self._scale, **self._shading
+        )
 
     def _set_visible(self, i: int, visible: bool) -> None:
         f = self.frames[i]

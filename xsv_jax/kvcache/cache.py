@@ -207,8 +207,9 @@ class CacheConfig:
             raise ValueError("max_tokens and pool_size must be positive")
         if self.budget_cap is not None and not policy_cls.shares_budget:
             raise ValueError(f"budget_cap applies to policy='infinite' only, not {self.policy!r}")
-        if self.budget_cap is not None and not (isinstance(self.budget_cap, (int, float))
-                                                and not isinstance(self.budget_cap, bool) and self.budget_cap >= 1):
+        if self.budget_cap is not None and not (
+            isinstance(self.budget_cap, (int, float)) and not isinstance(self.budget_cap, bool) and self.budget_cap >= 1
+        ):
             raise ValueError(f"budget_cap must be None or a number >= 1 (times max_tokens), got {self.budget_cap!r}")
         if self.scale_dtype not in SCALE_DTYPES:
             raise ValueError(f"scale_dtype must be float32, float16 or bfloat16, got {self.scale_dtype!r}")
@@ -218,7 +219,7 @@ class CacheConfig:
             unknown = [k for k, _ in self.policy_options if k not in fields]
             if unknown:
                 raise ValueError(f"policy {self.policy!r} has no option {unknown[0]!r}; its options: {sorted(fields)}")
-            _ = self.selector                 # the policy checks the values
+            _ = self.selector  # the policy checks the values
 
     def replace(self, **changes) -> "CacheConfig":
         return dataclasses.replace(self, **changes)
@@ -238,8 +239,7 @@ class CacheConfig:
         only head_dim 64 is quantized)."""
         if self.quant is None or head_dim != QUANT_HEAD_DIM:
             return None
-        return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size,
-                                   scale_dtype=self.scale_dtype)
+        return Quantizer.from_mode(self.quant, bits=self.bits, group_size=self.group_size, scale_dtype=self.scale_dtype)
 
     def quantizes(self, head_dim: int) -> bool:
         """Whether an attention with this head_dim stores quantized K/V."""
@@ -265,7 +265,7 @@ class CacheSpec:
     quantizer: Optional[Quantizer]
     straight_through: bool
     cap: Capacity
-    n: int                    # tokens per call
+    n: int  # tokens per call
 
     @property
     def packed(self) -> bool:
@@ -373,8 +373,7 @@ class LayerCache:
             out.append(_write(past, new, self.length, axis=2))
         return out[0], out[1], self.length + k_new.shape[2]
 
-    def compress(self, q_new: Array, k_work: Array, v_work: Array, new_ids: Optional[Array] = None
-                 ) -> "LayerCache":
+    def compress(self, q_new: Array, k_work: Array, v_work: Array, new_ids: Optional[Array] = None) -> "LayerCache":
         """Step 3: quantize (optionally), select ``store`` slots and gather them.
 
         Gradients (see "Gradients through the cache" in the module docstring): the selection
@@ -394,7 +393,7 @@ class LayerCache:
         n = q_new.shape[2]
         total = self.length + n
         qz = spec.quantizer
-        if qz is not None:                                   # scores read the stored keys' values
+        if qz is not None:  # scores read the stored keys' values
             k_s, k_score = qz.quantize(k_work, total, "k", return_values=True)
             v_s = qz.quantize(v_work, total, "v")
             if spec.straight_through:
@@ -404,9 +403,15 @@ class LayerCache:
 
         ids = self._work_ids(new_ids)
 
-        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_work.shape[0],
-                             scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),
-                             queries=q_new, keys=lambda: k_score)
+        step = SelectionStep(
+            total=total,
+            n=n,
+            store=spec.cap.store,
+            batch=k_work.shape[0],
+            scores=lambda pool: prune.xstream_scores(q_new, k_score, total, n, pool),
+            queries=q_new,
+            keys=lambda: k_score,
+        )
         idx = spec.policy.select(step)
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
@@ -419,7 +424,7 @@ class LayerCache:
         ids, cap = self.ids, self.spec.cap
         if ids is None:
             return None
-        axis = ids.ndim - 1                       # [B, store], or [B, heads, store] (per-head ids)
+        axis = ids.ndim - 1  # [B, store], or [B, heads, store] (per-head ids)
         if cap.work > cap.store:
             ids = jnp.pad(ids, [(0, 0)] * axis + [(0, cap.work - cap.store)], constant_values=-1)
         if axis == 2:
@@ -433,8 +438,9 @@ class LayerCache:
         spec = self.spec
         return spec.quantizer is None and spec.cap.work > spec.cap.store
 
-    def attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
-               ) -> tuple[Array, "LayerCache"]:
+    def attend(
+        self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
+    ) -> tuple[Array, "LayerCache"]:
         """One cached attention step: the current queries attend over the stored past and the
         current K/V, then the cache takes in the current K/V and compresses itself.
 
@@ -454,8 +460,7 @@ class LayerCache:
         out = prefix_attention(q, k_work, v_work, total)
         return out, self.compress(q, k_work, v_work, new_ids)
 
-    def _compress_parts(self, q_new: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
-                        ) -> "LayerCache":
+    def _compress_parts(self, q_new: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]) -> "LayerCache":
         """:meth:`compress` of the work buffer ``extend`` would build, without building it."""
         spec = self.spec
         n = q_new.shape[2]
@@ -473,8 +478,9 @@ class LayerCache:
             past = jnp.pad(self.k, ((0, 0), (0, 0), (0, spec.cap.work - spec.cap.store), (0, 0)))
             return _write(past, k_new, self.length, axis=2)
 
-        step = SelectionStep(total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores,
-                             queries=q_new, keys=keys)
+        step = SelectionStep(
+            total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores, queries=q_new, keys=keys
+        )
         idx = spec.policy.select(step)
         k_s = _gather_parts(self.k, k_new, idx, self.length)
         v_s = _gather_parts(self.v, v_new, idx, self.length)
@@ -482,8 +488,9 @@ class LayerCache:
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
 
-    def _evict_and_attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
-                          ) -> tuple[Array, "LayerCache"]:
+    def _evict_and_attend(
+        self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
+    ) -> tuple[Array, "LayerCache"]:
         """:meth:`attend` for a policy that evicts before attention (see the module docstring):
         the work buffer, the policy's per-head kept slots, attention over them, then the kept
         K/V stored (quantized over their new valid length when the cache quantizes)."""
@@ -533,8 +540,10 @@ class LayerCache:
 
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
+
         def select(a, b):
             return jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
+
         if self.spec.policy.bounded or self.spec.quantizer is not None:
             # (a quantized call re-quantizes the whole buffer: its groups' scales saw the call's
             # tokens, so the stored past changed too and only the old buffers undo it)
@@ -571,16 +580,18 @@ class FrameChunk:
     keep: Array
     lengths: Optional[Array] = None
 
-    def attend(self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
-               ) -> tuple[Array, "FrameChunk"]:
+    def attend(
+        self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array] = None
+    ) -> tuple[Array, "FrameChunk"]:
         """``q, k_new, v_new`` ``[B, heads, c * N, D]``, ``new_ids`` ``[B, c * N]`` (frame-major) ->
         ``(out [B, heads, c * N, D], the chunk with the layer's cache after its last frame)``."""
         b, h, cn, d = q.shape
         c = self.keep.shape[0]
         n = cn // c
 
-        def per_frame(x):                                                  # -> [c, B, heads, N, D]
+        def per_frame(x):  # -> [c, B, heads, N, D]
             return jnp.moveaxis(x.reshape(b, h, c, n, d), 2, 0)
+
         ids = None if new_ids is None else jnp.moveaxis(new_ids.reshape(b, c, n), 1, 0)
 
         def frame(layer, xs):
@@ -589,8 +600,9 @@ class FrameChunk:
             new = new.keep_if(keep, layer)
             return new, (out, new.length)
 
-        layer, (out, lengths) = jax.lax.scan(frame, self.layer,
-                                             (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep))
+        layer, (out, lengths) = jax.lax.scan(
+            frame, self.layer, (per_frame(q), per_frame(k_new), per_frame(v_new), ids, self.keep)
+        )
         return jnp.moveaxis(out, 0, 2).reshape(b, h, cn, d), FrameChunk(layer, self.keep, lengths)
 
     @property
@@ -604,8 +616,10 @@ class FrameChunk:
         if self.frames == 1:
             return self.replace(layer=self.layer.observe(ffn_residual))
         if "ffn_residual" in self.layer.spec.policy.signals:
-            raise ValueError(f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
-                             f"it streams one frame at a time")
+            raise ValueError(
+                f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
+                f"it streams one frame at a time"
+            )
         return self
 
     def follow(self, previous: "FrameChunk") -> "FrameChunk":
@@ -629,10 +643,19 @@ def _empty_stored(spec: CacheSpec, batch: int, heads: int, head_dim: int, dtype)
     return tuple(spec.quantizer.empty(which, batch, heads, cap.work, cap.store, head_dim, dtype) for which in "kv")
 
 
-def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, head_dim: int,
-                  tokens_per_call: int, max_calls: int = 1, dtype=jnp.float32,
-                  shared_budget: bool = False,
-                  frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None) -> KVCache:
+def init_kv_cache(
+    cache: CacheConfig,
+    *,
+    layers: int,
+    batch: int,
+    heads: int,
+    head_dim: int,
+    tokens_per_call: int,
+    max_calls: int = 1,
+    dtype=jnp.float32,
+    shared_budget: bool = False,
+    frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None,
+) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
@@ -643,8 +666,13 @@ def init_kv_cache(cache: CacheConfig, *, layers: int, batch: int, heads: int, he
     policy = cache.selector.for_family(layers if shared_budget else 1)
     if frame_layout is not None:
         policy = policy.for_frames(*frame_layout)
-    spec = CacheSpec(policy, cache.quantizer(head_dim), cache.straight_through,
-                     policy.capacity(tokens_per_call, cache.max_tokens, max_calls), tokens_per_call)
+    spec = CacheSpec(
+        policy,
+        cache.quantizer(head_dim),
+        cache.straight_through,
+        policy.capacity(tokens_per_call, cache.max_tokens, max_calls),
+        tokens_per_call,
+    )
     ids_shape = (batch, heads, spec.cap.store) if policy.evicts_before_attention else (batch, spec.cap.store)
     out = []
     for i in range(layers):
@@ -665,8 +693,7 @@ def begin_frame(kv: KVCache) -> KVCache:
     return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
 
 
-def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], image_hw: tuple[int, int]
-              ) -> KVCache:
+def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], image_hw: tuple[int, int]) -> KVCache:
     """A family's caches after a stored frame, given what the heads predicted of it (``depth``
     ``[B, H, W]``, ``pose_enc`` ``[B, 9]``, or None): a policy that reads predictions
     (``"predictions"`` in its ``signals``: OVGGT's coverage anchors) updates the layers' states;
@@ -674,8 +701,9 @@ def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], im
     policy = kv[0].spec.policy
     if "predictions" not in policy.signals:
         return kv
-    states = policy.end_frame(tuple(layer.policy_state for layer in kv),
-                              FramePredictions(depth, pose_enc, tuple(image_hw)))
+    states = policy.end_frame(
+        tuple(layer.policy_state for layer in kv), FramePredictions(depth, pose_enc, tuple(image_hw))
+    )
     return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
 
 
@@ -699,10 +727,25 @@ def tree_nbytes(tree: Any) -> int:
 
 def kv_elements(kv: KVCache) -> int:
     """K and V elements the caches can store (``2 * layers * B * heads * store * head_dim``)."""
-    return sum(int(np.prod(formats.logical_shape(layer.k))) + int(np.prod(formats.logical_shape(layer.v)))
-               for layer in kv)
+    return sum(
+        int(np.prod(formats.logical_shape(layer.k))) + int(np.prod(formats.logical_shape(layer.v))) for layer in kv
+    )
 
 
-__all__ = ["CacheConfig", "CacheSpec", "Capacity", "FrameChunk", "KVCache", "LayerCache", "QUANT_HEAD_DIM",
-           "begin_frame", "cache_length", "end_frame", "init_kv_cache", "kv_elements", "policy_names", "stacked",
-           "tree_nbytes"]
+__all__ = [
+    "CacheConfig",
+    "CacheSpec",
+    "Capacity",
+    "FrameChunk",
+    "KVCache",
+    "LayerCache",
+    "QUANT_HEAD_DIM",
+    "begin_frame",
+    "cache_length",
+    "end_frame",
+    "init_kv_cache",
+    "kv_elements",
+    "policy_names",
+    "stacked",
+    "tree_nbytes",
+]

@@ -57,16 +57,15 @@ def similarity_scores(k_work: Array, total: Array, n_anchor: int) -> tuple[Array
     k = k_work.astype(jnp.float32)
     norm = jnp.sqrt(jnp.sum(k * k, axis=-1, keepdims=True))
     k_hat = k / jnp.maximum(norm, NORM_EPS)
-    k_hat = jnp.where(candidate[:, None], k_hat, 0.0)                       # garbage (NaN) never read
+    k_hat = jnp.where(candidate[:, None], k_hat, 0.0)  # garbage (NaN) never read
     count = jnp.maximum(total - n_anchor, 1).astype(jnp.float32)
-    mean = jnp.sum(k_hat, axis=2, keepdims=True) / count                   # [B, heads, 1, D]
-    scores = jnp.where(candidate, jnp.sum(k_hat * mean, axis=-1), 0.0)      # [B, heads, W]
+    mean = jnp.sum(k_hat, axis=2, keepdims=True) / count  # [B, heads, 1, D]
+    scores = jnp.where(candidate, jnp.sum(k_hat * mean, axis=-1), 0.0)  # [B, heads, W]
     mean_score = jnp.sum(scores) / (count * (b * h))
     return scores, candidate, mean_score
 
 
-def evict(k_work: Array, total: Array, n_anchor: int, budget: Array, store: int
-          ) -> tuple[Array, Array, Array, Array]:
+def evict(k_work: Array, total: Array, n_anchor: int, budget: Array, store: int) -> tuple[Array, Array, Array, Array]:
     """The kept slots of one step (before the step's attention).
 
     Args:
@@ -92,10 +91,10 @@ def evict(k_work: Array, total: Array, n_anchor: int, budget: Array, store: int
     budget = jnp.clip(jnp.asarray(budget, jnp.int32), n_anchor, store)
     evicted = (total > budget) & (total > n_anchor)
     scores, candidate, mean_score = similarity_scores(k_work, total, n_anchor)
-    neg = jnp.where(candidate, -scores, -jnp.inf)                          # most diverse first
-    _, top = lax.top_k(neg, store)                                         # [B, heads, store]
+    neg = jnp.where(candidate, -scores, -jnp.inf)  # most diverse first
+    _, top = lax.top_k(neg, store)  # [B, heads, store]
     r = jnp.arange(store, dtype=jnp.int32)
-    chosen = jnp.where(r < budget - n_anchor, top.astype(jnp.int32), w)    # w: "not kept"
+    chosen = jnp.where(r < budget - n_anchor, top.astype(jnp.int32), w)  # w: "not kept"
     anchors = jnp.broadcast_to(jnp.arange(n_anchor, dtype=jnp.int32), (b, h, n_anchor))
     kept = jnp.sort(jnp.concatenate([anchors, chosen], axis=-1), axis=-1)[..., :store]
     kept = jnp.minimum(kept, w - 1)

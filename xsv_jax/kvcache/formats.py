@@ -47,8 +47,17 @@ from jax.sharding import PartitionSpec as P
 
 from xsv_jax.parallel.sharding import DATA, MODEL
 
-__all__ = ["BATCH", "BATCH_HEADS", "StorageFormat", "format_names", "get_format", "is_stored", "logical_shape",
-           "register_format", "tree_nbytes"]
+__all__ = [
+    "BATCH",
+    "BATCH_HEADS",
+    "StorageFormat",
+    "format_names",
+    "get_format",
+    "is_stored",
+    "logical_shape",
+    "register_format",
+    "tree_nbytes",
+]
 
 #: The placement of a stored leaf ``[B, heads, ...]``: batch over ``data``, heads over ``model``.
 BATCH_HEADS = P(DATA, MODEL)
@@ -66,15 +75,34 @@ class StorageFormat:
     name: ClassVar[str] = ""
 
     @classmethod
-    def quantize(cls, x_work: jax.Array, valid_len: jax.Array, *, bits: int, group_size: int, scale_dtype,
-                 return_values: bool = False):
+    def quantize(
+        cls,
+        x_work: jax.Array,
+        valid_len: jax.Array,
+        *,
+        bits: int,
+        group_size: int,
+        scale_dtype,
+        return_values: bool = False,
+    ):
         """``x_work [B, heads, Cap, D]`` (valid ``[0, valid_len)``) -> the stored form with ``K = Cap``
         (and its values ``[B, heads, Cap, D]`` with ``return_values``)."""
         raise NotImplementedError
 
     @classmethod
-    def empty(cls, batch: int, heads: int, work: int, store: int, head_dim: int, dtype, *, bits: int,
-              group_size: int, scale_dtype) -> "StorageFormat":
+    def empty(
+        cls,
+        batch: int,
+        heads: int,
+        work: int,
+        store: int,
+        head_dim: int,
+        dtype,
+        *,
+        bits: int,
+        group_size: int,
+        scale_dtype,
+    ) -> "StorageFormat":
         """An empty cache's stored form: ``store`` slots of a ``work``-slot buffer of zeros,
         quantized with a valid length of 0 (the layout of every step's result).
 
@@ -117,15 +145,19 @@ class StorageFormat:
 def register_format(name: str):
     """Class decorator: register a :class:`StorageFormat` subclass under ``name`` (which
     ``QUANT_MODES`` and :func:`get_format` use). A name already taken is refused."""
+
     def register(cls):
         if not (isinstance(cls, type) and issubclass(cls, StorageFormat)):
             raise TypeError(f"a storage format must subclass StorageFormat, got {cls!r}")
         if name in _FORMATS:
-            raise ValueError(f"storage format {name!r} is already registered (by {_FORMATS[name].__name__}); "
-                             f"registered: {format_names()}")
+            raise ValueError(
+                f"storage format {name!r} is already registered (by {_FORMATS[name].__name__}); "
+                f"registered: {format_names()}"
+            )
         cls.name = name
         _FORMATS[name] = cls
         return cls
+
     return register
 
 
@@ -156,6 +188,8 @@ def logical_shape(stored: Any) -> tuple[int, ...]:
 def tree_nbytes(tree: Any) -> int:
     """Bytes of ``tree``: each stored form's :attr:`~StorageFormat.nbytes`, each other array leaf's
     (arrays or ``jax.ShapeDtypeStruct``) size times itemsize."""
+
     def nbytes(x):
         return x.nbytes if is_stored(x) else np.dtype(x.dtype).itemsize * int(np.prod(x.shape))
+
     return int(sum(nbytes(x) for x in jax.tree.leaves(tree, is_leaf=is_stored)))

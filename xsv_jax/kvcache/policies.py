@@ -50,8 +50,22 @@ import jax.numpy as jnp
 
 from xsv_jax.kvcache import diversity, prune, selective
 
-__all__ = ["CachePolicy", "Capacity", "EvictionStep", "InfiniteVGGT", "POLICIES", "RollingState", "SelectionStep",
-           "SinkWindow", "SlidingWindow", "Unbounded", "XStream", "get_policy", "policy_names", "register_policy"]
+__all__ = [
+    "CachePolicy",
+    "Capacity",
+    "EvictionStep",
+    "InfiniteVGGT",
+    "POLICIES",
+    "RollingState",
+    "SelectionStep",
+    "SinkWindow",
+    "SlidingWindow",
+    "Unbounded",
+    "XStream",
+    "get_policy",
+    "policy_names",
+    "register_policy",
+]
 
 Array = jax.Array
 
@@ -59,8 +73,8 @@ Array = jax.Array
 class Capacity(NamedTuple):
     """Static slot counts of one cached attention."""
 
-    store: int    # slots kept between steps
-    work: int     # slots of the buffer one step attends over (the stored past + the current call)
+    store: int  # slots kept between steps
+    work: int  # slots of the buffer one step attends over (the stored past + the current call)
 
 
 class SelectionStep(NamedTuple):
@@ -208,8 +222,10 @@ class CachePolicy(abc.ABC):
     def check(self, n: int, max_tokens: int, what: str) -> None:
         """Raises ``ValueError`` for a budget that cannot hold one call of ``n`` tokens."""
         if self.bounded and max_tokens < n:
-            raise ValueError(f"max_tokens={max_tokens} is below one frame of the {what} "
-                             f"({n} tokens); the budget must hold at least one frame")
+            raise ValueError(
+                f"max_tokens={max_tokens} is below one frame of the {what} "
+                f"({n} tokens); the budget must hold at least one frame"
+            )
 
     @abc.abstractmethod
     def capacity(self, n: int, max_tokens: int, max_calls: int) -> Capacity:
@@ -312,7 +328,7 @@ class SinkWindow(CachePolicy):
     def select(self, step):
         window = step.store - step.n
         j = jnp.arange(step.store, dtype=jnp.int32)
-        start = jnp.maximum(step.total - window, step.n)          # first slot of the recent window
+        start = jnp.maximum(step.total - window, step.n)  # first slot of the recent window
         recent = start + (j - step.n)
         idx = jnp.where(step.total <= step.store, j, jnp.where(j < step.n, j, recent))
         return jnp.broadcast_to(idx, (step.batch, step.store))
@@ -321,8 +337,8 @@ class SinkWindow(CachePolicy):
 class RollingState(NamedTuple):
     """InfiniteVGGT's carried state of one layer."""
 
-    score: Array     # float32 []: mean similarity score at the layer's last eviction (0 before)
-    budget: Array    # int32 []: the layer's budget for the current frame
+    score: Array  # float32 []: mean similarity score at the layer's last eviction (0 before)
+    budget: Array  # int32 []: the layer's budget for the current frame
 
 
 @register_policy
@@ -372,7 +388,7 @@ class InfiniteVGGT(CachePolicy):
 
     def capacity(self, n, max_tokens, max_calls):
         store = diversity.max_budget(self.total_budget, self.layers, self.temperature)
-        if self.budget_cap is not None:            # budgets above the cap are cut to it
+        if self.budget_cap is not None:  # budgets above the cap are cut to it
             store = min(store, math.ceil(self.budget_cap * self.max_tokens))
         return _bounded_capacity(max(store, n), n)
 
@@ -400,14 +416,14 @@ class InfiniteVGGT(CachePolicy):
 class SelectiveState(NamedTuple):
     """OVGGT's carried state of one layer."""
 
-    score: Array           # float32 []: the ranking's mean score at the layer's last eviction (0 before)
-    budget: Array          # int32 []: the layer's budget for the current frame
-    calls: Array           # int32 []: calls (frames) the layer has taken in
-    importance: Array      # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
+    score: Array  # float32 []: the ranking's mean score at the layer's last eviction (0 before)
+    budget: Array  # int32 []: the layer's budget for the current frame
+    calls: Array  # int32 []: calls (frames) the layer has taken in
+    importance: Array  # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
     has_importance: Array  # bool []: whether ``importance`` came from the layer before, this frame
-    anchors: Array         # int32 []: history anchors registered (coverage anchors)
-    anchor_depth: Array    # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
-    anchor_pose: Array     # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
+    anchors: Array  # int32 []: history anchors registered (coverage anchors)
+    anchor_depth: Array  # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
+    anchor_pose: Array  # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
 
 
 #: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid.
@@ -472,8 +488,9 @@ class OVGGT(InfiniteVGGT):
         return ("keys", "ffn_residual", "state") + (("predictions",) if self.anchors == "coverage" else ())
 
     def for_frames(self, special, grid, image_hw):
-        return dataclasses.replace(self, special=int(special), grid=(int(grid[0]), int(grid[1])),
-                                   image_hw=(int(image_hw[0]), int(image_hw[1])))
+        return dataclasses.replace(
+            self, special=int(special), grid=(int(grid[0]), int(grid[1])), image_hw=(int(image_hw[0]), int(image_hw[1]))
+        )
 
     def without_frames(self):
         return dataclasses.replace(self, special=None, grid=None, image_hw=None)
@@ -490,10 +507,16 @@ class OVGGT(InfiniteVGGT):
     def init_state(self, layer, batch=1):
         rolling = super().init_state(layer)
         hw = self.image_hw if self._covers(layer) else (0, 0)
-        return SelectiveState(rolling.score, rolling.budget, jnp.zeros((), jnp.int32),
-                              jnp.zeros((batch, self.tokens), jnp.float32), jnp.zeros((), bool),
-                              jnp.zeros((), jnp.int32), jnp.zeros((batch, *hw), jnp.float32),
-                              jnp.zeros((batch, 9 if self._covers(layer) else 0), jnp.float32))
+        return SelectiveState(
+            rolling.score,
+            rolling.budget,
+            jnp.zeros((), jnp.int32),
+            jnp.zeros((batch, self.tokens), jnp.float32),
+            jnp.zeros((), bool),
+            jnp.zeros((), jnp.int32),
+            jnp.zeros((batch, *hw), jnp.float32),
+            jnp.zeros((batch, 9 if self._covers(layer) else 0), jnp.float32),
+        )
 
     def end_frame(self, states, predictions):
         """Coverage anchors (the reference's ``should_become_anchor_coverage`` after each frame):
@@ -509,12 +532,14 @@ class OVGGT(InfiniteVGGT):
         depth = predictions.depth.astype(jnp.float32)
         pose = predictions.pose_enc.astype(jnp.float32)
         seen = selective.coverage(first.anchor_depth, first.anchor_pose, pose, predictions.image_hw)
-        frame = first.calls - 1                                   # the frame just taken in
+        frame = first.calls - 1  # the frame just taken in
         register = (frame > 0) & jnp.any(seen < self.coverage_threshold)
         renew = (frame == 0) | register
         anchors = jnp.where(register, jnp.minimum(first.anchors + 1, self.max_anchors), first.anchors)
-        first = first._replace(anchor_depth=jnp.where(renew, depth, first.anchor_depth),
-                               anchor_pose=jnp.where(renew, pose, first.anchor_pose))
+        first = first._replace(
+            anchor_depth=jnp.where(renew, depth, first.anchor_depth),
+            anchor_pose=jnp.where(renew, pose, first.anchor_pose),
+        )
         return tuple(s._replace(anchors=anchors) for s in (first, *states[1:]))
 
     def observe(self, block, state):
@@ -546,8 +571,17 @@ class OVGGT(InfiniteVGGT):
         st = step.state
         anchor = self.protected(step.n, st)
         importance = st.importance if self.grid is not None else None
-        idx, length, scored, mean, _ = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store,
-                                                       importance, st.has_importance, self.importance_weight)
+        idx, length, scored, mean, _ = selective.evict(
+            step.k,
+            step.total,
+            step.n,
+            anchor,
+            st.budget,
+            step.store,
+            importance,
+            st.has_importance,
+            self.importance_weight,
+        )
         return idx, length, st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1)
 
     def select(self, step):

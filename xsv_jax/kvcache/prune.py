@@ -22,8 +22,18 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["NUM_SPECIAL", "gather_per_head", "gather_tokens", "head_mean", "keep_indices", "pooled_queries",
-           "protected_mask", "sliding_window_indices", "xstream_scores", "xstream_scores_from_mean"]
+__all__ = [
+    "NUM_SPECIAL",
+    "gather_per_head",
+    "gather_tokens",
+    "head_mean",
+    "keep_indices",
+    "pooled_queries",
+    "protected_mask",
+    "sliding_window_indices",
+    "xstream_scores",
+    "xstream_scores_from_mean",
+]
 
 #: The reference hard-codes 5 "special" query tokens (camera + 4 registers), also for N = 1.
 NUM_SPECIAL = 5
@@ -133,8 +143,9 @@ def xstream_scores(
     return xstream_scores_from_mean(q_new, head_mean(k_work), valid_len, n_new, pool_size)
 
 
-def xstream_scores_from_mean(q_new: jax.Array, k_score: jax.Array, valid_len: jax.Array, n_new: int,
-                             pool_size: int) -> jax.Array:
+def xstream_scores_from_mean(
+    q_new: jax.Array, k_score: jax.Array, valid_len: jax.Array, n_new: int, pool_size: int
+) -> jax.Array:
     """:func:`xstream_scores` from the head-averaged keys ``k_score`` ``[B, Cap, D]``
     (:func:`head_mean` of the work buffer)."""
     cap = k_score.shape[1]

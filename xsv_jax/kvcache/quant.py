@@ -57,8 +57,21 @@ from jax import lax
 from xsv_jax.kvcache.formats import BATCH, BATCH_HEADS, StorageFormat, get_format, register_format
 from xsv_jax.kvcache.prune import gather_tokens
 
-__all__ = ["PerChannelQuant", "PerTokenQuant", "QUANT_MODES", "QuantCache", "Quantizer", "dequantize", "fake_quant",
-           "gather_quant", "group_id_dtype", "logical_shape", "pack_codes", "quantize_work", "unpack_codes"]
+__all__ = [
+    "PerChannelQuant",
+    "PerTokenQuant",
+    "QUANT_MODES",
+    "QuantCache",
+    "Quantizer",
+    "dequantize",
+    "fake_quant",
+    "gather_quant",
+    "group_id_dtype",
+    "logical_shape",
+    "pack_codes",
+    "quantize_work",
+    "unpack_codes",
+]
 
 _BITS = (2, 4)
 
@@ -313,8 +326,16 @@ class PerChannelQuant(StorageFormat):
     bits: int = struct.field(pytree_node=False, default=4)
 
     @classmethod
-    def quantize(cls, x_work: jax.Array, valid_len: jax.Array, *, bits: int = 4, group_size: int = 64,
-                 scale_dtype=jnp.float32, return_values: bool = False):
+    def quantize(
+        cls,
+        x_work: jax.Array,
+        valid_len: jax.Array,
+        *,
+        bits: int = 4,
+        group_size: int = 64,
+        scale_dtype=jnp.float32,
+        return_values: bool = False,
+    ):
         """:func:`quantize_work` with groups along tokens: ``K = Cap``, group ids ``j // group_size``,
         a table of ``ceil(Cap / group_size)`` groups."""
         _check_work(x_work, bits, group_size)
@@ -324,8 +345,8 @@ class PerChannelQuant(StorageFormat):
         num_groups = -(-cap // group_size)
         xg = jnp.pad(x, ((0, 0), (0, 0), (0, num_groups * group_size - cap), (0, 0)))
         xg = xg.reshape(b, h, num_groups, group_size, d)
-        scale, zero = _group_params(xg, bits, axis=-2)                         # [B, h, G, 1, D]
-        codes_g = _group_codes(xg, scale, zero, bits)                         # [B, h, G, gs, D]
+        scale, zero = _group_params(xg, bits, axis=-2)  # [B, h, G, 1, D]
+        codes_g = _group_codes(xg, scale, zero, bits)  # [B, h, G, gs, D]
         codes = codes_g.reshape(b, h, num_groups * group_size, d)[:, :, :cap]
         gid = (jnp.arange(cap, dtype=jnp.int32) // group_size).astype(group_id_dtype(num_groups))
         stored = cls(
@@ -337,7 +358,7 @@ class PerChannelQuant(StorageFormat):
         )
         if not return_values:
             return stored
-        if jnp.dtype(scale_dtype) != x_work.dtype:           # the values read the stored (rounded) scales
+        if jnp.dtype(scale_dtype) != x_work.dtype:  # the values read the stored (rounded) scales
             return stored, stored.dequantize(x_work.dtype)
         values = (scale * (codes_g - zero)).reshape(b, h, num_groups * group_size, d)[:, :, :cap]
         return stored, values
@@ -389,12 +410,22 @@ class PerTokenQuant(StorageFormat):
     def check(cls, head_dim: int, *, bits: int, group_size: int, mode: str) -> None:
         """Groups run along channels: ``group_size`` must divide ``head_dim``."""
         if head_dim % group_size:
-            raise ValueError(f"group_size={group_size} does not divide head_dim={head_dim}, "
-                             f"which per-token quantization ({mode}) needs")
+            raise ValueError(
+                f"group_size={group_size} does not divide head_dim={head_dim}, "
+                f"which per-token quantization ({mode}) needs"
+            )
 
     @classmethod
-    def quantize(cls, x_work: jax.Array, valid_len: jax.Array, *, bits: int = 4, group_size: int = 64,
-                 scale_dtype=jnp.float32, return_values: bool = False):
+    def quantize(
+        cls,
+        x_work: jax.Array,
+        valid_len: jax.Array,
+        *,
+        bits: int = 4,
+        group_size: int = 64,
+        scale_dtype=jnp.float32,
+        return_values: bool = False,
+    ):
         """:func:`quantize_work` with groups along channels (``group_size`` must divide D): ``K = Cap``."""
         _check_work(x_work, bits, group_size)
         b, h, cap, d = x_work.shape
@@ -410,7 +441,7 @@ class PerTokenQuant(StorageFormat):
         )
         if not return_values:
             return stored
-        if jnp.dtype(scale_dtype) != x_work.dtype:           # the values read the stored (rounded) scales
+        if jnp.dtype(scale_dtype) != x_work.dtype:  # the values read the stored (rounded) scales
             return stored, stored.dequantize(x_work.dtype)
         return stored, (scale * (codes - zero)).reshape(b, h, cap, d)
 
@@ -481,8 +512,9 @@ def quantize_work(
     Returns:
       The format's stored form (:class:`PerChannelQuant`, :class:`PerTokenQuant`) with ``K = Cap``.
     """
-    return get_format(storage).quantize(x_work, valid_len, bits=bits, group_size=group_size,
-                                        scale_dtype=scale_dtype, return_values=return_values)
+    return get_format(storage).quantize(
+        x_work, valid_len, bits=bits, group_size=group_size, scale_dtype=scale_dtype, return_values=return_values
+    )
 
 
 def gather_quant(qt: StorageFormat, idx: jax.Array) -> StorageFormat:
@@ -527,7 +559,7 @@ class Quantizer:
     scale_dtype: str = "float32"
 
     def __post_init__(self):
-        get_format(self.k_format), get_format(self.v_format)          # unknown names refused here
+        get_format(self.k_format), get_format(self.v_format)  # unknown names refused here
 
     @classmethod
     def from_mode(cls, mode: str, **kw) -> "Quantizer":
@@ -555,8 +587,7 @@ class Quantizer:
         stored form (:func:`quantize_work` with this quantizer's settings)."""
         return self.storage(which).quantize(x_work, valid_len, return_values=return_values, **self._settings())
 
-    def empty(self, which: str, batch: int, heads: int, work: int, store: int, head_dim: int, dtype
-              ) -> StorageFormat:
+    def empty(self, which: str, batch: int, heads: int, work: int, store: int, head_dim: int, dtype) -> StorageFormat:
         """K's or V's empty stored form: ``store`` slots, tables laid out for ``work`` slots
         (:meth:`~xsv_jax.kvcache.formats.StorageFormat.empty`)."""
         return self.storage(which).empty(batch, heads, work, store, head_dim, dtype, **self._settings())

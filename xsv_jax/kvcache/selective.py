@@ -62,7 +62,7 @@ def ffn_importance(residual: Array, special: int, grid: Optional[tuple[int, int]
       ``[B, N]`` float32, higher = more important.
     """
     x = residual.astype(jnp.float32)
-    shift = jnp.sqrt(jnp.sum(x * x, axis=-1))                                  # [B, N]
+    shift = jnp.sqrt(jnp.sum(x * x, axis=-1))  # [B, N]
     if alpha is None or grid is None:
         return shift
     b, n = shift.shape
@@ -74,7 +74,7 @@ def ffn_importance(residual: Array, special: int, grid: Optional[tuple[int, int]
     smooth = jnp.zeros_like(patches)
     for di in range(3):
         for dj in range(3):
-            smooth = smooth + (SMOOTHING_KERNEL[di][dj] / 16.0) * padded[:, di:di + gh, dj:dj + gw]
+            smooth = smooth + (SMOOTHING_KERNEL[di][dj] / 16.0) * padded[:, di : di + gh, dj : dj + gw]
     combined = alpha * smooth + (1.0 - alpha) * patches
     return jnp.concatenate([shift[:, :special], combined.reshape(b, gh * gw)], axis=1)
 
@@ -93,8 +93,9 @@ def _normalised(x: Array, member: Array) -> Array:
     return (x - lo) / (hi - lo + RANGE_EPS)
 
 
-def rank_scores(k_work: Array, total: Array, n: int, anchor: Array, importance: Optional[Array],
-                hybrid: Array, weight: float) -> tuple[Array, Array, Array]:
+def rank_scores(
+    k_work: Array, total: Array, n: int, anchor: Array, importance: Optional[Array], hybrid: Array, weight: float
+) -> tuple[Array, Array, Array]:
     """The scores one eviction ranks the candidates ``[anchor, total)`` by (higher = keep).
 
     Args:
@@ -113,25 +114,35 @@ def rank_scores(k_work: Array, total: Array, n: int, anchor: Array, importance: 
     b, h, w, _ = k_work.shape
     j = jnp.arange(w, dtype=jnp.int32)
     total = jnp.asarray(total, jnp.int32)
-    cos, candidate, cos_mean = similarity_scores(k_work, total, anchor)      # InfiniteVGGT's cosines
+    cos, candidate, cos_mean = similarity_scores(k_work, total, anchor)  # InfiniteVGGT's cosines
     count = jnp.maximum(total - anchor, 1).astype(jnp.float32)
     if importance is None:
         return -cos, candidate, cos_mean
     old = candidate & (j < total - n)
-    diversity = jnp.mean(1.0 - cos, axis=1)                                   # [B, W] head average
-    new_imp = lax.dynamic_update_slice_in_dim(jnp.zeros((b, w), jnp.float32),
-                                              importance.astype(jnp.float32), total - n, axis=1)
+    diversity = jnp.mean(1.0 - cos, axis=1)  # [B, W] head average
+    new_imp = lax.dynamic_update_slice_in_dim(
+        jnp.zeros((b, w), jnp.float32), importance.astype(jnp.float32), total - n, axis=1
+    )
     new = (j >= total - n) & (j < total)
-    mixed = jnp.where(old, (1.0 - weight) * _normalised(diversity, old),
-                      jnp.where(new, weight * _normalised(new_imp, new), 0.0))
+    mixed = jnp.where(
+        old, (1.0 - weight) * _normalised(diversity, old), jnp.where(new, weight * _normalised(new_imp, new), 0.0)
+    )
     mixed_mean = jnp.sum(jnp.where(candidate, mixed, 0.0)) / (count * b)
     scores = jnp.where(hybrid, jnp.broadcast_to(mixed[:, None], (b, h, w)), -cos)
     return scores, candidate, jnp.where(hybrid, mixed_mean, cos_mean)
 
 
-def evict(k_work: Array, total: Array, n: int, anchor: Array, budget: Array, store: int,
-          importance: Optional[Array] = None, has_importance: Array | bool = False, weight: float = 0.5
-          ) -> tuple[Array, Array, Array, Array, Array]:
+def evict(
+    k_work: Array,
+    total: Array,
+    n: int,
+    anchor: Array,
+    budget: Array,
+    store: int,
+    importance: Optional[Array] = None,
+    has_importance: Array | bool = False,
+    weight: float = 0.5,
+) -> tuple[Array, Array, Array, Array, Array]:
     """The kept slots of one step (before the step's attention).
 
     Args:
@@ -165,14 +176,15 @@ def evict(k_work: Array, total: Array, n: int, anchor: Array, budget: Array, sto
     hybrid = jnp.asarray(has_importance, bool) & (candidates - n > 0)
     evicted = (total > budget) & (keep < candidates)
     scored = evicted & (keep > 0)
-    scores, candidate, mean = rank_scores(k_work, total, n, anchor, importance if importance is not None
-                                          else None, hybrid, weight)
+    scores, candidate, mean = rank_scores(
+        k_work, total, n, anchor, importance if importance is not None else None, hybrid, weight
+    )
     j = jnp.arange(w, dtype=jnp.int32)
     key = jnp.where(j < anchor, jnp.inf, jnp.where(candidate, scores, -jnp.inf))
-    _, top = lax.top_k(key, store)                                          # [B, heads, store]
+    _, top = lax.top_k(key, store)  # [B, heads, store]
     r = jnp.arange(store, dtype=jnp.int32)
     new_length = jnp.where(evicted, anchor + keep, total).astype(jnp.int32)
-    chosen = jnp.where(r < new_length, top.astype(jnp.int32), w)          # w: "not kept"
+    chosen = jnp.where(r < new_length, top.astype(jnp.int32), w)  # w: "not kept"
     kept = jnp.minimum(jnp.sort(chosen, axis=-1), w - 1)
     idx = jnp.where(evicted, kept, jnp.broadcast_to(r, (b, h, store)))
     return idx, new_length, scored, mean, scores
@@ -198,11 +210,11 @@ def coverage(anchor_depth: Array, anchor_pose: Array, current_pose: Array, image
     depth = anchor_depth.astype(jnp.float32)
     ext_a, int_a = pose_encoding_to_extri_intri(anchor_pose.astype(jnp.float32), (h, w))
     ext_c, int_c = pose_encoding_to_extri_intri(current_pose.astype(jnp.float32), (h, w))
-    a2w = closed_form_inverse_se3(ext_a)                                    # [B, 4, 4]
+    a2w = closed_form_inverse_se3(ext_a)  # [B, 4, 4]
     v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
     fx, fy = int_a[:, 0, 0, None, None], int_a[:, 1, 1, None, None]
     cx, cy = int_a[:, 0, 2, None, None], int_a[:, 1, 2, None, None]
-    cam = jnp.stack([(u - cx) * depth / fx, (v - cy) * depth / fy, depth], axis=-1)        # [B, H, W, 3]
+    cam = jnp.stack([(u - cx) * depth / fx, (v - cy) * depth / fy, depth], axis=-1)  # [B, H, W, 3]
     world = jnp.einsum("bhwj,bij->bhwi", cam, a2w[:, :3, :3]) + a2w[:, None, None, :3, 3]
     cur = jnp.einsum("bhwj,bij->bhwi", world, ext_c[:, :3, :3]) + ext_c[:, None, None, :3, 3]
     z = cur[..., 2]

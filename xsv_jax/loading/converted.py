@@ -31,9 +31,21 @@ from xsv_jax.loading.safetensors_io import open_safetensors
 from xsv_jax.model.config import ModelConfig
 from xsv_jax.model.heads import registry
 
-__all__ = ["CONFIG_FILE", "HEADS", "LAYOUT", "LAYOUT_KEY", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
-           "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
-           "save_params", "sha256_of"]
+__all__ = [
+    "CONFIG_FILE",
+    "HEADS",
+    "LAYOUT",
+    "LAYOUT_KEY",
+    "PARAMS_FILE",
+    "REPORT_FILE",
+    "convert_checkpoint",
+    "convert_state_dict",
+    "load_params",
+    "load_pretrained",
+    "remove_stale_partials",
+    "save_params",
+    "sha256_of",
+]
 
 PathLike = Union[str, os.PathLike]
 PARAMS_FILE = "params.safetensors"
@@ -69,13 +81,16 @@ def save_params(params: dict, path: PathLike) -> None:
 def _file_layout(lazy, path: PathLike) -> str:
     layout = lazy.metadata.get(LAYOUT_KEY, _LEGACY_LAYOUT)
     if layout not in (LAYOUT, _LEGACY_LAYOUT):
-        raise CorruptCheckpointError(f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
-                                     f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}")
+        raise CorruptCheckpointError(
+            f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
+            f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}"
+        )
     return layout
 
 
-def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool = True,
-                skip: Iterable[str] = ()) -> dict:
+def load_params(
+    path: PathLike, expected: Optional[dict] = None, *, strict: bool = True, skip: Iterable[str] = ()
+) -> dict:
     """Inverse of :func:`save_params` (numpy leaves).
 
     With ``expected`` (the model's params tree) every path and shape is checked before any
@@ -87,18 +102,19 @@ def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool
     lazy = open_safetensors(path)
     legacy = _file_layout(lazy, path) == _LEGACY_LAYOUT
     skip = set(skip)
-    kept = {tuple(k.split("/")): info for k, info in lazy.items()
-            if k.split("/", 1)[0] not in skip}
+    kept = {tuple(k.split("/")): info for k, info in lazy.items() if k.split("/", 1)[0] not in skip}
     if legacy:
-        kept = {p: (TensorInfo(info.shape[::-1], info.dtype) if _is_dense_kernel(p, info.ndim) else info)
-                for p, info in kept.items()}
+        kept = {
+            p: (TensorInfo(info.shape[::-1], info.dtype) if _is_dense_kernel(p, info.ndim) else info)
+            for p, info in kept.items()
+        }
     if expected is not None:
         check_tree(unflatten(kept), expected, strict=strict)
         want = set(flatten(expected))
         kept = {p: info for p, info in kept.items() if p in want}
     arrays = lazy.load(["/".join(p) for p in kept])
     out = {}
-    for key in list(arrays):                 # leaf by leaf: a transposed leaf's source is freed
+    for key in list(arrays):  # leaf by leaf: a transposed leaf's source is freed
         p, value = tuple(key.split("/")), arrays.pop(key)
         out[p] = np.ascontiguousarray(value.T) if legacy and _is_dense_kernel(p, value.ndim) else value
     return unflatten(out)
@@ -122,8 +138,14 @@ def _without(config: ModelConfig, skip: Iterable[str]) -> ModelConfig:
     return config.replace(**{s: None for s in skip}) if skip else config
 
 
-def convert_state_dict(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                       skip: Iterable[str] = (), progress: bool = False) -> tuple[dict, ModelConfig, dict]:
+def convert_state_dict(
+    path: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    progress: bool = False,
+) -> tuple[dict, ModelConfig, dict]:
     """Reads a ``.pth`` / ``.safetensors`` checkpoint and maps it onto ``config``'s params.
 
     The model is only built abstractly (``jax.eval_shape``), and every key and shape is
@@ -174,8 +196,15 @@ def remove_stale_partials(out_dir: PathLike) -> list[pathlib.Path]:
     return removed
 
 
-def convert_checkpoint(path: PathLike, out_dir: PathLike, config: Optional[ModelConfig] = None, *,
-                       strict: bool = True, skip: Iterable[str] = (), progress: bool = False) -> dict:
+def convert_checkpoint(
+    path: PathLike,
+    out_dir: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    progress: bool = False,
+) -> dict:
     """Converts a checkpoint into ``out_dir`` (params.safetensors, config.json, report.json).
 
     Everything is written to a hidden sibling directory first and moved into place at the
@@ -190,13 +219,13 @@ def convert_checkpoint(path: PathLike, out_dir: PathLike, config: Optional[Model
     report["sha256"] = sha256_of(path)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_partials(out_dir)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-",
-                                        dir=out_dir.parent))
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-", dir=out_dir.parent))
     try:
         save_params(params, tmp / PARAMS_FILE)
         (tmp / CONFIG_FILE).write_text(config.to_json())
-        summary = {k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing",
-                                          "unexpected", "mismatched")}
+        summary = {
+            k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing", "unexpected", "mismatched")
+        }
         summary["num_keys_loaded"] = len(report["loaded"])
         (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
         if out_dir.exists():
@@ -217,13 +246,18 @@ def _directory_config(p: pathlib.Path) -> ModelConfig:
     except FileNotFoundError:
         raise
     except (ValueError, TypeError) as e:
-        raise CorruptCheckpointError(f"{str(p / CONFIG_FILE)!r} is not a valid model config: "
-                                     f"{e}") from None
+        raise CorruptCheckpointError(f"{str(p / CONFIG_FILE)!r} is not a valid model config: {e}") from None
 
 
-def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                    skip: Iterable[str] = (), mesh=None, matmul_dtype: Optional[str] = None
-                    ) -> tuple[dict, ModelConfig]:
+def load_pretrained(
+    path: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    mesh=None,
+    matmul_dtype: Optional[str] = None,
+) -> tuple[dict, ModelConfig]:
     """``params, config = load_pretrained(PATH)``.
 
     Args:
@@ -260,14 +294,15 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
     if p.is_dir():
         params_file = p / PARAMS_FILE
         if not params_file.exists():
-            raise NotACheckpointError(f"{p} is a directory without {PARAMS_FILE}; convert a "
-                                      f"checkpoint with xsv-convert")
+            raise NotACheckpointError(
+                f"{p} is a directory without {PARAMS_FILE}; convert a checkpoint with xsv-convert"
+            )
         config = _without(config if config is not None else _directory_config(p), skip)
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
     params = to_device(params, mesh, matmul_dtype=matmul_dtype)
-    release_host_memory()          # the reader's freed buffers, kept by the C heap otherwise
+    release_host_memory()  # the reader's freed buffers, kept by the C heap otherwise
     return params, config
 
 
@@ -291,8 +326,9 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
         # device_put, not jnp.asarray: the latter keeps a second host copy of a contiguous
         # array while the source lives. The copy is asynchronous and holds the host leaf until
         # it is done: waiting for each keeps one leaf in flight, not the reader's lead of GBs.
-        sharded = None if mesh is None else jax.sharding.NamedSharding(
-            mesh, sharding.param_spec(path, value.shape, mesh))
+        sharded = (
+            None if mesh is None else jax.sharding.NamedSharding(mesh, sharding.param_spec(path, value.shape, mesh))
+        )
         tree[key] = jax.device_put(value, sharded)
         tree[key].block_until_ready()
     return tree

@@ -65,10 +65,15 @@ class CheckpointMismatchError(CheckpointError):
 
     def report(self, limit: int = 20) -> str:
         """A summary line plus at most ``limit`` entries of each kind."""
-        lines = [f"checkpoint does not match the model: {len(self.missing)} missing, "
-                 f"{len(self.unexpected)} unexpected, {len(self.mismatched)} mis-shaped keys"]
-        for title, items in (("missing", self.missing), ("unexpected", self.unexpected),
-                             ("mis-shaped", self.mismatched)):
+        lines = [
+            f"checkpoint does not match the model: {len(self.missing)} missing, "
+            f"{len(self.unexpected)} unexpected, {len(self.mismatched)} mis-shaped keys"
+        ]
+        for title, items in (
+            ("missing", self.missing),
+            ("unexpected", self.unexpected),
+            ("mis-shaped", self.mismatched),
+        ):
             for item in items[:limit]:
                 lines.append(f"  {title}: {describe(item, 300)}")
             if len(items) > limit:

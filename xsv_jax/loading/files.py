@@ -34,19 +34,17 @@ def check_path(path: PathLike) -> pathlib.Path:
     except FileNotFoundError:
         raise CheckpointNotFoundError(f"checkpoint {str(p)!r} does not exist") from None
     except OSError as e:
-        raise NotACheckpointError(f"checkpoint {str(p)!r} cannot be examined "
-                                  f"({type(e).__name__}: {e})") from None
+        raise NotACheckpointError(f"checkpoint {str(p)!r} cannot be examined ({type(e).__name__}: {e})") from None
     if stat.S_ISDIR(mode):
-        found = [c.name for c in sorted(p.iterdir())
-                 if c.suffix in (".pth", ".pt", ".bin", ".ckpt", ".safetensors")]
+        found = [c.name for c in sorted(p.iterdir()) if c.suffix in (".pth", ".pt", ".bin", ".ckpt", ".safetensors")]
         hint = f" (it contains {', '.join(found[:5])})" if found else ""
         raise NotACheckpointError(
-            f"{str(p)!r} is a directory, not a checkpoint file; pass the checkpoint file "
-            f"inside it{hint}")
+            f"{str(p)!r} is a directory, not a checkpoint file; pass the checkpoint file inside it{hint}"
+        )
     if not stat.S_ISREG(mode):
         raise NotACheckpointError(
-            f"{str(p)!r} is not a regular file (a FIFO, socket or device); checkpoints are "
-            f"read from regular files only")
+            f"{str(p)!r} is not a regular file (a FIFO, socket or device); checkpoints are read from regular files only"
+        )
     return p
 
 
@@ -96,26 +94,29 @@ def wrong_kind_error(p: pathlib.Path, kind: str, head: bytes, wanted: str) -> Ch
             f"{name!r} uses PyTorch's legacy (pre-1.6, non-zip) serialization format, which "
             f"is not supported. Re-save it in the zip format with a recent PyTorch: "
             f"torch.save(torch.load(path, map_location='cpu', weights_only=True), 'new.pth') "
-            f"(the zip format is torch.save's default since PyTorch 1.6).")
+            f"(the zip format is torch.save's default since PyTorch 1.6)."
+        )
     if kind == "pickle":
         return NotACheckpointError(
             f"{name!r} is a bare pickle, not a torch.save zip checkpoint nor safetensors; "
-            f"re-save the state_dict with torch.save (default zip format) or safetensors")
+            f"re-save the state_dict with torch.save (default zip format) or safetensors"
+        )
     if kind == "empty":
         return NotACheckpointError(f"{name!r} is empty, not a checkpoint")
     if kind == "zip":
         return NotACheckpointError(
-            f"{name!r} is a torch.save zip checkpoint, not {wanted}; use read_pth or "
-            f"read_checkpoint")
+            f"{name!r} is a torch.save zip checkpoint, not {wanted}; use read_pth or read_checkpoint"
+        )
     if kind == "safetensors":
         return NotACheckpointError(
-            f"{name!r} is a safetensors file, not {wanted}; use read_safetensors or "
-            f"read_checkpoint")
+            f"{name!r} is a safetensors file, not {wanted}; use read_safetensors or read_checkpoint"
+        )
     # the file's bytes are never echoed: a wrong path (a symlink to a key file) must not
     # print what it holds
     return NotACheckpointError(
         f"{name!r} is not a checkpoint: its content matches neither torch.save's zip format "
-        f"nor safetensors ({'text' if _looks_like_text(head) else 'binary'} data)")
+        f"nor safetensors ({'text' if _looks_like_text(head) else 'binary'} data)"
+    )
 
 
 def _looks_like_text(head: bytes) -> bool:

@@ -33,17 +33,29 @@ from xsv_jax.loading.converted import PARAMS_FILE, convert_checkpoint, sha256_of
 from xsv_jax.loading.errors import CheckpointError, CheckpointNotFoundError
 from xsv_jax.model.config import ModelConfig
 
-__all__ = ["CACHE_ENV", "HUB_PREFIX", "KNOWN_REPOS", "HubCheckpointNotFoundError", "HubUnavailableError",
-           "HubSpec", "cache_root", "converted_dir", "download", "file_sha256", "is_hub_spec",
-           "load_from_hub", "parse_hub_spec"]
+__all__ = [
+    "CACHE_ENV",
+    "HUB_PREFIX",
+    "KNOWN_REPOS",
+    "HubCheckpointNotFoundError",
+    "HubUnavailableError",
+    "HubSpec",
+    "cache_root",
+    "converted_dir",
+    "download",
+    "file_sha256",
+    "is_hub_spec",
+    "load_from_hub",
+    "parse_hub_spec",
+]
 
 HUB_PREFIX = "hf:"
 CACHE_ENV = "XSV_CACHE"
 DEFAULT_CACHE = "~/.cache/xsv_jax"
 KNOWN_REPOS = {
     # repository id: the checkpoint file in it (the names the reference code and README use)
-    "lch01/StreamVGGT": "checkpoints.pth",   # StreamVGGT, causal streaming
-    "facebook/VGGT-1B": "model.pt",          # VGGT, its teacher: forward(..., causal=False)
+    "lch01/StreamVGGT": "checkpoints.pth",  # StreamVGGT, causal streaming
+    "facebook/VGGT-1B": "model.pt",  # VGGT, its teacher: forward(..., causal=False)
 }
 _REPO_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -85,17 +97,19 @@ def parse_hub_spec(spec: str) -> HubSpec:
     Raises :class:`HubCheckpointNotFoundError` for a malformed name, or for a repository
     outside :data:`KNOWN_REPOS` given without its file.
     """
-    text = spec[len(HUB_PREFIX):] if spec.startswith(HUB_PREFIX) else spec
+    text = spec[len(HUB_PREFIX) :] if spec.startswith(HUB_PREFIX) else spec
     parts = text.strip("/").split("/")
     repo_id, filename = "/".join(parts[:2]), "/".join(parts[2:])
     if not _REPO_ID.fullmatch(repo_id) or ".." in parts:
-        raise HubCheckpointNotFoundError(f"{spec!r} is not a hub name: use {HUB_PREFIX}OWNER/NAME or "
-                                         f"{HUB_PREFIX}OWNER/NAME/FILE")
+        raise HubCheckpointNotFoundError(
+            f"{spec!r} is not a hub name: use {HUB_PREFIX}OWNER/NAME or {HUB_PREFIX}OWNER/NAME/FILE"
+        )
     if not filename:
         if repo_id not in KNOWN_REPOS:
             raise HubCheckpointNotFoundError(
                 f"no default checkpoint file for {repo_id} (known: {', '.join(KNOWN_REPOS)}): name the "
-                f"file, {HUB_PREFIX}{repo_id}/FILE")
+                f"file, {HUB_PREFIX}{repo_id}/FILE"
+            )
         filename = KNOWN_REPOS[repo_id]
     return HubSpec(repo_id, filename)
 
@@ -132,12 +146,19 @@ def _env_flag(name: str) -> bool:
 
 
 def _fetch_hint(spec: HubSpec) -> str:
-    return (f"fetch it where the network is reachable with `hf download {spec.repo_id} {spec.filename}` "
-            f"(older huggingface_hub: `huggingface-cli download`), or point HF_HUB_CACHE at a cache that holds it")
+    return (
+        f"fetch it where the network is reachable with `hf download {spec.repo_id} {spec.filename}` "
+        f"(older huggingface_hub: `huggingface-cli download`), or point HF_HUB_CACHE at a cache that holds it"
+    )
 
 
-def download(spec: HubSpec, *, revision: Optional[str] = None, cache_dir: Optional[PathLike] = None,
-             local_files_only: Optional[bool] = None) -> pathlib.Path:
+def download(
+    spec: HubSpec,
+    *,
+    revision: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+) -> pathlib.Path:
     """The local path of ``spec``'s file, downloaded into the Hugging Face cache if needed.
 
     ``cache_dir`` defaults to ``$HF_HUB_CACHE`` (else the hub's default) and
@@ -147,15 +168,17 @@ def download(spec: HubSpec, *, revision: Optional[str] = None, cache_dir: Option
     try:
         from huggingface_hub import hf_hub_download
     except ImportError:
-        raise HubUnavailableError(f"{spec} needs huggingface_hub: pip install 'huggingface_hub>=0.20' "
-                                  f"(the hub extra)") from None
+        raise HubUnavailableError(
+            f"{spec} needs huggingface_hub: pip install 'huggingface_hub>=0.20' (the hub extra)"
+        ) from None
     if local_files_only is None:
         local_files_only = _env_flag("HF_HUB_OFFLINE")
     if cache_dir is None:
         cache_dir = os.environ.get("HF_HUB_CACHE") or None
     try:
-        path = hf_hub_download(spec.repo_id, spec.filename, revision=revision, cache_dir=cache_dir,
-                               local_files_only=local_files_only)
+        path = hf_hub_download(
+            spec.repo_id, spec.filename, revision=revision, cache_dir=cache_dir, local_files_only=local_files_only
+        )
     except Exception as err:
         raise HubCheckpointNotFoundError(_download_error(spec, revision, err, local_files_only)) from None
     return pathlib.Path(path)
@@ -166,8 +189,11 @@ def _download_error(spec: HubSpec, revision: Optional[str], err: Exception, offl
     names = {c.__name__ for c in type(err).__mro__}
     at = f" at revision {revision}" if revision else ""
     if "LocalEntryNotFoundError" in names or "OfflineModeIsEnabled" in names or offline:
-        why = "is not in the local Hugging Face cache and downloading is off (HF_HUB_OFFLINE / local_files_only)" \
-            if offline else "is not in the local Hugging Face cache and could not be downloaded"
+        why = (
+            "is not in the local Hugging Face cache and downloading is off (HF_HUB_OFFLINE / local_files_only)"
+            if offline
+            else "is not in the local Hugging Face cache and could not be downloaded"
+        )
         return f"{spec}{at} {why}; {_fetch_hint(spec)}"
     if "GatedRepoError" in names:
         return f"{spec}: the repository {spec.repo_id} is gated; accept its terms and log in (`hf auth login`)"
@@ -181,10 +207,17 @@ def _download_error(spec: HubSpec, revision: Optional[str], err: Exception, offl
     return f"{spec}{at} could not be downloaded ({type(err).__name__}: {first}); {_fetch_hint(spec)}"
 
 
-def load_from_hub(spec: Union[str, HubSpec], config: Optional[ModelConfig] = None, *, strict: bool = True,
-                  revision: Optional[str] = None, cache_dir: Optional[PathLike] = None,
-                  local_files_only: Optional[bool] = None, root: Optional[PathLike] = None,
-                  progress: bool = False) -> pathlib.Path:
+def load_from_hub(
+    spec: Union[str, HubSpec],
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    revision: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    root: Optional[PathLike] = None,
+    progress: bool = False,
+) -> pathlib.Path:
     """The converted directory of a hub checkpoint, downloading and converting only what is missing.
 
     Args:

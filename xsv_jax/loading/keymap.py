@@ -22,11 +22,11 @@ import numpy as np
 __all__ = ["Rule", "TRANSFORMS", "Target", "flax_path_to_torch", "torch_key_to_flax"]
 
 
-def _conv(w: np.ndarray) -> np.ndarray:        # [out, in, kh, kw] -> [kh, kw, in, out]
+def _conv(w: np.ndarray) -> np.ndarray:  # [out, in, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 1, 0)
 
 
-def _conv_t(w: np.ndarray) -> np.ndarray:      # ConvTranspose [in, out, kh, kw] -> [kh, kw, in, out]
+def _conv_t(w: np.ndarray) -> np.ndarray:  # ConvTranspose [in, out, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 0, 1)
 
 
@@ -35,8 +35,8 @@ def _same(w: np.ndarray) -> np.ndarray:
 
 
 class Rule(NamedTuple):
-    pattern: str                      # regex on the torch key
-    leaf: str                         # Flax leaf name that replaces the last key segment
+    pattern: str  # regex on the torch key
+    leaf: str  # Flax leaf name that replaces the last key segment
     transform: Callable[[np.ndarray], np.ndarray]
     inverse: Callable[[np.ndarray], np.ndarray]
 
@@ -80,7 +80,7 @@ _INDEX = re.compile(r"\.(\d+)(?=\.|$)")
 
 
 class Target(NamedTuple):
-    path: tuple[str, ...]         # Flax path of the leaf
+    path: tuple[str, ...]  # Flax path of the leaf
     transform: Callable[[np.ndarray], np.ndarray]
 
 

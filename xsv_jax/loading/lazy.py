@@ -50,8 +50,7 @@ class LazyStateDict(Mapping[str, TensorInfo]):
     def __len__(self) -> int:
         return len(self._infos)
 
-    def load(self, keys: Iterable[str] | None = None, *,
-             progress: bool = False) -> dict[str, np.ndarray]:
+    def load(self, keys: Iterable[str] | None = None, *, progress: bool = False) -> dict[str, np.ndarray]:
         """``{name: array}`` for ``keys`` (default: all) in checkpoint order.
 
         Each array is a fresh C-contiguous, writable copy with the tensor's dtype and shape.

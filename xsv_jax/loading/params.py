@@ -18,8 +18,7 @@ from xsv_jax.loading.errors import CheckpointMismatchError
 from xsv_jax.loading.keymap import flax_path_to_torch, torch_key_to_flax
 from xsv_jax.loading.lazy import LazyStateDict
 
-__all__ = ["check_tree", "flatten", "params_to_state_dict",
-           "state_dict_to_params", "unflatten"]
+__all__ = ["check_tree", "flatten", "params_to_state_dict", "state_dict_to_params", "unflatten"]
 
 Params = dict
 Path = tuple[str, ...]
@@ -50,8 +49,7 @@ def unflatten(flat: Mapping[Path, Any]) -> dict:
 def _probe(shape: tuple[int, ...]) -> np.ndarray:
     """A read-only array of ``shape`` backed by one element: transforms applied to it give
     the transformed shape without allocating."""
-    return np.lib.stride_tricks.as_strided(np.zeros(1, np.float32), shape, (0,) * len(shape),
-                                           writeable=False)
+    return np.lib.stride_tricks.as_strided(np.zeros(1, np.float32), shape, (0,) * len(shape), writeable=False)
 
 
 def _raise_if(strict: bool, missing: list, unexpected: list, mismatched: list) -> None:
@@ -95,7 +93,7 @@ def state_dict_to_params(
     if expected is not None:
         expected_flat = {p: v for p, v in flatten(expected).items() if p[0] not in skip}
 
-    sources: dict[Path, tuple] = {}            # path -> (torch key, Flax-layout shape, transform)
+    sources: dict[Path, tuple] = {}  # path -> (torch key, Flax-layout shape, transform)
     unexpected, mismatched, skipped = [], [], []
     for key, value in state_dict.items():
         if key.split(".", 1)[0] in skip:
@@ -115,27 +113,33 @@ def state_dict_to_params(
                 missing.append(flax_path_to_torch(path, len(spec.shape))[0])
             elif sources[path][1] != tuple(spec.shape):
                 key, shape, _ = sources.pop(path)
-                mismatched.append(f"{key}: {shape} in Flax layout, the model expects "
-                                  f"{tuple(spec.shape)} at {'/'.join(path)}")
+                mismatched.append(
+                    f"{key}: {shape} in Flax layout, the model expects {tuple(spec.shape)} at {'/'.join(path)}"
+                )
 
     _raise_if(strict, missing, unexpected, mismatched)
 
     loaded = [key for key, _, _ in sources.values()]
-    report = dict(loaded=loaded, skipped=skipped, missing=missing, unexpected=unexpected,
-                  mismatched=mismatched,
-                  num_params=int(sum(math.prod(shape) for _, shape, _ in sources.values())))
+    report = dict(
+        loaded=loaded,
+        skipped=skipped,
+        missing=missing,
+        unexpected=unexpected,
+        mismatched=mismatched,
+        num_params=int(sum(math.prod(shape) for _, shape, _ in sources.values())),
+    )
     if shapes_only:
         import jax
 
-        return unflatten({p: jax.ShapeDtypeStruct(shape, np.dtype(dtype))
-                          for p, (_, shape, _) in sources.items()}), report
+        return unflatten(
+            {p: jax.ShapeDtypeStruct(shape, np.dtype(dtype)) for p, (_, shape, _) in sources.items()}
+        ), report
 
     if isinstance(state_dict, LazyStateDict):
         arrays = state_dict.load(loaded)
     else:
         arrays = {k: np.asarray(state_dict[k]) for k in loaded}
-    flat = {path: np.asarray(transform(arrays.pop(key)), dtype=dtype)
-            for path, (key, _, transform) in sources.items()}
+    flat = {path: np.asarray(transform(arrays.pop(key)), dtype=dtype) for path, (key, _, transform) in sources.items()}
     return unflatten(flat), report
 
 
@@ -149,12 +153,18 @@ def check_tree(tree: Mapping, expected: Mapping, *, strict: bool = True) -> dict
     got, want = flatten(tree), flatten(expected)
     missing = ["/".join(k) for k in want if k not in got]
     unexpected = ["/".join(k) for k in got if k not in want]
-    mismatched = [f"{'/'.join(k)}: {tuple(got[k].shape)}, the model expects "
-                  f"{tuple(want[k].shape)}"
-                  for k in want if k in got and tuple(got[k].shape) != tuple(want[k].shape)]
+    mismatched = [
+        f"{'/'.join(k)}: {tuple(got[k].shape)}, the model expects {tuple(want[k].shape)}"
+        for k in want
+        if k in got and tuple(got[k].shape) != tuple(want[k].shape)
+    ]
     _raise_if(strict, missing, unexpected, mismatched)
-    return dict(missing=missing, unexpected=unexpected, mismatched=mismatched,
-                num_params=int(sum(math.prod(v.shape) for v in got.values())))
+    return dict(
+        missing=missing,
+        unexpected=unexpected,
+        mismatched=mismatched,
+        num_params=int(sum(math.prod(v.shape) for v in got.values())),
+    )
 
 
 def params_to_state_dict(params: Mapping) -> dict[str, np.ndarray]:

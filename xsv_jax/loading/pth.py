@@ -57,8 +57,16 @@ from xsv_jax.loading.files import PathLike, check_path, sniff, wrong_kind_error
 from xsv_jax.loading.lazy import LazyStateDict, TensorInfo
 from xsv_jax.loading.unpickler import unpickle
 
-__all__ = ["MAX_PICKLE_BYTES", "MAX_RANK", "MAX_VIEW_FACTOR", "STORAGE_DTYPES",
-           "VIEW_SLACK_BYTES", "open_pth", "pickle_cap", "read_pth"]
+__all__ = [
+    "MAX_PICKLE_BYTES",
+    "MAX_RANK",
+    "MAX_VIEW_FACTOR",
+    "STORAGE_DTYPES",
+    "VIEW_SLACK_BYTES",
+    "open_pth",
+    "pickle_cap",
+    "read_pth",
+]
 
 #: ``torch.<Name>Storage`` -> element dtype (UntypedStorage holds bytes, loaded as uint8).
 STORAGE_DTYPES: Mapping[str, np.dtype] = {
@@ -91,8 +99,7 @@ _PICKLE_BASE = 1 << 20
 _SMALL_RECORD = 64  # byteorder and the like
 _MAX_EMPTY_ELEMENTS = 1 << 62  # an empty tensor's other dimensions, as numpy can hold them
 _STORAGE_KEY = re.compile(r"[A-Za-z0-9_.-]{1,128}")
-_ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotImplementedError,
-               zlib.error)
+_ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotImplementedError, zlib.error)
 
 
 def pickle_cap(file_size: int) -> int:
@@ -152,15 +159,20 @@ def _is_int(x: Any) -> bool:
 
 
 def _int_tuple(value: Any, what: str) -> tuple[int, ...]:
-    if (type(value) is not tuple and type(value) is not list) or len(value) > MAX_RANK \
-            or not all(_is_int(v) and 0 <= v < 2**63 for v in value):
-        raise CorruptCheckpointError(f"tensor {what} {describe(value, 100)} is not a tuple of "
-                                     f"at most {MAX_RANK} non-negative 64-bit ints")
+    if (
+        (type(value) is not tuple and type(value) is not list)
+        or len(value) > MAX_RANK
+        or not all(_is_int(v) and 0 <= v < 2**63 for v in value)
+    ):
+        raise CorruptCheckpointError(
+            f"tensor {what} {describe(value, 100)} is not a tuple of at most {MAX_RANK} non-negative 64-bit ints"
+        )
     return tuple(value)
 
 
-def _check_view(numel: int, offset: int, size: tuple[int, ...], stride: tuple[int, ...],
-               itemsize: int, where: str) -> None:
+def _check_view(
+    numel: int, offset: int, size: tuple[int, ...], stride: tuple[int, ...], itemsize: int, where: str
+) -> None:
     """Refuse a strided view that reads outside ``numel`` elements or copies more than them.
 
     Every number must be an exact non-negative ``int`` below 2**63 (so no negative stride
@@ -170,54 +182,61 @@ def _check_view(numel: int, offset: int, size: tuple[int, ...], stride: tuple[in
     into gigabytes); an empty view may sit at the very end, with dimensions numpy can
     represent.
     """
-    if not (_is_int(numel) and _is_int(offset) and _is_int(itemsize)
-            and type(size) is tuple and type(stride) is tuple and len(size) == len(stride)
-            and len(size) <= MAX_RANK
-            and all(_is_int(v) and 0 <= v < 2**63 for v in (numel, offset, itemsize, *size,
-                                                            *stride))):
+    if not (
+        _is_int(numel)
+        and _is_int(offset)
+        and _is_int(itemsize)
+        and type(size) is tuple
+        and type(stride) is tuple
+        and len(size) == len(stride)
+        and len(size) <= MAX_RANK
+        and all(_is_int(v) and 0 <= v < 2**63 for v in (numel, offset, itemsize, *size, *stride))
+    ):
         raise CorruptCheckpointError(
             f"tensor view of {where} is not made of non-negative 64-bit ints (offset "
-            f"{describe(offset, 30)}, size {describe(size, 100)}, stride {describe(stride, 100)})")
+            f"{describe(offset, 30)}, size {describe(size, 100)}, stride {describe(stride, 100)})"
+        )
     count = math.prod(size)
     if count == 0:
         if offset > numel or math.prod(max(n, 1) for n in size) * itemsize > _MAX_EMPTY_ELEMENTS:
             raise CorruptCheckpointError(
-                f"empty tensor of size {size} at offset {offset} does not fit {where}, which "
-                f"holds {numel} elements")
+                f"empty tensor of size {size} at offset {offset} does not fit {where}, which holds {numel} elements"
+            )
         return
     zero = [i for i, (n, s) in enumerate(zip(size, stride)) if n > 1 and s == 0]
     if zero:
         raise CorruptCheckpointError(
             f"tensor of size {size} has stride 0 on dimension {zero[0]} of {where} (a view "
-            f"repeating data is not accepted)")
+            f"repeating data is not accepted)"
+        )
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
     if last >= numel or (last + 1) * itemsize >= 2**63:
         raise CorruptCheckpointError(
             f"tensor of size {size}, stride {stride} and offset {offset} reaches element "
-            f"{last} of {where}, which holds only {numel} elements")
+            f"{last} of {where}, which holds only {numel} elements"
+        )
     if count > numel:
         raise CorruptCheckpointError(
             f"tensor of size {size} has {count} elements, more than the {numel} of {where} "
-            f"it views (a zero stride repeating data is not accepted)")
+            f"it views (a zero stride repeating data is not accepted)"
+        )
 
 
 def _tensor_ref(storage: Any, offset: Any, size: Any, stride: Any) -> _TensorRef:
     if type(storage) is not _StorageRef:
-        raise CorruptCheckpointError(f"tensor rebuilt from {type(storage).__name__}, not a "
-                                     f"storage")
+        raise CorruptCheckpointError(f"tensor rebuilt from {type(storage).__name__}, not a storage")
     if not _is_int(offset) or not 0 <= offset < 2**63:
-        raise CorruptCheckpointError(f"tensor storage offset {describe(offset, 50)} is not a "
-                                     f"non-negative 64-bit int")
+        raise CorruptCheckpointError(f"tensor storage offset {describe(offset, 50)} is not a non-negative 64-bit int")
     size, stride = _int_tuple(size, "size"), _int_tuple(stride, "stride")
     if len(size) != len(stride):
         raise CorruptCheckpointError(f"tensor size {size} and stride {stride} differ in rank")
-    _check_view(storage.numel, offset, size, stride, storage.dtype.itemsize,
-               f"storage {storage.key!r}")
+    _check_view(storage.numel, offset, size, stride, storage.dtype.itemsize, f"storage {storage.key!r}")
     return _TensorRef(storage, offset, size, stride)
 
 
-def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False,
-                       backward_hooks=None, metadata=None) -> _TensorRef:
+def _rebuild_tensor_v2(
+    storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None, metadata=None
+) -> _TensorRef:
     """Stand-in for ``torch._utils._rebuild_tensor_v2``."""
     return _tensor_ref(storage, storage_offset, size, stride)
 
@@ -230,13 +249,11 @@ def _rebuild_tensor(storage, storage_offset, size, stride) -> _TensorRef:
 def _rebuild_parameter(data, requires_grad=False, backward_hooks=None) -> _TensorRef:
     """Stand-in for ``torch._utils._rebuild_parameter``: the data tensor."""
     if type(data) is not _TensorRef:
-        raise CorruptCheckpointError(f"parameter rebuilt from {type(data).__name__}, not a "
-                                     f"tensor")
+        raise CorruptCheckpointError(f"parameter rebuilt from {type(data).__name__}, not a tensor")
     return data
 
 
-def _rebuild_parameter_with_state(data, requires_grad=False, backward_hooks=None,
-                                  state=None) -> _TensorRef:
+def _rebuild_parameter_with_state(data, requires_grad=False, backward_hooks=None, state=None) -> _TensorRef:
     """Stand-in for ``torch._utils._rebuild_parameter_with_state``: the data tensor."""
     return _rebuild_parameter(data)
 
@@ -258,8 +275,7 @@ _TENSOR_REBUILDERS = (_rebuild_tensor_v2, _rebuild_tensor)
 
 def _rebuild_from_type_v2(func, new_type, args, state) -> _TensorRef:
     """Stand-in for ``torch._tensor._rebuild_from_type_v2`` (a tensor with Python state)."""
-    if not any(func is f for f in _TENSOR_REBUILDERS) or type(new_type) is not _TorchType \
-            or type(args) is not tuple:
+    if not any(func is f for f in _TENSOR_REBUILDERS) or type(new_type) is not _TorchType or type(args) is not tuple:
         raise CorruptCheckpointError("unexpected arguments to _rebuild_from_type_v2")
     return _call(func, args)
 
@@ -275,8 +291,14 @@ _GLOBALS: Mapping[tuple[str, str], Any] = {
     ("torch", "Size"): _torch_size,
     ("collections", "OrderedDict"): _ORDERED_DICT,
 }
-_CALLABLES = (_rebuild_tensor_v2, _rebuild_tensor, _rebuild_parameter,
-              _rebuild_parameter_with_state, _rebuild_from_type_v2, _torch_size)
+_CALLABLES = (
+    _rebuild_tensor_v2,
+    _rebuild_tensor,
+    _rebuild_parameter,
+    _rebuild_parameter_with_state,
+    _rebuild_from_type_v2,
+    _torch_size,
+)
 
 
 def _find_class(module: str, name: str) -> Any:
@@ -287,7 +309,8 @@ def _find_class(module: str, name: str) -> Any:
         return _StorageType(name, STORAGE_DTYPES[name])
     raise UnsafeCheckpointError(
         f"checkpoint refers to global {describe(f'{module}.{name}', 120)}, which a tensor "
-        f"state_dict never needs; refusing to load (nothing from the file was executed)")
+        f"state_dict never needs; refusing to load (nothing from the file was executed)"
+    )
 
 
 def _call(func: Any, args: tuple) -> Any:
@@ -295,18 +318,17 @@ def _call(func: Any, args: tuple) -> Any:
     which gives a plain (insertion-ordered) dict: no instance attributes can be set on it."""
     if func is _ORDERED_DICT:
         if args:
-            raise CorruptCheckpointError("OrderedDict is called with arguments; torch.save "
-                                         "pickles it empty, then adds items")
+            raise CorruptCheckpointError(
+                "OrderedDict is called with arguments; torch.save pickles it empty, then adds items"
+            )
         return {}
     if not any(func is f for f in _CALLABLES):
         what = func.name if type(func) in (_StorageType, _TorchType) else type(func).__name__
-        raise UnsafeCheckpointError(f"checkpoint calls {what}, which a tensor state_dict "
-                                    f"never calls; refusing to load")
+        raise UnsafeCheckpointError(f"checkpoint calls {what}, which a tensor state_dict never calls; refusing to load")
     try:
         return func(*args)
     except TypeError:
-        raise CorruptCheckpointError(f"{func.__name__} called with {len(args)} arguments "
-                                     f"of the wrong kind") from None
+        raise CorruptCheckpointError(f"{func.__name__} called with {len(args)} arguments of the wrong kind") from None
 
 
 class _Storages:
@@ -319,18 +341,21 @@ class _Storages:
         self.known: dict[str, _StorageRef] = {}
 
     def __call__(self, pid: Any) -> _StorageRef:
-        if not (type(pid) is tuple and len(pid) == 5 and type(pid[0]) is str
-                and pid[0] == "storage"):
+        if not (type(pid) is tuple and len(pid) == 5 and type(pid[0]) is str and pid[0] == "storage"):
             raise CorruptCheckpointError(f"unexpected persistent id {describe(pid, 200)}")
         _, storage_type, key, _location, numel = pid
-        if not (type(storage_type) is _StorageType and type(key) is str
-                and _STORAGE_KEY.fullmatch(key) and _is_int(numel) and numel >= 0):
+        if not (
+            type(storage_type) is _StorageType
+            and type(key) is str
+            and _STORAGE_KEY.fullmatch(key)
+            and _is_int(numel)
+            and numel >= 0
+        ):
             raise CorruptCheckpointError(f"malformed storage reference {describe(pid, 200)}")
         ref = _StorageRef(key, storage_type.dtype, numel)
         known = self.known.setdefault(key, ref)
         if known != ref:
-            raise CorruptCheckpointError(f"storage {key!r} is declared twice, as {known} and "
-                                         f"as {ref}")
+            raise CorruptCheckpointError(f"storage {key!r} is declared twice, as {known} and as {ref}")
         info = self.records.get(f"{self.prefix}data/{key}")
         if info is not None:  # an absent record fails only if one of its tensors is read
             _check_storage_record(info, ref.nbytes, self.file_size)
@@ -342,12 +367,12 @@ class _Storages:
 
 def _check_record(info: zipfile.ZipInfo, file_size: int) -> None:
     if info.flag_bits & 0x1:
-        raise CorruptCheckpointError(f"record {info.filename!r} is encrypted; torch.save "
-                                     f"never encrypts")
+        raise CorruptCheckpointError(f"record {info.filename!r} is encrypted; torch.save never encrypts")
     if info.header_offset + info.compress_size > file_size:
         raise CorruptCheckpointError(
             f"record {info.filename!r} claims {info.compress_size} bytes beyond the end of "
-            f"the file (truncated or corrupt)")
+            f"the file (truncated or corrupt)"
+        )
 
 
 def _check_storage_record(info: zipfile.ZipInfo, nbytes: int, file_size: int) -> None:
@@ -355,11 +380,12 @@ def _check_storage_record(info: zipfile.ZipInfo, nbytes: int, file_size: int) ->
     if info.compress_type != zipfile.ZIP_STORED or info.compress_size != info.file_size:
         raise CorruptCheckpointError(
             f"storage record {info.filename!r} is compressed; torch.save stores storages "
-            f"uncompressed, and a compressed one could inflate without bound")
+            f"uncompressed, and a compressed one could inflate without bound"
+        )
     if info.file_size != nbytes:
         raise CorruptCheckpointError(
-            f"record {info.filename!r} holds {info.file_size} bytes but its tensors need "
-            f"{nbytes}")
+            f"record {info.filename!r} holds {info.file_size} bytes but its tensors need {nbytes}"
+        )
 
 
 def _read(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
@@ -370,10 +396,12 @@ def _read(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
         raise CorruptCheckpointError(
             f"record {info.filename!r} cannot be read ({type(e).__name__}: "
             f"{describe(str(e), 200)}); the file is truncated or corrupt (an interrupted "
-            f"download?)") from None
+            f"download?)"
+        ) from None
     if len(data) != info.file_size:
-        raise CorruptCheckpointError(f"record {info.filename!r} holds {len(data)} bytes, not "
-                                     f"the {info.file_size} its header states")
+        raise CorruptCheckpointError(
+            f"record {info.filename!r} holds {len(data)} bytes, not the {info.file_size} its header states"
+        )
     return data
 
 
@@ -384,15 +412,15 @@ def _archive_prefix(zf: zipfile.ZipFile) -> str:
     if not pkls:
         raise NotACheckpointError(
             f"a zip archive without an '<archive>/data.pkl' record, so not a torch.save "
-            f"checkpoint (first entries: {describe(names[:4], 200)})")
+            f"checkpoint (first entries: {describe(names[:4], 200)})"
+        )
     if len(pkls) > 1:
         raise CorruptCheckpointError(f"several data.pkl records: {describe(pkls, 200)}")
     prefix = pkls[0][: -len("data.pkl")]
-    if prefix + "constants.pkl" in zf.NameToInfo or any(n.startswith(prefix + "code/")
-                                                        for n in names):
+    if prefix + "constants.pkl" in zf.NameToInfo or any(n.startswith(prefix + "code/") for n in names):
         raise NotAStateDictError(
-            "a TorchScript archive (torch.jit.save), not a state_dict; save "
-            "model.state_dict() with torch.save instead")
+            "a TorchScript archive (torch.jit.save), not a state_dict; save model.state_dict() with torch.save instead"
+        )
     return prefix
 
 
@@ -416,8 +444,8 @@ def _read_pickle(zf: zipfile.ZipFile, prefix: str, file_size: int) -> bytes:
     cap = pickle_cap(file_size)
     if info.file_size > cap:
         raise CheckpointLimitError(
-            f"data.pkl inflates to {info.file_size} bytes; a file of {file_size} bytes may "
-            f"hold at most {cap}")
+            f"data.pkl inflates to {info.file_size} bytes; a file of {file_size} bytes may hold at most {cap}"
+        )
     return _read(zf, info)
 
 
@@ -427,27 +455,30 @@ def _read_pickle(zf: zipfile.ZipFile, prefix: str, file_size: int) -> bytes:
 def _is_tensor_dict(obj: Any) -> bool:
     # exact types only, and the dict's methods through its type: nothing the file built is
     # asked for an attribute
-    return type(obj) is dict and all(
-        type(k) is str and type(v) is _TensorRef for k, v in dict.items(obj))
+    return type(obj) is dict and all(type(k) is str and type(v) is _TensorRef for k, v in dict.items(obj))
 
 
 def _select_state_dict(obj: Any) -> dict[str, _TensorRef]:
     """The dict of tensors: the top-level object, or its ``model`` / ``state_dict`` entry."""
     if type(obj) is not dict:
-        raise NotAStateDictError(f"holds a {type(obj).__name__}, not a state_dict (a dict of "
-                                 f"tensors)")
+        raise NotAStateDictError(f"holds a {type(obj).__name__}, not a state_dict (a dict of tensors)")
     if _is_tensor_dict(obj):
         return obj
     nested = [k for k in ("model", "state_dict") if _is_tensor_dict(dict.get(obj, k))]
     if len(nested) == 1:
         return dict.__getitem__(obj, nested[0])
     if nested:
-        raise NotAStateDictError("has both 'model' and 'state_dict' entries holding tensors; "
-                                 "extract the one you want and re-save it")
-    odd_values = [f"{describe(k, 60)} ({type(v).__name__})" for k, v in itertools.islice(
-        ((k, v) for k, v in dict.items(obj) if type(v) is not _TensorRef), 5)]
-    odd_keys = [f"{describe(k, 60)} ({type(k).__name__})" for k in itertools.islice(
-        (k for k in dict.keys(obj) if type(k) is not str), 5)]
+        raise NotAStateDictError(
+            "has both 'model' and 'state_dict' entries holding tensors; extract the one you want and re-save it"
+        )
+    odd_values = [
+        f"{describe(k, 60)} ({type(v).__name__})"
+        for k, v in itertools.islice(((k, v) for k, v in dict.items(obj) if type(v) is not _TensorRef), 5)
+    ]
+    odd_keys = [
+        f"{describe(k, 60)} ({type(k).__name__})"
+        for k in itertools.islice((k for k in dict.keys(obj) if type(k) is not str), 5)
+    ]
     problems = []
     if odd_values:
         problems.append(f"the values of {', '.join(odd_values)} are not tensors")
@@ -455,7 +486,8 @@ def _select_state_dict(obj: Any) -> dict[str, _TensorRef]:
         problems.append(f"the keys {', '.join(odd_keys)} are not strings")
     raise NotAStateDictError(
         f"is not a state_dict: {' and '.join(problems)}, and there is no 'model' or "
-        f"'state_dict' entry holding a dict of tensors")
+        f"'state_dict' entry holding a dict of tensors"
+    )
 
 
 # --------------------------------------------------------------------------- materialising
@@ -473,14 +505,12 @@ def _materialize_view(flat: np.ndarray, t: _TensorRef) -> np.ndarray:
     """A C-contiguous, writable copy of the view ``t`` of ``flat``, re-checked against it."""
     if type(t) is not _TensorRef:  # never a record the file could have shaped
         raise CorruptCheckpointError(f"a {type(t).__name__} is taken for a tensor")
-    _check_view(flat.size, t.offset, t.size, t.stride, flat.itemsize,
-               f"storage {t.storage.key!r} as read")
+    _check_view(flat.size, t.offset, t.size, t.stride, flat.itemsize, f"storage {t.storage.key!r} as read")
     if math.prod(t.size) == 0:
         return np.zeros(t.size, flat.dtype)
     # a size-1 dimension's stride is never used; zero keeps byte strides small
     strides = tuple(s * flat.itemsize if n > 1 else 0 for n, s in zip(t.size, t.stride))
-    view = np.lib.stride_tricks.as_strided(flat[t.offset:], shape=t.size, strides=strides,
-                                           writeable=False)
+    view = np.lib.stride_tricks.as_strided(flat[t.offset :], shape=t.size, strides=strides, writeable=False)
     return view.copy()
 
 
@@ -498,16 +528,21 @@ def _progress_bar(total: int, desc: str, enabled: bool) -> Iterator[Any]:
         except ImportError:
             tqdm = None
         if tqdm is not None:
-            with tqdm(total=total, desc=desc, unit="B", unit_scale=True,
-                      unit_divisor=1024) as bar:
+            with tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024) as bar:
                 yield bar
             return
     yield _NullBar()
 
 
-def _materialize(zf: zipfile.ZipFile, prefix: str, refs: Mapping[str, _TensorRef],
-                 byteorder: str, file_size: int, desc: str,
-                 progress: bool) -> dict[str, np.ndarray]:
+def _materialize(
+    zf: zipfile.ZipFile,
+    prefix: str,
+    refs: Mapping[str, _TensorRef],
+    byteorder: str,
+    file_size: int,
+    desc: str,
+    progress: bool,
+) -> dict[str, np.ndarray]:
     """Read each needed storage once and copy out every tensor that views it."""
     by_storage: dict[str, list[str]] = {}
     for name, t in refs.items():
@@ -519,7 +554,8 @@ def _materialize(zf: zipfile.ZipFile, prefix: str, refs: Mapping[str, _TensorRef
         raise CheckpointLimitError(
             f"its tensors would return {returned} bytes from {total} bytes of storage; at "
             f"most {MAX_VIEW_FACTOR} times the storage bytes read (plus {VIEW_SLACK_BYTES}) "
-            f"are accepted (many views of one storage)")
+            f"are accepted (many views of one storage)"
+        )
     with _progress_bar(total, desc, progress) as bar:
         for key, names in by_storage.items():
             storage = refs[names[0]].storage
@@ -527,7 +563,8 @@ def _materialize(zf: zipfile.ZipFile, prefix: str, refs: Mapping[str, _TensorRef
             if info is None:
                 raise CorruptCheckpointError(
                     f"record {prefix + 'data/' + key!r} is missing from the archive; the "
-                    f"checkpoint is incomplete or corrupt")
+                    f"checkpoint is incomplete or corrupt"
+                )
             _check_storage_record(info, storage.nbytes, file_size)
             flat = _decode_storage(_read(zf, info), storage.dtype, byteorder)
             for name in names:
@@ -537,6 +574,7 @@ def _materialize(zf: zipfile.ZipFile, prefix: str, refs: Mapping[str, _TensorRef
 
 
 # --------------------------------------------------------------------------- entry points
+
 
 @contextlib.contextmanager
 def _reader_errors(source: pathlib.Path) -> Iterator[None]:
@@ -551,11 +589,12 @@ def _reader_errors(source: pathlib.Path) -> Iterator[None]:
         raise CorruptCheckpointError(
             f"{str(source)!r}: the zip archive (torch.save format) cannot be read "
             f"({type(e).__name__}: {describe(str(e), 200)}); the file is truncated or corrupt "
-            f"(an interrupted download?)") from None
+            f"(an interrupted download?)"
+        ) from None
     except Exception as e:  # arbitrary bytes from the file: report, never trust
         raise CorruptCheckpointError(
-            f"{str(source)!r}: the checkpoint is truncated or corrupt "
-            f"({type(e).__name__}: {describe(str(e), 200)})") from None
+            f"{str(source)!r}: the checkpoint is truncated or corrupt ({type(e).__name__}: {describe(str(e), 200)})"
+        ) from None
 
 
 def open_pth(path: PathLike) -> LazyStateDict:
@@ -583,9 +622,12 @@ def open_pth(path: PathLike) -> LazyStateDict:
         with zipfile.ZipFile(p) as zf:
             prefix = _archive_prefix(zf)
             byteorder = _read_byteorder(zf, prefix, file_size)
-            obj = unpickle(_read_pickle(zf, prefix, file_size), find_class=_find_class,
-                           persistent_load=_Storages(zf.NameToInfo, prefix, file_size),
-                           call=_call)
+            obj = unpickle(
+                _read_pickle(zf, prefix, file_size),
+                find_class=_find_class,
+                persistent_load=_Storages(zf.NameToInfo, prefix, file_size),
+                call=_call,
+            )
             refs = dict(_select_state_dict(obj))
     infos = {k: TensorInfo(t.size, t.storage.dtype) for k, t in refs.items()}
 
@@ -593,8 +635,7 @@ def open_pth(path: PathLike) -> LazyStateDict:
         with _reader_errors(p):
             size = p.stat().st_size
             with zipfile.ZipFile(p) as zf:
-                return _materialize(zf, prefix, {k: refs[k] for k in keys}, byteorder, size,
-                                    p.name, progress)
+                return _materialize(zf, prefix, {k: refs[k] for k in keys}, byteorder, size, p.name, progress)
 
     return LazyStateDict(infos, load)
 

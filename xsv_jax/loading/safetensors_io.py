@@ -76,7 +76,8 @@ def _wrap(p: pathlib.Path, e: BaseException) -> CheckpointError:
         return CheckpointLimitError(f"{str(p)!r}: reading it ran out of memory")
     return CorruptCheckpointError(
         f"{str(p)!r} is not a valid safetensors file ({type(e).__name__}: "
-        f"{describe(str(e), 200)}); it is truncated or corrupt")
+        f"{describe(str(e), 200)}); it is truncated or corrupt"
+    )
 
 
 def open_safetensors(path: PathLike) -> LazyStateDict:
@@ -106,8 +107,9 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
                 sl = f.get_slice(name)
                 dtype = SAFETENSORS_DTYPES.get(sl.get_dtype())
                 if dtype is None:
-                    raise CorruptCheckpointError(f"tensor {describe(name)} has unsupported "
-                                                 f"dtype {describe(sl.get_dtype())}")
+                    raise CorruptCheckpointError(
+                        f"tensor {describe(name)} has unsupported dtype {describe(sl.get_dtype())}"
+                    )
                 infos[name] = TensorInfo(tuple(int(n) for n in sl.get_shape()), dtype)
     except Exception as e:  # the file's bytes decide what fails: report, never trust
         raise _wrap(p, e) from None
@@ -129,8 +131,7 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
                             header = _raw_header(p)
                         arr = _read_raw(p, header[0], header[1], name)
                     if arr.shape != infos[name].shape or arr.dtype != infos[name].dtype:
-                        raise CorruptCheckpointError(f"tensor {describe(name)} changed while "
-                                                     f"it was read")
+                        raise CorruptCheckpointError(f"tensor {describe(name)} changed while it was read")
                     out[name] = arr
         except Exception as e:
             raise _wrap(p, e) from None
@@ -142,4 +143,3 @@ def open_safetensors(path: PathLike) -> LazyStateDict:
 def read_safetensors(path: PathLike) -> dict[str, np.ndarray]:
     """Read a safetensors file into ``{name: array}`` (see :func:`open_safetensors`)."""
     return open_safetensors(path).load()
-

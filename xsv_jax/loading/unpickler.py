@@ -52,8 +52,13 @@ METADATA_STATE = "_metadata"
 
 
 class _Machine:
-    def __init__(self, data: bytes, find_class: Callable[[str, str], Any],
-                 persistent_load: Callable[[Any], Any], call: Callable[[Any, tuple], Any]):
+    def __init__(
+        self,
+        data: bytes,
+        find_class: Callable[[str, str], Any],
+        persistent_load: Callable[[Any], Any],
+        call: Callable[[Any, tuple], Any],
+    ):
         self.data = data
         self.pos = 0
         self.stack: list = []
@@ -71,7 +76,7 @@ class _Machine:
         end = self.pos + n
         if n < 0 or end > len(self.data):
             raise CorruptCheckpointError("data.pkl ends in the middle of an opcode (truncated)")
-        chunk, self.pos = self.data[self.pos:end], end
+        chunk, self.pos = self.data[self.pos : end], end
         return chunk
 
     def unpack(self, fmt: str) -> int:
@@ -80,22 +85,19 @@ class _Machine:
     def readline(self) -> str:
         end = self.data.find(b"\n", self.pos, self.pos + MAX_LINE + 1)
         if end < 0:
-            raise CorruptCheckpointError(f"data.pkl has a global name line longer than "
-                                         f"{MAX_LINE} bytes or no line end")
-        line, self.pos = self.data[self.pos:end], end + 1
+            raise CorruptCheckpointError(f"data.pkl has a global name line longer than {MAX_LINE} bytes or no line end")
+        line, self.pos = self.data[self.pos : end], end + 1
         try:
             return line.decode("utf-8")
         except UnicodeDecodeError:
-            raise CorruptCheckpointError(f"data.pkl has a global name that is not UTF-8: "
-                                         f"{describe(line)}") from None
+            raise CorruptCheckpointError(f"data.pkl has a global name that is not UTF-8: {describe(line)}") from None
 
     def text(self, n: int, encoding: str = "utf-8") -> str:
         raw = self.read(n)
         try:
             return raw.decode(encoding, "surrogatepass" if encoding == "utf-8" else "strict")
         except UnicodeDecodeError:
-            raise CorruptCheckpointError(f"data.pkl holds a string that is not valid "
-                                         f"{encoding}") from None
+            raise CorruptCheckpointError(f"data.pkl holds a string that is not valid {encoding}") from None
 
     # stack -------------------------------------------------------------------
     def pop(self) -> Any:
@@ -123,30 +125,29 @@ class _Machine:
     def set_items(self, d: dict, items: list) -> None:
         """``d[k] = v`` for the (key, value) pairs of ``items``: str keys, bounded size."""
         if len(items) % 2:
-            raise CorruptCheckpointError("data.pkl's SETITEMS or DICT has an odd number of "
-                                         "items")
+            raise CorruptCheckpointError("data.pkl's SETITEMS or DICT has an odd number of items")
         for i in range(0, len(items), 2):
             key = items[i]
             if type(key) is not str and type(key) is not int:
                 raise CorruptCheckpointError(
                     f"data.pkl uses a {type(key).__name__} {describe(key, 40)} as a dict key; "
                     f"only strings (and integers) are accepted: a state_dict's keys are "
-                    f"strings")
+                    f"strings"
+                )
             dict.__setitem__(d, key, items[i + 1])
             if len(d) > MAX_DICT_ENTRIES:
-                raise CheckpointLimitError(f"data.pkl builds a dict of more than "
-                                           f"{MAX_DICT_ENTRIES} entries")
+                raise CheckpointLimitError(f"data.pkl builds a dict of more than {MAX_DICT_ENTRIES} entries")
 
     def int_value(self, raw: bytes) -> int:
         if len(raw) > MAX_INT_BYTES:
-            raise CorruptCheckpointError(f"data.pkl holds an integer of {len(raw)} bytes; "
-                                         f"at most {MAX_INT_BYTES} are accepted")
+            raise CorruptCheckpointError(
+                f"data.pkl holds an integer of {len(raw)} bytes; at most {MAX_INT_BYTES} are accepted"
+            )
         return int.from_bytes(raw, "little", signed=True)
 
     def push_call(self, func: Any, args: Any) -> None:
         if type(args) is not tuple:
-            raise CorruptCheckpointError(f"data.pkl calls with {type(args).__name__} "
-                                         f"arguments instead of a tuple")
+            raise CorruptCheckpointError(f"data.pkl calls with {type(args).__name__} arguments instead of a tuple")
         obj = self.call(func, args)
         self.called[id(obj)] = obj
         self.stack.append(obj)
@@ -166,18 +167,34 @@ class _Machine:
 def _refusal(op: int) -> str:
     name = _REFUSED.get(op)
     if name is None:
-        return (f"data.pkl uses the unknown pickle opcode 0x{op:02x}; refusing to load "
-                f"(nothing from the file was executed)")
-    return (f"data.pkl uses the pickle opcode {name}, which a tensor state_dict never needs; "
-            f"refusing to load (nothing from the file was executed)")
+        return (
+            f"data.pkl uses the unknown pickle opcode 0x{op:02x}; refusing to load (nothing from the file was executed)"
+        )
+    return (
+        f"data.pkl uses the pickle opcode {name}, which a tensor state_dict never needs; "
+        f"refusing to load (nothing from the file was executed)"
+    )
 
 
 _REFUSED = {
-    0x82: "EXT1", 0x83: "EXT2", 0x84: "EXT4", ord("P"): "PERSID", 0x8B: "LONG4",
-    0x8F: "EMPTY_SET", 0x90: "ADDITEMS", 0x91: "FROZENSET", 0x96: "BYTEARRAY8", 0x97: "NEXT_BUFFER",
+    0x82: "EXT1",
+    0x83: "EXT2",
+    0x84: "EXT4",
+    ord("P"): "PERSID",
+    0x8B: "LONG4",
+    0x8F: "EMPTY_SET",
+    0x90: "ADDITEMS",
+    0x91: "FROZENSET",
+    0x96: "BYTEARRAY8",
+    0x97: "NEXT_BUFFER",
     0x98: "READONLY_BUFFER",
-    ord("I"): "INT", ord("L"): "LONG", ord("F"): "FLOAT", ord("S"): "STRING",
-    ord("V"): "UNICODE", ord("g"): "GET", ord("p"): "PUT",
+    ord("I"): "INT",
+    ord("L"): "LONG",
+    ord("F"): "FLOAT",
+    ord("S"): "STRING",
+    ord("V"): "UNICODE",
+    ord("g"): "GET",
+    ord("p"): "PUT",
 }
 
 
@@ -246,15 +263,18 @@ def _op_build(m: _Machine) -> None:
         raise UnsafeCheckpointError(
             f"data.pkl sets state (BUILD) on a {type(inst).__name__}; only a state_dict's "
             f"OrderedDict may carry state, refusing to load (nothing from the file was "
-            f"executed)")
+            f"executed)"
+        )
     if state is None:
         return
-    if not (type(state) is dict and len(state) == 1 and METADATA_STATE in state
-            and type(state[METADATA_STATE]) is dict):
+    if not (
+        type(state) is dict and len(state) == 1 and METADATA_STATE in state and type(state[METADATA_STATE]) is dict
+    ):
         raise UnsafeCheckpointError(
             f"data.pkl sets OrderedDict state other than a state_dict's "
             f"{{{METADATA_STATE!r}: dict}} ({describe(state, 60)}); refusing to load "
-            f"(nothing from the file was executed)")
+            f"(nothing from the file was executed)"
+        )
     # the state is dropped: the reader needs no metadata, and sets no attribute
 
 
@@ -286,8 +306,7 @@ def _op_newobj(m: _Machine) -> None:
 def _op_newobj_ex(m: _Machine) -> None:
     kwargs = m.pop()
     if type(kwargs) is not dict or kwargs:
-        raise UnsafeCheckpointError("data.pkl's NEWOBJ_EX passes keyword arguments; "
-                                    "refusing to load")
+        raise UnsafeCheckpointError("data.pkl's NEWOBJ_EX passes keyword arguments; refusing to load")
     _op_newobj(m)
 
 
@@ -329,8 +348,9 @@ def _op_tuple_n(n: int) -> Callable[[_Machine], None]:
         if len(m.stack) < n:
             raise CorruptCheckpointError("data.pkl builds a tuple from an empty stack")
         items = tuple(m.stack[-n:]) if n else ()
-        del m.stack[len(m.stack) - n:]
+        del m.stack[len(m.stack) - n :]
         m.stack.append(items)
+
     return op
 
 
@@ -392,8 +412,13 @@ _DISPATCH: dict[int, Callable[[_Machine], Any]] = {
 }
 
 
-def unpickle(data: bytes, *, find_class: Callable[[str, str], Any],
-             persistent_load: Callable[[Any], Any], call: Callable[[Any, tuple], Any]) -> Any:
+def unpickle(
+    data: bytes,
+    *,
+    find_class: Callable[[str, str], Any],
+    persistent_load: Callable[[Any], Any],
+    call: Callable[[Any, tuple], Any],
+) -> Any:
     """The object pickled in ``data``.
 
     Args:

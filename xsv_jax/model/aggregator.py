@@ -20,9 +20,20 @@ from xsv_jax.model.config import AggregatorConfig, DPTHeadConfig, ModelConfig
 from xsv_jax.model.dino import dino_forward, init_dino
 from xsv_jax.model.layers import Block, apply_block, init_layers, layer_names, patch_positions, rope_tables
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "SpecialTokens", "add_special_tokens", "aggregator_block",
-           "causal_frame_mask", "embed_frames", "frame_positions", "init_aggregator", "layers_needed", "patch_tokens",
-           "run_layers"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "SpecialTokens",
+    "add_special_tokens",
+    "aggregator_block",
+    "causal_frame_mask",
+    "embed_frames",
+    "frame_positions",
+    "init_aggregator",
+    "layers_needed",
+    "patch_tokens",
+    "run_layers",
+]
 
 Array = jax.Array
 
@@ -31,8 +42,18 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 def aggregator_block(cfg: AggregatorConfig) -> Block:
-    return Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_hidden, cfg.qkv_bias, cfg.proj_bias, cfg.ffn_bias,
-                 qk_norm=cfg.qk_norm, rope_base=cfg.rope_freq, ln_eps=cfg.ln_eps, init_values=0.01)
+    return Block(
+        cfg.embed_dim,
+        cfg.num_heads,
+        cfg.mlp_hidden,
+        cfg.qkv_bias,
+        cfg.proj_bias,
+        cfg.ffn_bias,
+        qk_norm=cfg.qk_norm,
+        rope_base=cfg.rope_freq,
+        ln_eps=cfg.ln_eps,
+        init_values=0.01,
+    )
 
 
 class SpecialTokens(nn.Module):
@@ -61,8 +82,9 @@ def init_aggregator(cfg: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
     return params
 
 
-def embed_frames(params: dict, images: Array, cfg: ModelConfig, first_frame: Array | bool | None = None,
-                 *, remat: bool = False) -> Array:
+def embed_frames(
+    params: dict, images: Array, cfg: ModelConfig, first_frame: Array | bool | None = None, *, remat: bool = False
+) -> Array:
     """Frame tokens before the first block: :func:`patch_tokens` then :func:`add_special_tokens`.
 
     Args:
@@ -94,14 +116,14 @@ def add_special_tokens(params: dict, patches: Array, first_frame: Array | bool |
     stream's first.
     """
     b, s = patches.shape[:2]
-    cam, reg = params["camera_token"], params["register_token"]                  # [1, 2, ., C]
-    special = jnp.concatenate([cam, reg], axis=2)[0]                             # [2, 5, C]
+    cam, reg = params["camera_token"], params["register_token"]  # [1, 2, ., C]
+    special = jnp.concatenate([cam, reg], axis=2)[0]  # [2, 5, C]
     if first_frame is None:
         which = jnp.where(jnp.arange(s) == 0, 0, 1)
-        per_frame = special[which]                                               # [S, 5, C]
+        per_frame = special[which]  # [S, 5, C]
     else:
         first = jnp.reshape(first_frame, (-1, 1, 1))
-        per_frame = jnp.where(first, special[0], special[1])                     # [S or 1, 5, C]
+        per_frame = jnp.where(first, special[0], special[1])  # [S or 1, 5, C]
     per_frame = jnp.broadcast_to(per_frame[None], (b, s, *special.shape[1:])).astype(patches.dtype)
     return jnp.concatenate([per_frame, patches], axis=2)
 
@@ -115,7 +137,7 @@ def frame_positions(cfg: ModelConfig, image_hw: tuple[int, int]) -> np.ndarray:
 def layers_needed(cfg: ModelConfig, track: bool = False) -> tuple[int, ...]:
     """Aggregator layers whose outputs some head reads."""
     need = {cfg.aggregator.depth - 1}
-    for head in vars(cfg).values():              # every dense (DPT) head of the config
+    for head in vars(cfg).values():  # every dense (DPT) head of the config
         if isinstance(head, DPTHeadConfig):
             need.update(head.intermediate_layer_idx)
     if track and cfg.track_head is not None:
@@ -123,10 +145,18 @@ def layers_needed(cfg: ModelConfig, track: bool = False) -> tuple[int, ...]:
     return tuple(sorted(need))
 
 
-def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[int, int], *,
-               keep: Sequence[int], global_mask: Optional[Array] = None,
-               global_kv: Optional[KVCache] = None, cache_ids: Optional[Array] = None,
-               remat: bool = False) -> tuple[dict[int, Array], Optional[KVCache]]:
+def run_layers(
+    params: dict,
+    tokens: Array,
+    cfg: ModelConfig,
+    image_hw: tuple[int, int],
+    *,
+    keep: Sequence[int],
+    global_mask: Optional[Array] = None,
+    global_kv: Optional[KVCache] = None,
+    cache_ids: Optional[Array] = None,
+    remat: bool = False,
+) -> tuple[dict[int, Array], Optional[KVCache]]:
     """The alternating blocks, layer by layer.
 
     Args:
@@ -144,9 +174,9 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
     agg = cfg.aggregator
     block = aggregator_block(agg)
     b, s, n, c = tokens.shape
-    pos = frame_positions(cfg, image_hw)                                         # [N, 2]
+    pos = frame_positions(cfg, image_hw)  # [N, 2]
     rope_frame = rope_global = None
-    if agg.rope_freq is not None:                                                # once for all blocks
+    if agg.rope_freq is not None:  # once for all blocks
         head_dim = agg.embed_dim // agg.num_heads
         rope_frame = rope_tables(pos, head_dim, agg.rope_freq)
         rope_global = rope_tables(np.tile(pos, (s, 1)), head_dim, agg.rope_freq)  # [S*N] positions
@@ -158,10 +188,18 @@ def run_layers(params: dict, tokens: Array, cfg: ModelConfig, image_hw: tuple[in
         f, _ = apply_block(block, params[frame_names[i]], x.reshape(b * s, n, c), rope_frame, remat=remat)
         f = f.reshape(b, s, n, c)
         layer_kv = None if global_kv is None else global_kv[i]
-        if layer_kv is not None and i:               # what the layer before left for this one
+        if layer_kv is not None and i:  # what the layer before left for this one
             layer_kv = layer_kv.follow(new_kv[i - 1])
-        g, layer_kv = apply_block(block, params[global_names[i]], f.reshape(b, s * n, c), rope_global,
-                                  global_mask, layer_kv, cache_ids, remat=remat)
+        g, layer_kv = apply_block(
+            block,
+            params[global_names[i]],
+            f.reshape(b, s * n, c),
+            rope_global,
+            global_mask,
+            layer_kv,
+            cache_ids,
+            remat=remat,
+        )
         new_kv.append(layer_kv)
         x = g.reshape(b, s, n, c)
         if i in keep:

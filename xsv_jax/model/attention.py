@@ -54,9 +54,15 @@ def computed_after(x: Array, dep: Array) -> Array:
     return x + zero
 
 
-def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK,
-                     current: Optional[tuple[Array, Array]] = None, span_blocks: int = ATTENTION_SPAN_BLOCKS
-                     ) -> Array:
+def prefix_attention(
+    q: Array,
+    k: Array,
+    v: Array,
+    valid_len: Array,
+    block: int = ATTENTION_BLOCK,
+    current: Optional[tuple[Array, Array]] = None,
+    span_blocks: int = ATTENTION_SPAN_BLOCKS,
+) -> Array:
     """softmax(q kᵀ / sqrt(D)) v over the keys ``[0, valid_len)`` only, visiting whole blocks.
 
     An online softmax over the valid prefix, so the cost follows the valid length while every
@@ -105,7 +111,7 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
         if keep is not None:
             vb = jnp.where(keep[:, None], vb, zero)
             s = jnp.where(keep, s, -jnp.inf)
-        m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: a valid key came first
+        m_new = jnp.maximum(m, jnp.max(s, axis=-1))  # finite: a valid key came first
         p = jnp.exp(s - m_new[..., None])
         corr = jnp.exp(m - m_new)
         row_sum = row_sum * corr + jnp.sum(p, axis=-1)
@@ -114,28 +120,40 @@ def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int 
 
     def whole(carry, first, count, size):
         """``count`` unmasked blocks of ``size`` valid keys from slot ``first``."""
+
         def body(i, carry):
             at = first + i * size
-            return update(carry, jax.lax.dynamic_slice_in_dim(k, at, size, axis=2),
-                          jax.lax.dynamic_slice_in_dim(v, at, size, axis=2))
+            return update(
+                carry,
+                jax.lax.dynamic_slice_in_dim(k, at, size, axis=2),
+                jax.lax.dynamic_slice_in_dim(v, at, size, axis=2),
+            )
+
         return jax.lax.fori_loop(0, count, body, carry)
 
-    carry = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
-             jnp.zeros((b, h, n, d), acc_dtype))
-    if current is not None:                 # first, so every later update has seen a valid key
+    carry = (
+        jnp.full((b, h, n), -jnp.inf, acc_dtype),
+        jnp.zeros((b, h, n), acc_dtype),
+        jnp.zeros((b, h, n, d), acc_dtype),
+    )
+    if current is not None:  # first, so every later update has seen a valid key
         carry = update(carry, *current)
     span = span_blocks * block
-    if span <= length:                 # static: a buffer shorter than one span has no span loop
+    if span <= length:  # static: a buffer shorter than one span has no span loop
         spans = valid_len // span
         carry = whole(carry, 0, spans, span)
     else:
         spans = jnp.zeros((), jnp.int32)
     blocks = (valid_len - spans * span) // block
     carry = whole(carry, spans * span, blocks, block)
-    first = spans * span + blocks * block             # the rest: fewer than `block` keys
-    start = jnp.minimum(first, length - block)        # overlapping the keys before when at the end
+    first = spans * span + blocks * block  # the rest: fewer than `block` keys
+    start = jnp.minimum(first, length - block)  # overlapping the keys before when at the end
     pos = start + jnp.arange(block, dtype=jnp.int32)
-    carry = update(carry, jax.lax.dynamic_slice_in_dim(k, start, block, axis=2),
-                   jax.lax.dynamic_slice_in_dim(v, start, block, axis=2), (pos >= first) & (pos < valid_len))
+    carry = update(
+        carry,
+        jax.lax.dynamic_slice_in_dim(k, start, block, axis=2),
+        jax.lax.dynamic_slice_in_dim(v, start, block, axis=2),
+        (pos >= first) & (pos < valid_len),
+    )
     _, row_sum, acc = carry
     return (acc / row_sum[..., None]).astype(q.dtype)

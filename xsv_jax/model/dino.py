@@ -19,8 +19,18 @@ Array = jax.Array
 
 
 def dino_block(cfg: DinoConfig) -> Block:
-    return Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_hidden, cfg.qkv_bias, cfg.proj_bias,
-                 cfg.ffn_bias, qk_norm=False, rope_base=None, ln_eps=cfg.ln_eps, init_values=1.0)
+    return Block(
+        cfg.embed_dim,
+        cfg.num_heads,
+        cfg.mlp_hidden,
+        cfg.qkv_bias,
+        cfg.proj_bias,
+        cfg.ffn_bias,
+        qk_norm=False,
+        rope_base=None,
+        ln_eps=cfg.ln_eps,
+        init_values=1.0,
+    )
 
 
 def interpolate_pos_embed(pos_embed: Array, grid_hw: tuple[int, int]) -> Array:
@@ -31,7 +41,7 @@ def interpolate_pos_embed(pos_embed: Array, grid_hw: tuple[int, int]) -> Array:
     as the reference's ``interpolate_offset=0`` path does. Returns ``[1, 1 + gh*gw, C]``.
     """
     m2 = pos_embed.shape[1] - 1
-    m = int(round(m2 ** 0.5))
+    m = int(round(m2**0.5))
     gh, gw = grid_hw
     if gh == m and gw == m:
         return pos_embed
@@ -53,15 +63,14 @@ class DinoEmbed(nn.Module):
         c, p = cfg.embed_dim, cfg.patch_size
         init = nn.initializers.normal(0.02)
         cls_token = self.param("cls_token", init, (1, 1, c))
-        pos_embed = self.param("pos_embed", init, (1, 1 + cfg.grid_size ** 2, c))
+        pos_embed = self.param("pos_embed", init, (1, 1 + cfg.grid_size**2, c))
         registers = self.param("register_tokens", init, (1, cfg.num_register_tokens, c))
         self.param("mask_token", nn.initializers.zeros, (1, c))  # unused at inference
         b, h, w, _ = images.shape
-        x = PatchConv(c, p, name="patch_embed")(images)                           # [B, P, C]
+        x = PatchConv(c, p, name="patch_embed")(images)  # [B, P, C]
         x = jnp.concatenate([jnp.broadcast_to(cls_token, (b, 1, c)), x], axis=1)
         x = x + interpolate_pos_embed(pos_embed, (h // p, w // p))
-        return jnp.concatenate([x[:, :1], jnp.broadcast_to(registers, (b, registers.shape[1], c)), x[:, 1:]],
-                               axis=1)
+        return jnp.concatenate([x[:, :1], jnp.broadcast_to(registers, (b, registers.shape[1], c)), x[:, 1:]], axis=1)
 
 
 class PatchConv(nn.Module):
@@ -72,8 +81,9 @@ class PatchConv(nn.Module):
 
     @nn.compact
     def __call__(self, images: Array) -> Array:
-        x = nn.Conv(self.dim, (self.patch, self.patch), strides=(self.patch, self.patch),
-                    padding="VALID", name="proj")(images)
+        x = nn.Conv(self.dim, (self.patch, self.patch), strides=(self.patch, self.patch), padding="VALID", name="proj")(
+            images
+        )
         b, gh, gw, c = x.shape
         return x.reshape(b, gh * gw, c)
 
@@ -111,5 +121,4 @@ def dino_forward(params: dict, images: Array, cfg: DinoConfig, *, remat: bool = 
     x = DinoEmbed(cfg).apply({"params": embed_params}, images)
     x = apply_layers(dino_block(cfg), params, "blocks", cfg.depth, x, remat=remat)
     x = DinoNorm(cfg).apply({"params": {"norm": params["norm"]}}, x)
-    return x[:, 1 + cfg.num_register_tokens:]
-
+    return x[:, 1 + cfg.num_register_tokens :]

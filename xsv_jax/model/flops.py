@@ -53,16 +53,16 @@ def dpt_head_flops(head: DPTHeadConfig, image_hw: Sequence[int]) -> float:
     h, w = int(image_hw[0]) // p, int(image_hw[1]) // p
     oc, f = head.out_channels, head.features
     s1, s2, s3, s4 = 16 * h * w, 4 * h * w, h * w, _stride2(h) * _stride2(w)
-    total = sum(_conv(s3, 1, head.dim_in, c) for c in oc)                       # projects_k
-    total += _conv(s3, 4, oc[0], oc[0]) + _conv(s3, 2, oc[1], oc[1])           # ConvTranspose x4, x2
-    total += _conv(s4, 3, oc[3], oc[3])                                         # 3x3 stride-2 conv
-    total += sum(_conv(s, 3, c, f) for s, c in zip((s1, s2, s3, s4), oc))      # layer*_rn
-    rcu = lambda s: 2 * _conv(s, 3, f, f)                                       # noqa: E731
-    total += rcu(s4) + _conv(s3, 1, f, f)                                       # refinenet4
-    for size, out in ((s3, s2), (s2, s1), (s1, 4 * s1)):                        # refinenet3, 2, 1
+    total = sum(_conv(s3, 1, head.dim_in, c) for c in oc)  # projects_k
+    total += _conv(s3, 4, oc[0], oc[0]) + _conv(s3, 2, oc[1], oc[1])  # ConvTranspose x4, x2
+    total += _conv(s4, 3, oc[3], oc[3])  # 3x3 stride-2 conv
+    total += sum(_conv(s, 3, c, f) for s, c in zip((s1, s2, s3, s4), oc))  # layer*_rn
+    rcu = lambda s: 2 * _conv(s, 3, f, f)  # noqa: E731
+    total += rcu(s4) + _conv(s3, 1, f, f)  # refinenet4
+    for size, out in ((s3, s2), (s2, s1), (s1, 4 * s1)):  # refinenet3, 2, 1
         total += 2 * rcu(size) + _conv(out, 1, f, f)
     half = f if head.feature_only else f // 2
-    total += _conv(4 * s1, 3, f, half)                                          # output_conv1
+    total += _conv(4 * s1, 3, f, half)  # output_conv1
     if not head.feature_only:
         full = (h * p // head.down_ratio) * (w * p // head.down_ratio)
         total += _conv(full, 3, half, FEATURES_2) + _conv(full, 1, FEATURES_2, head.output_dim)
@@ -90,8 +90,9 @@ def camera_head_flops(config: ModelConfig, camera_keys: Optional[Sequence[int]] 
     return total
 
 
-def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended: int,
-                    camera_keys: Optional[Sequence[int]] = None) -> dict[str, float]:
+def flops_per_frame(
+    config: ModelConfig, image_hw: Sequence[int], keys_attended: int, camera_keys: Optional[Sequence[int]] = None
+) -> dict[str, float]:
     """Model FLOPs of one streamed frame, by component.
 
     Args:
@@ -124,7 +125,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
     }
     out["aggregator"] = sum(out.values())
     total = out["aggregator"]
-    for head in HEADS:       # the released model's heads always (0 when left out), others when configured
+    for head in HEADS:  # the released model's heads always (0 when left out), others when configured
         if head.flops and (head.released is not None or getattr(config, head.name) is not None):
             out[head.name] = _head_flops(config, head, image_hw, camera_keys)
             total += out[head.name]

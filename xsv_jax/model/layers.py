@@ -24,19 +24,34 @@ import numpy as np
 from xsv_jax.model.attention import dot_product_attention
 from xsv_jax.parallel import sharding
 
-__all__ = ["Attention", "Block", "Dense", "LayerScale", "Mlp",
-           "RopeTables", "apply_block", "apply_layers", "gelu",
-           "init_layers", "layer_names", "layer_norm", "patch_positions", "rope_2d", "rope_tables"]
+__all__ = [
+    "Attention",
+    "Block",
+    "Dense",
+    "LayerScale",
+    "Mlp",
+    "RopeTables",
+    "apply_block",
+    "apply_layers",
+    "gelu",
+    "init_layers",
+    "layer_names",
+    "layer_norm",
+    "patch_positions",
+    "rope_2d",
+    "rope_tables",
+]
 
 Array = jax.Array
-
 
 
 def _transposed_init(init):
     """``init`` drawn in ``flax.linen.Dense``'s ``[in, out]`` layout and transposed: the same
     values as flax's kernel for a key, stored ``[out, in]``."""
+
     def transposed(key, shape, dtype=jnp.float32):
         return init(key, tuple(shape[::-1]), dtype).T
+
     return transposed
 
 
@@ -60,11 +75,11 @@ class Dense(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        kernel = self.param("kernel", _transposed_init(nn.initializers.lecun_normal()),
-                            (self.features, x.shape[-1]))
+        kernel = self.param("kernel", _transposed_init(nn.initializers.lecun_normal()), (self.features, x.shape[-1]))
         acc_dtype = jnp.promote_types(kernel.dtype, jnp.float32)
-        y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())),
-                                preferred_element_type=acc_dtype)
+        y = jax.lax.dot_general(
+            x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())), preferred_element_type=acc_dtype
+        )
         y = y.astype(jnp.promote_types(x.dtype, kernel.dtype))
         if self.use_bias:
             bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
@@ -79,8 +94,7 @@ def gelu(x: Array) -> Array:
 
 def layer_norm(eps: float, name: str, use_affine: bool = True) -> nn.LayerNorm:
     """PyTorch-equivalent LayerNorm: explicit eps and the two-pass variance."""
-    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, use_bias=use_affine,
-                        use_scale=use_affine, name=name)
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, use_bias=use_affine, use_scale=use_affine, name=name)
 
 
 class LayerScale(nn.Module):
@@ -137,8 +151,8 @@ def rope_tables(pos: Array, head_dim: int, base: float) -> RopeTables:
     pos = xp.asarray(pos, xp.float32)
     if pos.ndim == 2:
         pos = pos[None]
-    angles = pos[..., None] * inv_freq.astype(np.float32)                       # [B, N, 2, d/2]
-    angles = xp.moveaxis(xp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]   # [2, B, 1, N, d]
+    angles = pos[..., None] * inv_freq.astype(np.float32)  # [B, N, 2, d/2]
+    angles = xp.moveaxis(xp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]  # [2, B, 1, N, d]
     with jax.ensure_compile_time_eval():
         return RopeTables(*_cos_sin(angles))
 
@@ -187,8 +201,14 @@ class Attention(nn.Module):
     ln_eps: float = 1e-5
 
     @nn.compact
-    def __call__(self, x: Array, pos: Optional[Array | RopeTables] = None, key_valid: Optional[Array] = None,
-                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+    def __call__(
+        self,
+        x: Array,
+        pos: Optional[Array | RopeTables] = None,
+        key_valid: Optional[Array] = None,
+        cache: Optional[Any] = None,
+        cache_ids: Optional[Array] = None,
+    ) -> tuple[Array, Any]:
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None).
 
         ``pos``: the tokens' RoPE positions ``[N, 2]`` / ``[B, N, 2]``, or their
@@ -201,8 +221,8 @@ class Attention(nn.Module):
         hd = c // self.num_heads
         qkv = Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]                                        # [B, h, N, hd]
-        q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)      # no-op without a mesh
+        q, k, v = qkv[0], qkv[1], qkv[2]  # [B, h, N, hd]
+        q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)  # no-op without a mesh
         if self.qk_norm:
             q = layer_norm(self.ln_eps, "q_norm")(q)
             k = layer_norm(self.ln_eps, "k_norm")(k)
@@ -233,16 +253,29 @@ class Block(nn.Module):
     init_values: float = 0.01
 
     @nn.compact
-    def __call__(self, x: Array, pos: Optional[Array] = None, key_valid: Optional[Array] = None,
-                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+    def __call__(
+        self,
+        x: Array,
+        pos: Optional[Array] = None,
+        key_valid: Optional[Array] = None,
+        cache: Optional[Any] = None,
+        cache_ids: Optional[Array] = None,
+    ) -> tuple[Array, Any]:
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None); see :class:`Attention`."""
-        h, cache = Attention(self.dim, self.num_heads, self.qkv_bias, self.proj_bias, self.qk_norm,
-                             self.rope_base, self.ln_eps, name="attn")(
-            layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
+        h, cache = Attention(
+            self.dim,
+            self.num_heads,
+            self.qkv_bias,
+            self.proj_bias,
+            self.qk_norm,
+            self.rope_base,
+            self.ln_eps,
+            name="attn",
+        )(layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
         x = x + LayerScale(self.dim, self.init_values, name="ls1")(h)
         h = Mlp(self.mlp_hidden, self.dim, self.ffn_bias, name="mlp")(layer_norm(self.ln_eps, "norm2")(x))
         h = LayerScale(self.dim, self.init_values, name="ls2")(h)
-        if cache is not None:                     # a policy may rank by the FFN residual
+        if cache is not None:  # a policy may rank by the FFN residual
             cache = cache.observe(h)
         return x + h, cache
 
@@ -255,19 +288,21 @@ def layer_names(prefix: str, depth: int) -> list[str]:
 def init_layers(module: nn.Module, key: Array, prefix: str, depth: int, *example_args) -> dict:
     """Params of ``depth`` independent copies of ``module``: ``{prefix_i: params}``."""
     keys = jax.random.split(key, depth)
-    return {name: module.init(k, *example_args)["params"]
-            for name, k in zip(layer_names(prefix, depth), keys)}
+    return {name: module.init(k, *example_args)["params"] for name, k in zip(layer_names(prefix, depth), keys)}
 
 
 def apply_block(block: nn.Module, params: dict, *args, remat: bool = False, **kw):
     """``block.apply`` on one layer's params; ``remat`` rematerialises it in the backward pass."""
+
     def run(p, *a):
         return block.apply({"params": p}, *a, **kw)
+
     return (jax.checkpoint(run) if remat else run)(params, *args)
 
 
-def apply_layers(block: nn.Module, params: dict, prefix: str, depth: int, x: Array, *args,
-                 remat: bool = False) -> Array:
+def apply_layers(
+    block: nn.Module, params: dict, prefix: str, depth: int, x: Array, *args, remat: bool = False
+) -> Array:
     """Runs ``depth`` uncached blocks ``params[prefix_i]`` in order: ``x -> x``."""
     for name in layer_names(prefix, depth):
         x, _ = apply_block(block, params[name], x, *args, remat=remat)

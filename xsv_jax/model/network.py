@@ -23,8 +23,18 @@ from xsv_jax.model.heads.dpt import DPTHead
 from xsv_jax.model.heads.track import TrackHead
 from xsv_jax.parallel import sharding
 
-__all__ = ["DENSE_HEADS", "abstract_params", "dense_heads", "forward", "forward_batched", "init_params",
-           "prepare_inputs", "prepare_queries", "random_params", "track_outputs"]
+__all__ = [
+    "DENSE_HEADS",
+    "abstract_params",
+    "dense_heads",
+    "forward",
+    "forward_batched",
+    "init_params",
+    "prepare_inputs",
+    "prepare_queries",
+    "random_params",
+    "track_outputs",
+]
 
 Array = jax.Array
 
@@ -49,7 +59,7 @@ def _dummy_hw(config: ModelConfig) -> tuple[int, int]:
     p = config.patch_size
     side = 2 * p
     if config.track_head is not None:
-        side = max(side, p * -(-(2 ** config.track_head.corr_levels) // p))
+        side = max(side, p * -(-(2**config.track_head.corr_levels) // p))
     return side, side
 
 
@@ -64,8 +74,9 @@ def _init_params(config: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
     if config.camera_head is not None:
         params["camera_head"] = init_camera_head(config.camera_head, keys[1])
     n = config.tokens_per_frame(image_hw)
-    dummy = {i: jnp.zeros((1, 1, n, 2 * config.aggregator.embed_dim), jnp.float32)
-             for i in range(config.aggregator.depth)}
+    dummy = {
+        i: jnp.zeros((1, 1, n, 2 * config.aggregator.embed_dim), jnp.float32) for i in range(config.aggregator.depth)
+    }
     start = config.aggregator.patch_start_idx
     for name, k in zip(DENSE_HEADS, jax.random.split(keys[2], len(DENSE_HEADS))):
         head = getattr(config, name)
@@ -73,8 +84,7 @@ def _init_params(config: ModelConfig, key: Array, image_hw: tuple[int, int]) -> 
             params[name] = DPTHead(head).init(k, dummy, image_hw, start)["params"]
     if config.track_head is not None:
         queries = jnp.zeros((1, 1, 2), jnp.float32)
-        params["track_head"] = TrackHead(config.track_head).init(
-            keys[4], dummy, image_hw, start, queries)["params"]
+        params["track_head"] = TrackHead(config.track_head).init(keys[4], dummy, image_hw, start, queries)["params"]
     return params
 
 
@@ -96,7 +106,8 @@ def random_params(config: ModelConfig, seed: int = 0, method: str = "numpy") -> 
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map_with_path(
         lambda path, leaf: jax.device_put(_random_leaf(tuple(k.key for k in path), tuple(leaf.shape), rng)),
-        abstract_params(config))
+        abstract_params(config),
+    )
 
 
 def _random_leaf(path: tuple, shape: tuple, rng: np.random.Generator) -> np.ndarray:
@@ -152,20 +163,31 @@ def dense_heads(params: dict, inter: dict, config: ModelConfig, image_hw) -> dic
 def track_outputs(params, inter, config, video, query_points):
     """Track head on intermediates; ``video`` ``[B, S, H, W, 3]`` only supplies (H, W)."""
     tracks, vis, conf = TrackHead(config.track_head).apply(
-        {"params": params["track_head"]}, inter, video.shape[2:4], config.aggregator.patch_start_idx,
-        query_points)
+        {"params": params["track_head"]}, inter, video.shape[2:4], config.aggregator.patch_start_idx, query_points
+    )
     return {"track": tracks[-1], "vis": vis, "track_conf": conf}
 
 
-def forward_batched(params, video, query_points, *, config: ModelConfig, causal: bool,
-                    return_intermediates: bool = False, remat: bool = False) -> dict:
+def forward_batched(
+    params,
+    video,
+    query_points,
+    *,
+    config: ModelConfig,
+    causal: bool,
+    return_intermediates: bool = False,
+    remat: bool = False,
+) -> dict:
     """The pure all-frames forward on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
     or None); :func:`forward` validates, jit-compiles and calls it. Traceable (for losses)."""
     b, s, h, w, _ = video.shape
     tokens = embed_frames(params["aggregator"], video, config, remat=remat)
     n = tokens.shape[2]
-    keep = tuple(range(config.aggregator.depth)) if return_intermediates else \
-        layers_needed(config, track=query_points is not None)
+    keep = (
+        tuple(range(config.aggregator.depth))
+        if return_intermediates
+        else layers_needed(config, track=query_points is not None)
+    )
     mask = jnp.asarray(causal_frame_mask(s, n)) if causal else None
     inter, _ = run_layers(params["aggregator"], tokens, config, (h, w), keep=keep, global_mask=mask, remat=remat)
     out = {}
@@ -185,12 +207,28 @@ def forward_batched(params, video, query_points, *, config: ModelConfig, causal:
 
 @functools.partial(jax.jit, static_argnames=("config", "causal", "return_intermediates", "remat"))
 def _forward_jit(params, video, query_points, config, causal, return_intermediates, remat):
-    return forward_batched(params, video, query_points, config=config, causal=causal,
-                    return_intermediates=return_intermediates, remat=remat)
+    return forward_batched(
+        params,
+        video,
+        query_points,
+        config=config,
+        causal=causal,
+        return_intermediates=return_intermediates,
+        remat=remat,
+    )
 
 
-def forward(params: dict, video, *, config: ModelConfig = ModelConfig(), causal: bool = True,
-            query_points=None, return_intermediates: bool = False, remat: bool = False, mesh=None) -> dict:
+def forward(
+    params: dict,
+    video,
+    *,
+    config: ModelConfig = ModelConfig(),
+    causal: bool = True,
+    query_points=None,
+    return_intermediates: bool = False,
+    remat: bool = False,
+    mesh=None,
+) -> dict:
     """All frames at once.
 
     Args:
@@ -211,8 +249,15 @@ def forward(params: dict, video, *, config: ModelConfig = ModelConfig(), causal:
     """
     video, qp, batched = prepare_inputs(video, query_points, config)
     with sharding.use(mesh):
-        out = _forward_jit(sharding.shard_params(params, mesh), sharding.shard_batch(video, mesh),
-                           sharding.shard_batch(qp, mesh), config, causal, return_intermediates, remat)
+        out = _forward_jit(
+            sharding.shard_params(params, mesh),
+            sharding.shard_batch(video, mesh),
+            sharding.shard_batch(qp, mesh),
+            config,
+            causal,
+            return_intermediates,
+            remat,
+        )
     if not batched:
         out = {k: (v[:, 0] if k == "intermediates" else v[0]) for k, v in out.items()}
     return out
@@ -237,6 +282,7 @@ def prepare_queries(query_points, batch: int, config: ModelConfig):
     if qp.ndim == 2:
         qp = jnp.broadcast_to(qp[None], (batch, *qp.shape))
     if qp.ndim != 3 or qp.shape[-1] != 2 or qp.shape[0] != batch:
-        raise ValueError(f"query_points must be [N, 2] or [B={batch}, N, 2] pixel (x, y), "
-                         f"got {tuple(np.shape(query_points))}")
+        raise ValueError(
+            f"query_points must be [N, 2] or [B={batch}, N, 2] pixel (x, y), got {tuple(np.shape(query_points))}"
+        )
     return qp

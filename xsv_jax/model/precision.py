@@ -57,8 +57,7 @@ def is_matmul_weight(path: tuple, value: Any) -> bool:
     that mixed precision stores in bfloat16. Convolution kernels (4-D) stay float32: XLA:CPU's
     bf16 convolution is no faster than its float32 one, and a GEMM over patches is faster
     only on the small feature maps. So do the modules of :data:`FLOAT32_MODULES`."""
-    return (bool(path) and path[-1] == "kernel" and np.ndim(value) == 2
-            and path[0] not in FLOAT32_MODULES)
+    return bool(path) and path[-1] == "kernel" and np.ndim(value) == 2 and path[0] not in FLOAT32_MODULES
 
 
 def cast_leaf(path: tuple, value: Any, dtype: Optional[str]) -> Any:
@@ -85,6 +84,7 @@ def cast_matmul_weights(params: dict, dtype: Optional[str] = "bfloat16") -> dict
         if isinstance(tree, dict):
             return {k: walk(v, prefix + (k,)) for k, v in tree.items()}
         return cast_leaf(prefix, tree, dtype)
+
     return walk(params, ())
 
 
@@ -98,11 +98,19 @@ def matmul_dtype(params: dict) -> str:
                 walk(v, prefix + (k,))
         elif is_matmul_weight(prefix, tree):
             dtypes.add(jnp.dtype(tree.dtype).name)
+
     walk(params, ())
     if not dtypes:
         return "float32"
     return dtypes.pop() if len(dtypes) == 1 else "mixed"
 
 
-__all__ = ["FLOAT32_MODULES", "MATMUL_DTYPES", "cast_leaf", "cast_matmul_weights", "check_matmul_dtype",
-           "is_matmul_weight", "matmul_dtype"]
+__all__ = [
+    "FLOAT32_MODULES",
+    "MATMUL_DTYPES",
+    "cast_leaf",
+    "cast_matmul_weights",
+    "check_matmul_dtype",
+    "is_matmul_weight",
+    "matmul_dtype",
+]

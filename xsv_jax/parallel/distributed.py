@@ -13,8 +13,12 @@ from typing import Any, Optional, Sequence
 import jax
 
 
-def initialize(coordinator_address: Optional[str] = None, num_processes: Optional[int] = None,
-               process_id: Optional[int] = None, **kwargs) -> None:
+def initialize(
+    coordinator_address: Optional[str] = None,
+    num_processes: Optional[int] = None,
+    process_id: Optional[int] = None,
+    **kwargs,
+) -> None:
     """``jax.distributed.initialize`` (arguments left None are read from the cluster
     environment: SLURM, Open MPI, TPU pods); call it first, before any other JAX call.
 
@@ -22,8 +26,9 @@ def initialize(coordinator_address: Optional[str] = None, num_processes: Optiona
     """
     if num_processes == 1:
         return
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                               process_id=process_id, **kwargs)
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id, **kwargs
+    )
 
 
 def share(n: int, index: Optional[int] = None, count: Optional[int] = None) -> slice:

@@ -64,7 +64,7 @@ def make_mesh(data: Optional[int] = None, model: int = 1, devices: Optional[Sequ
     data = len(devices) // model if data is None else data
     if data * model > len(devices) or data == 0:
         raise ValueError(f"a {data} x {model} mesh needs {max(data, 1) * model} devices, {len(devices)} visible")
-    grid = np.asarray(devices[:data * model], dtype=object).reshape(data, model)
+    grid = np.asarray(devices[: data * model], dtype=object).reshape(data, model)
     return Mesh(grid, (DATA, MODEL), axis_types=(AxisType.Auto, AxisType.Auto))
 
 
@@ -106,7 +106,8 @@ def _path_str(path) -> str:
 def param_shardings(params: Any, mesh: Mesh) -> Any:
     """``NamedSharding`` of every leaf of ``params`` (arrays or ``jax.ShapeDtypeStruct``)."""
     return jax.tree_util.tree_map_with_path(
-        lambda path, leaf: NamedSharding(mesh, param_spec(_path_str(path), np.shape(leaf), mesh)), params)
+        lambda path, leaf: NamedSharding(mesh, param_spec(_path_str(path), np.shape(leaf), mesh)), params
+    )
 
 
 def shard_params(params: Any, mesh: Optional[Mesh]) -> Any:
@@ -147,6 +148,7 @@ def state_specs(state: Any, mesh) -> Any:
         if _is_stored(node):
             return jax.tree.map(lambda leaf, s: fit_spec(np.shape(leaf), s, sizes), node, node.partition_specs())
         return state_spec(path, np.shape(node), mesh)
+
     return jax.tree_util.tree_map_with_path(spec, state, is_leaf=_is_stored)
 
 
@@ -206,6 +208,23 @@ def per_device_nbytes(tree: Any) -> int:
     return int(total)
 
 
-__all__ = ["DATA", "MODEL", "PARAM_RULES", "constrain", "constrain_state", "fit_spec", "heads", "make_mesh",
-           "param_shardings", "param_spec", "per_device_nbytes", "shard_batch", "shard_params", "shard_state",
-           "state_shardings", "state_spec", "state_specs", "use"]
+__all__ = [
+    "DATA",
+    "MODEL",
+    "PARAM_RULES",
+    "constrain",
+    "constrain_state",
+    "fit_spec",
+    "heads",
+    "make_mesh",
+    "param_shardings",
+    "param_spec",
+    "per_device_nbytes",
+    "shard_batch",
+    "shard_params",
+    "shard_state",
+    "state_shardings",
+    "state_spec",
+    "state_specs",
+    "use",
+]

@@ -7,13 +7,19 @@ public front: ``procedural_scene``, ``procedural_frames`` and ``ProceduralScene`
 """
 
 from xsv_jax.scenes.procedural import (
-           CAMERA_CLEARANCE,
-           PROCEDURAL_SPAN,
-           TRAJECTORIES,
-           ProceduralScene,
-           procedural_frames,
-           procedural_scene,
+    CAMERA_CLEARANCE,
+    PROCEDURAL_SPAN,
+    TRAJECTORIES,
+    ProceduralScene,
+    procedural_frames,
+    procedural_scene,
 )
 
-__all__ = ["ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES", "PROCEDURAL_SPAN",
-           "CAMERA_CLEARANCE"]
+__all__ = [
+    "ProceduralScene",
+    "procedural_scene",
+    "procedural_frames",
+    "TRAJECTORIES",
+    "PROCEDURAL_SPAN",
+    "CAMERA_CLEARANCE",
+]

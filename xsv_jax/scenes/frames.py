@@ -18,14 +18,16 @@ def check_image_hw(image_hw) -> tuple[int, int]:
     return height, width
 
 
-def frame_stream(render: Callable[[int], dict], image_hw, span: int, start: int, stride: int
-                 ) -> Iterator[tuple[int, dict]]:
+def frame_stream(
+    render: Callable[[int], dict], image_hw, span: int, start: int, stride: int
+) -> Iterator[tuple[int, dict]]:
     """Endless ``(index, render(index))`` for ``index = start, start + stride, ...``, each frame
     rendered when drawn; the arguments are checked when the stream is made."""
     check_image_hw(image_hw)
     if span < 1 or start < 0 or stride < 1:
-        raise ValueError(f"span and stride must be >= 1 and start >= 0, got span={span}, "
-                         f"stride={stride}, start={start}")
+        raise ValueError(
+            f"span and stride must be >= 1 and start >= 0, got span={span}, stride={stride}, start={start}"
+        )
     return _endless(render, start, stride)
 
 

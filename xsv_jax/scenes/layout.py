@@ -227,8 +227,13 @@ def _place_objects(rng: np.random.Generator, rooms, doors):
                 plo, phi = [0.0, y_mid - y_half, 0.0], [0.0, y_mid + y_half, 0.0]
                 plo[axis] = phi[axis] = coord
                 plo[lateral], phi[lateral] = center - half, center + half
-                if any(d.axis == axis and abs(d.coord - coord) < 0.05
-                       and d.lo[lateral] - 0.1 < phi[lateral] and plo[lateral] < d.hi[lateral] + 0.1 for d in doors):
+                if any(
+                    d.axis == axis
+                    and abs(d.coord - coord) < 0.05
+                    and d.lo[lateral] - 0.1 < phi[lateral]
+                    and plo[lateral] < d.hi[lateral] + 0.1
+                    for d in doors
+                ):
                     continue
                 objects.append(Panel(axis, tuple(plo), tuple(phi)))
                 owners.append(index)

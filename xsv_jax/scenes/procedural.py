@@ -21,8 +21,14 @@ from xsv_jax.scenes.raycast import Geometry, cast_rays, compile_layout
 from xsv_jax.scenes.shading import Lighting, Materials, draw_lighting, draw_materials, shade
 from xsv_jax.scenes.trajectories import KINDS, Trajectory, make_trajectory
 
-__all__ = ["ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES", "PROCEDURAL_SPAN",
-           "CAMERA_CLEARANCE"]
+__all__ = [
+    "ProceduralScene",
+    "procedural_scene",
+    "procedural_frames",
+    "TRAJECTORIES",
+    "PROCEDURAL_SPAN",
+    "CAMERA_CLEARANCE",
+]
 
 #: Trajectory kinds of ``ProceduralScene.from_seed``.
 TRAJECTORIES = KINDS
@@ -75,8 +81,9 @@ class ProceduralScene:
     fov_deg: float = 60.0
 
     @classmethod
-    def from_seed(cls, seed: int = 0, trajectory: str = "walk", rooms: int | None = None,
-                  fov_deg: float = 60.0) -> "ProceduralScene":
+    def from_seed(
+        cls, seed: int = 0, trajectory: str = "walk", rooms: int | None = None, fov_deg: float = 60.0
+    ) -> "ProceduralScene":
         """The scene of ``seed`` (deterministic: same arguments, same scene).
 
         Args:
@@ -99,9 +106,13 @@ class ProceduralScene:
         for attempt in range(100):
             layout = generate_layout(np.random.default_rng([seed, 0, attempt]), rooms)
             geom = compile_layout(layout)
-            traj = make_trajectory(trajectory, layout, np.random.default_rng([seed, 3, attempt]),
-                                   lambda p, g=geom, lay=layout: _free(lay, g, p, CAMERA_CLEARANCE),
-                                   turn_seed=seed)
+            traj = make_trajectory(
+                trajectory,
+                layout,
+                np.random.default_rng([seed, 3, attempt]),
+                lambda p, g=geom, lay=layout: _free(lay, g, p, CAMERA_CLEARANCE),
+                turn_seed=seed,
+            )
             if traj is not None:
                 break
         else:  # pragma: no cover - a layout fits within a few draws
@@ -197,8 +208,9 @@ class ProceduralScene:
         height, width = check_image_hw(image_hw)
         k = self.intrinsic((height, width))
         v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-        dir_cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones((height, width))],
-                           axis=-1).reshape(-1, 3)  # z = 1: the ray parameter is the depth
+        dir_cam = np.stack(
+            [(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones((height, width))], axis=-1
+        ).reshape(-1, 3)  # z = 1: the ray parameter is the depth
         extrinsic = np.asarray(extrinsic, np.float64)
         w = self.world_from_scene
         rot_c2s = w[:, :3].T @ extrinsic[:, :3].T  # camera to scene
@@ -227,8 +239,9 @@ class ProceduralScene:
         """
         return self.render_pose(self.pose(index, span), image_hw)
 
-    def frames(self, image_hw: tuple[int, int] = (112, 112), span: int = PROCEDURAL_SPAN, start: int = 0,
-               stride: int = 1) -> Iterator[tuple[int, dict]]:
+    def frames(
+        self, image_hw: tuple[int, int] = (112, 112), span: int = PROCEDURAL_SPAN, start: int = 0, stride: int = 1
+    ) -> Iterator[tuple[int, dict]]:
         """Endless stream of ``(index, frame)``, each frame rendered when drawn (constant memory);
         frame ``i`` equals ``render(i, image_hw, span)``."""
         yield from frame_stream(lambda index: self.render(index, image_hw, span), image_hw, span, start, stride)
@@ -259,8 +272,14 @@ def _free(layout: Layout, geom: Geometry, points: np.ndarray, margin: float) -> 
     return ok
 
 
-def procedural_scene(seed: int = 0, num_frames: int = 8, image_hw: tuple[int, int] = (112, 112),
-                     trajectory: str = "walk", rooms: int | None = None, span: int | None = None) -> dict:
+def procedural_scene(
+    seed: int = 0,
+    num_frames: int = 8,
+    image_hw: tuple[int, int] = (112, 112),
+    trajectory: str = "walk",
+    rooms: int | None = None,
+    span: int | None = None,
+) -> dict:
     """Render frames 0..S-1 of ``ProceduralScene.from_seed(seed, trajectory, rooms)``.
 
     Args:
@@ -279,9 +298,15 @@ def procedural_scene(seed: int = 0, num_frames: int = 8, image_hw: tuple[int, in
     return ProceduralScene.from_seed(seed, trajectory, rooms).sequence(num_frames, image_hw, span)
 
 
-def procedural_frames(seed: int = 0, image_hw: tuple[int, int] = (112, 112), trajectory: str = "walk",
-                      rooms: int | None = None, span: int = PROCEDURAL_SPAN, start: int = 0,
-                      stride: int = 1) -> Iterator[tuple[int, dict]]:
+def procedural_frames(
+    seed: int = 0,
+    image_hw: tuple[int, int] = (112, 112),
+    trajectory: str = "walk",
+    rooms: int | None = None,
+    span: int = PROCEDURAL_SPAN,
+    start: int = 0,
+    stride: int = 1,
+) -> Iterator[tuple[int, dict]]:
     """Endless lazy stream ``(index, frame)`` of the procedural scene of ``seed`` (frames without
     the leading axis; see ``ProceduralScene.render``); frame ``i`` is frame ``i`` of
     ``procedural_scene(seed, n, image_hw, trajectory, rooms, span)`` for any ``n > i``."""

@@ -105,13 +105,25 @@ def compile_layout(layout: Layout) -> Geometry:
         return np.array([it[i] for it in items], dtype=dtype).reshape((len(items),) + shape)
 
     return Geometry(
-        rect_axis=col(rects, 0, (), np.int64), rect_coord=col(rects, 1, ()), rect_lo=col(rects, 2, (3,)),
-        rect_hi=col(rects, 3, (3,)), rect_hole_lo=col(rects, 4, (3,)), rect_hole_hi=col(rects, 5, (3,)),
-        rect_side=col(rects, 6, (), np.int64), rect_material=col(rects, 7, (), np.int64),
-        box_lo=col(boxes, 0, (3,)), box_hi=col(boxes, 1, (3,)), box_material=col(boxes, 2, (), np.int64),
-        sph_center=col(spheres, 0, (3,)), sph_radius=col(spheres, 1, ()), sph_material=col(spheres, 2, (), np.int64),
-        cyl_center=col(cylinders, 0, (2,)), cyl_radius=col(cylinders, 1, ()), cyl_y=col(cylinders, 2, (2,)),
-        cyl_material=col(cylinders, 3, (), np.int64), num_materials=base + len(layout.objects),
+        rect_axis=col(rects, 0, (), np.int64),
+        rect_coord=col(rects, 1, ()),
+        rect_lo=col(rects, 2, (3,)),
+        rect_hi=col(rects, 3, (3,)),
+        rect_hole_lo=col(rects, 4, (3,)),
+        rect_hole_hi=col(rects, 5, (3,)),
+        rect_side=col(rects, 6, (), np.int64),
+        rect_material=col(rects, 7, (), np.int64),
+        box_lo=col(boxes, 0, (3,)),
+        box_hi=col(boxes, 1, (3,)),
+        box_material=col(boxes, 2, (), np.int64),
+        sph_center=col(spheres, 0, (3,)),
+        sph_radius=col(spheres, 1, ()),
+        sph_material=col(spheres, 2, (), np.int64),
+        cyl_center=col(cylinders, 0, (2,)),
+        cyl_radius=col(cylinders, 1, ()),
+        cyl_y=col(cylinders, 2, (2,)),
+        cyl_material=col(cylinders, 3, (), np.int64),
+        num_materials=base + len(layout.objects),
     )
 
 
@@ -233,9 +245,11 @@ def cast_rays(geom: Geometry, origin: np.ndarray, direction: np.ndarray) -> Hits
         radial = rel / geom.cyl_radius[k][:, None]
         side = part == 0
         normal = np.where(side[:, None], radial, np.array([0.0, 1.0, 0.0]))
-        uv = np.where(side[:, None],
-                      np.stack([geom.cyl_radius[k] * np.arctan2(rel[:, 0], rel[:, 2]), pts[:, 1]], axis=-1),
-                      pts[:, [0, 2]])
+        uv = np.where(
+            side[:, None],
+            np.stack([geom.cyl_radius[k] * np.arctan2(rel[:, 0], rel[:, 2]), pts[:, 1]], axis=-1),
+            pts[:, [0, 2]],
+        )
         take(t_c, geom.cyl_material[k], normal, uv)
 
     facing = np.sum(best_n * d, axis=-1) > 0

@@ -131,8 +131,14 @@ def albedo(materials: Materials, material: np.ndarray, uv: np.ndarray) -> np.nda
     return color * (1 - m.grain[material] * grain)[:, None]
 
 
-def shade(materials: Materials, lighting: Lighting, points: np.ndarray, normal: np.ndarray, material: np.ndarray,
-          uv: np.ndarray) -> np.ndarray:
+def shade(
+    materials: Materials,
+    lighting: Lighting,
+    points: np.ndarray,
+    normal: np.ndarray,
+    material: np.ndarray,
+    uv: np.ndarray,
+) -> np.ndarray:
     """RGB [N, 3] in [0, 1] of surface ``points`` [N, 3] with unit ``normal`` [N, 3]."""
     light = np.broadcast_to(lighting.ambient, points.shape).copy()
     light += np.clip(normal @ -lighting.direction, 0, None)[:, None] * lighting.sun

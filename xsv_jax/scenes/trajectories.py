@@ -58,7 +58,7 @@ def _catmull_rom(points: np.ndarray, samples: int = 48) -> np.ndarray:
     ext = np.concatenate([2 * points[:1] - points[1:2], points, 2 * points[-1:] - points[-2:-1]])
     out = []
     for i in range(1, len(ext) - 2):
-        p0, p1, p2, p3 = ext[i - 1:i + 3]
+        p0, p1, p2, p3 = ext[i - 1 : i + 3]
         t0 = 0.0
         t1 = t0 + max(np.linalg.norm(p1 - p0), 1e-6) ** 0.5
         t2 = t1 + max(np.linalg.norm(p2 - p1), 1e-6) ** 0.5
@@ -118,11 +118,13 @@ class Trajectory:
 
     def _turn_offset(self, index: int) -> float:
         """Yaw added by ``fast_turns`` at frame ``index`` (radians)."""
+
         def target(k: int) -> float:
             if k < 0:
                 return 0.0
             rng = np.random.default_rng([self.turn_seed, k])
             return (-1) ** k * np.deg2rad(rng.uniform(30.0, 100.0))
+
         k, rest = divmod(index, _TURN_PERIOD)
         u = min(rest / _TURN_FRAMES, 1.0)
         u = u * u * (3 - 2 * u)
@@ -146,8 +148,11 @@ class Trajectory:
         if self.kind == "revisit":
             door, along, lateral, length, width, start = self.loop
             theta = start + 2 * np.pi * index / max(span, 1)
-            xz = np.array(door) + np.array(along) * length * np.sin(theta) + np.array(lateral) * (
-                width / 2) * np.sin(2 * theta)
+            xz = (
+                np.array(door)
+                + np.array(along) * length * np.sin(theta)
+                + np.array(lateral) * (width / 2) * np.sin(2 * theta)
+            )
             tangent = np.array(along) * length * np.cos(theta) + np.array(lateral) * width * np.cos(2 * theta)
             yaw = np.arctan2(tangent[0], tangent[1])
             wave = theta - start
@@ -225,8 +230,9 @@ def make_trajectory(kind: str, layout: Layout, rng: np.random.Generator, is_free
         jitter = None
         if kind == "handheld":
             amp = np.concatenate([rng.uniform(0.004, 0.012, size=(3, 3)), rng.uniform(0.002, 0.006, size=(3, 3))])
-            jitter = np.stack([amp, rng.uniform(0.02, 0.15, size=(6, 3)), rng.uniform(0, 2 * np.pi, size=(6, 3))],
-                              axis=-1)
+            jitter = np.stack(
+                [amp, rng.uniform(0.02, 0.15, size=(6, 3)), rng.uniform(0, 2 * np.pi, size=(6, 3))], axis=-1
+            )
         candidates.append(Trajectory(kind, eye, pitch, path=path, jitter=jitter, turn_seed=turn_seed))
     elif kind == "orbit":
         lo, hi = _zone(layout, 0)
@@ -250,8 +256,11 @@ def make_trajectory(kind: str, layout: Layout, rng: np.random.Generator, is_free
         length = 0.92 * min(depth0, depth1)
         for scale in (1.0, 0.7, 0.5, 0.35):
             width = scale * 2 * 0.9 * max(side, 0.05)
-            candidates.append(Trajectory(kind, eye, pitch, loop=(tuple(c), tuple(along), tuple(lateral), length,
-                                                                 width, 1.5 * np.pi + 0.6)))
+            candidates.append(
+                Trajectory(
+                    kind, eye, pitch, loop=(tuple(c), tuple(along), tuple(lateral), length, width, 1.5 * np.pi + 0.6)
+                )
+            )
     for traj in candidates:
         centers = np.stack([traj.state(i, 256)[0] for i in range(256)])
         if kind == "handheld":  # the perturbation is a function of the frame index: check more of it

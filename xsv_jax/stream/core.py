@@ -54,10 +54,32 @@ from xsv_jax.model.heads.camera import camera_stream
 from xsv_jax.model.network import dense_heads, prepare_inputs, prepare_queries, track_outputs
 from xsv_jax.parallel import sharding
 
-__all__ = ["CachePass", "CompiledChunk", "CompiledScan", "CompiledStep", "PER_FRAME_KEYS", "SCAN_CHUNK",
-           "StreamState", "cache_bytes_in_use", "cache_nbytes", "check_chunk", "chunk_frames", "chunk_step",
-           "clear_programs", "compile_chunk", "compile_scan", "compile_step", "compiled_programs", "format_bytes",
-           "init_state", "memory_summary", "scan_frames", "stream_chunk", "stream_scan", "stream_step"]
+__all__ = [
+    "CachePass",
+    "CompiledChunk",
+    "CompiledScan",
+    "CompiledStep",
+    "PER_FRAME_KEYS",
+    "SCAN_CHUNK",
+    "StreamState",
+    "cache_bytes_in_use",
+    "cache_nbytes",
+    "check_chunk",
+    "chunk_frames",
+    "chunk_step",
+    "clear_programs",
+    "compile_chunk",
+    "compile_scan",
+    "compile_step",
+    "compiled_programs",
+    "format_bytes",
+    "init_state",
+    "memory_summary",
+    "scan_frames",
+    "stream_chunk",
+    "stream_scan",
+    "stream_step",
+]
 
 Array = jax.Array
 
@@ -98,8 +120,16 @@ def _check_layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames:
     return n
 
 
-def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image_hw, batch: int = 1,
-               max_frames: Optional[int] = None, query_points=None, mesh=None) -> StreamState:
+def init_state(
+    config: ModelConfig,
+    cache: CacheConfig = CacheConfig(),
+    *,
+    image_hw,
+    batch: int = 1,
+    max_frames: Optional[int] = None,
+    query_points=None,
+    mesh=None,
+) -> StreamState:
     """An empty stream for frames of ``image_hw`` = (H, W).
 
     ``max_frames`` is required for ``policy="unbounded"`` (its capacity); the bounded
@@ -114,16 +144,29 @@ def init_state(config: ModelConfig, cache: CacheConfig = CacheConfig(), *, image
     n = _check_layout(config, cache, (h, w), max_frames)
     calls = max_frames or 1
     agg = config.aggregator
-    global_kv = kvcache.init_kv_cache(cache, layers=agg.depth, batch=batch, heads=agg.num_heads,
-                                      head_dim=agg.head_dim, tokens_per_call=n, max_calls=calls,
-                                      shared_budget=True,
-                                      frame_layout=(agg.patch_start_idx, (h // p, w // p), (h, w)))
+    global_kv = kvcache.init_kv_cache(
+        cache,
+        layers=agg.depth,
+        batch=batch,
+        heads=agg.num_heads,
+        head_dim=agg.head_dim,
+        tokens_per_call=n,
+        max_calls=calls,
+        shared_budget=True,
+        frame_layout=(agg.patch_start_idx, (h // p, w // p), (h, w)),
+    )
     camera_kv = None
     if config.camera_head is not None:
         cam = config.camera_head
-        camera_kv = kvcache.init_kv_cache(cache, layers=cam.trunk_depth, batch=batch, heads=cam.num_heads,
-                                          head_dim=cam.head_dim, tokens_per_call=1,
-                                          max_calls=calls * cam.num_iterations)
+        camera_kv = kvcache.init_kv_cache(
+            cache,
+            layers=cam.trunk_depth,
+            batch=batch,
+            heads=cam.num_heads,
+            head_dim=cam.head_dim,
+            tokens_per_call=1,
+            max_calls=calls * cam.num_iterations,
+        )
     queries = prepare_queries(query_points, batch, config)
     state = StreamState(jnp.zeros((), jnp.int32), global_kv, camera_kv, queries, (h, w))
     return sharding.shard_state(state, mesh)
@@ -146,10 +189,12 @@ def _keep_family_if(valid: Array, new: Optional[KVCache], old: Optional[KVCache]
 
 def _keep_if(valid: Array, new: StreamState, old: StreamState) -> StreamState:
     """``new`` where ``valid``, else ``old`` (a skipped frame leaves the stream as it was)."""
-    return new.replace(frame=jnp.where(valid, new.frame, old.frame),
-                       global_kv=_keep_family_if(valid, new.global_kv, old.global_kv),
-                       camera_kv=_keep_family_if(valid, new.camera_kv, old.camera_kv),
-                       queries=_select(valid, new.queries, old.queries))
+    return new.replace(
+        frame=jnp.where(valid, new.frame, old.frame),
+        global_kv=_keep_family_if(valid, new.global_kv, old.global_kv),
+        camera_kv=_keep_family_if(valid, new.camera_kv, old.camera_kv),
+        queries=_select(valid, new.queries, old.queries),
+    )
 
 
 # ------------------------------------------------------------------------------ the chunk step
@@ -197,8 +242,15 @@ def _one_try(c: int) -> bool:
     return c == 1
 
 
-def chunk_step(params, state: StreamState, frames: Array, config: ModelConfig, *, skip_nonfinite: bool = True,
-               present: Optional[Array] = None) -> tuple[StreamState, dict]:
+def chunk_step(
+    params,
+    state: StreamState,
+    frames: Array,
+    config: ModelConfig,
+    *,
+    skip_nonfinite: bool = True,
+    present: Optional[Array] = None,
+) -> tuple[StreamState, dict]:
     """The streaming core: ``c`` frames ``frames [c, B, H, W, 3]`` of a stream through the model
     and its caches, as the module doc's "A chunk" says. Pure and traceable (every entry point
     jit-compiles it, :func:`scan_frames` scans it); differentiable (see :func:`scan_frames`).
@@ -209,16 +261,18 @@ def chunk_step(params, state: StreamState, frames: Array, config: ModelConfig, *
     """
     c, hw = frames.shape[0], frames.shape[2:4]
     if chunk_frames(state.global_kv[0].spec.policy, c) != c:
-        raise ValueError(f"policy {state.global_kv[0].spec.policy.name!r} plans every layer's budget frame by "
-                         f"frame: it streams one frame at a time (got a chunk of {c} frames)")
+        raise ValueError(
+            f"policy {state.global_kv[0].spec.policy.name!r} plans every layer's budget frame by "
+            f"frame: it streams one frame at a time (got a chunk of {c} frames)"
+        )
     present = jnp.ones((c,), bool) if present is None else present
-    patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)        # [B, c, P, C]
+    patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)  # [B, c, P, C]
     passed = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
     overflow = _overflowed(state, passed.cache_len, config.tokens_per_frame(hw))
     out = _poisoned(overflow, passed.out)
     heads = dense_heads(params, {i: passed.inter[i] for i in layers_needed(config)}, config, hw)
     new_state = _after_predictions(passed.state, heads, out, hw)
-    out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))   # [c, B, ...]
+    out.update(_poisoned(overflow, {k: jnp.moveaxis(v, 1, 0) for k, v in heads.items()}))  # [c, B, ...]
     return new_state, out
 
 
@@ -234,8 +288,15 @@ def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> 
     return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv), state)
 
 
-def _frame_heads(params, config: ModelConfig, camera_kv: Optional[KVCache], queries: Optional[Array],
-                 frame: Array, inter: dict, index: Array):
+def _frame_heads(
+    params,
+    config: ModelConfig,
+    camera_kv: Optional[KVCache],
+    queries: Optional[Array],
+    frame: Array,
+    inter: dict,
+    index: Array,
+):
     """The heads that carry a state from frame to frame, on one frame: the camera head (its
     trunk caches) and tracking (its queries: the reference feeds a frame's track back as the
     next frame's query).
@@ -259,8 +320,9 @@ def _frame_heads(params, config: ModelConfig, camera_kv: Optional[KVCache], quer
     return camera_kv, queries, out, _all_finite(last, out.get("pose_enc", last))
 
 
-def _through_caches(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
-                    keep: Array) -> CachePass:
+def _through_caches(
+    params, state: StreamState, frames: Array, patches: Array, config: ModelConfig, keep: Array
+) -> CachePass:
     """``c`` frames through the aggregator's and the heads' caches, in stream order.
 
     ``frames [c, B, H, W, 3]``, ``patches [B, c, P, C]`` (their DINO tokens); ``keep`` bool ``[c]``:
@@ -269,15 +331,16 @@ def _through_caches(params, state: StreamState, frames: Array, patches: Array, c
     c, b, h, w, _ = frames.shape
     n = config.tokens_per_frame((h, w))
     stored = keep.astype(jnp.int32)
-    index = state.frame + jnp.cumsum(stored) - stored                # each frame's place in the stream
+    index = state.frame + jnp.cumsum(stored) - stored  # each frame's place in the stream
     tokens = add_special_tokens(params["aggregator"], patches, first_frame=index == 0)
     ids = None
     if state.global_kv[0].ids is not None:
         ids = jnp.broadcast_to((index[:, None] * n + jnp.arange(n, dtype=jnp.int32)).reshape(1, c * n), (b, c * n))
     global_kv = tuple(FrameChunk(x, keep) for x in kvcache.begin_frame(state.global_kv))
     layers = layers_needed(config, track=state.queries is not None)
-    inter, global_kv = run_layers(params["aggregator"], tokens, config, (h, w), keep=layers,
-                                  global_kv=global_kv, cache_ids=ids)
+    inter, global_kv = run_layers(
+        params["aggregator"], tokens, config, (h, w), keep=layers, global_kv=global_kv, cache_ids=ids
+    )
     cache_len, global_kv = global_kv[0].lengths, tuple(x.layer for x in global_kv)
     # what the recurrent heads read of each frame
     read = [config.aggregator.depth - 1]
@@ -287,14 +350,16 @@ def _through_caches(params, state: StreamState, frames: Array, patches: Array, c
     def frame(carry, xs):
         camera_kv, queries = carry
         frame_f, inter_f, index_f, keep_f = xs
-        new_kv, new_q, out, finite = _frame_heads(params, config, camera_kv, queries, frame_f,
-                                                  {i: x[:, None] for i, x in inter_f.items()}, index_f)
+        new_kv, new_q, out, finite = _frame_heads(
+            params, config, camera_kv, queries, frame_f, {i: x[:, None] for i, x in inter_f.items()}, index_f
+        )
         carry = (_keep_family_if(keep_f, new_kv, camera_kv), _select(keep_f, new_q, queries))
         return carry, (out, finite)
 
-    per_frame = {i: jnp.moveaxis(inter[i], 1, 0) for i in read}                      # [c, B, N, 2C]
-    (camera_kv, queries), (out, finite) = jax.lax.scan(frame, (state.camera_kv, state.queries),
-                                                       (frames, per_frame, index, keep))
+    per_frame = {i: jnp.moveaxis(inter[i], 1, 0) for i in read}  # [c, B, N, 2C]
+    (camera_kv, queries), (out, finite) = jax.lax.scan(
+        frame, (state.camera_kv, state.queries), (frames, per_frame, index, keep)
+    )
     new_state = StreamState(state.frame + jnp.sum(stored), global_kv, camera_kv, queries, state.frame_hw)
     return CachePass(new_state, out, inter, finite, cache_len)
 
@@ -310,7 +375,7 @@ def _retry_until_finite(attempt, args: tuple, keep: Array) -> tuple[CachePass, A
     def attempt_once(carry):
         keep, result, _ = carry
         bad = keep & ~result.tokens_finite
-        keep = keep & ~(bad & (jnp.cumsum(bad) == 1))          # no frame dropped on the first try
+        keep = keep & ~(bad & (jnp.cumsum(bad) == 1))  # no frame dropped on the first try
         # ``state`` again, as a skipped frame restores it: an unbounded cache keeps the tried
         # buffers with the old lengths (a try only wrote past them), so they are not held twice
         start = (args[0], _keep_if(jnp.zeros((), bool), result.state, state), *args[2:])
@@ -336,6 +401,7 @@ def _store_finite_frames(attempt, args: tuple, keep: Array) -> tuple[CachePass, 
     derivative is that of one try with the frames the loop kept (the choice itself is
     discrete). Returns ``(attempt's result, the frames stored)``.
     """
+
     @jax.custom_jvp
     def run(args, keep):
         return _retry_until_finite(attempt, args, keep)
@@ -350,8 +416,9 @@ def _store_finite_frames(attempt, args: tuple, keep: Array) -> tuple[CachePass, 
     return run(args, keep)
 
 
-def _cached_chunk(params, state: StreamState, frames: Array, patches: Array, config: ModelConfig,
-                  skip_nonfinite: bool, present: Array) -> CachePass:
+def _cached_chunk(
+    params, state: StreamState, frames: Array, patches: Array, config: ModelConfig, skip_nonfinite: bool, present: Array
+) -> CachePass:
     """The part of a chunk that reads and writes the caches: everything but the DINO patch
     embedding (``patches [B, c, P, C]`` of ``frames [c, B, H, W, 3]``, given) and the dense heads.
 
@@ -360,7 +427,7 @@ def _cached_chunk(params, state: StreamState, frames: Array, patches: Array, con
     ``out`` holds ``frame_valid`` and ``cache_len`` (``[c]``) too.
     """
     c = frames.shape[0]
-    pixels_finite = jnp.all(jnp.isfinite(frames), axis=tuple(range(1, frames.ndim)))     # [c]
+    pixels_finite = jnp.all(jnp.isfinite(frames), axis=tuple(range(1, frames.ndim)))  # [c]
 
     def attempt(params, state, frames, patches, keep):
         return _through_caches(params, state, frames, patches, config, keep)
@@ -401,6 +468,7 @@ def _poisoned(overflow: Array, out: dict) -> dict:
             return v
         flag = jnp.reshape(overflow, jnp.shape(overflow) + (1,) * (v.ndim - jnp.ndim(overflow)))
         return jnp.where(flag, jnp.nan, v)
+
     return {k: poison(v) for k, v in out.items()}
 
 
@@ -418,8 +486,9 @@ def _batch_first(out: dict) -> dict:
 def _chunk_jit(params, state, frames, present, config, skip_nonfinite):
     """The program of :func:`stream_step` and :func:`stream_chunk`: ``frames [B, c, H, W, 3]``
     (batch first, as the mesh splits it) -> ``(state, out {name: [B, c, ...]})``."""
-    new_state, out = chunk_step(params, state, jnp.moveaxis(frames, 1, 0), config, skip_nonfinite=skip_nonfinite,
-                                present=present)
+    new_state, out = chunk_step(
+        params, state, jnp.moveaxis(frames, 1, 0), config, skip_nonfinite=skip_nonfinite, present=present
+    )
     return sharding.constrain_state(new_state), _batch_first(out)
 
 
@@ -430,8 +499,12 @@ def _scan_jit(params, video, query_points, config, cache, return_state, skip_non
 
 
 #: How a mesh places each kind of argument of a streaming program.
-_PLACEMENTS = {"params": sharding.shard_params, "state": sharding.shard_state, "batch": sharding.shard_batch,
-               "as_is": lambda x, mesh: x}
+_PLACEMENTS = {
+    "params": sharding.shard_params,
+    "state": sharding.shard_state,
+    "batch": sharding.shard_batch,
+    "as_is": lambda x, mesh: x,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -458,6 +531,7 @@ class _Program:
     def compile(self, *args):
         """The program compiled for the signature of ``args`` (their values unused), from
         :data:`_COMPILED` when it holds it."""
+
         def lower():
             with sharding.use(self.mesh):
                 return self.jitted.lower(*self._placed(args), *self.static)
@@ -470,7 +544,7 @@ def _kept(key, lower):
     compiled = _COMPILED.pop(key, None)
     if compiled is None:
         compiled = lower().compile()
-    _COMPILED[key] = compiled                    # most recent last
+    _COMPILED[key] = compiled  # most recent last
     while len(_COMPILED) > _COMPILED_KEEP:
         _COMPILED.pop(next(iter(_COMPILED)))
     return compiled
@@ -510,20 +584,23 @@ def _chunk_program(config: ModelConfig, skip_nonfinite: bool, mesh) -> _Program:
 
 
 # ------------------------------------------------------------------------------ frames and chunks
-def _frames_in(state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig],
-               one_frame: bool) -> tuple[Array, Array, bool]:
+def _frames_in(
+    state: StreamState, frames, present, config: ModelConfig, cache: Optional[CacheConfig], one_frame: bool
+) -> tuple[Array, Array, bool]:
     """``(frames [B, c, H, W, 3], present bool [c], batched)`` after the checks of a call: one frame
     (``[B, H, W, 3]`` / ``[H, W, 3]``, ``c = 1``) or a chunk (``[B, c, H, W, 3]`` / ``[c, H, W, 3]``)."""
     name = "frame" if one_frame else "frames"
     info = image_utils.validate_video(frames, patch_size=config.patch_size, single_frame=one_frame, name=name)
     frames = jnp.asarray(frames).reshape(info.shape)
     b, c, h, w, _ = info.shape
-    _check_frame(state, jax.ShapeDtypeStruct((b, h, w, 3), frames.dtype), cache)     # shapes only: no slice
+    _check_frame(state, jax.ShapeDtypeStruct((b, h, w, 3), frames.dtype), cache)  # shapes only: no slice
     if present is None:
         present = np.ones((c,), bool)
     if not hasattr(present, "shape") or tuple(present.shape) != (c,) or present.dtype != np.bool_:
-        raise ValueError(f"present must be a bool array of shape ({c},) (one flag a frame), got "
-                         f"{getattr(present, 'dtype', type(present).__name__)} {tuple(getattr(present, 'shape', ()))}")
+        raise ValueError(
+            f"present must be a bool array of shape ({c},) (one flag a frame), got "
+            f"{getattr(present, 'dtype', type(present).__name__)} {tuple(getattr(present, 'shape', ()))}"
+        )
     return frames, jnp.asarray(present), info.batched
 
 
@@ -532,8 +609,9 @@ def _frames_out(out: dict, batched: bool, one_frame: bool) -> dict:
     axis (``[B, ...]``, whether or not it came with a batch axis), a chunk given without a batch
     axis without it."""
     if one_frame:
-        return {k: (v.reshape(()) if k in PER_FRAME_KEYS else v.reshape(v.shape[:1] + v.shape[2:]))
-                for k, v in out.items()}
+        return {
+            k: (v.reshape(()) if k in PER_FRAME_KEYS else v.reshape(v.shape[:1] + v.shape[2:])) for k, v in out.items()
+        }
     return out if batched else _unbatched(out)
 
 
@@ -542,8 +620,17 @@ def _unbatched(out: dict) -> dict:
     return {k: (v if k in PER_FRAME_KEYS else v[0]) for k, v in out.items()}
 
 
-def _run_chunk(program: _Program, params: dict, state: StreamState, frames, present, config: ModelConfig,
-               cache: Optional[CacheConfig], one_frame: bool, compiled=None) -> tuple[StreamState, dict]:
+def _run_chunk(
+    program: _Program,
+    params: dict,
+    state: StreamState,
+    frames,
+    present,
+    config: ModelConfig,
+    cache: Optional[CacheConfig],
+    one_frame: bool,
+    compiled=None,
+) -> tuple[StreamState, dict]:
     """:func:`stream_step` (``one_frame``) or :func:`stream_chunk`: the checks, ``program`` (or
     ``compiled``), the outputs' shape."""
     frames, present, batched = _frames_in(state, frames, present, config, cache, one_frame)
@@ -554,19 +641,31 @@ def _run_chunk(program: _Program, params: dict, state: StreamState, frames, pres
 def _check_frame(state: StreamState, frame, cache: Optional[CacheConfig]) -> None:
     hw = tuple(state.frame_hw)
     if tuple(frame.shape[1:3]) != hw:
-        raise ValueError(f"frame size changed inside a stream: the stream was started for {hw} (H, W), "
-                         f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state")
+        raise ValueError(
+            f"frame size changed inside a stream: the stream was started for {hw} (H, W), "
+            f"got a frame of {tuple(frame.shape[1:3])}; start a new stream with init_state"
+        )
     if frame.shape[0] != state.batch:
         raise ValueError(f"the stream was started with batch {state.batch}, got a frame batch of {frame.shape[0]}")
-    if cache is not None and (cache.selector.for_family(len(state.global_kv))
-                              != state.global_kv[0].spec.policy.without_frames()):
-        raise ValueError(f"cache {cache} is not the one this stream was started with "
-                         f"({state.global_kv[0].spec.policy}); start a new stream with init_state")
+    if cache is not None and (
+        cache.selector.for_family(len(state.global_kv)) != state.global_kv[0].spec.policy.without_frames()
+    ):
+        raise ValueError(
+            f"cache {cache} is not the one this stream was started with "
+            f"({state.global_kv[0].spec.policy}); start a new stream with init_state"
+        )
 
 
-def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                ) -> tuple[StreamState, dict]:
+def stream_step(
+    params: dict,
+    state: StreamState,
+    frame,
+    *,
+    config: ModelConfig = ModelConfig(),
+    cache: Optional[CacheConfig] = None,
+    skip_nonfinite: bool = True,
+    mesh=None,
+) -> tuple[StreamState, dict]:
     """Streams one frame: a chunk of one (the program of :func:`stream_chunk` with one frame).
 
     The cache settings travel in ``state`` (from :func:`init_state`); ``cache``, if given, must
@@ -593,13 +692,22 @@ def stream_step(params: dict, state: StreamState, frame, *, config: ModelConfig 
       when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
       frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
     """
-    return _run_chunk(_chunk_program(config, skip_nonfinite, mesh), params, state, frame, None, config, cache,
-                      one_frame=True)
+    return _run_chunk(
+        _chunk_program(config, skip_nonfinite, mesh), params, state, frame, None, config, cache, one_frame=True
+    )
 
 
-def stream_chunk(params: dict, state: StreamState, frames, *, present=None, config: ModelConfig = ModelConfig(),
-                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                 ) -> tuple[StreamState, dict]:
+def stream_chunk(
+    params: dict,
+    state: StreamState,
+    frames,
+    *,
+    present=None,
+    config: ModelConfig = ModelConfig(),
+    cache: Optional[CacheConfig] = None,
+    skip_nonfinite: bool = True,
+    mesh=None,
+) -> tuple[StreamState, dict]:
     """Streams the next ``c`` frames of a stream in one call, as one chunk (the module doc's
     "A chunk"): what ``c`` :func:`stream_step` calls do.
 
@@ -623,8 +731,9 @@ def stream_chunk(params: dict, state: StreamState, frames, *, present=None, conf
       batch (``pose_enc [B, c, 9]``, ``depth [B, c, H, W, 1]``, ...; no batch axis for 4-D
       ``frames``), and ``cache_len [c]``, ``frame_valid [c]``.
     """
-    return _run_chunk(_chunk_program(config, skip_nonfinite, mesh), params, state, frames, present, config, cache,
-                      one_frame=False)
+    return _run_chunk(
+        _chunk_program(config, skip_nonfinite, mesh), params, state, frames, present, config, cache, one_frame=False
+    )
 
 
 class CompiledStep:
@@ -641,14 +750,22 @@ class CompiledStep:
     does not make it compile again.
     """
 
-    def __init__(self, compiled, program: _Program, config: ModelConfig, cache: Optional[CacheConfig],
-                 one_frame: bool):
+    def __init__(self, compiled, program: _Program, config: ModelConfig, cache: Optional[CacheConfig], one_frame: bool):
         self.compiled, self.program, self.one_frame = compiled, program, one_frame
         self.config, self.cache = config, cache
 
     def __call__(self, params: dict, state: StreamState, frames, present=None) -> tuple[StreamState, dict]:
-        return _run_chunk(self.program, params, state, frames, present, self.config, self.cache, self.one_frame,
-                          compiled=self.compiled)
+        return _run_chunk(
+            self.program,
+            params,
+            state,
+            frames,
+            present,
+            self.config,
+            self.cache,
+            self.one_frame,
+            compiled=self.compiled,
+        )
 
 
 #: :func:`compile_chunk`'s result: the class of :func:`compile_step`'s.
@@ -666,9 +783,16 @@ def _compiled_chunk(params, state, frames, config, cache, skip_nonfinite, mesh, 
     return CompiledStep(program.compile(params, state, frames, present), program, config, cache, one_frame)
 
 
-def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig = ModelConfig(),
-                 cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                 ) -> CompiledStep:
+def compile_step(
+    params: dict,
+    state: StreamState,
+    frame,
+    *,
+    config: ModelConfig = ModelConfig(),
+    cache: Optional[CacheConfig] = None,
+    skip_nonfinite: bool = True,
+    mesh=None,
+) -> CompiledStep:
     """Compiles :func:`stream_step` for the shapes of ``(params, state, frame)`` without running it.
 
     Arguments as for :func:`stream_step`; their values are not used and ``state`` is not
@@ -683,9 +807,16 @@ def compile_step(params: dict, state: StreamState, frame, *, config: ModelConfig
     return _compiled_chunk(params, state, frame, config, cache, skip_nonfinite, mesh, one_frame=True)
 
 
-def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConfig = ModelConfig(),
-                  cache: Optional[CacheConfig] = None, skip_nonfinite: bool = True, mesh=None
-                  ) -> CompiledStep:
+def compile_chunk(
+    params: dict,
+    state: StreamState,
+    frames,
+    *,
+    config: ModelConfig = ModelConfig(),
+    cache: Optional[CacheConfig] = None,
+    skip_nonfinite: bool = True,
+    mesh=None,
+) -> CompiledStep:
     """Compiles :func:`stream_chunk` for the shapes of ``(params, state, frames)`` (``c`` frames)
     without running it, as :func:`compile_step` does for :func:`stream_step` (a
     ``jax.ShapeDtypeStruct`` ``frames`` is ``[B, c, H, W, 3]``). Returns a :class:`CompiledStep`
@@ -698,8 +829,16 @@ def compile_chunk(params: dict, state: StreamState, frames, *, config: ModelConf
 SCAN_CHUNK = 4
 
 
-def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheConfig,
-                return_state: bool = False, skip_nonfinite: bool = True, chunk: int = SCAN_CHUNK):
+def scan_frames(
+    params,
+    video,
+    query_points,
+    config: ModelConfig,
+    cache: CacheConfig,
+    return_state: bool = False,
+    skip_nonfinite: bool = True,
+    chunk: int = SCAN_CHUNK,
+):
     """The pure streaming scan on prepared inputs (``video [B, S, H, W, 3]``, queries ``[B, Q, 2]``
     or None): ``(outputs with a leading frame axis after B, final state or None)``;
     :func:`stream_scan` validates, jit-compiles and calls it. Traceable and differentiable (a
@@ -720,30 +859,39 @@ def scan_frames(params, video, query_points, config: ModelConfig, cache: CacheCo
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
     if query_points is not None:
         state = state.replace(queries=query_points)
-    state = sharding.constrain_state(state)          # no-op without a mesh
-    frames = jnp.moveaxis(video, 1, 0)                                           # [S, B, H, W, 3]
+    state = sharding.constrain_state(state)  # no-op without a mesh
+    frames = jnp.moveaxis(video, 1, 0)  # [S, B, H, W, 3]
     if pad:
         frames = jnp.concatenate([frames, jnp.broadcast_to(frames[-1:], (pad, *frames.shape[1:]))])
     present = (jnp.arange(chunks * c) < s).reshape(chunks, c) if pad else None  # None: no padding frame
 
     def chunk_body(st, xs):
-        frames_c, present_c = xs                                         # [c, B, H, W, 3], [c] or None
+        frames_c, present_c = xs  # [c, B, H, W, 3], [c] or None
         st, out = chunk_step(params, st, frames_c, config, skip_nonfinite=skip_nonfinite, present=present_c)
-        return sharding.constrain_state(st), out                                  # [c, ...] per output
+        return sharding.constrain_state(st), out  # [c, ...] per output
 
     state, outs = jax.lax.scan(chunk_body, state, (frames.reshape(chunks, c, *frames.shape[1:]), present))
     outs = _batch_first({k: v.reshape(chunks * c, *v.shape[2:])[:s] for k, v in outs.items()})
     return (outs, state) if return_state else (outs, None)
 
 
-def _scan_program(config: ModelConfig, cache: CacheConfig, return_state: bool, skip_nonfinite: bool, chunk,
-                  mesh) -> _Program:
-    return _Program(_scan_jit, ("params", "batch", "batch"),
-                    (config, cache, return_state, skip_nonfinite, check_chunk(chunk)), mesh)
+def _scan_program(
+    config: ModelConfig, cache: CacheConfig, return_state: bool, skip_nonfinite: bool, chunk, mesh
+) -> _Program:
+    return _Program(
+        _scan_jit, ("params", "batch", "batch"), (config, cache, return_state, skip_nonfinite, check_chunk(chunk)), mesh
+    )
 
 
-def _run_scan(program: _Program, params: dict, video: Array, query_points: Optional[Array], batched: bool,
-              return_state: bool, compiled=None):
+def _run_scan(
+    program: _Program,
+    params: dict,
+    video: Array,
+    query_points: Optional[Array],
+    batched: bool,
+    return_state: bool,
+    compiled=None,
+):
     """:func:`stream_scan` on prepared inputs: ``program`` (or ``compiled``), the result's shape."""
     out, state = program(params, video, query_points, compiled=compiled)
     if not batched:
@@ -751,9 +899,18 @@ def _run_scan(program: _Program, params: dict, video: Array, query_points: Optio
     return (out, state) if return_state else out
 
 
-def stream_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
-                query_points=None, return_state: bool = False, skip_nonfinite: bool = True, mesh=None,
-                chunk: int = SCAN_CHUNK):
+def stream_scan(
+    params: dict,
+    video,
+    *,
+    config: ModelConfig = ModelConfig(),
+    cache: CacheConfig = CacheConfig(),
+    query_points=None,
+    return_state: bool = False,
+    skip_nonfinite: bool = True,
+    mesh=None,
+    chunk: int = SCAN_CHUNK,
+):
     """Streams a whole video through one ``lax.scan`` inside one ``jit``, ``chunk`` frames a step.
 
     The program is traced and compiled once for a given input shape and does not grow with
@@ -806,8 +963,15 @@ class CompiledScan:
     as long as this object, so :func:`jax.clear_caches` does not make it compile again.
     """
 
-    def __init__(self, compiled, program: _Program, video_shape: tuple, queries_shape: Optional[tuple],
-                 config: ModelConfig, return_state: bool):
+    def __init__(
+        self,
+        compiled,
+        program: _Program,
+        video_shape: tuple,
+        queries_shape: Optional[tuple],
+        config: ModelConfig,
+        return_state: bool,
+    ):
         self.compiled, self.program, self.config, self.return_state = compiled, program, config, return_state
         self.video_shape, self.queries_shape = video_shape, queries_shape
 
@@ -815,15 +979,26 @@ class CompiledScan:
         video, qp, batched = prepare_inputs(video, query_points, self.config)
         got_q = None if qp is None else tuple(qp.shape)
         if tuple(video.shape) != self.video_shape or got_q != self.queries_shape:
-            raise ValueError(f"this scan was compiled for a video of {self.video_shape} [B, S, H, W, 3] and queries "
-                             f"{self.queries_shape}, got {tuple(video.shape)} and {got_q}; "
-                             f"call compile_scan for these shapes")
+            raise ValueError(
+                f"this scan was compiled for a video of {self.video_shape} [B, S, H, W, 3] and queries "
+                f"{self.queries_shape}, got {tuple(video.shape)} and {got_q}; "
+                f"call compile_scan for these shapes"
+            )
         return _run_scan(self.program, params, video, qp, batched, self.return_state, compiled=self.compiled)
 
 
-def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), cache: CacheConfig = CacheConfig(),
-                 query_points=None, return_state: bool = False, skip_nonfinite: bool = True,
-                 chunk: int = SCAN_CHUNK, mesh=None) -> CompiledScan:
+def compile_scan(
+    params: dict,
+    video,
+    *,
+    config: ModelConfig = ModelConfig(),
+    cache: CacheConfig = CacheConfig(),
+    query_points=None,
+    return_state: bool = False,
+    skip_nonfinite: bool = True,
+    chunk: int = SCAN_CHUNK,
+    mesh=None,
+) -> CompiledScan:
     """Compiles :func:`stream_scan` for the shapes of ``(params, video, query_points)`` without running it.
 
     Arguments as for :func:`stream_scan` (``video [S, H, W, 3]`` or ``[B, S, H, W, 3]``,
@@ -834,8 +1009,14 @@ def compile_scan(params: dict, video, *, config: ModelConfig = ModelConfig(), ca
     """
     program = _scan_program(config, cache, return_state, skip_nonfinite, chunk, mesh)
     video, qp, _ = prepare_inputs(video, query_points, config)
-    return CompiledScan(program.compile(params, video, qp), program, tuple(video.shape),
-                        None if qp is None else tuple(qp.shape), config, return_state)
+    return CompiledScan(
+        program.compile(params, video, qp),
+        program,
+        tuple(video.shape),
+        None if qp is None else tuple(qp.shape),
+        config,
+        return_state,
+    )
 
 
 def cache_nbytes(state: StreamState) -> dict[str, int]:
@@ -845,8 +1026,10 @@ def cache_nbytes(state: StreamState) -> dict[str, int]:
     points, group ids and the length; token ids too when ``record_ids``); ``"camera"``: the
     camera trunk caches; ``"total"``: both. Works on arrays and on ``jax.eval_shape`` output.
     """
-    out = {"global": kvcache.tree_nbytes(state.global_kv),
-           "camera": kvcache.tree_nbytes(state.camera_kv) if state.camera_kv is not None else 0}
+    out = {
+        "global": kvcache.tree_nbytes(state.global_kv),
+        "camera": kvcache.tree_nbytes(state.camera_kv) if state.camera_kv is not None else 0,
+    }
     out["total"] = out["global"] + out["camera"]
     return out
 
@@ -891,14 +1074,18 @@ def memory_summary(state: StreamState) -> str:
             return f"{name}: none"
         batch, heads, slots = formats.logical_shape(kv[0].k)[:3]
         nbytes = kvcache.tree_nbytes(kv)
-        return (f"{name}: {len(kv)} layers x batch {batch} x {heads} heads x {slots} slots, "
-                f"K {kind(kv[0].k)} / V {kind(kv[0].v)}: {fmt(nbytes)} "
-                f"({nbytes / max(kvcache.kv_elements(kv), 1):.3f} B per stored K/V element)")
+        return (
+            f"{name}: {len(kv)} layers x batch {batch} x {heads} heads x {slots} slots, "
+            f"K {kind(kv[0].k)} / V {kind(kv[0].v)}: {fmt(nbytes)} "
+            f"({nbytes / max(kvcache.kv_elements(kv), 1):.3f} B per stored K/V element)"
+        )
 
     nb = cache_nbytes(state)
     h, w = state.frame_hw
-    lines = [f"stream state for {h}x{w} frames:",
-             "  " + describe("global", state.global_kv),
-             "  " + describe("camera", state.camera_kv),
-             f"  total {fmt(nb['total'])}"]
+    lines = [
+        f"stream state for {h}x{w} frames:",
+        "  " + describe("global", state.global_kv),
+        "  " + describe("camera", state.camera_kv),
+        f"  total {fmt(nb['total'])}",
+    ]
     return "\n".join(lines)

@@ -35,12 +35,11 @@ from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["STATE_VERSION", "StateMismatchError", "load_state", "model_fingerprint", "read_state_meta",
-           "save_state"]
+__all__ = ["STATE_VERSION", "StateMismatchError", "load_state", "model_fingerprint", "read_state_meta", "save_state"]
 
 STATE_VERSION = 1
 _META = "__meta__"
-_SAMPLE = 4096    # values per leaf in the weights' fingerprint
+_SAMPLE = 4096  # values per leaf in the weights' fingerprint
 
 
 class StateMismatchError(ValueError):
@@ -58,7 +57,7 @@ def model_fingerprint(params, config) -> str:
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         a = np.asarray(leaf)
         flat = a.reshape(-1)
-        sample = flat[::max(1, flat.size // _SAMPLE)]
+        sample = flat[:: max(1, flat.size // _SAMPLE)]
         h.update(f"{jax.tree_util.keystr(path)}|{a.shape}|{a.dtype}|".encode())
         h.update(np.ascontiguousarray(sample).view(np.uint8).tobytes())
     return h.hexdigest()
@@ -66,7 +65,7 @@ def model_fingerprint(params, config) -> str:
 
 def _cache_dict(cache) -> dict:
     d = dataclasses.asdict(cache)
-    if not d.get("policy_options"):           # as states saved before the field existed
+    if not d.get("policy_options"):  # as states saved before the field existed
         d.pop("policy_options", None)
     return json.loads(json.dumps(d, default=str))
 
@@ -109,9 +108,15 @@ def save_state(path, state, params, config, cache, extra: Optional[dict] = None)
         stored, dtype = _to_storable(a)
         arrays[f"leaf_{i:05d}"] = stored
         layout.append([key, list(a.shape), dtype])
-    meta = {"version": STATE_VERSION, "model": model_fingerprint(params, config), "cache": _cache_dict(cache),
-            "frame_hw": list(state.frame_hw), "frames": int(np.asarray(state.frame)), "layout": layout,
-            "extra": extra or {}}
+    meta = {
+        "version": STATE_VERSION,
+        "model": model_fingerprint(params, config),
+        "cache": _cache_dict(cache),
+        "frame_hw": list(state.frame_hw),
+        "frames": int(np.asarray(state.frame)),
+        "layout": layout,
+        "extra": extra or {},
+    }
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -122,7 +127,7 @@ def save_state(path, state, params, config, cache, extra: Optional[dict] = None)
         f.flush()
         os.fsync(f.fileno())
 
-    atomic_write(path, write)     # a new temporary (never through a symlink), then renamed
+    atomic_write(path, write)  # a new temporary (never through a symlink), then renamed
     return path
 
 
@@ -141,8 +146,9 @@ def read_state_meta(path) -> dict:
     return meta
 
 
-def load_state(path, params, config, cache, *, image_hw=None, max_frames: Optional[int] = None, batch: int = 1,
-               mesh=None):
+def load_state(
+    path, params, config, cache, *, image_hw=None, max_frames: Optional[int] = None, batch: int = 1, mesh=None
+):
     """The state saved by :func:`save_state` in ``path``, for ``params`` / ``config`` and ``cache``.
 
     ``image_hw`` (H, W), when given, must be the state's frame size; ``max_frames`` (the capacity
@@ -162,8 +168,10 @@ def load_state(path, params, config, cache, *, image_hw=None, max_frames: Option
     path = pathlib.Path(path)
     meta = read_state_meta(path)
     if meta["model"] != model_fingerprint(params, config):
-        raise StateMismatchError(f"{path} was saved by another model (its architecture or weights differ "
-                                 f"from this one's): give the checkpoint / --config / --seed it was made with")
+        raise StateMismatchError(
+            f"{path} was saved by another model (its architecture or weights differ "
+            f"from this one's): give the checkpoint / --config / --seed it was made with"
+        )
     want = _cache_dict(cache)
     if meta["cache"] != want:
         diff = [f"{k} {meta['cache'].get(k)!r}, not {v!r}" for k, v in want.items() if meta["cache"].get(k) != v]
@@ -174,12 +182,15 @@ def load_state(path, params, config, cache, *, image_hw=None, max_frames: Option
     leaves, treedef = _leaves(template)
     layout = [[k, list(np.shape(v)), str(np.asarray(v).dtype)] for k, v in leaves]
     if layout != meta["layout"]:
-        first = next((i for i, (a, b) in enumerate(zip(layout, meta["layout"])) if a != b),
-                     min(len(layout), len(meta["layout"])))
+        first = next(
+            (i for i, (a, b) in enumerate(zip(layout, meta["layout"])) if a != b), min(len(layout), len(meta["layout"]))
+        )
         got = meta["layout"][first] if first < len(meta["layout"]) else "nothing"
-        raise StateMismatchError(f"{path} holds a state of another layout (at {got}, expected "
-                                 f"{layout[first] if first < len(layout) else 'nothing'}): another frame size, "
-                                 f"batch or capacity (max_frames)")
+        raise StateMismatchError(
+            f"{path} holds a state of another layout (at {got}, expected "
+            f"{layout[first] if first < len(layout) else 'nothing'}): another frame size, "
+            f"batch or capacity (max_frames)"
+        )
     values = []
     with np.load(path, allow_pickle=False) as z:
         for i, (key, shape, dtype) in enumerate(meta["layout"]):

@@ -33,17 +33,72 @@ __all__ = ["Choose", "check", "generate", "reader_objects_ok", "standins_unchang
 
 Choose = Callable[[int], int]
 
-_NAMES = ["items", "storage", "offset", "size", "stride", "_metadata", "model", "state_dict",
-          "w", "get", "keys", "__class__", "__dict__", "dtype", "numel", "key", ""]
-_GLOBALS = [("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_tensor"),
-            ("torch._utils", "_rebuild_parameter"), ("torch._tensor", "_rebuild_from_type_v2"),
-            ("torch", "FloatStorage"), ("torch", "LongStorage"), ("torch", "Tensor"),
-            ("torch", "Size"), ("collections", "OrderedDict"), ("builtins", "getattr"),
-            ("os", "system"), ("torch.nn.parameter", "Parameter")]
+_NAMES = [
+    "items",
+    "storage",
+    "offset",
+    "size",
+    "stride",
+    "_metadata",
+    "model",
+    "state_dict",
+    "w",
+    "get",
+    "keys",
+    "__class__",
+    "__dict__",
+    "dtype",
+    "numel",
+    "key",
+    "",
+]
+_GLOBALS = [
+    ("torch._utils", "_rebuild_tensor_v2"),
+    ("torch._utils", "_rebuild_tensor"),
+    ("torch._utils", "_rebuild_parameter"),
+    ("torch._tensor", "_rebuild_from_type_v2"),
+    ("torch", "FloatStorage"),
+    ("torch", "LongStorage"),
+    ("torch", "Tensor"),
+    ("torch", "Size"),
+    ("collections", "OrderedDict"),
+    ("builtins", "getattr"),
+    ("os", "system"),
+    ("torch.nn.parameter", "Parameter"),
+]
 _INTS = [0, 1, 2, 3, 6, -1, -6, 127, 2**31 - 1, 2**40, -(2**62), 2**62, 2**63 - 1]
-_RAW = [b"b", b"s", b"u", b"a", b"e", b"R", b"\x81", b"Q", b"0", b"2", b"1", b"(", b"t",
-        b"\x85", b"\x86", b"\x87", b")", b"}", b"]", b"\x94", b"h\x00", b"\x93", b"o", b"d",
-        b"l", b"\x8f", b"\x90", b"\x91", b"\x82\x01", b"\x8b\x01\x00\x00\x00\x01"]
+_RAW = [
+    b"b",
+    b"s",
+    b"u",
+    b"a",
+    b"e",
+    b"R",
+    b"\x81",
+    b"Q",
+    b"0",
+    b"2",
+    b"1",
+    b"(",
+    b"t",
+    b"\x85",
+    b"\x86",
+    b"\x87",
+    b")",
+    b"}",
+    b"]",
+    b"\x94",
+    b"h\x00",
+    b"\x93",
+    b"o",
+    b"d",
+    b"l",
+    b"\x8f",
+    b"\x90",
+    b"\x91",
+    b"\x82\x01",
+    b"\x8b\x01\x00\x00\x00\x01",
+]
 _MAX_DEPTH = 4
 
 
@@ -78,8 +133,7 @@ def _int_tuple(choose: Choose) -> bytes:
 
 def _tensor(choose: Choose, depth: int) -> bytes:
     storage = _storage(choose) if choose(4) else _value(choose, depth + 1)
-    args = [storage, o.int(_pick(choose, [0, 0, 1, 5, -1, 2**40])), _int_tuple(choose),
-            _int_tuple(choose)]
+    args = [storage, o.int(_pick(choose, [0, 0, 1, 5, -1, 2**40])), _int_tuple(choose), _int_tuple(choose)]
     if choose(2):
         args += [o.FALSE, o.ordered_dict()]
     fn = _pick(choose, [("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_tensor")])
@@ -95,9 +149,19 @@ def _dict_items(choose: Choose, depth: int) -> bytes:
 
 
 #: a BUILD state making a dict look like a tensor (the OrderedDict masquerade, docs/security.md)
-_TENSOR_ATTRIBUTES = (o.EMPTY_DICT + o.MARK + o.str("storage") + o.storage(numel=128)
-                      + o.str("offset") + o.int(0) + o.str("size") + o.tuple(o.int(128))
-                      + o.str("stride") + o.tuple(o.int(-1)) + o.SETITEMS)
+_TENSOR_ATTRIBUTES = (
+    o.EMPTY_DICT
+    + o.MARK
+    + o.str("storage")
+    + o.storage(numel=128)
+    + o.str("offset")
+    + o.int(0)
+    + o.str("size")
+    + o.tuple(o.int(128))
+    + o.str("stride")
+    + o.tuple(o.int(-1))
+    + o.SETITEMS
+)
 
 
 def _state(choose: Choose, depth: int) -> bytes:
@@ -111,8 +175,15 @@ def _state(choose: Choose, depth: int) -> bytes:
     if kind == 3:
         return o.NONE
     if kind == 4:  # what Module.state_dict() pickles: {"_metadata": {"": {"version": 1}}}
-        return (o.EMPTY_DICT + o.str("_metadata") + o.EMPTY_DICT + o.MARK
-                + _dict_items(choose, depth) + o.SETITEMS + o.SETITEM)
+        return (
+            o.EMPTY_DICT
+            + o.str("_metadata")
+            + o.EMPTY_DICT
+            + o.MARK
+            + _dict_items(choose, depth)
+            + o.SETITEMS
+            + o.SETITEM
+        )
     if kind == 5:
         return _TENSOR_ATTRIBUTES
     return _value(choose, depth + 1)
@@ -123,8 +194,7 @@ def _state_dict(choose: Choose, depth: int) -> bytes:
     the shape torch.save gives a state_dict."""
     items = b""
     for _ in range(choose(4)):
-        items += o.str(_pick(choose, _NAMES)) + (_tensor(choose, depth) if choose(3)
-                                                   else _value(choose, depth + 1))
+        items += o.str(_pick(choose, _NAMES)) + (_tensor(choose, depth) if choose(3) else _value(choose, depth + 1))
     out = o.ordered_dict() + o.MARK + items + o.SETITEMS
     return out + _state(choose, depth) + o.BUILD if choose(2) else out
 
@@ -157,8 +227,7 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
         items = [_value(choose, depth + 1) for _ in range(n)]
         return b"".join(items) + bytes([0x84 + n]) if 1 <= n <= 3 else o.tuple(*items)
     if kind == 7:
-        return o.EMPTY_LIST + o.MARK + b"".join(_value(choose, depth + 1)
-                                                for _ in range(choose(3))) + o.APPENDS
+        return o.EMPTY_LIST + o.MARK + b"".join(_value(choose, depth + 1) for _ in range(choose(3))) + o.APPENDS
     if kind == 8:
         return o.EMPTY_DICT + o.MARK + _dict_items(choose, depth) + o.SETITEMS
     if kind in (9, 10):
@@ -166,17 +235,17 @@ def _value(choose: Choose, depth: int = 0) -> bytes:
     if kind in (11, 12, 18):  # BUILD on anything, OrderedDict()s most often
         return _build_target(choose, depth) + _state(choose, depth) + o.BUILD
     if kind == 13:  # a call of anything with anything
-        return (_value(choose, depth + 1) + _value(choose, depth + 1)
-                + _pick(choose, [o.REDUCE, b"\x81"]))
+        return _value(choose, depth + 1) + _value(choose, depth + 1) + _pick(choose, [o.REDUCE, b"\x81"])
     if kind == 14:
         return _value(choose, depth + 1) + o.BINPERSID
     if kind == 15:  # a shared reference through the memo
         return _value(choose, depth + 1) + b"r\xff\x00\x00\x00" + b"0" + b"j\xff\x00\x00\x00"
     if kind == 16:  # mutate an object, keep it
         target = _value(choose, depth + 1)
-        return target + _pick(choose, [o.str("k") + _value(choose, depth + 1) + o.SETITEM,
-                                       _value(choose, depth + 1) + o.APPEND,
-                                       b"2" + b"0"])
+        return target + _pick(
+            choose,
+            [o.str("k") + _value(choose, depth + 1) + o.SETITEM, _value(choose, depth + 1) + o.APPEND, b"2" + b"0"],
+        )
     if kind == 19:  # a bare OrderedDict(), as torch.save passes backward hooks
         return o.ordered_dict()
     if kind in (20, 21):
@@ -192,8 +261,21 @@ def generate(choose: Choose) -> bytes:
     return o.PROTO2 + body + o.STOP
 
 
-_ALLOWED = (type(None), bool, int, float, str, bytes, tuple, list, dict, pth._StorageRef,
-            pth._TensorRef, pth._StorageType, pth._TorchType)
+_ALLOWED = (
+    type(None),
+    bool,
+    int,
+    float,
+    str,
+    bytes,
+    tuple,
+    list,
+    dict,
+    pth._StorageRef,
+    pth._TensorRef,
+    pth._StorageType,
+    pth._TorchType,
+)
 _ALLOWED += tuple(t for t in (getattr(pth, "_OrderedDictType", None),) if t is not None)
 
 
@@ -247,8 +329,9 @@ def check(pkl: bytes, strict_types: bool = True) -> str:
     AssertionError when an invariant breaks (see the module docstring). Every breach found
     is reported: a state_dict value taken for a tensor even after an object of a wrong type."""
     try:
-        obj = unpickle(pkl, find_class=pth._find_class,
-                       persistent_load=pth._Storages({}, "f/", 1 << 50), call=pth._call)
+        obj = unpickle(
+            pkl, find_class=pth._find_class, persistent_load=pth._Storages({}, "f/", 1 << 50), call=pth._call
+        )
     except CheckpointError:
         standins_unchanged()
         return "refused"

@@ -25,15 +25,20 @@ import numpy as np
 
 from xsv_jax.loading.pth import STORAGE_DTYPES
 
-__all__ = ["Global", "Reduce", "StorageSpec", "TensorSpec", "dumps", "ops", "torch_records",
-           "write_archive", "write_state_dict_pth"]
+__all__ = [
+    "Global",
+    "Reduce",
+    "StorageSpec",
+    "TensorSpec",
+    "dumps",
+    "ops",
+    "torch_records",
+    "write_archive",
+    "write_state_dict_pth",
+]
 
 PathLike = str | os.PathLike
-_STORAGE_NAMES: dict[np.dtype, str] = {
-    dt: name for name, dt in STORAGE_DTYPES.items() if name != "UntypedStorage"
-}
-
-
+_STORAGE_NAMES: dict[np.dtype, str] = {dt: name for name, dt in STORAGE_DTYPES.items() if name != "UntypedStorage"}
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -116,8 +121,7 @@ class _PickleEmitter:
             self._out.write(b"J" + struct.pack("<i", n))
         else:
             data = _encode_long(n)
-            head = b"\x8a" + bytes([len(data)]) if len(data) < 256 else (
-                b"\x8b" + struct.pack("<i", len(data)))
+            head = b"\x8a" + bytes([len(data)]) if len(data) < 256 else (b"\x8b" + struct.pack("<i", len(data)))
             self._out.write(head + data)
 
     def _str(self, s: str, memo_key: Any = None) -> None:
@@ -145,8 +149,7 @@ class _PickleEmitter:
         self._out.write(b"t" if len(items) > 3 else bytes([0x84 + len(items)]))
         self._put(key)
 
-    def _batched(self, items: list, empty: bytes | None, one: bytes, many: bytes,
-                 key: Any = None) -> None:
+    def _batched(self, items: list, empty: bytes | None, one: bytes, many: bytes, key: Any = None) -> None:
         """EMPTY_LIST / EMPTY_DICT, then one APPEND / SETITEM for a single item, else
         MARK ... APPENDS / SETITEMS in batches of 1000 (as CPython's C pickler does)."""
         if empty is not None:
@@ -159,7 +162,7 @@ class _PickleEmitter:
             return
         for start in range(0, len(items), self._BATCH):
             self._out.write(b"(")
-            for item in items[start:start + self._BATCH]:
+            for item in items[start : start + self._BATCH]:
                 for part in item:
                     self.save(part)
             self._out.write(many)
@@ -278,13 +281,10 @@ def _storage_of(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, int, tu
     while isinstance(root.base, np.ndarray):
         root = root.base
     item = arr.itemsize
-    if (arr.size and root.dtype == arr.dtype
-            and (root.flags.c_contiguous or root.flags.f_contiguous)):
+    if arr.size and root.dtype == arr.dtype and (root.flags.c_contiguous or root.flags.f_contiguous):
         delta = arr.__array_interface__["data"][0] - root.__array_interface__["data"][0]
-        if delta >= 0 and delta % item == 0 and all(s >= 0 and s % item == 0
-                                                    for s in arr.strides):
-            stride = (_contiguous_strides(arr.shape) if arr.flags.c_contiguous
-                      else tuple(s // item for s in arr.strides))
+        if delta >= 0 and delta % item == 0 and all(s >= 0 and s % item == 0 for s in arr.strides):
+            stride = _contiguous_strides(arr.shape) if arr.flags.c_contiguous else tuple(s // item for s in arr.strides)
             return root.ravel(order="K"), root, delta // item, stride
     return np.ascontiguousarray(arr).reshape(-1), None, 0, _contiguous_strides(arr.shape)
 
@@ -359,8 +359,7 @@ def _write_aligned_record(zf: zipfile.ZipFile, name: str, data: Any) -> None:
         dst.write(view)
 
 
-def write_archive(path: PathLike, records: list[tuple[str, Any]],
-                   archive_name: str | None = None) -> pathlib.Path:
+def write_archive(path: PathLike, records: list[tuple[str, Any]], archive_name: str | None = None) -> pathlib.Path:
     """Write ``records`` (name, bytes-like) under ``<archive_name>/`` as torch's writer does."""
     p = pathlib.Path(os.fspath(path))
     archive_name = archive_name or p.stem or "archive"
@@ -375,15 +374,15 @@ def write_archive(path: PathLike, records: list[tuple[str, Any]],
     return p
 
 
-def torch_records(pkl: bytes, storages: Mapping[str, Any],
-                   byteorder: bytes = b"little") -> list[tuple[str, Any]]:
+def torch_records(pkl: bytes, storages: Mapping[str, Any], byteorder: bytes = b"little") -> list[tuple[str, Any]]:
     """The records of a torch.save archive, in the order torch writes them."""
     digest = hashlib.sha256(pkl).digest()
     serialization_id = str(int.from_bytes(digest[:16], "big")).zfill(40).encode()
-    return ([("data.pkl", pkl), (".format_version", b"1"), (".storage_alignment", b"64"),
-             ("byteorder", byteorder)]
-            + [(f"data/{key}", data) for key, data in storages.items()]
-            + [("version", b"3\n"), (".data/serialization_id", serialization_id)])
+    return (
+        [("data.pkl", pkl), (".format_version", b"1"), (".storage_alignment", b"64"), ("byteorder", byteorder)]
+        + [(f"data/{key}", data) for key, data in storages.items()]
+        + [("version", b"3\n"), (".data/serialization_id", serialization_id)]
+    )
 
 
 def _as_bytes(flat: np.ndarray) -> np.ndarray:
@@ -474,21 +473,27 @@ class ops:
     @classmethod
     def storage(cls, key: str = "0", numel: int = 6, kind: str = "FloatStorage") -> bytes:
         """The persistent id ``('storage', torch.<kind>, key, 'cpu', numel)`` + BINPERSID."""
-        return cls.tuple(cls.str("storage"), cls.glob("torch", kind), cls.str(key),
-                         cls.str("cpu"), cls.int(numel)) + b"Q"
+        return (
+            cls.tuple(cls.str("storage"), cls.glob("torch", kind), cls.str(key), cls.str("cpu"), cls.int(numel)) + b"Q"
+        )
 
     @classmethod
-    def tensor(cls, size=(6,), stride=(1,), offset=0, key="0", numel=6,
-               kind="FloatStorage") -> bytes:
+    def tensor(cls, size=(6,), stride=(1,), offset=0, key="0", numel=6, kind="FloatStorage") -> bytes:
         """``_rebuild_tensor_v2(storage, offset, size, stride, False, OrderedDict())``."""
-        return (cls.glob("torch._utils", "_rebuild_tensor_v2")
-                + cls.tuple(cls.storage(key, numel, kind), cls.int(offset),
-                            cls.tuple(*map(cls.int, size)), cls.tuple(*map(cls.int, stride)),
-                            cls.FALSE, cls.ordered_dict())
-                + b"R")
+        return (
+            cls.glob("torch._utils", "_rebuild_tensor_v2")
+            + cls.tuple(
+                cls.storage(key, numel, kind),
+                cls.int(offset),
+                cls.tuple(*map(cls.int, size)),
+                cls.tuple(*map(cls.int, stride)),
+                cls.FALSE,
+                cls.ordered_dict(),
+            )
+            + b"R"
+        )
 
     @classmethod
     def state_dict(cls, **entries: bytes) -> bytes:
         """A whole protocol-2 pickle of ``{name: <the value's opcodes>}``."""
-        return (cls.PROTO2 + b"}(" + b"".join(cls.str(k) + v for k, v in entries.items())
-                + b"u.")
+        return cls.PROTO2 + b"}(" + b"".join(cls.str(k) + v for k, v in entries.items()) + b"u."

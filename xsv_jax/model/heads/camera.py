@@ -25,16 +25,24 @@ from xsv_jax.model.config import CameraHeadConfig
 from xsv_jax.model.heads import activations
 from xsv_jax.model.layers import Block, Dense, Mlp, apply_block, apply_layers, init_layers, layer_names, layer_norm
 
-__all__ = ["CameraParts", "POSE_DIM", "activate_pose", "camera_batch", "camera_stream", "init_camera_head",
-           "trunk_block"]
+__all__ = [
+    "CameraParts",
+    "POSE_DIM",
+    "activate_pose",
+    "camera_batch",
+    "camera_stream",
+    "init_camera_head",
+    "trunk_block",
+]
 
 Array = jax.Array
 POSE_DIM = 9
 
 
 def trunk_block(cfg: CameraHeadConfig) -> Block:
-    return Block(cfg.dim_in, cfg.num_heads, cfg.mlp_hidden, qk_norm=False, rope_base=None,
-                 ln_eps=cfg.ln_eps, init_values=0.01)
+    return Block(
+        cfg.dim_in, cfg.num_heads, cfg.mlp_hidden, qk_norm=False, rope_base=None, ln_eps=cfg.ln_eps, init_values=0.01
+    )
 
 
 def _act(x: Array, kind: str) -> Array:
@@ -45,8 +53,10 @@ def _act(x: Array, kind: str) -> Array:
 
 def activate_pose(pred: Array, cfg: CameraHeadConfig) -> Array:
     """``[..., 9]`` raw encoding -> [T (3), quaternion xyzw (4), FoV h/w (2)] activated."""
-    return jnp.concatenate([_act(pred[..., :3], cfg.trans_act), _act(pred[..., 3:7], cfg.quat_act),
-                            _act(pred[..., 7:], cfg.fl_act)], axis=-1)
+    return jnp.concatenate(
+        [_act(pred[..., :3], cfg.trans_act), _act(pred[..., 3:7], cfg.quat_act), _act(pred[..., 7:], cfg.fl_act)],
+        axis=-1,
+    )
 
 
 class CameraParts(nn.Module):
@@ -125,8 +135,9 @@ def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk
     return poses, carry
 
 
-def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, causal: bool = True,
-                 remat: bool = False) -> Array:
+def camera_batch(
+    params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, causal: bool = True, remat: bool = False
+) -> Array:
     """All frames at once. ``camera_tokens`` ``[B, S, C]`` -> per-iteration poses
     ``[num_iterations, B, S, 9]``."""
     s = camera_tokens.shape[1]
@@ -139,8 +150,9 @@ def camera_batch(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, *, c
     return _refine(params, cfg, camera_tokens, run_trunk)[0]
 
 
-def camera_stream(params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache,
-                  frame: Array) -> tuple[Array, KVCache]:
+def camera_stream(
+    params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache, frame: Array
+) -> tuple[Array, KVCache]:
     """One streaming frame. ``camera_tokens`` ``[B, 1, C]``; ``kv`` one cache per trunk block
     (each gains one token per iteration). Returns the per-iteration poses
     ``[num_iterations, B, 1, 9]`` and the caches."""

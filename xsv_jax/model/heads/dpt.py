@@ -35,10 +35,29 @@ from xsv_jax.model.config import DPTHeadConfig
 from xsv_jax.model.heads import activations
 from xsv_jax.model.heads.activations import inverse_log_transform
 
-__all__ = ["Conv2d", "ConvTransposeStride", "DPTHead", "DPTScratch", "FEATURES_2", "FeatureFusionBlock",
-           "PATCH_GEMM_MIN_CHANNELS", "POS_EMBED_RATIO", "ResidualConvUnit", "SMALL_MAP_PIXELS", "TokenLayers",
-           "activate_head", "add_pos_embed", "bilinear_align_corners", "conv2d", "conv_transpose_stride",
-           "inverse_log_transform", "select_layers", "stride2_out_size", "uv_grid", "uv_position_embedding"]
+__all__ = [
+    "Conv2d",
+    "ConvTransposeStride",
+    "DPTHead",
+    "DPTScratch",
+    "FEATURES_2",
+    "FeatureFusionBlock",
+    "PATCH_GEMM_MIN_CHANNELS",
+    "POS_EMBED_RATIO",
+    "ResidualConvUnit",
+    "SMALL_MAP_PIXELS",
+    "TokenLayers",
+    "activate_head",
+    "add_pos_embed",
+    "bilinear_align_corners",
+    "conv2d",
+    "conv_transpose_stride",
+    "inverse_log_transform",
+    "select_layers",
+    "stride2_out_size",
+    "uv_grid",
+    "uv_position_embedding",
+]
 
 Array = jax.Array
 TokenLayers = Union[Sequence[Array], Mapping[int, Array], Array]
@@ -76,7 +95,7 @@ def uv_grid(h: int, w: int, aspect_ratio: float) -> np.ndarray:
     Returns:
       ``[h, w, 2]`` float32, ``[..., 0]`` = x (varies along w), ``[..., 1]`` = y.
     """
-    diag = (aspect_ratio ** 2 + 1.0) ** 0.5
+    diag = (aspect_ratio**2 + 1.0) ** 0.5
     span_x, span_y = aspect_ratio / diag, 1.0 / diag
     xs = _linspace_f32(-span_x * (w - 1) / w, span_x * (w - 1) / w, w)
     ys = _linspace_f32(-span_y * (h - 1) / h, span_y * (h - 1) / h, h)
@@ -87,7 +106,7 @@ def uv_grid(h: int, w: int, aspect_ratio: float) -> np.ndarray:
 def _sincos_1d(dim: int, pos: np.ndarray, omega_0: float = 100.0) -> np.ndarray:
     """``[M] -> [M, dim]``: ``[sin(pos*omega), cos(pos*omega)]`` in float64."""
     omega = np.arange(dim // 2, dtype=np.float64) / (dim / 2.0)
-    omega = 1.0 / omega_0 ** omega
+    omega = 1.0 / omega_0**omega
     out = pos.astype(np.float64)[:, None] * omega[None, :]
     return np.concatenate([np.sin(out), np.cos(out)], axis=1)
 
@@ -162,8 +181,7 @@ def bilinear_align_corners(x: Array, out_hw: tuple[int, int]) -> Array:
     return along(along(x, 1, h, oh), 2, w, ow)
 
 
-def conv_transpose_stride(x: Array, kernel: Array, bias: Optional[Array] = None,
-                          precision: Any = None) -> Array:
+def conv_transpose_stride(x: Array, kernel: Array, bias: Optional[Array] = None, precision: Any = None) -> Array:
     """ConvTranspose2d with ``kernel_size == stride``, no padding, as products + depth-to-space.
 
     ``y[n, s*i + a, s*j + b, o] = sum_c x[n, i, j, c] * kernel[a, b, c, o] + bias[o]``: one
@@ -182,8 +200,9 @@ def conv_transpose_stride(x: Array, kernel: Array, bias: Optional[Array] = None,
     n, h, w, c = x.shape
     kh, kw, _, co = kernel.shape
     taps = jnp.broadcast_to(x.reshape(1, n * h * w, c), (kh * kw, n * h * w, c))
-    y = jax.lax.dot_general(taps, kernel.reshape(kh * kw, c, co), (((2,), (1,)), ((0,), (0,))),
-                            precision=precision)                                  # [s s, N H W, C_out]
+    y = jax.lax.dot_general(
+        taps, kernel.reshape(kh * kw, c, co), (((2,), (1,)), ((0,), (0,))), precision=precision
+    )  # [s s, N H W, C_out]
     y = y.reshape(kh, kw, n, h, w, co).transpose(2, 3, 0, 4, 1, 5).reshape(n, h * kh, w * kw, co)
     if bias is not None:
         y = y + bias
@@ -231,23 +250,28 @@ def select_layers(tokens: TokenLayers, layer_idx: Sequence[int]) -> list[Array]:
     if isinstance(tokens, Mapping):
         missing = [i for i in layer_idx if i not in tokens]
         if missing:
-            raise ValueError(f"DPT head needs aggregator layers {layer_idx}, but the token dict "
-                             f"holds layers {sorted(tokens)} (missing {missing})")
+            raise ValueError(
+                f"DPT head needs aggregator layers {layer_idx}, but the token dict "
+                f"holds layers {sorted(tokens)} (missing {missing})"
+            )
         return [tokens[i] for i in layer_idx]
     n = len(tokens)
     missing = [i for i in layer_idx if not 0 <= i < n]
     if missing:
-        raise ValueError(f"DPT head needs aggregator layers {layer_idx}, but the token list holds "
-                         f"only {n} layers (missing {missing}); pass every layer's output or a "
-                         f"dict {{layer: tokens}}")
+        raise ValueError(
+            f"DPT head needs aggregator layers {layer_idx}, but the token list holds "
+            f"only {n} layers (missing {missing}); pass every layer's output or a "
+            f"dict {{layer: tokens}}"
+        )
     return [tokens[i] for i in layer_idx]
 
 
 # ----------------------------------------------------------------------------- modules
 
 
-def _conv(features: int, k: int, name: str, *, stride: int = 1, use_bias: bool = True,
-          dtype=None, precision=None) -> "Conv2d":
+def _conv(
+    features: int, k: int, name: str, *, stride: int = 1, use_bias: bool = True, dtype=None, precision=None
+) -> "Conv2d":
     """k x k conv with PyTorch's explicit symmetric padding k // 2."""
     return Conv2d(features, k, stride=stride, use_bias=use_bias, dtype=dtype, precision=precision, name=name)
 
@@ -272,17 +296,24 @@ def conv2d(x: Array, kernel: Array, stride: int = 1, precision: Any = None) -> A
     k, _, c_in, c_out = kernel.shape
     p = k // 2
     _, h, w, _ = x.shape
-    dims = (((3,), (0,)), ((), ()))     # the channels of x with the kernel's input axis
+    dims = (((3,), (0,)), ((), ()))  # the channels of x with the kernel's input axis
     if k == 1 and stride == 1:
         return jax.lax.dot_general(x, kernel[0, 0], dims, precision=precision)
     ho, wo = (h + 2 * p - k) // stride + 1, (w + 2 * p - k) // stride + 1
     if ho * wo <= SMALL_MAP_PIXELS and c_in >= PATCH_GEMM_MIN_CHANNELS:
         xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-        patches = jnp.concatenate([xp[:, i:i + stride * (ho - 1) + 1:stride, j:j + stride * (wo - 1) + 1:stride]
-                                   for i in range(k) for j in range(k)], axis=-1)      # [N, H', W', k k C_in]
+        patches = jnp.concatenate(
+            [
+                xp[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride]
+                for i in range(k)
+                for j in range(k)
+            ],
+            axis=-1,
+        )  # [N, H', W', k k C_in]
         return jax.lax.dot_general(patches, kernel.reshape(k * k * c_in, c_out), dims, precision=precision)
-    return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((p, p), (p, p)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=precision)
+    return jax.lax.conv_general_dilated(
+        x, kernel, (stride, stride), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=precision
+    )
 
 
 class Conv2d(nn.Module):
@@ -354,8 +385,7 @@ class FeatureFusionBlock(nn.Module):
     precision: Any = None
 
     @nn.compact
-    def __call__(self, x: Array, skip: Optional[Array] = None,
-                 size: Optional[tuple[int, int]] = None) -> Array:
+    def __call__(self, x: Array, skip: Optional[Array] = None, size: Optional[tuple[int, int]] = None) -> Array:
         kw = dict(dtype=self.dtype, precision=self.precision)
         if self.has_residual:
             if skip is None:
@@ -395,8 +425,9 @@ class DPTScratch(nn.Module):
 
     def fuse(self, layers: Sequence[Array]) -> Array:
         """4 resized maps (finest first) -> ``output_conv1`` of the fused map, ``[N, 2h1, 2w1, F']``."""
-        l1, l2, l3, l4 = (conv(x) for conv, x in zip(
-            (self.layer1_rn, self.layer2_rn, self.layer3_rn, self.layer4_rn), layers))
+        l1, l2, l3, l4 = (
+            conv(x) for conv, x in zip((self.layer1_rn, self.layer2_rn, self.layer3_rn, self.layer4_rn), layers)
+        )
         out = self.refinenet4(l4, size=l3.shape[1:3])
         out = self.refinenet3(out, l3, size=l2.shape[1:3])
         out = self.refinenet2(out, l2, size=l1.shape[1:3])
@@ -422,8 +453,13 @@ class DPTHead(nn.Module):
     precision: Any = None
 
     @nn.compact
-    def __call__(self, tokens: TokenLayers, image_hw: tuple[int, int], patch_start_idx: int,
-                 frames_chunk_size: Optional[int] = None):
+    def __call__(
+        self,
+        tokens: TokenLayers,
+        image_hw: tuple[int, int],
+        patch_start_idx: int,
+        frames_chunk_size: Optional[int] = None,
+    ):
         """Runs the head.
 
         Args:
@@ -449,12 +485,12 @@ class DPTHead(nn.Module):
             raise ValueError(f"DPT head expects tokens [B, S, N, {cfg.dim_in}], got {shape}")
         for x in layers:
             if tuple(x.shape) != shape:
-                raise ValueError(f"DPT head: tapped layers have different shapes "
-                                 f"{[tuple(t.shape) for t in layers]}")
+                raise ValueError(f"DPT head: tapped layers have different shapes {[tuple(t.shape) for t in layers]}")
         B, S, N, C = shape
         if N - patch_start_idx != ph * pw:
-            raise ValueError(f"DPT head: {N} tokens - patch_start_idx {patch_start_idx} != "
-                             f"{ph}x{pw} patches of a {H}x{W} image")
+            raise ValueError(
+                f"DPT head: {N} tokens - patch_start_idx {patch_start_idx} != {ph}x{pw} patches of a {H}x{W} image"
+            )
 
         if frames_chunk_size and B * S > frames_chunk_size and not self.is_initializing():
             return self._chunked(layers, (H, W), patch_start_idx, frames_chunk_size)

@@ -26,8 +26,17 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
-__all__ = ["HEADS", "KINDS", "Head", "by_name", "dense_outputs", "float32_modules", "frame_outputs", "names",
-           "skippable"]
+__all__ = [
+    "HEADS",
+    "KINDS",
+    "Head",
+    "by_name",
+    "dense_outputs",
+    "float32_modules",
+    "frame_outputs",
+    "names",
+    "skippable",
+]
 
 #: The kinds of head, each implemented once (see the module doc).
 KINDS = ("camera", "dense", "track")
@@ -78,15 +87,37 @@ class Head:
 
 #: Every head, in the order of the config's sections and the FLOP totals.
 HEADS: tuple[Head, ...] = (
-    Head("camera_head", "camera", ("pose_enc",),
-         tiny=dict(trans_act="linear", quat_act="linear", fl_act="relu"),
-         stream_state=True, float32=True),
-    Head("depth_head", "dense", ("depth", "depth_conf"),
-         released=dict(output_dim=2, activation="exp"), tiny=dict(output_dim=2, activation="exp")),
-    Head("point_head", "dense", ("world_points", "world_points_conf"),
-         released=dict(output_dim=4, activation="inv_log"), tiny=dict(output_dim=4, activation="inv_log")),
-    Head("track_head", "track", ("track", "vis", "track_conf"),
-         tiny=None, stream_state=True, needs_queries=True, flops=False),
+    Head(
+        "camera_head",
+        "camera",
+        ("pose_enc",),
+        tiny=dict(trans_act="linear", quat_act="linear", fl_act="relu"),
+        stream_state=True,
+        float32=True,
+    ),
+    Head(
+        "depth_head",
+        "dense",
+        ("depth", "depth_conf"),
+        released=dict(output_dim=2, activation="exp"),
+        tiny=dict(output_dim=2, activation="exp"),
+    ),
+    Head(
+        "point_head",
+        "dense",
+        ("world_points", "world_points_conf"),
+        released=dict(output_dim=4, activation="inv_log"),
+        tiny=dict(output_dim=4, activation="inv_log"),
+    ),
+    Head(
+        "track_head",
+        "track",
+        ("track", "vis", "track_conf"),
+        tiny=None,
+        stream_state=True,
+        needs_queries=True,
+        flops=False,
+    ),
 )
 
 
@@ -111,8 +142,7 @@ def dense_outputs() -> dict[str, tuple[str, str]]:
 def frame_outputs(released: bool = False) -> tuple[str, ...]:
     """The head outputs that every frame has (those of the heads that need no query points); with
     ``released``, only those of the heads the released model has."""
-    return tuple(o for h in HEADS if not h.needs_queries and not (released and h.released is None)
-                 for o in h.outputs)
+    return tuple(o for h in HEADS if not h.needs_queries and not (released and h.released is None) for o in h.outputs)
 
 
 def skippable() -> tuple[str, ...]:

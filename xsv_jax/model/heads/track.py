@@ -32,9 +32,22 @@ from xsv_jax.model.config import TrackHeadConfig
 from xsv_jax.model.heads.dpt import DPTHead, select_layers
 from xsv_jax.model.layers import Dense, Mlp, gelu, layer_norm
 
-__all__ = ["AttnBlock", "BaseTrackerPredictor", "CrossAttnBlock", "EfficientUpdateFormer", "MultiheadAttention",
-           "TrackHead", "avg_pool2x2", "bilinear_sample", "check_query_points", "corr_offsets", "corr_pyramid",
-           "corr_sample", "flow_embedding", "sincos_pos_embed_2d"]
+__all__ = [
+    "AttnBlock",
+    "BaseTrackerPredictor",
+    "CrossAttnBlock",
+    "EfficientUpdateFormer",
+    "MultiheadAttention",
+    "TrackHead",
+    "avg_pool2x2",
+    "bilinear_sample",
+    "check_query_points",
+    "corr_offsets",
+    "corr_pyramid",
+    "corr_sample",
+    "flow_embedding",
+    "sincos_pos_embed_2d",
+]
 
 _LN_EPS = 1e-5  # torch nn.LayerNorm / nn.GroupNorm default
 
@@ -77,8 +90,9 @@ def bilinear_sample(image: jax.Array, coords: jax.Array, padding: str = "border"
     if padding not in ("border", "zeros"):
         raise ValueError(f"bilinear_sample: padding must be 'border' or 'zeros', got {padding!r}")
     if image.ndim != 4 or coords.shape[-1] != 2 or coords.shape[0] != image.shape[0]:
-        raise ValueError(f"bilinear_sample: expected image [B,H,W,C] and coords [B,...,2], "
-                         f"got {image.shape} and {coords.shape}")
+        raise ValueError(
+            f"bilinear_sample: expected image [B,H,W,C] and coords [B,...,2], got {image.shape} and {coords.shape}"
+        )
     b, h, w, c = image.shape
     pts_shape = coords.shape[1:-1]
     coords = coords.astype(image.dtype).reshape(b, -1, 2)
@@ -136,8 +150,9 @@ def corr_pyramid(fmaps: jax.Array, num_levels: int) -> list[jax.Array]:
     levels = [fmaps]
     for _ in range(num_levels - 1):
         if levels[-1].shape[2] < 2 or levels[-1].shape[3] < 2:
-            raise ValueError(f"correlation pyramid: feature map {fmaps.shape[2:4]} is too small "
-                             f"for {num_levels} levels")
+            raise ValueError(
+                f"correlation pyramid: feature map {fmaps.shape[2:4]} is too small for {num_levels} levels"
+            )
         levels.append(avg_pool2x2(levels[-1]))
     return levels
 
@@ -153,8 +168,7 @@ def corr_offsets(radius: int) -> np.ndarray:
     return np.stack([a, b], axis=-1).reshape(-1, 2)
 
 
-def corr_sample(pyramid: Sequence[jax.Array], targets: jax.Array, coords: jax.Array,
-                radius: int) -> jax.Array:
+def corr_sample(pyramid: Sequence[jax.Array], targets: jax.Array, coords: jax.Array, radius: int) -> jax.Array:
     """Correlation features around the current track estimate.
 
     For each level ``i``: ``corr = targets . fmap_i / sqrt(C)`` over all pixels, sampled
@@ -177,7 +191,7 @@ def corr_sample(pyramid: Sequence[jax.Array], targets: jax.Array, coords: jax.Ar
         corr = jnp.einsum("bsnc,bsmc->bsnm", targets, fmap.reshape(b, s, h * w, cf))
         corr = corr / math.sqrt(cf)
         corr = corr.reshape(b * s * n, h, w, 1)
-        centroid = coords.reshape(b * s * n, 1, 2) / float(2 ** i)
+        centroid = coords.reshape(b * s * n, 1, 2) / float(2**i)
         pts = centroid + offsets[None]
         sampled = bilinear_sample(corr, pts, padding="zeros")  # [BSN, (2r+1)^2, 1]
         out.append(sampled.reshape(b, s, n, -1))
@@ -194,12 +208,11 @@ def sincos_pos_embed_2d(embed_dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
     if embed_dim % 4 != 0:
         raise ValueError(f"sincos_pos_embed_2d: embed_dim {embed_dim} must be divisible by 4")
     h, w = grid_hw
-    yy, xx = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64),
-                         indexing="ij")
+    yy, xx = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
 
     def one_d(dim, pos):
         omega = np.arange(dim // 2, dtype=np.float64) / (dim / 2.0)
-        omega = 1.0 / 10000 ** omega
+        omega = 1.0 / 10000**omega
         out = pos.reshape(-1)[:, None] * omega[None]
         return np.concatenate([np.sin(out), np.cos(out)], axis=1)
 
@@ -235,7 +248,8 @@ def check_query_points(query_points, batch: int) -> None:
     if len(shape) != 3 or shape[-1] != 2 or shape[0] != batch or shape[1] < 1:
         raise ValueError(
             f"track head: query_points must have shape [B, N, 2] = [{batch}, N, 2] "
-            f"(pixel (x, y) per query), got {shape}")
+            f"(pixel (x, y) per query), got {shape}"
+        )
 
 
 # --------------------------------------------------------------------------- modules
@@ -260,8 +274,8 @@ class MultiheadAttention(nn.Module):
         hd = e // nh
         w = self.param("in_proj_weight", nn.initializers.lecun_normal(), (3 * e, e))
         bias = self.param("in_proj_bias", nn.initializers.zeros, (3 * e,))
-        wq, wk, wv = w[:e], w[e:2 * e], w[2 * e:]
-        bq, bk, bv = bias[:e], bias[e:2 * e], bias[2 * e:]
+        wq, wk, wv = w[:e], w[e : 2 * e], w[2 * e :]
+        bq, bk, bv = bias[:e], bias[e : 2 * e], bias[2 * e :]
 
         def heads(x):
             return x.reshape(x.shape[:-1] + (nh, hd))
@@ -337,8 +351,7 @@ class EfficientUpdateFormer(nn.Module):
         init_tokens = tokens
         b, n_pts, t, _ = tokens.shape
         virtual = self.param("virual_tracks", nn.initializers.normal(1.0), (1, nv, 1, c))
-        tokens = jnp.concatenate(
-            [tokens, jnp.broadcast_to(virtual, (b, nv, t, c)).astype(tokens.dtype)], axis=1)
+        tokens = jnp.concatenate([tokens, jnp.broadcast_to(virtual, (b, nv, t, c)).astype(tokens.dtype)], axis=1)
 
         r, h = self.mlp_ratio, self.num_heads
         for i in range(depth):
@@ -346,7 +359,7 @@ class EfficientUpdateFormer(nn.Module):
             b, n, t, _c = tokens.shape
             tokens = AttnBlock(c, h, r, name=f"time_blocks_{i}")(tokens.reshape(b * n, t, c)).reshape(b, n, t, c)
             space = tokens.transpose(0, 2, 1, 3).reshape(b * t, n, c)
-            point, virt = space[:, :n - nv], space[:, n - nv:]
+            point, virt = space[:, : n - nv], space[:, n - nv :]
             virt = CrossAttnBlock(c, h, r, name=f"space_virtual2point_blocks_{i}")(virt, point)
             virt = AttnBlock(c, h, r, name=f"space_virtual_blocks_{i}")(virt)
             point = CrossAttnBlock(c, h, r, name=f"space_point2virtual_blocks_{i}")(point, virt)
@@ -368,8 +381,7 @@ class BaseTrackerPredictor(nn.Module):
     config: TrackHeadConfig
 
     @nn.compact
-    def __call__(self, query_points: jax.Array, fmaps: jax.Array,
-                 iters: Optional[int] = None):
+    def __call__(self, query_points: jax.Array, fmaps: jax.Array, iters: Optional[int] = None):
         cfg = self.config
         latent = cfg.features
         iters = cfg.iters if iters is None else int(iters)
@@ -383,56 +395,61 @@ class BaseTrackerPredictor(nn.Module):
         dtype = fmaps.dtype
         transformer_dim = 3 * latent + 4
 
-        query_ref_token = self.param("query_ref_token", nn.initializers.normal(1.0),
-                                     (1, 2, transformer_dim))
+        query_ref_token = self.param("query_ref_token", nn.initializers.normal(1.0), (1, 2, transformer_dim))
         vis_predictor = Dense(1, name="vis_predictor_0")
         conf_predictor = Dense(1, name="conf_predictor_0") if cfg.predict_conf else None
 
         fmaps = _layer_norm("fmap_norm")(fmaps)
         query = query_points.astype(dtype) / float(cfg.stride)
         coords = jnp.broadcast_to(query[:, None], (b, s, n, 2))
-        query_feat = bilinear_sample(fmaps[:, 0], query, padding="border")      # [B,N,C]
+        query_feat = bilinear_sample(fmaps[:, 0], query, padding="border")  # [B,N,C]
         track_feats = jnp.broadcast_to(query_feat[:, None], (b, s, n, latent))  # [B,S,N,C]
         pyramid = corr_pyramid(fmaps, cfg.corr_levels)
 
         pos_table = jnp.asarray(sincos_pos_embed_2d(transformer_dim, (hh, ww)), dtype)
-        pos_emb = bilinear_sample(jnp.broadcast_to(pos_table[None], (b, hh, ww, transformer_dim)),
-                                  query, padding="border")                       # [B,N,D]
+        pos_emb = bilinear_sample(
+            jnp.broadcast_to(pos_table[None], (b, hh, ww, transformer_dim)), query, padding="border"
+        )  # [B,N,D]
         ref = jnp.concatenate(
-            [query_ref_token[:, 0:1],
-             jnp.broadcast_to(query_ref_token[:, 1:2], (1, s - 1, transformer_dim))],
-            axis=1).astype(dtype)                                                  # [1,S,D]
+            [query_ref_token[:, 0:1], jnp.broadcast_to(query_ref_token[:, 1:2], (1, s - 1, transformer_dim))], axis=1
+        ).astype(dtype)  # [1,S,D]
 
         def step(mdl, carry, _):
             """One refinement iteration (params shared across iterations)."""
             coords, track_feats = carry
             coords = jax.lax.stop_gradient(coords)
-            fcorrs = corr_sample(pyramid, track_feats, coords, cfg.corr_radius)   # [B,S,N,L]
+            fcorrs = corr_sample(pyramid, track_feats, coords, cfg.corr_radius)  # [B,S,N,L]
             fcorrs = Mlp(cfg.hidden_size, latent, name="corr_mlp")(fcorrs.transpose(0, 2, 1, 3))
-            flows = (coords - coords[:, 0:1]).transpose(0, 2, 1, 3)                # [B,N,S,2]
+            flows = (coords - coords[:, 0:1]).transpose(0, 2, 1, 3)  # [B,N,S,2]
             flows_emb = flow_embedding(flows, latent // 2)
             flows_emb = jnp.concatenate(
-                [flows_emb, flows / float(cfg.max_scale), flows / float(cfg.max_scale)], axis=-1)
-            feats_t = track_feats.transpose(0, 2, 1, 3)                            # [B,N,S,C]
-            x = jnp.concatenate([flows_emb, fcorrs, feats_t], axis=-1)             # [B,N,S,D]
+                [flows_emb, flows / float(cfg.max_scale), flows / float(cfg.max_scale)], axis=-1
+            )
+            feats_t = track_feats.transpose(0, 2, 1, 3)  # [B,N,S,C]
+            x = jnp.concatenate([flows_emb, fcorrs, feats_t], axis=-1)  # [B,N,S,D]
             x = x + pos_emb[:, :, None]
             x = x + ref[:, None]
             delta = EfficientUpdateFormer(
-                input_dim=transformer_dim, hidden_size=cfg.hidden_size, output_dim=latent + 2,
-                depth=cfg.depth, num_heads=cfg.num_heads,
-                mlp_ratio=cfg.mlp_ratio, num_virtual_tracks=cfg.num_virtual_tracks,
-                name="updateformer")(x)                                            # [B,N,S,C+2]
+                input_dim=transformer_dim,
+                hidden_size=cfg.hidden_size,
+                output_dim=latent + 2,
+                depth=cfg.depth,
+                num_heads=cfg.num_heads,
+                mlp_ratio=cfg.mlp_ratio,
+                num_virtual_tracks=cfg.num_virtual_tracks,
+                name="updateformer",
+            )(x)  # [B,N,S,C+2]
             delta_coords, delta_feats = delta[..., :2], delta[..., 2:]
-            upd = nn.GroupNorm(num_groups=1, epsilon=_LN_EPS, use_fast_variance=False,
-                               name="ffeat_norm")(delta_feats.reshape(-1, latent))
+            upd = nn.GroupNorm(num_groups=1, epsilon=_LN_EPS, use_fast_variance=False, name="ffeat_norm")(
+                delta_feats.reshape(-1, latent)
+            )
             feats_t = gelu(Dense(latent, name="ffeat_updater_0")(upd)) + feats_t.reshape(-1, latent)
             track_feats = feats_t.reshape(b, n, s, latent).transpose(0, 2, 1, 3)
             coords = coords + delta_coords.transpose(0, 2, 1, 3)
             coords = coords.at[:, 0].set(query)
             return (coords, track_feats), coords * float(cfg.stride)
 
-        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
-                       length=iters)
+        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False}, length=iters)
         (coords, track_feats), preds = scan(self, (coords, track_feats), None)
         coord_preds = [preds[i] for i in range(iters)]
 
@@ -461,14 +478,20 @@ class TrackHead(nn.Module):
     config: TrackHeadConfig
 
     @nn.compact
-    def __call__(self, tokens_list: Sequence[jax.Array], image_hw: Sequence[int],
-                 patch_start_idx: int, query_points: jax.Array, iters: Optional[int] = None):
+    def __call__(
+        self,
+        tokens_list: Sequence[jax.Array],
+        image_hw: Sequence[int],
+        patch_start_idx: int,
+        query_points: jax.Array,
+        iters: Optional[int] = None,
+    ):
         fe_cfg = self.config.feature_extractor
         batch = select_layers(tokens_list, fe_cfg.intermediate_layer_idx)[0].shape[0]
         check_query_points(query_points, batch)
         if not fe_cfg.feature_only or fe_cfg.features != self.config.features:
-            raise ValueError("track head: the feature extractor must be feature_only with "
-                             f"features == {self.config.features}")
-        fmaps = DPTHead(fe_cfg, name="feature_extractor")(tokens_list, tuple(image_hw),
-                                                          patch_start_idx)
+            raise ValueError(
+                f"track head: the feature extractor must be feature_only with features == {self.config.features}"
+            )
+        fmaps = DPTHead(fe_cfg, name="feature_extractor")(tokens_list, tuple(image_hw), patch_start_idx)
         return BaseTrackerPredictor(self.config, name="tracker")(query_points, fmaps, iters)
