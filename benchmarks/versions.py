@@ -3,7 +3,7 @@
 ::
 
     python benchmarks/versions.py --before REV [--after REV] [--policies unbounded xstream_int4 ...] \
-        [--frames 24] [--rounds 3] [--width 256] [--depth 4] [--size 112 112] [--threads 2] \
+        [--frames 16] [--rounds 3] [--width 256] [--depth 4] [--size 112 112] [--threads 2] \
         [--out benchmarks/results/versions.json]
 
 Each commit is checked out into a temporary ``git worktree`` and every measurement runs in a
@@ -14,10 +14,12 @@ compared. The processes alternate: round ``r`` runs every policy at ``before``, 
 ``after``, so slow drift of the machine reaches both sides alike.
 
 Per run: ``stream_step`` over ``--frames`` frames of random pixels (seed 0, the same frames and
-weights at both commits), after one throwaway compile; the median step time of the last half
-of the frames (the cache is filling or full there), and ``stream_scan`` over the same frames
-(one compile, then the median of three timed calls, divided by the number of frames). The table
-prints the median over rounds for each side and the ratio after / before.
+weights at both commits), after one throwaway compile; the fastest step of the last half of the
+frames (the cache is filling or full there; its median is recorded too), and ``stream_scan``
+over the same frames (one compile, then the fastest of three timed calls, divided by the number
+of frames). The fastest of several runs is the estimate least moved by other work on a shared
+host (another process, a virtual machine's neighbours), which only ever adds time. The table
+prints the median over rounds of each side and the ratio after / before.
 """
 
 from __future__ import annotations
@@ -57,9 +59,9 @@ cache = xsv_jax.CacheConfig(max_tokens=a["max_tokens"], pool_size=a["pool_size"]
 h, w = a["size"]
 video = np.random.default_rng(0).random((a["frames"], h, w, 3), dtype=np.float32)
 
-state = xsv_jax.init_state(config, cache, image_hw=(h, w))
+state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=None if cache.bounded else len(video))
 jax.block_until_ready(xsv_jax.stream_step(params, state, video[0], config=config, cache=cache))   # compile
-state = xsv_jax.init_state(config, cache, image_hw=(h, w))
+state = xsv_jax.init_state(config, cache, image_hw=(h, w), max_frames=None if cache.bounded else len(video))
 steps = []
 for frame in video:
     start = time.perf_counter()
@@ -73,7 +75,8 @@ for _ in range(3):
     start = time.perf_counter()
     jax.block_until_ready(xsv_jax.stream_scan(params, video, config=config, cache=cache))
     scans.append((time.perf_counter() - start) / len(video))
-print(json.dumps({"step_s": statistics.median(steps[len(steps) // 2:]), "scan_s_per_frame": statistics.median(scans),
+late = steps[len(steps) // 2:]
+print(json.dumps({"step_s": min(late), "step_median_s": statistics.median(late), "scan_s_per_frame": min(scans),
                   "cache_len": int(np.asarray(out["cache_len"]))}))
 """
 
@@ -104,7 +107,7 @@ def main(argv=None) -> int:
     parser.add_argument("--before", required=True, help="the earlier commit (any git revision)")
     parser.add_argument("--after", default="HEAD", help="the later commit (default HEAD)")
     parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
-    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--frames", type=int, default=16)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--depth", type=int, default=4)

@@ -588,6 +588,10 @@ class FrameChunk:
         b, h, cn, d = q.shape
         c = self.keep.shape[0]
         n = cn // c
+        if c == 1:  # the layer's own step: no loop to carry the cache through (XLA updates it in place)
+            out, new = self.layer.attend(q, k_new, v_new, new_ids)
+            new = new.keep_if(self.keep[0], self.layer)
+            return out, FrameChunk(new, self.keep, new.length[None])
 
         def per_frame(x):  # -> [c, B, heads, N, D]
             return jnp.moveaxis(x.reshape(b, h, c, n, d), 2, 0)

@@ -357,9 +357,12 @@ def _through_caches(
         return carry, (out, finite)
 
     per_frame = {i: jnp.moveaxis(inter[i], 1, 0) for i in read}  # [c, B, N, 2C]
-    (camera_kv, queries), (out, finite) = jax.lax.scan(
-        frame, (state.camera_kv, state.queries), (frames, per_frame, index, keep)
-    )
+    xs = (frames, per_frame, index, keep)
+    if c == 1:  # one frame: no loop to carry the camera caches through (XLA updates them in place)
+        (camera_kv, queries), (out, finite) = frame((state.camera_kv, state.queries), jax.tree.map(lambda x: x[0], xs))
+        out, finite = jax.tree.map(lambda v: v[None], (out, finite))
+    else:
+        (camera_kv, queries), (out, finite) = jax.lax.scan(frame, (state.camera_kv, state.queries), xs)
     new_state = StreamState(state.frame + jnp.sum(stored), global_kv, camera_kv, queries, state.frame_hw)
     return CachePass(new_state, out, inter, finite, cache_len)
 
