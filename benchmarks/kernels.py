@@ -14,11 +14,11 @@ Each kernel runs at the released model's shapes for 112 x 112 frames (69 tokens,
   GEMMs and camera layers cycle through 8 weight sets, so that their weights come from DRAM
   as in a step.
 * ``attention_69``: a DINO / frame block's attention (69 queries, 69 keys): xsv_jax's
-  ``layers.dot_product_attention``, torch's ``F.scaled_dot_product_attention`` (the
+  ``attention.dot_product_attention``, torch's ``F.scaled_dot_product_attention`` (the
   reference's fused path).
 * ``attention_345`` / ``attention_2760``: a global block's attention over the cache and the
   current frame's keys, 276 + 69 (a pruned cache at budget 276) and 2 691 + 69 (the unbounded
-  cache at frame 40): xsv_jax's ``layers.prefix_attention`` over the cache buffer with the
+  cache at frame 40): xsv_jax's ``attention.prefix_attention`` over the cache buffer with the
   current keys apart, torch's SDPA over the concatenated keys (as the reference attends).
 * ``camera_layer``: one camera-trunk layer's four matrix-vector products (one token, 54 M
   weights).
@@ -74,10 +74,24 @@ def kernel_shapes(quick: bool) -> dict:
 
 # How many of each kernel one step of the released model runs at 112 x 112 (name -> count).
 PER_FRAME = {
-    "prune": {"gemm_qkv": 72, "gemm_proj": 72, "gemm_fc1": 72, "gemm_fc2": 72,
-              "attention_69": 48, "attention_345": 24, "camera_layer": 16},
-    "unbounded_frame_40": {"gemm_qkv": 72, "gemm_proj": 72, "gemm_fc1": 72, "gemm_fc2": 72,
-                           "attention_69": 48, "attention_2760": 24, "camera_layer": 16},
+    "prune": {
+        "gemm_qkv": 72,
+        "gemm_proj": 72,
+        "gemm_fc1": 72,
+        "gemm_fc2": 72,
+        "attention_69": 48,
+        "attention_345": 24,
+        "camera_layer": 16,
+    },
+    "unbounded_frame_40": {
+        "gemm_qkv": 72,
+        "gemm_proj": 72,
+        "gemm_fc1": 72,
+        "gemm_fc2": 72,
+        "attention_69": 48,
+        "attention_2760": 24,
+        "camera_layer": 16,
+    },
 }
 
 
@@ -108,14 +122,14 @@ def _jax_kernels(shapes: dict):
     import jax.numpy as jnp
     import numpy as np
 
-    from xsv_jax import layers
+    from xsv_jax.model import attention
 
     rng = np.random.default_rng(0)
 
     def arr(*shape):
         return jnp.asarray(rng.standard_normal(shape, np.float32) * 0.1)
 
-    def linear(x, w):                                     # w [out, in], as the model stores it
+    def linear(x, w):  # w [out, in], as the model stores it
         return jax.lax.dot_general(x, w, (((x.ndim - 1,), (1,)), ((), ())))
 
     for name, s in shapes.items():
@@ -126,11 +140,11 @@ def _jax_kernels(shapes: dict):
         elif s["kind"] == "attention":
             q, k_cur, v_cur = (arr(1, s["heads"], s["queries"], s["head_dim"]) for _ in range(3))
             if not s["past"]:
-                f = jax.jit(layers.dot_product_attention)
+                f = jax.jit(attention.dot_product_attention)
                 yield name, (lambda f=f, q=q, k=k_cur, v=v_cur: f(q, k, v))
             else:
                 k, v = (arr(1, s["heads"], s["past"], s["head_dim"]) for _ in range(2))
-                f = jax.jit(lambda q, k, v, n, kc, vc: layers.prefix_attention(q, k, v, n, current=(kc, vc)))
+                f = jax.jit(lambda q, k, v, n, kc, vc: attention.prefix_attention(q, k, v, n, current=(kc, vc)))
                 valid = jnp.int32(s["past"])
                 yield name, (lambda f=f, a=(q, k, v, valid, k_cur, v_cur): f(*a))
         else:
@@ -174,6 +188,7 @@ def _torch_kernels(shapes: dict):
             def layer(x=x, turn=turn):
                 qkv, proj, fc1, fc2 = weights[next(turn) % len(weights)]
                 return F.linear(F.linear(F.linear(F.linear(x, qkv)[:, :w], proj), fc1), fc2)
+
             yield name, layer
 
 
@@ -229,8 +244,11 @@ def summarize(rounds: list[dict], per_frame: dict = PER_FRAME) -> dict:
     sums = {}
     for step, counts in per_frame.items():
         if all(name in kernels for name in counts):
-            sums[step] = {impl: sum(kernels[n][impl + "_ms"] * c for n, c in counts.items()) / 1e3
-                          for impl in ("jax", "torch") if impl + "_ms" in kernels[next(iter(counts))]}
+            sums[step] = {
+                impl: sum(kernels[n][impl + "_ms"] * c for n, c in counts.items()) / 1e3
+                for impl in ("jax", "torch")
+                if impl + "_ms" in kernels[next(iter(counts))]
+            }
     return {"kernels": kernels, "per_frame_s": sums}
 
 
@@ -239,13 +257,18 @@ def format_table(summary: dict) -> str:
     lines = [head, "-" * len(head)]
     for name, r in summary["kernels"].items():
         unit = "GB" if r["unit"] == "GB/s" else "GFLOP"
-        torch_ms = (f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}"
-                    if "torch_ms" in r else "")
+        torch_ms = (
+            f"{r['torch_ms']:>10.3f}{r['torch_rate']:>9.1f}{r['torch_over_jax']:>12.2f}" if "torch_ms" in r else ""
+        )
         lines.append(f"{name:<16}{r['amount']:>8.4f} {unit:<5}{r['jax_ms']:>12.3f}{r['jax_rate']:>9.1f}{torch_ms}")
     lines.append("")
-    lines.append("per frame (s, these kernels only): " + "; ".join(
-        f"{step}: " + ", ".join(f"{impl} {s:.3f}" for impl, s in sides.items())
-        for step, sides in summary["per_frame_s"].items()))
+    lines.append(
+        "per frame (s, these kernels only): "
+        + "; ".join(
+            f"{step}: " + ", ".join(f"{impl} {s:.3f}" for impl, s in sides.items())
+            for step, sides in summary["per_frame_s"].items()
+        )
+    )
     return "\n".join(lines)
 
 
@@ -269,8 +292,13 @@ def main(argv=None) -> int:
     summary = summarize(rounds)
     print(format_table(summary))
     if args.json:
-        result = {"schema": SCHEMA, "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-                  "threads": args.threads, "rounds": rounds, **summary}
+        result = {
+            "schema": SCHEMA,
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "threads": args.threads,
+            "rounds": rounds,
+            **summary,
+        }
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
 

@@ -1,4 +1,4 @@
-"""The head registry (``xsv_jax.heads.registry``) is the one list of heads: the config's sections,
+"""The head registry (``xsv_jax.model.heads.registry``) is the one list of heads: the config's sections,
 the params tree, the loadable heads, the CLI's outputs, the FLOP totals and the float32 modules
 are all read from it; the activation tables are what the heads apply and what validation accepts."""
 
@@ -11,12 +11,12 @@ import pytest
 
 import convert.cli
 import xsv_jax
-from xsv_jax import flops, precision
 from xsv_jax.cli import stream as cli
-from xsv_jax.config import CameraHeadConfig, DPTHeadConfig, ModelConfig
-from xsv_jax.heads import activations, camera, dpt, registry
 from xsv_jax.loading import converted
-from xsv_jax.model import DENSE_HEADS
+from xsv_jax.model import flops, precision
+from xsv_jax.model.config import CameraHeadConfig, DPTHeadConfig, ModelConfig
+from xsv_jax.model.heads import activations, camera, dpt, registry
+from xsv_jax.model.network import DENSE_HEADS
 
 #: the released model's heads (a new row, absent from the released model, leaves them as they are)
 NAMES = ("camera_head", "depth_head", "point_head", "track_head")
@@ -47,12 +47,21 @@ def test_config_sections_come_from_the_table():
 
 def test_every_consumer_reads_the_table():
     assert DENSE_HEADS == registry.dense_outputs()
-    assert {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}.items() \
-        <= DENSE_HEADS.items()
+    assert {
+        "depth_head": ("depth", "depth_conf"),
+        "point_head": ("world_points", "world_points_conf"),
+    }.items() <= DENSE_HEADS.items()
     assert converted.HEADS == registry.skippable() == registry.names()
     assert cli.OUTPUT_KEYS == ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
-    assert cli.STORE_KEYS[2:9] == ("pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
-                                   "world_points_conf")
+    assert cli.STORE_KEYS[2:9] == (
+        "pose_enc",
+        "extrinsic",
+        "intrinsic",
+        "depth",
+        "depth_conf",
+        "world_points",
+        "world_points_conf",
+    )
     assert precision.FLOAT32_MODULES == ("camera_head",)
     counted = [k for k in flops.flops_per_frame(ModelConfig(), (392, 518), 1041) if k.endswith("_head")]
     assert counted == [h.name for h in registry.HEADS if h.flops and h.released is not None]
@@ -71,15 +80,18 @@ def test_a_skipped_head_is_left_out_and_only_heads_can_be_skipped():
 def test_the_params_tree_has_one_subtree_per_configured_head():
     tree = xsv_jax.abstract_params(ModelConfig.tiny(track_head=True))
     assert sorted(tree) == sorted(("aggregator", *NAMES))
-    assert sorted(xsv_jax.abstract_params(ModelConfig.tiny().replace(point_head=None))) == \
-        ["aggregator", "camera_head", "depth_head"]
+    assert sorted(xsv_jax.abstract_params(ModelConfig.tiny().replace(point_head=None))) == [
+        "aggregator",
+        "camera_head",
+        "depth_head",
+    ]
 
 
 def test_abstract_params_is_traced_once_per_config_and_returns_new_containers(monkeypatch):
     """The loaders and ``random_params`` call it on every load: the second call of a config
     does not trace the model again, and what a caller does to the returned tree does not reach
     the next call."""
-    import xsv_jax.model as model
+    import xsv_jax.model.network as model
 
     config = ModelConfig.tiny(width=64, depth=1, camera_heads=1)
     first = xsv_jax.abstract_params(config)
@@ -125,7 +137,7 @@ def test_names_outside_the_tables_are_refused_by_validation_and_by_the_heads():
         ModelConfig.tiny().replace(depth_head=dataclasses.replace(ModelConfig.tiny().depth_head, activation="tanh"))
     with pytest.raises(ValueError, match="unknown conf_activation 'softplus'"):
         DPTHeadConfig(conf_activation="softplus").validate(24)
-    DPTHeadConfig(activation="tanh", feature_only=True).validate(24)   # a feature head has no activation
+    DPTHeadConfig(activation="tanh", feature_only=True).validate(24)  # a feature head has no activation
     with pytest.raises(ValueError, match="unknown activation trans_act='tanh'"):
         CameraHeadConfig(trans_act="tanh").validate()
     with pytest.raises(ValueError, match="unknown pose activation 'tanh'"):

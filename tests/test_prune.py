@@ -1,4 +1,4 @@
-"""XStreamVGGT token selection with fixed shapes (xsv_jax.prune) against the reference."""
+"""XStreamVGGT token selection with fixed shapes (xsv_jax.kvcache.prune) against the reference."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import load_npz
-from xsv_jax import prune
+from xsv_jax.kvcache import prune
 
 
 @functools.partial(jax.jit, static_argnames=("n_new", "pool_size", "keep"))
@@ -74,9 +74,7 @@ def test_prune_unit_fixture_cases():
         else:
             assert case["mode"] == "XStreamVGGT", name
             keep = min(max(cache_size, 2 * n_new), cap)
-            _, idx, kept = _select(
-                q, k_work, jnp.int32(t), n_new=n_new, pool_size=case["pool_size"], keep=keep
-            )
+            _, idx, kept = _select(q, k_work, jnp.int32(t), n_new=n_new, pool_size=case["pool_size"], keep=keep)
         chex.assert_type(idx, jnp.int32)
         idx = np.asarray(idx)
         ref = data[f"{name}_keep_idx"]

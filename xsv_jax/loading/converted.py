@@ -2,7 +2,7 @@
 
 A converted directory holds ``params.safetensors`` (Flax leaves under their ``/``-joined
 paths; the dense kernels' layout in its metadata, :data:`LAYOUT_KEY`), ``config.json`` (the
-project's :class:`~xsv_jax.config.ModelConfig` schema) and ``report.json`` (what was loaded,
+project's :class:`~xsv_jax.model.config.ModelConfig` schema) and ``report.json`` (what was loaded,
 skipped, and the source's sha256). It is written to a hidden sibling directory
 ``.<name>.xsv-partial-<pid>-<random>`` and renamed into place at the end; a later conversion
 removes such directories whose process is gone.
@@ -23,29 +23,41 @@ from typing import Optional, Union
 
 import numpy as np
 
-from xsv_jax.config import ModelConfig
-from xsv_jax.heads import registry
 from xsv_jax.loading.errors import CorruptCheckpointError, NotACheckpointError, describe
 from xsv_jax.loading.lazy import TensorInfo
 from xsv_jax.loading.params import check_tree, flatten, state_dict_to_params, unflatten
 from xsv_jax.loading.read import open_checkpoint
 from xsv_jax.loading.safetensors_io import open_safetensors
+from xsv_jax.model.config import ModelConfig
+from xsv_jax.model.heads import registry
 
-__all__ = ["CONFIG_FILE", "HEADS", "LAYOUT", "LAYOUT_KEY", "PARAMS_FILE", "REPORT_FILE", "convert_checkpoint",
-           "convert_state_dict", "load_params", "load_pretrained", "remove_stale_partials",
-           "save_params", "sha256_of"]
+__all__ = [
+    "CONFIG_FILE",
+    "HEADS",
+    "LAYOUT",
+    "LAYOUT_KEY",
+    "PARAMS_FILE",
+    "REPORT_FILE",
+    "convert_checkpoint",
+    "convert_state_dict",
+    "load_params",
+    "load_pretrained",
+    "remove_stale_partials",
+    "save_params",
+    "sha256_of",
+]
 
 PathLike = Union[str, os.PathLike]
 PARAMS_FILE = "params.safetensors"
 CONFIG_FILE = "config.json"
 REPORT_FILE = "report.json"
-#: The heads a load may leave out (``skip=``), from :data:`xsv_jax.heads.registry.HEADS`.
+#: The heads a load may leave out (``skip=``), from :data:`xsv_jax.model.heads.registry.HEADS`.
 HEADS = registry.skippable()
 _PARTIAL = "xsv-partial"
 
 
 #: The safetensors metadata key naming the layout of a params file's dense kernels, and the
-#: layout this version writes (torch's ``[out, in]``; see :class:`xsv_jax.layers.Dense`). Files
+#: layout this version writes (torch's ``[out, in]``; see :class:`xsv_jax.model.layers.Dense`). Files
 #: written by xsv_jax 0.1 have no such key and hold them ``[in, out]``: :func:`load_params`
 #: transposes those as it reads them, so older converted directories keep working.
 LAYOUT_KEY = "xsv_jax.dense_kernel_layout"
@@ -69,13 +81,16 @@ def save_params(params: dict, path: PathLike) -> None:
 def _file_layout(lazy, path: PathLike) -> str:
     layout = lazy.metadata.get(LAYOUT_KEY, _LEGACY_LAYOUT)
     if layout not in (LAYOUT, _LEGACY_LAYOUT):
-        raise CorruptCheckpointError(f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
-                                     f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}")
+        raise CorruptCheckpointError(
+            f"{str(path)!r} holds dense kernels in layout {describe(layout)}; "
+            f"this xsv_jax reads {LAYOUT!r} and {_LEGACY_LAYOUT!r}"
+        )
     return layout
 
 
-def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool = True,
-                skip: Iterable[str] = ()) -> dict:
+def load_params(
+    path: PathLike, expected: Optional[dict] = None, *, strict: bool = True, skip: Iterable[str] = ()
+) -> dict:
     """Inverse of :func:`save_params` (numpy leaves).
 
     With ``expected`` (the model's params tree) every path and shape is checked before any
@@ -87,18 +102,19 @@ def load_params(path: PathLike, expected: Optional[dict] = None, *, strict: bool
     lazy = open_safetensors(path)
     legacy = _file_layout(lazy, path) == _LEGACY_LAYOUT
     skip = set(skip)
-    kept = {tuple(k.split("/")): info for k, info in lazy.items()
-            if k.split("/", 1)[0] not in skip}
+    kept = {tuple(k.split("/")): info for k, info in lazy.items() if k.split("/", 1)[0] not in skip}
     if legacy:
-        kept = {p: (TensorInfo(info.shape[::-1], info.dtype) if _is_dense_kernel(p, info.ndim) else info)
-                for p, info in kept.items()}
+        kept = {
+            p: (TensorInfo(info.shape[::-1], info.dtype) if _is_dense_kernel(p, info.ndim) else info)
+            for p, info in kept.items()
+        }
     if expected is not None:
         check_tree(unflatten(kept), expected, strict=strict)
         want = set(flatten(expected))
         kept = {p: info for p, info in kept.items() if p in want}
     arrays = lazy.load(["/".join(p) for p in kept])
     out = {}
-    for key in list(arrays):                 # leaf by leaf: a transposed leaf's source is freed
+    for key in list(arrays):  # leaf by leaf: a transposed leaf's source is freed
         p, value = tuple(key.split("/")), arrays.pop(key)
         out[p] = np.ascontiguousarray(value.T) if legacy and _is_dense_kernel(p, value.ndim) else value
     return unflatten(out)
@@ -122,15 +138,21 @@ def _without(config: ModelConfig, skip: Iterable[str]) -> ModelConfig:
     return config.replace(**{s: None for s in skip}) if skip else config
 
 
-def convert_state_dict(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                       skip: Iterable[str] = (), progress: bool = False) -> tuple[dict, ModelConfig, dict]:
+def convert_state_dict(
+    path: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    progress: bool = False,
+) -> tuple[dict, ModelConfig, dict]:
     """Reads a ``.pth`` / ``.safetensors`` checkpoint and maps it onto ``config``'s params.
 
     The model is only built abstractly (``jax.eval_shape``), and every key and shape is
     checked before any tensor is read. Returns ``(numpy params, config, report)``; see
     :func:`~xsv_jax.loading.params.state_dict_to_params` for the report and the checks.
     """
-    from xsv_jax.model import abstract_params
+    from xsv_jax.model.network import abstract_params
 
     config = _without(config or ModelConfig(), skip)
     lazy = open_checkpoint(path)
@@ -174,8 +196,15 @@ def remove_stale_partials(out_dir: PathLike) -> list[pathlib.Path]:
     return removed
 
 
-def convert_checkpoint(path: PathLike, out_dir: PathLike, config: Optional[ModelConfig] = None, *,
-                       strict: bool = True, skip: Iterable[str] = (), progress: bool = False) -> dict:
+def convert_checkpoint(
+    path: PathLike,
+    out_dir: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    progress: bool = False,
+) -> dict:
     """Converts a checkpoint into ``out_dir`` (params.safetensors, config.json, report.json).
 
     Everything is written to a hidden sibling directory first and moved into place at the
@@ -190,13 +219,13 @@ def convert_checkpoint(path: PathLike, out_dir: PathLike, config: Optional[Model
     report["sha256"] = sha256_of(path)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_partials(out_dir)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-",
-                                        dir=out_dir.parent))
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-", dir=out_dir.parent))
     try:
         save_params(params, tmp / PARAMS_FILE)
         (tmp / CONFIG_FILE).write_text(config.to_json())
-        summary = {k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing",
-                                          "unexpected", "mismatched")}
+        summary = {
+            k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing", "unexpected", "mismatched")
+        }
         summary["num_keys_loaded"] = len(report["loaded"])
         (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
         if out_dir.exists():
@@ -217,13 +246,18 @@ def _directory_config(p: pathlib.Path) -> ModelConfig:
     except FileNotFoundError:
         raise
     except (ValueError, TypeError) as e:
-        raise CorruptCheckpointError(f"{str(p / CONFIG_FILE)!r} is not a valid model config: "
-                                     f"{e}") from None
+        raise CorruptCheckpointError(f"{str(p / CONFIG_FILE)!r} is not a valid model config: {e}") from None
 
 
-def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, strict: bool = True,
-                    skip: Iterable[str] = (), mesh=None, matmul_dtype: Optional[str] = None
-                    ) -> tuple[dict, ModelConfig]:
+def load_pretrained(
+    path: PathLike,
+    config: Optional[ModelConfig] = None,
+    *,
+    strict: bool = True,
+    skip: Iterable[str] = (),
+    mesh=None,
+    matmul_dtype: Optional[str] = None,
+) -> tuple[dict, ModelConfig]:
     """``params, config = load_pretrained(PATH)``.
 
     Args:
@@ -238,18 +272,18 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
       strict: fail on any missing, unexpected or mis-shaped key (all reported together).
       skip: top-level modules to leave out, e.g. ``("track_head",)``: their keys are neither
         loaded nor reported missing, and they are removed from the returned config.
-      mesh: place each leaf on this mesh as :data:`xsv_jax.sharding.PARAM_RULES` says, as it
+      mesh: place each leaf on this mesh as :data:`xsv_jax.parallel.sharding.PARAM_RULES` says, as it
         is loaded (the full params never sit on one device).
       matmul_dtype: ``"bfloat16"`` stores the dense layers' weights in bfloat16 (cast leaf by
-        leaf as they are moved to the device; see :mod:`xsv_jax.precision`); None keeps float32.
+        leaf as they are moved to the device; see :mod:`xsv_jax.model.precision`); None keeps float32.
     Returns:
       ``(params, config)`` with params as jax arrays. The memory the reading took beyond them
-      is handed back to the OS (:func:`xsv_jax.hostmem.release_host_memory`).
+      is handed back to the OS (:func:`xsv_jax.stream.hostmem.release_host_memory`).
     """
-    from xsv_jax.hostmem import release_host_memory
     from xsv_jax.loading import hub
-    from xsv_jax.model import abstract_params
-    from xsv_jax.precision import check_matmul_dtype
+    from xsv_jax.model.network import abstract_params
+    from xsv_jax.model.precision import check_matmul_dtype
+    from xsv_jax.stream.hostmem import release_host_memory
 
     matmul_dtype = check_matmul_dtype(matmul_dtype)
     if hub.is_hub_spec(path):
@@ -260,14 +294,15 @@ def load_pretrained(path: PathLike, config: Optional[ModelConfig] = None, *, str
     if p.is_dir():
         params_file = p / PARAMS_FILE
         if not params_file.exists():
-            raise NotACheckpointError(f"{p} is a directory without {PARAMS_FILE}; convert a "
-                                      f"checkpoint with xsv-convert")
+            raise NotACheckpointError(
+                f"{p} is a directory without {PARAMS_FILE}; convert a checkpoint with xsv-convert"
+            )
         config = _without(config if config is not None else _directory_config(p), skip)
         params = load_params(params_file, abstract_params(config), strict=strict, skip=skip)
     else:
         params, config, _ = convert_state_dict(p, config, strict=strict, skip=skip)
     params = to_device(params, mesh, matmul_dtype=matmul_dtype)
-    release_host_memory()          # the reader's freed buffers, kept by the C heap otherwise
+    release_host_memory()  # the reader's freed buffers, kept by the C heap otherwise
     return params, config
 
 
@@ -275,12 +310,12 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
     """Moves a nested dict of numpy leaves to jax arrays *in place*, leaf by leaf: each host
     array is released as soon as its device copy exists, so loading never holds two copies of
     the params (peak: the params plus one leaf). With ``mesh`` each leaf goes straight to its
-    shards (:func:`xsv_jax.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
-    the way (:func:`xsv_jax.precision.cast_leaf`)."""
+    shards (:func:`xsv_jax.parallel.sharding.param_spec`). ``matmul_dtype`` casts the dense kernels on
+    the way (:func:`xsv_jax.model.precision.cast_leaf`)."""
     import jax
 
-    from xsv_jax import sharding
-    from xsv_jax.precision import cast_leaf
+    from xsv_jax.model.precision import cast_leaf
+    from xsv_jax.parallel import sharding
 
     for key, value in tree.items():
         path = f"{prefix}/{key}" if prefix else str(key)
@@ -291,8 +326,9 @@ def to_device(tree: dict, mesh=None, prefix: str = "", *, matmul_dtype: Optional
         # device_put, not jnp.asarray: the latter keeps a second host copy of a contiguous
         # array while the source lives. The copy is asynchronous and holds the host leaf until
         # it is done: waiting for each keeps one leaf in flight, not the reader's lead of GBs.
-        sharded = None if mesh is None else jax.sharding.NamedSharding(
-            mesh, sharding.param_spec(path, value.shape, mesh))
+        sharded = (
+            None if mesh is None else jax.sharding.NamedSharding(mesh, sharding.param_spec(path, value.shape, mesh))
+        )
         tree[key] = jax.device_put(value, sharded)
         tree[key].block_until_ready()
     return tree

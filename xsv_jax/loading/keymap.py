@@ -6,7 +6,7 @@ Flax module names mirror the PyTorch module names, so most keys map mechanically
 * a list index inside a name (``projects.0``, ``output_conv2.2``) becomes ``projects_0``;
   the repeated transformer blocks included: ``aggregator.frame_blocks.3.attn.qkv.weight`` ->
   ``("aggregator", "frame_blocks_3", "attn", "qkv", "kernel")`` (every repeated block is held per
-  layer; see :mod:`xsv_jax.layers`).
+  layer; see :mod:`xsv_jax.model.layers`).
 
 What changes is the leaf: ``TRANSFORMS`` is the whole table of (key pattern -> Flax leaf name,
 array transform). The first matching row wins.
@@ -22,11 +22,11 @@ import numpy as np
 __all__ = ["Rule", "TRANSFORMS", "Target", "flax_path_to_torch", "torch_key_to_flax"]
 
 
-def _conv(w: np.ndarray) -> np.ndarray:        # [out, in, kh, kw] -> [kh, kw, in, out]
+def _conv(w: np.ndarray) -> np.ndarray:  # [out, in, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 1, 0)
 
 
-def _conv_t(w: np.ndarray) -> np.ndarray:      # ConvTranspose [in, out, kh, kw] -> [kh, kw, in, out]
+def _conv_t(w: np.ndarray) -> np.ndarray:  # ConvTranspose [in, out, kh, kw] -> [kh, kw, in, out]
     return w.transpose(2, 3, 0, 1)
 
 
@@ -35,8 +35,8 @@ def _same(w: np.ndarray) -> np.ndarray:
 
 
 class Rule(NamedTuple):
-    pattern: str                      # regex on the torch key
-    leaf: str                         # Flax leaf name that replaces the last key segment
+    pattern: str  # regex on the torch key
+    leaf: str  # Flax leaf name that replaces the last key segment
     transform: Callable[[np.ndarray], np.ndarray]
     inverse: Callable[[np.ndarray], np.ndarray]
 
@@ -55,7 +55,7 @@ TRANSFORMS: tuple[Rule, ...] = (
     Rule(r"_head\.(feature_extractor\.)?resize_layers\.[01]\.weight$", "kernel", _conv_t, _inv_conv_t),
     # Every other 4-D weight is a Conv2d.
     Rule(r"\.weight$:4", "kernel", _conv, _inv_conv),
-    # nn.Linear: the kernel keeps torch's [out, in] layout (see xsv_jax.layers.Dense).
+    # nn.Linear: the kernel keeps torch's [out, in] layout (see xsv_jax.model.layers.Dense).
     Rule(r"\.weight$:2", "kernel", _same, _same),
     # LayerNorm / GroupNorm affine weight.
     Rule(r"\.weight$:1", "scale", _same, _same),
@@ -80,7 +80,7 @@ _INDEX = re.compile(r"\.(\d+)(?=\.|$)")
 
 
 class Target(NamedTuple):
-    path: tuple[str, ...]         # Flax path of the leaf
+    path: tuple[str, ...]  # Flax path of the leaf
     transform: Callable[[np.ndarray], np.ndarray]
 
 

@@ -15,5 +15,11 @@ from xsv_jax.scenes.procedural import (
     procedural_scene,
 )
 
-__all__ = ["ProceduralScene", "procedural_scene", "procedural_frames", "TRAJECTORIES", "PROCEDURAL_SPAN",
-           "CAMERA_CLEARANCE"]
+__all__ = [
+    "ProceduralScene",
+    "procedural_scene",
+    "procedural_frames",
+    "TRAJECTORIES",
+    "PROCEDURAL_SPAN",
+    "CAMERA_CLEARANCE",
+]

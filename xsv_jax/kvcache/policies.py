@@ -1,7 +1,7 @@
 """Cache policies: how many slots a cached attention keeps, and which.
 
 A policy is a small frozen object with two jobs (the cache's layout and update live in
-:mod:`xsv_jax.cache`, which calls them):
+:mod:`xsv_jax.kvcache.cache`, which calls them):
 
 * :meth:`CachePolicy.capacity` -- the static slot counts for ``n`` tokens per call;
 * :meth:`CachePolicy.select` -- after a step has written its ``n`` tokens at ``[T - n, T)`` of
@@ -12,10 +12,10 @@ A policy that evicts *before* the step's attention (``evicts_before_attention``,
 implements :meth:`CachePolicy.evict` instead of ``select``: per-head kept slots
 (``[B, heads, store]``) and the new valid length, from the work buffer's keys and the layer's
 own carried state (:meth:`CachePolicy.init_state`, a pytree held in
-:attr:`xsv_jax.cache.LayerCache.policy_state`). A policy whose layers share one budget
+:attr:`xsv_jax.kvcache.cache.LayerCache.policy_state`). A policy whose layers share one budget
 (``shares_budget``) is bound to its family's layer count (:meth:`CachePolicy.for_family`) and
 re-plans every layer's state once a frame, before the frame's first layer
-(:meth:`CachePolicy.begin_frame`, called by :func:`xsv_jax.cache.begin_frame`).
+(:meth:`CachePolicy.begin_frame`, called by :func:`xsv_jax.kvcache.cache.begin_frame`).
 
 A policy declares the signals it ranks by (:attr:`CachePolicy.signals`, names from
 :data:`SIGNALS`) and receives them through its hooks: the current queries and the work
@@ -48,10 +48,24 @@ from typing import Any, Callable, ClassVar, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from xsv_jax import diversity, prune, selective
+from xsv_jax.kvcache import diversity, prune, selective
 
-__all__ = ["CachePolicy", "Capacity", "EvictionStep", "InfiniteVGGT", "POLICIES", "RollingState", "SelectionStep",
-           "SinkWindow", "SlidingWindow", "Unbounded", "XStream", "get_policy", "policy_names", "register_policy"]
+__all__ = [
+    "CachePolicy",
+    "Capacity",
+    "EvictionStep",
+    "InfiniteVGGT",
+    "POLICIES",
+    "RollingState",
+    "SelectionStep",
+    "SinkWindow",
+    "SlidingWindow",
+    "Unbounded",
+    "XStream",
+    "get_policy",
+    "policy_names",
+    "register_policy",
+]
 
 Array = jax.Array
 
@@ -59,8 +73,8 @@ Array = jax.Array
 class Capacity(NamedTuple):
     """Static slot counts of one cached attention."""
 
-    store: int    # slots kept between steps
-    work: int     # slots of the buffer one step attends over (the stored past + the current call)
+    store: int  # slots kept between steps
+    work: int  # slots of the buffer one step attends over (the stored past + the current call)
 
 
 class SelectionStep(NamedTuple):
@@ -208,8 +222,10 @@ class CachePolicy(abc.ABC):
     def check(self, n: int, max_tokens: int, what: str) -> None:
         """Raises ``ValueError`` for a budget that cannot hold one call of ``n`` tokens."""
         if self.bounded and max_tokens < n:
-            raise ValueError(f"max_tokens={max_tokens} is below one frame of the {what} "
-                             f"({n} tokens); the budget must hold at least one frame")
+            raise ValueError(
+                f"max_tokens={max_tokens} is below one frame of the {what} "
+                f"({n} tokens); the budget must hold at least one frame"
+            )
 
     @abc.abstractmethod
     def capacity(self, n: int, max_tokens: int, max_calls: int) -> Capacity:
@@ -249,8 +265,8 @@ def _bounded_capacity(store: int, n: int) -> Capacity:
 class XStream(CachePolicy):
     """XStreamVGGT: keep the first and the current frame, and the top-scoring middle tokens.
 
-    Scores are pooled query-key products (:func:`xsv_jax.prune.xstream_scores`); the kept set is
-    ``top_k`` of ``store = max(max_tokens, 2n)`` slots (:func:`xsv_jax.prune.keep_indices`).
+    Scores are pooled query-key products (:func:`xsv_jax.kvcache.prune.xstream_scores`); the kept set is
+    ``top_k`` of ``store = max(max_tokens, 2n)`` slots (:func:`xsv_jax.kvcache.prune.keep_indices`).
     """
 
     name: ClassVar[str] = "xstream"
@@ -312,7 +328,7 @@ class SinkWindow(CachePolicy):
     def select(self, step):
         window = step.store - step.n
         j = jnp.arange(step.store, dtype=jnp.int32)
-        start = jnp.maximum(step.total - window, step.n)          # first slot of the recent window
+        start = jnp.maximum(step.total - window, step.n)  # first slot of the recent window
         recent = start + (j - step.n)
         idx = jnp.where(step.total <= step.store, j, jnp.where(j < step.n, j, recent))
         return jnp.broadcast_to(idx, (step.batch, step.store))
@@ -321,8 +337,8 @@ class SinkWindow(CachePolicy):
 class RollingState(NamedTuple):
     """InfiniteVGGT's carried state of one layer."""
 
-    score: Array     # float32 []: mean similarity score at the layer's last eviction (0 before)
-    budget: Array    # int32 []: the layer's budget for the current frame
+    score: Array  # float32 []: mean similarity score at the layer's last eviction (0 before)
+    budget: Array  # int32 []: the layer's budget for the current frame
 
 
 @register_policy
@@ -333,13 +349,13 @@ class InfiniteVGGT(CachePolicy):
     The first call's tokens (the first frame) are an anchor that is never evicted; when a
     layer's past plus current tokens exceed its budget, each head keeps the anchor and its
     ``budget - N`` candidates whose normalised keys are least similar to the candidates' mean
-    normalised key (:func:`xsv_jax.diversity.evict`), before the frame's attention, so the frame
+    normalised key (:func:`xsv_jax.kvcache.diversity.evict`), before the frame's attention, so the frame
     attends only to what is kept. The layers of a family share ``total = max_tokens * layers``:
     layer ``i``'s budget for a frame is ``floor(softmax((1 - s) / temperature)_i * total)`` with
-    ``s`` each layer's mean score at its last eviction (:func:`xsv_jax.diversity.layer_budgets`).
+    ``s`` each layer's mean score at its last eviction (:func:`xsv_jax.kvcache.diversity.layer_budgets`).
 
     Capacity: every layer's ``store`` is the largest budget it can be given
-    (:func:`xsv_jax.diversity.max_budget`), or ``ceil(budget_cap * max_tokens)`` when that is
+    (:func:`xsv_jax.kvcache.diversity.max_budget`), or ``ceil(budget_cap * max_tokens)`` when that is
     smaller (a larger budget is then cut to it), ``work = store + N``.
     """
 
@@ -372,7 +388,7 @@ class InfiniteVGGT(CachePolicy):
 
     def capacity(self, n, max_tokens, max_calls):
         store = diversity.max_budget(self.total_budget, self.layers, self.temperature)
-        if self.budget_cap is not None:            # budgets above the cap are cut to it
+        if self.budget_cap is not None:  # budgets above the cap are cut to it
             store = min(store, math.ceil(self.budget_cap * self.max_tokens))
         return _bounded_capacity(max(store, n), n)
 
@@ -400,14 +416,14 @@ class InfiniteVGGT(CachePolicy):
 class SelectiveState(NamedTuple):
     """OVGGT's carried state of one layer."""
 
-    score: Array           # float32 []: the ranking's mean score at the layer's last eviction (0 before)
-    budget: Array          # int32 []: the layer's budget for the current frame
-    calls: Array           # int32 []: calls (frames) the layer has taken in
-    importance: Array      # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
+    score: Array  # float32 []: the ranking's mean score at the layer's last eviction (0 before)
+    budget: Array  # int32 []: the layer's budget for the current frame
+    calls: Array  # int32 []: calls (frames) the layer has taken in
+    importance: Array  # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
     has_importance: Array  # bool []: whether ``importance`` came from the layer before, this frame
-    anchors: Array         # int32 []: history anchors registered (coverage anchors)
-    anchor_depth: Array    # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
-    anchor_pose: Array     # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
+    anchors: Array  # int32 []: history anchors registered (coverage anchors)
+    anchor_depth: Array  # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
+    anchor_pose: Array  # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
 
 
 #: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid.
@@ -425,7 +441,7 @@ class OVGGT(InfiniteVGGT):
     anchor_keep_ratio)`` slots for ``h`` history anchors (one more every ``anchor_interval``
     frames up to ``max_anchors``, then first in, first out: the count stays). When the layer's
     past plus current tokens exceed its budget, it keeps the prefix and its best candidates
-    before the frame's attention (:func:`xsv_jax.selective.evict`): ranked by the weighted mix
+    before the frame's attention (:func:`xsv_jax.kvcache.selective.evict`): ranked by the weighted mix
     of the old tokens' key diversity and the current tokens' importance -- the norm of the
     previous global layer's FFN residual for the same tokens (:meth:`observe`,
     :meth:`follow`; ``scorer="repr_shift_spatial"`` smooths it over the patch grid) -- or, in
@@ -472,8 +488,9 @@ class OVGGT(InfiniteVGGT):
         return ("keys", "ffn_residual", "state") + (("predictions",) if self.anchors == "coverage" else ())
 
     def for_frames(self, special, grid, image_hw):
-        return dataclasses.replace(self, special=int(special), grid=(int(grid[0]), int(grid[1])),
-                                   image_hw=(int(image_hw[0]), int(image_hw[1])))
+        return dataclasses.replace(
+            self, special=int(special), grid=(int(grid[0]), int(grid[1])), image_hw=(int(image_hw[0]), int(image_hw[1]))
+        )
 
     def without_frames(self):
         return dataclasses.replace(self, special=None, grid=None, image_hw=None)
@@ -490,16 +507,22 @@ class OVGGT(InfiniteVGGT):
     def init_state(self, layer, batch=1):
         rolling = super().init_state(layer)
         hw = self.image_hw if self._covers(layer) else (0, 0)
-        return SelectiveState(rolling.score, rolling.budget, jnp.zeros((), jnp.int32),
-                              jnp.zeros((batch, self.tokens), jnp.float32), jnp.zeros((), bool),
-                              jnp.zeros((), jnp.int32), jnp.zeros((batch, *hw), jnp.float32),
-                              jnp.zeros((batch, 9 if self._covers(layer) else 0), jnp.float32))
+        return SelectiveState(
+            rolling.score,
+            rolling.budget,
+            jnp.zeros((), jnp.int32),
+            jnp.zeros((batch, self.tokens), jnp.float32),
+            jnp.zeros((), bool),
+            jnp.zeros((), jnp.int32),
+            jnp.zeros((batch, *hw), jnp.float32),
+            jnp.zeros((batch, 9 if self._covers(layer) else 0), jnp.float32),
+        )
 
     def end_frame(self, states, predictions):
         """Coverage anchors (the reference's ``should_become_anchor_coverage`` after each frame):
         the first frame becomes the latest anchor; a later frame registers a history anchor
         (and becomes the latest) when the share of the latest anchor's depth points its camera
-        sees (:func:`xsv_jax.selective.coverage`) is below ``coverage_threshold`` -- for a
+        sees (:func:`xsv_jax.kvcache.selective.coverage`) is below ``coverage_threshold`` -- for a
         batch, when it is in any of its streams."""
         if not self._covers(0):
             return states
@@ -509,12 +532,14 @@ class OVGGT(InfiniteVGGT):
         depth = predictions.depth.astype(jnp.float32)
         pose = predictions.pose_enc.astype(jnp.float32)
         seen = selective.coverage(first.anchor_depth, first.anchor_pose, pose, predictions.image_hw)
-        frame = first.calls - 1                                   # the frame just taken in
+        frame = first.calls - 1  # the frame just taken in
         register = (frame > 0) & jnp.any(seen < self.coverage_threshold)
         renew = (frame == 0) | register
         anchors = jnp.where(register, jnp.minimum(first.anchors + 1, self.max_anchors), first.anchors)
-        first = first._replace(anchor_depth=jnp.where(renew, depth, first.anchor_depth),
-                               anchor_pose=jnp.where(renew, pose, first.anchor_pose))
+        first = first._replace(
+            anchor_depth=jnp.where(renew, depth, first.anchor_depth),
+            anchor_pose=jnp.where(renew, pose, first.anchor_pose),
+        )
         return tuple(s._replace(anchors=anchors) for s in (first, *states[1:]))
 
     def observe(self, block, state):
@@ -546,8 +571,17 @@ class OVGGT(InfiniteVGGT):
         st = step.state
         anchor = self.protected(step.n, st)
         importance = st.importance if self.grid is not None else None
-        idx, length, scored, mean, _ = selective.evict(step.k, step.total, step.n, anchor, st.budget, step.store,
-                                                       importance, st.has_importance, self.importance_weight)
+        idx, length, scored, mean, _ = selective.evict(
+            step.k,
+            step.total,
+            step.n,
+            anchor,
+            st.budget,
+            step.store,
+            importance,
+            st.has_importance,
+            self.importance_weight,
+        )
         return idx, length, st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1)
 
     def select(self, step):

@@ -3,7 +3,7 @@
 Counted: every linear layer, the attention products (QK^T and AV), every convolution of the
 DPT heads and the patch embedding. LayerNorm, RoPE, softmax, activations, resizes, pooling and
 the pruning scores are below 1 % and ignored. The formulas are derived from a
-:class:`~xsv_jax.config.ModelConfig`, so they hold for any depth, width or head size; for the
+:class:`~xsv_jax.model.config.ModelConfig`, so they hold for any depth, width or head size; for the
 released model at 392 x 518 (N = 1041 tokens) they give (checked against torch's FLOP counter): patch embed
 1.25 G, all linear layers 1886.2 G, DINO + frame attention 213.1 G, global attention
 102.3 M per attended key, depth / point head 225.7 / 225.8 G, camera head (first frame) 1.73 G.
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
-from xsv_jax.config import DPTHeadConfig, ModelConfig
-from xsv_jax.heads.registry import HEADS
+from xsv_jax.model.config import DPTHeadConfig, ModelConfig
+from xsv_jax.model.heads.registry import HEADS
 
 __all__ = ["block_flops", "camera_head_flops", "dpt_head_flops", "flops_per_frame", "stream_keys"]
 
@@ -53,16 +53,16 @@ def dpt_head_flops(head: DPTHeadConfig, image_hw: Sequence[int]) -> float:
     h, w = int(image_hw[0]) // p, int(image_hw[1]) // p
     oc, f = head.out_channels, head.features
     s1, s2, s3, s4 = 16 * h * w, 4 * h * w, h * w, _stride2(h) * _stride2(w)
-    total = sum(_conv(s3, 1, head.dim_in, c) for c in oc)                       # projects_k
-    total += _conv(s3, 4, oc[0], oc[0]) + _conv(s3, 2, oc[1], oc[1])           # ConvTranspose x4, x2
-    total += _conv(s4, 3, oc[3], oc[3])                                         # 3x3 stride-2 conv
-    total += sum(_conv(s, 3, c, f) for s, c in zip((s1, s2, s3, s4), oc))      # layer*_rn
-    rcu = lambda s: 2 * _conv(s, 3, f, f)                                       # noqa: E731
-    total += rcu(s4) + _conv(s3, 1, f, f)                                       # refinenet4
-    for size, out in ((s3, s2), (s2, s1), (s1, 4 * s1)):                        # refinenet3, 2, 1
+    total = sum(_conv(s3, 1, head.dim_in, c) for c in oc)  # projects_k
+    total += _conv(s3, 4, oc[0], oc[0]) + _conv(s3, 2, oc[1], oc[1])  # ConvTranspose x4, x2
+    total += _conv(s4, 3, oc[3], oc[3])  # 3x3 stride-2 conv
+    total += sum(_conv(s, 3, c, f) for s, c in zip((s1, s2, s3, s4), oc))  # layer*_rn
+    rcu = lambda s: 2 * _conv(s, 3, f, f)  # noqa: E731
+    total += rcu(s4) + _conv(s3, 1, f, f)  # refinenet4
+    for size, out in ((s3, s2), (s2, s1), (s1, 4 * s1)):  # refinenet3, 2, 1
         total += 2 * rcu(size) + _conv(out, 1, f, f)
     half = f if head.feature_only else f // 2
-    total += _conv(4 * s1, 3, f, half)                                          # output_conv1
+    total += _conv(4 * s1, 3, f, half)  # output_conv1
     if not head.feature_only:
         full = (h * p // head.down_ratio) * (w * p // head.down_ratio)
         total += _conv(full, 3, half, FEATURES_2) + _conv(full, 1, FEATURES_2, head.output_dim)
@@ -90,8 +90,9 @@ def camera_head_flops(config: ModelConfig, camera_keys: Optional[Sequence[int]] 
     return total
 
 
-def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended: int,
-                    camera_keys: Optional[Sequence[int]] = None) -> dict[str, float]:
+def flops_per_frame(
+    config: ModelConfig, image_hw: Sequence[int], keys_attended: int, camera_keys: Optional[Sequence[int]] = None
+) -> dict[str, float]:
     """Model FLOPs of one streamed frame, by component.
 
     Args:
@@ -104,7 +105,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
       FLOPs (floats) under ``patch_embed``, ``linear`` (every block of DINO, frame and global
       attention), ``frame_attention`` (DINO + frame blocks' QK^T / AV), ``global_attention``,
       ``aggregator`` (the sum of those four), one entry per counted head of
-      :data:`xsv_jax.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``: those
+      :data:`xsv_jax.model.heads.registry.HEADS` (``camera_head``, ``depth_head``, ``point_head``: those
       of the released model always, 0 when the config leaves one out; any other head when the
       config has it) and ``total``.
     """
@@ -124,7 +125,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
     }
     out["aggregator"] = sum(out.values())
     total = out["aggregator"]
-    for head in HEADS:       # the released model's heads always (0 when left out), others when configured
+    for head in HEADS:  # the released model's heads always (0 when left out), others when configured
         if head.flops and (head.released is not None or getattr(config, head.name) is not None):
             out[head.name] = _head_flops(config, head, image_hw, camera_keys)
             total += out[head.name]
@@ -133,7 +134,7 @@ def flops_per_frame(config: ModelConfig, image_hw: Sequence[int], keys_attended:
 
 
 def _head_flops(config: ModelConfig, head, image_hw: Sequence[int], camera_keys: Optional[Sequence[int]]) -> float:
-    """FLOPs of one head of :data:`~xsv_jax.heads.registry.HEADS` for one frame, by its kind (0 when
+    """FLOPs of one head of :data:`~xsv_jax.model.heads.registry.HEADS` for one frame, by its kind (0 when
     the config leaves it out)."""
     if head.kind == "camera":
         return camera_head_flops(config, camera_keys)
@@ -147,7 +148,7 @@ def stream_keys(config: ModelConfig, cache, image_hw: Sequence[int], frame: int)
     """Keys attended at 0-based ``frame`` of a stream under ``cache`` (a ``CacheConfig``).
 
     Returns ``(global L, per-iteration camera keys)``: the valid cache before the call (capped by
-    the policy's store, see :mod:`xsv_jax.cache`) plus the call's own tokens.
+    the policy's store, see :mod:`xsv_jax.kvcache.cache`) plus the call's own tokens.
     """
     n = config.tokens_per_frame(image_hw)
     big = 1 << 62

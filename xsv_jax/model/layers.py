@@ -3,7 +3,7 @@
 Parameter names mirror the PyTorch reference (``norm1``, ``attn.qkv``, ``ls1.gamma`` ...), so
 the checkpoint key map stays mechanical (see :mod:`xsv_jax.loading.keymap`).
 
-Attention takes the layer's cache (a :class:`xsv_jax.cache.LayerCache`, or None) and returns
+Attention takes the layer's cache (a :class:`xsv_jax.kvcache.cache.LayerCache`, or None) and returns
 ``(out, new_cache)``: with a cache, the current keys/values join the cached ones, the queries
 attend over the valid prefix only (:func:`prefix_attention`), and the cache compresses itself.
 
@@ -14,7 +14,6 @@ layout) and applied by a Python loop: on CPU, slicing one layer out of stacked w
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple, Optional
 
 import flax.linen as nn
@@ -22,25 +21,37 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax import sharding
+from xsv_jax.model.attention import dot_product_attention
+from xsv_jax.parallel import sharding
 
-__all__ = ["ATTENTION_BLOCK", "ATTENTION_SPAN_BLOCKS", "Attention", "Block", "Dense", "LayerScale", "Mlp",
-           "RopeTables", "apply_block", "apply_layers", "computed_after", "dot_product_attention", "gelu",
-           "init_layers", "layer_names", "layer_norm", "patch_positions", "prefix_attention", "rope_2d", "rope_tables"]
+__all__ = [
+    "Attention",
+    "Block",
+    "Dense",
+    "LayerScale",
+    "Mlp",
+    "RopeTables",
+    "apply_block",
+    "apply_layers",
+    "gelu",
+    "init_layers",
+    "layer_names",
+    "layer_norm",
+    "patch_positions",
+    "rope_2d",
+    "rope_tables",
+]
 
 Array = jax.Array
-
-#: Keys per block of :func:`prefix_attention` (its cost is rounded up to whole blocks).
-ATTENTION_BLOCK = 256
-#: Blocks per span of :func:`prefix_attention` (a long valid prefix is attended a span at a time).
-ATTENTION_SPAN_BLOCKS = 4
 
 
 def _transposed_init(init):
     """``init`` drawn in ``flax.linen.Dense``'s ``[in, out]`` layout and transposed: the same
     values as flax's kernel for a key, stored ``[out, in]``."""
+
     def transposed(key, shape, dtype=jnp.float32):
         return init(key, tuple(shape[::-1]), dtype).T
+
     return transposed
 
 
@@ -52,7 +63,7 @@ class Dense(nn.Module):
     shapes than over a ``[in, features]`` kernel (``docs/benchmark.md``), and the
     converter copies the weights without a transpose. With float32 weights this is
     ``flax.linen.Dense`` with its kernel transposed (same initial values for a key). With
-    bfloat16 kernels (:func:`xsv_jax.precision.cast_matmul_weights`) the input is rounded to
+    bfloat16 kernels (:func:`xsv_jax.model.precision.cast_matmul_weights`) the input is rounded to
     bfloat16 for the product only: the GEMM runs on the CPU's bf16 units (or a GPU's tensor cores) and its
     float32 result keeps float32 activations everywhere else.
 
@@ -64,11 +75,11 @@ class Dense(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        kernel = self.param("kernel", _transposed_init(nn.initializers.lecun_normal()),
-                            (self.features, x.shape[-1]))
+        kernel = self.param("kernel", _transposed_init(nn.initializers.lecun_normal()), (self.features, x.shape[-1]))
         acc_dtype = jnp.promote_types(kernel.dtype, jnp.float32)
-        y = jax.lax.dot_general(x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())),
-                                preferred_element_type=acc_dtype)
+        y = jax.lax.dot_general(
+            x.astype(kernel.dtype), kernel, (((x.ndim - 1,), (1,)), ((), ())), preferred_element_type=acc_dtype
+        )
         y = y.astype(jnp.promote_types(x.dtype, kernel.dtype))
         if self.use_bias:
             bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
@@ -83,8 +94,7 @@ def gelu(x: Array) -> Array:
 
 def layer_norm(eps: float, name: str, use_affine: bool = True) -> nn.LayerNorm:
     """PyTorch-equivalent LayerNorm: explicit eps and the two-pass variance."""
-    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, use_bias=use_affine,
-                        use_scale=use_affine, name=name)
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, use_bias=use_affine, use_scale=use_affine, name=name)
 
 
 class LayerScale(nn.Module):
@@ -141,8 +151,8 @@ def rope_tables(pos: Array, head_dim: int, base: float) -> RopeTables:
     pos = xp.asarray(pos, xp.float32)
     if pos.ndim == 2:
         pos = pos[None]
-    angles = pos[..., None] * inv_freq.astype(np.float32)                       # [B, N, 2, d/2]
-    angles = xp.moveaxis(xp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]   # [2, B, 1, N, d]
+    angles = pos[..., None] * inv_freq.astype(np.float32)  # [B, N, 2, d/2]
+    angles = xp.moveaxis(xp.concatenate([angles, angles], axis=-1), 2, 0)[:, :, None]  # [2, B, 1, N, d]
     with jax.ensure_compile_time_eval():
         return RopeTables(*_cos_sin(angles))
 
@@ -179,125 +189,6 @@ def patch_positions(grid_h: int, grid_w: int, num_special: int) -> np.ndarray:
     return np.concatenate([np.zeros((num_special, 2), np.int64), patches]).astype(np.int32)
 
 
-# -------------------------------------------------------------------------------- attention
-def dot_product_attention(q: Array, k: Array, v: Array, key_valid: Optional[Array] = None) -> Array:
-    """softmax(q kᵀ / sqrt(D)) v, with invalid keys excluded.
-
-    Args:
-      q: ``[B, heads, N, D]``; k, v: ``[B, heads, L, D]``.
-      key_valid: bool broadcastable to ``[B, heads, N, L]``; every query row must keep one key.
-    Returns ``[B, heads, N, D]``.
-    """
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = jnp.einsum("bhnd,bhld->bhnl", q, k) * scale
-    if key_valid is not None:
-        logits = jnp.where(key_valid, logits, -jnp.inf)
-    weights = jax.nn.softmax(logits, axis=-1)
-    return jnp.einsum("bhnl,bhld->bhnd", weights, v)
-
-
-def computed_after(x: Array, dep: Array) -> Array:
-    """``x [B, heads, L, D]`` unchanged, computed no earlier than ``dep [B, heads, N, D]`` exists.
-
-    XLA:CPU's scheduler computes work that depends on the state alone (a cached layer's masked
-    or dequantized past) at the start of a step, for every layer at once, and holds each until
-    its layer runs: tens of MiB of temporaries for the released model. Adding an exact zero
-    derived from ``dep`` (the layer's current queries or keys) ties such work to its layer.
-    ``0 * nan_to_num(.)`` is +-0 for any ``dep`` and XLA does not fold a float product with
-    zero, so ``x`` keeps its value (a -0 may become +0); the zero is read from ``dep[:, :, :1]``,
-    on the same devices as ``x`` under any batch / head sharding.
-    """
-    zero = 0 * jnp.nan_to_num(jax.lax.stop_gradient(dep[:, :, :1, :]).astype(x.dtype))
-    return x + zero
-
-
-def prefix_attention(q: Array, k: Array, v: Array, valid_len: Array, block: int = ATTENTION_BLOCK,
-                     current: Optional[tuple[Array, Array]] = None, span_blocks: int = ATTENTION_SPAN_BLOCKS
-                     ) -> Array:
-    """softmax(q kᵀ / sqrt(D)) v over the keys ``[0, valid_len)`` only, visiting whole blocks.
-
-    An online softmax over the valid prefix, so the cost follows the valid length while every
-    shape stays static (one compilation): ``fori_loop`` s with dynamic trip counts take the
-    prefix in whole spans of ``span_blocks * block`` keys (one product each, unmasked: on a
-    2-core CPU the score product over 1 024 keys runs about twice as fast per key as over 256),
-    then in whole blocks, and one masked block holds the last valid keys; the cost is the valid
-    length rounded up to ``block``. A buffer of up to two blocks is attended in one masked pass.
-
-    Args:
-      q: ``[B, heads, N, D]``; k, v: ``[B, heads, L, D]``.
-      valid_len: int32 ``[]`` in ``[0, L]`` (``[1, L]`` without ``current``).
-      block: keys per block.
-      current: optional ``(k_cur, v_cur)`` ``[B, heads, M, D]``, keys that are all valid and are
-        attended together with the prefix (the current call's own keys, kept out of the buffer:
-        the result is attention over ``concat(k[:valid_len], k_cur)``).
-      span_blocks: blocks per span.
-    Returns ``[B, heads, N, D]``.
-    """
-    length = k.shape[2]
-    valid_len = jnp.asarray(valid_len, jnp.int32)
-    zero = jnp.zeros((), v.dtype)
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    acc_dtype = jnp.promote_types(q.dtype, jnp.float32)
-    if length <= 2 * block:
-        valid = jnp.arange(length) < valid_len
-        # slots past the valid length may hold anything (NaN included): their weight is 0 and
-        # their values are zeroed, so 0 * NaN never reaches the output
-        v = computed_after(jnp.where(valid[:, None], v, zero), q)
-        if current is None:
-            return dot_product_attention(q, k, v, valid[None, None, None, :])
-        k_cur, v_cur = current
-        s_past = jnp.where(valid, jnp.einsum("bhnd,bhld->bhnl", q, k) * scale, -jnp.inf)
-        s_cur = jnp.einsum("bhnd,bhld->bhnl", q, k_cur) * scale
-        m = jnp.maximum(jnp.max(s_past, axis=-1), jnp.max(s_cur, axis=-1))[..., None]
-        p_past, p_cur = jnp.exp(s_past - m), jnp.exp(s_cur - m)
-        denom = jnp.sum(p_past, axis=-1) + jnp.sum(p_cur, axis=-1)
-        num = jnp.einsum("bhnl,bhld->bhnd", p_past, v) + jnp.einsum("bhnl,bhld->bhnd", p_cur, v_cur)
-        return (num / denom[..., None]).astype(q.dtype)
-    b, h, n, d = q.shape
-    q_scaled = q * jnp.asarray(scale, q.dtype)
-
-    def update(carry, kb, vb, keep=None):
-        m, row_sum, acc = carry
-        s = jnp.einsum("bhnd,bhld->bhnl", q_scaled, kb).astype(acc_dtype)
-        if keep is not None:
-            vb = jnp.where(keep[:, None], vb, zero)
-            s = jnp.where(keep, s, -jnp.inf)
-        m_new = jnp.maximum(m, jnp.max(s, axis=-1))      # finite: a valid key came first
-        p = jnp.exp(s - m_new[..., None])
-        corr = jnp.exp(m - m_new)
-        row_sum = row_sum * corr + jnp.sum(p, axis=-1)
-        acc = acc * corr[..., None] + jnp.einsum("bhnl,bhld->bhnd", p.astype(v.dtype), vb).astype(acc_dtype)
-        return m_new, row_sum, acc
-
-    def whole(carry, first, count, size):
-        """``count`` unmasked blocks of ``size`` valid keys from slot ``first``."""
-        def body(i, carry):
-            at = first + i * size
-            return update(carry, jax.lax.dynamic_slice_in_dim(k, at, size, axis=2),
-                          jax.lax.dynamic_slice_in_dim(v, at, size, axis=2))
-        return jax.lax.fori_loop(0, count, body, carry)
-
-    carry = (jnp.full((b, h, n), -jnp.inf, acc_dtype), jnp.zeros((b, h, n), acc_dtype),
-             jnp.zeros((b, h, n, d), acc_dtype))
-    if current is not None:                 # first, so every later update has seen a valid key
-        carry = update(carry, *current)
-    span = span_blocks * block
-    if span <= length:                 # static: a buffer shorter than one span has no span loop
-        spans = valid_len // span
-        carry = whole(carry, 0, spans, span)
-    else:
-        spans = jnp.zeros((), jnp.int32)
-    blocks = (valid_len - spans * span) // block
-    carry = whole(carry, spans * span, blocks, block)
-    first = spans * span + blocks * block             # the rest: fewer than `block` keys
-    start = jnp.minimum(first, length - block)        # overlapping the keys before when at the end
-    pos = start + jnp.arange(block, dtype=jnp.int32)
-    carry = update(carry, jax.lax.dynamic_slice_in_dim(k, start, block, axis=2),
-                   jax.lax.dynamic_slice_in_dim(v, start, block, axis=2), (pos >= first) & (pos < valid_len))
-    _, row_sum, acc = carry
-    return (acc / row_sum[..., None]).astype(q.dtype)
-
-
 class Attention(nn.Module):
     """Multi-head self-attention with optional qk-norm, 2D RoPE and a KV cache."""
 
@@ -310,22 +201,28 @@ class Attention(nn.Module):
     ln_eps: float = 1e-5
 
     @nn.compact
-    def __call__(self, x: Array, pos: Optional[Array | RopeTables] = None, key_valid: Optional[Array] = None,
-                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+    def __call__(
+        self,
+        x: Array,
+        pos: Optional[Array | RopeTables] = None,
+        key_valid: Optional[Array] = None,
+        cache: Optional[Any] = None,
+        cache_ids: Optional[Array] = None,
+    ) -> tuple[Array, Any]:
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None).
 
         ``pos``: the tokens' RoPE positions ``[N, 2]`` / ``[B, N, 2]``, or their
         :func:`rope_tables` (a stack of blocks computes them once). ``key_valid``: bool
         broadcastable to ``[B, heads, N, N]`` (no cache). ``cache``: this layer's
-        :class:`xsv_jax.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the current
+        :class:`xsv_jax.kvcache.cache.LayerCache`; ``cache_ids`` ``[B, N]``: identities of the current
         tokens, when the cache records them.
         """
         b, n, c = x.shape
         hd = c // self.num_heads
         qkv = Dense(3 * c, use_bias=self.qkv_bias, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]                                        # [B, h, N, hd]
-        q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)      # no-op without a mesh
+        q, k, v = qkv[0], qkv[1], qkv[2]  # [B, h, N, hd]
+        q, k, v = sharding.heads(q), sharding.heads(k), sharding.heads(v)  # no-op without a mesh
         if self.qk_norm:
             q = layer_norm(self.ln_eps, "q_norm")(q)
             k = layer_norm(self.ln_eps, "k_norm")(k)
@@ -356,16 +253,29 @@ class Block(nn.Module):
     init_values: float = 0.01
 
     @nn.compact
-    def __call__(self, x: Array, pos: Optional[Array] = None, key_valid: Optional[Array] = None,
-                 cache: Optional[Any] = None, cache_ids: Optional[Array] = None) -> tuple[Array, Any]:
+    def __call__(
+        self,
+        x: Array,
+        pos: Optional[Array] = None,
+        key_valid: Optional[Array] = None,
+        cache: Optional[Any] = None,
+        cache_ids: Optional[Array] = None,
+    ) -> tuple[Array, Any]:
         """x ``[B, N, C]`` -> (``[B, N, C]``, the updated cache or None); see :class:`Attention`."""
-        h, cache = Attention(self.dim, self.num_heads, self.qkv_bias, self.proj_bias, self.qk_norm,
-                             self.rope_base, self.ln_eps, name="attn")(
-            layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
+        h, cache = Attention(
+            self.dim,
+            self.num_heads,
+            self.qkv_bias,
+            self.proj_bias,
+            self.qk_norm,
+            self.rope_base,
+            self.ln_eps,
+            name="attn",
+        )(layer_norm(self.ln_eps, "norm1")(x), pos, key_valid, cache, cache_ids)
         x = x + LayerScale(self.dim, self.init_values, name="ls1")(h)
         h = Mlp(self.mlp_hidden, self.dim, self.ffn_bias, name="mlp")(layer_norm(self.ln_eps, "norm2")(x))
         h = LayerScale(self.dim, self.init_values, name="ls2")(h)
-        if cache is not None:                     # a policy may rank by the FFN residual
+        if cache is not None:  # a policy may rank by the FFN residual
             cache = cache.observe(h)
         return x + h, cache
 
@@ -378,19 +288,21 @@ def layer_names(prefix: str, depth: int) -> list[str]:
 def init_layers(module: nn.Module, key: Array, prefix: str, depth: int, *example_args) -> dict:
     """Params of ``depth`` independent copies of ``module``: ``{prefix_i: params}``."""
     keys = jax.random.split(key, depth)
-    return {name: module.init(k, *example_args)["params"]
-            for name, k in zip(layer_names(prefix, depth), keys)}
+    return {name: module.init(k, *example_args)["params"] for name, k in zip(layer_names(prefix, depth), keys)}
 
 
 def apply_block(block: nn.Module, params: dict, *args, remat: bool = False, **kw):
     """``block.apply`` on one layer's params; ``remat`` rematerialises it in the backward pass."""
+
     def run(p, *a):
         return block.apply({"params": p}, *a, **kw)
+
     return (jax.checkpoint(run) if remat else run)(params, *args)
 
 
-def apply_layers(block: nn.Module, params: dict, prefix: str, depth: int, x: Array, *args,
-                 remat: bool = False) -> Array:
+def apply_layers(
+    block: nn.Module, params: dict, prefix: str, depth: int, x: Array, *args, remat: bool = False
+) -> Array:
     """Runs ``depth`` uncached blocks ``params[prefix_i]`` in order: ``x -> x``."""
     for name in layer_names(prefix, depth):
         x, _ = apply_block(block, params[name], x, *args, remat=remat)

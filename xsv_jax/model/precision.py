@@ -1,11 +1,11 @@
 """Mixed precision: the matmul weights in bfloat16, everything else in float32.
 
-The compute follows the weights. Every dense layer (:class:`xsv_jax.layers.Dense`: the qkv,
+The compute follows the weights. Every dense layer (:class:`xsv_jax.model.layers.Dense`: the qkv,
 proj and MLP layers of DINO and the aggregator, the track head's projections; the camera head
 keeps float32, see :data:`FLOAT32_MODULES`) multiplies in its kernel's dtype and accumulates in
 float32, so casting those kernels to bfloat16 is all it takes::
 
-    params = xsv_jax.precision.cast_matmul_weights(params, "bfloat16")
+    params = xsv_jax.model.precision.cast_matmul_weights(params, "bfloat16")
     params, config = xsv_jax.load_pretrained("checkpoints.pth", matmul_dtype="bfloat16")
 
 What changes: the inputs and weights of those layers are rounded to bfloat16 (8 significant
@@ -30,13 +30,13 @@ from typing import Any, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.heads import registry
+from xsv_jax.model.heads import registry
 
 #: Dtypes the dense layers' weights may be stored in (``None`` / ``"float32"``: unchanged).
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 #: Top-level modules whose dense layers keep float32 weights: the heads marked ``float32`` in
-#: :data:`xsv_jax.heads.registry.HEADS`. The camera head's trunk and modulation run on one token
+#: :data:`xsv_jax.model.heads.registry.HEADS`. The camera head's trunk and modulation run on one token
 #: per frame: matrix-vector products bound by reading the weights, for which XLA:CPU has no bf16
 #: kernel (it would convert the trunk's weights to float32 on every pass).
 FLOAT32_MODULES = registry.float32_modules()
@@ -57,8 +57,7 @@ def is_matmul_weight(path: tuple, value: Any) -> bool:
     that mixed precision stores in bfloat16. Convolution kernels (4-D) stay float32: XLA:CPU's
     bf16 convolution is no faster than its float32 one, and a GEMM over patches is faster
     only on the small feature maps. So do the modules of :data:`FLOAT32_MODULES`."""
-    return (bool(path) and path[-1] == "kernel" and np.ndim(value) == 2
-            and path[0] not in FLOAT32_MODULES)
+    return bool(path) and path[-1] == "kernel" and np.ndim(value) == 2 and path[0] not in FLOAT32_MODULES
 
 
 def cast_leaf(path: tuple, value: Any, dtype: Optional[str]) -> Any:
@@ -85,6 +84,7 @@ def cast_matmul_weights(params: dict, dtype: Optional[str] = "bfloat16") -> dict
         if isinstance(tree, dict):
             return {k: walk(v, prefix + (k,)) for k, v in tree.items()}
         return cast_leaf(prefix, tree, dtype)
+
     return walk(params, ())
 
 
@@ -98,11 +98,19 @@ def matmul_dtype(params: dict) -> str:
                 walk(v, prefix + (k,))
         elif is_matmul_weight(prefix, tree):
             dtypes.add(jnp.dtype(tree.dtype).name)
+
     walk(params, ())
     if not dtypes:
         return "float32"
     return dtypes.pop() if len(dtypes) == 1 else "mixed"
 
 
-__all__ = ["FLOAT32_MODULES", "MATMUL_DTYPES", "cast_leaf", "cast_matmul_weights", "check_matmul_dtype",
-           "is_matmul_weight", "matmul_dtype"]
+__all__ = [
+    "FLOAT32_MODULES",
+    "MATMUL_DTYPES",
+    "cast_leaf",
+    "cast_matmul_weights",
+    "check_matmul_dtype",
+    "is_matmul_weight",
+    "matmul_dtype",
+]
