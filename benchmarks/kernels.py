@@ -122,7 +122,7 @@ def _jax_kernels(shapes: dict):
     import jax.numpy as jnp
     import numpy as np
 
-    from xsv_jax.model import attention
+    from xsv_jax.kvcache import attention
 
     rng = np.random.default_rng(0)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import count_calls, jaxpr_eqns
-from xsv_jax.model import attention
+from xsv_jax.kvcache import attention
 
 B, H, N, D, L = 1, 2, 5, 16, 200
 

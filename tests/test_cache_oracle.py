@@ -25,9 +25,9 @@ from hypothesis import strategies as st
 import oracle
 from conftest import rel_err
 from xsv_jax.kvcache import quant
+from xsv_jax.kvcache.attention import ATTENTION_BLOCK, ATTENTION_SPAN_BLOCKS
 from xsv_jax.kvcache.cache import CacheConfig, FrameChunk, init_kv_cache
 from xsv_jax.kvcache.policies import policy_names
-from xsv_jax.model.attention import ATTENTION_BLOCK, ATTENTION_SPAN_BLOCKS
 
 SPAN = ATTENTION_BLOCK * ATTENTION_SPAN_BLOCKS
 #: Buffer sizes in every range of ``prefix_attention``: under one block, one to two blocks (one

@@ -16,8 +16,8 @@ import pytest
 import xsv_jax
 from xsv_jax.cli import cache_config
 from xsv_jax.cli import stream as cli
+from xsv_jax.io.state_io import StateMismatchError, read_state_meta
 from xsv_jax.io.store import load_store, read_manifest
-from xsv_jax.stream.state_io import StateMismatchError, read_state_meta
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # 56 x 84 frames of the scene, 4 a call (the program of tests/test_cli_stream.py), chunks of 4, the state

@@ -254,7 +254,7 @@ MUTANTS = (
     ),
     Mutant(
         "span_loop_past_the_buffer",
-        "xsv_jax/model/attention.py",
+        "xsv_jax/kvcache/attention.py",
         "if span <= length:  # static: a buffer shorter than one span has no span loop",
         "if True:  # static: a buffer shorter than one span has no span loop",
         ("tests/test_cache_oracle.py::test_a_buffer_between_two_blocks_and_one_span_attends",),

@@ -42,10 +42,11 @@ from xsv_jax.stream import (
     stream_step,
 )
 from xsv_jax.stream.hostmem import release_host_memory
-from xsv_jax.stream.state_io import load_state, save_state
 
 #: The subpackages ``import xsv_jax`` loads (the model, its cache, the stream, devices, checkpoints).
 SUBPACKAGES = ("kvcache", "loading", "model", "parallel", "stream")
+#: Functions of a lazy submodule, imported with it on first access.
+LAZY_FUNCTIONS = {"load_state": "io.state_io", "save_state": "io.state_io"}
 #: The submodules imported on first access (``xsv_jax.geometry``, ...).
 SUBMODULES = ("evaluation", "geometry", "io", "scene", "train")
 
@@ -86,11 +87,13 @@ __version__ = "0.2.0"
 
 
 def __getattr__(name: str):
-    """``xsv_jax.geometry`` and the other :data:`SUBMODULES`, imported on first access."""
+    """``xsv_jax.geometry`` and the other :data:`SUBMODULES` (and :data:`LAZY_FUNCTIONS`), imported on first access."""
     if name in SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")
+    if name in LAZY_FUNCTIONS:
+        return getattr(importlib.import_module(f"{__name__}.{LAZY_FUNCTIONS[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__() -> list:
-    return sorted(set(globals()) | set(SUBMODULES) | set(SUBPACKAGES))
+    return sorted(set(globals()) | set(SUBMODULES) | set(SUBPACKAGES) | set(LAZY_FUNCTIONS))

@@ -576,7 +576,7 @@ def stream_to_store(
     from tqdm import tqdm
 
     import xsv_jax
-    from xsv_jax.stream.state_io import read_state_meta
+    from xsv_jax.io.state_io import read_state_meta
 
     state_path = out_dir / STATE_FILE
     saved = read_state_meta(state_path)["extra"] if resume else {}
@@ -1046,7 +1046,7 @@ RESUME_FLAGS = ("quiet", "verbose", "no_progress", "no_compile_cache", "max_fram
 def resume_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> argparse.Namespace:
     """The settings of the run ``--resume OUT`` continues: those saved with its state, the
     allowed flags given now (:data:`RESUME_FLAGS`) on top. Raises UsageError in one line."""
-    from xsv_jax.stream.state_io import read_state_meta
+    from xsv_jax.io.state_io import read_state_meta
 
     out = pathlib.Path(args.resume)
     path = out / STATE_FILE

@@ -5,6 +5,7 @@
                        cache and its update step (the one place that defines the layout)
 ``policies``           the registered cache policies (unbounded, xstream, sliding, sink,
                        infinite, ovggt) and :func:`~xsv_jax.kvcache.policies.register_policy`
+``attention``          the attention kernels: over all keys, and over a buffer's valid prefix
 ``prune``              token selection: pooled scores, protected frames, top-k, gathers
 ``formats``            the storage-format protocol and its registry
 ``quant``              packed INT4 / INT2 storage formats (per channel, per token)
@@ -13,7 +14,7 @@
 =====================  ==============================================================
 """
 
-__all__ = ["cache", "diversity", "formats", "policies", "prune", "quant", "selective"]
+__all__ = ["attention", "cache", "diversity", "formats", "policies", "prune", "quant", "selective"]
 
 
 def __getattr__(name: str):

@@ -28,7 +28,7 @@ holds the stored past at ``[0, length)`` and the current K/V at ``[length, T)``:
 
 1. :meth:`LayerCache.extend`: the work buffer is materialised (the past dequantized, the
    current K/V written at ``[length, T)``);
-2. the current queries attend over slots ``< T`` only: :func:`xsv_jax.model.attention.prefix_attention`
+2. the current queries attend over slots ``< T`` only: :func:`xsv_jax.kvcache.attention.prefix_attention`
    visits key blocks up to ``T`` (a dynamic trip count), so attention costs what is valid, not
    what is allocated;
 3. :meth:`LayerCache.compress`: optionally quantize the whole work buffer (slots ``>= T``
@@ -121,6 +121,7 @@ import numpy as np
 from flax import struct
 
 from xsv_jax.kvcache import formats, prune
+from xsv_jax.kvcache.attention import computed_after, prefix_attention
 from xsv_jax.kvcache.policies import (
     BlockSignals,
     CachePolicy,
@@ -132,7 +133,6 @@ from xsv_jax.kvcache.policies import (
     policy_names,
 )
 from xsv_jax.kvcache.quant import QUANT_MODES, Quantizer
-from xsv_jax.model.attention import computed_after, prefix_attention
 
 Array = jax.Array
 

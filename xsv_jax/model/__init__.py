@@ -2,8 +2,8 @@
 
 =====================  ==============================================================
 ``config``             :class:`~xsv_jax.model.config.ModelConfig` and its presets
-``layers``             the transformer blocks (Dense, Mlp, Attention, Block, 2-D RoPE)
-``attention``          the attention kernels (over all keys, over a cache's valid prefix)
+``layers``             the transformer blocks (Dense, Mlp, Attention, Block, 2-D RoPE); their
+                       attention kernels are :mod:`xsv_jax.kvcache.attention`
 ``dino``               the DINOv2 patch encoder
 ``aggregator``         the alternating frame / global attention trunk
 ``heads``              the camera, dense (depth, points) and track heads, and their registry
@@ -16,7 +16,7 @@ The submodules are not imported here: ``xsv_jax.model.config`` is read by the he
 and importing the network eagerly would make every such import load the whole model.
 """
 
-__all__ = ["aggregator", "attention", "config", "dino", "flops", "heads", "layers", "network", "precision"]
+__all__ = ["aggregator", "config", "dino", "flops", "heads", "layers", "network", "precision"]
 
 
 def __getattr__(name: str):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from xsv_jax.model.attention import dot_product_attention
+from xsv_jax.kvcache.attention import dot_product_attention
 from xsv_jax.parallel import sharding
 
 __all__ = [

@@ -2,7 +2,7 @@
 
 ``core``: the stream's state, its one chunk step and the compiled programs of every entry point
 (its names are re-exported here: ``xsv_jax.stream.stream_scan`` is ``xsv_jax.stream.core.stream_scan``).
-``state_io``: a stream's state saved to and resumed from disk. ``hostmem``: host memory handed
+``hostmem``: host memory handed
 back to the system between long runs.
 """
 
