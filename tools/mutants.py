@@ -345,6 +345,14 @@ MUTANTS = (
             "tests/test_formats.py::test_sharding_places_a_stored_cache_as_its_format_says",
         ),
     ),
+    # the package's layering (docs/architecture.md, "Layers")
+    Mutant(
+        "cache_imports_the_stream",
+        "xsv_jax/kvcache/prune.py",
+        "def gather_tokens(",
+        "def _upward():\n    from xsv_jax.stream import core  # noqa: F401\n\n\ndef gather_tokens(",
+        ("tests/test_package.py::test_imports_run_down_the_layers",),
+    ),
 )
 
 

@@ -6,56 +6,5 @@
 back to the system between long runs.
 """
 
-from xsv_jax.stream.core import (
-    PER_FRAME_KEYS,
-    SCAN_CHUNK,
-    CachePass,
-    CompiledChunk,
-    CompiledScan,
-    CompiledStep,
-    StreamState,
-    cache_bytes_in_use,
-    cache_nbytes,
-    check_chunk,
-    chunk_frames,
-    chunk_step,
-    clear_programs,
-    compile_chunk,
-    compile_scan,
-    compile_step,
-    compiled_programs,
-    format_bytes,
-    init_state,
-    memory_summary,
-    scan_frames,
-    stream_chunk,
-    stream_scan,
-    stream_step,
-)
-
-__all__ = [
-    "CachePass",
-    "CompiledChunk",
-    "CompiledScan",
-    "CompiledStep",
-    "PER_FRAME_KEYS",
-    "SCAN_CHUNK",
-    "StreamState",
-    "cache_bytes_in_use",
-    "cache_nbytes",
-    "check_chunk",
-    "chunk_frames",
-    "chunk_step",
-    "clear_programs",
-    "compile_chunk",
-    "compile_scan",
-    "compile_step",
-    "compiled_programs",
-    "format_bytes",
-    "init_state",
-    "memory_summary",
-    "scan_frames",
-    "stream_chunk",
-    "stream_scan",
-    "stream_step",
-]
+from xsv_jax.stream.core import *  # noqa: F403  (the names of core.__all__, listed once there)
+from xsv_jax.stream.core import __all__ as __all__
