@@ -99,6 +99,35 @@ def pytest_collection_modifyitems(session, config, items):
     _mark_the_slow_tier(config, items)
 
 
+#: Modules that compile the same programs (test_stream.py's small model, frame size, caches and
+#: clips) run on one xdist worker, each program compiled once for both: module -> the module
+#: whose worker takes it.
+SAME_WORKER = {"test_stream_programs.py": "test_stream.py"}
+
+
+def scheduling_scope(nodeid: str) -> str:
+    """The unit xdist hands to a worker for ``nodeid``: its module's path, or that of the module
+    :data:`SAME_WORKER` pairs it with."""
+    path = nodeid.split("::", 1)[0]
+    folder, _, name = path.rpartition("/")
+    partner = SAME_WORKER.get(name)
+    return path if partner is None else f"{folder}/{partner}" if folder else partner
+
+
+@pytest.hookimpl(optionalhook=True, tryfirst=True)
+def pytest_xdist_make_scheduler(config, log):
+    """``--dist loadfile`` (the Makefile's), with :data:`SAME_WORKER`'s modules kept together."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class ModulesSharingPrograms(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return scheduling_scope(nodeid)
+
+    return ModulesSharingPrograms(config, log)
+
+
 def _mark_the_slow_tier(config, items) -> None:
     """Marks ``slow`` the tests :data:`tiers.SLOW_TESTS` leaves to the slow tier; on a run that
     collects whole folders, an entry naming no collected test stops the run (it would move

@@ -11,7 +11,8 @@ frames at any position, frame 0 included). Oracles, with their bounds:
   once, so XLA may round them differently), bit for bit at ``c = 1``;
 * the cache length follows the policy's rule from the frames the stream kept: ``+N`` a stored
   frame, capped at the policy's store (no cap unbounded);
-* with ``skip_nonfinite`` a bad frame is flagged and every other frame's outputs equal those of
+* with ``skip_nonfinite`` a bad frame (a NaN / Inf pixel, or a finite one whose tokens
+  overflow) is flagged and every other frame's outputs equal those of
   the stream without the bad frames (bit for bit: the same program on the same values);
   without it the frames before the first bad one are untouched and the bad ones flagged;
 * an unbounded float cache's depth, points and confidences equal ``forward(causal=True)`` within
@@ -112,6 +113,9 @@ SLOW_PROGRAMS = PROGRAMS + (
     Program("xstream_ktvc_big", (84, 112), 1, _cache("xstream", max_tokens=700, quant="KTVC"), chunk=5, scan_frames=16),
 )
 MAX_FRAMES = 24
+#: A bad frame's one bad pixel: non-finite, or finite and so large that its tokens overflow
+#: (found only after the frame ran: a chunk holding it runs again without it).
+BAD_VALUES = (np.nan, np.inf, -np.inf, np.float32(3e38))
 
 
 @functools.lru_cache(maxsize=1)
@@ -267,7 +271,7 @@ def streams(draw, programs):
     program = draw(st.sampled_from(programs))
     frames = draw(st.integers(1, MAX_FRAMES))
     total = max(frames, program.scan_frames)
-    bad = draw(st.dictionaries(st.integers(0, total - 1), st.sampled_from([np.nan, np.inf, -np.inf]), max_size=2))
+    bad = draw(st.dictionaries(st.integers(0, total - 1), st.sampled_from(BAD_VALUES), max_size=2))
     return program, frames, bad, draw(st.integers(0, 2**31 - 1))
 
 
@@ -406,10 +410,15 @@ def test_readme_unbounded_scan_on_nine_frames_of_84x112():
 
 
 @pytest.mark.parametrize("program", [PROGRAMS[2], PROGRAMS[0]], ids=lambda p: f"chunk{p.chunk}")
-@pytest.mark.parametrize("bad", [{0: np.nan}, {2: np.inf}, {1: np.nan, 4: -np.inf}], ids=["frame0", "frame2", "two"])
+@pytest.mark.parametrize(
+    "bad",
+    [{0: np.nan}, {2: np.inf}, {1: np.nan, 4: -np.inf}, {1: np.float32(3e38)}],
+    ids=["frame0", "frame2", "two", "overflow_inside_a_chunk"],
+)
 def test_a_bad_frame_is_left_out_on_every_path(program, bad):
     """``stream_step``, ``stream_chunk`` and ``stream_scan`` at one frame a call and at four: a
-    NaN / Inf frame (the first one included) is flagged and not stored, and every other frame's
+    NaN / Inf frame (the first one included), or one whose finite pixel overflows its tokens
+    (found after its chunk ran), is flagged and not stored, and every other frame's
     outputs are those of the stream without it (``check_stream``'s oracles)."""
     assert program.skip_nonfinite
     check_stream(program, 6, bad, seed=11)

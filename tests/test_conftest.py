@@ -165,3 +165,15 @@ def test_a_tier_entry_naming_no_test_stops_a_whole_suite_run(tmp_path):
     res = _tier_probe(tmp_path, {"test_probe.py::test_move": "ok", "test_probe.py::test_renamed": "stale"})
     assert res.returncode != 0 and "test_probe.py::test_renamed" in res.stdout + res.stderr, res.stdout
     assert "passed" not in res.stdout
+
+
+def test_modules_sharing_programs_go_to_one_worker():
+    """xdist hands test_stream.py and test_stream_programs.py out as one unit (they compile the
+    same programs); every other module is its own unit."""
+    from conftest import scheduling_scope
+
+    stream = scheduling_scope("tests/test_stream.py::test_stream_scan_output_shapes")
+    assert scheduling_scope("tests/test_stream_programs.py::test_stream_step_compiles_once_over_a_loop") == stream
+    assert scheduling_scope("tests/test_stream_programs.py::test_x[case]") == stream == "tests/test_stream.py"
+    assert scheduling_scope("test_stream_programs.py::t") == "test_stream.py"
+    assert scheduling_scope("tests/test_train.py::test_a") == "tests/test_train.py"

@@ -36,17 +36,23 @@ def model():
 
 
 def test_stream_scan_output_shapes(model):
+    """The outputs' shapes and dtypes, from ``stream_scan`` traced (``eval_shape``: the property
+    is structural, so nothing compiles). Their values (finite, ``cache_len`` by the rule, equal
+    to ``forward(causal=True)``) are test_config_space.py's oracles."""
     config, params, video = model
-    out = xsv_jax.stream_scan(params, video[:3], config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
+    out = jax.eval_shape(
+        lambda p, v: xsv_jax.stream_scan(p, v, config=config, cache=xsv_jax.CacheConfig(policy="unbounded")),
+        params,
+        video[:3],
+    )
     s, (h, w) = 3, HW
     chex.assert_shape(out["pose_enc"], (s, 9))
     chex.assert_shape(out["depth"], (s, h, w, 1))
     chex.assert_shape([out["depth_conf"], out["world_points_conf"]], (s, h, w))
     chex.assert_shape(out["world_points"], (s, h, w, 3))
     chex.assert_type([out["pose_enc"], out["depth"], out["world_points"]], jnp.float32)
-    chex.assert_tree_all_finite({k: v for k, v in out.items() if k != "cache_len"})
-    n = config.tokens_per_frame(HW)
-    np.testing.assert_array_equal(out["cache_len"], [n, 2 * n, 3 * n])
+    chex.assert_shape([out["cache_len"], out["frame_valid"]], (s,))
+    chex.assert_type([out["cache_len"], out["frame_valid"]], [jnp.int32, jnp.bool_])
 
 
 def test_batched_video_has_leading_batch(model):
@@ -54,7 +60,6 @@ def test_batched_video_has_leading_batch(model):
     batched = jnp.stack([video[:3], video[3:6]])
     out = xsv_jax.stream_scan(params, batched, config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
     chex.assert_shape(out["depth"], (2, 3, *HW, 1))
-    # 3 frames: the one-stream program of test_stream_scan_output_shapes (compiled once)
     single = xsv_jax.stream_scan(params, video[3:6], config=config, cache=xsv_jax.CacheConfig(policy="unbounded"))
     np.testing.assert_allclose(out["depth"][1], single["depth"], rtol=1e-5)
 
@@ -88,16 +93,22 @@ def test_offline_forward_sees_future_frames(model):
     ],
 )
 def test_stream_step_state_is_fixed_shape(model, cache):
+    """``stream_step``'s program maps a state to a state of the same tree, shapes and dtypes, so
+    (the same program for the same input) every later step does too: the state never grows.
+    Traced only (``eval_shape``: the property is structural); the frame counter and the cache
+    length as they run are test_config_space.py's and test_stream_step_compiles_once_over_a_loop's."""
     config, params, video = model
     state = xsv_jax.init_state(config, cache, image_hw=HW, max_frames=5)
-    spec = jax.tree.map(lambda x: (x.shape, x.dtype), state)
-    structure = jax.tree.structure(state)
-    for t in range(4):
-        state, out = xsv_jax.stream_step(params, state, video[t], config=config, cache=cache)
-        assert jax.tree.structure(state) == structure
-        assert jax.tree.map(lambda x: (x.shape, x.dtype), state) == spec
-    assert int(state.frame) == 4
-    chex.assert_shape(out["depth"], (1, *HW, 1))
+    present = jnp.ones((1,), bool)
+    new, out = jax.eval_shape(
+        lambda p, s, f: stream_mod._chunk_jit(p, s, f[None, None], present, config=config, skip_nonfinite=True),
+        params,
+        state,
+        video[0],
+    )
+    assert jax.tree.structure(new) == jax.tree.structure(state)
+    assert jax.tree.map(lambda x: (x.shape, x.dtype), new) == jax.tree.map(lambda x: (x.shape, x.dtype), state)
+    chex.assert_shape(out["depth"], (1, 1, *HW, 1))
 
 
 def test_stream_step_matches_stream_scan(model):

@@ -22,10 +22,11 @@ SLOW_TESTS: dict[str, str] = {
     # the stream: one shape and cache per claim in the default tier
     "test_stream.py::test_stream_scan_in_chunks_equals_frame_by_frame[cache1]":
         "[cache0] (unbounded); chunk equivalence over every policy: test_config_space",
-    "test_stream.py::test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it[nan_pixel_ends_a_chunk-unbounded]":
-        "the xstream_int4 case and test_config_space's bad frames on every path",
-    "test_stream.py::test_stream_step_state_is_fixed_shape[cache2]": "[cache0], [cache1] (unbounded, prune + INT4)",
-    "test_stream.py::test_stream_step_state_is_fixed_shape[cache3]": "[cache0], [cache1] (unbounded, prune + INT4)",
+    "test_stream.py::test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it":
+        "test_config_space's bad frames (NaN, Inf, an overflowing pixel; frame 0 included) on every path, "
+        "with and without skip_nonfinite; "
+        "a left-out frame on packed storage: test_cache_oracle's drawn left-out frames, "
+        "test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was",
     "test_stream_programs.py::test_stream_scan_traces_once_and_does_not_grow[cache0]":
         "[cache1] (prune + INT4); test_stream_step_compiles_once_over_a_loop",
     "test_stream_programs.py::test_step_computes_the_rope_tables_once_for_all_blocks":
@@ -107,8 +108,6 @@ SLOW_TESTS: dict[str, str] = {
         "test_distributed.py::test_two_processes_split_a_batch_and_gather_the_same_outputs (devices of two "
         "processes); test_rule_table_splits_blocks_megatron_style (the sharding rules)",
     # second cases of one claim
-    "test_stream.py::test_nonfinite_frame_is_skipped_and_later_frames_equal_a_run_without_it"
-    "[overflow_inside_a_chunk-unbounded]": "the xstream_int4 cases; test_config_space's bad frames on every path",
     "test_stream.py::test_forward_shapes_both_modes":
         "test_parity.py's batch forward against the reference; test_config_space's forward(causal=True) oracle",
     "test_stream.py::test_batched_video_has_leading_batch": "test_config_space draws batches of 2 and 3",
