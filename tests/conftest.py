@@ -196,8 +196,9 @@ def count_calls(monkeypatch, module, name: str) -> dict:
 def load_family_fixture(folder: pathlib.Path):
     """``(meta, golden, aggregator params, config)`` of a family policy's fixture folder
     (``tests/data/<policy>``, written by ``tools/make_*_fixtures.py``): its ``meta.json``, its
-    golden arrays, the reference's random weights as aggregator params, and the config of its
-    small architecture."""
+    golden arrays, the reference's random weights as aggregator params (``weights.npz``, or the
+    file its ``meta["weights"]`` names, relative to the folder), and the config of its small
+    architecture."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -208,7 +209,7 @@ def load_family_fixture(folder: pathlib.Path):
     meta = json.loads((folder / "meta.json").read_text())
     with np.load(folder / "golden.npz") as g:
         golden = {k: g[k] for k in g.files}
-    with np.load(folder / "weights.npz") as w:
+    with np.load(folder / meta.get("weights", "weights.npz")) as w:
         params, report = state_dict_to_params({k: w[k] for k in w.files})
     assert not report["missing"] and not report["unexpected"], report
     arch = meta["architecture"]

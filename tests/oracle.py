@@ -259,6 +259,13 @@ def ffn_importance(residual: np.ndarray, special: int, grid: tuple[int, int], al
     return np.concatenate([shift[:special], (alpha * smooth + (1 - alpha) * shift[special:].reshape(gh, gw)).ravel()])
 
 
+def key_diversity(k: np.ndarray) -> np.ndarray:
+    """OVGGT's ``baseline`` importance of ``k [heads, n, D]``: one minus each token's unit key
+    dotted with the mean unit key of the ``n``, averaged over the heads -> ``[n]``."""
+    unit = k.astype(np.float64) / np.maximum(np.linalg.norm(k.astype(np.float64), axis=-1, keepdims=True), 1e-12)
+    return 1 - (unit * unit.mean(1, keepdims=True)).sum(-1).mean(0)
+
+
 def ovggt_keep(
     k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray], weight: float = 0.5
 ) -> tuple[list[list[int]], Optional[float]]:

@@ -9,7 +9,9 @@ ranking, the mean score the next frame's budgets read, the per-head kept token i
 the ranking sorted by, the importance each block handed on and the layers' output tokens. The
 library, from the same weights and patches, protects the same prefix, gives every layer the
 same budgets, keeps the same ids per head at every frame and layer, and its outputs are within
-1e-5 relative (float32 both).
+1e-5 relative (float32 both). ``tests/data/ovggt_baseline`` is the same model (the same weights)
+with the reference's ``baseline`` scorer over the first 24 frames: each global layer hands on the
+key diversity of its last ``N`` kept keys after its eviction; the same comparisons hold.
 """
 
 from __future__ import annotations
@@ -32,11 +34,44 @@ from xsv_jax.model.aggregator import add_special_tokens, run_layers
 from xsv_jax.model.config import ModelConfig
 
 DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
+BASELINE = DATA.parent / "ovggt_baseline"
 
 
 @pytest.fixture(scope="module")
 def reference():
     return load_family_fixture(DATA)
+
+
+@pytest.fixture(scope="module")
+def baseline_reference():
+    """The ``baseline`` scorer's fixture (``tools/make_ovggt_fixtures.py --baseline-out``)."""
+    return load_family_fixture(BASELINE)
+
+
+def _kept_tails(golden) -> np.ndarray:
+    """``[F, L, heads, N]`` the ids of each head's last ``N`` kept slots after each frame."""
+    n = golden["importance"].shape[-1]
+    return np.take_along_axis(golden["ids"], golden["lengths"][:, :, None, None] - n + np.arange(n), axis=-1)
+
+
+def _claims(name, golden):
+    """The fixture exercises what it claims: many evictions of both rankings, budgets that move,
+    history anchors chosen (then, over 48 frames, demoted first in, first out); with the
+    ``baseline`` scorer, importance read from kept slots that are not all the current frame's,
+    per head where the heads ranked apart."""
+    assert sorted(set(golden["anchor_count"].tolist())) == [17, 21, 25, 29]
+    fallback = (golden["evicted"] & ~golden["hybrid"]).sum()
+    if name == "reference":
+        assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100 and fallback >= 40
+        assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10 and golden["fifo"].sum() >= 3
+        return
+    assert golden["evicted"].sum() >= 80 and golden["hybrid"].sum() >= 60 and fallback >= 20
+    assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
+    tails = _kept_tails(golden)
+    frames, _, _, n = tails.shape
+    current = n * np.arange(frames)[:, None, None, None] + np.arange(n)
+    assert (tails != current).any(axis=(2, 3)).sum() >= 80  # older tokens among the last N
+    assert (tails[:, :, 0] != tails[:, :, 1]).any(axis=-1).sum() >= 10  # the heads' own slots
 
 
 def _options(meta, **changes) -> tuple:
@@ -96,40 +131,6 @@ def _stream(meta, golden, params, config, quant_mode=None, frames=None, budget_c
         yield f, np.asarray(budgets), int(anchor), kv, np.asarray(out)
 
 
-@pytest.mark.parametrize("budget_cap", [None, 1.5])
-def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(reference, budget_cap):
-    """Also with ``budget_cap=1.5`` (96 slots a layer instead of 184): the fixture's budgets
-    (49-89) never reach the cap, so nothing changes but the allocation."""
-    meta, golden, params, config = reference
-    cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
-    assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
-        184 if budget_cap is None else 96
-    )
-    # the fixture exercises what it claims: many evictions of both rankings, budgets that move,
-    # history anchors chosen, then demoted first in, first out
-    assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100
-    assert (golden["evicted"] & ~golden["hybrid"]).sum() >= 40
-    assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
-    assert sorted(set(golden["anchor_count"].tolist())) == [17, 21, 25, 29] and golden["fifo"].sum() >= 3
-    worst = 0.0
-    for f, budgets, anchor, kv, out in _stream(meta, golden, params, config, budget_cap=budget_cap):
-        assert anchor == golden["anchor_count"][f], f
-        np.testing.assert_array_equal(budgets, golden["budgets"][f], err_msg=f"budgets at frame {f}")
-        for i, layer in enumerate(kv):
-            length = int(layer.length)
-            assert length == golden["lengths"][f, i], (f, i)
-            np.testing.assert_array_equal(
-                np.asarray(layer.ids)[0, :, :length],
-                golden["ids"][f, i, :, :length],
-                err_msg=f"kept ids at frame {f}, layer {i}",
-            )
-            assert abs(float(layer.policy_state.score) - golden["scores"][f, i]) <= 1e-6, (f, i)
-            assert rel_err(np.asarray(layer.policy_state.importance)[0], golden["importance"][f, i]) < 1e-5, (f, i)
-        worst = max(worst, rel_err(out, golden["outputs"][f]))
-        assert rel_err(out, golden["outputs"][f]) < 1e-5, f
-    assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
-
-
 class _Ranked(NamedTuple):
     """OVGGT's state plus the scores of its last ranking (for the test)."""
 
@@ -171,30 +172,106 @@ class _Recording(policies.OVGGT):
         return idx, length, state._replace(ranked=scores)
 
 
-def test_the_ranking_scores_equal_the_reference(reference, monkeypatch):
-    """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
-    importance, the same for every head; the first layer: each head's negated cosine), at
-    every candidate slot of every evicting layer and frame, within 1e-5."""
+def _recorded(reference, budget_cap=None) -> list[dict]:
+    """The library on a fixture (:func:`_stream` with :class:`_Recording`), per frame as NumPy:
+    the budgets, the protected prefix, per layer the length, kept ids, mean score, importance and
+    ranking scores, and the outputs."""
     meta, golden, params, config = reference
-    n = meta["tokens_per_frame"]
+    n, depth = meta["tokens_per_frame"], config.aggregator.depth
     work = (
-        kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], quant=None)
-        .selector.for_family(config.aggregator.depth)
+        kvcache.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap)
+        .selector.for_family(depth)
         .capacity(n, meta["max_tokens"], 1)
         .work
     )
-    monkeypatch.setitem(policies.POLICIES, "ovggt", _Recording)
+    frames = []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(policies.POLICIES, "ovggt", _Recording)
+        for _, budgets, anchor, kv, out in _stream(meta, golden, params, config, budget_cap=budget_cap, work=work):
+            states = [layer.policy_state for layer in kv]
+            frames.append(
+                dict(
+                    budgets=budgets,
+                    anchor=anchor,
+                    lengths=[int(layer.length) for layer in kv],
+                    ids=[np.asarray(layer.ids)[0] for layer in kv],
+                    score=[float(st.score) for st in states],
+                    importance=[np.asarray(st.importance)[0] for st in states],
+                    ranked=[np.asarray(st.ranked)[0] for st in states],
+                    out=out,
+                )
+            )
+    return frames
+
+
+@pytest.fixture(scope="module")
+def streamed():
+    """:func:`_recorded` once per fixture and budget cap: the parity and ranking tests read the
+    same run (one compiled program)."""
+    runs = {}
+
+    def get(name, reference, budget_cap=None):
+        if (name, budget_cap) not in runs:
+            runs[name, budget_cap] = _recorded(reference, budget_cap)
+        return runs[name, budget_cap]
+
+    return get
+
+
+@pytest.mark.parametrize(
+    "fixture,budget_cap",
+    [
+        pytest.param("reference", None, id="None"),
+        pytest.param("reference", 1.5, id="1.5"),
+        pytest.param("baseline_reference", None, id="baseline"),
+    ],
+)
+def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, streamed, fixture, budget_cap):
+    """On both fixtures (``repr_shift_spatial``; ``baseline``: the importance each layer hands on
+    is the key diversity of its kept keys); also with ``budget_cap=1.5`` (96 slots a layer
+    instead of 184): the fixture's budgets (49-89) never reach the cap, so nothing changes but
+    the allocation."""
+    meta, golden, params, config = reference = request.getfixturevalue(fixture)
+    cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
+    assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
+        184 if budget_cap is None else 96
+    )
+    _claims(fixture, golden)
+    assert meta["scorer"] == ("baseline" if fixture == "baseline_reference" else "repr_shift_spatial")
+    worst = 0.0
+    for f, ours in enumerate(streamed(fixture, reference, budget_cap)):
+        assert ours["anchor"] == golden["anchor_count"][f], f
+        np.testing.assert_array_equal(ours["budgets"], golden["budgets"][f], err_msg=f"budgets at frame {f}")
+        for i, length in enumerate(ours["lengths"]):
+            assert length == golden["lengths"][f, i], (f, i)
+            np.testing.assert_array_equal(
+                ours["ids"][i][:, :length], golden["ids"][f, i, :, :length], err_msg=f"kept ids at frame {f}, layer {i}"
+            )
+            assert abs(ours["score"][i] - golden["scores"][f, i]) <= 1e-6, (f, i)
+            assert rel_err(ours["importance"][i], golden["importance"][f, i]) < 1e-5, (f, i)
+        worst = max(worst, rel_err(ours["out"], golden["outputs"][f]))
+        assert rel_err(ours["out"], golden["outputs"][f]) < 1e-5, f
+    assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
+
+
+@pytest.mark.parametrize("fixture", ["reference", "baseline_reference"])
+def test_the_ranking_scores_equal_the_reference(request, streamed, fixture):
+    """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
+    importance, the same for every head; the first layer: each head's negated cosine), at
+    every candidate slot of every evicting layer and frame, within 1e-5, on both fixtures."""
+    reference = request.getfixturevalue(fixture)
+    golden = reference[1]
     worst, compared = 0.0, 0
-    for f, _, _, kv, _ in _stream(meta, golden, params, config, work=work):
-        for i, layer in enumerate(kv):
+    for f, ours in enumerate(streamed(fixture, reference)):
+        for i, ranked in enumerate(ours["ranked"]):
             if not golden["evicted"][f, i]:
                 continue
             ref = golden["rank_scores"][f, i]
             cand = ~np.isnan(ref)
-            ours = np.asarray(layer.policy_state.ranked)[0][:, : ref.shape[-1]]
-            worst = max(worst, float(np.abs(ours[cand] - ref[cand]).max()))
+            mine = ranked[:, : ref.shape[-1]]
+            worst = max(worst, float(np.abs(mine[cand] - ref[cand]).max()))
             compared += int(cand.sum())
-    assert compared > 10_000 and 0.0 < worst < 1e-5, (compared, worst)
+    assert compared > (10_000 if fixture == "reference" else 5_000) and 0.0 < worst < 1e-5, (compared, worst)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,8 +363,10 @@ def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
 def test_options_are_checked():
     with pytest.raises(ValueError, match="unknown OVGGT anchor strategy"):
         policies.OVGGT(anchors="confidence")
-    with pytest.raises(ValueError, match="unknown OVGGT scorer"):
+    with pytest.raises(ValueError, match=r"unknown OVGGT scorer 'attention' \(option 'scorer'\)"):
         policies.OVGGT(scorer="attention")
+    assert "ffn_residual" not in policies.OVGGT(scorer="baseline").signals  # (its importance: the kept keys)
+    assert "ffn_residual" in policies.OVGGT(scorer="repr_shift").signals
     with pytest.raises(ValueError, match="importance_weight must be in"):
         policies.OVGGT(importance_weight=1.5)
     assert policies.OVGGT().anchor_interval == 250 and policies.OVGGT().anchor_keep_ratio == 0.05
@@ -330,26 +409,31 @@ def test_xsv_stream_runs_it(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "mode,bits,straight",
+    "mode,bits,straight,scorer",
     [
-        (None, 4, False),
-        ("KCVT", 4, False),
-        ("KTVT", 2, False),
-        pytest.param("KCVT", 2, False, marks=pytest.mark.slow),
-        pytest.param("KCVT", 4, True, marks=pytest.mark.slow),
-        pytest.param("KCVC", 4, False, marks=pytest.mark.slow),
+        pytest.param(None, 4, False, "repr_shift_spatial", id="None-4-False"),
+        pytest.param("KCVT", 4, False, "repr_shift_spatial", id="KCVT-4-False"),
+        pytest.param("KTVT", 2, False, "repr_shift_spatial", id="KTVT-2-False"),
+        pytest.param("KCVT", 4, False, "baseline", id="KCVT-4-False-baseline"),
+        pytest.param("KCVT", 2, False, "repr_shift_spatial", id="KCVT-2-False", marks=pytest.mark.slow),
+        pytest.param("KCVT", 4, True, "repr_shift_spatial", id="KCVT-4-True", marks=pytest.mark.slow),
+        pytest.param("KCVC", 4, False, "repr_shift_spatial", id="KCVC-4-False", marks=pytest.mark.slow),
+        pytest.param("KTVT", 2, False, "baseline", id="KTVT-2-False-baseline", marks=pytest.mark.slow),
+        pytest.param("KCVT", 4, True, "baseline", id="KCVT-4-True-baseline", marks=pytest.mark.slow),
     ],
 )
-def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight):
+def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight, scorer):
     """Three layers sharing one budget on random K/V and FFN residuals, frames of 1 special token
     and a 2 x 4 patch grid, anchors every 3 frames (at most 2, half a frame each), every storage
     format: the protected prefix, the budgets, the per-head kept ids and stored K equal the
     oracle's (``oracle.ovggt_keep`` on the stored keys, importance from ``oracle.ffn_importance``
-    of the previous layer's residual); outputs within 1e-5."""
+    of the previous layer's residual, or with ``scorer="baseline"`` ``oracle.key_diversity`` of
+    the previous layer's last ``n`` kept keys as its attention read them: the dequantized past,
+    the current keys as given); the importance each layer hands on and the outputs within 1e-5."""
     import oracle
 
     layers, b, h, n, d, c, frames, max_tokens = 3, 1, 2, 9, 64, 16, 24, 30
-    options = (("anchor_interval", 3), ("max_anchors", 2), ("anchor_keep_ratio", 0.5))
+    options = (("anchor_interval", 3), ("max_anchors", 2), ("anchor_keep_ratio", 0.5), ("scorer", scorer))
     cfg = xsv_jax.CacheConfig(
         policy="ovggt",
         max_tokens=max_tokens,
@@ -391,7 +475,10 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
             outs.append(out)
         return tuple(new), budgets, anchor, jnp.stack(outs)
 
-    anchors, changes, hybrid = set(), set(), 0
+    def ref_tail_ids(full_ids, kept, n):
+        return np.stack([full_ids[x, kept[x][-n:]] for x in range(h)])
+
+    anchors, changes, hybrid, tails_older = set(), set(), 0, 0
     for f in range(frames):
         q = rng.standard_normal((layers, b, h, n, d)).astype(np.float32)
         k = rng.standard_normal((layers, b, h, n, d)).astype(np.float32) + offset
@@ -406,6 +493,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
         assert int(anchor) == want_anchor, f
         anchors.add(want_anchor)
         changes.add(tuple(expected.tolist()))
+        handed = None  # the importance the layer before hands on
         for i, (layer, ref) in enumerate(zip(kv, refs)):
             if ref.k is None:
                 ref.k = np.zeros((h, 0, d), np.float32)
@@ -414,11 +502,17 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
             full_k = np.concatenate([ref.k, k[i, 0]], 1)
             full_v = np.concatenate([ref.v, v[i, 0]], 1)
             full_ids = np.concatenate([ref.ids, np.broadcast_to(ids, (h, n))], 1)
-            importance = None if i == 0 else oracle.ffn_importance(residual[i - 1, 0], 1, (2, 4), 0.5)
+            importance = None if i == 0 else handed
             kept, score = oracle.ovggt_keep(full_k, n, want_anchor, int(expected[i]), importance)
             hybrid += importance is not None and score is not None
             kk = np.stack([full_k[x, kept[x]] for x in range(h)])
             vv = np.stack([full_v[x, kept[x]] for x in range(h)])
+            if scorer == "baseline":  # each head's last n kept keys (older ones where current were evicted)
+                handed = oracle.key_diversity(kk[:, -n:])
+                tails_older += int((ref_tail_ids(full_ids, kept, n) < f * n).any())
+            else:
+                handed = oracle.ffn_importance(residual[i, 0], 1, (2, 4), 0.5)
+            assert rel_err(np.asarray(layer.policy_state.importance)[0], handed) < 1e-5, (f, i)
             assert rel_err(np.asarray(outs)[i, 0], oracle.attention(q[i, 0], kk, vv)) < 1e-5, (f, i)
             ref.k, ref.v = ref.stored_form(kk, vv)
             ref.ids = np.stack([full_ids[x, kept[x]] for x in range(h)])
@@ -430,6 +524,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight)
             k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
             np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
     assert len(changes) >= 3 and anchors == {9, 13, 18} and hybrid >= 20
+    assert scorer != "baseline" or tails_older >= 20
 
 
 def test_coverage_equals_the_reference():

@@ -11,7 +11,10 @@ history anchors, and per global layer the budget it was given, whether it evicte
 ranking was hybrid, the mean score the next frame's budgets read, the per-head kept token ids
 (recovered by matching the kept keys to the concatenated ones, bit for bit), the scores the
 ranking sorted by (re-stated from the eviction's own inputs), the importance the block handed
-to the next layer, and the layer's output tokens.
+to the next layer, and the layer's output tokens. With ``--baseline-out`` it also writes the
+same record of the same model (the same weights: ``meta.json`` names the first folder's) with
+the ``baseline`` scorer (each global layer hands on the key diversity of its last ``N`` kept
+keys) over the first 24 frames.
 
 Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
 
@@ -20,17 +23,20 @@ Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
         e58ab5911936562c7cf5c9fa297363d6ad2948e3 src/ovggt | tar -x -C ref/ovggt-src
     python -m venv ref/env && ref/env/bin/pip install torch==2.13.0 numpy einops
     ref/env/bin/python tools/make_ovggt_fixtures.py --reference ref/ovggt-src \\
-        --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt
+        --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt \\
+        --baseline-out tests/data/ovggt_baseline
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
 embedding left out), ``golden.npz``, ``meta.json`` (architecture, budget, anchors, commit) and
-``coverage.npz`` (the coverage-anchor rule's ``compute_coverage`` on random depths and poses).
+``coverage.npz`` (the coverage-anchor rule's ``compute_coverage`` on random depths and poses);
+in the baseline folder ``golden.npz`` and ``meta.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 
@@ -49,6 +55,7 @@ ARCH = dict(
 )
 IMAGE_HW = (42, 56)  # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
 FRAMES = 48
+BASELINE_FRAMES = 24  # the baseline scorer's fixture: the same model, the first 24 frames
 MAX_TOKENS = 64  # per layer on average: total_budget = MAX_TOKENS * depth
 # the reference's defaults (OVGGT.__init__), but anchors every 6 frames (not 250) and a larger
 # share of each anchor protected (0.25, not 0.05: 5 % of 17 tokens rounds down to none)
@@ -62,8 +69,19 @@ def main() -> None:
     ap.add_argument("--reference", required=True, help="folder holding the reference's src/ovggt")
     ap.add_argument("--commit", required=True, help="the reference commit the folder was exported from")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--baseline-out", help="also the baseline scorer's fixture here (the weights of --out)")
     args = ap.parse_args()
     sys.path.insert(0, str(pathlib.Path(args.reference) / "src"))
+    out = pathlib.Path(args.out)
+    write_fixture(out, SCORER, FRAMES, args.commit)
+    coverage_cases(out)
+    if args.baseline_out:
+        write_fixture(pathlib.Path(args.baseline_out), "baseline", BASELINE_FRAMES, args.commit, weights_of=out)
+
+
+def run_reference(scorer: str, frames: int):
+    """The reference aggregator with ``scorer`` over the first ``frames`` frames of the patches:
+    ``(its state dict, what it did, torch's version)``."""
     import torch
     import torch.nn.functional as F
     from ovggt.layers.attention import Attention
@@ -78,7 +96,7 @@ def main() -> None:
         patch_embed="conv",
         aa_order=["frame", "global"],
         aa_block_size=1,
-        eviction_strategy=SCORER,
+        eviction_strategy=scorer,
         intra_frame_keep_ratio=1.0,
         spatial_alpha=SPATIAL_ALPHA,
         **ARCH,
@@ -132,7 +150,7 @@ def main() -> None:
 
     rng = np.random.default_rng(SEED)
     scene = rng.standard_normal((gh * gw, ARCH["embed_dim"])).astype(np.float32)
-    patches = np.stack([scene + 0.7 * rng.standard_normal(scene.shape).astype(np.float32) for _ in range(FRAMES)])
+    patches = np.stack([scene + 0.7 * rng.standard_normal(scene.shape).astype(np.float32) for _ in range(frames)])
 
     outputs = {i: [] for i in range(depth)}
     importance = {i: [] for i in range(depth)}
@@ -175,7 +193,7 @@ def main() -> None:
     past = [None] * depth
     images = torch.zeros(1, 1, 3, *IMAGE_HW)
     with torch.no_grad():
-        for f in range(FRAMES):
+        for f in range(frames):
             record.clear()
             fifo = False
             registered, fifo, _ = manager.should_become_anchor(frame_idx=f)  # as OVGGT.inference
@@ -249,14 +267,11 @@ def main() -> None:
         h.remove()
     Attention.eviction = original
 
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     state = {
         k: v.numpy()
         for k, v in agg.state_dict().items()
         if not k.startswith("patch_embed") and not k.startswith("_resnet")
     }
-    np.savez_compressed(out / "weights.npz", **{f"aggregator.{k}": v for k, v in state.items()})
     width = max(max(r) for r in rec["lengths"])
     golden = dict(
         patches=patches,
@@ -273,19 +288,33 @@ def main() -> None:
         fifo=np.asarray(rec["fifo"], bool),  # [F] an anchor registered with the oldest demoted
         outputs=np.stack([np.concatenate(outputs[i]) for i in range(depth)], 1).astype(np.float32),  # [F, L, N, C]
     )
+    return state, golden, torch.__version__
+
+
+def write_fixture(out: pathlib.Path, scorer: str, frames: int, commit: str, weights_of=None) -> None:
+    """``weights.npz`` (or, with ``weights_of``, a check that the weights are that folder's,
+    named in ``meta.json``), ``golden.npz`` and ``meta.json`` of the reference with ``scorer``."""
+    state, golden, torch_version = run_reference(scorer, frames)
+    out.mkdir(parents=True, exist_ok=True)
+    weights = {f"aggregator.{k}": v for k, v in state.items()}
+    if weights_of is None:
+        np.savez_compressed(out / "weights.npz", **weights)
+    else:  # the same seed, the same architecture: the same weights (the scorer has none)
+        with np.load(weights_of / "weights.npz") as w:
+            assert sorted(w.files) == sorted(weights) and all(np.array_equal(w[k], weights[k]) for k in w.files)
     np.savez_compressed(out / "golden.npz", **golden)
     meta = dict(
         reference="VAISR/OVGGT",
-        commit=args.commit,
-        torch=torch.__version__,
+        commit=commit,
+        torch=torch_version,
         architecture=ARCH,
         image_hw=IMAGE_HW,
-        frames=FRAMES,
-        tokens_per_frame=n,
+        frames=frames,
+        tokens_per_frame=int(golden["importance"].shape[-1]),
         max_tokens=MAX_TOKENS,
-        total_budget=total_budget,
+        total_budget=MAX_TOKENS * ARCH["depth"],
         temperature=0.5,
-        scorer=SCORER,
+        scorer=scorer,
         spatial_alpha=SPATIAL_ALPHA,
         importance_weight=IMPORTANCE_WEIGHT,
         anchors="fixed_interval",
@@ -294,13 +323,20 @@ def main() -> None:
         anchor_keep_ratio=ANCHOR_KEEP_RATIO,
         seed=SEED,
     )
+    if weights_of is not None:
+        meta["weights"] = os.path.relpath(weights_of / "weights.npz", out)
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
-    coverage_cases(out)
+    n = golden["importance"].shape[-1]
+    ids = golden["ids"]
+    current = np.arange(n)[None, None, None] + n * np.arange(frames)[:, None, None, None]  # [F, 1, 1, N]
+    tail = np.take_along_axis(ids, golden["lengths"][:, :, None, None] - n + np.arange(n), axis=-1)
     print(
-        f"evictions {int(golden['evicted'].sum())} of {golden['evicted'].size} layer-frames, "
-        f"{int(golden['hybrid'].sum())} hybrid; budgets {golden['budgets'].min()}..{golden['budgets'].max()}, "
+        f"{out.name} ({scorer}, {frames} frames): evictions {int(golden['evicted'].sum())} of "
+        f"{golden['evicted'].size} layer-frames, {int(golden['hybrid'].sum())} hybrid; budgets "
+        f"{golden['budgets'].min()}..{golden['budgets'].max()}, "
         f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors; anchor counts "
-        f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions"
+        f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions; "
+        f"{int((tail != current).any(axis=(2, 3)).sum())} layer-frames whose last {n} kept slots hold older tokens"
     )
 
 

@@ -239,6 +239,16 @@ MUTANTS = (
         ("tests/test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format",),
     ),
     Mutant(
+        "ovggt_baseline_importance_of_the_first_head",
+        "xsv_jax/kvcache/selective.py",
+        "return 1.0 - jnp.mean(jnp.sum(unit * mean, axis=-1), axis=1)",
+        "return 1.0 - jnp.sum(unit * mean, axis=-1)[:, 0]",
+        (
+            "tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[baseline]",
+            "tests/test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format[KCVT-4-False-baseline]",
+        ),
+    ),
+    Mutant(
         "ovggt_coverage_width_for_height",
         "xsv_jax/kvcache/selective.py",
         "(v_p >= 0) & (v_p < h)",

@@ -152,9 +152,9 @@ class CacheConfig:
         positions), ``"sink_window"`` (the first frame plus the most recent tokens),
         ``"infinite"`` (InfiniteVGGT: the first frame plus the most diverse keys, per head, in
         per-layer budgets), ``"ovggt"`` (OVGGT: a protected prefix of the first frame and history
-        anchors, then the old tokens' key diversity mixed with the current tokens' FFN-residual
-        importance, in InfiniteVGGT's per-layer budgets) or ``"unbounded"`` (StreamVGGT: keep everything; capacity
-        ``max_frames`` frames).
+        anchors, then the old tokens' key diversity mixed with the current tokens' importance,
+        FFN-residual or kept-key diversity, in InfiniteVGGT's per-layer budgets) or
+        ``"unbounded"`` (StreamVGGT: keep everything; capacity ``max_frames`` frames).
       max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``); under
         ``"infinite"`` the global layers share ``max_tokens * layers`` (the reference's
         ``total_budget``) and each camera trunk layer has ``max_tokens``.

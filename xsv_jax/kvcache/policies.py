@@ -426,8 +426,9 @@ class SelectiveState(NamedTuple):
     anchor_pose: Array  # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
 
 
-#: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid.
-OVGGT_SCORERS = ("repr_shift", "repr_shift_spatial")
+#: OVGGT's token scorers: the FFN residual's norm, raw or smoothed over the patch grid, or the
+#: diversity of the layer's kept keys (``baseline``).
+OVGGT_SCORERS = ("repr_shift", "repr_shift_spatial", "baseline")
 #: OVGGT's history-anchor strategies (``coverage`` needs the heads' depth and poses fed back).
 OVGGT_ANCHORS = ("none", "fixed_interval", "coverage")
 
@@ -444,8 +445,12 @@ class OVGGT(InfiniteVGGT):
     before the frame's attention (:func:`xsv_jax.kvcache.selective.evict`): ranked by the weighted mix
     of the old tokens' key diversity and the current tokens' importance -- the norm of the
     previous global layer's FFN residual for the same tokens (:meth:`observe`,
-    :meth:`follow`; ``scorer="repr_shift_spatial"`` smooths it over the patch grid) -- or, in
-    the first global layer of a frame, each head by key diversity alone. The per-layer
+    :meth:`follow`; ``scorer="repr_shift_spatial"`` smooths it over the patch grid), or with
+    ``scorer="baseline"`` the head-averaged diversity of the previous layer's last ``N`` kept
+    keys after its eviction (:func:`xsv_jax.kvcache.selective.kept_key_diversity`, computed in
+    :meth:`evict`; the keys its attention read: under a storage format the dequantized past
+    and the current frame's keys as computed) -- or, in the first global layer of a frame,
+    each head by key diversity alone. The per-layer
     budgets are InfiniteVGGT's (:class:`InfiniteVGGT`: shares of ``max_tokens * layers`` from
     the layers' last mean scores, here the scores the ranking used).
 
@@ -474,7 +479,7 @@ class OVGGT(InfiniteVGGT):
     def __post_init__(self):
         super().__post_init__()
         if self.scorer not in OVGGT_SCORERS:
-            raise ValueError(f"unknown OVGGT scorer {self.scorer!r}; expected one of {OVGGT_SCORERS}")
+            raise ValueError(f"unknown OVGGT scorer {self.scorer!r} (option 'scorer'); expected one of {OVGGT_SCORERS}")
         if self.anchors not in OVGGT_ANCHORS:
             raise ValueError(f"unknown OVGGT anchor strategy {self.anchors!r}; expected one of {OVGGT_ANCHORS}")
         if not 0.0 <= self.importance_weight <= 1.0:
@@ -484,8 +489,9 @@ class OVGGT(InfiniteVGGT):
 
     @property
     def signals(self) -> tuple[str, ...]:
-        """Also the heads' predictions with coverage anchors."""
-        return ("keys", "ffn_residual", "state") + (("predictions",) if self.anchors == "coverage" else ())
+        """The FFN residual but with the ``baseline`` scorer; the heads' predictions with coverage anchors."""
+        ffn = () if self.scorer == "baseline" else ("ffn_residual",)
+        return ("keys", *ffn, "state") + (("predictions",) if self.anchors == "coverage" else ())
 
     def for_frames(self, special, grid, image_hw):
         return dataclasses.replace(
@@ -543,7 +549,7 @@ class OVGGT(InfiniteVGGT):
         return tuple(s._replace(anchors=anchors) for s in (first, *states[1:]))
 
     def observe(self, block, state):
-        if self.grid is None:
+        if self.grid is None or self.scorer == "baseline":  # (baseline: set in evict)
             return state
         alpha = self.spatial_alpha if self.scorer == "repr_shift_spatial" else None
         return state._replace(importance=selective.ffn_importance(block.ffn_residual, self.special, self.grid, alpha))
@@ -582,7 +588,10 @@ class OVGGT(InfiniteVGGT):
             st.has_importance,
             self.importance_weight,
         )
-        return idx, length, st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1)
+        new = st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1)
+        if self.scorer == "baseline" and self.grid is not None:  # the importance handed to the next layer
+            new = new._replace(importance=selective.kept_key_diversity(step.k, idx, length, step.n))
+        return idx, length, new
 
     def select(self, step):
         raise NotImplementedError("policy 'ovggt' evicts before attention (evict)")

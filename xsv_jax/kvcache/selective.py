@@ -1,4 +1,4 @@
-"""OVGGT's self-selective caching with fixed shapes: FFN-residual importance, hybrid eviction, anchors.
+"""OVGGT's self-selective caching with fixed shapes: token importance, hybrid eviction, anchors.
 
 The reference (OVGGT, ``Block.forward``, ``Attention.eviction``, ``TokenImportanceScorer``,
 ``HistoryAnchorManager``) keeps, in each global layer's cache (``[B, heads, T, D]``: the
@@ -10,7 +10,8 @@ stored past and the current frame's ``N`` tokens, ``T`` growing):
   positioned -- the protected slots are the prefix of the cache as it stands);
 * when ``T`` exceeds the layer's budget, of the *candidates* ``[A, T)`` the ``budget - A`` with
   the highest score. With the current frame's importance at hand (every global layer but the
-  first of a frame: the previous layer's, :func:`ffn_importance`) the score is *hybrid*: the
+  first of a frame: the previous layer's, :func:`ffn_importance` of its FFN residual, or with
+  the ``baseline`` scorer :func:`kept_key_diversity` of its kept keys) the score is *hybrid*: the
   head-averaged key diversity ``1 - cos(k̂_j, mean k̂)`` of the old candidates ``[A, T - N)``
   and the importance of the new ones ``[T - N, T)``, each min-max normalised over its own
   group and weighted ``1 - w`` and ``w``; one set of slots for every head. Without it (the
@@ -35,11 +36,19 @@ import jax.numpy as jnp
 from jax import lax
 
 from xsv_jax.geometry import closed_form_inverse_se3, pose_encoding_to_extri_intri
-from xsv_jax.kvcache.diversity import similarity_scores
+from xsv_jax.kvcache.diversity import NORM_EPS, similarity_scores
 
 Array = jax.Array
 
-__all__ = ["coverage", "evict", "ffn_importance", "protected_count", "rank_scores"]
+__all__ = [
+    "coverage",
+    "evict",
+    "ffn_importance",
+    "kept_key_diversity",
+    "key_diversity",
+    "protected_count",
+    "rank_scores",
+]
 
 #: The reference's 3x3 smoothing kernel (a binomial / Gaussian-like one, sum 1).
 SMOOTHING_KERNEL = ((1.0, 2.0, 1.0), (2.0, 4.0, 2.0), (1.0, 2.0, 1.0))
@@ -77,6 +86,41 @@ def ffn_importance(residual: Array, special: int, grid: Optional[tuple[int, int]
             smooth = smooth + (SMOOTHING_KERNEL[di][dj] / 16.0) * padded[:, di : di + gh, dj : dj + gw]
     combined = alpha * smooth + (1.0 - alpha) * patches
     return jnp.concatenate([shift[:, :special], combined.reshape(b, gh * gw)], axis=1)
+
+
+def key_diversity(k: Array) -> Array:
+    """The ``baseline`` scorer's importance of ``k [B, heads, N, D]`` (``TokenImportanceScorer.
+    _baseline``): ``1 - mean_heads(k̂_j · mean_i(k̂_i))``, the mean over the ``N`` tokens given,
+    ``k̂ = k / max(||k||, 1e-12)``.
+
+    Returns:
+      ``[B, N]`` float32, higher = more diverse = more important.
+    """
+    x = k.astype(jnp.float32)
+    unit = x / jnp.maximum(jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True)), NORM_EPS)
+    mean = jnp.mean(unit, axis=2, keepdims=True)  # [B, heads, 1, D]
+    return 1.0 - jnp.mean(jnp.sum(unit * mean, axis=-1), axis=1)
+
+
+def kept_key_diversity(k_work: Array, idx: Array, length: Array, n: int) -> Array:
+    """The ``baseline`` importance a global layer hands to the next (the reference's
+    ``Block.forward``: ``k[:, :, -N:]`` of the layer's cache after its eviction): the
+    :func:`key_diversity` of each head's *last* ``n`` kept slots.
+
+    Those are the current call's ``n`` tokens unless the eviction dropped some of them; then
+    they include older kept tokens (of each head's own kept slots where the heads ranked
+    apart), as in the reference.
+
+    Args:
+      k_work: ``[B, heads, W, D]`` the work buffer's keys (what the step attended over).
+      idx, length: :func:`evict`'s kept slots ``[B, heads, store]`` and new length (``>= n``).
+      n: static tokens of the current call.
+
+    Returns:
+      ``[B, n]`` float32.
+    """
+    tail = lax.dynamic_slice_in_dim(idx, jnp.asarray(length, jnp.int32) - n, n, axis=2)  # [B, heads, n]
+    return key_diversity(jnp.take_along_axis(k_work, tail[..., None].astype(jnp.int32), axis=2))
 
 
 def protected_count(n: int, anchors: Array, keep_ratio: float, max_anchors: int) -> Array:
