@@ -12,6 +12,10 @@ same budgets, keeps the same ids per head at every frame and layer, and its outp
 1e-5 relative (float32 both). ``tests/data/ovggt_baseline`` is the same model (the same weights)
 with the reference's ``baseline`` scorer over the first 24 frames: each global layer hands on the
 key diversity of its last ``N`` kept keys after its eviction; the same comparisons hold.
+``tests/data/ovggt_intra`` is the same model with two-stage pruning (``intra_frame_keep_ratio
+=0.6``) over 24 frames: every frame after the first attends over the whole past and all its
+tokens, then each global layer keeps its 10 most important current tokens by its own FFN
+residual and evicts from the past plus those; the same comparisons hold.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from xsv_jax.model.config import ModelConfig
 
 DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
 BASELINE = DATA.parent / "ovggt_baseline"
+INTRA = DATA.parent / "ovggt_intra"
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +51,12 @@ def reference():
 def baseline_reference():
     """The ``baseline`` scorer's fixture (``tools/make_ovggt_fixtures.py --baseline-out``)."""
     return load_family_fixture(BASELINE)
+
+
+@pytest.fixture(scope="module")
+def intra_reference():
+    """Two-stage pruning's fixture (``tools/make_ovggt_fixtures.py --intra-out``)."""
+    return load_family_fixture(INTRA)
 
 
 def _kept_tails(golden) -> np.ndarray:
@@ -64,6 +75,16 @@ def _claims(name, golden):
     if name == "reference":
         assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100 and fallback >= 40
         assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10 and golden["fifo"].sum() >= 3
+        return
+    if name == "intra_reference":  # stage 1 on every later frame, stage 2 often (always hybrid)
+        assert golden["evicted"].sum() >= 60 and fallback == 0 and not golden["evicted"][0].any()
+        assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
+        frames, n = golden["ids"].shape[0], golden["importance"].shape[-1]
+        kept = int(n * 0.6)
+        current = golden["ids"] // n == np.arange(frames)[:, None, None, None]  # [F, L, heads, width]
+        assert (current[0].sum(-1) == n).all() and (current[1:].sum(-1) <= kept).all()
+        stage_one_only = ~golden["evicted"][1:] & (current[1:].sum(-1) == kept).all(-1)  # [F - 1, L]
+        assert stage_one_only.sum() >= 12  # layer-frames that stored their stage-1 tokens, no stage 2
         return
     assert golden["evicted"].sum() >= 80 and golden["hybrid"].sum() >= 60 and fallback >= 20
     assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
@@ -85,6 +106,8 @@ def _options(meta, **changes) -> tuple:
         max_anchors=meta["max_anchors"],
         anchor_keep_ratio=meta["anchor_keep_ratio"],
     )
+    if "intra_frame_keep_ratio" in meta:
+        options["intra_frame_keep_ratio"] = meta["intra_frame_keep_ratio"]
     return tuple({**options, **changes}.items())
 
 
@@ -155,6 +178,9 @@ class _Recording(policies.OVGGT):
         return _Ranked(*super().init_state(layer, batch), jnp.zeros((batch, 2, self.work), jnp.float32))
 
     def evict(self, step):
+        if self.selects_after_block:  # stage 2's scores, over the past and the stage-1 tokens
+            idx, length, state, scores = self.two_stage(step)
+            return idx, length, state._replace(ranked=scores)
         idx, length, state = super().evict(step)
         st = step.state
         anchor = self.protected(step.n, st)
@@ -224,13 +250,15 @@ def streamed():
         pytest.param("reference", None, id="None"),
         pytest.param("reference", 1.5, id="1.5"),
         pytest.param("baseline_reference", None, id="baseline"),
+        pytest.param("intra_reference", None, id="intra"),
     ],
 )
 def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, streamed, fixture, budget_cap):
     """On both fixtures (``repr_shift_spatial``; ``baseline``: the importance each layer hands on
     is the key diversity of its kept keys); also with ``budget_cap=1.5`` (96 slots a layer
     instead of 184): the fixture's budgets (49-89) never reach the cap, so nothing changes but
-    the allocation."""
+    the allocation; two-stage pruning (``intra``: each layer's importance its own, handed on as
+    the reference's block returns it)."""
     meta, golden, params, config = reference = request.getfixturevalue(fixture)
     cap = xsv_jax.CacheConfig(policy="ovggt", max_tokens=meta["max_tokens"], budget_cap=budget_cap).selector
     assert cap.for_family(config.aggregator.depth).capacity(meta["tokens_per_frame"], 64, 1).store == (
@@ -238,6 +266,7 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, strea
     )
     _claims(fixture, golden)
     assert meta["scorer"] == ("baseline" if fixture == "baseline_reference" else "repr_shift_spatial")
+    assert meta.get("intra_frame_keep_ratio", 1.0) == (0.6 if fixture == "intra_reference" else 1.0)
     worst = 0.0
     for f, ours in enumerate(streamed(fixture, reference, budget_cap)):
         assert ours["anchor"] == golden["anchor_count"][f], f
@@ -254,11 +283,12 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, strea
     assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
 
 
-@pytest.mark.parametrize("fixture", ["reference", "baseline_reference"])
+@pytest.mark.parametrize("fixture", ["reference", "baseline_reference", "intra_reference"])
 def test_the_ranking_scores_equal_the_reference(request, streamed, fixture):
     """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
     importance, the same for every head; the first layer: each head's negated cosine), at
-    every candidate slot of every evicting layer and frame, within 1e-5, on both fixtures."""
+    every candidate slot of every evicting layer and frame, within 1e-5, on every fixture (two-stage
+    pruning: stage 2's, over the past followed by the stage-1 tokens)."""
     reference = request.getfixturevalue(fixture)
     golden = reference[1]
     worst, compared = 0.0, 0
@@ -360,6 +390,118 @@ def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
         )
 
 
+def test_two_stage_pruning_streams_one_frame_at_a_time():
+    """``intra_frame_keep_ratio`` through ``stream_step``: the first frame is stored whole, every
+    later one keeps at most ``max(int(N * 0.5), 1)`` of its tokens in each global layer (exactly
+    that many until the budget evicts), the caches stay bounded, the camera trunk (no frame
+    layout) is the single-stage policy's, and a chunk of frames is refused."""
+    config = ModelConfig.tiny(width=64, depth=2)
+    params = xsv_jax.random_params(config, seed=0)
+    hw = (28, 42)
+    n = config.tokens_per_frame(hw)
+    kept = max(int(n * 0.5), 1)
+    video = jax.random.uniform(jax.random.PRNGKey(5), (5, *hw, 3))
+    cache = xsv_jax.CacheConfig(
+        policy="ovggt", max_tokens=2 * n, record_ids=True, policy_options=(("intra_frame_keep_ratio", 0.5),)
+    )
+    state = xsv_jax.init_state(config, cache, image_hw=hw)
+    assert state.global_kv[0].spec.policy.selects_after_block
+    assert not state.camera_kv[0].spec.policy.selects_after_block
+    for f, frame in enumerate(video):
+        state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
+        for layer in state.global_kv:
+            length = int(layer.length)
+            ids = np.asarray(layer.ids)[0, :, :length]
+            np.testing.assert_array_equal(ids[:, :n], np.broadcast_to(np.arange(n), (ids.shape[0], n)))
+            mine = (ids // n == f).sum(-1)
+            assert (mine == n).all() if f == 0 else (mine <= kept).all(), (f, mine)
+            if n + f * kept <= 2 * n:  # within the first budgets (2 N each): stage 1 alone
+                assert length == n + f * kept and (mine == (n if f == 0 else kept)).all(), (f, length)
+            assert length <= layer.store
+    assert all(np.isfinite(np.asarray(v)).all() for v in out.values())
+    with pytest.raises(ValueError, match="one frame at a time"):
+        xsv_jax.stream_chunk(
+            params, xsv_jax.init_state(config, cache, image_hw=hw), video[:2], config=config, cache=cache
+        )
+
+
+def test_two_stage_pruning_through_a_frame_chunk():
+    """Two layers' caches as the stream takes them (a :class:`FrameChunk` of one frame) on random
+    K/V and FFN residuals: each frame attends over the stored past and all its tokens (before any
+    selection); while the budget holds them, a layer stores its past plus the ``max(int(N * 0.5),
+    1)`` current tokens of highest importance by its *own* FFN residual (``oracle.ffn_importance``),
+    in stream order; a frame the stream does not keep leaves the caches as they were; a longer
+    chunk is refused."""
+    import oracle
+
+    layers, h, n, d, c = 2, 2, 9, 16, 8
+    kept = max(int(n * 0.5), 1)
+    cfg = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=2 * n,
+        quant=None,
+        record_ids=True,
+        policy_options=(("intra_frame_keep_ratio", 0.5), ("scorer", "repr_shift")),
+    )
+    kv = kvcache.init_kv_cache(
+        cfg,
+        layers=layers,
+        batch=1,
+        heads=h,
+        head_dim=d,
+        tokens_per_call=n,
+        shared_budget=True,
+        frame_layout=(1, (2, 4), (28, 56)),
+    )
+
+    @jax.jit
+    def step(kv, q, k, v, residual, ids, keep):
+        kv = kvcache.begin_frame(kv)
+        outs, new = [], []
+        for i, layer in enumerate(kv):
+            chunk = kvcache.FrameChunk(layer, keep[None])
+            if i:
+                chunk = chunk.follow(new[-1])
+            out, chunk = chunk.attend(q[i], k[i], v[i], ids)
+            assert isinstance(chunk.layer, kvcache.PendingCache)  # selected after the block
+            new.append(chunk.observe(residual[i]))
+            outs.append(out)
+        return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), jnp.stack(outs)
+
+    rng = np.random.default_rng(11)
+    for f in range(5):
+        q, k, v = (rng.standard_normal((layers, 1, h, n, d)).astype(np.float32) for _ in range(3))
+        residual = rng.standard_normal((layers, 1, n, c)).astype(np.float32) * rng.random((1, 1, n, 1))
+        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)[None]
+        keep = f != 3  # frame 3 is not stored
+        before = [
+            (np.asarray(x.k)[0, :, : int(x.length)], np.asarray(x.v)[0, :, : int(x.length)], np.asarray(x.ids)[0])
+            for x in kv
+        ]
+        kv, lengths, outs = step(kv, q, k, v, residual, ids, jnp.asarray(keep))
+        for i, (layer, (past_k, past_v, past_ids)) in enumerate(zip(kv, before)):
+            past_len = past_k.shape[1]
+            whole = oracle.attention(
+                q[i, 0], np.concatenate([past_k, k[i, 0]], 1), np.concatenate([past_v, v[i, 0]], 1)
+            )
+            assert rel_err(np.asarray(outs)[i, 0], whole) < 1e-5, (f, i)
+            assert int(lengths[i]) == int(layer.length)
+            if not keep:
+                assert int(layer.length) == past_len and np.array_equal(np.asarray(layer.ids)[0], past_ids)
+                continue
+            length = int(layer.length)
+            stored = np.asarray(layer.ids)[0, :, :length]
+            if f == 0:
+                np.testing.assert_array_equal(stored, np.broadcast_to(ids, (h, n)))
+            elif past_len + kept <= 2 * n:
+                top = np.sort(np.argsort(-oracle.ffn_importance(residual[i, 0], 1, (2, 4), None), kind="stable")[:kept])
+                np.testing.assert_array_equal(stored[:, :past_len], past_ids[:, :past_len])
+                np.testing.assert_array_equal(stored[:, past_len:], np.broadcast_to(f * n + top, (h, kept)))
+            assert length <= layer.store
+    with pytest.raises(ValueError, match="one frame at a time"):
+        kvcache.FrameChunk(kv[0], jnp.ones((2,), bool)).attend(*(jnp.zeros((1, h, 2 * n, d)),) * 3)
+
+
 def test_options_are_checked():
     with pytest.raises(ValueError, match="unknown OVGGT anchor strategy"):
         policies.OVGGT(anchors="confidence")
@@ -370,6 +512,13 @@ def test_options_are_checked():
     with pytest.raises(ValueError, match="importance_weight must be in"):
         policies.OVGGT(importance_weight=1.5)
     assert policies.OVGGT().anchor_interval == 250 and policies.OVGGT().anchor_keep_ratio == 0.05
+    assert policies.OVGGT().intra_frame_keep_ratio == 1.0 and not policies.OVGGT().selects_after_block
+    for bad in (1.5, -0.1, "half", True):
+        with pytest.raises(ValueError, match="intra_frame_keep_ratio must be a number in"):
+            xsv_jax.CacheConfig(policy="ovggt", policy_options=(("intra_frame_keep_ratio", bad),))
+    assert policies.OVGGT(intra_frame_keep_ratio=0.0).intra_frame_keep(17) == 1  # the reference's max(., 1)
+    assert policies.OVGGT(intra_frame_keep_ratio=0.6).intra_frame_keep(17) == 10
+    assert not policies.OVGGT(intra_frame_keep_ratio=0.5).selects_after_block  # (no frame layout yet)
     with pytest.raises(ValueError, match="has no option 'anchor_every'"):
         xsv_jax.CacheConfig(policy="ovggt", policy_options=(("anchor_every", 5),))
     with pytest.raises(ValueError, match="unknown OVGGT scorer"):

@@ -48,6 +48,8 @@ SLOW_TESTS: dict[str, str] = {
     # the family policies: parity with the reference and the NumPy rule on one storage format
     "test_ovggt.py::test_stream_scan_equals_stream_step_and_compiles_once":
         "test_config_space draws ovggt over step, chunk and scan",
+    "test_ovggt.py::test_two_stage_pruning_streams_one_frame_at_a_time":
+        "test_two_stage_pruning_through_a_frame_chunk (the stream's path through one layer's caches)",
     "test_ovggt.py::test_xsv_stream_runs_it": "test_ovggt.py::test_options_are_checked; the CLI's cache flags",
     "test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format[KTVT-2-False]":
         "[None-4-False]; test_cache_oracle draws ovggt on every format",

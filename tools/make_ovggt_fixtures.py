@@ -14,7 +14,13 @@ ranking sorted by (re-stated from the eviction's own inputs), the importance the
 to the next layer, and the layer's output tokens. With ``--baseline-out`` it also writes the
 same record of the same model (the same weights: ``meta.json`` names the first folder's) with
 the ``baseline`` scorer (each global layer hands on the key diversity of its last ``N`` kept
-keys) over the first 24 frames.
+keys) over the first 24 frames; with ``--intra-out`` the same model (the same weights) with
+two-stage pruning (``intra_frame_keep_ratio=0.6``: every frame after the first keeps its 10
+most important of 17 tokens after each global block, then the budget's eviction), which also
+records each layer's stage-1 kept tokens in its kept ids. (The ratio is one whose evictions never
+drop exactly one candidate: the hybrid ranking's two exact zeros, each group's normalised
+minimum, would then tie at the cut, which ``torch.topk`` breaks either way; at 0.5, 6 of the
+72 evictions do.)
 
 Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
 
@@ -24,12 +30,12 @@ Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
     python -m venv ref/env && ref/env/bin/pip install torch==2.13.0 numpy einops
     ref/env/bin/python tools/make_ovggt_fixtures.py --reference ref/ovggt-src \\
         --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt \\
-        --baseline-out tests/data/ovggt_baseline
+        --baseline-out tests/data/ovggt_baseline --intra-out tests/data/ovggt_intra
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
 embedding left out), ``golden.npz``, ``meta.json`` (architecture, budget, anchors, commit) and
 ``coverage.npz`` (the coverage-anchor rule's ``compute_coverage`` on random depths and poses);
-in the baseline folder ``golden.npz`` and ``meta.json``.
+in the baseline and intra folders ``golden.npz`` and ``meta.json``.
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ ARCH = dict(
 IMAGE_HW = (42, 56)  # a 3 x 4 patch grid: 12 patches + 5 special tokens per frame
 FRAMES = 48
 BASELINE_FRAMES = 24  # the baseline scorer's fixture: the same model, the first 24 frames
+INTRA_FRAMES, INTRA_KEEP_RATIO = 24, 0.6  # two-stage pruning's fixture: the same model, 24 frames
 MAX_TOKENS = 64  # per layer on average: total_budget = MAX_TOKENS * depth
 # the reference's defaults (OVGGT.__init__), but anchors every 6 frames (not 250) and a larger
 # share of each anchor protected (0.25, not 0.05: 5 % of 17 tokens rounds down to none)
@@ -70,6 +77,7 @@ def main() -> None:
     ap.add_argument("--commit", required=True, help="the reference commit the folder was exported from")
     ap.add_argument("--out", required=True)
     ap.add_argument("--baseline-out", help="also the baseline scorer's fixture here (the weights of --out)")
+    ap.add_argument("--intra-out", help="also two-stage pruning's fixture here (the weights of --out)")
     args = ap.parse_args()
     sys.path.insert(0, str(pathlib.Path(args.reference) / "src"))
     out = pathlib.Path(args.out)
@@ -77,11 +85,15 @@ def main() -> None:
     coverage_cases(out)
     if args.baseline_out:
         write_fixture(pathlib.Path(args.baseline_out), "baseline", BASELINE_FRAMES, args.commit, weights_of=out)
+    if args.intra_out:
+        write_fixture(
+            pathlib.Path(args.intra_out), SCORER, INTRA_FRAMES, args.commit, weights_of=out, keep_ratio=INTRA_KEEP_RATIO
+        )
 
 
-def run_reference(scorer: str, frames: int):
-    """The reference aggregator with ``scorer`` over the first ``frames`` frames of the patches:
-    ``(its state dict, what it did, torch's version)``."""
+def run_reference(scorer: str, frames: int, keep_ratio: float = 1.0):
+    """The reference aggregator with ``scorer`` and ``intra_frame_keep_ratio=keep_ratio`` over
+    the first ``frames`` frames of the patches: ``(its state dict, what it did, torch's version)``."""
     import torch
     import torch.nn.functional as F
     from ovggt.layers.attention import Attention
@@ -97,7 +109,7 @@ def run_reference(scorer: str, frames: int):
         aa_order=["frame", "global"],
         aa_block_size=1,
         eviction_strategy=scorer,
-        intra_frame_keep_ratio=1.0,
+        intra_frame_keep_ratio=keep_ratio,
         spatial_alpha=SPATIAL_ALPHA,
         **ARCH,
     ).eval()
@@ -148,6 +160,18 @@ def run_reference(scorer: str, frames: int):
 
     Attention.eviction = recording_eviction
 
+    # stage 1's kept current tokens, per attention (two-stage pruning)
+    pruned = {}
+    original_prune = Attention.intra_frame_prune
+
+    def recording_prune(self, k, v, importance, keep_count):
+        out = original_prune(self, k, v, importance, keep_count)
+        if out[2] is not None:
+            pruned[id(self)] = out[2][0].numpy().copy()
+        return out
+
+    Attention.intra_frame_prune = recording_prune
+
     rng = np.random.default_rng(SEED)
     scene = rng.standard_normal((gh * gw, ARCH["embed_dim"])).astype(np.float32)
     patches = np.stack([scene + 0.7 * rng.standard_normal(scene.shape).astype(np.float32) for _ in range(frames)])
@@ -195,6 +219,7 @@ def run_reference(scorer: str, frames: int):
     with torch.no_grad():
         for f in range(frames):
             record.clear()
+            pruned.clear()
             fifo = False
             registered, fifo, _ = manager.should_become_anchor(frame_idx=f)  # as OVGGT.inference
             if registered:
@@ -216,8 +241,9 @@ def run_reference(scorer: str, frames: int):
             ids_f = np.full((depth, heads, cap), -1, np.int64)
             rank_f = np.full((depth, heads, cap), np.nan, np.float32)
             for layer in range(depth):
-                full = np.concatenate([ids[layer], current], axis=1)
                 attn = agg.global_blocks[layer].attn
+                stored = current[:, pruned[id(attn)]] if id(attn) in pruned else current  # stage 1
+                full = np.concatenate([ids[layer], stored], axis=1)
                 used_hybrid = False
                 if id(attn) in record:
                     r = record[id(attn)]
@@ -266,6 +292,7 @@ def run_reference(scorer: str, frames: int):
     for h in hooks:
         h.remove()
     Attention.eviction = original
+    Attention.intra_frame_prune = original_prune
 
     state = {
         k: v.numpy()
@@ -291,10 +318,12 @@ def run_reference(scorer: str, frames: int):
     return state, golden, torch.__version__
 
 
-def write_fixture(out: pathlib.Path, scorer: str, frames: int, commit: str, weights_of=None) -> None:
+def write_fixture(
+    out: pathlib.Path, scorer: str, frames: int, commit: str, weights_of=None, keep_ratio: float = 1.0
+) -> None:
     """``weights.npz`` (or, with ``weights_of``, a check that the weights are that folder's,
     named in ``meta.json``), ``golden.npz`` and ``meta.json`` of the reference with ``scorer``."""
-    state, golden, torch_version = run_reference(scorer, frames)
+    state, golden, torch_version = run_reference(scorer, frames, keep_ratio)
     out.mkdir(parents=True, exist_ok=True)
     weights = {f"aggregator.{k}": v for k, v in state.items()}
     if weights_of is None:
@@ -323,6 +352,8 @@ def write_fixture(out: pathlib.Path, scorer: str, frames: int, commit: str, weig
         anchor_keep_ratio=ANCHOR_KEEP_RATIO,
         seed=SEED,
     )
+    if keep_ratio < 1.0:
+        meta["intra_frame_keep_ratio"] = keep_ratio
     if weights_of is not None:
         meta["weights"] = os.path.relpath(weights_of / "weights.npz", out)
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -249,6 +249,20 @@ MUTANTS = (
         ),
     ),
     Mutant(
+        "ovggt_intra_importance_of_the_previous_layer",
+        "xsv_jax/kvcache/cache.py",
+        "layer = self.before.observe(ffn_residual)",
+        "layer = self.before",
+        ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra]",),
+    ),
+    Mutant(
+        "ovggt_intra_kept_out_of_stream_order",
+        "xsv_jax/kvcache/selective.py",
+        "return jnp.sort(top.astype(jnp.int32), axis=-1)",
+        "return top.astype(jnp.int32)",
+        ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra]",),
+    ),
+    Mutant(
         "ovggt_coverage_width_for_height",
         "xsv_jax/kvcache/selective.py",
         "(v_p >= 0) & (v_p < h)",

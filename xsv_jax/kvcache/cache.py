@@ -52,6 +52,11 @@ frame, before the frame's first layer, :func:`begin_frame` lets the policy re-pl
 layer's ``policy_state`` (the budgets) from what the previous frame left in them, so such a
 stream takes its frames one at a time (``stream_scan`` scans with a chunk of 1).
 
+A policy that evicts after its block (``selects_after_block``: ``ovggt`` with
+``intra_frame_keep_ratio < 1``) attends over the whole work buffer of step 1 and returns a
+:class:`PendingCache` holding it; the block's :meth:`PendingCache.observe` (after the FFN) hands
+the policy the FFN residual, then its per-head kept slots, gathered and stored as above.
+
 A policy that ranks by the block's FFN residual (``"ffn_residual"`` in its ``signals``:
 ``ovggt``) is handed it after the block's FFN (:meth:`LayerCache.observe`, called by
 :class:`xsv_jax.model.layers.Block`), and each global layer's cache reads what the layer before it
@@ -451,6 +456,8 @@ class LayerCache:
         Returns:
           ``(out [B, heads, N, D], the layer's cache after this step)``.
         """
+        if self.spec.policy.selects_after_block:
+            return self._attend_then_defer(q, k_new, v_new, new_ids)
         if self.spec.policy.evicts_before_attention:
             return self._evict_and_attend(q, k_new, v_new, new_ids)
         if self.attends_in_parts:
@@ -502,10 +509,26 @@ class LayerCache:
         idx = jax.lax.stop_gradient(idx)
         k_kept, v_kept = prune.gather_per_head(k_work, idx), prune.gather_per_head(v_work, idx)
         out = prefix_attention(q, k_kept, v_kept, new_length)
-        ids = self._work_ids(new_ids)
-        ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=2)
-        k_s, v_s = self._store_kept(k_kept, new_length, "k"), self._store_kept(v_kept, new_length, "v")
-        return out, LayerCache(k_s, v_s, ids, new_length, spec, policy_state)
+        return out, self._kept(k_kept, v_kept, idx, new_length, policy_state, self._work_ids(new_ids))
+
+    def _kept(
+        self, k_kept: Array, v_kept: Array, idx: Array, length: Array, policy_state: Any, work_ids: Optional[Array]
+    ) -> "LayerCache":
+        """The cache after an eviction: the kept K/V ``[B, heads, store, D]`` of the per-head
+        work slots ``idx`` (valid ``[0, length)``) stored, their ids, the policy's new state."""
+        ids = None if work_ids is None else jnp.take_along_axis(work_ids, idx, axis=2)
+        k_s, v_s = self._store_kept(k_kept, length, "k"), self._store_kept(v_kept, length, "v")
+        return LayerCache(k_s, v_s, ids, length, self.spec, policy_state)
+
+    def _attend_then_defer(
+        self, q: Array, k_new: Array, v_new: Array, new_ids: Optional[Array]
+    ) -> tuple[Array, "PendingCache"]:
+        """:meth:`attend` for a policy that selects after its block (``selects_after_block``):
+        the current queries attend over the whole work buffer (the past and every current
+        token); the selection waits for the block's FFN (:meth:`PendingCache.observe`)."""
+        k_work, v_work, total = self.extend(k_new, v_new)
+        out = prefix_attention(q, k_work, v_work, total)
+        return out, PendingCache(self, k_work, v_work, total, self._work_ids(new_ids), q.shape[2])
 
     def _store_kept(self, kept: Array, length: Array, which: str) -> Stored:
         """``kept [B, heads, store, D]`` (valid ``[0, length)``) in the stored form: as it is, or
@@ -553,6 +576,46 @@ class LayerCache:
         return self.replace(length=jnp.where(keep, self.length, old.length), ids=select(self.ids, old.ids))
 
 
+@struct.dataclass
+class PendingCache:
+    """A layer's cache between its step's attention and the end of its block, under a policy
+    that selects after the block (``selects_after_block``: OVGGT's two-stage pruning).
+
+    The step attended over the whole work buffer; :meth:`observe` (the block, after its FFN)
+    hands the FFN residual to the policy (:meth:`LayerCache.observe`), lets it choose the kept
+    per-head slots of the work buffer (:meth:`~xsv_jax.kvcache.policies.CachePolicy.evict`,
+    with the state that left) and stores them: a :class:`LayerCache` again.
+
+    Attributes:
+      before: the layer's cache before the step.
+      k_work, v_work: ``[B, heads, work, D]`` the step's work buffer (valid ``[0, total)``).
+      total: int32 ``[]`` its valid slots.
+      work_ids: the work buffer's ids ``[B, heads, work]``, or None.
+      n: static tokens of the current call.
+    """
+
+    before: LayerCache
+    k_work: Array
+    v_work: Array
+    total: Array
+    work_ids: Optional[Array]
+    n: int = struct.field(pytree_node=False)
+
+    @property
+    def spec(self) -> CacheSpec:
+        return self.before.spec
+
+    def observe(self, ffn_residual: Array) -> LayerCache:
+        """The layer's cache after its block: the policy's selection stored."""
+        layer = self.before.observe(ffn_residual)
+        cap = self.spec.cap
+        step = EvictionStep(k=self.k_work, total=self.total, n=self.n, store=cap.store, state=layer.policy_state)
+        idx, new_length, policy_state = self.spec.policy.evict(step)
+        idx = jax.lax.stop_gradient(idx)
+        k_kept, v_kept = prune.gather_per_head(self.k_work, idx), prune.gather_per_head(self.v_work, idx)
+        return layer._kept(k_kept, v_kept, idx, new_length, policy_state, self.work_ids)
+
+
 #: A family of cached layers (the aggregator's global blocks, or the camera trunk).
 KVCache = tuple[LayerCache, ...]
 
@@ -590,8 +653,15 @@ class FrameChunk:
         n = cn // c
         if c == 1:  # the layer's own step: no loop to carry the cache through (XLA updates it in place)
             out, new = self.layer.attend(q, k_new, v_new, new_ids)
+            if isinstance(new, PendingCache):  # selects after the block: kept or not in observe
+                return out, FrameChunk(new, self.keep)
             new = new.keep_if(self.keep[0], self.layer)
             return out, FrameChunk(new, self.keep, new.length[None])
+        if self.layer.spec.policy.selects_after_block:
+            raise ValueError(
+                f"policy {self.layer.spec.policy.name!r} selects after each frame's block: "
+                f"it streams one frame at a time"
+            )
 
         def per_frame(x):  # -> [c, B, heads, N, D]
             return jnp.moveaxis(x.reshape(b, h, c, n, d), 2, 0)
@@ -618,7 +688,11 @@ class FrameChunk:
         """:meth:`LayerCache.observe` of a chunk of one frame; a longer chunk's block signals mix
         its frames, so a policy that reads them streams one frame at a time."""
         if self.frames == 1:
-            return self.replace(layer=self.layer.observe(ffn_residual))
+            new = self.layer.observe(ffn_residual)
+            if isinstance(self.layer, PendingCache):
+                new = new.keep_if(self.keep[0], self.layer.before)
+                return FrameChunk(new, self.keep, new.length[None])
+            return self.replace(layer=new)
         if "ffn_residual" in self.layer.spec.policy.signals:
             raise ValueError(
                 f"policy {self.layer.spec.policy.name!r} reads each frame's block signals: "
@@ -743,6 +817,7 @@ __all__ = [
     "FrameChunk",
     "KVCache",
     "LayerCache",
+    "PendingCache",
     "QUANT_HEAD_DIM",
     "begin_frame",
     "cache_length",

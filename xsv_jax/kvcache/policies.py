@@ -169,6 +169,11 @@ class CachePolicy(abc.ABC):
     #: The signals the policy ranks by (a subset of :data:`SIGNALS`); the cache hands over only
     #: what is declared (``"ffn_residual"``: :meth:`observe` is called).
     signals: ClassVar[tuple[str, ...]] = ()
+    #: Whether a policy that evicts (:meth:`evict`) chooses the kept slots after its block instead
+    #: of before the step's attention: the step's queries attend over the whole work buffer, and
+    #: :meth:`evict` runs after the block's FFN, with the state :meth:`observe` left (the layer's
+    #: own FFN residual).
+    selects_after_block: ClassVar[bool] = False
 
     def for_family(self, layers: int) -> "CachePolicy":
         """This policy for a family of ``layers`` cached layers that share its budget."""
@@ -472,6 +477,7 @@ class OVGGT(InfiniteVGGT):
     max_anchors: int = 3
     anchor_keep_ratio: float = 0.05
     coverage_threshold: float = 0.2
+    intra_frame_keep_ratio: float = 1.0
     special: Optional[int] = None
     grid: Optional[tuple[int, int]] = None
     image_hw: Optional[tuple[int, int]] = None
@@ -486,6 +492,20 @@ class OVGGT(InfiniteVGGT):
             raise ValueError(f"importance_weight must be in [0, 1], got {self.importance_weight}")
         if self.anchor_interval < 1 or self.max_anchors < 0 or not 0.0 <= self.anchor_keep_ratio <= 1.0:
             raise ValueError("need anchor_interval >= 1, max_anchors >= 0 and anchor_keep_ratio in [0, 1]")
+        ratio = self.intra_frame_keep_ratio
+        if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0.0 <= ratio <= 1.0:
+            raise ValueError(f"intra_frame_keep_ratio must be a number in [0, 1], got {ratio!r}")
+
+    @property
+    def selects_after_block(self) -> bool:
+        """Two-stage pruning (``intra_frame_keep_ratio < 1`` on a family with a frame layout):
+        the layer selects after its block, from its own importance (:meth:`evict`)."""
+        return self.intra_frame_keep_ratio < 1.0 and self.grid is not None
+
+    def intra_frame_keep(self, n: int) -> int:
+        """Stage 1's static count of a frame's ``n`` tokens a layer keeps (the reference's
+        ``max(int(N * intra_frame_keep_ratio), 1)``)."""
+        return max(int(n * self.intra_frame_keep_ratio), 1)
 
     @property
     def signals(self) -> tuple[str, ...]:
@@ -574,6 +594,8 @@ class OVGGT(InfiniteVGGT):
         return selective.protected_count(n, self.history_anchors(state), self.anchor_keep_ratio, self.max_anchors)
 
     def evict(self, step):
+        if self.selects_after_block:
+            return self.two_stage(step)[:3]
         st = step.state
         anchor = self.protected(step.n, st)
         importance = st.importance if self.grid is not None else None
@@ -592,6 +614,53 @@ class OVGGT(InfiniteVGGT):
         if self.scorer == "baseline" and self.grid is not None:  # the importance handed to the next layer
             new = new._replace(importance=selective.kept_key_diversity(step.k, idx, length, step.n))
         return idx, length, new
+
+    def two_stage(self, step):
+        """The reference's two-stage path (``Block.forward`` with ``intra_frame_keep_ratio < 1``),
+        after the block: the current frame's importance is this layer's (:meth:`observe`'s FFN
+        residual norm, or with ``scorer="baseline"`` the key diversity of its ``N`` current
+        keys); stage 1 keeps the :meth:`intra_frame_keep` most important current tokens (in
+        stream order), stage 2 ranks the stored past plus those as :func:`xsv_jax.kvcache.
+        selective.evict` does (hybrid, with their importance and ``kept`` new tokens) when they
+        exceed the budget. The first frame (``calls == 0``) is kept whole, as the reference's
+        ratio of 1.0 for frame 0 (its tokens are the protected prefix: nothing is evicted).
+
+        Returns:
+          :meth:`evict`'s ``(idx, length, state)`` and stage 2's ranking scores ``[B, heads,
+          work]`` over the past followed by the stage-1 tokens (their slots in that order)."""
+        st = step.state
+        n, kept = step.n, self.intra_frame_keep(step.n)
+        past = step.total - n
+        if self.scorer == "baseline":
+            current = jax.lax.dynamic_slice_in_dim(step.k, past, n, axis=2)
+            importance = selective.key_diversity(current)
+        else:
+            importance = st.importance
+        order = selective.intra_frame_order(importance, kept)  # [B, kept] ascending
+        work = step.k.shape[2]
+        j = jnp.arange(work, dtype=jnp.int32)
+        pick = jnp.take_along_axis(order, jnp.clip(j - past, 0, kept - 1)[None], axis=1)
+        slots = jnp.where(j < past, j, jnp.where(j < past + kept, past + pick, j))  # [B, work]
+        k_pruned = jnp.take_along_axis(step.k, slots[:, None, :, None], axis=2)
+        idx, length, scored, mean, scores = selective.evict(
+            k_pruned,
+            past + kept,
+            kept,
+            self.protected(n, st),
+            st.budget,
+            step.store,
+            jnp.take_along_axis(importance, order, axis=1),
+            True,
+            self.importance_weight,
+        )
+        idx = jnp.take_along_axis(jnp.broadcast_to(slots[:, None], (*idx.shape[:2], work)), idx, axis=2)
+        first = st.calls == 0
+        whole = jnp.broadcast_to(jnp.arange(step.store, dtype=jnp.int32), idx.shape)
+        idx = jnp.where(first, whole, idx)
+        length = jnp.where(first, step.total, length).astype(jnp.int32)
+        scored = scored & ~first
+        new = st._replace(score=jnp.where(scored, mean, st.score), calls=st.calls + 1, importance=importance)
+        return idx, length, new, scores
 
     def select(self, step):
         raise NotImplementedError("policy 'ovggt' evicts before attention (evict)")

@@ -44,6 +44,7 @@ __all__ = [
     "coverage",
     "evict",
     "ffn_importance",
+    "intra_frame_order",
     "kept_key_diversity",
     "key_diversity",
     "protected_count",
@@ -121,6 +122,21 @@ def kept_key_diversity(k_work: Array, idx: Array, length: Array, n: int) -> Arra
     """
     tail = lax.dynamic_slice_in_dim(idx, jnp.asarray(length, jnp.int32) - n, n, axis=2)  # [B, heads, n]
     return key_diversity(jnp.take_along_axis(k_work, tail[..., None].astype(jnp.int32), axis=2))
+
+
+def intra_frame_order(importance: Array, keep: int) -> Array:
+    """Stage 1 of two-stage pruning (the reference's ``Attention.intra_frame_prune``): the
+    ``keep`` most important of a call's tokens, in stream order.
+
+    Args:
+      importance: ``[B, N]`` the current tokens' importance (higher = keep).
+      keep: static count, ``1 <= keep <= N``.
+
+    Returns:
+      ``[B, keep]`` int32 ascending token indices (exact ties keep the lower index, ``lax.top_k``).
+    """
+    _, top = lax.top_k(importance.astype(jnp.float32), keep)
+    return jnp.sort(top.astype(jnp.int32), axis=-1)
 
 
 def protected_count(n: int, anchors: Array, keep_ratio: float, max_anchors: int) -> Array:

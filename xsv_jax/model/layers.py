@@ -275,7 +275,7 @@ class Block(nn.Module):
         x = x + LayerScale(self.dim, self.init_values, name="ls1")(h)
         h = Mlp(self.mlp_hidden, self.dim, self.ffn_bias, name="mlp")(layer_norm(self.ln_eps, "norm2")(x))
         h = LayerScale(self.dim, self.init_values, name="ls2")(h)
-        if cache is not None:  # a policy may rank by the FFN residual
+        if cache is not None:  # a policy may rank by the FFN residual, or select its slots now
             cache = cache.observe(h)
         return x + h, cache
 
