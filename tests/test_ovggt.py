@@ -425,23 +425,33 @@ def test_two_stage_pruning_streams_one_frame_at_a_time():
         )
 
 
-def test_two_stage_pruning_through_a_frame_chunk():
-    """Two layers' caches as the stream takes them (a :class:`FrameChunk` of one frame) on random
-    K/V and FFN residuals: each frame attends over the stored past and all its tokens (before any
-    selection); while the budget holds them, a layer stores its past plus the ``max(int(N * 0.5),
-    1)`` current tokens of highest importance by its *own* FFN residual (``oracle.ffn_importance``),
-    in stream order; a frame the stream does not keep leaves the caches as they were; a longer
-    chunk is refused."""
+@pytest.mark.parametrize("mode", [None, "KCVT"])
+def test_two_stage_pruning_through_a_frame_chunk(mode):
+    """Two layers sharing one budget, taken as the stream takes them (a :class:`FrameChunk` of
+    one frame), on random K/V and FFN residuals, float and INT4 ``KCVT`` storage, anchors every 3
+    stored frames, one frame left out: against a NumPy statement of the two-stage rule. Each frame's
+    outputs are attention over the stored past (dequantized) and all its tokens; each layer ranks
+    its current tokens by its *own* FFN residual (``oracle.ffn_importance``), keeps the
+    ``max(int(N * 0.5), 1)`` best in stream order, and when the past plus those exceed its
+    budget keeps what ``oracle.ovggt_keep`` keeps of them (hybrid, with their importance); the
+    budgets, per-head kept ids and stored keys equal the statement's, the importance within 1e-5;
+    the left-out frame leaves the caches as they were; a longer chunk is refused."""
     import oracle
 
-    layers, h, n, d, c = 2, 2, 9, 16, 8
+    layers, h, n, c, max_tokens = 2, 2, 9, 8, 30
+    d = 16 if mode is None else 64  # (a storage format quantizes 64-wide heads only)
     kept = max(int(n * 0.5), 1)
     cfg = xsv_jax.CacheConfig(
         policy="ovggt",
-        max_tokens=2 * n,
-        quant=None,
+        max_tokens=max_tokens,
+        quant=mode,
         record_ids=True,
-        policy_options=(("intra_frame_keep_ratio", 0.5), ("scorer", "repr_shift")),
+        policy_options=(
+            ("intra_frame_keep_ratio", 0.5),
+            ("anchor_interval", 3),
+            ("max_anchors", 2),
+            ("anchor_keep_ratio", 0.5),
+        ),
     )
     kv = kvcache.init_kv_cache(
         cfg,
@@ -453,10 +463,12 @@ def test_two_stage_pruning_through_a_frame_chunk():
         shared_budget=True,
         frame_layout=(1, (2, 4), (28, 56)),
     )
+    assert mode is None or isinstance(kv[0].k, quant.PerChannelQuant)
 
     @jax.jit
     def step(kv, q, k, v, residual, ids, keep):
         kv = kvcache.begin_frame(kv)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
         outs, new = [], []
         for i, layer in enumerate(kv):
             chunk = kvcache.FrameChunk(layer, keep[None])
@@ -466,38 +478,51 @@ def test_two_stage_pruning_through_a_frame_chunk():
             assert isinstance(chunk.layer, kvcache.PendingCache)  # selected after the block
             new.append(chunk.observe(residual[i]))
             outs.append(out)
-        return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), jnp.stack(outs)
+        return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), budgets, jnp.stack(outs)
 
+    flags = None if mode is None else (True, False)
+    refs = [oracle.ConcatCache("ovggt", max_tokens, 16, flags, 4, 64) for _ in range(layers)]
+    for ref in refs:
+        ref.k, ref.v, ref.ids = np.zeros((h, 0, d), np.float32), np.zeros((h, 0, d), np.float32), np.zeros((h, 0), int)
     rng = np.random.default_rng(11)
-    for f in range(5):
+    stored, stage_two, hybrid = 0, 0, 0
+    for f in range(14):
         q, k, v = (rng.standard_normal((layers, 1, h, n, d)).astype(np.float32) for _ in range(3))
         residual = rng.standard_normal((layers, 1, n, c)).astype(np.float32) * rng.random((1, 1, n, 1))
-        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)[None]
-        keep = f != 3  # frame 3 is not stored
-        before = [
-            (np.asarray(x.k)[0, :, : int(x.length)], np.asarray(x.v)[0, :, : int(x.length)], np.asarray(x.ids)[0])
-            for x in kv
-        ]
-        kv, lengths, outs = step(kv, q, k, v, residual, ids, jnp.asarray(keep))
-        for i, (layer, (past_k, past_v, past_ids)) in enumerate(zip(kv, before)):
-            past_len = past_k.shape[1]
-            whole = oracle.attention(
-                q[i, 0], np.concatenate([past_k, k[i, 0]], 1), np.concatenate([past_v, v[i, 0]], 1)
-            )
+        ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)
+        keep = f != 4  # frame 4 is left out
+        before = [(np.asarray(x.ids), int(x.length)) for x in kv]
+        kv, lengths, budgets, outs = step(kv, q, k, v, residual, ids[None], jnp.asarray(keep))
+        expected = oracle.infinite_budgets([r.score for r in refs], max_tokens * layers)
+        np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"frame {f}")
+        anchor = n + int(min(stored // 3, 2) * n * 0.5)
+        for i, (layer, ref) in enumerate(zip(kv, refs)):
+            whole = oracle.attention(q[i, 0], np.concatenate([ref.k, k[i, 0]], 1), np.concatenate([ref.v, v[i, 0]], 1))
             assert rel_err(np.asarray(outs)[i, 0], whole) < 1e-5, (f, i)
             assert int(lengths[i]) == int(layer.length)
             if not keep:
-                assert int(layer.length) == past_len and np.array_equal(np.asarray(layer.ids)[0], past_ids)
+                assert int(layer.length) == before[i][1] and np.array_equal(np.asarray(layer.ids), before[i][0])
                 continue
+            importance = oracle.ffn_importance(residual[i, 0], 1, (2, 4), 0.5)
+            assert rel_err(np.asarray(layer.policy_state.importance)[0], importance) < 1e-5, (f, i)
+            top = np.arange(n) if stored == 0 else np.sort(np.argsort(-importance, kind="stable")[:kept])
+            full_k = np.concatenate([ref.k, k[i, 0][:, top]], 1)
+            full_v = np.concatenate([ref.v, v[i, 0][:, top]], 1)
+            full_ids = np.concatenate([ref.ids, np.broadcast_to(ids[top], (h, top.size))], 1)
+            slots, score = oracle.ovggt_keep(full_k, top.size, anchor, int(expected[i]), importance[top])
+            stage_two += len(slots[0]) < full_k.shape[1]
+            hybrid += score is not None and all(x == slots[0] for x in slots)
+            ref.k, ref.v = ref.stored_form(*(np.stack([a[x, slots[x]] for x in range(h)]) for a in (full_k, full_v)))
+            ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+            if score is not None:
+                ref.score = score
             length = int(layer.length)
-            stored = np.asarray(layer.ids)[0, :, :length]
-            if f == 0:
-                np.testing.assert_array_equal(stored, np.broadcast_to(ids, (h, n)))
-            elif past_len + kept <= 2 * n:
-                top = np.sort(np.argsort(-oracle.ffn_importance(residual[i, 0], 1, (2, 4), None), kind="stable")[:kept])
-                np.testing.assert_array_equal(stored[:, :past_len], past_ids[:, :past_len])
-                np.testing.assert_array_equal(stored[:, past_len:], np.broadcast_to(f * n + top, (h, kept)))
-            assert length <= layer.store
+            assert length == ref.ids.shape[-1], (f, i)
+            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
+            k_st = np.asarray(layer.k if mode is None else quant.dequantize(layer.k))[0, :, :length]
+            np.testing.assert_array_equal(k_st, ref.k, err_msg=f"{f} {i}")
+        stored += keep
+    assert stage_two >= 8 and hybrid >= 8, (stage_two, hybrid)
     with pytest.raises(ValueError, match="one frame at a time"):
         kvcache.FrameChunk(kv[0], jnp.ones((2,), bool)).attend(*(jnp.zeros((1, h, 2 * n, d)),) * 3)
 

@@ -49,7 +49,9 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_stream_scan_equals_stream_step_and_compiles_once":
         "test_config_space draws ovggt over step, chunk and scan",
     "test_ovggt.py::test_two_stage_pruning_streams_one_frame_at_a_time":
-        "test_two_stage_pruning_through_a_frame_chunk (the stream's path through one layer's caches)",
+        "test_two_stage_pruning_through_a_frame_chunk[None] (the stream's path through the caches)",
+    "test_ovggt.py::test_two_stage_pruning_through_a_frame_chunk[KCVT]":
+        "[None] (the same rule on float storage; a storage format's step: test_three_layers_...)",
     "test_ovggt.py::test_xsv_stream_runs_it": "test_ovggt.py::test_options_are_checked; the CLI's cache flags",
     "test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format[KTVT-2-False]":
         "[None-4-False]; test_cache_oracle draws ovggt on every format",
