@@ -425,13 +425,21 @@ def test_two_stage_pruning_streams_one_frame_at_a_time():
         )
 
 
-@pytest.mark.parametrize("mode", [None, "KCVT"])
-def test_two_stage_pruning_through_a_frame_chunk(mode):
+@pytest.mark.parametrize(
+    "mode,scorer",
+    [
+        pytest.param(None, "repr_shift_spatial", id="None"),
+        pytest.param("KCVT", "repr_shift_spatial", id="KCVT"),
+        pytest.param(None, "baseline", id="None-baseline"),
+    ],
+)
+def test_two_stage_pruning_through_a_frame_chunk(mode, scorer):
     """Two layers sharing one budget, taken as the stream takes them (a :class:`FrameChunk` of
     one frame), on random K/V and FFN residuals, float and INT4 ``KCVT`` storage, anchors every 3
     stored frames, one frame left out: against a NumPy statement of the two-stage rule. Each frame's
     outputs are attention over the stored past (dequantized) and all its tokens; each layer ranks
-    its current tokens by its *own* FFN residual (``oracle.ffn_importance``), keeps the
+    its current tokens by its *own* FFN residual (``oracle.ffn_importance``; with ``baseline``
+    the key diversity of its own current keys, ``oracle.key_diversity``), keeps the
     ``max(int(N * 0.5), 1)`` best in stream order, and when the past plus those exceed its
     budget keeps what ``oracle.ovggt_keep`` keeps of them (hybrid, with their importance); the
     budgets, per-head kept ids and stored keys equal the statement's, the importance within 1e-5;
@@ -451,6 +459,7 @@ def test_two_stage_pruning_through_a_frame_chunk(mode):
             ("anchor_interval", 3),
             ("max_anchors", 2),
             ("anchor_keep_ratio", 0.5),
+            ("scorer", scorer),
         ),
     )
     kv = kvcache.init_kv_cache(
@@ -503,7 +512,10 @@ def test_two_stage_pruning_through_a_frame_chunk(mode):
             if not keep:
                 assert int(layer.length) == before[i][1] and np.array_equal(np.asarray(layer.ids), before[i][0])
                 continue
-            importance = oracle.ffn_importance(residual[i, 0], 1, (2, 4), 0.5)
+            if scorer == "baseline":
+                importance = oracle.key_diversity(k[i, 0])
+            else:
+                importance = oracle.ffn_importance(residual[i, 0], 1, (2, 4), 0.5)
             assert rel_err(np.asarray(layer.policy_state.importance)[0], importance) < 1e-5, (f, i)
             top = np.arange(n) if stored == 0 else np.sort(np.argsort(-importance, kind="stable")[:kept])
             full_k = np.concatenate([ref.k, k[i, 0][:, top]], 1)
