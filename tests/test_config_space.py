@@ -224,6 +224,24 @@ def _assert_close(ours: dict, ref: dict, keys, bound: float, where: str, exact: 
             assert err <= bound, f"{where}: {k} differs by {err:.2e} relative (bound {bound:.0e})"
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _recurrence_token(params: dict, history, count, tok, embedded, cfg):
+    """One iteration of one frame of :func:`camera_recurrence`: ``history [depth, B, slots, C]``
+    holds the trunk inputs of every earlier token; this one is slot ``count``. (One program per
+    config and stream length, shared by every drawn stream of a program.)"""
+    parts = CameraParts(cfg)
+    names = layer_names("trunk", cfg.trunk_depth)
+    variables = {"params": {k: v for k, v in params.items() if k not in names}}
+    block = trunk_block(cfg)
+    x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)  # [B, 1, C]
+    seen = jnp.arange(history.shape[2]) <= count
+    for layer, name in enumerate(names):
+        history = history.at[layer, :, count].set(x[:, 0])
+        y, _ = block.apply({"params": params[name]}, history[layer], None, seen[None, None, None, :])
+        x = y[:, count][:, None]
+    return history, parts.apply(variables, x, method=CameraParts.predict)
+
+
 def camera_recurrence(params: dict, cfg, camera_tokens: np.ndarray) -> np.ndarray:
     """The camera head's streaming recurrence re-stated without a cache.
 
@@ -236,29 +254,14 @@ def camera_recurrence(params: dict, cfg, camera_tokens: np.ndarray) -> np.ndarra
     parts = CameraParts(cfg)
     names = layer_names("trunk", cfg.trunk_depth)
     variables = {"params": {k: v for k, v in params.items() if k not in names}}
-    block = trunk_block(cfg)
-    slots = s * cfg.num_iterations
-
-    @jax.jit
-    def token(history, count, tok, embedded):
-        """One iteration of one frame: ``history [depth, B, slots, C]`` holds the trunk inputs of
-        every earlier token; this one is slot ``count``."""
-        x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)  # [B, 1, C]
-        seen = jnp.arange(slots) <= count
-        for layer, name in enumerate(names):
-            history = history.at[layer, :, count].set(x[:, 0])
-            y, _ = block.apply({"params": params[name]}, history[layer], None, seen[None, None, None, :])
-            x = y[:, count][:, None]
-        return history, parts.apply(variables, x, method=CameraParts.predict)
-
-    history = jnp.zeros((cfg.trunk_depth, b, slots, c), jnp.float32)
+    history = jnp.zeros((cfg.trunk_depth, b, s * cfg.num_iterations, c), jnp.float32)
     poses, count = [], 0
     for f in range(s):
         tok = parts.apply(variables, jnp.asarray(camera_tokens[:, f : f + 1]), method=CameraParts.normalize)
         embedded = parts.apply(variables, tok, method=CameraParts.empty_pose)
         pred = jnp.zeros_like(embedded)
         for _ in range(cfg.num_iterations):
-            history, delta = token(history, count, tok, embedded)
+            history, delta = _recurrence_token(params, history, count, tok, embedded, cfg=cfg)
             pred = pred + delta
             embedded = pred
             count += 1
