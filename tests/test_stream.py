@@ -74,13 +74,14 @@ def test_forward_shapes_both_modes(model):
 
 
 def test_offline_forward_sees_future_frames(model):
+    """``forward(causal=False)``: an earlier frame's outputs change with a later frame. (That
+    ``causal=True`` does not see them follows from test_config_space.py: it equals the stream,
+    whose frame ``t`` is computed before frame ``t + 1`` arrives.)"""
     config, params, video = model
-    causal = xsv_jax.forward(params, video[:3], config=config, causal=True)
     offline = xsv_jax.forward(params, video[:3], config=config, causal=False)
-    # the last frame sees every frame either way; earlier frames differ without the mask
-    assert not np.allclose(causal["depth"][0], offline["depth"][0])
-    changed = xsv_jax.forward(params, video[:3].at[2].set(0.5), config=config, causal=True)
-    np.testing.assert_allclose(changed["depth"][:2], causal["depth"][:2], rtol=1e-5)
+    changed = xsv_jax.forward(params, video[:3].at[2].set(0.5), config=config, causal=False)
+    for name in ("depth", "world_points", "pose_enc"):
+        assert not np.allclose(changed[name][0], offline[name][0]), name
 
 
 @pytest.mark.parametrize(
