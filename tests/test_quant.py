@@ -184,9 +184,12 @@ def test_quantize_work_errors_and_dtypes():
 def test_bf16_scales_close():
     x = jax.random.normal(jax.random.PRNGKey(1), (1, 2, 100, 64), jnp.float32)
     for storage in ("per_channel", "per_token"):
-        qt = quant.quantize_work(x, 100, storage=storage, scale_dtype=jnp.bfloat16)
-        ref = quant.fake_quant(x, axis=_axis(storage == "per_channel"))
-        np.testing.assert_allclose(np.asarray(quant.dequantize(qt)), np.asarray(ref), rtol=1e-2, atol=1e-2)
+        # jitted: op by op, each primitive would compile apart
+        stored = jax.jit(
+            lambda x: quant.dequantize(quant.quantize_work(x, 100, storage=storage, scale_dtype=jnp.bfloat16))
+        )
+        ref = jax.jit(lambda x: quant.fake_quant(x, axis=_axis(storage == "per_channel")))
+        np.testing.assert_allclose(np.asarray(stored(x)), np.asarray(ref(x)), rtol=1e-2, atol=1e-2)
 
 
 def test_storage_bytes_per_element_at_2k():

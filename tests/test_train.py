@@ -99,12 +99,20 @@ def test_remat_gradients_equal_plain_gradients(setup, plain_grads):
 
 
 # ------------------------------------------------------------------------------ loss pieces
+# jitted: run op by op, every primitive of the losses would compile on its own
+confidence_regression_loss = jax.jit(
+    train.confidence_regression_loss, static_argnames=("alpha", "grad_weight", "normal_scales")
+)
+normal_loss = jax.jit(train.normal_loss, static_argnames=("scales",))
+camera_loss = jax.jit(train.camera_loss, static_argnames=("delta", "weights"))
+
+
 def test_camera_loss_components_and_weights():
     target = jnp.zeros((1, 2, 9))
     pred = target.at[..., 0:3].set(0.05).at[..., 3:7].set(1.0).at[..., 7:9].set(0.3)
     # T: quadratic 0.5 * 0.05^2 / 0.1; quaternion: linear 1 - 0.05; FoV: 0.3 - 0.05, weight 0.5
     want = 0.0125 + 0.95 + 0.5 * 0.25
-    np.testing.assert_allclose(float(train.camera_loss(pred, target)), want, rtol=1e-6)
+    np.testing.assert_allclose(float(camera_loss(pred, target)), want, rtol=1e-6)
 
 
 @pytest.mark.parametrize("channels", [1, 3])
@@ -117,14 +125,14 @@ def test_confidence_regression_is_scale_shift_invariant(channels):
     target = 2.5 * pred + shift  # an exact affine copy
     conf = jnp.full((1, 14, 14), np.e)
     valid = jnp.ones((1, 14, 14), bool)
-    loss, parts = train.confidence_regression_loss(pred, target, conf, valid, alpha=0.1)
+    loss, parts = confidence_regression_loss(pred, target, conf, valid, alpha=0.1)
     # the normal term of identical point maps is its corner floor (see train.normal_loss)
-    floor = float(train.normal_loss(target, target)) if channels == 3 else 0.0
+    floor = float(normal_loss(target, target)) if channels == 3 else 0.0
     assert float(parts["l1"]) < 1e-5 and float(parts["main"]) < 1e-4
     np.testing.assert_allclose(float(parts["grad"]), floor, atol=1e-3)
     np.testing.assert_allclose(float(parts["reg"]), -0.1, rtol=1e-6)  # -alpha * log(e)
     np.testing.assert_allclose(float(loss), floor - 0.1, atol=1e-3)
-    worse, _ = train.confidence_regression_loss(pred, target + jax.random.normal(k2, target.shape), conf, valid)
+    worse, _ = confidence_regression_loss(pred, target + jax.random.normal(k2, target.shape), conf, valid)
     assert float(worse) > float(loss) + 0.1
 
 
@@ -133,9 +141,9 @@ def test_normal_loss_zero_for_similar_maps_and_large_for_noise():
     # identical up to scale: only the four zero corner normals per scale count (1 - cos 0);
     # not shift-invariant at the border, where the reference pads with zeros
     floor = np.mean([1.0 / (12 * 16), 1.0 / (6 * 8), 1.0 / (3 * 4)])
-    np.testing.assert_allclose(float(train.normal_loss(pts, 3.0 * pts)), floor, atol=1e-5)
-    np.testing.assert_allclose(float(train.normal_loss(pts, pts)), floor, atol=1e-6)
-    assert float(train.normal_loss(pts, jax.random.normal(jax.random.PRNGKey(1), pts.shape))) > 0.5
+    np.testing.assert_allclose(float(normal_loss(pts, 3.0 * pts)), floor, atol=1e-5)
+    np.testing.assert_allclose(float(normal_loss(pts, pts)), floor, atol=1e-6)
+    assert float(normal_loss(pts, jax.random.normal(jax.random.PRNGKey(1), pts.shape))) > 0.5
 
 
 def test_stream_student_matches_batch_student_on_dense_terms(setup, plain):

@@ -121,16 +121,19 @@ def test_prune_selection_is_stop_gradient_and_gather_passes_gradient(quantized):
         max_tokens=15, quant="KCVT" if quantized else None, straight_through=quantized, record_ids=True
     )
     cap, length, q, k_work, v_work, ids, new_ids = _compress_inputs(cache)
-    _, kept = _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids)
+
+    def next_past(q, k_work):
+        return _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids)
+
+    _, kept = jax.jit(next_past)(q, k_work)  # (jitted: op by op, each primitive compiles apart)
     kept = np.asarray(kept[0])  # 15 of the 21 work slots
     assert len(set(kept.tolist())) == cap.store and set(range(N_NEW)) <= set(kept.tolist())
     cot = jax.random.normal(jax.random.PRNGKey(5), (1, 1, cap.store, D))
 
     def f(q, k_work):
-        k_next, _ = _next_past(cache, cap, length, q, k_work, v_work, ids, new_ids)
-        return jnp.sum(cot * k_next)
+        return jnp.sum(cot * next_past(q, k_work)[0])
 
-    g_q, g_k = jax.grad(f, argnums=(0, 1))(q, k_work)
+    g_q, g_k = jax.jit(jax.grad(f, argnums=(0, 1)))(q, k_work)
     np.testing.assert_array_equal(np.asarray(g_q), 0.0)  # the selection: no gradient
     expected = np.zeros(k_work.shape, np.float32)
     expected[0, 0, kept] = np.asarray(cot[0, 0])  # identity on kept slots, 0 on dropped
