@@ -5,6 +5,7 @@ reference's, so only float32 rounding (summation order of matmuls, convs and sof
 separates the two; measured figures are ~1e-6 (see the README's parity table).
 """
 
+import jax
 import numpy as np
 import pytest
 
@@ -83,7 +84,10 @@ def test_dino_patch_tokens(tiny_model):
     config, params, images, _ = tiny_model
     inter = load_npz("intermediates.npz")
     x = (images[[0, -1]] - xsv_jax.model.aggregator.IMAGENET_MEAN) / xsv_jax.model.aggregator.IMAGENET_STD
-    ours = dino_forward(params["aggregator"]["patch_embed"], x, config.patch_embed)
+    # (jitted: op by op, every primitive of the ViT would compile on its own)
+    ours = jax.jit(dino_forward, static_argnames=("cfg",))(
+        params["aggregator"]["patch_embed"], x, cfg=config.patch_embed
+    )
     assert rel_err(ours[0], inter["patch_tokens_f0"]) <= BOUND
     assert rel_err(ours[1], inter["patch_tokens_flast"]) <= BOUND
 

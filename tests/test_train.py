@@ -255,13 +255,13 @@ def test_optimizer_zero_updates_on_frozen_leaves():
     grads = jax.tree.map(lambda x: 100.0 * jnp.ones_like(x), params)
     opt = train.make_optimizer(lr=1e-2, warmup_steps=0, total_steps=10, weight_decay=0.0)
     state = opt.init(params)
-    updates, state = opt.update(grads, state, params)
+    updates, state = jax.jit(opt.update)(grads, state, params)  # (jitted: one program, not one per op)
     assert not np.any(np.asarray(updates["aggregator"]["patch_embed"]["w"]))
     assert not np.any(np.asarray(updates["aggregator"]["camera_token"]))
     assert np.all(np.asarray(updates["head"]["kernel"]) < 0)
     # nothing frozen
     opt = train.make_optimizer(lr=1e-2, total_steps=10, frozen=())
-    updates, _ = opt.update(grads, opt.init(params), params)
+    updates, _ = jax.jit(opt.update)(grads, opt.init(params), params)
     assert np.all(np.asarray(updates["aggregator"]["patch_embed"]["w"]) < 0)
 
 
