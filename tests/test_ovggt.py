@@ -425,6 +425,16 @@ def test_two_stage_pruning_streams_one_frame_at_a_time():
         )
 
 
+def _assert_holds(layer, ref, where: str) -> None:
+    """Stream 0 of ``layer`` holds what the NumPy reference cache ``ref`` holds: its length, ids
+    and (dequantized) keys, exactly."""
+    length = int(layer.length)
+    assert length == ref.ids.shape[-1], where
+    np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=where)
+    k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
+    np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=where)
+
+
 @pytest.mark.parametrize(
     "mode,scorer",
     [
@@ -528,11 +538,7 @@ def test_two_stage_pruning_through_a_frame_chunk(mode, scorer):
             ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
             if score is not None:
                 ref.score = score
-            length = int(layer.length)
-            assert length == ref.ids.shape[-1], (f, i)
-            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
-            k_st = np.asarray(layer.k if mode is None else quant.dequantize(layer.k))[0, :, :length]
-            np.testing.assert_array_equal(k_st, ref.k, err_msg=f"{f} {i}")
+            _assert_holds(layer, ref, f"{f} {i}")
         stored += keep
     assert stage_two >= 8 and hybrid >= 8, (stage_two, hybrid)
     with pytest.raises(ValueError, match="one frame at a time"):
@@ -704,11 +710,7 @@ def test_three_layers_equal_the_numpy_rule_on_every_format(mode, bits, straight,
             ref.ids = np.stack([full_ids[x, kept[x]] for x in range(h)])
             if score is not None:
                 ref.score = score
-            length = int(layer.length)
-            assert length == ref.ids.shape[-1], (f, i)
-            np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=f"{f} {i}")
-            k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
-            np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=f"{f} {i}")
+            _assert_holds(layer, ref, f"{f} {i}")
     assert len(changes) >= 3 and anchors == {9, 13, 18} and hybrid >= 20
     assert scorer != "baseline" or tails_older >= 20
 
