@@ -16,6 +16,8 @@ key diversity of its last ``N`` kept keys after its eviction; the same compariso
 =0.6``) over 24 frames: every frame after the first attends over the whole past and all its
 tokens, then each global layer keeps its 10 most important current tokens by its own FFN
 residual and evicts from the past plus those; the same comparisons hold.
+``tests/data/ovggt_intra_baseline`` is two-stage pruning with the ``baseline`` scorer (stage 1
+by the diversity of each layer's own current keys); the same comparisons hold (slow tier).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from xsv_jax.model.config import ModelConfig
 DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
 BASELINE = DATA.parent / "ovggt_baseline"
 INTRA = DATA.parent / "ovggt_intra"
+INTRA_BASELINE = DATA.parent / "ovggt_intra_baseline"
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +62,13 @@ def intra_reference():
     return load_family_fixture(INTRA)
 
 
+@pytest.fixture(scope="module")
+def intra_baseline_reference():
+    """Two-stage pruning with the ``baseline`` scorer (``tools/make_ovggt_fixtures.py
+    --intra-baseline-out``): stage 1 ranks the current tokens by their keys' diversity."""
+    return load_family_fixture(INTRA_BASELINE)
+
+
 def _kept_tails(golden) -> np.ndarray:
     """``[F, L, heads, N]`` the ids of each head's last ``N`` kept slots after each frame."""
     n = golden["importance"].shape[-1]
@@ -76,7 +86,7 @@ def _claims(name, golden):
         assert golden["evicted"].sum() >= 150 and golden["hybrid"].sum() >= 100 and fallback >= 40
         assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10 and golden["fifo"].sum() >= 3
         return
-    if name == "intra_reference":  # stage 1 on every later frame, stage 2 often (always hybrid)
+    if name in ("intra_reference", "intra_baseline_reference"):  # stage 1 on every later frame, stage 2 often
         assert golden["evicted"].sum() >= 60 and fallback == 0 and not golden["evicted"][0].any()
         assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 10
         frames, n = golden["ids"].shape[0], golden["importance"].shape[-1]
@@ -251,6 +261,7 @@ def streamed():
         pytest.param("reference", 1.5, id="1.5"),
         pytest.param("baseline_reference", None, id="baseline"),
         pytest.param("intra_reference", None, id="intra"),
+        pytest.param("intra_baseline_reference", None, id="intra_baseline"),
     ],
 )
 def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, streamed, fixture, budget_cap):
@@ -265,8 +276,8 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, strea
         184 if budget_cap is None else 96
     )
     _claims(fixture, golden)
-    assert meta["scorer"] == ("baseline" if fixture == "baseline_reference" else "repr_shift_spatial")
-    assert meta.get("intra_frame_keep_ratio", 1.0) == (0.6 if fixture == "intra_reference" else 1.0)
+    assert meta["scorer"] == ("baseline" if "baseline" in fixture else "repr_shift_spatial")
+    assert meta.get("intra_frame_keep_ratio", 1.0) == (0.6 if fixture.startswith("intra") else 1.0)
     worst = 0.0
     for f, ours in enumerate(streamed(fixture, reference, budget_cap)):
         assert ours["anchor"] == golden["anchor_count"][f], f
@@ -283,7 +294,7 @@ def test_kept_ids_budgets_anchors_and_outputs_equal_the_reference(request, strea
     assert worst > 0.0  # a real comparison (float32 against float32, different kernels)
 
 
-@pytest.mark.parametrize("fixture", ["reference", "baseline_reference", "intra_reference"])
+@pytest.mark.parametrize("fixture", ["reference", "baseline_reference", "intra_reference", "intra_baseline_reference"])
 def test_the_ranking_scores_equal_the_reference(request, streamed, fixture):
     """The scores each eviction sorted by (hybrid: the weighted, normalised diversity and
     importance, the same for every head; the first layer: each head's negated cosine), at

@@ -59,6 +59,11 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_coverage_anchors_stream_from_the_heads_predictions":
         "test_coverage_anchors_follow_the_rule_on_given_predictions, test_coverage_equals_the_reference",
     "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[1.5]": "[None]",
+    "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra_baseline]":
+        "[intra] and [baseline] (each rule against the reference); the two together against the NumPy rule: "
+        "test_two_stage_pruning_through_a_frame_chunk[None-baseline]",
+    "test_ovggt.py::test_the_ranking_scores_equal_the_reference[intra_baseline_reference]":
+        "[intra_reference] and [baseline_reference]; it reads the same run as the parity test above",
     # the fixtures' power to fail (each rule left out, the parity comparison must fail): a
     # property of the committed fixture, held every CI run; the default tier holds the parity
     # itself, and the mutation check's ovggt_* mutants fail the default-tier parity test

@@ -17,7 +17,8 @@ the ``baseline`` scorer (each global layer hands on the key diversity of its las
 keys) over the first 24 frames; with ``--intra-out`` the same model (the same weights) with
 two-stage pruning (``intra_frame_keep_ratio=0.6``: every frame after the first keeps its 10
 most important of 17 tokens after each global block, then the budget's eviction), which also
-records each layer's stage-1 kept tokens in its kept ids. (The ratio is one whose evictions never
+records each layer's stage-1 kept tokens in its kept ids; with ``--intra-baseline-out`` two-stage
+pruning with the ``baseline`` scorer (stage 1 ranks the current tokens by their keys' diversity). (The ratio is one whose evictions never
 drop exactly one candidate: the hybrid ranking's two exact zeros, each group's normalised
 minimum, would then tie at the cut, which ``torch.topk`` breaks either way; at 0.5, 6 of the
 72 evictions do.)
@@ -30,7 +31,8 @@ Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
     python -m venv ref/env && ref/env/bin/pip install torch==2.13.0 numpy einops
     ref/env/bin/python tools/make_ovggt_fixtures.py --reference ref/ovggt-src \\
         --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt \\
-        --baseline-out tests/data/ovggt_baseline --intra-out tests/data/ovggt_intra
+        --baseline-out tests/data/ovggt_baseline --intra-out tests/data/ovggt_intra \\
+        --intra-baseline-out tests/data/ovggt_intra_baseline
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
 embedding left out), ``golden.npz``, ``meta.json`` (architecture, budget, anchors, commit) and
@@ -78,6 +80,9 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--baseline-out", help="also the baseline scorer's fixture here (the weights of --out)")
     ap.add_argument("--intra-out", help="also two-stage pruning's fixture here (the weights of --out)")
+    ap.add_argument(
+        "--intra-baseline-out", help="also two-stage pruning with the baseline scorer here (the weights of --out)"
+    )
     args = ap.parse_args()
     sys.path.insert(0, str(pathlib.Path(args.reference) / "src"))
     out = pathlib.Path(args.out)
@@ -88,6 +93,15 @@ def main() -> None:
     if args.intra_out:
         write_fixture(
             pathlib.Path(args.intra_out), SCORER, INTRA_FRAMES, args.commit, weights_of=out, keep_ratio=INTRA_KEEP_RATIO
+        )
+    if args.intra_baseline_out:
+        write_fixture(
+            pathlib.Path(args.intra_baseline_out),
+            "baseline",
+            INTRA_FRAMES,
+            args.commit,
+            weights_of=out,
+            keep_ratio=INTRA_KEEP_RATIO,
         )
 
 
