@@ -15,13 +15,13 @@ to the next layer, and the layer's output tokens. With ``--baseline-out`` it als
 same record of the same model (the same weights: ``meta.json`` names the first folder's) with
 the ``baseline`` scorer (each global layer hands on the key diversity of its last ``N`` kept
 keys) over the first 24 frames; with ``--intra-out`` the same model (the same weights) with
-two-stage pruning (``intra_frame_keep_ratio=0.6``: every frame after the first keeps its 10
-most important of 17 tokens after each global block, then the budget's eviction), which also
-records each layer's stage-1 kept tokens in its kept ids; with ``--intra-baseline-out`` two-stage
+two-stage pruning (``intra_frame_keep_ratio=0.6``: every frame after the first keeps its 10 most
+important of 17 tokens after each global block, then the budget's eviction), which also records
+each layer's stage-1 kept tokens in its kept ids; with ``--intra-baseline-out`` two-stage
 pruning with the ``baseline`` scorer (stage 1 ranks the current tokens by their keys'
-diversity). (The ratio is one whose evictions never drop exactly one candidate: the hybrid ranking's two exact zeros, each group's normalised
-minimum, would then tie at the cut, which ``torch.topk`` breaks either way; at 0.5, 6 of the
-72 evictions do.)
+diversity). (The ratio is one whose evictions never drop exactly one candidate: the hybrid
+ranking's two exact zeros, each group's normalised minimum, would then tie at the cut, which
+``torch.topk`` breaks either way; at 0.5, 6 of the 72 evictions do.)
 
 Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
 
