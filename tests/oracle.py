@@ -267,7 +267,13 @@ def key_diversity(k: np.ndarray) -> np.ndarray:
 
 
 def ovggt_keep(
-    k: np.ndarray, n: int, anchor: int, budget: int, importance: Optional[np.ndarray], weight: float = 0.5
+    k: np.ndarray,
+    n: int,
+    anchor: int,
+    budget: int,
+    importance: Optional[np.ndarray],
+    weight: float = 0.5,
+    strict: bool = False,
 ) -> tuple[list[list[int]], Optional[float]]:
     """OVGGT's kept positions of ``k [heads, T, D]`` (the current call's ``n`` keys last), per
     head, and the ranking's mean score (None when nothing was ranked): everything while ``T <=
@@ -275,7 +281,10 @@ def ovggt_keep(
     budget is within it; else the prefix plus the ``budget - anchor`` best candidates -- with
     ``importance [n]`` and old candidates, by ``(1 - w) * minmax(head-mean diversity)`` (old)
     and ``w * minmax(importance)`` (new), one set for every head; otherwise each head by the
-    smallest cosine with the candidates' mean unit key."""
+    smallest cosine with the candidates' mean unit key. With ``strict``, raises
+    :class:`Undecidable` when the last kept and the first dropped score are within
+    :data:`TIE_GAP` of each other (relative to the scores), but for the hybrid ranking's exact
+    tie of two normalised minimums (both exactly 0, kept lower slot first)."""
     h, t, _ = k.shape
     cands = t - anchor
     keep = min(max(budget - anchor, 0), cands)
@@ -296,7 +305,26 @@ def ovggt_keep(
                 weight * (imp - imp.min()) / (imp.max() - imp.min() + 1e-8),
             ]
         )
+        if strict:
+            _check_cut(-mixed, keep, exact_zero_ok=True)
         best = sorted((np.argsort(-mixed, kind="stable")[:keep] + anchor).tolist())
         return [list(range(anchor)) + best] * h, float(mixed.mean())
+    if strict:
+        for row in cos:
+            _check_cut(row, keep)
     kept = [list(range(anchor)) + sorted((np.argsort(row, kind="stable")[:keep] + anchor).tolist()) for row in cos]
     return kept, float(cos.mean())
+
+
+def _check_cut(ascending_key: np.ndarray, keep: int, exact_zero_ok: bool = False) -> None:
+    """:class:`Undecidable` when the ``keep``-th and the next smallest of ``ascending_key`` (the
+    kept are the smallest) lie within :data:`TIE_GAP` (relative); an exact tie at 0 passes when
+    ``exact_zero_ok`` (both sides break it to the lower slot)."""
+    if not 0 < keep < ascending_key.size:
+        return
+    ranked = np.sort(ascending_key)
+    last, first_dropped = ranked[keep - 1], ranked[keep]
+    if exact_zero_ok and last == first_dropped == 0.0:
+        return
+    if first_dropped - last <= TIE_GAP * max(np.max(np.abs(ascending_key)), 1e-30):
+        raise Undecidable(f"scores {last!r} and {first_dropped!r}")

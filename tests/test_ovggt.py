@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 from typing import NamedTuple
 
@@ -31,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, assume, example, given, settings
+from hypothesis import strategies as st
 
 import xsv_jax
 from conftest import load_family_fixture, rel_err
@@ -43,6 +46,8 @@ DATA = pathlib.Path(__file__).parent / "data" / "ovggt"
 BASELINE = DATA.parent / "ovggt_baseline"
 INTRA = DATA.parent / "ovggt_intra"
 INTRA_BASELINE = DATA.parent / "ovggt_intra_baseline"
+_HYPOTHESIS = dict(derandomize=True, deadline=None, database=None, print_blob=True,
+                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -436,14 +441,22 @@ def test_two_stage_pruning_streams_one_frame_at_a_time():
         )
 
 
-def _assert_holds(layer, ref, where: str) -> None:
-    """Stream 0 of ``layer`` holds what the NumPy reference cache ``ref`` holds: its length, ids
-    and (dequantized) keys, exactly."""
+def _assert_holds(layer, ref, where: str, row: int = 0) -> None:
+    """Stream ``row`` of ``layer`` holds what the NumPy reference cache ``ref`` holds: its length,
+    ids and (dequantized) keys, exactly."""
     length = int(layer.length)
     assert length == ref.ids.shape[-1], where
-    np.testing.assert_array_equal(np.asarray(layer.ids)[0, :, :length], ref.ids, err_msg=where)
+    np.testing.assert_array_equal(np.asarray(layer.ids)[row, :, :length], ref.ids, err_msg=where)
     k_st = layer.k if isinstance(layer.k, jax.Array) else quant.dequantize(layer.k)
-    np.testing.assert_array_equal(np.asarray(k_st)[0, :, :length], ref.k, err_msg=where)
+    np.testing.assert_array_equal(np.asarray(k_st)[row, :, :length], ref.k, err_msg=where)
+
+
+#: The named two-stage cases: two layers sharing one budget, 9 tokens a frame (one special, a
+#: 2 x 4 grid), half of them kept, frame 4 left out, anchors every 3 stored frames.
+_TWO_STAGE = dict(
+    layers=2, heads=2, batch=1, special=1, grid=(2, 4), max_tokens=30, ratio=0.5, frames=14,
+    left_out=(4,), interval=3, max_anchors=2, seed=11,
+)  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -457,103 +470,229 @@ def _assert_holds(layer, ref, where: str) -> None:
 def test_two_stage_pruning_through_a_frame_chunk(mode, scorer):
     """Two layers sharing one budget, taken as the stream takes them (a :class:`FrameChunk` of
     one frame), on random K/V and FFN residuals, float and INT4 ``KCVT`` storage, anchors every 3
-    stored frames, one frame left out: against a NumPy statement of the two-stage rule. Each frame's
-    outputs are attention over the stored past (dequantized) and all its tokens; each layer ranks
-    its current tokens by its *own* FFN residual (``oracle.ffn_importance``; with ``baseline``
-    the key diversity of its own current keys, ``oracle.key_diversity``), keeps the
-    ``max(int(N * 0.5), 1)`` best in stream order, and when the past plus those exceed its
-    budget keeps what ``oracle.ovggt_keep`` keeps of them (hybrid, with their importance); the
-    budgets, per-head kept ids and stored keys equal the statement's, the importance within 1e-5;
-    the left-out frame leaves the caches as they were; a longer chunk is refused."""
+    stored frames, one frame left out: against a NumPy statement of the two-stage rule
+    (:func:`_check_two_stage`); here the evictions are many and all hybrid; a longer chunk is
+    refused."""
+    counts = _check_two_stage(dict(_TWO_STAGE, mode=mode, scorer=scorer))
+    assert counts["stage_two"] >= 8 and counts["hybrid"] >= 8, counts
+    h, n, d = _TWO_STAGE["heads"], 9, 16 if mode is None else 64
+    cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=30, policy_options=(("intra_frame_keep_ratio", 0.5),))
+    (layer,) = kvcache.init_kv_cache(
+        cfg, layers=1, batch=1, heads=h, head_dim=d, tokens_per_call=n, frame_layout=(1, (2, 4), (28, 56))
+    )
+    with pytest.raises(ValueError, match="one frame at a time"):
+        kvcache.FrameChunk(layer, jnp.ones((2,), bool)).attend(*(jnp.zeros((1, h, 2 * n, d)),) * 3)
+
+
+def _check_two_stage(p: dict) -> dict:
+    """Runs ``p["layers"]`` OVGGT layers sharing one budget with two-stage pruning through the
+    stream's path (a :class:`FrameChunk` of one frame, then the block's FFN residual) on random
+    per-row q / K / V and FFN residuals, and checks every frame against a NumPy statement of
+    the rule, per batch row: each frame's outputs are attention over the stored past
+    (dequantized) and all its tokens (within 1e-5); each layer ranks its current tokens by its
+    *own* importance (``oracle.ffn_importance`` of its FFN residual, smoothed or raw, or with
+    ``baseline`` ``oracle.key_diversity`` of its own current keys; within 1e-5), keeps the
+    ``max(int(N * ratio), 1)`` best in stream order (the first stored frame: all), and when the
+    past plus those exceed its budget keeps what ``oracle.ovggt_keep`` keeps of them (hybrid,
+    with their importance); the budgets (``oracle.infinite_budgets`` of the rows' mean scores),
+    lengths, per-head kept ids and stored K / V equal the statement's exactly; a left-out frame
+    leaves the caches as they were. Raises ``oracle.Undecidable`` when a ranking or a budget's
+    floor hangs on less than float32 can tell apart. Returns counts of what happened."""
     import oracle
 
-    layers, h, n, c, max_tokens = 2, 2, 9, 8, 30
+    layers, h, b, special, grid = p["layers"], p["heads"], p["batch"], p["special"], tuple(p["grid"])
+    n, c, max_tokens, mode = special + grid[0] * grid[1], 8, p["max_tokens"], p["mode"]
     d = 16 if mode is None else 64  # (a storage format quantizes 64-wide heads only)
-    kept = max(int(n * 0.5), 1)
+    kept = max(int(n * p["ratio"]), 1)
     cfg = xsv_jax.CacheConfig(
         policy="ovggt",
         max_tokens=max_tokens,
         quant=mode,
         record_ids=True,
         policy_options=(
-            ("intra_frame_keep_ratio", 0.5),
-            ("anchor_interval", 3),
-            ("max_anchors", 2),
+            ("intra_frame_keep_ratio", p["ratio"]),
+            ("anchor_interval", p["interval"]),
+            ("max_anchors", p["max_anchors"]),
             ("anchor_keep_ratio", 0.5),
-            ("scorer", scorer),
+            ("scorer", p["scorer"]),
         ),
     )
     kv = kvcache.init_kv_cache(
         cfg,
         layers=layers,
-        batch=1,
+        batch=b,
         heads=h,
         head_dim=d,
         tokens_per_call=n,
         shared_budget=True,
-        frame_layout=(1, (2, 4), (28, 56)),
+        frame_layout=(special, grid, (14 * grid[0], 14 * grid[1])),
     )
     assert mode is None or isinstance(kv[0].k, quant.PerChannelQuant)
-
-    @jax.jit
-    def step(kv, q, k, v, residual, ids, keep):
-        kv = kvcache.begin_frame(kv)
-        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
-        outs, new = [], []
-        for i, layer in enumerate(kv):
-            chunk = kvcache.FrameChunk(layer, keep[None])
-            if i:
-                chunk = chunk.follow(new[-1])
-            out, chunk = chunk.attend(q[i], k[i], v[i], ids)
-            assert isinstance(chunk.layer, kvcache.PendingCache)  # selected after the block
-            new.append(chunk.observe(residual[i]))
-            outs.append(out)
-        return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), budgets, jnp.stack(outs)
-
-    flags = None if mode is None else (True, False)
-    refs = [oracle.ConcatCache("ovggt", max_tokens, 16, flags, 4, 64) for _ in range(layers)]
-    for ref in refs:
+    alpha = {"repr_shift_spatial": 0.5, "repr_shift": None}.get(p["scorer"])
+    refs = [[oracle.ConcatCache("ovggt", max_tokens, 16, (True, False) if mode else None, 4, 64) for _ in range(b)]
+            for _ in range(layers)]  # fmt: skip
+    for ref in (r for rows in refs for r in rows):
         ref.k, ref.v, ref.ids = np.zeros((h, 0, d), np.float32), np.zeros((h, 0, d), np.float32), np.zeros((h, 0), int)
-    rng = np.random.default_rng(11)
-    stored, stage_two, hybrid = 0, 0, 0
-    for f in range(14):
-        q, k, v = (rng.standard_normal((layers, 1, h, n, d)).astype(np.float32) for _ in range(3))
-        residual = rng.standard_normal((layers, 1, n, c)).astype(np.float32) * rng.random((1, 1, n, 1))
+    scores = [0.0] * layers  # each layer's mean score at its last eviction (the rows' mean)
+    rng = np.random.default_rng(p["seed"])
+    stored, counts = 0, dict(stage_two=0, hybrid=0, prefix_only=0)
+    for f in range(p["frames"]):
+        q, k, v = (rng.standard_normal((layers, b, h, n, d)).astype(np.float32) for _ in range(3))
+        residual = rng.standard_normal((layers, b, n, c)).astype(np.float32) * rng.random((1, b, n, 1))
         ids = np.arange(f * n, (f + 1) * n, dtype=np.int32)
-        keep = f != 4  # frame 4 is left out
+        keep = f not in p["left_out"]
         before = [(np.asarray(x.ids), int(x.length)) for x in kv]
-        kv, lengths, budgets, outs = step(kv, q, k, v, residual, ids[None], jnp.asarray(keep))
-        expected = oracle.infinite_budgets([r.score for r in refs], max_tokens * layers)
-        np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"frame {f}")
-        anchor = n + int(min(stored // 3, 2) * n * 0.5)
-        for i, (layer, ref) in enumerate(zip(kv, refs)):
-            whole = oracle.attention(q[i, 0], np.concatenate([ref.k, k[i, 0]], 1), np.concatenate([ref.v, v[i, 0]], 1))
-            assert rel_err(np.asarray(outs)[i, 0], whole) < 1e-5, (f, i)
+        expected = _decided_budgets(oracle, scores, max_tokens * layers)
+        kv, lengths, budgets, outs = _two_stage_step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)), keep)
+        np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"budgets at frame {f} of {p}")
+        anchor = n + int(min(stored // p["interval"], p["max_anchors"]) * n * 0.5)
+        for i, layer in enumerate(kv):
             assert int(lengths[i]) == int(layer.length)
             if not keep:
                 assert int(layer.length) == before[i][1] and np.array_equal(np.asarray(layer.ids), before[i][0])
                 continue
-            if scorer == "baseline":
-                importance = oracle.key_diversity(k[i, 0])
-            else:
-                importance = oracle.ffn_importance(residual[i, 0], 1, (2, 4), 0.5)
-            assert rel_err(np.asarray(layer.policy_state.importance)[0], importance) < 1e-5, (f, i)
-            top = np.arange(n) if stored == 0 else np.sort(np.argsort(-importance, kind="stable")[:kept])
-            full_k = np.concatenate([ref.k, k[i, 0][:, top]], 1)
-            full_v = np.concatenate([ref.v, v[i, 0][:, top]], 1)
-            full_ids = np.concatenate([ref.ids, np.broadcast_to(ids[top], (h, top.size))], 1)
-            slots, score = oracle.ovggt_keep(full_k, top.size, anchor, int(expected[i]), importance[top])
-            stage_two += len(slots[0]) < full_k.shape[1]
-            hybrid += score is not None and all(x == slots[0] for x in slots)
-            ref.k, ref.v = ref.stored_form(*(np.stack([a[x, slots[x]] for x in range(h)]) for a in (full_k, full_v)))
-            ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
-            if score is not None:
-                ref.score = score
-            _assert_holds(layer, ref, f"{f} {i}")
+            row_scores = []
+            for r, ref in enumerate(refs[i]):
+                where = f"frame {f}, layer {i}, row {r} of {p}"
+                whole = oracle.attention(
+                    q[i, r], np.concatenate([ref.k, k[i, r]], 1), np.concatenate([ref.v, v[i, r]], 1)
+                )
+                assert rel_err(np.asarray(outs)[i, r], whole) < 1e-5, where
+                if p["scorer"] == "baseline":
+                    importance = oracle.key_diversity(k[i, r])
+                else:
+                    importance = oracle.ffn_importance(residual[i, r], special, grid, alpha)
+                assert rel_err(np.asarray(layer.policy_state.importance)[r], importance) < 1e-5, where
+                top = np.arange(n) if stored == 0 else _stage_one(oracle, importance, kept)
+                full_k = np.concatenate([ref.k, k[i, r][:, top]], 1)
+                full_v = np.concatenate([ref.v, v[i, r][:, top]], 1)
+                full_ids = np.concatenate([ref.ids, np.broadcast_to(ids[top], (h, top.size))], 1)
+                slots, score = oracle.ovggt_keep(
+                    full_k, top.size, anchor, int(expected[i]), importance[top], strict=True
+                )
+                counts["stage_two"] += len(slots[0]) < full_k.shape[1]
+                counts["hybrid"] += score is not None
+                counts["prefix_only"] += len(slots[0]) == anchor < full_k.shape[1]
+                kept_k, kept_v = (np.stack([a[x, slots[x]] for x in range(h)]) for a in (full_k, full_v))
+                ref.k, ref.v = ref.stored_form(kept_k, kept_v)
+                ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+                row_scores.append(score)
+                _assert_holds(layer, ref, where, row=r)
+                v_st = layer.v if isinstance(layer.v, jax.Array) else quant.dequantize(layer.v)
+                np.testing.assert_array_equal(np.asarray(v_st)[r, :, : int(layer.length)], ref.v, err_msg=where)
+            if row_scores[0] is not None:
+                scores[i] = float(np.mean(row_scores))
         stored += keep
-    assert stage_two >= 8 and hybrid >= 8, (stage_two, hybrid)
-    with pytest.raises(ValueError, match="one frame at a time"):
-        kvcache.FrameChunk(kv[0], jnp.ones((2,), bool)).attend(*(jnp.zeros((1, h, 2 * n, d)),) * 3)
+    return counts
+
+
+@jax.jit
+def _two_stage_step(kv, q, k, v, residual, ids, keep):
+    """One frame through a family of cached layers as the stream takes it: the budgets, then per
+    layer a one-frame :class:`FrameChunk` that follows the layer before, attends, and selects
+    after the block's FFN residual. Returns the caches, their lengths, the budgets the frame's
+    layers were given and the outputs ``[L, B, heads, N, D]``."""
+    kv = kvcache.begin_frame(kv)
+    budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+    outs, new = [], []
+    for i, layer in enumerate(kv):
+        chunk = kvcache.FrameChunk(layer, keep[None])
+        if i:
+            chunk = chunk.follow(new[-1])
+        out, chunk = chunk.attend(q[i], k[i], v[i], ids)
+        assert isinstance(chunk.layer, kvcache.PendingCache)  # selected after the block
+        new.append(chunk.observe(residual[i]))
+        outs.append(out)
+    return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), budgets, jnp.stack(outs)
+
+
+def _stage_one(oracle, importance: np.ndarray, kept: int) -> np.ndarray:
+    """Stage 1: the ``kept`` most important current tokens, in stream order (``oracle.Undecidable``
+    when the cut falls between scores float32 cannot tell apart)."""
+    order = np.argsort(-importance, kind="stable")
+    if kept < importance.size:
+        gap = importance[order[kept - 1]] - importance[order[kept]]
+        if gap <= oracle.TIE_GAP * max(np.max(np.abs(importance)), 1e-30):
+            raise oracle.Undecidable(f"importance {importance[order[kept - 1]]!r} and {importance[order[kept]]!r}")
+    return np.sort(order[:kept])
+
+
+def _decided_budgets(oracle, scores: list, total: int) -> np.ndarray:
+    """``oracle.infinite_budgets`` of the layers' mean scores, or ``oracle.Undecidable`` when a
+    budget's floor is within float32 error of an integer (the library averages the rows' scores
+    in float32)."""
+    x = (1.0 - np.asarray(scores, np.float64)) / 0.5
+    share = np.exp(x - x.max()) / np.exp(x - x.max()).sum() * total
+    if scores != [0.0] * len(scores) and np.any(np.abs(share - np.round(share)) < 1e-5 * total):
+        raise oracle.Undecidable(f"budgets {share!r}")
+    return oracle.infinite_budgets(scores, total)
+
+
+@st.composite
+def _two_stage_settings(draw):
+    """Drawn two-stage settings: 1-3 layers, 1-2 heads, 1-3 rows, a frame of 2-12 tokens
+    (special tokens and a patch grid), a per-layer budget just under, at or just over a frame
+    or several frames, a ratio that keeps 1, N - 1 or a drawn share of the frame, every scorer,
+    float or INT4 ``KCVT``, frames left out (the first included), anchors at a drawn interval."""
+    special = draw(st.integers(1, 3))
+    grid = draw(st.sampled_from([(1, 1), (1, 3), (2, 2), (2, 3), (3, 3)]))
+    n = special + grid[0] * grid[1]
+    frames = draw(st.integers(3, 12))
+    return dict(
+        layers=draw(st.integers(1, 3)),
+        heads=draw(st.integers(1, 2)),
+        batch=draw(st.integers(1, 3)),
+        special=special,
+        grid=grid,
+        max_tokens=draw(st.sampled_from([n - 1, n, n + 1, 2 * n + 1, 3 * n])) if n > 1 else draw(st.integers(1, 4)),
+        ratio=draw(st.sampled_from([0.01, (n - 0.5) / n, draw(st.floats(0.1, 0.9))])),
+        frames=frames,
+        left_out=tuple(sorted(draw(st.sets(st.integers(0, frames - 1), max_size=2)))),
+        interval=draw(st.integers(1, 4)),
+        max_anchors=draw(st.integers(1, 3)),
+        mode=draw(st.sampled_from([None, None, "KCVT"])),
+        scorer=draw(st.sampled_from(["repr_shift_spatial", "repr_shift", "baseline"])),
+        seed=draw(st.integers(0, 2**31 - 1)),
+    )
+
+
+#: Two named draws: a budget under the protected prefix (2 tokens a frame, one per-layer slot, a
+#: history anchor every frame: the prefix outgrows the budget), and three rows with the
+#: ``baseline`` scorer keeping all but one token under a budget just over a frame.
+_PREFIX_OVER_BUDGET = dict(
+    layers=1, heads=1, batch=1, special=1, grid=(1, 1), max_tokens=1, ratio=0.01, frames=4, left_out=(),
+    interval=1, max_anchors=1, mode=None, scorer="repr_shift_spatial", seed=0,
+)  # fmt: skip
+_BASELINE_ROWS = dict(
+    layers=2, heads=2, batch=3, special=3, grid=(2, 2), max_tokens=8, ratio=6.5 / 7, frames=8, left_out=(0, 5),
+    interval=2, max_anchors=2, mode=None, scorer="baseline", seed=3,
+)  # fmt: skip
+
+
+@settings(max_examples=int(os.environ.get("XSV_TWO_STAGE_EXAMPLES", 1)), **_HYPOTHESIS)
+@example(_PREFIX_OVER_BUDGET)
+@example(_BASELINE_ROWS)
+@given(_two_stage_settings())
+def test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings(p):
+    """:func:`_check_two_stage` over two named and drawn settings (:func:`_two_stage_settings`;
+    one draw in the default tier, 60 in the slow one): budgets just under and over a frame,
+    batches of 2-3 rows, ratios that keep one token or all but one, every scorer and a frame
+    left out anywhere (the first included). A draw whose ranking float32 cannot decide is
+    replaced (``oracle.Undecidable``)."""
+    import oracle
+
+    try:
+        _check_two_stage(p)
+    except oracle.Undecidable:
+        assume(False)
+
+
+@pytest.mark.slow
+@settings(max_examples=60, **_HYPOTHESIS)
+@given(_two_stage_settings())
+def test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings_many(p):
+    """The same property over 60 draws."""
+    test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings.hypothesis.inner_test(p)
 
 
 def test_options_are_checked():

@@ -256,6 +256,13 @@ MUTANTS = (
         ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra]",),
     ),
     Mutant(
+        "ovggt_capacity_under_the_protected_prefix",
+        "xsv_jax/kvcache/policies.py",
+        "return cap if prefix <= cap.store else _bounded_capacity(prefix, n)",
+        "return cap",
+        ("tests/test_ovggt.py::test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings",),
+    ),
+    Mutant(
         "ovggt_intra_kept_out_of_stream_order",
         "xsv_jax/kvcache/selective.py",
         "return jnp.sort(top.astype(jnp.int32), axis=-1)",

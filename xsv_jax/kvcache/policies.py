@@ -502,6 +502,15 @@ class OVGGT(InfiniteVGGT):
         the layer selects after its block, from its own importance (:meth:`evict`)."""
         return self.intra_frame_keep_ratio < 1.0 and self.grid is not None
 
+    def capacity(self, n, max_tokens, max_calls):
+        """:meth:`InfiniteVGGT.capacity`, and at least the largest protected prefix: the first
+        frame plus ``max_anchors`` history anchors' share, which the reference keeps whole
+        whatever the budget (a budget under it keeps the prefix alone)."""
+        cap = super().capacity(n, max_tokens, max_calls)
+        anchors = self.max_anchors if self.grid is not None and self.anchors != "none" else 0
+        prefix = n + int(anchors * n * self.anchor_keep_ratio)
+        return cap if prefix <= cap.store else _bounded_capacity(prefix, n)
+
     def intra_frame_keep(self, n: int) -> int:
         """Stage 1's static count of a frame's ``n`` tokens a layer keeps (the reference's
         ``max(int(N * intra_frame_keep_ratio), 1)``)."""
