@@ -21,10 +21,17 @@ ROW_KEYS = {
 
 
 def test_small_run_writes_the_schema(tmp_path, capsys):
+    """Two runs: ``unbounded`` alone, then ``--resume`` with ``xstream_int4`` added, which keeps
+    the first run's ``unbounded`` as it was (its timings bit for bit) and runs only the other;
+    the result's schema, rows and summary."""
     path = tmp_path / "out" / "bench.json"
     policies = ["unbounded", "xstream_int4"]  # the notebook runs all four
-    argv = ["--small", "--frames", "3", "--policies", *policies, "--json", str(path), "--no-progress"]
-    assert bench.main(argv) == 0
+    argv = ["--small", "--frames", "3", "--json", str(path), "--no-progress"]
+    assert bench.main([*argv, "--policies", "unbounded"]) == 0
+    first = json.loads(path.read_text())
+    assert list(first["policies"]) == ["unbounded"]
+    capsys.readouterr()
+    assert bench.main([*argv, "--policies", *policies, "--resume"]) == 0
     printed = capsys.readouterr().out
     assert "GFLOP/s" in printed and "unbounded" in printed
     res = json.loads(path.read_text())
@@ -52,6 +59,33 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
     assert [r["cache_len"] for r in xs] == [n, 2 * n, 2 * n]  # bounded at max(max_tokens, 2N)
     assert res["policies"]["xstream_int4"]["cache"]["quant"] == "KCVT"
     assert xs[-1]["cache_bytes"] < unb[-1]["cache_bytes"]
+    assert res["policies"]["unbounded"] == first["policies"]["unbounded"]  # kept, not run again
+    summary = res["summary"]
+    for name, per in summary.items():
+        rows = res["policies"][name]["rows"]
+        assert list(per) == ["1", "2", "3"]
+        for f, row in per.items():
+            window = sorted(r["latency_ms"] for r in rows)  # 3 frames: every report frame's window is all
+            assert row["latency_ms"] == window[1] and row["cache_bytes"] == rows[int(f) - 1]["cache_bytes"]
+            assert row["unbounded_latency_ratio"] == summary["unbounded"][f]["latency_ms"] / row["latency_ms"]
+            assert row["unbounded_cache_ratio"] == summary["unbounded"][f]["cache_bytes"] / row["cache_bytes"]
+            assert row["latency_vs_first"] == row["latency_ms"] / per["1"]["latency_ms"]
+    assert summary["xstream_int4"]["3"]["unbounded_cache_ratio"] > 1
+    assert "unbounded/this bytes" in printed
+
+
+def test_resume_refuses_other_settings_and_bad_report_frames(tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    path.write_text(json.dumps({"schema": bench.SCHEMA, "frames": 4, "max_tokens": 1, "pool_size": 16, "policies": {}}))
+    argv = ["--small", "--frames", "3", "--json", str(path), "--no-progress", "--policies", "unbounded"]
+    assert bench.main([*argv, "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "other settings: frames 4 (now 3)" in err and "\n" not in err
+    path.write_text("{not json")
+    assert bench.main([*argv, "--resume"]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert bench.main([*argv, "--report-frames", "0", "2"]) == 2
+    assert "--report-frames must lie in [1, 3]" in capsys.readouterr().err
 
 
 def test_helpers():
@@ -61,6 +95,10 @@ def test_helpers():
     assert bench.policy_cache("xstream_prune", 100).quant is None
     assert bench.policy_cache("xstream_int4", 100).quant == "KCVT"
     assert bench.policy_cache("sliding_window", 100).policy == "sliding_window"
+    for name in ("infinite", "ovggt"):  # the rolling-memory families with packed INT4 too
+        assert bench.policy_cache(f"{name}_int4", 100).policy == name
+        assert bench.policy_cache(f"{name}_int4", 100).quant == "KCVT"
+        assert bench.policy_cache(name, 100).quant is None
     with pytest.raises(ValueError, match="unknown benchmark policy"):
         bench.policy_cache("lru", 100)
 

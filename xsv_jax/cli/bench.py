@@ -2,10 +2,13 @@
 
 Usage::
 
-    xsv-bench [--small] [--frames N] [--size H W] [--max-tokens T] [--json PATH]
+    xsv-bench [--small] [--frames N] [--size H W] [--max-tokens T] [--policies P ...]
+              [--report-frames F ...] [--resume] [--json PATH]
 
-For each policy -- ``unbounded`` (StreamVGGT), ``xstream_prune`` (XStreamVGGT top-k pruning,
-no quantization), ``xstream_int4`` (pruning + packed INT4 KCVT) and ``sliding_window`` -- the
+For each policy -- every registered cache policy unquantized (``unbounded``: StreamVGGT;
+``xstream_prune``: XStreamVGGT top-k pruning; ``sliding_window``; ``sink_window``;
+``infinite``: InfiniteVGGT; ``ovggt``: OVGGT) and the packed INT4 KCVT runs
+``xstream_int4``, ``infinite_int4`` and ``ovggt_int4`` -- the
 synthetic scene is streamed frame by frame with ``stream_step``. The first call of each
 policy (on a throwaway state) is timed as the compile step; the measured stream then starts
 again from an empty state, every step timed with ``jax.block_until_ready``. Each frame's row
@@ -14,7 +17,12 @@ holds its latency, the cache's valid tokens and bytes in use (and allocated), th
 
 The default model is the released architecture (random weights, no track head) at 112 x 154;
 ``--small`` uses the built-in tiny model at 56 x 84 for quick runs. Prints a table and writes
-JSON (default ``bench_results/bench.json``).
+JSON (default ``bench_results/bench.json``), rewritten after each policy; ``--resume`` keeps
+the policies an earlier run of the same settings wrote there and runs only the others, so a
+long benchmark can be taken in pieces. At the report frames (``--report-frames``, default 1, 2,
+4, ... and N) the summary gives each policy's latency (the median over the 11 frames around
+the report frame) and cache bytes, their ratios to ``unbounded``'s, and the latency relative
+to the first report frame (a bounded policy's flatness once its budget is full).
 """
 
 from __future__ import annotations
@@ -50,17 +58,26 @@ __all__ = [
     "report_frames",
     "run",
     "run_benchmark",
+    "summarize",
 ]
 
 PROG = "xsv-bench"
 SCHEMA = "xsv-bench/1"
 
 
+#: The policies run again with packed INT4 KCVT storage (``<name>_int4``).
+INT4_RUNS = ("xstream", "infinite", "ovggt")
+#: Frames on each side of a report frame whose median latency the summary reports.
+LATENCY_WINDOW = 5
+
+
 def _benchmark_runs() -> dict[str, dict]:
     """Every registered cache policy unquantized (``xstream`` as ``xstream_prune``), plus
-    ``xstream_int4`` (XStreamVGGT's packed INT4 KCVT)."""
+    ``xstream_int4``, ``infinite_int4`` and ``ovggt_int4`` (packed INT4 KCVT)."""
     runs = {("xstream_prune" if name == "xstream" else name): dict(policy=name, quant=None) for name in policy_names()}
-    runs["xstream_int4"] = dict(policy="xstream", quant="KCVT")
+    for name in INT4_RUNS:
+        if name in policy_names():
+            runs[f"{name}_int4"] = dict(policy=name, quant="KCVT")
     return runs
 
 
@@ -176,6 +193,9 @@ def run_benchmark(
     pool_size: int = 16,
     model_name: str = "custom",
     progress: bool = False,
+    report: Optional[Sequence[int]] = None,
+    previous: Optional[dict] = None,
+    on_policy=None,
 ) -> dict:
     """Benchmarks ``policies`` on the synthetic scene; returns the JSON-able result.
 
@@ -186,12 +206,18 @@ def run_benchmark(
       max_tokens: the bounded policies' budget (default :func:`default_max_tokens`).
       policies: names from ``POLICIES``.
       model_name: recorded in the result.
+      report: the 1-based frames the tables and the summary report (default
+        :func:`report_frames`).
+      previous: an earlier result of the same settings (:func:`compatible`) whose policies are
+        kept instead of run again.
+      on_policy: called with the result after each policy (the CLI writes the JSON there).
 
     Returns:
-      ``{"schema", "machine", "model", "frames", "report_frames", "policies": {name: {"cache",
-      "first_call_s", "compile_s", "mean_latency_ms", "mean_flops_per_s", "rows": [{"frame",
-      "latency_ms", "cache_len", "keys_attended", "cache_bytes", "cache_bytes_allocated",
-      "flops", "flops_per_s"}, ...]}}}``.
+      ``{"schema", "machine", "model", "frames", "max_tokens", "pool_size", "report_frames",
+      "policies": {name: {"cache", "first_call_s", "compile_s", "mean_latency_ms",
+      "mean_flops_per_s", "rows": [{"frame", "latency_ms", "cache_len", "keys_attended",
+      "cache_bytes", "cache_bytes_allocated", "flops", "flops_per_s"}, ...]}}, "summary"}``
+      (``summary``: :func:`summarize`).
     """
     import jax
 
@@ -199,6 +225,9 @@ def run_benchmark(
 
     image_hw = tuple(int(x) for x in image_hw)
     max_tokens = max_tokens or default_max_tokens(config, image_hw)
+    report = sorted({int(f) for f in report}) if report else report_frames(frames)
+    if report[0] < 1 or report[-1] > frames:
+        raise ValueError(f"--report-frames must lie in [1, {frames}], got {report}")
     video = synthetic_scene(num_frames=frames, image_hw=image_hw)["images"]
     result = {
         "schema": SCHEMA,
@@ -212,13 +241,72 @@ def run_benchmark(
         },
         "frames": frames,
         "max_tokens": max_tokens,
-        "report_frames": report_frames(frames),
+        "pool_size": pool_size,
+        "report_frames": report,
         "policies": {},
     }
+    done = {} if previous is None else previous["policies"]
     for name in policies:
+        if name in done:
+            result["policies"][name] = done[name]
+            continue
         cache = policy_cache(name, max_tokens, pool_size)
         result["policies"][name] = bench_policy(params, config, cache, video, progress=progress)
+        result["summary"] = summarize(result)
+        if on_policy is not None:
+            on_policy(result)
+    result["summary"] = summarize(result)
     return result
+
+
+#: What two results must share for one to resume the other.
+SETTINGS = ("schema", "frames", "max_tokens", "pool_size")
+MODEL_SETTINGS = ("name", "num_params", "image_hw", "tokens_per_frame", "seed")
+
+
+def compatible(previous: dict, result_settings: dict) -> Optional[str]:
+    """None when ``previous`` (a result) was made with ``result_settings`` (the keys of
+    :data:`SETTINGS`, and ``model`` with those of :data:`MODEL_SETTINGS`); else what differs."""
+    for key in SETTINGS:
+        if previous.get(key) != result_settings.get(key):
+            return f"{key} {previous.get(key)!r} (now {result_settings.get(key)!r})"
+    for key in MODEL_SETTINGS:
+        if previous.get("model", {}).get(key) != result_settings["model"].get(key):
+            return f"model {key} {previous.get('model', {}).get(key)!r} (now {result_settings['model'].get(key)!r})"
+    return None
+
+
+def _window_median(rows: list, frame: int) -> float:
+    """Median latency (ms) of the frames within :data:`LATENCY_WINDOW` of ``frame`` (1-based)."""
+    lo, hi = max(frame - 1 - LATENCY_WINDOW, 0), min(frame + LATENCY_WINDOW, len(rows))
+    return float(np.median([r["latency_ms"] for r in rows[lo:hi]]))
+
+
+def summarize(result: dict) -> dict:
+    """Per policy and report frame ``F``: ``latency_ms`` (the median of the frames within
+    :data:`LATENCY_WINDOW` of ``F``), ``cache_bytes`` (in use after ``F``), their ratios to
+    ``unbounded``'s (``unbounded_latency_ratio`` = unbounded / this, ``unbounded_cache_ratio``
+    likewise; absent without an ``unbounded`` run) and ``latency_vs_first`` (this latency over
+    the first report frame's). Keys are the report frames as strings (JSON)."""
+    report = result["report_frames"]
+    out = {}
+    for name, res in result["policies"].items():
+        rows, per = res["rows"], {}
+        first = _window_median(rows, report[0])
+        for f in report:
+            per[str(f)] = {
+                "latency_ms": _window_median(rows, f),
+                "cache_bytes": rows[f - 1]["cache_bytes"],
+                "latency_vs_first": _window_median(rows, f) / first,
+            }
+        out[name] = per
+    if "unbounded" in out:
+        base = out["unbounded"]
+        for per in out.values():
+            for f, row in per.items():
+                row["unbounded_latency_ratio"] = base[f]["latency_ms"] / row["latency_ms"]
+                row["unbounded_cache_ratio"] = base[f]["cache_bytes"] / row["cache_bytes"]
+    return out
 
 
 def format_table(result: dict) -> str:
@@ -237,6 +325,19 @@ def format_table(result: dict) -> str:
                     f"{mib(r['cache_bytes']):>12.2f}{mib(r['cache_bytes_allocated']):>11.2f}"
                     f"{r['flops'] / 1e9:>9.1f}{r['flops_per_s'] / 1e9:>9.1f}"
                 )
+    summary = result.get("summary") or summarize(result)
+    head3 = (
+        f"{'policy':<15}{'frame':>6}{'median ms':>11}{'vs frame ' + str(result['report_frames'][0]):>14}"
+        f"{'unbounded/this ms':>19}{'unbounded/this bytes':>22}"
+    )
+    lines += ["", head3, "-" * len(head3)]
+    for name, per in summary.items():
+        for f, row in per.items():
+            ratio = lambda key: f"{row[key]:.2f}" if key in row else "-"  # noqa: E731
+            lines.append(
+                f"{name:<15}{f:>6}{row['latency_ms']:>11.1f}{row['latency_vs_first']:>14.2f}"
+                f"{ratio('unbounded_latency_ratio'):>19}{ratio('unbounded_cache_ratio'):>22}"
+            )
     head2 = f"{'policy':<15}{'compile s':>10}{'mean ms/frame':>15}{'final in use':>14}{'GFLOP/s':>9}"
     lines += ["", head2, "-" * len(head2)]
     for name, res in result["policies"].items():
@@ -254,8 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog=PROG,
         description=(
-            "Per-frame latency, cache memory and FLOPs of the streaming model as the stream grows, for the "
-            "unbounded, XStreamVGGT (prune, prune + INT4) and sliding-window caches. Random weights."
+            "Per-frame latency, cache memory and FLOPs of the streaming model as the stream grows, for every "
+            "cache policy (and XStreamVGGT, InfiniteVGGT and OVGGT with packed INT4). Random weights."
         ),
     )
     p.add_argument(
@@ -277,6 +378,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tokens", type=int, help="budget of the bounded policies (default: 2 frames' tokens)")
     p.add_argument("--pool-size", type=int, default=16)
     p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES))
+    p.add_argument(
+        "--report-frames",
+        type=int,
+        nargs="+",
+        metavar="F",
+        help="1-based frames the tables and the summary report (default 1, 2, 4, ... and N)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the policies that --json already holds from a run of the same settings; run the others",
+    )
     p.add_argument("--json", default="bench_results/bench.json", help="output JSON (default bench_results/bench.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
@@ -312,26 +425,71 @@ def run(args: argparse.Namespace) -> dict:
         f"{PROG}: {name}, random weights ({time.perf_counter() - t0:.1f} s to initialise); "
         f"{frames} frames of {image_hw[0]}x{image_hw[1]} ({config.tokens_per_frame(image_hw)} tokens per frame)"
     )
+    path = pathlib.Path(args.json)
+    max_tokens = args.max_tokens or default_max_tokens(config, image_hw)
+    previous = _previous(path, args, config, params, name, image_hw, frames, max_tokens) if args.resume else None
+    if previous is not None:
+        kept = [p for p in args.policies if p in previous["policies"]]
+        console.info(f"{PROG}: resuming {path}: keeping {', '.join(kept) or 'none'}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(result):
+        # a warm persistent cache turns compile_s into the time to read the program back
+        result["compile_cache"] = COMPILE_CACHE.snapshot()
+        result["model"]["seed"] = args.seed
+        path.write_text(json.dumps(result, indent=1))
+
     result = run_benchmark(
         config,
         params,
         image_hw=image_hw,
         frames=frames,
-        max_tokens=args.max_tokens,
+        max_tokens=max_tokens,
         policies=args.policies,
         pool_size=args.pool_size,
         model_name=name,
         progress=not args.no_progress and console.progress,
+        report=args.report_frames,
+        previous=previous,
+        on_policy=write,
     )
-    # a warm persistent cache turns compile_s into the time to read the program back
-    result["compile_cache"] = COMPILE_CACHE.snapshot()
+    write(result)
     console.info(f"bounded policies: max_tokens {result['max_tokens']}; device {result['machine']['device']}")
     console.result(format_table(result))
-    path = pathlib.Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1))
     console.result(f"wrote {path}")
     return result
+
+
+def _previous(path: pathlib.Path, args, config, params, name, image_hw, frames, max_tokens) -> Optional[dict]:
+    """The earlier result ``--resume`` continues (None when ``path`` does not exist); a clear
+    error when it is unreadable or was made with other settings."""
+    import jax
+
+    if not path.exists():
+        return None
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"--resume: cannot read {path}: {err}") from None
+    if not isinstance(previous, dict) or not isinstance(previous.get("policies"), dict):
+        raise ValueError(f"--resume: {path} is not an {PROG} result")
+    now = {
+        "schema": SCHEMA,
+        "frames": frames,
+        "max_tokens": max_tokens,
+        "pool_size": args.pool_size,
+        "model": {
+            "name": name,
+            "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+            "image_hw": list(image_hw),
+            "tokens_per_frame": config.tokens_per_frame(image_hw),
+            "seed": args.seed,
+        },
+    }
+    differs = compatible(previous, now)
+    if differs is not None:
+        raise ValueError(f"--resume: {path} was made with other settings: {differs}")
+    return previous
 
 
 def main(argv=None) -> int:
