@@ -471,9 +471,9 @@ def test_two_stage_pruning_through_a_frame_chunk(mode, scorer):
     """Two layers sharing one budget, taken as the stream takes them (a :class:`FrameChunk` of
     one frame), on random K/V and FFN residuals, float and INT4 ``KCVT`` storage, anchors every 3
     stored frames, one frame left out: against a NumPy statement of the two-stage rule
-    (:func:`_check_two_stage`); here the evictions are many and all hybrid; a longer chunk is
+    (:func:`_check_layers`); here the evictions are many and all hybrid; a longer chunk is
     refused."""
-    counts = _check_two_stage(dict(_TWO_STAGE, mode=mode, scorer=scorer))
+    counts = _check_layers(dict(_TWO_STAGE, mode=mode, scorer=scorer))
     assert counts["stage_two"] >= 8 and counts["hybrid"] >= 8, counts
     h, n, d = _TWO_STAGE["heads"], 9, 16 if mode is None else 64
     cfg = xsv_jax.CacheConfig(policy="ovggt", max_tokens=30, policy_options=(("intra_frame_keep_ratio", 0.5),))
@@ -484,26 +484,37 @@ def test_two_stage_pruning_through_a_frame_chunk(mode, scorer):
         kvcache.FrameChunk(layer, jnp.ones((2,), bool)).attend(*(jnp.zeros((1, h, 2 * n, d)),) * 3)
 
 
-def _check_two_stage(p: dict) -> dict:
-    """Runs ``p["layers"]`` OVGGT layers sharing one budget with two-stage pruning through the
-    stream's path (a :class:`FrameChunk` of one frame, then the block's FFN residual) on random
-    per-row q / K / V and FFN residuals, and checks every frame against a NumPy statement of
-    the rule, per batch row: each frame's outputs are attention over the stored past
+def _check_layers(p: dict) -> dict:
+    """Runs ``p["layers"]`` OVGGT layers sharing one budget through the stream's path (a
+    :class:`FrameChunk` of one frame, then the block's FFN residual) on random per-row q / K / V
+    and FFN residuals, and checks every frame against a NumPy statement of the rule, per batch
+    row.
+
+    Single-stage (``ratio`` 1): each layer keeps what ``oracle.ovggt_keep`` keeps of its past
+    plus all the frame's tokens *before* attention, ranked with the importance the layer before
+    handed on (none in the first layer: each head by key diversity), and the outputs are
+    attention over the kept slots (within 1e-5); it hands on ``oracle.ffn_importance`` of its
+    FFN residual or, with ``baseline``, ``oracle.key_diversity`` of its last ``N`` kept keys
+    (within 1e-5).
+
+    Two-stage (``ratio`` < 1): each frame's outputs are attention over the stored past
     (dequantized) and all its tokens (within 1e-5); each layer ranks its current tokens by its
     *own* importance (``oracle.ffn_importance`` of its FFN residual, smoothed or raw, or with
     ``baseline`` ``oracle.key_diversity`` of its own current keys; within 1e-5), keeps the
     ``max(int(N * ratio), 1)`` best in stream order (the first stored frame: all), and when the
     past plus those exceed its budget keeps what ``oracle.ovggt_keep`` keeps of them (hybrid,
-    with their importance); the budgets (``oracle.infinite_budgets`` of the rows' mean scores),
-    lengths, per-head kept ids and stored K / V equal the statement's exactly; a left-out frame
-    leaves the caches as they were. Raises ``oracle.Undecidable`` when a ranking or a budget's
+    with their importance).
+
+    Both: the budgets (``oracle.infinite_budgets`` of the rows' mean scores), lengths,
+    per-head kept ids and stored K / V equal the statement's exactly; a left-out frame leaves
+    the caches as they were. Raises ``oracle.Undecidable`` when a ranking or a budget's
     floor hangs on less than float32 can tell apart. Returns counts of what happened."""
     import oracle
 
     layers, h, b, special, grid = p["layers"], p["heads"], p["batch"], p["special"], tuple(p["grid"])
     n, c, max_tokens, mode = special + grid[0] * grid[1], 8, p["max_tokens"], p["mode"]
     d = 16 if mode is None else 64  # (a storage format quantizes 64-wide heads only)
-    kept = max(int(n * p["ratio"]), 1)
+    kept, single = max(int(n * p["ratio"]), 1), p["ratio"] >= 1.0
     cfg = xsv_jax.CacheConfig(
         policy="ovggt",
         max_tokens=max_tokens,
@@ -543,9 +554,10 @@ def _check_two_stage(p: dict) -> dict:
         keep = f not in p["left_out"]
         before = [(np.asarray(x.ids), int(x.length)) for x in kv]
         expected = _decided_budgets(oracle, scores, max_tokens * layers)
-        kv, lengths, budgets, outs = _two_stage_step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)), keep)
+        kv, lengths, budgets, outs = _family_step(kv, q, k, v, residual, np.broadcast_to(ids, (b, n)), keep)
         np.testing.assert_array_equal(np.asarray(budgets), expected, err_msg=f"budgets at frame {f} of {p}")
         anchor = n + int(min(stored // p["interval"], p["max_anchors"]) * n * 0.5)
+        handed, handed_now = [None] * b, [None] * b  # the importance the layer before hands on, per row
         for i, layer in enumerate(kv):
             assert int(lengths[i]) == int(layer.length)
             if not keep:
@@ -554,6 +566,30 @@ def _check_two_stage(p: dict) -> dict:
             row_scores = []
             for r, ref in enumerate(refs[i]):
                 where = f"frame {f}, layer {i}, row {r} of {p}"
+                if single:
+                    full_k = np.concatenate([ref.k, k[i, r]], 1)
+                    full_v = np.concatenate([ref.v, v[i, r]], 1)
+                    full_ids = np.concatenate([ref.ids, np.broadcast_to(ids, (h, n))], 1)
+                    importance = None if i == 0 else handed[r]
+                    slots, score = oracle.ovggt_keep(full_k, n, anchor, int(expected[i]), importance, strict=True)
+                    counts["stage_two"] += len(slots[0]) < full_k.shape[1]
+                    counts["hybrid"] += importance is not None and score is not None
+                    counts["prefix_only"] += len(slots[0]) == anchor < full_k.shape[1]
+                    kept_k, kept_v = (np.stack([a[x, slots[x]] for x in range(h)]) for a in (full_k, full_v))
+                    out = oracle.attention(q[i, r], kept_k, kept_v)  # over the kept slots only
+                    assert rel_err(np.asarray(outs)[i, r], out) < 1e-5, where
+                    if p["scorer"] == "baseline":  # each head's last n kept keys, as the attention read them
+                        handed_now[r] = oracle.key_diversity(kept_k[:, -n:])
+                    else:
+                        handed_now[r] = oracle.ffn_importance(residual[i, r], special, grid, alpha)
+                    assert rel_err(np.asarray(layer.policy_state.importance)[r], handed_now[r]) < 1e-5, where
+                    ref.k, ref.v = ref.stored_form(kept_k, kept_v)
+                    ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+                    row_scores.append(score)
+                    _assert_holds(layer, ref, where, row=r)
+                    v_st = layer.v if isinstance(layer.v, jax.Array) else quant.dequantize(layer.v)
+                    np.testing.assert_array_equal(np.asarray(v_st)[r, :, : int(layer.length)], ref.v, err_msg=where)
+                    continue
                 whole = oracle.attention(
                     q[i, r], np.concatenate([ref.k, k[i, r]], 1), np.concatenate([ref.v, v[i, r]], 1)
                 )
@@ -582,15 +618,16 @@ def _check_two_stage(p: dict) -> dict:
                 np.testing.assert_array_equal(np.asarray(v_st)[r, :, : int(layer.length)], ref.v, err_msg=where)
             if row_scores[0] is not None:
                 scores[i] = float(np.mean(row_scores))
+            handed = list(handed_now)
         stored += keep
     return counts
 
 
 @jax.jit
-def _two_stage_step(kv, q, k, v, residual, ids, keep):
+def _family_step(kv, q, k, v, residual, ids, keep):
     """One frame through a family of cached layers as the stream takes it: the budgets, then per
-    layer a one-frame :class:`FrameChunk` that follows the layer before, attends, and selects
-    after the block's FFN residual. Returns the caches, their lengths, the budgets the frame's
+    layer a one-frame :class:`FrameChunk` that follows the layer before, attends (single-stage:
+    evicting first), and takes the block's FFN residual (two-stage: then selects). Returns the caches, their lengths, the budgets the frame's
     layers were given and the outputs ``[L, B, heads, N, D]``."""
     kv = kvcache.begin_frame(kv)
     budgets = jnp.stack([layer.policy_state.budget for layer in kv])
@@ -600,7 +637,8 @@ def _two_stage_step(kv, q, k, v, residual, ids, keep):
         if i:
             chunk = chunk.follow(new[-1])
         out, chunk = chunk.attend(q[i], k[i], v[i], ids)
-        assert isinstance(chunk.layer, kvcache.PendingCache)  # selected after the block
+        two_stage = layer.spec.policy.selects_after_block
+        assert isinstance(chunk.layer, kvcache.PendingCache) == two_stage  # selected after the block
         new.append(chunk.observe(residual[i]))
         outs.append(out)
     return tuple(x.layer for x in new), jnp.stack([x.lengths[0] for x in new]), budgets, jnp.stack(outs)
@@ -629,10 +667,11 @@ def _decided_budgets(oracle, scores: list, total: int) -> np.ndarray:
 
 
 @st.composite
-def _two_stage_settings(draw):
-    """Drawn two-stage settings: 1-3 layers, 1-2 heads, 1-3 rows, a frame of 2-12 tokens
-    (special tokens and a patch grid), a per-layer budget just under, at or just over a frame
-    or several frames, a ratio that keeps 1, N - 1 or a drawn share of the frame, every scorer,
+def _layer_settings(draw):
+    """Drawn OVGGT settings: 1-3 layers, 1-2 heads, 1-3 rows, a frame of 2-12 tokens (special
+    tokens and a patch grid), a per-layer budget just under, at or just over a frame or several
+    frames, the single-stage path (ratio 1) or two-stage pruning with a ratio that keeps 1, N -
+    1 or a drawn share of the frame, every scorer,
     float or INT4 ``KCVT``, frames left out (the first included), anchors at a drawn interval."""
     special = draw(st.integers(1, 3))
     grid = draw(st.sampled_from([(1, 1), (1, 3), (2, 2), (2, 3), (3, 3)]))
@@ -645,7 +684,7 @@ def _two_stage_settings(draw):
         special=special,
         grid=grid,
         max_tokens=draw(st.sampled_from([n - 1, n, n + 1, 2 * n + 1, 3 * n])) if n > 1 else draw(st.integers(1, 4)),
-        ratio=draw(st.sampled_from([0.01, (n - 0.5) / n, draw(st.floats(0.1, 0.9))])),
+        ratio=draw(st.sampled_from([1.0, 0.01, (n - 0.5) / n, draw(st.floats(0.1, 0.9))])),
         frames=frames,
         left_out=tuple(sorted(draw(st.sets(st.integers(0, frames - 1), max_size=2)))),
         interval=draw(st.integers(1, 4)),
@@ -656,43 +695,52 @@ def _two_stage_settings(draw):
     )
 
 
-#: Two named draws: a budget under the protected prefix (2 tokens a frame, one per-layer slot, a
-#: history anchor every frame: the prefix outgrows the budget), and three rows with the
-#: ``baseline`` scorer keeping all but one token under a budget just over a frame.
+#: Three named draws: a budget under the protected prefix (2 tokens a frame, one per-layer slot, a
+#: history anchor every frame: the prefix outgrows the budget); the single-stage path on two rows
+#: of INT4 ``KCVT`` with the ``baseline`` scorer (28 hybrid evictions); and three rows of
+#: two-stage pruning with the ``baseline`` scorer keeping all but one token under a budget just
+#: over a frame (18 hybrid evictions).
 _PREFIX_OVER_BUDGET = dict(
     layers=1, heads=1, batch=1, special=1, grid=(1, 1), max_tokens=1, ratio=0.01, frames=4, left_out=(),
     interval=1, max_anchors=1, mode=None, scorer="repr_shift_spatial", seed=0,
 )  # fmt: skip
+_SINGLE_STAGE_ROWS = dict(
+    layers=3, heads=2, batch=2, special=1, grid=(2, 3), max_tokens=15, ratio=1.0, frames=10, left_out=(3,),
+    interval=3, max_anchors=1, mode="KCVT", scorer="baseline", seed=5,
+)  # fmt: skip
 _BASELINE_ROWS = dict(
     layers=2, heads=2, batch=3, special=3, grid=(2, 2), max_tokens=8, ratio=6.5 / 7, frames=8, left_out=(0, 5),
-    interval=2, max_anchors=2, mode=None, scorer="baseline", seed=3,
+    interval=6, max_anchors=1, mode=None, scorer="baseline", seed=3,
 )  # fmt: skip
 
 
 @settings(max_examples=int(os.environ.get("XSV_TWO_STAGE_EXAMPLES", 1)), **_HYPOTHESIS)
 @example(_PREFIX_OVER_BUDGET)
+@example(_SINGLE_STAGE_ROWS)
 @example(_BASELINE_ROWS)
-@given(_two_stage_settings())
-def test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings(p):
-    """:func:`_check_two_stage` over two named and drawn settings (:func:`_two_stage_settings`;
+@given(_layer_settings())
+def test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings(p):
+    """:func:`_check_layers` over two named and drawn settings (:func:`_layer_settings`;
     one draw in the default tier, 60 in the slow one): budgets just under and over a frame,
-    batches of 2-3 rows, ratios that keep one token or all but one, every scorer and a frame
-    left out anywhere (the first included). A draw whose ranking float32 cannot decide is
+    batches of 2-3 rows, the single-stage path and ratios that keep one token or all but one,
+    every scorer and a frame left out anywhere (the first included). A draw whose ranking float32 cannot decide is
     replaced (``oracle.Undecidable``)."""
     import oracle
 
     try:
-        _check_two_stage(p)
+        counts = _check_layers(p)
     except oracle.Undecidable:
         assume(False)
+    if p in (_SINGLE_STAGE_ROWS, _BASELINE_ROWS):  # the named draws rank by both signals
+        assert counts["hybrid"] >= 15, counts
 
 
 @pytest.mark.slow
 @settings(max_examples=60, **_HYPOTHESIS)
-@given(_two_stage_settings())
-def test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings_many(p):
+@given(_layer_settings())
+def test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings_many(p):
     """The same property over 60 draws."""
-    test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings.hypothesis.inner_test(p)
+    test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings.hypothesis.inner_test(p)
 
 
 def test_options_are_checked():

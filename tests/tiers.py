@@ -51,8 +51,11 @@ SLOW_TESTS: dict[str, str] = {
         "test_config_space draws ovggt over step, chunk and scan",
     "test_ovggt.py::test_two_stage_pruning_streams_one_frame_at_a_time":
         "test_two_stage_pruning_through_a_frame_chunk[None] (the stream's path through the caches)",
+    "test_ovggt.py::test_three_layers_equal_the_numpy_rule_on_every_format[KCVT-4-False-baseline]":
+        "test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings (its _SINGLE_STAGE_ROWS example: three "
+        "layers, KCVT, the baseline scorer)",
     "test_ovggt.py::test_two_stage_pruning_through_a_frame_chunk[None-baseline]":
-        "test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings (its _BASELINE_ROWS example)",
+        "test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings (its _BASELINE_ROWS example)",
     "test_ovggt.py::test_two_stage_pruning_through_a_frame_chunk[KCVT]":
         "[None] (the same rule on float storage; a storage format's step: test_three_layers_...)",
     "test_ovggt.py::test_xsv_stream_runs_it": "test_ovggt.py::test_options_are_checked; the CLI's cache flags",

@@ -260,7 +260,7 @@ MUTANTS = (
         "xsv_jax/kvcache/policies.py",
         "return cap if prefix <= cap.store else _bounded_capacity(prefix, n)",
         "return cap",
-        ("tests/test_ovggt.py::test_two_stage_pruning_equals_the_numpy_rule_over_drawn_settings",),
+        ("tests/test_ovggt.py::test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings",),
     ),
     Mutant(
         "ovggt_intra_kept_out_of_stream_order",
