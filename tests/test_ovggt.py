@@ -627,8 +627,9 @@ def _check_layers(p: dict) -> dict:
 def _family_step(kv, q, k, v, residual, ids, keep):
     """One frame through a family of cached layers as the stream takes it: the budgets, then per
     layer a one-frame :class:`FrameChunk` that follows the layer before, attends (single-stage:
-    evicting first), and takes the block's FFN residual (two-stage: then selects). Returns the caches, their lengths, the budgets the frame's
-    layers were given and the outputs ``[L, B, heads, N, D]``."""
+    evicting first), and takes the block's FFN residual (two-stage: then selects). Returns the
+    caches, their lengths, the budgets the frame's layers were given and the outputs ``[L, B,
+    heads, N, D]``."""
     kv = kvcache.begin_frame(kv)
     budgets = jnp.stack([layer.policy_state.budget for layer in kv])
     outs, new = [], []
