@@ -22,6 +22,13 @@ drop exactly one candidate: the hybrid ranking's two exact zeros, each group's n
 minimum, would then tie at the cut, which ``torch.topk`` breaks either way; at 0.5, 6 of the
 72 evictions do.)
 
+With ``--camera-out`` it also records the reference's ``CameraHead`` trunk cache (its own small
+random head, ``CAMERA_ARCH``, ``total_budget=CAMERA_BUDGET``) on given camera tokens with
+fixed-interval anchors, driven as ``OVGGT.inference`` drives it (``anchor_token_count`` from the
+anchor manager, ``sync_anchor_change`` after the head of a registering frame): per frame the
+budgets and ``last_scores``, per iteration and trunk layer the per-head kept ids and lengths, the
+ids after the anchor sync, and the per-iteration poses (:func:`run_camera_reference`).
+
 Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
 
     git clone https://github.com/VAISR/OVGGT ref/OVGGT
@@ -30,12 +37,14 @@ Torch is a tool here, never a dependency of xsv_jax or of its tests. Made with::
     python -m venv ref/env && ref/env/bin/pip install torch==2.13.0 numpy einops
     ref/env/bin/python tools/make_ovggt_fixtures.py --reference ref/ovggt-src \\
         --commit e58ab5911936562c7cf5c9fa297363d6ad2948e3 --out tests/data/ovggt \\
-        --baseline-out tests/data/ovggt_baseline --intra-out tests/data/ovggt_intra
+        --baseline-out tests/data/ovggt_baseline --intra-out tests/data/ovggt_intra \\
+        --camera-out tests/data/ovggt_camera
 
 Writes ``weights.npz`` (the aggregator's state dict in PyTorch names and layout, the patch
 embedding left out), ``golden.npz``, ``meta.json`` (architecture, budget, anchors, commit) and
 ``coverage.npz`` (the coverage-anchor rule's ``compute_coverage`` on random depths and poses);
-in the baseline and intra folders ``golden.npz`` and ``meta.json``.
+in the baseline and intra folders ``golden.npz`` and ``meta.json``; in the camera folder
+``weights.npz`` (the camera head's state dict), ``golden.npz`` and ``meta.json``.
 """
 
 from __future__ import annotations
@@ -78,6 +87,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--baseline-out", help="also the baseline scorer's fixture here (the weights of --out)")
     ap.add_argument("--intra-out", help="also two-stage pruning's fixture here (the weights of --out)")
+    ap.add_argument("--camera-out", help="also the camera trunk's fixture here (its own small camera head)")
     args = ap.parse_args()
     sys.path.insert(0, str(pathlib.Path(args.reference) / "src"))
     out = pathlib.Path(args.out)
@@ -89,6 +99,8 @@ def main() -> None:
         write_fixture(
             pathlib.Path(args.intra_out), SCORER, INTRA_FRAMES, args.commit, weights_of=out, keep_ratio=INTRA_KEEP_RATIO
         )
+    if args.camera_out:
+        write_camera_fixture(pathlib.Path(args.camera_out), args.commit)
 
 
 def run_reference(scorer: str, frames: int, keep_ratio: float = 1.0):
@@ -368,6 +380,234 @@ def write_fixture(
         f"{len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget vectors; anchor counts "
         f"{sorted(set(golden['anchor_count'].tolist()))}, {int(golden['fifo'].sum())} FIFO demotions; "
         f"{int((tail != current).any(axis=(2, 3)).sum())} layer-frames whose last {n} kept slots hold older tokens"
+    )
+
+
+CAMERA_ARCH = dict(dim_in=64, trunk_depth=4, num_heads=2, mlp_ratio=4)
+CAMERA_FRAMES, CAMERA_ITERATIONS = 40, 4
+# the trunk layers share 64 tokens (the reference's camera_budget: 384); anchors every 4 frames,
+# at most 1 (the second registration on demotes the older one, first in, first out)
+CAMERA_BUDGET, CAMERA_ANCHOR_INTERVAL, CAMERA_MAX_ANCHORS = 64, 4, 1
+
+
+def _stable_topk(torch):
+    """``torch.topk`` whose exact ties keep the lower index (``lax.top_k``'s order)."""
+
+    def topk(x, k, dim=-1, largest=True, sorted=True):
+        order = torch.sort(x if largest else -x, dim=dim, descending=True, stable=True).indices
+        idx = order.narrow(dim, 0, k)
+        return torch.gather(x, dim, idx), idx
+
+    return topk
+
+
+def run_camera_reference():
+    """The reference ``CameraHead`` (``total_budget=CAMERA_BUDGET``) over ``CAMERA_FRAMES`` frames of
+    given camera tokens, driven as ``OVGGT.inference`` drives it with fixed-interval anchors
+    (``anchor_token_count = get_num_anchors() * 4``; ``sync_anchor_change`` after the head of a
+    frame that registered one). Its ``Attention.eviction`` ranks with a ``torch.topk`` whose
+    exact ties keep the lower index: the trunk's hybrid ranking always ties (the current token's
+    importance, alone in its group, normalises to 0, as does the old candidates' minimum), and
+    ``torch.topk`` leaves the order of ties unspecified (it breaks this one either way); how often the reference's own
+    ``torch.topk`` would have kept another set is counted (``flips``)."""
+    import torch
+    from ovggt.heads.camera_head import CameraHead
+    from ovggt.layers.attention import Attention
+    from ovggt.utils.history_anchor import HistoryAnchorConfig, HistoryAnchorManager
+
+    torch.manual_seed(SEED)
+    torch.set_num_threads(1)
+    head = CameraHead(**CAMERA_ARCH, total_budget=CAMERA_BUDGET).eval()
+    depth, heads, iters = CAMERA_ARCH["trunk_depth"], CAMERA_ARCH["num_heads"], CAMERA_ITERATIONS
+    rng = np.random.default_rng(SEED + 2)
+    base = rng.standard_normal(CAMERA_ARCH["dim_in"]).astype(np.float32)
+    tokens = np.stack([base + 0.8 * rng.standard_normal(base.shape).astype(np.float32) for _ in range(CAMERA_FRAMES)])
+
+    original, original_topk, stable = Attention.eviction, torch.topk, _stable_topk(torch)
+    calls = []  # per trunk call: the eviction's keys in and out, and whether torch's own topk differs
+
+    def recording_eviction(self, k, v, cache_budget, num_anchor_tokens, **kw):
+        torch.topk = original_topk
+        own = original(self, k, v, cache_budget, num_anchor_tokens, **kw)
+        torch.topk = stable
+        out = original(self, k, v, cache_budget, num_anchor_tokens, **kw)
+        flip = own[0].shape != out[0].shape or not torch.equal(own[0], out[0])
+        imp = kw.get("importance_scores")
+        n_old = k.shape[2] - num_anchor_tokens - kw.get("num_new_tokens", 0)
+        calls.append(dict(k=k.clone(), kept=out[0].clone(), flip=flip, hybrid=imp is not None and n_old > 0))
+        return out
+
+    Attention.eviction = recording_eviction
+    torch.topk = stable
+    manager = HistoryAnchorManager(
+        HistoryAnchorConfig(strategy="fixed_interval", interval=CAMERA_ANCHOR_INTERVAL, max_anchors=CAMERA_MAX_ANCHORS),
+        1,
+    )
+    cap = 4 * CAMERA_BUDGET
+    ids = [np.zeros((heads, 0), np.int64) for _ in range(depth)]
+    rec = {
+        k: []
+        for k in (
+            "budgets",
+            "scores",
+            "ids",
+            "lengths",
+            "evicted",
+            "hybrid",
+            "flips",
+            "synced",
+            "synced_lengths",
+            "anchor_count",
+            "registered",
+            "fifo",
+            "poses",
+        )
+    }
+    past = [None] * depth
+    blocks = list(head.trunk)
+
+    def trunk_hook(mod, args, kwargs, out):
+        layer = blocks.index(mod)
+        it = step["it"]
+        current = np.full((heads, 1), step["frame"] * iters + it)
+        full = np.concatenate([ids[layer], current], axis=1)
+        if calls:
+            r = calls.pop()
+            k_in, k_out = r["k"], r["kept"]
+            kept = []
+            for h in range(heads):
+                rows = {k_in[0, h, j].numpy().tobytes(): j for j in range(k_in.shape[2])}
+                kept.append([rows[k_out[0, h, j].numpy().tobytes()] for j in range(k_out.shape[2])])
+            ids[layer] = np.stack([full[h, kept[h]] for h in range(heads)])
+            step["evicted"][it, layer], step["hybrid"][it, layer] = True, r["hybrid"]
+            step["flips"] += int(r["flip"])
+        else:
+            ids[layer] = full
+        assert out[1][0].shape[2] == ids[layer].shape[1]
+        step["lengths"][it, layer] = ids[layer].shape[1]
+        step["ids"][it, layer, :, : ids[layer].shape[1]] = ids[layer]
+        if layer == depth - 1:
+            step["it"] += 1
+
+    hooks = [blk.register_forward_hook(trunk_hook, with_kwargs=True) for blk in blocks]
+    with torch.no_grad():
+        for f in range(CAMERA_FRAMES):
+            registered, fifo, _ = manager.should_become_anchor(frame_idx=f)  # as OVGGT.inference
+            if registered:
+                manager.register_anchor(f)
+            count = manager.get_num_anchors() * iters
+            step = dict(
+                frame=f,
+                it=0,
+                flips=0,
+                ids=np.full((iters, depth, heads, cap), -1, np.int64),
+                lengths=np.zeros((iters, depth), np.int64),
+                evicted=np.zeros((iters, depth), bool),
+                hybrid=np.zeros((iters, depth), bool),
+            )
+            budgets = head._calculate_dynamic_budgets(CAMERA_BUDGET).numpy().copy()
+            agg = [torch.from_numpy(tokens[f])[None, None, None]]  # [B, S, N, C]: the camera token
+            poses, past = head(
+                agg, num_iterations=iters, past_key_values_camera=past, use_cache=True, anchor_token_count=count
+            )
+            assert step["it"] == iters
+            if registered:
+                before = [p[0].shape[2] for p in past]
+                past = head.sync_anchor_change(past, anchor_token_count=count, num_cam_iters=iters, is_fifo=fifo)
+                for layer in range(depth):  # the same concatenation of the ids
+                    n_l = ids[layer].shape[1]
+                    if n_l <= count:
+                        continue
+                    x, start = ids[layer], n_l - iters
+                    if fifo:
+                        assert n_l >= count + iters, "the reference's FIFO sync is a permutation only here"
+                        ids[layer] = np.concatenate(
+                            [
+                                x[:, :iters],
+                                x[:, 2 * iters : count],
+                                x[:, start:],
+                                x[:, count:start],
+                                x[:, iters : 2 * iters],
+                            ],
+                            1,
+                        )
+                    else:
+                        ids[layer] = np.concatenate(
+                            [x[:, : count - iters], x[:, start:], x[:, count - iters : start]], 1
+                        )
+                    assert ids[layer].shape[1] == before[layer] == past[layer][0].shape[2]
+            synced = np.full((depth, heads, cap), -1, np.int64)
+            for layer in range(depth):
+                synced[layer, :, : ids[layer].shape[1]] = ids[layer]
+            rec["budgets"].append(budgets)
+            rec["scores"].append(head.last_scores.numpy().copy())
+            rec["ids"].append(step["ids"])
+            rec["lengths"].append(step["lengths"])
+            rec["evicted"].append(step["evicted"])
+            rec["hybrid"].append(step["hybrid"])
+            rec["flips"].append(step["flips"])
+            rec["synced"].append(synced)
+            rec["synced_lengths"].append([ids[layer].shape[1] for layer in range(depth)])
+            rec["anchor_count"].append(count)
+            rec["registered"].append(registered)
+            rec["fifo"].append(bool(registered and fifo))
+            rec["poses"].append(np.stack([p[0, 0].numpy() for p in poses]))
+    for h in hooks:
+        h.remove()
+    Attention.eviction, torch.topk = original, original_topk
+    width = max(int(np.max(rec["lengths"])), int(np.max(rec["synced_lengths"])))
+    golden = dict(
+        tokens=tokens,  # [F, C] each frame's camera token (the last aggregator layer's, before token_norm)
+        budgets=np.asarray(rec["budgets"], np.int64),  # [F, L] (frame 0: none applied)
+        scores=np.asarray(rec["scores"], np.float32),  # [F, L] last_scores after the frame
+        ids=np.asarray(rec["ids"])[..., :width].astype(np.int32),  # [F, iters, L, heads, width], -1 pad
+        lengths=np.asarray(rec["lengths"], np.int64),  # [F, iters, L]
+        evicted=np.asarray(rec["evicted"], bool),  # [F, iters, L]
+        hybrid=np.asarray(rec["hybrid"], bool),  # [F, iters, L]
+        flips=np.asarray(rec["flips"], np.int64),  # [F] evictions where torch.topk's own tie-break differs
+        synced_ids=np.asarray(rec["synced"])[..., :width].astype(np.int32),  # [F, L, heads, width] after the sync
+        synced_lengths=np.asarray(rec["synced_lengths"], np.int64),  # [F, L]
+        anchor_count=np.asarray(rec["anchor_count"], np.int64),  # [F] the camera's protected prefix
+        registered=np.asarray(rec["registered"], bool),  # [F]
+        fifo=np.asarray(rec["fifo"], bool),  # [F]
+        poses=np.asarray(rec["poses"], np.float32),  # [F, iters, 9] activated pose encodings
+    )
+    state = {f"camera_head.{k}": v.numpy() for k, v in head.state_dict().items()}
+    return state, golden, torch.__version__
+
+
+def write_camera_fixture(out: pathlib.Path, commit: str) -> None:
+    """``weights.npz`` (the camera head's state dict), ``golden.npz`` and ``meta.json`` of the
+    reference camera head's trunk cache (:func:`run_camera_reference`)."""
+    state, golden, torch_version = run_camera_reference()
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "weights.npz", **state)
+    np.savez_compressed(out / "golden.npz", **golden)
+    meta = dict(
+        reference="VAISR/OVGGT",
+        commit=commit,
+        torch=torch_version,
+        architecture=CAMERA_ARCH,
+        frames=CAMERA_FRAMES,
+        num_iterations=CAMERA_ITERATIONS,
+        camera_budget=CAMERA_BUDGET,
+        temperature=0.5,
+        importance_weight=0.5,
+        anchors="fixed_interval",
+        anchor_interval=CAMERA_ANCHOR_INTERVAL,
+        max_anchors=CAMERA_MAX_ANCHORS,
+        seed=SEED,
+    )
+    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    ev = golden["evicted"]
+    print(
+        f"{out.name} ({CAMERA_FRAMES} frames x {CAMERA_ITERATIONS} iterations): evictions {int(ev.sum())} of "
+        f"{ev.size} layer-calls, {int(golden['hybrid'].sum())} hybrid; budgets {golden['budgets'][1:].min()}.."
+        f"{golden['budgets'][1:].max()}, {len({tuple(b) for b in golden['budgets'].tolist()})} distinct budget "
+        f"vectors; anchor counts {sorted(set(golden['anchor_count'].tolist()))}, "
+        f"{int(golden['registered'].sum())} registrations, "
+        f"{int(golden['fifo'].sum())} FIFO; lengths {golden['lengths'].min()}..{golden['lengths'].max()}; "
+        f"{int(golden['flips'].sum())} evictions where torch.topk's own tie-break keeps another set"
     )
 
 
