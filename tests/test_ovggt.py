@@ -16,6 +16,11 @@ key diversity of its last ``N`` kept keys after its eviction; the same compariso
 =0.6``) over 24 frames: every frame after the first attends over the whole past and all its
 tokens, then each global layer keeps its 10 most important current tokens by its own FFN
 residual and evicts from the past plus those; the same comparisons hold.
+``tests/data/ovggt_camera`` is the reference's ``CameraHead`` (its trunk cache, driven as
+``OVGGT.inference`` drives it with fixed-interval anchors and ``sync_anchor_change``) on a small
+random head over 40 frames of given camera tokens: the library's camera trunk under
+``policy="ovggt"`` gives the same budgets, keeps the same ids at every frame, layer and
+iteration and after every anchor sync, and predicts the same poses within 1e-5 relative.
 """
 
 from __future__ import annotations
@@ -347,7 +352,14 @@ def test_composes_with_every_storage_format(mode, bits):
     hw = (28, 42)
     n = cfg.tokens_per_frame(hw)
     video = jax.random.uniform(jax.random.PRNGKey(3), (9, *hw, 3))
-    cache = xsv_jax.CacheConfig(policy="ovggt", max_tokens=2 * n, quant=mode, bits=bits, record_ids=True)
+    cache = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=2 * n,
+        quant=mode,
+        bits=bits,
+        record_ids=True,
+        policy_options=(("anchor_interval", 3),),
+    )
     state = xsv_jax.init_state(cfg, cache, image_hw=hw)
     if mode is not None:
         stored = {"KCVT": quant.PerChannelQuant, "KTVT": quant.PerTokenQuant}[mode]
@@ -362,6 +374,35 @@ def test_composes_with_every_storage_format(mode, bits):
     assert bool(state.global_kv[1].policy_state.has_importance)
     assert not bool(state.global_kv[0].policy_state.has_importance)
     assert all(np.isfinite(np.asarray(v)).all() for v in out.values())
+    # the camera trunk: OVGGT's own rule, stored in the same format, its first frame protected
+    trunk = state.camera_kv[0].spec.policy
+    assert isinstance(trunk, policies.OVGGTTrunk) and trunk.layers == cfg.camera_head.trunk_depth
+    if mode is not None and cfg.camera_head.head_dim == 64:
+        assert isinstance(state.camera_kv[0].k, stored)
+    # (9 frames of 4 tokens stay within the default camera_budget's 96 a layer: nothing evicted)
+    expected = _camera_zone_ids(9, cfg.camera_head.num_iterations, [3, 6], 3)
+    for layer in state.camera_kv:
+        assert int(layer.length) == len(expected) <= layer.store and int(layer.policy_state.registrations) == 2
+        ids = np.asarray(layer.ids)[0, :, : len(expected)]
+        np.testing.assert_array_equal(ids, np.broadcast_to(expected, ids.shape))
+
+
+def _camera_zone_ids(frames: int, iterations: int, registered: list, max_anchors: int) -> list:
+    """The ids of a camera trunk cache that evicted nothing after ``frames`` frames with history
+    anchors registered at the frames ``registered``: the reference's ``sync_anchor_change`` after
+    each (the new frame's ``iterations`` tokens into the anchor zone; first in, first out past
+    ``max_anchors``)."""
+    ids, count = [], 0
+    for t in range(frames):
+        ids += [t * iterations + i for i in range(iterations)]
+        if t in registered:
+            fifo, count = count >= max_anchors, count + 1
+            a, n, it = iterations * (1 + min(count, max_anchors)), len(ids), iterations
+            if fifo and n >= a + it:
+                ids = ids[:it] + ids[2 * it : a] + ids[n - it :] + ids[a : n - it] + ids[it : 2 * it]
+            elif not fifo and n > a:
+                ids = ids[: a - it] + ids[n - it :] + ids[a - it : n - it]
+    return ids
 
 
 def test_stream_scan_equals_stream_step_and_compiles_once(monkeypatch):
@@ -568,6 +609,15 @@ def test_options_are_checked():
         xsv_jax.CacheConfig(policy="ovggt", policy_options=(("scorer", "attention"),))
     chosen = xsv_jax.CacheConfig(policy="ovggt", max_tokens=99, policy_options=(("anchor_interval", 7),)).selector
     assert chosen == policies.OVGGT(max_tokens=99, anchor_interval=7)
+    # the camera trunk's own rule: the reference's camera_budget (384) shared by the trunk's layers
+    assert policies.OVGGT().camera_budget == 384
+    trunk = policies.OVGGT(max_anchors=2).for_trunk(4).for_family(4)
+    assert trunk == policies.OVGGTTrunk(total_budget=384, iterations=4, max_anchors=2, layers=4)
+    assert trunk.capacity(1, 99, 1).store == 275  # the largest share of 384 a layer can get (+ margin)
+    assert policies.OVGGT(anchors="none").for_trunk(4).max_anchors == 0
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="camera_budget must be an int >= 0"):
+            xsv_jax.CacheConfig(policy="ovggt", policy_options=(("camera_budget", bad),))
 
 
 def test_xsv_stream_runs_it(tmp_path):
@@ -790,7 +840,7 @@ def test_coverage_anchors_follow_the_rule_on_given_predictions():
             layer.replace(policy_state=layer.policy_state._replace(calls=layer.policy_state.calls + 1)) for layer in kv
         )  # the frame was taken in
         kv = end(kv, jnp.asarray(d)[None], jnp.asarray(p)[None])
-        counts.append([int(layer.policy_state.anchors) for layer in kv])
+        counts.append([min(int(layer.policy_state.anchors), 3) for layer in kv])  # (registrations, capped)
     expected = _coverage_rule(depths, poses, hw, 0.3, 3)
     assert [c[0] for c in counts] == expected and all(a == b for a, b in counts)
     assert 0 < expected.index(max(expected)) < len(expected) - 1 and max(expected) == 3  # capped, with frames after
@@ -824,7 +874,7 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
     stream_mod.clear_programs()
     traces = count_calls(monkeypatch, stream_mod, "chunk_step")
     state = xsv_jax.init_state(config, cache, image_hw=hw)
-    depths, poses, counts, prefixes, latest = [], [], [], [], []
+    depths, poses, counts, prefixes, latest, camera = [], [], [], [], [], []
     policy = state.global_kv[0].spec.policy
     for frame in video:
         protected = int(policy.protected(n, state.global_kv[0].policy_state))
@@ -833,7 +883,10 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
         state, out = xsv_jax.stream_step(params, state, frame, config=config, cache=cache)
         depths.append(np.asarray(out["depth"])[0, ..., 0])
         poses.append(np.asarray(out["pose_enc"])[0])
-        counts.append(int(state.global_kv[0].policy_state.anchors))
+        counts.append(min(int(state.global_kv[0].policy_state.anchors), 3))  # (registrations, capped)
+        trunk = state.camera_kv[0]
+        made = int(state.global_kv[0].policy_state.anchors)
+        camera.append((made, int(trunk.policy_state.registrations), np.asarray(trunk.ids)[0, 0, : int(trunk.length)]))
         latest.append(np.asarray(state.global_kv[0].policy_state.anchor_depth)[0])
         for (ids, length), new in zip(before, state.global_kv):  # the prefix survives the frame
             keep = min(protected, length)
@@ -845,3 +898,137 @@ def test_coverage_anchors_stream_from_the_heads_predictions(monkeypatch):
         np.testing.assert_array_equal(latest[t], depths[frame], err_msg=str(t))
     assert prefixes == [n + int(c * n * 0.25) for c in [0] + counts[:-1]]
     assert max(counts) > 0
+    # the camera trunk syncs its anchor zone after each registration (8 frames: nothing evicted)
+    made = [m for m, _, _ in camera]
+    registered = [t for t in range(len(made)) if made[t] > ([0] + made)[t]]
+    assert len(registered) >= 2
+    for t, (m, seen, ids) in enumerate(camera):
+        assert seen == m == len([r for r in registered if r <= t])
+        np.testing.assert_array_equal(ids, _camera_zone_ids(t + 1, config.camera_head.num_iterations, registered, 3))
+
+
+CAMERA = DATA.parent / "ovggt_camera"
+
+
+def _camera_reference():
+    """The camera trunk's fixture (``tools/make_ovggt_fixtures.py --camera-out``): ``(meta, golden,
+    camera head params, CameraHeadConfig)``."""
+    from xsv_jax.loading.params import state_dict_to_params
+    from xsv_jax.model.config import CameraHeadConfig
+
+    meta = json.loads((CAMERA / "meta.json").read_text())
+    with np.load(CAMERA / "golden.npz") as g:
+        golden = {k: g[k] for k in g.files}
+    with np.load(CAMERA / "weights.npz") as w:
+        params, report = state_dict_to_params({k: w[k] for k in w.files})
+    assert not report["missing"] and not report["unexpected"], report
+    arch = meta["architecture"]
+    cfg = CameraHeadConfig(
+        dim_in=arch["dim_in"],
+        trunk_depth=arch["trunk_depth"],
+        num_heads=arch["num_heads"],
+        mlp_ratio=arch["mlp_ratio"],
+        num_iterations=meta["num_iterations"],
+    )
+    return meta, golden, jax.tree.map(jnp.asarray, params["camera_head"]), cfg
+
+
+def _camera_stream(meta, golden, params, cfg, quant_mode=None, bits=4):
+    """The library's camera head on the fixture's camera tokens, frame by frame, with the global
+    layers' fixed-interval registrations (``frame // anchor_interval``) handed over as the stream
+    hands them: per frame the budgets, per iteration the trunk caches' lengths and ids, the caches
+    after the anchor sync, the per-iteration poses ``[iterations, 9]``."""
+    from xsv_jax.model.heads.camera import camera_stream
+
+    cache = xsv_jax.CacheConfig(
+        policy="ovggt",
+        max_tokens=64,
+        quant=quant_mode,
+        bits=bits,
+        group_size=16,
+        record_ids=True,
+        policy_options=(
+            ("camera_budget", meta["camera_budget"]),
+            ("anchor_interval", meta["anchor_interval"]),
+            ("max_anchors", meta["max_anchors"]),
+        ),
+    )
+    kv = kvcache.init_kv_cache(
+        cache,
+        layers=cfg.trunk_depth,
+        batch=1,
+        heads=cfg.num_heads,
+        head_dim=cfg.head_dim,
+        tokens_per_call=1,
+        trunk_iterations=cfg.num_iterations,
+    )
+
+    def trace(caches):
+        return jnp.stack([layer.ids[0] for layer in caches]), jnp.stack([layer.length for layer in caches])
+
+    @jax.jit
+    def frame(kv, token, index):
+        registrations = index // meta["anchor_interval"]
+        kv = kvcache.begin_frame(kv, registrations)
+        budgets = jnp.stack([layer.policy_state.budget for layer in kv])
+        poses, kv, (ids, lengths) = camera_stream(params, token[None, None], cfg, kv, index, trace=trace)
+        kv = kvcache.sync_anchors(kv, registrations)
+        return kv, budgets, poses[:, 0, 0], ids, lengths
+
+    for f, token in enumerate(golden["tokens"]):
+        kv, budgets, poses, ids, lengths = frame(kv, jnp.asarray(token), jnp.int32(f))
+        yield f, np.asarray(budgets), kv, np.asarray(poses), np.asarray(ids), np.asarray(lengths)
+
+
+def test_camera_trunk_equals_the_reference():
+    """``tests/data/ovggt_camera``: the reference's ``CameraHead`` (its own trunk blocks,
+    ``Attention.eviction``, ``_calculate_dynamic_budgets`` and ``sync_anchor_change``, driven as
+    ``OVGGT.inference`` drives them with fixed-interval anchors every 4 frames, at most 1) on a
+    4-layer, 2-head random head over 40 frames of given camera tokens, ``camera_budget=64``. The
+    library's trunk caches give every layer the same budget at every frame, keep the same ids per
+    head at every frame, layer and iteration and after every anchor sync, carry the same
+    ``last_scores`` (within 1e-4 relative) and predict the same poses at every iteration (within
+    1e-5 relative; float32 both). (The fixture's reference ranks with a ``torch.topk`` whose
+    exact ties keep the lower index, as ``lax.top_k``: see the tool.)"""
+    meta, golden, params, cfg = _camera_reference()
+    # the fixture exercises what it claims: evictions of both rankings, budgets that move, anchor
+    # syncs with and without a demotion, budgets below the anchor zone
+    assert golden["evicted"].sum() >= 400 and golden["hybrid"].sum() >= 300
+    assert len({tuple(b) for b in golden["budgets"].tolist()}) >= 20
+    assert golden["registered"].sum() >= 8 and golden["fifo"].sum() >= 7 and (golden["budgets"][1:] < 8).any()
+    worst_pose, worst_score = 0.0, 0.0
+    for f, budgets, kv, poses, ids, lengths in _camera_stream(meta, golden, params, cfg):
+        if f:  # (the first frame has no budget)
+            np.testing.assert_array_equal(budgets, golden["budgets"][f], err_msg=f"frame {f}")
+        np.testing.assert_array_equal(lengths, golden["lengths"][f], err_msg=f"frame {f}")
+        for it in range(cfg.num_iterations):
+            for layer in range(cfg.trunk_depth):
+                n = lengths[it, layer]
+                where = f"frame {f} iteration {it} layer {layer}"
+                np.testing.assert_array_equal(ids[it, layer, :, :n], golden["ids"][f, it, layer, :, :n], err_msg=where)
+        for layer, lc in enumerate(kv):
+            n = int(lc.length)
+            assert n == golden["synced_lengths"][f, layer]
+            np.testing.assert_array_equal(np.asarray(lc.ids)[0, :, :n], golden["synced_ids"][f, layer, :, :n])
+        scores = np.asarray([float(lc.policy_state.score) for lc in kv])
+        worst_score = max(worst_score, rel_err(scores, golden["scores"][f]))
+        worst_pose = max(worst_pose, rel_err(poses, golden["poses"][f]))
+    assert worst_score <= 1e-4 and worst_pose <= 1e-5, (worst_score, worst_pose)
+
+
+@pytest.mark.parametrize("mode,bits", [("KCVT", 4), ("KTVT", 2)])
+def test_camera_trunk_on_a_storage_format(mode, bits):
+    """The camera trunk's rule on quantized storage (a 64-wide trunk head: the width a format
+    quantizes; the fixture's head is 32 wide, so here on a 2-head trunk of the same tokens with
+    the same weights read as one 64-wide head): stored in the format, every layer within its budget, the anchor zone's
+    first frame kept, poses finite."""
+    meta, golden, params, cfg = _camera_reference()
+    cfg = dataclasses.replace(cfg, num_heads=1)  # 64 / 1: head_dim 64
+    frames = list(_camera_stream(meta, {"tokens": golden["tokens"][:16]}, params, cfg, mode, bits))
+    stored = {"KCVT": quant.PerChannelQuant, "KTVT": quant.PerTokenQuant}[mode]
+    _, budgets, kv, poses, ids, lengths = frames[-1]
+    assert isinstance(kv[0].k, stored)
+    for layer, lc in enumerate(kv):
+        assert int(lc.length) <= max(int(budgets[layer]), 8)
+        np.testing.assert_array_equal(np.asarray(lc.ids)[0, :, :4], [[0, 1, 2, 3]])
+    assert all(np.isfinite(p).all() for _, _, _, p, _, _ in frames)

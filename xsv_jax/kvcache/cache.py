@@ -16,7 +16,9 @@ place::
     spec          # static: the policy, the quantizer, the capacities (part of the tree's structure)
     policy_state  # the policy's own carried pytree (None for most; infinite: RollingState,
                   # the layer's last mean score and this frame's budget; ovggt: SelectiveState,
-                  # also the frames taken in and the current frame's token importance)
+                  # also the frames taken in and the current frame's token importance; ovggt's
+                  # camera trunk: TrunkState, its last_scores, budget, calls, the current
+                  # token's importance and the global layers' anchor registrations)
 
 Slots are a *valid prefix*: stored tokens sit at ``[0, length)`` in stream order, the rest is
 garbage that attention never reads. Keys are stored after q/k-norm and RoPE (the positions of
@@ -66,6 +68,16 @@ layer that way. A policy that reads the heads' predictions (``"predictions"``: O
 coverage anchors) gets a stored frame's depth and pose after the frame (:func:`end_frame`,
 called by the stream).
 
+A family may follow another family's history anchors (``follows_anchors``: ``ovggt``'s camera
+trunk, :class:`~xsv_jax.kvcache.policies.OVGGTTrunk`, follows the global layers'). Its layers
+share one budget (``camera_budget``) as above; before each frame's camera head the stream hands
+it the global family's anchor registrations so far (:func:`anchor_registrations`, to
+:func:`begin_frame`), which size its protected prefix (``iterations`` slots per anchor: the
+first frame's and each history anchor's); after a registration (fixed interval: after that
+frame's camera head; coverage: after the frame's :func:`end_frame`) :func:`sync_anchors` lets
+each layer rearrange its valid prefix (a permutation of slots ``[0, length)``, gathered in the
+stored form of K, V and ids) so that the anchor zone holds the new anchor frame's slots.
+
 A chunk of frames (:class:`FrameChunk`; "Chunks of frames" in :mod:`xsv_jax.stream`) goes
 through the same step once per frame, in a ``lax.scan`` over the chunk; a frame the stream
 does not keep attends but leaves the cache as it was (:meth:`LayerCache.keep_if`).
@@ -84,6 +96,11 @@ policy             store                      work
                    can get (a share of
                    ``max_tokens * layers``)
 ``ovggt``          as ``infinite``            ``store + N``
+``ovggt`` camera   the largest budget a trunk ``store + 1``
+trunk              layer can get (a share of
+                   ``camera_budget``), at
+                   least ``iterations * (1 +
+                   max_anchors)``
 =================  =========================  ======================
 
 Gradients through the cache
@@ -162,7 +179,9 @@ class CacheConfig:
         ``"unbounded"`` (StreamVGGT: keep everything; capacity ``max_frames`` frames).
       max_tokens: token budget per cached attention (the reference's ``KV_CACHE_SIZE``); under
         ``"infinite"`` the global layers share ``max_tokens * layers`` (the reference's
-        ``total_budget``) and each camera trunk layer has ``max_tokens``.
+        ``total_budget``) and each camera trunk layer has ``max_tokens``; under ``"ovggt"`` the
+        global layers share it as under ``"infinite"`` and the camera trunk's layers share the
+        policy option ``camera_budget`` (default 384, the reference's) instead.
       pool_size: query pooling group for the pruning scores (``KV_POOL_SIZE``).
       quant: ``"KCVT"`` | ``"KTVT"`` | ``"KTVC"`` | ``"KCVC"`` | ``None``; ``"auto"`` (default)
         means the policy's default: ``"KCVT"`` for ``policy="xstream"`` (the paper's setting),
@@ -561,6 +580,15 @@ class LayerCache:
         in the same frame (the policy's :meth:`~xsv_jax.kvcache.policies.CachePolicy.follow`)."""
         return self.replace(policy_state=self.spec.policy.follow(previous.policy_state, self.policy_state))
 
+    def rearranged(self, slots: Array) -> "LayerCache":
+        """This cache with its slots reordered: new slot ``j`` holds old slot ``slots[j]``
+        (``slots`` ``[store]`` int32, the same for every stream and head)."""
+        idx = jnp.broadcast_to(slots, (formats.logical_shape(self.k)[0], self.store))
+        ids = self.ids
+        if ids is not None:
+            ids = jnp.take_along_axis(ids, jnp.broadcast_to(slots, ids.shape), axis=-1)
+        return self.replace(k=_gather(self.k, idx), v=_gather(self.v, idx), ids=ids)
+
     def keep_if(self, keep: Array, old: "LayerCache") -> "LayerCache":
         """This cache where ``keep`` (bool ``[]``), else ``old`` (a skipped call leaves it as it was)."""
 
@@ -733,6 +761,7 @@ def init_kv_cache(
     dtype=jnp.float32,
     shared_budget: bool = False,
     frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None,
+    trunk_iterations: Optional[int] = None,
 ) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
@@ -740,8 +769,16 @@ def init_kv_cache(
     :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
     (gh, gw), (H, W))`` when each call is a frame of ``H x W`` pixels, ``special`` tokens and a
     ``gh x gw`` patch grid (the policy's :meth:`~xsv_jax.kvcache.policies.CachePolicy.for_frames`).
+    ``trunk_iterations``: the family is the camera head's trunk, one pose token a call and
+    ``trunk_iterations`` calls a frame (the policy's :meth:`~xsv_jax.kvcache.policies.
+    CachePolicy.for_trunk`; a trunk policy of its own, OVGGT's, shares its budget across the
+    trunk's layers).
     """
-    policy = cache.selector.for_family(layers if shared_budget else 1)
+    policy = cache.selector
+    if trunk_iterations is not None:
+        policy = policy.for_trunk(trunk_iterations)
+        shared_budget = shared_budget or policy.follows_anchors
+    policy = policy.for_family(layers if shared_budget else 1)
     if frame_layout is not None:
         policy = policy.for_frames(*frame_layout)
     spec = CacheSpec(
@@ -761,14 +798,42 @@ def init_kv_cache(
     return tuple(out)
 
 
-def begin_frame(kv: KVCache) -> KVCache:
+def begin_frame(kv: KVCache, registrations: Optional[Array] = None) -> KVCache:
     """A family's caches before a frame: its policy re-plans the layers' states from what they
-    carried out of the previous frame (InfiniteVGGT's budgets); unchanged for the others."""
+    carried out of the previous frame (InfiniteVGGT's budgets); unchanged for the others. A
+    family that follows another's anchors (``follows_anchors``: OVGGT's camera trunk) also takes
+    that family's history-anchor ``registrations`` so far (int32 ``[]``, :func:`anchor_registrations`)."""
     policy = kv[0].spec.policy
-    if not (policy.shares_budget and policy.layers > 1):
+    states = tuple(layer.policy_state for layer in kv)
+    if policy.shares_budget and policy.layers > 1:
+        states = policy.begin_frame(states)
+    elif not policy.follows_anchors:
         return kv
-    states = policy.begin_frame(tuple(layer.policy_state for layer in kv))
+    if policy.follows_anchors and registrations is not None:
+        states = policy.with_anchors(states, registrations)
     return tuple(layer.replace(policy_state=state) for layer, state in zip(kv, states))
+
+
+def anchor_registrations(kv: KVCache) -> Optional[Array]:
+    """History anchors a frame family's policy has registered so far (int32 ``[]``, every
+    registration counted; OVGGT's, :meth:`~xsv_jax.kvcache.policies.CachePolicy.registrations`),
+    or None."""
+    return kv[0].spec.policy.registrations(tuple(layer.policy_state for layer in kv))
+
+
+def sync_anchors(kv: Optional[KVCache], registrations: Optional[Array]) -> Optional[KVCache]:
+    """A family that follows another's anchors (``follows_anchors``: OVGGT's camera trunk) after
+    that family's ``registrations`` so far: on a new one each layer rearranges its slots (the
+    policy's :meth:`~xsv_jax.kvcache.policies.CachePolicy.anchor_sync`, a gather of K, V and ids
+    in their stored form); unchanged otherwise."""
+    if kv is None or registrations is None or not kv[0].spec.policy.follows_anchors:
+        return kv
+    policy = kv[0].spec.policy
+    out = []
+    for layer in kv:
+        slots, state = policy.anchor_sync(layer.length, layer.policy_state, registrations)
+        out.append(layer.rearranged(jax.lax.stop_gradient(slots)).replace(policy_state=state))
+    return tuple(out)
 
 
 def end_frame(kv: KVCache, depth: Optional[Array], pose_enc: Optional[Array], image_hw: tuple[int, int]) -> KVCache:
@@ -819,6 +884,7 @@ __all__ = [
     "LayerCache",
     "PendingCache",
     "QUANT_HEAD_DIM",
+    "anchor_registrations",
     "begin_frame",
     "cache_length",
     "end_frame",
@@ -826,5 +892,6 @@ __all__ = [
     "kv_elements",
     "policy_names",
     "stacked",
+    "sync_anchors",
     "tree_nbytes",
 ]

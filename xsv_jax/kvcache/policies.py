@@ -60,6 +60,8 @@ __all__ = [
     "SelectionStep",
     "SinkWindow",
     "SlidingWindow",
+    "TrunkState",
+    "OVGGTTrunk",
     "Unbounded",
     "XStream",
     "get_policy",
@@ -174,6 +176,9 @@ class CachePolicy(abc.ABC):
     #: :meth:`evict` runs after the block's FFN, with the state :meth:`observe` left (the layer's
     #: own FFN residual).
     selects_after_block: ClassVar[bool] = False
+    #: Whether the family follows another family's history anchors (:meth:`with_anchors`,
+    #: :meth:`anchor_sync`; OVGGT's camera trunk follows the global layers').
+    follows_anchors: ClassVar[bool] = False
 
     def for_family(self, layers: int) -> "CachePolicy":
         """This policy for a family of ``layers`` cached layers that share its budget."""
@@ -188,6 +193,29 @@ class CachePolicy(abc.ABC):
     def without_frames(self) -> "CachePolicy":
         """This policy as :meth:`for_frames` found it (what a ``CacheConfig`` describes)."""
         return self
+
+    def for_trunk(self, iterations: int) -> "CachePolicy":
+        """The policy of the camera head's trunk family (one pose token a call, ``iterations``
+        calls a frame) under this policy: this one, or a policy of its own (OVGGT's
+        :class:`OVGGTTrunk`)."""
+        return self
+
+    def registrations(self, states: tuple) -> Optional[Array]:
+        """History anchors a frame family has registered so far, counted by every registration
+        (int32 ``[]``; first in, first out demotions included), from its layers' states after a
+        frame; None when the policy registers none."""
+        return None
+
+    def with_anchors(self, states: tuple, registrations: Array) -> tuple:
+        """Every layer's state before a frame, given another family's :meth:`registrations`
+        (for a policy whose ``follows_anchors``)."""
+        return states
+
+    def anchor_sync(self, length: Array, state: Any, registrations: Array) -> tuple[Array, Any]:
+        """``(slots [store] int32, state)``: how a layer of ``length`` valid slots rearranges its
+        cache (new slot ``j`` = old ``slots[j]``) once another family has made ``registrations``
+        (for a policy whose ``follows_anchors``)."""
+        raise NotImplementedError(f"policy {self.name!r} follows no anchors")
 
     def init_state(self, layer: int, batch: int = 1) -> Any:
         """The policy's carried state of layer ``layer`` of its family for ``batch`` streams,
@@ -426,7 +454,7 @@ class SelectiveState(NamedTuple):
     calls: Array  # int32 []: calls (frames) the layer has taken in
     importance: Array  # float32 [B, N]: the current frame's importance (see OVGGT.follow / observe)
     has_importance: Array  # bool []: whether ``importance`` came from the layer before, this frame
-    anchors: Array  # int32 []: history anchors registered (coverage anchors)
+    anchors: Array  # int32 []: history anchor registrations so far (coverage anchors; FIFO ones included)
     anchor_depth: Array  # float32 [B, H, W]: the latest anchor's depth (coverage, layer 0; else [B, 0, 0])
     anchor_pose: Array  # float32 [B, 9]: the latest anchor's pose encoding (coverage, layer 0; else [B, 0])
 
@@ -464,8 +492,10 @@ class OVGGT(InfiniteVGGT):
     the current predicted camera, :meth:`end_frame`) or ``"none"``. The defaults are the
     reference's (``OVGGT.__init__`` and ``OVGGT.inference``), except the anchor strategy:
     the reference's default is ``coverage``, which needs the stream's depth and camera heads.
-    A family without a frame layout (the camera trunk) keeps its first call and ranks by key
-    diversity alone.
+    The camera head's trunk family follows the reference's own camera-trunk rule
+    (:meth:`for_trunk`, :class:`OVGGTTrunk`): its layers share ``camera_budget`` (the reference's
+    ``camera_budget=384``) and their anchor zone follows this family's anchors
+    (:meth:`registrations`).
     """
 
     name: ClassVar[str] = "ovggt"
@@ -478,6 +508,7 @@ class OVGGT(InfiniteVGGT):
     anchor_keep_ratio: float = 0.05
     coverage_threshold: float = 0.2
     intra_frame_keep_ratio: float = 1.0
+    camera_budget: int = 384
     special: Optional[int] = None
     grid: Optional[tuple[int, int]] = None
     image_hw: Optional[tuple[int, int]] = None
@@ -492,6 +523,8 @@ class OVGGT(InfiniteVGGT):
             raise ValueError(f"importance_weight must be in [0, 1], got {self.importance_weight}")
         if self.anchor_interval < 1 or self.max_anchors < 0 or not 0.0 <= self.anchor_keep_ratio <= 1.0:
             raise ValueError("need anchor_interval >= 1, max_anchors >= 0 and anchor_keep_ratio in [0, 1]")
+        if isinstance(self.camera_budget, bool) or not isinstance(self.camera_budget, int) or self.camera_budget < 0:
+            raise ValueError(f"camera_budget must be an int >= 0, got {self.camera_budget!r}")
         ratio = self.intra_frame_keep_ratio
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0.0 <= ratio <= 1.0:
             raise ValueError(f"intra_frame_keep_ratio must be a number in [0, 1], got {ratio!r}")
@@ -520,6 +553,23 @@ class OVGGT(InfiniteVGGT):
 
     def without_frames(self):
         return dataclasses.replace(self, special=None, grid=None, image_hw=None)
+
+    def for_trunk(self, iterations):
+        """The camera trunk's own rule (:class:`OVGGTTrunk`): ``camera_budget`` shared by its
+        layers, the anchor zone following this family's anchors."""
+        max_anchors = 0 if self.anchors == "none" else self.max_anchors
+        return OVGGTTrunk(total_budget=self.camera_budget, iterations=int(iterations), max_anchors=max_anchors)
+
+    def registrations(self, states):
+        """History anchor registrations so far, after a frame (counted in layer 0's state): fixed
+        interval, one at every positive multiple of ``anchor_interval`` frames (made before that
+        frame: counted once it is taken in); coverage, as :meth:`end_frame` counts them."""
+        if self.grid is None or self.anchors == "none":
+            return None
+        first = states[0]
+        if self.anchors == "coverage":
+            return first.anchors
+        return jnp.maximum(first.calls - 1, 0) // self.anchor_interval
 
     @property
     def tokens(self) -> int:
@@ -561,7 +611,7 @@ class OVGGT(InfiniteVGGT):
         frame = first.calls - 1  # the frame just taken in
         register = (frame > 0) & jnp.any(seen < self.coverage_threshold)
         renew = (frame == 0) | register
-        anchors = jnp.where(register, jnp.minimum(first.anchors + 1, self.max_anchors), first.anchors)
+        anchors = jnp.where(register, first.anchors + 1, first.anchors)  # (history_anchors clips)
         first = first._replace(
             anchor_depth=jnp.where(renew, depth, first.anchor_depth),
             anchor_pose=jnp.where(renew, pose, first.anchor_pose),
@@ -586,7 +636,7 @@ class OVGGT(InfiniteVGGT):
         if self.grid is None or self.anchors == "none":
             return jnp.zeros((), jnp.int32)
         if self.anchors == "coverage":
-            return state.anchors
+            return jnp.minimum(state.anchors, self.max_anchors)
         return jnp.minimum(state.calls // self.anchor_interval, self.max_anchors)
 
     def protected(self, n: int, state: SelectiveState) -> Array:
@@ -664,3 +714,152 @@ class OVGGT(InfiniteVGGT):
 
     def select(self, step):
         raise NotImplementedError("policy 'ovggt' evicts before attention (evict)")
+
+
+class TrunkState(NamedTuple):
+    """OVGGT's carried state of one camera trunk layer (:class:`OVGGTTrunk`)."""
+
+    score: Array  # float32 []: the layer's ``last_scores`` (its last iteration's eviction score; 0 before)
+    budget: Array  # int32 []: the layer's budget for the current frame
+    calls: Array  # int32 []: calls taken in (``iterations`` a frame)
+    importance: Array  # float32 [B, 1]: the norm of the layer's FFN residual for the current token
+    has_importance: Array  # bool []: whether ``importance`` came from the layer before, this iteration
+    registrations: Array  # int32 []: the global layers' anchor registrations the cache is arranged for
+    pending: Array  # int32 []: the global layers' anchor registrations in force for the current frame
+
+
+@dataclasses.dataclass(frozen=True)
+class OVGGTTrunk(CachePolicy):
+    """OVGGT's camera-trunk cache (the reference's ``CameraHead`` with ``total_budget``): what
+    ``policy="ovggt"`` keeps in the camera head's trunk (:meth:`OVGGT.for_trunk`).
+
+    Each call is one pose token (one refinement iteration of a frame). The trunk layers share
+    ``total_budget``: before each frame, layer ``i``'s budget is ``floor(softmax((1 - s) / 0.5)_i
+    * total_budget)`` (:func:`xsv_jax.kvcache.diversity.layer_budgets`), ``s`` each layer's score
+    at the *last* iteration of the frames before (kept when that iteration did not evict); the
+    first frame has no budget. When a layer's past plus current token exceed its budget it keeps
+    a protected prefix of ``A = iterations * (1 + h)`` slots (the first frame's tokens and one
+    frame's worth for each of the ``h`` history anchors the global layers registered) and its
+    best candidates before the call's attention (:func:`xsv_jax.kvcache.selective.evict`, one
+    new token): hybrid when the layer before it handed on the current token's importance (the
+    norm of its FFN residual, :meth:`observe` / :meth:`follow`, in the same iteration) and an
+    old candidate exists -- the single new token's importance normalises to 0 --, else each
+    head by key diversity (the first trunk layer). After a history anchor registration
+    (:meth:`anchor_sync`) each layer's cache moves its last ``iterations`` slots into the anchor
+    zone (first in, first out: the oldest history anchor's slots leave it, to the end).
+    """
+
+    name: ClassVar[str] = "ovggt"
+    evicts_before_attention: ClassVar[bool] = True
+    shares_budget: ClassVar[bool] = True
+    signals: ClassVar[tuple[str, ...]] = ("keys", "ffn_residual", "state")
+    follows_anchors: ClassVar[bool] = True
+    #: The trunk blocks' temperature and importance weight (the reference's constants).
+    temperature: ClassVar[float] = 0.5
+    importance_weight: ClassVar[float] = 0.5
+    total_budget: int = 384
+    iterations: int = 4
+    max_anchors: int = 3
+    layers: int = 1
+
+    def __post_init__(self):
+        if self.total_budget < 0 or self.iterations < 1 or self.max_anchors < 0 or self.layers < 1:
+            raise ValueError("need total_budget >= 0, iterations >= 1, max_anchors >= 0 and layers >= 1")
+
+    def for_family(self, layers):
+        return dataclasses.replace(self, layers=int(layers))
+
+    def capacity(self, n, max_tokens, max_calls):
+        if n != 1:
+            raise ValueError(f"the camera trunk's cache takes one token a call, not {n}")
+        store = diversity.max_budget(self.total_budget, self.layers, self.temperature)
+        return _bounded_capacity(max(store, self.iterations * (1 + self.max_anchors)), n)
+
+    def check(self, n, max_tokens, what):
+        return None
+
+    def _budgets(self, scores: Array) -> Array:
+        return diversity.layer_budgets(scores, self.total_budget, self.temperature)
+
+    def init_state(self, layer, batch=1):
+        budget = self._budgets(jnp.zeros((self.layers,), jnp.float32))[layer]
+        count = [jnp.zeros((), jnp.int32) for _ in range(3)]  # (separate buffers: a step donates them)
+        return TrunkState(
+            jnp.zeros((), jnp.float32),
+            budget,
+            count[0],
+            jnp.zeros((batch, 1), jnp.float32),
+            jnp.zeros((), bool),
+            *count[1:],
+        )
+
+    def begin_frame(self, states):
+        if len(states) != self.layers:
+            raise ValueError(f"policy bound to {self.layers} layers got a family of {len(states)}")
+        budgets = self._budgets(jnp.stack([layer.score for layer in states]))  # last_scores
+        return tuple(layer._replace(budget=budgets[i]) for i, layer in enumerate(states))
+
+    def with_anchors(self, states: tuple, registrations: Array) -> tuple:
+        """Every layer's state before a frame given the global layers' history-anchor
+        registrations so far (int32 ``[]``, :meth:`OVGGT.registrations`)."""
+        pending = jnp.asarray(registrations, jnp.int32)
+        return tuple(s._replace(pending=pending) for s in states)
+
+    def protected(self, registrations: Array) -> Array:
+        """The anchor zone for ``registrations`` history anchor registrations (int32 ``[]``)."""
+        return self.iterations * (1 + jnp.minimum(jnp.asarray(registrations, jnp.int32), self.max_anchors))
+
+    def observe(self, block, state):
+        return state._replace(importance=selective.ffn_importance(block.ffn_residual, 0, None, None))
+
+    def follow(self, previous, state):
+        return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))
+
+    def evict(self, step):
+        st = step.state
+        first = st.calls < self.iterations  # the first frame: no budget
+        budget = jnp.where(first, step.store, st.budget)
+        idx, length, scored, mean, _ = selective.evict(
+            step.k,
+            step.total,
+            step.n,
+            self.protected(st.pending),
+            budget,
+            step.store,
+            st.importance,
+            st.has_importance,
+            self.importance_weight,
+        )
+        last = st.calls % self.iterations == self.iterations - 1  # only the last iteration's score is kept
+        return idx, length, st._replace(score=jnp.where(scored & last, mean, st.score), calls=st.calls + 1)
+
+    def anchor_sync(self, length: Array, state: TrunkState, registrations: Array) -> tuple[Array, TrunkState]:
+        """The reference's ``CameraHead.sync_anchor_change`` for one layer of ``length`` valid
+        slots, once the global layers have made ``registrations`` (int32 ``[]``) history anchor
+        registrations: ``(slots [store] int32, state)``, the cache's new slot ``j`` being its
+        old ``slots[j]``.
+
+        On a new registration, with ``A`` the anchor zone after it and ``I = iterations``: the
+        last ``I`` slots move to ``[A - I, A)`` and the slots they displace follow them
+        (``[0, A - I)`` stay); when the registration demoted the oldest history anchor (first
+        in, first out), the zone's slots ``[I, 2I)`` go to the end instead and ``[2I, A)`` move
+        up. Nothing moves when ``length <= A``, nor, on a demotion, when ``length < A + I`` or
+        ``max_anchors == 0`` (there the reference's concatenation is no permutation: it repeats
+        slots)."""
+        store = self.capacity(1, 0, 1).store
+        registrations = jnp.asarray(registrations, jnp.int32)
+        event = registrations > state.registrations
+        fifo = state.registrations >= self.max_anchors
+        it, a, n = self.iterations, self.protected(registrations), jnp.asarray(length, jnp.int32)
+        j = jnp.arange(store, dtype=jnp.int32)
+        new = n - it + (j - (a - it))  # the last I slots, into [A - I, A)
+        promote = jnp.where(j < a - it, j, jnp.where(j < a, new, j - it))
+        demote = jnp.where(
+            j < it, j, jnp.where(j < a - it, j + it, jnp.where(j < a, new, jnp.where(j < n - it, j, j - (n - it) + it)))
+        )
+        can = jnp.where(fifo, (n >= a + it) & (self.max_anchors > 0), n > a)
+        slots = jnp.where(event & can & (j < n), jnp.where(fifo, demote, promote), j)
+        return slots, state._replace(registrations=jnp.maximum(registrations, state.registrations))
+
+    def select(self, step):
+        raise NotImplementedError("the camera trunk's OVGGT cache evicts before attention (evict)")

@@ -166,6 +166,7 @@ def init_state(
             head_dim=cam.head_dim,
             tokens_per_call=1,
             max_calls=calls * cam.num_iterations,
+            trunk_iterations=cam.num_iterations,
         )
     queries = prepare_queries(query_points, batch, config)
     state = StreamState(jnp.zeros((), jnp.int32), global_kv, camera_kv, queries, (h, w))
@@ -285,7 +286,8 @@ def _after_predictions(state: StreamState, heads: dict, out: dict, image_hw) -> 
     depth = heads["depth"][:, -1, ..., 0] if "depth" in heads else None
     pose = out["pose_enc"][-1] if "pose_enc" in out else None
     kv = kvcache.end_frame(state.global_kv, depth, pose, image_hw)
-    return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv), state)
+    camera_kv = kvcache.sync_anchors(state.camera_kv, kvcache.anchor_registrations(kv))  # coverage anchors
+    return _keep_if(out["frame_valid"][-1], state.replace(global_kv=kv, camera_kv=camera_kv), state)
 
 
 def _frame_heads(
@@ -296,20 +298,26 @@ def _frame_heads(
     frame: Array,
     inter: dict,
     index: Array,
+    registrations: Optional[Array] = None,
 ):
     """The heads that carry a state from frame to frame, on one frame: the camera head (its
     trunk caches) and tracking (its queries: the reference feeds a frame's track back as the
     next frame's query).
 
     ``frame [B, H, W, 3]``; ``inter {layer: [B, 1, N, 2C]}`` (the last layer, and the track
-    head's); ``index`` int32 ``[]``: the frame's place in the stream. Returns ``(camera_kv,
+    head's); ``index`` int32 ``[]``: the frame's place in the stream; ``registrations``: the global
+    layers' history-anchor registrations after the frame's aggregator (int32 ``[]``, or None),
+    which a camera trunk that follows them (OVGGT's) takes before the head and syncs its anchor
+    zone to after it (:func:`xsv_jax.kvcache.cache.sync_anchors`). Returns ``(camera_kv,
     queries, out, tokens_finite)``: ``out`` per frame without the dense heads, and whether the
     frame's last-layer tokens and pose are finite (bool ``[]``).
     """
     last = inter[config.aggregator.depth - 1]
     out = {}
     if config.camera_head is not None:
+        camera_kv = kvcache.begin_frame(camera_kv, registrations)
         poses, camera_kv = camera_stream(params["camera_head"], last[:, :, 0], config.camera_head, camera_kv, index)
+        camera_kv = kvcache.sync_anchors(camera_kv, registrations)  # fixed-interval anchors
         out["pose_enc"] = poses[-1][:, 0]
     if queries is not None:
         tr = track_outputs(params, inter, config, frame[:, None], queries)
@@ -342,6 +350,9 @@ def _through_caches(
         params["aggregator"], tokens, config, (h, w), keep=layers, global_kv=global_kv, cache_ids=ids
     )
     cache_len, global_kv = global_kv[0].lengths, tuple(x.layer for x in global_kv)
+    registrations = None  # (the global layers' policy then shares its budget: a chunk of one frame)
+    if state.camera_kv is not None and state.camera_kv[0].spec.policy.follows_anchors:
+        registrations = kvcache.anchor_registrations(global_kv)
     # what the recurrent heads read of each frame
     read = [config.aggregator.depth - 1]
     if state.queries is not None:
@@ -351,7 +362,14 @@ def _through_caches(
         camera_kv, queries = carry
         frame_f, inter_f, index_f, keep_f = xs
         new_kv, new_q, out, finite = _frame_heads(
-            params, config, camera_kv, queries, frame_f, {i: x[:, None] for i, x in inter_f.items()}, index_f
+            params,
+            config,
+            camera_kv,
+            queries,
+            frame_f,
+            {i: x[:, None] for i, x in inter_f.items()},
+            index_f,
+            registrations,
         )
         carry = (_keep_family_if(keep_f, new_kv, camera_kv), _select(keep_f, new_q, queries))
         return carry, (out, finite)

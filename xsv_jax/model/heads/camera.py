@@ -110,10 +110,11 @@ def _parts(params: dict, cfg: CameraHeadConfig) -> dict:
     return {"params": {k: v for k, v in params.items() if k not in trunk}}
 
 
-def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk, carry=None):
+def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk, carry=None, trace=None):
     """The iteration loop; ``run_trunk(x, iteration, carry) -> (x, carry)`` runs the trunk blocks
     (``iteration``: int32 ``[]``; ``carry``: the streaming caches). Returns ``(per-iteration poses
-    [num_iterations, B, S, 9], carry)``.
+    [num_iterations, B, S, 9], carry)``, and with ``trace(carry) -> pytree`` also that pytree
+    after each iteration (stacked over the iterations).
 
     One ``lax.scan`` over the iterations, so the program holds the trunk once, not once per
     iteration (its weights are the same in every iteration). Iteration 0 embeds the empty pose
@@ -127,12 +128,15 @@ def _refine(params: dict, cfg: CameraHeadConfig, camera_tokens: Array, run_trunk
         x = parts.apply(variables, tok, embedded, method=CameraParts.modulate)
         x, carry = run_trunk(x, it, carry)
         pred_raw = pred_raw + parts.apply(variables, x, method=CameraParts.predict)
-        return (pred_raw, pred_raw, carry), activate_pose(pred_raw, cfg)
+        out = activate_pose(pred_raw, cfg)
+        return (pred_raw, pred_raw, carry), (out if trace is None else (out, trace(carry)))
 
     empty = parts.apply(variables, tok, method=CameraParts.empty_pose)
     start = (empty, jnp.zeros_like(empty), carry)
-    (_, _, carry), poses = jax.lax.scan(iteration, start, jnp.arange(cfg.num_iterations, dtype=jnp.int32))
-    return poses, carry
+    (_, _, carry), ys = jax.lax.scan(iteration, start, jnp.arange(cfg.num_iterations, dtype=jnp.int32))
+    if trace is None:
+        return ys, carry
+    return ys[0], carry, ys[1]
 
 
 def camera_batch(
@@ -151,11 +155,13 @@ def camera_batch(
 
 
 def camera_stream(
-    params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache, frame: Array
+    params: dict, camera_tokens: Array, cfg: CameraHeadConfig, kv: KVCache, frame: Array, trace=None
 ) -> tuple[Array, KVCache]:
     """One streaming frame. ``camera_tokens`` ``[B, 1, C]``; ``kv`` one cache per trunk block
-    (each gains one token per iteration). Returns the per-iteration poses
-    ``[num_iterations, B, 1, 9]`` and the caches."""
+    (each gains one token per iteration; each block's cache reads what the block before it left
+    in the same iteration, :meth:`~xsv_jax.kvcache.cache.LayerCache.follow`). Returns the
+    per-iteration poses ``[num_iterations, B, 1, 9]`` and the caches (with ``trace(caches)``, also
+    its pytree after each iteration, stacked: :func:`_refine`)."""
     block = trunk_block(cfg)
     batch = camera_tokens.shape[0]
     names = layer_names("trunk", cfg.trunk_depth)
@@ -166,8 +172,10 @@ def camera_stream(
             ids = jnp.full((batch, 1), frame * cfg.num_iterations + it, jnp.int32)
         updated = []
         for name, layer_cache in zip(names, caches):
+            if updated:
+                layer_cache = layer_cache.follow(updated[-1])
             x, layer_cache = apply_block(block, params[name], x, None, None, layer_cache, ids)
             updated.append(layer_cache)
         return x, tuple(updated)
 
-    return _refine(params, cfg, camera_tokens, run_trunk, tuple(kv))
+    return _refine(params, cfg, camera_tokens, run_trunk, tuple(kv), trace)
