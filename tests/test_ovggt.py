@@ -1032,3 +1032,24 @@ def test_camera_trunk_on_a_storage_format(mode, bits):
         assert int(lc.length) <= max(int(budgets[layer]), 8)
         np.testing.assert_array_equal(np.asarray(lc.ids)[0, :, :4], [[0, 1, 2, 3]])
     assert all(np.isfinite(p).all() for _, _, _, p, _, _ in frames)
+
+
+def test_camera_trunk_scores_only_the_last_iteration():
+    """The reference's ``last_scores``: a trunk layer's score for the next frame's budgets is
+    its eviction score at the frame's *last* iteration; an earlier iteration's eviction leaves
+    it, and so does a last iteration that does not evict. The first frame evicts nothing."""
+    trunk = policies.OVGGTTrunk(total_budget=8, iterations=4, max_anchors=0, layers=1)
+    store = trunk.capacity(1, 0, 1).store
+    k = jax.random.normal(jax.random.PRNGKey(0), (1, 2, store + 1, 8))
+    evict = jax.jit(lambda state, total: trunk.evict(policies.EvictionStep(k, total, 1, store, state)))
+    start = trunk.init_state(0)._replace(score=jnp.float32(0.25), budget=jnp.int32(5))
+    for calls, total, evicts, scored in [
+        (2, 7, False, False),
+        (6, 7, True, False),
+        (7, 7, True, True),
+        (7, 5, False, False),
+    ]:
+        _, length, state = evict(start._replace(calls=jnp.int32(calls)), jnp.int32(total))
+        assert (int(length) < total) == evicts, calls
+        assert (float(state.score) != 0.25) == scored, calls
+        assert int(state.calls) == calls + 1

@@ -131,6 +131,7 @@ SLOW_TESTS: dict[str, str] = {
         "test_policy_options_and_budget_cap_reach_the_cache_config, test_builtin_scene",
     "test_ovggt.py::test_composes_with_every_storage_format":
         "test_three_layers_equal_the_numpy_rule_on_every_format; test_cache_oracle draws ovggt on every format",
+    "test_ovggt.py::test_camera_trunk_on_a_storage_format[KTVT-2]": "[KCVT-4]",
 }
 # fmt: on
 

@@ -813,7 +813,7 @@ class OVGGTTrunk(CachePolicy):
         return state._replace(importance=selective.ffn_importance(block.ffn_residual, 0, None, None))
 
     def follow(self, previous, state):
-        return state._replace(importance=previous.importance, has_importance=jnp.ones((), bool))
+        return state._replace(has_importance=jnp.ones((), bool), importance=previous.importance)
 
     def evict(self, step):
         st = step.state
