@@ -1024,7 +1024,7 @@ def test_camera_trunk_on_a_storage_format(mode, bits):
     first frame kept, poses finite."""
     meta, golden, params, cfg = _camera_reference()
     cfg = dataclasses.replace(cfg, num_heads=1)  # 64 / 1: head_dim 64
-    frames = list(_camera_stream(meta, {"tokens": golden["tokens"][:16]}, params, cfg, mode, bits))
+    frames = list(_camera_stream(meta, {"tokens": golden["tokens"][:10]}, params, cfg, mode, bits))
     stored = {"KCVT": quant.PerChannelQuant, "KTVT": quant.PerTokenQuant}[mode]
     _, budgets, kv, poses, ids, lengths = frames[-1]
     assert isinstance(kv[0].k, stored)

@@ -200,7 +200,8 @@ class CacheConfig:
         each layer's buffer holds at most ``budget_cap * max_tokens`` tokens (>= 1), and a
         larger budget is cut to it (the rest of the total is left unused). None (default): the
         largest budget the rule can give (``5.85 * max_tokens`` a layer for 24 layers), never
-        cut: the reference's rule exactly.
+        cut: the reference's rule exactly. (OVGGT's camera trunk, whose layers share
+        ``camera_budget``, is not capped.)
       policy_options: ``((field, value), ...)`` set on the policy object (a field of its class
         in :mod:`xsv_jax.kvcache.policies`), e.g. ``(("anchor_interval", 50),)`` for ``"ovggt"``.
     """

@@ -775,9 +775,6 @@ class OVGGTTrunk(CachePolicy):
         store = diversity.max_budget(self.total_budget, self.layers, self.temperature)
         return _bounded_capacity(max(store, self.iterations * (1 + self.max_anchors)), n)
 
-    def check(self, n, max_tokens, what):
-        return None
-
     def _budgets(self, scores: Array) -> Array:
         return diversity.layer_budgets(scores, self.total_budget, self.temperature)
 
