@@ -388,12 +388,31 @@ def distillation_loss(
     b, s, h, w, _ = images.shape
     valid = batch.get("valid_mask")
     valid = jnp.ones((b, s, h, w), bool) if valid is None else jnp.asarray(valid, bool)
+    return loss_terms(student, teacher, valid, weights)
 
+
+def loss_terms(
+    pred: dict, target: dict, valid: Array, weights: DistillWeights = DistillWeights()
+) -> tuple[Array, dict]:
+    """The reference's three terms of model outputs ``pred`` against ``target`` (a teacher's
+    outputs or the ground truth of :func:`ground_truth_targets`).
+
+    Args:
+      pred: model outputs: ``pose_enc`` ``[B, S, 9]``, ``depth`` ``[B, S, H, W, 1]``,
+        ``depth_conf`` ``[B, S, H, W]``, ``world_points`` ``[B, S, H, W, 3]``,
+        ``world_points_conf`` ``[B, S, H, W]`` (a term whose keys are missing is left out).
+      target: ``pose_enc``, ``depth`` and ``world_points`` of the same shapes (no confidences).
+      valid: ``[B, S, H, W]`` bool.
+      weights: :class:`DistillWeights`.
+
+    Returns:
+      ``(loss, aux)`` as :func:`distillation_loss` returns them.
+    """
     aux = {}
     total = jnp.zeros((), jnp.float32)
-    if "pose_enc" in student and "pose_enc" in teacher:
+    if "pose_enc" in pred and "pose_enc" in target:
         cam = camera_loss(
-            student["pose_enc"], teacher["pose_enc"], delta=weights.huber_delta, weights=weights.camera_components
+            pred["pose_enc"], target["pose_enc"], delta=weights.huber_delta, weights=weights.camera_components
         )
         aux["camera_unweighted"] = cam
         aux["camera"] = weights.camera * cam
@@ -402,15 +421,108 @@ def distillation_loss(
         ("depth", "depth", "depth_conf", weights.depth),
         ("pmap", "world_points", "world_points_conf", weights.pmap),
     ):
-        if key not in student or key not in teacher:
+        if key not in pred or key not in target:
             continue
-        loss, parts = _per_frame_loss(student[key], teacher[key], student[conf_key], valid, weights)
+        loss, parts = _per_frame_loss(pred[key], target[key], pred[conf_key], valid, weights)
         aux[name] = weight * loss
         aux.update({f"{name}_{k}": v for k, v in parts.items()})
-        aux[f"{name}_conf_mean"] = jnp.mean(student[conf_key])
+        aux[f"{name}_conf_mean"] = jnp.mean(pred[conf_key])
         total = total + aux[name]
     aux["total"] = total
     return total, aux
+
+
+# ----------------------------------------------------------------------------- ground truth
+def normalize_ground_truth(
+    points: Array, extrinsic: Array, valid: Array, eps: float = 1e-3
+) -> tuple[Array, Array, Array]:
+    """Bring a ground-truth sequence to unit scene scale, as VGGT's training normalises it.
+
+    The world frame is the first camera's (``extrinsic[:, 0] = [I | 0]``, as the procedural
+    scenes give it); the scale of each sequence is the mean distance of its valid world points to
+    that camera's centre.
+
+    Args:
+      points: ``[B, S, H, W, 3]`` world points.
+      extrinsic: ``[B, S, 3, 4]`` camera-from-world ``[R | t]``.
+      valid: ``[B, S, H, W]`` bool.
+
+    Returns:
+      ``(points / scale, extrinsic with t / scale, scale)``; ``scale`` is ``[B]``, clipped to
+      ``[eps, 1e3]`` (depth scales the same way: divide it by ``scale[:, None, None, None]``).
+    """
+    dist = _safe_norm(points, axis=-1)
+    v = valid.astype(points.dtype)
+    scale = jnp.clip(jnp.sum(dist * v, axis=(1, 2, 3)) / (jnp.sum(v, axis=(1, 2, 3)) + eps), eps, 1e3)
+    extrinsic = jnp.concatenate([extrinsic[..., :3], extrinsic[..., 3:] / scale[:, None, None, None]], axis=-1)
+    return points / scale[:, None, None, None, None], extrinsic, scale
+
+
+def ground_truth_targets(batch: dict) -> tuple[dict, Array]:
+    """The targets of :func:`loss_terms` from a ground-truth batch (the keys of
+    :func:`xsv_jax.scene.procedural_scene` with a leading batch axis).
+
+    Args:
+      batch: ``images`` ``[B, S, H, W, 3]``, ``depth`` ``[B, S, H, W]`` (> 0 where valid),
+        ``points`` ``[B, S, H, W, 3]`` world points, ``extrinsic`` ``[B, S, 3, 4]``
+        camera-from-world (frame 0 the world frame), ``intrinsic`` ``[B, S, 3, 3]``; optionally
+        ``valid_mask`` ``[B, S, H, W]`` bool (default ``depth > 0``).
+
+    Returns:
+      ``(target, valid)``: ``target`` holds ``pose_enc`` ``[B, S, 9]`` (the pose encoding of the
+      normalised cameras), ``depth`` ``[B, S, H, W, 1]`` and ``world_points`` ``[B, S, H, W, 3]``,
+      all at unit scene scale (:func:`normalize_ground_truth`); ``valid`` ``[B, S, H, W]``.
+    """
+    from xsv_jax.geometry import extri_intri_to_pose_encoding
+
+    images = jnp.asarray(batch["images"])
+    h, w = images.shape[2:4]
+    depth = jnp.asarray(batch["depth"], jnp.float32)
+    valid = batch.get("valid_mask")
+    valid = depth > 0 if valid is None else jnp.asarray(valid, bool)
+    points, extrinsic, scale = normalize_ground_truth(
+        jnp.asarray(batch["points"], jnp.float32), jnp.asarray(batch["extrinsic"], jnp.float32), valid
+    )
+    pose_enc = extri_intri_to_pose_encoding(extrinsic, jnp.asarray(batch["intrinsic"], jnp.float32), (h, w))
+    target = {
+        "pose_enc": pose_enc,
+        "depth": (depth / scale[:, None, None, None])[..., None],
+        "world_points": points,
+    }
+    return target, valid
+
+
+def supervised_loss(
+    params: dict,
+    batch: dict,
+    *,
+    config: ModelConfig,
+    weights: DistillWeights = DistillWeights(),
+    remat: bool = False,
+    compute_dtype=None,
+) -> tuple[Array, dict]:
+    """The reference's loss terms against the ground truth (no teacher).
+
+    The model runs frame-causally (``forward(causal=True)``, the stream's batch form); the
+    targets are :func:`ground_truth_targets` (cameras, depth and points at unit scene scale); the
+    terms and reductions are those of :func:`distillation_loss` (:func:`loss_terms`), with the
+    ground truth in the teacher's place and the valid mask ``depth > 0`` unless the batch gives one.
+
+    Args:
+      params: the model's params (``config``).
+      batch: as :func:`ground_truth_targets` takes it.
+      weights, remat, compute_dtype: as in :func:`distillation_loss`.
+
+    Returns:
+      ``(loss, aux)`` with the keys of :func:`distillation_loss`.
+    """
+    images = jnp.asarray(batch["images"])
+    if images.ndim != 5 or images.shape[-1] != 3:
+        raise ValueError(f"batch['images'] must be [B, S, H, W, 3], got {images.shape}")
+    target, valid = ground_truth_targets(batch)
+    target = jax.tree.map(jax.lax.stop_gradient, target)
+    pred = _run_model(params, images, config, causal=True, remat=remat, cache=None, compute_dtype=compute_dtype)
+    return loss_terms(pred, target, valid, weights)
 
 
 # -------------------------------------------------------------------------------- optimizer
@@ -538,26 +650,61 @@ def make_train_step(
       donate: donate ``params`` and ``opt_state`` buffers to the step (saves memory; the
         arrays passed in are invalid afterwards).
     """
+
+    def loss_fn(p, batch, teacher_params):
+        return distillation_loss(
+            p,
+            teacher_params,
+            batch,
+            config=config,
+            teacher_config=teacher_config,
+            weights=weights,
+            remat=remat,
+            student_cache=student_cache,
+            compute_dtype=compute_dtype,
+        )
+
+    return _make_step(loss_fn, optimizer, frozen, donate)
+
+
+def make_supervised_train_step(
+    config: ModelConfig,
+    optimizer: optax.GradientTransformation,
+    *,
+    weights: DistillWeights = DistillWeights(),
+    frozen: Optional[Sequence[str]] = (),
+    remat: bool = False,
+    compute_dtype=None,
+    donate: bool = False,
+) -> Callable:
+    """A jit-compiled step on the ground truth (:func:`supervised_loss`).
+
+    ``train_step(params, opt_state, batch) -> (params, opt_state, metrics)`` with ``batch`` as
+    :func:`ground_truth_targets` takes it (``images`` ``[B, S, H, W, 3]``, ``depth``,
+    ``points``, ``extrinsic``, ``intrinsic``); compiled once per batch shape. ``metrics`` as in
+    :func:`make_train_step`. ``frozen`` defaults to nothing (training from scratch; pass
+    :data:`FROZEN_DEFAULT` to fine-tune as the reference does), the other arguments as there.
+    """
+
+    def loss_fn(p, batch):
+        return supervised_loss(p, batch, config=config, weights=weights, remat=remat, compute_dtype=compute_dtype)
+
+    return _make_step(loss_fn, optimizer, frozen, donate)
+
+
+def _make_step(loss_fn: Callable, optimizer, frozen, donate: bool) -> Callable:
+    """``jit(step)``: ``step(params, opt_state, *args)`` differentiates ``loss_fn(params, *args)``
+    with the ``frozen`` leaves' gradients stopped and applies ``optimizer``."""
     frozen = tuple(frozen or ())
 
-    def step(params, opt_state, batch, teacher_params):
+    def step(params, opt_state, *args):
         mask = freeze_mask(params, frozen)
 
-        def loss_fn(p):
+        def masked_loss(p):
             p = jax.tree.map(lambda x, f: jax.lax.stop_gradient(x) if f else x, p, mask)
-            return distillation_loss(
-                p,
-                teacher_params,
-                batch,
-                config=config,
-                teacher_config=teacher_config,
-                weights=weights,
-                remat=remat,
-                student_cache=student_cache,
-                compute_dtype=compute_dtype,
-            )
+            return loss_fn(p, *args)
 
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        (loss, aux), grads = jax.value_and_grad(masked_loss, has_aux=True)(params)
         trainable = [g for g, f in zip(jax.tree.leaves(grads), jax.tree.leaves(mask)) if not f]
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
@@ -584,12 +731,17 @@ __all__ = [
     "decay_mask",
     "distillation_loss",
     "freeze_mask",
+    "ground_truth_targets",
     "huber",
     "image_gradient_loss",
+    "loss_terms",
     "make_optimizer",
     "make_schedule",
+    "make_supervised_train_step",
     "make_train_step",
     "normal_loss",
+    "normalize_ground_truth",
     "normalize_pointcloud",
     "point_map_normals",
+    "supervised_loss",
 ]
