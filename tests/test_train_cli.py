@@ -1,0 +1,265 @@
+"""``xsv-train`` and the loop of :mod:`xsv_jax.training`: exact resume after a kill, determinism,
+config errors, the files a run writes, and training that lowers the loss.
+
+Every run here uses ``examples/train_tiny.toml`` (a 1-layer model of width 32 on 28x28 images,
+3 frames a sequence, 30 steps); the runs share one compiled train step and one evaluation
+program (:func:`xsv_jax.training._programs` keeps them per process), so after the first run's
+compilation (about a minute on two cores, most of this module's time) each further run costs
+a few seconds (30 steps, three evaluations, four checkpoints, the PNG). The default tier runs
+that compilation for the exact-resume check (its only check) and the tests that read its
+runs; the tests that make whole runs of their own are in the slow tier.
+"""
+
+import dataclasses
+import json
+import pathlib
+import shutil
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from xsv_jax import training
+from xsv_jax.cli import train as train_cli
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TINY = REPO / "examples" / "train_tiny.toml"
+SMALL = REPO / "examples" / "train_small.toml"
+
+
+class Killed(Exception):
+    """Raised by a test's ``on_step`` hook: the run stops there as a killed process would."""
+
+
+def tiny(out, **changes) -> training.TrainConfig:
+    return dataclasses.replace(training.load_config(TINY, output_dir=str(out)), **changes)
+
+
+def checkpoint_steps(out) -> list:
+    return sorted(int(p.name) for p in (pathlib.Path(out) / training.CHECKPOINTS).iterdir() if p.name.isdigit())
+
+
+def leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The tiny run from start to end in one go: (config, result)."""
+    cfg = tiny(tmp_path_factory.mktemp("train") / "whole")
+    return cfg, training.run(cfg, progress=False)
+
+
+# ---------------------------------------------------------------------------------- resume
+def test_a_killed_run_resumed_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+    """Killed after step 13 (its last checkpoint is step 8, steps 9-13 are in its log), then
+    started again with the same config: it resumes from step 8, and its params, optimizer state
+    and whole metrics log (every loss of every step, every evaluation) equal the uninterrupted
+    run's bit for bit."""
+    cfg_whole, whole = uninterrupted
+    cfg = tiny(tmp_path / "killed")
+
+    def kill(step, record):
+        if step == 13:
+            raise Killed
+
+    with pytest.raises(Killed):
+        training.run(cfg, progress=False, on_step=kill)
+    assert checkpoint_steps(cfg.output_dir) == [8]
+    assert [r["step"] for r in training.read_metrics(tmp_path / "killed" / training.METRICS_FILE)][-1] == 13
+    resumed = training.run(cfg, progress=False)
+    assert resumed["resumed_from"] == 8
+    assert resumed["records"] == whole["records"]
+    assert (tmp_path / "killed" / training.METRICS_FILE).read_text() == (
+        pathlib.Path(cfg_whole.output_dir) / training.METRICS_FILE
+    ).read_text()
+    assert leaves_equal(resumed["params"], whole["params"])
+    assert leaves_equal(resumed["opt_state"], whole["opt_state"])
+    assert checkpoint_steps(cfg.output_dir) == [24, 30]  # keep_checkpoints = 2
+    # a finished run started again trains nothing and changes nothing
+    again = training.run(cfg, progress=False)
+    assert again["resumed_from"] == 30 and again["records"] == whole["records"]
+    assert leaves_equal(again["params"], whole["params"])
+
+
+def test_resume_refuses_another_config_and_an_unreadable_checkpoint(uninterrupted, tmp_path, capsys):
+    cfg_whole, _ = uninterrupted
+    run_dir = tmp_path / "copy"
+    shutil.copytree(cfg_whole.output_dir, run_dir)
+    with pytest.raises(training.TrainError, match=r"optim\.lr was 0\.002, is 0\.003"):
+        training.run(tiny(run_dir, lr=3e-3), progress=False)
+    # through the command line: one line, exit code 2
+    changed = tmp_path / "changed.json"
+    d = cfg_whole.to_dict()
+    d["data"]["batch"] = 2
+    changed.write_text(json.dumps(d))
+    assert train_cli.main([str(changed), "--output-dir", str(run_dir), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "data.batch was 1, is 2" in err
+    # the newest checkpoint's arrays damaged
+    for f in (run_dir / training.CHECKPOINTS / "30").rglob("*"):
+        if f.is_file() and "state" in f.parts:
+            f.write_bytes(b"\0" * 7)
+    with pytest.raises(training.TrainError, match="checkpoint 30 in .* cannot be read"):
+        training.run(tiny(run_dir), progress=False)
+    # checkpoints without the config they were made with
+    (run_dir / training.CONFIG_FILE).unlink()
+    with pytest.raises(training.TrainError, match="holds checkpoints but no config.json"):
+        training.run(tiny(run_dir), progress=False)
+
+
+# ----------------------------------------------------------------------------- determinism
+@pytest.mark.slow  # further whole runs of the tiny config
+def test_same_config_and_seed_give_the_same_curve(uninterrupted, tmp_path):
+    cfg_whole, whole = uninterrupted
+    again = training.run(tiny(tmp_path / "again"), progress=False)
+    assert again["records"] == whole["records"]
+    assert leaves_equal(again["params"], whole["params"])
+    other = training.run(tiny(tmp_path / "seed1", seed=1), progress=False)
+    assert [r["loss"] for r in other["records"]] != [r["loss"] for r in whole["records"]]
+
+
+def test_batches_are_a_function_of_the_seed_and_the_step():
+    cfg = tiny("unused", batch=3, train_seeds=(10, 20))
+    draws = [training.batch_seeds(cfg, step) for step in range(50)]
+    assert draws == [training.batch_seeds(cfg, step) for step in range(50)]
+    assert all(len(d) == 3 and all(10 <= s < 20 for s in d) for d in draws)
+    assert len({tuple(d) for d in draws}) > 40
+    assert draws != [training.batch_seeds(dataclasses.replace(cfg, seed=1), step) for step in range(50)]
+    batch = training.make_batch(cfg, [10, 11])
+    assert batch["images"].shape == (2, 3, 28, 28, 3) and batch["extrinsic"].shape == (2, 3, 3, 4)
+    np.testing.assert_array_equal(batch["extrinsic"][:, 0], np.broadcast_to(np.eye(3, 4), (2, 3, 4)))
+
+
+# ---------------------------------------------------------------------------------- output
+def test_the_run_writes_its_config_metrics_log_and_curves(uninterrupted):
+    cfg, result = uninterrupted
+    out = pathlib.Path(cfg.output_dir)
+    assert json.loads((out / training.CONFIG_FILE).read_text()) == cfg.to_dict()
+    records = training.read_metrics(out / training.METRICS_FILE)
+    assert records == result["records"]
+    train_r = [r for r in records if r["split"] == "train"]
+    eval_r = [r for r in records if r["split"] == "eval"]
+    assert [r["step"] for r in train_r] == list(range(1, 31))
+    assert [r["step"] for r in eval_r] == [0, 15, 30]
+    for r in eval_r:
+        for key in ("loss", "abs_rel", "delta_1.25", "ate", "rpe_trans", "rpe_rot", "depth_l1"):
+            assert np.isfinite(r[key]), key
+        assert 0 <= r["delta_1.25"] <= 1 and r["abs_rel"] >= 0 and r["ate"] >= 0
+    assert all(np.isfinite(r["loss"]) and r["lr"] >= 0 for r in train_r)
+    png = (out / training.CURVES_FILE).read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
+
+
+def test_without_matplotlib_the_curves_are_skipped_and_the_command_says_so(
+    uninterrupted, tmp_path, monkeypatch, capsys
+):
+    cfg, result = uninterrupted
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
+    assert training.plot_curves(result["records"], tmp_path / "c.png") is False
+    assert not (tmp_path / "c.png").exists()
+    run_dir = tmp_path / "done"
+    shutil.copytree(cfg.output_dir, run_dir)
+    assert train_cli.main([str(TINY), "--output-dir", str(run_dir), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "matplotlib is not installed: no curves.png" in captured.err
+    out = captured.out
+    assert json.loads(out[out.index("{") : out.rindex("}") + 1]) == result["records"][-1]
+
+
+@pytest.mark.slow  # further whole runs of the tiny config
+def test_the_command_trains_and_prints_the_last_evaluation(uninterrupted, tmp_path, capsys):
+    _, whole = uninterrupted
+    assert train_cli.main([str(TINY), "--output-dir", str(tmp_path / "cli"), "--no-progress", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert json.loads(out[out.index("{") : out.rindex("}") + 1]) == whole["records"][-1]
+    assert training.read_metrics(tmp_path / "cli" / training.METRICS_FILE) == whole["records"]
+
+
+# ------------------------------------------------------------------------------ behaviour
+@pytest.mark.slow  # further whole runs of the tiny config
+def test_the_loss_goes_down_on_one_scene(uninterrupted, tmp_path):
+    """30 steps on one scene (AdamW, lr 2e-3): the loss and the confidence-free errors drop."""
+    result = training.run(tiny(tmp_path / "one", train_seeds=(0, 1)), progress=False)
+    train_r = [r for r in result["records"] if r["split"] == "train"]
+    first, last = train_r[:3], train_r[-3:]
+
+    def mean(rs, key):
+        return float(np.mean([r[key] for r in rs]))
+
+    assert mean(last, "loss") < 0.6 * mean(first, "loss"), (mean(first, "loss"), mean(last, "loss"))
+    assert mean(last, "camera_unweighted") < 0.6 * mean(first, "camera_unweighted")
+    assert mean(last, "depth_l1") < mean(first, "depth_l1")
+
+
+# ---------------------------------------------------------------------------------- config
+def _base() -> dict:
+    return training.load_config(TINY).to_dict()
+
+
+def _set(d: dict, dotted: str, value):
+    *path, key = dotted.split(".")
+    for k in path:
+        d = d.setdefault(k, {})
+    d[key] = value
+
+
+BAD = [
+    ("colour", "red", "config key colour: unknown key"),
+    ("optim.learning_rate", 1e-3, "config key optim.learning_rate: unknown key"),
+    ("optim.lr", -1.0, "config key optim.lr: must be a number in (0, 10]"),
+    ("optim.steps", 2.5, "config key optim.steps: must be an integer"),
+    ("optim.warmup_steps", 30, "config key optim.warmup_steps: must be an integer in [0, 29]"),
+    ("optim.freeze", "aggregator", "config key optim.freeze"),
+    ("data.image_size", [30, 28], "config key data.image_size: must be [H, W], positive multiples of 14"),
+    ("data.frames", 1, "config key data.frames"),
+    ("data.batch", 0, "config key data.batch"),
+    ("data.train_seeds", [5, 5], "config key data.train_seeds"),
+    ("data.eval_seeds", [2, 6], "config key data.eval_seeds: [2, 6] overlaps data.train_seeds [0, 4]"),
+    ("data.trajectories", ["fly"], "config key data.trajectories"),
+    ("data.rooms", 4, "config key data.rooms"),
+    ("model.preset", "huge", "config key model.preset: must be one of tiny, released"),
+    ("model.width", 48, "config key model.width"),
+    ("model.overrides", {"aggregator": {"depthh": 2}}, "config key model.overrides.aggregator.depthh: unknown key"),
+    ("model.overrides", {"aggregator": {"num_heads": 3}}, "config key model.overrides: aggregator"),
+    ("model", 3, "config key model: must be a table"),
+    ("run.keep_checkpoints", 0, "config key run.keep_checkpoints"),
+    ("run.eval_every", True, "config key run.eval_every"),
+    ("output_dir", "", "config key output_dir"),
+]
+
+
+@pytest.mark.parametrize("key, value, message", BAD, ids=[f"{k}={v!r}" for k, v, _ in BAD])
+def test_a_bad_config_is_one_line_naming_the_key(key, value, message, tmp_path, capsys):
+    d = _base()
+    d["output_dir"] = str(tmp_path / "runs" / "bad")
+    _set(d, key, value)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    assert train_cli.main([str(path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("xsv-train: error: ") and err.count("\n") == 1, err
+    assert message in err, err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_unreadable_config_files(tmp_path, capsys):
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("[optim\nlr = 1\n")
+    for path, message in (
+        (tmp_path / "missing.toml", "does not exist"),
+        (bad_toml, "is not valid TOML"),
+    ):
+        assert train_cli.main([str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+    assert train_cli.main(["--help"]) == 0
+
+
+def test_the_shipped_configs_are_valid():
+    small = training.load_config(SMALL)
+    assert small.steps > 1000 and small.eval_seeds[0] >= small.train_seeds[1]
+    assert training.model_config(small).aggregator.embed_dim == 64
+    assert training.load_config(TINY).to_dict() == training.parse_config(training.load_config(TINY).to_dict()).to_dict()
