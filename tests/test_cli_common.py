@@ -14,6 +14,7 @@ from xsv_jax.cli import Console, bench, compile_cache_dir
 from xsv_jax.cli import demo as demo_cli
 from xsv_jax.cli import eval as eval_cli
 from xsv_jax.cli import stream as stream_cli
+from xsv_jax.cli import train as train_cli
 
 MAINS = {
     "xsv-stream": stream_cli.main,
@@ -21,6 +22,7 @@ MAINS = {
     "xsv-bench": bench.main,
     "xsv-eval": eval_cli.main,
     "xsv-demo": demo_cli.main,
+    "xsv-train": train_cli.main,
 }  # each refuses these before any model or server
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

@@ -12,15 +12,18 @@ runs; the tests that make whole runs of their own are in the slow tier.
 
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
+import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
 import pytest
 
-from xsv_jax import training
+from xsv_jax import train, training
 from xsv_jax.cli import train as train_cli
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -84,6 +87,43 @@ def test_a_killed_run_resumed_equals_the_uninterrupted_run(uninterrupted, tmp_pa
     assert leaves_equal(again["params"], whole["params"])
 
 
+def _checkpoint_arrays(path) -> dict:
+    import orbax.checkpoint as ocp
+
+    with ocp.StandardCheckpointer() as checkpointer:
+        return checkpointer.restore(pathlib.Path(path).absolute())
+
+
+@pytest.mark.slow  # three processes of the command, 400 steps each
+def test_a_process_killed_mid_run_and_started_again_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+    """The command as a user runs it: a process killed (SIGKILL) after its checkpoint of step 50
+    or later, mid-run, and the same command started again give the uninterrupted process's
+    metrics log byte for byte and its final params bit for bit."""
+    d = uninterrupted[0].to_dict()
+    d["optim"]["steps"], d["run"]["checkpoint_every"], d["run"]["eval_every"] = 400, 50, 200
+    config = tmp_path / "long.json"
+    config.write_text(json.dumps(d))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "xsv_jax.cli.train", str(config), "--no-progress", "-q", "--output-dir"]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    subprocess.run(cmd + [str(whole)], env=env, check=True, timeout=900, capture_output=True)
+    proc = subprocess.Popen(cmd + [str(part)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 900  # a safety stop only
+    while proc.poll() is None and time.monotonic() < deadline:
+        if any(r["step"] >= 60 for r in training.read_metrics(part / training.METRICS_FILE)):
+            proc.kill()
+            break
+        time.sleep(0.01)
+    proc.wait()
+    last = max(r["step"] for r in training.read_metrics(part / training.METRICS_FILE))
+    assert 60 <= last < 400 and 50 <= checkpoint_steps(part)[-1] < last, (last, checkpoint_steps(part))
+    subprocess.run(cmd + [str(part)], env=env, check=True, timeout=900, capture_output=True)
+    assert (part / training.METRICS_FILE).read_bytes() == (whole / training.METRICS_FILE).read_bytes()
+    a = _checkpoint_arrays(whole / training.CHECKPOINTS / "400" / "state")
+    b = _checkpoint_arrays(part / training.CHECKPOINTS / "400" / "state")
+    assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def test_resume_refuses_another_config_and_an_unreadable_checkpoint(uninterrupted, tmp_path, capsys):
     cfg_whole, _ = uninterrupted
     run_dir = tmp_path / "copy"
@@ -131,6 +171,29 @@ def test_batches_are_a_function_of_the_seed_and_the_step():
     batch = training.make_batch(cfg, [10, 11])
     assert batch["images"].shape == (2, 3, 28, 28, 3) and batch["extrinsic"].shape == (2, 3, 3, 4)
     np.testing.assert_array_equal(batch["extrinsic"][:, 0], np.broadcast_to(np.eye(3, 4), (2, 3, 4)))
+
+
+def test_ground_truth_targets_are_at_unit_scene_scale():
+    """The targets of the supervised loss: points at mean distance 1 from the first camera
+    (the world origin), depth and camera translations divided by the same scale, frame 0's
+    pose encoding the identity."""
+    cfg = tiny("unused")
+    batch = training.make_batch(cfg, [0, 1])
+    target, valid = jax.jit(train.ground_truth_targets)(batch)
+    assert np.asarray(valid).all()
+    points = np.asarray(target["world_points"])
+    np.testing.assert_allclose(np.linalg.norm(points, axis=-1).mean(axis=(1, 2, 3)), 1.0, rtol=1e-5)
+    scale = np.linalg.norm(batch["points"], axis=-1) / np.linalg.norm(points, axis=-1)  # one per sequence
+    scale = scale.reshape(2, -1)
+    np.testing.assert_allclose(scale, scale[:, :1] * np.ones_like(scale), rtol=1e-4)
+    np.testing.assert_allclose(
+        batch["depth"] / np.asarray(target["depth"])[..., 0], scale.reshape(batch["depth"].shape), rtol=1e-4
+    )
+    pose = np.asarray(target["pose_enc"])
+    np.testing.assert_allclose(pose[:, 0, :7], np.tile([0, 0, 0, 0, 0, 0, 1.0], (2, 1)), atol=1e-6)
+    np.testing.assert_allclose(
+        pose[:, 1:, :3] * scale[:, :1, None], batch["extrinsic"][:, 1:, :, 3], rtol=1e-4, atol=1e-6
+    )
 
 
 # ---------------------------------------------------------------------------------- output
