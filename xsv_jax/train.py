@@ -46,6 +46,17 @@ below zero once the student matches the teacher closely (the optimum confidence 
 ``alpha / |error|``). ``aux`` therefore also reports the confidence-free regression errors
 ``depth_l1`` / ``pmap_l1`` and the unweighted ``camera`` loss, which are the numbers to watch.
 
+From ground truth
+-----------------
+:func:`supervised_loss` (and :func:`make_supervised_train_step`) puts the ground truth in the
+teacher's place: :func:`ground_truth_targets` turns a batch of the procedural scenes' keys
+(``depth``, ``points``, ``extrinsic``, ``intrinsic``) into the pose encoding, depth and world
+points at unit scene scale (:func:`normalize_ground_truth`: divided by the mean distance of the
+valid points to the first camera, whose frame is the world frame, as VGGT normalises its
+training data), and :func:`loss_terms` scores the model's frame-causal outputs against them with
+the same terms, constants and reductions (valid pixels: ``depth > 0``). ``xsv-train``
+(:mod:`xsv_jax.training`) trains with it.
+
 Optimizer
 ---------
 As the reference (``src/train.py``, ``croco.utils.misc``), :func:`make_optimizer`: AdamW with
