@@ -324,5 +324,5 @@ def test_unreadable_config_files(tmp_path, capsys):
 def test_the_shipped_configs_are_valid():
     small = training.load_config(SMALL)
     assert small.steps > 1000 and small.eval_seeds[0] >= small.train_seeds[1]
-    assert training.model_config(small).aggregator.embed_dim == 64
+    assert training.model_config(small).aggregator.embed_dim == 128
     assert training.load_config(TINY).to_dict() == training.parse_config(training.load_config(TINY).to_dict()).to_dict()

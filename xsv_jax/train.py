@@ -54,7 +54,10 @@ teacher's place: :func:`ground_truth_targets` turns a batch of the procedural sc
 points at unit scene scale (:func:`normalize_ground_truth`: divided by the mean distance of the
 valid points to the first camera, whose frame is the world frame, as VGGT normalises its
 training data), and :func:`loss_terms` scores the model's frame-causal outputs against them with
-the same terms, constants and reductions (valid pixels: ``depth > 0``). ``xsv-train``
+the same terms, constants and reductions (valid pixels: ``depth > 0``), except that the depth
+and point maps are compared at that scale as they are, not normalised and aligned first: the
+scale-blind aligned form lets the raw outputs' scale drift until the point head's exponential
+activation overflows. ``xsv-train``
 (:mod:`xsv_jax.training`) trains with it.
 
 Optimizer
@@ -288,6 +291,7 @@ def confidence_regression_loss(
     alpha: float = 0.1,
     grad_weight: float = 1.0,
     normal_scales: int = 3,
+    align: bool = True,
 ) -> tuple[Array, dict]:
     """One frame of the reference's ``DepthOrPmapLoss`` (training mode).
 
@@ -296,6 +300,10 @@ def confidence_regression_loss(
       target: ``[B, H, W, C]`` teacher map (no gradient is taken through it by the callers).
       conf: ``[B, H, W]`` student confidence (``expp1``: >= 1).
       valid: ``[B, H, W]`` bool; an all-False frame counts every pixel.
+      align: normalise both maps and align the prediction to the target (the distillation's
+        form: the teacher's scale is its own); False compares them as they are (the ground
+        truth at unit scene scale, :func:`supervised_loss`: the prediction must learn that scale,
+        which keeps it from drifting).
 
     Returns:
       ``(loss, parts)`` with ``loss = main + grad_weight * grad + reg``, ``main =
@@ -303,10 +311,13 @@ def confidence_regression_loss(
       ``{"main", "grad", "reg", "l1"}`` (``l1`` = mean_valid |aligned - target|, no confidence).
     """
     valid = jnp.where(jnp.any(valid), valid, jnp.ones_like(valid))
-    p = normalize_pointcloud(pred, valid)
-    t = normalize_pointcloud(target, valid)
-    scale, shift = closed_form_scale_and_shift(p, t)
-    aligned = p * scale + shift
+    if align:
+        p = normalize_pointcloud(pred, valid)
+        t = normalize_pointcloud(target, valid)
+        scale, shift = closed_form_scale_and_shift(p, t)
+        aligned = p * scale + shift
+    else:
+        aligned, t = pred, target
     sigma = jnp.maximum(conf, 1e-6)
     diff = jnp.abs(aligned - t)
     vc = jnp.broadcast_to(valid[..., None], diff.shape)
@@ -320,9 +331,11 @@ def confidence_regression_loss(
     return main + grad_weight * grad + reg, parts
 
 
-def _per_frame_loss(pred, target, conf, valid, w: DistillWeights):
+def _per_frame_loss(pred, target, conf, valid, w: DistillWeights, align: bool = True):
     """Mean over frames of :func:`confidence_regression_loss`; inputs ``[B, S, ...]``."""
-    fn = functools.partial(confidence_regression_loss, alpha=w.alpha, grad_weight=w.grad, normal_scales=w.normal_scales)
+    fn = functools.partial(
+        confidence_regression_loss, alpha=w.alpha, grad_weight=w.grad, normal_scales=w.normal_scales, align=align
+    )
     loss, parts = jax.vmap(fn, in_axes=1)(pred, target, conf, valid)
     return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
@@ -403,7 +416,7 @@ def distillation_loss(
 
 
 def loss_terms(
-    pred: dict, target: dict, valid: Array, weights: DistillWeights = DistillWeights()
+    pred: dict, target: dict, valid: Array, weights: DistillWeights = DistillWeights(), *, align: bool = True
 ) -> tuple[Array, dict]:
     """The reference's three terms of model outputs ``pred`` against ``target`` (a teacher's
     outputs or the ground truth of :func:`ground_truth_targets`).
@@ -415,6 +428,9 @@ def loss_terms(
       target: ``pose_enc``, ``depth`` and ``world_points`` of the same shapes (no confidences).
       valid: ``[B, S, H, W]`` bool.
       weights: :class:`DistillWeights`.
+      align: the depth and point maps normalised and aligned to the target before they are
+        compared (a teacher's outputs), or compared as they are (False: the ground truth at unit
+        scene scale); see :func:`confidence_regression_loss`.
 
     Returns:
       ``(loss, aux)`` as :func:`distillation_loss` returns them.
@@ -434,7 +450,7 @@ def loss_terms(
     ):
         if key not in pred or key not in target:
             continue
-        loss, parts = _per_frame_loss(pred[key], target[key], pred[conf_key], valid, weights)
+        loss, parts = _per_frame_loss(pred[key], target[key], pred[conf_key], valid, weights, align)
         aux[name] = weight * loss
         aux.update({f"{name}_{k}": v for k, v in parts.items()})
         aux[f"{name}_conf_mean"] = jnp.mean(pred[conf_key])
@@ -517,7 +533,11 @@ def supervised_loss(
     The model runs frame-causally (``forward(causal=True)``, the stream's batch form); the
     targets are :func:`ground_truth_targets` (cameras, depth and points at unit scene scale); the
     terms and reductions are those of :func:`distillation_loss` (:func:`loss_terms`), with the
-    ground truth in the teacher's place and the valid mask ``depth > 0`` unless the batch gives one.
+    ground truth in the teacher's place and the valid mask ``depth > 0`` unless the batch gives one,
+    but the depth and point maps compared as they are (``align=False``, as VGGT's training loss
+    compares them): the ground truth is at unit scene scale, and the prediction learns that scale
+    (the aligned form of the distillation is blind to it, so the scale of the raw outputs drifts
+    under AdamW until the point head's exponential activation overflows).
 
     Args:
       params: the model's params (``config``).
@@ -533,7 +553,7 @@ def supervised_loss(
     target, valid = ground_truth_targets(batch)
     target = jax.tree.map(jax.lax.stop_gradient, target)
     pred = _run_model(params, images, config, causal=True, remat=remat, cache=None, compute_dtype=compute_dtype)
-    return loss_terms(pred, target, valid, weights)
+    return loss_terms(pred, target, valid, weights, align=False)
 
 
 # -------------------------------------------------------------------------------- optimizer

@@ -449,7 +449,7 @@ def _programs(mcfg, lr, min_lr, warmup, steps, weight_decay, clip_norm, freeze):
         out = network.forward_batched(params, batch["images"], None, config=mcfg, causal=True)
         out = {k: v.astype("float32") for k, v in out.items()}
         target, valid = train.ground_truth_targets(batch)
-        _, aux = train.loss_terms(out, target, valid)
+        _, aux = train.loss_terms(out, target, valid, align=False)
         return {"depth": out["depth"][..., 0], "pose_enc": out["pose_enc"]}, aux
 
     return optimizer, step, jax.jit(eval_fn)
@@ -743,6 +743,11 @@ def _run(cfg, out, manager, progress, on_step, log) -> dict:
             record["lr"] = float(schedule_lr(step - 1))
             times.append(time.perf_counter() - t0)
             write(record)
+            if not math.isfinite(record["loss"]):
+                raise TrainError(
+                    f"the loss is not finite at step {step} ({record['loss']}); the run stops (lower optim.lr or "
+                    "lengthen optim.warmup_steps, in a new output_dir)"
+                )
             bar.update(1)
             bar.set_postfix(loss=f"{record['loss']:.4g}")
             if on_step is not None:
