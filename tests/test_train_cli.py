@@ -257,6 +257,20 @@ def test_the_loss_goes_down_on_one_scene(uninterrupted, tmp_path):
     assert mean(last, "depth_l1") < mean(first, "depth_l1")
 
 
+def test_a_non_finite_loss_stops_the_run_with_an_error(tmp_path, monkeypatch):
+    """(A train step that returns NaN losses stands in for a diverging run; no compilation.)"""
+    optimizer = training._programs_of(tiny(tmp_path))[0]
+
+    def nan_step(params, opt_state, batch):
+        return params, opt_state, {k: float("nan") for k in training._TRAIN_KEYS}
+
+    monkeypatch.setattr(training, "_programs_of", lambda cfg: (optimizer, nan_step, None))
+    metrics = {"loss": 1.0, "abs_rel": 0.5, "delta_1.25": 0.5, "ate": 1.0}
+    monkeypatch.setattr(training, "evaluate", lambda cfg, params, scenes=None: metrics)
+    with pytest.raises(training.TrainError, match="the loss is not finite at step 1 "):
+        training.run(tiny(tmp_path / "nan"), progress=False)
+
+
 # ---------------------------------------------------------------------------------- config
 def _base() -> dict:
     return training.load_config(TINY).to_dict()
