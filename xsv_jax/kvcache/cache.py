@@ -44,9 +44,7 @@ the gather reads each kept slot from its part. The kept slots and stored values 
 bits as through the work buffer (``tests/test_attention.py``); the attention output differs
 only in summation order. While ``T <= store`` every policy keeps the valid prefix whole (its
 first ``T`` ascending slots are all there are), so such a step writes the current K/V in place
-and skips the scores, the selection and the gather (a ``lax.cond`` on ``T``); a quantized
-bounded step then keeps the first ``store`` slots of its quantized work buffer without
-scoring.
+and skips the scores, the selection and the gather (a ``lax.cond`` on ``T``).
 
 A policy that evicts *before* attention (``evicts_before_attention``: ``infinite``,
 InfiniteVGGT) reorders the step: the work buffer of step 1, then the policy's per-head kept
@@ -441,11 +439,7 @@ class LayerCache:
             queries=q_new,
             keys=lambda: k_score,
         )
-        if spec.cap.work > spec.cap.store:  # while every token fits, the valid prefix is kept whole
-            keep_all = jnp.broadcast_to(jnp.arange(spec.cap.store, dtype=jnp.int32), (k_work.shape[0], spec.cap.store))
-            idx = jax.lax.cond(total <= spec.cap.store, lambda: keep_all, lambda: spec.policy.select(step))
-        else:
-            idx = spec.policy.select(step)
+        idx = spec.policy.select(step)
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
             ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
