@@ -42,9 +42,7 @@ past with the current K/V appended, so attention takes the past and the current 
 parts (``prefix_attention(..., current=)``), the scores' head means are built per part, and
 the gather reads each kept slot from its part. The kept slots and stored values are the same
 bits as through the work buffer (``tests/test_attention.py``); the attention output differs
-only in summation order. While ``T <= store`` every policy keeps the valid prefix whole (its
-first ``T`` ascending slots are all there are), so such a step writes the current K/V in place
-and skips the scores, the selection and the gather (a ``lax.cond`` on ``T``).
+only in summation order.
 
 A policy that evicts *before* attention (``evicts_before_attention``: ``infinite``,
 InfiniteVGGT) reorders the step: the work buffer of step 1, then the policy's per-head kept
