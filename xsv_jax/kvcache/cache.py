@@ -505,23 +505,13 @@ class LayerCache:
             past = jnp.pad(self.k, ((0, 0), (0, 0), (0, spec.cap.work - spec.cap.store), (0, 0)))
             return _write(past, k_new, self.length, axis=2)
 
-        def select():
-            step = SelectionStep(
-                total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores, queries=q_new, keys=keys
-            )
-            idx = spec.policy.select(step)
-            k_s = _gather_parts(self.k, k_new, idx, self.length)
-            v_s = _gather_parts(self.v, v_new, idx, self.length)
-            return k_s, v_s, None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
-
-        def append():
-            # while the buffer holds every token, a selection keeps the valid prefix whole (its
-            # first ``T`` ascending slots are valid): the current K/V are written in place
-            k_s = _write(self.k, k_new, self.length, axis=2)
-            v_s = _write(self.v, v_new, self.length, axis=2)
-            return k_s, v_s, None if ids is None else ids[:, : spec.cap.store]
-
-        k_s, v_s, ids = jax.lax.cond(total <= spec.cap.store, append, select)
+        step = SelectionStep(
+            total=total, n=n, store=spec.cap.store, batch=k_new.shape[0], scores=scores, queries=q_new, keys=keys
+        )
+        idx = spec.policy.select(step)
+        k_s = _gather_parts(self.k, k_new, idx, self.length)
+        v_s = _gather_parts(self.v, v_new, idx, self.length)
+        ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
         new_length = jnp.minimum(total, spec.cap.store).astype(jnp.int32)
         return LayerCache(k_s, v_s, ids, new_length, spec)
 
