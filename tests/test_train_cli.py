@@ -5,12 +5,16 @@ Every run here uses ``examples/train_tiny.toml`` (a 1-layer model of width 32 on
 3 frames a sequence, 30 steps); the runs share one compiled train step and one evaluation
 program (:func:`xsv_jax.training._programs` keeps them per process), so after the first run's
 compilation (about a minute on two cores, most of this module's time) each further run costs
-a few seconds (30 steps, three evaluations, four checkpoints, the PNG). The default tier runs
-that compilation for the exact-resume check (its only check) and the tests that read its
-runs; the tests that make whole runs of their own are in the slow tier.
+a few seconds (30 steps, three evaluations, four checkpoints, the PNG). The tests of the loop's
+own work (resume, refusals, the files written) run twice: with the model (slow tier) and, in
+the default tier, with a stand-in for the model (:func:`_install_stand_in`: the real optimizer
+on a gradient drawn from the batch, no model to compile), which leaves the loop's data
+position, optimizer state, checkpoints and log to reproduce; the tests that make whole runs of
+their own are in the slow tier.
 """
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -55,13 +59,76 @@ def uninterrupted(tmp_path_factory):
     return cfg, training.run(cfg, progress=False)
 
 
+#: Held-out metrics the stand-in evaluation reports (the keys :func:`training.evaluate` gives).
+EVAL_KEYS = ("loss", "abs_rel", "delta_1.25", "ate", "rpe_trans", "rpe_rot", "depth_l1")
+
+
+def _install_stand_in(patch) -> None:
+    """The loop with a stand-in for the model: a train step that is the real AdamW update of a
+    gradient drawn from the batch (one small compiled program, no model) and an evaluation read
+    from the params. What it leaves to test is the loop's own work -- the data position, the
+    optimizer state, the checkpoints, the log and resuming from them -- which a resumed run
+    must reproduce bit for bit as with the model."""
+
+    def evaluate(cfg, params, scenes=None):
+        first = float(np.sum(np.asarray(jax.tree.leaves(params)[0])))
+        return {k: abs(first) * (i + 1) % 1.0 for i, k in enumerate(EVAL_KEYS)}
+
+    patch.setattr(training, "_programs_of", _stand_in_programs)
+    patch.setattr(training, "evaluate", evaluate)
+
+
+_REAL_PROGRAMS = training._programs_of
+
+
+@functools.lru_cache(maxsize=4)
+def _stand_in_programs(cfg):
+    """(the real optimizer, the stand-in step, no evaluation program), once per config."""
+    import jax.numpy as jnp
+    import optax
+
+    optimizer = _REAL_PROGRAMS(cfg)[0]
+
+    @jax.jit
+    def step(params, opt_state, batch):
+        x = jnp.mean(batch["images"]) + 0.1 * jnp.mean(batch["depth"])
+        grads = jax.tree.map(lambda p: jnp.full_like(p, x), params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        loss = x + 1e-3 * jnp.sum(jax.tree.leaves(params)[0])
+        return params, opt_state, {k: loss for k in training._TRAIN_KEYS}
+
+    return optimizer, step, None
+
+
+@pytest.fixture(
+    params=[pytest.param("stand_in", id="stand_in"), pytest.param("model", id="model", marks=pytest.mark.slow)]
+)
+def whole(request, tmp_path_factory):
+    """An uninterrupted tiny run ``(config, result)`` and, for the test's own runs, the loop it
+    ran: with the model (``model``, slow tier: its train step compiles for most of a minute) or
+    with :func:`_install_stand_in`'s stand-in step (``stand_in``, active during the test)."""
+    if request.param == "model":
+        yield request.getfixturevalue("uninterrupted")
+        return
+    with pytest.MonkeyPatch.context() as patch:
+        _install_stand_in(patch)
+        if not _STAND_IN_RUN:  # one uninterrupted stand-in run for the module (the tests read or copy it)
+            cfg = tiny(tmp_path_factory.mktemp("stand_in") / "whole")
+            _STAND_IN_RUN["run"] = cfg, training.run(cfg, progress=False)
+        yield _STAND_IN_RUN["run"]
+
+
+_STAND_IN_RUN: dict = {}
+
+
 # ---------------------------------------------------------------------------------- resume
-def test_a_killed_run_resumed_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+def test_a_killed_run_resumed_equals_the_uninterrupted_run(whole, tmp_path):
     """Killed after step 13 (its last checkpoint is step 8, steps 9-13 are in its log), then
     started again with the same config: it resumes from step 8, and its params, optimizer state
     and whole metrics log (every loss of every step, every evaluation) equal the uninterrupted
-    run's bit for bit."""
-    cfg_whole, whole = uninterrupted
+    run's bit for bit (with the model, and with a stand-in step: :func:`whole`)."""
+    cfg_whole, whole = whole
     cfg = tiny(tmp_path / "killed")
 
     def kill(step, record):
@@ -124,8 +191,8 @@ def test_a_process_killed_mid_run_and_started_again_equals_the_uninterrupted_run
     assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def test_resume_refuses_another_config_and_an_unreadable_checkpoint(uninterrupted, tmp_path, capsys):
-    cfg_whole, _ = uninterrupted
+def test_resume_refuses_another_config_and_an_unreadable_checkpoint(whole, tmp_path, capsys):
+    cfg_whole, _ = whole
     run_dir = tmp_path / "copy"
     shutil.copytree(cfg_whole.output_dir, run_dir)
     with pytest.raises(training.TrainError, match=r"optim\.lr was 0\.002, is 0\.003"):
@@ -197,8 +264,8 @@ def test_ground_truth_targets_are_at_unit_scene_scale():
 
 
 # ---------------------------------------------------------------------------------- output
-def test_the_run_writes_its_config_metrics_log_and_curves(uninterrupted):
-    cfg, result = uninterrupted
+def test_the_run_writes_its_config_metrics_log_and_curves(whole):
+    cfg, result = whole
     out = pathlib.Path(cfg.output_dir)
     assert json.loads((out / training.CONFIG_FILE).read_text()) == cfg.to_dict()
     records = training.read_metrics(out / training.METRICS_FILE)
@@ -216,10 +283,8 @@ def test_the_run_writes_its_config_metrics_log_and_curves(uninterrupted):
     assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000
 
 
-def test_without_matplotlib_the_curves_are_skipped_and_the_command_says_so(
-    uninterrupted, tmp_path, monkeypatch, capsys
-):
-    cfg, result = uninterrupted
+def test_without_matplotlib_the_curves_are_skipped_and_the_command_says_so(whole, tmp_path, monkeypatch, capsys):
+    cfg, result = whole
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
     assert training.plot_curves(result["records"], tmp_path / "c.png") is False
     assert not (tmp_path / "c.png").exists()

@@ -64,6 +64,10 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_coverage_anchors_stream_from_the_heads_predictions":
         "test_coverage_anchors_follow_the_rule_on_given_predictions, test_coverage_equals_the_reference",
     "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[1.5]": "[None]",
+    # training: a train step of the model compiles for most of a minute
+    "test_train.py::test_train_step_compiles_once_reduces_loss_and_keeps_frozen_leaves":
+        "frozen leaves: test_optimizer_zero_updates_on_frozen_leaves; every leaf's gradient: "
+        "test_gradients_finite_and_nonzero_for_every_leaf; a train step's loop: test_train_cli.py's [stand_in] runs",
     "test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra_baseline]":
         "[intra] and [baseline] (each rule against the reference); the two together against the NumPy rule: "
         "test_two_stage_pruning_through_a_frame_chunk[None-baseline]",
