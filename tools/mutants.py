@@ -256,6 +256,13 @@ MUTANTS = (
         ("tests/test_ovggt.py::test_kept_ids_budgets_anchors_and_outputs_equal_the_reference[intra]",),
     ),
     Mutant(
+        "train_resume_from_the_next_step",
+        "xsv_jax/training.py",
+        "start = resumed_from or 0",
+        "start = (resumed_from or 0) + (1 if resumed_from else 0)",
+        ("tests/test_train_cli.py::test_a_killed_run_resumed_equals_the_uninterrupted_run",),
+    ),
+    Mutant(
         "ovggt_capacity_under_the_protected_prefix",
         "xsv_jax/kvcache/policies.py",
         "return cap if prefix <= cap.store else _bounded_capacity(prefix, n)",
