@@ -624,12 +624,8 @@ def _check_layers(p: dict) -> dict:
                     else:
                         handed_now[r] = oracle.ffn_importance(residual[i, r], special, grid, alpha)
                     assert rel_err(np.asarray(layer.policy_state.importance)[r], handed_now[r]) < 1e-5, where
-                    ref.k, ref.v = ref.stored_form(kept_k, kept_v)
-                    ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+                    _store_and_check(layer, ref, kept_k, kept_v, full_ids, slots, where, r)
                     row_scores.append(score)
-                    _assert_holds(layer, ref, where, row=r)
-                    v_st = layer.v if isinstance(layer.v, jax.Array) else quant.dequantize(layer.v)
-                    np.testing.assert_array_equal(np.asarray(v_st)[r, :, : int(layer.length)], ref.v, err_msg=where)
                     continue
                 whole = oracle.attention(
                     q[i, r], np.concatenate([ref.k, k[i, r]], 1), np.concatenate([ref.v, v[i, r]], 1)
@@ -651,17 +647,25 @@ def _check_layers(p: dict) -> dict:
                 counts["hybrid"] += score is not None
                 counts["prefix_only"] += len(slots[0]) == anchor < full_k.shape[1]
                 kept_k, kept_v = (np.stack([a[x, slots[x]] for x in range(h)]) for a in (full_k, full_v))
-                ref.k, ref.v = ref.stored_form(kept_k, kept_v)
-                ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+                _store_and_check(layer, ref, kept_k, kept_v, full_ids, slots, where, r)
                 row_scores.append(score)
-                _assert_holds(layer, ref, where, row=r)
-                v_st = layer.v if isinstance(layer.v, jax.Array) else quant.dequantize(layer.v)
-                np.testing.assert_array_equal(np.asarray(v_st)[r, :, : int(layer.length)], ref.v, err_msg=where)
             if row_scores[0] is not None:
                 scores[i] = float(np.mean(row_scores))
             handed = list(handed_now)
         stored += keep
     return counts
+
+
+def _store_and_check(layer, ref, kept_k, kept_v, full_ids, slots, where: str, row: int) -> None:
+    """The NumPy cache ``ref`` takes the kept K/V (in its stored form) and the kept ids (per
+    head ``slots`` of ``full_ids``); row ``row`` of ``layer`` then holds exactly its length, ids,
+    keys (:func:`_assert_holds`) and values."""
+    h = kept_k.shape[0]
+    ref.k, ref.v = ref.stored_form(kept_k, kept_v)
+    ref.ids = np.stack([full_ids[x, slots[x]] for x in range(h)])
+    _assert_holds(layer, ref, where, row=row)
+    v_st = layer.v if isinstance(layer.v, jax.Array) else quant.dequantize(layer.v)
+    np.testing.assert_array_equal(np.asarray(v_st)[row, :, : int(layer.length)], ref.v, err_msg=where)
 
 
 @jax.jit
