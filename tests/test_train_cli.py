@@ -240,6 +240,27 @@ def test_batches_are_a_function_of_the_seed_and_the_step():
     np.testing.assert_array_equal(batch["extrinsic"][:, 0], np.broadcast_to(np.eye(3, 4), (2, 3, 4)))
 
 
+def test_spans_give_each_scene_the_first_frames_of_a_longer_path():
+    """``data.spans``: scene ``seed``'s sequence is the first ``frames`` frames of its path run
+    once over ``frames * spans[(seed // T) % len(spans)]`` frames (T trajectories), so the
+    trajectories and spans pair up across the seeds and the larger spans move the camera less."""
+    from xsv_jax.scene import procedural_scene
+
+    cfg = tiny("unused", trajectories=("walk", "orbit"), spans=(1, 4))
+    pairs = {training.scene_path(cfg, seed) for seed in range(10, 14)}
+    assert pairs == {("walk", 3), ("orbit", 3), ("walk", 12), ("orbit", 12)}
+    assert training.scene_path(cfg, 10) == ("walk", 12) and training.scene_path(cfg, 12) == ("walk", 3)
+    for seed in (10, 12):
+        traj, span = training.scene_path(cfg, seed)
+        batch = training.make_batch(cfg, [seed])
+        scene = procedural_scene(seed, 3, (28, 28), trajectory=traj, rooms=cfg.rooms, span=span)
+        np.testing.assert_array_equal(batch["extrinsic"][0], scene["extrinsic"])
+        np.testing.assert_array_equal(batch["images"][0], scene["images"])
+    one = training.make_batch(dataclasses.replace(cfg, spans=(1,)), [10])["extrinsic"][0, -1, :, 3]
+    four = training.make_batch(cfg, [10])["extrinsic"][0, -1, :, 3]
+    assert np.linalg.norm(four) < np.linalg.norm(one)  # a quarter of the path in the same frames
+
+
 def test_ground_truth_targets_are_at_unit_scene_scale():
     """The targets of the supervised loss: points at mean distance 1 from the first camera
     (the world origin), depth and camera translations divided by the same scale, frame 0's
@@ -306,6 +327,48 @@ def test_the_command_trains_and_prints_the_last_evaluation(uninterrupted, tmp_pa
     assert training.read_metrics(tmp_path / "cli" / training.METRICS_FILE) == whole["records"]
 
 
+# ---------------------------------------------------------------------------------- export
+def test_export_writes_a_model_directory_that_the_loader_reads(whole, tmp_path, capsys):
+    """``--export`` writes the newest checkpoint (or ``--step``'s) as a model directory: the
+    loader's params equal the run's at that step, and ``training.json`` names the step, the
+    run's config (without its folder) and the evaluation logged at that step."""
+    import xsv_jax
+
+    cfg, result = whole
+    dest = tmp_path / "model"
+    assert train_cli.main([str(TINY), "--output-dir", cfg.output_dir, "--export", str(dest), "-q"]) == 0
+    params, config = xsv_jax.load_pretrained(dest)
+    assert config == training.model_config(cfg)
+    assert leaves_equal(params, result["params"])
+    info = json.loads((dest / training.TRAINING_FILE).read_text())
+    expected_config = {k: v for k, v in cfg.to_dict().items() if k != "output_dir"}
+    assert info["step"] == cfg.steps and info["run_config"] == expected_config
+    assert info["eval"] == [r for r in result["records"] if r["split"] == "eval"][-1]
+    assert info["num_params"] == sum(int(np.prod(x.shape)) for x in jax.tree.leaves(result["params"]))
+
+    # an earlier checkpoint: its params differ from the final ones, and no evaluation was logged at it
+    earlier = [s for s in checkpoint_steps(cfg.output_dir) if s != cfg.steps][-1]
+    older = training.export_model(cfg.output_dir, tmp_path / "older", step=earlier)
+    assert older["step"] == earlier and older["eval"] is None
+    assert not leaves_equal(xsv_jax.load_pretrained(tmp_path / "older")[0], result["params"])
+
+
+def test_export_refusals_are_one_line(whole, tmp_path, capsys):
+    cfg, _ = whole
+    run = ["--output-dir", cfg.output_dir]
+    cases = [
+        (["--output-dir", str(tmp_path / "nothing"), "--export", str(tmp_path / "a")], "is not a training run"),
+        (run + ["--export", str(tmp_path / "b"), "--step", "7"], "has no checkpoint of step 7"),
+        (run + ["--step", "8"], "--step goes with --export"),
+        (run + ["--export", str(pathlib.Path(cfg.output_dir))], "exists and is not an empty folder"),
+    ]
+    for argv, message in cases:
+        assert train_cli.main([str(TINY), *argv, "-q"]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, (argv, err)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
 # ------------------------------------------------------------------------------ behaviour
 @pytest.mark.slow  # further whole runs of the tiny config
 def test_the_loss_goes_down_on_one_scene(uninterrupted, tmp_path):
@@ -361,6 +424,7 @@ BAD = [
     ("data.train_seeds", [5, 5], "config key data.train_seeds"),
     ("data.eval_seeds", [2, 6], "config key data.eval_seeds: [2, 6] overlaps data.train_seeds [0, 4]"),
     ("data.trajectories", ["fly"], "config key data.trajectories"),
+    ("data.spans", [0], "config key data.spans: must be a non-empty list of whole numbers in [1, 1024]"),
     ("data.rooms", 4, "config key data.rooms"),
     ("model.preset", "huge", "config key model.preset: must be one of tiny, released"),
     ("model.width", 48, "config key model.width"),

@@ -37,6 +37,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import pathlib
 import time
 from typing import Any, Callable, Optional
@@ -47,12 +48,14 @@ __all__ = [
     "CHECKPOINTS",
     "CONFIG_FILE",
     "CURVES_FILE",
+    "TRAINING_FILE",
     "METRICS_FILE",
     "PRESETS",
     "TrainConfig",
     "TrainError",
     "batch_seeds",
     "evaluate",
+    "export_model",
     "load_config",
     "make_batch",
     "model_config",
@@ -60,12 +63,15 @@ __all__ = [
     "plot_curves",
     "read_metrics",
     "run",
+    "scene_path",
 ]
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVES_FILE = "curves.png"
 CHECKPOINTS = "checkpoints"
+#: what :func:`export_model` writes beside ``config.json`` and ``params.safetensors``
+TRAINING_FILE = "training.json"
 PRESETS = ("tiny", "released")
 _MAX_CONFIG_BYTES = 1 << 20
 
@@ -99,6 +105,7 @@ class TrainConfig:
     train_seeds: tuple = (0, 1024)
     eval_seeds: tuple = (100000, 100004)
     trajectories: tuple = ("walk", "orbit", "handheld")
+    spans: tuple = (1,)
     rooms: Optional[int] = None
     cache_scenes: int = 256
     steps: int = 1000
@@ -132,6 +139,7 @@ class TrainConfig:
                 "train_seeds": list(self.train_seeds),
                 "eval_seeds": list(self.eval_seeds),
                 "trajectories": list(self.trajectories),
+                "spans": list(self.spans),
                 "rooms": self.rooms,
                 "cache_scenes": self.cache_scenes,
             },
@@ -257,6 +265,9 @@ def parse_config(d: dict, *, output_dir: Optional[str] = None) -> TrainConfig:
     trajs = data["trajectories"]
     if not (isinstance(trajs, list) and trajs and all(t in TRAJECTORIES for t in trajs)):
         _fail("data.trajectories", f"must be a non-empty list of {', '.join(TRAJECTORIES)}, got {_short(trajs)}")
+    spans = data["spans"]
+    if not (isinstance(spans, list) and spans and all(_is_int(m) and 1 <= m <= 1024 for m in spans)):
+        _fail("data.spans", f"must be a non-empty list of whole numbers in [1, 1024], got {_short(spans)}")
     if data["rooms"] is not None:
         rooms = _int(data, "rooms", "data.", 1, 3)
         if rooms < 2 and "revisit" in trajs:
@@ -292,6 +303,7 @@ def parse_config(d: dict, *, output_dir: Optional[str] = None) -> TrainConfig:
         train_seeds=train_seeds,
         eval_seeds=eval_seeds,
         trajectories=tuple(trajs),
+        spans=tuple(spans),
         rooms=data["rooms"],
         cache_scenes=data["cache_scenes"],
         steps=steps,
@@ -391,6 +403,15 @@ def batch_seeds(cfg: TrainConfig, step: int) -> list:
     return [int(s) for s in rng.integers(cfg.train_seeds[0], cfg.train_seeds[1], size=cfg.batch)]
 
 
+def scene_path(cfg: TrainConfig, seed: int) -> tuple:
+    """``(trajectory, span)`` of scene ``seed``'s sequence: ``trajectories[seed % T]``, and the
+    path run once over ``frames * spans[(seed // T) % len(spans)]`` frames, of which the
+    sequence is the first ``frames`` (a multiplier of 1: the whole path in the sequence; larger
+    ones: the smaller motions of a longer video)."""
+    n = len(cfg.trajectories)
+    return cfg.trajectories[seed % n], cfg.frames * cfg.spans[(seed // n) % len(cfg.spans)]
+
+
 class _Scenes:
     """Rendered sequences by scene seed (:func:`xsv_jax.scene.procedural_scene`), the last
     ``cache_scenes`` kept in memory."""
@@ -406,8 +427,8 @@ class _Scenes:
         from xsv_jax.scene import procedural_scene
 
         cfg = self.cfg
-        traj = cfg.trajectories[seed % len(cfg.trajectories)]
-        seq = procedural_scene(seed, cfg.frames, tuple(cfg.image_size), trajectory=traj, rooms=cfg.rooms)
+        traj, span = scene_path(cfg, seed)
+        seq = procedural_scene(seed, cfg.frames, tuple(cfg.image_size), trajectory=traj, rooms=cfg.rooms, span=span)
         if cfg.cache_scenes:
             self._cache[seed] = seq
             while len(self._cache) > cfg.cache_scenes:
@@ -779,3 +800,79 @@ def _schedule(cfg: TrainConfig):
     from xsv_jax.train import make_schedule
 
     return make_schedule(cfg.lr, cfg.warmup_steps, cfg.steps, cfg.min_lr)
+
+
+# ------------------------------------------------------------------------------------- export
+def export_model(run_dir, dest, *, step: Optional[int] = None) -> dict:
+    """Writes checkpoint ``step`` (default: the newest) of the run in ``run_dir`` as a model
+    directory that :func:`xsv_jax.load_pretrained` and ``xsv-stream --checkpoint`` read.
+
+    ``dest`` gets ``config.json`` (the :class:`xsv_jax.ModelConfig`), ``params.safetensors``
+    (the params only, float32) and ``training.json``: the run's config (without its
+    ``output_dir``), the step, the number
+    of parameters and the run's evaluation at that step (``None`` when it logged none). The
+    files are written into a hidden sibling and moved into place, so a failure leaves no
+    partial ``dest``. Raises :class:`TrainError` (one line) for a folder that is not a run, a
+    step without a checkpoint, or a ``dest`` that exists and is not empty.
+
+    Returns:
+      the contents of ``training.json``.
+    """
+    import shutil
+    import tempfile
+
+    import jax
+
+    from xsv_jax.loading.converted import CONFIG_FILE as MODEL_CONFIG_FILE
+    from xsv_jax.loading.converted import PARAMS_FILE, save_params
+    from xsv_jax.model import network
+
+    run_dir, dest = pathlib.Path(run_dir), pathlib.Path(dest)
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise TrainError(f"{run_dir} is not a training run (it has no {CONFIG_FILE})")
+    try:
+        saved = json.loads((run_dir / CONFIG_FILE).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise TrainError(f"{run_dir / CONFIG_FILE} cannot be read ({err})") from None
+    cfg = parse_config(saved, output_dir=str(run_dir))
+    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
+        raise TrainError(f"{dest} exists and is not an empty folder")
+    manager = _manager(run_dir, cfg.keep_checkpoints)
+    try:
+        steps = sorted(manager.all_steps())
+        if not steps:
+            raise TrainError(f"the run in {run_dir} has no checkpoint yet")
+        if step is None:
+            step = steps[-1]
+        elif step not in steps:
+            raise TrainError(f"the run in {run_dir} has no checkpoint of step {step}; it has {steps}")
+        optimizer, _, _ = _programs_of(cfg)
+        params = network.random_params(model_config(cfg), seed=cfg.seed)
+        params, _ = _restore(manager, step, params, optimizer.init(params), cfg)
+    finally:
+        manager.close()
+    evals = [r for r in read_metrics(run_dir / METRICS_FILE) if r.get("split") == "eval" and r.get("step") == step]
+    run_config = {k: v for k, v in cfg.to_dict().items() if k != "output_dir"}  # a path of this machine
+    info = {
+        "run_config": run_config,
+        "step": int(step),
+        "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+        "eval": evals[-1] if evals else None,
+    }
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{dest.name}.export-", dir=dest.parent))
+    try:
+        save_params(jax.tree.map(np.asarray, params), tmp / PARAMS_FILE)
+        (tmp / MODEL_CONFIG_FILE).write_text(model_config(cfg).to_json(), encoding="utf-8")
+        (tmp / TRAINING_FILE).write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
+        umask = os.umask(0)
+        os.umask(umask)
+        for path in (tmp, *tmp.iterdir()):  # mkdtemp's 0700 and the writer's modes -> the usual ones
+            os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask)
+        if dest.exists():
+            dest.rmdir()
+        tmp.rename(dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return info

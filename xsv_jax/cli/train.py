@@ -3,6 +3,7 @@
 Usage::
 
     xsv-train CONFIG [--output-dir DIR] [--no-progress] [-q | -v] [--no-compile-cache]
+    xsv-train CONFIG --export MODEL_DIR [--step N]
 
 ``CONFIG`` is a TOML (or JSON) file of the keys of :func:`xsv_jax.training.parse_config`
 (``examples/train_small.toml``). The run writes ``config.json``, ``metrics.jsonl``,
@@ -11,6 +12,11 @@ command after a kill it resumes from its last checkpoint and continues as the un
 run would have. A bad config, a config that differs from the one the run started with, or an
 unreadable checkpoint is one line on stderr and exit code 2; Ctrl-C stops the run (exit 130),
 the same command resumes it.
+
+With ``--export MODEL_DIR`` nothing is trained: the run's newest checkpoint (or that of
+``--step N``) is written as a model directory (``config.json``, ``params.safetensors``,
+``training.json``; :func:`xsv_jax.training.export_model`) that ``xsv-stream --checkpoint
+MODEL_DIR`` and :func:`xsv_jax.load_pretrained` read.
 """
 
 from __future__ import annotations
@@ -40,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="the run's config file (.toml, or JSON)")
     p.add_argument("--output-dir", help="the run's folder (default: the config's output_dir)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--export",
+        metavar="MODEL_DIR",
+        help="train nothing: write the run's newest checkpoint (or --step's) as a model directory",
+    )
+    p.add_argument("--step", type=int, help="with --export: the checkpoint's step (default: the newest)")
     add_verbosity_args(p)
     add_compile_cache_args(p)
     return p
@@ -60,8 +72,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except training.TrainError as err:
         print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
         return 2
+    if args.step is not None and not args.export:
+        print(f"{PROG}: error: --step goes with --export", file=sys.stderr)
+        return 2
     enable_compile_cache(not args.no_compile_cache)
     console.configure_jax()
+    if args.export:
+        try:
+            info = training.export_model(cfg.output_dir, args.export, step=args.step)
+        except training.TrainError as err:
+            print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
+            return 2
+        console.result(
+            f"wrote {args.export}: the model of step {info['step']} ({info['num_params'] / 1e6:.2f} M params)"
+        )
+        return 0
     console.debug(f"config: {json.dumps(cfg.to_dict())}")
     last = {"step": 0}
 
