@@ -64,13 +64,25 @@ def test_console_levels(capsys):
 
 
 def test_stream_quiet_and_verbose(tmp_path, capsys):
-    """-q: the result line only, no progress bar; -v adds the settings and the chunks written."""
-    common = ["--frames", "2", "--size", "84", "--chunk-frames", "1"]  # the program of test_cli_stream.py
+    """-q: the result lines only (the accuracy on the built-in scene, what was written), no
+    progress bar; -v adds the settings and the chunks written."""
+    common = [
+        "--frames",
+        "2",
+        "--random-weights",
+        "--size",
+        "84",
+        "--chunk-frames",
+        "1",
+    ]  # the program of test_cli_stream.py
     assert stream_cli.main(common + ["--out", str(tmp_path / "q"), "-q"]) == 0
     captured = capsys.readouterr()
     lines = captured.out.strip().splitlines()
-    assert lines[0].startswith("WARNING: no --checkpoint") and lines[-1].startswith(f"wrote {tmp_path / 'q'}")
-    assert len(lines) == 2 and captured.err == ""
+    assert lines[0].startswith("WARNING: the model has RANDOM weights") and lines[-1].startswith(
+        f"wrote {tmp_path / 'q'}"
+    )
+    assert lines[1].startswith("accuracy vs the scene's ground truth") and lines[1].endswith("-- of RANDOM weights")
+    assert len(lines) == 3 and captured.err == ""
     assert stream_cli.main(common + ["--out", str(tmp_path / "v"), "-v", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "compilation cache:" in out and "settings:" in out and "wrote frames 1..1" in out
@@ -92,7 +104,20 @@ def _stream_process(tmp_path, name, *extra):
     )
     out = tmp_path / name
     proc = subprocess.run(
-        [sys.executable, "-m", "xsv_jax.cli.stream", "--frames", "2", "--size", "28", "-q", "--out", str(out), *extra],
+        [
+            sys.executable,
+            "-m",
+            "xsv_jax.cli.stream",
+            "--frames",
+            "2",
+            "--random-weights",
+            "--size",
+            "28",
+            "-q",
+            "--out",
+            str(out),
+            *extra,
+        ],
         env=env,
         capture_output=True,
         text=True,

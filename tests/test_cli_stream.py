@@ -16,8 +16,8 @@ from xsv_jax.io.store import load_store, read_manifest
 from xsv_jax.io.trajectory import read_tum
 from xsv_jax.kvcache import policies
 
-# All runs use 56 x 84 frames and the default cache, so the step compiles once per session.
-FRAMES, HW, SIZE = 3, (56, 84), "84"
+# All runs use 84 x 84 frames, random weights and the default cache, so the step compiles once per session.
+FRAMES, HW, SIZE = 3, (84, 84), "84"
 
 
 def read_ply(path: pathlib.Path) -> np.ndarray:
@@ -86,12 +86,16 @@ def test_builtin_scene(tmp_path, capsys, monkeypatch):
     out = tmp_path / "scene"
     released, real = [], cli.release_host_memory
     monkeypatch.setattr(cli, "release_host_memory", lambda *a, **kw: released.append(kw) or real(*a, **kw))
-    assert cli.main(["--out", str(out), "--frames", str(FRAMES), "--size", SIZE, "--no-progress"]) == 0
+    assert (
+        cli.main(["--out", str(out), "--frames", str(FRAMES), "--random-weights", "--size", SIZE, "--no-progress"]) == 0
+    )
     assert released == [{"clear_jax_caches": True}]  # once, after the compiling first step
     printed = capsys.readouterr().out
     assert "RANDOM weights" in printed and "includes the jit compile" in printed
+    assert "accuracy vs the scene's ground truth over 3 frames" in printed and "-- of RANDOM weights" in printed
     res = check_outputs(out, FRAMES, HW)
-    assert res["summary"]["model"]["random"] and "ground_truth" not in res["summary"]
+    assert res["summary"]["model"]["random"] and not res["summary"]["model"]["builtin"]
+    assert res["summary"]["ground_truth"]["frames_compared"] == FRAMES
     # the 50th percentile keeps about half of the points
     assert 0.3 * FRAMES * HW[0] * HW[1] <= len(res["vertex"]) <= 0.7 * FRAMES * HW[0] * HW[1]
 
@@ -100,15 +104,20 @@ def test_image_folder(tmp_path):
     folder = tmp_path / "frames"
     folder.mkdir()
     rng = np.random.default_rng(0)
-    for i in range(FRAMES):  # 96 x 64 images -> width 84, height 56 in crop mode
-        Image.fromarray(rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
+    for i in range(FRAMES):  # 96 x 96 images -> 84 x 84 in crop mode, as the built-in scene's frames
+        Image.fromarray(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
     (folder / "notes.txt").write_text("not an image")
     out = tmp_path / "out"
-    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--max-points", "100", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [str(folder), "--out", str(out), "--random-weights", "--size", SIZE, "--max-points", "100", "--no-progress"]
+        )
+        == 0
+    )
     res = check_outputs(out, FRAMES, HW)
     assert len(res["vertex"]) == 100
     assert res["arrays"]["frame_index"].tolist() == [0, 1, 2]
-    first = np.asarray(Image.open(folder / "000.png").resize((84, 56), Image.BICUBIC))
+    first = np.asarray(Image.open(folder / "000.png").resize((84, 84), Image.BICUBIC))
     np.testing.assert_array_equal(res["arrays"]["images"][0], first)
 
 
@@ -116,7 +125,7 @@ def _frames_folder(folder: pathlib.Path, count: int) -> pathlib.Path:
     folder.mkdir()
     rng = np.random.default_rng(1)
     for i in range(count):
-        Image.fromarray(rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
+        Image.fromarray(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8)).save(folder / f"{i:03d}.png")
     return folder
 
 
@@ -124,7 +133,7 @@ def test_config_and_seed(tmp_path):
     """--config builds a random model of that architecture; --seed draws other weights."""
     arch = tmp_path / "arch.json"
     arch.write_text(ModelConfig.tiny().to_json())
-    base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
+    base = ["--frames", str(FRAMES), "--random-weights", "--size", SIZE, "--no-progress"]
     runs = {}
     for name, extra in (
         ("builtin", []),
@@ -142,7 +151,7 @@ def test_config_and_seed(tmp_path):
 def test_precision_bfloat16(tmp_path):
     """--precision bfloat16 streams with bf16 dense weights: recorded, and outputs that differ
     from the float32 run by bf16 rounding only (the bound of tests/test_precision.py)."""
-    base = ["--frames", str(FRAMES), "--size", SIZE, "--no-progress"]
+    base = ["--frames", str(FRAMES), "--random-weights", "--size", SIZE, "--no-progress"]
     runs = {}
     for name in ("float32", "bfloat16"):
         assert cli.main(base + ["--precision", name, "--out", str(tmp_path / name)]) == 0
@@ -176,13 +185,14 @@ def test_cache_input_and_point_cloud_options(tmp_path, extra, cache):
                 str(folder),
                 "--out",
                 str(out),
+                "--random-weights",
                 "--size",
                 SIZE,
                 "--stride",
                 "2",
                 "--no-frame-cap",
                 "--max-tokens",
-                "58",
+                "82",
                 "--conf-percentile",
                 "90",
                 "--max-points",
@@ -196,8 +206,8 @@ def test_cache_input_and_point_cloud_options(tmp_path, extra, cache):
     res = check_outputs(out, FRAMES, HW)
     summary = res["summary"]
     assert res["arrays"]["frame_index"].tolist() == [0, 2, 4]
-    assert summary["cache"] == dict(cache, max_tokens=58)
-    assert res["arrays"]["cache_len"].tolist() == [29, 58, 58]  # 29 tokens a frame, budget 58
+    assert summary["cache"] == dict(cache, max_tokens=82)
+    assert res["arrays"]["cache_len"].tolist() == [41, 82, 82]  # 41 tokens a frame, budget 82
     # the 90th percentile with no subsampling keeps a tenth of the points
     assert summary["point_cloud"]["max_points"] == 0
     assert 0.05 * FRAMES * HW[0] * HW[1] <= len(res["vertex"]) <= 0.15 * FRAMES * HW[0] * HW[1]
@@ -277,8 +287,8 @@ def test_checkpoint_and_ground_truth(tmp_path):
     np.testing.assert_allclose(rec.images[first].cam_from_world().matrix(), np.eye(3, 4), atol=1e-12)
     assert not summary["model"]["random"]
     gt = summary["ground_truth"]
-    for key in ("depth_abs_rel", "depth_delta1", "points_rel_err", "rotation_err_deg", "center_err_rel"):
-        assert np.isfinite(gt[key])
+    for key in ("depth_abs_rel", "depth_delta1", "points_rel_err", "ate", "ate_rel_path", "rpe_trans", "rpe_rot"):
+        assert np.isfinite(gt[key]), key
     assert 0.0 <= gt["depth_delta1"] <= 1.0
 
 
@@ -343,10 +353,10 @@ def test_point_cloud_filter():
 
 def test_scene_start_stride_and_long_path(tmp_path):
     """--start/--stride/--max-frames pick scene frames; the path goes on past its first pass."""
-    from xsv_jax.scene import DEFAULT_SPAN, scene_frame
+    from xsv_jax.io.sources import BUILTIN_SCENE_SPAN, builtin_scene
 
     out = tmp_path / "o"
-    start = 2 * DEFAULT_SPAN  # beyond the first pass along the path (and back)
+    start = 2 * BUILTIN_SCENE_SPAN  # beyond the first pass along the path (and back)
     assert (
         cli.main(
             [
@@ -358,6 +368,7 @@ def test_scene_start_stride_and_long_path(tmp_path):
                 "3",
                 "--max-frames",
                 str(FRAMES),
+                "--random-weights",
                 "--size",
                 SIZE,
                 "--chunk-frames",
@@ -370,7 +381,7 @@ def test_scene_start_stride_and_long_path(tmp_path):
     res = check_outputs(out, FRAMES, HW)
     assert res["arrays"]["frame_index"].tolist() == [start, start + 3, start + 6]
     assert [c["frames"] for c in read_manifest(out / "frames")["chunks"]] == [2, 1]
-    truth = scene_frame(start + 3, HW)["images"]
+    truth = builtin_scene().render(start + 3, HW, BUILTIN_SCENE_SPAN)["images"]
     np.testing.assert_array_equal(res["arrays"]["images"][1], np.round(truth * 255).astype(np.uint8))
 
 
@@ -400,6 +411,7 @@ def test_ctrl_c_leaves_a_readable_store(tmp_path, capsys, monkeypatch, per_step,
                 str(out),
                 "--max-frames",
                 "20",
+                "--random-weights",
                 "--size",
                 SIZE,
                 "--chunk-frames",
@@ -436,6 +448,7 @@ def test_frames_per_step_takes_frames_as_one_at_a_time(tmp_path):
                     str(out),
                     "--frames",
                     "6",
+                    "--random-weights",
                     "--size",
                     SIZE,
                     "--frames-per-step",
@@ -476,13 +489,13 @@ def test_unbounded_capacity_holds_the_last_calls_padding_frames(tmp_path):
     cache = cache_config("unbounded")
     states = {}
     for per_step in (1, 4):
-        source = open_source(None, 42, max_frames=6)  # 28 x 42 frames of the scene
+        source = open_source(None, 42, max_frames=6)  # 42 x 42 frames of the built-in scene
         res = cli.stream_to_store(
             params, config, cache, source, tmp_path / str(per_step), frames_per_step=per_step, progress=False
         )
         assert res["frames"] == 6
         states[per_step] = res["state"]
-    n = config.tokens_per_frame((28, 42))
+    n = config.tokens_per_frame((42, 42))
     for got, want in zip(states[4].global_kv, states[1].global_kv):
         assert got.store == 8 * n and want.store == 6 * n and int(got.length) == int(want.length) == 6 * n
         for a, b in zip(jax.tree.leaves((got.k, got.v)), jax.tree.leaves((want.k, want.v))):
@@ -500,7 +513,7 @@ def test_corrupt_video_stops_cleanly(tmp_path, capsys):
     data[middle : middle + 200] = b"\xff" * 200
     gif.write_bytes(bytes(data))
     out = tmp_path / "o"
-    assert cli.main([str(gif), "--out", str(out), "--size", SIZE, "--no-progress"]) == 0
+    assert cli.main([str(gif), "--out", str(out), "--random-weights", "--size", SIZE, "--no-progress"]) == 0
     err = capsys.readouterr().err
     assert "warning: clip.gif: stopping: clip.gif: cannot decode frame" in err and err.count("\n") == 1
     bad = int(err.split("cannot decode frame ")[1].split(":")[0])
@@ -514,7 +527,7 @@ def test_unreadable_folder_image_is_skipped(tmp_path, capsys):
     folder = _frames_folder(tmp_path / "frames", FRAMES + 1)
     (folder / "001.png").write_bytes(b"this is not a png")
     out = tmp_path / "o"
-    assert cli.main([str(folder), "--out", str(out), "--size", SIZE, "--no-progress"]) == 0
+    assert cli.main([str(folder), "--out", str(out), "--random-weights", "--size", SIZE, "--no-progress"]) == 0
     assert "warning: skipping 001.png" in capsys.readouterr().err
     res = check_outputs(out, FRAMES, HW)
     assert res["arrays"]["frame_index"].tolist() == [0, 2, 3]
@@ -534,6 +547,7 @@ def test_exports(tmp_path, capsys):
                 str(folder),
                 "--out",
                 str(out),
+                "--random-weights",
                 "--size",
                 SIZE,
                 "--export",

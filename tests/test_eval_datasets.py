@@ -337,7 +337,7 @@ def test_missing_sequence_is_found_before_streaming(tmp_path, scene):
 
 def test_argument_errors_are_one_line(tmp_path, capsys):
     for argv, text in (
-        (["video-depth", "--root", str(tmp_path)], "the following arguments are required: --dataset"),
+        (["video-depth", "--root", str(tmp_path)], "video-depth needs --dataset"),
         (
             ["video-depth", "--dataset", "bonn", "--root", str(tmp_path), "--max-sequences", "0"],
             "--max-sequences must be >= 1, got 0",
@@ -356,7 +356,7 @@ def test_wrong_task_for_dataset_is_refused(tmp_path, capsys):
 def test_model_depth_and_pose_are_finite_and_in_range(tmp_path, scene, capsys):
     _write_bonn(tmp_path / "bonn", scene)
     _write_tum(tmp_path / "tum", scene)
-    common = ["--size", "42", "--cache-policy", "xstream", "--max-tokens", "16"]
+    common = ["--random-weights", "--size", "42", "--cache-policy", "xstream", "--max-tokens", "16"]
     assert (
         main(
             [

@@ -41,6 +41,7 @@ def run(tmp_path_factory):
         str(folder),
         "--out",
         str(out),
+        "--random-weights",
         "--size",
         SIZE,
         "--export",

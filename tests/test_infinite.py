@@ -302,6 +302,7 @@ def test_xsv_stream_runs_it(tmp_path):
                 str(out),
                 "--frames",
                 "6",
+                "--random-weights",
                 "--size",
                 "56",
                 "--no-progress",

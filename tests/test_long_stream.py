@@ -37,7 +37,7 @@ def test_500_frames(tmp_path, monkeypatch):
         return step
 
     monkeypatch.setattr(xsv_jax, "compile_step", compile_recording)
-    source = open_source(None, 42, max_frames=FRAMES)  # 28 x 42 frames of the endless scene
+    source = open_source(None, 42, max_frames=FRAMES)  # 42 x 42 frames of the endless built-in scene
     res = cli.stream_to_store(params, config, cache, source, tmp_path, chunk_frames=32, progress=False)
     assert res["frames"] == FRAMES and not res["interrupted"]
     assert len(layouts) == FRAMES and all(lay == layouts[0] for lay in layouts)
@@ -55,5 +55,5 @@ def test_500_frames(tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.concatenate(index), np.arange(FRAMES))
     cache_len = np.concatenate(cache_len)
     full = int(np.argmax(cache_len == cache_len.max()))
-    assert full < 10 and (cache_len[full:] == 64).all()  # 11 tokens a frame fill the 64-token budget
+    assert full < 10 and (cache_len[full:] == 64).all()  # 14 tokens a frame fill the 64-token budget
     assert len(open(tmp_path / "trajectory.txt").read().splitlines()) == FRAMES + 1

@@ -174,6 +174,7 @@ def test_overwrite_writes_into_a_foreign_folder_and_removes_nothing(tmp_path, ca
                 str(_frame(tmp_path)),
                 "--out",
                 str(out),
+                "--random-weights",
                 "--size",
                 SIZE,
                 "--overwrite",

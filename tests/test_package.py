@@ -83,7 +83,7 @@ LAYERS = (
     ("kvcache",),
     ("model",),
     ("stream",),
-    ("loading", "io", "evaluation", "scene", "scenes", "train", "training", "cli", "testing"),
+    ("loading", "io", "evaluation", "scene", "scenes", "train", "training", "weights", "cli", "testing"),
 )
 PACKAGE = pathlib.Path(xsv_jax.__file__).parent
 

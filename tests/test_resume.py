@@ -20,9 +20,9 @@ from xsv_jax.io.state_io import StateMismatchError, read_state_meta
 from xsv_jax.io.store import load_store, read_manifest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-# 56 x 84 frames of the scene, 4 a call (the program of tests/test_cli_stream.py), chunks of 4, the state
-# saved every 8 frames
-COMMON = ["--size", "84", "--chunk-frames", "4", "--save-state-every", "8", "--no-progress", "-q"]
+# 84 x 84 frames of the built-in scene, random weights, 4 a call (the program of tests/test_cli_stream.py),
+# chunks of 4, the state saved every 8 frames
+COMMON = ["--random-weights", "--size", "84", "--chunk-frames", "4", "--save-state-every", "8", "--no-progress", "-q"]
 
 
 def _same_outputs(a: pathlib.Path, b: pathlib.Path) -> None:
@@ -62,7 +62,7 @@ def test_resume_after_ctrl_c_equals_the_uninterrupted_run(uninterrupted, tmp_pat
         m.setattr(xsv_jax, "compile_chunk", compile_interrupted)
         assert cli.main(COMMON + ["--max-frames", "16", "--out", str(out)]) == 130
     meta = read_state_meta(out / "stream_state.npz")
-    assert meta["frames"] == 8 and meta["extra"]["frames"] == 8 and meta["frame_hw"] == [56, 84]
+    assert meta["frames"] == 8 and meta["extra"]["frames"] == 8 and meta["frame_hw"] == [84, 84]
     assert cli.main(["--resume", str(out), "-q"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 16 and summary["resumed_from"] == 8 and not summary["interrupted"]

@@ -124,6 +124,7 @@ def test_cli_feeds_the_view(tmp_path, monkeypatch, capsys):
             str(out),
             "--frames",
             "3",
+            "--random-weights",
             "--size",
             "84",
             "--no-progress",

@@ -3,6 +3,7 @@
 The public API::
 
     params, config = xsv_jax.load_pretrained("checkpoints.pth")
+    params, config = xsv_jax.load_shipped_model()   # the small model trained here (docs/model_card.md)
     out = xsv_jax.stream_scan(params, video, config=config)          # video [S, H, W, 3] in [0, 1]
     out = xsv_jax.forward(params, video, config=config, causal=True)  # all frames at once
 
@@ -46,7 +47,7 @@ from xsv_jax.stream.hostmem import release_host_memory
 #: The subpackages ``import xsv_jax`` loads (the model, its cache, the stream, devices, checkpoints).
 SUBPACKAGES = ("kvcache", "loading", "model", "parallel", "stream")
 #: Functions of a lazy submodule, imported with it on first access.
-LAZY_FUNCTIONS = {"load_state": "io.state_io", "save_state": "io.state_io"}
+LAZY_FUNCTIONS = {"load_state": "io.state_io", "save_state": "io.state_io", "load_shipped_model": "weights"}
 #: The submodules imported on first access (``xsv_jax.geometry``, ...).
 SUBMODULES = ("evaluation", "geometry", "io", "scene", "train")
 
@@ -79,6 +80,7 @@ __all__ = [
     *SUBMODULES,
     "convert_checkpoint",
     "load_pretrained",
+    "load_shipped_model",
     "load_state",
     "save_state",
     *SUBPACKAGES,

@@ -274,13 +274,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="A browser demo: upload images or a video, watch the reconstruction "
         "grow, adjust the confidence filter, download GLB / PLY / the trajectory.",
     )
-    p.add_argument("--checkpoint", help="as xsv-stream's (default: the tiny model with RANDOM weights)")
+    p.add_argument("--checkpoint", help="as xsv-stream's (default: the shipped model, docs/model_card.md)")
     p.add_argument("--config", help="architecture JSON (as xsv-stream's)")
+    p.add_argument("--random-weights", action="store_true", help="a model of random weights (as xsv-stream's)")
     p.add_argument(
         "--size",
         type=int,
         help=f"target width, a multiple of 14 (default {DEFAULT_SIZE_CHECKPOINT} with "
-        f"a checkpoint, {DEFAULT_SIZE_DEMO} for the random model)",
+        f"a checkpoint, {DEFAULT_SIZE_DEMO} for the shipped or a random model)",
     )
     p.add_argument(
         "--max-frames",
@@ -332,7 +333,9 @@ def main(argv=None) -> int:
     enable_compile_cache(not args.no_compile_cache)
     work = pathlib.Path(args.work_dir) if args.work_dir else pathlib.Path(tempfile.mkdtemp(prefix="xsv-demo-"))
     try:
-        params, config, info = cli.load_model(args.checkpoint, args.config, args.seed)
+        params, config, info = cli.load_model(
+            args.checkpoint, args.config, args.seed, random_weights=args.random_weights
+        )
         cache = cache_config(args.cache_policy, args.max_tokens)
         demo = Demo(
             params,

@@ -124,6 +124,7 @@ __all__ = [
     "colmap_camera_problem",
     "compare_with_ground_truth",
     "config_hint",
+    "format_accuracy",
     "ground_truth_errors",
     "input_name",
     "list_inputs",
@@ -169,8 +170,8 @@ _OTHER_OUTPUTS = tuple(k for k in registry.frame_outputs() if k not in OUTPUT_KE
 #: the confidence outputs of the dense heads (one [H, W] map per frame)
 _DENSE_CONF = tuple(conf for _, conf in registry.dense_outputs().values())
 RANDOM_WARNING = (
-    "WARNING: no --checkpoint given: the model has RANDOM weights, so depth, points and "
-    "cameras are meaningless (this run shows the pipeline, the latency and the cache)."
+    "WARNING: the model has RANDOM weights (--random-weights or --config without --checkpoint), so "
+    "depth, points and cameras are meaningless (this run shows the pipeline, the latency and the cache)."
 )
 
 point_cloud = pointcloud.point_cloud
@@ -228,6 +229,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--config",
         help="architecture JSON (ModelConfig or reference schema); without "
         "--checkpoint: a random model of that architecture",
+    )
+    p.add_argument(
+        "--random-weights",
+        action="store_true",
+        help="a model of random weights (the built-in tiny architecture, or --config's) instead of "
+        "the shipped trained model (docs/model_card.md)",
     )
     p.add_argument(
         "--size",
@@ -394,13 +401,24 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------- model and output
 
 
-def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int = 0, precision: str = "float32"):
-    """``(params, config, info)``: a checkpoint, or a random model (built-in tiny or ``config_path``),
-    with the dense weights in ``precision`` (:mod:`xsv_jax.model.precision`)."""
+def load_model(
+    checkpoint: Optional[str],
+    config_path: Optional[str],
+    seed: int = 0,
+    precision: str = "float32",
+    random_weights: bool = False,
+):
+    """``(params, config, info)`` with the dense weights in ``precision`` (:mod:`xsv_jax.model.precision`):
+    the ``checkpoint``; else, with ``random_weights`` or a ``config_path``, a model of random
+    weights (seed ``seed``; the built-in tiny architecture or ``config_path``'s); else the
+    shipped model (:mod:`xsv_jax.weights`, ``docs/model_card.md``). ``info["random"]`` says
+    whether the weights are random, ``info["builtin"]`` whether they are the shipped model's."""
     import xsv_jax
+    from xsv_jax import weights
 
     matmul_dtype = None if precision == "float32" else precision
-
+    if checkpoint and random_weights:
+        raise UsageError("--random-weights and --checkpoint exclude each other")
     arch = None
     if config_path:
         try:
@@ -410,7 +428,7 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
     if checkpoint:
         from xsv_jax.loading import hub
 
-        info = {"weights": checkpoint, "random": False, "precision": precision}
+        info = {"weights": checkpoint, "random": False, "builtin": False, "precision": precision}
         if hub.is_hub_spec(checkpoint):
             try:
                 path = hub.load_from_hub(checkpoint, arch)  # downloads and converts only what is missing
@@ -430,9 +448,33 @@ def load_model(checkpoint: Optional[str], config_path: Optional[str], seed: int 
         except Exception as err:
             raise UsageError(f"cannot load checkpoint {path}: {_one_line(err)}{config_hint(err, config_path)}") from err
         return params, config, info
-    config = (arch or ModelConfig.tiny()).replace(track_head=None)
-    info = {"weights": "random", "random": True, "architecture": config_path or "built-in tiny", "precision": precision}
-    return xsv_jax.model.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
+    if random_weights or arch is not None:
+        config = (arch or ModelConfig.tiny()).replace(track_head=None)
+        info = {
+            "weights": "random",
+            "random": True,
+            "builtin": False,
+            "architecture": config_path or "built-in tiny",
+            "precision": precision,
+        }
+        return xsv_jax.model.precision.cast_matmul_weights(random_params(config, seed), matmul_dtype), config, info
+    training = weights.builtin_training_info()
+    if training is None:
+        raise UsageError(
+            f"this install has no shipped model ({weights.BUILTIN_MODEL}); give --checkpoint, or --random-weights"
+        )
+    params, config = xsv_jax.load_pretrained(
+        weights.builtin_model_dir(), skip=("track_head",), matmul_dtype=matmul_dtype
+    )
+    info = {
+        "weights": f"built-in {weights.BUILTIN_MODEL}",
+        "random": False,
+        "builtin": True,
+        "step": training["step"],
+        "trained_at": list(weights.builtin_image_hw()),
+        "precision": precision,
+    }
+    return params, config, info
 
 
 def config_hint(err: BaseException, config_path: Optional[str]) -> str:
@@ -863,7 +905,8 @@ def store_cameras(store: pathlib.Path) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def ground_truth_errors(store: pathlib.Path, frames: int, truth) -> dict:
-    """``compare_with_ground_truth`` on up to GROUND_TRUTH_FRAMES evenly spaced frames of the store."""
+    """``compare_with_ground_truth`` on up to GROUND_TRUTH_FRAMES evenly spaced frames of the store
+    (all of them in a stream of at most that many; the RPE is between consecutive compared frames)."""
     positions = np.unique(np.linspace(0, frames - 1, min(frames, GROUND_TRUTH_FRAMES)).round().astype(int))
     pred = read_frames(store, positions, ("frame_index", "depth", "world_points", "extrinsic"))
     gt = [truth(int(i)) for i in pred["frame_index"]]
@@ -872,6 +915,21 @@ def ground_truth_errors(store: pathlib.Path, frames: int, truth) -> dict:
     errors = compare_with_ground_truth(pred, pred["extrinsic"], _rebase(scene, truth(int(pred["frame_index"][0]))))
     errors["frames_compared"] = int(len(positions))
     return errors
+
+
+def format_accuracy(errors: dict) -> str:
+    """One line of :func:`ground_truth_errors`' result."""
+    pose = (
+        f"camera ATE {errors['ate']:.3f} ({100 * errors['ate_rel_path']:.1f}% of the path), "
+        f"RPE {errors['rpe_trans']:.3f} / {errors['rpe_rot']:.2f} deg"
+        if errors.get("ate") is not None
+        else "camera: one frame, no trajectory"
+    )
+    return (
+        f"accuracy vs the scene's ground truth over {errors['frames_compared']} frames: depth abs_rel "
+        f"{errors['depth_abs_rel']:.3f}, delta<1.25 {errors['depth_delta1']:.3f} (median-scaled); {pose}; "
+        f"points rel. error {errors['points_rel_err']:.3f}"
+    )
 
 
 def _rebase(scene: dict, first: dict) -> dict:
@@ -890,20 +948,25 @@ def _rebase(scene: dict, first: dict) -> dict:
 # ----------------------------------------------------------------------------- ground truth
 
 
-def _rotation_angle_deg(r: np.ndarray) -> np.ndarray:
-    cos = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
-
-
 def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict) -> dict:
     """Scale-aligned errors against the synthetic scene (one scale per sequence).
 
-    ``depth_abs_rel`` and ``depth_delta1`` (share with max ratio < 1.25) after median scaling;
-    ``points_rel_err``: mean point distance / median GT distance from the first camera, after
-    median-norm scaling; ``rotation_err_deg``: mean angle of R_pred R_gt^T;
-    ``center_err_rel``: mean camera-centre error after a least-squares scale, over the GT path's
-    mean distance from the first camera.
+    Args:
+      outputs: ``depth`` [S, H, W, 1] and ``world_points`` [S, H, W, 3] predicted.
+      extrinsic: [S, 3, 4] predicted camera-from-world.
+      scene: the ground truth, ``depth`` [S, H, W], ``points`` [S, H, W, 3], ``extrinsic``
+        [S, 3, 4], in the predicted cameras' world frame (the first camera's).
+
+    Returns:
+      ``depth_abs_rel`` and ``depth_delta1`` (share with max ratio < 1.25) after median scaling;
+      ``points_rel_err``: mean point distance / median GT distance from the first camera, after
+      median-norm scaling; ``ate``, ``rpe_trans``, ``rpe_rot`` (degrees):
+      :func:`xsv_jax.evaluation.metrics_pose.pose_metrics` (Sim(3)-aligned camera centres, in the
+      scene's units; None for a single frame) and ``ate_rel_path``: ATE over the length of the
+      ground-truth path through the frames compared.
     """
+    from xsv_jax.evaluation.metrics_pose import pose_metrics
+
     pred_d = outputs["depth"][..., 0].astype(np.float64)
     gt_d = scene["depth"].astype(np.float64)
     s = np.median(gt_d) / max(np.median(pred_d), 1e-12)
@@ -911,20 +974,31 @@ def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict)
     pts, gt_pts = outputs["world_points"].astype(np.float64), scene["points"].astype(np.float64)
     gt_norm = np.linalg.norm(gt_pts, axis=-1)
     sp = np.median(gt_norm) / max(np.median(np.linalg.norm(pts, axis=-1)), 1e-12)
-    rot = extrinsic[:, :, :3].astype(np.float64)
-    gt_rot = scene["extrinsic"][:, :, :3].astype(np.float64)
-    centers = -np.einsum("sji,sj->si", rot, extrinsic[:, :, 3])
-    gt_centers = -np.einsum("sji,sj->si", gt_rot, scene["extrinsic"][:, :, 3].astype(np.float64))
-    sc = float(np.sum(centers * gt_centers) / max(np.sum(centers * centers), 1e-12))
-    path = float(np.mean(np.linalg.norm(gt_centers, axis=-1)))
-    return {
+    errors = {
         "depth_abs_rel": float(np.mean(np.abs(s * pred_d - gt_d) / gt_d)),
         "depth_delta1": float(np.mean(ratio < 1.25)),
         "points_rel_err": float(np.mean(np.linalg.norm(sp * pts - gt_pts, axis=-1)) / np.median(gt_norm)),
-        "rotation_err_deg": float(np.mean(_rotation_angle_deg(rot @ np.swapaxes(gt_rot, 1, 2)))),
-        "center_err_rel": float(np.mean(np.linalg.norm(sc * centers - gt_centers, axis=-1)) / max(path, 1e-12)),
-        "note": "one scale per sequence (median depth / median point norm / least-squares centres)",
+        "ate": None,
+        "ate_rel_path": None,
+        "rpe_trans": None,
+        "rpe_rot": None,
+        "note": "one scale per sequence (median depth / median point norm / Sim(3) of the camera centres)",
     }
+    if len(extrinsic) >= 2:
+        pred_c2w, gt_c2w = _c2w(extrinsic), _c2w(scene["extrinsic"])
+        errors.update(pose_metrics(pred_c2w, gt_c2w))
+        path = float(np.sum(np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=-1)))
+        errors["ate_rel_path"] = errors["ate"] / path if path > 0 else None
+    return errors
+
+
+def _c2w(extrinsic: np.ndarray) -> np.ndarray:
+    """Camera-from-world ``[S, 3, 4]`` -> camera-to-world ``[S, 4, 4]`` float64."""
+    rot, t = extrinsic[:, :, :3].astype(np.float64), extrinsic[:, :, 3].astype(np.float64)
+    out = np.tile(np.eye(4), (len(extrinsic), 1, 1))
+    out[:, :3, :3] = np.swapaxes(rot, 1, 2)
+    out[:, :3, 3] = -np.einsum("sji,sj->si", rot, t)
+    return out
 
 
 # ----------------------------------------------------------------------------- main
@@ -1248,7 +1322,7 @@ def run_all(args: argparse.Namespace) -> list:
 
     def model():  # loaded once, after the first input opened (its errors come first)
         if not loaded:
-            loaded.append(load_model(args.checkpoint, args.config, args.seed, args.precision))
+            loaded.append(load_model(args.checkpoint, args.config, args.seed, args.precision, args.random_weights))
         return loaded[0]
 
     job = (
@@ -1314,7 +1388,9 @@ def run(
     if source.kind == "image_folder":
         folder_files = [p.name for p in image_utils.list_image_files(source.path)]
     params, config, model_info = (
-        load_model(args.checkpoint, args.config, args.seed, args.precision) if model is None else model()
+        load_model(args.checkpoint, args.config, args.seed, args.precision, args.random_weights)
+        if model is None
+        else model()
     )
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     console.info(
@@ -1460,11 +1536,10 @@ def _stream_and_write(
     if state_every(args, cache) and (out_dir / STATE_FILE).exists():
         summary["files"]["state"] = STATE_FILE
     stored = read_manifest(out_dir / "frames")["keys"]
-    if source.ground_truth is not None and not model_info["random"] and {"depth", "world_points"} <= set(stored):
+    if source.ground_truth is not None and {"depth", "world_points"} <= set(stored):
         summary["ground_truth"] = ground_truth_errors(out_dir / "frames", s, source.ground_truth)
-        console.info(
-            "vs ground truth: "
-            + ", ".join(f"{k} {v:.3f}" for k, v in summary["ground_truth"].items() if isinstance(v, float))
+        console.result(
+            format_accuracy(summary["ground_truth"]) + (" -- of RANDOM weights" if model_info["random"] else "")
         )
     text = json.dumps(summary, indent=1)
     safe_files.atomic_write(out_dir / "summary.json", lambda f: f.write(text), mode="w")

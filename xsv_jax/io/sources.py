@@ -25,7 +25,16 @@ import numpy as np
 
 from xsv_jax import images as image_utils
 
-__all__ = ["Frame", "Source", "open_source", "conform"]
+__all__ = [
+    "BUILTIN_SCENE_SEED",
+    "BUILTIN_SCENE_SPAN",
+    "BUILTIN_SCENE_TRAJECTORY",
+    "Frame",
+    "Source",
+    "builtin_scene",
+    "open_source",
+    "conform",
+]
 
 _STILL_ONLY = (".jpg", ".jpeg", ".bmp")  # image extensions that cannot hold several frames
 
@@ -47,8 +56,8 @@ class Source:
         path: the file, folder or device it reads (None for the scene).
         frames: iterator of ``Frame``.
         length: how many frames it will yield at most, when known in advance (else None).
-        ground_truth: for the synthetic scene, ``index -> dict`` of the frame's ground truth
-            (``scene.scene_frame``); None otherwise.
+        ground_truth: for the built-in scene, ``index -> dict`` of the frame's ground truth
+            (``ProceduralScene.render``); None otherwise.
         skipped: names of frames that could not be read and were skipped (filled while reading).
         stopped: why the stream ended before its end, if it did (filled while reading).
     """
@@ -173,9 +182,25 @@ def _one_line(err: BaseException) -> str:
     return text[0] if text else type(err).__name__
 
 
+#: The built-in scene: the procedural scene of this seed (``xsv_jax.scene.procedural_frames``),
+#: held out from the shipped model's training and evaluation seeds (``docs/model_card.md``).
+BUILTIN_SCENE_SEED = 500_000
+BUILTIN_SCENE_TRAJECTORY = "walk"
+#: frames per pass along its path (then back, and so on: the stream never ends)
+BUILTIN_SCENE_SPAN = 64
+
+
 def scene_hw(width: int) -> tuple[int, int]:
-    """(H, W) of the synthetic scene at target width ``width`` (4:3, multiples of 14)."""
-    return max(14, int(round(width * 0.75 / 14)) * 14), width
+    """(H, W) of the built-in scene at target width ``width``: square, as the shipped model
+    was trained."""
+    return width, width
+
+
+def builtin_scene():
+    """The built-in scene (a ``xsv_jax.scene.ProceduralScene``)."""
+    from xsv_jax.scene import ProceduralScene
+
+    return ProceduralScene.from_seed(BUILTIN_SCENE_SEED, BUILTIN_SCENE_TRAJECTORY)
 
 
 def open_source(
@@ -193,7 +218,8 @@ def open_source(
 
     Args:
         path: an image folder (files sorted by name), one image, a video or animated image;
-            None (and no ``camera``): the synthetic scene, ``scene.scene_frames``.
+            None (and no ``camera``): the built-in scene (:func:`builtin_scene`, endless, with
+            its ground truth in ``Source.ground_truth``).
         size: target width, a positive multiple of 14.
         camera: capture device number instead of ``path`` (OpenCV).
         start: skip the source's first ``start`` frames.
@@ -207,7 +233,6 @@ def open_source(
         ValueError, FileNotFoundError, NotADirectoryError, ImportError: bad settings, missing
             input, a device that does not open, no decoder for a video.
     """
-    from xsv_jax import scene as scene_mod
 
     if size <= 0 or size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {size}")
@@ -222,11 +247,12 @@ def open_source(
         frames = _camera_frames(camera, size)
         source.frames = _decoded_frames(itertools.islice(frames, start, None, stride), source, f"camera {camera}")
     elif path is None:
-        hw = scene_hw(size)
+        hw, scene = scene_hw(size), builtin_scene()
         gen = (
-            Frame(i, f"frame_{i:06d}", f["images"]) for i, f in scene_mod.scene_frames(hw, start=start, stride=stride)
+            Frame(i, f"frame_{i:06d}", f["images"])
+            for i, f in scene.frames(hw, BUILTIN_SCENE_SPAN, start=start, stride=stride)
         )
-        source = Source("synthetic_scene", None, gen, ground_truth=lambda i: scene_mod.scene_frame(i, hw))
+        source = Source("synthetic_scene", None, gen, ground_truth=lambda i: scene.render(i, hw, BUILTIN_SCENE_SPAN))
     else:
         src = pathlib.Path(path)
         if not src.exists():
