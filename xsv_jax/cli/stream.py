@@ -966,6 +966,7 @@ def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict)
       ground-truth path through the frames compared.
     """
     from xsv_jax.evaluation.metrics_pose import pose_metrics
+    from xsv_jax.geometry import closed_form_inverse_se3_np
 
     pred_d = outputs["depth"][..., 0].astype(np.float64)
     gt_d = scene["depth"].astype(np.float64)
@@ -985,20 +986,12 @@ def compare_with_ground_truth(outputs: dict, extrinsic: np.ndarray, scene: dict)
         "note": "one scale per sequence (median depth / median point norm / Sim(3) of the camera centres)",
     }
     if len(extrinsic) >= 2:
-        pred_c2w, gt_c2w = _c2w(extrinsic), _c2w(scene["extrinsic"])
+        pred_c2w = closed_form_inverse_se3_np(np.asarray(extrinsic, np.float64))
+        gt_c2w = closed_form_inverse_se3_np(np.asarray(scene["extrinsic"], np.float64))
         errors.update(pose_metrics(pred_c2w, gt_c2w))
         path = float(np.sum(np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=-1)))
         errors["ate_rel_path"] = errors["ate"] / path if path > 0 else None
     return errors
-
-
-def _c2w(extrinsic: np.ndarray) -> np.ndarray:
-    """Camera-from-world ``[S, 3, 4]`` -> camera-to-world ``[S, 4, 4]`` float64."""
-    rot, t = extrinsic[:, :, :3].astype(np.float64), extrinsic[:, :, 3].astype(np.float64)
-    out = np.tile(np.eye(4), (len(extrinsic), 1, 1))
-    out[:, :3, :3] = np.swapaxes(rot, 1, 2)
-    out[:, :3, 3] = -np.einsum("sji,sj->si", rot, t)
-    return out
 
 
 # ----------------------------------------------------------------------------- main

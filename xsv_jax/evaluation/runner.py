@@ -79,20 +79,11 @@ Predictor = Callable[[SequenceData, np.ndarray], dict]
 # ----------------------------------------------------------------------------- predictors
 
 
-def _c2w_from_extrinsic(extrinsic: np.ndarray) -> np.ndarray:
-    """Camera-from-world [S, 3, 4] -> camera-to-world [S, 4, 4]: ``[R^T | -R^T t]``."""
-    rot, trans = extrinsic[:, :, :3], extrinsic[:, :, 3]
-    out = np.tile(np.eye(4), (extrinsic.shape[0], 1, 1))
-    out[:, :3, :3] = np.swapaxes(rot, 1, 2)
-    out[:, :3, 3] = -np.einsum("sji,sj->si", rot, trans)
-    return out
-
-
 def model_predictor(params, config, cache) -> Predictor:
     """Stream the frames through the model: depth [S, H, W], c2w [S, 4, 4], points [S, H, W, 3]."""
     import jax.numpy as jnp
 
-    from xsv_jax.geometry import pose_encoding_to_extri_intri
+    from xsv_jax.geometry import closed_form_inverse_se3_np, pose_encoding_to_extri_intri
     from xsv_jax.stream import stream_scan
 
     def predict(seq: SequenceData, images: np.ndarray) -> dict:
@@ -100,7 +91,7 @@ def model_predictor(params, config, cache) -> Predictor:
         extrinsic, _ = pose_encoding_to_extri_intri(out["pose_enc"], tuple(images.shape[1:3]))
         return {
             "depth": np.asarray(out["depth"][..., 0], dtype=np.float64),
-            "c2w": _c2w_from_extrinsic(np.asarray(extrinsic, dtype=np.float64)),
+            "c2w": closed_form_inverse_se3_np(np.asarray(extrinsic, dtype=np.float64)),
             "points": np.asarray(out["world_points"], dtype=np.float64),
         }
 

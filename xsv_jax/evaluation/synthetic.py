@@ -36,6 +36,7 @@ import numpy as np
 from xsv_jax.evaluation.metrics_depth import depth_metrics
 from xsv_jax.evaluation.metrics_pose import pose_metrics
 from xsv_jax.evaluation.metrics_recon import align_reconstruction, recon_metrics
+from xsv_jax.geometry import closed_form_inverse_se3_np
 
 __all__ = [
     "BASELINE",
@@ -183,14 +184,6 @@ def stream_sequence(params, config, cache, images: np.ndarray, frames_per_step: 
     }
 
 
-def _c2w(extrinsic: np.ndarray) -> np.ndarray:
-    rot, t = extrinsic[:, :, :3].astype(np.float64), extrinsic[:, :, 3].astype(np.float64)
-    out = np.tile(np.eye(4), (len(extrinsic), 1, 1))
-    out[:, :3, :3] = np.swapaxes(rot, 1, 2)
-    out[:, :3, 3] = -np.einsum("sji,sj->si", rot, t)
-    return out
-
-
 def sequence_metrics(pred: dict, seq: dict, *, poses: bool = True) -> dict:
     """The module docstring's metrics of one streamed sequence against its ground truth.
 
@@ -204,8 +197,11 @@ def sequence_metrics(pred: dict, seq: dict, *, poses: bool = True) -> dict:
     nan = float("nan")
     pose = {"ate": nan, "rpe_trans": nan, "rpe_rot": nan}
     if poses:
-        pose = pose_metrics(_c2w(pred["extrinsic"]), _c2w(seq["extrinsic"]))
-    gt_c2w = _c2w(seq["extrinsic"])
+        pose = pose_metrics(
+            closed_form_inverse_se3_np(np.asarray(pred["extrinsic"], np.float64)),
+            closed_form_inverse_se3_np(np.asarray(seq["extrinsic"], np.float64)),
+        )
+    gt_c2w = closed_form_inverse_se3_np(np.asarray(seq["extrinsic"], np.float64))
     path = float(np.sum(np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=-1)))
     s = len(seq["depth"])
     frames = np.unique(np.linspace(0, s - 1, min(s, RECON_FRAMES)).round().astype(int))
@@ -243,7 +239,7 @@ def static_baseline(seq: dict) -> dict:
         "points": np.broadcast_to(rays, (s, h, w, 3)),
     }
     out = sequence_metrics(pred, seq, poses=False)
-    gt = _c2w(seq["extrinsic"])
+    gt = closed_form_inverse_se3_np(np.asarray(seq["extrinsic"], np.float64))
     centres = gt[:, :3, 3]
     rel = np.linalg.inv(gt[:-1]) @ gt[1:]
     path = float(np.sum(np.linalg.norm(np.diff(centres, axis=0), axis=-1)))
