@@ -37,7 +37,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import pathlib
 import time
 from typing import Any, Callable, Optional
@@ -489,15 +488,6 @@ def _programs_of(cfg: TrainConfig):
     )
 
 
-def _c2w(extrinsic: np.ndarray) -> np.ndarray:
-    """Camera-from-world ``[S, 3, 4]`` -> camera-to-world ``[S, 4, 4]``."""
-    rot, t = extrinsic[:, :, :3], extrinsic[:, :, 3]
-    out = np.tile(np.eye(4), (len(extrinsic), 1, 1))
-    out[:, :3, :3] = np.swapaxes(rot, 1, 2)
-    out[:, :3, 3] = -np.einsum("sji,sj->si", rot, t)
-    return out
-
-
 _EVAL_TERMS = ("total", "camera_unweighted", "depth_l1", "pmap_l1")
 
 
@@ -514,7 +504,7 @@ def evaluate(cfg: TrainConfig, params, scenes: Optional[Callable] = None) -> dic
 
     from xsv_jax.evaluation.metrics_depth import depth_metrics, weighted_mean_metrics
     from xsv_jax.evaluation.metrics_pose import pose_metrics
-    from xsv_jax.geometry import pose_encoding_to_extri_intri
+    from xsv_jax.geometry import closed_form_inverse_se3_np, pose_encoding_to_extri_intri
 
     _, _, eval_fn = _programs_of(cfg)
     scenes = scenes or _Scenes(cfg)
@@ -526,7 +516,10 @@ def evaluate(cfg: TrainConfig, params, scenes: Optional[Callable] = None) -> dic
         depth.append(depth_metrics(np.asarray(out["depth"][0]), batch["depth"][0], align="scale"))
         extrinsic, _ = pose_encoding_to_extri_intri(out["pose_enc"][0], tuple(cfg.image_size))
         pose.append(
-            pose_metrics(_c2w(np.asarray(extrinsic, np.float64)), _c2w(batch["extrinsic"][0].astype(np.float64)))
+            pose_metrics(
+                closed_form_inverse_se3_np(np.asarray(extrinsic, np.float64)),
+                closed_form_inverse_se3_np(batch["extrinsic"][0].astype(np.float64)),
+            )
         )
     mean_depth = weighted_mean_metrics(depth)
     result = {("loss" if k == "total" else k): float(np.mean([t[k] for t in terms])) for k in _EVAL_TERMS}
@@ -818,13 +811,9 @@ def export_model(run_dir, dest, *, step: Optional[int] = None) -> dict:
     Returns:
       the contents of ``training.json``.
     """
-    import shutil
-    import tempfile
-
     import jax
 
-    from xsv_jax.loading.converted import CONFIG_FILE as MODEL_CONFIG_FILE
-    from xsv_jax.loading.converted import PARAMS_FILE, save_params
+    from xsv_jax.loading.converted import write_model_dir
     from xsv_jax.model import network
 
     run_dir, dest = pathlib.Path(run_dir), pathlib.Path(dest)
@@ -859,20 +848,6 @@ def export_model(run_dir, dest, *, step: Optional[int] = None) -> dict:
         "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
         "eval": evals[-1] if evals else None,
     }
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{dest.name}.export-", dir=dest.parent))
-    try:
-        save_params(jax.tree.map(np.asarray, params), tmp / PARAMS_FILE)
-        (tmp / MODEL_CONFIG_FILE).write_text(model_config(cfg).to_json(), encoding="utf-8")
-        (tmp / TRAINING_FILE).write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
-        umask = os.umask(0)
-        os.umask(umask)
-        for path in (tmp, *tmp.iterdir()):  # mkdtemp's 0700 and the writer's modes -> the usual ones
-            os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask)
-        if dest.exists():
-            dest.rmdir()
-        tmp.rename(dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    params = jax.tree.map(np.asarray, params)
+    write_model_dir(dest, params, model_config(cfg), {TRAINING_FILE: json.dumps(info, indent=1) + "\n"})
     return info

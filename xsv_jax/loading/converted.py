@@ -45,6 +45,7 @@ __all__ = [
     "remove_stale_partials",
     "save_params",
     "sha256_of",
+    "write_model_dir",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -217,24 +218,39 @@ def convert_checkpoint(
         raise FileExistsError(f"output directory {out_dir} exists and is not empty")
     params, config, report = convert_state_dict(path, config, strict=strict, skip=skip, progress=progress)
     report["sha256"] = sha256_of(path)
+    summary = {
+        k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing", "unexpected", "mismatched")
+    }
+    summary["num_keys_loaded"] = len(report["loaded"])
+    write_model_dir(out_dir, params, config, {REPORT_FILE: json.dumps(summary, indent=1)})
+    return report
+
+
+def write_model_dir(out_dir: PathLike, params: dict, config: ModelConfig, extra_files: dict) -> None:
+    """Writes a model directory: ``params.safetensors``, ``config.json`` and ``extra_files``
+    (file name -> text), into a hidden sibling that is moved into place at the end (the
+    module docstring), with the usual modes of new files (mkdtemp's are 0700). Partial
+    directories of killed writers into ``out_dir`` are removed first; ``out_dir`` must be
+    absent or an empty folder (the caller checks, for its own message)."""
+    out_dir = pathlib.Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_partials(out_dir)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{_PARTIAL}-{os.getpid()}-", dir=out_dir.parent))
     try:
         save_params(params, tmp / PARAMS_FILE)
-        (tmp / CONFIG_FILE).write_text(config.to_json())
-        summary = {
-            k: report[k] for k in ("source", "sha256", "num_params", "skipped", "missing", "unexpected", "mismatched")
-        }
-        summary["num_keys_loaded"] = len(report["loaded"])
-        (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
+        (tmp / CONFIG_FILE).write_text(config.to_json(), encoding="utf-8")
+        for name, text in extra_files.items():
+            (tmp / name).write_text(text, encoding="utf-8")
+        umask = os.umask(0)
+        os.umask(umask)
+        for path in (tmp, *tmp.iterdir()):
+            os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask)
         if out_dir.exists():
             out_dir.rmdir()
         tmp.rename(out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return report
 
 
 def _directory_config(p: pathlib.Path) -> ModelConfig:
