@@ -137,27 +137,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         predict, method = oracle_predictor, "ground truth"
         run_info = {"model": {"weights": "ground truth (--oracle)", "random": False}, "settings": settings}
     else:
-        import jax
-        import numpy as np
-
-        from xsv_jax.cli.stream import RANDOM_WARNING, UsageError, load_model
-
-        try:
-            params, config, model_info = load_model(
-                args.checkpoint, args.config, args.seed, random_weights=args.random_weights
-            )
-        except UsageError as err:
-            print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
+        loaded = _load_model(args, console)
+        if loaded is None:
             return 2
-        if model_info["random"] and console.warnings:
-            print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
+        params, config, model_info = loaded
         cache = cache_config(args.cache_policy, args.max_tokens, args.pool_size, args.quant)
         predict, method = model_predictor(params, config, cache), args.cache_policy
-        model_info = dict(
-            model_info,
-            num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
-            seed=args.seed if model_info["random"] else None,
-        )
         settings.update(
             cache_policy=cache.policy,
             max_tokens=cache.max_tokens,
@@ -203,6 +188,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
+def _load_model(args, console) -> Optional[tuple]:
+    """``(params, config, model_info)`` of ``--checkpoint`` / ``--random-weights`` / the shipped
+    model (:func:`xsv_jax.cli.stream.load_model`), ``model_info`` with ``num_params`` and the
+    random ``seed``; warns of random weights. None after printing a one-line error."""
+    import jax
+    import numpy as np
+
+    from xsv_jax.cli.stream import RANDOM_WARNING, UsageError, load_model
+
+    try:
+        params, config, model_info = load_model(
+            args.checkpoint, args.config, args.seed, random_weights=args.random_weights
+        )
+    except UsageError as err:
+        print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
+        return None
+    if model_info["random"] and console.warnings:
+        print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
+    model_info = dict(
+        model_info,
+        num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+        seed=args.seed if model_info["random"] else None,
+    )
+    return params, config, model_info
+
+
 def _synthetic_settings(args) -> tuple:
     """(runs, frames, size) of ``xsv-eval synthetic``'s arguments; raises ValueError in one line."""
     from xsv_jax import weights
@@ -237,10 +248,6 @@ def _synthetic_settings(args) -> tuple:
 
 def _synthetic(args, console) -> int:
     """``xsv-eval synthetic`` (the module docstring)."""
-    import jax
-    import numpy as np
-
-    from xsv_jax.cli.stream import RANDOM_WARNING, UsageError, load_model
     from xsv_jax.evaluation import synthetic
 
     try:
@@ -250,18 +257,12 @@ def _synthetic(args, console) -> int:
         return 2
     enable_compile_cache(not args.no_compile_cache)
     console.configure_jax()
-    try:
-        params, config, model_info = load_model(
-            args.checkpoint, args.config, args.seed, random_weights=args.random_weights
-        )
-    except UsageError as err:
-        print(f"{PROG}: error: {escaped_message(err)}", file=sys.stderr)
+    loaded = _load_model(args, console)
+    if loaded is None:
         return 2
-    if model_info["random"] and console.warnings:
-        print(f"{PROG}: {RANDOM_WARNING.replace('this run shows', 'these metrics show')}", file=sys.stderr)
+    params, config, model_info = loaded
     out = pathlib.Path(args.out or pathlib.Path("eval_results") / "synthetic")
     out.mkdir(parents=True, exist_ok=True)
-    model_info = dict(model_info, num_params=int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))))
     settings = {
         "frames": list(frames),
         "seeds": list(range(synthetic.SEED_START, synthetic.SEED_START + args.seeds)),
