@@ -8,7 +8,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import xsv_jax
@@ -116,6 +116,37 @@ def test_a_padded_last_call_leaves_the_frames_it_holds_as_they_are(tiny):
         held[name] = whole["cache_bytes"]
     # the bounded run holds at most 2 frames' tokens, packed: less than the unbounded 8 frames in float
     assert held["xstream_int4@2f"] < held["unbounded"] / 4
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    per_step=st.sampled_from([2, 4]),
+    calls=st.integers(1, 2),
+    offset=st.sampled_from([-1, 0, 1]),
+    run=st.sampled_from(["unbounded", "xstream_int4@2f"]),
+)
+@example(per_step=4, calls=1, offset=1, run="unbounded")  # a last call of 1 frame and 3 of padding
+def test_any_length_streams_as_the_padded_whole(tiny, per_step, calls, offset, run):
+    """A sequence of n frames just under, at or just over a multiple of ``frames_per_step``:
+    n outputs of each kind, equal to the first n of the run over n rounded up to whole calls
+    (the same compiled program; the frames causal, the padding never cached). No batch axis:
+    stream_sequence streams one sequence."""
+    params, config = tiny
+    n = max(1, per_step * calls + offset)
+    whole_n = -(-n // per_step) * per_step
+    images = synthetic.render_sequence(synthetic.SEED_START, whole_n, HW)["images"]
+    cache = synthetic.parse_run(run).cache(config.tokens_per_frame(HW))
+    part = synthetic.stream_sequence(params, config, cache, images[:n], frames_per_step=per_step)
+    whole = synthetic.stream_sequence(params, config, cache, images, frames_per_step=per_step)
+    assert part["depth"].shape == (n, *HW) and part["points"].shape == (n, *HW, 3)
+    assert part["extrinsic"].shape == (n, 3, 4)
+    for key in ("depth", "points", "extrinsic"):
+        np.testing.assert_array_equal(part[key], whole[key][:n], err_msg=f"{run} {key}")
+    if n == whole_n:
+        assert part["cache_bytes"] == whole["cache_bytes"]
+    elif run == "unbounded":  # the padding frames are not in the cache: fewer bytes in use
+        assert 0 < part["cache_bytes"] < whole["cache_bytes"]
+    assert (part["s_per_frame"] is None) == (whole_n == per_step)
 
 
 @pytest.mark.slow  # compiles stream_scan for two caches (~45 s); the default tier's check is the one above
