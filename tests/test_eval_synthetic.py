@@ -118,7 +118,7 @@ def test_a_padded_last_call_leaves_the_frames_it_holds_as_they_are(tiny):
     assert held["xstream_int4@2f"] < held["unbounded"] / 4
 
 
-@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     per_step=st.sampled_from([2, 4]),
     calls=st.integers(1, 2),
@@ -126,11 +126,13 @@ def test_a_padded_last_call_leaves_the_frames_it_holds_as_they_are(tiny):
     run=st.sampled_from(["unbounded", "xstream_int4@2f"]),
 )
 @example(per_step=4, calls=1, offset=1, run="unbounded")  # a last call of 1 frame and 3 of padding
+@example(per_step=4, calls=1, offset=1, run="infinite@2f")  # a shared budget: one frame a call
 def test_any_length_streams_as_the_padded_whole(tiny, per_step, calls, offset, run):
     """A sequence of n frames just under, at or just over a multiple of ``frames_per_step``:
     n outputs of each kind, equal to the first n of the run over n rounded up to whole calls
-    (the same compiled program; the frames causal, the padding never cached). No batch axis:
-    stream_sequence streams one sequence."""
+    (the same compiled program; the frames causal, the padding never cached); a policy that
+    plans each frame's budgets streams one frame a call. No batch axis: stream_sequence
+    streams one sequence."""
     params, config = tiny
     n = max(1, per_step * calls + offset)
     whole_n = -(-n // per_step) * per_step
@@ -146,7 +148,24 @@ def test_any_length_streams_as_the_padded_whole(tiny, per_step, calls, offset, r
         assert part["cache_bytes"] == whole["cache_bytes"]
     elif run == "unbounded":  # the padding frames are not in the cache: fewer bytes in use
         assert 0 < part["cache_bytes"] < whole["cache_bytes"]
-    assert (part["s_per_frame"] is None) == (whole_n == per_step)
+    assert part["frames_per_step"] == (1 if run.startswith("infinite") else per_step)
+    assert (part["s_per_frame"] is None) == (n <= part["frames_per_step"])
+
+
+@pytest.mark.slow  # compiles a chunk program for each of the 13 default runs (~1 min)
+def test_every_default_run_streams(tiny, sequence):
+    """What ``xsv-eval synthetic`` runs without ``--runs``: each run streams the sequence (a policy
+    that plans each frame's budgets one frame a call) to finite outputs, each bounded run in
+    fewer cache bytes than the unbounded one."""
+    params, config = tiny
+    held = {}
+    for run in synthetic.default_runs((1, 2, 3)):
+        cache = run.cache(config.tokens_per_frame(HW))
+        pred = synthetic.stream_sequence(params, config, cache, sequence["images"], frames_per_step=4)
+        assert pred["depth"].shape == (len(sequence["images"]), *HW), run.name
+        assert all(np.isfinite(pred[k]).all() for k in ("depth", "points", "extrinsic")), run.name
+        held[run.name] = pred["cache_bytes"]
+    assert all(b < held["unbounded"] for name, b in held.items() if name != "unbounded"), held
 
 
 @pytest.mark.slow  # compiles stream_scan for two caches (~45 s); the default tier's check is the one above

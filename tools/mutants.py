@@ -270,11 +270,32 @@ MUTANTS = (
         ("tests/test_train_cli.py::test_export_writes_a_model_directory_that_the_loader_reads",),
     ),
     Mutant(
+        "the_default_model_is_random",
+        "xsv_jax/cli/stream.py",
+        "    if random_weights or arch is not None:",
+        "    if random_weights or arch is None:",
+        ("tests/test_shipped_model.py::test_make_stream_streams_the_shipped_model_and_prints_its_accuracy",),
+    ),
+    Mutant(
         "spans_paired_with_the_trajectories",
         "xsv_jax/training.py",
         "cfg.spans[(seed // n) % len(cfg.spans)]",
         "cfg.spans[seed % len(cfg.spans)]",
         ("tests/test_train_cli.py::test_spans_give_each_scene_the_first_frames_of_a_longer_path",),
+    ),
+    Mutant(
+        "synthetic_caches_the_padding_frames",
+        "xsv_jax/evaluation/synthetic.py",
+        "present = np.arange(frames_per_step) < len(chunk)",
+        "present = np.arange(frames_per_step) >= 0",
+        ("tests/test_eval_synthetic.py::test_any_length_streams_as_the_padded_whole",),
+    ),
+    Mutant(
+        "synthetic_streams_a_shared_budget_in_chunks",
+        "xsv_jax/evaluation/synthetic.py",
+        "frames_per_step = chunk_frames(cache.selector, frames_per_step)",
+        "frames_per_step = int(frames_per_step)",
+        ("tests/test_eval_synthetic.py::test_any_length_streams_as_the_padded_whole",),
     ),
     Mutant(
         "synthetic_keeps_the_padding_frames",

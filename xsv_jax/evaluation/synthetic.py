@@ -17,7 +17,8 @@ frames' tokens), and measures, per run:
   on :data:`RECON_POINTS` pixels drawn (seed 0) from :data:`RECON_FRAMES` evenly spaced frames,
   after the reference's Umeyama + ICP alignment (:func:`~xsv_jax.evaluation.metrics_recon.align_reconstruction`);
 * ``cache_bytes``: the cache in use after the last frame (:func:`xsv_jax.stream.cache_bytes_in_use`),
-  and ``s_per_frame``: the median wall time of a step (``frames_per_step`` frames) after the
+  and ``s_per_frame``: the median wall time of a step (``frames_per_step`` frames; one for
+  ``infinite`` and ``ovggt``, whose layers share a budget planned frame by frame) after the
   first one, per frame.
 
 The seeds start at :data:`SEED_START`, outside every range the shipped model was trained or
@@ -145,19 +146,22 @@ def render_sequence(
 
 
 def stream_sequence(params, config, cache, images: np.ndarray, frames_per_step: int = 4) -> dict:
-    """Streams ``images`` [S, H, W, 3] through the model, ``frames_per_step`` a call.
+    """Streams ``images`` [S, H, W, 3] through the model, ``frames_per_step`` a call (one for a
+    policy that plans each frame's budgets from the frame before: :func:`xsv_jax.stream.chunk_frames`).
 
     Returns:
       ``depth`` [S, H, W], ``extrinsic`` [S, 3, 4] (camera-from-world), ``points`` [S, H, W, 3]
       (NumPy), ``cache_bytes`` (in use after the last frame), ``s_per_frame`` (the median step
-      after the first, per frame; None for a single step).
+      after the first, per frame; None for a single step), ``frames_per_step`` (the frames of
+      a call).
     """
     import jax
     import jax.numpy as jnp
 
     from xsv_jax.geometry import pose_encoding_to_extri_intri
-    from xsv_jax.stream import cache_bytes_in_use, init_state, stream_chunk
+    from xsv_jax.stream import cache_bytes_in_use, chunk_frames, init_state, stream_chunk
 
+    frames_per_step = chunk_frames(cache.selector, frames_per_step)
     s, hw = len(images), tuple(images.shape[1:3])
     steps = -(-s // frames_per_step)
     state = init_state(config, cache, image_hw=hw, max_frames=steps * frames_per_step)
@@ -181,6 +185,7 @@ def stream_sequence(params, config, cache, images: np.ndarray, frames_per_step: 
         "points": pred["world_points"],
         "cache_bytes": int(cache_bytes_in_use(state)["total"]),
         "s_per_frame": float(np.median(times[1:]) / frames_per_step) if len(times) > 1 else None,
+        "frames_per_step": frames_per_step,
     }
 
 
