@@ -44,7 +44,7 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=10_000)
-    p.add_argument("--size", type=int, default=42, help="frame width (default 42: 28x42 frames)")
+    p.add_argument("--size", type=int, default=42, help="frame side (default 42: 42x42 frames)")
     p.add_argument("--max-tokens", type=int, default=256)
     p.add_argument("--chunk-frames", type=int, default=64)
     p.add_argument("--report", type=int, default=1000)

@@ -21,7 +21,7 @@ import _common
 
 def peak_rss(frames: int, size: int, out: str, extra: list) -> dict:
     """Runs ``xsv-stream --max-frames frames`` in a fresh process; returns its rc and peak RSS."""
-    argv = ["--max-frames", str(frames), "--size", str(size), "--out", out, "--no-progress", *extra]
+    argv = ["--random-weights", "--max-frames", str(frames), "--size", str(size), "--out", out, "--no-progress", *extra]
     result = {"rc": 0, "peak_rss_mib": _common.run_xsv_stream(argv) / 2**20}
     summary = json.load(open(f"{out}/summary.json"))
     result.update(
@@ -35,7 +35,7 @@ def peak_rss(frames: int, size: int, out: str, extra: list) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, nargs="+", default=[100, 2000])
-    p.add_argument("--size", type=int, default=56, help="frame width (default 56: 42x56 frames)")
+    p.add_argument("--size", type=int, default=56, help="frame side (default 56: 56x56 frames)")
     p.add_argument("--out", help="output directory (default: a temporary one)")
     p.add_argument("extra", nargs="*", help="more xsv-stream options (after --)")
     args = p.parse_args()
