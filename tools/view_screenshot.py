@@ -62,7 +62,11 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             argv = ["--out", f"{tmp}/out", "--no-progress", "-q", "--view-exit"]
             if args.random_weights:
-                argv += ["--random-weights", "--config", str(ROOT / "xsv_jax" / "weights" / "procedural_small" / "config.json")]
+                argv += [
+                    "--random-weights",
+                    "--config",
+                    str(ROOT / "xsv_jax" / "weights" / "procedural_small" / "config.json"),
+                ]
             if args.frames:
                 argv += ["--max-frames", str(args.frames)]
             summary = cli.run(cli.build_parser().parse_args(argv), view=view)
