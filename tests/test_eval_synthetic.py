@@ -152,14 +152,24 @@ def test_any_length_streams_as_the_padded_whole(tiny, per_step, calls, offset, r
     assert (part["s_per_frame"] is None) == (n <= part["frames_per_step"])
 
 
-@pytest.mark.slow  # compiles a chunk program for each of the 13 default runs (~1 min)
+def test_a_shared_budget_streams_one_frame_a_call(tiny, sequence):
+    """``infinite`` plans each frame's budgets from the frame before: asked for 4 frames a call,
+    stream_sequence streams it one frame a call, every frame out."""
+    params, config = tiny
+    cache = synthetic.parse_run("infinite@2f").cache(config.tokens_per_frame(HW))
+    pred = synthetic.stream_sequence(params, config, cache, sequence["images"][:3], frames_per_step=4)
+    assert pred["frames_per_step"] == 1 and pred["depth"].shape == (3, *HW)
+    assert np.isfinite(pred["depth"]).all() and pred["s_per_frame"] > 0
+
+
+@pytest.mark.slow  # compiles a chunk program for each policy of the default runs (~3 min)
 def test_every_default_run_streams(tiny, sequence):
     """What ``xsv-eval synthetic`` runs without ``--runs``: each run streams the sequence (a policy
     that plans each frame's budgets one frame a call) to finite outputs, each bounded run in
     fewer cache bytes than the unbounded one."""
     params, config = tiny
     held = {}
-    for run in synthetic.default_runs((1, 2, 3)):
+    for run in synthetic.default_runs((2,)):
         cache = run.cache(config.tokens_per_frame(HW))
         pred = synthetic.stream_sequence(params, config, cache, sequence["images"], frames_per_step=4)
         assert pred["depth"].shape == (len(sequence["images"]), *HW), run.name

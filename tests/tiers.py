@@ -146,6 +146,9 @@ SLOW_TESTS: dict[str, str] = {
     "test_ovggt.py::test_composes_with_every_storage_format":
         "test_three_layers_equal_the_numpy_rule_on_every_format; test_cache_oracle draws ovggt on every format",
     "test_ovggt.py::test_camera_trunk_on_a_storage_format[KTVT-2]": "[KCVT-4]",
+    "test_eval_synthetic.py::test_any_length_streams_as_the_padded_whole":
+        "test_a_padded_last_call_leaves_the_frames_it_holds_as_they_are (7 frames, 4 a call), "
+        "test_a_shared_budget_streams_one_frame_a_call",
 }
 # fmt: on
 

@@ -295,7 +295,7 @@ MUTANTS = (
         "xsv_jax/evaluation/synthetic.py",
         "frames_per_step = chunk_frames(cache.selector, frames_per_step)",
         "frames_per_step = int(frames_per_step)",
-        ("tests/test_eval_synthetic.py::test_any_length_streams_as_the_padded_whole",),
+        ("tests/test_eval_synthetic.py::test_a_shared_budget_streams_one_frame_a_call",),
     ),
     Mutant(
         "synthetic_keeps_the_padding_frames",
