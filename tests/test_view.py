@@ -2,9 +2,7 @@
 feeding it, and (marker ``browser``) the page rendered by headless Chromium showing the points."""
 
 import json
-import os
 import pathlib
-import signal
 import subprocess
 import sys
 import urllib.request
@@ -13,13 +11,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import count_calls, in_ci
+from conftest import REPO_ROOT, count_calls, in_ci
 from xsv_jax.cli import stream as cli
 
 pytest.importorskip("viser", reason="the view extra (viser) is not installed")
+sys.path.insert(0, str(REPO_ROOT / "tools"))
+import view_screenshot
+
 from xsv_jax.io.view import LiveView, camera_pose, confident, frustum_fov, subsample_frame
 
-CHROMIUM = pathlib.Path("/usr/bin/chromium")
+CHROMIUM = view_screenshot.CHROMIUM
 H, W = 30, 40
 RED = (255, 0, 0)
 
@@ -177,39 +178,7 @@ def red_pixels(png: pathlib.Path) -> int:
 
 def screenshot(url: str, tmp_path: pathlib.Path, name: str) -> pathlib.Path:
     """The page at ``url`` rendered by headless Chromium (software WebGL) as ``tmp_path/name``."""
-    png = tmp_path / name
-    cmd = [
-        str(CHROMIUM),
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--use-angle=swiftshader",
-        "--enable-unsafe-swiftshader",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        f"--user-data-dir={tmp_path / ('profile-' + name)}",
-        "--window-size=800,600",
-        "--virtual-time-budget=20000",
-        f"--screenshot={png}",
-        url,
-    ]
-    for attempt in range(2):  # headless Chromium has been seen to hang, rarely, on a loaded machine
-        proc = subprocess.Popen(
-            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
-        )
-        try:
-            _, err = proc.communicate(timeout=60)
-            break
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)  # the browser and its renderer / GPU processes
-            proc.communicate()
-            if attempt:
-                raise
-    assert proc.returncode == 0 and png.is_file(), err[-2000:]
-    return png
+    return view_screenshot.screenshot(url, tmp_path / name, tmp_path / ("profile-" + name))
 
 
 @pytest.mark.browser
@@ -226,3 +195,29 @@ def test_page_shows_the_points_in_chromium(view, tmp_path):
     view.frame_slider.value = 0  # scrubbed to no frame: the points go
     hidden = red_pixels(screenshot(view.url, tmp_path, "scrubbed.png"))
     assert hidden < empty + 0.1 * (shown - empty), (empty, shown, hidden)
+
+
+def _drawn_pixels(png: pathlib.Path) -> int:
+    """Pixels that are not the page's white background, in the canvas left of the GUI panel."""
+    rgb = np.asarray(Image.open(png).convert("RGB")).astype(int)[150:, : int(0.55 * 800)]
+    return int((rgb.min(axis=-1) < 200).sum())
+
+
+@pytest.mark.slow  # streams the shipped model through the view in a child process (~1 min)
+@pytest.mark.browser
+@pytest.mark.skipif(
+    not CHROMIUM.exists() and not in_ci(),
+    reason="needs /usr/bin/chromium (apt-get install chromium; CI installs it and fails without it)",
+)
+def test_the_screenshot_tool_shows_the_stream(view, tmp_path):
+    """tools/view_screenshot.py (the model card's pictures): make stream's run fed to the view, on
+    a page with more drawn than an empty view's."""
+    empty = _drawn_pixels(screenshot(view.url, tmp_path, "empty.png"))
+    png = tmp_path / "stream.png"
+    tool = REPO_ROOT / "tools" / "view_screenshot.py"
+    done = subprocess.run(
+        [sys.executable, str(tool), "--frames", "4", "--out", str(png)], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "4 frames of the built-in scene" in done.stdout
+    assert _drawn_pixels(png) > empty + 3000, (empty, _drawn_pixels(png))

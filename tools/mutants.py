@@ -298,6 +298,13 @@ MUTANTS = (
         ("tests/test_eval_synthetic.py::test_a_shared_budget_streams_one_frame_a_call",),
     ),
     Mutant(
+        "screenshot_tool_feeds_no_view",
+        "tools/view_screenshot.py",
+        "summary = cli.run(cli.build_parser().parse_args(argv), view=view)",
+        "summary = cli.run(cli.build_parser().parse_args(argv), view=None)",
+        ("tests/test_view.py::test_the_screenshot_tool_shows_the_stream",),
+    ),
+    Mutant(
         "synthetic_keeps_the_padding_frames",
         "xsv_jax/evaluation/synthetic.py",
         "keep = slice(0, int(present.sum()))",

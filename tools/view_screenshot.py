@@ -13,7 +13,9 @@ Needs the view extra (viser) and ``/usr/bin/chromium`` (``apt-get install chromi
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
+import signal
 import subprocess
 import sys
 import tempfile
@@ -22,8 +24,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 CHROMIUM = pathlib.Path("/usr/bin/chromium")
 
 
-def screenshot(url: str, png: pathlib.Path, profile: pathlib.Path, size: tuple[int, int]) -> None:
-    """The page at ``url`` rendered by headless Chromium as ``png``."""
+def screenshot(url: str, png: pathlib.Path, profile: pathlib.Path, size: tuple[int, int] = (800, 600)) -> pathlib.Path:
+    """The page at ``url`` rendered by headless Chromium (software WebGL) as ``png``; Chromium's
+    own profile in ``profile``. Raises RuntimeError (with Chromium's last output) if no image came."""
     cmd = [
         str(CHROMIUM),
         "--headless",
@@ -31,6 +34,7 @@ def screenshot(url: str, png: pathlib.Path, profile: pathlib.Path, size: tuple[i
         "--disable-gpu",
         "--use-angle=swiftshader",
         "--enable-unsafe-swiftshader",
+        "--disable-quic",
         "--no-first-run",
         "--disable-background-networking",
         "--disable-component-update",
@@ -41,7 +45,21 @@ def screenshot(url: str, png: pathlib.Path, profile: pathlib.Path, size: tuple[i
         f"--screenshot={png}",
         url,
     ]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=120)
+    for attempt in range(2):  # headless Chromium has been seen to hang, rarely, on a loaded machine
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+        )
+        try:
+            _, err = proc.communicate(timeout=60)
+            break
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # the browser and its renderer / GPU processes
+            proc.communicate()
+            if attempt:
+                raise
+    if proc.returncode != 0 or not pathlib.Path(png).is_file():
+        raise RuntimeError(f"chromium made no screenshot (exit {proc.returncode}): {err[-2000:]}")
+    return pathlib.Path(png)
 
 
 def main() -> int:
