@@ -463,9 +463,7 @@ def load_model(
         raise UsageError(
             f"this install has no shipped model ({weights.BUILTIN_MODEL}); give --checkpoint, or --random-weights"
         )
-    params, config = xsv_jax.load_pretrained(
-        weights.builtin_model_dir(), skip=("track_head",), matmul_dtype=matmul_dtype
-    )
+    params, config = weights.load_shipped_model(skip=("track_head",), matmul_dtype=matmul_dtype)
     info = {
         "weights": f"built-in {weights.BUILTIN_MODEL}",
         "random": False,

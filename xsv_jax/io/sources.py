@@ -233,7 +233,6 @@ def open_source(
         ValueError, FileNotFoundError, NotADirectoryError, ImportError: bad settings, missing
             input, a device that does not open, no decoder for a video.
     """
-
     if size <= 0 or size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {size}")
     if stride < 1 or start < 0 or (max_frames is not None and max_frames < 1):

@@ -44,12 +44,12 @@ def builtin_image_hw() -> Optional[tuple[int, int]]:
     return None if info is None else tuple(info["run_config"]["data"]["image_size"])
 
 
-def load_shipped_model(*, matmul_dtype: Optional[str] = None) -> tuple:
+def load_shipped_model(*, skip=(), matmul_dtype: Optional[str] = None) -> tuple:
     """``params, config`` of the shipped model (:func:`xsv_jax.load_pretrained` of
-    :func:`builtin_model_dir`); ``matmul_dtype`` as there. Raises FileNotFoundError when this
-    install has no shipped model."""
+    :func:`builtin_model_dir`); ``skip`` and ``matmul_dtype`` as there. Raises FileNotFoundError
+    when this install has no shipped model."""
     from xsv_jax.loading import load_pretrained
 
     if builtin_training_info() is None:
         raise FileNotFoundError(f"this install has no shipped model ({builtin_model_dir()} is missing)")
-    return load_pretrained(builtin_model_dir(), matmul_dtype=matmul_dtype)
+    return load_pretrained(builtin_model_dir(), skip=skip, matmul_dtype=matmul_dtype)
