@@ -281,43 +281,44 @@ def evaluate_synthetic(
 
     tokens = config.tokens_per_frame(tuple(image_hw))
     rows = []
+
+    def add(run: str, policy: str, budget_frames, max_tokens, length: int, seed: int, metrics: dict, pred) -> None:
+        row = {
+            "run": run,
+            "policy": policy,
+            "budget_frames": budget_frames,
+            "max_tokens": max_tokens,
+            "frames": int(length),
+            "seed": int(seed),
+            **metrics,
+            "cache_bytes": None if pred is None else pred["cache_bytes"],
+            "s_per_frame": None if pred is None else pred["s_per_frame"],
+        }
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+
     bar = tqdm(total=len(frames) * seeds * len(runs), disable=not progress, desc="xsv-eval synthetic")
     try:
         for length in frames:
             for seed in range(SEED_START, SEED_START + seeds):
                 seq = render_sequence(seed, length, image_hw, trajectory)
                 if baseline:
-                    row = {
-                        "run": BASELINE,
-                        "policy": BASELINE,
-                        "budget_frames": None,
-                        "max_tokens": None,
-                        "frames": int(length),
-                        "seed": int(seed),
-                        **static_baseline(seq),
-                        "cache_bytes": None,
-                        "s_per_frame": None,
-                    }
-                    rows.append(row)
-                    if on_row is not None:
-                        on_row(row)
+                    add(BASELINE, BASELINE, None, None, length, seed, static_baseline(seq), None)
                 for run in runs:
                     cache = run.cache(tokens)
                     pred = stream_sequence(params, config, cache, seq["images"], frames_per_step)
-                    row = {
-                        "run": run.name,
-                        "policy": run.policy,
-                        "budget_frames": run.budget_frames,
-                        "max_tokens": None if run.budget_frames is None else cache.max_tokens,
-                        "frames": int(length),
-                        "seed": int(seed),
-                        **sequence_metrics(pred, seq),
-                        "cache_bytes": pred["cache_bytes"],
-                        "s_per_frame": pred["s_per_frame"],
-                    }
-                    rows.append(row)
-                    if on_row is not None:
-                        on_row(row)
+                    max_tokens = None if run.budget_frames is None else cache.max_tokens
+                    add(
+                        run.name,
+                        run.policy,
+                        run.budget_frames,
+                        max_tokens,
+                        length,
+                        seed,
+                        sequence_metrics(pred, seq),
+                        pred,
+                    )
                     bar.update(1)
                 del seq
     finally:
