@@ -64,6 +64,8 @@ def pytest_configure(config):
     _REQUIRED["fixtures"] = fixtures_required(config)
     if not hasattr(config, "workerinput"):  # the main process, before xdist starts workers
         _share_compilations()
+        if is_default_tier(config):
+            _compile_for_speed()
     if _REQUIRED["fixtures"] and not TINY.is_dir():
         raise pytest.UsageError(
             f"reference fixtures required (--require-fixtures or CI set) but {TINY} is not a "
@@ -73,7 +75,8 @@ def pytest_configure(config):
 
 #: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
 #: hands out whole modules in collection order, so starting these first keeps one long module
-#: from running alone at the end. Modules not listed follow in their usual order.
+#: from running alone at the end (the default tier's end is then modules of a few seconds).
+#: Modules not listed follow in their usual order.
 SLOW_MODULES_FIRST = (
     "test_mutants.py",
     "test_config_space.py",
@@ -83,6 +86,13 @@ SLOW_MODULES_FIRST = (
     "test_stream.py",
     "test_stream_programs.py",
     "test_cli_stream.py",
+    "test_ovggt.py",
+    "test_train_cli.py",
+    "test_eval_synthetic.py",
+    "test_conftest.py",
+    "test_parity.py",
+    "test_checkpoint.py",
+    "test_resume.py",
     "test_distributed.py",
     "test_compression_parity.py",
     "test_train_stream.py",
@@ -141,6 +151,32 @@ def _mark_the_slow_tier(config, items) -> None:
     stale = tiers.unmatched(item.nodeid for item in items) if whole_suite and not config.option.keyword else []
     if stale:
         raise pytest.UsageError(f"tests/tiers.py names tests that were not collected: {stale}")
+
+
+#: The XLA flag of a default-tier run: LLVM's optimization level 0 for the CPU programs. The
+#: suite's time is mostly XLA compiling small programs that then run for milliseconds, and
+#: level 0 halves the backend's compile (the default tier: 9.2 -> 7.2 minutes on 2 cores). The
+#: programs compute the same operations in the same order; LLVM's optimizations still change
+#: the last bits of some results (about 1e-6 relative), inside every parity bound of the
+#: suite. ``make test-all`` (CI) compiles at XLA's default level, as users run.
+DEFAULT_TIER_XLA_FLAG = "--xla_backend_optimization_level=0"
+
+
+def is_default_tier(config) -> bool:
+    """Whether this run is the default tier: ``-m "not slow"``, as ``make test`` runs it."""
+    return " ".join((config.option.markexpr or "").split()) == "not slow"
+
+
+def _compile_for_speed() -> None:
+    """Adds :data:`DEFAULT_TIER_XLA_FLAG` to ``$XLA_FLAGS`` before JAX starts its CPU backend:
+    this process, the xdist workers and every process a test starts read it from there."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise pytest.UsageError("the JAX backend started before the conftest could set XLA_FLAGS")
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if DEFAULT_TIER_XLA_FLAG not in flags:
+        os.environ["XLA_FLAGS"] = " ".join([*flags, DEFAULT_TIER_XLA_FLAG])
 
 
 def _share_compilations() -> None:

@@ -10,6 +10,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import types
 
 import pytest
 
@@ -35,7 +36,7 @@ def probe(tmp_path_factory):
 
 
 def _pytest(probe: pathlib.Path, fixtures: pathlib.Path, *args: str, ci: str | None = None):
-    env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS")}
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS", "XLA_FLAGS")}
     env.update(
         XSV_FIXTURES=str(fixtures),
         JAX_PLATFORMS="cpu",
@@ -92,6 +93,38 @@ def test_session_shares_one_compilation_cache():
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     assert path and os.path.isdir(path)
     assert jax.config.jax_compilation_cache_dir == path
+
+
+FLAGS_PROBE = """
+import os
+
+print("XLA_FLAGS=" + repr(os.environ.get("XLA_FLAGS", "")))  # at collection, in every tier
+
+
+def test_flags():
+    pass
+"""
+
+
+@pytest.mark.parametrize(
+    "markexpr, default_tier",
+    [("not slow", True), (" not  slow ", True), ("", False), ("slow", False), ("not x", False)],
+)
+def test_the_default_tier_is_the_run_that_leaves_out_the_slow_tier(markexpr, default_tier):
+    from conftest import is_default_tier
+
+    config = types.SimpleNamespace(option=types.SimpleNamespace(markexpr=markexpr))
+    assert is_default_tier(config) == default_tier
+
+
+def test_the_default_tier_alone_compiles_at_optimization_level_0(tmp_path):
+    """``make test`` (``-m "not slow"``) runs with XLA's CPU backend at LLVM level 0, for the
+    processes it starts too (``make test-all`` at XLA's default: the test above)."""
+    from conftest import DEFAULT_TIER_XLA_FLAG
+
+    (tmp_path / "test_probe.py").write_text(FLAGS_PROBE)
+    res = _pytest(tmp_path, tmp_path, "-s", "-m", "not slow")
+    assert res.returncode == 0 and DEFAULT_TIER_XLA_FLAG in res.stdout, res.stdout + res.stderr
 
 
 def test_slow_modules_listed_first_exist_and_run_first(request):

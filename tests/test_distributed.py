@@ -55,7 +55,9 @@ def _env() -> dict:
         JAX_PLATFORMS="cpu",
         PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]),
     )
-    env.pop("XLA_FLAGS", None)
+    flags = [f for f in env.pop("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
+    if flags:  # the run's compile flags (the default tier's optimization level), not its devices
+        env["XLA_FLAGS"] = " ".join(flags)
     return env
 
 

@@ -14,16 +14,16 @@ from xsv_jax.io.pointcloud import read_ply
 from xsv_jax.io.select import PointSelection, background_mask, sky_mask
 from xsv_jax.io.store import load_store, read_manifest
 
-FRAMES, SIZE, HW = 3, "84", (56, 84)
+FRAMES, SIZE, HW = 3, "84", (84, 84)  # test_cli_stream.py's frame size: the same compiled program
 
 
 def _frames(folder):
-    """96 x 64 images (84 x 56 after preprocessing) with a black band on the left and a white
+    """96 x 96 images (84 x 84 after preprocessing) with a black band on the left and a white
     band on the right, noise in between."""
     folder.mkdir()
     rng = np.random.default_rng(3)
     for i in range(FRAMES):
-        img = rng.integers(30, 220, (64, 96, 3), dtype=np.uint8)
+        img = rng.integers(30, 220, (96, 96, 3), dtype=np.uint8)
         img[:, :30] = 0
         img[:, -30:] = 255
         Image.fromarray(img).save(folder / f"{i:03d}.png")

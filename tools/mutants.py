@@ -475,6 +475,14 @@ MUTANTS = (
         "def _upward():\n    from xsv_jax.stream import core  # noqa: F401\n\n\ndef gather_tokens(",
         ("tests/test_package.py::test_imports_run_down_the_layers",),
     ),
+    # the default tier's compile flag (tests/conftest.py)
+    Mutant(
+        "default_tier_compiles_at_the_default_level",
+        "tests/conftest.py",
+        "        if is_default_tier(config):\n            _compile_for_speed()",
+        "        if False:\n            _compile_for_speed()",
+        ("tests/test_conftest.py::test_the_default_tier_alone_compiles_at_optimization_level_0",),
+    ),
 )
 
 
