@@ -21,9 +21,10 @@ ROW_KEYS = {
 
 
 def test_small_run_writes_the_schema(tmp_path, capsys):
-    """Two runs: ``unbounded`` alone, then ``--resume`` with ``xstream_int4`` added, which keeps
-    the first run's ``unbounded`` as it was (its timings bit for bit) and runs only the other;
-    the result's schema, rows and summary."""
+    """Three runs: ``unbounded`` alone, then ``--resume`` with ``xstream_int4`` added, which keeps
+    the first run's ``unbounded`` as it was (its timings bit for bit) and runs only the other,
+    then ``--resume`` with ``xstream_prune`` alone, which keeps both; the result's schema, rows
+    and summary."""
     path = tmp_path / "out" / "bench.json"
     policies = ["unbounded", "xstream_int4"]  # the notebook runs all four
     argv = ["--small", "--frames", "3", "--json", str(path), "--no-progress"]
@@ -72,6 +73,12 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
             assert row["latency_vs_first"] == row["latency_ms"] / per["1"]["latency_ms"]
     assert summary["xstream_int4"]["3"]["unbounded_cache_ratio"] > 1
     assert "unbounded/this bytes" in printed
+    # one policy a run: what the file holds stays
+    assert bench.main([*argv, "--policies", "xstream_prune", "--resume"]) == 0
+    third = json.loads(path.read_text())
+    assert list(third["policies"]) == [*policies, "xstream_prune"]
+    assert {k: third["policies"][k] for k in policies} == res["policies"]
+    assert set(third["summary"]) == set(third["policies"])
 
 
 def test_resume_refuses_other_settings_and_bad_report_frames(tmp_path, capsys):

@@ -475,6 +475,13 @@ MUTANTS = (
         "def _upward():\n    from xsv_jax.stream import core  # noqa: F401\n\n\ndef gather_tokens(",
         ("tests/test_package.py::test_imports_run_down_the_layers",),
     ),
+    Mutant(
+        "bench_resume_drops_the_policies_not_asked_for",
+        "xsv_jax/cli/bench.py",
+        '    result["policies"].update(done)  # every policy it holds',
+        '    result["policies"].update({k: v for k, v in done.items() if k in policies})  # every policy it holds',
+        ("tests/test_bench.py::test_small_run_writes_the_schema",),
+    ),
     # the default tier's compile flag (tests/conftest.py)
     Mutant(
         "default_tier_compiles_at_the_default_level",

@@ -18,8 +18,9 @@ holds its latency, the cache's valid tokens and bytes in use (and allocated), th
 The default model is the released architecture (random weights, no track head) at 112 x 154;
 ``--small`` uses the built-in tiny model at 56 x 84 for quick runs. Prints a table and writes
 JSON (default ``bench_results/bench.json``), rewritten after each policy; ``--resume`` keeps
-the policies an earlier run of the same settings wrote there and runs only the others, so a
-long benchmark can be taken in pieces. At the report frames (``--report-frames``, default 1, 2,
+every policy an earlier run of the same settings wrote there (asked for again or not) and runs
+only the asked-for policies it lacks, so a long benchmark can be taken in pieces, one policy a
+run. At the report frames (``--report-frames``, default 1, 2,
 4, ... and N) the summary gives each policy's latency (the median over the 11 frames around
 the report frame) and cache bytes, their ratios to ``unbounded``'s, and the latency relative
 to the first report frame (a bounded policy's flatness once its budget is full).
@@ -208,8 +209,8 @@ def run_benchmark(
       model_name: recorded in the result.
       report: the 1-based frames the tables and the summary report (default
         :func:`report_frames`).
-      previous: an earlier result of the same settings (:func:`compatible`) whose policies are
-        kept instead of run again.
+      previous: an earlier result of the same settings (:func:`compatible`): its policies are
+        kept (first, in its order), and those of ``policies`` it holds are not run again.
       on_policy: called with the result after each policy (the CLI writes the JSON there).
 
     Returns:
@@ -246,9 +247,9 @@ def run_benchmark(
         "policies": {},
     }
     done = {} if previous is None else previous["policies"]
+    result["policies"].update(done)  # every policy it holds, asked for again or not
     for name in policies:
         if name in done:
-            result["policies"][name] = done[name]
             continue
         cache = policy_cache(name, max_tokens, pool_size)
         result["policies"][name] = bench_policy(params, config, cache, video, progress=progress)
