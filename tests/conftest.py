@@ -155,10 +155,10 @@ def _mark_the_slow_tier(config, items) -> None:
 
 #: The XLA flag of a default-tier run: LLVM's optimization level 0 for the CPU programs. The
 #: suite's time is mostly XLA compiling small programs that then run for milliseconds, and
-#: level 0 halves the backend's compile (the default tier: 9.2 -> 7.2 minutes on 2 cores). The
-#: programs compute the same operations in the same order; LLVM's optimizations still change
-#: the last bits of some results (about 1e-6 relative), inside every parity bound of the
-#: suite. ``make test-all`` (CI) compiles at XLA's default level, as users run.
+#: level 0 halves the backend's compile (docs/testing.md has the times). The programs compute
+#: the same operations in the same order; LLVM's optimizations still change the last bits of
+#: some results (about 1e-6 relative), inside every parity bound of the suite. ``make
+#: test-all`` (CI) compiles at XLA's default level, as users run.
 DEFAULT_TIER_XLA_FLAG = "--xla_backend_optimization_level=0"
 
 

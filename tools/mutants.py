@@ -475,6 +475,7 @@ MUTANTS = (
         "def _upward():\n    from xsv_jax.stream import core  # noqa: F401\n\n\ndef gather_tokens(",
         ("tests/test_package.py::test_imports_run_down_the_layers",),
     ),
+    # xsv-bench
     Mutant(
         "bench_resume_drops_the_policies_not_asked_for",
         "xsv_jax/cli/bench.py",

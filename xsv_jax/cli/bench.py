@@ -20,10 +20,10 @@ The default model is the released architecture (random weights, no track head) a
 JSON (default ``bench_results/bench.json``), rewritten after each policy; ``--resume`` keeps
 every policy an earlier run of the same settings wrote there (asked for again or not) and runs
 only the asked-for policies it lacks, so a long benchmark can be taken in pieces, one policy a
-run. At the report frames (``--report-frames``, default 1, 2,
-4, ... and N) the summary gives each policy's latency (the median over the 11 frames around
-the report frame) and cache bytes, their ratios to ``unbounded``'s, and the latency relative
-to the first report frame (a bounded policy's flatness once its budget is full).
+run. At the report frames (``--report-frames``, default 1, 2, 4, ... and N) the summary gives
+each policy's latency (the median over the 11 frames around the report frame) and cache bytes,
+their ratios to ``unbounded``'s, and the latency relative to the first report frame (a bounded
+policy's flatness once its budget is full).
 """
 
 from __future__ import annotations
@@ -248,9 +248,7 @@ def run_benchmark(
     }
     done = {} if previous is None else previous["policies"]
     result["policies"].update(done)  # every policy it holds, asked for again or not
-    for name in policies:
-        if name in done:
-            continue
+    for name in (p for p in policies if p not in done):
         cache = policy_cache(name, max_tokens, pool_size)
         result["policies"][name] = bench_policy(params, config, cache, video, progress=progress)
         result["summary"] = summarize(result)
