@@ -1,7 +1,8 @@
 """Every cache policy and storage format against a NumPy re-statement of its rule, over drawn
 settings (Hypothesis): tokens per call, heads, batch, budget in every range of the blockwise
 attention, pool size, quantization mode / bits / group, frames per call (the one-frame path and
-chunks) and frames the stream leaves out.
+chunks), frames the stream leaves out, and whether the stream's length is told (a bounded cache
+it would never fill is then sized by it).
 
 Bounds: kept ids and stored K / V **identical** (a draw whose top-k boundary lies within a few
 float32 ulp, which no float32 implementation can decide, is rejected and replaced) (the oracle's
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import oracle
@@ -55,13 +56,16 @@ def cache_settings(draw):
         frames = draw(st.integers(1, max_calls))
         max_tokens = n
     else:
-        max_calls = 1
         max_tokens = target
         store = {"sliding_window": max_tokens, "infinite": max(max_tokens, n), "ovggt": max(max_tokens, n)}.get(
             policy, max(max_tokens, 2 * n)
         )
         fill = math.ceil((store + 1) / n)  # frames until the first selection
         frames = draw(st.integers(1, min(fill + 6, MAX_CALLS)))
+        # the stream's length told (its calls, padding included: a cache it never fills is sized
+        # by it) or not
+        calls = math.ceil(frames / c) * c
+        max_calls = draw(st.one_of(st.none(), st.integers(calls, calls + 8)))
     mode = draw(st.sampled_from(MODES))
     return dict(
         policy=policy,
@@ -194,8 +198,19 @@ _SETTINGS = dict(
 DEFAULT_EXAMPLES = 30
 
 
+#: Always run besides the drawn ones: a quantized cache well past its budget, and a float one
+#: sized by a stream length it fills exactly (its last call ends at its last slot).
+EXPLICIT = (
+    dict(policy="xstream", n=5, max_tokens=12, max_calls=None, frames=6, c=1, quant="KCVT", stored=[True] * 6),
+    dict(policy="sink_window", n=6, max_tokens=30, max_calls=4, frames=4, c=2, quant=None, stored=[True] * 4),
+)
+_EXPLICIT_REST = dict(heads=2, batch=1, head_dim=64, pool=4, bits=4, group=64, seed=0)
+
+
 @settings(max_examples=int(os.environ.get("XSV_CACHE_ORACLE_EXAMPLES", DEFAULT_EXAMPLES)), **_SETTINGS)
 @given(cache_settings())
+@example(dict(EXPLICIT[0], **_EXPLICIT_REST))
+@example(dict(EXPLICIT[1], **_EXPLICIT_REST))
 def test_every_policy_and_format_equals_the_numpy_rule(p):
     checked(p)
 

@@ -8,7 +8,8 @@ frames at any position, frame 0 included). Oracles, with their bounds:
 * ``stream_step`` frame by frame, ``stream_chunk`` (``c`` frames a call, the last call padded)
   and ``stream_scan`` (``chunk=c``) agree: the same ``frame_valid`` and ``cache_len`` exactly;
   outputs within 1e-5 relative for float caches (the chunk's GEMMs run over ``c`` frames at
-  once, so XLA may round them differently), bit for bit at ``c = 1``;
+  once, so XLA may round them differently), bit for bit at ``c = 1`` (the scan: unless its
+  known length sized a float cache, which then attends in place, in another summation order);
 * the cache length follows the policy's rule from the frames the stream kept: ``+N`` a stored
   frame, capped at the policy's store (no cap unbounded);
 * with ``skip_nonfinite`` a bad frame (a NaN / Inf pixel, or a finite one whose tokens
@@ -159,6 +160,26 @@ def _init(config, program: Program):
         max_frames=MAX_FRAMES if not program.cache.bounded else None,
         query_points=_queries(program),
     )
+
+
+def _scan_attends_as_the_steps(config, program: Program) -> bool:
+    """Whether ``stream_scan``'s caches attend as the steps' do. The scan knows its length, so a
+    cache its budget never fills is sized by it (``holds_every_call``) and attends in place,
+    where the steps' float cache of budget size attends in two parts: another summation order
+    (1e-5 then, not bit for bit). A quantized cache attends over its work buffer either way."""
+    c = min(program.chunk, program.scan_frames)
+
+    def families(max_frames):
+        state = jax.eval_shape(
+            lambda: xsv_jax.init_state(
+                config, program.cache, image_hw=program.hw, batch=program.batch, max_frames=max_frames
+            )
+        )
+        return [(kv[0].spec.holds_every_call, kv[0].spec.quantizer) for kv in (state.global_kv, state.camera_kv)]
+
+    steps = families(MAX_FRAMES if not program.cache.bounded else None)
+    scan = families(-(-program.scan_frames // c) * c)
+    return all(a[0] == b[0] or a[1] is not None for a, b in zip(steps, scan))
 
 
 def _by_steps(params, config, program: Program, video: np.ndarray) -> dict:
@@ -332,7 +353,8 @@ def check_stream(program: Program, frames: int, bad: dict, seed: int) -> None:
             {k: steps[k][:, ok][:, clean[ok]] for k in FLOAT_KEYS},
             FLOAT_KEYS,
             where=where + " (stream_scan vs stream_step)",
-            **agree,
+            bound=agree["bound"],
+            exact=agree["exact"] and _scan_attends_as_the_steps(config, program),
         )
 
     if bad and program.skip_nonfinite:  # a skipped frame leaves the stream as if it never came

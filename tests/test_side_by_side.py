@@ -113,3 +113,25 @@ def test_kernel_benchmark_times_every_kernel_and_sums_a_step():
     assert summary["per_frame_s"]["step"] == pytest.approx({"jax": ours, "torch": 2 * ours})
     table = kernels.format_table(summary)
     assert "torch/ours" in table and "attention_9" in table and "step: jax" in table
+
+
+def test_cache_ops_benchmark_times_every_component(tmp_path):
+    import cache_ops
+
+    out = tmp_path / "cache_ops.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "cache_ops.py"), "--quick", "--json", str(out)]
+    done = subprocess.run(cmd, check=True, cwd=ROOT, env=_common.xsv_env(), capture_output=True, text=True)
+    assert "overhead" in done.stdout
+    result = json.loads(out.read_text())
+    assert result["schema"] == cache_ops.SCHEMA
+    rows = {(r["policy"], r["fill"]) for r in result["rows"]}
+    assert rows == {(p, f) for p in ("xstream_prune", "xstream_int4") for f in ("room", "full")}
+    for row in result["rows"]:
+        room = row["fill"] == "room"
+        for family in ("global", "camera"):
+            t = row[family]
+            assert all(t[c] >= 0 for c in cache_ops.COMPONENTS) and t["layer_step"] > 0
+            assert (t["length"] < t["store"]) if room else (t["length"] == t["store"]), (row["fill"], family)
+        assert row["per_frame_ms"]["overhead"] == pytest.approx(
+            row["per_frame_ms"]["layer_step"] - row["per_frame_ms"]["attention"]
+        )

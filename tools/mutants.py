@@ -146,8 +146,8 @@ MUTANTS = (
     Mutant(
         "overflow_not_poisoned",
         "xsv_jax/stream/core.py",
-        "overflow = before + n > state.global_kv[0].store",
-        "overflow = before + n > state.global_kv[0].store + n",
+        "return state.frame + jnp.cumsum(stored) - stored >= held",
+        "return state.frame + jnp.cumsum(stored) - stored > held",
         ("tests/test_stream_programs.py::test_unbounded_overflow_poisons_instead_of_overwriting",),
     ),
     Mutant(
@@ -206,8 +206,8 @@ MUTANTS = (
     Mutant(
         "left_out_frame_kept_in_quantized_unbounded",
         "xsv_jax/kvcache/cache.py",
-        "if self.spec.policy.bounded or self.spec.quantizer is not None:",
-        "if self.spec.policy.bounded:",
+        "if not self.spec.holds_every_call or self.spec.quantizer is not None:",
+        "if not self.spec.holds_every_call:",
         ("tests/test_cache_oracle.py::test_a_left_out_frame_leaves_a_quantized_unbounded_cache_as_it_was",),
     ),
     Mutant(
@@ -482,6 +482,28 @@ MUTANTS = (
         '    result["policies"].update(done)  # every policy it holds',
         '    result["policies"].update({k: v for k, v in done.items() if k in policies})  # every policy it holds',
         ("tests/test_bench.py::test_small_run_writes_the_schema",),
+    ),
+    # caches that cost what they hold (xsv_jax/kvcache/cache.py "Capacities")
+    Mutant(
+        "known_length_does_not_size_the_caches",
+        "xsv_jax/kvcache/cache.py",
+        "and max_calls * tokens_per_call <= cap.store:",
+        "and max_calls * tokens_per_call < 0:",
+        ("tests/test_cache_sizing.py",),
+    ),
+    Mutant(
+        "eviction_policies_sized_by_the_length",
+        "xsv_jax/kvcache/cache.py",
+        "if max_calls and policy.bounded and policy.keeps_prefix_until_full and",
+        "if max_calls and policy.bounded and",
+        ("tests/test_cache_sizing.py::test_stream_scan_sizes_by_its_video_and_eviction_policies_keep_their_budgets",),
+    ),
+    Mutant(
+        "sized_cache_overflow_not_poisoned",
+        "xsv_jax/stream/core.py",
+        "if kv is not None and kv[0].spec.holds_every_call:",
+        "if kv is not None and not kv[0].spec.policy.bounded:",
+        ("tests/test_cache_sizing.py::test_a_known_length_sizes_the_caches_by_what_they_hold",),
     ),
     # the default tier's compile flag (tests/conftest.py)
     Mutant(

@@ -428,8 +428,11 @@ def run(args: argparse.Namespace) -> dict:
     max_tokens = args.max_tokens or default_max_tokens(config, image_hw)
     previous = _previous(path, args, config, params, name, image_hw, frames, max_tokens) if args.resume else None
     if previous is not None:
-        kept = [p for p in args.policies if p in previous["policies"]]
-        console.info(f"{PROG}: resuming {path}: keeping {', '.join(kept) or 'none'}")
+        kept = list(previous["policies"])
+        todo = [p for p in args.policies if p not in previous["policies"]]
+        console.info(
+            f"{PROG}: resuming {path}: keeping {', '.join(kept) or 'none'}; running {', '.join(todo) or 'none'}"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(result):

@@ -103,6 +103,18 @@ trunk              layer can get (a share of
                    max_anchors)``
 =================  =========================  ======================
 
+A cache of a policy that keeps everything until its budget is full (``keeps_prefix_until_full``:
+``xstream``, ``sliding_window``, ``sink_window``) is sized by the stream when its length is
+known (``init_state(max_frames=)``; ``stream_scan`` always) and the stream never fills the
+budget: ``store = work = max_calls * N`` as for ``unbounded`` (``CacheSpec.holds_every_call``:
+filled in place, nothing selected, a call past ``max_calls`` poisons the stream's outputs). The
+camera trunk, one token a call, is the family this sizes down (``4 * max_frames`` slots a layer
+instead of ``max_tokens``). A budget-sized cache of such a policy still selects and gathers
+while its budget has room (the kept slots are then the valid ones, where they were): a
+``lax.cond`` that appended instead, and a gather of the past's kept slots with the call written
+after them, each made the released model's step slower on XLA:CPU (docs/benchmark.md, "What a
+bounded cache costs").
+
 Gradients through the cache
 ---------------------------
 The cache is an ordinary part of the differentiated program (``jax.grad`` through
@@ -291,6 +303,10 @@ class CacheSpec:
     straight_through: bool
     cap: Capacity
     n: int  # tokens per call
+    #: The store holds every call the stream makes (``unbounded``, or a policy that keeps its
+    #: prefix until full sized by the stream's length): nothing is ever selected, and a call
+    #: past the store overflows (the stream poisons its outputs).
+    holds_every_call: bool = False
 
     @property
     def packed(self) -> bool:
@@ -437,7 +453,7 @@ class LayerCache:
             queries=q_new,
             keys=lambda: k_score,
         )
-        idx = spec.policy.select(step)
+        idx = None if spec.holds_every_call else spec.policy.select(step)
         if idx is not None:
             k_s, v_s = _gather(k_s, idx), _gather(v_s, idx)
             ids = None if ids is None else jnp.take_along_axis(ids, idx, axis=1)
@@ -596,12 +612,12 @@ class LayerCache:
         def select(a, b):
             return jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
 
-        if self.spec.policy.bounded or self.spec.quantizer is not None:
+        if not self.spec.holds_every_call or self.spec.quantizer is not None:
             # (a quantized call re-quantizes the whole buffer: its groups' scales saw the call's
             # tokens, so the stored past changed too and only the old buffers undo it)
             return select(self, old)
-        # an unbounded float call only wrote past the old valid prefix: keeping the old length
-        # undoes it without touching (or copying) the buffers
+        # a float call into a cache that holds every call only wrote past the old valid prefix:
+        # keeping the old length undoes it without touching (or copying) the buffers
         return self.replace(length=jnp.where(keep, self.length, old.length), ids=select(self.ids, old.ids))
 
 
@@ -758,7 +774,7 @@ def init_kv_cache(
     heads: int,
     head_dim: int,
     tokens_per_call: int,
-    max_calls: int = 1,
+    max_calls: Optional[int] = None,
     dtype=jnp.float32,
     shared_budget: bool = False,
     frame_layout: Optional[tuple[int, tuple[int, int], tuple[int, int]]] = None,
@@ -766,6 +782,9 @@ def init_kv_cache(
 ) -> KVCache:
     """Empty caches for ``layers`` attentions of ``heads x head_dim`` with ``tokens_per_call``.
 
+    ``max_calls``: the calls the stream will make at most, or None when unknown (required for
+    ``policy="unbounded"``, its capacity; a policy that keeps its prefix until full holds
+    ``min(store, max_calls * tokens_per_call)`` slots, see "Capacities" in the module docstring).
     ``shared_budget``: the layers share one budget when the policy can (``shares_budget``, see
     :func:`begin_frame`); otherwise each layer is a family of one. ``frame_layout``: ``(special,
     (gh, gw), (H, W))`` when each call is a frame of ``H x W`` pixels, ``special`` tokens and a
@@ -782,13 +801,12 @@ def init_kv_cache(
     policy = policy.for_family(layers if shared_budget else 1)
     if frame_layout is not None:
         policy = policy.for_frames(*frame_layout)
-    spec = CacheSpec(
-        policy,
-        cache.quantizer(head_dim),
-        cache.straight_through,
-        policy.capacity(tokens_per_call, cache.max_tokens, max_calls),
-        tokens_per_call,
-    )
+    cap = policy.capacity(tokens_per_call, cache.max_tokens, max_calls or 1)
+    holds_every_call = not policy.bounded
+    if max_calls and policy.bounded and policy.keeps_prefix_until_full and max_calls * tokens_per_call <= cap.store:
+        # the stream never fills the budget: a cache sized by what it will hold, filled in place
+        cap, holds_every_call = Capacity(max_calls * tokens_per_call, max_calls * tokens_per_call), True
+    spec = CacheSpec(policy, cache.quantizer(head_dim), cache.straight_through, cap, tokens_per_call, holds_every_call)
     ids_shape = (batch, heads, spec.cap.store) if policy.evicts_before_attention else (batch, spec.cap.store)
     out = []
     for i in range(layers):

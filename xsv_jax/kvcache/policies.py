@@ -179,6 +179,11 @@ class CachePolicy(abc.ABC):
     #: Whether the family follows another family's history anchors (:meth:`with_anchors`,
     #: :meth:`anchor_sync`; OVGGT's camera trunk follows the global layers').
     follows_anchors: ClassVar[bool] = False
+    #: Whether :meth:`select` keeps the valid slots ``[0, T)`` as they are while they fit
+    #: (``T <= store``): nothing is dropped before the cache is full. Such a cache, when the
+    #: stream's length is known, is sized by it where it would never fill (``max_calls * n``
+    #: slots, filled in place; "Capacities" in :mod:`xsv_jax.kvcache.cache`).
+    keeps_prefix_until_full: ClassVar[bool] = False
 
     def for_family(self, layers: int) -> "CachePolicy":
         """This policy for a family of ``layers`` cached layers that share its budget."""
@@ -303,6 +308,7 @@ class XStream(CachePolicy):
     """
 
     name: ClassVar[str] = "xstream"
+    keeps_prefix_until_full: ClassVar[bool] = True
     default_quant: ClassVar[Optional[str]] = "KCVT"
     signals: ClassVar[tuple[str, ...]] = ("queries", "keys")
     pool_size: int = 16
@@ -324,6 +330,7 @@ class SlidingWindow(CachePolicy):
     """The last ``max_tokens`` positions (the reference's ``SlidingWindow`` mode)."""
 
     name: ClassVar[str] = "sliding_window"
+    keeps_prefix_until_full: ClassVar[bool] = True
 
     def capacity(self, n, max_tokens, max_calls):
         return _bounded_capacity(max_tokens, n)
@@ -354,6 +361,7 @@ class SinkWindow(CachePolicy):
     tokens, ``store = max(max_tokens, 2n)`` in all (so the sink and the current frame fit)."""
 
     name: ClassVar[str] = "sink_window"
+    keeps_prefix_until_full: ClassVar[bool] = True
 
     def capacity(self, n, max_tokens, max_calls):
         return _bounded_capacity(max(max_tokens, 2 * n), n)

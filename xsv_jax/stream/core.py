@@ -112,6 +112,8 @@ class StreamState:
 def _check_layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames: Optional[int]) -> int:
     """Tokens per frame, after the clear errors for settings that cannot work."""
     n = config.tokens_per_frame(image_hw)
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise ValueError(f"max_frames must be None or an int >= 1, got {max_frames!r}")
     if not cache.bounded and not max_frames:
         raise ValueError(f"policy={cache.policy!r} needs max_frames: the cache holds every frame of the stream")
     cache.check_tokens(n, config.aggregator.head_dim, "aggregator")
@@ -132,17 +134,21 @@ def init_state(
 ) -> StreamState:
     """An empty stream for frames of ``image_hw`` = (H, W).
 
-    ``max_frames`` is required for ``policy="unbounded"`` (its capacity); the bounded
-    policies ignore it. ``query_points`` (``[Q, 2]`` or ``[B, Q, 2]`` pixels) start tracking.
-    With ``mesh`` (:func:`xsv_jax.make_mesh`) the caches are placed on it: batch over ``data``,
-    heads over ``model`` (:mod:`xsv_jax.parallel.sharding`).
+    ``max_frames``: the frames the stream will take in at most (None: unknown). Required for
+    ``policy="unbounded"`` (its capacity). A policy that keeps everything until its budget is
+    full (``xstream``, ``sliding_window``, ``sink_window``) sizes each cache by it where that
+    is less than the budget (the camera trunk's, ``4 * max_frames`` slots a layer, almost
+    always): the same outputs in less memory; a frame past ``max_frames`` then gives NaN
+    outputs, as under ``unbounded``. The other bounded policies ignore it.
+    ``query_points`` (``[Q, 2]`` or ``[B, Q, 2]`` pixels) start tracking. With ``mesh``
+    (:func:`xsv_jax.make_mesh`) the caches are placed on it: batch over ``data``, heads over
+    ``model`` (:mod:`xsv_jax.parallel.sharding`).
     """
     h, w = (int(x) for x in image_hw)
     p = config.patch_size
     if h % p or w % p or h <= 0 or w <= 0:
         raise ValueError(f"image_hw {(h, w)} must be positive multiples of the patch size {p}")
     n = _check_layout(config, cache, (h, w), max_frames)
-    calls = max_frames or 1
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(
         cache,
@@ -151,7 +157,7 @@ def init_state(
         heads=agg.num_heads,
         head_dim=agg.head_dim,
         tokens_per_call=n,
-        max_calls=calls,
+        max_calls=max_frames,
         shared_budget=True,
         frame_layout=(agg.patch_start_idx, (h // p, w // p), (h, w)),
     )
@@ -165,7 +171,7 @@ def init_state(
             heads=cam.num_heads,
             head_dim=cam.head_dim,
             tokens_per_call=1,
-            max_calls=calls * cam.num_iterations,
+            max_calls=None if max_frames is None else max_frames * cam.num_iterations,
             trunk_iterations=cam.num_iterations,
         )
     queries = prepare_queries(query_points, batch, config)
@@ -268,8 +274,8 @@ def chunk_step(
         )
     present = jnp.ones((c,), bool) if present is None else present
     patches = patch_tokens(params["aggregator"], jnp.moveaxis(frames, 0, 1), config)  # [B, c, P, C]
-    passed = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
-    overflow = _overflowed(state, passed.cache_len, config.tokens_per_frame(hw))
+    passed, stored = _cached_chunk(params, state, frames, patches, config, skip_nonfinite, present)
+    overflow = _overflowed(state, stored, config)
     out = _poisoned(overflow, passed.out)
     heads = dense_heads(params, {i: passed.inter[i] for i in layers_needed(config)}, config, hw)
     new_state = _after_predictions(passed.state, heads, out, hw)
@@ -444,8 +450,9 @@ def _cached_chunk(
     embedding (``patches [B, c, P, C]`` of ``frames [c, B, H, W, 3]``, given) and the dense heads.
 
     ``present``: bool ``[c]``, False for padding frames. With ``skip_nonfinite`` a frame with a
-    non-finite pixel, or whose tokens turn non-finite, is not stored either. The result's
-    ``out`` holds ``frame_valid`` and ``cache_len`` (``[c]``) too.
+    non-finite pixel, or whose tokens turn non-finite, is not stored either. Returns the pass,
+    whose ``out`` holds ``frame_valid`` and ``cache_len`` (``[c]``) too, and bool ``[c]`` the
+    frames the caches took in.
     """
     c = frames.shape[0]
     pixels_finite = jnp.all(jnp.isfinite(frames), axis=tuple(range(1, frames.ndim)))  # [c]
@@ -461,21 +468,34 @@ def _cached_chunk(
         passed = passed._replace(state=new_state, cache_len=kvcache.cache_length(new_state.global_kv)[None])
     elif skip_nonfinite:
         passed, valid = _store_finite_frames(attempt, (params, state, frames, patches), present & pixels_finite)
+        keep = valid
     else:
         passed = attempt(params, state, frames, patches, present)
-        valid = present & pixels_finite & passed.tokens_finite
-    return passed._replace(out={**passed.out, "frame_valid": valid, "cache_len": passed.cache_len})
+        valid, keep = present & pixels_finite & passed.tokens_finite, present
+    return passed._replace(out={**passed.out, "frame_valid": valid, "cache_len": passed.cache_len}), keep
 
 
-def _overflowed(state: StreamState, cache_len: Array, n: int) -> Optional[Array]:
-    """Per frame of a chunk (bool ``[c]``), whether it ran out of room in an unbounded cache, which
-    would silently overwrite itself (its outputs are poisoned instead); None for a bounded cache.
-    ``cache_len`` int32 ``[c]``: the valid slots after each frame; ``n`` tokens a frame."""
-    if state.global_kv[0].spec.policy.bounded:
+def _frames_held(state: StreamState, config: ModelConfig) -> Optional[int]:
+    """The frames a stream's caches can take in (a family that holds every call: ``unbounded``,
+    or sized by ``max_frames``, see :func:`init_state`), or None when they never run out."""
+    held = []
+    families = ((state.global_kv, 1), (state.camera_kv, config.camera_head and config.camera_head.num_iterations))
+    for kv, calls_per_frame in families:
+        if kv is not None and kv[0].spec.holds_every_call:
+            held.append(kv[0].store // (kv[0].spec.n * calls_per_frame))
+    return min(held) if held else None
+
+
+def _overflowed(state: StreamState, stored: Array, config: ModelConfig) -> Optional[Array]:
+    """Per frame of a chunk (bool ``[c]``), whether it ran out of room in a cache that holds every
+    call (:func:`_frames_held`), which would silently overwrite itself (its outputs are poisoned
+    instead); None when the caches never run out. ``stored`` bool ``[c]``: the frames the caches
+    took in; ``state``: the stream before the chunk."""
+    held = _frames_held(state, config)
+    if held is None:
         return None
-    before = jnp.concatenate([state.global_kv[0].length[None], cache_len[:-1]])
-    overflow = before + n > state.global_kv[0].store
-    return overflow
+    stored = stored.astype(jnp.int32)
+    return state.frame + jnp.cumsum(stored) - stored >= held
 
 
 def _poisoned(overflow: Array, out: dict) -> dict:
@@ -711,7 +731,8 @@ def stream_step(
       ``cache_len []`` (valid global-cache tokens after this frame; the first global layer's
       under ``policy="infinite"``), ``frame_valid []`` bool and,
       when tracking, ``track [B, Q, 2]``, ``vis``, ``track_conf``. Under ``policy="unbounded"`` a
-      frame past ``max_frames`` gives NaN outputs rather than overwriting the cache.
+      frame past ``max_frames`` gives NaN outputs rather than overwriting the cache (also under a
+      policy whose caches ``max_frames`` sized, see :func:`init_state`).
     """
     return _run_chunk(
         _chunk_program(config, skip_nonfinite, mesh), params, state, frame, None, config, cache, one_frame=True
@@ -875,8 +896,8 @@ def scan_frames(
     c = min(chunk_frames(cache.selector, chunk), s)
     chunks = -(-s // c)
     pad = chunks * c - s
-    # an unbounded cache holds the padding frames too (written, then dropped): no overflow
-    max_frames = None if cache.bounded else chunks * c
+    # sized by the whole stream: the padding frames too (written, then dropped): no overflow
+    max_frames = chunks * c
     state = init_state(config, cache, image_hw=(h, w), batch=b, max_frames=max_frames)
     if query_points is not None:
         state = state.replace(queries=query_points)
