@@ -186,7 +186,7 @@ def run(args) -> dict:
     n = config.tokens_per_frame((h, w))
     max_tokens = args.max_tokens or 4 * n
     cache = policy_cache(args.policy, max_tokens, args.pool_size)
-    max_frames = None if cache.bounded else s
+    max_frames = s  # the stream's length, as the reference's caches hold what they hold (init_state)
     frames = [jax.device_put(np.ascontiguousarray(video[i][None])) for i in range(s)]
 
     def fresh():

@@ -82,8 +82,14 @@ def test_stream_scan_sizes_by_its_video_and_eviction_policies_keep_their_budgets
         assert _sizes(known) == _sizes(budget), policy
 
 
-@pytest.mark.parametrize("bad", [0, -1, 2.0, True])
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "3"])
 def test_max_frames_must_be_a_positive_int(model, bad):
     config, _, _ = model
     with pytest.raises(ValueError, match="max_frames must be None or an int >= 1"):
         xsv_jax.init_state(config, CacheConfig(), image_hw=HW, max_frames=bad)
+
+
+def test_max_frames_may_be_a_numpy_int(model):
+    config, _, _ = model
+    state = jax.eval_shape(lambda: xsv_jax.init_state(config, CacheConfig(), image_hw=HW, max_frames=np.int64(3)))
+    assert state.camera_kv[0].store == 3 * config.camera_head.num_iterations

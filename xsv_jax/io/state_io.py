@@ -152,8 +152,9 @@ def load_state(
     """The state saved by :func:`save_state` in ``path``, for ``params`` / ``config`` and ``cache``.
 
     ``image_hw`` (H, W), when given, must be the state's frame size; ``max_frames`` (the capacity
-    of an ``unbounded`` cache) and ``batch`` must be those the state was made with; ``mesh`` places
-    it like :func:`~xsv_jax.init_state`.
+    of an ``unbounded`` cache, or the length a bounded one was sized by: :func:`~xsv_jax.init_state`)
+    and ``batch`` must be those the state was made with; ``mesh`` places it like
+    :func:`~xsv_jax.init_state`.
 
     Raises:
         StateMismatchError: in one line, when the state is of another model (architecture or

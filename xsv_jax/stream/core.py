@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -112,8 +113,6 @@ class StreamState:
 def _check_layout(config: ModelConfig, cache: CacheConfig, image_hw, max_frames: Optional[int]) -> int:
     """Tokens per frame, after the clear errors for settings that cannot work."""
     n = config.tokens_per_frame(image_hw)
-    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
-        raise ValueError(f"max_frames must be None or an int >= 1, got {max_frames!r}")
     if not cache.bounded and not max_frames:
         raise ValueError(f"policy={cache.policy!r} needs max_frames: the cache holds every frame of the stream")
     cache.check_tokens(n, config.aggregator.head_dim, "aggregator")
@@ -148,6 +147,10 @@ def init_state(
     p = config.patch_size
     if h % p or w % p or h <= 0 or w <= 0:
         raise ValueError(f"image_hw {(h, w)} must be positive multiples of the patch size {p}")
+    if max_frames is not None:
+        if isinstance(max_frames, bool) or not isinstance(max_frames, numbers.Integral) or max_frames < 1:
+            raise ValueError(f"max_frames must be None or an int >= 1, got {max_frames!r}")
+        max_frames = int(max_frames)
     n = _check_layout(config, cache, (h, w), max_frames)
     agg = config.aggregator
     global_kv = kvcache.init_kv_cache(
