@@ -20,9 +20,8 @@ own (median of repeated calls):
 Fills: ``room`` (5 frames stored, the budget not full: a policy that keeps everything until full
 appends) and ``full`` (the budget full: every step selects). Per frame a step runs 24 global
 layers and 16 camera-trunk calls (4 layers, 4 iterations); the table gives each component per
-layer and per frame, and ``overhead`` = ``layer_step - attention`` per frame. ``--step`` also
-streams the released architecture (random weights) to each fill and times its ``stream_step``,
-so each cost is printed as a share of the step's time (a few minutes and ~6 GB more).
+layer and per frame, and ``overhead`` = ``layer_step - attention`` per frame. The model's own
+step is timed by ``xsv-bench`` and ``benchmarks/side_by_side.py``.
 """
 
 from __future__ import annotations
@@ -160,30 +159,12 @@ def time_layer(cache, heads: int, head_dim: int, n: int, calls: int) -> dict:
     return out
 
 
-def time_step(config, params, cache, video, frames: int) -> float:
-    """Median milliseconds of ``stream_step`` over the 5 frames after ``frames`` stored ones."""
-    import jax
-
-    import xsv_jax
-
-    state = xsv_jax.init_state(config, cache, image_hw=video.shape[1:3])
-    times = []
-    for t in range(frames + 5):
-        t0 = time.perf_counter()
-        state, out = xsv_jax.stream_step(params, state, video[t % len(video)], config=config, cache=cache)
-        jax.block_until_ready(out["depth"])
-        if t >= frames:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
     ap.add_argument("--max-tokens", type=int, default=2048)
     ap.add_argument("--pool-size", type=int, default=16)
     ap.add_argument("--policies", nargs="+", choices=tuple(POLICIES), default=["xstream_prune", "xstream_int4"])
-    ap.add_argument("--step", action="store_true", help="also time the released model's stream_step at each fill")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--quick", action="store_true", help="the tiny model at 28 x 28, budget 64 (for the tests)")
     args = ap.parse_args(argv)
@@ -202,12 +183,6 @@ def main(argv=None) -> int:
     global_calls, camera_calls = agg.depth, cam.trunk_depth * cam.num_iterations  # a frame's
     store = max(args.max_tokens, 2 * n)  # the global and the camera layers' budget (xstream)
     fills = {"room": (5, 5 * cam.num_iterations), "full": (-(-store // n) + 1, store + 1)}  # calls
-    params = video = None
-    if args.step:
-        from xsv_jax.scene import synthetic_scene
-
-        params = xsv_jax.random_params(config, 0)
-        video = synthetic_scene(8, hw, seed=0)["images"]
     result = {
         "schema": SCHEMA,
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
@@ -235,19 +210,15 @@ def main(argv=None) -> int:
             per_frame = {c: row["global"][c] * global_calls + row["camera"][c] * camera_calls for c in COMPONENTS}
             per_frame["overhead"] = per_frame["layer_step"] - per_frame["attention"]
             row["per_frame_ms"] = per_frame
-            if args.step:
-                frames = fills[fill][0]
-                row["step_ms"] = time_step(config, params, cache, video, frames)
             result["rows"].append(row)
     print()
-    print("per frame, ms" + (" (share of the step)" if args.step else ""))
-    print(f"{'policy':<15}{'fill':<6}{'step':>9}" + "".join(f"{c:>12}" for c in (*COMPONENTS[2:], "overhead")))
+    print("per frame, ms")
+    print(f"{'policy':<15}{'fill':<6}" + "".join(f"{c:>12}" for c in (*COMPONENTS[2:], "overhead")))
     for row in result["rows"]:
-        pf, step = row["per_frame_ms"], row.get("step_ms")
-        cells = []
-        for c in (*COMPONENTS[2:], "overhead"):
-            cells.append(f"{pf[c]:>7.1f}" + (f" {100 * pf[c] / step:>3.0f}%" if step else "     "))
-        print(f"{row['policy']:<15}{row['fill']:<6}{(f'{step:.0f}' if step else '-'):>9}" + "".join(cells))
+        pf = row["per_frame_ms"]
+        print(
+            f"{row['policy']:<15}{row['fill']:<6}" + "".join(f"{pf[c]:>12.1f}" for c in (*COMPONENTS[2:], "overhead"))
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

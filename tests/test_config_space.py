@@ -162,11 +162,13 @@ def _init(config, program: Program):
     )
 
 
-def _scan_attends_as_the_steps(config, program: Program) -> bool:
+@functools.lru_cache(maxsize=None)
+def _scan_attends_as_the_steps(program: Program) -> bool:
     """Whether ``stream_scan``'s caches attend as the steps' do. The scan knows its length, so a
     cache its budget never fills is sized by it (``holds_every_call``) and attends in place,
     where the steps' float cache of budget size attends in two parts: another summation order
     (1e-5 then, not bit for bit). A quantized cache attends over its work buffer either way."""
+    config, _ = micro_model()
     c = min(program.chunk, program.scan_frames)
 
     def families(max_frames):
@@ -354,7 +356,7 @@ def check_stream(program: Program, frames: int, bad: dict, seed: int) -> None:
             FLOAT_KEYS,
             where=where + " (stream_scan vs stream_step)",
             bound=agree["bound"],
-            exact=agree["exact"] and _scan_attends_as_the_steps(config, program),
+            exact=agree["exact"] and _scan_attends_as_the_steps(program),
         )
 
     if bad and program.skip_nonfinite:  # a skipped frame leaves the stream as if it never came

@@ -109,11 +109,9 @@ known (``init_state(max_frames=)``; ``stream_scan`` always) and the stream never
 budget: ``store = work = max_calls * N`` as for ``unbounded`` (``CacheSpec.holds_every_call``:
 filled in place, nothing selected, a call past ``max_calls`` poisons the stream's outputs). The
 camera trunk, one token a call, is the family this sizes down (``4 * max_frames`` slots a layer
-instead of ``max_tokens``). A budget-sized cache of such a policy still selects and gathers
-while its budget has room (the kept slots are then the valid ones, where they were): a
-``lax.cond`` that appended instead, and a gather of the past's kept slots with the call written
-after them, each made the released model's step slower on XLA:CPU (docs/benchmark.md, "What a
-bounded cache costs").
+instead of ``max_tokens``). A budget-sized cache of such a policy selects and gathers at every
+step, also while its budget has room (the kept slots are then the valid ones, where they were;
+what that costs: docs/benchmark.md, "What a bounded cache costs").
 
 Gradients through the cache
 ---------------------------
