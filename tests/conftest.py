@@ -73,39 +73,55 @@ def pytest_configure(config):
         )
 
 
-#: The slowest test modules (minutes on 2 cores), longest first. With ``--dist loadfile`` xdist
-#: hands out whole modules in collection order, so starting these first keeps one long module
-#: from running alone at the end (the default tier's end is then modules of a few seconds).
-#: Modules not listed follow in their usual order.
+#: The slowest test modules (minutes on 2 cores, the whole run's), longest first. With ``--dist
+#: loadfile`` xdist hands out whole modules in collection order (:func:`pytest_xdist_make_scheduler`
+#: turns off xdist's own order, most tests first, which handed out the run's longest module, the
+#: two-test ``test_mutants.py``, last), so starting these first keeps one long module from
+#: running alone at the end. Modules not listed follow in their usual order, then
+#: :data:`MODULES_LAST`.
 SLOW_MODULES_FIRST = (
-    "test_mutants.py",
     "test_config_space.py",
-    "test_sharding.py",
-    "test_train.py",
-    "test_cache_oracle.py",
-    "test_stream.py",
-    "test_stream_programs.py",
-    "test_cli_stream.py",
     "test_ovggt.py",
     "test_train_cli.py",
+    "test_cache_oracle.py",
+    "test_stream.py",
+    "test_stream_programs.py",  # one unit with test_stream.py (SAME_WORKER)
+    "test_sharding.py",
+    "test_train.py",
+    "test_compression_parity.py",
     "test_eval_synthetic.py",
-    "test_conftest.py",
+    "test_notebooks.py",
+    "test_infinite.py",
+    "test_resume.py",
+    "test_cli_stream.py",
+    "test_distributed.py",
+    "test_train_stream.py",
+    "test_cli_common.py",
     "test_parity.py",
     "test_checkpoint.py",
-    "test_resume.py",
-    "test_distributed.py",
-    "test_compression_parity.py",
-    "test_train_stream.py",
     "test_readme.py",
-    "test_notebooks.py",
+    "test_side_by_side.py",
+    "test_conftest.py",
     "test_examples.py",
 )
+
+#: Modules run after every other: the mutation check's scratch copies run tests whose unmutated
+#: programs the run has compiled by then (one compilation cache for the session), in minutes
+#: instead of most of an hour. Each of their cases is a unit of its own (:func:`scheduling_scope`),
+#: so the check's shards end the run on both workers.
+MODULES_LAST = ("test_mutants.py",)
+
+
+def module_rank(name: str) -> int:
+    """Where a module runs: :data:`SLOW_MODULES_FIRST` in order, the others, :data:`MODULES_LAST`."""
+    if name in SLOW_MODULES_FIRST:
+        return SLOW_MODULES_FIRST.index(name)
+    return len(SLOW_MODULES_FIRST) + 1 + MODULES_LAST.index(name) if name in MODULES_LAST else len(SLOW_MODULES_FIRST)
 
 
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
 def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(SLOW_MODULES_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a module kept
+    items.sort(key=lambda item: module_rank(item.path.name))  # stable: the order within a module kept
     _mark_the_slow_tier(config, items)
 
 
@@ -117,19 +133,24 @@ SAME_WORKER = {"test_stream_programs.py": "test_stream.py"}
 
 def scheduling_scope(nodeid: str) -> str:
     """The unit xdist hands to a worker for ``nodeid``: its module's path, or that of the module
-    :data:`SAME_WORKER` pairs it with."""
+    :data:`SAME_WORKER` pairs it with, or, in :data:`MODULES_LAST`, the test case itself."""
     path = nodeid.split("::", 1)[0]
     folder, _, name = path.rpartition("/")
+    if name in MODULES_LAST:
+        return nodeid
     partner = SAME_WORKER.get(name)
     return path if partner is None else f"{folder}/{partner}" if folder else partner
 
 
 @pytest.hookimpl(optionalhook=True, tryfirst=True)
 def pytest_xdist_make_scheduler(config, log):
-    """``--dist loadfile`` (the Makefile's), with :data:`SAME_WORKER`'s modules kept together."""
+    """``--dist loadfile`` (the Makefile's), with :data:`SAME_WORKER`'s modules kept together, the
+    cases of :data:`MODULES_LAST` apart, handed out in collection order (:func:`module_rank`)."""
     if config.getvalue("dist") != "loadfile":
         return None
     from xdist.scheduler import LoadFileScheduling
+
+    config.option.loadscopereorder = False  # xdist >= 3.6 would hand out the most tests first
 
     class ModulesSharingPrograms(LoadFileScheduling):
         def _split_scope(self, nodeid: str) -> str:

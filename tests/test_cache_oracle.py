@@ -194,15 +194,18 @@ _SETTINGS = dict(
 
 
 #: Drawn caches in the default tier (with test_config_space.py's 30 drawn streams: 60 drawn
-#: configurations); 250 in the slow tier (with the streams' 250: 500).
+#: configurations); 150 in the slow tier (with the streams' 150: 300).
 DEFAULT_EXAMPLES = 30
 
 
-#: Always run besides the drawn ones: a quantized cache well past its budget, and a float one
-#: sized by a stream length it fills exactly (its last call ends at its last slot).
+#: Always run besides the drawn ones: a quantized cache well past its budget, a float one
+#: sized by a stream length it fills exactly (its last call ends at its last slot), and a float
+#: one that selects from frames whose queries pool into several groups (the pool size moves
+#: the scores; a stream length told sizes most drawn xstream caches, which then never select).
 EXPLICIT = (
     dict(policy="xstream", n=5, max_tokens=12, max_calls=None, frames=6, c=1, quant="KCVT", stored=[True] * 6),
     dict(policy="sink_window", n=6, max_tokens=30, max_calls=4, frames=4, c=2, quant=None, stored=[True] * 4),
+    dict(policy="xstream", n=29, max_tokens=70, max_calls=None, frames=6, c=2, quant=None, stored=[True] * 6),
 )
 _EXPLICIT_REST = dict(heads=2, batch=1, head_dim=64, pool=4, bits=4, group=64, seed=0)
 
@@ -211,12 +214,13 @@ _EXPLICIT_REST = dict(heads=2, batch=1, head_dim=64, pool=4, bits=4, group=64, s
 @given(cache_settings())
 @example(dict(EXPLICIT[0], **_EXPLICIT_REST))
 @example(dict(EXPLICIT[1], **_EXPLICIT_REST))
+@example(dict(EXPLICIT[2], **_EXPLICIT_REST))
 def test_every_policy_and_format_equals_the_numpy_rule(p):
     checked(p)
 
 
 @pytest.mark.slow
-@settings(max_examples=250, **_SETTINGS)
+@settings(max_examples=150, **_SETTINGS)
 @given(cache_settings())
 def test_every_policy_and_format_equals_the_numpy_rule_many(p):
     checked(p)

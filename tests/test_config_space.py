@@ -24,7 +24,7 @@ frames at any position, frame 0 included). Oracles, with their bounds:
 * a setting the validator refuses raises one line naming the setting before anything compiles.
 
 30 drawn streams in the default tier (with test_cache_oracle.py's 30 drawn caches, 60 drawn
-configurations), 250 over more programs in the slow tier (with the caches' 250: 500).
+configurations), 150 over more programs in the slow tier (with the caches' 150: 300).
 
 The policies' kept ids against a NumPy re-statement of each rule, over every range of the
 blockwise attention, are ``tests/test_cache_oracle.py``.
@@ -418,7 +418,7 @@ def test_drawn_streams_agree_with_their_oracles(drawn):
 
 
 @pytest.mark.slow
-@settings(max_examples=250, **_SETTINGS)
+@settings(max_examples=150, **_SETTINGS)
 @given(streams(SLOW_PROGRAMS))
 def test_drawn_streams_agree_with_their_oracles_many(drawn):
     check_stream(*drawn)

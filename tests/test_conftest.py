@@ -130,10 +130,66 @@ def test_the_default_tier_alone_compiles_at_optimization_level_0(tmp_path):
 def test_slow_modules_listed_first_exist_and_run_first(request):
     import conftest
 
-    assert all((TESTS / name).is_file() for name in conftest.SLOW_MODULES_FIRST)
+    assert all((TESTS / name).is_file() for name in conftest.SLOW_MODULES_FIRST + conftest.MODULES_LAST)
     order = list(dict.fromkeys(item.path.name for item in request.session.items))
     listed = [name for name in order if name in conftest.SLOW_MODULES_FIRST]
     assert order[: len(listed)] == listed == [n for n in conftest.SLOW_MODULES_FIRST if n in order]
+    last = [name for name in order if name in conftest.MODULES_LAST]
+    assert order[len(order) - len(last) :] == last
+
+
+ORDER_PROBE = """
+import os
+
+import pytest
+
+
+@pytest.mark.parametrize("case", range({cases}))
+def test_{name}(case):
+    with open(os.environ["ORDER_LOG"], "a") as log:
+        log.write("{module} " + str(os.getpid()) + "\\n")
+"""
+
+
+def _order_probe(root: pathlib.Path, modules: dict[str, int], workers: int) -> list[tuple[str, str]]:
+    """``modules`` (name -> its number of test cases) run under ``-n workers --dist loadfile``
+    with the conftest: (module, worker's pid) of each case in the order they ran."""
+    for module, cases in modules.items():
+        (root / module).write_text(ORDER_PROBE.format(cases=cases, name=module[5:-3], module=module))
+    log = root / "order.log"
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS", "PYTEST_XDIST_WORKER")}
+    env.update(
+        ORDER_LOG=str(log),
+        XSV_FIXTURES=str(root),
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]),
+    )
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", "--rootdir", str(root)]
+    cmd += ["-n", str(workers), "--dist", "loadfile", *(str(root / m) for m in modules)]
+    res = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return [tuple(line.split()) for line in log.read_text().splitlines()]
+
+
+def test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last(tmp_path):
+    """Under ``--dist loadfile`` (the Makefile's) a worker takes the modules in
+    :func:`conftest.module_rank`'s order, not xdist's own (most tests first): a listed module of
+    one test before an unlisted one of eight, a module of :data:`conftest.MODULES_LAST` after
+    both although its file comes first."""
+    import conftest
+
+    first, last = conftest.SLOW_MODULES_FIRST[0], conftest.MODULES_LAST[0]
+    ran = _order_probe(tmp_path, {last: 1, "test_unlisted.py": 8, first: 1}, workers=1)
+    assert [module for module, _ in ran] == [first] + ["test_unlisted.py"] * 8 + [last], ran
+
+
+def test_the_last_modules_cases_end_the_run_on_both_workers(tmp_path):
+    """The cases of a module in :data:`conftest.MODULES_LAST` (the mutation check's shards) are
+    units of their own: two workers run them side by side."""
+    import conftest
+
+    ran = _order_probe(tmp_path, {conftest.MODULES_LAST[0]: 2}, workers=2)
+    assert len({pid for _, pid in ran}) == 2, ran
 
 
 def test_the_tier_table_names_whole_tests_or_single_cases(monkeypatch):
@@ -210,3 +266,4 @@ def test_modules_sharing_programs_go_to_one_worker():
     assert scheduling_scope("tests/test_stream_programs.py::test_x[case]") == stream == "tests/test_stream.py"
     assert scheduling_scope("test_stream_programs.py::t") == "test_stream.py"
     assert scheduling_scope("tests/test_train.py::test_a") == "tests/test_train.py"
+    assert scheduling_scope("tests/test_mutants.py::test_every_mutant_is_caught[1]").endswith("[1]")

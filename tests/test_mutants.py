@@ -10,14 +10,23 @@ import sys
 
 import pytest
 
+import conftest
 from conftest import REPO_ROOT
 
 
-def test_the_table_names_at_least_fifteen_rules_each_with_tests():
+def _table():
+    """tools/mutants.py, imported."""
     sys.path.insert(0, str(REPO_ROOT / "tools"))
     import mutants
 
+    return mutants
+
+
+def test_the_table_names_at_least_fifteen_rules_each_with_tests():
+    mutants = _table()
+
     assert len(mutants.MUTANTS) >= 15
+    assert mutants.LEVEL_0 == conftest.DEFAULT_TIER_XLA_FLAG  # mutants compile as the default tier
     assert len({m.name for m in mutants.MUTANTS}) == len(mutants.MUTANTS)
     for m in mutants.MUTANTS:
         assert m.tests and m.old != m.new, m.name
@@ -29,11 +38,24 @@ def test_the_table_names_at_least_fifteen_rules_each_with_tests():
                 assert f"def {name.split('[')[0]}(" in (REPO_ROOT / path).read_text(), f"{m.name}: {test} moved"
 
 
+#: The check in shards, each a unit of its own at the end of the run (tests/conftest.py's
+#: MODULES_LAST): both workers take one.
+SHARDS = 2
+
+
 @pytest.mark.slow  # each mutant runs its tests in a scratch copy
-def test_every_mutant_is_caught(tmp_path):
+@pytest.mark.parametrize("shard", range(SHARDS))
+def test_every_mutant_is_caught(tmp_path, shard):
     report = tmp_path / "mutants.json"
     proc = subprocess.run(
-        [sys.executable, str(REPO_ROOT / "tools" / "mutants.py"), "--json", str(report)],
+        [
+            sys.executable,
+            str(REPO_ROOT / "tools" / "mutants.py"),
+            "--json",
+            str(report),
+            "--shard",
+            f"{shard}/{SHARDS}",
+        ],
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,
@@ -41,6 +63,7 @@ def test_every_mutant_is_caught(tmp_path):
     )
     print(proc.stdout)
     results = json.loads(report.read_text())
+    assert [r["name"] for r in results] == [m.name for m in _table().MUTANTS[shard::SHARDS]]  # its share, all run
     survivors = [r for r in results if not r["caught"]]
     assert not survivors, proc.stdout + proc.stderr[-2000:]
     assert proc.returncode == 0

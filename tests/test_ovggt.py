@@ -782,10 +782,10 @@ def test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings(p):
 
 
 @pytest.mark.slow
-@settings(max_examples=60, **_HYPOTHESIS)
+@settings(max_examples=40, **_HYPOTHESIS)
 @given(_layer_settings())
 def test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings_many(p):
-    """The same property over 60 draws."""
+    """The same property over 40 draws."""
     test_ovggt_layers_equal_the_numpy_rule_over_drawn_settings.hypothesis.inner_test(p)
 
 

@@ -290,7 +290,8 @@ def test_stream_chunk_on_mesh_equals_one_device(params, video, baselines):
     """All the frames in one stream_chunk call on both axes: the one-device scan's outputs."""
     cache, mesh = CACHES["xstream"], xsv_jax.make_mesh(2, 2)
     ref, ref_ids, _ = baselines("xstream")
-    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh)
+    # sized by the stream as the scan sizes its state (the budget-sized state: the step test above)
+    state = xsv_jax.init_state(CONFIG, cache, image_hw=HW, batch=BATCH, mesh=mesh, max_frames=FRAMES)
     state, out = xsv_jax.stream_chunk(params, state, video, config=CONFIG, cache=cache, mesh=mesh)
     _assert_same(out, ref, RTOL["data2_model2"])
     for got, want in zip(_kept_ids(state), ref_ids):

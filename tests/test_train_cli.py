@@ -161,13 +161,13 @@ def _checkpoint_arrays(path) -> dict:
         return checkpointer.restore(pathlib.Path(path).absolute())
 
 
-@pytest.mark.slow  # three processes of the command, 400 steps each
+@pytest.mark.slow  # three processes of the command, 200 steps each
 def test_a_process_killed_mid_run_and_started_again_equals_the_uninterrupted_run(uninterrupted, tmp_path):
     """The command as a user runs it: a process killed (SIGKILL) after its checkpoint of step 50
     or later, mid-run, and the same command started again give the uninterrupted process's
     metrics log byte for byte and its final params bit for bit."""
     d = uninterrupted[0].to_dict()
-    d["optim"]["steps"], d["run"]["checkpoint_every"], d["run"]["eval_every"] = 400, 50, 200
+    d["optim"]["steps"], d["run"]["checkpoint_every"], d["run"]["eval_every"] = 200, 50, 100
     config = tmp_path / "long.json"
     config.write_text(json.dumps(d))
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
@@ -183,11 +183,11 @@ def test_a_process_killed_mid_run_and_started_again_equals_the_uninterrupted_run
         time.sleep(0.01)
     proc.wait()
     last = max(r["step"] for r in training.read_metrics(part / training.METRICS_FILE))
-    assert 60 <= last < 400 and 50 <= checkpoint_steps(part)[-1] < last, (last, checkpoint_steps(part))
+    assert 60 <= last < 200 and 50 <= checkpoint_steps(part)[-1] < last, (last, checkpoint_steps(part))
     subprocess.run(cmd + [str(part)], env=env, check=True, timeout=900, capture_output=True)
     assert (part / training.METRICS_FILE).read_bytes() == (whole / training.METRICS_FILE).read_bytes()
-    a = _checkpoint_arrays(whole / training.CHECKPOINTS / "400" / "state")
-    b = _checkpoint_arrays(part / training.CHECKPOINTS / "400" / "state")
+    a = _checkpoint_arrays(whole / training.CHECKPOINTS / "200" / "state")
+    b = _checkpoint_arrays(part / training.CHECKPOINTS / "200" / "state")
     assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)
 
 

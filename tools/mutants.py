@@ -10,6 +10,7 @@ table must follow it).
     python tools/mutants.py -k top_k       # those whose name contains a word
     python tools/mutants.py --list         # the table
     python tools/mutants.py --json report.json
+    python tools/mutants.py --shard 1/2    # every second mutant, from the second
 
 The slow tier runs it (``tests/test_mutants.py``).
 """
@@ -29,6 +30,7 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+LEVEL_0 = "--xla_backend_optimization_level=0"  # the default tier's flag (tests/conftest.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -513,6 +515,21 @@ MUTANTS = (
         "        if False:\n            _compile_for_speed()",
         ("tests/test_conftest.py::test_the_default_tier_alone_compiles_at_optimization_level_0",),
     ),
+    # the run's order of modules (tests/conftest.py): the longest first on the xdist workers
+    Mutant(
+        "slow_modules_handed_out_by_size",
+        "tests/conftest.py",
+        "    config.option.loadscopereorder = False",
+        "    pass",
+        ("tests/test_conftest.py::test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last",),
+    ),
+    Mutant(
+        "last_modules_cases_on_one_worker",
+        "tests/conftest.py",
+        "    if name in MODULES_LAST:\n        return nodeid",
+        "    if name in MODULES_LAST:\n        return path",
+        ("tests/test_conftest.py::test_the_last_modules_cases_end_the_run_on_both_workers",),
+    ),
 )
 
 
@@ -557,6 +574,10 @@ def run(mutant: Mutant, timeout: float) -> dict:
             if not k.startswith("PYTEST_XDIST") and k != "PYTEST_CURRENT_TEST"
         }
         env.update(PYTHONPATH=str(scratch), JAX_PLATFORMS="cpu", HYPOTHESIS_PROFILE="mutants")
+        # compiled as the default tier compiles (tests/conftest.py's DEFAULT_TIER_XLA_FLAG): a
+        # mutant is caught by what its tests compute, and level 0 halves their compile
+        flags = env.get("XLA_FLAGS", "").split()
+        env["XLA_FLAGS"] = " ".join([*flags, *[LEVEL_0] * (LEVEL_0 not in flags)])
         env.setdefault("XSV_FIXTURES", str(ROOT.parent / "shared" / "fixtures"))
         cmd = [
             sys.executable,
@@ -590,14 +611,29 @@ def run(mutant: Mutant, timeout: float) -> dict:
         return result
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """``I/N`` -> (I, N), with 0 <= I < N."""
+    try:
+        index, shards = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/N, got {text!r}") from None
+    if not 0 <= index < shards:
+        raise argparse.ArgumentTypeError(f"shard {text!r}: needs 0 <= I < N")
+    return index, shards
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Mutation check of the core rules (see the module docstring).")
     parser.add_argument("-k", dest="match", default="", help="only mutants whose name contains this")
     parser.add_argument("--list", action="store_true", help="print the table and exit")
     parser.add_argument("--json", type=pathlib.Path, help="write the report here")
     parser.add_argument("--timeout", type=float, default=900, help="seconds per mutant")
+    parser.add_argument(
+        "--shard", type=_shard, default=(0, 1), metavar="I/N", help="only every N-th mutant from the I-th (0-based)"
+    )
     args = parser.parse_args(argv)
-    chosen = [m for m in MUTANTS if args.match in m.name]
+    index, shards = args.shard
+    chosen = [m for m in MUTANTS[index::shards] if args.match in m.name]
     if args.list:
         for m in chosen:
             print(f"{m.name:32s} {m.path}: {m.old!r} -> {m.new!r}  [{', '.join(m.tests)}]")
