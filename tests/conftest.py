@@ -107,8 +107,7 @@ SLOW_MODULES_FIRST = (
 
 #: Modules run after every other: the mutation check's scratch copies run tests whose unmutated
 #: programs the run has compiled by then (one compilation cache for the session), in minutes
-#: instead of most of an hour. Each of their cases is a unit of its own (:func:`scheduling_scope`),
-#: so the check's shards end the run on both workers.
+#: instead of most of an hour, two mutants at a time (the other worker is done or nearly).
 MODULES_LAST = ("test_mutants.py",)
 
 
@@ -133,19 +132,17 @@ SAME_WORKER = {"test_stream_programs.py": "test_stream.py"}
 
 def scheduling_scope(nodeid: str) -> str:
     """The unit xdist hands to a worker for ``nodeid``: its module's path, or that of the module
-    :data:`SAME_WORKER` pairs it with, or, in :data:`MODULES_LAST`, the test case itself."""
+    :data:`SAME_WORKER` pairs it with."""
     path = nodeid.split("::", 1)[0]
     folder, _, name = path.rpartition("/")
-    if name in MODULES_LAST:
-        return nodeid
     partner = SAME_WORKER.get(name)
     return path if partner is None else f"{folder}/{partner}" if folder else partner
 
 
 @pytest.hookimpl(optionalhook=True, tryfirst=True)
 def pytest_xdist_make_scheduler(config, log):
-    """``--dist loadfile`` (the Makefile's), with :data:`SAME_WORKER`'s modules kept together, the
-    cases of :data:`MODULES_LAST` apart, handed out in collection order (:func:`module_rank`)."""
+    """``--dist loadfile`` (the Makefile's), with :data:`SAME_WORKER`'s modules kept together,
+    handed out in collection order (:func:`module_rank`)."""
     if config.getvalue("dist") != "loadfile":
         return None
     from xdist.scheduler import LoadFileScheduling

@@ -183,15 +183,6 @@ def test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last(tmp_path)
     assert [module for module, _ in ran] == [first] + ["test_unlisted.py"] * 8 + [last], ran
 
 
-def test_the_last_modules_cases_end_the_run_on_both_workers(tmp_path):
-    """The cases of a module in :data:`conftest.MODULES_LAST` (the mutation check's shards) are
-    units of their own: two workers run them side by side."""
-    import conftest
-
-    ran = _order_probe(tmp_path, {conftest.MODULES_LAST[0]: 2}, workers=2)
-    assert len({pid for _, pid in ran}) == 2, ran
-
-
 def test_the_tier_table_names_whole_tests_or_single_cases(monkeypatch):
     import tiers
 
@@ -266,4 +257,3 @@ def test_modules_sharing_programs_go_to_one_worker():
     assert scheduling_scope("tests/test_stream_programs.py::test_x[case]") == stream == "tests/test_stream.py"
     assert scheduling_scope("test_stream_programs.py::t") == "test_stream.py"
     assert scheduling_scope("tests/test_train.py::test_a") == "tests/test_train.py"
-    assert scheduling_scope("tests/test_mutants.py::test_every_mutant_is_caught[1]").endswith("[1]")

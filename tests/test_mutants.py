@@ -38,24 +38,11 @@ def test_the_table_names_at_least_fifteen_rules_each_with_tests():
                 assert f"def {name.split('[')[0]}(" in (REPO_ROOT / path).read_text(), f"{m.name}: {test} moved"
 
 
-#: The check in shards, each a unit of its own at the end of the run (tests/conftest.py's
-#: MODULES_LAST): both workers take one.
-SHARDS = 2
-
-
-@pytest.mark.slow  # each mutant runs its tests in a scratch copy
-@pytest.mark.parametrize("shard", range(SHARDS))
-def test_every_mutant_is_caught(tmp_path, shard):
+@pytest.mark.slow  # each mutant runs its tests in a scratch copy; last in the run (conftest.MODULES_LAST)
+def test_every_mutant_is_caught(tmp_path):
     report = tmp_path / "mutants.json"
     proc = subprocess.run(
-        [
-            sys.executable,
-            str(REPO_ROOT / "tools" / "mutants.py"),
-            "--json",
-            str(report),
-            "--shard",
-            f"{shard}/{SHARDS}",
-        ],
+        [sys.executable, str(REPO_ROOT / "tools" / "mutants.py"), "--json", str(report), "--jobs", "2"],
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,
@@ -63,7 +50,7 @@ def test_every_mutant_is_caught(tmp_path, shard):
     )
     print(proc.stdout)
     results = json.loads(report.read_text())
-    assert [r["name"] for r in results] == [m.name for m in _table().MUTANTS[shard::SHARDS]]  # its share, all run
+    assert [r["name"] for r in results] == [m.name for m in _table().MUTANTS]  # every mutant run
     survivors = [r for r in results if not r["caught"]]
     assert not survivors, proc.stdout + proc.stderr[-2000:]
     assert proc.returncode == 0

@@ -10,7 +10,7 @@ table must follow it).
     python tools/mutants.py -k top_k       # those whose name contains a word
     python tools/mutants.py --list         # the table
     python tools/mutants.py --json report.json
-    python tools/mutants.py --shard 1/2    # every second mutant, from the second
+    python tools/mutants.py --jobs 2       # two at a time
 
 The slow tier runs it (``tests/test_mutants.py``).
 """
@@ -18,6 +18,7 @@ The slow tier runs it (``tests/test_mutants.py``).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -523,13 +524,6 @@ MUTANTS = (
         "    pass",
         ("tests/test_conftest.py::test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last",),
     ),
-    Mutant(
-        "last_modules_cases_on_one_worker",
-        "tests/conftest.py",
-        "    if name in MODULES_LAST:\n        return nodeid",
-        "    if name in MODULES_LAST:\n        return path",
-        ("tests/test_conftest.py::test_the_last_modules_cases_end_the_run_on_both_workers",),
-    ),
 )
 
 
@@ -611,39 +605,27 @@ def run(mutant: Mutant, timeout: float) -> dict:
         return result
 
 
-def _shard(text: str) -> tuple[int, int]:
-    """``I/N`` -> (I, N), with 0 <= I < N."""
-    try:
-        index, shards = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected I/N, got {text!r}") from None
-    if not 0 <= index < shards:
-        raise argparse.ArgumentTypeError(f"shard {text!r}: needs 0 <= I < N")
-    return index, shards
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Mutation check of the core rules (see the module docstring).")
     parser.add_argument("-k", dest="match", default="", help="only mutants whose name contains this")
     parser.add_argument("--list", action="store_true", help="print the table and exit")
     parser.add_argument("--json", type=pathlib.Path, help="write the report here")
     parser.add_argument("--timeout", type=float, default=900, help="seconds per mutant")
-    parser.add_argument(
-        "--shard", type=_shard, default=(0, 1), metavar="I/N", help="only every N-th mutant from the I-th (0-based)"
-    )
+    parser.add_argument("--jobs", type=int, default=1, help="mutants run at a time (each its own scratch copy)")
     args = parser.parse_args(argv)
-    index, shards = args.shard
-    chosen = [m for m in MUTANTS[index::shards] if args.match in m.name]
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    chosen = [m for m in MUTANTS if args.match in m.name]
     if args.list:
         for m in chosen:
             print(f"{m.name:32s} {m.path}: {m.old!r} -> {m.new!r}  [{', '.join(m.tests)}]")
         return 0
     results = []
-    for m in chosen:
-        r = run(m, args.timeout)
-        results.append(r)
-        verdict = "caught by " + ", ".join(r["failed"]) if r["caught"] else "SURVIVED " + r.get("error", "")
-        print(f"{m.name:32s} {verdict}", flush=True)
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:  # each run waits on its pytest process
+        for m, r in zip(chosen, pool.map(lambda m: run(m, args.timeout), chosen)):  # reported in table order
+            results.append(r)
+            verdict = "caught by " + ", ".join(r["failed"]) if r["caught"] else "SURVIVED " + r.get("error", "")
+            print(f"{m.name:32s} {verdict}", flush=True)
     survivors = [r["name"] for r in results if not r["caught"]]
     print(
         f"{len(results) - len(survivors)} of {len(results)} mutants caught"
