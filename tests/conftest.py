@@ -115,7 +115,9 @@ def module_rank(name: str) -> int:
     """Where a module runs: :data:`SLOW_MODULES_FIRST` in order, the others, :data:`MODULES_LAST`."""
     if name in SLOW_MODULES_FIRST:
         return SLOW_MODULES_FIRST.index(name)
-    return len(SLOW_MODULES_FIRST) + 1 + MODULES_LAST.index(name) if name in MODULES_LAST else len(SLOW_MODULES_FIRST)
+    if name in MODULES_LAST:
+        return len(SLOW_MODULES_FIRST) + 1 + MODULES_LAST.index(name)
+    return len(SLOW_MODULES_FIRST)
 
 
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker

@@ -147,13 +147,13 @@ import pytest
 @pytest.mark.parametrize("case", range({cases}))
 def test_{name}(case):
     with open(os.environ["ORDER_LOG"], "a") as log:
-        log.write("{module} " + str(os.getpid()) + "\\n")
+        log.write("{module}\\n")
 """
 
 
-def _order_probe(root: pathlib.Path, modules: dict[str, int], workers: int) -> list[tuple[str, str]]:
-    """``modules`` (name -> its number of test cases) run under ``-n workers --dist loadfile``
-    with the conftest: (module, worker's pid) of each case in the order they ran."""
+def _order_probe(root: pathlib.Path, modules: dict[str, int]) -> list[str]:
+    """``modules`` (name -> its number of test cases) run under ``-n 1 --dist loadfile`` with the
+    conftest: the module of each case, in the order they ran."""
     for module, cases in modules.items():
         (root / module).write_text(ORDER_PROBE.format(cases=cases, name=module[5:-3], module=module))
     log = root / "order.log"
@@ -165,10 +165,10 @@ def _order_probe(root: pathlib.Path, modules: dict[str, int], workers: int) -> l
         PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent), env.get("PYTHONPATH", "")]),
     )
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", "--rootdir", str(root)]
-    cmd += ["-n", str(workers), "--dist", "loadfile", *(str(root / m) for m in modules)]
+    cmd += ["-n", "1", "--dist", "loadfile", *(str(root / m) for m in modules)]
     res = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
-    return [tuple(line.split()) for line in log.read_text().splitlines()]
+    return log.read_text().split()
 
 
 def test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last(tmp_path):
@@ -179,8 +179,8 @@ def test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last(tmp_path)
     import conftest
 
     first, last = conftest.SLOW_MODULES_FIRST[0], conftest.MODULES_LAST[0]
-    ran = _order_probe(tmp_path, {last: 1, "test_unlisted.py": 8, first: 1}, workers=1)
-    assert [module for module, _ in ran] == [first] + ["test_unlisted.py"] * 8 + [last], ran
+    ran = _order_probe(tmp_path, {last: 1, "test_unlisted.py": 8, first: 1})
+    assert ran == [first] + ["test_unlisted.py"] * 8 + [last], ran
 
 
 def test_the_tier_table_names_whole_tests_or_single_cases(monkeypatch):

@@ -571,7 +571,8 @@ def run(mutant: Mutant, timeout: float) -> dict:
         # compiled as the default tier compiles (tests/conftest.py's DEFAULT_TIER_XLA_FLAG): a
         # mutant is caught by what its tests compute, and level 0 halves their compile
         flags = env.get("XLA_FLAGS", "").split()
-        env["XLA_FLAGS"] = " ".join([*flags, *[LEVEL_0] * (LEVEL_0 not in flags)])
+        if LEVEL_0 not in flags:
+            env["XLA_FLAGS"] = " ".join([*flags, LEVEL_0])
         env.setdefault("XSV_FIXTURES", str(ROOT.parent / "shared" / "fixtures"))
         cmd = [
             sys.executable,
