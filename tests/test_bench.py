@@ -1,6 +1,7 @@
 """xsv-bench smoke test: the JSON schema and the table (no timing assertions)."""
 
 import json
+import pathlib
 
 import pytest
 
@@ -79,6 +80,36 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
     assert list(third["policies"]) == [*policies, "xstream_prune"]
     assert {k: third["policies"][k] for k in policies} == res["policies"]
     assert set(third["summary"]) == set(third["policies"])
+    _check_floor(tmp_path, capsys, argv, third)
+
+
+def _check_floor(tmp_path, capsys, argv, result):
+    """``--resume --floor`` with nothing left to run adds each step's floor to an earlier result:
+    per policy and report frame the floor of its products (step_products at the row's keys and
+    the policy's camera keys) from the seconds the JSON records; a later run without --floor
+    keeps it."""
+    from xsv_jax.model import floor
+    from xsv_jax.model.flops import stream_keys
+
+    path = pathlib.Path(argv[argv.index("--json") + 1])
+    capsys.readouterr()
+    assert bench.main([*argv, "--policies", "unbounded", "--resume", "--floor"]) == 0
+    assert "this/floor" in capsys.readouterr().out
+    res = json.loads(path.read_text())
+    assert res["policies"] == result["policies"]
+    seconds = {d: {tuple(row[:5]): row[5] for row in rows} for d, rows in res["floor"]["seconds"].items()}
+    assert set(seconds) == {"float32", "bfloat16"} and all(s > 0 for by in seconds.values() for s in by.values())
+    config, hw = ModelConfig.tiny(), (56, 84)
+    for name, per in res["summary"].items():
+        cache = bench.policy_cache(name, res["max_tokens"], res["pool_size"])
+        for f, row in per.items():
+            keys = res["policies"][name]["rows"][int(f) - 1]["keys_attended"]
+            products = floor.step_products(config, hw, keys, stream_keys(config, cache, hw, int(f) - 1)[1])
+            for dtype, field in (("float32", "floor_ms"), ("bfloat16", "floor_bf16_ms")):
+                assert row[field] == pytest.approx(1e3 * floor.floor_seconds(products, seconds, dtype), rel=1e-12)
+            assert row["over_floor"] == row["latency_ms"] / row["floor_ms"]
+    assert bench.main([*argv, "--policies", "unbounded", "--resume"]) == 0
+    assert json.loads(path.read_text())["floor"] == res["floor"]
 
 
 def test_resume_refuses_other_settings_and_bad_report_frames(tmp_path, capsys):

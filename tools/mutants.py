@@ -524,6 +524,28 @@ MUTANTS = (
         "    pass",
         ("tests/test_conftest.py::test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last",),
     ),
+    # a step's floor (xsv_jax/model/floor.py): the products, their dtypes, their counts
+    Mutant(
+        "floor_drops_attention_values_product",
+        "xsv_jax/model/floor.py",
+        '        Product(heads, tokens, keys, hd, count, "attention", module, "nn"),  # P V',
+        "",
+        ("tests/test_floor.py::test_products_are_every_flop_the_model_counts",),
+    ),
+    Mutant(
+        "floor_camera_trunk_in_bfloat16",
+        "xsv_jax/model/floor.py",
+        'product.kind == "linear" and product.module not in FLOAT32_MODULES:',
+        'product.kind == "linear":',
+        ("tests/test_floor.py::test_product_dtype_is_the_dtype_of_the_weights_it_reads",),
+    ),
+    Mutant(
+        "floor_counts_each_product_once",
+        "xsv_jax/model/floor.py",
+        "return sum(p.count * seconds[product_dtype(p, matmul_dtype)][p.shape] for p in products)",
+        "return sum(seconds[product_dtype(p, matmul_dtype)][p.shape] for p in products)",
+        ("tests/test_floor.py::test_floor_is_the_count_weighted_sum_of_the_times",),
+    ),
 )
 
 

@@ -3,7 +3,7 @@
 Usage::
 
     xsv-bench [--small] [--frames N] [--size H W] [--max-tokens T] [--policies P ...]
-              [--report-frames F ...] [--resume] [--json PATH]
+              [--report-frames F ...] [--resume] [--floor] [--json PATH]
 
 For each policy -- every registered cache policy unquantized (``unbounded``: StreamVGGT;
 ``xstream_prune``: XStreamVGGT top-k pruning; ``sliding_window``; ``sink_window``;
@@ -23,7 +23,8 @@ only the asked-for policies it lacks, so a long benchmark can be taken in pieces
 run. At the report frames (``--report-frames``, default 1, 2, 4, ... and N) the summary gives
 each policy's latency (the median over the 11 frames around the report frame) and cache bytes,
 their ratios to ``unbounded``'s, and the latency relative to the first report frame (a bounded
-policy's flatness once its budget is full).
+policy's flatness once its budget is full). ``--floor`` adds each step's floor at the report
+frames: its matrix products alone at this host's measured rate (:mod:`xsv_jax.model.floor`).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ __all__ = [
     "format_table",
     "machine_info",
     "main",
+    "measure_floor",
     "policy_cache",
     "report_frames",
     "run",
@@ -197,6 +199,7 @@ def run_benchmark(
     report: Optional[Sequence[int]] = None,
     previous: Optional[dict] = None,
     on_policy=None,
+    floor: bool = False,
 ) -> dict:
     """Benchmarks ``policies`` on the synthetic scene; returns the JSON-able result.
 
@@ -212,13 +215,17 @@ def run_benchmark(
       previous: an earlier result of the same settings (:func:`compatible`): its policies are
         kept (first, in its order), and those of ``policies`` it holds are not run again.
       on_policy: called with the result after each policy (the CLI writes the JSON there).
+      floor: after the policies, time this host's matrix products of every policy's step at
+        the report frames and add each step's floor (:func:`measure_floor`); an earlier
+        result's floor is kept otherwise.
 
     Returns:
       ``{"schema", "machine", "model", "frames", "max_tokens", "pool_size", "report_frames",
       "policies": {name: {"cache", "first_call_s", "compile_s", "mean_latency_ms",
       "mean_flops_per_s", "rows": [{"frame", "latency_ms", "cache_len", "keys_attended",
-      "cache_bytes", "cache_bytes_allocated", "flops", "flops_per_s"}, ...]}}, "summary"}``
-      (``summary``: :func:`summarize`).
+      "cache_bytes", "cache_bytes_allocated", "flops", "flops_per_s"}, ...]}}, "floor",
+      "summary"}`` (``floor``: :func:`measure_floor`, only with ``floor`` or from ``previous``;
+      ``summary``: :func:`summarize`).
     """
     import jax
 
@@ -254,8 +261,54 @@ def run_benchmark(
         result["summary"] = summarize(result)
         if on_policy is not None:
             on_policy(result)
+    if floor:
+        result["floor"] = measure_floor(config, result, progress=progress)
+    elif previous is not None and "floor" in previous:
+        result["floor"] = previous["floor"]
     result["summary"] = summarize(result)
     return result
+
+
+def _report_products(config, result: dict, name: str) -> dict:
+    """Report frame (a string) -> the matrix products of policy ``name``'s step there."""
+    from xsv_jax.model.floor import step_products
+    from xsv_jax.model.flops import stream_keys
+
+    image_hw = result["model"]["image_hw"]
+    cache = policy_cache(name, result["max_tokens"], result["pool_size"])
+    rows = result["policies"][name]["rows"]
+    return {
+        str(f): step_products(
+            config, image_hw, rows[f - 1]["keys_attended"], stream_keys(config, cache, image_hw, f - 1)[1] or None
+        )
+        for f in result["report_frames"]
+    }
+
+
+def measure_floor(config, result: dict, *, progress: bool = False) -> dict:
+    """Each policy's floor at the report frames (:mod:`xsv_jax.model.floor`): the step's
+    matrix products timed alone on this host, float32 and with bfloat16 dense layers.
+
+    Returns ``{"cold_bytes", "seconds": {dtype: [[batch, m, k, n, layout, s], ...]},
+    "ms": {policy: {frame: {"float32": ms, "bfloat16": ms}}}}``.
+    """
+    from xsv_jax.model import floor
+
+    products = {name: _report_products(config, result, name) for name in result["policies"]}
+    every = [p for per in products.values() for ps in per.values() for p in ps]
+    seconds = {}
+    for dtype in ("float32", "bfloat16"):
+        shapes = {p.shape for p in every if floor.product_dtype(p, dtype) == dtype}
+        seconds[dtype] = floor.measure(shapes, dtype, progress=progress)
+    ms = {
+        name: {f: {dtype: 1e3 * floor.floor_seconds(ps, seconds, dtype) for dtype in seconds} for f, ps in per.items()}
+        for name, per in products.items()
+    }
+    return {
+        "cold_bytes": floor.COLD_BYTES,
+        "seconds": {dtype: [[*shape, s] for shape, s in by.items()] for dtype, by in seconds.items()},
+        "ms": ms,
+    }
 
 
 #: What two results must share for one to resume the other.
@@ -286,7 +339,9 @@ def summarize(result: dict) -> dict:
     :data:`LATENCY_WINDOW` of ``F``), ``cache_bytes`` (in use after ``F``), their ratios to
     ``unbounded``'s (``unbounded_latency_ratio`` = unbounded / this, ``unbounded_cache_ratio``
     likewise; absent without an ``unbounded`` run) and ``latency_vs_first`` (this latency over
-    the first report frame's). Keys are the report frames as strings (JSON)."""
+    the first report frame's); with a ``floor`` (:func:`measure_floor`) also ``floor_ms``,
+    ``floor_bf16_ms`` and ``over_floor`` (the latency over the float32 floor). Keys are the
+    report frames as strings (JSON)."""
     report = result["report_frames"]
     out = {}
     for name, res in result["policies"].items():
@@ -298,6 +353,13 @@ def summarize(result: dict) -> dict:
                 "cache_bytes": rows[f - 1]["cache_bytes"],
                 "latency_vs_first": _window_median(rows, f) / first,
             }
+            floor = result.get("floor", {}).get("ms", {}).get(name, {}).get(str(f))
+            if floor is not None:
+                per[str(f)].update(
+                    floor_ms=floor["float32"],
+                    floor_bf16_ms=floor["bfloat16"],
+                    over_floor=per[str(f)]["latency_ms"] / floor["float32"],
+                )
         out[name] = per
     if "unbounded" in out:
         base = out["unbounded"]
@@ -337,6 +399,17 @@ def format_table(result: dict) -> str:
                 f"{name:<15}{f:>6}{row['latency_ms']:>11.1f}{row['latency_vs_first']:>14.2f}"
                 f"{ratio('unbounded_latency_ratio'):>19}{ratio('unbounded_cache_ratio'):>22}"
             )
+    if any("floor_ms" in row for per in summary.values() for row in per.values()):
+        head4 = f"{'policy':<15}{'frame':>6}{'median ms':>11}{'floor ms':>10}{'this/floor':>12}{'bf16 floor ms':>15}"
+        lines += ["", "floor: the step's matrix products alone at this host's rate (xsv_jax.model.floor)"]
+        lines += [head4, "-" * len(head4)]
+        for name, per in summary.items():
+            for f, row in per.items():
+                if "floor_ms" in row:
+                    lines.append(
+                        f"{name:<15}{f:>6}{row['latency_ms']:>11.1f}{row['floor_ms']:>10.1f}"
+                        f"{row['over_floor']:>12.2f}{row['floor_bf16_ms']:>15.1f}"
+                    )
     head2 = f"{'policy':<15}{'compile s':>10}{'mean ms/frame':>15}{'final in use':>14}{'GFLOP/s':>9}"
     lines += ["", head2, "-" * len(head2)]
     for name, res in result["policies"].items():
@@ -390,6 +463,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep the policies that --json already holds from a run of the same settings; run the others",
     )
     p.add_argument("--json", default="bench_results/bench.json", help="output JSON (default bench_results/bench.json)")
+    p.add_argument(
+        "--floor",
+        action="store_true",
+        help="time this host's matrix products of each step at the report frames (float32, bfloat16) and print "
+        "each step's floor beside its latency (with --resume and no policy left to run: for an earlier result)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     add_verbosity_args(p)
@@ -454,6 +533,7 @@ def run(args: argparse.Namespace) -> dict:
         report=args.report_frames,
         previous=previous,
         on_policy=write,
+        floor=args.floor,
     )
     write(result)
     console.info(f"bounded policies: max_tokens {result['max_tokens']}; device {result['machine']['device']}")
