@@ -4,6 +4,7 @@ memory, overflow poisoning, the ahead-of-time step. The mechanics (shapes, paths
 bad frames, errors) are in test_stream.py, whose model this module shares."""
 
 import dataclasses
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -237,6 +238,37 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
     assert traces["n"] == 1  # stream_step traced again after the clear
     with pytest.raises(ValueError, match="frame size changed"):
         step(params, a, video[0, :14])
+
+
+# Handlers run last-registered first: this one, registered after jax's and before xsv_jax's,
+# runs between them and sees what xsv_jax still holds when JAX drops its backends.
+_EXIT_PROBE = """
+import atexit, sys
+import jax
+atexit.register(lambda: print("kept when jax shuts down:", len(core._COMPILED), flush=True))
+import numpy as np, xsv_jax
+from xsv_jax.stream import core
+config = xsv_jax.ModelConfig.tiny(depth=1)
+cache = xsv_jax.CacheConfig()
+state = xsv_jax.init_state(config, cache, image_hw=(28, 28), max_frames=2)
+step = xsv_jax.compile_step(xsv_jax.random_params(config, seed=0), state, np.zeros((28, 28, 3), np.float32),
+                            config=config, cache=cache)
+print("kept after the compile:", len(core._COMPILED), flush=True)
+"""
+
+
+def test_kept_programs_are_released_before_jax_shuts_down(tmp_path):
+    """The programs compile_step keeps (stream.core._COMPILED) are dropped by an exit handler
+    that runs before JAX's, which clears its backends: an executable left to the interpreter's
+    teardown is destroyed after the runtime it belongs to."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
+    proc = subprocess.run([sys.executable, "-c", _EXIT_PROBE], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "kept after the compile: 1" in proc.stdout and "kept when jax shuts down: 0" in proc.stdout, proc.stdout
 
 
 def test_compiled_scan_equals_stream_scan_and_compiles_once(model, monkeypatch):

@@ -524,6 +524,14 @@ MUTANTS = (
         "    pass",
         ("tests/test_conftest.py::test_xdist_hands_out_the_slow_modules_first_and_the_last_ones_last",),
     ),
+    # the kept programs' lifetime (xsv_jax/stream/core.py)
+    Mutant(
+        "kept_programs_left_to_teardown",
+        "xsv_jax/stream/core.py",
+        "atexit.register(clear_programs)",
+        "pass",
+        ("tests/test_stream_programs.py::test_kept_programs_are_released_before_jax_shuts_down",),
+    ),
     # a step's floor (xsv_jax/model/floor.py): the products, their dtypes, their counts
     Mutant(
         "floor_drops_attention_values_product",

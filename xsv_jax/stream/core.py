@@ -35,6 +35,7 @@ the caller is the entry point's (:func:`_run_chunk`, :func:`_run_scan`).
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import functools
 import numbers
@@ -621,6 +622,12 @@ def clear_programs() -> None:
     _chunk_jit.clear_cache()
     _scan_jit.clear_cache()
     _COMPILED.clear()
+
+
+# The kept programs go at exit before JAX's own handler (registered when jax was imported, so run
+# after this one) drops its backends: left to the interpreter's teardown, the executables would be
+# destroyed in the middle of the shutdown, after the backend that made them was let go.
+atexit.register(clear_programs)
 
 
 def _chunk_program(config: ModelConfig, skip_nonfinite: bool, mesh) -> _Program:
