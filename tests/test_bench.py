@@ -84,23 +84,33 @@ def test_small_run_writes_the_schema(tmp_path, capsys):
 
 
 def _check_floor(tmp_path, capsys, argv, result):
-    """``--resume --floor`` with nothing left to run adds each step's floor to an earlier result:
-    per policy and report frame the floor of its products (step_products at the row's keys and
-    the policy's camera keys) from the seconds the JSON records; a later run without --floor
-    keeps it."""
+    """``--floor``: a policy run with it gets its floor right after its stream; ``--resume
+    --floor`` gives the kept policies without one theirs; per policy and report frame the floor
+    of its products (step_products at the row's keys and the policy's camera keys) from the
+    seconds the JSON records; a later run without --floor keeps them."""
     from xsv_jax.model import floor
     from xsv_jax.model.flops import stream_keys
 
     path = pathlib.Path(argv[argv.index("--json") + 1])
     capsys.readouterr()
-    assert bench.main([*argv, "--policies", "unbounded", "--resume", "--floor"]) == 0
-    assert "this/floor" in capsys.readouterr().out
+    assert bench.main([*argv, "--policies", "sink_window", "--resume", "--floor"]) == 0
+    assert set(json.loads(path.read_text())["floor"]["policies"]) == set(result["policies"]) | {"sink_window"}
+    assert bench.main([*argv, "--policies", "unbounded", "--resume", "--floor"]) == 0  # nothing left to run
+    printed = capsys.readouterr().out
+    assert "this/floor" in printed and "floor measured after its stream" in printed
     res = json.loads(path.read_text())
-    assert res["policies"] == result["policies"]
-    seconds = {d: {tuple(row[:5]): row[5] for row in rows} for d, rows in res["floor"]["seconds"].items()}
-    assert set(seconds) == {"float32", "bfloat16"} and all(s > 0 for by in seconds.values() for s in by.values())
+    assert {k: res["policies"][k] for k in result["policies"]} == result["policies"]
+    floors = res["floor"]["policies"]
+    assert {n: f["measured"] for n, f in floors.items()} == {
+        **{n: "later" for n in result["policies"]},
+        "sink_window": "after its stream",
+    }
     config, hw = ModelConfig.tiny(), (56, 84)
     for name, per in res["summary"].items():
+        seconds = {
+            d: {(*row[:5], tuple(row[5])): row[6] for row in rows} for d, rows in floors[name]["seconds"].items()
+        }
+        assert set(seconds) == {"float32", "bfloat16"} and all(s > 0 for by in seconds.values() for s in by.values())
         cache = bench.policy_cache(name, res["max_tokens"], res["pool_size"])
         for f, row in per.items():
             keys = res["policies"][name]["rows"][int(f) - 1]["keys_attended"]

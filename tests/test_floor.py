@@ -96,18 +96,38 @@ def test_floor_is_the_count_weighted_sum_of_the_times(data):
 
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 def test_measure_times_each_shape_once(dtype):
-    """Every distinct shape gets one positive time, in both layouts."""
-    shapes = [(1, 3, 8, 16, "nt"), (2, 3, 8, 5, "nn"), (1, 3, 8, 16, "nt")]
+    """Every distinct shape gets one positive time, in both layouts and as a convolution."""
+    shapes = [
+        (1, 3, 8, 16, "nt", ()),
+        (2, 3, 8, 5, "nn", ()),
+        (1, 3, 8, 16, "nt", ()),
+        (1, 12, 36, 5, "nn", (3, 4, 3, 1)),
+    ]
     seconds = floor.measure(shapes, dtype, reps=2, min_s=0.0, cold_bytes=1 << 16)
     assert set(seconds) == set(shapes) and all(s > 0 for s in seconds.values())
+
+
+def test_convolutions_carry_their_geometry():
+    """A k x k convolution's GEMM is its output pixels x k*k*c_in x c_out over an input map that
+    gives those pixels at its stride (padding k // 2); 1 x 1 ones and transposed ones are GEMMs."""
+    products = floor.step_products(ModelConfig(), (112, 154), 200)
+    convs = [p for p in products if p.kind == "conv"]
+    assert any(p.spatial for p in convs) and any(not p.spatial for p in convs)
+    for p in convs:
+        if p.spatial:
+            h, w, k, stride = p.spatial
+            assert k > 1 and p.k % (k * k) == 0
+            assert p.m == ((h - 1) // stride + 1) * ((w - 1) // stride + 1)
+    assert {p.spatial[3] for p in convs if p.spatial} == {1, 2}
 
 
 @pytest.mark.parametrize(
     "shapes, dtype",
     [
-        ([(1, 3, 8, 16, "tn")], "float32"),
-        ([(1, 0, 8, 16, "nt")], "float32"),
-        ([(1, 3, 8, 16)], "float32"),
+        ([(1, 3, 8, 16, "tn", ())], "float32"),
+        ([(1, 0, 8, 16, "nt", ())], "float32"),
+        ([(1, 3, 8, 16, "nt")], "float32"),
+        ([(1, 3, 8, 16, "nt", (3, 3))], "float32"),
         ([], "int8"),
     ],
 )

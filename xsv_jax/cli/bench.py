@@ -215,17 +215,17 @@ def run_benchmark(
       previous: an earlier result of the same settings (:func:`compatible`): its policies are
         kept (first, in its order), and those of ``policies`` it holds are not run again.
       on_policy: called with the result after each policy (the CLI writes the JSON there).
-      floor: after the policies, time this host's matrix products of every policy's step at
-        the report frames and add each step's floor (:func:`measure_floor`); an earlier
-        result's floor is kept otherwise.
+      floor: time this host's matrix products of each policy's step at the report frames and
+        add its floor (:func:`measure_floor`): right after the policy's stream, or (a policy of
+        ``previous`` without one) after the runs. A floor ``previous`` holds is kept.
 
     Returns:
       ``{"schema", "machine", "model", "frames", "max_tokens", "pool_size", "report_frames",
       "policies": {name: {"cache", "first_call_s", "compile_s", "mean_latency_ms",
       "mean_flops_per_s", "rows": [{"frame", "latency_ms", "cache_len", "keys_attended",
       "cache_bytes", "cache_bytes_allocated", "flops", "flops_per_s"}, ...]}}, "floor",
-      "summary"}`` (``floor``: :func:`measure_floor`, only with ``floor`` or from ``previous``;
-      ``summary``: :func:`summarize`).
+      "summary"}`` (``floor``: ``{"policies": {name: measure_floor's result}}``, only with
+      ``floor`` or from ``previous``; ``summary``: :func:`summarize`).
     """
     import jax
 
@@ -255,18 +255,26 @@ def run_benchmark(
     }
     done = {} if previous is None else previous["policies"]
     result["policies"].update(done)  # every policy it holds, asked for again or not
+    if previous is not None and previous.get("floor", {}).get("policies"):
+        _floors(result).update(previous["floor"]["policies"])
     for name in (p for p in policies if p not in done):
         cache = policy_cache(name, max_tokens, pool_size)
         result["policies"][name] = bench_policy(params, config, cache, video, progress=progress)
+        if floor:  # right after the stream: the host's speed drifts
+            _floors(result)[name] = measure_floor(config, result, name, "after its stream", progress=progress)
         result["summary"] = summarize(result)
         if on_policy is not None:
             on_policy(result)
-    if floor:
-        result["floor"] = measure_floor(config, result, progress=progress)
-    elif previous is not None and "floor" in previous:
-        result["floor"] = previous["floor"]
+    for name in result["policies"]:  # kept policies without one: measured now
+        if floor and name not in _floors(result):
+            _floors(result)[name] = measure_floor(config, result, name, "later", progress=progress)
     result["summary"] = summarize(result)
     return result
+
+
+def _floors(result: dict) -> dict:
+    """``result["floor"]["policies"]`` (made empty when missing)."""
+    return result.setdefault("floor", {"policies": {}})["policies"]
 
 
 def _report_products(config, result: dict, name: str) -> dict:
@@ -285,29 +293,25 @@ def _report_products(config, result: dict, name: str) -> dict:
     }
 
 
-def measure_floor(config, result: dict, *, progress: bool = False) -> dict:
-    """Each policy's floor at the report frames (:mod:`xsv_jax.model.floor`): the step's
+def measure_floor(config, result: dict, name: str, when: str, *, progress: bool = False) -> dict:
+    """Policy ``name``'s floor at the report frames (:mod:`xsv_jax.model.floor`): its step's
     matrix products timed alone on this host, float32 and with bfloat16 dense layers.
 
-    Returns ``{"cold_bytes", "seconds": {dtype: [[batch, m, k, n, layout, s], ...]},
-    "ms": {policy: {frame: {"float32": ms, "bfloat16": ms}}}}``.
+    Returns ``{"measured": when, "seconds": {dtype: [[batch, m, k, n, layout, spatial, s],
+    ...]}, "ms": {frame: {"float32": ms, "bfloat16": ms}}}``.
     """
     from xsv_jax.model import floor
 
-    products = {name: _report_products(config, result, name) for name in result["policies"]}
-    every = [p for per in products.values() for ps in per.values() for p in ps]
+    per_frame = _report_products(config, result, name)
+    every = [p for ps in per_frame.values() for p in ps]
     seconds = {}
     for dtype in ("float32", "bfloat16"):
         shapes = {p.shape for p in every if floor.product_dtype(p, dtype) == dtype}
         seconds[dtype] = floor.measure(shapes, dtype, progress=progress)
-    ms = {
-        name: {f: {dtype: 1e3 * floor.floor_seconds(ps, seconds, dtype) for dtype in seconds} for f, ps in per.items()}
-        for name, per in products.items()
-    }
     return {
-        "cold_bytes": floor.COLD_BYTES,
+        "measured": when,
         "seconds": {dtype: [[*shape, s] for shape, s in by.items()] for dtype, by in seconds.items()},
-        "ms": ms,
+        "ms": {f: {d: 1e3 * floor.floor_seconds(ps, seconds, d) for d in seconds} for f, ps in per_frame.items()},
     }
 
 
@@ -353,7 +357,7 @@ def summarize(result: dict) -> dict:
                 "cache_bytes": rows[f - 1]["cache_bytes"],
                 "latency_vs_first": _window_median(rows, f) / first,
             }
-            floor = result.get("floor", {}).get("ms", {}).get(name, {}).get(str(f))
+            floor = result.get("floor", {}).get("policies", {}).get(name, {}).get("ms", {}).get(str(f))
             if floor is not None:
                 per[str(f)].update(
                     floor_ms=floor["float32"],
@@ -404,11 +408,12 @@ def format_table(result: dict) -> str:
         lines += ["", "floor: the step's matrix products alone at this host's rate (xsv_jax.model.floor)"]
         lines += [head4, "-" * len(head4)]
         for name, per in summary.items():
+            when = result["floor"]["policies"].get(name, {}).get("measured", "")
             for f, row in per.items():
                 if "floor_ms" in row:
                     lines.append(
                         f"{name:<15}{f:>6}{row['latency_ms']:>11.1f}{row['floor_ms']:>10.1f}"
-                        f"{row['over_floor']:>12.2f}{row['floor_bf16_ms']:>15.1f}"
+                        f"{row['over_floor']:>12.2f}{row['floor_bf16_ms']:>15.1f}  floor measured {when}"
                     )
     head2 = f"{'policy':<15}{'compile s':>10}{'mean ms/frame':>15}{'final in use':>14}{'GFLOP/s':>9}"
     lines += ["", head2, "-" * len(head2)]
@@ -466,8 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--floor",
         action="store_true",
-        help="time this host's matrix products of each step at the report frames (float32, bfloat16) and print "
-        "each step's floor beside its latency (with --resume and no policy left to run: for an earlier result)",
+        help="time this host's matrix products of each policy's step at the report frames (float32, bfloat16), "
+        "right after its stream, and print each step's floor beside its latency (with --resume: also for the kept "
+        "policies that have none)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")

@@ -9,9 +9,10 @@ with operands of its own (24 blocks: 24 weight matrices); the sum of their FLOPs
 :func:`~xsv_jax.model.flops.flops_per_frame`'s total (tested).
 
 :func:`measure` times each distinct shape once on this host: an XLA ``dot_general`` of that
-shape, its second operand (the weights, the cached keys or values) cycled through copies of at
-least :data:`COLD_BYTES` in all, so that it comes from memory as a step's does (a step reads
-4.8 GB of weights per frame; no cache holds them). :func:`floor_seconds` sums ``count x time``:
+shape (a ``k x k`` convolution also as the convolution itself, the faster of the two counting),
+its second operand (the weights, the cached keys or values) cycled through copies of at least
+:data:`COLD_BYTES` in all, so that it comes from memory as a step's does (a step reads 4.8 GB
+of weights per frame; no cache holds them). :func:`floor_seconds` sums ``count x time``:
 what the step would take if it did nothing but its products, each as fast as the host does that
 product alone. One measured number per product holds both of its costs, the FLOPs at the
 host's rate for that shape and the operand reads at the host's bandwidth.
@@ -59,7 +60,8 @@ class Product:
 
     ``kind``: ``"linear"`` (a dense layer, weights stored ``[n, k]``), ``"attention"`` (``QK^T``
     with keys stored ``[keys, head_dim]``, or ``AV`` with values ``[keys, head_dim]``: ``layout``
-    says which) or ``"conv"`` (a convolution as a GEMM over patches). ``module``: the params
+    says which) or ``"conv"`` (a convolution as a GEMM over its patches, kernel ``[k, n]``; a
+    ``k x k`` one with ``k > 1`` also carries its ``spatial`` geometry). ``module``: the params
     subtree whose weights it reads (``"aggregator"``, DINO included, or a head's name).
     """
 
@@ -71,11 +73,12 @@ class Product:
     kind: str
     module: str
     layout: str = "nt"  # "nt": the second operand stored [n, k]; "nn": stored [k, n]
+    spatial: tuple = ()  # a k x k convolution's (h, w, k, stride) over its input map; () otherwise
 
     @property
     def shape(self) -> tuple:
-        """What one measurement covers."""
-        return (self.batch, self.m, self.k, self.n, self.layout)
+        """What one measurement covers: ``(batch, m, k, n, layout, spatial)``."""
+        return (self.batch, self.m, self.k, self.n, self.layout, self.spatial)
 
     @property
     def flops(self) -> float:
@@ -97,30 +100,37 @@ def _block(tokens: int, keys: int, dim: int, hidden: int, heads: int, count: int
     ]
 
 
-def _conv(pixels: int, kernel: int, c_in: int, c_out: int, module: str) -> Product:
-    return Product(1, pixels, kernel * kernel * c_in, c_out, 1, "conv", module)
+def _conv(hw: tuple[int, int], kernel: int, c_in: int, c_out: int, module: str, stride: int = 1) -> Product:
+    """A ``kernel x kernel`` convolution (odd kernel, padding ``kernel // 2``) over an input map
+    ``hw``: the GEMM over its patches, and (``kernel > 1``) its geometry, to be timed as a
+    convolution too."""
+    h, w = hw
+    pixels = ((h - 1) // stride + 1) * ((w - 1) // stride + 1)
+    spatial = () if kernel == 1 and stride == 1 else (h, w, kernel, stride)
+    return Product(1, pixels, kernel * kernel * c_in, c_out, 1, "conv", module, "nn", spatial)
 
 
 def _dpt_products(head: DPTHeadConfig, image_hw: Sequence[int], module: str) -> list[Product]:
-    """One DPT head's convolutions as GEMMs (the layers of :func:`~xsv_jax.model.flops.dpt_head_flops`)."""
+    """One DPT head's convolutions (the layers of :func:`~xsv_jax.model.flops.dpt_head_flops`)."""
     p = head.patch_size
     h, w = int(image_hw[0]) // p, int(image_hw[1]) // p
     oc, f = head.out_channels, head.features
-    s1, s2, s3, s4 = 16 * h * w, 4 * h * w, h * w, ((h - 1) // 2 + 1) * ((w - 1) // 2 + 1)  # s4: stride 2
-    conv = lambda s, k, ci, co: _conv(s, k, ci, co, module)  # noqa: E731
-    out = [conv(s3, 1, head.dim_in, c) for c in oc]  # projects_k
-    # the x4 and x2 transposed convolutions: each input pixel gives k*k outputs
-    out += [Product(1, s3, oc[0], 16 * oc[0], 1, "conv", module), Product(1, s3, oc[1], 4 * oc[1], 1, "conv", module)]
-    out.append(conv(s4, 3, oc[3], oc[3]))  # 3x3 stride-2 conv
-    out += [conv(s, 3, c, f) for s, c in zip((s1, s2, s3, s4), oc)]  # layer*_rn
-    rcu = lambda s: [conv(s, 3, f, f), conv(s, 3, f, f)]  # noqa: E731
-    out += rcu(s4) + [conv(s3, 1, f, f)]  # refinenet4
-    for size, resized in ((s3, s2), (s2, s1), (s1, 4 * s1)):  # refinenet3, 2, 1
-        out += rcu(size) + rcu(size) + [conv(resized, 1, f, f)]
+    m1, m2, m3, m4 = (4 * h, 4 * w), (2 * h, 2 * w), (h, w), ((h - 1) // 2 + 1, (w - 1) // 2 + 1)
+    conv = lambda hw, k, ci, co, stride=1: _conv(hw, k, ci, co, module, stride)  # noqa: E731
+    out = [conv(m3, 1, head.dim_in, c) for c in oc]  # projects_k
+    # the x4 and x2 transposed convolutions (kernel = stride): each input pixel gives k*k outputs
+    out += [Product(1, h * w, oc[0], 16 * oc[0], 1, "conv", module, "nn")]
+    out += [Product(1, h * w, oc[1], 4 * oc[1], 1, "conv", module, "nn")]
+    out.append(conv(m3, 3, oc[3], oc[3], stride=2))  # 3x3 stride-2 conv, to m4
+    out += [conv(m, 3, c, f) for m, c in zip((m1, m2, m3, m4), oc)]  # layer*_rn
+    rcu = lambda m: [conv(m, 3, f, f), conv(m, 3, f, f)]  # noqa: E731
+    out += rcu(m4) + [conv(m3, 1, f, f)]  # refinenet4
+    for m, resized in ((m3, m2), (m2, m1), (m1, (8 * h, 8 * w))):  # refinenet3, 2, 1
+        out += rcu(m) + rcu(m) + [conv(resized, 1, f, f)]
     half = f if head.feature_only else f // 2
-    out.append(conv(4 * s1, 3, f, half))  # output_conv1
+    out.append(conv((8 * h, 8 * w), 3, f, half))  # output_conv1
     if not head.feature_only:
-        full = (h * p // head.down_ratio) * (w * p // head.down_ratio)
+        full = (h * p // head.down_ratio, w * p // head.down_ratio)
         out += [conv(full, 3, half, FEATURES_2), conv(full, 1, FEATURES_2, head.output_dim)]
     return out
 
@@ -158,7 +168,7 @@ def step_products(
     patches = (int(image_hw[0]) // p) * (int(image_hw[1]) // p)
     n = config.tokens_per_frame(image_hw)
     n_dino = patches + 1 + dino.num_register_tokens
-    out = [Product(1, patches, p * p * 3, dino.embed_dim, 1, "conv", "aggregator")]  # DINO lives in it
+    out = [Product(1, patches, p * p * 3, dino.embed_dim, 1, "conv", "aggregator", "nn")]  # DINO lives in it
     out += _block(n_dino, n_dino, dino.embed_dim, dino.mlp_hidden, dino.num_heads, dino.depth, "aggregator")
     out += _block(n, n, agg.embed_dim, agg.mlp_hidden, agg.num_heads, agg.depth, "aggregator")
     out += _block(n, int(keys_attended), agg.embed_dim, agg.mlp_hidden, agg.num_heads, agg.depth, "aggregator")
@@ -195,6 +205,32 @@ def _timed(call: Callable, *, reps: int, min_s: float) -> float:
     return statistics.median(times)
 
 
+def _check_shape(shape: tuple) -> None:
+    ok = len(shape) == 6 and shape[4] in ("nt", "nn") and all(isinstance(x, int) and x >= 1 for x in shape[:4])
+    spatial = shape[5] if ok else None
+    ok = ok and (spatial == () or (len(spatial) == 4 and all(isinstance(x, int) and x >= 1 for x in spatial)))
+    if not ok:
+        raise ValueError(
+            f"a shape is (batch, m, k, n, 'nt' or 'nn', () or (h, w, kernel, stride)) of positive sizes, got {shape!r}"
+        )
+
+
+def _operands(key, shape: tuple, dt, cold_bytes: int):
+    """An input and the cycled copies of the second operand for ``shape``'s GEMM."""
+    import jax
+
+    batch, m, k, n, layout, _ = shape
+    w_shape = (batch, n, k) if layout == "nt" else (batch, k, n)
+    copies = max(2, min(MAX_COPIES, math.ceil(cold_bytes / (math.prod(w_shape) * dt.itemsize))))
+    key, kx, *kw = jax.random.split(key, 2 + copies)
+    return key, jax.random.normal(kx, (batch, m, k), dt), [jax.random.normal(kk, w_shape, dt) for kk in kw]
+
+
+def _cycled(f, x, ws) -> Callable:
+    turn = iter(range(1 << 62))
+    return lambda: f(x, ws[next(turn) % len(ws)]).block_until_ready()
+
+
 def measure(
     shapes: Iterable[tuple],
     dtype: str = "float32",
@@ -206,8 +242,15 @@ def measure(
 ) -> dict[tuple, float]:
     """Median seconds of one product of each shape (:attr:`Product.shape`) on this host.
 
+    A shape is timed as an XLA ``dot_general`` (``layout`` "nt": the second operand stored
+    ``[n, k]`` and both contracted on their last axis, as the dense layers; "nn": ``[k, n]``); one
+    with a ``spatial`` geometry ``(h, w, kernel, stride)`` also as the convolution itself
+    (``lax.conv_general_dilated``, NHWC / HWIO, padding ``kernel // 2``), and the faster of the
+    two counts (XLA:CPU runs each form faster at some shapes; the model's :func:`~xsv_jax.model.
+    heads.dpt.conv2d` picks between them).
+
     Args:
-      shapes: ``(batch, m, k, n, layout)`` tuples; each is timed once.
+      shapes: ``(batch, m, k, n, layout, spatial)`` tuples; each is timed once.
       dtype: the operands' dtype (``"float32"`` or ``"bfloat16"``); the result is that dtype.
       reps, min_s: at least ``reps`` timed calls and ``min_s`` seconds (at most 200 calls).
       cold_bytes: the second operands cycled through, in bytes (see :data:`COLD_BYTES`).
@@ -216,29 +259,34 @@ def measure(
     import sys
 
     import jax
-    import jax.numpy as jnp
     from tqdm import tqdm
 
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
     shapes = sorted(set(shapes))
     for shape in shapes:
-        if len(shape) != 5 or shape[4] not in ("nt", "nn") or not all(int(x) >= 1 for x in shape[:4]):
-            raise ValueError(f"a shape is (batch, m, k, n, 'nt' or 'nn') of positive sizes, got {shape!r}")
-    dt = jnp.dtype(dtype)
+        _check_shape(shape)
+    dt = jax.numpy.dtype(dtype)
     out = {}
     key = jax.random.PRNGKey(0)
     for shape in tqdm(shapes, desc="floor", unit="shape", disable=not progress, file=sys.stderr):
-        batch, m, k, n, layout = shape
-        w_shape = (batch, n, k) if layout == "nt" else (batch, k, n)
-        copies = max(2, min(MAX_COPIES, math.ceil(cold_bytes / (math.prod(w_shape) * dt.itemsize))))
-        key, kx, *kw = jax.random.split(key, 2 + copies)
-        x = jax.random.normal(kx, (batch, m, k), dt)
-        ws = [jax.random.normal(kk, w_shape, dt) for kk in kw]
-        contract = 2 if layout == "nt" else 1
-        f = jax.jit(lambda x, w, c=contract: jax.lax.dot_general(x, w, (((2,), (c,)), ((0,), (0,)))))
-        turn = iter(range(1 << 62))
-        out[shape] = _timed(lambda: f(x, ws[next(turn) % copies]).block_until_ready(), reps=reps, min_s=min_s)
+        key, x, ws = _operands(key, shape, dt, cold_bytes)
+        contract = 2 if shape[4] == "nt" else 1
+        gemm = jax.jit(lambda x, w, c=contract: jax.lax.dot_general(x, w, (((2,), (c,)), ((0,), (0,)))))
+        out[shape] = _timed(_cycled(gemm, x, ws), reps=reps, min_s=min_s)
+        if shape[5]:
+            h, w, kk, stride = shape[5]
+            c_in, c_out = shape[2] // (kk * kk), shape[3]
+            key, kc = jax.random.split(key)
+            x = jax.random.normal(kc, (1, h, w, c_in), dt)
+            kernels = [wi.reshape(kk, kk, c_in, c_out) for wi in ws]
+            pad = ((kk // 2, kk // 2), (kk // 2, kk // 2))
+            conv = jax.jit(
+                lambda x, k, s=stride, pad=pad: jax.lax.conv_general_dilated(
+                    x, k, (s, s), pad, dimension_numbers=("NHWC", "HWIO", "NHWC")
+                )
+            )
+            out[shape] = min(out[shape], _timed(_cycled(conv, x, kernels), reps=reps, min_s=min_s))
     return out
 
 
