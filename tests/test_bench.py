@@ -3,6 +3,8 @@
 import json
 import pathlib
 
+import hypothesis
+import hypothesis.strategies as st
 import pytest
 
 from xsv_jax import ModelConfig
@@ -134,6 +136,31 @@ def test_resume_refuses_other_settings_and_bad_report_frames(tmp_path, capsys):
     assert "cannot read" in capsys.readouterr().err
     assert bench.main([*argv, "--report-frames", "0", "2"]) == 2
     assert "--report-frames must lie in [1, 3]" in capsys.readouterr().err
+
+
+def _least_squares_at(frames, latency, f):
+    """The least-squares line through (frames, latency) at f, in closed form."""
+    xm, ym = sum(frames) / len(frames), sum(latency) / len(latency)
+    sxx = sum((x - xm) ** 2 for x in frames)
+    slope = sum((x - xm) * (y - ym) for x, y in zip(frames, latency)) / sxx if sxx else 0.0
+    return ym + slope * (f - xm)
+
+
+@hypothesis.settings(max_examples=50, deadline=None)
+@hypothesis.given(st.data())
+def test_trend_is_the_least_squares_line_over_the_reported_span(data):
+    """summarize's trend_vs_first against the closed-form least-squares line through every
+    frame's latency from the first report frame to the last."""
+    n = data.draw(st.integers(1, 60))
+    latency = data.draw(st.lists(st.floats(100.0, 200.0), min_size=n, max_size=n))  # ms, the fit stays > 0
+    report = sorted(set(data.draw(st.lists(st.integers(1, n), min_size=1, max_size=4))))
+    rows = [{"frame": i + 1, "latency_ms": x, "cache_bytes": 1} for i, x in enumerate(latency)]
+    summary = bench.summarize({"report_frames": report, "policies": {"p": {"rows": rows}}})["p"]
+    span = list(range(report[0], report[-1] + 1))
+    at = lambda f: _least_squares_at(span, latency[report[0] - 1 : report[-1]], f)  # noqa: E731
+    for f in report:
+        assert summary[str(f)]["trend_vs_first"] == pytest.approx(at(f) / at(report[0]), rel=1e-6, abs=1e-9)
+    assert summary[str(report[0])]["trend_vs_first"] == pytest.approx(1.0)
 
 
 def test_helpers():

@@ -532,6 +532,14 @@ MUTANTS = (
         "pass",
         ("tests/test_stream_programs.py::test_kept_programs_are_released_before_jax_shuts_down",),
     ),
+    # xsv-bench's flatness reading (xsv_jax/cli/bench.py)
+    Mutant(
+        "trend_against_the_last_report_frame",
+        "xsv_jax/cli/bench.py",
+        '"trend_vs_first": line(f) / line(report[0]),',
+        '"trend_vs_first": line(f) / line(report[-1]),',
+        ("tests/test_bench.py::test_trend_is_the_least_squares_line_over_the_reported_span",),
+    ),
     # a step's floor (xsv_jax/model/floor.py): the products, their dtypes, their counts
     Mutant(
         "floor_drops_attention_values_product",

@@ -338,24 +338,40 @@ def _window_median(rows: list, frame: int) -> float:
     return float(np.median([r["latency_ms"] for r in rows[lo:hi]]))
 
 
+def _trend(rows: list, lo: int, hi: int):
+    """The least-squares line of latency (ms) against frame over frames ``lo..hi`` (1-based), as
+    a function of the frame (constant when ``lo == hi``)."""
+    frames = np.arange(lo, hi + 1, dtype=np.float64)
+    latency = np.array([r["latency_ms"] for r in rows[lo - 1 : hi]], np.float64)
+    if hi == lo:
+        return lambda f: float(latency[0])
+    slope, intercept = np.polyfit(frames, latency, 1)
+    return lambda f: float(intercept + slope * f)
+
+
 def summarize(result: dict) -> dict:
     """Per policy and report frame ``F``: ``latency_ms`` (the median of the frames within
     :data:`LATENCY_WINDOW` of ``F``), ``cache_bytes`` (in use after ``F``), their ratios to
     ``unbounded``'s (``unbounded_latency_ratio`` = unbounded / this, ``unbounded_cache_ratio``
     likewise; absent without an ``unbounded`` run) and ``latency_vs_first`` (this latency over
-    the first report frame's); with a ``floor`` (:func:`measure_floor`) also ``floor_ms``,
-    ``floor_bf16_ms`` and ``over_floor`` (the latency over the float32 floor). Keys are the
-    report frames as strings (JSON)."""
+    the first report frame's), ``trend_vs_first`` (the least-squares line through every frame's
+    latency from the first report frame to the last, at this frame over at the first: a
+    flatness reading that a few minutes of a host's drift move less than an 11-frame median;
+    1 at the first frame, and everywhere with one report frame); with a ``floor``
+    (:func:`measure_floor`) also ``floor_ms``, ``floor_bf16_ms`` and ``over_floor`` (the latency
+    over the float32 floor). Keys are the report frames as strings (JSON)."""
     report = result["report_frames"]
     out = {}
     for name, res in result["policies"].items():
         rows, per = res["rows"], {}
         first = _window_median(rows, report[0])
+        line = _trend(rows, report[0], report[-1])
         for f in report:
             per[str(f)] = {
                 "latency_ms": _window_median(rows, f),
                 "cache_bytes": rows[f - 1]["cache_bytes"],
                 "latency_vs_first": _window_median(rows, f) / first,
+                "trend_vs_first": line(f) / line(report[0]),
             }
             floor = result.get("floor", {}).get("policies", {}).get(name, {}).get("ms", {}).get(str(f))
             if floor is not None:
@@ -393,6 +409,7 @@ def format_table(result: dict) -> str:
     summary = result.get("summary") or summarize(result)
     head3 = (
         f"{'policy':<15}{'frame':>6}{'median ms':>11}{'vs frame ' + str(result['report_frames'][0]):>14}"
+        f"{'trend vs it':>13}"
         f"{'unbounded/this ms':>19}{'unbounded/this bytes':>22}"
     )
     lines += ["", head3, "-" * len(head3)]
@@ -401,6 +418,7 @@ def format_table(result: dict) -> str:
             ratio = lambda key: f"{row[key]:.2f}" if key in row else "-"  # noqa: E731
             lines.append(
                 f"{name:<15}{f:>6}{row['latency_ms']:>11.1f}{row['latency_vs_first']:>14.2f}"
+                f"{row['trend_vs_first']:>13.2f}"
                 f"{ratio('unbounded_latency_ratio'):>19}{ratio('unbounded_cache_ratio'):>22}"
             )
     if any("floor_ms" in row for per in summary.values() for row in per.values()):
