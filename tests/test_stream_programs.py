@@ -4,7 +4,10 @@ memory, overflow poisoning, the ahead-of-time step. The mechanics (shapes, paths
 bad frames, errors) are in test_stream.py, whose model this module shares."""
 
 import dataclasses
+import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -243,7 +246,7 @@ def test_compiled_step_equals_stream_step_and_outlives_jax_caches(model, monkeyp
 # Handlers run last-registered first: this one, registered after jax's and before xsv_jax's,
 # runs between them and sees what xsv_jax still holds when JAX drops its backends.
 _EXIT_PROBE = """
-import atexit, sys
+import atexit
 import jax
 atexit.register(lambda: print("kept when jax shuts down:", len(core._COMPILED), flush=True))
 import numpy as np, xsv_jax
@@ -257,14 +260,10 @@ print("kept after the compile:", len(core._COMPILED), flush=True)
 """
 
 
-def test_kept_programs_are_released_before_jax_shuts_down(tmp_path):
+def test_kept_programs_are_released_before_jax_shuts_down():
     """The programs compile_step keeps (stream.core._COMPILED) are dropped by an exit handler
-    that runs before JAX's, which clears its backends: an executable left to the interpreter's
-    teardown is destroyed after the runtime it belongs to."""
-    import os
-    import subprocess
-    import sys
-
+    that runs before JAX's, which drops its backends: none is left to the interpreter's
+    teardown."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
     proc = subprocess.run([sys.executable, "-c", _EXIT_PROBE], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -29,6 +29,7 @@ attention stay float32, as in the model: :func:`product_dtype`.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import statistics
 import time
@@ -227,8 +228,8 @@ def _operands(key, shape: tuple, dt, cold_bytes: int):
 
 
 def _cycled(f, x, ws) -> Callable:
-    turn = iter(range(1 << 62))
-    return lambda: f(x, ws[next(turn) % len(ws)]).block_until_ready()
+    turn = itertools.cycle(ws)
+    return lambda: f(x, next(turn)).block_until_ready()
 
 
 def measure(
